@@ -1,0 +1,28 @@
+# Everything runs inside .venv, which the targets create and fill on first use.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO_DIR ?= demo_out
+
+.PHONY: test test-fast demo bench clean
+
+$(STAMP): setup.py
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip
+	$(BIN)/python -m pip install -e ".[test]"
+	touch $(STAMP)
+
+# The whole suite, slow tests included, two workers (the machine has two cores).
+test: $(STAMP)
+	$(BIN)/python -m pytest -n 2 tests
+
+# The quick loop during development: everything not marked slow.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n 2 -m "not slow" tests
+
+demo: $(STAMP)
+	$(BIN)/python -m dfpnet_tf.demo --out=$(DEMO_DIR)
+
+clean:
+	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info

@@ -1,0 +1,32 @@
+"""Installs dfpnet_tf (model, losses, training, evaluation, export) and data_pipeline (readers, synth)."""
+from setuptools import find_packages, setup
+
+setup(
+    name="dfpnet-tf",
+    version="0.1.0",
+    description="DFPNet: unsupervised monocular depth, optical flow and camera pose, in TensorFlow 2 / Keras",
+    long_description=open("README.md", encoding="utf-8").read(),
+    long_description_content_type="text/markdown",
+    packages=find_packages(include=["dfpnet_tf", "dfpnet_tf.*", "data_pipeline", "data_pipeline.*"]),
+    # REFERENCE.md section 1: TF 2.15 is the last tf.keras = Keras 2 release that TF Addons supports.
+    python_requires=">=3.9,<3.12",
+    install_requires=[
+        "tensorflow-cpu>=2.15,<2.16",
+        "tensorflow-addons==0.23.0",
+        "numpy<2",
+        "opencv-python-headless>=4.8,<5",
+        "absl-py>=2,<3",
+    ],
+    extras_require={"test": ["pytest", "pytest-xdist"]},
+    entry_points={
+        "console_scripts": [
+            "dfpnet-summary=dfpnet_tf.model.summary:run",
+            "dfpnet-train=dfpnet_tf.training.cli:run",
+            "dfpnet-eval=dfpnet_tf.evaluation.cli:run",
+            "dfpnet-export=dfpnet_tf.export.cli:run",
+            "dfpnet-infer=dfpnet_tf.export.infer:run",
+            "dfpnet-data=data_pipeline.inspect_cli:run",
+            "dfpnet-synth=data_pipeline.synth.cli:run",
+        ],
+    },
+)
