@@ -1,0 +1,83 @@
+"""Bilinear sampling and flow warping: the project's only import of TensorFlow Addons.
+
+TF Addons is end of life and does not import with TF >= 2.16 (REFERENCE.md section 1), so it is confined to
+this adapter: moving to a newer TensorFlow means rewriting these two functions and nothing else. The
+adapter also owns the conversion between the project's flow convention, `(u, v) = (dx, dy)` added to the
+pixel position, and `tfa.image.dense_image_warp`'s, `(dy, dx)` subtracted from it.
+"""
+
+import warnings
+
+import tensorflow as tf
+
+with warnings.catch_warnings():
+    # TF Addons warns of its end of life on every import; REFERENCE.md records the decision once.
+    warnings.simplefilter("ignore", UserWarning)
+    import tensorflow_addons as tfa
+
+from dfpnet_tf import geometry
+
+
+def _inside(coords, height, width):
+    """[B, h, w, 2] (x, y) -> [B, h, w, 1] float32, 1 where the sample lies within the pixel centres."""
+    x, y = coords[..., 0], coords[..., 1]
+    w = tf.cast(width, tf.float32) - 1.0
+    h = tf.cast(height, tf.float32) - 1.0
+    inside = (x >= 0.0) & (x <= w) & (y >= 0.0) & (y <= h)
+    return tf.cast(inside, tf.float32)[..., None]
+
+
+def _check(tensor, name, rank, last, layout):
+    shape = tensor.shape
+    if shape.rank is not None and (shape.rank != rank or (last is not None and shape[-1] not in (None, last))):
+        raise ValueError(f"{name} must have shape {layout}; received shape {shape.as_list()}")
+
+
+def bilinear_sample(image, coords):
+    """Samples an image bilinearly at continuous pixel coordinates.
+
+    Samples outside the image take the value of the nearest border pixel and are flagged invalid.
+
+    Args:
+      image: [B, H, W, C] float.
+      coords: [B, h, w, 2] `(x, y)` pixel coordinates into `image`.
+
+    Returns:
+      values: [B, h, w, C] sampled values.
+      valid: [B, h, w, 1] float32, 1 where `0 <= x <= W - 1` and `0 <= y <= H - 1`.
+    """
+    image = tf.convert_to_tensor(image, tf.float32)
+    coords = tf.convert_to_tensor(coords, tf.float32)
+    _check(image, "image", 4, None, "[B, H, W, C]")
+    _check(coords, "coords", 4, 2, "[B, h, w, 2]")
+    image_shape = tf.shape(image)
+    coords_shape = tf.shape(coords)
+    queries = tf.reshape(coords, [coords_shape[0], -1, 2])
+    values = tfa.image.interpolate_bilinear(image, queries, indexing="xy")
+    values = tf.reshape(values, tf.concat([coords_shape[:3], image_shape[3:]], axis=0))
+    return values, _inside(coords, image_shape[1], image_shape[2])
+
+
+def warp_with_flow(image, flow):
+    """Backward warping by a flow field: `out(p) = image(p + flow(p))`.
+
+    With the forward flow F_{t->t+1}, `warp_with_flow(I_{t+1}, F)` reconstructs I_t.
+
+    Args:
+      image: [B, H, W, C] float.
+      flow: [B, H, W, 2] `(u, v)` in pixels.
+
+    Returns:
+      warped: [B, H, W, C].
+      valid: [B, H, W, 1] float32, 1 where `p + flow(p)` lies inside the image.
+    """
+    image = tf.convert_to_tensor(image, tf.float32)
+    flow = tf.convert_to_tensor(flow, tf.float32)
+    _check(image, "image", 4, None, "[B, H, W, C]")
+    _check(flow, "flow", 4, 2, "[B, H, W, 2]")
+    # dense_image_warp computes image(p - f) with f = (dy, dx).
+    warped = tfa.image.dense_image_warp(image, -flow[..., ::-1])
+    shape = tf.shape(flow)
+    target = geometry.pixel_grid(shape[0], shape[1], shape[2]) + flow
+    image_shape = tf.shape(image)
+    return warped, _inside(target, image_shape[1], image_shape[2])
