@@ -1,0 +1,285 @@
+"""File formats shared by the synthetic renderer, the data pipeline, evaluation and inference.
+
+This module owns the on-disk encodings of ground truth, exactly as the public datasets ship them
+(REFERENCE.md section 3):
+
+- Middlebury ``.flo`` optical flow (Sintel): read and written with OpenCV.
+- KITTI flow 2015 PNG: uint16, 3 channels, ``u = (R - 2^15) / 64``, ``v = (G - 2^15) / 64``, valid = ``B > 0``.
+- KITTI depth PNG: uint16, ``depth = value / 256`` metres, 0 = invalid.
+- KITTI odometry poses: one line per frame, 12 floats, row-major 3x4 camera-to-world matrix.
+- KITTI calibration text (``calib_cam_to_cam.txt``, odometry ``calib.txt``): ``key: v1 v2 ...`` lines.
+
+Every reader raises ``FileNotFoundError`` naming the path when the file is missing and ``ValueError`` when
+the file exists but cannot be parsed. Arrays are numpy; nothing here imports TensorFlow.
+"""
+import os
+
+import cv2
+import numpy as np
+
+# KITTI flow PNG encoding (devkit io_flow.h): value * 64 + 2^15 stored in uint16.
+_KITTI_FLOW_SCALE = 64.0
+_KITTI_FLOW_OFFSET = 2.0**15
+# KITTI depth PNG encoding (devkit io_depth.h): depth * 256 stored in uint16, 0 = no measurement.
+_KITTI_DEPTH_SCALE = 256.0
+_UINT16_MAX = 65535
+
+
+def _require_file(path):
+    """Raises FileNotFoundError naming `path` and what was expected there."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no file at {path!r} (expected {os.path.basename(path)!r} to exist)")
+
+
+def _check_flow_array(flow, what):
+    """Returns `flow` as a float32 [H, W, 2] array or raises ValueError naming its shape."""
+    flow = np.asarray(flow)
+    if flow.ndim != 3 or flow.shape[2] != 2 or flow.shape[0] == 0 or flow.shape[1] == 0:
+        raise ValueError(f"{what}: flow must have shape [H, W, 2] with H, W > 0, got {flow.shape}")
+    if not np.issubdtype(flow.dtype, np.number):
+        raise ValueError(f"{what}: flow must be numeric, got dtype {flow.dtype}")
+    return flow.astype(np.float32)
+
+
+def _check_write(ok, path):
+    """Raises OSError when OpenCV reports that it could not write `path`."""
+    if not ok:
+        raise OSError(f"OpenCV could not write {path!r} (does the directory exist and is it writable?)")
+
+
+def read_flo(path):
+    """Reads a Middlebury ``.flo`` file.
+
+    Args:
+        path: file path.
+
+    Returns:
+        flow: float32 [H, W, 2], channels (u, v) = (dx, dy) in pixels.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a valid ``.flo`` file (wrong magic number or truncated).
+    """
+    _require_file(path)
+    flow = cv2.readOpticalFlow(path)
+    if flow is None:
+        raise ValueError(f"{path!r} is not a Middlebury .flo file (float32 magic 202021.25, int32 width, "
+                                          "int32 height, then width*height*2 float32)")
+    return np.asarray(flow, dtype=np.float32)
+
+
+def write_flo(path, flow):
+    """Writes a Middlebury ``.flo`` file.
+
+    Args:
+        path: file path (the directory must exist).
+        flow: [H, W, 2] (u, v) in pixels; converted to float32.
+
+    Raises:
+        ValueError: `flow` is not [H, W, 2].
+        OSError: the file could not be written.
+    """
+    flow = _check_flow_array(flow, f"write_flo({path!r})")
+    _check_write(cv2.writeOpticalFlow(path, np.ascontiguousarray(flow)), path)
+
+
+def read_kitti_flow_png(path):
+    """Reads a KITTI flow 2015 PNG (``flow_occ`` / ``flow_noc``).
+
+    Args:
+        path: file path.
+
+    Returns:
+        flow: float32 [H, W, 2], (u, v) in pixels; 0 where invalid (as the KITTI devkit does).
+        valid: bool [H, W].
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a 3-channel uint16 PNG.
+    """
+    _require_file(path)
+    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"{path!r} could not be decoded as an image (expected a KITTI flow uint16 PNG)")
+    if raw.dtype != np.uint16 or raw.ndim != 3 or raw.shape[2] != 3:
+        raise ValueError(f"{path!r} is not a KITTI flow PNG: expected uint16 with 3 channels, got {raw.dtype} "
+                                          f"with shape {raw.shape}")
+    # OpenCV decodes to BGR: B = valid, G = v, R = u.
+    valid = raw[..., 0] > 0
+    uv = (raw[..., [2, 1]].astype(np.float32) - _KITTI_FLOW_OFFSET) / _KITTI_FLOW_SCALE
+    flow = np.where(valid[..., None], uv, 0.0).astype(np.float32)
+    return flow, valid
+
+
+def write_kitti_flow_png(path, flow, valid=None):
+    """Writes a KITTI flow 2015 PNG.
+
+    Values are rounded to the nearest 1/64 px and clipped to the encodable range [-512, 512) px; invalid
+    pixels are written as all zeros, as the KITTI devkit does.
+
+    Args:
+        path: file path ending in ``.png`` (the directory must exist).
+        flow: [H, W, 2] (u, v) in pixels.
+        valid: [H, W] bool (or 0/1) mask; None means every pixel is valid.
+
+    Raises:
+        ValueError: wrong shapes, or non-finite flow at a valid pixel.
+        OSError: the file could not be written.
+    """
+    flow = _check_flow_array(flow, f"write_kitti_flow_png({path!r})")
+    height, width = flow.shape[:2]
+    if valid is None:
+        valid = np.ones((height, width), dtype=bool)
+    valid = np.asarray(valid)
+    if valid.shape != (height, width):
+        raise ValueError(f"write_kitti_flow_png({path!r}): valid must have shape {(height, width)} to match "
+                                          f"flow {flow.shape}, got {valid.shape}")
+    valid = valid.astype(bool)
+    if not np.all(np.isfinite(flow[valid])):
+        raise ValueError(f"write_kitti_flow_png({path!r}): flow has non-finite values at valid pixels")
+    encoded = np.clip(np.round(np.where(valid[..., None], flow, 0.0) * _KITTI_FLOW_SCALE + _KITTI_FLOW_OFFSET),
+                                        0, _UINT16_MAX).astype(np.uint16)
+    bgr = np.zeros((height, width, 3), dtype=np.uint16)
+    bgr[..., 0] = valid
+    bgr[..., 1] = np.where(valid, encoded[..., 1], 0)
+    bgr[..., 2] = np.where(valid, encoded[..., 0], 0)
+    _check_write(cv2.imwrite(path, bgr), path)
+
+
+def read_depth_png(path):
+    """Reads a KITTI depth PNG.
+
+    Args:
+        path: file path.
+
+    Returns:
+        depth: float32 [H, W] in metres; 0 = invalid.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a single-channel uint16 PNG.
+    """
+    _require_file(path)
+    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"{path!r} could not be decoded as an image (expected a KITTI depth uint16 PNG)")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ValueError(f"{path!r} is not a KITTI depth PNG: expected single-channel uint16, got {raw.dtype} "
+                                          f"with shape {raw.shape}")
+    return raw.astype(np.float32) / _KITTI_DEPTH_SCALE
+
+
+def write_depth_png(path, depth):
+    """Writes a KITTI depth PNG (uint16, depth * 256, 0 = invalid).
+
+    Depths are rounded to the nearest 1/256 m. Pixels that are not finite, not positive, or too far to encode
+    (> 65535 / 256 = 255.996 m) are written as 0 (invalid) rather than clipped, so that a reader never sees a
+    wrong depth.
+
+    Args:
+        path: file path ending in ``.png`` (the directory must exist).
+        depth: [H, W] or [H, W, 1] metres.
+
+    Raises:
+        ValueError: wrong shape.
+        OSError: the file could not be written.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[..., 0]
+    if depth.ndim != 2 or depth.size == 0:
+        raise ValueError(f"write_depth_png({path!r}): depth must have shape [H, W] or [H, W, 1], got {depth.shape}")
+    with np.errstate(invalid="ignore"):
+        scaled = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0) * _KITTI_DEPTH_SCALE)
+    encodable = (scaled >= 1) & (scaled <= _UINT16_MAX)
+    _check_write(cv2.imwrite(path, np.where(encodable, scaled, 0).astype(np.uint16)), path)
+
+
+def read_poses_file(path):
+    """Reads a KITTI odometry poses file.
+
+    Args:
+        path: file path; one line per frame with 12 floats, a row-major 3x4 camera-to-world matrix.
+
+    Returns:
+        poses: float64 [N, 4, 4], last row (0, 0, 0, 1).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: a line does not hold exactly 12 numbers, or the file has no poses.
+    """
+    _require_file(path)
+    rows = []
+    with open(path, "r", encoding="utf-8") as f:
+        for line_number, line in enumerate(f, start=1):
+            if not line.strip():
+                continue
+            fields = line.split()
+            if len(fields) != 12:
+                raise ValueError(f"{path!r} line {line_number}: expected 12 numbers (a 3x4 pose), got {len(fields)}")
+            try:
+                rows.append([float(v) for v in fields])
+            except ValueError as e:
+                raise ValueError(f"{path!r} line {line_number}: not a number ({e})") from None
+    if not rows:
+        raise ValueError(f"{path!r} holds no poses (expected one line of 12 numbers per frame)")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+    return poses
+
+
+def write_poses_file(path, poses):
+    """Writes a KITTI odometry poses file.
+
+    Numbers are written with 17 significant digits (``%.17g``) so that float64 poses round-trip exactly.
+
+    Args:
+        path: file path (the directory must exist).
+        poses: [N, 4, 4] or [N, 3, 4] camera-to-world matrices, N >= 1.
+
+    Raises:
+        ValueError: wrong shape or non-finite values.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[0] == 0 or poses.shape[1:] not in ((4, 4), (3, 4)):
+        raise ValueError(f"write_poses_file({path!r}): poses must have shape [N, 4, 4] or [N, 3, 4] with N >= 1, "
+                                          f"got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError(f"write_poses_file({path!r}): poses hold non-finite values")
+    with open(path, "w", encoding="utf-8") as f:
+        for pose in poses[:, :3, :].reshape(-1, 12):
+            f.write(" ".join(f"{v:.17g}" for v in pose) + "\n")
+
+
+def read_calib_file(path):
+    """Reads a KITTI calibration text file (``key: v1 v2 ...`` per line).
+
+    Lines whose values are not all numbers (for example ``calib_time: 09-Jan-2012 13:57:47``) are skipped,
+    because they carry no calibration.
+
+    Args:
+        path: file path.
+
+    Returns:
+        dict mapping each key to a float64 1-D array of its values (``P_rect_02`` has 12: reshape to 3x4).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: a non-empty line has no ``:`` separator, or the file holds no numeric entry.
+    """
+    _require_file(path)
+    calib = {}
+    with open(path, "r", encoding="utf-8") as f:
+        for line_number, line in enumerate(f, start=1):
+            if not line.strip():
+                continue
+            key, sep, values = line.partition(":")
+            if not sep:
+                raise ValueError(f"{path!r} line {line_number}: expected 'key: v1 v2 ...', got {line.strip()!r}")
+            try:
+                calib[key.strip()] = np.array([float(v) for v in values.split()], dtype=np.float64)
+            except ValueError:
+                continue
+    if not calib:
+        raise ValueError(f"{path!r} holds no numeric 'key: values' lines (expected KITTI calibration text)")
+    return calib
