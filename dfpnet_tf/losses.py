@@ -1,0 +1,447 @@
+"""The unsupervised objective of DFPNet (paper section 3.3, eq. 1-7), as pure tensor functions.
+
+This module owns every loss term and the way they are assembled from the two passes of the network
+(section 3.3.4: (I_t, I_t+1) and the flipped (I_t+1, I_t)):
+
+- `view_synthesis_loss` (eq. 1, 2, 4): Charbonnier penalty between the target frame and the source frame
+  warped by depth and pose, masked where the projection leaves the source image or falls behind its camera;
+- `flow_reconstruction_loss` (eq. 3, 4): Charbonnier penalty between the target frame and the next frame
+  warped back by the flow, weighted by the (stop-gradient) visibility `1 - occlusion`;
+- `smoothness_loss` (eq. 5): edge-aware second-order smoothness, applied to mean-normalised disparity;
+- `pose_consistency_loss` (eq. 6): Charbonnier penalty of `P_{t->t+1} P_{t+1->t} - I_4`;
+- `forward_backward_occlusion` and `occlusion_loss`: the training signal of the occlusion head, which the
+  paper outputs but does not say how to train (forward-backward flow consistency, stop-gradient target);
+- `dfpnet_objective`: eq. 7 over both passes.
+
+Every function returns one value per example (`[B]`), reduced as a mean over the valid pixels of that
+example, so that the training step can scale by the global batch (`tf.nn.compute_average_loss`). No
+weight, range or size is read from anywhere but the arguments.
+
+Charbonnier terms are reported minus their floor `epsilon^alpha` (the value at a zero difference): a
+perfect reconstruction then costs exactly 0, and the gradient is that of eq. 4 unchanged.
+"""
+import dataclasses
+from typing import Dict, Mapping, Tuple
+
+import tensorflow as tf
+
+from dfpnet_tf import geometry, sampling
+
+# Numerical floor of the masked means: an example whose mask is empty contributes 0, not NaN.
+_MIN_MASS = 1e-6
+# Probabilities are clipped this far from 0 and 1 in the cross-entropy (as Keras does).
+_PROB_EPS = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Weights and constants of the objective (paper section 3.3 and 4.1).
+
+    Attributes:
+      lambda_vs: weight of view synthesis, eq. 7 (paper: 1).
+      lambda_ir: weight of flow image reconstruction (paper: 1).
+      lambda_p: weight of forward-backward pose consistency (paper: 1).
+      lambda_sd: weight of smoothness once it is switched on (paper: 0 for the first half of the epochs,
+        then 1); the training loop passes the scheduled value to `dfpnet_objective`.
+      lambda_occ: weight of the occlusion head's cross-entropy (not in the paper, which leaves the occlusion
+        training open; see docs/notes/training.md).
+      alpha, beta, epsilon: generalised Charbonnier constants, eq. 4 (paper: 0.45, 1, 1e-7).
+      occlusion_alpha1, occlusion_alpha2: forward-backward consistency thresholds of the occlusion target,
+        `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2` (UnFlow's 0.01, 0.5).
+      loss_levels: pyramid levels whose predictions enter the loss; 0 is the full-resolution output, l >= 1
+        the level-l outputs upsampled to full resolution (monodepth2's multi-scale scheme). The terms are
+        averaged over the levels.
+    """
+
+    lambda_vs: float = 1.0
+    lambda_ir: float = 1.0
+    lambda_p: float = 1.0
+    lambda_sd: float = 1.0
+    lambda_occ: float = 0.1
+    alpha: float = 0.45
+    beta: float = 1.0
+    epsilon: float = 1e-7
+    occlusion_alpha1: float = 0.01
+    occlusion_alpha2: float = 0.5
+    loss_levels: Tuple[int, ...] = (0,)
+
+    def __post_init__(self):
+        object.__setattr__(self, "loss_levels", tuple(int(level) for level in self.loss_levels))
+        if not self.loss_levels:
+            raise ValueError("loss_levels must name at least one level; received an empty sequence")
+        for level in self.loss_levels:
+            if not 0 <= level <= 5:
+                raise ValueError(f"loss_levels entries must be in 0..5; received {self.loss_levels}")
+        for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0; received {getattr(self, name)}")
+        if not (self.alpha > 0 and self.beta > 0 and self.epsilon > 0):
+            raise ValueError(
+                f"Charbonnier constants must be positive; received alpha={self.alpha}, beta={self.beta}, "
+                f"epsilon={self.epsilon}"
+            )
+
+
+def _as_rank4(tensor, name, last=None):
+    """Converts to float32 and checks for [B, H, W, C] (C == `last` if given), naming what was received."""
+    tensor = tf.convert_to_tensor(tensor, tf.float32)
+    shape = tensor.shape
+    if shape.rank is not None and (shape.rank != 4 or (last is not None and shape[-1] not in (None, last))):
+        layout = f"[B, H, W, {last}]" if last is not None else "[B, H, W, C]"
+        raise ValueError(f"{name} must have shape {layout}; received shape {shape.as_list()}")
+    return tensor
+
+
+def charbonnier_penalty(diff, alpha=0.45, beta=1.0, epsilon=1e-7):
+    """Eq. 4 minus its value at zero, elementwise: `(beta d^2 + eps)^alpha - eps^alpha`.
+
+    Args:
+      diff: tensor of any shape.
+      alpha, beta, epsilon: Charbonnier constants.
+
+    Returns:
+      tensor of `diff`'s shape, >= 0, exactly 0 where `diff == 0`.
+    """
+    diff = tf.convert_to_tensor(diff, tf.float32)
+    # The floor goes through the same op as the penalty so that a zero difference cancels bit for bit.
+    floor = geometry.charbonnier(tf.zeros([], tf.float32), alpha, beta, epsilon)
+    return geometry.charbonnier(diff, alpha, beta, epsilon) - floor
+
+
+def masked_mean(values, weights):
+    """Per-example weighted mean over pixels and channels.
+
+    Args:
+      values: [B, H, W, C].
+      weights: [B, H, W, 1] non-negative (a mask or a soft visibility).
+
+    Returns:
+      [B]: `sum(w * v) / (C * sum(w))`, 0 for an example whose weights are all 0.
+    """
+    values = tf.convert_to_tensor(values, tf.float32)
+    weights = tf.convert_to_tensor(weights, tf.float32)
+    channels = tf.cast(tf.shape(values)[-1], tf.float32)
+    total = tf.reduce_sum(values * weights, axis=[1, 2, 3])
+    mass = tf.reduce_sum(weights, axis=[1, 2, 3]) * channels
+    return total / tf.maximum(mass, _MIN_MASS)
+
+
+def synthesize_view(source, depth, T, K):
+    """Eq. 2 and bilinear sampling: the source frame seen from the target camera.
+
+    Args:
+      source: [B, H, W, C] source image I_s.
+      depth: [B, H, W, 1] target depth D_t.
+      T: [B, 4, 4] `T_{t->s}`.
+      K: [B, 3, 3] or [3, 3] intrinsics of both frames.
+
+    Returns:
+      synthesized: [B, H, W, C] `I_s(p_s)`.
+      valid: [B, H, W, 1] float32, 1 where `p_s` lies inside the source image and in front of its camera.
+    """
+    source = _as_rank4(source, "source")
+    depth = _as_rank4(depth, "depth", 1)
+    coords, z = geometry.source_coords(depth, T, K)
+    synthesized, inside = sampling.bilinear_sample(source, coords)
+    return synthesized, inside * tf.cast(z > 0.0, tf.float32)
+
+
+def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7):
+    """L_vs, eq. 1 with the Charbonnier penalty of eq. 4, mean over the valid pixels of each example.
+
+    Args:
+      target: [B, H, W, C] target frame I_t.
+      synthesized: [B, H, W, C] source frame warped into the target view (`synthesize_view`).
+      valid: [B, H, W, 1] mask of pixels whose projection is usable.
+      alpha, beta, epsilon: Charbonnier constants.
+
+    Returns:
+      [B] per-example loss.
+    """
+    target = _as_rank4(target, "target")
+    synthesized = _as_rank4(synthesized, "synthesized")
+    valid = _as_rank4(valid, "valid", 1)
+    return masked_mean(charbonnier_penalty(target - synthesized, alpha, beta, epsilon), valid)
+
+
+def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7):
+    """L_ir, eq. 3 with the Charbonnier penalty of eq. 4, weighted mean over pixels.
+
+    Args:
+      target: [B, H, W, C] frame I_t.
+      reconstructed: [B, H, W, C] `I_{t+1}(p + F_{t->t+1}(p))` (`sampling.warp_with_flow`).
+      weight: [B, H, W, 1] visibility, `(1 - occlusion) * inside`; the caller stops its gradient so that
+        occluding everything is no way out of the loss.
+      alpha, beta, epsilon: Charbonnier constants.
+
+    Returns:
+      [B] per-example loss.
+    """
+    target = _as_rank4(target, "target")
+    reconstructed = _as_rank4(reconstructed, "reconstructed")
+    weight = _as_rank4(weight, "weight", 1)
+    return masked_mean(charbonnier_penalty(target - reconstructed, alpha, beta, epsilon), weight)
+
+
+def smoothness_loss(disparity, image):
+    """L_sd, eq. 5: edge-aware second-order smoothness, mean over pixels.
+
+    `(|d2x D| exp(-10 |dx I|) + |d2y D| exp(-10 |dy I|)) / 2` with central second differences
+    `D[x+1] - 2 D[x] + D[x-1]` at interior pixels. The image gradient at a pixel is the larger of its two
+    one-sided differences (mean over channels), because the second difference spans both neighbours and
+    an edge on either side should free it. The map is normalised by its per-example mean, so the term does
+    not shrink by shrinking the map (monodepth2); any map affine in (x, y), such as the disparity of a plane,
+    costs exactly 0.
+
+    Args:
+      disparity: [B, H, W, 1] map to smooth (the training step passes disparity; see the module notes).
+      image: [B, H, W, C] frame the map belongs to.
+
+    Returns:
+      [B] per-example loss.
+    """
+    disparity = _as_rank4(disparity, "disparity", 1)
+    image = _as_rank4(image, "image")
+    mean = tf.reduce_mean(disparity, axis=[1, 2, 3], keepdims=True)
+    d = disparity / tf.maximum(mean, 1e-7)
+
+    d2x = tf.abs(d[:, :, 2:] - 2.0 * d[:, :, 1:-1] + d[:, :, :-2])
+    d2y = tf.abs(d[:, 2:] - 2.0 * d[:, 1:-1] + d[:, :-2])
+    gx = tf.reduce_mean(tf.abs(image[:, :, 1:] - image[:, :, :-1]), axis=-1, keepdims=True)
+    gy = tf.reduce_mean(tf.abs(image[:, 1:] - image[:, :-1]), axis=-1, keepdims=True)
+    wx = tf.exp(-10.0 * tf.maximum(gx[:, :, 1:], gx[:, :, :-1]))
+    wy = tf.exp(-10.0 * tf.maximum(gy[:, 1:], gy[:, :-1]))
+    return 0.5 * (tf.reduce_mean(d2x * wx, axis=[1, 2, 3]) + tf.reduce_mean(d2y * wy, axis=[1, 2, 3]))
+
+
+def pose_consistency_loss(pose_forward, pose_backward, alpha=0.45, beta=1.0, epsilon=1e-7):
+    """L_p, eq. 6: Charbonnier penalty of `P_{t->t+1} P_{t+1->t} - I_4`, mean over the 16 entries.
+
+    Args:
+      pose_forward: [B, 6] pose vector of the pass (I_t, I_t+1), `T_{t->t+1}`.
+      pose_backward: [B, 6] pose vector of the pass (I_t+1, I_t), `T_{t+1->t}`.
+      alpha, beta, epsilon: Charbonnier constants (paper: 0.45, 1, 1e-7).
+
+    Returns:
+      [B] per-example loss, 0 for exactly inverse poses.
+    """
+    pose_forward = tf.convert_to_tensor(pose_forward, tf.float32)
+    pose_backward = tf.convert_to_tensor(pose_backward, tf.float32)
+    for name, pose in (("pose_forward", pose_forward), ("pose_backward", pose_backward)):
+        if pose.shape.rank is not None and (pose.shape.rank != 2 or pose.shape[-1] not in (None, 6)):
+            raise ValueError(f"{name} must have shape [B, 6]; received shape {pose.shape.as_list()}")
+    product = tf.matmul(geometry.pose_vec_to_mat(pose_forward), geometry.pose_vec_to_mat(pose_backward))
+    residual = product - tf.eye(4, dtype=tf.float32)
+    return tf.reduce_mean(charbonnier_penalty(residual, alpha, beta, epsilon), axis=[1, 2])
+
+
+def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=0.5):
+    """Occlusion target from forward-backward flow consistency (UnFlow), without gradient.
+
+    A pixel p of frame t is occluded when `p + F_f(p)` leaves the image, or when the backward flow found
+    there does not bring it back: `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2`.
+
+    Args:
+      flow_forward: [B, H, W, 2] `F_{t->t+1}`.
+      flow_backward: [B, H, W, 2] `F_{t+1->t}`.
+      alpha1, alpha2: relative and absolute thresholds (squared pixels).
+
+    Returns:
+      [B, H, W, 1] float32, 1 = occluded in frame t.
+    """
+    flow_forward = _as_rank4(flow_forward, "flow_forward", 2)
+    flow_backward = _as_rank4(flow_backward, "flow_backward", 2)
+    flow_forward = tf.stop_gradient(flow_forward)
+    flow_backward = tf.stop_gradient(flow_backward)
+    backward_at_target, inside = sampling.warp_with_flow(flow_backward, flow_forward)
+    mismatch = tf.reduce_sum(tf.square(flow_forward + backward_at_target), axis=-1, keepdims=True)
+    magnitude = tf.reduce_sum(tf.square(flow_forward) + tf.square(backward_at_target), axis=-1, keepdims=True)
+    inconsistent = tf.cast(mismatch > alpha1 * magnitude + alpha2, tf.float32)
+    return tf.maximum(inconsistent, 1.0 - inside)
+
+
+def occlusion_loss(occlusion, target):
+    """Binary cross-entropy of the predicted occlusion against its target, mean over pixels.
+
+    Args:
+      occlusion: [B, H, W, 1] predicted probability of occlusion, in [0, 1].
+      target: [B, H, W, 1] target in {0, 1} (`forward_backward_occlusion`).
+
+    Returns:
+      [B] per-example loss.
+    """
+    occlusion = _as_rank4(occlusion, "occlusion", 1)
+    target = _as_rank4(target, "target", 1)
+    p = tf.clip_by_value(occlusion, _PROB_EPS, 1.0 - _PROB_EPS)
+    target = tf.stop_gradient(target)
+    bce = -(target * tf.math.log(p) + (1.0 - target) * tf.math.log(1.0 - p))
+    return tf.reduce_mean(bce, axis=[1, 2, 3])
+
+
+def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
+    """Paper section 4.1: lambda_sd is 0 for the first half of the epochs, then `lambda_sd`.
+
+    Args:
+      epoch: 0-based epoch index (Python number or scalar tensor).
+      num_epochs: total number of epochs of the run.
+      lambda_sd: weight once switched on.
+      start_fraction: fraction of the epochs before the switch (paper: 0.5).
+
+    Returns:
+      scalar float32 tensor: 0 while `epoch < start_fraction * num_epochs`, else `lambda_sd`.
+    """
+    epoch = tf.cast(epoch, tf.float32)
+    switch = tf.cast(start_fraction * num_epochs, tf.float32)
+    return tf.where(epoch < switch, 0.0, tf.cast(lambda_sd, tf.float32))
+
+
+def _level_output(outputs, name, level, size):
+    """The output `name` at `level`, upsampled to `size` (flow values rescaled to full-resolution pixels)."""
+    if level == 0:
+        return outputs[name]
+    value = outputs[f"{name}_level{level}"]
+    value = tf.image.resize(value, size, method="bilinear")
+    if name == "flow":
+        value = value * float(2**level)
+    return value
+
+
+def _pass_terms(target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, smooth_image, config):
+    """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
+    synthesized, vs_valid = synthesize_view(source, depth, pose_mat, K)
+    reconstructed, ir_inside = sampling.warp_with_flow(source, flow)
+    occlusion_target = forward_backward_occlusion(
+        flow, flow_other, config.occlusion_alpha1, config.occlusion_alpha2
+    )
+    visibility = tf.stop_gradient((1.0 - occlusion) * ir_inside)
+    terms = {
+        "vs": view_synthesis_loss(target, synthesized, vs_valid, config.alpha, config.beta, config.epsilon),
+        "ir": flow_reconstruction_loss(target, reconstructed, visibility, config.alpha, config.beta, config.epsilon),
+        "sd": smoothness_loss(disparity, smooth_image),
+        "occ": occlusion_loss(occlusion, occlusion_target),
+    }
+    pictures = {
+        "synthesized": synthesized,
+        "reconstructed": reconstructed,
+        "occlusion_target": occlusion_target,
+    }
+    return terms, pictures
+
+
+def dfpnet_objective(
+    frames: tf.Tensor,
+    K: tf.Tensor,
+    outputs_forward: Mapping[str, tf.Tensor],
+    outputs_backward: Mapping[str, tf.Tensor],
+    config: LossConfig,
+    lambda_sd,
+) -> Tuple[tf.Tensor, Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
+    """Eq. 7 over the two passes (I_t, I_t+1) and (I_t+1, I_t).
+
+    The per-pass terms (vs, ir, sd, occ) are averaged over the two passes and over `config.loss_levels`;
+    L_p couples the two passes once. Smoothness acts on the mean-normalised disparity.
+
+    Args:
+      frames: [B, H, W, C] the pair on the last axis, C = 2c: `frames[..., :c]` is I_t, the rest I_t+1 (the
+        network input, grayscale, c = 1).
+      K: [B, 3, 3] or [3, 3] intrinsics.
+      outputs_forward: model outputs on (I_t, I_t+1): `depth`, `disparity`, `flow`, `occlusion` [B, H, W, .]
+        (and their `_level{l}` versions for the levels in `config.loss_levels`), `pose` [B, 6].
+      outputs_backward: model outputs on (I_t+1, I_t), same keys.
+      config: weights and constants.
+      lambda_sd: scalar, the scheduled smoothness weight (`smoothness_weight`).
+
+    Returns:
+      total: [B] per-example loss of eq. 7 (plus the occlusion term).
+      terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, unweighted.
+      pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
+        `synthesized`, `reconstructed`, `occlusion_target`.
+    """
+    frames = _as_rank4(frames, "frames")
+    channels = frames.shape[-1]
+    if channels is None or channels % 2:
+        raise ValueError(f"frames must stack two frames on the last axis (even C); received shape {frames.shape}")
+    c = channels // 2
+    frame_t, frame_t1 = frames[..., :c], frames[..., c:]
+    size = tf.shape(frames)[1:3]
+
+    pose_forward = outputs_forward["pose"]
+    pose_backward = outputs_backward["pose"]
+    pose_mat_forward = geometry.pose_vec_to_mat(pose_forward)
+    pose_mat_backward = geometry.pose_vec_to_mat(pose_backward)
+
+    sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0}
+    pictures = {}
+    for level in config.loss_levels:
+        per_pass = []
+        for target, source, out, other, pose_mat in (
+            (frame_t, frame_t1, outputs_forward, outputs_backward, pose_mat_forward),
+            (frame_t1, frame_t, outputs_backward, outputs_forward, pose_mat_backward),
+        ):
+            depth = _level_output(out, "depth", level, size)
+            flow = _level_output(out, "flow", level, size)
+            flow_other = _level_output(other, "flow", level, size)
+            occlusion = _level_output(out, "occlusion", level, size)
+            # Smoothness at the level's own resolution, on the image resized to it (monodepth2).
+            disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
+            image = target if level == 0 else tf.image.resize(target, tf.shape(disparity)[1:3], method="area")
+            terms, pass_pictures = _pass_terms(
+                target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, image, config
+            )
+            per_pass.append(terms)
+            if level == config.loss_levels[0] and not pictures:
+                pictures = pass_pictures
+        for key in sums:
+            sums[key] = sums[key] + 0.5 * (per_pass[0][key] + per_pass[1][key])
+
+    num_levels = float(len(config.loss_levels))
+    terms = {key: value / num_levels for key, value in sums.items()}
+    terms["p"] = pose_consistency_loss(pose_forward, pose_backward, config.alpha, config.beta, config.epsilon)
+    lambda_sd = tf.cast(lambda_sd, tf.float32)
+    total = (
+        config.lambda_vs * terms["vs"]
+        + config.lambda_ir * terms["ir"]
+        + lambda_sd * terms["sd"]
+        + config.lambda_p * terms["p"]
+        + config.lambda_occ * terms["occ"]
+    )
+    return total, terms, pictures
+
+
+def split_passes(outputs: Mapping[str, tf.Tensor], batch: int) -> Tuple[Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
+    """Splits the outputs of one model call on `concat([pairs, flipped pairs])` into the two passes.
+
+    Args:
+      outputs: dict of tensors with a leading axis of 2B.
+      batch: B (Python int or scalar tensor).
+
+    Returns:
+      (forward outputs, backward outputs), each a dict of tensors with leading axis B.
+    """
+    forward = {key: value[:batch] for key, value in outputs.items()}
+    backward = {key: value[batch:] for key, value in outputs.items()}
+    return forward, backward
+
+
+def flip_pairs(frames: tf.Tensor) -> tf.Tensor:
+    """[B, H, W, 2c] (I_t, I_t+1) -> (I_t+1, I_t), the input of the second pass (section 3.3.4)."""
+    c = frames.shape[-1] // 2
+    return tf.concat([frames[..., c:], frames[..., :c]], axis=-1)
+
+
+__all__ = (
+    "LossConfig",
+    "charbonnier_penalty",
+    "masked_mean",
+    "synthesize_view",
+    "view_synthesis_loss",
+    "flow_reconstruction_loss",
+    "smoothness_loss",
+    "pose_consistency_loss",
+    "forward_backward_occlusion",
+    "occlusion_loss",
+    "smoothness_weight",
+    "dfpnet_objective",
+    "split_passes",
+    "flip_pairs",
+)

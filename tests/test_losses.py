@@ -1,0 +1,259 @@
+"""Exact cases for the loss terms of dfpnet_tf.losses (paper eq. 1-7), with numpy oracles."""
+import os
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from dfpnet_tf import geometry, losses
+
+H, W = 16, 24
+
+
+def _intrinsics(batch=1):
+    K = np.array([[20.0, 0.0, (W - 1) / 2], [0.0, 20.0, (H - 1) / 2], [0.0, 0.0, 1.0]], np.float32)
+    return np.repeat(K[None], batch, axis=0)
+
+
+def _texture(batch=1, channels=1, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0.0, 1.0, (batch, H, W, channels)).astype(np.float32)
+
+
+def _np_charbonnier(d, alpha=0.45, beta=1.0, eps=1e-7):
+    d = np.asarray(d, np.float64)
+    return (beta * d * d + eps) ** alpha - eps**alpha
+
+
+def test_charbonnier_of_known_difference():
+    diff = np.array([0.0, 0.5, -0.25, 1.0], np.float32)
+    got = losses.charbonnier_penalty(diff).numpy()
+    np.testing.assert_allclose(got, _np_charbonnier(diff), rtol=1e-5, atol=1e-7)
+    assert got[0] == 0.0
+    # (0.25 + 1e-7)^0.45 - 1e-7^0.45, written out.
+    np.testing.assert_allclose(got[1], 0.25000010**0.45 - 1e-7**0.45, rtol=1e-5)
+
+
+def test_masked_mean_ignores_masked_pixels_and_empty_masks():
+    values = np.zeros((2, 2, 2, 1), np.float32)
+    values[0, 0, 0, 0] = 4.0
+    values[0, 1, 1, 0] = 100.0
+    weights = np.zeros((2, 2, 2, 1), np.float32)
+    weights[0, 0, 0, 0] = 1.0
+    weights[0, 0, 1, 0] = 1.0
+    got = losses.masked_mean(values, weights).numpy()
+    np.testing.assert_allclose(got, [2.0, 0.0])
+
+
+def test_view_synthesis_zero_for_identical_frames_identity_pose():
+    image = _texture(batch=2)
+    depth = np.full((2, H, W, 1), 5.0, np.float32)
+    T = geometry.pose_vec_to_mat(tf.zeros([2, 6]))
+    synthesized, valid = losses.synthesize_view(image, depth, T, _intrinsics(2))
+    assert float(tf.reduce_min(valid)) == 1.0
+    loss = losses.view_synthesis_loss(image, synthesized, valid).numpy()
+    assert loss.shape == (2,)
+    np.testing.assert_allclose(loss, 0.0, atol=1e-5)
+
+
+def test_view_synthesis_fronto_parallel_plane_under_translation():
+    # A plane at depth Z moved by tx: every pixel moves by fx * tx / Z = 2 px; the source is the target
+    # shifted by 2 columns, so the warp is exact on the valid part and the 2 rightmost columns are masked.
+    target = _texture(batch=1)
+    source = np.zeros_like(target)
+    source[:, :, 2:] = target[:, :, :-2]
+    depth = np.full((1, H, W, 1), 10.0, np.float32)
+    T = geometry.pose_vec_to_mat(tf.constant([[1.0, 0, 0, 0, 0, 0]]))
+    synthesized, valid = losses.synthesize_view(source, depth, T, _intrinsics())
+    # Column W - 3 lands exactly on the last pixel centre, where rounding decides: leave it out.
+    valid_np = valid.numpy()
+    assert valid_np[:, :, : W - 3].min() == 1.0 and valid_np[:, :, W - 2 :].max() == 0.0
+    np.testing.assert_allclose(losses.view_synthesis_loss(target, synthesized, valid).numpy(), 0.0, atol=1e-4)
+    # With the wrong pose the same pixels disagree, and the loss equals the numpy mean over the mask.
+    wrong, wrong_valid = losses.synthesize_view(source, depth, geometry.pose_vec_to_mat(tf.zeros([1, 6])), _intrinsics())
+    expected = _np_charbonnier(target - source).mean()
+    np.testing.assert_allclose(losses.view_synthesis_loss(target, wrong, wrong_valid).numpy(), [expected], rtol=1e-4)
+
+
+def test_view_synthesis_masks_points_behind_the_source_camera():
+    depth = np.full((1, H, W, 1), 1.0, np.float32)
+    T = geometry.pose_vec_to_mat(tf.constant([[0.0, 0, -2.0, 0, 0, 0]]))  # moves every point behind the camera
+    _, valid = losses.synthesize_view(_texture(), depth, T, _intrinsics())
+    assert float(tf.reduce_max(valid)) == 0.0
+
+
+def test_flow_reconstruction_exact_and_weighted():
+    frame_t = _texture(batch=1, seed=1)
+    frame_t1 = np.zeros_like(frame_t)
+    frame_t1[:, 1:, :] = frame_t[:, :-1, :]  # I_t(x, y) = I_t1(x, y + 1): flow (0, 1)
+    flow = np.zeros((1, H, W, 2), np.float32)
+    flow[..., 1] = 1.0
+    from dfpnet_tf import sampling
+
+    reconstructed, inside = sampling.warp_with_flow(frame_t1, flow)
+    np.testing.assert_allclose(
+        losses.flow_reconstruction_loss(frame_t, reconstructed, inside).numpy(), 0.0, atol=1e-5
+    )
+    # Zero flow: the loss is the Charbonnier mean of the difference over the visible pixels only.
+    weight = np.ones((1, H, W, 1), np.float32)
+    weight[:, :, : W // 2] = 0.0
+    got = losses.flow_reconstruction_loss(frame_t, frame_t1, weight).numpy()
+    expected = _np_charbonnier(frame_t - frame_t1)[:, :, W // 2 :].mean()
+    np.testing.assert_allclose(got, [expected], rtol=1e-5)
+
+
+def test_smoothness_zero_on_planar_ramps():
+    y, x = np.mgrid[0:H, 0:W].astype(np.float32)
+    ramp = (2.0 + 0.3 * x - 0.2 * y)[None, ..., None]
+    image = _texture()
+    np.testing.assert_allclose(losses.smoothness_loss(ramp, image).numpy(), 0.0, atol=1e-6)
+    # The disparity of a tilted plane (the road) is affine in the pixel coordinates: also exactly smooth.
+    n = np.array([0.0, 1.0, 0.5])  # n . X = d: a plane below (y down) and ahead of the camera
+    d = 1.5
+    rays = np.stack([(x - (W - 1) / 2) / 20.0, (y - (H - 1) / 2) / 20.0, np.ones_like(x)], axis=-1)
+    disparity = (rays @ n) / d
+    assert disparity.min() > 0
+    got = losses.smoothness_loss(disparity[None, ..., None].astype(np.float32), image).numpy()
+    np.testing.assert_allclose(got, 0.0, atol=1e-6)
+
+
+def test_smoothness_matches_numpy_loop():
+    rng = np.random.default_rng(3)
+    disp = rng.uniform(0.5, 1.5, (1, 6, 7, 1)).astype(np.float32)
+    image = rng.uniform(0, 1, (1, 6, 7, 3)).astype(np.float32)
+    d = disp[0, ..., 0] / disp.mean()
+    g = image[0]
+    sx, sy = [], []
+    for r in range(6):
+        for c in range(1, 6):
+            grad = max(np.abs(g[r, c + 1] - g[r, c]).mean(), np.abs(g[r, c] - g[r, c - 1]).mean())
+            sx.append(abs(d[r, c + 1] - 2 * d[r, c] + d[r, c - 1]) * np.exp(-10 * grad))
+    for r in range(1, 5):
+        for c in range(7):
+            grad = max(np.abs(g[r + 1, c] - g[r, c]).mean(), np.abs(g[r, c] - g[r - 1, c]).mean())
+            sy.append(abs(d[r + 1, c] - 2 * d[r, c] + d[r - 1, c]) * np.exp(-10 * grad))
+    expected = 0.5 * (np.mean(sx) + np.mean(sy))
+    np.testing.assert_allclose(losses.smoothness_loss(disp, image).numpy(), [expected], rtol=1e-5)
+    # Scale invariance of the mean normalisation.
+    np.testing.assert_allclose(
+        losses.smoothness_loss(3.0 * disp, image).numpy(), [expected], rtol=1e-5
+    )
+
+
+def test_pose_consistency_zero_for_exact_inverse():
+    rng = np.random.default_rng(4)
+    pose = rng.normal(0, 0.2, (3, 6)).astype(np.float32)
+    inverse = geometry.mat_to_pose_vec(geometry.invert_pose_mat(geometry.pose_vec_to_mat(pose)))
+    got = losses.pose_consistency_loss(pose, inverse).numpy()
+    assert got.shape == (3,)
+    np.testing.assert_allclose(got, 0.0, atol=1e-5)
+
+
+def test_pose_consistency_known_value():
+    forward = np.array([[0.5, 0.0, -0.2, 0.0, 0.0, 0.0]], np.float32)
+    backward = np.zeros((1, 6), np.float32)
+    residual = np.zeros((4, 4))
+    residual[0, 3], residual[2, 3] = 0.5, -0.2
+    expected = _np_charbonnier(residual).mean()
+    np.testing.assert_allclose(losses.pose_consistency_loss(forward, backward).numpy(), [expected], rtol=1e-5)
+
+
+def test_forward_backward_occlusion_exact_inverse_flows():
+    flow = np.zeros((1, H, W, 2), np.float32)
+    flow[..., 0] = 3.0
+    occ = losses.forward_backward_occlusion(flow, -flow).numpy()
+    expected = np.zeros((1, H, W, 1), np.float32)
+    expected[:, :, W - 3 :] = 1.0  # p + 3 leaves the image: no correspondence
+    np.testing.assert_array_equal(occ, expected)
+    # Backward flow that does not come back: everything occluded.
+    np.testing.assert_array_equal(losses.forward_backward_occlusion(flow, flow).numpy(), np.ones_like(expected))
+
+
+def test_occlusion_loss_is_cross_entropy():
+    p = np.array([0.2, 0.9, 0.5, 0.01], np.float32).reshape(1, 2, 2, 1)
+    t = np.array([0.0, 1.0, 1.0, 0.0], np.float32).reshape(1, 2, 2, 1)
+    expected = -(t * np.log(p) + (1 - t) * np.log(1 - p)).mean()
+    np.testing.assert_allclose(losses.occlusion_loss(p, t).numpy(), [expected], rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "epoch, num_epochs, expected",
+    [(0, 50, 0.0), (24, 50, 0.0), (25, 50, 1.0), (49, 50, 1.0), (0, 1, 0.0), (2, 5, 0.0), (3, 5, 1.0)],
+)
+def test_lambda_sd_switches_at_half_the_epochs(epoch, num_epochs, expected):
+    assert float(losses.smoothness_weight(epoch, num_epochs)) == expected
+
+
+def test_bad_shapes_raise_clear_errors():
+    with pytest.raises(ValueError, match=r"depth must have shape \[B, H, W, 1\]"):
+        losses.synthesize_view(_texture(), np.ones((1, H, W, 2), np.float32), tf.eye(4)[None], _intrinsics())
+    with pytest.raises(ValueError, match=r"pose_forward must have shape \[B, 6\]"):
+        losses.pose_consistency_loss(np.zeros((1, 7), np.float32), np.zeros((1, 6), np.float32))
+    with pytest.raises(ValueError, match="loss_levels"):
+        losses.LossConfig(loss_levels=(7,))
+
+
+def _fake_outputs(depth, flow, pose, occlusion=0.0):
+    disparity = 1.0 / depth
+    return {
+        "depth": tf.constant(depth),
+        "disparity": tf.constant(disparity),
+        "flow": tf.constant(flow),
+        "occlusion": tf.fill(depth.shape, occlusion),
+        "pose": tf.constant(pose),
+    }
+
+
+def test_objective_of_a_perfect_prediction_is_zero_except_occluded_borders():
+    # Static camera, identical frames, zero flow: every photometric term, smoothness and pose are 0; the
+    # occlusion head predicting 0 against a target of 0 costs only the clip floor.
+    frame = _texture(batch=2)
+    frames = np.concatenate([frame, frame], axis=-1)
+    depth = np.full((2, H, W, 1), 4.0, np.float32)
+    flow = np.zeros((2, H, W, 2), np.float32)
+    pose = np.zeros((2, 6), np.float32)
+    out = _fake_outputs(depth, flow, pose)
+    total, terms, pictures = losses.dfpnet_objective(frames, _intrinsics(2), out, out, losses.LossConfig(), 1.0)
+    assert total.shape == (2,)
+    for key in ("vs", "ir", "sd", "p"):
+        np.testing.assert_allclose(terms[key].numpy(), 0.0, atol=1e-5, err_msg=key)
+    assert float(tf.reduce_max(terms["occ"])) < 1e-5
+    assert pictures["synthesized"].shape == (2, H, W, 1)
+
+
+def test_objective_weights_and_schedule():
+    frame_t = _texture(batch=1, seed=5)
+    frame_t1 = _texture(batch=1, seed=6)
+    frames = np.concatenate([frame_t, frame_t1], axis=-1)
+    rng = np.random.default_rng(7)
+    depth = rng.uniform(2, 4, (1, H, W, 1)).astype(np.float32)
+    out_f = _fake_outputs(depth, np.zeros((1, H, W, 2), np.float32), np.array([[0.1, 0, 0, 0, 0.05, 0]], np.float32), 0.3)
+    out_b = _fake_outputs(depth[:, ::-1].copy(), np.zeros((1, H, W, 2), np.float32), np.zeros((1, 6), np.float32), 0.3)
+    config = losses.LossConfig(lambda_vs=2.0, lambda_ir=3.0, lambda_p=5.0, lambda_occ=0.5)
+    K = _intrinsics()
+    total0, terms, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, 0.0)
+    total1, _, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, 7.0)
+    expected0 = 2 * terms["vs"] + 3 * terms["ir"] + 5 * terms["p"] + 0.5 * terms["occ"]
+    np.testing.assert_allclose(total0.numpy(), expected0.numpy(), rtol=1e-6)
+    np.testing.assert_allclose((total1 - total0).numpy(), 7.0 * terms["sd"].numpy(), rtol=1e-5)
+    # The two passes enter symmetrically: swapping frames and outputs leaves every pass-averaged term unchanged.
+    swapped = np.concatenate([frame_t1, frame_t], axis=-1)
+    _, terms_swapped, _ = losses.dfpnet_objective(swapped, K, out_b, out_f, config, 0.0)
+    for key in ("vs", "ir", "sd", "occ"):
+        np.testing.assert_allclose(terms_swapped[key].numpy(), terms[key].numpy(), rtol=1e-6, err_msg=key)
+
+
+def test_objective_gradient_does_not_reach_occlusion_through_the_mask():
+    frame = _texture(batch=1)
+    frames = np.concatenate([frame, _texture(batch=1, seed=9)], axis=-1)
+    depth = np.full((1, H, W, 1), 4.0, np.float32)
+    occlusion = tf.Variable(tf.fill([1, H, W, 1], 0.5))
+    out = _fake_outputs(depth, np.zeros((1, H, W, 2), np.float32), np.zeros((1, 6), np.float32))
+    config = losses.LossConfig(lambda_occ=0.0)
+    with tf.GradientTape() as tape:
+        out = dict(out, occlusion=occlusion + 0.0)
+        total, _, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config, 1.0)
+    grad = tape.gradient(total, occlusion)
+    assert grad is None or float(tf.reduce_max(tf.abs(grad))) == 0.0
