@@ -1,0 +1,97 @@
+"""Shared pieces of the evaluation metrics: input checks, the empty-mask policy and the per-image mean.
+
+Every metric in this package is computed per image (or per pose window) and then averaged over images,
+never pooled over pixels (REFERENCE.md section 4). An image whose valid-pixel mask is empty cannot take part
+in that mean; the policy is explicit (`NoValidPixelsError` by default, or skip-and-report) so that no number
+is ever averaged over zero pixels in silence.
+"""
+import dataclasses
+import logging
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+
+class NoValidPixelsError(ValueError):
+    """An image has no pixel that passes the ground-truth validity mask (and the crop)."""
+
+
+@dataclasses.dataclass
+class Summary:
+    """The result of one evaluation: means over images plus what went into them.
+
+    Attributes:
+        metrics: metric name -> mean over the evaluated images (the `--json_out` payload).
+        num_images: how many images (or pose windows) the means are taken over.
+        skipped: names of images left out because they had no valid ground-truth pixel.
+        per_image: one metric dict per evaluated image, in input order.
+    """
+
+    metrics: Dict[str, float]
+    num_images: int
+    skipped: List[str] = dataclasses.field(default_factory=list)
+    per_image: List[Dict[str, float]] = dataclasses.field(default_factory=list)
+
+
+def check_finite(name: str, array: np.ndarray) -> None:
+    """Raises `ValueError` if `array` holds a NaN or an infinity, saying how many and where the first is."""
+    finite = np.isfinite(array)
+    if not finite.all():
+        bad = np.argwhere(~finite)
+        raise ValueError(
+            f"{name} has {bad.shape[0]} non-finite value(s) (first at index {tuple(bad[0].tolist())}, "
+            f"value {array[tuple(bad[0])]}); expected only finite numbers")
+
+
+def check_same_count(pred_name: str, num_pred: int, gt_name: str, num_gt: int) -> None:
+    """Raises `ValueError` naming both sides when predictions and ground truth differ in number."""
+    if num_pred != num_gt:
+        raise ValueError(
+            f"{num_pred} prediction(s) in {pred_name} but {num_gt} ground-truth item(s) in {gt_name}; "
+            "expected one prediction per ground-truth item")
+
+
+class MeanOverImages:
+    """Collects per-image metric dicts and turns them into a `Summary`.
+
+    Args:
+        keys: the metric names every per-image dict must carry, in report order.
+        skip_empty: if False (the default) an image without valid pixels raises `NoValidPixelsError`;
+            if True it is left out, logged as a warning and listed in `Summary.skipped`.
+    """
+
+    def __init__(self, keys: Sequence[str], skip_empty: bool = False):
+        self._keys = tuple(keys)
+        self._skip_empty = skip_empty
+        self._per_image: List[Dict[str, float]] = []
+        self._skipped: List[str] = []
+
+    def add(self, metrics: Optional[Dict[str, float]], name: str) -> None:
+        """Records one image; `metrics=None` means the image had no valid pixel.
+
+        Raises:
+            NoValidPixelsError: if `metrics` is None and empty images are not to be skipped.
+        """
+        if metrics is None:
+            if not self._skip_empty:
+                raise NoValidPixelsError(
+                    f"{name}: no valid ground-truth pixel inside the evaluation mask; refusing to average "
+                    "over zero pixels (pass skip_empty=True / --skip_empty to leave such images out)")
+            logging.warning("%s: no valid ground-truth pixel, left out of the mean", name)
+            self._skipped.append(name)
+            return
+        self._per_image.append({k: float(metrics[k]) for k in self._keys})
+
+    def summary(self) -> Summary:
+        """Means over the recorded images.
+
+        Raises:
+            NoValidPixelsError: if not a single image could be evaluated.
+        """
+        if not self._per_image:
+            raise NoValidPixelsError(
+                f"no image could be evaluated ({len(self._skipped)} image(s) had no valid ground-truth pixel"
+                f"{': ' + ', '.join(self._skipped[:5]) if self._skipped else ''}); nothing to average")
+        metrics = {k: float(np.mean([m[k] for m in self._per_image])) for k in self._keys}
+        return Summary(metrics=metrics, num_images=len(self._per_image), skipped=list(self._skipped),
+                       per_image=list(self._per_image))

@@ -1,0 +1,197 @@
+"""Monocular depth metrics by the Godard et al. (monodepth2) protocol, paper section 5.1, Tables 1 and 2.
+
+Owns the protocol of REFERENCE.md section 4: validity `min_depth < gt < max_depth`, the Garg crop on the
+ground-truth size, bilinear resize of the prediction to the ground-truth size, per-image median scaling, the
+clamp to `[min_depth, max_depth]`, the seven metrics per image and their mean over images. Pure numpy (cv2 for
+the resize); ground-truth readers live in `ground_truth.py`.
+"""
+from typing import Dict, Iterable, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+from dfpnet_tf.evaluation import common
+
+DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+MIN_DEPTH = 1e-3
+MAX_DEPTH = 80.0
+CROPS = ("garg", "none")
+
+
+def crop_mask(height: int, width: int, crop: str = "garg") -> np.ndarray:
+    """The evaluation crop as a boolean mask of the ground-truth size.
+
+    The Garg crop keeps rows `int(0.40810811 H) .. int(0.99189189 H)` and columns
+    `int(0.03594771 W) .. int(0.96405229 W)` (end exclusive, truncated as monodepth2's `astype(np.int32)`).
+
+    Args:
+        height: ground-truth height H.
+        width: ground-truth width W.
+        crop: "garg" or "none".
+
+    Returns:
+        [H, W] bool mask, True inside the crop.
+    """
+    if crop not in CROPS:
+        raise ValueError(f"unknown crop {crop!r}; expected one of {CROPS}")
+    mask = np.zeros((height, width), dtype=bool)
+    if crop == "none":
+        mask[:] = True
+        return mask
+    top, bottom, left, right = np.array(
+        [0.40810811 * height, 0.99189189 * height, 0.03594771 * width, 0.96405229 * width]).astype(np.int32)
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+def resize_to(array: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Bilinear resize of a [h, w] map to [height, width] (cv2, half-pixel centres); no-op at equal size."""
+    if array.shape == (height, width):
+        return array.astype(np.float32, copy=False)
+    return cv2.resize(array.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def depth_metrics(gt: np.ndarray, pred: np.ndarray) -> Dict[str, float]:
+    """The seven depth metrics over matching valid pixels of one image.
+
+    Args:
+        gt: [P] positive ground-truth depths.
+        pred: [P] positive predicted depths (already scaled and clamped).
+
+    Returns:
+        dict with `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (deltas as fractions in [0, 1]).
+    """
+    gt = np.asarray(gt, dtype=np.float64)
+    pred = np.asarray(pred, dtype=np.float64)
+    if gt.shape != pred.shape or gt.ndim != 1 or gt.size == 0:
+        raise ValueError(f"expected two equal non-empty 1-D arrays, got gt {gt.shape} and pred {pred.shape}")
+    thresh = np.maximum(gt / pred, pred / gt)
+    diff = gt - pred
+    return {
+        "abs_rel": float(np.mean(np.abs(diff) / gt)),
+        "sq_rel": float(np.mean(diff ** 2 / gt)),
+        "rmse": float(np.sqrt(np.mean(diff ** 2))),
+        "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
+        "a1": float(np.mean(thresh < 1.25)),
+        "a2": float(np.mean(thresh < 1.25 ** 2)),
+        "a3": float(np.mean(thresh < 1.25 ** 3)),
+    }
+
+
+def prediction_to_depth(pred: np.ndarray, height: int, width: int, is_disparity: bool = False,
+                        name: str = "prediction") -> np.ndarray:
+    """Brings one prediction to a depth map of the ground-truth size.
+
+    A disparity is resized first and inverted afterwards, as monodepth2 does (`1 / resize(disp)`), so that
+    disparity files give the numbers the published protocol gives.
+
+    Args:
+        pred: [h, w] (or [h, w, 1]) depth, or disparity if `is_disparity`; finite and positive.
+        height: ground-truth height H.
+        width: ground-truth width W.
+        is_disparity: whether `pred` is a disparity (any scale: median scaling removes it).
+        name: how errors refer to this prediction.
+
+    Returns:
+        [H, W] float32 positive depth.
+    """
+    pred = np.asarray(pred)
+    if pred.ndim == 3 and pred.shape[-1] == 1:
+        pred = pred[..., 0]
+    if pred.ndim != 2:
+        raise ValueError(f"{name} has shape {pred.shape}; expected [H, W] or [H, W, 1]")
+    common.check_finite(name, pred)
+    if np.any(pred <= 0):
+        kind = "disparity" if is_disparity else "depth"
+        raise ValueError(f"{name} has {int(np.sum(pred <= 0))} non-positive {kind} value(s) "
+                         f"(min {float(pred.min())}); expected a strictly positive {kind}")
+    resized = resize_to(pred, height, width)
+    return (1.0 / resized).astype(np.float32) if is_disparity else resized
+
+
+def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", min_depth: float = MIN_DEPTH,
+                         max_depth: float = MAX_DEPTH, median_scaling: bool = True, is_disparity: bool = False,
+                         name: str = "image") -> Tuple[Optional[Dict[str, float]], float]:
+    """The protocol for one image.
+
+    Args:
+        pred: [h, w] predicted depth (or disparity with `is_disparity`), any size: resized to the gt size.
+        gt: [H, W] ground-truth depth in metres, 0 (or anything outside the range) = invalid.
+        crop: "garg" (KITTI Eigen protocol) or "none".
+        min_depth: validity and clamp lower bound (exclusive for gt).
+        max_depth: validity and clamp upper bound (exclusive for gt).
+        median_scaling: multiply the prediction by `median(gt) / median(pred)` over valid pixels.
+        is_disparity: whether `pred` is a disparity.
+        name: how errors refer to this image.
+
+    Returns:
+        (metrics dict, or None when no pixel is valid; the median-scaling ratio, 1.0 without scaling).
+    """
+    gt = np.asarray(gt, dtype=np.float32)
+    if gt.ndim == 3 and gt.shape[-1] == 1:
+        gt = gt[..., 0]
+    if gt.ndim != 2:
+        raise ValueError(f"{name}: ground truth has shape {gt.shape}; expected [H, W]")
+    height, width = gt.shape
+    depth = prediction_to_depth(pred, height, width, is_disparity, name=f"{name}: prediction")
+    # NaN in gt compares False and so is invalid by construction.
+    mask = (gt > min_depth) & (gt < max_depth) & crop_mask(height, width, crop)
+    if not mask.any():
+        return None, 1.0
+    gt_valid = gt[mask].astype(np.float64)
+    pred_valid = depth[mask].astype(np.float64)
+    ratio = float(np.median(gt_valid) / np.median(pred_valid)) if median_scaling else 1.0
+    pred_valid = np.clip(pred_valid * ratio, min_depth, max_depth)
+    return depth_metrics(gt_valid, pred_valid), ratio
+
+
+class DepthEvaluator:
+    """Streams (prediction, ground truth) pairs and averages the per-image metrics.
+
+    Args:
+        crop, min_depth, max_depth, median_scaling, is_disparity: as in `evaluate_depth_image`.
+        skip_empty: leave out (and report) images with no valid pixel instead of raising.
+    """
+
+    def __init__(self, crop: str = "garg", min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
+                 median_scaling: bool = True, is_disparity: bool = False, skip_empty: bool = False):
+        if crop not in CROPS:
+            raise ValueError(f"unknown crop {crop!r}; expected one of {CROPS}")
+        if not 0 <= min_depth < max_depth:
+            raise ValueError(f"depth range ({min_depth}, {max_depth}) is empty; expected 0 <= min < max")
+        self._kwargs = dict(crop=crop, min_depth=min_depth, max_depth=max_depth, median_scaling=median_scaling,
+                            is_disparity=is_disparity)
+        self._mean = common.MeanOverImages(DEPTH_KEYS, skip_empty=skip_empty)
+        self.ratios = []
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, name: str = "image") -> None:
+        """Evaluates one image (see `evaluate_depth_image`) and records its metrics."""
+        metrics, ratio = evaluate_depth_image(pred, gt, name=name, **self._kwargs)
+        if metrics is not None:
+            self.ratios.append(ratio)
+        self._mean.add(metrics, name)
+
+    def summary(self) -> common.Summary:
+        """Means over the images added so far (raises `NoValidPixelsError` if there are none)."""
+        return self._mean.summary()
+
+
+def evaluate_depth(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], names: Optional[Iterable[str]] = None,
+                   **kwargs) -> common.Summary:
+    """Evaluates equal-length sequences of predictions and ground truths.
+
+    Args:
+        preds: N predictions, each [h, w] (an [N, h, w] array works too).
+        gts: N ground-truth depth maps, each [H, W].
+        names: optional N image names for messages; default `image <i>`.
+        **kwargs: `DepthEvaluator` arguments.
+
+    Returns:
+        `Summary` with the means of `DEPTH_KEYS`.
+    """
+    common.check_same_count("predictions", len(preds), "ground truth", len(gts))
+    names = list(names) if names is not None else [f"image {i}" for i in range(len(gts))]
+    evaluator = DepthEvaluator(**kwargs)
+    for pred, gt, name in zip(preds, gts, names):
+        evaluator.add(pred, gt, name=name)
+    return evaluator.summary()

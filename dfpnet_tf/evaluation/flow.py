@@ -1,0 +1,118 @@
+"""Optical-flow metrics: end-point error and the KITTI outlier rate, paper section 5.2, Tables 3 and 4.
+
+Owns REFERENCE.md section 4 for flow: EPE is the mean over valid pixels of `||f - f_gt||_2`; a pixel is a
+KITTI outlier (Fl, the paper's "ER") when its EPE is above 3 px AND above 5% of `|f_gt|`. Both are computed
+per image and then averaged over images. Fl is reported in percent, the unit of the paper's Table 3.
+Pure numpy; the file readers are `dfpnet_tf.formats`.
+"""
+from typing import Dict, Iterable, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from dfpnet_tf.evaluation import common
+
+FLOW_KEYS = ("epe", "fl")
+OUTLIER_PIXELS = 3.0
+OUTLIER_RELATIVE = 0.05
+
+
+def flow_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None) -> Optional[Dict[str, float]]:
+    """EPE and Fl of one image over its valid pixels.
+
+    Args:
+        pred: [H, W, 2] predicted flow (u, v) in pixels, finite.
+        gt: [H, W, 2] ground-truth flow (u, v).
+        valid: [H, W] bool (or 0/1) mask of pixels with ground truth; None = every pixel (Sintel `.flo`).
+
+    Returns:
+        `{"epe": pixels, "fl": percent of valid pixels that are outliers}`, or None if no pixel is valid.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if gt.ndim != 3 or gt.shape[-1] != 2:
+        raise ValueError(f"ground-truth flow has shape {gt.shape}; expected [H, W, 2]")
+    if pred.shape != gt.shape:
+        raise ValueError(f"predicted flow has shape {pred.shape} but ground truth has shape {gt.shape}; "
+                         "expected the same [H, W, 2]")
+    common.check_finite("predicted flow", pred)
+    mask = np.ones(gt.shape[:2], dtype=bool) if valid is None else np.asarray(valid).astype(bool)
+    if mask.shape != gt.shape[:2]:
+        raise ValueError(f"valid mask has shape {mask.shape}; expected {gt.shape[:2]} (the flow's H, W)")
+    # A NaN in the ground truth (Sintel marks nothing this way, but be safe) is not a valid pixel.
+    mask &= np.isfinite(gt).all(axis=-1)
+    if not mask.any():
+        return None
+    epe = np.linalg.norm(pred[mask] - gt[mask], axis=-1)
+    magnitude = np.linalg.norm(gt[mask], axis=-1)
+    outliers = (epe > OUTLIER_PIXELS) & (epe > OUTLIER_RELATIVE * magnitude)
+    return {"epe": float(np.mean(epe)), "fl": float(100.0 * np.mean(outliers))}
+
+
+def resize_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Bilinear resize of a flow field to [height, width], with u scaled by the width ratio, v by the height's.
+
+    Args:
+        flow: [h, w, 2] flow in pixels of the h x w image.
+        height: target height H.
+        width: target width W.
+
+    Returns:
+        [H, W, 2] float32 flow in pixels of the H x W image.
+    """
+    flow = np.asarray(flow, dtype=np.float32)
+    if flow.ndim != 3 or flow.shape[-1] != 2:
+        raise ValueError(f"flow has shape {flow.shape}; expected [H, W, 2]")
+    h, w = flow.shape[:2]
+    if (h, w) == (height, width):
+        return flow
+    resized = cv2.resize(flow, (width, height), interpolation=cv2.INTER_LINEAR)
+    return resized * np.array([width / w, height / h], dtype=np.float32)
+
+
+class FlowEvaluator:
+    """Streams (prediction, ground truth, valid) triples and averages the per-image EPE and Fl.
+
+    Args:
+        skip_empty: leave out (and report) images with no valid pixel instead of raising.
+    """
+
+    def __init__(self, skip_empty: bool = False):
+        self._mean = common.MeanOverImages(FLOW_KEYS, skip_empty=skip_empty)
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None, name: str = "image") -> None:
+        """Evaluates one image (see `flow_metrics`) and records its metrics."""
+        try:
+            metrics = flow_metrics(pred, gt, valid)
+        except ValueError as error:
+            raise ValueError(f"{name}: {error}") from error
+        self._mean.add(metrics, name)
+
+    def summary(self) -> common.Summary:
+        """Means over the images added so far (raises `NoValidPixelsError` if there are none)."""
+        return self._mean.summary()
+
+
+def evaluate_flow(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray],
+                  valids: Optional[Sequence[Optional[np.ndarray]]] = None, names: Optional[Iterable[str]] = None,
+                  skip_empty: bool = False) -> common.Summary:
+    """Evaluates equal-length sequences of flow predictions and ground truths.
+
+    Args:
+        preds: N predicted flows, each [H, W, 2] at the size of its ground truth.
+        gts: N ground-truth flows, each [H, W, 2].
+        valids: N masks [H, W] (or None entries / None for all-valid ground truth).
+        names: optional N names for messages.
+        skip_empty: see `FlowEvaluator`.
+
+    Returns:
+        `Summary` with the means of `epe` and `fl` (percent).
+    """
+    common.check_same_count("predictions", len(preds), "ground truth", len(gts))
+    valids = list(valids) if valids is not None else [None] * len(gts)
+    common.check_same_count("valid masks", len(valids), "ground truth", len(gts))
+    names = list(names) if names is not None else [f"image {i}" for i in range(len(gts))]
+    evaluator = FlowEvaluator(skip_empty=skip_empty)
+    for pred, gt, valid, name in zip(preds, gts, valids, names):
+        evaluator.add(pred, gt, valid, name=name)
+    return evaluator.summary()

@@ -1,0 +1,57 @@
+"""Markdown rows shaped like the paper's result tables (section 5).
+
+Owns the column layout of each table, so that a printed row can be pasted under the paper's:
+Table 1 (KITTI Eigen depth: Dataset, Model Size, five metrics), Table 2 (Cityscapes depth: Dataset, five
+metrics), Table 3 (KITTI flow: Size, EPE, ER %), the Sintel table (EPE) and the pose table (ATE per
+sequence). The paper prints delta < 1.25 only; the other two deltas are in the JSON.
+"""
+from typing import Dict, List, Optional, Sequence
+
+TABLES = ("kitti_depth", "cityscapes_depth", "kitti_flow", "sintel_flow", "pose")
+
+_DEPTH_COLUMNS = (("abs_rel", "Abs Rel ↓"), ("sq_rel", "Sq Rel ↓"), ("rmse", "RMSE ↓"),
+                  ("rmse_log", "RMSE log ↓"), ("a1", "Acc (δ < 1.25) ↑"))
+
+
+def format_model_size(num_parameters: Optional[int]) -> str:
+    """`8.4M` for 8_400_000 trainable parameters, `-` when unknown (as the paper's Table 1 writes it)."""
+    return "-" if num_parameters is None else f"{num_parameters / 1e6:.1f}M"
+
+
+def _row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _header(names: Sequence[str]) -> List[str]:
+    return [_row(names), _row(["---"] + [":---:"] * (len(names) - 1))]
+
+
+def depth_table(metrics: Dict[str, float], name: str, train_data: str = "-",
+                num_parameters: Optional[int] = None, cityscapes: bool = False) -> str:
+    """Header and one row of Table 1 (KITTI) or, with `cityscapes`, Table 2 (no model-size column)."""
+    names = ["", "Dataset"] + ([] if cityscapes else ["Model Size"]) + [title for _, title in _DEPTH_COLUMNS]
+    cells = [name, train_data] + ([] if cityscapes else [format_model_size(num_parameters)])
+    cells += [f"{metrics[key]:.3f}" for key, _ in _DEPTH_COLUMNS]
+    return "\n".join(_header(names) + [_row(cells)])
+
+
+def kitti_flow_table(metrics: Dict[str, float], name: str, num_parameters: Optional[int] = None) -> str:
+    """Header and row(s) of Table 3; a second row `<name> (noc)` when the `_noc` metrics are present."""
+    lines = _header(["", "Size", "EPE ↓", "ER (%) ↓"])
+    lines.append(_row([name, format_model_size(num_parameters), f"{metrics['epe']:.2f}", f"{metrics['fl']:.2f}"]))
+    if "epe_noc" in metrics:
+        lines.append(_row([f"{name} (noc)", format_model_size(num_parameters), f"{metrics['epe_noc']:.2f}",
+                           f"{metrics['fl_noc']:.2f}"]))
+    return "\n".join(lines)
+
+
+def sintel_flow_table(metrics: Dict[str, float], name: str) -> str:
+    """Header and one row of the Sintel table (EPE only)."""
+    return "\n".join(_header(["", "EPE ↓"]) + [_row([name, f"{metrics['epe']:.2f}"])])
+
+
+def pose_table(per_sequence: Dict[str, Dict[str, float]], name: str) -> str:
+    """Header and one row of the pose table: one `mean ± std` ATE column per sequence (e.g. `Seq 09`)."""
+    columns = list(per_sequence)
+    cells = [name] + [f"{per_sequence[c]['ate_mean']:.3f} ± {per_sequence[c]['ate_std']:.3f}" for c in columns]
+    return "\n".join(_header([""] + columns) + [_row(cells)])
