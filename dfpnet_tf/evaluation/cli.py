@@ -1,0 +1,293 @@
+"""`dfpnet-eval`: the paper's result tables (section 5) from a model or from prediction files.
+
+Two modes, one per source of predictions:
+
+- prediction files: `--task=depth --pred=preds.npy --gt=DIR_OF_UINT16_PNGS [--pred_is_disparity]`,
+  `--task=flow --pred=DIR_OF_FLO_OR_KITTI_PNG --gt=DIR_OF_KITTI_FLOW_PNG_OR_FLO`,
+  `--task=pose --pred=poses.txt --gt=poses.txt`;
+- a model: `--model=RUN_DIR_OR_SAVEDMODEL --dataset=NAME --data_dir=DIR` (see `datasets.py` for the sets).
+
+Both print a Markdown table shaped like the paper's (`tables.py`) and, with `--json_out`, write the
+metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `epe_noc, fl_noc` where
+noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose).
+"""
+import json
+import os
+from typing import Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+from absl import app, flags, logging
+
+from dfpnet_tf import formats
+from dfpnet_tf.evaluation import common, datasets, depth, flow, ground_truth, pose, tables
+
+FLAGS = flags.FLAGS
+
+flags.DEFINE_enum("task", None, ["depth", "flow", "pose"], "Which table to compute.")
+# Prediction-file mode.
+flags.DEFINE_string("pred", None, "Prediction file mode: depth .npy [N, H, W] (or [N, H, W, 1]); a directory of "
+                    ".flo or KITTI flow PNGs (sorted names pair with --gt's); or a KITTI odometry poses file.")
+flags.DEFINE_string("gt", None, "Prediction file mode: ground truth. Depth: a directory of uint16 depth PNGs "
+                    "(--gt_type=depth_png), the KITTI raw root (velodyne), or a Cityscapes disparity tree. Flow: a "
+                    "directory of KITTI flow PNGs (flow_occ) or .flo files. Pose: a KITTI odometry poses file.")
+flags.DEFINE_bool("pred_is_disparity", False, "Depth: --pred holds disparity (any scale); it is resized, then "
+                  "inverted, as monodepth2 does.")
+flags.DEFINE_enum("gt_type", "depth_png", ["depth_png", "velodyne", "cityscapes"],
+                  "Depth ground truth in file mode: uint16 PNGs (KITTI depth, synthetic), KITTI raw velodyne scans "
+                  "listed by --split_file (Eigen split), or Cityscapes disparity with --camera_dir.")
+flags.DEFINE_string("gt_noc", None, "Flow file mode: directory of flow_noc PNGs; default: the flow_noc sibling of a "
+                    "--gt directory named flow_occ, if it exists.")
+flags.DEFINE_string("camera_dir", None, "Cityscapes camera JSON tree matching the disparity tree (file mode).")
+flags.DEFINE_string("split_file", None, "Eigen split file ('<date>/<drive>_sync <frame> l') for velodyne ground "
+                    "truth (file mode with --gt_type=velodyne, or --dataset=kitti_eigen).")
+# Model mode.
+flags.DEFINE_string("model", None, "Model mode: a training run directory (config.json, checkpoints/) or an exported "
+                    "SavedModel directory (saved_model.pb); detected automatically.")
+flags.DEFINE_enum("dataset", None, sorted(set(datasets.DEPTH_DATASETS + datasets.FLOW_DATASETS
+                                              + datasets.POSE_DATASETS)),
+                  "Model mode: the test set. depth: kitti_eigen, kitti_raw, synthetic, cityscapes; flow: kitti_flow, "
+                  "sintel, synthetic; pose: kitti_odometry, synthetic.")
+flags.DEFINE_string("data_dir", None, "Model mode: the dataset root.")
+flags.DEFINE_integer("input_height", None, "Model mode, run directory: network input height (default: the run's).")
+flags.DEFINE_integer("input_width", None, "Model mode, run directory: network input width (default: the run's).")
+flags.DEFINE_string("sequence", None, "Model mode, pose: the sequence to evaluate; kitti_odometry: NN (default 09; the "
+                    "paper reports 09 and 10, one run each); synthetic: the drive id, e.g. 0000 (default: the only drive).")
+flags.DEFINE_enum("sintel_pass", "clean", ["clean", "final"], "Model mode, sintel: which rendering pass.")
+flags.DEFINE_integer("max_items", None, "Model mode: evaluate only the first N images (pose: frames); for smoke runs.")
+# Protocol.
+flags.DEFINE_enum("crop", "garg", list(depth.CROPS), "Depth evaluation crop on the ground-truth size.")
+flags.DEFINE_float("min_depth", depth.MIN_DEPTH, "Depth: valid ground truth is above this; predictions clamp to it.")
+flags.DEFINE_float("max_depth", depth.MAX_DEPTH, "Depth: valid ground truth is below this; predictions clamp to it.")
+flags.DEFINE_bool("median_scaling", True, "Depth: per-image median scaling of the prediction.")
+flags.DEFINE_bool("matlab_offset", True, "Velodyne ground truth: pixel = round(x) - 1 as in the Eigen split ground "
+                  "truth of monodepth2 (the published numbers); false = round(x).")
+flags.DEFINE_float("cityscapes_keep_rows", 0.75, "Cityscapes: fraction of rows kept from the top of the ground truth "
+                   "(and, in model mode, of the input) to drop the ego car; predictions cover the kept rows.")
+flags.DEFINE_bool("skip_empty", False, "Leave out (and report) images without any valid ground-truth pixel instead "
+                  "of failing.")
+# Report.
+flags.DEFINE_string("name", "DFPNet (Ours)", "Row label in the printed table.")
+flags.DEFINE_string("train_data", "-", "Training data for the tables' Dataset column, e.g. CS+K.")
+flags.DEFINE_string("json_out", None, "Write the metrics as JSON to this path.")
+
+
+def _keep_top(array: np.ndarray, fraction: Optional[float]) -> np.ndarray:
+    if fraction is None:
+        return array
+    if not 0 < fraction <= 1:
+        raise ValueError(f"kept row fraction {fraction} is outside (0, 1]")
+    return array[: max(1, int(round(fraction * array.shape[0])))]
+
+
+def _depth_evaluator() -> depth.DepthEvaluator:
+    return depth.DepthEvaluator(crop=FLAGS.crop, min_depth=FLAGS.min_depth, max_depth=FLAGS.max_depth,
+                                median_scaling=FLAGS.median_scaling, is_disparity=FLAGS.pred_is_disparity,
+                                skip_empty=FLAGS.skip_empty)
+
+
+def _depth_gt_from_files() -> List[Tuple[str, Callable[[], np.ndarray]]]:
+    """(name, loader) per ground-truth image of file mode, in the order the predictions must follow."""
+    if FLAGS.gt_type == "depth_png":
+        return [(path, lambda p=path: formats.read_depth_png(p)) for path in ground_truth.depth_png_files(FLAGS.gt)]
+    if FLAGS.gt_type == "velodyne":
+        if not FLAGS.split_file:
+            raise app.UsageError("--gt_type=velodyne needs --split_file")
+        return [(f"{folder} {frame} {side}",
+                 lambda f=folder, i=frame, c=(2 if side == "l" else 3): ground_truth.kitti_velodyne_depth(
+                     FLAGS.gt, f, i, c, FLAGS.matlab_offset))
+                for folder, frame, side in ground_truth.read_eigen_split(FLAGS.split_file)]
+    if not FLAGS.camera_dir:
+        raise app.UsageError("--gt_type=cityscapes needs --camera_dir")
+    return [(disparity, lambda d=disparity, c=camera: _keep_top(ground_truth.cityscapes_depth(d, c),
+                                                                 FLAGS.cityscapes_keep_rows))
+            for disparity, camera in ground_truth.cityscapes_pairs(FLAGS.gt, FLAGS.camera_dir)]
+
+
+def _load_depth_predictions(path: str) -> np.ndarray:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"depth prediction file {path!r} does not exist (expected an .npy [N, H, W])")
+    preds = np.load(path, mmap_mode="r")
+    if preds.ndim == 4 and preds.shape[-1] == 1:
+        preds = preds[..., 0]
+    if preds.ndim != 3:
+        raise ValueError(f"{path!r} holds an array of shape {preds.shape}; expected [N, H, W] or [N, H, W, 1]")
+    return preds
+
+
+def depth_from_files() -> common.Summary:
+    """Depth metrics of `--pred` against `--gt`."""
+    preds = _load_depth_predictions(FLAGS.pred)
+    gts = _depth_gt_from_files()
+    common.check_same_count(FLAGS.pred, preds.shape[0], FLAGS.gt, len(gts))
+    evaluator = _depth_evaluator()
+    for index, (name, load) in enumerate(gts):
+        evaluator.add(np.asarray(preds[index]), load(), name=f"{name} (prediction {index})")
+    return evaluator.summary()
+
+
+def depth_from_model(predictor) -> common.Summary:
+    """Depth metrics of a model on `--dataset`."""
+    items = datasets.depth_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.split_file,
+                                 cityscapes_keep_rows=FLAGS.cityscapes_keep_rows, matlab_offset=FLAGS.matlab_offset)
+    evaluator = _depth_evaluator()
+    for item in items[: FLAGS.max_items]:
+        image_t = _keep_top(datasets.read_rgb(item.image_t), item.keep_rows)
+        image_t1 = _keep_top(datasets.read_rgb(item.image_t1), item.keep_rows)
+        gt = _keep_top(item.load_gt(), item.keep_rows)
+        evaluator.add(predictor.depth(image_t, image_t1), gt, name=item.name)
+    return evaluator.summary()
+
+
+def _flow_report(occ: flow.FlowEvaluator, noc: Optional[flow.FlowEvaluator]
+                 ) -> Tuple[Dict[str, float], List[common.Summary]]:
+    """JSON metrics (`epe, fl`, plus `epe_noc, fl_noc` with noc ground truth) and the summaries behind them."""
+    summaries = [occ.summary()]
+    metrics = dict(summaries[0].metrics)
+    if noc is not None:
+        summaries.append(noc.summary())
+        metrics.update({f"{key}_noc": value for key, value in summaries[1].metrics.items()})
+    return metrics, summaries
+
+
+def flow_from_files() -> Tuple[Dict[str, float], bool, List[common.Summary]]:
+    """Flow metrics of `--pred` against `--gt` (and its noc variant); also whether the gt is Sintel `.flo`."""
+    gt_files = ground_truth.flow_files(FLAGS.gt)
+    pred_files = ground_truth.flow_files(FLAGS.pred, "flow prediction")
+    common.check_same_count(FLAGS.pred, len(pred_files), FLAGS.gt, len(gt_files))
+    noc_dir = FLAGS.gt_noc or ground_truth.noc_directory(FLAGS.gt)
+    noc_files = None
+    if noc_dir:
+        noc_files = [os.path.join(noc_dir, os.path.basename(path)) for path in gt_files]
+        missing = [path for path in noc_files if not os.path.isfile(path)]
+        if missing:
+            raise FileNotFoundError(f"{len(missing)} flow_noc file(s) missing for the flow_occ files, "
+                                    f"first {missing[0]!r}")
+    occ = flow.FlowEvaluator(FLAGS.skip_empty)
+    noc = flow.FlowEvaluator(FLAGS.skip_empty) if noc_files else None
+    for index, (pred_path, gt_path) in enumerate(zip(pred_files, gt_files)):
+        prediction, _ = ground_truth.read_flow(pred_path)
+        name = f"{pred_path} vs {gt_path}"
+        occ.add(prediction, *ground_truth.read_flow(gt_path), name=name)
+        if noc is not None:
+            noc.add(prediction, *ground_truth.read_flow(noc_files[index]), name=f"{pred_path} vs {noc_files[index]}")
+    metrics, summaries = _flow_report(occ, noc)
+    return metrics, gt_files[0].lower().endswith(".flo"), summaries
+
+
+def flow_from_model(predictor) -> Tuple[Dict[str, float], bool, List[common.Summary]]:
+    """Flow metrics of a model on `--dataset`."""
+    items = datasets.flow_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.sintel_pass)[: FLAGS.max_items]
+    occ = flow.FlowEvaluator(FLAGS.skip_empty)
+    has_noc = all(item.gt_noc for item in items)
+    noc = flow.FlowEvaluator(FLAGS.skip_empty) if has_noc else None
+    for item in items:
+        prediction = predictor.flow(datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1))
+        occ.add(prediction, *ground_truth.read_flow(item.gt), name=item.name)
+        if noc is not None:
+            noc.add(prediction, *ground_truth.read_flow(item.gt_noc), name=f"{item.name} (noc)")
+    metrics, summaries = _flow_report(occ, noc)
+    return metrics, FLAGS.dataset == "sintel", summaries
+
+
+def _sequence_column(path: str) -> str:
+    stem = os.path.splitext(os.path.basename(path))[0]
+    return f"Seq {stem}" if stem.isdigit() else stem
+
+
+def pose_from_model(predictor) -> Tuple[common.Summary, str]:
+    """ATE of a model's chained relative poses on one sequence of `--dataset`."""
+    sequence = datasets.pose_sequence(FLAGS.dataset, FLAGS.data_dir, FLAGS.sequence)
+    gt_poses = formats.read_poses_file(sequence.poses)
+    common.check_same_count(f"{sequence.name} images", len(sequence.images), sequence.poses, gt_poses.shape[0])
+    images = sequence.images[: FLAGS.max_items]
+    relative = []
+    current = datasets.read_rgb(images[0])
+    for path in images[1:]:
+        following = datasets.read_rgb(path)
+        relative.append(predictor.pose(current, following))
+        current = following
+    trajectory = pose.chain_relative_poses(np.stack(relative))
+    return pose.evaluate_pose(gt_poses[: len(images)], trajectory), sequence.name
+
+
+def _report(summaries: List[common.Summary], unit: str = "image(s)") -> str:
+    """One line per summary: how many items the means are over, and which were left out (and why)."""
+    lines = []
+    for summary in summaries:
+        line = f"evaluated {summary.num_images} {unit}"
+        if summary.skipped:
+            line += (f"; {len(summary.skipped)} left out for having no valid ground-truth pixel: "
+                     + ", ".join(summary.skipped))
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def evaluate() -> Tuple[Dict[str, float], str]:
+    """Runs the evaluation the flags ask for; returns (JSON metrics, printed Markdown)."""
+    if FLAGS.task is None:
+        raise app.UsageError("--task is required (depth, flow or pose)")
+    if bool(FLAGS.pred) == bool(FLAGS.model):
+        raise app.UsageError("give either --pred with --gt (prediction files) or --model with --dataset and "
+                             "--data_dir (model mode), not both nor neither")
+    predictor, num_parameters = None, None
+    if FLAGS.pred:
+        if not FLAGS.gt:
+            raise app.UsageError("--pred needs --gt")
+    else:
+        if not FLAGS.dataset or not FLAGS.data_dir:
+            raise app.UsageError("--model needs --dataset and --data_dir")
+        allowed = {"depth": datasets.DEPTH_DATASETS, "flow": datasets.FLOW_DATASETS,
+                   "pose": datasets.POSE_DATASETS}[FLAGS.task]
+        if FLAGS.dataset not in allowed:
+            raise app.UsageError(f"--dataset={FLAGS.dataset} has no {FLAGS.task} ground truth; expected one of "
+                                 f"{allowed}")
+        # Imported here so that file mode never loads TensorFlow.
+        from dfpnet_tf.evaluation import predict  # pylint: disable=import-outside-toplevel
+        input_hw = None
+        if FLAGS.input_height or FLAGS.input_width:
+            if not (FLAGS.input_height and FLAGS.input_width):
+                raise app.UsageError("give both --input_height and --input_width, or neither")
+            input_hw = (FLAGS.input_height, FLAGS.input_width)
+        predictor = predict.load_predictor(FLAGS.model, input_hw)
+        num_parameters = predictor.num_parameters
+
+    if FLAGS.task == "depth":
+        summary = depth_from_files() if predictor is None else depth_from_model(predictor)
+        cityscapes = (FLAGS.gt_type == "cityscapes") if predictor is None else FLAGS.dataset == "cityscapes"
+        table = tables.depth_table(summary.metrics, FLAGS.name, FLAGS.train_data, num_parameters, cityscapes)
+        return summary.metrics, table + "\n\n" + _report([summary])
+    if FLAGS.task == "flow":
+        metrics, sintel, summaries = flow_from_files() if predictor is None else flow_from_model(predictor)
+        table = (tables.sintel_flow_table(metrics, FLAGS.name) if sintel
+                 else tables.kitti_flow_table(metrics, FLAGS.name, num_parameters))
+        return metrics, table + "\n\n" + _report(summaries)
+    if predictor is None:
+        summary = pose.evaluate_pose(formats.read_poses_file(FLAGS.gt), formats.read_poses_file(FLAGS.pred))
+        column = _sequence_column(FLAGS.gt)
+    else:
+        summary, column = pose_from_model(predictor)
+    table = tables.pose_table({column: summary.metrics}, FLAGS.name)
+    return summary.metrics, table + "\n\n" + _report([summary], f"{pose.SNIPPET}-frame window(s)")
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    metrics, markdown = evaluate()
+    print(markdown)
+    if FLAGS.json_out:
+        directory = os.path.dirname(FLAGS.json_out)
+        if directory:
+            os.makedirs(directory, exist_ok=True)
+        with open(FLAGS.json_out, "w", encoding="utf-8") as handle:
+            json.dump(metrics, handle, indent=2)
+        logging.info("wrote %s", FLAGS.json_out)
+
+
+def run():
+    """Console-script entry point (`dfpnet-eval`)."""
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()
