@@ -1,0 +1,200 @@
+"""`DataConfig`: every knob of the input pipeline, and the parsing of its mix and stage specs.
+
+One typed dataclass (STYLE.md example 5). The training CLI maps absl flags onto its fields; the
+resolved config is written to the run directory through `to_dict()`. Multi-dataset setups are spelled as
+short strings so that they fit a flagfile line:
+
+- `dataset="cityscapes"`: one dataset;
+- `dataset="cityscapes:0.6,kitti_raw:0.4"`: a weighted mix (weights are normalised);
+- `stages="cityscapes@25;kitti_raw@25"`: train on each spec in turn for that many epochs (the paper's
+  Cityscapes-then-KITTI schedule, section 4.2); each stage may itself be a mix; the last stage repeats;
+- `data_dirs="cityscapes=/data/cs,kitti_raw=/data/kitti"`: where each named dataset lives (a single
+  dataset may use `data_dir` instead).
+"""
+import dataclasses
+from typing import Any, Dict, List, Tuple
+
+_VALIDATE_MODES = ("header", "decode")
+
+
+@dataclasses.dataclass
+class DataConfig:
+    """Configuration of the tf.data pipeline (readers, preprocessing, augmentation, mixing).
+
+    Attributes:
+      dataset: registry name, or a weighted mix `"name:weight,name:weight"`. Ignored when `stages` is set.
+      data_dir: root directory of the dataset when only one dataset is named.
+      data_dirs: `"name=dir,name=dir"`, root of each named dataset (overrides `data_dir`).
+      stages: `"spec@epochs;spec@epochs"`, each spec a name or a mix; empty for a single stage.
+      height: training image height (multiple of 32, the network's stride).
+      width: training image width (multiple of 32).
+      augment: master switch for photometric augmentation, flips and rotations.
+      photometric_prob: probability that a pair gets photometric jitter.
+      brightness: brightness factor drawn from `[1 - b, 1 + b]` (multiplicative, as monodepth2).
+      contrast: contrast factor drawn from `[1 - c, 1 + c]`.
+      saturation: saturation factor drawn from `[1 - s, 1 + s]`.
+      hue: hue delta drawn from `[-h, h]` (fraction of the hue circle).
+      flip_prob: probability of a horizontal flip of a pair.
+      rotate_prob: probability that a batch is rotated; the quarter turn is then uniform in 90/180/270.
+        The default 0.75 makes 0/90/180/270 equally likely.
+      shuffle: shuffle the pairs of each epoch (a stateless permutation of (seed, epoch)).
+      cache: keep the decoded, resized pairs in memory (or in `cache_path`) after the first epoch.
+      cache_path: file prefix for an on-disk cache; empty keeps the cache in memory.
+      strict: raise on the first corrupt image instead of skipping it.
+      validate: `"header"` checks each PNG's signature, IHDR and trailing IEND chunk (fast, catches
+        truncation); `"decode"` also decodes every image with OpenCV during the scan (slow, thorough).
+      kitti_cameras: comma-separated KITTI raw cameras, `"02"` (left colour) and optionally `"03"`.
+      skip_static: drop KITTI raw pairs whose camera moved less than `static_min_motion_m`.
+      static_min_motion_m: ego-motion threshold between the two frames of a pair, metres.
+      test_split_file: KITTI raw: a split file whose drives are excluded from training (Eigen test files
+        `"2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"` or scene lists `"2011_09_26_drive_0002"`).
+      odometry_sequences: KITTI odometry: comma-separated sequence ids to read; empty reads all.
+      cityscapes_split: Cityscapes split directory (`train`, `val`, `test`, `train_extra`).
+      cityscapes_stride: frame step between the two frames of a Cityscapes pair (2: 17 fps -> ~8.5 fps,
+        close to KITTI's 10 fps).
+      cityscapes_crop_bottom: fraction of rows cut off the bottom (the ego car's bonnet).
+      sintel_split: Sintel split directory (`training` or `test`).
+      sintel_nominal_focal: Sintel focal length in pixels to use when `camdata_left/` is missing;
+        0 requires the camera files.
+    """
+
+    dataset: str = "synthetic"
+    data_dir: str = ""
+    data_dirs: str = ""
+    stages: str = ""
+    height: int = 192
+    width: int = 608
+    augment: bool = True
+    photometric_prob: float = 0.5
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.1
+    flip_prob: float = 0.5
+    rotate_prob: float = 0.75
+    shuffle: bool = True
+    cache: bool = False
+    cache_path: str = ""
+    strict: bool = False
+    validate: str = "header"
+    kitti_cameras: str = "02"
+    skip_static: bool = True
+    static_min_motion_m: float = 0.1
+    test_split_file: str = ""
+    odometry_sequences: str = ""
+    cityscapes_split: str = "train"
+    cityscapes_stride: int = 2
+    cityscapes_crop_bottom: float = 0.25
+    sintel_split: str = "training"
+    sintel_nominal_focal: float = 0.0
+
+    def __post_init__(self):
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0 or value % 32:
+                raise ValueError(f"DataConfig.{name}={value!r}: expected a positive multiple of 32 "
+                                 "(the network downsamples by 2^5)")
+        for name in ("photometric_prob", "flip_prob", "rotate_prob"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"DataConfig.{name}={value!r}: expected a probability in [0, 1]")
+        for name in ("brightness", "contrast", "saturation"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise ValueError(f"DataConfig.{name}={value!r}: expected a jitter amplitude in [0, 1)")
+        if not 0.0 <= self.hue <= 0.5:
+            raise ValueError(f"DataConfig.hue={self.hue!r}: expected a hue delta in [0, 0.5]")
+        if self.validate not in _VALIDATE_MODES:
+            raise ValueError(f"DataConfig.validate={self.validate!r}: expected one of {_VALIDATE_MODES}")
+        if self.cityscapes_stride < 1:
+            raise ValueError(f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected >= 1")
+        if not 0.0 <= self.cityscapes_crop_bottom < 1.0:
+            raise ValueError(f"DataConfig.cityscapes_crop_bottom={self.cityscapes_crop_bottom!r}: "
+                             "expected a fraction in [0, 1)")
+        for camera in self.camera_list():
+            if camera not in ("02", "03"):
+                raise ValueError(f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "
+                                 "'02' and/or '03' (KITTI raw colour cameras)")
+
+    def to_dict(self) -> Dict[str, Any]:
+        """Returns a JSON-serialisable dict of every field."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Dict[str, Any]) -> "DataConfig":
+        """Builds a config from `to_dict()` output; unknown keys raise `ValueError` listing the known ones."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown DataConfig keys {unknown}; known keys: {sorted(known)}")
+        return cls(**values)
+
+    def camera_list(self) -> List[str]:
+        """KITTI raw cameras as a list, e.g. `["02", "03"]`."""
+        return [c.strip() for c in self.kitti_cameras.split(",") if c.strip()]
+
+
+def parse_mix(spec: str) -> List[Tuple[str, float]]:
+    """Parses `"name"` or `"name:weight,name:weight"` into `[(name, weight)]` with weights summing to 1.
+
+    Raises:
+      ValueError: an empty spec, a repeated name, or a weight that is not a positive number.
+    """
+    entries = [part.strip() for part in spec.split(",") if part.strip()]
+    if not entries:
+        raise ValueError(f"dataset spec {spec!r} names no dataset; expected 'name' or 'name:w,name:w'")
+    parsed = []
+    for entry in entries:
+        name, _, weight_text = entry.partition(":")
+        name = name.strip()
+        try:
+            weight = float(weight_text) if weight_text.strip() else 1.0
+        except ValueError:
+            raise ValueError(f"dataset spec {spec!r}: weight {weight_text!r} of {name!r} is not a number")
+        if not weight > 0.0:
+            raise ValueError(f"dataset spec {spec!r}: weight of {name!r} is {weight}; expected > 0 "
+                             "(remove the dataset instead of giving it weight 0)")
+        parsed.append((name, weight))
+    names = [name for name, _ in parsed]
+    if len(set(names)) != len(names):
+        raise ValueError(f"dataset spec {spec!r} names a dataset twice")
+    total = sum(weight for _, weight in parsed)
+    return [(name, weight / total) for name, weight in parsed]
+
+
+def parse_stages(spec: str) -> List[Tuple[List[Tuple[str, float]], int]]:
+    """Parses `"spec@epochs;spec@epochs"` into `[(mix, epochs)]`.
+
+    Raises:
+      ValueError: a stage without `@epochs` or with a non-positive epoch count.
+    """
+    stages = []
+    for part in [p.strip() for p in spec.split(";") if p.strip()]:
+        mix_spec, sep, epochs_text = part.rpartition("@")
+        if not sep:
+            raise ValueError(f"stage {part!r} of {spec!r}: expected 'dataset_spec@epochs'")
+        try:
+            epochs = int(epochs_text)
+        except ValueError:
+            raise ValueError(f"stage {part!r}: epochs {epochs_text!r} is not an integer")
+        if epochs < 1:
+            raise ValueError(f"stage {part!r}: epochs must be >= 1, got {epochs}")
+        stages.append((parse_mix(mix_spec), epochs))
+    if not stages:
+        raise ValueError(f"stages spec {spec!r} holds no stage; expected 'spec@epochs;spec@epochs'")
+    return stages
+
+
+def parse_data_dirs(spec: str) -> Dict[str, str]:
+    """Parses `"name=dir,name=dir"` into a dict.
+
+    Raises:
+      ValueError: an entry without `=`.
+    """
+    dirs = {}
+    for part in [p.strip() for p in spec.split(",") if p.strip()]:
+        name, sep, path = part.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise ValueError(f"data_dirs entry {part!r}: expected 'name=directory'")
+        dirs[name.strip()] = path.strip()
+    return dirs
