@@ -1,0 +1,191 @@
+"""`dfpnet-eval` model mode: model detection, the SavedModel and Keras adapters, and the synthetic test sets.
+
+The SavedModel is a stand-in written by the test with exactly the signatures of docs/INTERFACES.md
+(`depth`, `flow`, `pose`; inputs `image_t`, `image_t1` uint8 RGB), whose outputs are known functions of the
+input, so the evaluation's answers are known too.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from dfpnet_tf import formats
+from dfpnet_tf.evaluation import datasets, depth, predict
+
+_ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
+_H, _W, _FRAMES = 32, 64, 6
+_DRIVE = "2000_01_01/2000_01_01_drive_0000_sync"
+_FLOW = (1.5, -0.5)
+
+
+def _gt_depth(rgb):
+    """The fixture's ground truth: depth in metres as a function of the red channel."""
+    return 2.0 + rgb[..., 0].astype(np.float64) / 255.0 * 40.0
+
+
+def _write_synthetic(root):
+    """The synthetic layout of docs/INTERFACES.md: camera moving 1 m forward per frame, flow constant."""
+    drive = os.path.join(root, _DRIVE)
+    for sub in ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc"):
+        os.makedirs(os.path.join(drive, sub))
+    rng = np.random.default_rng(3)
+    poses = np.tile(np.eye(4), (_FRAMES, 1, 1))
+    for i in range(_FRAMES):
+        rgb = rng.integers(0, 256, size=(_H, _W, 3), dtype=np.uint8)
+        assert cv2.imwrite(os.path.join(drive, "image_02/data", f"{i:010d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        formats.write_depth_png(os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png"), _gt_depth(rgb))
+        poses[i, 2, 3] = float(i)
+        if i < _FRAMES - 1:
+            flow = np.broadcast_to(np.array(_FLOW), (_H, _W, 2))
+            noc = np.ones((_H, _W), bool)
+            noc[:, -2:] = False
+            formats.write_kitti_flow_png(os.path.join(drive, "flow_occ", f"{i:010d}.png"), flow)
+            formats.write_kitti_flow_png(os.path.join(drive, "flow_noc", f"{i:010d}.png"), flow, noc)
+    formats.write_poses_file(os.path.join(drive, "poses.txt"), poses)
+    return drive
+
+
+class _StandIn(tf.Module):
+    """Depth = half the fixture's ground truth, constant flow, 1 m forward motion per pair."""
+
+    def __init__(self):
+        super().__init__()
+        self.scale = tf.Variable(0.5)
+
+    def _outputs(self, image_t):
+        red = tf.cast(image_t[..., :1], tf.float32)
+        shape = tf.shape(image_t)
+        return {
+            "depth": self.scale * (2.0 + red / 255.0 * 40.0),
+            "flow": tf.ones(tf.concat([shape[:3], [2]], 0)) * tf.constant(_FLOW, tf.float32),
+            "occlusion": tf.zeros(tf.concat([shape[:3], [1]], 0)),
+            "pose": tf.tile(tf.constant([[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]]), [shape[0], 1]),
+        }
+
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
+                                  tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1")])
+    def depth(self, image_t, image_t1):
+        del image_t1
+        return {"depth": self._outputs(image_t)["depth"]}
+
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
+                                  tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1")])
+    def flow(self, image_t, image_t1):
+        del image_t1
+        out = self._outputs(image_t)
+        return {"flow": out["flow"], "occlusion": out["occlusion"]}
+
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
+                                  tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1")])
+    def pose(self, image_t, image_t1):
+        del image_t1
+        return {"pose": self._outputs(image_t)["pose"]}
+
+
+@pytest.fixture(scope="module")
+def saved_model(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("export") / "saved_model")
+    module = _StandIn()
+    tf.saved_model.save(module, path, signatures={"serving_default": module.depth, "depth": module.depth,
+                                                  "flow": module.flow, "pose": module.pose})
+    return path
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("synthetic"))
+    _write_synthetic(root)
+    return root
+
+
+def test_model_kind_detection(tmp_path, saved_model):
+    assert predict.model_kind(saved_model) == "saved_model"
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"data": {"height": 64, "width": 96}}))
+    assert predict.model_kind(str(run)) == "run"
+    assert predict.run_input_size(str(run)) == (64, 96)
+    with pytest.raises(FileNotFoundError, match="neither a SavedModel"):
+        predict.model_kind(str(tmp_path))
+
+
+def test_saved_model_predictor(saved_model):
+    predictor = predict.SavedModelPredictor(saved_model)
+    rgb = np.zeros((_H, _W, 3), np.uint8)
+    rgb[..., 0] = 255
+    np.testing.assert_allclose(predictor.depth(rgb, rgb), np.full((_H, _W), 21.0))
+    np.testing.assert_allclose(predictor.flow(rgb, rgb)[3, 5], _FLOW)
+    expected = np.eye(4)
+    expected[2, 3] = -1.0
+    np.testing.assert_allclose(predictor.pose(rgb, rgb), expected, atol=1e-7)
+    assert predictor.num_parameters == 1
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        predictor.depth(rgb.astype(np.float32), rgb)
+
+
+def test_synthetic_test_sets(synthetic):
+    items = datasets.depth_items("synthetic", synthetic)
+    assert len(items) == _FRAMES
+    assert items[-1].image_t1.endswith(f"{_FRAMES - 2:010d}.png")  # the last frame pairs with the previous one
+    flows = datasets.flow_items("synthetic", synthetic)
+    assert len(flows) == _FRAMES - 1 and all(item.gt_noc for item in flows)
+    sequence = datasets.pose_sequence("synthetic", synthetic)
+    assert len(sequence.images) == _FRAMES
+    with pytest.raises(FileNotFoundError, match="drives present: \\['0000'\\]"):
+        datasets.pose_sequence("synthetic", synthetic, "0003")
+    with pytest.raises(FileNotFoundError, match="no KITTI raw drive"):
+        datasets.depth_items("synthetic", os.path.join(synthetic, "missing"))
+
+
+def _eval(*args):
+    result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args], capture_output=True,
+                            text=True, env=_ENV, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result
+
+
+@pytest.mark.slow
+def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
+    outputs = {}
+    for task in ("depth", "flow", "pose"):
+        out = tmp_path / f"{task}.json"
+        result = _eval(f"--task={task}", f"--model={saved_model}", "--dataset=synthetic", f"--data_dir={synthetic}",
+                       f"--json_out={out}")
+        outputs[task] = json.loads(out.read_text())
+        assert "| DFPNet (Ours) |" in result.stdout
+    # Depth: the stand-in is half the ground truth before PNG quantisation; median scaling removes the half.
+    drive = os.path.join(synthetic, _DRIVE)
+    preds, gts = [], []
+    for i in range(_FRAMES):
+        rgb = datasets.read_rgb(os.path.join(drive, "image_02/data", f"{i:010d}.png"))
+        preds.append(0.5 * _gt_depth(rgb))
+        gts.append(formats.read_depth_png(os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png")))
+    expected = depth.evaluate_depth(preds, gts).metrics
+    assert outputs["depth"] == pytest.approx(expected, rel=1e-3, abs=1e-7)  # float32 model outputs
+    assert outputs["depth"]["abs_rel"] < 1e-3 and outputs["depth"]["a1"] == 1.0
+    assert outputs["flow"] == pytest.approx({"epe": 0.0, "fl": 0.0, "epe_noc": 0.0, "fl_noc": 0.0}, abs=1e-6)
+    assert list(outputs["pose"]) == ["ate_mean", "ate_std"]
+    assert outputs["pose"]["ate_mean"] == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.slow
+def test_keras_predictor_on_tiny_dfpnet(synthetic):
+    from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
+    predictor = predict.KerasPredictor(build_dfpnet(DFPNetConfig.tiny()), input_hw=(32, 64))
+    item = datasets.depth_items("synthetic", synthetic)[0]
+    image_t, image_t1 = datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1)
+    assert predictor.depth(image_t, image_t1).shape == (32, 64)
+    big = np.repeat(np.repeat(image_t, 2, axis=0), 2, axis=1)  # 64 x 128 frames: resized to 32 x 64 and back
+    assert predictor.flow(big, big).shape == (64, 128, 2)
+    transform = predictor.pose(image_t, image_t1)
+    assert transform.shape == (4, 4) and np.allclose(transform[3], [0, 0, 0, 1])
+    np.testing.assert_allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-5)
+    assert predictor.num_parameters > 1000
+    evaluator = depth.DepthEvaluator()
+    evaluator.add(predictor.depth(image_t, image_t1), item.load_gt(), name=item.name)
+    assert set(evaluator.summary().metrics) == set(depth.DEPTH_KEYS)
