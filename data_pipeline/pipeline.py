@@ -173,7 +173,7 @@ def _permutation(n, base_seed, epoch, shuffle):
     if not shuffle:
         return tf.range(n)
     seed = tf.random.experimental.stateless_fold_in(base_seed, epoch)
-    return tf.argsort(tf.random.stateless_uniform([n], seed=seed), stable=True, output_type=tf.int32)
+    return tf.argsort(tf.random.stateless_uniform([n], seed=seed), stable=True)
 
 
 def _source_stream(scan, config, base_seed, gt_keys) -> tf.data.Dataset:
