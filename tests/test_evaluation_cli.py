@@ -146,3 +146,37 @@ def test_pose_files_scaled_copy_has_zero_ate(tmp_path):
     result = _eval("--task=pose", f"--pred={tmp_path / 'short.txt'}", f"--gt={tmp_path / '09.txt'}",
                    expect_ok=False)
     assert "6 prediction(s)" in result.stderr and "7 ground-truth" in result.stderr
+
+
+def test_depth_files_velodyne_ground_truth(tmp_path):
+    import test_evaluation_ground_truth as velodyne_fixture  # pylint: disable=import-outside-toplevel
+    velodyne_fixture._write_kitti_raw(str(tmp_path), velodyne_fixture._POINTS)
+    split = tmp_path / "test_files.txt"
+    split.write_text(f"{velodyne_fixture._DRIVE} 0 l\n")
+    np.save(str(tmp_path / "preds.npy"), np.full((1, 12, 20), 3.0, np.float32))
+    out = tmp_path / "eigen.json"
+    _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path}", "--gt_type=velodyne",
+          f"--split_file={split}", "--crop=none", f"--json_out={out}")
+    # Two lidar pixels, 10 m and 5 m; a constant prediction is scaled to their median 7.5 m.
+    metrics = json.loads(out.read_text())
+    assert metrics["abs_rel"] == pytest.approx((2.5 / 10 + 2.5 / 5) / 2)
+    assert metrics["rmse"] == pytest.approx(2.5)
+    assert metrics["a1"] == 0.0 and metrics["a2"] == 1.0  # ratios 1.33 and 1.5: above 1.25, below 1.5625
+
+
+def test_depth_files_cityscapes_table(tmp_path):
+    disparity_dir, camera_dir = tmp_path / "disparity" / "bonn", tmp_path / "camera" / "bonn"
+    disparity_dir.mkdir(parents=True)
+    camera_dir.mkdir(parents=True)
+    raw = np.full((8, 16), 257, np.uint16)
+    raw[6:] = 513  # the bottom quarter (ego car) is cut off and would not match the prediction
+    assert cv2.imwrite(str(disparity_dir / "bonn_000001_000019_disparity.png"), raw)
+    (camera_dir / "bonn_000001_000019_camera.json").write_text(
+        json.dumps({"extrinsic": {"baseline": 0.25}, "intrinsic": {"fx": 100.0}}))
+    np.save(str(tmp_path / "preds.npy"), np.full((1, 6, 16), 3.0, np.float32))
+    out = tmp_path / "cs.json"
+    result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path / 'disparity'}",
+                   "--gt_type=cityscapes", f"--camera_dir={tmp_path / 'camera'}", "--crop=none", "--train_data=CS",
+                   f"--json_out={out}")
+    assert json.loads(out.read_text())["abs_rel"] == pytest.approx(0.0, abs=1e-7)
+    assert "| DFPNet (Ours) | CS | 0.000 |" in result.stdout  # Table 2 has no model-size column
