@@ -174,18 +174,30 @@ def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
 
 
 @pytest.mark.slow
-def test_keras_predictor_on_tiny_dfpnet(synthetic):
+def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
     from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
-    predictor = predict.KerasPredictor(build_dfpnet(DFPNetConfig.tiny()), input_hw=(32, 64))
+    config = DFPNetConfig.tiny()
+    model = build_dfpnet(config)
+    # A run directory as dfpnet-train writes it (docs/INTERFACES.md): config.json and a checkpoint with model=.
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"model": config.to_dict(), "data": {"height": 32, "width": 64}}))
+    tf.train.CheckpointManager(tf.train.Checkpoint(model=model), str(run / "checkpoints"), 1).save()
+    predictor = predict.load_predictor(str(run))
+    assert isinstance(predictor, predict.KerasPredictor)
+    assert predictor.num_parameters == sum(int(np.prod(v.shape)) for v in model.trainable_variables)
+
     item = datasets.depth_items("synthetic", synthetic)[0]
     image_t, image_t1 = datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1)
+    # The restored weights are the saved ones: same outputs as the original model on the same input.
+    reference = predict.KerasPredictor(model, (32, 64))
+    np.testing.assert_allclose(predictor.depth(image_t, image_t1), reference.depth(image_t, image_t1), rtol=1e-5)
     assert predictor.depth(image_t, image_t1).shape == (32, 64)
     big = np.repeat(np.repeat(image_t, 2, axis=0), 2, axis=1)  # 64 x 128 frames: resized to 32 x 64 and back
     assert predictor.flow(big, big).shape == (64, 128, 2)
     transform = predictor.pose(image_t, image_t1)
     assert transform.shape == (4, 4) and np.allclose(transform[3], [0, 0, 0, 1])
     np.testing.assert_allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-5)
-    assert predictor.num_parameters > 1000
     evaluator = depth.DepthEvaluator()
     evaluator.add(predictor.depth(image_t, image_t1), item.load_gt(), name=item.name)
     assert set(evaluator.summary().metrics) == set(depth.DEPTH_KEYS)

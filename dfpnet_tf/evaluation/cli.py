@@ -79,9 +79,9 @@ def _keep_top(array: np.ndarray, fraction: Optional[float]) -> np.ndarray:
     return array[: max(1, int(round(fraction * array.shape[0])))]
 
 
-def _depth_evaluator() -> depth.DepthEvaluator:
+def _depth_evaluator(is_disparity: bool) -> depth.DepthEvaluator:
     return depth.DepthEvaluator(crop=FLAGS.crop, min_depth=FLAGS.min_depth, max_depth=FLAGS.max_depth,
-                                median_scaling=FLAGS.median_scaling, is_disparity=FLAGS.pred_is_disparity,
+                                median_scaling=FLAGS.median_scaling, is_disparity=is_disparity,
                                 skip_empty=FLAGS.skip_empty)
 
 
@@ -119,7 +119,7 @@ def depth_from_files() -> common.Summary:
     preds = _load_depth_predictions(FLAGS.pred)
     gts = _depth_gt_from_files()
     common.check_same_count(FLAGS.pred, preds.shape[0], FLAGS.gt, len(gts))
-    evaluator = _depth_evaluator()
+    evaluator = _depth_evaluator(FLAGS.pred_is_disparity)
     for index, (name, load) in enumerate(gts):
         evaluator.add(np.asarray(preds[index]), load(), name=f"{name} (prediction {index})")
     return evaluator.summary()
@@ -129,7 +129,8 @@ def depth_from_model(predictor) -> common.Summary:
     """Depth metrics of a model on `--dataset`."""
     items = datasets.depth_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.split_file,
                                  cityscapes_keep_rows=FLAGS.cityscapes_keep_rows, matlab_offset=FLAGS.matlab_offset)
-    evaluator = _depth_evaluator()
+    # The model's `depth` output is resized (REFERENCE.md section 4), never its disparity.
+    evaluator = _depth_evaluator(is_disparity=False)
     for item in items[: FLAGS.max_items]:
         image_t = _keep_top(datasets.read_rgb(item.image_t), item.keep_rows)
         image_t1 = _keep_top(datasets.read_rgb(item.image_t1), item.keep_rows)
@@ -236,6 +237,8 @@ def evaluate() -> Tuple[Dict[str, float], str]:
     else:
         if not FLAGS.dataset or not FLAGS.data_dir:
             raise app.UsageError("--model needs --dataset and --data_dir")
+        if FLAGS.pred_is_disparity:
+            raise app.UsageError("--pred_is_disparity describes a --pred file; model mode evaluates the model's depth")
         allowed = {"depth": datasets.DEPTH_DATASETS, "flow": datasets.FLOW_DATASETS,
                    "pose": datasets.POSE_DATASETS}[FLAGS.task]
         if FLAGS.dataset not in allowed:
