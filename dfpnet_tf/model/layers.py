@@ -1,0 +1,217 @@
+"""Small Keras layers and the convolution block that the DFPNet builders share.
+
+Every layer here is serialisable (`get_config`) and uses dynamic shapes (`tf.shape`), so one functional
+model serves any input size that is a multiple of 32 (192x608 and its 90-degree rotation 608x192 alike).
+The geometry itself (cost volume, warping) is not written here: the layers call
+`dfpnet_tf.geometry.cost_volume` and `dfpnet_tf.sampling.warp_with_flow`.
+"""
+import tensorflow as tf
+
+from dfpnet_tf import geometry, sampling
+
+_PACKAGE = "dfpnet_tf"
+
+
+def conv_gn_act(x, filters, config, name, strides=1):
+    """3x3 convolution, GroupNormalization, LeakyReLU (the paper's block "throughout the network").
+
+    The convolution has no bias: GroupNormalization's beta would absorb it.
+
+    Args:
+      x: [B, H, W, C] Keras tensor.
+      filters: output channels, a multiple of `config.groups`.
+      config: `DFPNetConfig` (groups, LeakyReLU slope).
+      name: prefix of the three layer names.
+      strides: 1, or 2 to halve the resolution.
+
+    Returns:
+      [B, H / strides, W / strides, filters] Keras tensor.
+    """
+    x = tf.keras.layers.Conv2D(filters, 3, strides=strides, padding="same", use_bias=False, name=f"{name}_conv")(x)
+    x = tf.keras.layers.GroupNormalization(groups=config.groups, name=f"{name}_gn")(x)
+    return tf.keras.layers.LeakyReLU(alpha=config.leaky_relu_slope, name=f"{name}_act")(x)
+
+
+def spatial_dropout(x, config, name):
+    """SpatialDropout2D at the end of a level block, or `x` itself when the rate is 0."""
+    if config.dropout_rate <= 0.0:
+        return x
+    return tf.keras.layers.SpatialDropout2D(config.dropout_rate, name=name)(x)
+
+
+def upsample2x(x, name):
+    """Bilinear 2x upsampling (half-pixel centres, the pixel convention of INTERFACES.md)."""
+    return tf.keras.layers.UpSampling2D(size=2, interpolation="bilinear", name=name)(x)
+
+
+def upsample_flow2x(flow, name):
+    """2x bilinear upsampling of a flow field, whose values in pixels double with the resolution.
+
+    Args:
+      flow: [B, h, w, 2] in pixels of the coarse level.
+      name: prefix of the layer names.
+
+    Returns:
+      [B, 2h, 2w, 2] in pixels of the fine level.
+    """
+    flow = upsample2x(flow, f"{name}_resize")
+    return tf.keras.layers.Rescaling(2.0, name=f"{name}_scale")(flow)
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class CheckInputSize(tf.keras.layers.Layer):
+    """Passes `[B, H, W, C]` through unchanged after checking C and that H, W are multiples of `multiple`.
+
+    A size known in Python (eager calls, fixed-shape tracing) raises `ValueError`; a size only known at
+    run time (a `tf.function` traced with `None` dims) raises `tf.errors.InvalidArgumentError` with the
+    same message.
+    """
+
+    def __init__(self, multiple, channels, **kwargs):
+        super().__init__(**kwargs)
+        self.multiple = int(multiple)
+        self.channels = int(channels)
+
+    def call(self, inputs):
+        shape = inputs.shape
+        if shape.rank != 4 or shape[-1] != self.channels:
+            raise ValueError(
+                f"DFPNet input must be [B, H, W, {self.channels}] (gray I_t, gray I_t+1 stacked); "
+                f"received shape {shape}"
+            )
+        height, width = shape[1], shape[2]
+        if height is not None and width is not None:
+            if height % self.multiple or width % self.multiple:
+                raise ValueError(
+                    f"DFPNet input size {height}x{width} (HxW) is not a multiple of {self.multiple} in both "
+                    f"dimensions; resize or crop to e.g. {height // self.multiple * self.multiple}x"
+                    f"{width // self.multiple * self.multiple}"
+                )
+            return inputs
+        dynamic = tf.shape(inputs)
+        hw = tf.shape(inputs)[1:3]
+        message = f"DFPNet input height and width must be multiples of {self.multiple}; received HxW ="
+        checks = [tf.debugging.Assert(tf.reduce_all(tf.math.floormod(hw, self.multiple) == 0), [message, hw])]
+        with tf.control_dependencies(checks):
+            return tf.identity(inputs)
+
+    def get_config(self):
+        return {**super().get_config(), "multiple": self.multiple, "channels": self.channels}
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class FramesToBatch(tf.keras.layers.Layer):
+    """`[B, H, W, 2]` (I_t, I_t+1 on channels) to `[2B, H, W, 1]` (I_t images first, then I_t+1).
+
+    This is how the two pyramids are "extracted jointly" (paper section 3.1): one encoder pass with
+    shared weights over a doubled batch. GroupNormalization normalises each sample on its own, so the
+    two frames do not mix.
+    """
+
+    def call(self, inputs):
+        return tf.concat([inputs[..., 0:1], inputs[..., 1:2]], axis=0)
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class SelectFrame(tf.keras.layers.Layer):
+    """`[B, H, W, 2]` to the single frame `[B, H, W, 1]` at channel `index` (0 = I_t, 1 = I_t+1)."""
+
+    def __init__(self, index, **kwargs):
+        super().__init__(**kwargs)
+        self.index = int(index)
+
+    def call(self, inputs):
+        return inputs[..., self.index : self.index + 1]
+
+    def get_config(self):
+        return {**super().get_config(), "index": self.index}
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class BatchHalf(tf.keras.layers.Layer):
+    """First (`index` 0) or second (`index` 1) half of the batch: `[2B, ...]` to `[B, ...]`.
+
+    The inverse of `FramesToBatch`, applied to every pyramid level.
+    """
+
+    def __init__(self, index, **kwargs):
+        super().__init__(**kwargs)
+        self.index = int(index)
+
+    def call(self, inputs):
+        half = tf.shape(inputs)[0] // 2
+        return inputs[self.index * half : (self.index + 1) * half]
+
+    def get_config(self):
+        return {**super().get_config(), "index": self.index}
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class CostVolume(tf.keras.layers.Layer):
+    """PWC-Net cost volume `[B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2]` (`geometry.cost_volume`)."""
+
+    def __init__(self, max_displacement, **kwargs):
+        super().__init__(**kwargs)
+        self.max_displacement = int(max_displacement)
+
+    def call(self, inputs):
+        features_t, features_t1 = inputs
+        return geometry.cost_volume(features_t, features_t1, self.max_displacement)
+
+    def get_config(self):
+        return {**super().get_config(), "max_displacement": self.max_displacement}
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class WarpByFlow(tf.keras.layers.Layer):
+    """Backward warp `out(p) = features(p + flow(p))` (`sampling.warp_with_flow`), values only.
+
+    Inputs are `[features [B, H, W, C], flow [B, H, W, 2]]`; returns `[B, H, W, C]`.
+    """
+
+    def call(self, inputs):
+        features, flow = inputs
+        warped, _ = sampling.warp_with_flow(features, flow)
+        return warped
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class BoundedDisparity(tf.keras.layers.Layer):
+    """Logits to disparity in `[1 / max_depth, 1 / min_depth]` through a sigmoid.
+
+    Bounding the disparity away from 0 and infinity keeps the depth finite and positive, the usual guard
+    against the collapse of self-supervised depth (monodepth2's `disp_to_depth`).
+    """
+
+    def __init__(self, min_depth, max_depth, **kwargs):
+        super().__init__(**kwargs)
+        self.min_depth = float(min_depth)
+        self.max_depth = float(max_depth)
+
+    def call(self, logits):
+        min_disp = 1.0 / self.max_depth
+        max_disp = 1.0 / self.min_depth
+        return min_disp + (max_disp - min_disp) * tf.sigmoid(logits)
+
+    def get_config(self):
+        return {**super().get_config(), "min_depth": self.min_depth, "max_depth": self.max_depth}
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class Reciprocal(tf.keras.layers.Layer):
+    """Depth = 1 / disparity (the disparity is bounded away from 0 by `BoundedDisparity`)."""
+
+    def call(self, inputs):
+        return tf.math.reciprocal(inputs)
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class ResizeLike(tf.keras.layers.Layer):
+    """Bilinear resize of `[B, h, w, C]` to the height and width of a reference `[B, H, W, *]`.
+
+    Inputs are `[features, reference]`; the size is read with `tf.shape`, so any input size works.
+    """
+
+    def call(self, inputs):
+        features, reference = inputs
+        return tf.image.resize(features, tf.shape(reference)[1:3], method="bilinear")

@@ -1,0 +1,244 @@
+"""Tests of dfpnet_tf.model: shapes at every level and both orientations, parameter budget, per-head
+sub-models that share weights, serialisation, input checks and the FLOP counter."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from dfpnet_tf import geometry
+from dfpnet_tf.model import DFPNetConfig, NUM_LEVELS, build_dfpnet, model_heads, select_heads
+from dfpnet_tf.model import layers
+from dfpnet_tf.model.encoder import build_encoder, encode_frame_pair
+from dfpnet_tf.model.stats import count_flops, count_params
+
+PAPER_PARAMS = 8.4e6
+HEAD_LAYERS = {"depth": "depth_head", "flow": "flow_head", "pose": "pose_head"}
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    tf.keras.utils.set_random_seed(1)
+    return build_dfpnet(DFPNetConfig.tiny())
+
+
+def _pair(batch, height, width, seed=0):
+    return tf.random.stateless_uniform([batch, height, width, 2], seed=[seed, 7])
+
+
+def _expected_shapes(batch, height, width):
+    shapes = {
+        "depth": (batch, height, width, 1),
+        "disparity": (batch, height, width, 1),
+        "flow": (batch, height, width, 2),
+        "occlusion": (batch, height, width, 1),
+        "pose": (batch, 6),
+    }
+    for level in range(1, NUM_LEVELS + 1):
+        h, w = height // 2**level, width // 2**level
+        shapes[f"depth_level{level}"] = (batch, h, w, 1)
+        shapes[f"disparity_level{level}"] = (batch, h, w, 1)
+        shapes[f"flow_level{level}"] = (batch, h, w, 2)
+        shapes[f"occlusion_level{level}"] = (batch, h, w, 1)
+        shapes[f"pose_level{level}"] = (batch, 6)
+    return shapes
+
+
+@pytest.mark.parametrize("height,width", [(64, 128), (128, 64)])
+def test_output_shapes_at_every_level_and_both_orientations(tiny_model, height, width):
+    out = tiny_model(_pair(2, height, width), training=False)
+    expected = _expected_shapes(2, height, width)
+    assert sorted(out) == sorted(expected)
+    for key, shape in expected.items():
+        assert tuple(out[key].shape) == shape, key
+
+
+def test_output_ranges(tiny_model):
+    config = DFPNetConfig.tiny()
+    out = tiny_model(_pair(2, 64, 96), training=False)
+    for key in ["depth"] + [f"depth_level{l}" for l in range(1, NUM_LEVELS + 1)]:
+        depth = out[key].numpy()
+        assert depth.min() >= config.min_depth * (1 - 1e-5) and depth.max() <= config.max_depth * (1 + 1e-5), key
+    np.testing.assert_allclose(out["depth"].numpy() * out["disparity"].numpy(), 1.0, rtol=1e-5)
+    for key in ["occlusion"] + [f"occlusion_level{l}" for l in range(1, NUM_LEVELS + 1)]:
+        occlusion = out[key].numpy()
+        assert occlusion.min() >= 0.0 and occlusion.max() <= 1.0, key
+
+
+def test_flow_is_upsampled_level1_flow_in_input_pixels(tiny_model):
+    out = tiny_model(_pair(1, 64, 64), training=False)
+    expected = 2.0 * tf.image.resize(out["flow_level1"], [64, 64], method="bilinear")
+    np.testing.assert_allclose(out["flow"].numpy(), expected.numpy(), atol=1e-5)
+
+
+def test_pose_levels_update_from_coarse_to_fine(tiny_model):
+    out = tiny_model(_pair(2, 64, 64), training=False)
+    # The pose output is the finest level's, and every level changes it (a residual per level).
+    np.testing.assert_array_equal(out["pose"].numpy(), out["pose_level1"].numpy())
+    for level in range(1, NUM_LEVELS):
+        assert not np.allclose(out[f"pose_level{level}"].numpy(), out[f"pose_level{level + 1}"].numpy())
+
+
+@pytest.mark.slow
+def test_default_parameter_count_is_the_papers_and_parts_add_up():
+    model = build_dfpnet(DFPNetConfig())
+    total, by_part = count_params(model)
+    assert abs(total - PAPER_PARAMS) <= 0.02 * PAPER_PARAMS, total
+    assert total == model.count_params() == sum(by_part.values())
+    assert set(by_part) == {"encoder", "depth_head", "flow_head", "pose_head", "other"}
+    assert by_part["other"] == 0
+    assert all(by_part[p] > 0 for p in ("encoder", "depth_head", "flow_head", "pose_head"))
+
+
+def test_config_dict_round_trip_and_validation():
+    config = DFPNetConfig.tiny()
+    restored = DFPNetConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert restored == config
+    with pytest.raises(ValueError, match="encoder_widths needs 5 widths"):
+        DFPNetConfig(encoder_widths=(8, 8, 8))
+    with pytest.raises(ValueError, match="width 12 must be a positive multiple of groups=8"):
+        DFPNetConfig(depth_widths=(8, 12, 16, 16, 16))
+    with pytest.raises(ValueError, match=r"unknown DFPNetConfig keys \['widths'\]"):
+        DFPNetConfig.from_dict({"widths": [1]})
+
+
+def test_keras_get_config_from_config_round_trip(tiny_model):
+    clone = tf.keras.Model.from_config(tiny_model.get_config())
+    clone.set_weights(tiny_model.get_weights())
+    x = _pair(1, 64, 64, seed=3)
+    a = tiny_model(x, training=False)
+    b = clone(x, training=False)
+    assert sorted(a) == sorted(b)
+    for key in a:
+        np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+@pytest.mark.parametrize("head,keys", [("depth", ["depth", "disparity_level3"]), ("flow", ["flow", "occlusion"]),
+                                       ("pose", ["pose"])])
+def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, head, keys):
+    sub = select_heads(tiny_model, (head,))
+    names = {layer.name for layer in sub.layers}
+    assert HEAD_LAYERS[head] in names
+    assert not names & (set(HEAD_LAYERS.values()) - {HEAD_LAYERS[head]})
+    assert model_heads(sub) == (head,)
+    assert all(k.startswith(("depth", "disparity")) for k in sub.output) if head == "depth" else True
+    # Same layer objects, hence the same variables.
+    assert sub.get_layer("encoder") is tiny_model.get_layer("encoder")
+    assert sub.get_layer(HEAD_LAYERS[head]) is tiny_model.get_layer(HEAD_LAYERS[head])
+    x = _pair(2, 64, 96, seed=5)
+    full = tiny_model(x, training=False)
+    alone = sub(x, training=False)
+    assert set(alone) == {k for k in full if k.startswith({"depth": ("depth", "disparity"), "flow": ("flow", "occlusion"),
+                                                            "pose": ("pose",)}[head])}
+    for key in keys:
+        np.testing.assert_allclose(alone[key].numpy(), full[key].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_depth_only_model_runs_the_encoder_on_one_frame(tiny_model):
+    depth_only = select_heads(tiny_model, ("depth",))
+    full_flops = count_flops(tiny_model, 64, 64)["by_part"]
+    depth_flops = count_flops(depth_only, 64, 64)["by_part"]
+    assert set(depth_flops) == {"encoder", "depth_head", "other"}
+    assert depth_flops["encoder"] * 2 == full_flops["encoder"]
+    assert depth_flops["depth_head"] == full_flops["depth_head"]
+
+
+def test_build_with_heads_subset_has_only_those_parts():
+    model = build_dfpnet(DFPNetConfig.tiny(), heads=("pose", "flow"))
+    assert model_heads(model) == ("flow", "pose")
+    assert "depth_head" not in {layer.name for layer in model.layers}
+    with pytest.raises(ValueError, match="heads must be a non-empty subset"):
+        build_dfpnet(DFPNetConfig.tiny(), heads=("segmentation",))
+
+
+def test_joint_encoding_equals_separate_encoding():
+    config = DFPNetConfig.tiny()
+    encoder = build_encoder(config)
+    image_pair = tf.keras.Input(shape=(None, None, 2))
+    pyramid_t, pyramid_t1 = encode_frame_pair(encoder, image_pair)
+    joint = tf.keras.Model(image_pair, {"t": pyramid_t, "t1": pyramid_t1})
+    x = _pair(2, 64, 64, seed=9)
+    out = joint(x, training=False)
+    alone_t = encoder(x[..., 0:1], training=False)
+    alone_t1 = encoder(x[..., 1:2], training=False)
+    for level in range(1, NUM_LEVELS + 1):
+        key = f"level{level}"
+        assert tuple(out["t"][key].shape) == (2, 64 // 2**level, 64 // 2**level, config.encoder_widths[level - 1])
+        np.testing.assert_allclose(out["t"][key].numpy(), alone_t[key].numpy(), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(out["t1"][key].numpy(), alone_t1[key].numpy(), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("height,width", [(64, 100), (48, 64)])
+def test_size_not_multiple_of_32_raises_naming_the_size(tiny_model, height, width):
+    with pytest.raises(ValueError, match=f"{height}x{width}.*not a multiple of 32"):
+        tiny_model(tf.zeros([1, height, width, 2]))
+
+
+def test_size_check_in_a_graph_with_unknown_size(tiny_model):
+    forward = tf.function(lambda x: tiny_model(x)["pose"], input_signature=[tf.TensorSpec([1, None, None, 2])])
+    assert forward(tf.zeros([1, 64, 64, 2])).shape == (1, 6)
+    with pytest.raises(tf.errors.InvalidArgumentError, match="multiples of 32"):
+        forward(tf.zeros([1, 64, 80, 2]))
+
+
+def test_wrong_channel_count_raises(tiny_model):
+    # Keras' own input_spec check fires first; its message names both shapes.
+    with pytest.raises(ValueError, match=r"expected shape=\(None, None, None, 2\), found shape=\(1, 64, 64, 3\)"):
+        tiny_model(tf.zeros([1, 64, 64, 3]))
+
+
+def test_flow_upsampling_doubles_constant_flow():
+    flow = tf.keras.Input(shape=(None, None, 2))
+    model = tf.keras.Model(flow, layers.upsample_flow2x(flow, "up"))
+    constant = tf.ones([1, 4, 6, 2]) * tf.constant([1.5, -0.25])
+    np.testing.assert_allclose(model(constant).numpy(), np.broadcast_to([3.0, -0.5], (1, 8, 12, 2)), atol=1e-6)
+
+
+def test_cost_volume_and_warp_layers_call_the_geometry_core():
+    f1 = tf.random.stateless_uniform([1, 8, 8, 4], seed=[1, 2])
+    f2 = tf.random.stateless_uniform([1, 8, 8, 4], seed=[3, 4])
+    cost = layers.CostVolume(2)([f1, f2])
+    np.testing.assert_allclose(cost.numpy(), geometry.cost_volume(f1, f2, 2).numpy())
+    # Zero displacement channel, (dy + d) * (2d + 1) + (dx + d) = 12, is the channel mean of f1 * f2.
+    np.testing.assert_allclose(cost.numpy()[..., 12], np.mean(f1.numpy() * f2.numpy(), axis=-1), rtol=1e-6)
+    # An integer flow of one pixel right: out(y, x) = f2(y, x + 1).
+    shift = tf.ones([1, 8, 8, 2]) * tf.constant([1.0, 0.0])
+    warped = layers.WarpByFlow()([f2, shift]).numpy()
+    np.testing.assert_allclose(warped[:, :, :-1], f2.numpy()[:, :, 1:], atol=1e-5)
+
+
+def test_flop_count_of_one_convolution_is_exact():
+    image = tf.keras.Input(shape=(None, None, 2))
+    model = tf.keras.Model(image, tf.keras.layers.Conv2D(16, 3, padding="same", use_bias=False)(image))
+    flops = count_flops(model, 32, 64)
+    assert flops["by_kind"] == {"conv": 2 * 32 * 64 * 16 * 3 * 3 * 2}
+
+
+def test_flop_count_includes_the_cost_volumes(tiny_model):
+    config = DFPNetConfig.tiny()
+    flops = count_flops(tiny_model, 64, 64)
+    # Each cost volume: (2d + 1)^2 products per pixel and channel, and the channel means over them.
+    cost = sum(
+        config.cost_volume_channels * (64 // 2**l) ** 2 * config.encoder_widths[l - 1] for l in range(1, NUM_LEVELS + 1)
+    )
+    assert flops["by_kind"]["reduction"] >= cost
+    assert flops["by_part"]["flow_head"] >= 2 * cost
+    assert flops["total"] == sum(flops["by_kind"].values()) == sum(flops["by_part"].values())
+    assert flops["by_kind"]["conv"] > 0.5 * flops["total"]
+
+
+@pytest.mark.slow
+def test_summary_cli_json():
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
+    result = subprocess.run(
+        [sys.executable, "-m", "dfpnet_tf.model.summary", "--height=64", "--width=96", "--json", "--tiny"],
+        capture_output=True, text=True, check=True, env=env, timeout=120,
+    )
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["total_params"] == sum(summary["params_by_part"].values())
+    assert summary["total_params"] == build_dfpnet(DFPNetConfig.tiny()).count_params()
+    assert summary["flops"] == sum(summary["flops_by_part"].values()) > 0
+    assert summary["input_shape"] == [1, 64, 96, 2]
