@@ -95,10 +95,13 @@ def photometric(element: dict, seed: tf.Tensor, prob: float, brightness: float, 
 
     def jitter():
         x = tf.clip_by_value(frames * (1.0 + brightness * (2.0 * u[1] - 1.0)), 0.0, 1.0)
-        x = tf.clip_by_value(tf.image.adjust_contrast(x, 1.0 + contrast * (2.0 * u[2] - 1.0)), 0.0, 1.0)
-        x = tf.image.adjust_saturation(x, 1.0 + saturation * (2.0 * u[3] - 1.0))
-        x = tf.image.adjust_hue(x, hue * (2.0 * u[4] - 1.0))
-        return tf.clip_by_value(x, 0.0, 1.0)
+        mean = tf.reduce_mean(x, axis=[1, 2], keepdims=True)  # per frame and channel, as adjust_contrast
+        x = tf.clip_by_value((x - mean) * (1.0 + contrast * (2.0 * u[2] - 1.0)) + mean, 0.0, 1.0)
+        # Saturation and hue in one HSV round trip (tf.image.adjust_* would convert twice).
+        hsv = tf.image.rgb_to_hsv(x)
+        h = tf.math.floormod(hsv[..., 0] + hue * (2.0 * u[4] - 1.0), 1.0)
+        sat = tf.clip_by_value(hsv[..., 1] * (1.0 + saturation * (2.0 * u[3] - 1.0)), 0.0, 1.0)
+        return tf.clip_by_value(tf.image.hsv_to_rgb(tf.stack([h, sat, hsv[..., 2]], -1)), 0.0, 1.0)
 
     jittered = tf.cond(u[0] < prob, jitter, lambda: frames)
     out = dict(element)
@@ -129,8 +132,7 @@ def flip_horizontal(element: dict) -> dict:
 def random_flip(element: dict, seed: tf.Tensor, prob: float) -> dict:
     """`flip_horizontal` with probability `prob`, drawn from the stateless `seed` [2]."""
     flip = tf.random.stateless_uniform([], seed=seed) < prob
-    flipped = flip_horizontal(element)
-    return {key: tf.where(flip, flipped[key], element[key]) for key in element}
+    return tf.cond(flip, lambda: flip_horizontal(element), lambda: dict(element))
 
 
 def rotate_quarter_turns(batch: dict, k: tf.Tensor) -> dict:

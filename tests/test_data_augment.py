@@ -162,3 +162,18 @@ def test_cityscapes_disparity_decodes_to_baseline_fx_over_d(tmp_path):
     depth = decode.read_depth(tf.constant(str(tmp_path / "disp.png")), tf.constant(0.2 * 2000.0),
                               tf.constant([1, 4]), records.DEPTH_CITYSCAPES_DISPARITY)
     np.testing.assert_allclose(depth.numpy()[0, :, 0], [0.0, 0.0, 400.0, 40.0], rtol=1e-6)
+
+
+def test_fused_photometric_matches_tf_image_adjust_ops():
+    rng = np.random.default_rng(3)
+    frame = rng.uniform(0.1, 0.9, (24, 20, 3)).astype(np.float32)
+    element = {"rgb": tf.constant(np.concatenate([frame, frame[::-1]], -1)), "K": tf.constant(_K, tf.float32)}
+    seed = tf.constant([9, 1])
+    out = augment.photometric(element, seed, 1.0, 0.2, 0.2, 0.2, 0.1)["rgb"].numpy()
+    u = tf.random.stateless_uniform([5], seed=seed).numpy()
+    for frame_index, reference in enumerate([frame, frame[::-1]]):
+        x = np.clip(reference * (1 + 0.2 * (2 * u[1] - 1)), 0, 1)
+        x = np.clip(tf.image.adjust_contrast(x, 1 + 0.2 * (2 * u[2] - 1)).numpy(), 0, 1)
+        x = tf.image.adjust_saturation(x, 1 + 0.2 * (2 * u[3] - 1))
+        x = np.clip(tf.image.adjust_hue(x, 0.1 * (2 * u[4] - 1)).numpy(), 0, 1)
+        np.testing.assert_allclose(out[..., 3 * frame_index: 3 * frame_index + 3], x, atol=2e-5)
