@@ -25,8 +25,9 @@ FLAGS = flags.FLAGS
 
 flags.DEFINE_enum("task", None, ["depth", "flow", "pose"], "Which table to compute.")
 # Prediction-file mode.
-flags.DEFINE_string("pred", None, "Prediction file mode: depth .npy [N, H, W] (or [N, H, W, 1]); a directory of "
-                    ".flo or KITTI flow PNGs (sorted names pair with --gt's); or a KITTI odometry poses file.")
+flags.DEFINE_string("pred", None, "Prediction file mode: depth .npy [N, H, W] (or [N, H, W, 1]), row i for the i-th "
+                    "ground-truth image in sorted order (split-file order for velodyne); a directory of .flo or KITTI "
+                    "flow PNGs (sorted names pair with --gt's); or a KITTI odometry poses file.")
 flags.DEFINE_string("gt", None, "Prediction file mode: ground truth. Depth: a directory of uint16 depth PNGs "
                     "(--gt_type=depth_png), the KITTI raw root (velodyne), or a Cityscapes disparity tree. Flow: a "
                     "directory of KITTI flow PNGs (flow_occ) or .flo files. Pose: a KITTI odometry poses file.")
@@ -274,6 +275,7 @@ def evaluate() -> Tuple[Dict[str, float], str]:
 
 
 def main(argv):
+    """Evaluates, prints the Markdown table and writes `--json_out`."""
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     metrics, markdown = evaluate()
