@@ -64,7 +64,7 @@ def read_flo(path):
     flow = cv2.readOpticalFlow(path)
     if flow is None:
         raise ValueError(f"{path!r} is not a Middlebury .flo file (float32 magic 202021.25, int32 width, "
-                                          "int32 height, then width*height*2 float32)")
+                         "int32 height, then width*height*2 float32)")
     return np.asarray(flow, dtype=np.float32)
 
 
@@ -103,7 +103,7 @@ def read_kitti_flow_png(path):
         raise ValueError(f"{path!r} could not be decoded as an image (expected a KITTI flow uint16 PNG)")
     if raw.dtype != np.uint16 or raw.ndim != 3 or raw.shape[2] != 3:
         raise ValueError(f"{path!r} is not a KITTI flow PNG: expected uint16 with 3 channels, got {raw.dtype} "
-                                          f"with shape {raw.shape}")
+                         f"with shape {raw.shape}")
     # OpenCV decodes to BGR: B = valid, G = v, R = u.
     valid = raw[..., 0] > 0
     uv = (raw[..., [2, 1]].astype(np.float32) - _KITTI_FLOW_OFFSET) / _KITTI_FLOW_SCALE
@@ -133,12 +133,13 @@ def write_kitti_flow_png(path, flow, valid=None):
     valid = np.asarray(valid)
     if valid.shape != (height, width):
         raise ValueError(f"write_kitti_flow_png({path!r}): valid must have shape {(height, width)} to match "
-                                          f"flow {flow.shape}, got {valid.shape}")
+                         f"flow {flow.shape}, got {valid.shape}")
     valid = valid.astype(bool)
     if not np.all(np.isfinite(flow[valid])):
         raise ValueError(f"write_kitti_flow_png({path!r}): flow has non-finite values at valid pixels")
-    encoded = np.clip(np.round(np.where(valid[..., None], flow, 0.0) * _KITTI_FLOW_SCALE + _KITTI_FLOW_OFFSET),
-                                        0, _UINT16_MAX).astype(np.uint16)
+    # float64: in float32, value * 64 + 2^15 keeps only 8 fractional bits and would round a second time.
+    scaled = np.where(valid[..., None], flow, 0.0).astype(np.float64) * _KITTI_FLOW_SCALE + _KITTI_FLOW_OFFSET
+    encoded = np.clip(np.round(scaled), 0, _UINT16_MAX).astype(np.uint16)
     bgr = np.zeros((height, width, 3), dtype=np.uint16)
     bgr[..., 0] = valid
     bgr[..., 1] = np.where(valid, encoded[..., 1], 0)
@@ -165,7 +166,7 @@ def read_depth_png(path):
         raise ValueError(f"{path!r} could not be decoded as an image (expected a KITTI depth uint16 PNG)")
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise ValueError(f"{path!r} is not a KITTI depth PNG: expected single-channel uint16, got {raw.dtype} "
-                                          f"with shape {raw.shape}")
+                         f"with shape {raw.shape}")
     return raw.astype(np.float32) / _KITTI_DEPTH_SCALE
 
 
@@ -243,7 +244,7 @@ def write_poses_file(path, poses):
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[0] == 0 or poses.shape[1:] not in ((4, 4), (3, 4)):
         raise ValueError(f"write_poses_file({path!r}): poses must have shape [N, 4, 4] or [N, 3, 4] with N >= 1, "
-                                          f"got {poses.shape}")
+                         f"got {poses.shape}")
     if not np.all(np.isfinite(poses)):
         raise ValueError(f"write_poses_file({path!r}): poses hold non-finite values")
     with open(path, "w", encoding="utf-8") as f:

@@ -1,0 +1,47 @@
+"""`dfpnet-synth`: writes procedural street sequences with exact ground truth in the KITTI raw layout.
+
+Example:
+    dfpnet-synth --out=/tmp/synth --sequences=2 --frames=50 --height=192 --width=608 --seed=0 --moving_cars
+"""
+import time
+
+from absl import app
+from absl import flags
+from absl import logging
+
+from data_pipeline.synth import dataset
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("out", None, "Output directory (created if missing); the dataset goes to OUT/2000_01_01/.")
+flags.DEFINE_integer("sequences", 1, "Number of drives to render (>= 1).")
+flags.DEFINE_integer("frames", 20, "Frames per drive (>= 2: flow ground truth is written for frames 0..M-2).")
+flags.DEFINE_integer("height", 192, "Image height in pixels (>= 1).")
+flags.DEFINE_integer("width", 608, "Image width in pixels (>= 1).")
+flags.DEFINE_integer("seed", 0, "Random seed (>= 0); the same arguments give the same bytes.")
+flags.DEFINE_bool("moving_cars", False, "Add independently moving cars (a lead car and oncoming traffic).")
+flags.mark_flag_as_required("out")
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected positional arguments: {argv[1:]}")
+    try:
+        dataset.check_arguments(FLAGS.sequences, FLAGS.frames, FLAGS.height, FLAGS.width, FLAGS.seed)
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    start = time.perf_counter()
+    drives = dataset.generate(FLAGS.out, FLAGS.sequences, FLAGS.frames, FLAGS.height, FLAGS.width,
+                                   FLAGS.seed, moving_cars=FLAGS.moving_cars)
+    seconds = time.perf_counter() - start
+    frames = FLAGS.sequences * FLAGS.frames
+    logging.info("wrote %d drives, %d frames of %dx%d in %.1f s (%.1f frames/s) under %s", len(drives), frames,
+                 FLAGS.height, FLAGS.width, seconds, frames / seconds, FLAGS.out)
+    print("\n".join(drives))
+
+
+def run():
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,201 @@
+"""Synthetic sequences in memory (`SyntheticSequence`) and on disk in the KITTI raw layout (`generate`).
+
+This module owns the argument checks, the seeding (sequence k of seed S uses `numpy.random.default_rng([S, k])`,
+so sequences are independent of how many others are generated) and the layout of docs/INTERFACES.md
+"Synthetic dataset on disk":
+
+    OUT/2000_01_01/calib_cam_to_cam.txt
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/image_02/data/%010d.png               uint8 RGB
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/poses.txt                              KITTI odometry poses
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/proj_depth/groundtruth/image_02/%010d.png   uint16 depth*256
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow_occ/%010d.png    KITTI flow PNG, i -> i+1, all pixels valid
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow_noc/%010d.png    valid where not occluded and in view
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow/%010d.flo        .flo, i -> i+1
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/occlusion/%010d.png   uint8, 255 = pixel of frame i hidden in i + 1
+
+Nothing written depends on the time or the machine: the same arguments give the same bytes.
+"""
+import os
+
+import cv2
+import numpy as np
+
+from data_pipeline.synth import render
+from data_pipeline.synth import scene as scene_lib
+from dfpnet_tf import formats
+
+DATE = "2000_01_01"
+
+
+def drive_name(index):
+    """KITTI raw drive directory name of sequence `index`, e.g. 2000_01_01_drive_0003_sync."""
+    return f"{DATE}_drive_{index:04d}_sync"
+
+
+def _check_positive_int(value, name, minimum=1):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_arguments(sequences, frames, height, width, seed):
+    """Validates the generator's arguments; raises ValueError naming the bad one and what is expected."""
+    _check_positive_int(sequences, "sequences")
+    # One flow ground truth needs two frames.
+    _check_positive_int(frames, "frames (a sequence needs at least 2 frames for one flow pair)", 2)
+    _check_positive_int(height, "height")
+    _check_positive_int(width, "width")
+    _check_positive_int(seed, "seed", 0)
+
+
+class SyntheticSequence:
+    """One procedural drive, rendered frame by frame on demand.
+
+    Attributes:
+        K: float64 [3, 3] intrinsics of the images (left 3x3 of `P_rect_02`).
+        P_rect_02: float64 [3, 4] KITTI projection matrix scaled to the image size.
+        poses: float64 [M, 4, 4] camera-to-world poses relative to the first camera (pose 0 = identity), as
+            written to poses.txt; `T_{i->i+1} = inv(poses[i+1]) @ poses[i]`.
+        scene: the scene.Scene (in the street frame).
+        street_poses: float64 [M, 4, 4] camera-to-world poses in the street frame.
+    """
+
+    def __init__(self, index, frames, height, width, seed, moving_cars=False):
+        """Builds the trajectory and the scene of sequence `index` of `seed`.
+
+        Args:
+            index: sequence index (>= 0).
+            frames: number of frames M >= 2.
+            height: image height (pixels).
+            width: image width (pixels).
+            seed: non-negative integer.
+            moving_cars: add independently moving cars.
+
+        Raises:
+            ValueError: an argument is out of range.
+        """
+        check_arguments(1, frames, height, width, seed)
+        _check_positive_int(index, "index", 0)
+        self.index, self.frames, self.height, self.width = index, frames, height, width
+        rng = np.random.default_rng([seed, index])
+        self.P_rect_02 = scene_lib.kitti_intrinsics(height, width)
+        self.K = self.P_rect_02[:, :3].copy()
+        self.street_poses = scene_lib.camera_trajectory(rng, frames)
+        self.scene = scene_lib.make_scene(rng, self.street_poses, moving_cars)
+        self.poses = np.linalg.inv(self.street_poses[0]) @ self.street_poses
+        self._grid = render.RayBundle(render.pixel_grid(height, width), self.K, height, width)
+
+    def frame(self, i):
+        """Renders frame i and, unless it is the last frame, its ground truth towards frame i + 1.
+
+        Args:
+            i: frame index in [0, M).
+
+        Returns:
+            dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (metres, camera z), `prim` int32 [H, W]
+            (which surface each pixel sees), and for i < M - 1: `flow` float32 [H, W, 2], `occluded` bool
+            [H, W] (hidden in frame i + 1), `in_view` bool [H, W] (lands inside frame i + 1).
+        """
+        if not 0 <= i < self.frames:
+            raise ValueError(f"frame index must be in [0, {self.frames}), got {i}")
+        out = render.render_frame(self.scene, i, self.street_poses[i], self._grid)
+        if i + 1 < self.frames:
+            out["flow"], out["occluded"], out["in_view"] = render.flow_and_occlusion(
+                self.scene, i, self.street_poses[i], self.street_poses[i + 1], out, self._grid)
+        del out["offset"]
+        return out
+
+
+def _calib_text(P_rect_02, height, width):
+    """calib_cam_to_cam.txt in KITTI's key order, for a camera rig whose camera 2 is the rendered one.
+
+    The synthetic images are rectified and undistorted, so K_xx equals the rectified intrinsics, D_xx is zero
+    and R_rect_xx is the identity. Cameras 0, 1 and 3 use KITTI's 2011_09_26 offsets relative to camera 0.
+    """
+    fx = scene_lib.KITTI_P_RECT_02[0, 0]
+    # Rectified baselines of KITTI's cameras 0..3 (P_rect_0k[0, 3] / fx), metres.
+    tx = {0: 0.0, 1: -3.875744e+02 / fx, 2: 4.485728e+01 / fx, 3: -3.395242e+02 / fx}
+
+    def numbers(values):
+        # KITTI prints 7 significant digits; 13 keep the file's K equal to the rendering K to 1e-12.
+        return " ".join(f"{v:.12e}" for v in np.ravel(values))
+
+    lines = ["calib_time: 01-Jan-2000 00:00:00", "corner_dist: 9.950000e-02"]
+    for cam in range(4):
+        if cam == 2:
+            P = P_rect_02
+        else:
+            native = scene_lib.KITTI_P_RECT_02.copy()
+            native[:, 3] = [fx * tx[cam], 0.0, 0.0]
+            P = scene_lib.scale_projection(native, height, width)
+        lines += [
+            f"S_{cam:02d}: {numbers([width, height])}",
+            f"K_{cam:02d}: {numbers(P[:, :3])}",
+            f"D_{cam:02d}: {numbers(np.zeros(5))}",
+            f"R_{cam:02d}: {numbers(np.eye(3))}",
+            f"T_{cam:02d}: {numbers([tx[cam], 0.0, 0.0])}",
+            f"S_rect_{cam:02d}: {numbers([width, height])}",
+            f"R_rect_{cam:02d}: {numbers(np.eye(3))}",
+            f"P_rect_{cam:02d}: {numbers(P)}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def write_sequence(sequence, date_dir):
+    """Writes one `SyntheticSequence` into `date_dir/<drive>/` (layout in the module docstring).
+
+    Returns:
+        the drive directory.
+    """
+    drive_dir = os.path.join(date_dir, drive_name(sequence.index))
+    dirs = {name: os.path.join(drive_dir, *name.split("/")) for name in
+            ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc", "flow", "occlusion")}
+    for path in dirs.values():
+        os.makedirs(path, exist_ok=True)
+    formats.write_poses_file(os.path.join(drive_dir, "poses.txt"), sequence.poses)
+    for i in range(sequence.frames):
+        out = sequence.frame(i)
+        name = f"{i:010d}"
+        if not cv2.imwrite(os.path.join(dirs["image_02/data"], name + ".png"), out["rgb"][..., ::-1]):
+            raise OSError(f"could not write {os.path.join(dirs['image_02/data'], name + '.png')}")
+        formats.write_depth_png(os.path.join(dirs["proj_depth/groundtruth/image_02"], name + ".png"), out["depth"])
+        if "flow" not in out:
+            continue
+        flow = out["flow"]
+        formats.write_kitti_flow_png(os.path.join(dirs["flow_occ"], name + ".png"), flow)
+        formats.write_kitti_flow_png(os.path.join(dirs["flow_noc"], name + ".png"), flow,
+                                     out["in_view"] & ~out["occluded"])
+        formats.write_flo(os.path.join(dirs["flow"], name + ".flo"), flow)
+        cv2.imwrite(os.path.join(dirs["occlusion"], name + ".png"), out["occluded"].astype(np.uint8) * 255)
+    return drive_dir
+
+
+def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False):
+    """Renders `sequences` drives of `frames` frames into `out_dir` in the KITTI raw layout.
+
+    Args:
+        out_dir: output root (created if missing).
+        sequences: number of drives N >= 1.
+        frames: frames per drive M >= 2.
+        height: image height H >= 1.
+        width: image width W >= 1.
+        seed: non-negative integer; the same arguments give the same bytes.
+        moving_cars: add independently moving cars.
+
+    Returns:
+        list of the N drive directories.
+
+    Raises:
+        ValueError: an argument is out of range.
+    """
+    check_arguments(sequences, frames, height, width, seed)
+    date_dir = os.path.join(out_dir, DATE)
+    os.makedirs(date_dir, exist_ok=True)
+    drives = []
+    for index in range(sequences):
+        sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars)
+        if index == 0:
+            with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w", encoding="utf-8") as f:
+                f.write(_calib_text(sequence.P_rect_02, height, width))
+        drives.append(write_sequence(sequence, date_dir))
+    return drives

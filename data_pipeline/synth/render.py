@@ -1,0 +1,408 @@
+"""Vectorised numpy ray casting of a `scene.Scene`, and exact ground truth between consecutive frames.
+
+This module owns HOW a synthetic frame is drawn and how its ground truth follows from the geometry:
+
+* `cast_rays`: for a batch of pixel rays, the nearest hit among the far background plane, the ground plane
+  and the axis-aligned boxes (slab test). Boxes are culled per ray by projecting their corners into the
+  camera and keeping only the rays in the screen tiles of that bounding rectangle, so the cost grows with the
+  image area the boxes cover, not with the number of boxes times pixels.
+* `shade`: colour from world-space textures (mip-mapped, trilinear, so far surfaces do not alias) with a
+  fixed sun, so a surface point keeps its colour from frame to frame (brightness constancy holds exactly up
+  to texture filtering).
+* `render_frame`: image, depth and world hit points of one frame.
+* `flow_and_occlusion`: forward flow frame i -> i+1 from the exact hit points, the poses and the boxes'
+  motion; occlusion by z-buffer consistency, exact: each point of frame i is moved to frame i+1 and a ray is
+  cast through its projection there; it is occluded when that ray hits something nearer than the point.
+
+Ray parameterisation: the ray of pixel (x, y) is `o + s * R K^-1 (x, y, 1)`, so `s` is the depth (camera z)
+of the hit. Pixel centres are at integer coordinates, (0, 0) the top-left one.
+"""
+import cv2
+import numpy as np
+
+from data_pipeline.synth import scene as scene_lib
+
+PRIM_BACKGROUND = 0
+PRIM_GROUND = 1
+PRIM_FIRST_BOX = 2  # box b has primitive id PRIM_FIRST_BOX + b
+_TILE = 16  # screen tile side (pixels) for culling boxes
+_NEAR = 0.05  # metres: box corners nearer than this make the box's screen rectangle unbounded
+# A ray through the projection of a frame-i point is blocked when it hits something nearer by more than this
+# relative margin (float32 ray casting is exact to ~1e-6 relative; 1e-4 is 5 mm at 50 m).
+_OCCLUSION_RTOL = 1e-4
+_REMAP_COLS = 1024  # cv2.remap wants maps below 32767 on each side: lookups are laid out in rows of this width
+
+# Direction towards the sun (y is down, so -y is up): light from above, a little from the right and behind.
+_SUN = np.array([0.35, -1.0, -0.25]) / np.linalg.norm([0.35, -1.0, -0.25])
+_GROUND_TINT = {"road": np.array([0.95, 0.95, 1.0]), "sidewalk": np.array([1.0, 0.92, 0.82])}
+_SUN32 = _SUN.astype(np.float32)
+_SKY_TINT = np.array([0.72, 0.82, 1.0])
+# Band of car windows below the roof (metres), darkened on the side faces.
+_CAR_WINDOW_BAND = (0.1, 0.6)
+
+
+def pixel_grid(height, width):
+    """All pixel centres, row-major. float64 [H * W, 2] (x, y)."""
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    return np.stack([x.ravel(), y.ravel()], axis=1)
+
+
+# The 12 edges of a box, as pairs of corner indices (corner i has bit 0, 1, 2 = max along x, y, z).
+_BOX_EDGES = np.array([(i, i | bit) for i in range(8) for bit in (1, 2, 4) if not i & bit])
+
+
+class RayBundle:
+    """Pixel rays of one camera, sorted into screen tiles: built once, cast in any pose and frame.
+
+    Tiles make box culling cheap: a box is tested only on the points of the tiles that overlap its screen
+    rectangle and whose farthest hit so far is farther than the box's nearest point (a coarse z-buffer); with
+    boxes drawn front to back, most hidden boxes cost nothing.
+
+    Attributes:
+        K: [3, 3] intrinsics; height, width: image size (the tiles cover it; points outside it are binned into
+            the border tiles, which only loosens culling).
+        points: [N, 2] the pixel coordinates (x, y), in the caller's order.
+        count: number of rays N.
+        order: [N] the points' indices in tile order; inverse: [N] the tile-order position of each point.
+        starts: [T + 1] first tile-order index of each tile.
+        cam_dirs: float32 [N, 3] camera-frame ray directions `K^-1 (x, y, 1)` in tile order.
+    """
+
+    def __init__(self, points, K, height, width):
+        """Args: points [N, 2] pixel coordinates (x, y); K [3, 3]; height, width of the image."""
+        self.K, self.height, self.width = np.asarray(K, np.float64), height, width
+        self.cols = -(-width // _TILE)
+        self.rows = -(-height // _TILE)
+        tx = np.clip(np.floor((points[:, 0] + 0.5) / _TILE), 0, self.cols - 1)
+        ty = np.clip(np.floor((points[:, 1] + 0.5) / _TILE), 0, self.rows - 1)
+        # int32 keys: numpy's stable sort is a radix sort for small integer types, far faster than a merge sort.
+        key = (ty * self.cols + tx).astype(np.int32 if self.rows * self.cols >= 2**15 else np.int16)
+        self.points = points
+        self.count = len(points)
+        self.order = np.argsort(key, kind="stable")
+        self.inverse = np.empty(self.count, np.int64)
+        self.inverse[self.order] = np.arange(self.count)
+        self.starts = np.searchsorted(key[self.order], np.arange(self.rows * self.cols + 1))
+        sorted_points = points[self.order]
+        self.cam_dirs = np.stack([(sorted_points[:, 0] - K[0, 2]) / K[0, 0], (sorted_points[:, 1] - K[1, 2]) / K[1, 1],
+                                  np.ones(self.count)], axis=1).astype(np.float32)
+
+    def tile_far(self, depth_sorted):
+        """Farthest depth in each tile ([T]; -inf for empty tiles) from tile-order depths [N]."""
+        far = np.full(self.rows * self.cols, -np.inf, np.float32)
+        filled = np.flatnonzero(self.starts[1:] > self.starts[:-1])
+        far[filled] = np.maximum.reduceat(depth_sorted, self.starts[filled])
+        return far
+
+    def candidates(self, rect, nearest, far):
+        """Tile-order indices of the points that a box with screen rectangle `rect` could still hit.
+
+        Args:
+            rect: (x0, x1, y0, y1) pixel rectangle.
+            nearest: the box's nearest camera depth.
+            far: [T] farthest current hit per tile.
+
+        Returns:
+            (indices [n] grouped by tile, tile ids [k], offsets [k] of each tile's first index in `indices`).
+        """
+        x0, x1, y0, y1 = rect
+        tx0, tx1 = (min(max(int(np.floor((v + 0.5) / _TILE)), 0), self.cols - 1) for v in (x0, x1))
+        ty0, ty1 = (min(max(int(np.floor((v + 0.5) / _TILE)), 0), self.rows - 1) for v in (y0, y1))
+        ids = (np.arange(ty0, ty1 + 1)[:, None] * self.cols + np.arange(tx0, tx1 + 1)[None, :]).ravel()
+        ids = ids[far[ids] > nearest]
+        lengths = self.starts[ids + 1] - self.starts[ids]
+        offsets = np.cumsum(lengths) - lengths
+        indices = np.repeat(self.starts[ids] - offsets, lengths) + np.arange(lengths.sum())
+        return indices, ids, offsets
+
+
+def _screen_rects(box_min, box_max, K, pose, height, width):
+    """Where each box can appear: pixel rectangles, nearest camera depths and whether it can be seen at all.
+
+    Each box is clipped to the half-space z >= _NEAR in front of the camera (its corners there and the points
+    where its edges cross z = _NEAR), and the clipped part is projected. A box that straddles the camera plane
+    (a building beside the camera) thus covers only the part of the image it can reach. Hits nearer than
+    _NEAR are not searched for: inside the field of view they would need a box within 5 cm of the camera.
+
+    Args:
+        box_min, box_max: [B, 3] world corners.
+        K: [3, 3]; pose: [4, 4] camera-to-world; height, width: image size.
+
+    Returns:
+        rects [B, 4] (x0, x1, y0, y1), nearest [B], seen [B] bool.
+    """
+    corners = np.stack([np.stack([box_max[:, 0] if i & 1 else box_min[:, 0], box_max[:, 1] if i & 2 else box_min[:, 1],
+                                  box_max[:, 2] if i & 4 else box_min[:, 2]], axis=-1) for i in range(8)], axis=1)
+    cam = (corners - pose[:3, 3]) @ pose[:3, :3]  # [B, 8, 3]
+    front = cam[..., 2] >= _NEAR
+    a, b = cam[:, _BOX_EDGES[:, 0]], cam[:, _BOX_EDGES[:, 1]]  # [B, 12, 3]
+    crossing = front[:, _BOX_EDGES[:, 0]] != front[:, _BOX_EDGES[:, 1]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(crossing, (_NEAR - a[..., 2]) / (b[..., 2] - a[..., 2]), 0.0)[..., None]
+        points = np.concatenate([cam, a + w * (b - a)], axis=1)  # [B, 20, 3]
+        valid = np.concatenate([front, crossing], axis=1)
+        z = np.where(valid, points[..., 2], np.nan)
+        x = K[0, 0] * points[..., 0] / z + K[0, 2]
+        y = K[1, 1] * points[..., 1] / z + K[1, 2]
+    seen = valid.any(axis=1)
+    big = np.inf
+    x0 = np.where(valid, x, big).min(axis=1) - 1.0
+    x1 = np.where(valid, x, -big).max(axis=1) + 1.0
+    y0 = np.where(valid, y, big).min(axis=1) - 1.0
+    y1 = np.where(valid, y, -big).max(axis=1) + 1.0
+    seen &= (x1 >= -0.5) & (y1 >= -0.5) & (x0 <= width - 0.5) & (y0 <= height - 0.5)
+    nearest = np.where(valid, z, big).min(axis=1)
+    return np.stack([x0, x1, y0, y1], axis=1), nearest, seen
+
+
+def cast_rays(scene, frame, pose, bundle):
+    """Nearest hit of each ray of `bundle` in the scene at time `frame`.
+
+    Args:
+        scene: scene.Scene.
+        frame: frame index (boxes move with `scene.box_velocity` per frame).
+        pose: [4, 4] camera-to-world.
+        bundle: RayBundle.
+
+    Returns:
+        depth: float32 [N] camera z of the hit (the ray parameter).
+        prim: intp [N] primitive id (PRIM_BACKGROUND, PRIM_GROUND, PRIM_FIRST_BOX + box index).
+        axis: intp [N] axis (0, 1, 2) of the hit surface's normal; 1 for the ground, 2 for the background.
+        dirs: float32 [N, 3] world ray directions (camera z = 1).
+    """
+    origin = pose[:3, 3]
+    dirs = bundle.cam_dirs @ pose[:3, :3].T.astype(np.float32)  # tile order until the end
+    count = bundle.count
+    # Background plane z = background_z: every ray inside a KITTI-like field of view points forwards.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(dirs[:, 2] > 1e-9, np.float32(scene.background_z - origin[2]) / dirs[:, 2],
+                         np.float32(1e9))
+        ground = np.where(dirs[:, 1] > 1e-12, np.float32(scene.ground_y - origin[1]) / dirs[:, 1],
+                          np.float32(np.inf))
+    on_ground = ground < depth
+    depth = np.where(on_ground, ground, depth)
+    # intp indices: numpy gathers with any other integer type first convert them, at a cost.
+    prim = np.where(on_ground, PRIM_GROUND, PRIM_BACKGROUND).astype(np.intp)
+    axis = np.where(on_ground, 1, 2).astype(np.intp)
+    far = bundle.tile_far(depth)
+
+    # Slab test against the boxes, front to back, each on the rays of its unoccluded screen tiles only.
+    # One contiguous array per axis: reductions over a length-3 axis are slow in numpy.
+    inv = [np.float32(1.0) / np.where(np.abs(d) < 1e-12, np.float32(1e-12), d) for d in dirs.T]
+    box_min, box_max = scene.boxes_at(frame)
+    rects, nearest, seen = _screen_rects(box_min, box_max, bundle.K, pose, bundle.height, bundle.width)
+    for b in sorted(np.flatnonzero(seen), key=lambda k: nearest[k]):
+        idx, ids, offsets = bundle.candidates(rects[b], nearest[b], far)
+        if idx.size == 0:
+            continue
+        # Box corners relative to the camera in float64 first, so float32 only ever holds small numbers.
+        lo = (box_min[b] - origin).astype(np.float32)
+        hi = (box_max[b] - origin).astype(np.float32)
+        entries, t_far = [], None
+        for k in range(3):
+            inv_k = inv[k][idx]
+            a, c = lo[k] * inv_k, hi[k] * inv_k
+            entries.append(np.minimum(a, c))
+            exit_k = np.maximum(a, c)
+            t_far = exit_k if t_far is None else np.minimum(t_far, exit_k)
+        t_near = np.maximum(np.maximum(entries[0], entries[1]), entries[2])
+        hit = np.flatnonzero((t_near <= t_far) & (t_near > 0.0) & (t_near < depth[idx]))
+        if hit.size == 0:
+            continue
+        sel = idx[hit]
+        t_hit = t_near[hit]
+        depth[sel] = t_hit
+        prim[sel] = PRIM_FIRST_BOX + b
+        # The entry face is the slab entered last.
+        axis[sel] = np.where(entries[0][hit] == t_hit, 0, np.where(entries[1][hit] == t_hit, 1, 2))
+        far[ids] = np.maximum.reduceat(depth[idx], offsets)
+
+    # Back to the caller's order.
+    back = bundle.inverse
+    return depth[back], prim[back], axis[back], np.take(dirs, back, axis=0)
+
+
+def _wrap(values, period):
+    """values mod period, in [0, period) (np.mod is several times slower on float arrays)."""
+    return values - np.floor(values / period) * period
+
+
+def _remap_layout(values, rows):
+    """[n] -> float32 [rows, _REMAP_COLS], zero padded (cv2.remap wants maps below 32767 per side)."""
+    padded = np.zeros(rows * _REMAP_COLS, np.float32)
+    padded[:len(values)] = values
+    return padded.reshape(rows, _REMAP_COLS)
+
+
+def _sample_mipmapped(texture, u_m, v_m, footprint_m, texel_m):
+    """Trilinear lookup of a MipTexture at metres (u, v), blurred to the pixel's footprint (no aliasing).
+
+    Args:
+        texture: scene.MipTexture whose level 0 has `texel_m` metres per texel.
+        u_m: [n] metres along the texture's columns.
+        v_m: [n] metres along its rows.
+        footprint_m: [n] size in metres of one pixel on the surface.
+        texel_m: metres per texel at level 0.
+
+    Returns:
+        [n] float32 intensities.
+    """
+    n = len(u_m)
+    lod = np.clip(np.log2(np.maximum(footprint_m, np.float32(1e-9)) / np.float32(texel_m)), np.float32(0.0),
+                  np.float32(texture.levels - 1))
+    base = np.minimum(lod.astype(np.int32), texture.levels - 2)
+    frac = lod - base.astype(np.float32)
+    rows = -(-n // _REMAP_COLS)
+    out = np.zeros(n, np.float32)
+    # Per-level tables, float32 so that no per-pixel operation is promoted to float64.
+    inv_scale = (1.0 / (texel_m * 2.0**np.arange(texture.levels))).astype(np.float32)
+    size = texture.size.astype(np.float32)
+    left = texture.left.astype(np.float32)
+    for level, weight in ((base, 1.0 - frac), (base + 1, frac)):
+        level_size = size[level]
+        # Texel centres are at k + 0.5; wrapping first keeps coordinates small (cv2.remap is fixed point).
+        col = _wrap(u_m * inv_scale[level] - np.float32(0.5), level_size) + left[level]
+        row = _wrap(v_m * inv_scale[level] - np.float32(0.5), level_size) + np.float32(1.0)
+        values = cv2.remap(texture.atlas, _remap_layout(col, rows), _remap_layout(row, rows), cv2.INTER_LINEAR)
+        out += weight * values.ravel()[:n]
+    return out
+
+
+# Materials, in the order of the per-pixel material index used by `shade`.
+_MATERIALS = ("background", "road", "sidewalk", "facade", "car")
+_BACKGROUND, _ROAD, _SIDEWALK, _FACADE, _CAR = range(len(_MATERIALS))
+# The background texture is 64 times coarser than the near ones: far hills and clouds.
+_TEXEL_M = {name: scene_lib.TEXEL_M * (64 if name == "background" else 1) for name in _MATERIALS}
+
+
+def shade(scene, frame, K, origin, depth, prim, axis, dirs):
+    """Colours of ray hits: world-space texture, per-object tint and a fixed sun.
+
+    Works on one contiguous array per coordinate and sorts pixels by material once, so each texture is
+    sampled on a contiguous run (fancy indexing of [N, 3] arrays is what makes numpy shading slow).
+
+    Args:
+        scene: scene.Scene.
+        frame: frame index (moving boxes carry their texture with them).
+        K: [3, 3] intrinsics (its focal length sets the texture filter width).
+        origin: [3] camera centre.
+        depth: [N], prim: [N], axis: [N], dirs: [N, 3]: as returned by `cast_rays`.
+
+    Returns:
+        [N, 3] float32 RGB in [0, 1].
+    """
+    boxes = len(scene.box_kind)
+    # Per-primitive tables (background, ground, boxes...), gathered per pixel with `prim`.
+    velocity = np.zeros((boxes + PRIM_FIRST_BOX, 3), np.float32)
+    velocity[PRIM_FIRST_BOX:] = frame * scene.box_velocity
+    tex_offset = np.zeros((boxes + PRIM_FIRST_BOX, 2), np.float32)
+    tex_offset[PRIM_FIRST_BOX:] = scene.box_tex_offset
+    tex_offset[PRIM_GROUND, 0] = 1.0 - scene_lib.CURB_LEFT  # the street fits one texture period
+    material_of = np.array([_BACKGROUND, _ROAD] + [_CAR if k == scene_lib.KIND_CAR else _FACADE
+                                                   for k in scene.box_kind], np.int8)
+    roof_y = np.zeros(boxes + PRIM_FIRST_BOX, np.float32)
+    roof_y[PRIM_FIRST_BOX:] = scene.box_min[:, 1]
+    # Tint per primitive, and one extra row for the sidewalk (a ground pixel outside the curbs).
+    tint = np.concatenate([[_SKY_TINT, _GROUND_TINT["road"]], scene.box_tint, [_GROUND_TINT["sidewalk"]]])
+    tint = tint.astype(np.float32)
+
+    d = [np.ascontiguousarray(c) for c in dirs.T]
+    # Hit points; boxes are moved back to frame 0 so that their texture moves with them.
+    local = [np.float32(origin[k]) + depth * d[k] - np.take(velocity[:, k], prim) for k in range(3)]
+    is_x, is_y = axis == 0, axis == 1
+    along_normal = np.where(is_x, d[0], np.where(is_y, d[1], d[2]))
+    # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and roofs.
+    u = np.where(is_x, local[2], local[0]) + np.take(tex_offset[:, 0], prim)
+    v = np.where(is_y, local[2], local[1]) + np.take(tex_offset[:, 1], prim)
+    sidewalk = (prim == PRIM_GROUND) & ((local[0] < scene_lib.CURB_LEFT) | (local[0] > scene_lib.CURB_RIGHT))
+    material = np.where(sidewalk, np.int8(_SIDEWALK), np.take(material_of, prim))
+    u = np.where(sidewalk, local[0], u)
+    # Footprint of one pixel on the surface: the ray's spread over the cosine to the surface normal,
+    # (depth |d| / f) / (|d_n| / |d|) with d the ray direction and d_n its component along the normal.
+    norm2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    focal = np.float32(np.sqrt(K[0, 0] * K[1, 1]))
+    footprint = depth * norm2 / (focal * np.maximum(np.abs(along_normal), np.float32(0.05) * np.sqrt(norm2)))
+
+    order = np.argsort(material, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(material, minlength=len(_MATERIALS)))])
+    value = np.empty(len(depth), np.float32)
+    for m, name in enumerate(_MATERIALS):
+        run = order[bounds[m]:bounds[m + 1]]
+        if run.size:
+            value[run] = _sample_mipmapped(scene.textures[name], u[run], v[run], footprint[run], _TEXEL_M[name])
+
+    below_roof = local[1] - np.take(roof_y, prim)
+    window = ((material == _CAR) & ~is_y & (below_roof > _CAR_WINDOW_BAND[0])
+              & (below_roof < _CAR_WINDOW_BAND[1]))
+    # Lambert with a fixed sun; the outward normal is -sign(d_n) along `axis`. The sky is not lit.
+    light = np.float32(0.5) + np.float32(0.5) * np.maximum(-np.sign(along_normal) * np.take(_SUN32, axis), 0.0)
+    light = np.where(prim == PRIM_BACKGROUND, np.float32(1.0), light)
+    light = np.where(window, np.float32(0.25) * light, light)
+    tint_index = np.where(sidewalk, len(tint) - 1, prim)
+    return np.clip((value * light)[:, None] * np.take(tint, tint_index, axis=0), 0.0, 1.0)
+
+
+def render_frame(scene, frame, pose, grid):
+    """Renders one frame.
+
+    Args:
+        scene: scene.Scene.
+        frame: frame index.
+        pose: [4, 4] camera-to-world.
+        grid: RayBundle of `pixel_grid(height, width)` (reused across frames).
+
+    Returns:
+        dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (camera z, metres), `prim` intp [H, W],
+        `offset` float32 [H * W, 3] hit points relative to the camera centre, in world axes.
+    """
+    height, width = grid.height, grid.width
+    if grid.count != height * width:
+        raise ValueError(f"render_frame needs the full pixel grid ({height * width} rays), got {grid.count} rays")
+    depth, prim, axis, dirs = cast_rays(scene, frame, pose, grid)
+    rgb = shade(scene, frame, grid.K, pose[:3, 3], depth, prim, axis, dirs)
+    return {
+        "rgb": np.round(rgb * 255.0).astype(np.uint8).reshape(height, width, 3),
+        "depth": depth.reshape(height, width),
+        "prim": prim.reshape(height, width),
+        "offset": depth[:, None] * dirs,
+    }
+
+
+def flow_and_occlusion(scene, frame, pose, pose_next, rendered, grid):
+    """Exact forward flow frame -> frame + 1 and its occlusion mask.
+
+    Args:
+        scene: scene.Scene.
+        frame: index i of the first frame.
+        pose: [4, 4] camera-to-world pose of frame i.
+        pose_next: [4, 4] camera-to-world pose of frame i + 1.
+        rendered: `render_frame` output for frame i.
+        grid: the RayBundle it was rendered with.
+
+    Returns:
+        flow: float32 [H, W, 2] (u, v): the pixel of frame i + 1 where each pixel of frame i goes.
+        occluded: bool [H, W], the point is hidden by something nearer in frame i + 1.
+        in_view: bool [H, W], the point projects in front of camera i + 1 and inside its image.
+    """
+    K, height, width = grid.K, grid.height, grid.width
+    prim = rendered["prim"].ravel()
+    # Each point relative to camera i + 1, in world axes: its offset from camera i, plus its box's motion,
+    # minus the camera's displacement (differences of large coordinates are taken in float64).
+    shift = np.zeros((len(scene.box_velocity) + PRIM_FIRST_BOX, 3))
+    shift[PRIM_FIRST_BOX:] = scene.box_velocity
+    shift -= pose_next[:3, 3] - pose[:3, 3]
+    moved = rendered["offset"] + np.take(shift.astype(np.float32), prim, axis=0)
+    cam = moved @ pose_next[:3, :3].astype(np.float32)
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pixels = np.stack([K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]], axis=1)
+    flow = pixels - grid.points
+    in_view = ((z > 0.0) & (pixels[:, 0] >= 0.0) & (pixels[:, 0] <= width - 1)
+               & (pixels[:, 1] >= 0.0) & (pixels[:, 1] <= height - 1))
+    occluded = np.zeros(len(prim), bool)
+    if np.any(in_view):
+        landed = RayBundle(pixels[in_view], K, height, width)
+        seen_depth, _, _, _ = cast_rays(scene, frame + 1, pose_next, landed)
+        occluded[in_view] = z[in_view] > seen_depth * np.float32(1.0 + _OCCLUSION_RTOL)
+    return (flow.reshape(height, width, 2).astype(np.float32), occluded.reshape(height, width),
+            in_view.reshape(height, width))

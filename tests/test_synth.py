@@ -1,0 +1,248 @@
+"""Tests for the synthetic street-scene generator (data_pipeline.synth, `dfpnet-synth`).
+
+Oracles: a brute-force ray caster (every box against every ray, float64, no culling), `cv2.remap` warping,
+`dfpnet_tf.geometry.rigid_flow`, the file formats' readers, and exact cases (a pure rotation occludes nothing).
+"""
+import dataclasses
+import filecmp
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from data_pipeline.synth import SyntheticSequence, drive_name, generate
+from data_pipeline.synth import render
+from dfpnet_tf import formats
+
+H, W = 64, 192
+
+
+@pytest.fixture(scope="module")
+def moving_sequence():
+    return SyntheticSequence(0, 4, H, W, seed=3, moving_cars=True)
+
+
+@pytest.fixture(scope="module")
+def static_sequence():
+    return SyntheticSequence(1, 3, H, W, seed=5, moving_cars=False)
+
+
+def _brute_force_depth(scene, frame, K, pose, points):
+    """Nearest hit depth of each ray, testing every box against every ray in float64 (no culling)."""
+    origin = pose[:3, 3]
+    cam = np.stack([(points[:, 0] - K[0, 2]) / K[0, 0], (points[:, 1] - K[1, 2]) / K[1, 1],
+                    np.ones(len(points))], axis=1)
+    dirs = cam @ pose[:3, :3].T
+    depth = (scene.background_z - origin[2]) / dirs[:, 2]
+    with np.errstate(divide="ignore"):
+        ground = np.where(dirs[:, 1] > 0, (scene.ground_y - origin[1]) / dirs[:, 1], np.inf)
+    depth = np.minimum(depth, ground)
+    prim = np.where(ground <= depth, render.PRIM_GROUND, render.PRIM_BACKGROUND)
+    box_min, box_max = scene.boxes_at(frame)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for b in range(len(box_min)):
+            t0 = (box_min[b] - origin) / dirs
+            t1 = (box_max[b] - origin) / dirs
+            near = np.nanmax(np.minimum(t0, t1), axis=1)
+            far = np.nanmin(np.maximum(t0, t1), axis=1)
+            hit = (near <= far) & (near > 0) & (near < depth)
+            depth = np.where(hit, near, depth)
+            prim = np.where(hit, render.PRIM_FIRST_BOX + b, prim)
+    return depth, prim
+
+
+def test_culled_ray_casting_matches_brute_force(moving_sequence):
+    seq = moving_sequence
+    for i in (0, 3):
+        out = seq.frame(i)
+        depth, prim = _brute_force_depth(seq.scene, i, seq.K, seq.street_poses[i], render.pixel_grid(H, W))
+        # Primitive ids can differ only where two surfaces meet within float32 round-off.
+        assert np.mean(out["prim"].ravel() == prim) > 0.999
+        same = out["prim"].ravel() == prim
+        np.testing.assert_allclose(out["depth"].ravel()[same], depth[same], rtol=1e-5)
+        assert len(np.unique(prim)) > 10  # the view holds many boxes, so culling was exercised
+
+
+def test_frame_outputs_shapes_and_ranges(moving_sequence):
+    out = moving_sequence.frame(0)
+    assert out["rgb"].shape == (H, W, 3) and out["rgb"].dtype == np.uint8
+    assert out["depth"].shape == (H, W) and np.all(out["depth"] > 0)
+    assert out["flow"].shape == (H, W, 2) and out["flow"].dtype == np.float32
+    assert out["occluded"].dtype == bool and out["in_view"].dtype == bool
+    assert out["rgb"].std() > 20  # textured, not flat
+    assert "flow" not in moving_sequence.frame(3)  # the last frame has no successor
+
+
+def test_camera_moves_like_kitti(static_sequence):
+    poses = static_sequence.poses
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert np.all((steps > 0.6) & (steps < 1.4))
+    relative = np.linalg.inv(poses[1]) @ poses[0]
+    angle = np.rad2deg(np.linalg.norm(cv2.Rodrigues(relative[:3, :3])[0]))
+    assert angle < 2.0
+    K = static_sequence.K
+    # KITTI's P_rect_02 scaled from 1242x375: fx = 721.5377 * W / 1242.
+    assert K[0, 0] == pytest.approx(721.5377 * W / 1242) and K[1, 1] == pytest.approx(721.5377 * H / 375)
+
+
+def test_static_flow_equals_geometry_rigid_flow(static_sequence):
+    tf = pytest.importorskip("tensorflow")
+    from dfpnet_tf import geometry
+
+    seq = static_sequence
+    for i in range(seq.frames - 1):
+        out = seq.frame(i)
+        T = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i]  # T_{i -> i+1}
+        flow = geometry.rigid_flow(tf.constant(out["depth"][None, :, :, None], tf.float32),
+                                   tf.constant(T[None], tf.float32), tf.constant(seq.K[None], tf.float32))
+        np.testing.assert_allclose(flow.numpy()[0], out["flow"], atol=2e-3)
+        assert np.abs(out["flow"]).max() > 2.0  # the comparison is not between two zero fields
+
+
+@pytest.mark.parametrize("moving_cars", [False, True])
+def test_warping_next_frame_by_gt_flow_reproduces_frame(moving_cars):
+    seq = SyntheticSequence(2, 2, 96, 288, seed=11, moving_cars=moving_cars)
+    first, second = seq.frame(0), seq.frame(1)
+    grid = render.pixel_grid(96, 288).reshape(96, 288, 2).astype(np.float32)
+    coords = grid + first["flow"]
+    image_t = first["rgb"].astype(np.float32) / 255
+    warped = cv2.remap(second["rgb"].astype(np.float32) / 255, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR)
+    error = np.abs(warped - image_t).mean(axis=2)
+    visible = first["in_view"] & ~first["occluded"]
+    # Away from the image border, where bilinear sampling reads outside the image.
+    visible[:2], visible[-2:], visible[:, :2], visible[:, -2:] = False, False, False, False
+    assert visible.mean() > 0.5
+    assert error[visible].mean() < 0.02
+    # Without the flow the same pixels differ a lot: the test is not trivially satisfied.
+    assert np.abs(second["rgb"].astype(np.float32) / 255 - image_t).mean(axis=2)[visible].mean() > 3 * error[
+        visible].mean()
+    if moving_cars:
+        car_pixels = np.isin(first["prim"], render.PRIM_FIRST_BOX + np.flatnonzero(
+            np.any(seq.scene.box_velocity != 0, axis=1)))
+        assert (car_pixels & visible).sum() > 50  # moving cars are in view and checked too
+        assert error[car_pixels & visible].mean() < 0.03
+
+
+def test_occlusion_is_exact_for_pure_rotation(static_sequence):
+    # A camera that only rotates sees the same rays in another order: nothing can become hidden.
+    seq = static_sequence
+    rotated = seq.street_poses[0].copy()
+    rotated[:3, :3] = rotated[:3, :3] @ cv2.Rodrigues(np.array([0.01, 0.03, 0.005]))[0]
+    out = render.render_frame(seq.scene, 0, seq.street_poses[0], seq._grid)
+    flow, occluded, in_view = render.flow_and_occlusion(seq.scene, 0, seq.street_poses[0], rotated, out, seq._grid)
+    assert in_view.mean() > 0.8
+    assert not occluded.any()
+
+
+def test_occlusion_marks_points_hidden_behind_a_near_box():
+    # One box 5 m ahead, camera sliding 0.5 m to the right: background just left of the box gets hidden.
+    seq = SyntheticSequence(0, 2, H, W, seed=0)
+    box = np.array([[-1.0, -1.0, 5.0], [0.0, 1.65, 6.0]])
+    scene = dataclasses.replace(seq.scene, box_min=box[:1], box_max=box[1:], box_velocity=np.zeros((1, 3)),
+                                box_kind=np.zeros(1, np.int32), box_tint=np.ones((1, 3)),
+                                box_tex_offset=np.zeros((1, 2)))
+    pose0 = np.eye(4)
+    pose1 = np.eye(4)
+    pose1[0, 3] = 0.5
+    out = render.render_frame(scene, 0, pose0, seq._grid)
+    _, occluded, in_view = render.flow_and_occlusion(scene, 0, pose0, pose1, out, seq._grid)
+    # Oracle: a pixel is hidden iff the open segment from camera 1 to its point passes through the box's
+    # interior (a segment-box slab test in world space, float64: no image, no ray casting).
+    points = out["offset"].astype(np.float64)  # camera 0 is at the origin
+    delta = points - pose1[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (box[0] - pose1[:3, 3]) / delta
+        t1 = (box[1] - pose1[:3, 3]) / delta
+    enter = np.nanmax(np.minimum(t0, t1), axis=1)
+    leave = np.nanmin(np.maximum(t0, t1), axis=1)
+    # Entered before reaching the point (1e-3 of the way short of it, far above float32 noise) and inside.
+    crosses = ((enter < leave - 1e-9) & (enter < 1.0 - 1e-3) & (leave > 0.0)).reshape(H, W)
+    assert crosses[in_view].sum() > 20
+    np.testing.assert_array_equal(occluded[in_view], crosses[in_view])
+
+
+def _all_files(root):
+    return sorted(os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs)
+
+
+def test_generate_layout_and_ground_truth_files(tmp_path):
+    drives = generate(str(tmp_path), sequences=2, frames=3, height=32, width=96, seed=7, moving_cars=True)
+    date = tmp_path / "2000_01_01"
+    assert drives == [str(date / drive_name(0)), str(date / drive_name(1))]
+    calib = formats.read_calib_file(str(date / "calib_cam_to_cam.txt"))
+    seq = SyntheticSequence(1, 3, 32, 96, seed=7, moving_cars=True)
+    np.testing.assert_allclose(calib["P_rect_02"].reshape(3, 4)[:, :3], seq.K, rtol=1e-11)
+    np.testing.assert_array_equal(calib["S_rect_02"], [96, 32])
+    drive = date / drive_name(1)
+    expected = {f"image_02/data/{i:010d}.png" for i in range(3)}
+    expected |= {f"proj_depth/groundtruth/image_02/{i:010d}.png" for i in range(3)}
+    for i in range(2):
+        expected |= {f"flow_occ/{i:010d}.png", f"flow_noc/{i:010d}.png", f"flow/{i:010d}.flo",
+                     f"occlusion/{i:010d}.png"}
+    assert set(_all_files(drive)) == expected | {"poses.txt"}
+
+    np.testing.assert_array_equal(formats.read_poses_file(str(drive / "poses.txt")), seq.poses)
+    for i in range(2):
+        out = seq.frame(i)
+        name = f"{i:010d}"
+        rgb = cv2.imread(str(drive / "image_02" / "data" / f"{name}.png"))[..., ::-1]
+        np.testing.assert_array_equal(rgb, out["rgb"])
+        depth = formats.read_depth_png(str(drive / "proj_depth" / "groundtruth" / "image_02" / f"{name}.png"))
+        encodable = out["depth"] < 255
+        assert np.all(depth[~encodable] == 0) and np.all(depth[encodable] > 0)
+        np.testing.assert_allclose(depth[encodable], out["depth"][encodable], atol=1 / 512 + 1e-6)
+        np.testing.assert_array_equal(formats.read_flo(str(drive / "flow" / f"{name}.flo")), out["flow"])
+        flow_occ, valid_occ = formats.read_kitti_flow_png(str(drive / "flow_occ" / f"{name}.png"))
+        assert valid_occ.all()
+        np.testing.assert_allclose(flow_occ, out["flow"], atol=1 / 128 + 1e-6)
+        _, valid_noc = formats.read_kitti_flow_png(str(drive / "flow_noc" / f"{name}.png"))
+        np.testing.assert_array_equal(valid_noc, out["in_view"] & ~out["occluded"])
+        occlusion = cv2.imread(str(drive / "occlusion" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        assert occlusion.dtype == np.uint8
+        np.testing.assert_array_equal(occlusion, out["occluded"].astype(np.uint8) * 255)
+
+
+def test_same_seed_gives_same_bytes(tmp_path):
+    args = dict(sequences=1, frames=3, height=32, width=96, moving_cars=True)
+    generate(str(tmp_path / "a"), seed=4, **args)
+    generate(str(tmp_path / "b"), seed=4, **args)
+    generate(str(tmp_path / "c"), seed=5, **args)
+    files = _all_files(tmp_path / "a")
+    assert files == _all_files(tmp_path / "b") and len(files) == 16
+    _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "b", files, shallow=False)
+    assert not mismatch and not errors
+    _, mismatch, _ = filecmp.cmpfiles(tmp_path / "a", tmp_path / "c", files, shallow=False)
+    assert mismatch  # another seed is another scene
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(height=0), "height must be an integer >= 1, got 0"),
+    (dict(width=-4), "width must be an integer >= 1, got -4"),
+    (dict(frames=0), "frames .* >= 2, got 0"),
+    (dict(frames=1), "frames .* >= 2, got 1"),
+    (dict(sequences=0), "sequences must be an integer >= 1, got 0"),
+    (dict(seed=-1), "seed must be an integer >= 0, got -1"),
+    (dict(height=2.5), "height must be an integer"),
+])
+def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
+    args = dict(sequences=1, frames=2, height=16, width=32, seed=0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        generate(str(tmp_path), **args)
+    assert not os.listdir(tmp_path)  # nothing written before the check
+
+
+@pytest.mark.slow
+def test_cli_writes_dataset_and_rejects_bad_sizes(tmp_path):
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
+    command = [sys.executable, "-m", "data_pipeline.synth.cli", f"--out={tmp_path}", "--sequences=1", "--frames=2",
+               "--height=32", "--width=64", "--seed=1", "--moving_cars"]
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert os.path.isfile(tmp_path / "2000_01_01" / drive_name(0) / "flow_occ" / "0000000000.png")
+    bad = subprocess.run(command[:-3] + ["--height=0"], capture_output=True, text=True, env=env, timeout=120)
+    assert bad.returncode != 0 and "height must be an integer >= 1, got 0" in bad.stdout + bad.stderr
