@@ -135,15 +135,22 @@ def write_kitti_flow_png(path, flow, valid=None):
         raise ValueError(f"write_kitti_flow_png({path!r}): valid must have shape {(height, width)} to match "
                          f"flow {flow.shape}, got {valid.shape}")
     valid = valid.astype(bool)
-    if not np.all(np.isfinite(flow[valid])):
+    all_valid = bool(valid.all())
+    if not np.isfinite(flow if all_valid else flow[valid]).all():
         raise ValueError(f"write_kitti_flow_png({path!r}): flow has non-finite values at valid pixels")
     # float64: in float32, value * 64 + 2^15 keeps only 8 fractional bits and would round a second time.
-    scaled = np.where(valid[..., None], flow, 0.0).astype(np.float64) * _KITTI_FLOW_SCALE + _KITTI_FLOW_OFFSET
-    encoded = np.clip(np.round(scaled), 0, _UINT16_MAX).astype(np.uint16)
-    bgr = np.zeros((height, width, 3), dtype=np.uint16)
+    scaled = flow.astype(np.float64)
+    if not all_valid:
+        scaled[~valid] = 0.0  # invalid pixels may hold NaN or anything else
+    scaled *= _KITTI_FLOW_SCALE
+    scaled += _KITTI_FLOW_OFFSET
+    np.clip(np.round(scaled, out=scaled), 0, _UINT16_MAX, out=scaled)
+    bgr = np.empty((height, width, 3), dtype=np.uint16)
     bgr[..., 0] = valid
-    bgr[..., 1] = np.where(valid, encoded[..., 1], 0)
-    bgr[..., 2] = np.where(valid, encoded[..., 0], 0)
+    bgr[..., 1] = scaled[..., 1]
+    bgr[..., 2] = scaled[..., 0]
+    if not all_valid:
+        bgr[~valid] = 0
     _check_write(cv2.imwrite(path, bgr), path)
 
 

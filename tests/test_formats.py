@@ -52,6 +52,18 @@ def test_kitti_flow_png_rounds_to_nearest_64th(tmp_path):
     np.testing.assert_allclose(back, np.round(flow * 64) / 64, atol=0)
 
 
+def test_kitti_flow_png_error_is_at_most_half_a_64th(tmp_path):
+    rng = np.random.default_rng(3)
+    flow = rng.uniform(-300, 300, size=(16, 16, 2)).astype(np.float32)
+    valid = rng.random((16, 16)) > 0.2
+    flow[~valid] = np.nan  # invalid pixels may hold anything
+    path = str(tmp_path / "e.png")
+    formats.write_kitti_flow_png(path, flow, valid)
+    back, back_valid = formats.read_kitti_flow_png(path)
+    np.testing.assert_array_equal(back_valid, valid)
+    assert np.abs(back[valid].astype(np.float64) - flow[valid]).max() <= 0.5 / 64 + 1e-9
+
+
 def test_read_kitti_flow_png_against_cv2_written_file(tmp_path):
     # A KITTI flow PNG written directly with cv2: BGR order, so channel 0 = valid, 1 = v, 2 = u.
     bgr = np.zeros((2, 2, 3), np.uint16)

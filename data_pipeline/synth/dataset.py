@@ -15,6 +15,8 @@ so sequences are independent of how many others are generated) and the layout of
 
 Nothing written depends on the time or the machine: the same arguments give the same bytes.
 """
+import collections
+import concurrent.futures
 import os
 
 import cv2
@@ -25,6 +27,7 @@ from data_pipeline.synth import scene as scene_lib
 from dfpnet_tf import formats
 
 DATE = "2000_01_01"
+_MAX_QUEUED_FRAMES = 3
 
 
 def drive_name(index):
@@ -141,8 +144,30 @@ def _calib_text(P_rect_02, height, width):
     return "\n".join(lines) + "\n"
 
 
+def _write_frame(dirs, i, out):
+    """Writes the image and ground truth of frame i (the `SyntheticSequence.frame` output `out`)."""
+    name = f"{i:010d}"
+    image_path = os.path.join(dirs["image_02/data"], name + ".png")
+    if not cv2.imwrite(image_path, out["rgb"][..., ::-1]):  # OpenCV writes BGR
+        raise OSError(f"could not write {image_path}")
+    formats.write_depth_png(os.path.join(dirs["proj_depth/groundtruth/image_02"], name + ".png"), out["depth"])
+    if "flow" not in out:
+        return
+    flow = out["flow"]
+    formats.write_kitti_flow_png(os.path.join(dirs["flow_occ"], name + ".png"), flow)
+    formats.write_kitti_flow_png(os.path.join(dirs["flow_noc"], name + ".png"), flow,
+                                 out["in_view"] & ~out["occluded"])
+    formats.write_flo(os.path.join(dirs["flow"], name + ".flo"), flow)
+    occlusion_path = os.path.join(dirs["occlusion"], name + ".png")
+    if not cv2.imwrite(occlusion_path, out["occluded"].astype(np.uint8) * 255):
+        raise OSError(f"could not write {occlusion_path}")
+
+
 def write_sequence(sequence, date_dir):
     """Writes one `SyntheticSequence` into `date_dir/<drive>/` (layout in the module docstring).
+
+    PNG encoding (OpenCV, which releases the GIL) runs on a writer thread while the next frame renders: on two
+    cores this nearly hides it. Every file is written by exactly one call, so the bytes do not depend on timing.
 
     Returns:
         the drive directory.
@@ -153,20 +178,15 @@ def write_sequence(sequence, date_dir):
     for path in dirs.values():
         os.makedirs(path, exist_ok=True)
     formats.write_poses_file(os.path.join(drive_dir, "poses.txt"), sequence.poses)
-    for i in range(sequence.frames):
-        out = sequence.frame(i)
-        name = f"{i:010d}"
-        if not cv2.imwrite(os.path.join(dirs["image_02/data"], name + ".png"), out["rgb"][..., ::-1]):
-            raise OSError(f"could not write {os.path.join(dirs['image_02/data'], name + '.png')}")
-        formats.write_depth_png(os.path.join(dirs["proj_depth/groundtruth/image_02"], name + ".png"), out["depth"])
-        if "flow" not in out:
-            continue
-        flow = out["flow"]
-        formats.write_kitti_flow_png(os.path.join(dirs["flow_occ"], name + ".png"), flow)
-        formats.write_kitti_flow_png(os.path.join(dirs["flow_noc"], name + ".png"), flow,
-                                     out["in_view"] & ~out["occluded"])
-        formats.write_flo(os.path.join(dirs["flow"], name + ".flo"), flow)
-        cv2.imwrite(os.path.join(dirs["occlusion"], name + ".png"), out["occluded"].astype(np.uint8) * 255)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as writer:
+        pending = collections.deque()
+        for i in range(sequence.frames):
+            pending.append(writer.submit(_write_frame, dirs, i, sequence.frame(i)))
+            # A short queue bounds memory; .result() re-raises a writer's error here.
+            while len(pending) > _MAX_QUEUED_FRAMES:
+                pending.popleft().result()
+        while pending:
+            pending.popleft().result()
     return drive_dir
 
 
