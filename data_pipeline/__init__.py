@@ -7,9 +7,29 @@ Public entry points (docs/INTERFACES.md):
   known_datasets()           the registry's names.
 The synthetic renderer lives in `data_pipeline.synth` and is not imported here.
 """
-from data_pipeline.config import DataConfig
-from data_pipeline.pipeline import StagePlan, build_dataset, pairs_per_epoch_of, plan_stages
-from data_pipeline.registry import get_dataset, known_datasets, register_dataset, scan_dataset
+import importlib
+
+# Loaded on first use, so that `data_pipeline.synth` (numpy and OpenCV only) starts without TensorFlow.
+_EXPORTS = {
+    "DataConfig": "data_pipeline.config",
+    "StagePlan": "data_pipeline.pipeline",
+    "build_dataset": "data_pipeline.pipeline",
+    "pairs_per_epoch_of": "data_pipeline.pipeline",
+    "plan_stages": "data_pipeline.pipeline",
+    "get_dataset": "data_pipeline.registry",
+    "known_datasets": "data_pipeline.registry",
+    "register_dataset": "data_pipeline.registry",
+    "scan_dataset": "data_pipeline.registry",
+}
+
+
+def __getattr__(name):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'data_pipeline' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "DataConfig",
