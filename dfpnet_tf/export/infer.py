@@ -1,0 +1,353 @@
+"""`dfpnet-infer`: runs an exported DFPNet SavedModel over a video or a folder of frames and writes pictures.
+
+    dfpnet-infer --model=EXPORT_DIR --input=VIDEO_OR_FRAME_DIR --out=OUT [--tasks=depth,flow,pose]
+
+Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNNNNN` = index t:
+
+    depth/NNNNNN.npy       float32 [H, W] depth of frame t (model units)
+    depth/NNNNNN.png       colour-mapped inverse depth (cv2.applyColorMap)
+    flow/NNNNNN.flo        forward flow t -> t+1, Middlebury .flo (OpenCV)
+    flow/NNNNNN.png        flow colour wheel (HSV via OpenCV)
+    occlusion/NNNNNN.png   uint8, 255 = occluded in frame t
+    pose_vectors.txt       one line per pair: tx ty tz rx ry rz of T_{t->t+1}
+    trajectory.txt         KITTI odometry format: camera-to-world 3x4 per FRAME (frame 0 = identity)
+    trajectory.png         top-down plot of the camera centres
+    pairs.txt              index, then the names of frames t and t+1
+
+Which signature runs: a single task runs its own signature (`depth`, `flow`, `pose`), which computes
+nothing else; two or three tasks run `serving_default` once per pair, which shares the encoder between
+the heads instead of encoding the frames once per task.
+
+The SavedModel is loaded with plain `tf.saved_model.load`; any SavedModel with the INTERFACES.md
+signatures works, whatever produced it.
+"""
+import os
+import sys
+import time
+
+from absl import app, flags, logging
+import cv2
+import numpy as np
+
+from dfpnet_tf import formats
+from dfpnet_tf.export import visualize
+
+TASKS = ("depth", "flow", "pose")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("model", None, "SavedModel directory written by dfpnet-export.")
+flags.DEFINE_string("input", None, "A video file (anything OpenCV's VideoCapture reads) or a folder of frames "
+                    f"({', '.join(IMAGE_EXTENSIONS)}), taken in sorted file-name order.")
+flags.DEFINE_string("out", None, "Output directory (created).")
+flags.DEFINE_list("tasks", list(TASKS), f"Comma-separated subset of {','.join(TASKS)}: what to compute and write.")
+flags.DEFINE_integer("batch_size", 1, "Frame pairs per network call (pairs of one size are batched together).",
+                     lower_bound=1)
+flags.DEFINE_boolean("progress", True, "Show a progress bar on stderr.")
+
+
+def check_tasks(tasks):
+    """Returns the tasks in canonical order, or raises ValueError naming the unknown ones."""
+    tasks = tuple(tasks)
+    unknown = [t for t in tasks if t not in TASKS]
+    if not tasks or unknown:
+        raise ValueError(f"tasks must be a non-empty subset of {TASKS}; received {tasks}")
+    return tuple(t for t in TASKS if t in tasks)
+
+
+def signature_for(tasks):
+    """The SavedModel signature that computes `tasks` (module docstring)."""
+    tasks = check_tasks(tasks)
+    return tasks[0] if len(tasks) == 1 else "serving_default"
+
+
+# --- frames -------------------------------------------------------------------------------------------
+
+
+def _frame_files(folder):
+    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTENSIONS))
+    if not names:
+        raise ValueError(f"frame folder {folder!r} holds no image files (expected {', '.join(IMAGE_EXTENSIONS)})")
+    return [os.path.join(folder, n) for n in names]
+
+
+def inspect_input(input_path):
+    """Checks that the input can be read and returns its number of frames (None when a video does not say).
+
+    Run before the model is loaded, so that a bad `--input` is reported at once.
+
+    Raises:
+      FileNotFoundError: `input_path` does not exist.
+      ValueError: an empty folder, or a video OpenCV cannot open (named).
+    """
+    if not os.path.exists(input_path):
+        raise FileNotFoundError(f"input {input_path!r} does not exist (expected a video file or a folder of frames)")
+    if os.path.isdir(input_path):
+        return len(_frame_files(input_path))
+    capture = cv2.VideoCapture(input_path)
+    try:
+        if not capture.isOpened():
+            raise ValueError(f"cannot open video {input_path!r} (not a video OpenCV can decode)")
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+    finally:
+        capture.release()
+    return count if count > 0 else None
+
+
+def iter_frames(input_path):
+    """Yields `(name, rgb)` for every frame of a video or a folder of images, in order.
+
+    Args:
+      input_path: a video file or a folder of image files.
+
+    Yields:
+      name: file name (folder) or `frame%06d` (video); rgb: uint8 [H, W, 3].
+
+    Raises:
+      FileNotFoundError: `input_path` does not exist.
+      ValueError: an empty folder, an unreadable image (named), or a video OpenCV cannot decode (named).
+    """
+    inspect_input(input_path)
+    if os.path.isdir(input_path):
+        for path in _frame_files(input_path):
+            bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise ValueError(f"cannot read image {path!r} (not an image OpenCV can decode)")
+            yield os.path.basename(path), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return
+    capture = cv2.VideoCapture(input_path)
+    try:
+        if not capture.isOpened():
+            raise ValueError(f"cannot open video {input_path!r} (not a video OpenCV can decode)")
+        index = 0
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            yield f"frame{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            index += 1
+        if index == 0:
+            raise ValueError(f"cannot read any frame from video {input_path!r} (corrupt or not a video)")
+    finally:
+        capture.release()
+
+
+def iter_pairs(frames):
+    """Consecutive pairs `(index, name_t, rgb_t, name_t1, rgb_t1)` of a frame iterator.
+
+    Raises:
+      ValueError: fewer than two frames, or two frames of one pair with different sizes (both named).
+    """
+    previous = None
+    index = 0
+    for name, rgb in frames:
+        if previous is not None:
+            if previous[1].shape != rgb.shape:
+                raise ValueError(
+                    f"frames of one pair differ in size: {previous[0]!r} is {previous[1].shape[1]}x"
+                    f"{previous[1].shape[0]} and {name!r} is {rgb.shape[1]}x{rgb.shape[0]} (WxH); "
+                    "both frames of a pair must have the same size"
+                )
+            yield index, previous[0], previous[1], name, rgb
+            index += 1
+        previous = (name, rgb)
+    if index == 0:
+        raise ValueError("the input holds fewer than two frames; a frame pair is needed")
+
+
+# --- poses --------------------------------------------------------------------------------------------
+
+
+def pose_vector_to_matrix(pose):
+    """`(tx, ty, tz, rx, ry, rz)` (axis-angle, `X_s = R X_t + t`) to a 4x4 float64 matrix via cv2.Rodrigues."""
+    pose = np.asarray(pose, np.float64).reshape(6)
+    rotation, _ = cv2.Rodrigues(pose[3:].reshape(3, 1))
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation
+    matrix[:3, 3] = pose[:3]
+    return matrix
+
+
+def accumulate_poses(pose_vectors):
+    """Chains relative poses `T_{t->t+1}` into camera-to-world poses, world = camera of frame 0.
+
+    `T_{t->t+1}` maps points of camera t into camera t+1 (`X_{t+1} = T X_t`), so with `C_t` mapping
+    camera t to the world, `C_{t+1} = C_t T_{t->t+1}^{-1}`.
+
+    Args:
+      pose_vectors: [N, 6] network poses of pairs (0, 1) .. (N-1, N).
+
+    Returns:
+      [N + 1, 4, 4] float64 camera-to-world matrices; the first is the identity.
+    """
+    pose_vectors = np.asarray(pose_vectors, np.float64)
+    if pose_vectors.ndim != 2 or pose_vectors.shape[1] != 6:
+        raise ValueError(f"pose_vectors must have shape [N, 6]; received {pose_vectors.shape}")
+    poses = [np.eye(4)]
+    for vector in pose_vectors:
+        poses.append(poses[-1] @ np.linalg.inv(pose_vector_to_matrix(vector)))
+    return np.stack(poses)
+
+
+# --- progress -----------------------------------------------------------------------------------------
+
+
+class ProgressBar:
+    """A one-line text progress bar on a stream: `[#####-----] 12/40 pairs  3.1 pairs/s`.
+
+    Args:
+      total: expected number of steps, or None when unknown (then only the count and rate are shown).
+      stream: where to draw (stderr by default, so that stdout stays clean).
+      width: characters of the bar.
+      enabled: False draws nothing.
+    """
+
+    def __init__(self, total, stream=None, width=30, enabled=True, unit="pairs"):
+        self.total = total
+        self.stream = stream or sys.stderr
+        self.width = width
+        self.enabled = enabled
+        self.unit = unit
+        self.count = 0
+        self.start = time.monotonic()
+
+    def update(self, steps=1):
+        self.count += steps
+        if not self.enabled:
+            return
+        rate = self.count / max(time.monotonic() - self.start, 1e-9)
+        if self.total:
+            filled = min(self.width, int(round(self.width * self.count / self.total)))
+            bar = "#" * filled + "-" * (self.width - filled)
+            text = f"\r[{bar}] {self.count}/{self.total} {self.unit} {rate:5.1f} {self.unit}/s"
+        else:
+            text = f"\r{self.count} {self.unit} {rate:5.1f} {self.unit}/s"
+        self.stream.write(text)
+        self.stream.flush()
+
+    def close(self):
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# --- inference ----------------------------------------------------------------------------------------
+
+
+def _write_pair_outputs(out_dir, index, outputs, tasks):
+    """Writes the files of one pair from its numpy outputs (batch axis removed)."""
+    stem = f"{index:06d}"
+    if "depth" in tasks:
+        depth = outputs["depth"][..., 0]
+        np.save(os.path.join(out_dir, "depth", stem + ".npy"), depth.astype(np.float32))
+        _imwrite(os.path.join(out_dir, "depth", stem + ".png"), visualize.colorize_depth(depth))
+    if "flow" in tasks:
+        formats.write_flo(os.path.join(out_dir, "flow", stem + ".flo"), outputs["flow"])
+        _imwrite(os.path.join(out_dir, "flow", stem + ".png"), visualize.flow_to_color(outputs["flow"]))
+        _imwrite(os.path.join(out_dir, "occlusion", stem + ".png"), visualize.occlusion_to_image(outputs["occlusion"]))
+
+
+def _imwrite(path, image):
+    if not cv2.imwrite(path, image):
+        raise OSError(f"OpenCV could not write {path!r}")
+
+
+def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, progress=True):
+    """Runs the exported model over every consecutive frame pair of `input_path` and writes the outputs.
+
+    Args:
+      model_dir: SavedModel directory.
+      input_path: video file or folder of frames.
+      out_dir: output directory (created).
+      tasks: subset of `TASKS`.
+      batch_size: pairs per call.
+      progress: draw a progress bar on stderr.
+
+    Returns:
+      Dict: `pairs` (number processed), `signature`, and `trajectory` ([N + 1, 4, 4]) when pose was asked.
+
+    Raises:
+      FileNotFoundError / ValueError: bad model directory or input, as the module docstring says.
+    """
+    tasks = check_tasks(tasks)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1; received {batch_size}")
+    signature = signature_for(tasks)
+    total = inspect_input(input_path)
+    # TensorFlow is imported only now: the frame and pose helpers above need none of it, and a bad
+    # --input is reported before TF spends seconds initialising.
+    import tensorflow as tf  # pylint: disable=import-outside-toplevel
+
+    from dfpnet_tf.export.savedmodel import load_serving_model  # pylint: disable=import-outside-toplevel
+
+    frames = iter_frames(input_path)
+    loaded = load_serving_model(model_dir, required=(signature,))
+    function = loaded.signatures[signature]
+    for task in tasks:
+        if task != "pose":
+            os.makedirs(os.path.join(out_dir, task), exist_ok=True)
+    if "flow" in tasks:
+        os.makedirs(os.path.join(out_dir, "occlusion"), exist_ok=True)
+    os.makedirs(out_dir, exist_ok=True)
+
+    bar = ProgressBar(total - 1 if total else None, enabled=progress)
+    pose_vectors, pair_lines, batch = [], [], []
+
+    def flush():
+        image_t = tf.constant(np.stack([item[2] for item in batch]))
+        image_t1 = tf.constant(np.stack([item[4] for item in batch]))
+        results = {k: v.numpy() for k, v in function(image_t=image_t, image_t1=image_t1).items()}
+        for b, item in enumerate(batch):
+            outputs = {k: v[b] for k, v in results.items()}
+            _write_pair_outputs(out_dir, item[0], outputs, tasks)
+            if "pose" in tasks:
+                pose_vectors.append(outputs["pose"])
+            pair_lines.append(f"{item[0]:06d} {item[1]} {item[3]}")
+        bar.update(len(batch))
+        batch.clear()
+
+    try:
+        for pair in iter_pairs(frames):
+            if batch and batch[0][2].shape != pair[2].shape:
+                flush()
+            batch.append(pair)
+            if len(batch) == batch_size:
+                flush()
+        if batch:
+            flush()
+    finally:
+        bar.close()
+
+    with open(os.path.join(out_dir, "pairs.txt"), "w", encoding="utf-8") as f:
+        f.write("\n".join(pair_lines) + "\n")
+    summary = {"pairs": len(pair_lines), "signature": signature}
+    if "pose" in tasks:
+        vectors = np.stack(pose_vectors)
+        np.savetxt(os.path.join(out_dir, "pose_vectors.txt"), vectors, fmt="%.9g")
+        trajectory = accumulate_poses(vectors)
+        formats.write_poses_file(os.path.join(out_dir, "trajectory.txt"), trajectory)
+        _imwrite(os.path.join(out_dir, "trajectory.png"), visualize.draw_trajectory(trajectory[:, :3, 3]))
+        summary["trajectory"] = trajectory
+    return summary
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    for name in ("model", "input", "out"):
+        if not getattr(FLAGS, name):
+            raise app.UsageError(f"--{name} is required")
+    try:
+        summary = run_inference(FLAGS.model, FLAGS.input, FLAGS.out, FLAGS.tasks, FLAGS.batch_size, FLAGS.progress)
+    except (FileNotFoundError, ValueError, OSError) as error:
+        # A clear one-line error for bad input, not a traceback.
+        sys.exit(f"dfpnet-infer: error: {error}")
+    logging.info("wrote %d frame pairs (signature %s) to %s", summary["pairs"], summary["signature"], FLAGS.out)
+
+
+def run():
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,236 @@
+"""TFLite models of the DFPNet signatures: conversion at a fixed size, quantisation, and the agreement check.
+
+One `.tflite` per signature, converted from the same serving graph as the SavedModel
+(`savedmodel.DFPNetServing`) but traced at a fixed `[1, 192, 608, 3]` uint8 input (REFERENCE.md
+section 6: TFLite wants fixed shapes; 192x608 is a multiple of 32, so the traced graph has no resize).
+Inputs stay uint8 RGB and the grayscale conversion is inside the model, so a TFLite caller feeds camera
+frames as they come.
+
+Every op of the graph, including the TF Addons bilinear sampling of the flow head's feature warp (a
+`tf.gather` based interpolation), converts to TFLite builtin ops: `SELECT_TF_OPS` (the Flex delegate) is
+not needed, so the float32, dynamic-range and int8 models all run on the plain TFLite runtime.
+
+Quantisation (`quantize`):
+- `none`: float32.
+- `dynamic`: dynamic-range, weights int8, activations float32 (no calibration data needed).
+- `int8`: weights and activations int8 (`TFLITE_BUILTINS_INT8`; every op has an int8 kernel), calibrated
+  on a representative set of synthetic textured frame pairs (`synthetic_frame_pairs`); the uint8 input
+  and float32 outputs of the signature are kept, so callers do not change.
+"""
+import os
+
+import cv2
+import numpy as np
+import tensorflow as tf
+
+from dfpnet_tf.export.savedmodel import INPUT_NAMES
+
+QUANTIZATIONS = ("none", "dynamic", "int8")
+TFLITE_HEIGHT = 192  # REFERENCE.md section 6 / paper section 4.2: the training size.
+TFLITE_WIDTH = 608
+REPRESENTATIVE_PAIRS = 16
+
+# Agreement of a TFLite model with the SavedModel on the same frames, per quantisation and output:
+# (statistic, bound). "max_abs" / "mean_abs" are over all elements; "max_rel" / "mean_rel" divide by the
+# SavedModel output's mean absolute value (outputs of very different scales share one bound then).
+# float32: the two runtimes use different convolution kernels and summation orders, nothing else.
+# Quantised bounds are sanity checks that catch a broken conversion, not precision claims: the error of
+# int8 on an untrained network (whose activations have no learned ranges) says little about a trained one.
+TOLERANCES = {
+    "none": {"depth": ("max_rel", 1e-3), "flow": ("max_abs", 0.05), "occlusion": ("max_abs", 1e-3),
+             "pose": ("max_abs", 1e-4)},
+    "dynamic": {"depth": ("mean_rel", 0.1), "flow": ("mean_rel", 0.15), "occlusion": ("mean_abs", 0.05),
+                "pose": ("mean_rel", 0.15)},
+    "int8": {"depth": ("mean_rel", 0.5), "flow": ("mean_rel", 0.75), "occlusion": ("mean_abs", 0.2),
+             "pose": ("mean_rel", 0.75)},
+}
+
+
+def _check_quantize(quantize):
+    if quantize not in QUANTIZATIONS:
+        raise ValueError(f"quantize must be one of {QUANTIZATIONS}; received {quantize!r}")
+
+
+def synthetic_frame_pairs(count, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, seed=0):
+    """Random textured frame pairs with a plausible small motion, for calibration and checks.
+
+    Each first frame is multi-octave smooth colour noise (coarse layouts plus fine texture, the spectrum
+    of natural images rather than white noise); the second frame is the first under a random small
+    zoom and translation (`cv2.warpAffine`), as a forward-moving camera would see it.
+
+    Args:
+      count: number of pairs.
+      height, width: frame size.
+      seed: numpy seed.
+
+    Returns:
+      List of `(image_t, image_t1)`, each uint8 `[1, height, width, 3]` RGB.
+    """
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for _ in range(count):
+        frame = np.zeros((height, width, 3), np.float32)
+        for octave in range(1, 6):
+            cells = 2**octave
+            coarse = rng.uniform(-1.0, 1.0, (cells, cells * max(1, width // height), 3)).astype(np.float32)
+            frame += cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC) / octave
+        frame = (frame - frame.min()) / max(float(frame.max() - frame.min()), 1e-6)
+        image_t = np.clip(frame * 255.0, 0, 255).astype(np.uint8)
+        zoom = 1.0 + rng.uniform(0.0, 0.04)
+        shift = rng.uniform(-3.0, 3.0, 2)
+        centre = ((width - 1) / 2.0, (height - 1) / 2.0)
+        affine = cv2.getRotationMatrix2D(centre, 0.0, zoom)
+        affine[:, 2] += shift
+        image_t1 = cv2.warpAffine(image_t, affine, (width, height), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REFLECT)
+        pairs.append((image_t[None], image_t1[None]))
+    return pairs
+
+
+def convert(serving, signature, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, quantize="none",
+            representative_pairs=None):
+    """Converts one signature to a TFLite flatbuffer at a fixed input size, batch 1.
+
+    Args:
+      serving: `savedmodel.DFPNetServing`.
+      signature: one of `serving.signatures`.
+      height, width: the fixed input size.
+      quantize: one of `QUANTIZATIONS`.
+      representative_pairs: `(image_t, image_t1)` uint8 `[1, height, width, 3]` pairs for `int8`;
+        defaults to `REPRESENTATIVE_PAIRS` synthetic pairs.
+
+    Returns:
+      The `.tflite` model as bytes; its one signature has inputs `image_t`, `image_t1` and the
+      SavedModel signature's outputs.
+    """
+    _check_quantize(quantize)
+    if signature not in serving.signatures:
+        raise ValueError(f"unknown signature {signature!r}; the model has {serving.signatures}")
+    function = serving.function(signature, (1, height, width, 3)).get_concrete_function()
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([function], serving.module())
+    if quantize != "none":
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    if quantize == "int8":
+        pairs = representative_pairs or synthetic_frame_pairs(REPRESENTATIVE_PAIRS, height, width, seed=1)
+        for image_t, _ in pairs:
+            if image_t.shape != (1, height, width, 3):
+                raise ValueError(
+                    f"representative frames must be uint8 [1, {height}, {width}, 3]; received {image_t.shape}"
+                )
+
+        def representative_dataset():
+            for image_t, image_t1 in pairs:
+                yield {"image_t": image_t, "image_t1": image_t1}
+
+        converter.representative_dataset = representative_dataset
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+    return converter.convert()
+
+
+def tflite_filename(signature, quantize="none"):
+    """`<signature>.tflite` for float32, `<signature>.<quantize>.tflite` otherwise."""
+    _check_quantize(quantize)
+    return f"{signature}.tflite" if quantize == "none" else f"{signature}.{quantize}.tflite"
+
+
+def export_tflite(serving, out_dir, signatures=None, quantize="none", height=TFLITE_HEIGHT, width=TFLITE_WIDTH):
+    """Writes one `.tflite` per signature.
+
+    Args:
+      serving: `savedmodel.DFPNetServing`.
+      out_dir: directory to write (created).
+      signatures: signature names; defaults to all of `serving.signatures`.
+      quantize: one of `QUANTIZATIONS`.
+      height, width: the fixed input size.
+
+    Returns:
+      `{signature: path}`.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {}
+    pairs = synthetic_frame_pairs(REPRESENTATIVE_PAIRS, height, width, seed=1) if quantize == "int8" else None
+    for signature in signatures or serving.signatures:
+        flatbuffer = convert(serving, signature, height, width, quantize, pairs)
+        path = os.path.join(out_dir, tflite_filename(signature, quantize))
+        with open(path, "wb") as f:
+            f.write(flatbuffer)
+        paths[signature] = path
+    return paths
+
+
+def load_tflite(path_or_bytes, num_threads=None):
+    """A signature runner of a `.tflite` model: `runner(image_t=..., image_t1=...) -> {name: array}`.
+
+    Args:
+      path_or_bytes: file path or flatbuffer bytes.
+      num_threads: interpreter threads (None = TFLite's default).
+
+    Raises:
+      FileNotFoundError: a path that does not exist.
+    """
+    if isinstance(path_or_bytes, (bytes, bytearray)):
+        interpreter = tf.lite.Interpreter(model_content=bytes(path_or_bytes), num_threads=num_threads)
+    else:
+        if not os.path.isfile(path_or_bytes):
+            raise FileNotFoundError(f"no TFLite model at {path_or_bytes!r}")
+        interpreter = tf.lite.Interpreter(model_path=path_or_bytes, num_threads=num_threads)
+    names = list(interpreter.get_signature_list())
+    if len(names) != 1:
+        raise ValueError(f"expected one signature in the TFLite model; found {names}")
+    return interpreter.get_signature_runner(names[0])
+
+
+def agreement(reference, candidate):
+    """Error statistics of `candidate` outputs against `reference` outputs (same keys, same shapes).
+
+    Args:
+      reference, candidate: `{name: array}`.
+
+    Returns:
+      `{name: {"max_abs", "mean_abs", "max_rel", "mean_rel", "scale"}}`; relative figures divide by
+      `scale` = mean |reference|.
+    """
+    stats = {}
+    for name, ref in reference.items():
+        ref = np.asarray(ref, np.float64)
+        cand = np.asarray(candidate[name], np.float64)
+        if ref.shape != cand.shape:
+            raise ValueError(f"output {name!r}: shapes differ, reference {ref.shape} vs candidate {cand.shape}")
+        diff = np.abs(cand - ref)
+        scale = max(float(np.mean(np.abs(ref))), 1e-12)
+        stats[name] = {"max_abs": float(diff.max()), "mean_abs": float(diff.mean()),
+                       "max_rel": float(diff.max()) / scale, "mean_rel": float(diff.mean()) / scale,
+                       "scale": scale}
+    return stats
+
+
+def check_against_saved_model(saved_model, tflite_model, signature, quantize="none", pairs=None):
+    """Runs a TFLite model and the SavedModel signature on the same frames and checks `TOLERANCES`.
+
+    Args:
+      saved_model: object from `tf.saved_model.load` (or `savedmodel.load_serving_model`).
+      tflite_model: path or bytes of the signature's `.tflite`.
+      signature: the SavedModel signature it was converted from.
+      quantize: how it was quantised (selects the tolerances).
+      pairs: `(image_t, image_t1)` uint8 `[1, H, W, 3]` at the TFLite size; defaults to 2 synthetic pairs.
+
+    Returns:
+      `(ok, report)`: `ok` is True when every output is within tolerance; `report` maps output name to
+      its statistics plus `"statistic"`, `"bound"`, `"value"`, the worst over the pairs.
+    """
+    _check_quantize(quantize)
+    runner = load_tflite(tflite_model)
+    shape = runner.get_input_details()["image_t"]["shape"]
+    pairs = pairs or synthetic_frame_pairs(2, int(shape[1]), int(shape[2]), seed=2)
+    report = {}
+    for image_t, image_t1 in pairs:
+        reference = {k: v.numpy() for k, v in saved_model.signatures[signature](
+            image_t=tf.constant(image_t), image_t1=tf.constant(image_t1)).items()}
+        candidate = runner(**{INPUT_NAMES[0]: image_t, INPUT_NAMES[1]: image_t1})
+        for name, stats in agreement(reference, candidate).items():
+            statistic, bound = TOLERANCES[quantize][name]
+            worst = report.get(name)
+            if worst is None or stats[statistic] > worst["value"]:
+                report[name] = {**stats, "statistic": statistic, "bound": bound, "value": stats[statistic]}
+    ok = all(entry["value"] <= entry["bound"] for entry in report.values())
+    return ok, report
