@@ -35,13 +35,19 @@ def _timed(fn):
 def main(argv):
     del argv
     h, w, m = FLAGS.height, FLAGS.width, FLAGS.frames
-    render_runs, write_runs = [], []
+    render_runs, write_runs, parallel_runs = [], [], []
     for r in range(FLAGS.repeats):
         seq = SyntheticSequence(r, m, h, w, seed=0, moving_cars=FLAGS.moving_cars)
         render_runs.append(_timed(lambda: [seq.frame(i) for i in range(m)]))
         out = tempfile.mkdtemp(prefix="bench_synth_")
         try:
             write_runs.append(_timed(lambda: generate(out, 1, m, h, w, seed=r, moving_cars=FLAGS.moving_cars)))
+        finally:
+            shutil.rmtree(out)
+        out = tempfile.mkdtemp(prefix="bench_synth_")
+        try:
+            parallel_runs.append(_timed(lambda: generate(out, 2, m, h, w, seed=r, moving_cars=FLAGS.moving_cars,
+                                                         workers=2)))
         finally:
             shutil.rmtree(out)
     print(f"{h}x{w}, {m} frames per run, {FLAGS.repeats} runs, moving_cars={FLAGS.moving_cars}, "
@@ -51,6 +57,10 @@ def main(argv):
         cpu = np.median([r[1] for r in runs])
         print(f"{name:34s} {m / wall:6.1f} frames/s wall ({1000 * wall / m:5.1f} ms/frame), "
               f"{m / cpu:6.1f} frames/s per CPU-second ({1000 * cpu / m:5.1f} ms CPU/frame)")
+    # Worker processes' CPU time is not this process's, so only the wall clock is meaningful here.
+    wall = np.median([r[0] for r in parallel_runs])
+    print(f"{'end to end, 2 drives, 2 workers':34s} {2 * m / wall:6.1f} frames/s wall "
+          f"({1000 * wall / (2 * m):5.1f} ms/frame)")
 
 
 if __name__ == "__main__":

@@ -219,6 +219,17 @@ def test_same_seed_gives_same_bytes(tmp_path):
     assert mismatch  # another seed is another scene
 
 
+def test_worker_processes_write_the_same_bytes(tmp_path):
+    args = dict(sequences=2, frames=2, height=32, width=64, seed=3, moving_cars=True)
+    generate(str(tmp_path / "serial"), workers=1, **args)
+    drives = generate(str(tmp_path / "parallel"), workers=2, **args)
+    assert [os.path.basename(d) for d in drives] == ["2000_01_01_drive_0000_sync", "2000_01_01_drive_0001_sync"]
+    files = _all_files(tmp_path / "serial")
+    assert files == _all_files(tmp_path / "parallel")
+    _, mismatch, errors = filecmp.cmpfiles(tmp_path / "serial", tmp_path / "parallel", files, shallow=False)
+    assert not mismatch and not errors
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(height=0), "height must be an integer >= 1, got 0"),
     (dict(width=-4), "width must be an integer >= 1, got -4"),
@@ -227,6 +238,7 @@ def test_same_seed_gives_same_bytes(tmp_path):
     (dict(sequences=0), "sequences must be an integer >= 1, got 0"),
     (dict(seed=-1), "seed must be an integer >= 0, got -1"),
     (dict(height=2.5), "height must be an integer"),
+    (dict(workers=0), "workers must be an integer >= 1, got 0"),
 ])
 def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
     args = dict(sequences=1, frames=2, height=16, width=32, seed=0)

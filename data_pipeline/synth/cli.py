@@ -3,6 +3,7 @@
 Example:
     dfpnet-synth --out=/tmp/synth --sequences=2 --frames=50 --height=192 --width=608 --seed=0 --moving_cars
 """
+import os
 import time
 
 from absl import app
@@ -18,6 +19,8 @@ flags.DEFINE_integer("frames", 20, "Frames per drive (>= 2: flow ground truth is
 flags.DEFINE_integer("height", 192, "Image height in pixels (>= 1).")
 flags.DEFINE_integer("width", 608, "Image width in pixels (>= 1).")
 flags.DEFINE_integer("seed", 0, "Random seed (>= 0); the same arguments give the same bytes.")
+flags.DEFINE_integer("workers", min(2, os.cpu_count() or 1),
+                     "Processes rendering drives in parallel (the output bytes do not depend on it).")
 flags.DEFINE_bool("moving_cars", False, "Add independently moving cars (a lead car and oncoming traffic).")
 flags.mark_flag_as_required("out")
 
@@ -31,7 +34,7 @@ def main(argv):
         raise app.UsageError(str(e)) from None
     start = time.perf_counter()
     drives = dataset.generate(FLAGS.out, FLAGS.sequences, FLAGS.frames, FLAGS.height, FLAGS.width,
-                                   FLAGS.seed, moving_cars=FLAGS.moving_cars)
+                                   FLAGS.seed, moving_cars=FLAGS.moving_cars, workers=FLAGS.workers)
     seconds = time.perf_counter() - start
     frames = FLAGS.sequences * FLAGS.frames
     logging.info("wrote %d drives, %d frames of %dx%d in %.1f s (%.1f frames/s) under %s", len(drives), frames,

@@ -190,7 +190,16 @@ def write_sequence(sequence, date_dir):
     return drive_dir
 
 
-def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False):
+def _render_drive(index, frames, height, width, seed, moving_cars, date_dir):
+    """Renders and writes drive `index` (a top-level function, so worker processes can run it)."""
+    sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars)
+    if index == 0:
+        with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w", encoding="utf-8") as f:
+            f.write(_calib_text(sequence.P_rect_02, height, width))
+    return write_sequence(sequence, date_dir)
+
+
+def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False, workers=1):
     """Renders `sequences` drives of `frames` frames into `out_dir` in the KITTI raw layout.
 
     Args:
@@ -201,6 +210,8 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False)
         width: image width W >= 1.
         seed: non-negative integer; the same arguments give the same bytes.
         moving_cars: add independently moving cars.
+        workers: processes rendering drives in parallel (drives are independent, so the bytes do not
+            depend on it); 1 renders in this process.
 
     Returns:
         list of the N drive directories.
@@ -209,13 +220,13 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False)
         ValueError: an argument is out of range.
     """
     check_arguments(sequences, frames, height, width, seed)
+    _check_positive_int(workers, "workers")
     date_dir = os.path.join(out_dir, DATE)
     os.makedirs(date_dir, exist_ok=True)
-    drives = []
-    for index in range(sequences):
-        sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars)
-        if index == 0:
-            with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w", encoding="utf-8") as f:
-                f.write(_calib_text(sequence.P_rect_02, height, width))
-        drives.append(write_sequence(sequence, date_dir))
-    return drives
+    jobs = [(index, frames, height, width, seed, moving_cars, date_dir) for index in range(sequences)]
+    workers = min(workers, sequences)
+    if workers == 1:
+        return [_render_drive(*job) for job in jobs]
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(_render_drive, *job) for job in jobs]
+        return [future.result() for future in futures]
