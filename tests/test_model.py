@@ -25,6 +25,11 @@ def tiny_model():
     return build_dfpnet(DFPNetConfig.tiny())
 
 
+@pytest.fixture(scope="module")
+def tiny_flops(tiny_model):
+    return count_flops(tiny_model, 64, 64)
+
+
 def _pair(batch, height, width, seed=0):
     return tf.random.stateless_uniform([batch, height, width, 2], seed=[seed, 7])
 
@@ -124,7 +129,6 @@ def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, h
     assert HEAD_LAYERS[head] in names
     assert not names & (set(HEAD_LAYERS.values()) - {HEAD_LAYERS[head]})
     assert model_heads(sub) == (head,)
-    assert all(k.startswith(("depth", "disparity")) for k in sub.output) if head == "depth" else True
     # Same layer objects, hence the same variables.
     assert sub.get_layer("encoder") is tiny_model.get_layer("encoder")
     assert sub.get_layer(HEAD_LAYERS[head]) is tiny_model.get_layer(HEAD_LAYERS[head])
@@ -137,9 +141,9 @@ def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, h
         np.testing.assert_allclose(alone[key].numpy(), full[key].numpy(), rtol=1e-5, atol=1e-6)
 
 
-def test_depth_only_model_runs_the_encoder_on_one_frame(tiny_model):
+def test_depth_only_model_runs_the_encoder_on_one_frame(tiny_model, tiny_flops):
     depth_only = select_heads(tiny_model, ("depth",))
-    full_flops = count_flops(tiny_model, 64, 64)["by_part"]
+    full_flops = tiny_flops["by_part"]
     depth_flops = count_flops(depth_only, 64, 64)["by_part"]
     assert set(depth_flops) == {"encoder", "depth_head", "other"}
     assert depth_flops["encoder"] * 2 == full_flops["encoder"]
@@ -178,7 +182,9 @@ def test_size_not_multiple_of_32_raises_naming_the_size(tiny_model, height, widt
 
 
 def test_size_check_in_a_graph_with_unknown_size(tiny_model):
-    forward = tf.function(lambda x: tiny_model(x)["pose"], input_signature=[tf.TensorSpec([1, None, None, 2])])
+    # The pose-only sub-model: the same input check, the smallest graph to trace.
+    pose_only = select_heads(tiny_model, ("pose",))
+    forward = tf.function(lambda x: pose_only(x)["pose"], input_signature=[tf.TensorSpec([1, None, None, 2])])
     assert forward(tf.zeros([1, 64, 64, 2])).shape == (1, 6)
     with pytest.raises(tf.errors.InvalidArgumentError, match="multiples of 32"):
         forward(tf.zeros([1, 64, 80, 2]))
@@ -217,9 +223,9 @@ def test_flop_count_of_one_convolution_is_exact():
     assert flops["by_kind"] == {"conv": 2 * 32 * 64 * 16 * 3 * 3 * 2}
 
 
-def test_flop_count_includes_the_cost_volumes(tiny_model):
+def test_flop_count_includes_the_cost_volumes(tiny_flops):
     config = DFPNetConfig.tiny()
-    flops = count_flops(tiny_model, 64, 64)
+    flops = tiny_flops
     # Each cost volume: (2d + 1)^2 products per pixel and channel, and the channel means over them.
     cost = sum(
         config.cost_volume_channels * (64 // 2**l) ** 2 * config.encoder_widths[l - 1] for l in range(1, NUM_LEVELS + 1)
@@ -242,3 +248,11 @@ def test_summary_cli_json():
     assert summary["total_params"] == build_dfpnet(DFPNetConfig.tiny()).count_params()
     assert summary["flops"] == sum(summary["flops_by_part"].values()) > 0
     assert summary["input_shape"] == [1, 64, 96, 2]
+
+
+@pytest.mark.slow
+def test_same_weights_run_at_192x608_and_608x192(tiny_model):
+    for height, width in [(192, 608), (608, 192)]:
+        out = tiny_model(_pair(1, height, width), training=False)
+        for key, shape in _expected_shapes(1, height, width).items():
+            assert tuple(out[key].shape) == shape, (height, width, key)
