@@ -237,7 +237,7 @@ def test_flop_count_includes_the_cost_volumes(tiny_flops):
 
 
 @pytest.mark.slow
-def test_summary_cli_json():
+def test_summary_cli_json(tiny_model):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
     result = subprocess.run(
         [sys.executable, "-m", "dfpnet_tf.model.summary", "--height=64", "--width=96", "--json", "--tiny"],
@@ -245,7 +245,8 @@ def test_summary_cli_json():
     )
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["total_params"] == sum(summary["params_by_part"].values())
-    assert summary["total_params"] == build_dfpnet(DFPNetConfig.tiny()).count_params()
+    assert summary["total_params"] == tiny_model.count_params()
+    assert set(summary["params_by_part"]) == {"encoder", "depth_head", "flow_head", "pose_head", "other"}
     assert summary["flops"] == sum(summary["flops_by_part"].values()) > 0
     assert summary["input_shape"] == [1, 64, 96, 2]
 
@@ -256,3 +257,14 @@ def test_same_weights_run_at_192x608_and_608x192(tiny_model):
         out = tiny_model(_pair(1, height, width), training=False)
         for key, shape in _expected_shapes(1, height, width).items():
             assert tuple(out[key].shape) == shape, (height, width, key)
+
+
+def test_encoder_parameters_match_the_analytic_count():
+    # Per level: 3 bias-free 3x3 convolutions, each followed by GroupNorm (gamma and beta per channel).
+    for config in (DFPNetConfig.tiny(), DFPNetConfig()):
+        expected, channels_in = 0, 1
+        for width in config.encoder_widths:
+            for _ in range(3):
+                expected += 9 * channels_in * width + 2 * width
+                channels_in = width
+        assert build_encoder(config).count_params() == expected

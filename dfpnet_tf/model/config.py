@@ -3,8 +3,8 @@
 Every width of every level of the encoder and of the three decoder heads lives here, together with the
 regularisation (GroupNorm groups, SpatialDropout2D rate), the LeakyReLU slope and the depth range of the
 bounded-disparity output. The builders in this package read nothing else. The defaults give 8,405,859
-trainable parameters (the paper reports ~8.4 M): encoder 1.63 M, depth 1.64 M, flow 3.79 M, pose 1.36 M; `DFPNetConfig.tiny()` gives a model of a few tens of
-thousands of parameters for fast tests.
+trainable parameters (the paper reports ~8.4 M): encoder 1.63 M, depth 1.64 M, flow 3.79 M, pose 1.36 M.
+`DFPNetConfig.tiny()` gives 112,835 parameters, for fast tests.
 
 Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`, whose resolution is
 `H / 2^(i + 1)`; level 5 is the coarsest.
@@ -90,7 +90,7 @@ class DFPNetConfig:
 
     @classmethod
     def tiny(cls) -> "DFPNetConfig":
-        """A configuration of widths 8-16 (about 45 k parameters) for fast tests of the training code."""
+        """A configuration of widths 8-16 (112,835 parameters) for fast tests of the training code."""
         return cls(
             encoder_widths=(8, 8, 16, 16, 16),
             depth_widths=(8, 8, 16, 16, 16),
