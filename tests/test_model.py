@@ -268,3 +268,14 @@ def test_encoder_parameters_match_the_analytic_count():
                 expected += 9 * channels_in * width + 2 * width
                 channels_in = width
         assert build_encoder(config).count_params() == expected
+
+
+def test_every_weight_gets_a_gradient(tiny_model):
+    x = _pair(1, 64, 64, seed=11)
+    with tf.GradientTape() as tape:
+        out = tiny_model(x, training=True)
+        loss = sum(tf.reduce_mean(tf.abs(value)) for value in out.values())
+    grads = tape.gradient(loss, tiny_model.trainable_variables)
+    missing = [v.name for v, g in zip(tiny_model.trainable_variables, grads) if g is None]
+    assert not missing
+    assert all(np.isfinite(g.numpy()).all() for g in grads)
