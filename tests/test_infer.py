@@ -1,0 +1,248 @@
+"""Tests of dfpnet-infer (dfpnet_tf.export.infer) and the pictures of dfpnet_tf.export.visualize."""
+import io
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from dfpnet_tf import formats
+from dfpnet_tf.export import infer, visualize
+
+ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
+HEIGHT, WIDTH = 64, 96
+
+
+def _textured(seed, height=HEIGHT, width=WIDTH):
+    rng = np.random.default_rng(seed)
+    coarse = rng.uniform(0, 255, (8, 12, 3)).astype(np.float32)
+    return cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC).clip(0, 255).astype(np.uint8)
+
+
+def _write_video(path, frames, fps=10.0):
+    height, width = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (width, height))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+
+
+# --- poses ----------------------------------------------------------------------------------------------
+
+
+def test_pose_vector_to_matrix_matches_the_geometry_module():
+    import tensorflow as tf  # pylint: disable=import-outside-toplevel
+
+    from dfpnet_tf import geometry  # pylint: disable=import-outside-toplevel
+
+    vectors = np.array([[0.1, -0.2, 0.3, 0.05, -0.4, 0.2], [0, 0, 0, 0, 0, 0], [1, 2, 3, 1.0, 0.5, -0.7]])
+    expected = geometry.pose_vec_to_mat(tf.constant(vectors, tf.float32)).numpy()
+    for vector, matrix in zip(vectors, expected):
+        np.testing.assert_allclose(infer.pose_vector_to_matrix(vector), matrix, atol=1e-6)
+
+
+def test_accumulate_poses_forward_motion_gives_camera_centres_on_the_z_axis():
+    # Camera moving 1 unit forward per frame: a point 5 ahead in camera t is 4 ahead in camera t+1.
+    trajectory = infer.accumulate_poses(np.tile([0, 0, -1.0, 0, 0, 0], (3, 1)))
+    assert trajectory.shape == (4, 4, 4)
+    np.testing.assert_allclose(trajectory[:, :3, 3], [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 0, 3]], atol=1e-12)
+    np.testing.assert_allclose(trajectory[:, :3, :3], np.tile(np.eye(3), (4, 1, 1)), atol=1e-12)
+
+
+def test_accumulate_poses_recovers_a_known_trajectory():
+    rng = np.random.default_rng(4)
+    world = [np.eye(4)]
+    for _ in range(5):
+        step = np.eye(4)
+        step[:3, :3] = cv2.Rodrigues(rng.normal(0, 0.2, (3, 1)))[0]
+        step[:3, 3] = rng.normal(0, 1, 3)
+        world.append(world[-1] @ step)
+    vectors = []
+    for k in range(5):
+        relative = np.linalg.inv(world[k + 1]) @ world[k]  # T_{k->k+1}: camera k to camera k+1
+        vectors.append(np.concatenate([relative[:3, 3], cv2.Rodrigues(relative[:3, :3])[0][:, 0]]))
+    np.testing.assert_allclose(infer.accumulate_poses(np.array(vectors)), np.array(world), atol=1e-9)
+    with pytest.raises(ValueError, match=r"\[N, 6\]"):
+        infer.accumulate_poses(np.zeros((3, 7)))
+
+
+# --- pictures -------------------------------------------------------------------------------------------
+
+
+def test_flow_colour_wheel_directions():
+    flow = np.zeros((1, 5, 2), np.float32)
+    flow[0, 0] = (2.0, 0.0)   # right
+    flow[0, 1] = (-2.0, 0.0)  # left
+    flow[0, 2] = (0.0, 0.0)   # still
+    flow[0, 3] = (1.0, 0.0)   # right, half the maximum magnitude
+    flow[0, 4] = (0.0, 2.0)   # down (y grows downwards): hue 90 degrees
+    bgr = visualize.flow_to_color(flow).astype(int)
+    np.testing.assert_array_equal(bgr[0, 0], [0, 0, 255])      # red
+    np.testing.assert_array_equal(bgr[0, 1], [255, 255, 0])    # cyan
+    np.testing.assert_array_equal(bgr[0, 2], [255, 255, 255])  # white
+    np.testing.assert_allclose(bgr[0, 3], [127, 127, 255], atol=1)
+    np.testing.assert_allclose(bgr[0, 4], [0, 255, 127], atol=1)  # HSV 90 degrees = chartreuse
+    assert visualize.flow_to_color(flow, max_magnitude=4.0)[0, 0, 0] > 100  # now only half saturated
+    with pytest.raises(ValueError, match=r"\[H, W, 2\]"):
+        visualize.flow_to_color(np.zeros((4, 4, 3)))
+
+
+def test_colorize_depth_is_the_opencv_colour_map_of_normalised_inverse_depth():
+    depth = np.full((4, 5), 10.0, np.float32)
+    depth[1, 2] = 1.0  # the nearest pixel
+    bgr = visualize.colorize_depth(depth[..., None])
+    ramp = cv2.applyColorMap(np.array([[0, 255]], np.uint8), visualize.DEPTH_COLORMAP)
+    np.testing.assert_array_equal(bgr[1, 2], ramp[0, 1])
+    np.testing.assert_array_equal(bgr[0, 0], ramp[0, 0])
+    with pytest.raises(ValueError, match="positive"):
+        visualize.colorize_depth(np.zeros((3, 3)))
+
+
+def test_occlusion_image_and_trajectory_plot():
+    np.testing.assert_array_equal(visualize.occlusion_to_image(np.array([[0.0, 0.5, 1.0, 1.5]])), [[0, 128, 255, 255]])
+    positions = np.stack([np.zeros(11), np.zeros(11), np.linspace(0, 10, 11)], axis=-1)
+    picture = visualize.draw_trajectory(positions, size=200, margin=20)
+    assert picture.shape == (200, 200, 3) and picture.dtype == np.uint8
+    blue = (picture[..., 0] > 200) & (picture[..., 1] < 80) & (picture[..., 2] < 80)
+    rows, columns = np.nonzero(blue)
+    assert np.ptp(columns) <= 4 and np.ptp(rows) > 120  # a vertical line: forward is up the picture
+    green = np.argwhere((picture[..., 1] > 120) & (picture[..., 0] < 60) & (picture[..., 2] < 60))
+    red = np.argwhere((picture[..., 2] > 200) & (picture[..., 0] < 60) & (picture[..., 1] < 60))
+    assert green[:, 0].mean() > red[:, 0].mean()  # start (green) below the end (red)
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        visualize.draw_trajectory(np.zeros((0, 3)))
+
+
+# --- frames and bad input -------------------------------------------------------------------------------
+
+
+def test_frame_folder_video_and_their_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        list(infer.iter_frames(str(tmp_path / "missing")))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no frames here")
+    with pytest.raises(ValueError, match="holds no image files"):
+        list(infer.iter_frames(str(empty)))
+    broken = tmp_path / "broken.avi"
+    broken.write_bytes(b"not a video at all" * 10)
+    with pytest.raises(ValueError, match="broken.avi"):
+        list(infer.iter_frames(str(broken)))
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "000001.png"), _textured(1))
+    cv2.imwrite(str(frames / "000000.png"), _textured(0))
+    names = [name for name, _ in infer.iter_frames(str(frames))]
+    assert names == ["000000.png", "000001.png"]
+    rgb = dict(infer.iter_frames(str(frames)))["000000.png"]
+    np.testing.assert_array_equal(rgb, cv2.cvtColor(_textured(0), cv2.COLOR_BGR2RGB))
+    cv2.imwrite(str(frames / "000002.png"), _textured(2, 32, 32))
+    with pytest.raises(ValueError, match=r"'000001.png' is 96x64 and '000002.png' is 32x32"):
+        list(infer.iter_pairs(infer.iter_frames(str(frames))))
+    (frames / "000003.png").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="000003.png"):
+        list(infer.iter_frames(str(frames)))
+    video = tmp_path / "clip.avi"
+    _write_video(video, [_textured(k) for k in range(3)])
+    assert infer.inspect_input(str(video)) == 3
+    assert [name for name, _ in infer.iter_frames(str(video))] == ["frame000000", "frame000001", "frame000002"]
+    with pytest.raises(ValueError, match="fewer than two frames"):
+        list(infer.iter_pairs(iter([("only", _textured(0))])))
+
+
+def test_tasks_signatures_and_progress_bar():
+    assert infer.signature_for(["pose"]) == "pose"
+    assert infer.signature_for(["pose", "depth"]) == "serving_default"
+    assert infer.check_tasks(["pose", "depth"]) == ("depth", "pose")
+    with pytest.raises(ValueError, match="non-empty subset"):
+        infer.check_tasks(["depth", "normals"])
+    stream = io.StringIO()
+    bar = infer.ProgressBar(4, stream=stream, width=8)
+    bar.update()
+    bar.update()
+    bar.close()
+    assert "[####----] 2/4 pairs" in stream.getvalue() and stream.getvalue().endswith("\n")
+
+
+# --- the command line -----------------------------------------------------------------------------------
+
+
+def _infer(*args):
+    return subprocess.run([sys.executable, "-m", "dfpnet_tf.export.infer", *args], capture_output=True, text=True,
+                          env=ENV, timeout=300, check=False)
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    import tensorflow as tf  # pylint: disable=import-outside-toplevel
+
+    from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
+
+    tf.keras.utils.set_random_seed(0)
+    path = str(tmp_path_factory.mktemp("model"))
+    savedmodel.export_saved_model(build_dfpnet(DFPNetConfig.tiny()), DFPNetConfig.tiny(), path)
+    return path
+
+
+@pytest.mark.slow
+def test_infer_on_a_video_writes_every_expected_file(model_dir, tmp_path):
+    video = tmp_path / "tiny.avi"
+    # Odd size on purpose: the SavedModel resizes to 64x96 and back.
+    _write_video(video, [_textured(k, 60, 100) for k in range(4)])
+    out = tmp_path / "out"
+    done = _infer(f"--model={model_dir}", f"--input={video}", f"--out={out}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "3/3 pairs" in done.stderr  # the progress bar
+    for k in range(3):
+        depth = np.load(out / "depth" / f"{k:06d}.npy")
+        assert depth.shape == (60, 100) and depth.dtype == np.float32 and np.all(depth > 0)
+        assert cv2.imread(str(out / "depth" / f"{k:06d}.png")).shape == (60, 100, 3)
+        assert formats.read_flo(str(out / "flow" / f"{k:06d}.flo")).shape == (60, 100, 2)
+        assert cv2.imread(str(out / "flow" / f"{k:06d}.png")).shape == (60, 100, 3)
+        assert cv2.imread(str(out / "occlusion" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED).shape == (60, 100)
+    assert not (out / "depth" / "000003.npy").exists()
+    trajectory = formats.read_poses_file(str(out / "trajectory.txt"))
+    assert trajectory.shape == (4, 4, 4)
+    np.testing.assert_allclose(trajectory[0], np.eye(4), atol=1e-12)
+    vectors = np.loadtxt(out / "pose_vectors.txt")
+    np.testing.assert_allclose(trajectory, infer.accumulate_poses(vectors), atol=1e-6)
+    assert cv2.imread(str(out / "trajectory.png")).shape == (512, 512, 3)
+    assert (out / "pairs.txt").read_text().split("\n")[0] == "000000 frame000000 frame000001"
+
+
+@pytest.mark.slow
+def test_infer_on_a_folder_with_one_task_writes_only_that_task(model_dir, tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(frames / f"{k:04d}.png"), _textured(k))
+    out = tmp_path / "out"
+    done = _infer(f"--model={model_dir}", f"--input={frames}", f"--out={out}", "--tasks=depth", "--batch_size=2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert sorted(os.listdir(out)) == ["depth", "pairs.txt"]
+    assert sorted(os.listdir(out / "depth")) == ["000000.npy", "000000.png", "000001.npy", "000001.png"]
+
+
+@pytest.mark.slow
+def test_infer_bad_input_fails_with_a_clear_message(model_dir, tmp_path):
+    video = tmp_path / "tiny.avi"
+    _write_video(video, [_textured(k) for k in range(2)])
+    done = _infer(f"--model={tmp_path / 'no_model'}", f"--input={video}", f"--out={tmp_path / 'o1'}")
+    assert done.returncode != 0 and "model directory" in done.stderr and "does not exist" in done.stderr
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "saved_model.pb").write_bytes(b"\x00garbage")
+    done = _infer(f"--model={corrupt}", f"--input={video}", f"--out={tmp_path / 'o2'}")
+    assert done.returncode != 0 and "not a loadable SavedModel" in done.stderr
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(b"\x00" * 64)
+    done = _infer(f"--model={model_dir}", f"--input={broken}", f"--out={tmp_path / 'o3'}")
+    assert done.returncode != 0 and "broken.mp4" in done.stderr and "Traceback" not in done.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    done = _infer(f"--model={model_dir}", f"--input={empty}", f"--out={tmp_path / 'o4'}")
+    assert done.returncode != 0 and "holds no image files" in done.stderr
