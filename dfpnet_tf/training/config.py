@@ -1,0 +1,218 @@
+"""`TrainConfig`, the run configuration written to `RUN/config.json`, and `field=value` overrides.
+
+`TrainConfig` holds the schedule of paper section 4.1 (Adam 5e-4, beta 0.9 / 0.999, decay 0.9 per epoch,
+global batch 16, 50 epochs, lambda_sd switched on at half the epochs), the loss constants (a nested
+`dfpnet_tf.losses.LossConfig`), and everything a long run needs (checkpoint cadence, non-finite guard,
+logging cadence, determinism). Experiments set fields through `apply_overrides`, which the CLI feeds
+from absl multi-string flags (`--train=epochs=50 --train=loss.lambda_occ=0.2`), so there is one
+configuration system and no hand-copied flag per field.
+"""
+import dataclasses
+import json
+import os
+import typing
+from typing import Any, Dict, Iterable, Tuple
+
+from dfpnet_tf import losses
+
+CONFIG_FILE = "config.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Schedule, optimiser and run-keeping of a training run.
+
+    Attributes:
+      epochs: number of epochs (paper: about 50).
+      batch_size: GLOBAL batch, split evenly across replicas (paper: 16).
+      steps_per_epoch: steps of one epoch; 0 derives it from the dataset (`pairs_per_epoch // batch_size`).
+      max_steps: stop after this many steps in total; 0 runs `epochs * steps_per_epoch`.
+      learning_rate: Adam's initial learning rate (paper: 5e-4).
+      lr_decay_rate: learning rate factor per epoch (paper: 0.9), applied at epoch boundaries.
+      beta1, beta2: Adam moments (paper: 0.9, 0.999).
+      adam_epsilon: Adam's epsilon (Keras default; the paper does not give one).
+      smoothness_start_fraction: fraction of the epochs with lambda_sd = 0 (paper: 0.5).
+      loss: weights and constants of the objective.
+      seed: seed of the model initialisation and of the data order.
+      deterministic: enable `tf.config.experimental.enable_op_determinism` (bitwise reproducible runs).
+      run_eagerly: run the train step eagerly (debugging) instead of as a `tf.function`.
+      devices: devices of the MirroredStrategy; empty = every visible GPU, else the CPU.
+      checkpoint_every: steps between checkpoints (also written at every epoch end and at the end).
+      keep_checkpoints: checkpoints kept by the CheckpointManager.
+      init_from: a run directory or checkpoint prefix whose MODEL weights start a new run (fine-tuning);
+        ignored when the run directory has a checkpoint of its own.
+      max_nonfinite_steps: consecutive non-finite steps (loss or gradient) that stop the run.
+      log_every: steps between metrics.jsonl records and TensorBoard scalars.
+      image_every: steps between TensorBoard image summaries; 0 disables them.
+      progress: draw the console progress bar.
+    """
+
+    epochs: int = 50
+    batch_size: int = 16
+    steps_per_epoch: int = 0
+    max_steps: int = 0
+    learning_rate: float = 5e-4
+    lr_decay_rate: float = 0.9
+    beta1: float = 0.9
+    beta2: float = 0.999
+    adam_epsilon: float = 1e-7
+    smoothness_start_fraction: float = 0.5
+    loss: losses.LossConfig = dataclasses.field(default_factory=losses.LossConfig)
+    seed: int = 0
+    deterministic: bool = False
+    run_eagerly: bool = False
+    devices: Tuple[str, ...] = ()
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+    init_from: str = ""
+    max_nonfinite_steps: int = 10
+    log_every: int = 50
+    image_every: int = 1000
+    progress: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "devices", tuple(self.devices))
+        if isinstance(self.loss, dict):
+            object.__setattr__(self, "loss", losses.LossConfig(**self.loss))
+        for name in ("epochs", "batch_size", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1; received {getattr(self, name)}")
+        for name in ("steps_per_epoch", "max_steps", "image_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0; received {getattr(self, name)}")
+        if not self.learning_rate > 0 or not 0 < self.lr_decay_rate <= 1:
+            raise ValueError(
+                f"need learning_rate > 0 and 0 < lr_decay_rate <= 1; received {self.learning_rate}, "
+                f"{self.lr_decay_rate}"
+            )
+        if not 0.0 <= self.smoothness_start_fraction <= 1.0:
+            raise ValueError(f"smoothness_start_fraction must be in [0, 1]; received {self.smoothness_start_fraction}")
+
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-ready dict (tuples become lists, the loss config a nested dict)."""
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, values: Dict[str, Any]) -> "TrainConfig":
+        """Inverse of `to_dict`; unknown keys raise a `ValueError` naming them."""
+        _check_keys(cls, values)
+        values = dict(values)
+        if "loss" in values:
+            _check_keys(losses.LossConfig, values["loss"])
+            values["loss"] = losses.LossConfig(**values["loss"])
+        return cls(**values)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def _check_keys(cls, values):
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}; expected a subset of {sorted(known)}")
+
+
+def _parse_value(text: str, current: Any, field_type: Any, where: str) -> Any:
+    """Parses `text` into the type of the field (bool, int, float, str, tuple)."""
+    if isinstance(current, bool) or field_type is bool:
+        lowered = text.strip().lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{where}: expected a boolean (true/false); received {text!r}")
+    if isinstance(current, int) or field_type is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError(f"{where}: expected an integer; received {text!r}") from None
+    if isinstance(current, float) or field_type is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"{where}: expected a number; received {text!r}") from None
+    if isinstance(current, (tuple, list)):
+        text = text.strip()
+        if text.startswith("["):
+            items = json.loads(text)
+        else:
+            items = [item.strip() for item in text.split(",") if item.strip()]
+        element = type(current[0]) if current else (str if "str" in str(field_type) else int)
+        return tuple(_parse_value(str(item), element(), element, where) for item in items)
+    return text
+
+
+def apply_overrides(config, overrides: Iterable[str], section: str = "config"):
+    """Returns a copy of a (frozen or not) dataclass with `field=value` overrides applied.
+
+    Nested dataclass fields are addressed with dots (`loss.lambda_sd=0.5`). Values are parsed into the
+    type of the field's current value.
+
+    Args:
+      config: a dataclass instance (TrainConfig, DFPNetConfig, DataConfig, ...).
+      overrides: strings `field=value`.
+      section: name used in error messages (`train`, `model`, `data`).
+
+    Returns:
+      a new instance of `type(config)`.
+
+    Raises:
+      ValueError: an override without `=`, or naming a field that does not exist, or a value of the wrong type.
+    """
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--{section} override {item!r} is not of the form field=value")
+        key, text = item.split("=", 1)
+        config = _override(config, key.strip().split("."), text, f"--{section}={item}")
+    return config
+
+
+def _override(config, path, text, where):
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    name = path[0]
+    if name not in fields:
+        raise ValueError(f"{where}: {type(config).__name__} has no field {name!r}; fields are {sorted(fields)}")
+    current = getattr(config, name)
+    if len(path) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"{where}: {type(config).__name__}.{name} is not a nested config")
+        value = _override(current, path[1:], text, where)
+    else:
+        hints = typing.get_type_hints(type(config))
+        value = _parse_value(text, current, hints.get(name), where)
+    return dataclasses.replace(config, **{name: value})
+
+
+def write_run_config(run_dir: str, model_config, train_config: TrainConfig, data_config) -> str:
+    """Writes `RUN/config.json` = {"model": ..., "train": ..., "data": ...}; returns its path."""
+    os.makedirs(run_dir, exist_ok=True)
+    path = os.path.join(run_dir, CONFIG_FILE)
+    payload = {
+        "model": model_config.to_dict(),
+        "train": train_config.to_dict(),
+        "data": data_config.to_dict() if data_config is not None else None,
+    }
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(payload, f, indent=2, sort_keys=True)
+    os.replace(tmp, path)  # never leave a half-written config behind
+    return path
+
+
+def read_run_config(run_dir: str) -> Dict[str, Any]:
+    """Reads `RUN/config.json` as a dict of dicts.
+
+    Raises:
+      FileNotFoundError: naming the missing file.
+    """
+    path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} not found: expected the resolved configuration of a dfpnet-train run")
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)

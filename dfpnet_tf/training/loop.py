@@ -1,0 +1,226 @@
+"""`train()`: the custom training loop of DFPNet under a `tf.distribute` strategy (paper section 4.1).
+
+The loop owns the schedule around the train step: the epoch counter (`step // steps_per_epoch`), the
+smoothness switch (lambda_sd = 0 for the first half of the epochs), Adam's learning rate decayed by 0.9 at
+every epoch boundary, checkpoints every `checkpoint_every` steps and at every epoch end, automatic resume,
+the non-finite guard (a skipped update is logged; `max_nonfinite_steps` in a row stop the run with
+`NonFiniteLossError`), and the reports (metrics.jsonl, TensorBoard, progress bar).
+
+The data arrive as GLOBAL batches from a local `tf.data` iterator (checkpointed with the rest); the
+train step gives each replica its slice. Every worker of a multi-worker run reads the same global batch,
+which keeps a multi-worker run numerically the same as a single-machine run of the same global batch.
+"""
+import dataclasses
+import json
+import os
+import time
+from typing import Dict, Optional
+
+import tensorflow as tf
+from absl import logging
+
+from dfpnet_tf import losses
+from dfpnet_tf.model import build_dfpnet
+from dfpnet_tf.training import checkpoint as checkpoint_lib
+from dfpnet_tf.training import config as config_lib
+from dfpnet_tf.training import reporting
+from dfpnet_tf.training import step as step_lib
+from dfpnet_tf.training import strategy as strategy_lib
+
+
+class NonFiniteLossError(RuntimeError):
+    """Raised when `max_nonfinite_steps` consecutive steps had a non-finite loss or gradient."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What `train()` returns.
+
+    Attributes:
+      step: the last step done (equal to the planned total unless stopped).
+      resumed_from: step restored from a checkpoint at start (0 for a fresh run).
+      logs: the scalars of the last step.
+      nonfinite_skipped: updates skipped by this process because of a non-finite loss or gradient.
+      model: the trained Keras model.
+    """
+
+    step: int
+    resumed_from: int
+    logs: Dict[str, float]
+    nonfinite_skipped: int
+    model: tf.keras.Model
+
+
+def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int):
+    """Adam's learning rate: `learning_rate * lr_decay_rate ** floor(step / steps_per_epoch)`."""
+    return tf.keras.optimizers.schedules.ExponentialDecay(
+        config.learning_rate, decay_steps=steps_per_epoch, decay_rate=config.lr_decay_rate, staircase=True
+    )
+
+
+def _check_existing_config(run_dir, model_config):
+    path = os.path.join(run_dir, config_lib.CONFIG_FILE)
+    if not os.path.exists(path):
+        return
+    saved = config_lib.read_run_config(run_dir).get("model")
+    if saved is not None and saved != json.loads(json.dumps(model_config.to_dict())):
+        raise ValueError(
+            f"{run_dir} holds a run of a different model ({path} model section {saved}); requested "
+            f"{model_config.to_dict()}. Use a new run directory."
+        )
+
+
+def train(
+    run_dir: str,
+    model_config,
+    train_config: config_lib.TrainConfig,
+    data_config=None,
+    dataset: Optional[tf.data.Dataset] = None,
+    pairs_per_epoch: Optional[int] = None,
+    strategy: Optional[tf.distribute.Strategy] = None,
+) -> TrainResult:
+    """Trains (or resumes training of) DFPNet in `run_dir`.
+
+    Args:
+      run_dir: run directory (INTERFACES.md): config.json, checkpoints/, metrics.jsonl, tensorboard/.
+      model_config: `DFPNetConfig`.
+      train_config: `TrainConfig`.
+      data_config: `data_pipeline.DataConfig`; used to build the dataset when `dataset` is None.
+      dataset: optional infinite dataset of GLOBAL batches (dicts with `image` [N, H, W, 2] and `K`
+        [N, 3, 3], N = `train_config.batch_size`), e.g. in-memory pairs in tests.
+      pairs_per_epoch: pairs per epoch of `dataset` (needed with `dataset` unless `steps_per_epoch` is set).
+      strategy: a strategy to use; None builds one with `strategy.make_strategy`.
+
+    Returns:
+      `TrainResult`.
+
+    Raises:
+      NonFiniteLossError: `max_nonfinite_steps` consecutive non-finite steps.
+      ValueError: inconsistent configuration (batch not divisible by replicas, unknown epoch length, a run
+        directory that holds a different model).
+    """
+    strategy = strategy or strategy_lib.make_strategy(train_config.devices)
+    if train_config.deterministic:
+        tf.config.experimental.enable_op_determinism()
+    tf.keras.utils.set_random_seed(train_config.seed)
+    chief = strategy_lib.is_chief(strategy)
+    batch_size = train_config.batch_size
+
+    if dataset is None:
+        from data_pipeline import build_dataset  # the data engineer's pipeline; in-memory tests skip it
+
+        if data_config is None:
+            raise ValueError("train() needs a data_config or a dataset; received neither")
+        dataset, pairs_per_epoch = build_dataset(data_config, batch_size, seed=train_config.seed)
+    steps_per_epoch = train_config.steps_per_epoch or (pairs_per_epoch or 0) // batch_size
+    if steps_per_epoch < 1:
+        raise ValueError(
+            f"cannot derive the epoch length: steps_per_epoch={train_config.steps_per_epoch}, "
+            f"pairs_per_epoch={pairs_per_epoch}, batch_size={batch_size}"
+        )
+    total_steps = train_config.max_steps or train_config.epochs * steps_per_epoch
+
+    _check_existing_config(run_dir, model_config)
+    if chief:
+        config_lib.write_run_config(run_dir, model_config, train_config, data_config)
+
+    with strategy.scope():
+        model = build_dfpnet(model_config)
+        optimizer = tf.keras.optimizers.Adam(
+            learning_rate_schedule(train_config, steps_per_epoch),
+            beta_1=train_config.beta1,
+            beta_2=train_config.beta2,
+            epsilon=train_config.adam_epsilon,
+        )
+        optimizer.build(model.trainable_variables)
+    step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+    epoch = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
+    iterator = iter(dataset)
+
+    checkpoints = checkpoint_lib.RunCheckpoints(
+        run_dir, model, optimizer, step, epoch, iterator, keep=train_config.keep_checkpoints, chief=chief,
+        task=strategy_lib.task_label(strategy),
+    )
+    restored = checkpoints.restore_latest()
+    if restored is None and train_config.init_from:
+        prefix = checkpoint_lib.restore_model_weights(model, train_config.init_from)
+        logging.info("initialised the model from %s", prefix)
+    start_step = int(step.numpy())
+
+    metrics = reporting.MetricsLog(run_dir, resume_step=start_step) if chief else None
+    board = reporting.TensorBoardLog(run_dir) if chief else None
+    step_fn = step_lib.make_distributed_step(
+        strategy, model, optimizer, train_config.loss, batch_size, run_eagerly=train_config.run_eagerly
+    )
+    picture_fn = None
+    if chief and train_config.image_every:
+        picture_fn = step_lib.make_picture_fn(model, train_config.loss, run_eagerly=train_config.run_eagerly)
+        sample = next(iter(dataset.take(1)))
+        sample = {key: sample[key][:2] for key in step_lib.BATCH_KEYS}
+    schedule = learning_rate_schedule(train_config, steps_per_epoch)
+    progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
+
+    logs: Dict[str, float] = {}
+    consecutive_nonfinite = 0
+    skipped = 0
+    interval_start, interval_steps = time.monotonic(), 0
+    current = start_step
+    while current < total_steps:
+        epoch_index = current // steps_per_epoch
+        lambda_sd = losses.smoothness_weight(
+            epoch_index, train_config.epochs, train_config.loss.lambda_sd, train_config.smoothness_start_fraction
+        )
+        raw = step_fn(iterator, lambda_sd)
+        current += 1
+        step.assign(current)
+        epoch.assign(current // steps_per_epoch)
+        interval_steps += 1
+        logs = {key: float(value) for key, value in raw.items()}
+        logs["lambda_sd"] = float(lambda_sd)
+        logs["lr"] = float(schedule(current - 1))
+
+        if logs["finite"] < 0.5:
+            consecutive_nonfinite += 1
+            skipped += 1
+            logging.warning(
+                "step %d: non-finite loss or gradient (loss=%s, grad_norm=%s); update skipped (%d in a row)",
+                current, logs["loss"], logs["grad_norm"], consecutive_nonfinite,
+            )
+            if consecutive_nonfinite >= train_config.max_nonfinite_steps:
+                if progress:
+                    progress.close()
+                raise NonFiniteLossError(
+                    f"stopping at step {current}: {consecutive_nonfinite} consecutive steps had a non-finite loss "
+                    f"or gradient (last loss={logs['loss']}, grad_norm={logs['grad_norm']}), the limit "
+                    f"max_nonfinite_steps={train_config.max_nonfinite_steps}. Every one of these updates was "
+                    f"skipped; the last checkpoint ({checkpoints.manager.latest_checkpoint}) has finite weights. "
+                    "Check the data for NaN/Inf and consider a lower learning rate."
+                )
+        else:
+            consecutive_nonfinite = 0
+
+        if chief and (current % train_config.log_every == 0 or current == total_steps):
+            now = time.monotonic()
+            record = {key: logs[key] for key in ("loss",) + step_lib.TERMS + ("grad_norm", "lr", "lambda_sd")}
+            record["steps_per_sec"] = interval_steps / max(now - interval_start, 1e-9)
+            interval_start, interval_steps = now, 0
+            board.scalars(current, {("loss/" + k if k in step_lib.TERMS else k): v for k, v in record.items()})
+            board.scalars(current, {"nonfinite_skipped": float(skipped)})
+            record.update(step=current, epoch=current // steps_per_epoch, nonfinite_skipped=skipped)
+            metrics.write(record)
+            if not progress:
+                logging.info("step %d/%d loss %.5f", current, total_steps, logs["loss"])
+        if picture_fn is not None and current % train_config.image_every == 0:
+            board.images(current, picture_fn(sample))
+        if progress:
+            progress.update(current, {"loss": logs["loss"]})
+
+        if current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps:
+            checkpoints.save()
+
+    if progress:
+        progress.close()
+    if board:
+        board.flush()
+    checkpoints.cleanup()
+    return TrainResult(step=current, resumed_from=start_step, logs=logs, nonfinite_skipped=skipped, model=model)

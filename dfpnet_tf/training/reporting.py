@@ -1,0 +1,153 @@
+"""What a run reports: RUN/metrics.jsonl, TensorBoard scalars and images, the console progress bar.
+
+- `MetricsLog` appends one JSON object per logged step; on resume it drops the records beyond the
+  restored step, so that a `kill -9` and resume leave each step logged once.
+- `TensorBoardLog` writes scalars (each loss term, learning rate, lambda_sd, gradient norm, steps/s) and
+  images (input, depth, flow colour, occlusion, synthesised views).
+- `ProgressBar` draws `step/total [=====>    ] ETA` on one console line.
+- `flow_to_color` is the Middlebury-style colour wheel (hue = direction, saturation = magnitude) used for
+  the flow pictures.
+"""
+import json
+import math
+import os
+import sys
+import time
+from typing import Dict, Mapping, Optional
+
+import tensorflow as tf
+
+METRICS_FILE = "metrics.jsonl"
+TENSORBOARD_DIR = "tensorboard"
+
+
+class MetricsLog:
+    """Appends JSON records to `RUN/metrics.jsonl`.
+
+    Args:
+      run_dir: the run directory.
+      resume_step: the step the run resumes from; records with a larger `step` (written after the last
+        checkpoint by a process that was killed) are dropped.
+    """
+
+    def __init__(self, run_dir: str, resume_step: int = 0):
+        self.path = os.path.join(run_dir, METRICS_FILE)
+        if os.path.exists(self.path):
+            kept = []
+            with open(self.path, encoding="utf-8") as f:
+                for line in f:
+                    try:
+                        record = json.loads(line)
+                    except json.JSONDecodeError:
+                        continue  # a line cut short by a kill
+                    if record.get("step", 0) <= resume_step:
+                        kept.append(json.dumps(record, sort_keys=True))
+            tmp = self.path + ".tmp"
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.writelines(line + "\n" for line in kept)
+            os.replace(tmp, self.path)
+
+    def write(self, record: Mapping[str, object]):
+        """Appends one record (flushed, so that a killed run keeps what it logged)."""
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(dict(record), sort_keys=True) + "\n")
+
+
+def read_metrics(run_dir: str):
+    """The records of `RUN/metrics.jsonl` as a list of dicts."""
+    with open(os.path.join(run_dir, METRICS_FILE), encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def flow_to_color(flow: tf.Tensor, max_magnitude: Optional[float] = None) -> tf.Tensor:
+    """Colour-codes a flow field: hue = direction, saturation = magnitude / max, value = 1.
+
+    Args:
+      flow: [B, H, W, 2] `(u, v)` pixels.
+      max_magnitude: magnitude of full saturation; None uses each image's largest magnitude.
+
+    Returns:
+      [B, H, W, 3] RGB in [0, 1].
+    """
+    flow = tf.convert_to_tensor(flow, tf.float32)
+    u, v = flow[..., 0], flow[..., 1]
+    magnitude = tf.sqrt(u * u + v * v)
+    if max_magnitude is None:
+        scale = tf.reduce_max(magnitude, axis=[1, 2], keepdims=True)
+    else:
+        scale = tf.constant(max_magnitude, tf.float32)
+    saturation = tf.clip_by_value(magnitude / tf.maximum(scale, 1e-6), 0.0, 1.0)
+    hue = (tf.atan2(-v, -u) / math.pi + 1.0) / 2.0
+    return tf.image.hsv_to_rgb(tf.stack([hue, saturation, tf.ones_like(hue)], axis=-1))
+
+
+class TensorBoardLog:
+    """Scalar and image summaries under `RUN/tensorboard`.
+
+    Args:
+      run_dir: the run directory.
+      max_images: images per summary.
+    """
+
+    def __init__(self, run_dir: str, max_images: int = 2):
+        self._writer = tf.summary.create_file_writer(os.path.join(run_dir, TENSORBOARD_DIR))
+        self._max_images = max_images
+
+    def scalars(self, step: int, values: Mapping[str, float]):
+        with self._writer.as_default(step=step):
+            for key, value in values.items():
+                tf.summary.scalar(key, value)
+
+    def images(self, step: int, pictures: Mapping[str, tf.Tensor]):
+        """Writes the pictures of `step.make_picture_fn` (flow colour-coded, the rest as they are)."""
+        with self._writer.as_default(step=step):
+            for key, value in pictures.items():
+                image = flow_to_color(value) if key == "flow" else tf.clip_by_value(value, 0.0, 1.0)
+                tf.summary.image(f"images/{key}", image, max_outputs=self._max_images)
+
+    def flush(self):
+        self._writer.flush()
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    hours, rest = divmod(seconds, 3600)
+    minutes, seconds = divmod(rest, 60)
+    return f"{hours:d}:{minutes:02d}:{seconds:02d}" if hours else f"{minutes:d}:{seconds:02d}"
+
+
+class ProgressBar:
+    """One console line: `step 120/500 [=====>      ] 24% 1.9 step/s ETA 3:20 loss 0.1234`.
+
+    Args:
+      total: step the run ends at.
+      start: step the run (re)starts from; the rate and ETA count only the steps of this process.
+      stream: where to draw (stderr).
+      width: characters of the bar.
+    """
+
+    def __init__(self, total: int, start: int = 0, stream=None, width: int = 30):
+        self._total = max(total, 1)
+        self._start = start
+        self._stream = stream or sys.stderr
+        self._width = width
+        self._t0 = time.monotonic()
+
+    def line(self, step: int, values: Dict[str, float]) -> str:
+        done = min(step / self._total, 1.0)
+        filled = int(self._width * done)
+        bar = "=" * filled + (">" if filled < self._width else "") + " " * (self._width - filled - 1)
+        elapsed = time.monotonic() - self._t0
+        rate = (step - self._start) / elapsed if elapsed > 0 and step > self._start else 0.0
+        eta = (self._total - step) / rate if rate > 0 else float("nan")
+        eta_text = _duration(eta) if math.isfinite(eta) else "?"
+        extras = " ".join(f"{k} {v:.4g}" for k, v in values.items())
+        return f"step {step}/{self._total} [{bar[: self._width]}] {100 * done:3.0f}% {rate:.2f} step/s ETA {eta_text} {extras}"
+
+    def update(self, step: int, values: Dict[str, float]):
+        self._stream.write("\r" + self.line(step, values))
+        self._stream.flush()
+
+    def close(self):
+        self._stream.write("\n")
+        self._stream.flush()

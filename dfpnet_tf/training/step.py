@@ -1,0 +1,180 @@
+"""The train step: two passes, eq. 7, gradients all-reduced across replicas, non-finite updates skipped.
+
+`train_step(batch, model, optimizer, loss_config, lambda_sd, global_batch_size)` is the per-replica
+function (STYLE.md example 6): one model call on the batch of 2B made of the pairs (I_t, I_t+1) and the
+flipped pairs (I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL batch
+(`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce. Because
+every replica then holds the same gradients, they all agree on whether the update is finite; the update
+is applied, or skipped, in one cross-replica `tf.cond` (the pattern of Keras' LossScaleOptimizer, since a
+conditional `merge_call` is not allowed inside a replica). A skipped update still advances
+`optimizer.iterations`, so the learning-rate clock stays equal to the step count.
+
+`make_distributed_step` wraps it for a strategy: each call pulls one GLOBAL batch from a local,
+checkpointable `tf.data` iterator and hands replica r its slice r; it is a `tf.function` unless
+`run_eagerly`.
+"""
+from typing import Callable, Dict, Mapping, Tuple
+
+import tensorflow as tf
+
+from dfpnet_tf import losses
+
+# The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
+BATCH_KEYS = ("image", "K")
+TERMS = ("vs", "ir", "sd", "p", "occ")
+
+
+def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool) -> Tuple[Dict, Dict]:
+    """One model call on [pairs; flipped pairs].
+
+    Args:
+      model: the DFPNet Keras model.
+      frames: [B, H, W, 2] (gray I_t, gray I_t+1).
+      training: Keras training flag (dropout).
+
+    Returns:
+      (outputs on (I_t, I_t+1), outputs on (I_t+1, I_t)), dicts of tensors with leading axis B.
+    """
+    batch = tf.shape(frames)[0]
+    outputs = model(tf.concat([frames, losses.flip_pairs(frames)], axis=0), training=training)
+    return losses.split_passes(outputs, batch)
+
+
+def train_step(
+    batch: Mapping[str, tf.Tensor],
+    model: tf.keras.Model,
+    optimizer: tf.keras.optimizers.Optimizer,
+    loss_config: losses.LossConfig,
+    lambda_sd: tf.Tensor,
+    global_batch_size: int,
+) -> Dict[str, tf.Tensor]:
+    """One update in replica context.
+
+    Args:
+      batch: this replica's share: `image` [b, H, W, 2], `K` [b, 3, 3].
+      model: DFPNet model (variables created under the strategy).
+      optimizer: Keras optimizer, built on `model.trainable_variables`.
+      loss_config: weights and constants of eq. 7.
+      lambda_sd: scalar, the scheduled smoothness weight.
+      global_batch_size: examples per step summed over all replicas.
+
+    Returns:
+      dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
+      `occ` (global means), `grad_norm` (of the summed gradient), `finite` (1.0 if the update was applied).
+    """
+    ctx = tf.distribute.get_replica_context()
+    variables = model.trainable_variables
+    with tf.GradientTape() as tape:
+        forward, backward = forward_two_passes(model, batch["image"], training=True)
+        per_example, terms, _ = losses.dfpnet_objective(
+            batch["image"], batch["K"], forward, backward, loss_config, lambda_sd
+        )
+        loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
+    grads = tape.gradient(loss, variables)
+    grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
+    grads = ctx.all_reduce(tf.distribute.ReduceOp.SUM, grads)
+
+    scalars = {"loss": loss}
+    for key in TERMS:
+        scalars[key] = tf.reduce_sum(terms[key]) / tf.cast(global_batch_size, tf.float32)
+    scalars = ctx.all_reduce(tf.distribute.ReduceOp.SUM, scalars)
+    scalars["grad_norm"] = tf.linalg.global_norm(grads)
+    finite = tf.math.is_finite(scalars["loss"]) & tf.math.is_finite(scalars["grad_norm"])
+    scalars["finite"] = tf.cast(finite, tf.float32)
+
+    def apply_or_skip(distribution, grads, finite):
+        # Every replica holds the same all-reduced values: the first one decides for all.
+        decision = distribution.experimental_local_results(finite)[0]
+
+        def apply():
+            distribution.extended.call_for_each_replica(
+                lambda g: optimizer.apply_gradients(zip(g, variables), skip_gradients_aggregation=True),
+                args=(grads,),
+            )
+
+        def skip():
+            optimizer.iterations.assign_add(1, read_value=False)
+
+        tf.cond(decision, apply, skip)
+
+    ctx.merge_call(apply_or_skip, args=(grads, finite))
+    return scalars
+
+
+def _replica_slice(batch: Mapping[str, tf.Tensor], global_batch_size: int) -> Dict[str, tf.Tensor]:
+    ctx = tf.distribute.get_replica_context()
+    share = global_batch_size // ctx.num_replicas_in_sync
+    start = ctx.replica_id_in_sync_group * share
+    return {key: batch[key][start : start + share] for key in BATCH_KEYS}
+
+
+def make_distributed_step(
+    strategy: tf.distribute.Strategy,
+    model: tf.keras.Model,
+    optimizer: tf.keras.optimizers.Optimizer,
+    loss_config: losses.LossConfig,
+    global_batch_size: int,
+    run_eagerly: bool = False,
+) -> Callable[[tf.data.Iterator, tf.Tensor], Dict[str, tf.Tensor]]:
+    """Builds `step(iterator, lambda_sd) -> logs` for the strategy.
+
+    Args:
+      strategy: the tf.distribute strategy the model and optimizer were built under.
+      model, optimizer, loss_config: as in `train_step`.
+      global_batch_size: examples per step, a multiple of `strategy.num_replicas_in_sync`.
+      run_eagerly: skip `tf.function` (slow; for debugging).
+
+    Returns:
+      a function of a local `tf.data` iterator over GLOBAL batches and the scalar lambda_sd, returning the
+      dict of `train_step` (host tensors).
+
+    Raises:
+      ValueError: when the global batch does not split evenly across the replicas.
+    """
+    replicas = strategy.num_replicas_in_sync
+    if global_batch_size % replicas:
+        raise ValueError(
+            f"global batch {global_batch_size} does not split evenly across {replicas} replicas; use a multiple of "
+            f"{replicas}"
+        )
+
+    def replica_fn(batch, lambda_sd):
+        return train_step(_replica_slice(batch, global_batch_size), model, optimizer, loss_config, lambda_sd,
+                          global_batch_size)
+
+    def step(iterator, lambda_sd):
+        batch = next(iterator)
+        batch = {key: batch[key] for key in BATCH_KEYS}
+        logs = strategy.run(replica_fn, args=(batch, lambda_sd))
+        return {key: strategy.experimental_local_results(value)[0] for key, value in logs.items()}
+
+    if run_eagerly:
+        return step
+    return tf.function(step)
+
+
+def make_picture_fn(model: tf.keras.Model, loss_config: losses.LossConfig, run_eagerly: bool = False):
+    """Builds `pictures(batch) -> dict` of [N, H, W, C] images for TensorBoard (inference mode).
+
+    The keys: `input_t`, `input_t1` (gray), `disparity` (divided by its per-image max), `flow` and
+    `occlusion` of the forward pass, its target `occlusion_target`, and the two synthesised views
+    `synthesized` (depth + pose, eq. 2) and `reconstructed` (flow, eq. 3).
+    """
+
+    def pictures(batch):
+        frames = batch["image"]
+        forward, backward = forward_two_passes(model, frames, training=False)
+        _, _, views = losses.dfpnet_objective(frames, batch["K"], forward, backward, loss_config, 0.0)
+        disparity = forward["disparity"]
+        return {
+            "input_t": frames[..., :1],
+            "input_t1": frames[..., 1:],
+            "disparity": disparity / tf.reduce_max(disparity, axis=[1, 2, 3], keepdims=True),
+            "flow": forward["flow"],
+            "occlusion": forward["occlusion"],
+            "occlusion_target": views["occlusion_target"],
+            "synthesized": views["synthesized"],
+            "reconstructed": views["reconstructed"],
+        }
+
+    return pictures if run_eagerly else tf.function(pictures)

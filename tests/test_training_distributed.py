@@ -1,0 +1,87 @@
+"""Distributed training: 2 logical-CPU replicas vs 1, and MultiWorkerMirroredStrategy on loopback.
+
+Each case runs in fresh subprocesses (tests/test_training_support.py): logical devices and collectives
+can only be configured before TensorFlow initialises.
+"""
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SUPPORT = os.path.join(HERE, "test_training_support.py")
+ROOT = os.path.dirname(HERE)
+
+
+def _env(**extra):
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2", PYTHONPATH=ROOT)
+    env.pop("TF_CONFIG", None)
+    env.update(extra)
+    return env
+
+
+def _free_ports(count):
+    sockets = []
+    for _ in range(count):
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.bind(("127.0.0.1", 0))
+        sockets.append(s)
+    ports = [s.getsockname()[1] for s in sockets]
+    for s in sockets:
+        s.close()
+    return ports
+
+
+@pytest.mark.slow
+def test_two_replicas_make_the_same_update_as_one(tmp_path):
+    out = tmp_path / "out.json"
+    proc = subprocess.run([sys.executable, SUPPORT, "replicas", str(out)], env=_env(), cwd=ROOT,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    result = json.loads(out.read_text())
+    assert result["replicas"] == [2, 1]
+    assert result["num_weights"] > 10
+    np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
+    assert result["max_update"] > 1e-3, "the steps must move the weights for the comparison to mean anything"
+    assert result["max_update_diff"] <= 1e-5, result
+
+
+@pytest.mark.slow
+def test_multi_worker_mirrored_two_local_workers_end_equal(tmp_path):
+    ports = _free_ports(2)
+    cluster = {"worker": [f"127.0.0.1:{p}" for p in ports]}
+    run_dir = tmp_path / "run"
+    procs = []
+    for index in range(2):
+        tf_config = json.dumps({"cluster": cluster, "task": {"type": "worker", "index": index}})
+        out = tmp_path / f"weights_{index}.npz"
+        procs.append(subprocess.Popen(
+            [sys.executable, SUPPORT, "worker", str(run_dir), str(out)], env=_env(TF_CONFIG=tf_config), cwd=ROOT,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        ))
+    outputs = []
+    try:
+        for proc in procs:
+            stdout, stderr = proc.communicate(timeout=900)
+            outputs.append((proc.returncode, stdout, stderr))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    for code, stdout, stderr in outputs:
+        assert code == 0, stderr[-4000:]
+    summaries = [json.loads(stdout.strip().splitlines()[-1]) for _, stdout, _ in outputs]
+    assert [s["step"] for s in summaries] == [3, 3]
+    assert summaries[0]["loss"] == summaries[1]["loss"]
+    first, second = (np.load(tmp_path / f"weights_{i}.npz") for i in range(2))
+    assert sorted(first.files) == sorted(second.files) and len(first.files) > 10
+    for key in first.files:
+        np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+    # The chief (worker 0) wrote the run directory; worker 1's scratch checkpoints were cleaned up.
+    assert (run_dir / "checkpoints" / "checkpoint").exists()
+    assert (run_dir / "metrics.jsonl").exists()
+    assert not any(name.startswith(".scratch") for name in os.listdir(run_dir))

@@ -1,0 +1,138 @@
+"""Shared pieces of the training tests: in-memory pairs, and a worker entry point for subprocess tests.
+
+Multi-replica, multi-worker and kill -9 tests need a fresh TensorFlow per process (logical devices and
+collectives are configured before TensorFlow initialises), so they run this file as a script:
+
+    python tests/test_training_support.py replicas OUT.json
+    python tests/test_training_support.py run RUN_DIR            (deterministic run; RUN_DIR/final_weights.npz)
+    python tests/test_training_support.py worker RUN_DIR OUT.npz  (under TF_CONFIG)
+
+It holds no tests itself.
+"""
+import dataclasses
+import json
+import os
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import cv2
+import numpy as np
+
+SIZE = 64
+FOCAL = 50.0
+
+
+def smooth_pairs(count, height=SIZE, width=SIZE, shift=2, seed=0):
+    """[count, H, W, 2] float32 pairs: a blurred-noise frame and the same frame moved `shift` px right."""
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for _ in range(count):
+        canvas = cv2.GaussianBlur(rng.uniform(0, 1, (height, width + 8)).astype(np.float32), (0, 0), 2.0)
+        canvas = (canvas - canvas.min()) / (canvas.max() - canvas.min())
+        pairs.append(np.stack([canvas[:, 4 : 4 + width], canvas[:, 4 - shift : 4 - shift + width]], axis=-1))
+    return np.stack(pairs).astype(np.float32)
+
+
+def intrinsics(count, height=SIZE, width=SIZE):
+    K = np.array([[FOCAL, 0, (width - 1) / 2], [0, FOCAL, (height - 1) / 2], [0, 0, 1]], np.float32)
+    return np.repeat(K[None], count, axis=0)
+
+
+def pair_dataset(images, batch_size):
+    """Infinite dataset of GLOBAL batches over `images`, in order (deterministic, checkpointable)."""
+    import tensorflow as tf
+
+    elements = {"image": images, "K": intrinsics(len(images), images.shape[1], images.shape[2])}
+    return tf.data.Dataset.from_tensor_slices(elements).repeat().batch(batch_size, drop_remainder=True)
+
+
+def tiny_model_config():
+    from dfpnet_tf.model import DFPNetConfig
+
+    # Dropout off: it draws stateful random numbers, which no checkpoint or replica split reproduces.
+    return dataclasses.replace(DFPNetConfig.tiny(), dropout_rate=0.0)
+
+
+def weights_of(model):
+    return {f"{i:04d}_{v.name}": v.numpy() for i, v in enumerate(model.weights)}
+
+
+def _replicas(out_path):
+    """Two steps on 2 logical CPU replicas and on 1 replica from the same weights and global batches.
+
+    Plain SGD: the test is about the distribution (slicing, loss scaled by the global batch, all-reduce);
+    Adam's normalised first steps would amplify the float summation-order differences of near-zero
+    gradients into differences of the order of the learning rate that say nothing about it.
+    """
+    import tensorflow as tf
+
+    cpu = tf.config.list_physical_devices("CPU")[0]
+    tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * 2)
+    from dfpnet_tf import losses
+    from dfpnet_tf.model import build_dfpnet
+    from dfpnet_tf.training import step
+
+    images = smooth_pairs(8, seed=3)
+    tf.keras.utils.set_random_seed(0)
+    initial = build_dfpnet(tiny_model_config()).get_weights()
+    results = {}
+    for name, devices in (("two", ["/cpu:0", "/cpu:1"]), ("one", ["/cpu:0"])):
+        strategy = tf.distribute.MirroredStrategy(devices)
+        with strategy.scope():
+            model = build_dfpnet(tiny_model_config())
+            model.set_weights(initial)
+            optimizer = tf.keras.optimizers.SGD(learning_rate=0.1)
+            optimizer.build(model.trainable_variables)
+        step_fn = step.make_distributed_step(strategy, model, optimizer, losses.LossConfig(), global_batch_size=4)
+        iterator = iter(pair_dataset(images, 4))
+        step_losses = [float(step_fn(iterator, tf.constant(1.0))["loss"]) for _ in range(2)]
+        update = [w - w0 for w, w0 in zip(model.get_weights(), initial)]
+        results[name] = (strategy.num_replicas_in_sync, step_losses, update)
+    diffs = [float(np.max(np.abs(a - b))) for a, b in zip(results["two"][2], results["one"][2])]
+    with open(out_path, "w", encoding="utf-8") as f:
+        json.dump({"replicas": [results["two"][0], results["one"][0]],
+                   "loss": [results["two"][1], results["one"][1]],
+                   "max_update": max(float(np.max(np.abs(u))) for u in results["one"][2]),
+                   "max_update_diff": max(diffs), "num_weights": len(diffs)}, f)
+
+
+def _deterministic_run(run_dir):
+    from dfpnet_tf.training import config, loop
+
+    images = smooth_pairs(8, seed=5)
+    train_config = config.TrainConfig(
+        epochs=2, batch_size=2, steps_per_epoch=8, checkpoint_every=4, keep_checkpoints=10, log_every=1,
+        image_every=0, deterministic=True, seed=7, progress=False,
+    )
+    result = loop.train(run_dir, tiny_model_config(), train_config, dataset=pair_dataset(images, 2))
+    np.savez(os.path.join(run_dir, "final_weights.npz"), **weights_of(result.model))
+    print(json.dumps({"resumed_from": result.resumed_from, "step": result.step}))
+
+
+def _worker(run_dir, out_path):
+    from dfpnet_tf.training import config, loop, strategy
+
+    # The collective strategy first: it must exist before any other TensorFlow op runs.
+    multi_worker = strategy.make_strategy()
+    images = smooth_pairs(6, seed=9)
+    train_config = config.TrainConfig(
+        epochs=1, batch_size=2, steps_per_epoch=3, checkpoint_every=2, log_every=1, image_every=0, progress=False
+    )
+    result = loop.train(run_dir, tiny_model_config(), train_config, dataset=pair_dataset(images, 2),
+                        strategy=multi_worker)
+    np.savez(out_path, **weights_of(result.model))
+    print(json.dumps({"step": result.step, "loss": result.logs["loss"]}))
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    mode = sys.argv[1]
+    if mode == "replicas":
+        _replicas(sys.argv[2])
+    elif mode == "run":
+        _deterministic_run(sys.argv[2])
+    elif mode == "worker":
+        _worker(sys.argv[2], sys.argv[3])
+    else:
+        raise SystemExit(f"unknown mode {mode!r}; expected replicas, run or worker")
