@@ -1,0 +1,90 @@
+"""Latency and size of the exported DFPNet: per-signature SavedModel latency, TFLite against SavedModel.
+
+    python benchmarks/bench_export.py [--config=default] [--height=192 --width=608] [--repeats=15]
+
+Exports a freshly initialised model of the chosen config (latency does not depend on the weights),
+reloads the SavedModel with plain `tf.saved_model.load`, and times every signature at batch 1 (median
+of `--repeats` calls after `--warmup`); then converts every signature to TFLite (float32, and the
+`--quantize` modes) and times it with `--threads` interpreter threads. Prints one table, and the
+depth / serving_default latency ratio that issue 8 targets (<= 0.5).
+"""
+import os
+import statistics
+import tempfile
+import time
+
+from absl import app, flags
+import tensorflow as tf
+
+from dfpnet_tf.export import savedmodel, tflite
+from dfpnet_tf.model import DFPNetConfig, build_dfpnet
+
+FLAGS = flags.FLAGS
+flags.DEFINE_enum("config", "default", ["default", "tiny"], "DFPNetConfig preset to export.")
+flags.DEFINE_integer("height", 192, "Input height (TFLite is converted at this fixed size).")
+flags.DEFINE_integer("width", 608, "Input width.")
+flags.DEFINE_integer("repeats", 15, "Timed calls per model; the median is reported.")
+flags.DEFINE_integer("warmup", 3, "Untimed calls before timing.")
+flags.DEFINE_integer("threads", 2, "TFLite interpreter threads (the machine has 2 cores).")
+flags.DEFINE_list("quantize", ["dynamic"], "TFLite quantisations to measure besides float32 (dynamic, int8).")
+flags.DEFINE_string("out_dir", None, "Where to write the exports (default: a temporary directory).")
+
+
+def _median_ms(call, repeats, warmup):
+    for _ in range(warmup):
+        call()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def _dir_size(path):
+    return sum(os.path.getsize(os.path.join(root, name)) for root, _, names in os.walk(path) for name in names)
+
+
+def main(argv):
+    del argv
+    config = DFPNetConfig() if FLAGS.config == "default" else DFPNetConfig.tiny()
+    out_dir = FLAGS.out_dir or tempfile.mkdtemp(prefix="bench_export_")
+    model_dir = os.path.join(out_dir, "saved_model")
+    tf.keras.utils.set_random_seed(0)
+    model = build_dfpnet(config)
+    print(f"config={FLAGS.config} params={model.count_params()} input=1x{FLAGS.height}x{FLAGS.width}x3 uint8 "
+          f"repeats={FLAGS.repeats} tflite_threads={FLAGS.threads}")
+    serving = savedmodel.export_saved_model(model, config, model_dir)
+    loaded = savedmodel.load_serving_model(model_dir, required=serving.signatures)
+    pair = tflite.synthetic_frame_pairs(1, FLAGS.height, FLAGS.width, seed=0)[0]
+    inputs = {"image_t": tf.constant(pair[0]), "image_t1": tf.constant(pair[1])}
+
+    rows = []
+    saved_ms = {}
+    for signature in serving.signatures:
+        function = serving.function(signature).get_concrete_function()
+        ops = len(function.graph.get_operations())
+        saved_ms[signature] = _median_ms(lambda s=signature: loaded.signatures[s](**inputs), FLAGS.repeats, FLAGS.warmup)
+        rows.append((signature, "SavedModel", saved_ms[signature], None, ops, len(function.variables)))
+    saved_size = _dir_size(model_dir)
+
+    for mode in ["none"] + [q for q in FLAGS.quantize if q != "none"]:
+        for signature in serving.signatures:
+            flatbuffer = tflite.convert(serving, signature, FLAGS.height, FLAGS.width, mode)
+            runner = tflite.load_tflite(flatbuffer, num_threads=FLAGS.threads)
+            ms = _median_ms(lambda r=runner: r(image_t=pair[0], image_t1=pair[1]), FLAGS.repeats, FLAGS.warmup)
+            rows.append((signature, f"TFLite {'float32' if mode == 'none' else mode}", ms, len(flatbuffer), None, None))
+
+    print(f"\nSavedModel directory: {saved_size / 2**20:.2f} MiB (all four signatures, one copy of the weights)")
+    print(f"{'signature':16s} {'runtime':16s} {'median ms':>10s} {'x full':>7s} {'x SavedModel':>13s} "
+          f"{'size MiB':>9s} {'graph ops':>10s} {'variables':>10s}")
+    for signature, runtime, ms, size, ops, variables in rows:
+        print(f"{signature:16s} {runtime:16s} {ms:10.1f} {ms / saved_ms['serving_default']:7.2f} "
+              f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "
+              f"{'' if ops is None else ops:>10} {'' if variables is None else variables:>10}")
+    ratio = saved_ms["depth"] / saved_ms["serving_default"]
+    print(f"\ndepth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    app.run(main)
