@@ -11,7 +11,7 @@ import tensorflow as tf
 
 from dfpnet_tf import geometry
 from dfpnet_tf.model import DFPNetConfig, NUM_LEVELS, build_dfpnet, model_heads, select_heads
-from dfpnet_tf.model import layers
+from dfpnet_tf.model import layers, stats
 from dfpnet_tf.model.encoder import build_encoder, encode_frame_pair
 from dfpnet_tf.model.stats import count_flops, count_params
 
@@ -208,6 +208,8 @@ def test_cost_volume_and_warp_layers_call_the_geometry_core():
     f2 = tf.random.stateless_uniform([1, 8, 8, 4], seed=[3, 4])
     cost = layers.CostVolume(2)([f1, f2])
     np.testing.assert_allclose(cost.numpy(), geometry.cost_volume(f1, f2, 2).numpy())
+    # The XLA-compiled form computes the same values (up to float summation order).
+    np.testing.assert_allclose(layers.CostVolume(2, use_xla=True)([f1, f2]).numpy(), cost.numpy(), rtol=1e-5)
     # Zero displacement channel, (dy + d) * (2d + 1) + (dx + d) = 12, is the channel mean of f1 * f2.
     np.testing.assert_allclose(cost.numpy()[..., 12], np.mean(f1.numpy() * f2.numpy(), axis=-1), rtol=1e-6)
     # An integer flow of one pixel right: out(y, x) = f2(y, x + 1).
@@ -223,6 +225,28 @@ def test_flop_count_of_one_convolution_is_exact():
     assert flops["by_kind"] == {"conv": 2 * 32 * 64 * 16 * 3 * 3 * 2}
 
 
+def test_flop_count_of_one_warp_follows_its_rule():
+    features = tf.keras.Input(shape=(None, None, 3))
+    flow = tf.keras.Input(shape=(None, None, 2))
+    model = tf.keras.Model([features, flow], layers.WarpByFlow()([features, flow]))
+
+    @tf.function
+    def forward(x, f):
+        return model([x, f])
+
+    graph = forward.get_concrete_function(tf.TensorSpec([1, 16, 32, 3]), tf.TensorSpec([1, 16, 32, 2])).graph
+    calls = [op for op in graph.get_operations() if op.type in ("PartitionedCall", "StatefulPartitionedCall")]
+    assert [stats._call_flops(op) for op in calls] == [("warp", 16 * 32 * (9 * 3 + 30))]
+
+
+def test_plain_cost_volumes_context_restores_xla(tiny_model):
+    cost_layers = [l for l in tiny_model.submodules if isinstance(l, layers.CostVolume)]
+    assert len(cost_layers) == NUM_LEVELS and all(l.use_xla for l in cost_layers)
+    with layers.plain_cost_volumes(tiny_model):
+        assert not any(l.use_xla for l in cost_layers)
+    assert all(l.use_xla for l in cost_layers)
+
+
 def test_flop_count_includes_the_cost_volumes(tiny_flops):
     config = DFPNetConfig.tiny()
     flops = tiny_flops
@@ -233,6 +257,10 @@ def test_flop_count_includes_the_cost_volumes(tiny_flops):
     assert flops["by_kind"]["reduction"] >= cost
     assert flops["by_part"]["flow_head"] >= 2 * cost
     assert flops["total"] == sum(flops["by_kind"].values()) == sum(flops["by_part"].values())
+    # One warp per level below the coarsest, on the I_t+1 features of that level.
+    assert flops["by_kind"]["warp"] == sum(
+        (64 // 2**l) ** 2 * (9 * config.encoder_widths[l - 1] + 30) for l in range(1, NUM_LEVELS)
+    )
     assert flops["by_kind"]["conv"] > 0.5 * flops["total"]
 
 

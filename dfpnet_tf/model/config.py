@@ -38,6 +38,8 @@ class DFPNetConfig:
       max_displacement: search radius d of the flow cost volume, (2d + 1)^2 channels.
       pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts near-identity
         motion (SfMLearner / monodepth2 use 0.01).
+      xla_cost_volume: compute the cost volumes as XLA-compiled functions (same values, about 5x faster
+        on CPU); set False for a graph of plain TF ops (for example for a converter that rejects them).
     """
 
     encoder_widths: Tuple[int, ...] = (32, 64, 96, 128, 192)
@@ -54,6 +56,7 @@ class DFPNetConfig:
     max_depth: float = 100.0
     max_displacement: int = 4
     pose_scale: float = 0.01
+    xla_cost_volume: bool = True
 
     def __post_init__(self):
         # Tuples, so that a config built from JSON lists is hashable and compares equal to the original.

@@ -30,6 +30,11 @@ def pair_inputs(config):
     return inputs
 
 
+def _cost_volume(config, level):
+    """The cost-volume layer of `level`."""
+    return layers.CostVolume(config.max_displacement, config.xla_cost_volume, name=f"l{level}_cost_volume")
+
+
 def build_flow_head(config, name="flow_head"):
     """Builds the flow decoder.
 
@@ -50,13 +55,13 @@ def build_flow_head(config, name="flow_head"):
         features_t = inputs[f"t_{level_key(level)}"]
         features_t1 = inputs[f"t1_{level_key(level)}"]
         if level == NUM_LEVELS:
-            cost = layers.CostVolume(config.max_displacement, name=f"l{level}_cost_volume")([features_t, features_t1])
+            cost = _cost_volume(config, level)([features_t, features_t1])
             x = tf.keras.layers.Concatenate(name=f"l{level}_concat")([cost, features_t, features_t1])
         else:
             up_flow = layers.upsample_flow2x(flow, f"l{level}_up_flow")
             up_features = layers.upsample2x(x, f"l{level}_up_features")
             warped_t1 = layers.WarpByFlow(name=f"l{level}_warp")([features_t1, up_flow])
-            cost = layers.CostVolume(config.max_displacement, name=f"l{level}_cost_volume")([features_t, warped_t1])
+            cost = _cost_volume(config, level)([features_t, warped_t1])
             x = tf.keras.layers.Concatenate(name=f"l{level}_concat")(
                 [cost, features_t, warped_t1, up_flow, up_features]
             )

@@ -5,6 +5,8 @@ model serves any input size that is a multiple of 32 (192x608 and its 90-degree 
 The geometry itself (cost volume, warping) is not written here: the layers call
 `dfpnet_tf.geometry.cost_volume` and `dfpnet_tf.sampling.warp_with_flow`.
 """
+import contextlib
+
 import tensorflow as tf
 
 from dfpnet_tf import geometry, sampling
@@ -146,20 +148,52 @@ class BatchHalf(tf.keras.layers.Layer):
         return {**super().get_config(), "index": self.index}
 
 
+# XLA fuses the cost volume's 81 slice / multiply / channel-mean triples into one kernel: 5x faster on
+# CPU at level 1 (1 x 96 x 304 x 32: 23 ms against 110 ms, measured in docs/notes/model.md). It compiles
+# once per input shape (a trace per shape also keeps static shapes inside, which the FLOP count needs).
+_cost_volume_xla = tf.function(geometry.cost_volume, jit_compile=True)
+
+
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
 class CostVolume(tf.keras.layers.Layer):
-    """PWC-Net cost volume `[B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2]` (`geometry.cost_volume`)."""
+    """PWC-Net cost volume `[B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2]` (`geometry.cost_volume`).
 
-    def __init__(self, max_displacement, **kwargs):
+    Args:
+      max_displacement: search radius d.
+      use_xla: run `geometry.cost_volume` as an XLA-compiled function (same values, faster); False runs
+        the plain TF ops (for converters that do not accept compiled functions).
+    """
+
+    def __init__(self, max_displacement, use_xla=False, **kwargs):
         super().__init__(**kwargs)
         self.max_displacement = int(max_displacement)
+        self.use_xla = bool(use_xla)
 
     def call(self, inputs):
         features_t, features_t1 = inputs
-        return geometry.cost_volume(features_t, features_t1, self.max_displacement)
+        cost_volume = _cost_volume_xla if self.use_xla else geometry.cost_volume
+        return cost_volume(features_t, features_t1, self.max_displacement)
 
     def get_config(self):
-        return {**super().get_config(), "max_displacement": self.max_displacement}
+        return {**super().get_config(), "max_displacement": self.max_displacement, "use_xla": self.use_xla}
+
+
+@contextlib.contextmanager
+def plain_cost_volumes(model):
+    """Within the context, every `CostVolume` of `model` (nested models included) runs plain TF ops.
+
+    For graph analysis (FLOP counting) at a fixed size: traced inside, the cost volume's ops appear in
+    the graph with static shapes instead of as one compiled function call.
+    """
+    found = [layer for layer in model.submodules if isinstance(layer, CostVolume)]
+    saved = [layer.use_xla for layer in found]
+    try:
+        for layer in found:
+            layer.use_xla = False
+        yield
+    finally:
+        for layer, use_xla in zip(found, saved):
+            layer.use_xla = use_xla
 
 
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)

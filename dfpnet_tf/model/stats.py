@@ -8,17 +8,21 @@ size, op by op (the same rules as TF's profiler, without `tf.compat.v1`):
 - elementwise arithmetic (`Mul`, `AddV2`, `Sub`, `RealDiv`, `Sigmoid`, `LeakyRelu`, `Rsqrt`, ...):
   1 per output element;
 - reductions (`Mean`, `Sum`, `Max`, ...): 1 per input element;
-- `ResizeBilinear`: 7 per output element (4 multiplies and 3 adds).
+- `ResizeBilinear`: 7 per output element (4 multiplies and 3 adds);
+- TF Addons' `dense_image_warp` (a function call, its inner shapes not static): 9 per output value (three
+  lerps) + 30 per pixel (sampling coordinates).
 
-So the cost volumes (81 shifted products and channel means per level), the bilinear warps (TF Addons'
-gathers and blends), GroupNormalization's moments and the activations are all included; data movement
-(`Pad`, `StridedSlice`, `ConcatV2`, `GatherV2`, ...) counts 0. `summarize` reports the split by op kind.
+The cost volumes are counted in their plain-TF form (the XLA form computes the same values). So the cost
+volumes (81 shifted products and channel means per level), the warps, GroupNormalization's moments and
+the activations are all included; data movement (`Pad`, `StridedSlice`, `ConcatV2`, `GatherV2`, ...)
+counts 0. `summarize` reports the split by op kind.
 """
 import collections
 
 import numpy as np
 import tensorflow as tf
 
+from dfpnet_tf.model import layers
 from dfpnet_tf.model.config import DFPNetConfig
 from dfpnet_tf.model.dfpnet import PART_NAMES, build_dfpnet
 
@@ -29,6 +33,9 @@ _ELEMENTWISE = frozenset(
 )
 _REDUCTIONS = frozenset("Mean Sum Max Min Prod".split())
 _RESIZE_FLOPS_PER_OUTPUT = 7
+_CALLS = frozenset(("PartitionedCall", "StatefulPartitionedCall"))
+_WARP_FLOPS_PER_VALUE = 9
+_WARP_FLOPS_PER_PIXEL = 30
 
 
 def count_params(model):
@@ -79,6 +86,21 @@ def _op_flops(op):
     return None, 0
 
 
+def _call_flops(op):
+    """(kind, FLOPs) of a function-call op, from the shapes at the call (the called graph's are not static).
+
+    Only TF Addons' `dense_image_warp` (a `tf.function`) is expected: per output value three lerps
+    (3 subtractions, 3 multiplies, 3 additions), plus `_WARP_FLOPS_PER_PIXEL` for the sampling coordinates
+    (offsets, floors, clamps, the four linear indices). Any other call raises, so nothing goes uncounted.
+    """
+    function_name = op.get_attr("f").name
+    if "dense_image_warp" not in function_name:
+        raise ValueError(f"no FLOP rule for the function {function_name!r} called by {op.name}")
+    image, flow = op.inputs[0], op.inputs[1]
+    pixels = _elements(flow.shape) // 2
+    return "warp", pixels * (_WARP_FLOPS_PER_VALUE * image.shape[-1] + _WARP_FLOPS_PER_PIXEL)
+
+
 def _part_of(op_name, model_name):
     """The DFPNet part an op belongs to, from its name scope `<model>/<part>/...`."""
     scopes = op_name.split("/")
@@ -98,25 +120,29 @@ def count_flops(model, height, width, batch=1):
 
     Returns:
       dict with `total` (int), `by_part` ({part: int}, the parts present plus `other` for ops outside
-      them, such as the input check) and `by_kind` ({conv, matmul, elementwise,
-      reduction, resize: int}).
+      them, such as the input check) and `by_kind` ({conv, matmul, elementwise, reduction, resize,
+      warp: int}, the kinds present).
     """
 
     @tf.function(autograph=False)
     def forward(x):
         return model(x, training=False)
 
-    graph = forward.get_concrete_function(tf.TensorSpec([batch, height, width, 2], tf.float32)).graph
+    # The XLA-compiled cost volume is a function call whose graph was traced with unknown sizes when the
+    # model was built; the plain ops compute the same values and show their shapes.
+    with layers.plain_cost_volumes(model):
+        graph = forward.get_concrete_function(tf.TensorSpec([batch, height, width, 2], tf.float32)).graph
     present = {layer.name for layer in model.layers}
     by_part = collections.Counter({name: 0 for name in PART_NAMES.values() if name in present})
     by_part["other"] = 0
     by_kind = collections.Counter()
     for op in graph.get_operations():
-        kind, flops = _op_flops(op)
+        part = _part_of(op.name, model.name)
+        kind, flops = _call_flops(op) if op.type in _CALLS else _op_flops(op)
         if kind is None:
             continue
         by_kind[kind] += flops
-        by_part[_part_of(op.name, model.name)] += flops
+        by_part[part] += flops
     return {"total": int(sum(by_kind.values())), "by_part": dict(by_part), "by_kind": dict(by_kind)}
 
 
