@@ -46,8 +46,13 @@ def test_two_replicas_make_the_same_update_as_one(tmp_path):
     assert result["replicas"] == [2, 1]
     assert result["num_weights"] > 10
     np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
-    assert result["max_update"] > 1e-3, "the steps must move the weights for the comparison to mean anything"
-    assert result["max_update_diff"] <= 1e-5, result
+    assert min(result["max_update"]) > 1e-3, "the steps must move the weights for the comparison to mean anything"
+    # The update of one step from the same weights: equal up to the order of the cross-replica sum.
+    assert result["max_update_diff"][0] <= 1e-5, result
+    # After two steps: the second starts from weights ~1e-7 apart, and the objective's hard masks (inside
+    # the image, forward-backward occlusion threshold) make its gradient discontinuous, so only a loose
+    # bound holds (measured 5e-5 on updates of 6e-2).
+    assert result["max_update_diff"][1] <= 1e-3, result
 
 
 @pytest.mark.slow

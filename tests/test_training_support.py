@@ -69,6 +69,8 @@ def _replicas(out_path):
 
     cpu = tf.config.list_physical_devices("CPU")[0]
     tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * 2)
+    # Deterministic kernels, so that the only difference left is the order of the cross-replica sum.
+    tf.config.experimental.enable_op_determinism()
     from dfpnet_tf import losses
     from dfpnet_tf.model import build_dfpnet
     from dfpnet_tf.training import step
@@ -86,15 +88,20 @@ def _replicas(out_path):
             optimizer.build(model.trainable_variables)
         step_fn = step.make_distributed_step(strategy, model, optimizer, losses.LossConfig(), global_batch_size=4)
         iterator = iter(pair_dataset(images, 4))
-        step_losses = [float(step_fn(iterator, tf.constant(1.0))["loss"]) for _ in range(2)]
-        update = [w - w0 for w, w0 in zip(model.get_weights(), initial)]
-        results[name] = (strategy.num_replicas_in_sync, step_losses, update)
-    diffs = [float(np.max(np.abs(a - b))) for a, b in zip(results["two"][2], results["one"][2])]
+        step_losses, updates = [], []
+        for _ in range(2):
+            step_losses.append(float(step_fn(iterator, tf.constant(1.0))["loss"]))
+            updates.append([w - w0 for w, w0 in zip(model.get_weights(), initial)])
+        results[name] = (strategy.num_replicas_in_sync, step_losses, updates)
+    diffs = [
+        max(float(np.max(np.abs(a - b))) for a, b in zip(results["two"][2][k], results["one"][2][k]))
+        for k in range(2)
+    ]
     with open(out_path, "w", encoding="utf-8") as f:
         json.dump({"replicas": [results["two"][0], results["one"][0]],
                    "loss": [results["two"][1], results["one"][1]],
-                   "max_update": max(float(np.max(np.abs(u))) for u in results["one"][2]),
-                   "max_update_diff": max(diffs), "num_weights": len(diffs)}, f)
+                   "max_update": [max(float(np.max(np.abs(u))) for u in results["one"][2][k]) for k in range(2)],
+                   "max_update_diff": diffs, "num_weights": len(initial)}, f)
 
 
 def _deterministic_run(run_dir):
