@@ -307,3 +307,17 @@ def test_every_weight_gets_a_gradient(tiny_model):
     missing = [v.name for v, g in zip(tiny_model.trainable_variables, grads) if g is None]
     assert not missing
     assert all(np.isfinite(g.numpy()).all() for g in grads)
+
+
+def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
+    flow_only = select_heads(tiny_model, ("flow",))
+    x = _pair(1, 64, 64, seed=13)
+
+    def compiled_cost_volumes(training):
+        graph = tf.function(lambda: flow_only(x, training=training)["flow"]).get_concrete_function().graph
+        calls = [op for op in graph.get_operations() if op.type in ("PartitionedCall", "StatefulPartitionedCall")]
+        return sum("cost_volume" in op.get_attr("f").name for op in calls)
+
+    assert compiled_cost_volumes(False) == NUM_LEVELS
+    # Training runs plain ops, whose rounding does not depend on how the batch is split over replicas.
+    assert compiled_cost_volumes(True) == 0

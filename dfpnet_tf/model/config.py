@@ -38,8 +38,9 @@ class DFPNetConfig:
       max_displacement: search radius d of the flow cost volume, (2d + 1)^2 channels.
       pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts near-identity
         motion (SfMLearner / monodepth2 use 0.01).
-      xla_cost_volume: compute the cost volumes as XLA-compiled functions (same values, about 5x faster
-        on CPU); set False for a graph of plain TF ops (for example for a converter that rejects them).
+      xla_cost_volume: in inference calls, compute the cost volumes as XLA-compiled functions (same values
+        up to rounding, about 5x faster on CPU); training calls always use plain TF ops. False gives a
+        graph of plain TF ops everywhere (for example for a converter that rejects compiled functions).
     """
 
     encoder_widths: Tuple[int, ...] = (32, 64, 96, 128, 192)

@@ -150,7 +150,7 @@ class BatchHalf(tf.keras.layers.Layer):
 
 # XLA fuses the cost volume's 81 slice / multiply / channel-mean triples into one kernel: 5x faster on
 # CPU at level 1 (1 x 96 x 304 x 32: 23 ms against 110 ms, measured in docs/notes/model.md). It compiles
-# once per input shape (a trace per shape also keeps static shapes inside, which the FLOP count needs).
+# once per input shape.
 _cost_volume_xla = tf.function(geometry.cost_volume, jit_compile=True)
 
 
@@ -160,8 +160,11 @@ class CostVolume(tf.keras.layers.Layer):
 
     Args:
       max_displacement: search radius d.
-      use_xla: run `geometry.cost_volume` as an XLA-compiled function (same values, faster); False runs
-        the plain TF ops (for converters that do not accept compiled functions).
+      use_xla: in inference calls (`training` false), run `geometry.cost_volume` as an XLA-compiled
+        function: the same values up to float rounding, about 5x faster. Training calls always run the
+        plain TF ops: XLA's rounding depends on the batch shape, so with it an update split over two
+        replicas differs from the one-replica update by ~5e-5 instead of ~4e-6 (measured with
+        tests/test_training_distributed.py).
     """
 
     def __init__(self, max_displacement, use_xla=False, **kwargs):
@@ -169,9 +172,11 @@ class CostVolume(tf.keras.layers.Layer):
         self.max_displacement = int(max_displacement)
         self.use_xla = bool(use_xla)
 
-    def call(self, inputs):
+    def call(self, inputs, training=None):
         features_t, features_t1 = inputs
-        cost_volume = _cost_volume_xla if self.use_xla else geometry.cost_volume
+        # `training` is a Python bool (or None) in Keras 2 functional calls; a tensor falls back to plain ops.
+        inference = training is None or (isinstance(training, bool) and not training)
+        cost_volume = _cost_volume_xla if self.use_xla and inference else geometry.cost_volume
         return cost_volume(features_t, features_t1, self.max_displacement)
 
     def get_config(self):
