@@ -9,6 +9,7 @@ per-round ratio, which is robust to other processes slowing the machine down for
 
     python benchmarks/bench_model.py --height=192 --width=608 --rounds=15
 """
+import dataclasses
 import json
 import time
 
@@ -53,6 +54,10 @@ def main(argv):
     model = build_dfpnet(DFPNetConfig())
     x = tf.random.uniform([FLAGS.batch, FLAGS.height, FLAGS.width, 2])
     variants = {"full": model}
+    # The same weights with plain-TF cost volumes (what training calls run): the XLA speed-up in context.
+    plain = build_dfpnet(dataclasses.replace(DFPNetConfig(), xla_cost_volume=False))
+    plain.set_weights(model.get_weights())
+    variants["full_plain_cost_volume"] = plain
     if FLAGS.heads_alone:
         variants.update({head: select_heads(model, (head,)) for head in ("depth", "flow", "pose")})
     for name, variant in variants.items():
