@@ -257,3 +257,19 @@ def test_objective_gradient_does_not_reach_occlusion_through_the_mask():
         total, _, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config, 1.0)
     grad = tape.gradient(total, occlusion)
     assert grad is None or float(tf.reduce_max(tf.abs(grad))) == 0.0
+
+
+def test_non_finite_predictions_give_a_non_finite_loss_not_a_crash():
+    # TF Addons would turn NaN coordinates into an out-of-range gather; the losses must instead return
+    # NaN so that the training step's guard can skip the update.
+    frame = _texture(batch=1)
+    frames = np.concatenate([frame, frame], axis=-1)
+    depth = np.full((1, H, W, 1), 4.0, np.float32)
+    depth[0, 3, 3, 0] = np.nan
+    flow = np.zeros((1, H, W, 2), np.float32)
+    flow[0, 2, 2, 0] = np.inf
+    out = _fake_outputs(depth, flow, np.zeros((1, 6), np.float32))
+    total, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 1.0)
+    assert not np.isfinite(total.numpy()).all()
+    synthesized, valid = losses.synthesize_view(frame, depth, tf.eye(4)[None], _intrinsics())
+    assert valid.numpy()[0, 3, 3, 0] == 0.0 and np.isfinite(synthesized.numpy()[0, 4:, 4:]).all()

@@ -214,7 +214,7 @@ def test_nan_batch_is_skipped_and_a_streak_stops_the_run(tmp_path):
         loop.train(str(tmp_path), support.tiny_model_config(), train_config, dataset=support.pair_dataset(images, 2))
     records = reporting.read_metrics(str(tmp_path))
     assert [r["nonfinite_skipped"] for r in records] == [1, 1, 2]
-    assert np.isnan(records[0]["loss"]) and np.isfinite(records[1]["loss"])
+    assert np.isfinite(records[1]["loss"])
     # The weights stayed finite throughout (skipped updates): the checkpoint of step 2 holds them.
     assert checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-2")
     model = checkpoint_lib.load_model_from_run(str(tmp_path))

@@ -183,15 +183,16 @@ def train(
             consecutive_nonfinite += 1
             skipped += 1
             logging.warning(
-                "step %d: non-finite loss or gradient (loss=%s, grad_norm=%s); update skipped (%d in a row)",
+                "step %d: non-finite input, prediction, loss or gradient (loss=%s, grad_norm=%s); update skipped "
+                "(%d in a row)",
                 current, logs["loss"], logs["grad_norm"], consecutive_nonfinite,
             )
             if consecutive_nonfinite >= train_config.max_nonfinite_steps:
                 if progress:
                     progress.close()
                 raise NonFiniteLossError(
-                    f"stopping at step {current}: {consecutive_nonfinite} consecutive steps had a non-finite loss "
-                    f"or gradient (last loss={logs['loss']}, grad_norm={logs['grad_norm']}), the limit "
+                    f"stopping at step {current}: {consecutive_nonfinite} consecutive steps had a non-finite input, "
+                    f"prediction, loss or gradient (last loss={logs['loss']}, grad_norm={logs['grad_norm']}), the limit "
                     f"max_nonfinite_steps={train_config.max_nonfinite_steps}. Every one of these updates was "
                     f"skipped; the last checkpoint ({checkpoints.manager.latest_checkpoint}) has finite weights. "
                     "Check the data for NaN/Inf and consider a lower learning rate."

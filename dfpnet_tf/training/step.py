@@ -60,26 +60,38 @@ def train_step(
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
-      `occ` (global means), `grad_norm` (of the summed gradient), `finite` (1.0 if the update was applied).
+      `occ` (global means), `grad_norm` (of the summed gradient), `finite` (1.0 if the update was applied;
+      0.0 when an input, a prediction, the loss or the gradient of any replica was not finite).
     """
     ctx = tf.distribute.get_replica_context()
     variables = model.trainable_variables
+    # A corrupt input (NaN/Inf pixel or intrinsics) skips the step. It is zeroed before the model sees it,
+    # because the flow head's TF Addons warp turns a NaN coordinate into an out-of-range gather error.
+    inputs_finite = tf.reduce_all(tf.math.is_finite(batch["image"])) & tf.reduce_all(tf.math.is_finite(batch["K"]))
+    frames = tf.where(tf.math.is_finite(batch["image"]), batch["image"], 0.0)
+    K = tf.where(tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1]))
     with tf.GradientTape() as tape:
-        forward, backward = forward_two_passes(model, batch["image"], training=True)
-        per_example, terms, _ = losses.dfpnet_objective(
-            batch["image"], batch["K"], forward, backward, loss_config, lambda_sd
-        )
+        forward, backward = forward_two_passes(model, frames, training=True)
+        per_example, terms, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, lambda_sd)
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
     grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
     grads = ctx.all_reduce(tf.distribute.ReduceOp.SUM, grads)
 
-    scalars = {"loss": loss}
+    # A non-finite prediction counts even where a mask hides it from the loss.
+    outputs_finite = inputs_finite & tf.reduce_all(
+        [tf.reduce_all(tf.math.is_finite(v)) for out in (forward, backward) for v in out.values()]
+    )
+    scalars = {"loss": loss, "nonfinite_replicas": 1.0 - tf.cast(outputs_finite, tf.float32)}
     for key in TERMS:
         scalars[key] = tf.reduce_sum(terms[key]) / tf.cast(global_batch_size, tf.float32)
     scalars = ctx.all_reduce(tf.distribute.ReduceOp.SUM, scalars)
     scalars["grad_norm"] = tf.linalg.global_norm(grads)
-    finite = tf.math.is_finite(scalars["loss"]) & tf.math.is_finite(scalars["grad_norm"])
+    finite = (
+        tf.math.is_finite(scalars["loss"])
+        & tf.math.is_finite(scalars["grad_norm"])
+        & tf.equal(scalars.pop("nonfinite_replicas"), 0.0)
+    )
     scalars["finite"] = tf.cast(finite, tf.float32)
 
     def apply_or_skip(distribution, grads, finite):
