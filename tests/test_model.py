@@ -17,6 +17,7 @@ from dfpnet_tf.model.stats import count_flops, count_params
 
 PAPER_PARAMS = 8.4e6
 HEAD_LAYERS = {"depth": "depth_head", "flow": "flow_head", "pose": "pose_head"}
+HEAD_OUTPUT_PREFIXES = {"depth": ("depth", "disparity"), "flow": ("flow", "occlusion"), "pose": ("pose",)}
 
 
 @pytest.fixture(scope="module")
@@ -121,9 +122,8 @@ def test_keras_get_config_from_config_round_trip(tiny_model):
         np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key)
 
 
-@pytest.mark.parametrize("head,keys", [("depth", ["depth", "disparity_level3"]), ("flow", ["flow", "occlusion"]),
-                                       ("pose", ["pose"])])
-def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, head, keys):
+@pytest.mark.parametrize("head", ["depth", "flow", "pose"])
+def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, head):
     sub = select_heads(tiny_model, (head,))
     names = {layer.name for layer in sub.layers}
     assert HEAD_LAYERS[head] in names
@@ -135,10 +135,9 @@ def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, h
     x = _pair(2, 64, 96, seed=5)
     full = tiny_model(x, training=False)
     alone = sub(x, training=False)
-    assert set(alone) == {k for k in full if k.startswith({"depth": ("depth", "disparity"), "flow": ("flow", "occlusion"),
-                                                            "pose": ("pose",)}[head])}
-    for key in keys:
-        np.testing.assert_allclose(alone[key].numpy(), full[key].numpy(), rtol=1e-5, atol=1e-6)
+    assert set(alone) == {k for k in full if k.startswith(HEAD_OUTPUT_PREFIXES[head])}
+    for key in alone:
+        np.testing.assert_allclose(alone[key].numpy(), full[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key)
 
 
 def test_depth_only_model_runs_the_encoder_on_one_frame(tiny_model, tiny_flops):

@@ -23,7 +23,6 @@ import numpy as np
 import tensorflow as tf
 
 from dfpnet_tf.model import layers
-from dfpnet_tf.model.config import DFPNetConfig
 from dfpnet_tf.model.dfpnet import PART_NAMES, build_dfpnet
 
 _ELEMENTWISE = frozenset(
