@@ -42,7 +42,7 @@ def spatial_dropout(x, config, name):
 
 
 def upsample2x(x, name):
-    """Bilinear 2x upsampling (half-pixel centres, the pixel convention of INTERFACES.md)."""
+    """Bilinear 2x upsampling with half-pixel centres: coarse pixel i covers fine pixels 2i and 2i + 1."""
     return tf.keras.layers.UpSampling2D(size=2, interpolation="bilinear", name=name)(x)
 
 
