@@ -8,6 +8,7 @@ of `--repeats` calls after `--warmup`); then converts every signature to TFLite 
 `--quantize` modes) and times it with `--threads` interpreter threads. Prints one table, and the
 depth / serving_default latency ratio that issue 8 targets (<= 0.5).
 """
+import functools
 import os
 import statistics
 import tempfile
@@ -64,7 +65,8 @@ def main(argv):
     for signature in serving.signatures:
         function = serving.function(signature).get_concrete_function()
         ops = len(function.graph.get_operations())
-        saved_ms[signature] = _median_ms(lambda s=signature: loaded.signatures[s](**inputs), FLAGS.repeats, FLAGS.warmup)
+        call = functools.partial(loaded.signatures[signature], **inputs)
+        saved_ms[signature] = _median_ms(call, FLAGS.repeats, FLAGS.warmup)
         rows.append((signature, "SavedModel", saved_ms[signature], None, ops, len(function.variables)))
     saved_size = _dir_size(model_dir)
 
@@ -72,7 +74,8 @@ def main(argv):
         for signature in serving.signatures:
             flatbuffer = tflite.convert(serving, signature, FLAGS.height, FLAGS.width, mode)
             runner = tflite.load_tflite(flatbuffer, num_threads=FLAGS.threads)
-            ms = _median_ms(lambda r=runner: r(image_t=pair[0], image_t1=pair[1]), FLAGS.repeats, FLAGS.warmup)
+            call = functools.partial(runner, image_t=pair[0], image_t1=pair[1])
+            ms = _median_ms(call, FLAGS.repeats, FLAGS.warmup)
             rows.append((signature, f"TFLite {'float32' if mode == 'none' else mode}", ms, len(flatbuffer), None, None))
 
     print(f"\nSavedModel directory: {saved_size / 2**20:.2f} MiB (all four signatures, one copy of the weights)")
@@ -83,7 +86,8 @@ def main(argv):
               f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "
               f"{'' if ops is None else ops:>10} {'' if variables is None else variables:>10}")
     ratio = saved_ms["depth"] / saved_ms["serving_default"]
-    print(f"\ndepth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'})")
+    verdict = "met" if ratio <= 0.5 else "NOT met"
+    print(f"\ndepth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {verdict})")
 
 
 if __name__ == "__main__":

@@ -82,7 +82,8 @@ def export(model, config, out_dir, tflite=False, quantize="none", tflite_size=(1
     modes = ("none",) if quantize == "none" else ("none", quantize)
     loaded = savedmodel.load_serving_model(out_dir, required=serving.signatures) if check else None
     for mode in modes:
-        paths = tflite_lib.export_tflite(serving, tflite_dir, quantize=mode, height=tflite_size[0], width=tflite_size[1])
+        paths = tflite_lib.export_tflite(serving, tflite_dir, quantize=mode, height=tflite_size[0],
+                                         width=tflite_size[1])
         for signature, path in paths.items():
             size_mb = os.path.getsize(path) / 2**20
             if not check:
@@ -92,8 +93,9 @@ def export(model, config, out_dir, tflite=False, quantize="none", tflite_size=(1
             report[os.path.basename(path)] = entries
             ok = ok and passed
             for name, entry in entries.items():
+                verdict = "ok" if entry["value"] <= entry["bound"] else "OUT OF TOLERANCE"
                 logging.info("%s (%.2f MiB) %s: %s = %.3g (bound %.3g) %s", os.path.basename(path), size_mb, name,
-                             entry["statistic"], entry["value"], entry["bound"], "ok" if entry["value"] <= entry["bound"] else "OUT OF TOLERANCE")
+                             entry["statistic"], entry["value"], entry["bound"], verdict)
     return ok, report
 
 

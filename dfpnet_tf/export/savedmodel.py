@@ -266,9 +266,10 @@ def export_saved_model(model, config, out_dir, multiple=SIZE_MULTIPLE):
     serving = DFPNetServing(model, multiple)
     os.makedirs(out_dir, exist_ok=True)
     tf.saved_model.save(serving.module(), out_dir, signatures=serving.concrete_functions())
+    heads = {s: signature_heads(s, serving.heads) for s in serving.signatures}
     metadata = {
-        "signatures": {s: list(signature_heads(s, serving.heads)) for s in serving.signatures},
-        "outputs": {s: [k for h in signature_heads(s, serving.heads) for k in HEAD_OUTPUTS[h]] for s in serving.signatures},
+        "signatures": {s: list(h) for s, h in heads.items()},
+        "outputs": {s: [k for head in h for k in HEAD_OUTPUTS[head]] for s, h in heads.items()},
         "inputs": {name: "uint8 [B, H, W, 3] RGB" for name in INPUT_NAMES},
         "size_multiple": serving.multiple,
         "resize": "bilinear to the nearest multiple of size_multiple per side, outputs resized back",
@@ -294,7 +295,9 @@ def load_serving_model(model_dir, required=(DEFAULT_SIGNATURE,)):
       ValueError: the directory is not a loadable SavedModel, or lacks a required signature.
     """
     if not os.path.isdir(model_dir):
-        raise FileNotFoundError(f"model directory {model_dir!r} does not exist (expected a SavedModel from dfpnet-export)")
+        raise FileNotFoundError(
+            f"model directory {model_dir!r} does not exist (expected a SavedModel from dfpnet-export)"
+        )
     if not os.path.isfile(os.path.join(model_dir, "saved_model.pb")):
         raise FileNotFoundError(
             f"no saved_model.pb in {model_dir!r} (expected a SavedModel from dfpnet-export); it holds "
