@@ -37,7 +37,7 @@ def _free_ports(count):
 
 
 @pytest.mark.slow
-def test_two_replicas_make_the_same_update_as_one(tmp_path):
+def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     out = tmp_path / "out.json"
     proc = subprocess.run([sys.executable, SUPPORT, "replicas", str(out)], env=_env(), cwd=ROOT,
                           capture_output=True, text=True, timeout=900)
@@ -53,6 +53,9 @@ def test_two_replicas_make_the_same_update_as_one(tmp_path):
     # the image, forward-backward occlusion threshold) make its gradient discontinuous, so only a loose
     # bound holds (measured 5e-5 on updates of 6e-2).
     assert result["max_update_diff"][1] <= 1e-3, result
+    # Gradient accumulation over 2 micro-batches: the same first update.
+    np.testing.assert_allclose(result["micro_loss"][0], result["loss"][1][0], rtol=1e-5)
+    assert result["micro_update_diff"] <= 1e-5, result
 
 
 @pytest.mark.slow

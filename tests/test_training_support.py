@@ -59,7 +59,8 @@ def weights_of(model):
 
 
 def _replicas(out_path):
-    """Two steps on 2 logical CPU replicas and on 1 replica from the same weights and global batches.
+    """Two steps on 2 logical CPU replicas, on 1 replica, and on 1 replica in 2 micro-batches, from the same
+    weights and global batches.
 
     Plain SGD: the test is about the distribution (slicing, loss scaled by the global batch, all-reduce);
     Adam's normalised first steps would amplify the float summation-order differences of near-zero
@@ -79,29 +80,32 @@ def _replicas(out_path):
     tf.keras.utils.set_random_seed(0)
     initial = build_dfpnet(tiny_model_config()).get_weights()
     results = {}
-    for name, devices in (("two", ["/cpu:0", "/cpu:1"]), ("one", ["/cpu:0"])):
+    for name, devices, micro_batches in (("two", ["/cpu:0", "/cpu:1"], 1), ("one", ["/cpu:0"], 1),
+                                         ("micro", ["/cpu:0"], 2)):
         strategy = tf.distribute.MirroredStrategy(devices)
         with strategy.scope():
             model = build_dfpnet(tiny_model_config())
             model.set_weights(initial)
             optimizer = tf.keras.optimizers.SGD(learning_rate=0.1)
             optimizer.build(model.trainable_variables)
-        step_fn = step.make_distributed_step(strategy, model, optimizer, losses.LossConfig(), global_batch_size=4)
+        step_fn = step.make_distributed_step(strategy, model, optimizer, losses.LossConfig(), global_batch_size=4,
+                                             micro_batches=micro_batches)
         iterator = iter(pair_dataset(images, 4))
         step_losses, updates = [], []
         for _ in range(2):
             step_losses.append(float(step_fn(iterator, tf.constant(1.0))["loss"]))
             updates.append([w - w0 for w, w0 in zip(model.get_weights(), initial)])
         results[name] = (strategy.num_replicas_in_sync, step_losses, updates)
-    diffs = [
-        max(float(np.max(np.abs(a - b))) for a, b in zip(results["two"][2][k], results["one"][2][k]))
-        for k in range(2)
-    ]
+    def max_diff(name, k):
+        return max(float(np.max(np.abs(a - b))) for a, b in zip(results[name][2][k], results["one"][2][k]))
+
+    diffs = [max_diff("two", k) for k in range(2)]
     with open(out_path, "w", encoding="utf-8") as f:
         json.dump({"replicas": [results["two"][0], results["one"][0]],
                    "loss": [results["two"][1], results["one"][1]],
                    "max_update": [max(float(np.max(np.abs(u))) for u in results["one"][2][k]) for k in range(2)],
-                   "max_update_diff": diffs, "num_weights": len(initial)}, f)
+                   "max_update_diff": diffs, "num_weights": len(initial),
+                   "micro_loss": results["micro"][1], "micro_update_diff": max_diff("micro", 0)}, f)
 
 
 def _deterministic_run(run_dir):

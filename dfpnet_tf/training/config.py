@@ -25,6 +25,8 @@ class TrainConfig:
     Attributes:
       epochs: number of epochs (paper: about 50).
       batch_size: GLOBAL batch, split evenly across replicas (paper: 16).
+      micro_batches: gradient-accumulation slices of each replica's share, run one after the other (same
+        update, about 1/micro_batches of the activation memory); must divide batch_size / replicas.
       steps_per_epoch: steps of one epoch; 0 derives it from the dataset (`pairs_per_epoch // batch_size`).
       max_steps: stop after this many steps in total; 0 runs `epochs * steps_per_epoch`.
       learning_rate: Adam's initial learning rate (paper: 5e-4).
@@ -49,6 +51,7 @@ class TrainConfig:
 
     epochs: int = 50
     batch_size: int = 16
+    micro_batches: int = 1
     steps_per_epoch: int = 0
     max_steps: int = 0
     learning_rate: float = 5e-4
@@ -74,7 +77,7 @@ class TrainConfig:
         object.__setattr__(self, "devices", tuple(self.devices))
         if isinstance(self.loss, dict):
             object.__setattr__(self, "loss", losses.LossConfig(**self.loss))
-        for name in ("epochs", "batch_size", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps", "log_every"):
+        for name in ("epochs", "batch_size", "micro_batches", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; received {getattr(self, name)}")
         for name in ("steps_per_epoch", "max_steps", "image_every"):

@@ -150,7 +150,8 @@ def train(
     metrics = reporting.MetricsLog(run_dir, resume_step=start_step) if chief else None
     board = reporting.TensorBoardLog(run_dir) if chief else None
     step_fn = step_lib.make_distributed_step(
-        strategy, model, optimizer, train_config.loss, batch_size, run_eagerly=train_config.run_eagerly
+        strategy, model, optimizer, train_config.loss, batch_size, run_eagerly=train_config.run_eagerly,
+        micro_batches=train_config.micro_batches,
     )
     picture_fn = None
     if chief and train_config.image_every:

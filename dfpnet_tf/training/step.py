@@ -40,6 +40,63 @@ def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool)
     return losses.split_passes(outputs, batch)
 
 
+def _local_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size):
+    """Loss, per-term sums, gradients and a non-finite flag of one (micro-)batch on this replica.
+
+    The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up.
+    """
+    variables = model.trainable_variables
+    with tf.GradientTape() as tape:
+        forward, backward = forward_two_passes(model, frames, training=True)
+        per_example, terms, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, lambda_sd)
+        loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
+    grads = tape.gradient(loss, variables)
+    grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
+    sums = {key: tf.reduce_sum(terms[key]) / tf.cast(global_batch_size, tf.float32) for key in TERMS}
+    # A non-finite prediction counts even where a mask hides it from the loss.
+    predictions_finite = tf.reduce_all(
+        [tf.reduce_all(tf.math.is_finite(v)) for out in (forward, backward) for v in out.values()]
+    )
+    return loss, sums, grads, 1.0 - tf.cast(predictions_finite, tf.float32)
+
+
+def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size, micro_batches):
+    """`_local_gradients` summed over `micro_batches` equal slices, one after the other.
+
+    A `tf.while_loop` with `parallel_iterations=1` runs the slices sequentially, so only one slice's
+    activations are alive at a time: the memory of a step divides by about `micro_batches` for the same
+    update (the loss is a sum over examples; only the float summation order changes).
+    """
+    if micro_batches == 1:
+        return _local_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size)
+    share = tf.shape(frames)[0] // micro_batches
+    variables = model.trainable_variables
+    initial = (
+        tf.constant(0),
+        tf.constant(0.0),
+        {key: tf.constant(0.0) for key in TERMS},
+        [tf.zeros_like(v) for v in variables],
+        tf.constant(0.0),
+    )
+
+    def body(i, loss, sums, grads, nonfinite):
+        start = i * share
+        part = _local_gradients(frames[start : start + share], K[start : start + share], model, loss_config,
+                                lambda_sd, global_batch_size)
+        return (
+            i + 1,
+            loss + part[0],
+            {key: sums[key] + part[1][key] for key in TERMS},
+            [a + g for a, g in zip(grads, part[2])],
+            tf.maximum(nonfinite, part[3]),
+        )
+
+    _, loss, sums, grads, nonfinite = tf.while_loop(
+        lambda i, *_: i < micro_batches, body, initial, parallel_iterations=1
+    )
+    return loss, sums, grads, nonfinite
+
+
 def train_step(
     batch: Mapping[str, tf.Tensor],
     model: tf.keras.Model,
@@ -47,6 +104,7 @@ def train_step(
     loss_config: losses.LossConfig,
     lambda_sd: tf.Tensor,
     global_batch_size: int,
+    micro_batches: int = 1,
 ) -> Dict[str, tf.Tensor]:
     """One update in replica context.
 
@@ -57,6 +115,8 @@ def train_step(
       loss_config: weights and constants of eq. 7.
       lambda_sd: scalar, the scheduled smoothness weight.
       global_batch_size: examples per step summed over all replicas.
+      micro_batches: slices of the replica's share whose gradients are accumulated one after the other
+        (memory / micro_batches, same update); must divide b.
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
@@ -70,21 +130,13 @@ def train_step(
     inputs_finite = tf.reduce_all(tf.math.is_finite(batch["image"])) & tf.reduce_all(tf.math.is_finite(batch["K"]))
     frames = tf.where(tf.math.is_finite(batch["image"]), batch["image"], 0.0)
     K = tf.where(tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1]))
-    with tf.GradientTape() as tape:
-        forward, backward = forward_two_passes(model, frames, training=True)
-        per_example, terms, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, lambda_sd)
-        loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
-    grads = tape.gradient(loss, variables)
-    grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
+    loss, sums, grads, nonfinite = _accumulated_gradients(
+        frames, K, model, loss_config, lambda_sd, global_batch_size, micro_batches
+    )
     grads = ctx.all_reduce(tf.distribute.ReduceOp.SUM, grads)
 
-    # A non-finite prediction counts even where a mask hides it from the loss.
-    outputs_finite = inputs_finite & tf.reduce_all(
-        [tf.reduce_all(tf.math.is_finite(v)) for out in (forward, backward) for v in out.values()]
-    )
-    scalars = {"loss": loss, "nonfinite_replicas": 1.0 - tf.cast(outputs_finite, tf.float32)}
-    for key in TERMS:
-        scalars[key] = tf.reduce_sum(terms[key]) / tf.cast(global_batch_size, tf.float32)
+    nonfinite = tf.maximum(nonfinite, 1.0 - tf.cast(inputs_finite, tf.float32))
+    scalars = dict(sums, loss=loss, nonfinite_replicas=nonfinite)
     scalars = ctx.all_reduce(tf.distribute.ReduceOp.SUM, scalars)
     scalars["grad_norm"] = tf.linalg.global_norm(grads)
     finite = (
@@ -127,6 +179,7 @@ def make_distributed_step(
     loss_config: losses.LossConfig,
     global_batch_size: int,
     run_eagerly: bool = False,
+    micro_batches: int = 1,
 ) -> Callable[[tf.data.Iterator, tf.Tensor], Dict[str, tf.Tensor]]:
     """Builds `step(iterator, lambda_sd) -> logs` for the strategy.
 
@@ -135,24 +188,25 @@ def make_distributed_step(
       model, optimizer, loss_config: as in `train_step`.
       global_batch_size: examples per step, a multiple of `strategy.num_replicas_in_sync`.
       run_eagerly: skip `tf.function` (slow; for debugging).
+      micro_batches: gradient-accumulation slices per replica (see `train_step`).
 
     Returns:
       a function of a local `tf.data` iterator over GLOBAL batches and the scalar lambda_sd, returning the
       dict of `train_step` (host tensors).
 
     Raises:
-      ValueError: when the global batch does not split evenly across the replicas.
+      ValueError: when the global batch does not split evenly across the replicas and micro-batches.
     """
     replicas = strategy.num_replicas_in_sync
-    if global_batch_size % replicas:
+    if micro_batches < 1 or global_batch_size % (replicas * micro_batches):
         raise ValueError(
-            f"global batch {global_batch_size} does not split evenly across {replicas} replicas; use a multiple of "
-            f"{replicas}"
+            f"global batch {global_batch_size} does not split evenly across {replicas} replicas x {micro_batches} "
+            f"micro-batches; use a multiple of {replicas * max(micro_batches, 1)}"
         )
 
     def replica_fn(batch, lambda_sd):
         return train_step(_replica_slice(batch, global_batch_size), model, optimizer, loss_config, lambda_sd,
-                          global_batch_size)
+                          global_batch_size, micro_batches)
 
     def step(iterator, lambda_sd):
         batch = next(iterator)

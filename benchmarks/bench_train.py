@@ -1,0 +1,156 @@
+"""Training throughput of DFPNet on this machine: step time, pairs/s, peak RSS, achieved GFLOP/s.
+
+Runs the real distributed train step (`dfpnet_tf.training.step.make_distributed_step`: two passes, eq. 7,
+all-reduce, Adam) under the default MirroredStrategy on random in-memory pairs, at the paper's global batch
+16 and 192x608 (flags change them). FLOPs are counted from the traced gradient graph of one step with
+static shapes: every Conv2D / Conv2DBackpropInput / Conv2DBackpropFilter / MatMul / BatchMatMul, at
+2 * multiply-adds (elementwise work, sampling and the optimizer are left out, so the figure is a lower
+bound). The reference is one large 3x3 convolution timed in the same process.
+
+    python benchmarks/bench_train.py --batch=16 --height=192 --width=608 --steps=5 [--micro_batches=2]
+
+Prints one JSON line with the medians and the ratios.
+"""
+import json
+import os
+import resource
+import statistics
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import numpy as np
+import tensorflow as tf
+from absl import app, flags
+
+from dfpnet_tf import losses
+from dfpnet_tf.model import DFPNetConfig, build_dfpnet
+from dfpnet_tf.training import step as step_lib
+
+FLAGS = flags.FLAGS
+flags.DEFINE_integer("batch", 16, "Global batch (pairs per step).")
+flags.DEFINE_integer("height", 192, "Image height (multiple of 32).")
+flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
+flags.DEFINE_integer("steps", 5, "Timed steps (after 2 warm-up steps).")
+flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration.")
+flags.DEFINE_integer("micro_batches", 1, "Gradient-accumulation slices per step (TrainConfig.micro_batches).")
+flags.DEFINE_integer("reference_repeats", 5, "Timed repeats of the reference convolution.")
+
+_CONV_OPS = ("Conv2D", "Conv2DBackpropInput", "Conv2DBackpropFilter")
+
+
+def _op_flops(op):
+    """2 * multiply-adds of a dense op with static shapes, else 0."""
+    try:
+        if op.type == "Conv2D":
+            out, kernel = op.outputs[0].shape, op.inputs[1].shape
+            return 2 * out.num_elements() * kernel[0] * kernel[1] * kernel[2]
+        if op.type == "Conv2DBackpropInput":
+            grad_out, kernel = op.inputs[2].shape, op.inputs[1].shape
+            return 2 * grad_out.num_elements() * kernel[0] * kernel[1] * kernel[2]
+        if op.type == "Conv2DBackpropFilter":
+            grad_out, kernel = op.inputs[2].shape, op.outputs[0].shape
+            return 2 * grad_out.num_elements() * kernel[0] * kernel[1] * kernel[2]
+        if op.type in ("MatMul", "BatchMatMulV2", "BatchMatMulV3"):
+            a, out = op.inputs[0].shape, op.outputs[0].shape
+            inner = a[-2] if op.get_attr("transpose_a" if op.type == "MatMul" else "adj_x") else a[-1]
+            return 2 * out.num_elements() * inner
+    except (TypeError, ValueError):
+        return 0  # a dynamic shape somewhere: not counted
+    return 0
+
+
+def count_step_flops(model, loss_config, batch, height, width):
+    """FLOPs of the forward and backward dense ops of one training step (both passes)."""
+    frames_spec = tf.TensorSpec([batch, height, width, 2], tf.float32)
+    K_spec = tf.TensorSpec([batch, 3, 3], tf.float32)
+
+    @tf.function(input_signature=[frames_spec, K_spec])
+    def gradients(frames, K):
+        with tf.GradientTape() as tape:
+            forward, backward = step_lib.forward_two_passes(model, frames, training=True)
+            total, _, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, 1.0)
+            loss = tf.reduce_mean(total)
+        return tape.gradient(loss, model.trainable_variables)
+
+    graph = gradients.get_concrete_function().graph
+    counts = {}
+    flops = 0
+    for op in graph.get_operations():
+        value = _op_flops(op)
+        if value:
+            counts[op.type] = counts.get(op.type, 0) + 1
+            flops += value
+    return flops, counts
+
+
+def reference_conv_gflops(repeats):
+    """GFLOP/s of one large 3x3 convolution ([8, 96, 304, 128] -> 128 channels, float32)."""
+    x = tf.random.uniform([8, 96, 304, 128])
+    w = tf.random.uniform([3, 3, 128, 128])
+    conv = tf.function(lambda x, w: tf.nn.conv2d(x, w, 1, "SAME"))
+    conv(x, w).numpy()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        conv(x, w).numpy()
+        times.append(time.perf_counter() - t0)
+    flops = 2 * 8 * 96 * 304 * 3 * 3 * 128 * 128
+    return flops / statistics.median(times) / 1e9
+
+
+def main(argv):
+    del argv
+    batch, height, width = FLAGS.batch, FLAGS.height, FLAGS.width
+    model_config = DFPNetConfig.tiny() if FLAGS.model_preset == "tiny" else DFPNetConfig()
+    loss_config = losses.LossConfig()
+    strategy = tf.distribute.MirroredStrategy()
+    with strategy.scope():
+        model = build_dfpnet(model_config)
+        optimizer = tf.keras.optimizers.Adam(5e-4)
+        optimizer.build(model.trainable_variables)
+    rng = np.random.default_rng(0)
+    K = np.array([[0.58 * width, 0, (width - 1) / 2], [0, 1.92 * height, (height - 1) / 2], [0, 0, 1]], np.float32)
+    element = {
+        "image": rng.uniform(0, 1, (batch, height, width, 2)).astype(np.float32),
+        "K": np.repeat(K[None], batch, axis=0),
+    }
+    iterator = iter(tf.data.Dataset.from_tensors(element).repeat())
+    step_fn = step_lib.make_distributed_step(strategy, model, optimizer, loss_config, batch,
+                                             micro_batches=FLAGS.micro_batches)
+    lambda_sd = tf.constant(1.0)
+
+    t0 = time.perf_counter()
+    step_fn(iterator, lambda_sd)["loss"].numpy()
+    first_step = time.perf_counter() - t0
+    step_fn(iterator, lambda_sd)["loss"].numpy()
+    times = []
+    for _ in range(FLAGS.steps):
+        t0 = time.perf_counter()
+        step_fn(iterator, lambda_sd)["loss"].numpy()
+        times.append(time.perf_counter() - t0)
+    step_time = statistics.median(times)
+    peak_rss_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+    flops, counts = count_step_flops(model, loss_config, batch, height, width)
+    achieved = flops / step_time / 1e9
+    reference = reference_conv_gflops(FLAGS.reference_repeats)
+    print(json.dumps({
+        "batch": batch, "micro_batches": FLAGS.micro_batches, "height": height, "width": width, "model": FLAGS.model_preset,
+        "params": int(sum(np.prod(v.shape) for v in model.trainable_variables)),
+        "first_step_s (trace + run)": round(first_step, 2),
+        "step_times_s": [round(t, 3) for t in times],
+        "median_step_s": round(step_time, 3),
+        "pairs_per_s": round(batch / step_time, 3),
+        "network_inputs_per_s (2 passes per pair)": round(2 * batch / step_time, 3),
+        "peak_rss_gib": round(peak_rss_gib, 3),
+        "step_gflop": round(flops / 1e9, 1),
+        "dense_op_counts": counts,
+        "achieved_gflops": round(achieved, 1),
+        "reference_conv_gflops": round(reference, 1),
+        "ratio_to_reference": round(achieved / reference, 3),
+    }))
+
+
+if __name__ == "__main__":
+    app.run(main)
