@@ -92,27 +92,6 @@ def _as_rank4(tensor, name, last=None):
     return tensor
 
 
-def _sample(image, coords):
-    """`sampling.bilinear_sample` that survives non-finite coordinates.
-
-    TF Addons casts `floor(NaN)` to INT_MIN and fails with an out-of-range gather, which would crash the
-    step instead of letting the non-finite guard skip it. Non-finite coordinates are sent to (-1, -1),
-    outside the image, so they come back flagged invalid; NaN in the values still reaches the loss.
-    """
-    finite = tf.math.is_finite(coords)
-    values, valid = sampling.bilinear_sample(image, tf.where(finite, coords, -1.0))
-    return values, valid * tf.cast(tf.reduce_all(finite, axis=-1, keepdims=True), tf.float32)
-
-
-def _warp(image, flow):
-    """`sampling.warp_with_flow` that survives a non-finite flow (see `_sample`)."""
-    finite = tf.math.is_finite(flow)
-    size = tf.cast(tf.reduce_sum(tf.shape(flow)[1:3]), tf.float32)
-    # A displacement of -(H + W) lands outside the image from every pixel.
-    warped, valid = sampling.warp_with_flow(image, tf.where(finite, flow, -size))
-    return warped, valid * tf.cast(tf.reduce_all(finite, axis=-1, keepdims=True), tf.float32)
-
-
 def charbonnier_penalty(diff, alpha=0.45, beta=1.0, epsilon=1e-7):
     """Eq. 4 minus its value at zero, elementwise: `(beta d^2 + eps)^alpha - eps^alpha`.
 
@@ -163,7 +142,7 @@ def synthesize_view(source, depth, T, K):
     source = _as_rank4(source, "source")
     depth = _as_rank4(depth, "depth", 1)
     coords, z = geometry.source_coords(depth, T, K)
-    synthesized, inside = _sample(source, coords)
+    synthesized, inside = sampling.bilinear_sample(source, coords)
     return synthesized, inside * tf.cast(z > 0.0, tf.float32)
 
 
@@ -274,7 +253,7 @@ def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=
     flow_backward = _as_rank4(flow_backward, "flow_backward", 2)
     flow_forward = tf.stop_gradient(flow_forward)
     flow_backward = tf.stop_gradient(flow_backward)
-    backward_at_target, inside = _warp(flow_backward, flow_forward)
+    backward_at_target, inside = sampling.warp_with_flow(flow_backward, flow_forward)
     mismatch = tf.reduce_sum(tf.square(flow_forward + backward_at_target), axis=-1, keepdims=True)
     magnitude = tf.reduce_sum(tf.square(flow_forward) + tf.square(backward_at_target), axis=-1, keepdims=True)
     inconsistent = tf.cast(mismatch > alpha1 * magnitude + alpha2, tf.float32)
@@ -330,7 +309,7 @@ def _level_output(outputs, name, level, size):
 def _pass_terms(target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, smooth_image, config):
     """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
     synthesized, vs_valid = synthesize_view(source, depth, pose_mat, K)
-    reconstructed, ir_inside = _warp(source, flow)
+    reconstructed, ir_inside = sampling.warp_with_flow(source, flow)
     occlusion_target = forward_backward_occlusion(
         flow, flow_other, config.occlusion_alpha1, config.occlusion_alpha2
     )

@@ -27,6 +27,12 @@ def _inside(coords, height, width):
     return tf.cast(inside, tf.float32)[..., None]
 
 
+def _finite_or(tensor, fallback):
+    """Replaces non-finite entries: TF Addons casts coordinates to gather indices, and a NaN becomes an
+    out-of-range index that crashes the op instead of giving a value the caller could mask."""
+    return tf.where(tf.math.is_finite(tensor), tensor, tf.cast(fallback, tensor.dtype))
+
+
 def _check(tensor, name, rank, last, layout):
     shape = tensor.shape
     if shape.rank is not None and (shape.rank != rank or (last is not None and shape[-1] not in (None, last))):
@@ -44,12 +50,14 @@ def bilinear_sample(image, coords):
 
     Returns:
       values: [B, h, w, C] sampled values.
-      valid: [B, h, w, 1] float32, 1 where `0 <= x <= W - 1` and `0 <= y <= H - 1`.
+      valid: [B, h, w, 1] float32, 1 where `0 <= x <= W - 1` and `0 <= y <= H - 1` (0 where a coordinate
+        is not finite).
     """
     image = tf.convert_to_tensor(image, tf.float32)
     coords = tf.convert_to_tensor(coords, tf.float32)
     _check(image, "image", 4, None, "[B, H, W, C]")
     _check(coords, "coords", 4, 2, "[B, h, w, 2]")
+    coords = _finite_or(coords, -1.0)  # outside the image, so flagged invalid
     image_shape = tf.shape(image)
     coords_shape = tf.shape(coords)
     queries = tf.reshape(coords, [coords_shape[0], -1, 2])
@@ -69,15 +77,18 @@ def warp_with_flow(image, flow):
 
     Returns:
       warped: [B, H, W, C].
-      valid: [B, H, W, 1] float32, 1 where `p + flow(p)` lies inside the image.
+      valid: [B, H, W, 1] float32, 1 where `p + flow(p)` lies inside the image (0 where the flow is not
+        finite).
     """
     image = tf.convert_to_tensor(image, tf.float32)
     flow = tf.convert_to_tensor(flow, tf.float32)
     _check(image, "image", 4, None, "[B, H, W, C]")
     _check(flow, "flow", 4, 2, "[B, H, W, 2]")
+    finite = tf.cast(tf.reduce_all(tf.math.is_finite(flow), axis=-1, keepdims=True), tf.float32)
+    flow = _finite_or(flow, 0.0)
     # dense_image_warp computes image(p - f) with f = (dy, dx).
     warped = tfa.image.dense_image_warp(image, -flow[..., ::-1])
     shape = tf.shape(flow)
     target = geometry.pixel_grid(shape[0], shape[1], shape[2]) + flow
     image_shape = tf.shape(image)
-    return warped, _inside(target, image_shape[1], image_shape[2])
+    return warped, _inside(target, image_shape[1], image_shape[2]) * finite

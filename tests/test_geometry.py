@@ -63,6 +63,19 @@ def test_bilinear_sample_flags_outside_samples():
     np.testing.assert_array_equal(valid.numpy()[..., 0], [[[0, 1, 0, 0]], [[0, 1, 0, 0]]])
 
 
+def test_non_finite_coordinates_are_invalid_samples_not_crashes():
+    image = np.ones((1, 4, 5, 1), np.float32)
+    coords = np.array([[[[np.nan, 1.0], [2.0, np.inf], [1.0, 1.0]]]], np.float32)
+    values, valid = sampling.bilinear_sample(image, coords)
+    np.testing.assert_array_equal(valid.numpy()[0, 0, :, 0], [0, 0, 1])
+    assert np.all(np.isfinite(values.numpy()))
+    flow = np.zeros((1, 4, 5, 2), np.float32)
+    flow[0, 1, 2] = [np.nan, 0.0]
+    warped, valid = sampling.warp_with_flow(image, flow)
+    assert valid.numpy()[0, 1, 2, 0] == 0 and valid.numpy().sum() == 19
+    assert np.all(np.isfinite(warped.numpy()))
+
+
 def test_warp_with_flow_convention():
     image = RNG.uniform(size=(2, 8, 10, 1)).astype(np.float32)
     flow = np.zeros((2, 8, 10, 2), np.float32)
