@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from dfpnet_tf import formats
-from dfpnet_tf.export import infer, visualize
+from dfpnet_tf import visualize
+from dfpnet_tf.export import infer
 
 ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
 HEIGHT, WIDTH = 64, 96

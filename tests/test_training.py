@@ -113,14 +113,6 @@ def test_metrics_log_drops_records_beyond_the_resume_step(tmp_path):
     assert [r["step"] for r in reporting.read_metrics(str(tmp_path))] == [1, 2, 3, 4, 5]
 
 
-def test_flow_to_color_directions():
-    flow = np.array([[[[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]]], np.float32)  # right, left, still
-    rgb = reporting.flow_to_color(flow).numpy()[0, 0]
-    np.testing.assert_allclose(rgb[2], [1, 1, 1], atol=1e-6)  # no motion: white
-    assert not np.allclose(rgb[0], rgb[1])  # opposite directions get different hues
-    assert rgb.min() >= 0 and rgb.max() <= 1
-
-
 # ------------------------------------------------------------------------------------------ checkpoints
 
 

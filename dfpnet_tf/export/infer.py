@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from dfpnet_tf import formats
-from dfpnet_tf.export import visualize
+from dfpnet_tf import visualize
 
 TASKS = ("depth", "flow", "pose")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")

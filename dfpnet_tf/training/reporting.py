@@ -5,17 +5,19 @@
 - `TensorBoardLog` writes scalars (each loss term, learning rate, lambda_sd, gradient norm, steps/s) and
   images (input, depth, flow colour, occlusion, synthesised views).
 - `ProgressBar` draws `step/total [=====>    ] ETA` on one console line.
-- `flow_to_color` is the Middlebury-style colour wheel (hue = direction, saturation = magnitude) used for
-  the flow pictures.
+Flow pictures use `dfpnet_tf.visualize.flow_to_color`, the colour wheel of dfpnet-infer's PNGs.
 """
 import json
 import math
 import os
 import sys
 import time
-from typing import Dict, Mapping, Optional
+from typing import Dict, Mapping
 
+import numpy as np
 import tensorflow as tf
+
+from dfpnet_tf import visualize
 
 METRICS_FILE = "metrics.jsonl"
 TENSORBOARD_DIR = "tensorboard"
@@ -59,28 +61,6 @@ def read_metrics(run_dir: str):
         return [json.loads(line) for line in f if line.strip()]
 
 
-def flow_to_color(flow: tf.Tensor, max_magnitude: Optional[float] = None) -> tf.Tensor:
-    """Colour-codes a flow field: hue = direction, saturation = magnitude / max, value = 1.
-
-    Args:
-      flow: [B, H, W, 2] `(u, v)` pixels.
-      max_magnitude: magnitude of full saturation; None uses each image's largest magnitude.
-
-    Returns:
-      [B, H, W, 3] RGB in [0, 1].
-    """
-    flow = tf.convert_to_tensor(flow, tf.float32)
-    u, v = flow[..., 0], flow[..., 1]
-    magnitude = tf.sqrt(u * u + v * v)
-    if max_magnitude is None:
-        scale = tf.reduce_max(magnitude, axis=[1, 2], keepdims=True)
-    else:
-        scale = tf.constant(max_magnitude, tf.float32)
-    saturation = tf.clip_by_value(magnitude / tf.maximum(scale, 1e-6), 0.0, 1.0)
-    hue = (tf.atan2(-v, -u) / math.pi + 1.0) / 2.0
-    return tf.image.hsv_to_rgb(tf.stack([hue, saturation, tf.ones_like(hue)], axis=-1))
-
-
 class TensorBoardLog:
     """Scalar and image summaries under `RUN/tensorboard`.
 
@@ -102,7 +82,11 @@ class TensorBoardLog:
         """Writes the pictures of `step.make_picture_fn` (flow colour-coded, the rest as they are)."""
         with self._writer.as_default(step=step):
             for key, value in pictures.items():
-                image = flow_to_color(value) if key == "flow" else tf.clip_by_value(value, 0.0, 1.0)
+                if key == "flow":
+                    # The same colour wheel as dfpnet-infer's pictures (OpenCV, BGR -> RGB).
+                    image = np.stack([visualize.flow_to_color(f)[..., ::-1] for f in value.numpy()]) / 255.0
+                else:
+                    image = tf.clip_by_value(value, 0.0, 1.0)
                 tf.summary.image(f"images/{key}", image, max_outputs=self._max_images)
 
     def flush(self):
