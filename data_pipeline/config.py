@@ -14,6 +14,8 @@ short strings so that they fit a flagfile line:
 import dataclasses
 from typing import Any, Dict, List, Tuple
 
+from dfpnet_tf.configs import check_known_keys
+
 _VALIDATE_MODES = ("header", "decode")
 
 
@@ -123,10 +125,7 @@ class DataConfig:
     @classmethod
     def from_dict(cls, values: Dict[str, Any]) -> "DataConfig":
         """Builds a config from `to_dict()` output; unknown keys raise `ValueError` listing the known ones."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown DataConfig keys {unknown}; known keys: {sorted(known)}")
+        check_known_keys(cls, values)
         return cls(**values)
 
     def camera_list(self) -> List[str]:

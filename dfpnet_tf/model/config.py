@@ -12,6 +12,8 @@ Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`
 import dataclasses
 from typing import Any, Dict, Tuple
 
+from dfpnet_tf.configs import check_known_keys
+
 NUM_LEVELS = 5  # paper section 4.3: "We use 5 pyramid levels".
 SIZE_MULTIPLE = 2**NUM_LEVELS  # H and W must halve cleanly five times.
 
@@ -114,8 +116,5 @@ class DFPNetConfig:
     @classmethod
     def from_dict(cls, values: Dict[str, Any]) -> "DFPNetConfig":
         """Inverse of `to_dict`; unknown keys raise a `ValueError` naming them."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown DFPNetConfig keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys(cls, values)
         return cls(**values)

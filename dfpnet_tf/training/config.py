@@ -14,6 +14,7 @@ import typing
 from typing import Any, Dict, Iterable, Tuple
 
 from dfpnet_tf import losses
+from dfpnet_tf.configs import check_known_keys
 
 CONFIG_FILE = "config.json"
 
@@ -98,10 +99,10 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, values: Dict[str, Any]) -> "TrainConfig":
         """Inverse of `to_dict`; unknown keys raise a `ValueError` naming them."""
-        _check_keys(cls, values)
+        check_known_keys(cls, values)
         values = dict(values)
         if "loss" in values:
-            _check_keys(losses.LossConfig, values["loss"])
+            check_known_keys(losses.LossConfig, values["loss"])
             values["loss"] = losses.LossConfig(**values["loss"])
         return cls(**values)
 
@@ -112,13 +113,6 @@ def _jsonable(value):
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
     return value
-
-
-def _check_keys(cls, values):
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} keys {unknown}; expected a subset of {sorted(known)}")
 
 
 def _parse_value(text: str, current: Any, field_type: Any, where: str) -> Any:
