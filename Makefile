@@ -1,5 +1,6 @@
 # Everything runs inside .venv, which the targets create and fill on first use.
-PYTHON ?= python3
+# The stack needs Python 3.9-3.11 (setup.py); prefer 3.11 where several are installed.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
