@@ -60,34 +60,36 @@ def main(argv):
     pair = tflite.synthetic_frame_pairs(1, FLAGS.height, FLAGS.width, seed=0)[0]
     inputs = {"image_t": tf.constant(pair[0]), "image_t1": tf.constant(pair[1])}
 
-    rows = []
     saved_ms = {}
-    for signature in serving.signatures:
+
+    def report(signature, runtime, ms, size=None, ops=None, variables=None):
+        # Printed as measured, so that a later crash (a TFLite kernel aborting, say) keeps the rows so far.
+        print(f"{signature:16s} {runtime:16s} {ms:10.1f} {ms / saved_ms['serving_default']:7.2f} "
+              f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "
+              f"{'' if ops is None else ops:>10} {'' if variables is None else variables:>10}", flush=True)
+
+    saved_size = _dir_size(model_dir)
+    print(f"\nSavedModel directory: {saved_size / 2**20:.2f} MiB (all four signatures, one copy of the weights)")
+    print(f"{'signature':16s} {'runtime':16s} {'median ms':>10s} {'x full':>7s} {'x SavedModel':>13s} "
+          f"{'size MiB':>9s} {'graph ops':>10s} {'variables':>10s}")
+    signatures = ["serving_default"] + [s for s in serving.signatures if s != "serving_default"]
+    for signature in signatures:
         function = serving.function(signature).get_concrete_function()
-        ops = len(function.graph.get_operations())
         call = functools.partial(loaded.signatures[signature], **inputs)
         saved_ms[signature] = _median_ms(call, FLAGS.repeats, FLAGS.warmup)
-        rows.append((signature, "SavedModel", saved_ms[signature], None, ops, len(function.variables)))
-    saved_size = _dir_size(model_dir)
+        report(signature, "SavedModel", saved_ms[signature], None, len(function.graph.get_operations()),
+               len(function.variables))
+    ratio = saved_ms["depth"] / saved_ms["serving_default"]
+    verdict = "met" if ratio <= 0.5 else "NOT met"
+    print(f"depth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {verdict})", flush=True)
 
     for mode in ["none"] + [q for q in FLAGS.quantize if q != "none"]:
-        for signature in serving.signatures:
+        for signature in signatures:
             flatbuffer = tflite.convert(serving, signature, FLAGS.height, FLAGS.width, mode)
             runner = tflite.load_tflite(flatbuffer, num_threads=FLAGS.threads)
             call = functools.partial(runner, image_t=pair[0], image_t1=pair[1])
             ms = _median_ms(call, FLAGS.repeats, FLAGS.warmup)
-            rows.append((signature, f"TFLite {'float32' if mode == 'none' else mode}", ms, len(flatbuffer), None, None))
-
-    print(f"\nSavedModel directory: {saved_size / 2**20:.2f} MiB (all four signatures, one copy of the weights)")
-    print(f"{'signature':16s} {'runtime':16s} {'median ms':>10s} {'x full':>7s} {'x SavedModel':>13s} "
-          f"{'size MiB':>9s} {'graph ops':>10s} {'variables':>10s}")
-    for signature, runtime, ms, size, ops, variables in rows:
-        print(f"{signature:16s} {runtime:16s} {ms:10.1f} {ms / saved_ms['serving_default']:7.2f} "
-              f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "
-              f"{'' if ops is None else ops:>10} {'' if variables is None else variables:>10}")
-    ratio = saved_ms["depth"] / saved_ms["serving_default"]
-    verdict = "met" if ratio <= 0.5 else "NOT met"
-    print(f"\ndepth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {verdict})")
+            report(signature, f"TFLite {'float32' if mode == 'none' else mode}", ms, len(flatbuffer))
 
 
 if __name__ == "__main__":
