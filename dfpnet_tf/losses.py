@@ -44,7 +44,7 @@ class LossConfig:
       lambda_sd: weight of smoothness once it is switched on (paper: 0 for the first half of the epochs,
         then 1); the training loop passes the scheduled value to `dfpnet_objective`.
       lambda_occ: weight of the occlusion head's cross-entropy (not in the paper, which leaves the occlusion
-        training open; see docs/notes/training.md).
+        training open; see docs/DESIGN.md).
       alpha, beta, epsilon: generalised Charbonnier constants, eq. 4 (paper: 0.45, 1, 1e-7).
       occlusion_alpha1, occlusion_alpha2: forward-backward consistency thresholds of the occlusion target,
         `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2` (UnFlow's 0.01, 0.5).
