@@ -146,6 +146,14 @@ def synthesize_view(source, depth, T, K):
     return synthesized, inside * tf.cast(z > 0.0, tf.float32)
 
 
+def _photometric(target, warped, weight, names, alpha, beta, epsilon):
+    """Eq. 1 and eq. 3 are the same penalty on different warps: Charbonnier (eq. 4), weighted mean -> [B]."""
+    target = _as_rank4(target, names[0])
+    warped = _as_rank4(warped, names[1])
+    weight = _as_rank4(weight, names[2], 1)
+    return masked_mean(charbonnier_penalty(target - warped, alpha, beta, epsilon), weight)
+
+
 def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7):
     """L_vs, eq. 1 with the Charbonnier penalty of eq. 4, mean over the valid pixels of each example.
 
@@ -158,10 +166,7 @@ def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilo
     Returns:
       [B] per-example loss.
     """
-    target = _as_rank4(target, "target")
-    synthesized = _as_rank4(synthesized, "synthesized")
-    valid = _as_rank4(valid, "valid", 1)
-    return masked_mean(charbonnier_penalty(target - synthesized, alpha, beta, epsilon), valid)
+    return _photometric(target, synthesized, valid, ("target", "synthesized", "valid"), alpha, beta, epsilon)
 
 
 def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7):
@@ -177,10 +182,7 @@ def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0
     Returns:
       [B] per-example loss.
     """
-    target = _as_rank4(target, "target")
-    reconstructed = _as_rank4(reconstructed, "reconstructed")
-    weight = _as_rank4(weight, "weight", 1)
-    return masked_mean(charbonnier_penalty(target - reconstructed, alpha, beta, epsilon), weight)
+    return _photometric(target, reconstructed, weight, ("target", "reconstructed", "weight"), alpha, beta, epsilon)
 
 
 def smoothness_loss(disparity, image):
