@@ -13,15 +13,30 @@ not needed, so the float32, dynamic-range and int8 models all run on the plain T
 Quantisation (`quantize`):
 - `none`: float32.
 - `dynamic`: dynamic-range, weights int8, activations float32 (no calibration data needed).
-- `int8`: weights and activations int8 (`TFLITE_BUILTINS_INT8`; every op has an int8 kernel), calibrated
-  on a representative set of synthetic textured frame pairs (`synthetic_frame_pairs`); the uint8 input
-  and float32 outputs of the signature are kept, so callers do not change.
+- `int8`: weights and activations int8 (`TFLITE_BUILTINS_INT8`), calibrated on a representative set of
+  synthetic textured frame pairs (`synthetic_frame_pairs`); the uint8 input and float32 outputs of the
+  signature are kept, so callers do not change. The converter keeps the ops that have no int8 kernel in
+  float32 between DEQUANTIZE / QUANTIZE pairs: GroupNormalization's DIV and SQUARE and the bilinear
+  sampling's FLOOR and CASTs; every convolution, dense layer, cost-volume product and gather is int8.
+
+The int8 abort (issue 8) and its repair (`repair_self_differences`): `sampling.warp_with_flow` replaces
+non-finite flow values (`tf.math.is_finite`), and the converter lowers `IsFinite(x)` to `Equal(Sub(x, x), 0)`.
+Calibration sees `x - x` in [0, 0] and gives it a scale of about 7.8e-9; TFLite's int8 SUB kernel needs
+`2 * max(s_x, s_x) / (2^20 * s_out) < 1` (`QuantizeMultiplierSmallerThanOneExp` in `sub::Prepare`, a
+`TFLITE_CHECK` that aborts the process without a message), so every model whose calibrated flow spans
+more than about 1 px (s_x > 4.1e-3) died in the interpreter's first allocate/invoke. Giving `x - x` the
+scale and zero point of `x` changes no value (0 is exact at any scale) and makes that multiplier 2^-19.
 """
 import os
+import signal
+import subprocess
+import sys
+import tempfile
 
 import cv2
 import numpy as np
 import tensorflow as tf
+from tensorflow.lite.tools import flatbuffer_utils
 
 from dfpnet_tf.export.savedmodel import INPUT_NAMES
 
@@ -124,7 +139,99 @@ def convert(serving, signature, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, quanti
 
         converter.representative_dataset = representative_dataset
         converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-    return converter.convert()
+    flatbuffer = converter.convert()
+    if quantize == "int8":
+        flatbuffer, _ = repair_self_differences(flatbuffer)
+        check_int8_sub_kernels(flatbuffer)
+    return flatbuffer
+
+
+# TFLite's general 8-bit SUB kernel (tensorflow/lite/kernels/sub.cc, PrepareGeneralSubOp) shifts its inputs
+# left by 20 bits and needs the output multiplier 2 * max(s1, s2) / (2^20 * s_out) in (0, 1); outside it,
+# QuantizeMultiplierSmallerThanOneExp aborts the process. ADD has the same formula but, measured on TF 2.15
+# (an ADD output scale shrunk to 1e-9 by hand), its kernel runs; SUB aborts (gdb backtrace:
+# sub::Prepare -> PrepareGeneralSubOp -> QuantizeMultiplierSmallerThanOneExp -> abort). TF issue #60815
+# reports the ADD case on TF 2.12; PR #61698 names SUB as affected too.
+_SUB_LEFT_SHIFT = 20
+_EIGHT_BIT = (flatbuffer_utils.schema_fb.TensorType.INT8, flatbuffer_utils.schema_fb.TensorType.UINT8)
+
+
+def _sub_operators(model):
+    """`(subgraph, operator)` of every SUB of a flatbuffer object model."""
+    for subgraph in model.subgraphs:
+        for operator in subgraph.operators:
+            if flatbuffer_utils.opcode_to_name(model, operator.opcodeIndex) == "SUB":
+                yield subgraph, operator
+
+
+def _scale(tensor):
+    quantization = tensor.quantization
+    if quantization is None or quantization.scale is None or len(quantization.scale) != 1:
+        return None
+    return float(quantization.scale[0])
+
+
+def repair_self_differences(flatbuffer):
+    """Gives every 8-bit `x - x` of a quantised model the scale and zero point of `x` (module docstring).
+
+    `x - x` is 0 for every `x`, and 0 is exact under any scale with any zero point in range, so no value
+    changes; only the SUB kernel's output multiplier does, from above 1 (abort) to 2^-19.
+
+    Args:
+      flatbuffer: `.tflite` model bytes.
+
+    Returns:
+      `(flatbuffer, count)`: the repaired model bytes (the input bytes unchanged when `count` is 0) and
+      the number of SUBs repaired.
+    """
+    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(flatbuffer))
+    count = 0
+    for subgraph, operator in _sub_operators(model):
+        if operator.inputs[0] != operator.inputs[1]:
+            continue
+        source = subgraph.tensors[operator.inputs[0]]
+        target = subgraph.tensors[operator.outputs[0]]
+        if target.type not in _EIGHT_BIT or _scale(source) is None:
+            continue
+        target.quantization.scale = list(source.quantization.scale)
+        target.quantization.zeroPoint = list(source.quantization.zeroPoint)
+        target.quantization.min = source.quantization.min
+        target.quantization.max = source.quantization.max
+        count += 1
+    if not count:
+        return flatbuffer, 0
+    return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), count
+
+
+def check_int8_sub_kernels(flatbuffer):
+    """Raises, at conversion time, for an 8-bit SUB whose quantisation would abort the TFLite interpreter.
+
+    Args:
+      flatbuffer: `.tflite` model bytes.
+
+    Raises:
+      ValueError: naming every offending SUB's output tensor, its scales and its output multiplier.
+    """
+    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(flatbuffer))
+    bad = []
+    for subgraph, operator in _sub_operators(model):
+        output = subgraph.tensors[operator.outputs[0]]
+        if output.type not in _EIGHT_BIT:
+            continue
+        scales = [_scale(subgraph.tensors[i]) for i in list(operator.inputs) + list(operator.outputs)]
+        if any(s is None for s in scales):
+            bad.append(f"{output.name.decode()} (no per-tensor scale: {scales})")
+            continue
+        s1, s2, s_out = scales
+        multiplier = 2.0 * max(s1, s2) / ((1 << _SUB_LEFT_SHIFT) * s_out) if s_out > 0 else float("inf")
+        if not (s1 > 0 and s2 > 0 and 0.0 < multiplier < 1.0):
+            bad.append(f"{output.name.decode()} (input scales {s1:.3g}, {s2:.3g}, output scale {s_out:.3g}: "
+                       f"output multiplier {multiplier:.3g})")
+    if bad:
+        raise ValueError(
+            f"{len(bad)} int8 SUB op(s) have a quantisation TFLite's SUB kernel aborts on (it needs "
+            f"2 * max(input scales) / (2^{_SUB_LEFT_SHIFT} * output scale) in (0, 1)): " + "; ".join(bad)
+        )
 
 
 def tflite_filename(signature, quantize="none"):
@@ -234,3 +341,77 @@ def check_against_saved_model(saved_model, tflite_model, signature, quantize="no
                 report[name] = {**stats, "statistic": statistic, "bound": bound, "value": stats[statistic]}
     ok = all(entry["value"] <= entry["bound"] for entry in report.values())
     return ok, report
+
+
+def _run_saved_inputs(model_path, inputs_path, outputs_path, num_threads):
+    """The child side of `run_in_subprocess`: runs every pair of an `.npz` and saves the outputs."""
+    runner = load_tflite(model_path, num_threads)
+    with np.load(inputs_path) as inputs:
+        frames_t, frames_t1 = inputs[INPUT_NAMES[0]], inputs[INPUT_NAMES[1]]
+    results = {}
+    for index in range(frames_t.shape[0]):
+        outputs = runner(**{INPUT_NAMES[0]: frames_t[index], INPUT_NAMES[1]: frames_t1[index]})
+        for name, value in outputs.items():
+            results[f"{index}/{name}"] = value
+    np.savez(outputs_path, **results)
+
+
+def _describe_exit(returncode):
+    if returncode < 0:
+        try:
+            return f"signal {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"signal {-returncode}"
+    return f"exit code {returncode}"
+
+
+def run_in_subprocess(tflite_model, pairs, num_threads=None, timeout=1200):
+    """Runs a TFLite model on frame pairs in a child Python process, so a kernel abort cannot kill the caller.
+
+    A TFLite kernel that fails a `TFLITE_CHECK` aborts the whole process (no Python exception); run in a
+    child, the abort becomes a `RuntimeError` here that names the signal and the child's last stderr lines.
+
+    Args:
+      tflite_model: path or bytes of a `.tflite` with inputs `image_t`, `image_t1`.
+      pairs: `(image_t, image_t1)` uint8 `[1, H, W, 3]` at the model's input size.
+      num_threads: interpreter threads (None = TFLite's default).
+      timeout: seconds before the child is killed (`subprocess.TimeoutExpired`).
+
+    Returns:
+      One `{output name: array}` per pair, in order.
+
+    Raises:
+      RuntimeError: the child died (abort, segfault) or failed.
+    """
+    if not pairs:
+        raise ValueError("run_in_subprocess needs at least one (image_t, image_t1) pair; received none")
+    with tempfile.TemporaryDirectory(prefix="dfpnet_tflite_") as tmp:
+        if isinstance(tflite_model, (bytes, bytearray)):
+            model_path = os.path.join(tmp, "model.tflite")
+            with open(model_path, "wb") as f:
+                f.write(bytes(tflite_model))
+        else:
+            if not os.path.isfile(tflite_model):
+                raise FileNotFoundError(f"no TFLite model at {tflite_model!r}")
+            model_path = tflite_model
+        inputs_path = os.path.join(tmp, "inputs.npz")
+        outputs_path = os.path.join(tmp, "outputs.npz")
+        np.savez(inputs_path, **{INPUT_NAMES[0]: np.stack([p[0] for p in pairs]),
+                                 INPUT_NAMES[1]: np.stack([p[1] for p in pairs])})
+        code = ("import sys; from dfpnet_tf.export.tflite import _run_saved_inputs; "
+                "_run_saved_inputs(sys.argv[1], sys.argv[2], sys.argv[3], "
+                "None if sys.argv[4] == 'None' else int(sys.argv[4]))")
+        command = [sys.executable, "-c", code, model_path, inputs_path, outputs_path, str(num_threads)]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, check=False)
+        if result.returncode != 0 or not os.path.isfile(outputs_path):
+            tail = "\n".join(result.stderr.strip().splitlines()[-15:])
+            raise RuntimeError(
+                f"the TFLite interpreter process running {os.path.basename(model_path)} died with "
+                f"{_describe_exit(result.returncode)}; its last stderr lines:\n{tail}"
+            )
+        with np.load(outputs_path) as saved:
+            outputs = [{} for _ in pairs]
+            for key in saved.files:
+                index, name = key.split("/", 1)
+                outputs[int(index)][name] = saved[key]
+    return outputs
