@@ -3,17 +3,23 @@
 Writes a KITTI-raw-layout dataset of textured 375x1242 frames (the KITTI camera size) with OpenCV into a
 temporary directory, then times `build_dataset` (batch 8, 192x608 by default) with full augmentation,
 without augmentation, and with the in-memory cache. Prints the median pairs/s over repeated timed runs.
+The reference convolution of benchmarks/common.py is timed before each setting, for the ratios.
 
-    .venv/bin/python benchmarks/bench_data.py [--frames=48] [--batches=12] [--repeats=3]
+    .venv/bin/python benchmarks/bench_data.py [--frames=48] [--batches=12] [--repeats=3] [--json_out=PATH]
 """
 import os
+import shutil
 import statistics
 import tempfile
 import time
 
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
 import cv2
 import numpy as np
 from absl import app, flags
+
+import common
 
 flags.DEFINE_integer("frames", 48, "Frames written per drive (two drives).")
 flags.DEFINE_integer("batches", 12, "Batches timed per run.")
@@ -21,7 +27,9 @@ flags.DEFINE_integer("repeats", 3, "Timed runs per setting (the median is report
 flags.DEFINE_integer("batch_size", 8, "Batch size.")
 flags.DEFINE_integer("height", 192, "Training height.")
 flags.DEFINE_integer("width", 608, "Training width.")
-flags.DEFINE_string("out_dir", "", "Where to write the PNGs (default: a temporary directory).")
+flags.DEFINE_string("out_dir", "", "Where to write the PNGs (default: a temporary directory, removed at the end).")
+flags.DEFINE_integer("reference_repeats", 5, "Timed calls of the reference convolution before each setting.")
+flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
 FLAGS = flags.FLAGS
 
 _SOURCE_HW = (375, 1242)
@@ -65,26 +73,39 @@ def _time(config, batch_size, batches, repeats):
 
 def main(argv):
     del argv
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     from data_pipeline import DataConfig
 
+    settings = {"source_frames": f"2 drives x {FLAGS.frames} PNG frames of {_SOURCE_HW[0]}x{_SOURCE_HW[1]}",
+                "height": FLAGS.height, "width": FLAGS.width, "batch_size": FLAGS.batch_size,
+                "batches_per_run": FLAGS.batches, "repeats": FLAGS.repeats, "warmup_batches": 3}
+    result = common.ResultFile(FLAGS.json_out, "data", settings)
     root = FLAGS.out_dir or tempfile.mkdtemp(prefix="bench_data_")
-    _write_dataset(root, FLAGS.frames)
-    png_bytes = np.mean([os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(root) for f in fs
-                         if f.endswith(".png")])
-    print(f"dataset: {root}, 2 drives x {FLAGS.frames} frames of {_SOURCE_HW[0]}x{_SOURCE_HW[1]}, "
-          f"mean PNG {png_bytes / 1e6:.2f} MB; output {FLAGS.height}x{FLAGS.width}, batch {FLAGS.batch_size}, "
-          f"{os.cpu_count()} CPUs")
-    settings = {
-        "full augmentation (photometric, flip, rotation)": dict(augment=True),
-        "no augmentation (decode + resize + gray)": dict(augment=False),
-        "full augmentation, cache=True": dict(augment=True, cache=True),
-    }
-    for label, overrides in settings.items():
-        config = DataConfig(dataset="kitti_raw", data_dir=root, height=FLAGS.height, width=FLAGS.width,
-                            skip_static=False, **overrides)
-        median, rates = _time(config, FLAGS.batch_size, FLAGS.batches, FLAGS.repeats)
-        print(f"{label:52s} median {median:7.1f} pairs/s   runs {[round(r, 1) for r in rates]}")
+    try:
+        _write_dataset(root, FLAGS.frames)
+        png_bytes = np.mean([os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(root) for f in fs
+                             if f.endswith(".png")])
+        print(f"dataset: {root}, 2 drives x {FLAGS.frames} frames of {_SOURCE_HW[0]}x{_SOURCE_HW[1]}, "
+              f"mean PNG {png_bytes / 1e6:.2f} MB; output {FLAGS.height}x{FLAGS.width}, batch {FLAGS.batch_size}, "
+              f"{os.cpu_count()} CPUs", flush=True)
+        result.detail("mean_png_mb", round(png_bytes / 1e6, 3))
+        conv = common.ReferenceConv()
+        table = {
+            "full augmentation (photometric, flip, rotation)": dict(augment=True),
+            "no augmentation (decode + resize + gray)": dict(augment=False),
+            "full augmentation, cache=True": dict(augment=True, cache=True),
+        }
+        for label, overrides in table.items():
+            reference = result.add_reference(conv.measure(FLAGS.reference_repeats, label=f"before: {label}"))
+            config = DataConfig(dataset="kitti_raw", data_dir=root, height=FLAGS.height, width=FLAGS.width,
+                                skip_static=False, **overrides)
+            median, rates = _time(config, FLAGS.batch_size, FLAGS.batches, FLAGS.repeats)
+            print(f"{label:52s} median {median:7.1f} pairs/s   runs {[round(r, 1) for r in rates]}", flush=True)
+            result.add(common.figure(f"input pipeline pairs/s, {label}", median, "pairs/s", "rate",
+                                     dict(settings, **overrides), reference, runs=[round(r, 2) for r in rates]))
+        result.finish()
+    finally:
+        if not FLAGS.out_dir:
+            shutil.rmtree(root, ignore_errors=True)
 
 
 if __name__ == "__main__":

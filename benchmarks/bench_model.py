@@ -1,22 +1,28 @@
 """Forward latency of DFPNet at batch 1, and its achieved GFLOP/s against one large 3x3 convolution.
 
-The reference is the GFLOP/s of a single large 3x3 convolution (float32, oneDNN) measured in the same
-process, the machine's practical ceiling for convolution-dominated networks (REFERENCE.md section 1:
-about 380 GFLOP/s on two cores). The model's FLOPs come from `dfpnet_tf.model.stats.count_flops`
-(graph-based count that includes cost volumes, warps and normalisation). Both are timed as compiled
-`tf.function`s, after warm-up, in interleaved rounds; the fraction is the median over rounds of the
-per-round ratio, which is robust to other processes slowing the machine down for a while.
+The reference is the GFLOP/s of the large 3x3 convolution of benchmarks/common.py (float32, oneDNN)
+measured in the same process, the machine's practical ceiling for convolution-dominated networks
+(REFERENCE.md section 1: about 380 GFLOP/s on two cores). The model's FLOPs come from
+`dfpnet_tf.model.stats.count_flops` (graph-based count that includes cost volumes, warps and normalisation).
+Both are timed as compiled `tf.function`s, after warm-up, in interleaved rounds; every ratio (latency in
+reference calls, fraction of the reference GFLOP/s) is the median over rounds of the per-round ratio, which
+is robust to other processes slowing the machine down for a while.
 
-    python benchmarks/bench_model.py --height=192 --width=608 --rounds=15
+    python benchmarks/bench_model.py --height=192 --width=608 --rounds=15 [--model_preset=tiny]
+        [--json_out=PATH]
 """
 import dataclasses
 import json
+import os
 import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags
 import numpy as np
 import tensorflow as tf
 
+import common
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, select_heads
 from dfpnet_tf.model.stats import count_flops
 
@@ -27,9 +33,8 @@ flags.DEFINE_integer("batch", 1, "Batch size of the model forward pass.")
 flags.DEFINE_integer("rounds", 15, "Timed rounds; each round times every variant and the reference once.")
 flags.DEFINE_integer("warmup", 3, "Untimed calls of each function before timing.")
 flags.DEFINE_bool("heads_alone", True, "Also time the depth-only, flow-only and pose-only sub-models.")
-
-# One large 3x3 convolution, [4, 96, 304, 128] -> 128 channels: about 34 GFLOPs per call.
-_REF_SHAPE = (4, 96, 304, 128)
+flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration (DFPNetConfig() or .tiny()).")
+flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
 
 
 def _block(out):
@@ -44,37 +49,45 @@ def _timed(fn):
 
 def main(argv):
     del argv
+    settings = {"model": FLAGS.model_preset, "input_shape": [FLAGS.batch, FLAGS.height, FLAGS.width, 2],
+                "rounds": FLAGS.rounds, "warmup": FLAGS.warmup, "training": False}
+    result = common.ResultFile(FLAGS.json_out, "model", settings)
     tf.keras.utils.set_random_seed(0)
-    n, h, w, c = _REF_SHAPE
-    ref_x = tf.random.uniform(_REF_SHAPE)
-    ref_kernel = tf.random.uniform([3, 3, c, c])
-    functions = {"reference_conv": tf.function(lambda: tf.nn.conv2d(ref_x, ref_kernel, 1, "SAME"), autograph=False)}
-    flops = {"reference_conv": 2 * n * h * w * c * 3 * 3 * c}
+    reference = common.ReferenceConv()
+    functions = {"reference_conv": reference.time_call}
+    flops = {"reference_conv": reference.flops}
 
-    model = build_dfpnet(DFPNetConfig())
+    config = DFPNetConfig.tiny() if FLAGS.model_preset == "tiny" else DFPNetConfig()
+    model = build_dfpnet(config)
     x = tf.random.uniform([FLAGS.batch, FLAGS.height, FLAGS.width, 2])
     variants = {"full": model}
     # The same weights with plain-TF cost volumes (what training calls run): the XLA speed-up in context.
-    plain = build_dfpnet(dataclasses.replace(DFPNetConfig(), xla_cost_volume=False))
+    plain = build_dfpnet(dataclasses.replace(config, xla_cost_volume=False))
     plain.set_weights(model.get_weights())
     variants["full_plain_cost_volume"] = plain
     if FLAGS.heads_alone:
         variants.update({head: select_heads(model, (head,)) for head in ("depth", "flow", "pose")})
     for name, variant in variants.items():
-        functions[name] = tf.function(lambda v=variant: v(x, training=False), autograph=False)
+        fn = tf.function(lambda v=variant: v(x, training=False), autograph=False)
+        functions[name] = lambda fn=fn: _timed(fn)
         flops[name] = count_flops(variant, FLAGS.height, FLAGS.width, FLAGS.batch)["total"]
+    print(f"model={FLAGS.model_preset} params={model.count_params()} input={settings['input_shape']}: "
+          f"{len(variants)} variants, {FLAGS.rounds} rounds", flush=True)
 
     for fn in functions.values():
         for _ in range(FLAGS.warmup):
-            _block(fn())
+            fn()
     # Interleaved rounds: the machine is shared, so each round's ratio compares the model with the
     # reference measured moments apart, and the median over rounds discards the disturbed ones.
     seconds = {name: [] for name in functions}
-    for _ in range(FLAGS.rounds):
+    for round_index in range(FLAGS.rounds):
         for name, fn in functions.items():
-            seconds[name].append(_timed(fn))
+            seconds[name].append(fn())
+        print(f"round {round_index + 1}/{FLAGS.rounds}: full {1e3 * seconds['full'][-1]:.1f} ms, "
+              f"reference {1e3 * seconds['reference_conv'][-1]:.1f} ms", flush=True)
     ref = np.asarray(seconds["reference_conv"])
-    results = {"input_shape": [FLAGS.batch, FLAGS.height, FLAGS.width, 2], "rounds": FLAGS.rounds}
+    ref_entry = result.add_reference(common.reference_from_times(list(ref), "interleaved with the model rounds"))
+    results = {"input_shape": settings["input_shape"], "rounds": FLAGS.rounds, "model": FLAGS.model_preset}
     for name, times in seconds.items():
         times = np.asarray(times)
         entry = {
@@ -86,7 +99,16 @@ def main(argv):
             # Per round: (model GFLOP/s) / (reference GFLOP/s) = (F_m / t_m) / (F_r / t_r).
             ratios = (flops[name] / times) / (flops["reference_conv"] / ref)
             entry["fraction_of_reference"] = float(np.median(ratios))
+            entry["latency_in_reference_calls"] = float(np.median(times / ref))
+            result.add(common.figure(f"forward latency, {name}", entry["median_ms"], "ms", "time", settings,
+                                     ref_entry, ratio=entry["latency_in_reference_calls"],
+                                     times_ms=[round(1e3 * t, 2) for t in times]))
+            result.add(common.figure(f"achieved GFLOP/s, {name}", entry["gflop_per_s"], "GFLOP/s", "gflops",
+                                     settings, ref_entry, ratio=entry["fraction_of_reference"],
+                                     gflop=entry["gflops"]))
         results[name] = entry
+    result.detail("variants", results)
+    result.finish()
     print(json.dumps(results, indent=2))
 
 

@@ -5,9 +5,11 @@ all-reduce, Adam) under the default MirroredStrategy on random in-memory pairs, 
 16 and 192x608 (flags change them). FLOPs are counted from the traced gradient graph of one step with
 static shapes: every Conv2D / Conv2DBackpropInput / Conv2DBackpropFilter / MatMul / BatchMatMul, at
 2 * multiply-adds (elementwise work, sampling and the optimizer are left out, so the figure is a lower
-bound). The reference is one large 3x3 convolution timed in the same process.
+bound). The reference is the large 3x3 convolution of benchmarks/common.py, timed in the same process
+before and after the timed steps (its pooled median gives the ratios).
 
     python benchmarks/bench_train.py --batch=16 --height=192 --width=608 --steps=5 [--micro_batches=2]
+        [--json_out=PATH]
 
 Prints one JSON line with the medians and the ratios.
 """
@@ -23,6 +25,7 @@ import numpy as np
 import tensorflow as tf
 from absl import app, flags
 
+import common
 from dfpnet_tf import losses
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
 from dfpnet_tf.training import step as step_lib
@@ -34,7 +37,8 @@ flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
 flags.DEFINE_integer("steps", 5, "Timed steps (after 2 warm-up steps).")
 flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration.")
 flags.DEFINE_integer("micro_batches", 1, "Gradient-accumulation slices per step (TrainConfig.micro_batches).")
-flags.DEFINE_integer("reference_repeats", 5, "Timed repeats of the reference convolution.")
+flags.DEFINE_integer("reference_repeats", 5, "Timed calls of the reference convolution, before and after the steps.")
+flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
 
 _CONV_OPS = ("Conv2D", "Conv2DBackpropInput", "Conv2DBackpropFilter")
 
@@ -84,24 +88,13 @@ def count_step_flops(model, loss_config, batch, height, width):
     return flops, counts
 
 
-def reference_conv_gflops(repeats):
-    """GFLOP/s of one large 3x3 convolution ([8, 96, 304, 128] -> 128 channels, float32)."""
-    x = tf.random.uniform([8, 96, 304, 128])
-    w = tf.random.uniform([3, 3, 128, 128])
-    conv = tf.function(lambda x, w: tf.nn.conv2d(x, w, 1, "SAME"))
-    conv(x, w).numpy()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        conv(x, w).numpy()
-        times.append(time.perf_counter() - t0)
-    flops = 2 * 8 * 96 * 304 * 3 * 3 * 128 * 128
-    return flops / statistics.median(times) / 1e9
-
-
 def main(argv):
     del argv
     batch, height, width = FLAGS.batch, FLAGS.height, FLAGS.width
+    settings = {"model": FLAGS.model_preset, "batch": batch, "micro_batches": FLAGS.micro_batches,
+                "height": height, "width": width, "warmup_steps": 2, "timed_steps": FLAGS.steps,
+                "strategy": "MirroredStrategy (default devices)", "data": "random in-memory pairs"}
+    result = common.ResultFile(FLAGS.json_out, "train", settings)
     model_config = DFPNetConfig.tiny() if FLAGS.model_preset == "tiny" else DFPNetConfig()
     loss_config = losses.LossConfig()
     strategy = tf.distribute.MirroredStrategy()
@@ -119,25 +112,45 @@ def main(argv):
     step_fn = step_lib.make_distributed_step(strategy, model, optimizer, loss_config, batch,
                                              micro_batches=FLAGS.micro_batches)
     lambda_sd = tf.constant(1.0)
+    # Built before the steps so that its tensors (about 0.1 GiB) are part of the peak RSS either way.
+    conv = common.ReferenceConv()
+    references = [result.add_reference(conv.measure(FLAGS.reference_repeats, label="before the steps"))]
 
     t0 = time.perf_counter()
     step_fn(iterator, lambda_sd)["loss"].numpy()
     first_step = time.perf_counter() - t0
+    print(f"warm-up step 1 (trace + run): {first_step:.1f} s", flush=True)
+    t0 = time.perf_counter()
     step_fn(iterator, lambda_sd)["loss"].numpy()
+    print(f"warm-up step 2: {time.perf_counter() - t0:.1f} s", flush=True)
     times = []
-    for _ in range(FLAGS.steps):
+    for index in range(FLAGS.steps):
         t0 = time.perf_counter()
         step_fn(iterator, lambda_sd)["loss"].numpy()
         times.append(time.perf_counter() - t0)
+        print(f"timed step {index + 1}/{FLAGS.steps}: {times[-1]:.2f} s", flush=True)
     step_time = statistics.median(times)
     peak_rss_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+    references.append(result.add_reference(conv.measure(FLAGS.reference_repeats, label="after the steps")))
+    reference = common.pooled_reference(references, "pooled, before and after the steps")
 
     flops, counts = count_step_flops(model, loss_config, batch, height, width)
     achieved = flops / step_time / 1e9
-    reference = reference_conv_gflops(FLAGS.reference_repeats)
+    params = int(sum(np.prod(v.shape) for v in model.trainable_variables))
+    settings["params"] = params
+    result.add(common.figure("training step time (median)", step_time, "s", "time", settings, reference,
+                             step_times_s=[round(t, 3) for t in times], first_step_s=round(first_step, 2)))
+    result.add(common.figure("training pairs/s", batch / step_time, "pairs/s", "rate", settings, reference))
+    result.add(common.figure("training frames/s (network inputs: 2 passes per pair)", 2 * batch / step_time,
+                             "frames/s", "rate", settings, reference))
+    result.add(common.figure("training achieved GFLOP/s (dense ops, lower bound)", achieved, "GFLOP/s", "gflops",
+                             settings, reference, step_gflop=round(flops / 1e9, 2)))
+    result.add(common.figure("training peak RSS", peak_rss_gib, "GiB", "memory", settings))
+    result.detail("dense_op_counts", counts)
+    result.finish()
     print(json.dumps({
         "batch": batch, "micro_batches": FLAGS.micro_batches, "height": height, "width": width, "model": FLAGS.model_preset,
-        "params": int(sum(np.prod(v.shape) for v in model.trainable_variables)),
+        "params": params,
         "first_step_s (trace + run)": round(first_step, 2),
         "step_times_s": [round(t, 3) for t in times],
         "median_step_s": round(step_time, 3),
@@ -147,8 +160,8 @@ def main(argv):
         "step_gflop": round(flops / 1e9, 1),
         "dense_op_counts": counts,
         "achieved_gflops": round(achieved, 1),
-        "reference_conv_gflops": round(reference, 1),
-        "ratio_to_reference": round(achieved / reference, 3),
+        "reference_conv_gflops": round(reference["gflop_per_s"], 1),
+        "ratio_to_reference": round(achieved / reference["gflop_per_s"], 3),
     }))
 
 
