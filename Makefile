@@ -25,5 +25,11 @@ test-fast: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m dfpnet_tf.demo --out=$(DEMO_DIR)
 
+# Every benchmark, one after another in one process tree (benchmarks/run_all.py): a progress line per
+# stage, one JSON with every figure, its settings and its ratio to the reference convolution. Training is
+# measured at a reduced batch so that the whole run fits 15 minutes on 2 cores (docs/RESULTS.md).
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run_all.py --out=bench_out/bench.json
+
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info

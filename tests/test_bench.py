@@ -1,0 +1,204 @@
+"""Tests of `make bench` (benchmarks/run_all.py) and the figures of benchmarks/common.py.
+
+The fast tests run run_all's real process machinery on small fake benchmarks (plain Python, no
+TensorFlow): a benchmark that succeeds, one that fails after writing a figure, one that writes nothing,
+one that outlives the budget. The slow test runs every real benchmark through run_all at the `smoke`
+preset's tiny sizes.
+"""
+import json
+import os
+import re
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+BENCH_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+sys.path.insert(0, BENCH_DIR)
+
+import common  # noqa: E402  (benchmarks/ is not a package: its scripts import each other as siblings)
+import run_all  # noqa: E402
+
+_REFERENCE = common.reference_from_times([0.5, 0.4, 0.6], "test")  # median 0.5 s: 68.85 GFLOP/s
+
+
+def _fake_benchmark(tmp_path, name, body):
+    """A benchmark script that builds a ResultFile like the real ones, then runs `body`."""
+    path = tmp_path / f"{name}.py"
+    path.write_text(textwrap.dedent(f"""\
+        import sys
+        sys.path.insert(0, {BENCH_DIR!r})
+        import common
+        json_out = sys.argv[-1].split("=", 1)[1]
+        result = common.ResultFile(json_out, {name!r}, {{"size": 3}})
+        reference = result.add_reference(common.reference_from_times([0.25, 0.25], "fake"))
+        """) + textwrap.dedent(body))
+    return run_all.Stage(name, str(path), (), f"fake benchmark {name}")
+
+
+def test_figure_ratios_follow_their_definitions():
+    settings = {"batch": 4}
+    time_fig = common.figure("latency", 250.0, "ms", "time", settings, _REFERENCE)
+    assert time_fig["ratio"] == pytest.approx(0.5)  # 0.25 s in reference calls of 0.5 s
+    assert time_fig["settings"] == settings and time_fig["reference"]["median_s"] == pytest.approx(0.5)
+    assert common.figure("step", 2.0, "s", "time", settings, _REFERENCE)["ratio"] == pytest.approx(4.0)
+    assert common.figure("pairs", 30.0, "pairs/s", "rate", settings, _REFERENCE)["ratio"] == pytest.approx(15.0)
+    gflops = common.figure("gf", _REFERENCE["gflop_per_s"] / 4, "GFLOP/s", "gflops", settings, _REFERENCE)
+    assert gflops["ratio"] == pytest.approx(0.25)
+    total = common.memory_total_bytes()
+    memory = common.figure("rss", 1.0, "GiB", "memory", settings)
+    assert memory["ratio"] == pytest.approx(2**30 / total)
+    size = common.figure("file", 3.0, "MiB", "size", settings, ratio=0.1, ratio_of="the directory")
+    assert size["ratio"] == 0.1 and "the directory" in size["ratio_definition"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (("x", 1.0, "ms", "speed", {}, _REFERENCE), "kind 'speed'"),
+    (("x", 1.0, "min", "time", {}, _REFERENCE), "unit 'min'"),
+    (("x", 1.0, "pairs", "rate", {}, _REFERENCE), "unit 'pairs'"),
+    (("x", 1.0, "TFLOP/s", "gflops", {}, _REFERENCE), "unit 'TFLOP/s'"),
+    (("x", 1.0, "ms", "time", {}), "needs a reference"),
+    (("x", 1.0, "MiB", "size", {}), "explicit ratio"),
+])
+def test_figure_rejects_bad_input(args, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        common.figure(*args)
+
+
+def test_reference_needs_a_timed_call():
+    with pytest.raises(ValueError, match="at least one"):
+        common.reference_from_times([])
+
+
+def test_select_stages():
+    stages = run_all.PRESETS["default"]
+    picked = run_all.select_stages(stages, ["train", "model"], ["train:--steps=5"])
+    assert [s.name for s in picked] == ["model", "train"]  # preset order, not the order asked
+    assert picked[1].args[-1] == "--steps=5" and "--steps=5" not in picked[0].args
+    with pytest.raises(ValueError, match=r"unknown stage\(s\) \['nope'\]"):
+        run_all.select_stages(stages, ["nope"])
+    with pytest.raises(ValueError, match="not of the form"):
+        run_all.select_stages(stages, (), ["train--steps=5"])
+    with pytest.raises(ValueError, match="unknown stage 'nope'"):
+        run_all.select_stages(stages, (), ["nope:--steps=5"])
+
+
+@pytest.mark.parametrize("preset", sorted(run_all.PRESETS))
+def test_preset_flags_exist_in_their_scripts(preset):
+    """Every flag a preset passes is defined by its script (absl would abort the stage otherwise)."""
+    for stage in run_all.PRESETS[preset]:
+        with open(stage.script) as f:
+            source = f.read()
+        defined = set(re.findall(r'flags\.DEFINE_\w+\(\s*"(\w+)"', source)) | {"json_out"}
+        assert "json_out" in re.findall(r'flags\.DEFINE_\w+\(\s*"(\w+)"', source), stage.script
+        for arg in stage.args:
+            name = arg[2:].split("=", 1)[0]
+            if name.startswith("no") and name[2:] in defined:
+                name = name[2:]
+            assert name in defined, f"{preset}/{stage.name}: {arg} is not a flag of {stage.script}"
+
+
+def test_run_keeps_figures_of_failed_stages_and_fails_at_the_end(tmp_path, capsys):
+    ok = _fake_benchmark(tmp_path, "ok", """\
+        print("measuring", flush=True)
+        result.add(common.figure("latency", 100.0, "ms", "time", {"size": 3}, reference))
+        result.finish()
+        """)
+    crash = _fake_benchmark(tmp_path, "crash", """\
+        result.add(common.figure("rate", 8.0, "pairs/s", "rate", {"size": 3}, reference))
+        print("about to fail", file=sys.stderr, flush=True)
+        sys.exit(3)
+        """)
+    (tmp_path / "silent.py").write_text("print('nothing measured')\n")
+    silent = run_all.Stage("silent", str(tmp_path / "silent.py"), (), "exits 0 without writing its JSON")
+    after = _fake_benchmark(tmp_path, "after", "result.finish()\n")
+    out = tmp_path / "out" / "bench.json"
+    report, status = run_all.run([ok, crash, silent, after], str(out), budget_s=120, heartbeat_s=1000)
+
+    assert status == 1 and not report["ok"] and report["complete"] and report["within_budget"]
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report))
+    assert [s["name"] for s in report["stages"]] == ["ok", "crash", "silent", "after"]  # carried on
+    errors = {e["stage"]: e["error"] for e in report["errors"]}
+    assert set(errors) == {"crash", "silent"}
+    assert errors["crash"].startswith("exit code 3; its JSON is incomplete") and "about to fail" in errors["crash"]
+    assert errors["silent"].startswith("wrote no JSON")
+    figures = {(f["benchmark"], f["name"]): f for f in report["figures"]}
+    assert set(figures) == {("ok", "latency"), ("crash", "rate")}
+    assert figures[("ok", "latency")]["ratio"] == pytest.approx(0.4)  # 0.1 s / 0.25 s
+    assert figures[("crash", "rate")]["ratio"] == pytest.approx(2.0)  # 8 pairs/s * 0.25 s
+    assert all(f["settings"] == {"size": 3} for f in figures.values())
+    assert report["machine"]["cpu_count"] == os.cpu_count() and len(report["machine"]["load_average_1_5_15"]) == 3
+    assert len(report["reference_convolution"]["measurements"]) == 3  # ok, crash, after
+    ok_stage = report["stages"][0]
+    assert ok_stage["returncode"] == 0 and ok_stage["error"] is None and ok_stage["peak_rss_gib"] > 0
+    assert "measuring" in open(ok_stage["log"]).read()
+    assert "ok| measuring" in capsys.readouterr().out
+
+
+def test_budget_stops_a_stage_and_its_workers_and_skips_the_rest(tmp_path):
+    pid_file = tmp_path / "worker.pid"
+    slow = _fake_benchmark(tmp_path, "slow", f"""\
+        import subprocess, time
+        worker = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        open({str(pid_file)!r}, "w").write(str(worker.pid))
+        result.add(common.figure("first", 1.0, "s", "time", {{"size": 3}}, reference))
+        time.sleep(120)
+        """)
+    never = _fake_benchmark(tmp_path, "never", "result.finish()\n")
+    start = time.monotonic()
+    report, status = run_all.run([slow, never], str(tmp_path / "bench.json"), budget_s=3, heartbeat_s=1000,
+                                 echo=False)
+    assert time.monotonic() - start < 30
+    assert status == 1 and not report["ok"]
+    slow_stage, never_stage = report["stages"]
+    assert slow_stage["timed_out"] and slow_stage["error"].startswith("stopped: still running")
+    assert never_stage["error"].startswith("not run: the budget of 3 s")
+    assert [f["name"] for f in report["figures"]] == ["first"]  # written before the stop, kept
+    worker = int(pid_file.read_text())
+    for _ in range(50):  # the stopped worker is reaped by init; give it a moment
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            break
+        with open(f"/proc/{worker}/stat") as f:
+            if f.read().split(") ")[1].startswith("Z"):
+                break
+        time.sleep(0.1)
+    else:
+        pytest.fail(f"worker {worker} of the stopped stage is still running")
+
+
+def test_list_prints_the_stages_without_running_them():
+    out = subprocess.run([sys.executable, os.path.join(BENCH_DIR, "run_all.py"), "--list"], capture_output=True,
+                         text=True, timeout=60, check=True).stdout
+    for stage in run_all.PRESETS["default"]:
+        assert stage.name in out and os.path.basename(stage.script) in out
+    assert "--batch=4" in out and "--micro_batches=2" in out
+
+
+@pytest.mark.slow
+def test_smoke_preset_runs_every_benchmark(tmp_path):
+    """Every real benchmark at tiny sizes through run_all: one JSON, every figure with ratio and settings."""
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, os.path.join(BENCH_DIR, "run_all.py"), "--preset=smoke", f"--out={out}",
+                           "--budget_s=1200"], capture_output=True, text=True, timeout=1500)
+    report = json.loads(out.read_text())
+    assert proc.returncode == 0, (report["errors"], proc.stdout[-3000:])
+    assert report["ok"] and not report["errors"]
+    names = [stage.name for stage in run_all.PRESETS["smoke"]]
+    assert [s["name"] for s in report["stages"]] == names
+    by_stage = {}
+    for entry in report["figures"]:
+        by_stage.setdefault(entry["benchmark"], []).append(entry)
+        assert entry["ratio"] is not None and entry["ratio"] > 0, entry
+        assert entry["settings"], entry
+    assert set(by_stage) == set(names)
+    train = {f["name"]: f for f in by_stage["train"]}
+    assert train["training peak RSS"]["settings"]["batch"] == 2
+    assert {"training step time (median)", "training pairs/s"} <= set(train)
+    export = [f["settings"]["signature"] for f in by_stage["export"] if f["kind"] == "time"]
+    assert sorted(set(export)) == ["depth", "flow", "pose", "serving_default"]
+    for stage in report["stages"]:
+        assert report["results"][stage["name"]]["complete"], stage["name"]
