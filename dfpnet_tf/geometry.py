@@ -351,16 +351,112 @@ def rotate_intrinsics(K, k, height, width):
     return tf.gather(candidates, tf.math.floormod(tf.cast(k, tf.int32), 4), axis=0)
 
 
-def cost_volume(f1, f2, max_displacement=4):
+def _pad_spatial(x, d):
+    return tf.pad(x, [[0, 0], [d, d], [d, d], [0, 0]])
+
+
+def _correlate(f1, f2, d):
+    """Forward kernel of `cost_volume`: [B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2], plain TF ops.
+
+    Each shifted product waits for the previous cost channel, so one [B, H, W, C] product at a time is
+    alive instead of whatever the executor runs ahead (81 of them at worst).
+    """
+    shape = tf.shape(f1)
+    h, w = shape[1], shape[2]
+    padded = _pad_spatial(f2, d)
+    costs = []
+    for dy in range(2 * d + 1):
+        for dx in range(2 * d + 1):
+            with tf.control_dependencies(costs[-1:]):
+                shifted = padded[:, dy : dy + h, dx : dx + w, :]
+            costs.append(tf.reduce_mean(f1 * shifted, axis=-1))
+    return tf.stack(costs, axis=-1)
+
+
+def _spread(g, features, d):
+    """`sum_k g[..., k] * shift_k(features)`, the adjoint of correlating with `features` (before the 1/C).
+
+    Args:
+      g: [B, H, W, (2d + 1)^2], channel k = (dy + d) * (2d + 1) + (dx + d).
+      features: [B, H, W, C]; `shift_k(features)[y, x] = features[y + dy, x + dx]`, zero outside.
+      d: search radius.
+
+    Returns:
+      [B, H, W, C].
+    """
+    shape = tf.shape(features)
+    h, w = shape[1], shape[2]
+    n = 2 * d + 1
+    padded = _pad_spatial(features, d)
+    total = None
+    for dy in range(n):
+        for dx in range(n):
+            k = dy * n + dx
+            # Each term waits for the running sum: two [B, H, W, C] terms alive at a time, where a sum
+            # that Grappler rewrites into one AddN would hold all (2d + 1)^2 of them.
+            with tf.control_dependencies([] if total is None else [total]):
+                term = g[..., k : k + 1] * padded[:, dy : dy + h, dx : dx + w, :]
+            total = term if total is None else total + term
+    return total
+
+
+def _transpose_displacements(g, d):
+    """`g'[y, x, j] = g[y + jy, x + jx, -j]` (zero where (y + jy, x + jx) is outside): the cost gradient
+    seen from the pixel of f2 that each displacement reads, so that `d f2 = spread(g', f1) / C`.
+
+    Args:
+      g: [B, H, W, (2d + 1)^2].
+      d: search radius.
+
+    Returns:
+      [B, H, W, (2d + 1)^2].
+    """
+    shape = tf.shape(g)
+    h, w = shape[1], shape[2]
+    n = 2 * d + 1
+    # Channel n^2 - 1 - k is displacement -k.
+    padded = _pad_spatial(g[..., ::-1], d)
+    channels = []
+    for dy in range(n):
+        for dx in range(n):
+            channels.append(padded[:, dy : dy + h, dx : dx + w, dy * n + dx])
+    return tf.stack(channels, axis=-1)
+
+
+def _cost_volume_gradients(g, f1, f2, d, spread, transpose):
+    """Gradients of `cost_volume` for the upstream gradient g [B, H, W, (2d + 1)^2]:
+
+    `d f1 = sum_k g_k shift_k(f2) / C` and `d f2[q] = sum_k g_k[q - k] f1[q - k] / C`, the second written as
+    a spread of the transposed g over f1, so both are the same kernel.
+    """
+    g = g / tf.cast(tf.shape(f1)[-1], g.dtype)
+    return spread(g, f2, d), spread(transpose(g, d), f1, d)
+
+
+_KERNELS = {
+    False: (_correlate, _spread, _transpose_displacements),
+    True: tuple(tf.function(kernel, jit_compile=True, reduce_retracing=True)
+                for kernel in (_correlate, _spread, _transpose_displacements)),
+}
+
+
+def cost_volume(f1, f2, max_displacement=4, compiled=False):
     """Correlation of two feature maps over a square window of displacements (PWC-Net's cost volume).
 
     Written in core TF ops (pad plus shifted products) because `tfa.layers.CorrelationCost` does not load
-    with tensorflow-cpu (REFERENCE.md section 1).
+    with tensorflow-cpu (REFERENCE.md section 1). The gradient is written by hand (`tf.custom_gradient`):
+    autodiff of the 81 shifted products keeps 81 slices of [B, H, W, C] for the backward pass and turns
+    each into a zero-padded [B, H + 2d, W + 2d, C] gradient before summing them; the hand-written one
+    keeps only f1 and f2 and sums 81 shifted products in place of each (equal to autodiff to float
+    rounding, tests/test_geometry.py).
 
     Args:
       f1: [B, H, W, C] features of the first image.
       f2: [B, H, W, C] features of the second (usually warped) image.
       max_displacement: d; displacements run over [-d, d] in x and y.
+      compiled: run the forward and backward kernels as XLA-compiled functions (about 3x faster on CPU;
+        values equal to the plain ops to float rounding, and, like them, independent of how the batch is
+        split: every example is computed by the same per-pixel loops).
 
     Returns:
       [B, H, W, (2d + 1)^2]; channel `(dy + d) * (2d + 1) + (dx + d)` holds
@@ -373,15 +469,18 @@ def cost_volume(f1, f2, max_displacement=4):
     d = int(max_displacement)
     if d < 0:
         raise ValueError(f"max_displacement must be >= 0; received {max_displacement}")
-    shape = tf.shape(f1)
-    h, w = shape[1], shape[2]
-    padded = tf.pad(f2, [[0, 0], [d, d], [d, d], [0, 0]])
-    costs = []
-    for dy in range(2 * d + 1):
-        for dx in range(2 * d + 1):
-            shifted = padded[:, dy : dy + h, dx : dx + w, :]
-            costs.append(tf.reduce_mean(f1 * shifted, axis=-1))
-    return tf.stack(costs, axis=-1)
+    correlate, spread, transpose = _KERNELS[bool(compiled)]
+
+    @tf.custom_gradient
+    def volume(a, b):
+        def grad(g):
+            # The gradient is traced outside the caller's name scope; this one keeps it findable in profiles.
+            with tf.name_scope("cost_volume_grad"):
+                return _cost_volume_gradients(g, a, b, d, spread, transpose)
+
+        return correlate(a, b, d), grad
+
+    return volume(f1, f2)
 
 
 def charbonnier(x, alpha=0.45, beta=1.0, epsilon=1e-7):

@@ -161,26 +161,33 @@ class CostVolume(tf.keras.layers.Layer):
     Args:
       max_displacement: search radius d.
       use_xla: in inference calls (`training` false), run `geometry.cost_volume` as an XLA-compiled
-        function: the same values up to float rounding, about 5x faster. Training calls always run the
-        plain TF ops: XLA's rounding depends on the batch shape, so with it an update split over two
-        replicas differs from the one-replica update by ~5e-5 instead of ~4e-6 (measured with
-        tests/test_training_distributed.py).
+        function: the same values up to float rounding, about 5x faster.
+      xla_in_training: with `use_xla`, training calls run the compiled forward and backward kernels of
+        `geometry.cost_volume` (`compiled=True`, about 3x faster than the plain kernels for forward plus
+        backward). Off by default: training calls run the plain TF kernels. (An earlier XLA training path,
+        autodiff through one compiled forward, made a 2-replica update differ from the 1-replica update
+        by ~5e-5; the compiled hand-written kernels give bitwise the same values however the batch is
+        split, tests/test_geometry.py.)
     """
 
-    def __init__(self, max_displacement, use_xla=False, **kwargs):
+    def __init__(self, max_displacement, use_xla=False, xla_in_training=False, **kwargs):
         super().__init__(**kwargs)
         self.max_displacement = int(max_displacement)
         self.use_xla = bool(use_xla)
+        self.xla_in_training = bool(xla_in_training)
 
     def call(self, inputs, training=None):
         features_t, features_t1 = inputs
         # `training` is a Python bool (or None) in Keras 2 functional calls; a tensor falls back to plain ops.
         inference = training is None or (isinstance(training, bool) and not training)
-        cost_volume = _cost_volume_xla if self.use_xla and inference else geometry.cost_volume
-        return cost_volume(features_t, features_t1, self.max_displacement)
+        if self.use_xla and inference:
+            return _cost_volume_xla(features_t, features_t1, self.max_displacement)
+        return geometry.cost_volume(features_t, features_t1, self.max_displacement,
+                                    compiled=self.use_xla and self.xla_in_training)
 
     def get_config(self):
-        return {**super().get_config(), "max_displacement": self.max_displacement, "use_xla": self.use_xla}
+        return {**super().get_config(), "max_displacement": self.max_displacement, "use_xla": self.use_xla,
+                "xla_in_training": self.xla_in_training}
 
 
 @contextlib.contextmanager
