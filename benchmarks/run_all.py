@@ -8,22 +8,23 @@ convolution measured in the same process (benchmarks/common.py), so figures of r
 can be compared; the reference alone also runs first and last, to show how the machine's speed moved.
 
 The `default` preset fits the 15-minute budget of `make bench` on the 2-core machine: it keeps the
-full-size inference, data, synthesis and export benchmarks (with fewer timed repeats than their own
-defaults) and measures training at a REDUCED batch, 4 pairs in 2 micro-batches of 2 pairs (the paper's
-share per GPU; the full-size command, batch 16 in 8 micro-batches, takes about a minute per step). The
-`smoke` preset runs every benchmark at tiny sizes, for tests. The full-size commands of docs/RESULTS.md
-stay as they are.
+full-size inference, data, synthesis and export benchmarks, with fewer timed repeats than their own
+defaults and TFLite in float32 only, and measures training at a REDUCED batch: 4 pairs in 2 micro-batches
+of 2 pairs (the paper's share per GPU; the full-size command, batch 16 in 8 micro-batches, takes about a
+minute per step). The `smoke` preset runs every benchmark at tiny sizes, for tests. The full-size commands
+of docs/RESULTS.md stay as they are.
 
 A benchmark that fails (non-zero exit, a missing or incomplete JSON, a timeout) keeps the figures it wrote
-before failing; its error goes into the JSON and the run carries on; the exit status is then 1. Each stage
-may use what is left of `--budget_s`: a stage still running at the deadline is stopped, and the stages
-after it are recorded as not run.
+before failing; its error goes into the JSON and the run carries on; the exit status is then 1. A stage
+may use what is left of `--budget_s` minus `STOP_MARGIN_S` (for stopping a stage and writing the JSON): a
+stage still running then is stopped, and the stages after it are recorded as not run.
 
     .venv/bin/python benchmarks/run_all.py [--preset=default] [--out=bench_out/bench.json] [--budget_s=900]
         [--only=model,train] [--stage_flag=train:--steps=5] [--list]
 """
 import dataclasses
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -59,6 +60,10 @@ class Stage:
     description: str
 
 
+# Stopping a stage (SIGTERM, up to 10 s, SIGKILL) and writing the JSON must also fit in the budget.
+STOP_MARGIN_S = 15.0
+
+
 def _stage(name, script, description, *args):
     return Stage(name, os.path.join(BENCH_DIR, script), tuple(args), description)
 
@@ -69,17 +74,22 @@ PRESETS = {
                "--repeats=10", "--label=start of the run"),
         _stage("model", "bench_model.py", "forward latency and achieved GFLOP/s, paper model, 1x192x608",
                "--model_preset=paper", "--height=192", "--width=608", "--rounds=7"),
+        # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8 micro-batches), 3 timed
+        # steps. The slice of 2 pairs is the one of the full-size command, so memory per slice is the same.
+        # Before the export stage: if the budget runs out, the export (which writes each row as it is
+        # measured) keeps its rows so far, while this stage would lose everything.
+        _stage("train", "bench_train.py", "training step time, pairs/s, peak RSS; paper model at REDUCED batch 4",
+               "--model_preset=paper", "--batch=4", "--micro_batches=2", "--height=192", "--width=608",
+               "--steps=3"),
         _stage("data", "bench_data.py", "input pipeline pairs/s, 375x1242 PNGs to 192x608, batch 8",
                "--frames=48", "--batches=10", "--repeats=3"),
         _stage("synth", "bench_synth.py", "synthetic frames/s at 192x608",
                "--frames=30", "--repeats=3"),
-        _stage("export", "bench_export.py", "latency of each export signature, SavedModel and TFLite, 1x192x608",
-               "--config=default", "--height=192", "--width=608", "--repeats=7", "--quantize=dynamic"),
-        # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8 micro-batches), 3 timed
-        # steps. The slice of 2 pairs is the one of the full-size command, so memory per slice is the same.
-        _stage("train", "bench_train.py", "training step time, pairs/s, peak RSS; paper model at REDUCED batch 4",
-               "--model_preset=paper", "--batch=4", "--micro_batches=2", "--height=192", "--width=608",
-               "--steps=3"),
+        # TFLite float32 only: each conversion of the full model takes about half a minute, and the
+        # dynamic-range models' interpreter slowed down by up to 60x when the machine was oversubscribed.
+        _stage("export", "bench_export.py",
+               "latency of each export signature, SavedModel and TFLite float32, 1x192x608",
+               "--config=default", "--height=192", "--width=608", "--repeats=7", "--quantize="),
         _stage("reference_end", "bench_reference.py", "reference convolution, end of the run",
                "--repeats=10", "--label=end of the run"),
     ),
@@ -372,7 +382,7 @@ def run(stages, out_path, budget_s, python=sys.executable, heartbeat_s=60.0, ech
     settings = dict(settings or {}, budget_s=budget_s, stages=[s.name for s in stages])
     started_utc, machine_start = common.utc_now(), common.machine_info()
     start = time.monotonic()
-    deadline = start + budget_s
+    deadline = start + max(0.0, budget_s - STOP_MARGIN_S)
 
     def clock():
         return f"[{_clock(time.monotonic() - start)} of {_clock(budget_s)}]"
@@ -419,7 +429,7 @@ def main(argv):
     stages = select_stages(PRESETS[FLAGS.preset], FLAGS.only, FLAGS.stage_flag)
     if FLAGS.list:
         for stage in stages:
-            print(f"{stage.name}: {stage.description}\n    {' '.join([stage.script, *stage.args])}")
+            print(f"{stage.name}: {stage.description}\n    {shlex.join([stage.script, *stage.args])}")
         return 0
     settings = {"preset": FLAGS.preset, "out": FLAGS.out, "only": FLAGS.only, "stage_flags": FLAGS.stage_flag}
     report, status = run(stages, FLAGS.out, FLAGS.budget_s, heartbeat_s=FLAGS.heartbeat_s, settings=settings)

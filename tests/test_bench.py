@@ -148,13 +148,14 @@ def test_budget_stops_a_stage_and_its_workers_and_skips_the_rest(tmp_path):
         """)
     never = _fake_benchmark(tmp_path, "never", "result.finish()\n")
     start = time.monotonic()
-    report, status = run_all.run([slow, never], str(tmp_path / "bench.json"), budget_s=3, heartbeat_s=1000,
+    budget = run_all.STOP_MARGIN_S + 3  # 3 s for the stage
+    report, status = run_all.run([slow, never], str(tmp_path / "bench.json"), budget_s=budget, heartbeat_s=1000,
                                  echo=False)
-    assert time.monotonic() - start < 30
-    assert status == 1 and not report["ok"]
+    assert time.monotonic() - start < budget + 5
+    assert status == 1 and not report["ok"] and report["within_budget"]
     slow_stage, never_stage = report["stages"]
     assert slow_stage["timed_out"] and slow_stage["error"].startswith("stopped: still running")
-    assert never_stage["error"].startswith("not run: the budget of 3 s")
+    assert never_stage["error"].startswith(f"not run: the budget of {budget:.0f} s")
     assert [f["name"] for f in report["figures"]] == ["first"]  # written before the stop, kept
     worker = int(pid_file.read_text())
     for _ in range(50):  # the stopped worker is reaped by init; give it a moment
