@@ -31,6 +31,8 @@ from dfpnet_tf import geometry, sampling
 _MIN_MASS = 1e-6
 # Probabilities are clipped this far from 0 and 1 in the cross-entropy (as Keras does).
 _PROB_EPS = 1e-6
+# Where levels l >= 1 of `LossConfig.loss_levels` are scored (see `LossConfig`).
+LOSS_RESOLUTIONS = ("level", "input")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,8 +51,12 @@ class LossConfig:
       occlusion_alpha1, occlusion_alpha2: forward-backward consistency thresholds of the occlusion target,
         `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2` (UnFlow's 0.01, 0.5).
       loss_levels: pyramid levels whose predictions enter the loss; 0 is the full-resolution output, l >= 1
-        the level-l outputs upsampled to full resolution (monodepth2's multi-scale scheme). The terms are
-        averaged over the levels.
+        the level-l outputs (H / 2^l). The terms are averaged over the levels.
+      loss_resolution: where a level l >= 1 is scored. "level": at its own resolution, against the frames
+        area-downsampled to H / 2^l with the intrinsics rescaled (SfMLearner, GeoNet, UnFlow); one pixel of
+        bilinear reach there is 2^l input pixels, which is what lets the photometric gradient see motions
+        of tens of pixels. "input": its predictions upsampled to the input resolution and scored against
+        the full-resolution frames (monodepth2).
     """
 
     lambda_vs: float = 1.0
@@ -64,6 +70,7 @@ class LossConfig:
     occlusion_alpha1: float = 0.01
     occlusion_alpha2: float = 0.5
     loss_levels: Tuple[int, ...] = (0,)
+    loss_resolution: str = "level"
 
     def __post_init__(self):
         object.__setattr__(self, "loss_levels", tuple(int(level) for level in self.loss_levels))
@@ -72,6 +79,8 @@ class LossConfig:
         for level in self.loss_levels:
             if not 0 <= level <= 5:
                 raise ValueError(f"loss_levels entries must be in 0..5; received {self.loss_levels}")
+        if self.loss_resolution not in LOSS_RESOLUTIONS:
+            raise ValueError(f"loss_resolution must be one of {LOSS_RESOLUTIONS}; received {self.loss_resolution!r}")
         for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0; received {getattr(self, name)}")
@@ -297,11 +306,13 @@ def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
     return tf.where(epoch < switch, 0.0, tf.cast(lambda_sd, tf.float32))
 
 
-def _level_output(outputs, name, level, size):
-    """The output `name` at `level`, upsampled to `size` (flow values rescaled to full-resolution pixels)."""
+def _level_output(outputs, name, level, size, upsample):
+    """The output `name` at `level`; with `upsample`, resized to `size` (flow rescaled to those pixels)."""
     if level == 0:
         return outputs[name]
     value = outputs[f"{name}_level{level}"]
+    if not upsample:
+        return value
     value = tf.image.resize(value, size, method="bilinear")
     if name == "flow":
         value = value * float(2**level)
@@ -374,21 +385,30 @@ def dfpnet_objective(
 
     sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0}
     pictures = {}
+    at_input = config.loss_resolution == "input"
     for level in config.loss_levels:
+        # Smoothness acts at the level's own resolution in both modes, on the image resized to it.
+        disparity = outputs_forward["disparity"] if level == 0 else outputs_forward[f"disparity_level{level}"]
+        level_size = tf.shape(disparity)[1:3]
+        if level == 0 or at_input:
+            level_t, level_t1, level_K = frame_t, frame_t1, K
+        else:
+            level_t = tf.image.resize(frame_t, level_size, method="area")
+            level_t1 = tf.image.resize(frame_t1, level_size, method="area")
+            level_K = geometry.resize_intrinsics(K, size, level_size)
         per_pass = []
         for target, source, out, other, pose_mat in (
-            (frame_t, frame_t1, outputs_forward, outputs_backward, pose_mat_forward),
-            (frame_t1, frame_t, outputs_backward, outputs_forward, pose_mat_backward),
+            (level_t, level_t1, outputs_forward, outputs_backward, pose_mat_forward),
+            (level_t1, level_t, outputs_backward, outputs_forward, pose_mat_backward),
         ):
-            depth = _level_output(out, "depth", level, size)
-            flow = _level_output(out, "flow", level, size)
-            flow_other = _level_output(other, "flow", level, size)
-            occlusion = _level_output(out, "occlusion", level, size)
-            # Smoothness at the level's own resolution, on the image resized to it (monodepth2).
+            depth = _level_output(out, "depth", level, size, at_input)
+            flow = _level_output(out, "flow", level, size, at_input)
+            flow_other = _level_output(other, "flow", level, size, at_input)
+            occlusion = _level_output(out, "occlusion", level, size, at_input)
             disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
-            image = target if level == 0 else tf.image.resize(target, tf.shape(disparity)[1:3], method="area")
+            image = target if level == 0 or not at_input else tf.image.resize(target, level_size, method="area")
             terms, pass_pictures = _pass_terms(
-                target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, image, config
+                target, source, level_K, depth, pose_mat, flow, flow_other, occlusion, disparity, image, config
             )
             per_pass.append(terms)
             if level == config.loss_levels[0] and not pictures:

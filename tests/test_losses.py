@@ -223,6 +223,54 @@ def test_objective_of_a_perfect_prediction_is_zero_except_occluded_borders():
     assert pictures["synthesized"].shape == (2, H, W, 1)
 
 
+def _shifted_pair_outputs(flow_x_level1):
+    """Frames I_t+1 = I_t shifted 2 px right (exact, one 2x2 block) and outputs whose level-1 flow is
+    `flow_x_level1` level-1 pixels; the full-resolution outputs are exact."""
+    rng = np.random.default_rng(11)
+    wide = rng.uniform(0.0, 1.0, (1, H, W + 2, 1)).astype(np.float32)
+    frame_t, frame_t1 = wide[:, :, 2:], wide[:, :, :-2]  # content moves 2 px to the right: u = +2
+    frames = np.concatenate([frame_t, frame_t1], axis=-1)
+    depth = np.full((1, H, W, 1), 4.0, np.float32)
+    out = _fake_outputs(depth, np.tile(np.array([2.0, 0.0], np.float32), (1, H, W, 1)), np.zeros((1, 6), np.float32))
+    flow1 = np.tile(np.array([flow_x_level1, 0.0], np.float32), (1, H // 2, W // 2, 1))
+    out.update(depth_level1=tf.constant(depth[:, ::2, ::2]), disparity_level1=tf.constant(1.0 / depth[:, ::2, ::2]),
+               flow_level1=tf.constant(flow1), occlusion_level1=tf.zeros((1, H // 2, W // 2, 1)))
+    backward = dict(out, flow=-out["flow"], flow_level1=-out["flow_level1"])
+    return frames, out, backward
+
+
+@pytest.mark.parametrize("resolution", ["level", "input"])
+def test_multiscale_flow_is_in_level_pixels_in_both_resolutions(resolution):
+    # A 2-pixel shift is 1 pixel at level 1. Scored at level 1's own resolution (frames area-downsampled)
+    # or upsampled to the input (flow x 2), the exact level-1 flow reconstructs I_t; twice it does not.
+    config = losses.LossConfig(loss_levels=(1,), loss_resolution=resolution)
+    frames, forward, backward = _shifted_pair_outputs(1.0)
+    _, exact, _ = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, 0.0)
+    frames, forward, backward = _shifted_pair_outputs(2.0)
+    _, wrong, _ = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, 0.0)
+    assert float(exact["ir"][0]) < 1e-4 and float(wrong["ir"][0]) > 0.1, (exact["ir"], wrong["ir"])
+
+
+def test_level_resolution_scores_the_level_on_downsampled_frames():
+    # loss_resolution="level" is eq. 1/3 on the frames resized to the level, with K resized alike.
+    frames, forward, backward = _shifted_pair_outputs(1.0)
+    config = losses.LossConfig(loss_levels=(1,), loss_resolution="level")
+    _, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, 0.0)
+    small = tf.image.resize(frames, (H // 2, W // 2), method="area")
+    K1 = geometry.resize_intrinsics(_intrinsics(), (H, W), (H // 2, W // 2))
+    expected = []
+    for target, source, out in ((small[..., :1], small[..., 1:], forward), (small[..., 1:], small[..., :1], backward)):
+        synthesized, valid = losses.synthesize_view(source, out["depth_level1"],
+                                                    geometry.pose_vec_to_mat(out["pose"]), K1)
+        expected.append(losses.view_synthesis_loss(target, synthesized, valid))
+    np.testing.assert_allclose(terms["vs"].numpy(), 0.5 * (expected[0] + expected[1]).numpy(), rtol=1e-6)
+
+
+def test_loss_resolution_is_checked():
+    with pytest.raises(ValueError, match="loss_resolution must be one of"):
+        losses.LossConfig(loss_resolution="half")
+
+
 def test_objective_weights_and_schedule():
     frame_t = _texture(batch=1, seed=5)
     frame_t1 = _texture(batch=1, seed=6)
