@@ -3,6 +3,7 @@
 The multi-replica, multi-worker and kill -9 tests live in test_training_distributed.py and
 test_training_resume.py (subprocesses).
 """
+import dataclasses
 import io
 import json
 import os
@@ -191,6 +192,30 @@ def test_short_run_learns(tmp_path):
     assert result.step == 40 and checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-40")
     assert os.listdir(tmp_path / "tensorboard")
     assert json.loads((tmp_path / "config.json").read_text())["train"]["steps_per_epoch"] == 40
+
+
+def test_time_budget_stops_with_a_checkpoint_and_the_same_command_resumes(tmp_path):
+    images = support.smooth_pairs(2, seed=3)
+    budget = config_lib.TrainConfig(
+        epochs=1, batch_size=2, steps_per_epoch=6, log_every=1, image_every=0, checkpoint_every=1000,
+        progress=False, max_minutes=1e-6,  # runs out during the first step
+    )
+    result = loop.train(str(tmp_path), support.tiny_model_config(), budget, dataset=support.pair_dataset(images, 2))
+    assert result.out_of_time and result.step == 1
+    assert checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-1")
+    unbounded = dataclasses.replace(budget, max_minutes=0.0)
+    result = loop.train(str(tmp_path), support.tiny_model_config(), unbounded,
+                        dataset=support.pair_dataset(images, 2))
+    assert not result.out_of_time and (result.resumed_from, result.step) == (1, 6)
+
+
+def test_time_budget_is_refused_under_multi_worker(monkeypatch, tmp_path):
+    budget = config_lib.TrainConfig(epochs=1, batch_size=2, steps_per_epoch=2, max_minutes=5.0, progress=False)
+    monkeypatch.setattr(tf.distribute, "MultiWorkerMirroredStrategy", type(tf.distribute.get_strategy()))
+    with pytest.raises(ValueError, match="max_minutes=5.0 cannot be used with MultiWorkerMirroredStrategy"):
+        loop.train(str(tmp_path), support.tiny_model_config(), budget,
+                   dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2),
+                   strategy=tf.distribute.get_strategy())
 
 
 @pytest.mark.slow

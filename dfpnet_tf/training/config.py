@@ -30,6 +30,9 @@ class TrainConfig:
         update, about 1/micro_batches of the activation memory); must divide batch_size / replicas.
       steps_per_epoch: steps of one epoch; 0 derives it from the dataset (`pairs_per_epoch // batch_size`).
       max_steps: stop after this many steps in total; 0 runs `epochs * steps_per_epoch`.
+      max_minutes: wall-clock budget of this process's training (a checkpoint is written when it runs out;
+        the schedule keeps its planned epochs, so a run cut short never reaches its later epochs); 0 = none.
+        Single-worker only: workers that stopped at different steps would hang each other's all-reduce.
       learning_rate: Adam's initial learning rate (paper: 5e-4).
       lr_decay_rate: learning rate factor per epoch (paper: 0.9), applied at epoch boundaries.
       beta1, beta2: Adam moments (paper: 0.9, 0.999).
@@ -55,6 +58,7 @@ class TrainConfig:
     micro_batches: int = 1
     steps_per_epoch: int = 0
     max_steps: int = 0
+    max_minutes: float = 0.0
     learning_rate: float = 5e-4
     lr_decay_rate: float = 0.9
     beta1: float = 0.9
@@ -81,7 +85,7 @@ class TrainConfig:
         for name in ("epochs", "batch_size", "micro_batches", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; received {getattr(self, name)}")
-        for name in ("steps_per_epoch", "max_steps", "image_every"):
+        for name in ("steps_per_epoch", "max_steps", "image_every", "max_minutes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0; received {getattr(self, name)}")
         if not self.learning_rate > 0 or not 0 < self.lr_decay_rate <= 1:

@@ -42,6 +42,7 @@ class TrainResult:
       logs: the scalars of the last step.
       nonfinite_skipped: updates skipped by this process because of a non-finite loss or gradient.
       model: the trained Keras model.
+      out_of_time: True when `TrainConfig.max_minutes` ran out before the planned total.
     """
 
     step: int
@@ -49,6 +50,7 @@ class TrainResult:
     logs: Dict[str, float]
     nonfinite_skipped: int
     model: tf.keras.Model
+    out_of_time: bool = False
 
 
 def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int):
@@ -100,6 +102,12 @@ def train(
         directory that holds a different model).
     """
     strategy = strategy or strategy_lib.make_strategy(train_config.devices)
+    if train_config.max_minutes and isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy):
+        raise ValueError(
+            f"max_minutes={train_config.max_minutes} cannot be used with MultiWorkerMirroredStrategy (TF_CONFIG is "
+            "set): workers would stop at different steps and hang each other's all-reduce; bound the run with "
+            "max_steps instead"
+        )
     if train_config.deterministic:
         tf.config.experimental.enable_op_determinism()
     tf.keras.utils.set_random_seed(train_config.seed)
@@ -161,6 +169,9 @@ def train(
     schedule = learning_rate_schedule(train_config, steps_per_epoch)
     progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
 
+    deadline = time.monotonic() + 60.0 * train_config.max_minutes if train_config.max_minutes else None
+    out_of_time = False
+
     logs: Dict[str, float] = {}
     consecutive_nonfinite = 0
     skipped = 0
@@ -217,12 +228,21 @@ def train(
         if progress:
             progress.update(current, {"loss": logs["loss"]})
 
-        if current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps:
+        out_of_time = deadline is not None and current < total_steps and time.monotonic() >= deadline
+        if (current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps
+                or out_of_time):
             checkpoints.save()
+        if out_of_time:
+            logging.warning(
+                "stopping at step %d of %d: the time budget max_minutes=%g ran out (checkpoint written; running the "
+                "same command again resumes from it)", current, total_steps, train_config.max_minutes,
+            )
+            break
 
     if progress:
         progress.close()
     if board:
         board.flush()
     checkpoints.cleanup()
-    return TrainResult(step=current, resumed_from=start_step, logs=logs, nonfinite_skipped=skipped, model=model)
+    return TrainResult(step=current, resumed_from=start_step, logs=logs, nonfinite_skipped=skipped, model=model,
+                       out_of_time=out_of_time)
