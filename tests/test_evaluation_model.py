@@ -201,3 +201,26 @@ def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
     evaluator = depth.DepthEvaluator()
     evaluator.add(predictor.depth(image_t, image_t1), item.load_gt(), name=item.name)
     assert set(evaluator.summary().metrics) == set(depth.DEPTH_KEYS)
+
+
+@pytest.mark.slow
+def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
+    from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
+    config = DFPNetConfig.tiny()
+    run = tmp_path / "run"
+    run.mkdir()
+    # config.json only, as a run directory is before its first checkpoint; seed 3 as TrainConfig.seed.
+    (run / "config.json").write_text(json.dumps({"model": config.to_dict(), "train": {"seed": 3},
+                                                 "data": {"height": 32, "width": 64}}))
+    with pytest.raises(FileNotFoundError, match="neither a SavedModel directory"):
+        predict.load_predictor(str(run))
+    tf.keras.utils.set_random_seed(3)
+    initial = predict.KerasPredictor(build_dfpnet(config), (32, 64))
+    untrained = predict.load_predictor(str(run), untrained=True)
+    item = datasets.depth_items("synthetic", synthetic)[0]
+    image_t, image_t1 = datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1)
+    np.testing.assert_array_equal(untrained.depth(image_t, image_t1), initial.depth(image_t, image_t1))
+    out = tmp_path / "pose.json"
+    _eval("--task=pose", f"--model={run}", "--untrained", "--dataset=synthetic", f"--data_dir={synthetic}",
+          f"--json_out={out}")
+    assert set(json.loads(out.read_text())) == {"ate_mean", "ate_std"}

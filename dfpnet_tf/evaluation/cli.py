@@ -49,6 +49,8 @@ flags.DEFINE_enum("dataset", None, sorted(set(datasets.DEPTH_DATASETS + datasets
                   "Model mode: the test set. depth: kitti_eigen, kitti_raw, synthetic, cityscapes; flow: kitti_flow, "
                   "sintel, synthetic; pose: kitti_odometry, synthetic.")
 flags.DEFINE_string("data_dir", None, "Model mode: the dataset root.")
+flags.DEFINE_bool("untrained", False, "Model mode, run directory: score the run's model with its initial weights "
+                  "(from the run's seed) instead of its checkpoint: the untrained-model baseline.")
 flags.DEFINE_integer("input_height", None, "Model mode, run directory: network input height (default: the run's).")
 flags.DEFINE_integer("input_width", None, "Model mode, run directory: network input width (default: the run's).")
 flags.DEFINE_string("sequence", None, "Model mode, pose: the sequence to evaluate; kitti_odometry: NN (default 09; the "
@@ -252,7 +254,10 @@ def evaluate() -> Tuple[Dict[str, float], str]:
             if not (FLAGS.input_height and FLAGS.input_width):
                 raise app.UsageError("give both --input_height and --input_width, or neither")
             input_hw = (FLAGS.input_height, FLAGS.input_width)
-        predictor = predict.load_predictor(FLAGS.model, input_hw)
+        if FLAGS.untrained and predict.model_kind(FLAGS.model, need_checkpoint=False) != "run":
+            raise app.UsageError(f"--untrained needs a training run directory as --model; {FLAGS.model} is a "
+                                 "SavedModel")
+        predictor = predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained)
         num_parameters = predictor.num_parameters
 
     if FLAGS.task == "depth":

@@ -126,11 +126,16 @@ class SavedModelPredictor(Predictor):
         return _pose_matrix(self._call("pose", image_t, image_t1)["pose"][0])
 
 
-def model_kind(path: str) -> str:
-    """`"saved_model"` or `"run"` for a model path; `FileNotFoundError` if it is neither."""
+def model_kind(path: str, need_checkpoint: bool = True) -> str:
+    """`"saved_model"` or `"run"` for a model path; `FileNotFoundError` if it is neither.
+
+    A run directory is `config.json` plus `checkpoints/`; with `need_checkpoint=False` (the untrained
+    baseline) the config alone is enough.
+    """
     if os.path.isfile(os.path.join(path, "saved_model.pb")):
         return "saved_model"
-    if os.path.isfile(os.path.join(path, "config.json")) and os.path.isdir(os.path.join(path, "checkpoints")):
+    has_checkpoints = os.path.isdir(os.path.join(path, "checkpoints")) or not need_checkpoint
+    if os.path.isfile(os.path.join(path, "config.json")) and has_checkpoints:
         return "run"
     raise FileNotFoundError(f"{path!r} is neither a SavedModel directory (saved_model.pb) nor a training run "
                             "directory (config.json and checkpoints/)")
@@ -144,15 +149,19 @@ def run_input_size(run_dir: str) -> Tuple[int, int]:
     return int(data.get("height", DEFAULT_INPUT_HW[0])), int(data.get("width", DEFAULT_INPUT_HW[1]))
 
 
-def load_predictor(path: str, input_hw: Optional[Tuple[int, int]] = None) -> Predictor:
+def load_predictor(path: str, input_hw: Optional[Tuple[int, int]] = None, untrained: bool = False) -> Predictor:
     """Loads a SavedModel or the latest checkpoint of a training run, whichever `path` is.
 
     Args:
         path: SavedModel directory or run directory.
         input_hw: network input size for a run (default: the run's training size); unused for a SavedModel.
+        untrained: run directory only: the run's model with its initial weights (a baseline), no checkpoint.
     """
-    if model_kind(path) == "saved_model":
+    if model_kind(path, need_checkpoint=not untrained) == "saved_model":
+        if untrained:
+            raise ValueError(f"untrained=True needs a training run directory; {path!r} is a SavedModel")
         return SavedModelPredictor(path)
     # Imported here: the training package is only needed (and only has to exist) for run directories.
     from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
-    return KerasPredictor(checkpoint.load_model_from_run(path), input_hw or run_input_size(path))
+    model = checkpoint.load_model_from_run(path, untrained=untrained)
+    return KerasPredictor(model, input_hw or run_input_size(path))

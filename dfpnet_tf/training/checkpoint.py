@@ -126,22 +126,28 @@ def restore_model_weights(model: tf.keras.Model, path: str) -> str:
     return prefix
 
 
-def load_model_from_run(run_dir: str, heads=None) -> tf.keras.Model:
+def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf.keras.Model:
     """Rebuilds the model of a run from `RUN/config.json` and restores its latest weights.
 
     Args:
       run_dir: a dfpnet-train run directory.
       heads: optional subset of heads for `build_dfpnet`; None builds all of them.
+      untrained: skip the restore and keep the initial weights that the run's seed gives (the "untrained
+        model" baseline of an evaluation); the run still needs its config.json.
 
     Returns:
-      the Keras model with trained weights.
+      the Keras model with trained (or, with `untrained`, initial) weights.
 
     Raises:
-      FileNotFoundError: no config.json or no checkpoint in `run_dir`.
+      FileNotFoundError: no config.json, or no checkpoint in `run_dir` (unless `untrained`).
     """
     values = config_lib.read_run_config(run_dir)
+    if untrained:
+        # The seed the training loop sets before it builds the model.
+        tf.keras.utils.set_random_seed(int(values.get("train", {}).get("seed", 0)))
     model = build_dfpnet(DFPNetConfig.from_dict(values["model"]))
-    restore_model_weights(model, run_dir)
+    if not untrained:
+        restore_model_weights(model, run_dir)
     if heads is not None:
         model = select_heads(model, heads)
     return model
