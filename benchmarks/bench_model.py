@@ -109,7 +109,8 @@ def main(argv):
         results[name] = entry
     result.detail("variants", results)
     result.finish()
-    print(json.dumps(results, indent=2))
+    # One line when the JSON also goes to a file (run_all echoes every line of it).
+    print(json.dumps(results, indent=None if FLAGS.json_out else 2))
 
 
 if __name__ == "__main__":

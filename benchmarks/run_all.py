@@ -23,6 +23,7 @@ stage still running then is stopped, and the stages after it are recorded as not
         [--only=model,train] [--stage_flag=train:--steps=5] [--list]
 """
 import dataclasses
+import json
 import os
 import shlex
 import signal
@@ -171,8 +172,6 @@ def _tail(path, lines=15):
 
 
 def _read_json(path):
-    import json
-
     try:
         with open(path) as f:
             return json.load(f)
