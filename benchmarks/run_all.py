@@ -372,7 +372,8 @@ def run(stages, out_path, budget_s, python=sys.executable, heartbeat_s=60.0, ech
     """Runs `stages` in order within `budget_s` and writes the combined JSON to `out_path` after each stage.
 
     Returns:
-      (the combined dict, the exit status: 0 when every stage succeeded within the budget, else 1).
+      (the combined dict, the exit status: 0 when every stage succeeded within the budget, 130 when
+      interrupted with Ctrl-C, else 1).
     """
     out_dir = os.path.dirname(os.path.abspath(out_path))
     parts_dir, logs_dir = os.path.join(out_dir, "parts"), os.path.join(out_dir, "logs")
@@ -396,7 +397,18 @@ def run(stages, out_path, budget_s, python=sys.executable, heartbeat_s=60.0, ech
             print(f"{clock()} ({index}/{len(stages)}) {stage.name}: NOT RUN, budget used up", flush=True)
         else:
             print(f"{clock()} ({index}/{len(stages)}) {stage.name}: {stage.description}", flush=True)
-            record = run_stage(stage, parts_dir, logs_dir, deadline, clock, python, heartbeat_s, echo)
+            try:
+                record = run_stage(stage, parts_dir, logs_dir, deadline, clock, python, heartbeat_s, echo)
+            except KeyboardInterrupt:
+                # run_stage has stopped the child; keep what it and the stages before it measured.
+                records.append({"name": stage.name, "description": stage.description, "error": "interrupted (Ctrl-C)",
+                                "result": _read_json(os.path.join(parts_dir, f"{stage.name}.json"))})
+                report = assemble(records, settings, started_utc, time.monotonic() - start, budget_s, machine_start,
+                                  complete=False)
+                common.write_json(out_path, report)
+                print(f"{clock()} ({index}/{len(stages)}) {stage.name}: INTERRUPTED; the figures so far are in "
+                      f"{out_path}", flush=True)
+                return report, 130
             records.append(record)
             status = "ok" if record["error"] is None else "FAILED: " + record["error"].split("; last lines")[0]
             count = len((record["result"] or {}).get("figures", []))

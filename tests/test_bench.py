@@ -8,6 +8,7 @@ preset's tiny sizes.
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import textwrap
@@ -203,3 +204,36 @@ def test_smoke_preset_runs_every_benchmark(tmp_path):
     assert sorted(set(export)) == ["depth", "flow", "pose", "serving_default"]
     for stage in report["stages"]:
         assert report["results"][stage["name"]]["complete"], stage["name"]
+
+
+def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
+    """Ctrl-C (SIGINT to run_all) stops the running benchmark; the JSON keeps what was measured."""
+    started = tmp_path / "started"
+    slow = _fake_benchmark(tmp_path, "slow", f"""\
+        import time
+        result.add(common.figure("first", 1.0, "s", "time", {{"size": 3}}, reference))
+        open({str(started)!r}, "w").close()
+        time.sleep(120)
+        """)
+    (tmp_path / "driver.py").write_text(textwrap.dedent(f"""\
+        import sys
+        sys.path.insert(0, {BENCH_DIR!r})
+        import run_all
+        stage = run_all.Stage("slow", {slow.script!r}, (), "sleeps")
+        report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=120, heartbeat_s=1000)
+        sys.exit(status)
+        """))
+    driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL)
+    try:
+        for _ in range(300):
+            if started.exists():
+                break
+            time.sleep(0.1)
+        driver.send_signal(signal.SIGINT)
+        assert driver.wait(timeout=30) == 130
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert not report["complete"] and report["errors"] == [{"stage": "slow", "error": "interrupted (Ctrl-C)"}]
+    assert [f["name"] for f in report["figures"]] == ["first"]
