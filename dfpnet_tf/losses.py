@@ -289,6 +289,12 @@ def occlusion_loss(occlusion, target):
     return tf.reduce_mean(bce, axis=[1, 2, 3])
 
 
+def _switched_on(epoch, num_epochs, value, start_fraction):
+    epoch = tf.cast(epoch, tf.float32)
+    switch = tf.cast(start_fraction * num_epochs, tf.float32)
+    return tf.where(epoch < switch, 0.0, tf.cast(value, tf.float32))
+
+
 def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
     """Paper section 4.1: lambda_sd is 0 for the first half of the epochs, then `lambda_sd`.
 
@@ -301,9 +307,22 @@ def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
     Returns:
       scalar float32 tensor: 0 while `epoch < start_fraction * num_epochs`, else `lambda_sd`.
     """
-    epoch = tf.cast(epoch, tf.float32)
-    switch = tf.cast(start_fraction * num_epochs, tf.float32)
-    return tf.where(epoch < switch, 0.0, tf.cast(lambda_sd, tf.float32))
+    return _switched_on(epoch, num_epochs, lambda_sd, start_fraction)
+
+
+def occlusion_mask_weight(epoch, num_epochs, start_fraction=0.5):
+    """How much the predicted occlusion masks L_ir: 0 for the first `start_fraction` of the epochs, then 1.
+
+    An untrained flow is forward-backward inconsistent almost everywhere, so the occlusion target, and the
+    head that learns it, first call nearly every pixel occluded; masking L_ir with that mask from the start
+    leaves a few arbitrary pixels to drive the flow, which then drifts until its warps leave the image
+    (measured: docs/DESIGN.md). The head trains from the first step; the mask applies once the flow is
+    meaningful (UFlow delays its occlusion masking the same way).
+
+    Returns:
+      scalar float32 tensor, 0 or 1 (the `occlusion_mask` argument of `dfpnet_objective`).
+    """
+    return _switched_on(epoch, num_epochs, 1.0, start_fraction)
 
 
 def _level_output(outputs, name, level, size, upsample):
@@ -319,14 +338,15 @@ def _level_output(outputs, name, level, size, upsample):
     return value
 
 
-def _pass_terms(target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, smooth_image, config):
+def _pass_terms(target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, smooth_image, config,
+                occlusion_mask):
     """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
     synthesized, vs_valid = synthesize_view(source, depth, pose_mat, K)
     reconstructed, ir_inside = sampling.warp_with_flow(source, flow)
     occlusion_target = forward_backward_occlusion(
         flow, flow_other, config.occlusion_alpha1, config.occlusion_alpha2
     )
-    visibility = tf.stop_gradient((1.0 - occlusion) * ir_inside)
+    visibility = tf.stop_gradient((1.0 - occlusion_mask * occlusion) * ir_inside)
     terms = {
         "vs": view_synthesis_loss(target, synthesized, vs_valid, config.alpha, config.beta, config.epsilon),
         "ir": flow_reconstruction_loss(target, reconstructed, visibility, config.alpha, config.beta, config.epsilon),
@@ -348,6 +368,7 @@ def dfpnet_objective(
     outputs_backward: Mapping[str, tf.Tensor],
     config: LossConfig,
     lambda_sd,
+    occlusion_mask=1.0,
 ) -> Tuple[tf.Tensor, Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
     """Eq. 7 over the two passes (I_t, I_t+1) and (I_t+1, I_t).
 
@@ -363,6 +384,8 @@ def dfpnet_objective(
       outputs_backward: model outputs on (I_t+1, I_t), same keys.
       config: weights and constants.
       lambda_sd: scalar, the scheduled smoothness weight (`smoothness_weight`).
+      occlusion_mask: scalar in [0, 1], how much the predicted occlusion masks L_ir (`occlusion_mask_weight`);
+        0 weights L_ir by `inside` alone. The occlusion head's own term is unaffected.
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
@@ -408,7 +431,8 @@ def dfpnet_objective(
             disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
             image = target if level == 0 or not at_input else tf.image.resize(target, level_size, method="area")
             terms, pass_pictures = _pass_terms(
-                target, source, level_K, depth, pose_mat, flow, flow_other, occlusion, disparity, image, config
+                target, source, level_K, depth, pose_mat, flow, flow_other, occlusion, disparity, image, config,
+                tf.cast(occlusion_mask, tf.float32),
             )
             per_pass.append(terms)
             if level == config.loss_levels[0] and not pictures:
@@ -463,6 +487,7 @@ __all__ = (
     "forward_backward_occlusion",
     "occlusion_loss",
     "smoothness_weight",
+    "occlusion_mask_weight",
     "dfpnet_objective",
     "split_passes",
     "flip_pairs",

@@ -266,6 +266,32 @@ def test_level_resolution_scores_the_level_on_downsampled_frames():
     np.testing.assert_allclose(terms["vs"].numpy(), 0.5 * (expected[0] + expected[1]).numpy(), rtol=1e-6)
 
 
+def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
+    # Predicted occlusion 0.9 on the left half: with the mask on, L_ir is (almost) the right half's error;
+    # with it off, the mean over both halves. The occlusion head's own term does not change.
+    frame_t, frame_t1 = _texture(seed=8), _texture(seed=9)
+    frames = np.concatenate([frame_t, frame_t1], axis=-1)
+    occlusion = np.zeros((1, H, W, 1), np.float32)
+    occlusion[:, :, : W // 2] = 0.9
+    out = _fake_outputs(np.full((1, H, W, 1), 3.0, np.float32), np.zeros((1, H, W, 2), np.float32),
+                        np.zeros((1, 6), np.float32))
+    out["occlusion"] = tf.constant(occlusion)
+    error = _np_charbonnier(frame_t - frame_t1)
+    terms = {}
+    for mask in (0.0, 1.0):
+        _, terms[mask], _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 0.0, mask)
+    # The backward pass of the same outputs has the same occlusion and the mirrored error.
+    np.testing.assert_allclose(terms[0.0]["ir"].numpy(), error.mean(), rtol=1e-4)
+    weights = 1.0 - occlusion
+    np.testing.assert_allclose(terms[1.0]["ir"].numpy(), (error * weights).sum() / weights.sum(), rtol=1e-4)
+    np.testing.assert_allclose(terms[0.0]["occ"].numpy(), terms[1.0]["occ"].numpy())
+
+
+def test_occlusion_mask_schedule():
+    assert [float(losses.occlusion_mask_weight(e, 4)) for e in range(4)] == [0.0, 0.0, 1.0, 1.0]
+    assert float(losses.occlusion_mask_weight(0, 4, start_fraction=0.0)) == 1.0
+
+
 def test_loss_resolution_is_checked():
     with pytest.raises(ValueError, match="loss_resolution must be one of"):
         losses.LossConfig(loss_resolution="half")

@@ -38,6 +38,8 @@ class TrainConfig:
       beta1, beta2: Adam moments (paper: 0.9, 0.999).
       adam_epsilon: Adam's epsilon (Keras default; the paper does not give one).
       smoothness_start_fraction: fraction of the epochs with lambda_sd = 0 (paper: 0.5).
+      occlusion_start_fraction: fraction of the epochs before the predicted occlusion masks L_ir (the
+        paper leaves it open; `losses.occlusion_mask_weight` says why it is not 0).
       loss: weights and constants of the objective.
       seed: seed of the model initialisation and of the data order.
       deterministic: enable `tf.config.experimental.enable_op_determinism` (bitwise reproducible runs).
@@ -65,6 +67,7 @@ class TrainConfig:
     beta2: float = 0.999
     adam_epsilon: float = 1e-7
     smoothness_start_fraction: float = 0.5
+    occlusion_start_fraction: float = 0.5
     loss: losses.LossConfig = dataclasses.field(default_factory=losses.LossConfig)
     seed: int = 0
     deterministic: bool = False
@@ -93,8 +96,9 @@ class TrainConfig:
                 f"need learning_rate > 0 and 0 < lr_decay_rate <= 1; received {self.learning_rate}, "
                 f"{self.lr_decay_rate}"
             )
-        if not 0.0 <= self.smoothness_start_fraction <= 1.0:
-            raise ValueError(f"smoothness_start_fraction must be in [0, 1]; received {self.smoothness_start_fraction}")
+        for name in ("smoothness_start_fraction", "occlusion_start_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]; received {getattr(self, name)}")
 
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready dict (tuples become lists, the loss config a nested dict)."""

@@ -182,13 +182,17 @@ def train(
         lambda_sd = losses.smoothness_weight(
             epoch_index, train_config.epochs, train_config.loss.lambda_sd, train_config.smoothness_start_fraction
         )
-        raw = step_fn(iterator, lambda_sd)
+        occlusion_mask = losses.occlusion_mask_weight(
+            epoch_index, train_config.epochs, train_config.occlusion_start_fraction
+        )
+        raw = step_fn(iterator, lambda_sd, occlusion_mask)
         current += 1
         step.assign(current)
         epoch.assign(current // steps_per_epoch)
         interval_steps += 1
         logs = {key: float(value) for key, value in raw.items()}
         logs["lambda_sd"] = float(lambda_sd)
+        logs["occlusion_mask"] = float(occlusion_mask)
         logs["lr"] = float(schedule(current - 1))
 
         if logs["finite"] < 0.5:
@@ -214,7 +218,8 @@ def train(
 
         if chief and (current % train_config.log_every == 0 or current == total_steps):
             now = time.monotonic()
-            record = {key: logs[key] for key in ("loss",) + step_lib.TERMS + ("grad_norm", "lr", "lambda_sd")}
+            record = {key: logs[key] for key in ("loss",) + step_lib.TERMS
+                      + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
             record["steps_per_sec"] = interval_steps / max(now - interval_start, 1e-9)
             interval_start, interval_steps = now, 0
             board.scalars(current, {("loss/" + k if k in step_lib.TERMS else k): v for k, v in record.items()})

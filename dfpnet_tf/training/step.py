@@ -40,7 +40,7 @@ def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool)
     return losses.split_passes(outputs, batch)
 
 
-def _local_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size):
+def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size):
     """Loss, per-term sums, gradients and a non-finite flag of one (micro-)batch on this replica.
 
     The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up.
@@ -48,7 +48,8 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size
     variables = model.trainable_variables
     with tf.GradientTape() as tape:
         forward, backward = forward_two_passes(model, frames, training=True)
-        per_example, terms, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, lambda_sd)
+        per_example, terms, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, lambda_sd,
+                                                        occlusion_mask)
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
     grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
@@ -60,7 +61,8 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size
     return loss, sums, grads, 1.0 - tf.cast(predictions_finite, tf.float32)
 
 
-def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size, micro_batches):
+def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size,
+                           micro_batches):
     """`_local_gradients` summed over `micro_batches` equal slices, one after the other.
 
     A `tf.while_loop` with `parallel_iterations=1` runs the slices sequentially, so only one slice's
@@ -68,7 +70,7 @@ def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, global_batc
     update (the loss is a sum over examples; only the float summation order changes).
     """
     if micro_batches == 1:
-        return _local_gradients(frames, K, model, loss_config, lambda_sd, global_batch_size)
+        return _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size)
     share = tf.shape(frames)[0] // micro_batches
     variables = model.trainable_variables
     initial = (
@@ -82,7 +84,7 @@ def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, global_batc
     def body(i, loss, sums, grads, nonfinite):
         start = i * share
         part = _local_gradients(frames[start : start + share], K[start : start + share], model, loss_config,
-                                lambda_sd, global_batch_size)
+                                lambda_sd, occlusion_mask, global_batch_size)
         return (
             i + 1,
             loss + part[0],
@@ -105,6 +107,7 @@ def train_step(
     lambda_sd: tf.Tensor,
     global_batch_size: int,
     micro_batches: int = 1,
+    occlusion_mask=1.0,
 ) -> Dict[str, tf.Tensor]:
     """One update in replica context.
 
@@ -117,6 +120,7 @@ def train_step(
       global_batch_size: examples per step summed over all replicas.
       micro_batches: slices of the replica's share whose gradients are accumulated one after the other
         (memory / micro_batches, same update); must divide b.
+      occlusion_mask: scalar, the scheduled weight of the occlusion mask in L_ir (`losses.occlusion_mask_weight`).
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
@@ -131,7 +135,7 @@ def train_step(
     frames = tf.where(tf.math.is_finite(batch["image"]), batch["image"], 0.0)
     K = tf.where(tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1]))
     loss, sums, grads, nonfinite = _accumulated_gradients(
-        frames, K, model, loss_config, lambda_sd, global_batch_size, micro_batches
+        frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size, micro_batches
     )
     grads = ctx.all_reduce(tf.distribute.ReduceOp.SUM, grads)
 
@@ -180,8 +184,8 @@ def make_distributed_step(
     global_batch_size: int,
     run_eagerly: bool = False,
     micro_batches: int = 1,
-) -> Callable[[tf.data.Iterator, tf.Tensor], Dict[str, tf.Tensor]]:
-    """Builds `step(iterator, lambda_sd) -> logs` for the strategy.
+) -> Callable[..., Dict[str, tf.Tensor]]:
+    """Builds `step(iterator, lambda_sd, occlusion_mask=1.0) -> logs` for the strategy.
 
     Args:
       strategy: the tf.distribute strategy the model and optimizer were built under.
@@ -191,8 +195,8 @@ def make_distributed_step(
       micro_batches: gradient-accumulation slices per replica (see `train_step`).
 
     Returns:
-      a function of a local `tf.data` iterator over GLOBAL batches and the scalar lambda_sd, returning the
-      dict of `train_step` (host tensors).
+      a function of a local `tf.data` iterator over GLOBAL batches, the scalar lambda_sd and the scalar
+      occlusion mask weight, returning the dict of `train_step` (host tensors).
 
     Raises:
       ValueError: when the global batch does not split evenly across the replicas and micro-batches.
@@ -204,14 +208,14 @@ def make_distributed_step(
             f"micro-batches; use a multiple of {replicas * max(micro_batches, 1)}"
         )
 
-    def replica_fn(batch, lambda_sd):
+    def replica_fn(batch, lambda_sd, occlusion_mask):
         return train_step(_replica_slice(batch, global_batch_size), model, optimizer, loss_config, lambda_sd,
-                          global_batch_size, micro_batches)
+                          global_batch_size, micro_batches, occlusion_mask)
 
-    def step(iterator, lambda_sd):
+    def step(iterator, lambda_sd, occlusion_mask=tf.constant(1.0)):
         batch = next(iterator)
         batch = {key: batch[key] for key in BATCH_KEYS}
-        logs = strategy.run(replica_fn, args=(batch, lambda_sd))
+        logs = strategy.run(replica_fn, args=(batch, lambda_sd, occlusion_mask))
         return {key: strategy.experimental_local_results(value)[0] for key, value in logs.items()}
 
     if run_eagerly:
