@@ -8,6 +8,16 @@ both feature sets, the upsampled flow and the upsampled estimator features of le
 residual that is added to the upsampled flow ("incrementally updated"), and, through a sigmoid, the
 occlusion mask of that level. The level-1 (H/2) flow and mask are upsampled 2x to the input resolution.
 
+Initialisation: the residual convolutions start 10x smaller than Glorot's (variance scale 1e-2). With the
+default initialiser each level adds about one level pixel of random flow, which the upsampling doubles five
+times: an untrained network then predicts about 23 input pixels of random flow (RMS, measured on the tiny
+preset), every warp of the estimator samples garbage, and training first spends its steps undoing that
+instead of matching. Scaled down, the untrained flow is about 1.7 pixels and warps start near identity
+(PWC-Net and UFlow start their residual flows near zero too, by scaling the targets). Scale 1e-2 against
+1e-4 and 1 (Glorot): supervised on random global shifts of up to 6 px (tiny preset, 400 Adam steps at 5e-4),
+the end-point error was 3.0, 3.8 and 4.7 px (zero flow: 4.8); a smaller start makes Adam spend its first
+hundreds of steps growing the weights.
+
 Which frame is warped: the paper writes that "a warp is applied to the feature set of I_t". The flow is
 `F_{t->t+1}` on the grid of I_t (INTERFACES.md), and backward warping can only resample an image onto the
 grid the flow is defined on, so, as in PWC-Net, the I_t+1 features are sampled at `p + F(p)` and compared
@@ -18,6 +28,13 @@ import tensorflow as tf
 from dfpnet_tf.model import layers
 from dfpnet_tf.model.config import NUM_LEVELS
 from dfpnet_tf.model.encoder import level_key
+
+
+
+def _residual_init():
+    """Glorot uniform with 1e-2 of its variance (module docstring). A new instance per layer: Keras gives an
+    unseeded initialiser instance the same values on every call."""
+    return tf.keras.initializers.VarianceScaling(scale=1e-2, mode="fan_avg", distribution="uniform")
 
 
 def pair_inputs(config):
@@ -68,7 +85,8 @@ def build_flow_head(config, name="flow_head"):
         for i in range(config.flow_convs_per_level):
             x = layers.conv_gn_act(x, config.flow_widths[level - 1], config, f"l{level}_{i}")
         x = layers.spatial_dropout(x, config, f"l{level}_dropout")
-        delta = tf.keras.layers.Conv2D(2, 3, padding="same", name=f"l{level}_flow")(x)
+        delta = tf.keras.layers.Conv2D(2, 3, padding="same", kernel_initializer=_residual_init(),
+                                       name=f"l{level}_flow")(x)
         flow = delta if level == NUM_LEVELS else tf.keras.layers.Add(name=f"l{level}_flow_update")([up_flow, delta])
         occlusion = tf.keras.layers.Conv2D(1, 3, padding="same", activation="sigmoid", name=f"l{level}_occlusion")(x)
         outputs[f"flow_level{level}"] = flow
