@@ -4,12 +4,16 @@ It runs the project's own command-line tools, each printed before it runs, so th
 repeated by hand:
 
 1. `dfpnet-synth` renders a training set and a held-out test set (another seed, so other streets);
-2. `dfpnet-train --flagfile=experiments/demo.cfg` trains DFPNet without labels on the training set;
+2. `dfpnet-train --flagfile=experiments/demo.cfg` trains DFPNet without labels on the training set, within
+   a wall-clock budget (`--train_minutes`);
 3. `dfpnet-eval` scores depth, flow and pose on the test set against its exact ground truth, next to the
-   trivial baselines (a constant depth map, zero flow) scored by the same command in prediction-file mode;
-4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the test frames.
+   untrained model (`--untrained`: the same network with its initial weights) and the trivial baselines (a
+   constant depth map, zero flow, zero motion) scored by the same command in prediction-file mode;
+4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the test frames;
+5. `results.json` collects every score (`abs_rel`, `epe`, `ate_mean` and the rest of each table), and
+   `overview.png` puts a test frame beside its predicted depth, flow and occlusion.
 
-A second `make demo` resumes the run directory (nothing is retrained) and repeats the evaluation.
+A second `make demo` resumes the run directory (a finished run is not retrained) and repeats the evaluation.
 """
 import glob
 import json
@@ -29,6 +33,8 @@ flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 
 flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
 flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
 flags.DEFINE_integer("test_frames", 12, "Frames of the held-out test drive.")
+flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
+                   "run stops with a checkpoint when it runs out. 0 = no budget.")
 
 DRIVE_GLOB = os.path.join("2000_01_01", "2000_01_01_drive_*_sync")
 
@@ -52,10 +58,13 @@ def _render(out_dir, sequences, frames, seed):
 
 
 def _write_baselines(test_dir, baseline_dir):
-    """Trivial predictions for the test drive: a constant depth map (.npy) and zero flow (.flo files)."""
+    """Trivial predictions for the test drive: a constant depth map (.npy), zero flow (.flo files) and zero
+    motion (a KITTI poses file of identities)."""
     from dfpnet_tf import formats  # numpy + OpenCV only
 
     drive = sorted(glob.glob(os.path.join(test_dir, DRIVE_GLOB)))[0]
+    frames = len(formats.read_poses_file(os.path.join(drive, "poses.txt")))
+    formats.write_poses_file(os.path.join(baseline_dir, "zero_motion.txt"), np.tile(np.eye(4)[None, :3], (frames, 1, 1)))
     depth_files = sorted(glob.glob(os.path.join(drive, "proj_depth", "groundtruth", "image_02", "*.png")))
     flow_files = sorted(glob.glob(os.path.join(drive, "flow_occ", "*.png")))
     os.makedirs(os.path.join(baseline_dir, "zero_flow"), exist_ok=True)
@@ -68,14 +77,56 @@ def _write_baselines(test_dir, baseline_dir):
     return drive
 
 
-def _summary(paths):
-    rows = []
-    for label, path in paths:
-        with open(path, encoding="utf-8") as f:
-            metrics = json.load(f)
-        shown = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
-        rows.append(f"  {label:28s} " + "  ".join(f"{k}={v:.4f}" for k, v in shown.items()))
+# The headline metric of each task in results.json, and the baseline it has to beat (lower is better).
+HEADLINE = {"depth": ("abs_rel", "constant_depth"), "flow": ("epe", "zero_flow"), "pose": ("ate_mean", "zero_motion")}
+
+
+def _read_json(path):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def _results(eval_dir):
+    """results.json: every table of the trained model, the untrained model and the baselines, and a verdict."""
+    results = {"model": {}, "untrained": {}, "baselines": {}, "ahead": {}}
+    for task, (metric, baseline) in HEADLINE.items():
+        results["model"].update(_read_json(os.path.join(eval_dir, f"{task}.json")))
+        results["untrained"].update(_read_json(os.path.join(eval_dir, f"untrained_{task}.json")))
+        results["baselines"][baseline] = _read_json(os.path.join(eval_dir, f"baseline_{task}.json"))
+        model = results["model"][metric]
+        rivals = (results["untrained"][metric], results["baselines"][baseline][metric])
+        results["ahead"][metric] = bool(all(model < rival for rival in rivals))
+    results["ahead_of_every_baseline"] = all(results["ahead"].values())
+    return results
+
+
+def _summary(results):
+    rows = [f"  {'':18s} " + "".join(f"{metric:>10s}" for metric, _ in HEADLINE.values())]
+    for label, values in (("DFPNet (trained)", results["model"]), ("untrained model", results["untrained"])):
+        rows.append(f"  {label:18s} " + "".join(f"{values[metric]:10.4f}" for metric, _ in HEADLINE.values()))
+    rows.append(f"  {'trivial baseline':18s} " + "".join(
+        f"{results['baselines'][baseline][metric]:10.4f}" for metric, baseline in HEADLINE.values()))
+    rows.append("  (constant median depth, zero flow, zero motion; lower is better)")
+    verdict = "ahead of" if results["ahead_of_every_baseline"] else "NOT ahead of"
+    rows.append(f"  The trained model is {verdict} the untrained model and every baseline on all three tasks: "
+                + ", ".join(f"{metric} {'yes' if ahead else 'no'}" for metric, ahead in results["ahead"].items()))
     return "\n".join(rows)
+
+
+def _overview(drive, inference_dir, path, index=3):
+    """One test frame beside the predicted depth, flow and occlusion of its pair, stacked vertically."""
+    import cv2  # pylint: disable=import-outside-toplevel
+
+    frames = sorted(glob.glob(os.path.join(drive, "image_02", "data", "*.png")))
+    index = min(index, len(frames) - 2)
+    stem = f"{index:06d}.png"
+    panels = [cv2.imread(frames[index])]
+    for kind in ("depth", "flow", "occlusion"):
+        panel = cv2.imread(os.path.join(inference_dir, kind, stem))
+        if panel is None:
+            raise FileNotFoundError(f"dfpnet-infer did not write {os.path.join(inference_dir, kind, stem)}")
+        panels.append(panel)
+    cv2.imwrite(path, np.concatenate(panels, axis=0))
 
 
 def main(argv):
@@ -92,36 +143,41 @@ def main(argv):
     _render(test_dir, 1, FLAGS.test_frames, seed=1)
 
     _tool("dfpnet_tf.training.cli", f"--flagfile={FLAGS.flagfile_path}", f"--run_dir={run_dir}",
-          f"--data=data_dir={train_dir}", f"--data=height={FLAGS.height}", f"--data=width={FLAGS.width}")
+          f"--data=data_dir={train_dir}", f"--data=height={FLAGS.height}", f"--data=width={FLAGS.width}",
+          f"--train=max_minutes={FLAGS.train_minutes}")
 
-    results = []
-    for task in ("depth", "flow", "pose"):
-        path = os.path.join(eval_dir, f"{task}.json")
-        _tool("dfpnet_tf.evaluation.cli", f"--task={task}", f"--model={run_dir}", "--dataset=synthetic",
-              f"--data_dir={test_dir}", f"--json_out={path}", "--train_data=synthetic")
-        results.append((f"DFPNet {task}", path))
+    for task in HEADLINE:
+        for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
+            _tool("dfpnet_tf.evaluation.cli", f"--task={task}", f"--model={run_dir}", "--dataset=synthetic",
+                  f"--data_dir={test_dir}", f"--json_out={os.path.join(eval_dir, prefix + task + '.json')}",
+                  "--train_data=synthetic", *extra)
 
     baseline_dir = os.path.join(out, "baselines")
     drive = _write_baselines(test_dir, baseline_dir)
-    depth_gt = os.path.join(drive, "proj_depth", "groundtruth", "image_02")
     for label, task, pred, gt in (
-        ("constant depth", "depth", os.path.join(baseline_dir, "constant_depth.npy"), depth_gt),
+        ("constant depth", "depth", os.path.join(baseline_dir, "constant_depth.npy"),
+         os.path.join(drive, "proj_depth", "groundtruth", "image_02")),
         ("zero flow", "flow", os.path.join(baseline_dir, "zero_flow"), os.path.join(drive, "flow_occ")),
+        ("zero motion", "pose", os.path.join(baseline_dir, "zero_motion.txt"), os.path.join(drive, "poses.txt")),
     ):
-        path = os.path.join(eval_dir, f"baseline_{task}.json")
-        _tool("dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={pred}", f"--gt={gt}", f"--json_out={path}",
-              f"--name={label}")
-        results.append((f"baseline: {label}", path))
+        _tool("dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={pred}", f"--gt={gt}",
+              f"--json_out={os.path.join(eval_dir, f'baseline_{task}.json')}", f"--name={label}")
 
     savedmodel = os.path.join(out, "savedmodel")
+    inference_dir = os.path.join(out, "inference")
     _tool("dfpnet_tf.export.cli", f"--checkpoint={run_dir}", f"--out={savedmodel}")
     _tool("dfpnet_tf.export.infer", f"--model={savedmodel}", f"--input={os.path.join(drive, 'image_02', 'data')}",
-          f"--out={os.path.join(out, 'inference')}")
+          f"--out={inference_dir}")
+    _overview(drive, inference_dir, os.path.join(out, "overview.png"))
 
+    results = _results(eval_dir)
+    with open(os.path.join(out, "results.json"), "w", encoding="utf-8") as f:
+        json.dump(results, f, indent=2, sort_keys=True)
     print("\nDemo results on the held-out synthetic drive (exact ground truth):")
     print(_summary(results))
-    print(f"\nEverything is under {out}/: run/ (checkpoints, metrics.jsonl, tensorboard/), eval/, "
-          "savedmodel/, inference/ (depth, flow, occlusion pictures and the trajectory).")
+    print(f"\nEverything is under {out}/: results.json, overview.png, run/ (checkpoints, metrics.jsonl, "
+          "tensorboard/), eval/ (every table as JSON), savedmodel/, inference/ (depth, flow, occlusion pictures "
+          "and the trajectory).")
 
 
 def run():
