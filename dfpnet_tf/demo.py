@@ -63,11 +63,11 @@ def _write_baselines(test_dir, baseline_dir):
     from dfpnet_tf import formats  # numpy + OpenCV only
 
     drive = sorted(glob.glob(os.path.join(test_dir, DRIVE_GLOB)))[0]
+    os.makedirs(os.path.join(baseline_dir, "zero_flow"), exist_ok=True)
     frames = len(formats.read_poses_file(os.path.join(drive, "poses.txt")))
     formats.write_poses_file(os.path.join(baseline_dir, "zero_motion.txt"), np.tile(np.eye(4)[None, :3], (frames, 1, 1)))
     depth_files = sorted(glob.glob(os.path.join(drive, "proj_depth", "groundtruth", "image_02", "*.png")))
     flow_files = sorted(glob.glob(os.path.join(drive, "flow_occ", "*.png")))
-    os.makedirs(os.path.join(baseline_dir, "zero_flow"), exist_ok=True)
     np.save(os.path.join(baseline_dir, "constant_depth.npy"),
             np.ones((len(depth_files), FLAGS.height, FLAGS.width), np.float32))
     for path in flow_files:

@@ -12,9 +12,10 @@ Initialisation: the residual convolutions start 10x smaller than Glorot's (varia
 default initialiser each level adds about one level pixel of random flow, which the upsampling doubles five
 times: an untrained network then predicts about 23 input pixels of random flow (RMS, measured on the tiny
 preset), every warp of the estimator samples garbage, and training first spends its steps undoing that
-instead of matching. Scaled down, the untrained flow is about 1.7 pixels and warps start near identity
+instead of matching. Scaled down, the untrained flow is about 2-3 pixels RMS (1.8 and 2.9 for two seeds on
+random frames at 96x320) and warps start near identity
 (PWC-Net and UFlow start their residual flows near zero too, by scaling the targets). Scale 1e-2 against
-1e-4 and 1 (Glorot): supervised on random global shifts of up to 6 px (tiny preset, 400 Adam steps at 5e-4),
+1e-4 and 1 (Glorot), one run each: supervised on random global shifts of up to 6 px (tiny preset, 400 Adam steps at 5e-4),
 the end-point error was 3.0, 3.8 and 4.7 px (zero flow: 4.8); a smaller start makes Adam spend its first
 hundreds of steps growing the weights.
 
