@@ -123,29 +123,39 @@ def main(argv):
     t0 = time.perf_counter()
     step_fn(iterator, lambda_sd)["loss"].numpy()
     print(f"warm-up step 2: {time.perf_counter() - t0:.1f} s", flush=True)
+    settings["params"] = int(sum(np.prod(v.shape) for v in model.trainable_variables))
+
+    def add_step_figures(times, reference):
+        # Rewritten after every timed step, so that a run stopped early keeps the steps it timed.
+        step_time = statistics.median(times)
+        peak_rss_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+        measured = {"timed_steps_measured": len(times)}
+        result.add(common.figure("training step time (median)", step_time, "s", "time", settings, reference,
+                                 step_times_s=[round(t, 3) for t in times], first_step_s=round(first_step, 2),
+                                 **measured))
+        result.add(common.figure("training pairs/s", batch / step_time, "pairs/s", "rate", settings, reference,
+                                 **measured))
+        result.add(common.figure("training frames/s (network inputs: 2 passes per pair)", 2 * batch / step_time,
+                                 "frames/s", "rate", settings, reference, **measured))
+        result.add(common.figure("training peak RSS", peak_rss_gib, "GiB", "memory", settings, **measured))
+        return step_time, peak_rss_gib
+
     times = []
     for index in range(FLAGS.steps):
         t0 = time.perf_counter()
         step_fn(iterator, lambda_sd)["loss"].numpy()
         times.append(time.perf_counter() - t0)
         print(f"timed step {index + 1}/{FLAGS.steps}: {times[-1]:.2f} s", flush=True)
-    step_time = statistics.median(times)
-    peak_rss_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+        add_step_figures(times, references[0])
     references.append(result.add_reference(conv.measure(FLAGS.reference_repeats, label="after the steps")))
     reference = common.pooled_reference(references, "pooled, before and after the steps")
+    step_time, peak_rss_gib = add_step_figures(times, reference)
 
     flops, counts = count_step_flops(model, loss_config, batch, height, width)
     achieved = flops / step_time / 1e9
-    params = int(sum(np.prod(v.shape) for v in model.trainable_variables))
-    settings["params"] = params
-    result.add(common.figure("training step time (median)", step_time, "s", "time", settings, reference,
-                             step_times_s=[round(t, 3) for t in times], first_step_s=round(first_step, 2)))
-    result.add(common.figure("training pairs/s", batch / step_time, "pairs/s", "rate", settings, reference))
-    result.add(common.figure("training frames/s (network inputs: 2 passes per pair)", 2 * batch / step_time,
-                             "frames/s", "rate", settings, reference))
+    params = settings["params"]
     result.add(common.figure("training achieved GFLOP/s (dense ops, lower bound)", achieved, "GFLOP/s", "gflops",
                              settings, reference, step_gflop=round(flops / 1e9, 2)))
-    result.add(common.figure("training peak RSS", peak_rss_gib, "GiB", "memory", settings))
     result.detail("dense_op_counts", counts)
     result.finish()
     print(json.dumps({

@@ -247,7 +247,14 @@ class ResultFile:
         return reference
 
     def add(self, entry):
-        self.data["figures"].append(entry)
+        """Appends a figure, or replaces the figure of the same name (a figure refined as it is measured)."""
+        figures = self.data["figures"]
+        for index, old in enumerate(figures):
+            if old["name"] == entry["name"]:
+                figures[index] = entry
+                break
+        else:
+            figures.append(entry)
         self.write()
         return entry
 

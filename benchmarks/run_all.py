@@ -71,21 +71,22 @@ def _stage(name, script, description, *args):
 
 PRESETS = {
     "default": (
+        # The cheap stages first: on a crowded machine the budget runs out in the last stages.
         _stage("reference_start", "bench_reference.py", "reference convolution, start of the run",
                "--repeats=10", "--label=start of the run"),
-        _stage("model", "bench_model.py", "forward latency and achieved GFLOP/s, paper model, 1x192x608",
-               "--model_preset=paper", "--height=192", "--width=608", "--rounds=7"),
-        # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8 micro-batches), 3 timed
-        # steps. The slice of 2 pairs is the one of the full-size command, so memory per slice is the same.
-        # Before the export stage: if the budget runs out, the export (which writes each row as it is
-        # measured) keeps its rows so far, while this stage would lose everything.
-        _stage("train", "bench_train.py", "training step time, pairs/s, peak RSS; paper model at REDUCED batch 4",
-               "--model_preset=paper", "--batch=4", "--micro_batches=2", "--height=192", "--width=608",
-               "--steps=3"),
         _stage("data", "bench_data.py", "input pipeline pairs/s, 375x1242 PNGs to 192x608, batch 8",
                "--frames=48", "--batches=10", "--repeats=3"),
         _stage("synth", "bench_synth.py", "synthetic frames/s at 192x608",
                "--frames=30", "--repeats=3"),
+        _stage("model", "bench_model.py", "forward latency and achieved GFLOP/s, paper model, 1x192x608",
+               "--model_preset=paper", "--height=192", "--width=608", "--rounds=7"),
+        # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8 micro-batches), 3 timed
+        # steps. The slice of 2 pairs is the one of the full-size command, so memory per slice is the same.
+        # Before the export: both write each figure as it is measured, but the export's first rows come
+        # sooner, so a budget running out during the export still leaves figures of both.
+        _stage("train", "bench_train.py", "training step time, pairs/s, peak RSS; paper model at REDUCED batch 4",
+               "--model_preset=paper", "--batch=4", "--micro_batches=2", "--height=192", "--width=608",
+               "--steps=3"),
         # TFLite float32 only: each conversion of the full model takes about half a minute, and the
         # dynamic-range models' interpreter slowed down by up to 60x when the machine was oversubscribed.
         _stage("export", "bench_export.py",

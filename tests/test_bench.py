@@ -237,3 +237,16 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
     report = json.loads((tmp_path / "bench.json").read_text())
     assert not report["complete"] and report["errors"] == [{"stage": "slow", "error": "interrupted (Ctrl-C)"}]
     assert [f["name"] for f in report["figures"]] == ["first"]
+
+
+def test_result_file_replaces_a_refined_figure(tmp_path):
+    path = tmp_path / "part.json"
+    result = common.ResultFile(str(path), "x", {"a": 1})
+    result.add(common.figure("step", 2.0, "s", "time", {}, _REFERENCE, steps=1))
+    result.add(common.figure("other", 1.0, "s", "time", {}, _REFERENCE))
+    result.add(common.figure("step", 3.0, "s", "time", {}, _REFERENCE, steps=2))
+    data = json.loads(path.read_text())
+    assert [(f["name"], f["value"]) for f in data["figures"]] == [("step", 3.0), ("other", 1.0)]
+    assert data["figures"][0]["steps"] == 2 and not data["complete"]
+    result.finish()
+    assert json.loads(path.read_text())["complete"]
