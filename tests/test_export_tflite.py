@@ -98,3 +98,79 @@ def test_quantized_pose_tflite_is_smaller_and_within_its_sanity_bounds(exported,
     assert ok, report
     assert report["pose"]["value"] > 0.0  # quantisation did change something
     assert os.path.getsize(paths["pose"]) < len(pose_float32)
+
+
+def _guarded_function(height, width):
+    """A small serving-like function whose int8 model has the `x - x` of `tf.math.is_finite` (the flow
+    warp's non-finite guard): uint8 inputs to a field spanning about 8 units, guarded, plus the second frame."""
+
+    specs = [tf.TensorSpec([1, height, width, 3], tf.uint8, name=n) for n in savedmodel.INPUT_NAMES]
+
+    @tf.function(input_signature=specs)
+    def guarded(image_t, image_t1):
+        field = tf.cast(image_t, tf.float32) / 32.0 - 4.0
+        field = tf.where(tf.math.is_finite(field), field, tf.zeros_like(field))
+        return {"flow": field[..., :2] + tf.cast(image_t1, tf.float32)[..., :2] / 255.0}
+
+    return guarded
+
+
+def _int8_without_repair(function, pairs):
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([function.get_concrete_function()], tf.Module())
+    converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    converter.representative_dataset = lambda: ({"image_t": a, "image_t1": b} for a, b in pairs)
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+    return converter.convert()
+
+
+def test_the_is_finite_subtraction_aborts_int8_tflite_and_the_repair_is_exact():
+    pairs = tflite.synthetic_frame_pairs(4, 32, 32, seed=3)
+    function = _guarded_function(32, 32)
+    raw = _int8_without_repair(function, pairs)
+    # The bug: the converter's x - x gets a [0, 0] range, which TFLite's SUB kernel aborts on.
+    with pytest.raises(ValueError, match=r"1 int8 SUB op\(s\).*IsFinite"):
+        tflite.check_int8_sub_kernels(raw)
+    with pytest.raises(RuntimeError, match="died with signal SIGABRT"):
+        tflite.run_in_subprocess(raw, pairs[:1])
+    repaired, count = tflite.repair_self_differences(raw)
+    assert count == 1
+    tflite.check_int8_sub_kernels(repaired)
+    assert tflite.repair_self_differences(repaired)[1] == 1  # idempotent: same op, already valid
+    outputs = tflite.run_in_subprocess(repaired, pairs[:2])
+    for (image_t, image_t1), output in zip(pairs[:2], outputs):
+        expected = function(tf.constant(image_t), tf.constant(image_t1))["flow"].numpy()
+        # Only int8 rounding separates the two: the output spans about 9 units over 255 levels (0.035 a
+        # step) and the largest gap measured on these pairs is 0.050; a guard that zeroed x would be off by
+        # up to 4.
+        np.testing.assert_allclose(output["flow"], expected, atol=0.1)
+
+
+def test_repair_leaves_float_models_alone_and_the_runner_reports_bad_input(tmp_path):
+    flatbuffer = tf.lite.TFLiteConverter.from_concrete_functions(
+        [_guarded_function(32, 32).get_concrete_function()], tf.Module()).convert()
+    assert tflite.repair_self_differences(flatbuffer) == (flatbuffer, 0)  # float32 SUB: nothing to repair
+    tflite.check_int8_sub_kernels(flatbuffer)
+    with pytest.raises(ValueError, match="at least one"):
+        tflite.run_in_subprocess(flatbuffer, [])
+    with pytest.raises(FileNotFoundError, match="no TFLite model"):
+        tflite.run_in_subprocess(str(tmp_path / "missing.tflite"), tflite.synthetic_frame_pairs(1, 32, 32))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config_name", ["tiny", "default"])
+def test_int8_serving_default_runs_in_a_subprocess_and_agrees_with_the_serving_graph(config_name):
+    # Both aborted in the TFLite interpreter before the x - x repair (issue 8): run isolated, so a
+    # regression fails this test with the signal instead of killing pytest.
+    config = DFPNetConfig.tiny() if config_name == "tiny" else DFPNetConfig()
+    tf.keras.utils.set_random_seed(0)
+    serving = savedmodel.DFPNetServing(build_dfpnet(config))
+    flatbuffer = tflite.convert(serving, "serving_default", HEIGHT, WIDTH, "int8")
+    # The guards of the four feature warps (levels 4..1); unrepaired, their multipliers were 3.5-7.9 here.
+    assert tflite.repair_self_differences(flatbuffer)[1] == 4
+    reference = serving.function("serving_default", (1, HEIGHT, WIDTH, 3))  # the graph the SavedModel stores
+    pairs = tflite.synthetic_frame_pairs(2, HEIGHT, WIDTH, seed=9)
+    ok, report = tflite.check_against_saved_model(reference, flatbuffer, "serving_default", "int8", pairs,
+                                                  isolated=True)
+    assert set(report) == {"depth", "flow", "occlusion", "pose"}
+    assert ok, report
+    assert all(entry["value"] > 0.0 for entry in report.values())  # really quantised

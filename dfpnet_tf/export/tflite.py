@@ -49,14 +49,21 @@ REPRESENTATIVE_PAIRS = 16
 # (statistic, bound). "max_abs" / "mean_abs" are over all elements; "max_rel" / "mean_rel" divide by the
 # SavedModel output's mean absolute value (outputs of very different scales share one bound then).
 # float32: the two runtimes use different convolution kernels and summation orders, nothing else.
-# Quantised bounds are sanity checks that catch a broken conversion, not precision claims: the error of
-# int8 on an untrained network (whose activations have no learned ranges) says little about a trained one.
+# Quantised bounds are sanity checks that catch a broken conversion, not precision claims.
+# int8, measured (mean_rel depth / flow / pose, mean_abs occlusion; docs/RESULTS.md "Quantisation error"):
+#   untrained tiny, 64x128, 2 synthetic pairs (tests/test_export_tflite.py): 0.063 / 0.55 / 0.25, 0.046;
+#   untrained default, same:                                                 0.044 / 0.25 / 0.069, 0.035;
+#   untrained default, 96x320, 11 synthetic-drive test pairs (bench_quantization.py): 0.042 / 0.24 / 0.068, 0.084;
+#   trained tiny (demo_out/run), same pairs:                                 0.041 / 0.30 / 0.33, 0.0039.
+# (untrained: the flow head's initialisation of commit c861218.) The bounds are 4x (depth), 1.4x (flow),
+# 2.3x (pose) and 2.4x (occlusion) the worst of these. Flow is the loosest: five levels of residuals each
+# add their own rounding; the trained pose (|t| ~ 1e-3) is so small that its relative error is large.
 TOLERANCES = {
     "none": {"depth": ("max_rel", 1e-3), "flow": ("max_abs", 0.05), "occlusion": ("max_abs", 1e-3),
              "pose": ("max_abs", 1e-4)},
     "dynamic": {"depth": ("mean_rel", 0.1), "flow": ("mean_rel", 0.15), "occlusion": ("mean_abs", 0.05),
                 "pose": ("mean_rel", 0.15)},
-    "int8": {"depth": ("mean_rel", 0.5), "flow": ("mean_rel", 0.75), "occlusion": ("mean_abs", 0.2),
+    "int8": {"depth": ("mean_rel", 0.25), "flow": ("mean_rel", 0.75), "occlusion": ("mean_abs", 0.2),
              "pose": ("mean_rel", 0.75)},
 }
 
@@ -311,29 +318,23 @@ def agreement(reference, candidate):
     return stats
 
 
-def check_against_saved_model(saved_model, tflite_model, signature, quantize="none", pairs=None):
-    """Runs a TFLite model and the SavedModel signature on the same frames and checks `TOLERANCES`.
+def check_outputs(references, candidates, quantize="none"):
+    """Checks candidate outputs against reference outputs, pair by pair, with `TOLERANCES[quantize]`.
 
     Args:
-      saved_model: object from `tf.saved_model.load` (or `savedmodel.load_serving_model`).
-      tflite_model: path or bytes of the signature's `.tflite`.
-      signature: the SavedModel signature it was converted from.
-      quantize: how it was quantised (selects the tolerances).
-      pairs: `(image_t, image_t1)` uint8 `[1, H, W, 3]` at the TFLite size; defaults to 2 synthetic pairs.
+      references, candidates: lists (one entry per frame pair) of `{name: array}` with the same keys.
+      quantize: how the candidate was quantised (selects the tolerances).
 
     Returns:
       `(ok, report)`: `ok` is True when every output is within tolerance; `report` maps output name to
       its statistics plus `"statistic"`, `"bound"`, `"value"`, the worst over the pairs.
     """
     _check_quantize(quantize)
-    runner = load_tflite(tflite_model)
-    shape = runner.get_input_details()["image_t"]["shape"]
-    pairs = pairs or synthetic_frame_pairs(2, int(shape[1]), int(shape[2]), seed=2)
+    if len(references) != len(candidates) or not references:
+        raise ValueError(f"need one candidate per reference (at least one); received {len(references)} "
+                         f"references and {len(candidates)} candidates")
     report = {}
-    for image_t, image_t1 in pairs:
-        reference = {k: v.numpy() for k, v in saved_model.signatures[signature](
-            image_t=tf.constant(image_t), image_t1=tf.constant(image_t1)).items()}
-        candidate = runner(**{INPUT_NAMES[0]: image_t, INPUT_NAMES[1]: image_t1})
+    for reference, candidate in zip(references, candidates):
         for name, stats in agreement(reference, candidate).items():
             statistic, bound = TOLERANCES[quantize][name]
             worst = report.get(name)
@@ -343,8 +344,53 @@ def check_against_saved_model(saved_model, tflite_model, signature, quantize="no
     return ok, report
 
 
+def _input_size(tflite_model):
+    """(H, W) of a `.tflite`'s `image_t` input (the signature runner allocates nothing before a call)."""
+    shape = load_tflite(tflite_model).get_input_details()[INPUT_NAMES[0]]["shape"]
+    return int(shape[1]), int(shape[2])
+
+
+def check_against_saved_model(saved_model, tflite_model, signature, quantize="none", pairs=None, isolated=False):
+    """Runs a TFLite model and the SavedModel signature on the same frames and checks `TOLERANCES`.
+
+    Args:
+      saved_model: object from `tf.saved_model.load` (or `savedmodel.load_serving_model`); or any callable
+        `f(image_t=..., image_t1=...) -> {name: tensor}` in its place (`saved_model.signatures[signature]`
+        is used when it has `signatures`), for example `DFPNetServing.function(signature, shape)`.
+      tflite_model: path or bytes of the signature's `.tflite`.
+      signature: the SavedModel signature it was converted from.
+      quantize: how it was quantised (selects the tolerances).
+      pairs: `(image_t, image_t1)` uint8 `[1, H, W, 3]` at the TFLite size; defaults to 2 synthetic pairs.
+      isolated: run the TFLite model in a child process (`run_in_subprocess`), so that a kernel abort
+        raises `RuntimeError` here instead of killing this process.
+
+    Returns:
+      `(ok, report)` of `check_outputs`.
+    """
+    _check_quantize(quantize)
+    if pairs is None:
+        height, width = _input_size(tflite_model)
+        pairs = synthetic_frame_pairs(2, height, width, seed=2)
+    reference_fn = saved_model.signatures[signature] if hasattr(saved_model, "signatures") else saved_model
+    references = [{k: v.numpy() for k, v in reference_fn(image_t=tf.constant(a), image_t1=tf.constant(b)).items()}
+                  for a, b in pairs]
+    if isolated:
+        candidates = run_in_subprocess(tflite_model, pairs)
+    else:
+        runner = load_tflite(tflite_model)
+        candidates = [runner(**{INPUT_NAMES[0]: a, INPUT_NAMES[1]: b}) for a, b in pairs]
+    return check_outputs(references, candidates, quantize)
+
+
 def _run_saved_inputs(model_path, inputs_path, outputs_path, num_threads):
     """The child side of `run_in_subprocess`: runs every pair of an `.npz` and saves the outputs."""
+    try:
+        import resource  # POSIX only
+
+        # An abort is the expected failure here: no core file of a process holding TensorFlow (GBs).
+        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+    except (ImportError, ValueError, OSError):
+        pass
     runner = load_tflite(model_path, num_threads)
     with np.load(inputs_path) as inputs:
         frames_t, frames_t1 = inputs[INPUT_NAMES[0]], inputs[INPUT_NAMES[1]]
