@@ -40,15 +40,20 @@ BENCH_DIR = os.path.dirname(os.path.abspath(__file__))
 REPO_DIR = os.path.dirname(BENCH_DIR)
 
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("preset", "default", ["default", "smoke"],
-                  "Stage settings: 'default' for `make bench` (fits 15 minutes), 'smoke' for tiny sizes.")
-flags.DEFINE_string("out", os.path.join("bench_out", "bench.json"),
-                    "The combined JSON; per-benchmark files and logs go beside it, in parts/ and logs/.")
-flags.DEFINE_float("budget_s", 900.0, "Wall-clock budget of the whole run, in seconds.")
-flags.DEFINE_list("only", [], "Run only these stages (default: all of the preset).")
-flags.DEFINE_multi_string("stage_flag", [], "NAME:--flag=value, appended to stage NAME's command (repeatable).")
-flags.DEFINE_float("heartbeat_s", 60.0, "Print a progress line when a stage has been silent this long.")
-flags.DEFINE_bool("list", False, "Print the stages of the preset with their commands, and exit.")
+
+
+def define_flags():
+    """Registers this script's flags. Called only when it runs as a script: tests import run_all next to
+    other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
+    flags.DEFINE_enum("preset", "default", ["default", "smoke"],
+                      "Stage settings: 'default' for `make bench` (fits 15 minutes), 'smoke' for tiny sizes.")
+    flags.DEFINE_string("out", os.path.join("bench_out", "bench.json"),
+                        "The combined JSON; per-benchmark files and logs go beside it, in parts/ and logs/.")
+    flags.DEFINE_float("budget_s", 900.0, "Wall-clock budget of the whole run, in seconds.")
+    flags.DEFINE_list("only", [], "Run only these stages (default: all of the preset).")
+    flags.DEFINE_multi_string("stage_flag", [], "NAME:--flag=value, appended to stage NAME's command (repeatable).")
+    flags.DEFINE_float("heartbeat_s", 60.0, "Print a progress line when a stage has been silent this long.")
+    flags.DEFINE_bool("list", False, "Print the stages of the preset with their commands, and exit.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,4 +455,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)
