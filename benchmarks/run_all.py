@@ -78,15 +78,16 @@ PRESETS = {
     "default": (
         # The cheap stages first: on a crowded machine the budget runs out in the last stages.
         _stage("reference_start", "bench_reference.py", "reference convolution, start of the run",
-               "--repeats=10", "--label=start of the run"),
+               "--repeats=5", "--label=start of the run"),
         _stage("data", "bench_data.py", "input pipeline pairs/s, 375x1242 PNGs to 192x608, batch 8",
-               "--frames=48", "--batches=10", "--repeats=3"),
+               "--frames=48", "--batches=6", "--repeats=3"),
         _stage("synth", "bench_synth.py", "synthetic frames/s at 192x608",
-               "--frames=30", "--repeats=3"),
+               "--frames=20", "--repeats=3"),
         _stage("model", "bench_model.py", "forward latency and achieved GFLOP/s, paper model, 1x192x608",
-               "--model_preset=paper", "--height=192", "--width=608", "--rounds=7"),
+               "--model_preset=paper", "--height=192", "--width=608", "--rounds=5"),
         # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8 micro-batches), 3 timed
-        # steps. The slice of 2 pairs is the one of the full-size command, so memory per slice is the same.
+        # steps. The slice of 2 pairs is the one of the full-size command, but the peak RSS is not: 4.2 GiB
+        # here against 7.0 GiB at batch 16 (docs/RESULTS.md), so neither figure stands for the other.
         # Before the export: both write each figure as it is measured, but the export's first rows come
         # sooner, so a budget running out during the export still leaves figures of both.
         _stage("train", "bench_train.py", "training step time, pairs/s, peak RSS; paper model at REDUCED batch 4",
@@ -96,9 +97,9 @@ PRESETS = {
         # dynamic-range models' interpreter slowed down by up to 60x when the machine was oversubscribed.
         _stage("export", "bench_export.py",
                "latency of each export signature, SavedModel and TFLite float32, 1x192x608",
-               "--config=default", "--height=192", "--width=608", "--repeats=7", "--quantize="),
+               "--config=default", "--height=192", "--width=608", "--repeats=5", "--quantize="),
         _stage("reference_end", "bench_reference.py", "reference convolution, end of the run",
-               "--repeats=10", "--label=end of the run"),
+               "--repeats=5", "--label=end of the run"),
     ),
     "smoke": (
         _stage("reference_start", "bench_reference.py", "reference convolution (smoke)",
