@@ -2,7 +2,7 @@
 
     python benchmarks/bench_quantization.py [--models=trained,default] [--run_dir=demo_out/run]
         [--test_dir=demo_out/synth_test] [--quantize=none,dynamic,int8] [--signature=serving_default]
-        [--calibration_dir=demo_out/synth_train]
+        [--calibration_dir=demo_out/synth_train] [--frames=drives|synthetic]
 
 For each model, the `--signature` of the serving graph (`savedmodel.DFPNetServing`, the graph the
 SavedModel stores) is converted with `tflite.convert` exactly as `dfpnet-export --tflite` does (int8
@@ -12,14 +12,19 @@ pairs of synthetic drives), at the size of the test frames; every TFLite model r
 are compared with the float32 serving graph's on the same pairs:
 
 - `trained`: the run directory's model (`load_model_from_run`), on the synthetic test drive's frame pairs.
-- `default`: an untrained `DFPNetConfig()` (seed 0) on the same frames: its activations have no learned
-  ranges, so its figures are a worst case for calibration, not a precision claim.
+- `default` / `tiny`: an untrained `DFPNetConfig()` / `DFPNetConfig.tiny()` (seed 0) on the same frames: its
+  activations have no learned ranges, so its figures say little about a trained model.
+
+With `--frames=synthetic` the test frames are `tflite.synthetic_frame_pairs` instead (by default the 2
+pairs at 64x128 of tests/test_export_tflite.py).
 
 Per output, over all pairs pooled: `mean_rel` = mean |q - f| / mean |f|, `max_abs` = max |q - f|, plus the
 output's own measures: flow end-point difference (px, mean and 99th percentile), depth mean |q - f| / f,
-occlusion mean |q - f|, pose translation / rotation max |q - f|. Where the test drive has ground-truth flow
-(`flow_occ`, its valid pixels), every mode's flow EPE against it is printed too, to set the quantisation error beside the
-model's own error.
+occlusion mean |q - f|, pose translation / rotation max |q - f|. Where the test drive has ground-truth
+flow (`flow_occ`, its valid pixels), every mode's flow EPE against it is printed too, to set the
+quantisation error beside the model's own error. The `check` column is what `tflite.check_outputs` (the
+export's agreement check) sees: its statistic for the output, worst over the pairs, against
+`tflite.TOLERANCES`.
 """
 import os
 
@@ -36,12 +41,20 @@ from dfpnet_tf.model import DFPNetConfig, build_dfpnet
 from dfpnet_tf.training.checkpoint import load_model_from_run
 
 FLAGS = flags.FLAGS
-flags.DEFINE_list("models", ["trained", "default"], "Models to measure: trained (--run_dir), default (untrained).")
+flags.DEFINE_list("models", ["trained", "default"],
+                  "Models to measure: trained (--run_dir), default / tiny (untrained DFPNetConfig() / "
+                  "DFPNetConfig.tiny(), seed 0).")
 flags.DEFINE_string("run_dir", "demo_out/run", "dfpnet-train run directory of the trained model.")
 flags.DEFINE_string("test_dir", "demo_out/synth_test", "Synthetic test drives (frame pairs and ground-truth flow).")
 flags.DEFINE_list("quantize", list(tflite.QUANTIZATIONS), "TFLite quantisations to measure.")
 flags.DEFINE_string("signature", savedmodel.DEFAULT_SIGNATURE, "Signature to convert and compare.")
 flags.DEFINE_integer("max_pairs", 0, "Use only the first N test pairs (0 = all).")
+flags.DEFINE_enum("frames", "drives", ["drives", "synthetic"],
+                  "Test frames: the --test_dir drives, or tflite.synthetic_frame_pairs (no ground truth; the "
+                  "frames of tests/test_export_tflite.py with the defaults below).")
+flags.DEFINE_list("synthetic_size", ["64", "128"], "Height, width of the synthetic frames.")
+flags.DEFINE_integer("synthetic_pairs", 2, "Number of synthetic pairs.")
+flags.DEFINE_integer("synthetic_seed", 9, "Seed of the synthetic pairs.")
 flags.DEFINE_integer("threads", 2, "TFLite interpreter threads.")
 flags.DEFINE_string("calibration_dir", "", "int8 calibration on frame pairs of these synthetic drives (e.g. "
                     "demo_out/synth_train) instead of the export's synthetic noise pairs.")
@@ -122,10 +135,11 @@ def _format_extra(name, row):
 def _build(name):
     if name == "trained":
         return load_model_from_run(FLAGS.run_dir), f"trained ({FLAGS.run_dir})"
-    if name == "default":
+    if name in ("default", "tiny"):
         tf.keras.utils.set_random_seed(0)
-        return build_dfpnet(DFPNetConfig()), "DFPNetConfig() untrained (seed 0)"
-    raise ValueError(f"unknown model {name!r}; expected trained or default")
+        config = DFPNetConfig() if name == "default" else DFPNetConfig.tiny()
+        return build_dfpnet(config), f"DFPNetConfig{'()' if name == 'default' else '.tiny()'} untrained (seed 0)"
+    raise ValueError(f"unknown model {name!r}; expected trained, default or tiny")
 
 
 def _measure_model(name, pairs, truths):
@@ -135,30 +149,35 @@ def _measure_model(name, pairs, truths):
         raise ValueError(f"unknown signature {FLAGS.signature!r}; the model has {serving.signatures}")
     height, width = pairs[0][0].shape[1:3]
     function = serving.function(FLAGS.signature, (1, height, width, 3))
-    reference = _pooled([{k: v.numpy() for k, v in function(tf.constant(a), tf.constant(b)).items()}
-                         for a, b in pairs])
+    references = [{k: v.numpy() for k, v in function(tf.constant(a), tf.constant(b)).items()} for a, b in pairs]
+    reference = _pooled(references)
     print(f"\n## {label}: {model.count_params()} parameters, signature {FLAGS.signature}, "
-          f"{len(pairs)} test pairs at {height}x{width}", flush=True)
-    if "flow" in reference:
+          f"{len(pairs)} {FLAGS.frames} test pairs at {height}x{width}", flush=True)
+    if truths and "flow" in reference:
         print(f"float32 serving graph: flow EPE against ground truth {_flow_epe(reference['flow'], truths):.3f} px",
               flush=True)
     calibration = _calibration_pairs(FLAGS.calibration_dir, height, width) if FLAGS.calibration_dir else None
     print(f"int8 calibration: {FLAGS.calibration_dir or 'the export default (synthetic noise)'} "
           f"({tflite.REPRESENTATIVE_PAIRS} pairs)", flush=True)
-    print("| mode | size | output | scale (mean abs) | mean_rel | max_abs | own measure |")
-    print("| --- | --- | --- | --- | --- | --- | --- |", flush=True)
+    print("| mode | size | output | scale (mean abs) | mean_rel | max_abs | own measure | check (worst pair) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     results = {}
     for quantize in FLAGS.quantize:
         flatbuffer = tflite.convert(serving, FLAGS.signature, height, width, quantize, calibration)
-        candidate = _pooled(tflite.run_in_subprocess(flatbuffer, pairs, FLAGS.threads))
+        candidates = tflite.run_in_subprocess(flatbuffer, pairs, FLAGS.threads)
+        candidate = _pooled(candidates)
         rows = _measures(reference, candidate)
+        _, report = tflite.check_outputs(references, candidates, quantize)
         size = f"{len(flatbuffer) / 2**20:.2f} MiB"
         for output, row in rows.items():
+            check = report[output]
+            verdict = "ok" if check["value"] <= check["bound"] else "FAILS"
             print(f"| {quantize} | {size} | {output} | {row['scale']:.4g} | {row['mean_rel']:.3g} | "
-                  f"{row['max_abs']:.3g} | {_format_extra(output, row)} |", flush=True)
-        if "flow" in candidate:
-            print(f"| {quantize} | | flow vs ground truth | | | | EPE {_flow_epe(candidate['flow'], truths):.3f} px |",
-                  flush=True)
+                  f"{row['max_abs']:.3g} | {_format_extra(output, row)} | {check['statistic']} "
+                  f"{check['value']:.3g} of {check['bound']:g}: {verdict} |", flush=True)
+        if truths and "flow" in candidate:
+            epe = _flow_epe(candidate["flow"], truths)
+            print(f"| {quantize} | | flow vs ground truth | | | | EPE {epe:.3f} px | |", flush=True)
         results[quantize] = rows
     return results
 
@@ -168,7 +187,14 @@ def main(argv):
     for quantize in FLAGS.quantize:
         if quantize not in tflite.QUANTIZATIONS:
             raise ValueError(f"--quantize entries must be in {tflite.QUANTIZATIONS}; received {quantize!r}")
-    pairs, truths = _load_pairs(FLAGS.test_dir, FLAGS.max_pairs)
+    if FLAGS.frames == "drives":
+        pairs, truths = _load_pairs(FLAGS.test_dir, FLAGS.max_pairs)
+    else:
+        if len(FLAGS.synthetic_size) != 2:
+            raise ValueError(f"--synthetic_size must be HEIGHT,WIDTH; received {FLAGS.synthetic_size}")
+        height, width = (int(v) for v in FLAGS.synthetic_size)
+        pairs = tflite.synthetic_frame_pairs(FLAGS.synthetic_pairs, height, width, seed=FLAGS.synthetic_seed)
+        truths = None
     print(f"load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f} (1/5/15 min) at start; "
           f"tensorflow {tf.__version__}", flush=True)
     for name in FLAGS.models:

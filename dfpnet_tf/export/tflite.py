@@ -50,14 +50,16 @@ REPRESENTATIVE_PAIRS = 16
 # SavedModel output's mean absolute value (outputs of very different scales share one bound then).
 # float32: the two runtimes use different convolution kernels and summation orders, nothing else.
 # Quantised bounds are sanity checks that catch a broken conversion, not precision claims.
-# int8, measured (mean_rel depth / flow / pose, mean_abs occlusion; docs/RESULTS.md "Quantisation error"):
-#   untrained tiny, 64x128, 2 synthetic pairs (tests/test_export_tflite.py): 0.063 / 0.55 / 0.25, 0.046;
-#   untrained default, same:                                                 0.044 / 0.25 / 0.069, 0.035;
-#   untrained default, 96x320, 11 synthetic-drive test pairs (bench_quantization.py): 0.042 / 0.24 / 0.068, 0.084;
-#   trained tiny (demo_out/run), same pairs:                                 0.041 / 0.30 / 0.33, 0.0039.
-# (untrained: the flow head's initialisation of commit c861218.) The bounds are 4x (depth), 1.4x (flow),
-# 2.3x (pose) and 2.4x (occlusion) the worst of these. Flow is the loosest: five levels of residuals each
-# add their own rounding; the trained pose (|t| ~ 1e-3) is so small that its relative error is large.
+# int8, measured with benchmarks/bench_quantization.py (its "check" column: mean_rel depth / flow / pose and
+# mean_abs occlusion, worst pair; docs/RESULTS.md "Quantisation error"):
+#   untrained tiny, 64x128, the 2 synthetic pairs of tests/test_export_tflite.py: 0.063 / 0.55 / 0.25, 0.046;
+#   untrained default, same (`--models=tiny,default --frames=synthetic`):       0.044 / 0.25 / 0.069, 0.035;
+#   untrained default, 96x320, 11 synthetic-drive test pairs (`--models=default`): 0.046 / 0.27 / 0.097, 0.035;
+#   trained tiny (demo_out/run), same pairs (`--models=trained`):                0.048 / 0.34 / 0.55, 0.0042.
+# (Untrained: the flow head's initialisation of commit c861218.) The bounds are 4x (depth), 1.4x (flow),
+# 1.4x (pose) and 4x (occlusion) the worst of these. Flow is loose because five levels of residuals each
+# add their own rounding; pose because the trained pose is near zero (|t| ~ 1e-3), which makes its
+# relative error large: a model predicting still smaller motions could fail the pose bound.
 TOLERANCES = {
     "none": {"depth": ("max_rel", 1e-3), "flow": ("max_abs", 0.05), "occlusion": ("max_abs", 1e-3),
              "pose": ("max_abs", 1e-4)},
