@@ -89,6 +89,24 @@ def test_camera_moves_like_kitti(static_sequence):
     assert K[0, 0] == pytest.approx(721.5377 * W / 1242) and K[1, 1] == pytest.approx(721.5377 * H / 375)
 
 
+def test_frame_rate_scales_the_motion_per_frame():
+    """The same seed at 30 Hz drives the same kind of path, sampled three times as densely."""
+    kitti = SyntheticSequence(1, 7, H, W, seed=5, frame_rate=10.0)
+    dense = SyntheticSequence(1, 19, H, W, seed=5, frame_rate=30.0)
+    default = SyntheticSequence(1, 7, H, W, seed=5)
+    np.testing.assert_array_equal(default.poses, kitti.poses)  # 10 Hz is the default and unchanged
+    steps_kitti = np.linalg.norm(np.diff(kitti.poses[:, :3, 3], axis=0), axis=1)
+    steps_dense = np.linalg.norm(np.diff(dense.poses[:, :3, 3], axis=0), axis=1)
+    assert np.all((steps_dense > 0.6 / 3) & (steps_dense < 1.4 / 3))
+    # Every third 30 Hz frame is (up to the integration of the heading) where the 10 Hz drive is.
+    np.testing.assert_allclose(dense.poses[::3, :3, 3], kitti.poses[:, :3, 3], atol=0.02)
+    assert steps_dense.sum() == pytest.approx(steps_kitti.sum(), rel=0.01)
+    # ... and the ground-truth flow of a pair shrinks with it.
+    flow_kitti = np.linalg.norm(kitti.frame(0)["flow"], axis=-1)
+    flow_dense = np.linalg.norm(dense.frame(0)["flow"], axis=-1)
+    assert np.median(flow_dense) < 0.5 * np.median(flow_kitti)
+
+
 def test_static_flow_equals_geometry_rigid_flow(static_sequence):
     tf = pytest.importorskip("tensorflow")
     from dfpnet_tf import geometry
@@ -239,6 +257,8 @@ def test_worker_processes_write_the_same_bytes(tmp_path):
     (dict(seed=-1), "seed must be an integer >= 0, got -1"),
     (dict(height=2.5), "height must be an integer"),
     (dict(workers=0), "workers must be an integer >= 1, got 0"),
+    (dict(frame_rate=0.0), "frame_rate must be a finite number of frames per second > 0, got 0.0"),
+    (dict(frame_rate=float("nan")), "frame_rate must be .* got nan"),
 ])
 def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
     args = dict(sequences=1, frames=2, height=16, width=32, seed=0)

@@ -22,6 +22,8 @@ flags.DEFINE_integer("seed", 0, "Random seed (>= 0); the same arguments give the
 flags.DEFINE_integer("workers", min(2, os.cpu_count() or 1),
                      "Processes rendering drives in parallel (the output bytes do not depend on it).")
 flags.DEFINE_bool("moving_cars", False, "Add independently moving cars (a lead car and oncoming traffic).")
+flags.DEFINE_float("frame_rate", 10.0, "Frames per second (> 0). The camera drives at about 10 m/s, so a frame "
+                   "moves about 10 / frame_rate m: 10 is KITTI's rate, higher rates give smaller motions per pair.")
 flags.mark_flag_as_required("out")
 
 
@@ -29,12 +31,14 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected positional arguments: {argv[1:]}")
     try:
-        dataset.check_arguments(FLAGS.sequences, FLAGS.frames, FLAGS.height, FLAGS.width, FLAGS.seed)
+        dataset.check_arguments(FLAGS.sequences, FLAGS.frames, FLAGS.height, FLAGS.width, FLAGS.seed,
+                                FLAGS.frame_rate)
     except ValueError as e:
         raise app.UsageError(str(e)) from None
     start = time.perf_counter()
     drives = dataset.generate(FLAGS.out, FLAGS.sequences, FLAGS.frames, FLAGS.height, FLAGS.width,
-                                   FLAGS.seed, moving_cars=FLAGS.moving_cars, workers=FLAGS.workers)
+                                   FLAGS.seed, moving_cars=FLAGS.moving_cars, workers=FLAGS.workers,
+                                   frame_rate=FLAGS.frame_rate)
     seconds = time.perf_counter() - start
     frames = FLAGS.sequences * FLAGS.frames
     logging.info("wrote %d drives, %d frames of %dx%d in %.1f s (%.1f frames/s) under %s", len(drives), frames,

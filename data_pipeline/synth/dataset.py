@@ -41,8 +41,11 @@ def _check_positive_int(value, name, minimum=1):
     return int(value)
 
 
-def check_arguments(sequences, frames, height, width, seed):
+def check_arguments(sequences, frames, height, width, seed, frame_rate=scene_lib.KITTI_FRAME_RATE):
     """Validates the generator's arguments; raises ValueError naming the bad one and what is expected."""
+    if isinstance(frame_rate, bool) or not isinstance(frame_rate, (int, float, np.integer, np.floating)) or not (
+            np.isfinite(frame_rate) and frame_rate > 0):
+        raise ValueError(f"frame_rate must be a finite number of frames per second > 0, got {frame_rate!r}")
     _check_positive_int(sequences, "sequences")
     # One flow ground truth needs two frames.
     _check_positive_int(frames, "frames (a sequence needs at least 2 frames for one flow pair)", 2)
@@ -63,7 +66,7 @@ class SyntheticSequence:
         street_poses: float64 [M, 4, 4] camera-to-world poses in the street frame.
     """
 
-    def __init__(self, index, frames, height, width, seed, moving_cars=False):
+    def __init__(self, index, frames, height, width, seed, moving_cars=False, frame_rate=scene_lib.KITTI_FRAME_RATE):
         """Builds the trajectory and the scene of sequence `index` of `seed`.
 
         Args:
@@ -73,18 +76,19 @@ class SyntheticSequence:
             width: image width (pixels).
             seed: non-negative integer.
             moving_cars: add independently moving cars.
+            frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame.
 
         Raises:
             ValueError: an argument is out of range.
         """
-        check_arguments(1, frames, height, width, seed)
+        check_arguments(1, frames, height, width, seed, frame_rate)
         _check_positive_int(index, "index", 0)
         self.index, self.frames, self.height, self.width = index, frames, height, width
         rng = np.random.default_rng([seed, index])
         self.P_rect_02 = scene_lib.kitti_intrinsics(height, width)
         self.K = self.P_rect_02[:, :3].copy()
-        self.street_poses = scene_lib.camera_trajectory(rng, frames)
-        self.scene = scene_lib.make_scene(rng, self.street_poses, moving_cars)
+        self.street_poses = scene_lib.camera_trajectory(rng, frames, frame_rate)
+        self.scene = scene_lib.make_scene(rng, self.street_poses, moving_cars, frame_rate)
         self.poses = np.linalg.inv(self.street_poses[0]) @ self.street_poses
         self._grid = render.RayBundle(render.pixel_grid(height, width), self.K, height, width)
 
@@ -190,16 +194,17 @@ def write_sequence(sequence, date_dir):
     return drive_dir
 
 
-def _render_drive(index, frames, height, width, seed, moving_cars, date_dir):
+def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, date_dir):
     """Renders and writes drive `index` (a top-level function, so worker processes can run it)."""
-    sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars)
+    sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars, frame_rate)
     if index == 0:
         with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w", encoding="utf-8") as f:
             f.write(_calib_text(sequence.P_rect_02, height, width))
     return write_sequence(sequence, date_dir)
 
 
-def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False, workers=1):
+def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False, workers=1,
+             frame_rate=scene_lib.KITTI_FRAME_RATE):
     """Renders `sequences` drives of `frames` frames into `out_dir` in the KITTI raw layout.
 
     Args:
@@ -212,6 +217,7 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False,
         moving_cars: add independently moving cars.
         workers: processes rendering drives in parallel (drives are independent, so the bytes do not
             depend on it); 1 renders in this process.
+        frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame.
 
     Returns:
         list of the N drive directories.
@@ -219,11 +225,11 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False,
     Raises:
         ValueError: an argument is out of range.
     """
-    check_arguments(sequences, frames, height, width, seed)
+    check_arguments(sequences, frames, height, width, seed, frame_rate)
     _check_positive_int(workers, "workers")
     date_dir = os.path.join(out_dir, DATE)
     os.makedirs(date_dir, exist_ok=True)
-    jobs = [(index, frames, height, width, seed, moving_cars, date_dir) for index in range(sequences)]
+    jobs = [(index, frames, height, width, seed, moving_cars, frame_rate, date_dir) for index in range(sequences)]
     workers = min(workers, sequences)
     if workers == 1:
         return [_render_drive(*job) for job in jobs]

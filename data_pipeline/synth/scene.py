@@ -1,7 +1,8 @@
 """Procedural street scenes: camera intrinsics and trajectory, box geometry, and world-space textures.
 
 This module owns WHAT is in a synthetic sequence (no rendering): a KITTI-like camera, a trajectory that moves
-like KITTI's (about 1 m per frame at 10 fps, small yaw and pitch oscillations), a street made of a ground
+like KITTI's (about 1 m per frame at KITTI's 10 fps, small yaw and pitch oscillations; a higher `frame_rate`
+samples the same kind of drive more densely), a street made of a ground
 plane, axis-aligned building boxes at varying lateral distances with gaps between them, axis-aligned car
 boxes (parked, and optionally moving along the lanes), a far background plane, and periodic texture maps
 that the renderer samples at world coordinates, so that texture moves rigidly with the geometry.
@@ -20,6 +21,8 @@ KITTI_P_RECT_02 = np.array([[7.215377e+02, 0.0, 6.095593e+02, 4.485728e+01],
                             [0.0, 7.215377e+02, 1.728540e+02, 2.163791e-01],
                             [0.0, 0.0, 1.0, 2.745884e-03]])
 KITTI_SIZE_WH = (1242, 375)
+# KITTI raw records at 10 Hz; the default frame rate of the synthetic drives.
+KITTI_FRAME_RATE = 10.0
 # The KITTI camera is mounted 1.65 m above the road.
 CAMERA_HEIGHT = 1.65
 
@@ -85,27 +88,32 @@ def _rotation_yaw_pitch_roll(yaw, pitch, roll):
     return r_yaw @ r_pitch @ r_roll
 
 
-def camera_trajectory(rng, frames):
-    """A KITTI-like drive: about 1 m per frame forward, yaw within a few degrees, pitch and roll under 1 degree.
+def camera_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
+    """A KITTI-like drive: about 10 m/s forward, yaw within a few degrees, pitch and roll under 1 degree.
 
     Speed, yaw, pitch, roll and camera bounce are sums of slow sinusoids with random phases, so the motion
     is smooth like a car's. The position integrates the heading, so the camera drives where it looks.
+    At KITTI's 10 Hz a frame moves about 1 m; at `frame_rate` Hz it moves `10 / frame_rate` as far, and the
+    oscillations take `frame_rate / 10` times as many frames (the same random draws, so 10 Hz is unchanged).
 
     Args:
         rng: numpy Generator.
         frames: number of frames M >= 1.
+        frame_rate: frames per second (> 0).
 
     Returns:
         poses: float64 [M, 4, 4] camera-to-world matrices in the street frame (x across, z along the street).
     """
-    i = np.arange(frames, dtype=np.float64)
+    # Periods below are in KITTI frames (0.1 s) and speeds in metres per KITTI frame; `t` counts KITTI frames.
+    t = np.arange(frames, dtype=np.float64) * (KITTI_FRAME_RATE / frame_rate)
 
     def wave(amplitude, period_lo, period_hi):
         period = rng.uniform(period_lo, period_hi)
         phase = rng.uniform(0.0, 2.0 * np.pi)
-        return amplitude * np.sin(2.0 * np.pi * i / period + phase)
+        return amplitude * np.sin(2.0 * np.pi * t / period + phase)
 
-    speed = rng.uniform(0.8, 1.2) + 0.15 * np.sin(2.0 * np.pi * i / rng.uniform(40, 80) + rng.uniform(0, 6.3))
+    speed = rng.uniform(0.8, 1.2) + 0.15 * np.sin(2.0 * np.pi * t / rng.uniform(40, 80) + rng.uniform(0, 6.3))
+    speed = speed * (KITTI_FRAME_RATE / frame_rate)
     # Zero-mean yaw keeps the camera in its lane (a yaw bias would drift it sideways without bound).
     yaw = wave(np.deg2rad(rng.uniform(0.5, 2.0)), 30.0, 80.0)
     pitch = wave(np.deg2rad(rng.uniform(0.2, 0.6)), 8.0, 20.0)
@@ -302,7 +310,7 @@ def _parked_cars(rng, z_from, z_to, x_range):
     return boxes
 
 
-def make_scene(rng, poses, moving_cars):
+def make_scene(rng, poses, moving_cars, frame_rate=KITTI_FRAME_RATE):
     """Builds the street around a camera trajectory.
 
     Args:
@@ -310,6 +318,8 @@ def make_scene(rng, poses, moving_cars):
         poses: float64 [M, 4, 4] camera-to-world poses from `camera_trajectory`.
         moving_cars: if True, add cars that move independently: one ahead in the camera's lane, slightly
             faster than the camera, and oncoming cars in the other lane.
+        frame_rate: frames per second of `poses` (> 0); the moving cars' speeds per frame scale with
+            `10 / frame_rate`, as the camera's do.
 
     Returns:
         Scene.
@@ -331,12 +341,13 @@ def make_scene(rng, poses, moving_cars):
         height, length = CAR_SIZE_HL
         speeds = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) if frames > 1 else np.ones(1)
         # The car ahead is always faster than the camera, so it never comes closer than its start distance.
-        lead_speed = float(speeds.max()) + rng.uniform(0.1, 0.4)
+        per_frame = KITTI_FRAME_RATE / frame_rate
+        lead_speed = float(speeds.max()) + rng.uniform(0.1, 0.4) * per_frame
         z0 = rng.uniform(12.0, 30.0)
         add([[[OWN_LANE_X[0], CAMERA_HEIGHT - height, z0], [OWN_LANE_X[1], CAMERA_HEIGHT, z0 + length]]],
             KIND_CAR, (0.0, 0.0, lead_speed))
         # Oncoming cars share one speed so that they never run into each other.
-        oncoming_speed = -rng.uniform(0.6, 1.5)
+        oncoming_speed = -rng.uniform(0.6, 1.5) * per_frame
         z_far = z_end + STREET_AHEAD_M - oncoming_speed * frames
         add(_parked_cars(rng, 5.0, z_far, ONCOMING_LANE_X), KIND_CAR, (0.0, 0.0, oncoming_speed))
 
