@@ -32,4 +32,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py --out=bench_out/bench.json
 
 clean:
-	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info
+	rm -rf $(VENV) $(DEMO_DIR) bench_out build *.egg-info

@@ -88,6 +88,22 @@ def test_pose_levels_update_from_coarse_to_fine(tiny_model):
         assert not np.allclose(out[f"pose_level{level}"].numpy(), out[f"pose_level{level + 1}"].numpy())
 
 
+def test_antisymmetric_pose_head_negates_the_flipped_pair_at_every_level(tiny_model):
+    import dataclasses
+    tf.keras.utils.set_random_seed(2)
+    config = dataclasses.replace(DFPNetConfig.tiny(), pose_antisymmetric=True)
+    model = build_dfpnet(config)
+    assert model.count_params() == tiny_model.count_params()  # one decoder, run on both orders
+    pair = _pair(2, 64, 96, seed=3)
+    ahead, behind = model(pair, training=False), model(pair[..., ::-1], training=False)
+    for key in ["pose"] + [f"pose_level{level}" for level in range(1, NUM_LEVELS + 1)]:
+        assert np.abs(ahead[key].numpy()).max() > 1e-4  # not trivially zero
+        np.testing.assert_allclose(ahead[key].numpy(), -behind[key].numpy(), atol=1e-7)
+    # The default head has no such constraint: an untrained one gives nearly the same vector both ways.
+    plain_ahead, plain_behind = tiny_model(pair, training=False), tiny_model(pair[..., ::-1], training=False)
+    assert not np.allclose(plain_ahead["pose"].numpy(), -plain_behind["pose"].numpy(), atol=1e-5)
+
+
 @pytest.mark.slow
 def test_default_parameter_count_is_the_papers_and_parts_add_up():
     model = build_dfpnet(DFPNetConfig())

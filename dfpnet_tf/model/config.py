@@ -40,6 +40,8 @@ class DFPNetConfig:
       max_displacement: search radius d of the flow cost volume, (2d + 1)^2 channels.
       pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts near-identity
         motion (SfMLearner / monodepth2 use 0.01).
+      pose_antisymmetric: the pose head outputs `0.5 (g(I_t, I_t+1) - g(I_t+1, I_t))` with one decoder g
+        (pose_head.py), so it cannot give the same motion for a pair and its flip (docs/DESIGN.md).
       xla_cost_volume: in inference calls, compute the cost volumes as XLA-compiled functions (same values
         up to rounding, about 5x faster on CPU); training calls always use plain TF ops. False gives a
         graph of plain TF ops everywhere (for example for a converter that rejects compiled functions).
@@ -59,6 +61,7 @@ class DFPNetConfig:
     max_depth: float = 100.0
     max_displacement: int = 4
     pose_scale: float = 0.01
+    pose_antisymmetric: bool = False
     xla_cost_volume: bool = True
 
     def __post_init__(self):

@@ -14,6 +14,11 @@ The update is additive in the `(t, axis-angle)` vector rather than an SE(3) comp
 motion between consecutive frames the two differ at second order in the rotation, and the additive form
 keeps the graph free of matrix-to-axis-angle conversions and their singularities. The output is
 `T_{t->t+1}` (INTERFACES.md).
+
+With `DFPNetConfig.pose_antisymmetric`, the head runs that decoder g on both orders of the pyramids and
+outputs `0.5 (g(t, t1) - g(t1, t))` at every level (same weights, twice the pose decoder's FLOPs): the
+flipped pair then gets exactly the negated vector, the first-order inverse of the motion, from the first
+step on (docs/DESIGN.md, "Pose head order").
 """
 import tensorflow as tf
 
@@ -23,18 +28,8 @@ from dfpnet_tf.model.encoder import level_key
 from dfpnet_tf.model.flow_head import pair_inputs
 
 
-def build_pose_head(config, name="pose_head"):
-    """Builds the pose decoder.
-
-    Args:
-      config: `DFPNetConfig` (`encoder_widths` for the input channels, `pose_widths`,
-        `pose_convs_per_level`, `pose_scale`).
-      name: model name.
-
-    Returns:
-      `tf.keras.Model` with inputs `{"t_level{l}", "t1_level{l}": [B, H/2^l, W/2^l, encoder_widths[l-1]]}`
-      and outputs `{"pose": [B, 6], "pose_level{l}": [B, 6]}` for l = 1..5, `(tx, ty, tz, rx, ry, rz)`.
-    """
+def _pose_decoder(config, name):
+    """The decoder of the module docstring: `{"t_level{l}", "t1_level{l}"}` -> `{"pose", "pose_level{l}"}`."""
     inputs = pair_inputs(config)
     outputs = {}
     x = pose = None
@@ -57,3 +52,36 @@ def build_pose_head(config, name="pose_head"):
         outputs[f"pose_level{level}"] = pose
     outputs["pose"] = pose
     return tf.keras.Model(inputs, outputs, name=name)
+
+
+def _antisymmetric(config, name):
+    """`0.5 (g(t, t1) - g(t1, t))` with one decoder g, level by level (`DFPNetConfig.pose_antisymmetric`)."""
+    inputs = pair_inputs(config)
+    decoder = _pose_decoder(config, name="decoder")
+    swapped = {}
+    for level in range(1, NUM_LEVELS + 1):
+        key = level_key(level)
+        swapped[f"t_{key}"], swapped[f"t1_{key}"] = inputs[f"t1_{key}"], inputs[f"t_{key}"]
+    ahead, behind = decoder(inputs), decoder(swapped)
+    outputs = {}
+    for key in ahead:
+        difference = tf.keras.layers.Subtract(name=f"{key}_difference")([ahead[key], behind[key]])
+        outputs[key] = tf.keras.layers.Rescaling(0.5, name=key)(difference)
+    return tf.keras.Model(inputs, outputs, name=name)
+
+
+def build_pose_head(config, name="pose_head"):
+    """Builds the pose decoder.
+
+    Args:
+      config: `DFPNetConfig` (`encoder_widths` for the input channels, `pose_widths`,
+        `pose_convs_per_level`, `pose_scale`, `pose_antisymmetric`).
+      name: model name.
+
+    Returns:
+      `tf.keras.Model` with inputs `{"t_level{l}", "t1_level{l}": [B, H/2^l, W/2^l, encoder_widths[l-1]]}`
+      and outputs `{"pose": [B, 6], "pose_level{l}": [B, 6]}` for l = 1..5, `(tx, ty, tz, rx, ry, rz)`.
+    """
+    if config.pose_antisymmetric:
+        return _antisymmetric(config, name)
+    return _pose_decoder(config, name)
