@@ -33,6 +33,8 @@ flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 
 flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
 flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
 flags.DEFINE_integer("test_frames", 12, "Frames of the held-out test drive.")
+flags.DEFINE_float("frame_rate", 30.0, "Frame rate of the rendered drives (dfpnet-synth --frame_rate; KITTI: 10). "
+                   "The camera drives at about 10 m/s, so 30 Hz gives a third of KITTI's motion per pair.")
 flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
                    "run stops with a checkpoint when it runs out. 0 = no budget.")
 
@@ -54,7 +56,8 @@ def _render(out_dir, sequences, frames, seed):
         print(f"\n(reusing the synthetic drives in {out_dir})")
         return
     _tool("data_pipeline.synth.cli", f"--out={out_dir}", f"--sequences={sequences}", f"--frames={frames}",
-          f"--height={FLAGS.height}", f"--width={FLAGS.width}", f"--seed={seed}", "--moving_cars")
+          f"--height={FLAGS.height}", f"--width={FLAGS.width}", f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}",
+          "--moving_cars")
 
 
 def _write_baselines(test_dir, baseline_dir):
