@@ -1,0 +1,48 @@
+"""The learning test: DFPNet trained without labels on synthetic drives beats its untrained self and the
+trivial baselines on depth, flow and pose, scored against the drives' exact ground truth.
+
+It runs the demo driver (render, train, evaluate, export, infer) on `experiments/learning_test.cfg`: the
+demo's experiment shortened to 400 steps, with op determinism and no wall-clock cap, so that the trained
+weights do not depend on the machine's load. The thresholds come from a measured run of that command
+(MEASURED_FRACTION) and keep half of each measured improvement as the required margin.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Measured by this test's command, `python -m dfpnet_tf.demo --out=OUT
+# --flagfile_path=experiments/learning_test.cfg --train_minutes=0` (2026-12-13 23:36 UTC, commit 167ad86 plus
+# this file's config, 9 min 57 s; docs/RESULTS.md, "Learning test"): the trained model's score as a fraction
+# of the better of the untrained model and the trivial baseline. Scores then: AbsRel 0.2678 (constant depth
+# 0.3470, untrained 0.3677), EPE 2.8668 (zero flow 3.2312, untrained 7.3799), ATE 0.0222 (zero motion 0.3485,
+# untrained 0.3792).
+MEASURED_FRACTION = {"abs_rel": 0.2678 / 0.3470, "epe": 2.8668 / 3.2312, "ate_mean": 0.0222 / 0.3485}
+# The margin: at least half of each measured improvement must remain (a fraction halfway between the
+# measured one and 1, the score of no learning): AbsRel <= 0.886, EPE <= 0.944, ATE <= 0.532 of the better
+# of the two.
+REQUIRED_FRACTION = {metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()}
+
+
+@pytest.mark.slow
+def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
+    out = tmp_path / "learn"
+    command = [sys.executable, "-m", "dfpnet_tf.demo", f"--out={out}",
+               "--flagfile_path=experiments/learning_test.cfg", "--train_minutes=0"]
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
+    result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    with open(out / "results.json", encoding="utf-8") as f:
+        results = json.load(f)
+    baseline_of = {"abs_rel": "constant_depth", "epe": "zero_flow", "ate_mean": "zero_motion"}
+    report = {}
+    for metric, baseline in baseline_of.items():
+        best_other = min(results["untrained"][metric], results["baselines"][baseline][metric])
+        report[metric] = results["model"][metric] / best_other
+    failed = {m: round(f, 3) for m, f in report.items() if not f <= REQUIRED_FRACTION[m]}
+    assert not failed, (f"trained / best(untrained, baseline) = {report}; required at most {REQUIRED_FRACTION}; "
+                        f"results: {json.dumps(results, indent=1)[:3000]}")
