@@ -52,12 +52,23 @@ def _tool(module, *args):
 
 
 def _render(out_dir, sequences, frames, seed):
+    """Renders the drives, or reuses the ones a previous demo rendered into `out_dir` with the same arguments."""
+    args = [f"--sequences={sequences}", f"--frames={frames}", f"--height={FLAGS.height}", f"--width={FLAGS.width}",
+            f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}", "--moving_cars"]
+    record = os.path.join(out_dir, "dfpnet_synth_args.json")
     if glob.glob(os.path.join(out_dir, DRIVE_GLOB)):
+        previous = None
+        if os.path.exists(record):
+            with open(record, encoding="utf-8") as f:
+                previous = json.load(f)
+        if previous != args:
+            raise SystemExit(f"{out_dir} holds synthetic drives rendered with {previous or 'unrecorded arguments'}, "
+                             f"but this demo needs {args}: pass another --out or remove {out_dir}")
         print(f"\n(reusing the synthetic drives in {out_dir})")
         return
-    _tool("data_pipeline.synth.cli", f"--out={out_dir}", f"--sequences={sequences}", f"--frames={frames}",
-          f"--height={FLAGS.height}", f"--width={FLAGS.width}", f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}",
-          "--moving_cars")
+    _tool("data_pipeline.synth.cli", f"--out={out_dir}", *args)
+    with open(record, "w", encoding="utf-8") as f:
+        json.dump(args, f)
 
 
 def _write_baselines(test_dir, baseline_dir):
