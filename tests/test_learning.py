@@ -2,8 +2,8 @@
 trivial baselines on depth, flow and pose, scored against the drives' exact ground truth.
 
 It runs the demo driver (render, train, evaluate, export, infer) on `experiments/learning_test.cfg`: the
-demo's experiment shortened to 400 steps, with op determinism and no wall-clock cap, so that the trained
-weights do not depend on the machine's load. The thresholds come from a measured run of that command
+demo's experiment shortened to 400 steps, with op determinism and no wall-clock cap (a fixed number of
+steps whatever the machine's load). The thresholds come from measured runs of that command
 (MEASURED_FRACTION) and keep half of each measured improvement as the required margin.
 """
 import json
@@ -16,14 +16,16 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Measured by this test's command, `python -m dfpnet_tf.demo --out=OUT
-# --flagfile_path=experiments/learning_test.cfg --train_minutes=0` (2026-12-13 23:36 UTC, commit 167ad86 plus
-# this file's config, 9 min 57 s; docs/RESULTS.md, "Learning test"): the trained model's score as a fraction
-# of the better of the untrained model and the trivial baseline. Scores then: AbsRel 0.2678 (constant depth
-# 0.3470, untrained 0.3677), EPE 2.8668 (zero flow 3.2312, untrained 7.3799), ATE 0.0222 (zero motion 0.3485,
-# untrained 0.3792).
-MEASURED_FRACTION = {"abs_rel": 0.2678 / 0.3470, "epe": 2.8668 / 3.2312, "ate_mean": 0.0222 / 0.3485}
+# --flagfile_path=experiments/learning_test.cfg --train_minutes=0`, twice on the same code (docs/RESULTS.md,
+# "Learning test"): alone at 2026-12-13 23:36 UTC (9 min 57 s), and inside the clean-clone `./.ci/run` of
+# commit 9be8e68 at 00:00 UTC. Scores (run 1, run 2): AbsRel 0.2678, 0.2722 (constant depth 0.3470, untrained
+# 0.3677); EPE 2.8668, 2.9907 (zero flow 3.2312, untrained 7.3799); ATE 0.0222, 0.0228 (zero motion 0.3485,
+# untrained 0.3792). The untrained scores and the data agree bit for bit; the trained ones do not, despite
+# op determinism, so the thresholds are set from the worse run: its trained score as a fraction of the
+# better of the untrained model and the trivial baseline.
+MEASURED_FRACTION = {"abs_rel": 0.2722 / 0.3470, "epe": 2.9907 / 3.2312, "ate_mean": 0.0228 / 0.3485}
 # The margin: at least half of each measured improvement must remain (a fraction halfway between the
-# measured one and 1, the score of no learning): AbsRel <= 0.886, EPE <= 0.944, ATE <= 0.532 of the better
+# measured one and 1, the score of no learning): AbsRel <= 0.892, EPE <= 0.963, ATE <= 0.533 of the better
 # of the two.
 REQUIRED_FRACTION = {metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()}
 
