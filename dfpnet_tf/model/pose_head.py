@@ -18,7 +18,7 @@ keeps the graph free of matrix-to-axis-angle conversions and their singularities
 With `DFPNetConfig.pose_antisymmetric`, the head runs that decoder g on both orders of the pyramids and
 outputs `0.5 (g(t, t1) - g(t1, t))` at every level (same weights, twice the pose decoder's FLOPs): the
 flipped pair then gets exactly the negated vector, the first-order inverse of the motion, from the first
-step on (docs/DESIGN.md, "Pose head order").
+step on (docs/DESIGN.md, "What makes the demo learn").
 """
 import tensorflow as tf
 
