@@ -24,7 +24,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # 0.3485, untrained 0.3792). The untrained scores and the data agree bit for bit; the trained ones do not,
 # despite op determinism (docs/RESULTS.md), so the thresholds are set from the worse run: its trained score
 # as a fraction of the better of the untrained model and the trivial baseline. (At the paper's 5e-4 the
-# flow ended 11 % better to 2 % worse than zero flow in five runs, and one of them failed this test in CI.)
+# flow ended 11 % better to 2.5 % worse than zero flow in five runs, and one of them failed this test in CI.)
 MEASURED_FRACTION = {"abs_rel": 0.2734 / 0.3470, "epe": 2.3992 / 3.2312, "ate_mean": 0.0745 / 0.3485}
 # The margin: at least half of each measured improvement must remain (a fraction halfway between the
 # measured one and 1, the score of no learning): AbsRel <= 0.894, EPE <= 0.871, ATE <= 0.607 of the better
