@@ -13,6 +13,11 @@ This module owns every loss term and the way they are assembled from the two pas
   paper outputs but does not say how to train (forward-backward flow consistency, stop-gradient target);
 - `dfpnet_objective`: eq. 7 over both passes.
 
+Three options of `LossConfig`, all off by default (the paper's objective), are departures that peers use
+against the failure modes of monocular training: `ssim_weight` (a structural term in the photometric error,
+`photometric_error`), `auto_mask` (view synthesis ignores pixels that the unwarped source already explains,
+`auto_mask`), and `normalize_depth` (view synthesis on depth divided by its mean).
+
 Every function returns one value per example (`[B]`), reduced as a mean over the valid pixels of that
 example, so that the training step can scale by the global batch (`tf.nn.compute_average_loss`). No
 weight, range or size is read from anywhere but the arguments.
@@ -57,6 +62,15 @@ class LossConfig:
         bilinear reach there is 2^l input pixels, which is what lets the photometric gradient see motions
         of tens of pixels. "input": its predictions upsampled to the input resolution and scored against
         the full-resolution frames (monodepth2).
+      ssim_weight: share w of a structural term in the photometric error of L_vs and L_ir,
+        `(1 - w) Charbonnier + w (1 - SSIM) / 2` per pixel (3x3 SSIM, monodepth2 uses 0.85); 0 is the
+        paper's pure Charbonnier.
+      auto_mask: L_vs ignores the pixels where the unwarped source already matches the target better than
+        the view synthesised with depth and pose (monodepth2's auto-masking): a static camera, or a car
+        moving with the camera, then gives no pull toward infinite depth or zero motion. Not in the paper.
+      normalize_depth: view synthesis uses each example's depth divided by its mean, so the translation
+        is learned in units of the mean depth and the depth's overall scale (unobservable from monocular
+        video) cannot squeeze the near road against the bounded disparity's floor. Not in the paper.
     """
 
     lambda_vs: float = 1.0
@@ -71,6 +85,9 @@ class LossConfig:
     occlusion_alpha2: float = 0.5
     loss_levels: Tuple[int, ...] = (0,)
     loss_resolution: str = "level"
+    ssim_weight: float = 0.0
+    auto_mask: bool = False
+    normalize_depth: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "loss_levels", tuple(int(level) for level in self.loss_levels))
@@ -81,6 +98,8 @@ class LossConfig:
                 raise ValueError(f"loss_levels entries must be in 0..5; received {self.loss_levels}")
         if self.loss_resolution not in LOSS_RESOLUTIONS:
             raise ValueError(f"loss_resolution must be one of {LOSS_RESOLUTIONS}; received {self.loss_resolution!r}")
+        if not 0.0 <= self.ssim_weight <= 1.0:
+            raise ValueError(f"ssim_weight must be in [0, 1]; received {self.ssim_weight}")
         for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0; received {getattr(self, name)}")
@@ -135,6 +154,77 @@ def masked_mean(values, weights):
     return total / tf.maximum(mass, _MIN_MASS)
 
 
+def dssim(x, y):
+    """Structural dissimilarity `(1 - SSIM) / 2` over 3x3 windows (reflection-padded), elementwise.
+
+    The constants are SSIM's usual `(0.01 L)^2`, `(0.03 L)^2` for images in [0, 1] (L = 1).
+
+    Args:
+      x, y: [B, H, W, C] images.
+
+    Returns:
+      [B, H, W, C] in [0, 1], exactly 0 where the two 3x3 neighbourhoods are equal.
+    """
+    x = _as_rank4(x, "x")
+    y = _as_rank4(y, "y")
+    c1, c2 = 0.01**2, 0.03**2
+    pad = [[0, 0], [1, 1], [1, 1], [0, 0]]
+
+    def mean3(t):
+        return tf.nn.avg_pool2d(tf.pad(t, pad, mode="REFLECT"), 3, 1, "VALID")
+
+    mu_x, mu_y = mean3(x), mean3(y)
+    sigma_x = mean3(x * x) - mu_x * mu_x
+    sigma_y = mean3(y * y) - mu_y * mu_y
+    sigma_xy = mean3(x * y) - mu_x * mu_y
+    numerator = (2.0 * mu_x * mu_y + c1) * (2.0 * sigma_xy + c2)
+    denominator = (mu_x * mu_x + mu_y * mu_y + c1) * (sigma_x + sigma_y + c2)
+    return tf.clip_by_value(0.5 * (1.0 - numerator / denominator), 0.0, 1.0)
+
+
+def photometric_error(target, warped, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
+    """Per-pixel photometric error, mean over channels: Charbonnier (eq. 4), optionally blended with DSSIM.
+
+    Args:
+      target: [B, H, W, C] reference frame.
+      warped: [B, H, W, C] frame warped into the reference view.
+      alpha, beta, epsilon: Charbonnier constants.
+      ssim_weight: w in `(1 - w) Charbonnier + w DSSIM` (Python float; 0 skips the SSIM computation).
+
+    Returns:
+      [B, H, W, 1], exactly 0 where the two frames agree.
+    """
+    target = _as_rank4(target, "target")
+    warped = _as_rank4(warped, "warped")
+    error = tf.reduce_mean(charbonnier_penalty(target - warped, alpha, beta, epsilon), axis=-1, keepdims=True)
+    if ssim_weight > 0.0:
+        structural = tf.reduce_mean(dssim(target, warped), axis=-1, keepdims=True)
+        error = (1.0 - ssim_weight) * error + ssim_weight * structural
+    return error
+
+
+def auto_mask(target, source, synthesized, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
+    """1 where the synthesised view explains the target better than the unwarped source, without gradient.
+
+    Pixels where the source frame as it is already matches (a static camera, textureless regions, objects
+    moving with the camera) would otherwise pull the depth toward infinity or the pose toward zero motion
+    (monodepth2's auto-masking). Ties count as unexplained, so a model that predicts no motion at all gets
+    no view-synthesis signal from this mask rather than a spurious one.
+
+    Args:
+      target: [B, H, W, C] target frame I_t.
+      source: [B, H, W, C] source frame I_s, unwarped.
+      synthesized: [B, H, W, C] source warped into the target view.
+      alpha, beta, epsilon, ssim_weight: as in `photometric_error`.
+
+    Returns:
+      [B, H, W, 1] float32 in {0, 1}.
+    """
+    warped_error = photometric_error(target, synthesized, alpha, beta, epsilon, ssim_weight)
+    identity_error = photometric_error(target, source, alpha, beta, epsilon, ssim_weight)
+    return tf.stop_gradient(tf.cast(warped_error < identity_error, tf.float32))
+
+
 def synthesize_view(source, depth, T, K):
     """Eq. 2 and bilinear sampling: the source frame seen from the target camera.
 
@@ -155,15 +245,17 @@ def synthesize_view(source, depth, T, K):
     return synthesized, inside * tf.cast(z > 0.0, tf.float32)
 
 
-def _photometric(target, warped, weight, names, alpha, beta, epsilon):
+def _photometric(target, warped, weight, names, alpha, beta, epsilon, ssim_weight=0.0):
     """Eq. 1 and eq. 3 are the same penalty on different warps: Charbonnier (eq. 4), weighted mean -> [B]."""
     target = _as_rank4(target, names[0])
     warped = _as_rank4(warped, names[1])
     weight = _as_rank4(weight, names[2], 1)
+    if ssim_weight > 0.0:
+        return masked_mean(photometric_error(target, warped, alpha, beta, epsilon, ssim_weight), weight)
     return masked_mean(charbonnier_penalty(target - warped, alpha, beta, epsilon), weight)
 
 
-def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7):
+def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
     """L_vs, eq. 1 with the Charbonnier penalty of eq. 4, mean over the valid pixels of each example.
 
     Args:
@@ -171,14 +263,16 @@ def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilo
       synthesized: [B, H, W, C] source frame warped into the target view (`synthesize_view`).
       valid: [B, H, W, 1] mask of pixels whose projection is usable.
       alpha, beta, epsilon: Charbonnier constants.
+      ssim_weight: share of DSSIM in the per-pixel error (`photometric_error`; paper: 0).
 
     Returns:
       [B] per-example loss.
     """
-    return _photometric(target, synthesized, valid, ("target", "synthesized", "valid"), alpha, beta, epsilon)
+    return _photometric(target, synthesized, valid, ("target", "synthesized", "valid"), alpha, beta, epsilon,
+                        ssim_weight)
 
 
-def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7):
+def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
     """L_ir, eq. 3 with the Charbonnier penalty of eq. 4, weighted mean over pixels.
 
     Args:
@@ -187,11 +281,13 @@ def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0
       weight: [B, H, W, 1] visibility, `(1 - occlusion) * inside`; the caller stops its gradient so that
         occluding everything is no way out of the loss.
       alpha, beta, epsilon: Charbonnier constants.
+      ssim_weight: share of DSSIM in the per-pixel error (`photometric_error`; paper: 0).
 
     Returns:
       [B] per-example loss.
     """
-    return _photometric(target, reconstructed, weight, ("target", "reconstructed", "weight"), alpha, beta, epsilon)
+    return _photometric(target, reconstructed, weight, ("target", "reconstructed", "weight"), alpha, beta, epsilon,
+                        ssim_weight)
 
 
 def smoothness_loss(disparity, image):
@@ -341,15 +437,20 @@ def _level_output(outputs, name, level, size, upsample):
 def _pass_terms(target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, smooth_image, config,
                 occlusion_mask):
     """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
+    if config.normalize_depth:
+        depth = depth / tf.maximum(tf.reduce_mean(depth, axis=[1, 2, 3], keepdims=True), 1e-7)
     synthesized, vs_valid = synthesize_view(source, depth, pose_mat, K)
+    constants = (config.alpha, config.beta, config.epsilon, config.ssim_weight)
+    if config.auto_mask:
+        vs_valid = vs_valid * auto_mask(target, source, synthesized, *constants)
     reconstructed, ir_inside = sampling.warp_with_flow(source, flow)
     occlusion_target = forward_backward_occlusion(
         flow, flow_other, config.occlusion_alpha1, config.occlusion_alpha2
     )
     visibility = tf.stop_gradient((1.0 - occlusion_mask * occlusion) * ir_inside)
     terms = {
-        "vs": view_synthesis_loss(target, synthesized, vs_valid, config.alpha, config.beta, config.epsilon),
-        "ir": flow_reconstruction_loss(target, reconstructed, visibility, config.alpha, config.beta, config.epsilon),
+        "vs": view_synthesis_loss(target, synthesized, vs_valid, *constants),
+        "ir": flow_reconstruction_loss(target, reconstructed, visibility, *constants),
         "sd": smoothness_loss(disparity, smooth_image),
         "occ": occlusion_loss(occlusion, occlusion_target),
     }
@@ -479,6 +580,9 @@ __all__ = (
     "LossConfig",
     "charbonnier_penalty",
     "masked_mean",
+    "dssim",
+    "photometric_error",
+    "auto_mask",
     "synthesize_view",
     "view_synthesis_loss",
     "flow_reconstruction_loss",

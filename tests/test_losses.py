@@ -347,3 +347,64 @@ def test_non_finite_predictions_give_a_non_finite_loss_not_a_crash():
     assert not np.isfinite(total.numpy()).all()
     synthesized, valid = losses.synthesize_view(frame, depth, tf.eye(4)[None], _intrinsics())
     assert valid.numpy()[0, 3, 3, 0] == 0.0 and np.isfinite(synthesized.numpy()[0, 4:, 4:]).all()
+
+
+def test_dssim_is_zero_on_equal_images_and_exact_on_constants():
+    image = _texture(batch=2, channels=3, seed=4)
+    np.testing.assert_allclose(losses.dssim(image, image).numpy(), 0.0, atol=1e-6)
+    # Two constant images a, b: the variances vanish, SSIM = (2ab + c1) / (a^2 + b^2 + c1). In float32 the
+    # variances come out as E[x^2] - E[x]^2 ~ 1e-8 instead of 0, against c2 = 9e-4: hence rtol 5e-4.
+    a, b, c1 = 0.2, 0.7, 0.01**2
+    got = losses.dssim(np.full((1, 4, 5, 1), a, np.float32), np.full((1, 4, 5, 1), b, np.float32)).numpy()
+    np.testing.assert_allclose(got, 0.5 * (1.0 - (2 * a * b + c1) / (a * a + b * b + c1)), rtol=5e-4)
+
+
+def test_photometric_error_blends_charbonnier_and_dssim():
+    x, y = _texture(seed=1), _texture(seed=2)
+    charb = _np_charbonnier(x - y).mean(axis=-1, keepdims=True)
+    np.testing.assert_allclose(losses.photometric_error(x, y).numpy(), charb, rtol=1e-4, atol=1e-6)
+    blended = losses.photometric_error(x, y, ssim_weight=0.85).numpy()
+    np.testing.assert_allclose(blended, 0.15 * charb + 0.85 * losses.dssim(x, y).numpy(), rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="ssim_weight must be in"):
+        losses.LossConfig(ssim_weight=1.5)
+
+
+def test_auto_mask_keeps_only_pixels_that_the_warp_explains():
+    frame = _texture(seed=3)
+    # A static pair: staying still explains everything, so nothing is kept (ties count as unexplained).
+    np.testing.assert_array_equal(losses.auto_mask(frame, frame, frame).numpy(), 0.0)
+    # A perfect synthesis of a changed frame: kept wherever the source differs from the target.
+    source = _texture(seed=8)
+    mask = losses.auto_mask(frame, source, frame).numpy()
+    np.testing.assert_array_equal(mask, (np.abs(frame - source) > 0).astype(np.float32))
+
+
+def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
+    # A static camera with a wrong pose: the paper's L_vs pulls toward zero motion; masked, it is silent.
+    frame = _texture(batch=1)
+    frames = np.concatenate([frame, frame], axis=-1)
+    pose = np.array([[0.3, 0.0, 0.5, 0.0, 0.05, 0.0]], np.float32)
+    out = _fake_outputs(np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose)
+    _, plain, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 0.0)
+    _, masked, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(auto_mask=True), 0.0)
+    assert float(plain["vs"][0]) > 0.05
+    assert float(masked["vs"][0]) == 0.0
+
+
+def test_normalized_depth_makes_view_synthesis_blind_to_the_depth_scale():
+    # A source that is a ramp across x, so that where a pixel lands (which the depth scale changes) shows.
+    frame_t = np.full((1, H, W, 1), 0.5, np.float32)
+    frame_t1 = np.tile(np.linspace(0.0, 1.0, W, dtype=np.float32)[None, None, :, None], (1, H, 1, 1))
+    frames = np.concatenate([frame_t, frame_t1], axis=-1)
+    ramp = np.linspace(2.0, 8.0, H * W, dtype=np.float32).reshape(1, H, W, 1)
+    pose = np.array([[0.5, 0.0, 0.1, 0.0, 0.01, 0.0]], np.float32)
+    flow = np.zeros((1, H, W, 2), np.float32)
+    values = {}
+    for normalize in (False, True):
+        config = losses.LossConfig(normalize_depth=normalize)
+        for scale in (1.0, 3.0):
+            out = _fake_outputs(scale * ramp, flow, pose)
+            _, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config, 0.0)
+            values[normalize, scale] = float(terms["vs"][0])
+    np.testing.assert_allclose(values[True, 1.0], values[True, 3.0], rtol=1e-5)
+    assert abs(values[False, 1.0] - values[False, 3.0]) > 1e-3

@@ -190,6 +190,39 @@ def test_joint_encoding_equals_separate_encoding():
         np.testing.assert_allclose(out["t1"][key].numpy(), alone_t1[key].numpy(), rtol=1e-5, atol=1e-5)
 
 
+def test_dropout_shares_one_mask_per_pair():
+    # The same frame twice, in training mode: the two pyramids must be identical at every level, or the
+    # flow and pose heads would read dropout noise as motion. Different pairs still get different masks.
+    config = DFPNetConfig(**{**DFPNetConfig.tiny().to_dict(), "dropout_rate": 0.5})
+    encoder = build_encoder(config)
+    image_pair = tf.keras.Input(shape=(None, None, 2))
+    pyramid_t, pyramid_t1 = encode_frame_pair(encoder, image_pair)
+    joint = tf.keras.Model(image_pair, {"t": pyramid_t, "t1": pyramid_t1})
+    frame = _pair(1, 64, 64, seed=5)[..., :1]
+    x = tf.tile(frame, [4, 1, 1, 2])
+    tf.keras.utils.set_random_seed(3)
+    out = joint(x, training=True)
+    plain = joint(x, training=False)
+    for level in range(1, NUM_LEVELS + 1):
+        key = f"level{level}"
+        np.testing.assert_array_equal(out["t"][key].numpy(), out["t1"][key].numpy())
+        dropped = np.all(out["t"][key].numpy() == 0.0, axis=(1, 2))  # [pairs, C]
+        # Rate 0.5 on >= 8 channels: some channels dropped, and the four pairs do not all share one mask.
+        assert dropped.any(), key
+        assert not all(np.array_equal(dropped[0], dropped[i]) for i in range(1, 4)), key
+        assert not np.allclose(out["t"][key].numpy(), plain["t"][key].numpy()), key
+
+
+def test_paired_dropout_is_identity_at_inference_and_rejects_odd_batches():
+    layer = layers.PairedSpatialDropout(0.3)
+    x = tf.random.stateless_uniform([4, 8, 8, 16], seed=[1, 2])
+    np.testing.assert_array_equal(layer(x, training=False).numpy(), x.numpy())
+    with pytest.raises(tf.errors.InvalidArgumentError, match="even batch"):
+        layer(x[:3], training=True)
+    with pytest.raises(ValueError, match="dropout rate must be in"):
+        layers.PairedSpatialDropout(1.0)
+
+
 @pytest.mark.parametrize("height,width", [(64, 100), (48, 64)])
 def test_size_not_multiple_of_32_raises_naming_the_size(tiny_model, height, width):
     with pytest.raises(ValueError, match=f"{height}x{width}.*not a multiple of 32"):

@@ -34,11 +34,59 @@ def conv_gn_act(x, filters, config, name, strides=1):
     return tf.keras.layers.LeakyReLU(alpha=config.leaky_relu_slope, name=f"{name}_act")(x)
 
 
-def spatial_dropout(x, config, name):
-    """SpatialDropout2D at the end of a level block, or `x` itself when the rate is 0."""
+def spatial_dropout(x, config, name, paired=False):
+    """SpatialDropout2D at the end of a level block, or `x` itself when the rate is 0.
+
+    Args:
+      x: [N, H, W, C] Keras tensor.
+      config: `DFPNetConfig` (dropout_rate).
+      name: layer name.
+      paired: the batch is `FramesToBatch`'s stack (the I_t of B pairs, then their I_t+1): one channel mask
+        per pair, shared by its two frames (`PairedSpatialDropout`).
+
+    Returns:
+      Keras tensor of `x`'s shape.
+    """
     if config.dropout_rate <= 0.0:
         return x
+    if paired:
+        return PairedSpatialDropout(config.dropout_rate, name=name)(x)
     return tf.keras.layers.SpatialDropout2D(config.dropout_rate, name=name)(x)
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class PairedSpatialDropout(tf.keras.layers.Layer):
+    """SpatialDropout2D with one channel mask per frame PAIR of a `FramesToBatch` stack `[2B, H, W, C]`.
+
+    Sample i (I_t of pair i) and sample B + i (its I_t+1) drop the same channels. With one mask per sample,
+    as `SpatialDropout2D` draws, the two frames of a pair would differ in about `2 rate` of their channels
+    even for identical frames, and the cost volume, the flow estimator and the pose head, which compare the
+    two pyramids, would mostly see dropout noise instead of the motion between the frames.
+    """
+
+    def __init__(self, rate, **kwargs):
+        super().__init__(**kwargs)
+        if not 0.0 <= rate < 1.0:
+            raise ValueError(f"dropout rate must be in [0, 1); received {rate}")
+        self.rate = float(rate)
+
+    def call(self, inputs, training=None):
+        if training is None:
+            training = tf.keras.backend.learning_phase()
+
+        def dropped():
+            shape = tf.shape(inputs)
+            with tf.control_dependencies([tf.debugging.assert_equal(
+                    shape[0] % 2, 0, message="PairedSpatialDropout needs an even batch (I_t stack, then I_t+1)")]):
+                half = shape[0] // 2
+            keep = tf.random.uniform([half, 1, 1, shape[3]], dtype=inputs.dtype) >= self.rate
+            scale = tf.cast(keep, inputs.dtype) / (1.0 - self.rate)
+            return inputs * tf.concat([scale, scale], axis=0)
+
+        return tf.keras.backend.in_train_phase(dropped, inputs, training=training)
+
+    def get_config(self):
+        return {**super().get_config(), "rate": self.rate}
 
 
 def upsample2x(x, name):
