@@ -25,6 +25,8 @@ import sys
 import numpy as np
 from absl import app, flags
 
+from dfpnet_tf.evaluation.baselines import DRIVE_GLOB, write_baselines
+
 FLAGS = flags.FLAGS
 flags.DEFINE_string("out", "demo_out", "Directory for everything the demo writes.")
 flags.DEFINE_string("flagfile_path", os.path.join("experiments", "demo.cfg"), "Training experiment of the demo.")
@@ -37,8 +39,6 @@ flags.DEFINE_float("frame_rate", 30.0, "Frame rate of the rendered drives (dfpne
                    "The camera drives at about 10 m/s, so 30 Hz gives a third of KITTI's motion per pair.")
 flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
                    "run stops with a checkpoint when it runs out. 0 = no budget.")
-
-DRIVE_GLOB = os.path.join("2000_01_01", "2000_01_01_drive_*_sync")
 
 
 def _tool(module, *args):
@@ -69,26 +69,6 @@ def _render(out_dir, sequences, frames, seed):
     _tool("data_pipeline.synth.cli", f"--out={out_dir}", *args)
     with open(record, "w", encoding="utf-8") as f:
         json.dump(args, f)
-
-
-def _write_baselines(test_dir, baseline_dir):
-    """Trivial predictions for the test drive: a constant depth map (.npy), zero flow (.flo files) and zero
-    motion (a KITTI poses file of identities)."""
-    from dfpnet_tf import formats  # numpy + OpenCV only
-
-    drive = sorted(glob.glob(os.path.join(test_dir, DRIVE_GLOB)))[0]
-    os.makedirs(os.path.join(baseline_dir, "zero_flow"), exist_ok=True)
-    frames = len(formats.read_poses_file(os.path.join(drive, "poses.txt")))
-    formats.write_poses_file(os.path.join(baseline_dir, "zero_motion.txt"), np.tile(np.eye(4)[None, :3], (frames, 1, 1)))
-    depth_files = sorted(glob.glob(os.path.join(drive, "proj_depth", "groundtruth", "image_02", "*.png")))
-    flow_files = sorted(glob.glob(os.path.join(drive, "flow_occ", "*.png")))
-    np.save(os.path.join(baseline_dir, "constant_depth.npy"),
-            np.ones((len(depth_files), FLAGS.height, FLAGS.width), np.float32))
-    for path in flow_files:
-        name = os.path.splitext(os.path.basename(path))[0] + ".flo"
-        formats.write_flo(os.path.join(baseline_dir, "zero_flow", name),
-                          np.zeros((FLAGS.height, FLAGS.width, 2), np.float32))
-    return drive
 
 
 # The headline metric of each task in results.json, and the baseline it has to beat (lower is better).
@@ -167,7 +147,7 @@ def main(argv):
                   "--train_data=synthetic", *extra)
 
     baseline_dir = os.path.join(out, "baselines")
-    drive = _write_baselines(test_dir, baseline_dir)
+    drive = write_baselines(test_dir, baseline_dir, FLAGS.height, FLAGS.width)
     for label, task, pred, gt in (
         ("constant depth", "depth", os.path.join(baseline_dir, "constant_depth.npy"),
          os.path.join(drive, "proj_depth", "groundtruth", "image_02")),

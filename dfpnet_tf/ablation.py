@@ -1,0 +1,214 @@
+"""An ablation study with the project's own tools: every row of a table trained with several seeds and scored
+on held-out synthetic drives.
+
+    python -m dfpnet_tf.ablation --rows=experiments/ablation_demo.txt --out=ablation_out \
+        --train_dir=demo_out/synth_train --test_dir=held_out --seeds=0,1
+
+A rows file has one row per line, `name | flags`: the flags are added to the base experiment
+(`--base`, default experiments/demo.cfg) for that row, so a row that turns one departure off names only
+that departure's flag. Lines starting with `#` are comments.
+
+For every row and seed the driver runs `dfpnet-train` (as `python -m dfpnet_tf.training.cli`) into
+`OUT/<row>/seed<k>` with `--train=seed=k`, then `dfpnet-eval` for depth, flow and pose on the first drive of
+`--test_dir`, and the trivial baselines once (a constant depth map, zero flow, zero motion; scored by the same
+command). Every score goes to `OUT/results.jsonl` as it comes, so an interrupted study keeps what it measured
+and a rerun skips the (row, seed) pairs already scored. The table printed at the end (and written to
+`OUT/table.md`) gives each metric and its ratio to the baseline, as the mean over the seeds and per seed.
+"""
+import concurrent.futures
+import glob
+import json
+import os
+import shlex
+import subprocess
+import sys
+
+from absl import app, flags
+
+from dfpnet_tf.evaluation.baselines import DRIVE_GLOB, write_baselines
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row).")
+flags.DEFINE_string("base", os.path.join("experiments", "demo.cfg"), "Base training experiment of every row.")
+flags.DEFINE_string("out", None, "Directory for the runs, results.jsonl and table.md.")
+flags.DEFINE_string("train_dir", None, "Training data: a synthetic dataset root (dfpnet-synth --out).")
+flags.DEFINE_string("test_dir", None, "Held-out synthetic dataset root; its first drive is scored.")
+flags.DEFINE_list("seeds", ["0", "1"], "Training seeds (TrainConfig.seed: initialisation and data order).")
+flags.DEFINE_integer("height", 96, "Training and evaluation height (a multiple of 32).")
+flags.DEFINE_integer("width", 320, "Training and evaluation width (a multiple of 32).")
+flags.DEFINE_multi_string("extra", [], "Flags added to every row's training, e.g. --extra=--train=max_minutes=20.")
+flags.DEFINE_integer("jobs", 1, "Runs trained at the same time.")
+flags.DEFINE_list("only", [], "Train only these rows (default: every row of the file).")
+
+# (metric, baseline file, key in the table); lower is better for all of them.
+METRICS = (("abs_rel", "depth"), ("abs_rel_fg", "depth"), ("epe", "flow"), ("epe_fg", "flow"), ("ate_mean", "pose"))
+
+
+def read_rows(path):
+    """Parses a rows file into an ordered list of (name, [flags]); raises ValueError naming a bad line."""
+    rows = []
+    with open(path, encoding="utf-8") as f:
+        for number, line in enumerate(f, 1):
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            if "|" not in line:
+                raise ValueError(f"{path}:{number}: expected `name | flags`; received {line!r}")
+            name, flag_text = (part.strip() for part in line.split("|", 1))
+            if not name or not name.replace("_", "").replace("-", "").isalnum():
+                raise ValueError(f"{path}:{number}: row name must be letters, digits, _ or -; received {name!r}")
+            if name in dict(rows):
+                raise ValueError(f"{path}:{number}: row {name!r} appears twice")
+            rows.append((name, shlex.split(flag_text)))
+    if not rows:
+        raise ValueError(f"{path} names no rows")
+    return rows
+
+
+def _run(command, log_path):
+    """Runs a command with its output in `log_path`; returns the exit code."""
+    with open(log_path, "a", encoding="utf-8") as log:
+        log.write(f"$ {' '.join(shlex.quote(c) for c in command)}\n")
+        log.flush()
+        env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"))
+        return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
+
+
+def _evaluate_run(run_dir, test_dir, log_path):
+    """dfpnet-eval of depth, flow and pose; returns the merged metrics, or None if a step failed."""
+    metrics = {}
+    for task in ("depth", "flow", "pose"):
+        json_out = os.path.join(run_dir, f"eval_{task}.json")
+        code = _run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", f"--task={task}", f"--model={run_dir}",
+                     "--dataset=synthetic", f"--data_dir={test_dir}", f"--json_out={json_out}"], log_path)
+        if code:
+            return None
+        with open(json_out, encoding="utf-8") as f:
+            metrics.update(json.load(f))
+    return metrics
+
+
+def train_and_score(name, row_flags, seed, out, log_name="log.txt"):
+    """Trains one (row, seed) and scores it; returns the results.jsonl record."""
+    run_dir = os.path.join(out, name, f"seed{seed}")
+    os.makedirs(run_dir, exist_ok=True)
+    log_path = os.path.join(run_dir, log_name)
+    command = [sys.executable, "-m", "dfpnet_tf.training.cli", f"--flagfile={FLAGS.base}", f"--run_dir={run_dir}",
+               f"--data=data_dir={FLAGS.train_dir}", f"--data=height={FLAGS.height}",
+               f"--data=width={FLAGS.width}", f"--train=seed={seed}", *row_flags, *FLAGS.extra]
+    record = {"row": name, "seed": int(seed), "flags": row_flags + list(FLAGS.extra), "run_dir": run_dir}
+    if _run(command, log_path):
+        return dict(record, error=f"training failed; see {log_path}")
+    metrics = _evaluate_run(run_dir, FLAGS.test_dir, log_path)
+    if metrics is None:
+        return dict(record, error=f"evaluation failed; see {log_path}")
+    return dict(record, metrics=metrics)
+
+
+def score_baselines(out):
+    """The trivial baselines on the held-out drive, scored once by dfpnet-eval in prediction-file mode."""
+    path = os.path.join(out, "baselines.json")
+    if os.path.exists(path):
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    baseline_dir = os.path.join(out, "baselines")
+    drive = write_baselines(FLAGS.test_dir, baseline_dir, FLAGS.height, FLAGS.width)
+    results = {}
+    log_path = os.path.join(out, "baselines_log.txt")
+    for task, pred, gt in (
+        ("depth", os.path.join(baseline_dir, "constant_depth.npy"),
+         os.path.join(drive, "proj_depth", "groundtruth", "image_02")),
+        ("flow", os.path.join(baseline_dir, "zero_flow"), os.path.join(drive, "flow_occ")),
+        ("pose", os.path.join(baseline_dir, "zero_motion.txt"), os.path.join(drive, "poses.txt")),
+    ):
+        json_out = os.path.join(baseline_dir, f"{task}.json")
+        if _run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={pred}", f"--gt={gt}",
+                 f"--json_out={json_out}"], log_path):
+            raise SystemExit(f"scoring the {task} baseline failed; see {log_path}")
+        with open(json_out, encoding="utf-8") as f:
+            results[task] = json.load(f)
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(results, f, indent=2, sort_keys=True)
+    return results
+
+
+def read_results(path):
+    """The records of results.jsonl, the last one of each (row, seed)."""
+    records = {}
+    if os.path.exists(path):
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                record = json.loads(line)
+                records[record["row"], record["seed"]] = record
+    return records
+
+
+def table(rows, records, baselines):
+    """Markdown table: per row, the mean over seeds of each metric and its ratio to the baseline."""
+    present = [m for m, _ in METRICS if any(m in r.get("metrics", {}) for r in records.values())]
+    header = "| row | seeds | " + " | ".join(f"{m} (x baseline)" for m in present) + " |"
+    lines = [header, "|" + " --- |" * (2 + len(present))]
+    lines.append("| baseline | - | " + " | ".join(
+        f"{baselines[dict(METRICS)[m]].get(m, float('nan')):.4f}" for m in present) + " |")
+    for name, _ in rows:
+        runs = [r for (row, _), r in sorted(records.items()) if row == name and "metrics" in r]
+        if not runs:
+            continue
+        cells = []
+        for metric in present:
+            values = [r["metrics"][metric] for r in runs if metric in r["metrics"]]
+            base = baselines[dict(METRICS)[metric]].get(metric)
+            if not values or not base:
+                cells.append("-")
+                continue
+            mean = sum(values) / len(values)
+            per_seed = " / ".join(f"{v / base:.2f}" for v in values)
+            cells.append(f"{mean:.4f} ({mean / base:.2f}x; {per_seed})")
+        seeds = ",".join(str(r["seed"]) for r in runs)
+        lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    for name in ("rows", "out", "train_dir", "test_dir"):
+        if not getattr(FLAGS, name):
+            raise app.UsageError(f"--{name} is required")
+    for name in ("train_dir", "test_dir"):
+        if not glob.glob(os.path.join(getattr(FLAGS, name), DRIVE_GLOB)):
+            raise app.UsageError(f"--{name}={getattr(FLAGS, name)} holds no synthetic drive ({DRIVE_GLOB})")
+    rows = read_rows(FLAGS.rows)
+    unknown = sorted(set(FLAGS.only) - {name for name, _ in rows})
+    if unknown:
+        raise app.UsageError(f"--only names rows that {FLAGS.rows} does not have: {unknown}")
+    os.makedirs(FLAGS.out, exist_ok=True)
+    results_path = os.path.join(FLAGS.out, "results.jsonl")
+    baselines = score_baselines(FLAGS.out)
+    done = read_results(results_path)
+    todo = [(name, row_flags, int(seed)) for name, row_flags in rows for seed in FLAGS.seeds
+            if (not FLAGS.only or name in FLAGS.only) and "metrics" not in done.get((name, int(seed)), {})]
+    print(f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, "
+          f"{len(rows) * len(FLAGS.seeds) - len(todo)} already scored)", flush=True)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, FLAGS.jobs)) as pool:
+        futures = [pool.submit(train_and_score, name, row_flags, seed, FLAGS.out) for name, row_flags, seed in todo]
+        for future in concurrent.futures.as_completed(futures):
+            record = future.result()
+            with open(results_path, "a", encoding="utf-8") as f:
+                f.write(json.dumps(record, sort_keys=True) + "\n")
+            print(f"{record['row']} seed {record['seed']}: "
+                  + (record["error"] if "error" in record else
+                     ", ".join(f"{m} {record['metrics'][m]:.4f}" for m, _ in METRICS if m in record["metrics"])),
+                  flush=True)
+    text = table(rows, read_results(results_path), baselines)
+    with open(os.path.join(FLAGS.out, "table.md"), "w", encoding="utf-8") as f:
+        f.write(text + "\n")
+    print(text)
+
+
+def run():
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()
