@@ -3,11 +3,15 @@
 This module owns the on-disk encodings of ground truth, exactly as the public datasets ship them
 (REFERENCE.md section 3):
 
-- Middlebury ``.flo`` optical flow (Sintel): read and written with OpenCV.
+- Middlebury ``.flo`` optical flow (Sintel): read and written with OpenCV. A pixel with ``|u|`` or ``|v|``
+  above ``UNKNOWN_FLOW_THRESHOLD`` (1e9; the Middlebury tools write 1e10) has unknown flow: it reads as NaN in
+  both channels, and NaN is written as 1e10.
 - KITTI flow 2015 PNG: uint16, 3 channels, ``u = (R - 2^15) / 64``, ``v = (G - 2^15) / 64``, valid = ``B > 0``.
 - KITTI depth PNG: uint16, ``depth = value / 256`` metres, 0 = invalid.
 - KITTI odometry poses: one line per frame, 12 floats, row-major 3x4 camera-to-world matrix.
 - KITTI calibration text (``calib_cam_to_cam.txt``, odometry ``calib.txt``): ``key: v1 v2 ...`` lines.
+- KITTI flow 2015 object map (``obj_map/%06d_10.png``; the synthetic drives' ``obj_map/%010d.png``): uint8,
+  one channel, 0 = background, k > 0 = object (car) k.
 
 Every reader raises ``FileNotFoundError`` naming the path when the file is missing and ``ValueError`` when
 the file exists but cannot be parsed. Arrays are numpy; nothing here imports TensorFlow.
@@ -23,12 +27,29 @@ _KITTI_FLOW_OFFSET = 2.0**15
 # KITTI depth PNG encoding (devkit io_depth.h): depth * 256 stored in uint16, 0 = no measurement.
 _KITTI_DEPTH_SCALE = 256.0
 _UINT16_MAX = 65535
+# Middlebury flow-code convention (flowIO.h, UNKNOWN_FLOW_THRESH): larger magnitudes mean "unknown".
+UNKNOWN_FLOW_THRESHOLD = 1e9
+_UNKNOWN_FLOW_VALUE = 1e10
 
 
 def _require_file(path):
     """Raises FileNotFoundError naming `path` and what was expected there."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no file at {path!r} (expected {os.path.basename(path)!r} to exist)")
+
+
+def _read_png(path, dtype, channels, what):
+    """Decodes the PNG at `path` as stored; raises naming `what` unless it is `channels` x `dtype`."""
+    _require_file(path)
+    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"{path!r} could not be decoded as an image (expected a {what})")
+    found = 1 if raw.ndim == 2 else raw.shape[2]
+    if raw.dtype != dtype or raw.ndim not in (2, 3) or found != channels:
+        layout = "single-channel" if channels == 1 else f"{channels}-channel"
+        raise ValueError(f"{path!r} is not a {what}: expected {layout} {np.dtype(dtype)}, got {raw.dtype} with "
+                         f"shape {raw.shape}")
+    return raw
 
 
 def _check_flow_array(flow, what):
@@ -47,6 +68,20 @@ def _check_write(ok, path):
         raise OSError(f"OpenCV could not write {path!r} (does the directory exist and is it writable?)")
 
 
+def known_flow_mask(flow):
+    """Pixels whose flow is known: both channels finite and within ``UNKNOWN_FLOW_THRESHOLD`` in magnitude.
+
+    Args:
+        flow: [H, W, 2] (u, v).
+
+    Returns:
+        bool [H, W].
+    """
+    flow = np.asarray(flow)
+    with np.errstate(invalid="ignore"):
+        return np.all(np.abs(flow) <= UNKNOWN_FLOW_THRESHOLD, axis=-1)
+
+
 def read_flo(path):
     """Reads a Middlebury ``.flo`` file.
 
@@ -54,7 +89,8 @@ def read_flo(path):
         path: file path.
 
     Returns:
-        flow: float32 [H, W, 2], channels (u, v) = (dx, dy) in pixels.
+        flow: float32 [H, W, 2], channels (u, v) = (dx, dy) in pixels; NaN in both channels where the file
+        marks the flow unknown (``|u|`` or ``|v|`` > 1e9, the Middlebury convention).
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -65,7 +101,11 @@ def read_flo(path):
     if flow is None:
         raise ValueError(f"{path!r} is not a Middlebury .flo file (float32 magic 202021.25, int32 width, "
                          "int32 height, then width*height*2 float32)")
-    return np.asarray(flow, dtype=np.float32)
+    flow = np.asarray(flow, dtype=np.float32)
+    unknown = ~known_flow_mask(flow)
+    if unknown.any():
+        flow[unknown] = np.nan
+    return flow
 
 
 def write_flo(path, flow):
@@ -73,13 +113,17 @@ def write_flo(path, flow):
 
     Args:
         path: file path (the directory must exist).
-        flow: [H, W, 2] (u, v) in pixels; converted to float32.
+        flow: [H, W, 2] (u, v) in pixels; converted to float32. A pixel with a non-finite channel is written
+            as unknown (1e10 in both channels), as the Middlebury tools expect.
 
     Raises:
         ValueError: `flow` is not [H, W, 2].
         OSError: the file could not be written.
     """
     flow = _check_flow_array(flow, f"write_flo({path!r})")
+    unknown = ~np.isfinite(flow).all(axis=-1)
+    if unknown.any():
+        flow[unknown] = _UNKNOWN_FLOW_VALUE
     _check_write(cv2.writeOpticalFlow(path, np.ascontiguousarray(flow)), path)
 
 
@@ -97,13 +141,7 @@ def read_kitti_flow_png(path):
         FileNotFoundError: the file does not exist.
         ValueError: the file is not a 3-channel uint16 PNG.
     """
-    _require_file(path)
-    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"{path!r} could not be decoded as an image (expected a KITTI flow uint16 PNG)")
-    if raw.dtype != np.uint16 or raw.ndim != 3 or raw.shape[2] != 3:
-        raise ValueError(f"{path!r} is not a KITTI flow PNG: expected uint16 with 3 channels, got {raw.dtype} "
-                         f"with shape {raw.shape}")
+    raw = _read_png(path, np.uint16, 3, "KITTI flow PNG")
     # OpenCV decodes to BGR: B = valid, G = v, R = u.
     valid = raw[..., 0] > 0
     uv = (raw[..., [2, 1]].astype(np.float32) - _KITTI_FLOW_OFFSET) / _KITTI_FLOW_SCALE
@@ -167,14 +205,7 @@ def read_depth_png(path):
         FileNotFoundError: the file does not exist.
         ValueError: the file is not a single-channel uint16 PNG.
     """
-    _require_file(path)
-    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"{path!r} could not be decoded as an image (expected a KITTI depth uint16 PNG)")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{path!r} is not a KITTI depth PNG: expected single-channel uint16, got {raw.dtype} "
-                         f"with shape {raw.shape}")
-    return raw.astype(np.float32) / _KITTI_DEPTH_SCALE
+    return _read_png(path, np.uint16, 1, "KITTI depth PNG").astype(np.float32) / _KITTI_DEPTH_SCALE
 
 
 def write_depth_png(path, depth):
@@ -291,3 +322,19 @@ def read_calib_file(path):
     if not calib:
         raise ValueError(f"{path!r} holds no numeric 'key: values' lines (expected KITTI calibration text)")
     return calib
+
+
+def read_obj_map(path):
+    """Reads a KITTI flow 2015 object map (``obj_map/``), also written by the synthetic drives.
+
+    Args:
+        path: file path.
+
+    Returns:
+        uint8 [H, W]: 0 = background, k > 0 = object (car) instance k.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a single-channel uint8 PNG.
+    """
+    return _read_png(path, np.uint8, 1, "KITTI object map (obj_map: 0 = background, k > 0 = object k)")

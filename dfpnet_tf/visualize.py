@@ -6,16 +6,28 @@ here imports TensorFlow.
 - Depth is shown as inverse depth (near = bright), normalised per image between its minimum and 95th
   percentile (monodepth2's choice: a few very near pixels do not wash the picture out), through
   `cv2.applyColorMap` with `COLORMAP_MAGMA`.
-- Flow uses the HSV colour wheel of `cv2.cartToPolar`: hue = direction of (u, v) with y pointing down
-  (0 degrees = moving right = red, 90 = down, 180 = left, 270 = up), saturation = magnitude /
-  `max_magnitude` (white = still, as in the Middlebury wheel), value = 255.
+- Flow uses the Middlebury colour coding of Baker et al. (ICCV 2007, Scharstein's `colorcode.cpp`), the
+  coding of the KITTI and Sintel tools and most papers: a wheel of 55 hues in six ramps (red-yellow 15,
+  yellow-green 6, green-cyan 4, cyan-blue 11, blue-magenta 13, magenta-red 6), indexed by
+  `atan2(-v, -u)` and interpolated linearly between neighbours, so that with y pointing down flow to the
+  right is red, down is yellow, left is cyan-blue and up is blue-violet. The magnitude, divided by
+  `max_magnitude` (by default the field's largest known magnitude), fades the colour to white at zero;
+  beyond 1 the colour is darkened to 75 %. Unknown flow (NaN, or above 1e9 as Middlebury marks it) is black.
+- Occlusion is the network's soft probability p as gray `round(255 p)` (white = occluded), not a binary mask.
 - The trajectory is the camera centres seen from above: x (right) across, z (forward) up the picture.
 """
 import cv2
 import numpy as np
 
+from dfpnet_tf import formats
+
 DEPTH_COLORMAP = cv2.COLORMAP_MAGMA
 DEPTH_UPPER_PERCENTILE = 95.0
+# Hues per ramp of the Middlebury wheel, in wheel order; the ramps go red -> yellow -> green -> cyan ->
+# blue -> magenta -> red, each changing one RGB channel (more hues where the eye tells more shades apart).
+FLOW_WHEEL_RAMPS = (15, 6, 4, 11, 13, 6)
+# Outside the magnitude range the Middlebury coding keeps the hue and dims it.
+_OUT_OF_RANGE_DIMMING = 0.75
 
 
 def _check_map(array, channels, what):
@@ -48,38 +60,73 @@ def colorize_depth(depth):
     return cv2.applyColorMap(np.round(normalised * 255.0).astype(np.uint8), DEPTH_COLORMAP)
 
 
+def flow_color_wheel():
+    """The 55 RGB hues of the Middlebury flow colour wheel (module docstring), in wheel order.
+
+    Returns:
+      uint8 [55, 3] RGB; row 0 is red, and the ramps follow `FLOW_WHEEL_RAMPS`.
+    """
+    # (channel that changes, whether it rises from 0 or falls from 255) per ramp; the other channels hold.
+    changes = ((1, True), (0, False), (2, True), (1, False), (0, True), (2, False))
+    colour = np.array([255, 0, 0])
+    rows = []
+    for length, (channel, rising) in zip(FLOW_WHEEL_RAMPS, changes):
+        steps = np.floor(255.0 * np.arange(length) / length)
+        ramp = np.tile(colour, (length, 1))
+        ramp[:, channel] = steps if rising else 255 - steps
+        rows.append(ramp)
+        colour = ramp[-1].copy()
+        colour[channel] = 255 if rising else 0
+    return np.concatenate(rows).astype(np.uint8)
+
+
 def flow_to_color(flow, max_magnitude=None):
-    """Flow as the HSV colour wheel (module docstring).
+    """Flow in the Middlebury colour coding (module docstring).
 
     Args:
-      flow: [H, W, 2] (u, v) pixels.
-      max_magnitude: magnitude shown fully saturated; defaults to the field's maximum (a still field
-        is white).
+      flow: [H, W, 2] (u, v) pixels; NaN or |value| > 1e9 marks unknown flow.
+      max_magnitude: magnitude shown at full colour; defaults to the largest magnitude of the known flow
+        (1 for a still field, which is then white).
 
     Returns:
       uint8 [H, W, 3] BGR.
     """
-    flow = _check_map(flow, 2, "flow")
-    magnitude, angle = cv2.cartToPolar(flow[..., 0], flow[..., 1], angleInDegrees=True)
+    flow = _check_map(flow, 2, "flow").astype(np.float64)
+    known = formats.known_flow_mask(flow)
+    u = np.where(known, flow[..., 0], 0.0)
+    v = np.where(known, flow[..., 1], 0.0)
+    radius = np.hypot(u, v)
     if max_magnitude is None:
-        max_magnitude = float(magnitude.max())
-    saturation = np.clip(magnitude / max(float(max_magnitude), 1e-12), 0.0, 1.0)
-    hsv = np.empty(flow.shape[:2] + (3,), np.uint8)
-    # OpenCV's 8-bit hue runs over [0, 180): half a degree per step.
-    hsv[..., 0] = np.round(angle / 2.0).astype(np.int32) % 180
-    hsv[..., 1] = np.round(saturation * 255.0).astype(np.uint8)
-    hsv[..., 2] = 255
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+        max_magnitude = float(radius.max()) or 1.0
+    if not max_magnitude > 0:
+        raise ValueError(f"max_magnitude must be positive; received {max_magnitude}")
+    radius = radius / max_magnitude
+    wheel = flow_color_wheel().astype(np.float64) / 255.0
+    hues = wheel.shape[0]
+    # atan2(-v, -u) / pi runs over [-1, 1]: -1 and 1 (flow to the right) both land on red.
+    position = (np.arctan2(-v, -u) / np.pi + 1.0) / 2.0 * (hues - 1)
+    lower = np.floor(position).astype(np.int64)
+    upper = (lower + 1) % hues
+    weight = (position - lower)[..., None]
+    colour = (1.0 - weight) * wheel[lower] + weight * wheel[upper]
+    inside = (radius <= 1.0)[..., None]
+    colour = np.where(inside, 1.0 - radius[..., None] * (1.0 - colour), colour * _OUT_OF_RANGE_DIMMING)
+    rgb = np.floor(255.0 * colour).astype(np.uint8)
+    rgb[~known] = 0
+    return np.ascontiguousarray(rgb[..., ::-1])
 
 
 def occlusion_to_image(occlusion):
-    """Occlusion probability as a gray image, 255 = occluded (the synthetic dataset's convention).
+    """The soft occlusion map as a gray image: `round(255 p)` for the probability p in [0, 1].
+
+    The network's occlusion is a probability, not a decision, so the picture is graded: 0 = surely
+    visible in frame t + 1, 255 = surely occluded, 128 = p of 0.5. Values outside [0, 1] are clipped.
 
     Args:
-      occlusion: [H, W] or [H, W, 1] in [0, 1].
+      occlusion: [H, W] or [H, W, 1] occlusion probability.
 
     Returns:
-      uint8 [H, W].
+      uint8 [H, W]; p = value / 255 (to 1/510).
     """
     occlusion = _check_map(occlusion, 1, "occlusion")
     return np.round(np.clip(occlusion, 0.0, 1.0) * 255.0).astype(np.uint8)

@@ -31,6 +31,41 @@ def test_flo_layout_is_middlebury(tmp_path):
     np.testing.assert_array_equal(values, flow)
 
 
+def test_flo_unknown_flow_is_nan_on_read_and_1e10_on_write(tmp_path):
+    # Middlebury marks unknown flow with 1e10 (anything above 1e9 in magnitude); the file is written byte by byte.
+    values = np.array([[[1.5, -2.0], [1e10, 1e10]], [[-1e10, 0.0], [3.0, 1e9]]], np.float32)
+    path = tmp_path / "unknown.flo"
+    path.write_bytes(struct.pack("<fii", 202021.25, 2, 2) + values.astype("<f4").tobytes())
+    flow = formats.read_flo(str(path))
+    np.testing.assert_array_equal(formats.known_flow_mask(flow), [[True, False], [False, True]])
+    assert np.isnan(flow[0, 1]).all() and np.isnan(flow[1, 0]).all()  # both channels, though only u is -1e10
+    np.testing.assert_array_equal(flow[0, 0], [1.5, -2.0])
+    np.testing.assert_array_equal(flow[1, 1], [3.0, 1e9])  # the threshold itself is still known
+    out = str(tmp_path / "written.flo")
+    formats.write_flo(out, flow)
+    written = np.frombuffer(open(out, "rb").read()[12:], dtype="<f4").reshape(2, 2, 2)
+    np.testing.assert_array_equal(written, [[[1.5, -2.0], [1e10, 1e10]], [[1e10, 1e10], [3.0, 1e9]]])
+    np.testing.assert_array_equal(np.isnan(formats.read_flo(out)), np.isnan(flow))
+    np.testing.assert_array_equal(formats.known_flow_mask(np.array([[[np.inf, 0.0], [-1e9, 1e9]]])), [[False, True]])
+
+
+def test_obj_map_reader(tmp_path):
+    objects = np.array([[0, 0, 3], [1, 1, 0]], np.uint8)
+    path = str(tmp_path / "000000_10.png")
+    assert cv2.imwrite(path, objects)
+    read = formats.read_obj_map(path)
+    assert read.dtype == np.uint8
+    np.testing.assert_array_equal(read, objects)
+    wide = str(tmp_path / "wide.png")
+    assert cv2.imwrite(wide, objects.astype(np.uint16))
+    with pytest.raises(ValueError, match=r"wide.png.*single-channel uint8.*uint16"):
+        formats.read_obj_map(wide)
+    colour = str(tmp_path / "colour.png")
+    assert cv2.imwrite(colour, np.zeros((2, 3, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"shape \(2, 3, 3\)"):
+        formats.read_obj_map(colour)
+
+
 def test_kitti_flow_png_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     # Multiples of 1/64 are encoded exactly.
@@ -139,7 +174,7 @@ def test_read_calib_file(tmp_path):
 
 
 @pytest.mark.parametrize("reader", [formats.read_flo, formats.read_kitti_flow_png, formats.read_depth_png,
-                                    formats.read_poses_file, formats.read_calib_file])
+                                    formats.read_poses_file, formats.read_calib_file, formats.read_obj_map])
 def test_readers_name_missing_path(tmp_path, reader):
     missing = str(tmp_path / "nope" / "missing.file")
     with pytest.raises(FileNotFoundError, match="missing.file"):
@@ -149,7 +184,7 @@ def test_readers_name_missing_path(tmp_path, reader):
 def test_readers_reject_unparsable_files(tmp_path):
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"not a real file")
-    for reader in (formats.read_flo, formats.read_kitti_flow_png, formats.read_depth_png):
+    for reader in (formats.read_flo, formats.read_kitti_flow_png, formats.read_depth_png, formats.read_obj_map):
         with pytest.raises(ValueError, match="junk.bin"):
             reader(str(junk))
     gray8 = str(tmp_path / "gray8.png")

@@ -73,22 +73,42 @@ def test_accumulate_poses_recovers_a_known_trajectory():
 # --- pictures -------------------------------------------------------------------------------------------
 
 
-def test_flow_colour_wheel_directions():
-    flow = np.zeros((1, 5, 2), np.float32)
-    flow[0, 0] = (2.0, 0.0)   # right
-    flow[0, 1] = (-2.0, 0.0)  # left
-    flow[0, 2] = (0.0, 0.0)   # still
-    flow[0, 3] = (1.0, 0.0)   # right, half the maximum magnitude
-    flow[0, 4] = (0.0, 2.0)   # down (y grows downwards): hue 90 degrees
-    bgr = visualize.flow_to_color(flow).astype(int)
-    np.testing.assert_array_equal(bgr[0, 0], [0, 0, 255])      # red
-    np.testing.assert_array_equal(bgr[0, 1], [255, 255, 0])    # cyan
-    np.testing.assert_array_equal(bgr[0, 2], [255, 255, 255])  # white
-    np.testing.assert_allclose(bgr[0, 3], [127, 127, 255], atol=1)
-    np.testing.assert_allclose(bgr[0, 4], [0, 255, 127], atol=1)  # HSV 90 degrees = chartreuse
-    assert visualize.flow_to_color(flow, max_magnitude=4.0)[0, 0, 0] > 100  # now only half saturated
+def test_flow_colour_wheel_has_the_middlebury_hues():
+    wheel = visualize.flow_color_wheel().astype(int)
+    assert wheel.shape == (55, 3)
+    # Ramp starts (RY 15, YG 6, GC 4, CB 11, BM 13, MR 6): red, yellow, green, cyan, blue, magenta.
+    starts = np.cumsum([0, 15, 6, 4, 11, 13])
+    np.testing.assert_array_equal(wheel[starts], [[255, 0, 0], [255, 255, 0], [0, 255, 0], [0, 255, 255],
+                                                  [0, 0, 255], [255, 0, 255]])
+    # Inside a ramp one channel moves by floor(255 i / n): RY row 13 = floor(255 * 13 / 15) = 221 green.
+    np.testing.assert_array_equal(wheel[[13, 27, 40, 54]], [[255, 221, 0], [0, 209, 255], [78, 0, 255], [255, 0, 43]])
+
+
+def test_flow_colours_follow_the_middlebury_coding():
+    # Hand-derived from the coding (hue index = (atan2(-v, -u) / pi + 1) / 2 * 54, linear between the two
+    # neighbouring hues, then faded to white by 1 - r (1 - colour), floor(255 x)); image y points down.
+    expected_rgb = {
+        (1.0, 0.0): (255, 0, 0),     # right: index 0, red
+        (0.0, 1.0): (255, 229, 0),   # down: index 13.5, between (255, 221, 0) and (255, 238, 0): yellow
+        (-1.0, 0.0): (0, 209, 255),  # left: index 27, cyan-blue
+        (0.0, -1.0): (88, 0, 255),   # up: index 40.5, between (78, 0, 255) and (98, 0, 255): blue-violet
+        (0.5, 0.0): (255, 127, 127),  # right at half the maximum: halfway to white, floor(127.5)
+        (0.0, 0.0): (255, 255, 255),  # still: white
+        (2.0, 0.0): (191, 0, 0),      # beyond the maximum: dimmed to floor(0.75 * 255)
+        (1e10, 0.0): (0, 0, 0),       # Middlebury's unknown flow: black
+        (np.nan, 0.0): (0, 0, 0),
+    }
+    flow = np.array([list(expected_rgb)], np.float32)
+    bgr = visualize.flow_to_color(flow, max_magnitude=1.0).astype(int)
+    np.testing.assert_array_equal(bgr[0, :, ::-1], np.array(list(expected_rgb.values())))
+    # Default normalisation: the largest known magnitude (4 px here; the unknown 1e10 does not count).
+    field = np.array([[[4.0, 0.0], [2.0, 0.0], [0.0, 4.0], [1e10, 1e10]]], np.float32)
+    np.testing.assert_array_equal(visualize.flow_to_color(field)[0, :, ::-1],
+                                  [[255, 0, 0], [255, 127, 127], [255, 229, 0], [0, 0, 0]])
     with pytest.raises(ValueError, match=r"\[H, W, 2\]"):
         visualize.flow_to_color(np.zeros((4, 4, 3)))
+    with pytest.raises(ValueError, match="max_magnitude must be positive"):
+        visualize.flow_to_color(field, max_magnitude=0.0)
 
 
 def test_colorize_depth_is_the_opencv_colour_map_of_normalised_inverse_depth():
@@ -103,7 +123,9 @@ def test_colorize_depth_is_the_opencv_colour_map_of_normalised_inverse_depth():
 
 
 def test_occlusion_image_and_trajectory_plot():
-    np.testing.assert_array_equal(visualize.occlusion_to_image(np.array([[0.0, 0.5, 1.0, 1.5]])), [[0, 128, 255, 255]])
+    # A soft map: round(255 p), not a binary mask.
+    np.testing.assert_array_equal(visualize.occlusion_to_image(np.array([[0.0, 0.25, 0.5, 1.0, 1.5]])),
+                                  [[0, 64, 128, 255, 255]])
     positions = np.stack([np.zeros(11), np.zeros(11), np.linspace(0, 10, 11)], axis=-1)
     picture = visualize.draw_trajectory(positions, size=200, margin=20)
     assert picture.shape == (200, 200, 3) and picture.dtype == np.uint8
