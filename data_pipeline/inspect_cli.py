@@ -15,6 +15,8 @@ import sys
 
 from absl import app, flags
 
+from dfpnet_tf import cli_help
+
 flags.DEFINE_string("dataset", "synthetic", "Registry name of the dataset to inspect.")
 flags.DEFINE_string("data_dir", None, "Root directory of the dataset.")
 flags.DEFINE_bool("json", False, "Print the report as one JSON object instead of text.")
@@ -108,8 +110,8 @@ def main(argv):
 
 
 def run():
-    """Console-script entry point (setup.py: dfpnet-data)."""
-    app.run(main)
+    """Console-script entry point (`dfpnet-data`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":

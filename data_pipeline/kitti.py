@@ -7,7 +7,9 @@ Synthetic:      the KITTI raw layout written by `dfpnet-synth` (docs/INTERFACES.
                 proj_depth/groundtruth/image_02/, flow_occ/ and poses.txt inside each drive.
 
 Ground truth inside a raw drive is picked up wherever it exists, so the same reader serves real KITTI raw
-(with the depth-completion `proj_depth/` copied into the drives) and the synthetic set.
+(with the depth-completion `proj_depth/` copied into the drives) and the synthetic set. The drives of a test
+split (`DataConfig.test_split_file`: a split file, or the name of one shipped in `data_pipeline/splits/`,
+such as "eigen") are left out.
 """
 import os
 import re
@@ -15,7 +17,7 @@ from typing import Dict, List, Optional, Set
 
 import numpy as np
 
-from data_pipeline import records
+from data_pipeline import records, splits
 from data_pipeline.config import DataConfig
 from dfpnet_tf import formats
 
@@ -54,12 +56,14 @@ def read_test_split_drives(path: str) -> Set[str]:
     Accepts Eigen-style file lists (`2011_09_26/2011_09_26_drive_0002_sync 0000000069 l`) and scene lists
     (`2011_09_26_drive_0002`, one per line).
 
+    Args:
+      path: the split file, or the name of a split shipped in `data_pipeline/splits/` (e.g. "eigen").
+
     Raises:
-      FileNotFoundError: the file does not exist.
+      FileNotFoundError: `path` is neither a shipped split's name nor an existing file.
       ValueError: a line names no drive.
     """
-    records.require_file(path, "a KITTI test split file (lines like "
-                               "'2011_09_26/2011_09_26_drive_0002_sync 0000000069 l' or '2011_09_26_drive_0002')")
+    path = splits.split_path(path)
     drives = set()
     with open(path, "r", encoding="utf-8") as f:
         for line_number, line in enumerate(f, start=1):

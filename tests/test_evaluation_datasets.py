@@ -80,6 +80,37 @@ def test_kitti_flow_and_sintel_items(tmp_path):
         datasets.flow_items("kitti_flow", str(tmp_path / "nothing"))
 
 
+def test_object_maps_of_kitti_flow_and_synthetic_drives(tmp_path):
+    training = tmp_path / "kitti" / "training"
+    os.makedirs(training / "flow_occ")
+    formats.write_kitti_flow_png(str(training / "flow_occ" / "000000_10.png"), np.zeros((8, 16, 2)))
+    assert datasets.flow_items("kitti_flow", str(tmp_path / "kitti"))[0].objects is None
+    os.makedirs(training / "obj_map")
+    with pytest.raises(FileNotFoundError, match=r"1 object map\(s\) missing.*obj_map/000000_10.png"):
+        datasets.flow_items("kitti_flow", str(tmp_path / "kitti"))
+    assert cv2.imwrite(str(training / "obj_map" / "000000_10.png"), np.zeros((8, 16), np.uint8))
+    assert datasets.flow_items("kitti_flow", str(tmp_path / "kitti"))[0].objects == str(
+        training / "obj_map" / "000000_10.png")
+
+    root = tmp_path / "synth"
+    drive = root / "2000_01_01" / "2000_01_01_drive_0000_sync"
+    depth_dir = drive / "proj_depth" / "groundtruth" / "image_02"
+    os.makedirs(depth_dir)
+    os.makedirs(drive / "flow_occ")
+    for frame in range(2):
+        _png(str(drive / "image_02" / "data" / f"{frame:010d}.png"))
+        formats.write_depth_png(str(depth_dir / f"{frame:010d}.png"), np.full((8, 16), 5.0))
+    formats.write_kitti_flow_png(str(drive / "flow_occ" / "0000000000.png"), np.zeros((8, 16, 2)))
+    assert [item.objects for item in datasets.depth_items("synthetic", str(root))] == [None, None]
+    assert datasets.flow_items("synthetic", str(root))[0].objects is None
+    os.makedirs(drive / "obj_map")
+    for frame in range(2):
+        assert cv2.imwrite(str(drive / "obj_map" / f"{frame:010d}.png"), np.ones((8, 16), np.uint8))
+    assert [item.objects for item in datasets.depth_items("synthetic", str(root))] == [
+        str(drive / "obj_map" / f"{frame:010d}.png") for frame in range(2)]
+    assert datasets.flow_items("synthetic", str(root))[0].objects == str(drive / "obj_map" / "0000000000.png")
+
+
 def test_kitti_odometry_sequence(tmp_path):
     for i in range(3):
         _png(str(tmp_path / "sequences" / "10" / "image_2" / f"{i:06d}.png"))

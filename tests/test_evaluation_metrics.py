@@ -101,6 +101,37 @@ def test_depth_bad_predictions():
         depth.evaluate_depth([gt] * 3, [gt] * 2)
 
 
+def test_depth_abs_rel_on_object_pixels_uses_the_image_median_ratio():
+    gt = np.array([[10.0, 10.0, 20.0, 40.0, 0.0]])
+    pred = np.array([[1.0, 1.0, 1.0, 1.0, 1.0]])
+    objects = np.array([[0, 0, 1, 1, 1]], np.uint8)  # the last object pixel has no ground truth
+    metrics, ratio = depth.evaluate_depth_image(pred, gt, crop="none", objects=objects)
+    # Median ratio over all valid pixels: median(10, 10, 20, 40) = 15, so every prediction becomes 15 m.
+    assert ratio == pytest.approx(15.0)
+    assert metrics["abs_rel_fg"] == pytest.approx((5 / 20 + 25 / 40) / 2)
+    assert metrics["abs_rel"] == pytest.approx((0.5 + 0.5 + 5 / 20 + 25 / 40) / 4)
+    metrics, _ = depth.evaluate_depth_image(pred, gt, crop="none", objects=np.zeros((1, 5), np.uint8))
+    assert "abs_rel_fg" not in metrics
+    summary = depth.evaluate_depth([pred, pred, pred], [gt, gt, gt], crop="none",
+                                   objects=[objects, np.zeros((1, 5), np.uint8), objects])
+    assert summary.metrics["abs_rel_fg"] == pytest.approx((5 / 20 + 25 / 40) / 2)
+    assert summary.optional_counts == {"abs_rel_fg": 2} and summary.num_images == 3
+    assert "abs_rel_fg" not in depth.evaluate_depth([pred], [gt], crop="none").metrics
+    with pytest.raises(ValueError, match="object map has shape"):
+        depth.evaluate_depth_image(pred, gt, crop="none", objects=objects[:, :3])
+
+
+def test_mean_over_images_optional_keys():
+    mean = common.MeanOverImages(("a",), optional_keys=("b", "c"))
+    mean.add({"a": 1.0, "b": 10.0}, "x")
+    mean.add({"a": 3.0}, "y")
+    summary = mean.summary()
+    assert summary.metrics == {"a": 2.0, "b": 10.0}
+    assert summary.optional_counts == {"b": 1, "c": 0}
+    with pytest.raises(KeyError):
+        mean.add({"b": 1.0}, "z")
+
+
 # ------------------------------------------------------------------------------------------------- flow
 
 
@@ -137,6 +168,35 @@ def test_flow_bad_input():
         flow.flow_metrics(np.full((2, 3, 2), np.inf), gt)
     with pytest.raises(ValueError, match="1 prediction\\(s\\) in predictions but 2"):
         flow.evaluate_flow([gt], [gt, gt])
+
+
+def test_flow_unknown_ground_truth_is_not_a_valid_pixel():
+    # Middlebury's unknown flow (1e10, anything above 1e9) counts like NaN: not at all.
+    gt = np.array([[[0.0, 0.0], [1e10, 1e10], [np.nan, 0.0], [2e9, 0.0]]])
+    pred = np.array([[[3.0, 4.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    assert flow.flow_metrics(pred, gt) == {"epe": pytest.approx(5.0), "fl": 100.0}
+    assert flow.flow_metrics(pred, gt, valid=np.array([[False, True, True, True]])) is None
+
+
+def test_flow_background_and_object_metrics_hand_computed():
+    gt = np.zeros((1, 5, 2))
+    pred = np.zeros((1, 5, 2))
+    pred[0, :, 0] = [4.0, 0.0, 5.0, 1.0, 9.0]  # EPE 4 (outlier), 0, 5 (outlier), 1, 9 (invalid pixel)
+    objects = np.array([[0, 0, 2, 2, 2]], np.uint8)
+    valid = np.array([[True, True, True, True, False]])
+    m = flow.flow_metrics(pred, gt, valid, objects)
+    assert m == {"epe": pytest.approx(2.5), "fl": 50.0, "fl_bg": 50.0, "fl_fg": 50.0, "epe_fg": pytest.approx(3.0)}
+    # Regions without valid pixels leave their keys out rather than reporting 0.
+    assert set(flow.flow_metrics(pred, gt, valid, np.zeros((1, 5), np.uint8))) == {"epe", "fl", "fl_bg"}
+    assert set(flow.flow_metrics(pred, gt, valid, np.full((1, 5), 7, np.uint8))) == {"epe", "fl", "fl_fg", "epe_fg"}
+    with pytest.raises(ValueError, match=r"object map has shape \(1, 4\); expected \(1, 5\)"):
+        flow.flow_metrics(pred, gt, valid, objects[:, :4])
+    # Object metrics average over the images that have object pixels only; without maps they are absent.
+    summary = flow.evaluate_flow([pred, pred], [gt, gt], [valid, valid],
+                                 objects=[objects, np.zeros((1, 5), np.uint8)])
+    assert summary.metrics["fl_bg"] == pytest.approx(50.0) and summary.metrics["epe_fg"] == pytest.approx(3.0)
+    assert summary.optional_counts == {"fl_bg": 2, "fl_fg": 1, "epe_fg": 1}
+    assert set(flow.evaluate_flow([pred], [gt], [valid]).metrics) == {"epe", "fl"}
 
 
 def test_resize_flow_scales_vectors():
@@ -234,5 +294,10 @@ def test_tables_shaped_like_the_paper():
     assert rows[0] == "|  | Size | EPE ↓ | ER (%) ↓ |"
     assert rows[2:] == ["| X | - | 3.86 | 10.17 |", "| X (noc) | - | 2.00 | 5.00 |"]
     assert tables.sintel_flow_table({"epe": 4.48}, "X").splitlines()[2] == "| X | 4.48 |"
+    kitti_2015 = tables.kitti_2015_flow_table({"epe": 3.0, "fl": 10.0, "fl_bg": 8.0, "fl_fg": 20.0, "epe_fg": 6.0,
+                                               "epe_noc": 2.0, "fl_noc": 5.0, "fl_bg_noc": 4.0}, "X").splitlines()
+    assert kitti_2015[0] == "| X | Fl-bg (%) ↓ | Fl-fg (%) ↓ | Fl-all (%) ↓ | EPE ↓ | EPE fg ↓ |"
+    assert kitti_2015[2:] == ["| All pixels | 8.00 | 20.00 | 10.00 | 3.00 | 6.00 |",
+                              "| Non-occluded pixels | 4.00 | - | 5.00 | 2.00 | - |"]
     rows = tables.pose_table({"Seq 09": {"ate_mean": 0.0654, "ate_std": 0.0312}}, "X").splitlines()
     assert rows[0] == "|  | Seq 09 |" and rows[2] == "| X | 0.065 ± 0.031 |"

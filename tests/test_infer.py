@@ -269,3 +269,52 @@ def test_infer_bad_input_fails_with_a_clear_message(model_dir, tmp_path):
     empty.mkdir()
     done = _infer(f"--model={model_dir}", f"--input={empty}", f"--out={tmp_path / 'o4'}")
     assert done.returncode != 0 and "holds no image files" in done.stderr
+
+
+@pytest.mark.slow
+def test_eval_scores_infer_output_as_it_is_on_a_synthetic_drive(model_dir, tmp_path):
+    """dfpnet-synth -> dfpnet-infer -> dfpnet-eval --pred=OUT: the tools chain without any file moved."""
+    import json  # pylint: disable=import-outside-toplevel
+
+    from dfpnet_tf.evaluation import depth, flow, pose  # pylint: disable=import-outside-toplevel
+
+    synth = tmp_path / "synth"
+    done = subprocess.run([sys.executable, "-m", "data_pipeline.synth.cli", f"--out={synth}", "--sequences=1",
+                           "--frames=6", "--height=64", "--width=128", "--seed=3"], capture_output=True, text=True,
+                          env=ENV, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    drive = synth / "2000_01_01" / "2000_01_01_drive_0000_sync"
+    out = tmp_path / "infer"
+    done = _infer(f"--model={model_dir}", f"--input={drive / 'image_02' / 'data'}", f"--out={out}", "--noprogress")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (out / "flow" / "000000.png").exists()  # the pictures stay beside the .flo files
+
+    def evaluate(task, gt):
+        result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={out}",
+                                 f"--gt={gt}", f"--json_out={tmp_path / task}.json"], capture_output=True, text=True,
+                                env=ENV, timeout=300, check=False)
+        assert result.returncode == 0, result.stdout + result.stderr
+        return json.loads((tmp_path / f"{task}.json").read_text()), result.stdout
+
+    # The oracle pairs pair k (frames k, k+1) with the ground truth of frame k by hand.
+    objects_dir = drive / "obj_map"
+    objects = ([formats.read_obj_map(str(objects_dir / f"{k:010d}.png")) for k in range(5)]
+               if objects_dir.is_dir() else None)
+    depth_dir = drive / "proj_depth" / "groundtruth" / "image_02"
+    metrics, stdout = evaluate("depth", depth_dir)
+    expected = depth.evaluate_depth([np.load(out / "depth" / f"{k:06d}.npy") for k in range(5)],
+                                    [formats.read_depth_png(str(depth_dir / f"{k:010d}.png")) for k in range(5)],
+                                    objects=objects).metrics
+    assert metrics == {key: pytest.approx(value, rel=1e-9) for key, value in expected.items()}
+    assert "left out: 0000000005.png" in stdout
+    metrics, _ = evaluate("flow", drive / "flow_occ")
+    predictions = [formats.read_flo(str(out / "flow" / f"{k:06d}.flo")) for k in range(5)]
+    for suffix, gt_dir in (("", "flow_occ"), ("_noc", "flow_noc")):
+        gts, valids = zip(*[formats.read_kitti_flow_png(str(drive / gt_dir / f"{k:010d}.png")) for k in range(5)])
+        expected = flow.evaluate_flow(predictions, gts, valids, objects=objects).metrics
+        for key, value in expected.items():
+            assert metrics[key + suffix] == pytest.approx(value, rel=1e-6), key + suffix
+    metrics, _ = evaluate("pose", drive / "poses.txt")
+    expected = pose.evaluate_pose(formats.read_poses_file(str(drive / "poses.txt")),
+                                  formats.read_poses_file(str(out / "trajectory.txt"))).metrics
+    assert metrics == {key: pytest.approx(value, rel=1e-9) for key, value in expected.items()}

@@ -11,6 +11,7 @@ from absl import flags
 from absl import logging
 
 from data_pipeline.synth import dataset
+from dfpnet_tf import cli_help
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("out", None, "Output directory (created if missing); the dataset goes to OUT/2000_01_01/.")
@@ -47,7 +48,8 @@ def main(argv):
 
 
 def run():
-    app.run(main)
+    """Console-script entry point (`dfpnet-synth`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":

@@ -1,16 +1,24 @@
 """`dfpnet-eval`: the paper's result tables (section 5) from a model or from prediction files.
 
+    dfpnet-eval --task=depth|flow|pose (--pred=FILES --gt=GROUND_TRUTH | --model=RUN_OR_SAVEDMODEL
+        --dataset=NAME --data_dir=DIR) [--json_out=metrics.json]
+
 Two modes, one per source of predictions:
 
 - prediction files: `--task=depth --pred=preds.npy --gt=DIR_OF_UINT16_PNGS [--pred_is_disparity]`,
   `--task=flow --pred=DIR_OF_FLO_OR_KITTI_PNG --gt=DIR_OF_KITTI_FLOW_PNG_OR_FLO`,
-  `--task=pose --pred=poses.txt --gt=poses.txt`;
+  `--task=pose --pred=poses.txt --gt=poses.txt`; `--pred` may also be a `dfpnet-infer --out` folder (or its
+  `depth/`, `flow/`, `trajectory.txt`) as it is (`prediction_files.py`);
 - a model: `--model=RUN_DIR_OR_SAVEDMODEL --dataset=NAME --data_dir=DIR` (see `datasets.py` for the sets).
 
 Both print a Markdown table shaped like the paper's (`tables.py`) and, with `--json_out`, write the
 metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `epe_noc, fl_noc` where
-noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose).
+noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose). Where object maps exist (KITTI
+flow 2015 `obj_map/`, the synthetic drives' cars) also `fl_bg, fl_fg, epe_fg` (and their `_noc`) with
+KITTI 2015's Fl-bg / Fl-fg / Fl-all table, and `abs_rel_fg` (depth); without object maps these keys are
+absent. Eigen-split frames come by name (`--split=eigen`, from `data_pipeline/splits/`) or from a file.
 """
+import dataclasses
 import json
 import os
 from typing import Callable, Dict, List, Optional, Tuple
@@ -18,16 +26,18 @@ from typing import Callable, Dict, List, Optional, Tuple
 import numpy as np
 from absl import app, flags, logging
 
-from dfpnet_tf import formats
-from dfpnet_tf.evaluation import common, datasets, depth, flow, ground_truth, pose, tables
+from dfpnet_tf import cli_help, formats
+from dfpnet_tf.evaluation import common, datasets, depth, flow, ground_truth, pose, prediction_files, tables
 
 FLAGS = flags.FLAGS
 
 flags.DEFINE_enum("task", None, ["depth", "flow", "pose"], "Which table to compute.")
 # Prediction-file mode.
 flags.DEFINE_string("pred", None, "Prediction file mode: depth .npy [N, H, W] (or [N, H, W, 1]), row i for the i-th "
-                    "ground-truth image in sorted order (split-file order for velodyne); a directory of .flo or KITTI "
-                    "flow PNGs (sorted names pair with --gt's); or a KITTI odometry poses file.")
+                    "ground-truth image in sorted order (split order for velodyne), or a directory of one .npy per "
+                    "frame; a directory of .flo or KITTI flow PNGs (sorted names pair with --gt's); or a KITTI "
+                    "odometry poses file. A dfpnet-infer --out directory (or its depth/, flow/, trajectory.txt) "
+                    "works as it is: its pairs.txt pairs each prediction with the ground truth named after its frame.")
 flags.DEFINE_string("gt", None, "Prediction file mode: ground truth. Depth: a directory of uint16 depth PNGs "
                     "(--gt_type=depth_png), the KITTI raw root (velodyne), or a Cityscapes disparity tree. Flow: a "
                     "directory of KITTI flow PNGs (flow_occ) or .flo files. Pose: a KITTI odometry poses file.")
@@ -35,12 +45,19 @@ flags.DEFINE_bool("pred_is_disparity", False, "Depth: --pred holds disparity (an
                   "inverted, as monodepth2 does.")
 flags.DEFINE_enum("gt_type", "depth_png", ["depth_png", "velodyne", "cityscapes"],
                   "Depth ground truth in file mode: uint16 PNGs (KITTI depth, synthetic), KITTI raw velodyne scans "
-                  "listed by --split_file (Eigen split), or Cityscapes disparity with --camera_dir.")
+                  "listed by --split (Eigen split), or Cityscapes disparity with --camera_dir.")
 flags.DEFINE_string("gt_noc", None, "Flow file mode: directory of flow_noc PNGs; default: the flow_noc sibling of a "
                     "--gt directory named flow_occ, if it exists.")
+flags.DEFINE_string("obj_map", None, "File mode: directory of object maps (uint8 PNG, 0 = background, k > 0 = object "
+                    "k), one per ground-truth file, of the same name; default: the obj_map/ beside --gt if it exists "
+                    "(KITTI flow 2015 training/obj_map beside flow_occ; a synthetic drive's obj_map beside flow_occ or "
+                    "proj_depth/groundtruth/image_02). Adds fl_bg, fl_fg, epe_fg (flow) or abs_rel_fg (depth).")
 flags.DEFINE_string("camera_dir", None, "Cityscapes camera JSON tree matching the disparity tree (file mode).")
-flags.DEFINE_string("split_file", None, "Eigen split file ('<date>/<drive>_sync <frame> l') for velodyne ground "
-                    "truth (file mode with --gt_type=velodyne, or --dataset=kitti_eigen).")
+flags.DEFINE_string("split", "eigen", "The frames of velodyne ground truth (file mode with --gt_type=velodyne, or "
+                    "--dataset=kitti_eigen): the name of a split shipped in data_pipeline/splits/ (eigen: the 697 "
+                    "Eigen test frames; eigen_benchmark: its 652 with KITTI's improved ground truth) or a split file "
+                    "('<date>/<drive>_sync <frame> l' per line).")
+flags.DEFINE_alias("split_file", "split")
 # Model mode.
 flags.DEFINE_string("model", None, "Model mode: a training run directory (config.json, checkpoints/) or an exported "
                     "SavedModel directory (saved_model.pb); detected automatically.")
@@ -88,49 +105,68 @@ def _depth_evaluator(is_disparity: bool) -> depth.DepthEvaluator:
                                 skip_empty=FLAGS.skip_empty)
 
 
-def _depth_gt_from_files() -> List[Tuple[str, Callable[[], np.ndarray]]]:
-    """(name, loader) per ground-truth image of file mode, in the order the predictions must follow."""
+@dataclasses.dataclass
+class _DepthGroundTruth:
+    """One ground-truth image of depth file mode: its name, how to load it, and its object map if any."""
+
+    name: str
+    load: Callable[[], np.ndarray]
+    objects: Optional[str] = None
+
+
+def _depth_gt_from_files() -> List[_DepthGroundTruth]:
+    """The ground-truth images of file mode, in the order the predictions of an array must follow."""
     if FLAGS.gt_type == "depth_png":
-        return [(path, lambda p=path: formats.read_depth_png(p)) for path in ground_truth.depth_png_files(FLAGS.gt)]
+        files = ground_truth.depth_png_files(FLAGS.gt)
+        objects = _object_maps(FLAGS.gt, files)
+        return [_DepthGroundTruth(path, lambda p=path: formats.read_depth_png(p), o) for path, o in zip(files, objects)]
+    if FLAGS.obj_map:
+        raise app.UsageError(f"--obj_map needs --gt_type=depth_png (uint16 PNGs named like the maps), not "
+                             f"--gt_type={FLAGS.gt_type}")
     if FLAGS.gt_type == "velodyne":
-        if not FLAGS.split_file:
-            raise app.UsageError("--gt_type=velodyne needs --split_file")
-        return [(f"{folder} {frame} {side}",
-                 lambda f=folder, i=frame, c=(2 if side == "l" else 3): ground_truth.kitti_velodyne_depth(
-                     FLAGS.gt, f, i, c, FLAGS.matlab_offset))
-                for folder, frame, side in ground_truth.read_eigen_split(FLAGS.split_file)]
+        return [_DepthGroundTruth(f"{folder} {frame} {side}",
+                                  lambda f=folder, i=frame, c=(2 if side == "l" else 3): ground_truth.kitti_velodyne_depth(
+                                      FLAGS.gt, f, i, c, FLAGS.matlab_offset))
+                for folder, frame, side in ground_truth.read_eigen_split(FLAGS.split)]
     if not FLAGS.camera_dir:
         raise app.UsageError("--gt_type=cityscapes needs --camera_dir")
-    return [(disparity, lambda d=disparity, c=camera: _keep_top(ground_truth.cityscapes_depth(d, c),
-                                                                 FLAGS.cityscapes_keep_rows))
+    return [_DepthGroundTruth(disparity, lambda d=disparity, c=camera: _keep_top(ground_truth.cityscapes_depth(d, c),
+                                                                                FLAGS.cityscapes_keep_rows))
             for disparity, camera in ground_truth.cityscapes_pairs(FLAGS.gt, FLAGS.camera_dir)]
 
 
-def _load_depth_predictions(path: str) -> np.ndarray:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"depth prediction file {path!r} does not exist (expected an .npy [N, H, W])")
-    preds = np.load(path, mmap_mode="r")
-    if preds.ndim == 4 and preds.shape[-1] == 1:
-        preds = preds[..., 0]
-    if preds.ndim != 3:
-        raise ValueError(f"{path!r} holds an array of shape {preds.shape}; expected [N, H, W] or [N, H, W, 1]")
-    return preds
+def _object_maps(gt_directory: str, gt_files: List[str]) -> List[Optional[str]]:
+    """The object map of each ground-truth file (`--obj_map`, or the obj_map/ beside `gt_directory`), or Nones."""
+    directory = FLAGS.obj_map or ground_truth.object_map_directory(gt_directory)
+    if not directory:
+        return [None] * len(gt_files)
+    return ground_truth.object_map_files(directory, gt_files)
 
 
-def depth_from_files() -> common.Summary:
-    """Depth metrics of `--pred` against `--gt`."""
-    preds = _load_depth_predictions(FLAGS.pred)
+def _read_objects(path: Optional[str]) -> Optional[np.ndarray]:
+    return None if path is None else formats.read_obj_map(path)
+
+
+def depth_from_files() -> Tuple[common.Summary, prediction_files.Pairing]:
+    """Depth metrics of `--pred` against `--gt`, and how the predictions were paired with the ground truth."""
+    predictions = prediction_files.depth_predictions(prediction_files.resolve(FLAGS.pred, "depth"))
     gts = _depth_gt_from_files()
-    common.check_same_count(FLAGS.pred, preds.shape[0], FLAGS.gt, len(gts))
+    if predictions.frames is not None and FLAGS.gt_type != "depth_png":
+        raise app.UsageError(f"dfpnet-infer's depth pairs with ground-truth files named after its frames "
+                             f"(--gt_type=depth_png), not with --gt_type={FLAGS.gt_type}; give one .npy [N, H, W] "
+                             "in ground-truth order instead")
+    pairing = prediction_files.pair(predictions, [gt.name for gt in gts], FLAGS.pred, FLAGS.gt)
     evaluator = _depth_evaluator(FLAGS.pred_is_disparity)
-    for index, (name, load) in enumerate(gts):
-        evaluator.add(np.asarray(preds[index]), load(), name=f"{name} (prediction {index})")
-    return evaluator.summary()
+    for index, gt_index in pairing.pairs:
+        gt = gts[gt_index]
+        evaluator.add(predictions.load(index), gt.load(), name=f"{gt.name} (prediction {predictions.names[index]})",
+                      objects=_read_objects(gt.objects))
+    return evaluator.summary(), pairing
 
 
 def depth_from_model(predictor) -> common.Summary:
     """Depth metrics of a model on `--dataset`."""
-    items = datasets.depth_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.split_file,
+    items = datasets.depth_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.split,
                                  cityscapes_keep_rows=FLAGS.cityscapes_keep_rows, matlab_offset=FLAGS.matlab_offset)
     # The model's `depth` output is resized (REFERENCE.md section 4), never its disparity.
     evaluator = _depth_evaluator(is_disparity=False)
@@ -138,7 +174,9 @@ def depth_from_model(predictor) -> common.Summary:
         image_t = _keep_top(datasets.read_rgb(item.image_t), item.keep_rows)
         image_t1 = _keep_top(datasets.read_rgb(item.image_t1), item.keep_rows)
         gt = _keep_top(item.load_gt(), item.keep_rows)
-        evaluator.add(predictor.depth(image_t, image_t1), gt, name=item.name)
+        objects = _read_objects(item.objects)
+        evaluator.add(predictor.depth(image_t, image_t1), gt, name=item.name,
+                      objects=None if objects is None else _keep_top(objects, item.keep_rows))
     return evaluator.summary()
 
 
@@ -153,11 +191,12 @@ def _flow_report(occ: flow.FlowEvaluator, noc: Optional[flow.FlowEvaluator]
     return metrics, summaries
 
 
-def flow_from_files() -> Tuple[Dict[str, float], bool, List[common.Summary]]:
-    """Flow metrics of `--pred` against `--gt` (and its noc variant); also whether the gt is Sintel `.flo`."""
+def flow_from_files() -> Tuple[Dict[str, float], bool, List[common.Summary], prediction_files.Pairing]:
+    """Flow metrics of `--pred` against `--gt` (and its noc variant); also whether the gt is Sintel `.flo`, and
+    how the predictions were paired with the ground truth."""
     gt_files = ground_truth.flow_files(FLAGS.gt)
-    pred_files = ground_truth.flow_files(FLAGS.pred, "flow prediction")
-    common.check_same_count(FLAGS.pred, len(pred_files), FLAGS.gt, len(gt_files))
+    predictions = prediction_files.flow_predictions(prediction_files.resolve(FLAGS.pred, "flow"))
+    pairing = prediction_files.pair(predictions, gt_files, FLAGS.pred, FLAGS.gt)
     noc_dir = FLAGS.gt_noc or ground_truth.noc_directory(FLAGS.gt)
     noc_files = None
     if noc_dir:
@@ -166,16 +205,20 @@ def flow_from_files() -> Tuple[Dict[str, float], bool, List[common.Summary]]:
         if missing:
             raise FileNotFoundError(f"{len(missing)} flow_noc file(s) missing for the flow_occ files, "
                                     f"first {missing[0]!r}")
+    objects = _object_maps(FLAGS.gt, gt_files)
     occ = flow.FlowEvaluator(FLAGS.skip_empty)
     noc = flow.FlowEvaluator(FLAGS.skip_empty) if noc_files else None
-    for index, (pred_path, gt_path) in enumerate(zip(pred_files, gt_files)):
-        prediction, _ = ground_truth.read_flow(pred_path)
-        name = f"{pred_path} vs {gt_path}"
-        occ.add(prediction, *ground_truth.read_flow(gt_path), name=name)
+    for index, gt_index in pairing.pairs:
+        prediction = predictions.load(index)
+        pred_path, gt_path = predictions.names[index], gt_files[gt_index]
+        object_map = _read_objects(objects[gt_index])
+        occ.add(prediction, *ground_truth.read_flow(gt_path), name=f"{pred_path} vs {gt_path}", objects=object_map)
         if noc is not None:
-            noc.add(prediction, *ground_truth.read_flow(noc_files[index]), name=f"{pred_path} vs {noc_files[index]}")
+            noc_path = noc_files[gt_index]
+            noc.add(prediction, *ground_truth.read_flow(noc_path), name=f"{pred_path} vs {noc_path}",
+                    objects=object_map)
     metrics, summaries = _flow_report(occ, noc)
-    return metrics, gt_files[0].lower().endswith(".flo"), summaries
+    return metrics, gt_files[0].lower().endswith(".flo"), summaries, pairing
 
 
 def flow_from_model(predictor) -> Tuple[Dict[str, float], bool, List[common.Summary]]:
@@ -186,9 +229,10 @@ def flow_from_model(predictor) -> Tuple[Dict[str, float], bool, List[common.Summ
     noc = flow.FlowEvaluator(FLAGS.skip_empty) if has_noc else None
     for item in items:
         prediction = predictor.flow(datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1))
-        occ.add(prediction, *ground_truth.read_flow(item.gt), name=item.name)
+        object_map = _read_objects(item.objects)
+        occ.add(prediction, *ground_truth.read_flow(item.gt), name=item.name, objects=object_map)
         if noc is not None:
-            noc.add(prediction, *ground_truth.read_flow(item.gt_noc), name=f"{item.name} (noc)")
+            noc.add(prediction, *ground_truth.read_flow(item.gt_noc), name=f"{item.name} (noc)", objects=object_map)
     metrics, summaries = _flow_report(occ, noc)
     return metrics, FLAGS.dataset == "sintel", summaries
 
@@ -214,8 +258,9 @@ def pose_from_model(predictor) -> Tuple[common.Summary, str]:
     return pose.evaluate_pose(gt_poses[: len(images)], trajectory), sequence.name
 
 
-def _report(summaries: List[common.Summary], unit: str = "image(s)") -> str:
-    """One line per summary: how many items the means are over, and which were left out (and why)."""
+def _report(summaries: List[common.Summary], unit: str = "image(s)",
+            pairing: Optional[prediction_files.Pairing] = None) -> str:
+    """How many items the means are over, which were left out (and why), and the object-pixel counts."""
     lines = []
     for summary in summaries:
         line = f"evaluated {summary.num_images} {unit}"
@@ -223,6 +268,11 @@ def _report(summaries: List[common.Summary], unit: str = "image(s)") -> str:
             line += (f"; {len(summary.skipped)} left out for having no valid ground-truth pixel: "
                      + ", ".join(summary.skipped))
         lines.append(line)
+        for key, count in summary.optional_counts.items():
+            lines.append(f"{key} over the {count} of {summary.num_images} {unit} with object pixels"
+                         + ("" if count else ": none, so it is not reported"))
+    if pairing is not None:
+        lines += pairing.report()
     return "\n".join(lines)
 
 
@@ -260,18 +310,28 @@ def evaluate() -> Tuple[Dict[str, float], str]:
         predictor = predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained)
         num_parameters = predictor.num_parameters
 
+    pairing = None
     if FLAGS.task == "depth":
-        summary = depth_from_files() if predictor is None else depth_from_model(predictor)
+        if predictor is None:
+            summary, pairing = depth_from_files()
+        else:
+            summary = depth_from_model(predictor)
         cityscapes = (FLAGS.gt_type == "cityscapes") if predictor is None else FLAGS.dataset == "cityscapes"
         table = tables.depth_table(summary.metrics, FLAGS.name, FLAGS.train_data, num_parameters, cityscapes)
-        return summary.metrics, table + "\n\n" + _report([summary])
+        return summary.metrics, table + "\n\n" + _report([summary], pairing=pairing)
     if FLAGS.task == "flow":
-        metrics, sintel, summaries = flow_from_files() if predictor is None else flow_from_model(predictor)
+        if predictor is None:
+            metrics, sintel, summaries, pairing = flow_from_files()
+        else:
+            metrics, sintel, summaries = flow_from_model(predictor)
         table = (tables.sintel_flow_table(metrics, FLAGS.name) if sintel
                  else tables.kitti_flow_table(metrics, FLAGS.name, num_parameters))
-        return metrics, table + "\n\n" + _report(summaries)
+        if any(key in metrics for key in flow.FLOW_OBJECT_KEYS):
+            table += "\n\n" + tables.kitti_2015_flow_table(metrics, FLAGS.name)
+        return metrics, table + "\n\n" + _report(summaries, pairing=pairing)
     if predictor is None:
-        summary = pose.evaluate_pose(formats.read_poses_file(FLAGS.gt), formats.read_poses_file(FLAGS.pred))
+        summary = pose.evaluate_pose(formats.read_poses_file(FLAGS.gt),
+                                     formats.read_poses_file(prediction_files.resolve(FLAGS.pred, "pose")))
         column = _sequence_column(FLAGS.gt)
     else:
         summary, column = pose_from_model(predictor)
@@ -295,8 +355,8 @@ def main(argv):
 
 
 def run():
-    """Console-script entry point (`dfpnet-eval`)."""
-    app.run(main)
+    """Console-script entry point (`dfpnet-eval`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":

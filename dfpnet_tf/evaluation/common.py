@@ -7,7 +7,7 @@ is ever averaged over zero pixels in silence.
 """
 import dataclasses
 import logging
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -25,12 +25,16 @@ class Summary:
         num_images: how many images (or pose windows) the means are taken over.
         skipped: names of images left out because they had no valid ground-truth pixel.
         per_image: one metric dict per evaluated image, in input order.
+        optional_counts: for each optional metric (one that only some images can have, such as AbsRel on
+            car pixels), how many images its mean in `metrics` is over; a metric no image had is absent
+            from `metrics` and counted 0 here.
     """
 
     metrics: Dict[str, float]
     num_images: int
     skipped: List[str] = dataclasses.field(default_factory=list)
     per_image: List[Dict[str, float]] = dataclasses.field(default_factory=list)
+    optional_counts: Dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 def check_finite(name: str, array: np.ndarray) -> None:
@@ -41,6 +45,18 @@ def check_finite(name: str, array: np.ndarray) -> None:
         raise ValueError(
             f"{name} has {bad.shape[0]} non-finite value(s) (first at index {tuple(bad[0].tolist())}, "
             f"value {array[tuple(bad[0])]}); expected only finite numbers")
+
+
+def object_mask(objects: np.ndarray, shape: Tuple[int, int], name: str = "object map") -> np.ndarray:
+    """Object pixels (`objects > 0`) of an object map as bool [H, W]; `ValueError` unless its shape is `shape`.
+
+    Object maps are KITTI flow 2015's `obj_map/` and the synthetic drives' car instances: 0 = background,
+    k > 0 = object k.
+    """
+    objects = np.asarray(objects)
+    if objects.shape != tuple(shape):
+        raise ValueError(f"{name} has shape {objects.shape}; expected {tuple(shape)} (the ground truth's H, W)")
+    return objects > 0
 
 
 def check_same_count(pred_name: str, num_pred: int, gt_name: str, num_gt: int) -> None:
@@ -58,10 +74,13 @@ class MeanOverImages:
         keys: the metric names every per-image dict must carry, in report order.
         skip_empty: if False (the default) an image without valid pixels raises `NoValidPixelsError`;
             if True it is left out, logged as a warning and listed in `Summary.skipped`.
+        optional_keys: metric names a per-image dict may carry or not; each is averaged over the images
+            that carry it, after `keys`, and left out of the summary when none does.
     """
 
-    def __init__(self, keys: Sequence[str], skip_empty: bool = False):
+    def __init__(self, keys: Sequence[str], skip_empty: bool = False, optional_keys: Sequence[str] = ()):
         self._keys = tuple(keys)
+        self._optional_keys = tuple(optional_keys)
         self._skip_empty = skip_empty
         self._per_image: List[Dict[str, float]] = []
         self._skipped: List[str] = []
@@ -80,7 +99,9 @@ class MeanOverImages:
             logging.warning("%s: no valid ground-truth pixel, left out of the mean", name)
             self._skipped.append(name)
             return
-        self._per_image.append({k: float(metrics[k]) for k in self._keys})
+        record = {k: float(metrics[k]) for k in self._keys}
+        record.update({k: float(metrics[k]) for k in self._optional_keys if k in metrics})
+        self._per_image.append(record)
 
     def summary(self) -> Summary:
         """Means over the recorded images.
@@ -93,5 +114,11 @@ class MeanOverImages:
                 f"no image could be evaluated ({len(self._skipped)} image(s) had no valid ground-truth pixel"
                 f"{': ' + ', '.join(self._skipped[:5]) if self._skipped else ''}); nothing to average")
         metrics = {k: float(np.mean([m[k] for m in self._per_image])) for k in self._keys}
+        counts = {}
+        for key in self._optional_keys:
+            values = [m[key] for m in self._per_image if key in m]
+            counts[key] = len(values)
+            if values:
+                metrics[key] = float(np.mean(values))
         return Summary(metrics=metrics, num_images=len(self._per_image), skipped=list(self._skipped),
-                       per_image=list(self._per_image))
+                       per_image=list(self._per_image), optional_counts=counts)

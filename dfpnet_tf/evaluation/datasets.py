@@ -3,7 +3,8 @@
 Owns which frames pair with which ground truth for each table: the Eigen split of KITTI raw (velodyne
 ground truth), the KITTI raw layout with `proj_depth/groundtruth` (KITTI depth and the synthetic set),
 Cityscapes (disparity), KITTI flow 2015 (`flow_occ` / `flow_noc`), Sintel (`.flo`), the synthetic flow,
-KITTI odometry and the synthetic trajectories. The training pipeline (`data_pipeline.build_dataset`) is not
+KITTI odometry and the synthetic trajectories, with the object maps (`obj_map/`) of KITTI flow 2015 and the
+synthetic drives where they exist. The training pipeline (`data_pipeline.build_dataset`) is not
 used here on purpose: it is infinite, batched and resized, while the protocols need one finite pass over
 full-resolution ground truth. Items are listed eagerly (so an empty set fails at once with
 `FileNotFoundError`) and loaded lazily.
@@ -47,6 +48,7 @@ class DepthItem:
         load_gt: returns the [H, W] ground-truth depth in metres, 0 = invalid.
         keep_rows: if set, only the top `keep_rows` rows of the image and ground truth are used (Cityscapes
             drops the ego car at the bottom).
+        objects: path of the ground truth's object map (`obj_map/`, 0 = background), where the drive has one.
     """
 
     name: str
@@ -54,17 +56,19 @@ class DepthItem:
     image_t1: str
     load_gt: Callable[[], np.ndarray]
     keep_rows: Optional[float] = None
+    objects: Optional[str] = None
 
 
 @dataclasses.dataclass
 class FlowItem:
-    """One flow test pair and its ground-truth files (`gt_noc` where the dataset has it)."""
+    """One flow test pair and its ground-truth files (`gt_noc` and the object map where the dataset has them)."""
 
     name: str
     image_t: str
     image_t1: str
     gt: str
     gt_noc: Optional[str] = None
+    objects: Optional[str] = None
 
 
 @dataclasses.dataclass
@@ -99,6 +103,15 @@ def _drive_dirs(data_dir: str) -> List[str]:
     return drives
 
 
+def _object_map(owner: str, gt_path: str) -> Optional[str]:
+    """`owner/obj_map/<name of gt_path>` when `owner` has an obj_map/ folder (KITTI flow 2015 `training/`, a
+    synthetic drive), else None; `FileNotFoundError` when the folder lacks that file."""
+    directory = os.path.join(owner, ground_truth.OBJECT_MAP_DIRECTORY)
+    if not os.path.isdir(directory):
+        return None
+    return ground_truth.object_map_files(directory, [gt_path])[0]
+
+
 def _nonempty(items: list, what: str, where: str) -> list:
     if not items:
         raise FileNotFoundError(f"no {what} found under {where!r}")
@@ -111,17 +124,18 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
 
     Args:
         dataset: "kitti_eigen" (KITTI raw + `split_file`, velodyne ground truth), "kitti_raw" / "synthetic"
-            (every frame with `proj_depth/groundtruth/image_02/<frame>.png` in its drive folder), or
-            "cityscapes" (`leftImg8bit_sequence`, `disparity`, `camera` under `data_dir`).
+            (every frame with `proj_depth/groundtruth/image_02/<frame>.png` in its drive folder, and its
+            `obj_map/<frame>.png` where the drive has that folder), or "cityscapes" (`leftImg8bit_sequence`,
+            `disparity`, `camera` under `data_dir`).
         data_dir: dataset root.
-        split_file: Eigen split file (kitti_eigen only).
+        split_file: Eigen split file, or the name of a shipped split such as "eigen" (kitti_eigen only).
         cityscapes_split: Cityscapes split folder.
         cityscapes_keep_rows: fraction of rows kept from the top on Cityscapes.
         matlab_offset: velodyne projection offset (see `ground_truth.velodyne_depth_map`).
     """
     if dataset == "kitti_eigen":
         if not split_file:
-            raise ValueError("dataset kitti_eigen needs a split file (--split_file)")
+            raise ValueError("dataset kitti_eigen needs a split (--split=eigen, or a split file)")
         items = []
         for folder, frame, side in ground_truth.read_eigen_split(split_file):
             cam = 2 if side == "l" else 3
@@ -148,7 +162,8 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
                 if image is None:
                     raise FileNotFoundError(f"{name}: depth ground truth {gt_path!r} has no image in {image_dir!r}")
                 items.append(DepthItem(name, image, _partner(image_dir, frame, 10, name),
-                                       lambda p=gt_path: formats.read_depth_png(p)))
+                                       lambda p=gt_path: formats.read_depth_png(p),
+                                       objects=_object_map(drive, gt_path)))
         return _nonempty(items, "proj_depth/groundtruth/image_02 depth PNG", data_dir)
     if dataset == "cityscapes":
         items = []
@@ -181,9 +196,10 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
     """The flow test set of `dataset`.
 
     Args:
-        dataset: "kitti_flow" (`training/image_2/%06d_10.png`, `_11.png`, `training/flow_occ`, `flow_noc`),
-            "sintel" (`training/<pass>/<scene>/frame_%04d.png`, `training/flow/<scene>/frame_%04d.flo`) or
-            "synthetic" (drive folders with `flow_occ/`, `flow_noc/`, frame i -> i + 1).
+        dataset: "kitti_flow" (`training/image_2/%06d_10.png`, `_11.png`, `training/flow_occ`, `flow_noc`,
+            `obj_map` where present), "sintel" (`training/<pass>/<scene>/frame_%04d.png`,
+            `training/flow/<scene>/frame_%04d.flo`) or "synthetic" (drive folders with `flow_occ/`, `flow_noc/`,
+            `obj_map/` where present, frame i -> i + 1).
         data_dir: dataset root.
         sintel_pass: "clean" or "final".
     """
@@ -196,7 +212,7 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
             noc = os.path.join(training, "flow_noc", base)
             items.append(FlowItem(prefix, os.path.join(training, "image_2", f"{prefix}_10.png"),
                                   os.path.join(training, "image_2", f"{prefix}_11.png"), gt,
-                                  noc if os.path.isfile(noc) else None))
+                                  noc if os.path.isfile(noc) else None, _object_map(training, gt)))
         return items
     if dataset == "sintel":
         items = []
@@ -220,7 +236,7 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
                 noc = os.path.join(drive, "flow_noc", os.path.basename(gt))
                 items.append(FlowItem(f"{os.path.basename(drive)} {frame}", os.path.join(image_dir, f"{frame:010d}.png"),
                                       os.path.join(image_dir, f"{frame + 1:010d}.png"), gt,
-                                      noc if os.path.isfile(noc) else None))
+                                      noc if os.path.isfile(noc) else None, _object_map(drive, gt)))
         return _nonempty(items, "flow_occ PNG", data_dir)
     raise ValueError(f"unknown flow dataset {dataset!r}; expected one of {FLOW_DATASETS}")
 

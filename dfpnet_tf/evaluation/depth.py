@@ -2,8 +2,9 @@
 
 Owns the protocol of REFERENCE.md section 4: validity `min_depth < gt < max_depth`, the Garg crop on the
 ground-truth size, bilinear resize of the prediction to the ground-truth size, per-image median scaling, the
-clamp to `[min_depth, max_depth]`, the seven metrics per image and their mean over images. Pure numpy (cv2 for
-the resize); ground-truth readers live in `ground_truth.py`.
+clamp to `[min_depth, max_depth]`, the seven metrics per image and their mean over images. Where an object
+map exists (the synthetic drives' cars), also the AbsRel on object pixels (`abs_rel_fg`), averaged over the
+images that have such pixels. Pure numpy (cv2 for the resize); ground-truth readers live in `ground_truth.py`.
 """
 from typing import Dict, Iterable, Optional, Sequence, Tuple
 
@@ -13,6 +14,8 @@ import numpy as np
 from dfpnet_tf.evaluation import common
 
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+# Only where an object map exists (the synthetic drives' cars); absent (never 0) without one.
+DEPTH_OBJECT_KEYS = ("abs_rel_fg",)
 MIN_DEPTH = 1e-3
 MAX_DEPTH = 80.0
 CROPS = ("garg", "none")
@@ -111,8 +114,13 @@ def prediction_to_depth(pred: np.ndarray, height: int, width: int, is_disparity:
 
 def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", min_depth: float = MIN_DEPTH,
                          max_depth: float = MAX_DEPTH, median_scaling: bool = True, is_disparity: bool = False,
-                         name: str = "image") -> Tuple[Optional[Dict[str, float]], float]:
+                         name: str = "image", objects: Optional[np.ndarray] = None
+                         ) -> Tuple[Optional[Dict[str, float]], float]:
     """The protocol for one image.
+
+    With an object map, `abs_rel_fg` is the AbsRel over the evaluated pixels (valid and inside the crop)
+    that lie on an object, with the prediction scaled by the image's own median ratio, so that it measures
+    the objects' depth as the whole-image protocol sees it.
 
     Args:
         pred: [h, w] predicted depth (or disparity with `is_disparity`), any size: resized to the gt size.
@@ -123,9 +131,11 @@ def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", m
         median_scaling: multiply the prediction by `median(gt) / median(pred)` over valid pixels.
         is_disparity: whether `pred` is a disparity.
         name: how errors refer to this image.
+        objects: [H, W] object map of the ground truth's size (0 = background, > 0 = object), or None.
 
     Returns:
-        (metrics dict, or None when no pixel is valid; the median-scaling ratio, 1.0 without scaling).
+        (metrics dict, or None when no pixel is valid; the median-scaling ratio, 1.0 without scaling). The
+        dict has `abs_rel_fg` only when `objects` is given and covers at least one evaluated pixel.
     """
     gt = np.asarray(gt, dtype=np.float32)
     if gt.ndim == 3 and gt.shape[-1] == 1:
@@ -142,7 +152,13 @@ def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", m
     pred_valid = depth[mask].astype(np.float64)
     ratio = float(np.median(gt_valid) / np.median(pred_valid)) if median_scaling else 1.0
     pred_valid = np.clip(pred_valid * ratio, min_depth, max_depth)
-    return depth_metrics(gt_valid, pred_valid), ratio
+    metrics = depth_metrics(gt_valid, pred_valid)
+    if objects is not None:
+        foreground = common.object_mask(objects, (height, width), f"{name}: object map")[mask]
+        if foreground.any():
+            metrics["abs_rel_fg"] = float(np.mean(np.abs(gt_valid[foreground] - pred_valid[foreground])
+                                                  / gt_valid[foreground]))
+    return metrics, ratio
 
 
 class DepthEvaluator:
@@ -161,12 +177,12 @@ class DepthEvaluator:
             raise ValueError(f"depth range ({min_depth}, {max_depth}) is empty; expected 0 <= min < max")
         self._kwargs = dict(crop=crop, min_depth=min_depth, max_depth=max_depth, median_scaling=median_scaling,
                             is_disparity=is_disparity)
-        self._mean = common.MeanOverImages(DEPTH_KEYS, skip_empty=skip_empty)
+        self._mean = common.MeanOverImages(DEPTH_KEYS, skip_empty=skip_empty, optional_keys=DEPTH_OBJECT_KEYS)
         self.ratios = []
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, name: str = "image") -> None:
+    def add(self, pred: np.ndarray, gt: np.ndarray, name: str = "image", objects: Optional[np.ndarray] = None) -> None:
         """Evaluates one image (see `evaluate_depth_image`) and records its metrics."""
-        metrics, ratio = evaluate_depth_image(pred, gt, name=name, **self._kwargs)
+        metrics, ratio = evaluate_depth_image(pred, gt, name=name, objects=objects, **self._kwargs)
         if metrics is not None:
             self.ratios.append(ratio)
         self._mean.add(metrics, name)
@@ -177,21 +193,24 @@ class DepthEvaluator:
 
 
 def evaluate_depth(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], names: Optional[Iterable[str]] = None,
-                   **kwargs) -> common.Summary:
+                   objects: Optional[Sequence[np.ndarray]] = None, **kwargs) -> common.Summary:
     """Evaluates equal-length sequences of predictions and ground truths.
 
     Args:
         preds: N predictions, each [h, w] (an [N, h, w] array works too).
         gts: N ground-truth depth maps, each [H, W].
         names: optional N image names for messages; default `image <i>`.
+        objects: optional N object maps [H, W] (0 = background), for `abs_rel_fg`.
         **kwargs: `DepthEvaluator` arguments.
 
     Returns:
-        `Summary` with the means of `DEPTH_KEYS`.
+        `Summary` with the means of `DEPTH_KEYS` (and `abs_rel_fg` over the images with object pixels).
     """
     common.check_same_count("predictions", len(preds), "ground truth", len(gts))
     names = list(names) if names is not None else [f"image {i}" for i in range(len(gts))]
+    objects = list(objects) if objects is not None else [None] * len(gts)
+    common.check_same_count("object maps", len(objects), "ground truth", len(gts))
     evaluator = DepthEvaluator(**kwargs)
-    for pred, gt, name in zip(preds, gts, names):
-        evaluator.add(pred, gt, name=name)
+    for pred, gt, name, object_map in zip(preds, gts, names, objects):
+        evaluator.add(pred, gt, name=name, objects=object_map)
     return evaluator.summary()

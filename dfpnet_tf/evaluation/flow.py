@@ -3,30 +3,42 @@
 Owns REFERENCE.md section 4 for flow: EPE is the mean over valid pixels of `||f - f_gt||_2`; a pixel is a
 KITTI outlier (Fl, the paper's "ER") when its EPE is above 3 px AND above 5% of `|f_gt|`. Both are computed
 per image and then averaged over images. Fl is reported in percent, the unit of the paper's Table 3.
-Pure numpy; the file readers are `dfpnet_tf.formats`.
+Ground truth that Middlebury marks unknown (NaN, or `|value| > 1e9`) is not a valid pixel.
+
+With an object map (KITTI flow 2015 `obj_map/`, the synthetic drives' car instances) the KITTI 2015 table's
+split is added: Fl-bg over the background (map 0), Fl-fg over the objects (map > 0), and the EPE on object
+pixels; Fl-all is `fl`. Each is per image over that image's valid pixels of the region, averaged over the
+images that have such pixels. Pure numpy; the file readers are `dfpnet_tf.formats`.
 """
 from typing import Dict, Iterable, Optional, Sequence
 
 import cv2
 import numpy as np
 
+from dfpnet_tf import formats
 from dfpnet_tf.evaluation import common
 
 FLOW_KEYS = ("epe", "fl")
+# Only where an object map exists; absent (never 0) without one.
+FLOW_OBJECT_KEYS = ("fl_bg", "fl_fg", "epe_fg")
 OUTLIER_PIXELS = 3.0
 OUTLIER_RELATIVE = 0.05
 
 
-def flow_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None) -> Optional[Dict[str, float]]:
+def flow_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None,
+                 objects: Optional[np.ndarray] = None) -> Optional[Dict[str, float]]:
     """EPE and Fl of one image over its valid pixels.
 
     Args:
         pred: [H, W, 2] predicted flow (u, v) in pixels, finite.
-        gt: [H, W, 2] ground-truth flow (u, v).
-        valid: [H, W] bool (or 0/1) mask of pixels with ground truth; None = every pixel (Sintel `.flo`).
+        gt: [H, W, 2] ground-truth flow (u, v); NaN or `|value| > 1e9` = unknown (Middlebury).
+        valid: [H, W] bool (or 0/1) mask of pixels with ground truth; None = every known pixel (Sintel `.flo`).
+        objects: [H, W] object map (0 = background, > 0 = object), or None.
 
     Returns:
-        `{"epe": pixels, "fl": percent of valid pixels that are outliers}`, or None if no pixel is valid.
+        `{"epe": pixels, "fl": percent of valid pixels that are outliers}`, plus with `objects` `fl_bg` where
+        the image has valid background pixels and `fl_fg`, `epe_fg` where it has valid object pixels; None if
+        no pixel is valid.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
@@ -39,14 +51,21 @@ def flow_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] =
     mask = np.ones(gt.shape[:2], dtype=bool) if valid is None else np.asarray(valid).astype(bool)
     if mask.shape != gt.shape[:2]:
         raise ValueError(f"valid mask has shape {mask.shape}; expected {gt.shape[:2]} (the flow's H, W)")
-    # A NaN in the ground truth (Sintel marks nothing this way, but be safe) is not a valid pixel.
-    mask &= np.isfinite(gt).all(axis=-1)
+    mask &= formats.known_flow_mask(gt)
     if not mask.any():
         return None
     epe = np.linalg.norm(pred[mask] - gt[mask], axis=-1)
     magnitude = np.linalg.norm(gt[mask], axis=-1)
     outliers = (epe > OUTLIER_PIXELS) & (epe > OUTLIER_RELATIVE * magnitude)
-    return {"epe": float(np.mean(epe)), "fl": float(100.0 * np.mean(outliers))}
+    metrics = {"epe": float(np.mean(epe)), "fl": float(100.0 * np.mean(outliers))}
+    if objects is not None:
+        foreground = common.object_mask(objects, gt.shape[:2])[mask]
+        if (~foreground).any():
+            metrics["fl_bg"] = float(100.0 * np.mean(outliers[~foreground]))
+        if foreground.any():
+            metrics["fl_fg"] = float(100.0 * np.mean(outliers[foreground]))
+            metrics["epe_fg"] = float(np.mean(epe[foreground]))
+    return metrics
 
 
 def resize_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -78,12 +97,13 @@ class FlowEvaluator:
     """
 
     def __init__(self, skip_empty: bool = False):
-        self._mean = common.MeanOverImages(FLOW_KEYS, skip_empty=skip_empty)
+        self._mean = common.MeanOverImages(FLOW_KEYS, skip_empty=skip_empty, optional_keys=FLOW_OBJECT_KEYS)
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None, name: str = "image") -> None:
+    def add(self, pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None, name: str = "image",
+            objects: Optional[np.ndarray] = None) -> None:
         """Evaluates one image (see `flow_metrics`) and records its metrics."""
         try:
-            metrics = flow_metrics(pred, gt, valid)
+            metrics = flow_metrics(pred, gt, valid, objects)
         except ValueError as error:
             raise ValueError(f"{name}: {error}") from error
         self._mean.add(metrics, name)
@@ -95,7 +115,7 @@ class FlowEvaluator:
 
 def evaluate_flow(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray],
                   valids: Optional[Sequence[Optional[np.ndarray]]] = None, names: Optional[Iterable[str]] = None,
-                  skip_empty: bool = False) -> common.Summary:
+                  skip_empty: bool = False, objects: Optional[Sequence[np.ndarray]] = None) -> common.Summary:
     """Evaluates equal-length sequences of flow predictions and ground truths.
 
     Args:
@@ -104,15 +124,18 @@ def evaluate_flow(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray],
         valids: N masks [H, W] (or None entries / None for all-valid ground truth).
         names: optional N names for messages.
         skip_empty: see `FlowEvaluator`.
+        objects: optional N object maps [H, W] (0 = background), for `FLOW_OBJECT_KEYS`.
 
     Returns:
-        `Summary` with the means of `epe` and `fl` (percent).
+        `Summary` with the means of `epe` and `fl` (percent), and of `FLOW_OBJECT_KEYS` with `objects`.
     """
     common.check_same_count("predictions", len(preds), "ground truth", len(gts))
     valids = list(valids) if valids is not None else [None] * len(gts)
     common.check_same_count("valid masks", len(valids), "ground truth", len(gts))
+    objects = list(objects) if objects is not None else [None] * len(gts)
+    common.check_same_count("object maps", len(objects), "ground truth", len(gts))
     names = list(names) if names is not None else [f"image {i}" for i in range(len(gts))]
     evaluator = FlowEvaluator(skip_empty=skip_empty)
-    for pred, gt, valid, name in zip(preds, gts, valids, names):
-        evaluator.add(pred, gt, valid, name=name)
+    for pred, gt, valid, name, object_map in zip(preds, gts, valids, names, objects):
+        evaluator.add(pred, gt, valid, name=name, objects=object_map)
     return evaluator.summary()

@@ -1,8 +1,10 @@
 """Ground truth for the evaluation, from the files the datasets ship.
 
 Owns: KITTI raw velodyne scans projected into camera 2 (the Eigen split ground truth, as monodepth2's
-`export_gt_depth.py` builds it), the Eigen split file, KITTI-depth / synthetic uint16 depth PNG folders,
-Cityscapes disparity turned into metres, and folders of flow ground truth (KITTI flow PNG or Sintel `.flo`).
+`export_gt_depth.py` builds it), the Eigen split file (a path, or the name of a split shipped in
+`data_pipeline/splits/`), KITTI-depth / synthetic uint16 depth PNG folders, Cityscapes disparity turned into
+metres, folders of flow ground truth (KITTI flow PNG or Sintel `.flo`) and the object maps beside them (KITTI
+flow 2015 `obj_map/`, the synthetic drives' `obj_map/`).
 File formats the project shares (PNG depth, flow PNG, `.flo`, calib text) are read by `dfpnet_tf.formats`;
 only the formats no other part reads (velodyne `.bin`, Cityscapes disparity and camera JSON) are read here.
 """
@@ -13,9 +15,11 @@ from typing import List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from data_pipeline import splits
 from dfpnet_tf import formats
 
 FLOW_EXTENSIONS = (".png", ".flo")
+OBJECT_MAP_DIRECTORY = "obj_map"
 
 
 def list_files(directory: str, extensions: Sequence[str], what: str) -> List[str]:
@@ -154,11 +158,13 @@ def read_eigen_split(path: str) -> List[Tuple[str, int, str]]:
     Accepts monodepth2's lines `2011_09_26/2011_09_26_drive_0002_sync 69 l` and monodepth's
     `2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000069.png ...` (first path used).
 
+    Args:
+        path: a split file, or the name of a shipped split (`data_pipeline.splits.SPLITS`, e.g. "eigen").
+
     Returns:
         list of (drive folder, frame index, side "l" or "r").
     """
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"split file {path!r} does not exist")
+    path = splits.split_path(path)
     frames = []
     with open(path, encoding="utf-8") as handle:
         for number, line in enumerate(handle, 1):
@@ -255,22 +261,38 @@ def cityscapes_pairs(disparity_dir: str, camera_dir: str) -> List[Tuple[str, str
 
 
 def flow_files(directory: str, what: str = "flow ground-truth") -> List[str]:
-    """Sorted KITTI flow PNGs or `.flo` files of a directory (one kind only)."""
+    """Sorted KITTI flow PNGs or `.flo` files of a directory (one kind only).
+
+    A `.png` beside a `.flo` of the same name is that flow's picture (dfpnet-infer writes both), not a
+    KITTI flow PNG, and is left out.
+
+    Raises:
+        FileNotFoundError: the directory is missing or holds neither kind.
+        ValueError: it holds `.flo` files and PNGs that are not their pictures.
+    """
     files = list_files(directory, FLOW_EXTENSIONS, what)
+    stems = {os.path.splitext(f)[0] for f in files if f.lower().endswith(".flo")}
+    if stems:
+        files = [f for f in files if f.lower().endswith(".flo") or os.path.splitext(f)[0] not in stems]
     kinds = {os.path.splitext(f)[1].lower() for f in files}
     if len(kinds) > 1:
-        raise ValueError(f"{what} directory {directory!r} mixes {sorted(kinds)} files; expected one kind")
+        raise ValueError(f"{what} directory {directory!r} mixes {sorted(kinds)} files (PNGs that are not pictures "
+                         "of a .flo of the same name); expected one kind")
     return files
 
 
 def read_flow(path: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
-    """A flow field and its valid mask from a KITTI flow PNG or a `.flo` (no mask: every pixel valid).
+    """A flow field and its valid mask from a KITTI flow PNG or a `.flo`.
 
     Returns:
-        ([H, W, 2] float32 (u, v) pixels, [H, W] bool valid or None).
+        ([H, W, 2] float32 (u, v) pixels, [H, W] bool valid or None). A `.flo` has no mask of its own: the
+        valid pixels are those of known flow (Middlebury: not above 1e9 in magnitude; they read as NaN),
+        and the mask is None when every pixel is known.
     """
     if path.lower().endswith(".flo"):
-        return formats.read_flo(path), None
+        flow = formats.read_flo(path)
+        known = formats.known_flow_mask(flow)
+        return flow, None if known.all() else known
     if path.lower().endswith(".png"):
         flow, valid = formats.read_kitti_flow_png(path)
         return flow, valid
@@ -284,3 +306,40 @@ def noc_directory(occ_directory: str) -> Optional[str]:
         return None
     noc = os.path.join(os.path.dirname(occ_directory), "flow_noc")
     return noc if os.path.isdir(noc) else None
+
+
+# -------------------------------------------------------------------------------------------- objects
+
+
+def object_map_directory(gt_directory: str) -> Optional[str]:
+    """The `obj_map/` that belongs to a ground-truth directory, if it exists.
+
+    KITTI flow 2015: `training/flow_occ` (or `flow_noc`) -> `training/obj_map`. Synthetic drives:
+    `<drive>/flow_occ` -> `<drive>/obj_map`, and `<drive>/proj_depth/groundtruth/image_02` -> `<drive>/obj_map`.
+    In both, an object map has the file name of the ground truth it belongs to.
+    """
+    gt_directory = os.path.normpath(gt_directory)
+    parts = gt_directory.split(os.sep)
+    if parts[-1] in ("flow_occ", "flow_noc"):
+        owner = os.path.dirname(gt_directory)
+    elif parts[-3:-1] == ["proj_depth", "groundtruth"]:
+        owner = os.sep.join(parts[:-3])
+    else:
+        return None
+    objects = os.path.join(owner, OBJECT_MAP_DIRECTORY)
+    return objects if os.path.isdir(objects) else None
+
+
+def object_map_files(objects_directory: str, gt_files: Sequence[str]) -> List[str]:
+    """The object map of each ground-truth file: the file of the same name in `objects_directory`.
+
+    Raises:
+        FileNotFoundError: naming how many are missing and the first, when the directory lacks one.
+    """
+    paths = [os.path.join(objects_directory, os.path.basename(path)) for path in gt_files]
+    missing = [path for path in paths if not os.path.isfile(path)]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} object map(s) missing in {objects_directory!r} for the "
+                                f"{len(paths)} ground-truth file(s), first {missing[0]!r} (expected an obj_map PNG "
+                                "of the same name as each ground-truth file)")
+    return paths

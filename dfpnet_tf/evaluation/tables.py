@@ -3,11 +3,13 @@
 Owns the column layout of each table, so that a printed row can be pasted under the paper's:
 Table 1 (KITTI Eigen depth: Dataset, Model Size, five metrics), Table 2 (Cityscapes depth: Dataset, five
 metrics), Table 3 (KITTI flow: Size, EPE, ER %), the Sintel table (EPE) and the pose table (ATE per
-sequence). The paper prints delta < 1.25 only; the other two deltas are in the JSON.
+sequence). The paper prints delta < 1.25 only; the other two deltas are in the JSON. Where object maps
+exist, the KITTI flow 2015 benchmark's own layout is printed too: Fl-bg, Fl-fg, Fl-all (and EPE) over all
+and over non-occluded pixels.
 """
 from typing import Dict, List, Optional, Sequence
 
-TABLES = ("kitti_depth", "cityscapes_depth", "kitti_flow", "sintel_flow", "pose")
+TABLES = ("kitti_depth", "cityscapes_depth", "kitti_flow", "kitti_2015_flow", "sintel_flow", "pose")
 
 _DEPTH_COLUMNS = (("abs_rel", "Abs Rel ↓"), ("sq_rel", "Sq Rel ↓"), ("rmse", "RMSE ↓"),
                   ("rmse_log", "RMSE log ↓"), ("a1", "Acc (δ < 1.25) ↑"))
@@ -42,6 +44,22 @@ def kitti_flow_table(metrics: Dict[str, float], name: str, num_parameters: Optio
     if "epe_noc" in metrics:
         lines.append(_row([f"{name} (noc)", format_model_size(num_parameters), f"{metrics['epe_noc']:.2f}",
                            f"{metrics['fl_noc']:.2f}"]))
+    return "\n".join(lines)
+
+
+def kitti_2015_flow_table(metrics: Dict[str, float], name: str) -> str:
+    """Header and rows in the KITTI flow 2015 benchmark's layout: Fl-bg, Fl-fg, Fl-all (%), EPE, EPE on objects.
+
+    One row over all pixels (`flow_occ`) and, when the `_noc` metrics are present, one over non-occluded
+    pixels (`flow_noc`); a region no image had pixels of prints `-`.
+    """
+    columns = ("fl_bg", "fl_fg", "fl", "epe", "epe_fg")
+    lines = _header([name, "Fl-bg (%) ↓", "Fl-fg (%) ↓", "Fl-all (%) ↓", "EPE ↓", "EPE fg ↓"])
+    for label, suffix in (("All pixels", ""), ("Non-occluded pixels", "_noc")):
+        if "epe" + suffix not in metrics:
+            continue
+        values = [metrics.get(key + suffix) for key in columns]
+        lines.append(_row([label] + ["-" if value is None else f"{value:.2f}" for value in values]))
     return "\n".join(lines)
 
 

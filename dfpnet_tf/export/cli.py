@@ -17,6 +17,8 @@ import sys
 
 from absl import app, flags, logging
 
+from dfpnet_tf import cli_help
+
 FLAGS = flags.FLAGS
 flags.DEFINE_string("checkpoint", None, "Run directory written by dfpnet-train (config.json, checkpoints/); "
                     "its latest checkpoint is exported.")
@@ -125,7 +127,8 @@ def main(argv):
 
 
 def run():
-    app.run(main)
+    """Console-script entry point (`dfpnet-export`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":

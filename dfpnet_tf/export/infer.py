@@ -7,12 +7,17 @@ Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNN
     depth/NNNNNN.npy       float32 [H, W] depth of frame t (model units)
     depth/NNNNNN.png       colour-mapped inverse depth (cv2.applyColorMap)
     flow/NNNNNN.flo        forward flow t -> t+1, Middlebury .flo (OpenCV)
-    flow/NNNNNN.png        flow colour wheel (HSV via OpenCV)
-    occlusion/NNNNNN.png   uint8, 255 = occluded in frame t
+    flow/NNNNNN.png        the flow in the Middlebury colour coding (Baker et al.), scaled to the pair's
+                           largest magnitude
+    occlusion/NNNNNN.png   uint8 round(255 p), p = the soft occlusion probability of frame t's pixels
+                           (a graded map, not a mask: p = value / 255)
     pose_vectors.txt       one line per pair: tx ty tz rx ry rz of T_{t->t+1}
     trajectory.txt         KITTI odometry format: camera-to-world 3x4 per FRAME (frame 0 = identity)
     trajectory.png         top-down plot of the camera centres
     pairs.txt              index, then the names of frames t and t+1
+
+`dfpnet-eval --pred` takes these as they are: OUT (or OUT/depth, OUT/flow, OUT/trajectory.txt) against a
+ground-truth folder, pairing each file with the ground truth of frame t's name through pairs.txt.
 
 Which signature runs: a single task runs its own signature (`depth`, `flow`, `pose`), which computes
 nothing else; two or three tasks run `serving_default` once per pair, which shares the encoder between
@@ -29,6 +34,7 @@ from absl import app, flags, logging
 import cv2
 import numpy as np
 
+from dfpnet_tf import cli_help
 from dfpnet_tf import formats
 from dfpnet_tf import visualize
 
@@ -346,7 +352,8 @@ def main(argv):
 
 
 def run():
-    app.run(main)
+    """Console-script entry point (`dfpnet-infer`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import json
 
 from absl import app, flags
 
+from dfpnet_tf import cli_help
 from dfpnet_tf.model.config import DFPNetConfig
 from dfpnet_tf.model.stats import summarize
 
@@ -38,8 +39,8 @@ def main(argv):
 
 
 def run():
-    """Console-script entry point (`dfpnet-summary`)."""
-    app.run(main)
+    """Console-script entry point (`dfpnet-summary`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":

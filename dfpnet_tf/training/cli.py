@@ -16,6 +16,7 @@ from absl import app, flags, logging
 
 from data_pipeline import DataConfig
 from data_pipeline.synth import dataset as synth
+from dfpnet_tf import cli_help
 from dfpnet_tf.model import DFPNetConfig
 from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import loop
@@ -83,7 +84,8 @@ def main(argv):
 
 
 def run():
-    app.run(main)
+    """Console-script entry point (`dfpnet-train`); `--help` lists this module's flags."""
+    cli_help.run_tool(main, __name__)
 
 
 if __name__ == "__main__":
