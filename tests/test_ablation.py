@@ -57,7 +57,7 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
     for out, seed, sequences in ((data, 0, 1), (held_out, 1, 1)):
         subprocess.run([sys.executable, "-m", "data_pipeline.synth.cli", f"--out={out}", f"--sequences={sequences}",
-                        "--frames=4", "--height=64", "--width=128", f"--seed={seed}"], cwd=ROOT, env=env, check=True,
+                        "--frames=6", "--height=64", "--width=128", f"--seed={seed}"], cwd=ROOT, env=env, check=True,
                        capture_output=True)
     rows = _write(tmp_path / "rows.txt", "plain |\nssim | --train=loss.ssim_weight=0.85\n")
     command = [sys.executable, "-m", "dfpnet_tf.ablation", f"--rows={rows}", f"--out={tmp_path / 'study'}",
