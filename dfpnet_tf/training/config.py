@@ -3,10 +3,11 @@
 `TrainConfig` holds the schedule of paper section 4.1 (Adam 5e-4, beta 0.9 / 0.999, decay 0.9 per epoch,
 global batch 16, 50 epochs, lambda_sd switched on at half the epochs), the loss constants (a nested
 `dfpnet_tf.losses.LossConfig`), and everything a long run needs (checkpoint cadence, non-finite guard,
-logging cadence, determinism). Experiments set fields through `apply_overrides`, which the CLI feeds
+logging cadence, determinism, the pose-collapse warning, the held-out evaluation). Experiments set fields through `apply_overrides`, which the CLI feeds
 from absl multi-string flags (`--train=epochs=50 --train=loss.lambda_occ=0.2`), so there is one
 configuration system and no hand-copied flag per field.
 """
+import copy
 import dataclasses
 import json
 import os
@@ -53,6 +54,18 @@ class TrainConfig:
       log_every: steps between metrics.jsonl records and TensorBoard scalars.
       image_every: steps between TensorBoard image summaries; 0 disables them.
       progress: draw the console progress bar.
+      collapse_warmup_steps: steps before the pose-collapse warning looks at the logged health measures (an
+        untrained free pose head is order-blind; docs/DESIGN.md "Training health").
+      collapse_translation: mean |t| per frame (model units) below which the pose counts as collapsing to
+        zero motion. An untrained net gives 1e-3 to 6e-3 (antisymmetric head) or 1e-2 to 4e-2 (free head; the
+        pose head scales by 0.01), the demo learns about 2.5e-3; the default is a fifth of that.
+      collapse_asymmetry: order asymmetry `|pose(a,b) + pose(b,a)| / |pose(a,b) - pose(b,a)|` above which the
+        pose counts as order-blind (0 = a flip negates the pose, about 1 = unrelated poses).
+      collapse_patience: consecutive logged steps that must agree before the warning (once per episode).
+      eval_every: steps between held-out evaluations (depth AbsRel, flow EPE, pose ATE) written to
+        `RUN/eval_curve.jsonl` and drawn into `RUN/learning_curves.png`; 0 = none.
+      eval_data_dir: the held-out set of `eval_every`, in the synthetic layout (`dfpnet-synth --seed=1`).
+      eval_max_pairs: frame pairs scored per task and evaluation (pose: at least one 5-frame snippet).
     """
 
     epochs: int = 50
@@ -80,15 +93,24 @@ class TrainConfig:
     log_every: int = 50
     image_every: int = 1000
     progress: bool = True
+    collapse_warmup_steps: int = 100
+    collapse_translation: float = 5e-4
+    collapse_asymmetry: float = 0.9
+    collapse_patience: int = 3
+    eval_every: int = 0
+    eval_data_dir: str = ""
+    eval_max_pairs: int = 8
 
     def __post_init__(self):
         object.__setattr__(self, "devices", tuple(self.devices))
         if isinstance(self.loss, dict):
             object.__setattr__(self, "loss", losses.LossConfig(**self.loss))
-        for name in ("epochs", "batch_size", "micro_batches", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps", "log_every"):
+        for name in ("epochs", "batch_size", "micro_batches", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps",
+                     "log_every", "collapse_patience", "eval_max_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; received {getattr(self, name)}")
-        for name in ("steps_per_epoch", "max_steps", "image_every", "max_minutes"):
+        for name in ("steps_per_epoch", "max_steps", "image_every", "max_minutes", "collapse_warmup_steps",
+                     "collapse_translation", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0; received {getattr(self, name)}")
         if not self.learning_rate > 0 or not 0 < self.lr_decay_rate <= 1:
@@ -99,6 +121,13 @@ class TrainConfig:
         for name in ("smoothness_start_fraction", "occlusion_start_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]; received {getattr(self, name)}")
+        if not self.collapse_asymmetry > 0:
+            raise ValueError(f"TrainConfig.collapse_asymmetry must be > 0; received {self.collapse_asymmetry}")
+        if self.eval_every and not self.eval_data_dir:
+            raise ValueError(
+                f"TrainConfig.eval_every={self.eval_every} needs eval_data_dir (a synthetic-layout held-out set, e.g. "
+                "rendered by dfpnet-synth --seed=1); received none"
+            )
 
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready dict (tuples become lists, the loss config a nested dict)."""
@@ -157,7 +186,8 @@ def apply_overrides(config, overrides: Iterable[str], section: str = "config"):
     """Returns a copy of a (frozen or not) dataclass with `field=value` overrides applied.
 
     Nested dataclass fields are addressed with dots (`loss.lambda_sd=0.5`). Values are parsed into the
-    type of the field's current value.
+    type of the field's current value. The checks of each dataclass (`__post_init__`) run once, after the
+    last override, so that fields checked together (`eval_every` needs `eval_data_dir`) can come in any order.
 
     Args:
       config: a dataclass instance (TrainConfig, DFPNetConfig, DataConfig, ...).
@@ -175,7 +205,7 @@ def apply_overrides(config, overrides: Iterable[str], section: str = "config"):
             raise ValueError(f"--{section} override {item!r} is not of the form field=value")
         key, text = item.split("=", 1)
         config = _override(config, key.strip().split("."), text, f"--{section}={item}")
-    return config
+    return _checked(config)
 
 
 def _override(config, path, text, where):
@@ -191,7 +221,20 @@ def _override(config, path, text, where):
     else:
         hints = typing.get_type_hints(type(config))
         value = _parse_value(text, current, hints.get(name), where)
-    return dataclasses.replace(config, **{name: value})
+    # No `dataclasses.replace` here: it would check each intermediate config; `_checked` checks the last.
+    replaced = copy.copy(config)
+    object.__setattr__(replaced, name, value)
+    return replaced
+
+
+def _checked(config):
+    """Rebuilds a dataclass through its constructor, nested ones first, so that every `__post_init__` runs."""
+    nested = {
+        f.name: _checked(getattr(config, f.name))
+        for f in dataclasses.fields(config)
+        if dataclasses.is_dataclass(getattr(config, f.name))
+    }
+    return dataclasses.replace(config, **nested)
 
 
 def write_run_config(run_dir: str, model_config, train_config: TrainConfig, data_config) -> str:

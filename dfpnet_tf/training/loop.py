@@ -4,7 +4,9 @@ The loop owns the schedule around the train step: the epoch counter (`step // st
 smoothness switch (lambda_sd = 0 for the first half of the epochs), Adam's learning rate decayed by 0.9 at
 every epoch boundary, checkpoints every `checkpoint_every` steps and at every epoch end, automatic resume,
 the non-finite guard (a skipped update is logged; `max_nonfinite_steps` in a row stop the run with
-`NonFiniteLossError`), and the reports (metrics.jsonl, TensorBoard, progress bar).
+`NonFiniteLossError`), the reports (metrics.jsonl, TensorBoard, progress bar) with the health measures of
+`health` and their pose-collapse warning, and the optional held-out evaluation of `curves` (every
+`eval_every` steps; a failed evaluation is a warning, never the end of the run).
 
 The data arrive as GLOBAL batches from a local `tf.data` iterator (checkpointed with the rest); the
 train step gives each replica its slice. Every worker of a multi-worker run reads the same global batch,
@@ -14,7 +16,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import tensorflow as tf
 from absl import logging
@@ -23,7 +25,7 @@ from dfpnet_tf import losses
 from dfpnet_tf.model import build_dfpnet
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
-from dfpnet_tf.training import reporting
+from dfpnet_tf.training import curves, health, reporting
 from dfpnet_tf.training import step as step_lib
 from dfpnet_tf.training import strategy as strategy_lib
 
@@ -60,6 +62,18 @@ def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int)
     )
 
 
+def _board_name(key: str) -> str:
+    """TensorBoard groups the loss terms under `loss/` and the health measures under `health/`."""
+    if key in step_lib.TERMS:
+        return "loss/" + key
+    return "health/" + key if key in health.KEYS else key
+
+
+def _progress_values(logs: Dict[str, float]) -> Dict[str, float]:
+    """The loss and the health measures under their short names, for the progress line."""
+    return dict({"loss": logs["loss"]}, **{health.SHORT_NAMES[key]: logs[key] for key in health.KEYS})
+
+
 def _check_existing_config(run_dir, model_config):
     path = os.path.join(run_dir, config_lib.CONFIG_FILE)
     if not os.path.exists(path):
@@ -70,6 +84,44 @@ def _check_existing_config(run_dir, model_config):
             f"{run_dir} holds a run of a different model ({path} model section {saved}); requested "
             f"{model_config.to_dict()}. Use a new run directory."
         )
+
+
+def _warn(progress: Optional[reporting.ProgressBar], text: str):
+    """A warning on a line of its own on the progress stream, and in the log."""
+    if progress:
+        progress.message(text)  # first, so that a log on the same stream starts on a fresh line too
+    logging.warning("%s", text)
+
+
+def _input_size(dataset: tf.data.Dataset, data_config) -> Tuple[int, int]:
+    """(height, width) of the training frames: from the batches' shape, else from the data config."""
+    height, width = dataset.element_spec["image"].shape[1:3]
+    if height is None or width is None:
+        if data_config is None:
+            raise ValueError("the held-out evaluation needs the training frame size: the dataset's image shape is "
+                             f"{dataset.element_spec['image'].shape} and there is no data_config")
+        height, width = data_config.height, data_config.width
+    return int(height), int(width)
+
+
+def _held_out_evaluation(learning_curves: curves.LearningCurves, step: int,
+                         progress: Optional[reporting.ProgressBar]) -> float:
+    """Evaluates on the held-out set; reports the result or the failure. Returns the seconds it took."""
+    start = time.monotonic()
+    try:
+        record = learning_curves.evaluate(step)
+    except Exception as error:  # pylint: disable=broad-except  # an evaluation must never stop the training
+        _warn(progress, f"step {step}: the held-out evaluation failed ({type(error).__name__}: {error}); "
+                        "training goes on")
+        return time.monotonic() - start
+    baselines = learning_curves.baselines
+    text = f"step {step} held-out: " + ", ".join(
+        f"{curves.TITLES[m]} {record[m]:.4g} ({curves.BASELINE_NAMES[m]} {baselines[m]:.4g})" for m in curves.METRICS
+    )
+    logging.info("%s", text)
+    if progress:
+        progress.message(text)
+    return time.monotonic() - start
 
 
 def train(
@@ -129,6 +181,11 @@ def train(
     total_steps = train_config.max_steps or train_config.epochs * steps_per_epoch
 
     _check_existing_config(run_dir, model_config)
+    held_out = None
+    if chief and train_config.eval_every:
+        # Read before anything is written: a missing or malformed held-out set fails the run at once.
+        held_out = curves.HeldOutSet(train_config.eval_data_dir, train_config.eval_max_pairs)
+        input_hw = _input_size(dataset, data_config)
     if chief:
         config_lib.write_run_config(run_dir, model_config, train_config, data_config)
 
@@ -168,6 +225,13 @@ def train(
         sample = {key: sample[key][:2] for key in step_lib.BATCH_KEYS}
     schedule = learning_rate_schedule(train_config, steps_per_epoch)
     progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
+    collapse = health.CollapseDetector(train_config.collapse_warmup_steps, train_config.collapse_translation,
+                                       train_config.collapse_asymmetry, train_config.collapse_patience)
+    learning_curves = None
+    if held_out is not None:
+        learning_curves = curves.LearningCurves(run_dir, held_out, model, input_hw, resume_step=start_step)
+        if start_step == 0:
+            _held_out_evaluation(learning_curves, 0, progress)  # the untrained model starts the curves
 
     deadline = time.monotonic() + 60.0 * train_config.max_minutes if train_config.max_minutes else None
     out_of_time = False
@@ -218,20 +282,26 @@ def train(
 
         if chief and (current % train_config.log_every == 0 or current == total_steps):
             now = time.monotonic()
-            record = {key: logs[key] for key in ("loss",) + step_lib.TERMS
+            record = {key: logs[key] for key in ("loss",) + step_lib.SUMMED
                       + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
             record["steps_per_sec"] = interval_steps / max(now - interval_start, 1e-9)
             interval_start, interval_steps = now, 0
-            board.scalars(current, {("loss/" + k if k in step_lib.TERMS else k): v for k, v in record.items()})
+            board.scalars(current, {_board_name(k): v for k, v in record.items()})
             board.scalars(current, {"nonfinite_skipped": float(skipped)})
             record.update(step=current, epoch=current // steps_per_epoch, nonfinite_skipped=skipped)
             metrics.write(record)
             if not progress:
-                logging.info("step %d/%d loss %.5f", current, total_steps, logs["loss"])
+                logging.info("step %d/%d %s", current, total_steps, reporting.format_values(_progress_values(logs)))
+            warning = collapse.update(current, logs)
+            if warning:
+                _warn(progress, f"step {current}: {warning}")
+        if learning_curves is not None and (current % train_config.eval_every == 0 or current == total_steps):
+            # The evaluation's time is not the training's: it stays out of the next steps_per_sec.
+            interval_start += _held_out_evaluation(learning_curves, current, progress)
         if picture_fn is not None and current % train_config.image_every == 0:
             board.images(current, picture_fn(sample))
         if progress:
-            progress.update(current, {"loss": logs["loss"]})
+            progress.update(current, _progress_values(logs))
 
         out_of_time = deadline is not None and current < total_steps and time.monotonic() >= deadline
         if (current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps

@@ -1,10 +1,11 @@
 """What a run reports: RUN/metrics.jsonl, TensorBoard scalars and images, the console progress bar.
 
 - `MetricsLog` appends one JSON object per logged step; on resume it drops the records beyond the
-  restored step, so that a `kill -9` and resume leave each step logged once.
-- `TensorBoardLog` writes scalars (each loss term, learning rate, lambda_sd, gradient norm, steps/s) and
-  images (input, depth, flow colour, occlusion, synthesised views).
-- `ProgressBar` draws `step/total [=====>    ] ETA` on one console line.
+  restored step, so that a `kill -9` and resume leave each step logged once (the held-out evaluation's
+  `eval_curve.jsonl` goes through it too).
+- `TensorBoardLog` writes scalars (each loss term, the health measures, learning rate, lambda_sd, gradient
+  norm, steps/s) and images (input, depth, flow colour, occlusion, synthesised views).
+- `ProgressBar` draws `step/total [=====>    ] ETA` on one console line, and prints warnings above it.
 Flow pictures use `dfpnet_tf.visualize.flow_to_color`, the colour wheel of dfpnet-infer's PNGs.
 """
 import json
@@ -24,16 +25,17 @@ TENSORBOARD_DIR = "tensorboard"
 
 
 class MetricsLog:
-    """Appends JSON records to `RUN/metrics.jsonl`.
+    """Appends JSON records to `RUN/metrics.jsonl` (or another file of the run directory).
 
     Args:
       run_dir: the run directory.
       resume_step: the step the run resumes from; records with a larger `step` (written after the last
-        checkpoint by a process that was killed) are dropped.
+        checkpoint by a process that was killed) are dropped, records without a `step` kept.
+      filename: the file in `run_dir`.
     """
 
-    def __init__(self, run_dir: str, resume_step: int = 0):
-        self.path = os.path.join(run_dir, METRICS_FILE)
+    def __init__(self, run_dir: str, resume_step: int = 0, filename: str = METRICS_FILE):
+        self.path = os.path.join(run_dir, filename)
         if os.path.exists(self.path):
             kept = []
             with open(self.path, encoding="utf-8") as f:
@@ -55,9 +57,9 @@ class MetricsLog:
             f.write(json.dumps(dict(record), sort_keys=True) + "\n")
 
 
-def read_metrics(run_dir: str):
-    """The records of `RUN/metrics.jsonl` as a list of dicts."""
-    with open(os.path.join(run_dir, METRICS_FILE), encoding="utf-8") as f:
+def read_metrics(run_dir: str, filename: str = METRICS_FILE):
+    """The records of `RUN/metrics.jsonl` (or of `filename` in the run directory) as a list of dicts."""
+    with open(os.path.join(run_dir, filename), encoding="utf-8") as f:
         return [json.loads(line) for line in f if line.strip()]
 
 
@@ -93,6 +95,11 @@ class TensorBoardLog:
         self._writer.flush()
 
 
+def format_values(values: Mapping[str, float]) -> str:
+    """`name value` pairs joined by spaces, 4 significant digits: `loss 0.1234 |t| 0.00213`."""
+    return " ".join(f"{k} {v:.4g}" for k, v in values.items())
+
+
 def _duration(seconds: float) -> str:
     seconds = int(max(seconds, 0))
     hours, rest = divmod(seconds, 3600)
@@ -116,6 +123,7 @@ class ProgressBar:
         self._stream = stream or sys.stderr
         self._width = width
         self._t0 = time.monotonic()
+        self._drawn = 0
 
     def line(self, step: int, values: Dict[str, float]) -> str:
         done = min(step / self._total, 1.0)
@@ -125,11 +133,19 @@ class ProgressBar:
         rate = (step - self._start) / elapsed if elapsed > 0 and step > self._start else 0.0
         eta = (self._total - step) / rate if rate > 0 else float("nan")
         eta_text = _duration(eta) if math.isfinite(eta) else "?"
-        extras = " ".join(f"{k} {v:.4g}" for k, v in values.items())
+        extras = format_values(values)
         return f"step {step}/{self._total} [{bar[: self._width]}] {100 * done:3.0f}% {rate:.2f} step/s ETA {eta_text} {extras}"
 
     def update(self, step: int, values: Dict[str, float]):
-        self._stream.write("\r" + self.line(step, values))
+        line = self.line(step, values)
+        self._drawn = len(line)
+        self._stream.write("\r" + line)
+        self._stream.flush()
+
+    def message(self, text: str):
+        """Prints `text` on a line of its own over the bar; the next `update` draws the bar below it."""
+        # Padded to the bar's length, which a plain carriage return would leave showing behind a short text.
+        self._stream.write("\r" + text.ljust(self._drawn) + "\n")
         self._stream.flush()
 
     def close(self):

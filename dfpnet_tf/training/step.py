@@ -3,7 +3,8 @@
 `train_step(batch, model, optimizer, loss_config, lambda_sd, global_batch_size)` is the per-replica
 function (STYLE.md example 6): one model call on the batch of 2B made of the pairs (I_t, I_t+1) and the
 flipped pairs (I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL batch
-(`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce. Because
+(`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce. The health
+measures of `health.health_terms` come from the same two passes and are reduced like the loss terms. Because
 every replica then holds the same gradients, they all agree on whether the update is finite; the update
 is applied, or skipped, in one cross-replica `tf.cond` (the pattern of Keras' LossScaleOptimizer, since a
 conditional `merge_call` is not allowed inside a replica). A skipped update still advances
@@ -18,10 +19,13 @@ from typing import Callable, Dict, Mapping, Tuple
 import tensorflow as tf
 
 from dfpnet_tf import losses
+from dfpnet_tf.training import health
 
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
 BATCH_KEYS = ("image", "K")
 TERMS = ("vs", "ir", "sd", "p", "occ")
+# Per-example values summed over the batch and reported as global means: the loss terms and health measures.
+SUMMED = TERMS + health.KEYS
 
 
 def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool) -> Tuple[Dict, Dict]:
@@ -43,7 +47,8 @@ def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool)
 def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size):
     """Loss, per-term sums, gradients and a non-finite flag of one (micro-)batch on this replica.
 
-    The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up.
+    The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up; so are
+    the sums of the loss terms and of the health measures (`SUMMED`).
     """
     variables = model.trainable_variables
     with tf.GradientTape() as tape:
@@ -53,7 +58,9 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, g
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
     grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
-    sums = {key: tf.reduce_sum(terms[key]) / tf.cast(global_batch_size, tf.float32) for key in TERMS}
+    # Outside the tape: the health measures reuse the passes' outputs and add nothing to the gradient.
+    values = dict(terms, **health.health_terms(frames, K, forward, backward))
+    sums = {key: tf.reduce_sum(values[key]) / tf.cast(global_batch_size, tf.float32) for key in SUMMED}
     # A non-finite prediction counts even where a mask hides it from the loss.
     predictions_finite = tf.reduce_all(
         [tf.reduce_all(tf.math.is_finite(v)) for out in (forward, backward) for v in out.values()]
@@ -76,7 +83,7 @@ def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, occlusion_m
     initial = (
         tf.constant(0),
         tf.constant(0.0),
-        {key: tf.constant(0.0) for key in TERMS},
+        {key: tf.constant(0.0) for key in SUMMED},
         [tf.zeros_like(v) for v in variables],
         tf.constant(0.0),
     )
@@ -88,7 +95,7 @@ def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, occlusion_m
         return (
             i + 1,
             loss + part[0],
-            {key: sums[key] + part[1][key] for key in TERMS},
+            {key: sums[key] + part[1][key] for key in SUMMED},
             [a + g for a, g in zip(grads, part[2])],
             tf.maximum(nonfinite, part[3]),
         )
@@ -124,8 +131,10 @@ def train_step(
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
-      `occ` (global means), `grad_norm` (of the summed gradient), `finite` (1.0 if the update was applied;
-      0.0 when an input, a prediction, the loss or the gradient of any replica was not finite).
+      `occ` and the health measures `trans_mag`, `pose_asym`, `static_share`, `disp_spread`
+      (`health.health_terms`; global means over examples), `grad_norm` (of the summed gradient), `finite`
+      (1.0 if the update was applied; 0.0 when an input, a prediction, the loss or the gradient of any
+      replica was not finite).
     """
     ctx = tf.distribute.get_replica_context()
     variables = model.trainable_variables
