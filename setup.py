@@ -8,7 +8,9 @@ setup(
     long_description=open("README.md", encoding="utf-8").read(),
     long_description_content_type="text/markdown",
     packages=find_packages(include=["dfpnet_tf", "dfpnet_tf.*", "data_pipeline", "data_pipeline.*"]),
-    # REFERENCE.md section 1: TF 2.15 is the last tf.keras = Keras 2 release that TF Addons supports.
+    # The standard KITTI split lists (data_pipeline/splits/README.md), resolved by name (--split=eigen).
+    package_data={"data_pipeline": ["splits/README.md", "splits/*/*.txt"]},
+    # TF 2.15 is the last release whose tf.keras is Keras 2 and that TF Addons supports (docs/DESIGN.md).
     python_requires=">=3.9,<3.12",
     install_requires=[
         "tensorflow-cpu>=2.15,<2.16",
