@@ -54,7 +54,7 @@ def _tool(module, *args):
 def _render(out_dir, sequences, frames, seed):
     """Renders the drives, or reuses the ones a previous demo rendered into `out_dir` with the same arguments."""
     args = [f"--sequences={sequences}", f"--frames={frames}", f"--height={FLAGS.height}", f"--width={FLAGS.width}",
-            f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}", "--moving_cars"]
+            f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}", "--moving_cars", "--style=classic"]
     record = os.path.join(out_dir, "dfpnet_synth_args.json")
     if glob.glob(os.path.join(out_dir, DRIVE_GLOB)):
         previous = None

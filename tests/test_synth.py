@@ -1,10 +1,12 @@
 """Tests for the synthetic street-scene generator (data_pipeline.synth, `dfpnet-synth`).
 
 Oracles: a brute-force ray caster (every box against every ray, float64, no culling), `cv2.remap` warping,
-`dfpnet_tf.geometry.rigid_flow`, the file formats' readers, and exact cases (a pure rotation occludes nothing).
+`dfpnet_tf.geometry.rigid_flow`, the file formats' readers, exact cases (a pure rotation occludes nothing),
+and for the classic style the digest of its output recorded before the kitti style existed.
 """
 import dataclasses
 import filecmp
+import hashlib
 import os
 import subprocess
 import sys
@@ -13,25 +15,27 @@ import cv2
 import numpy as np
 import pytest
 
-from data_pipeline.synth import SyntheticSequence, drive_name, generate
+from data_pipeline.synth import SyntheticSequence, check_arguments, drive_name, generate
 from data_pipeline.synth import render
+from data_pipeline.synth import scene as scene_lib
 from dfpnet_tf import formats
 
 H, W = 64, 192
+STYLES = ("classic", "kitti")
 
 
-@pytest.fixture(scope="module")
-def moving_sequence():
-    return SyntheticSequence(0, 4, H, W, seed=3, moving_cars=True)
+@pytest.fixture(scope="module", params=STYLES)
+def moving_sequence(request):
+    return SyntheticSequence(0, 4, H, W, seed=3, moving_cars=True, style=request.param)
 
 
-@pytest.fixture(scope="module")
-def static_sequence():
-    return SyntheticSequence(1, 3, H, W, seed=5, moving_cars=False)
+@pytest.fixture(scope="module", params=STYLES)
+def static_sequence(request):
+    return SyntheticSequence(1, 3, H, W, seed=5, moving_cars=False, style=request.param)
 
 
 def _brute_force_depth(scene, frame, K, pose, points):
-    """Nearest hit depth of each ray, testing every box against every ray in float64 (no culling)."""
+    """Nearest hit depth of each ray, testing every box against every ray in its frame, float64 (no culling)."""
     origin = pose[:3, 3]
     cam = np.stack([(points[:, 0] - K[0, 2]) / K[0, 0], (points[:, 1] - K[1, 2]) / K[1, 1],
                     np.ones(len(points))], axis=1)
@@ -41,11 +45,15 @@ def _brute_force_depth(scene, frame, K, pose, points):
         ground = np.where(dirs[:, 1] > 0, (scene.ground_y - origin[1]) / dirs[:, 1], np.inf)
     depth = np.minimum(depth, ground)
     prim = np.where(ground <= depth, render.PRIM_GROUND, render.PRIM_BACKGROUND)
-    box_min, box_max = scene.boxes_at(frame)
+    yaw, box_origin = scene.box_poses(frame)
     with np.errstate(divide="ignore", invalid="ignore"):
-        for b in range(len(box_min)):
-            t0 = (box_min[b] - origin) / dirs
-            t1 = (box_max[b] - origin) / dirs
+        for b in range(len(yaw)):
+            # World = R(yaw) local + origin, so local = R^T (world - origin); row vectors: v @ R.
+            turn = scene_lib.rotation_yaw(yaw[b])
+            local_origin = (origin - box_origin[b]) @ turn
+            local_dirs = dirs @ turn
+            t0 = (scene.box_min[b] - local_origin) / local_dirs
+            t1 = (scene.box_max[b] - local_origin) / local_dirs
             near = np.nanmax(np.minimum(t0, t1), axis=1)
             far = np.nanmin(np.maximum(t0, t1), axis=1)
             hit = (near <= far) & (near > 0) & (near < depth)
@@ -76,28 +84,31 @@ def test_frame_outputs_shapes_and_ranges(moving_sequence):
     assert "flow" not in moving_sequence.frame(3)  # the last frame has no successor
 
 
-def test_camera_moves_like_kitti(static_sequence):
-    poses = static_sequence.poses
+def test_classic_camera_moves_about_a_metre_per_frame():
+    sequence = SyntheticSequence(1, 3, H, W, seed=5, moving_cars=False, style="classic")
+    poses = sequence.poses
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     assert np.all((steps > 0.6) & (steps < 1.4))
     relative = np.linalg.inv(poses[1]) @ poses[0]
     angle = np.rad2deg(np.linalg.norm(cv2.Rodrigues(relative[:3, :3])[0]))
     assert angle < 2.0
-    K = static_sequence.K
+    K = sequence.K
     # KITTI's P_rect_02 scaled from 1242x375: fx = 721.5377 * W / 1242.
     assert K[0, 0] == pytest.approx(721.5377 * W / 1242) and K[1, 1] == pytest.approx(721.5377 * H / 375)
 
 
-def test_frame_rate_scales_the_motion_per_frame():
-    """The same seed at 30 Hz drives the same kind of path, sampled three times as densely."""
-    kitti = SyntheticSequence(1, 7, H, W, seed=5, frame_rate=10.0)
-    dense = SyntheticSequence(1, 19, H, W, seed=5, frame_rate=30.0)
-    default = SyntheticSequence(1, 7, H, W, seed=5)
+@pytest.mark.parametrize("style", STYLES)
+def test_frame_rate_scales_the_motion_per_frame(style):
+    """The same seed at 30 Hz drives the same path, sampled three times as densely."""
+    kitti = SyntheticSequence(1, 7, H, W, seed=5, frame_rate=10.0, style=style)
+    dense = SyntheticSequence(1, 19, H, W, seed=5, frame_rate=30.0, style=style)
+    default = SyntheticSequence(1, 7, H, W, seed=5, style=style)
     np.testing.assert_array_equal(default.poses, kitti.poses)  # 10 Hz is the default and unchanged
     steps_kitti = np.linalg.norm(np.diff(kitti.poses[:, :3, 3], axis=0), axis=1)
     steps_dense = np.linalg.norm(np.diff(dense.poses[:, :3, 3], axis=0), axis=1)
-    assert np.all((steps_dense > 0.6 / 3) & (steps_dense < 1.4 / 3))
+    if style == "classic":
+        assert np.all((steps_dense > 0.6 / 3) & (steps_dense < 1.4 / 3))
     # Every third 30 Hz frame is (up to the integration of the heading) where the 10 Hz drive is.
     np.testing.assert_allclose(dense.poses[::3, :3, 3], kitti.poses[:, :3, 3], atol=0.02)
     assert steps_dense.sum() == pytest.approx(steps_kitti.sum(), rel=0.01)
@@ -121,9 +132,10 @@ def test_static_flow_equals_geometry_rigid_flow(static_sequence):
         assert np.abs(out["flow"]).max() > 2.0  # the comparison is not between two zero fields
 
 
+@pytest.mark.parametrize("style", STYLES)
 @pytest.mark.parametrize("moving_cars", [False, True])
-def test_warping_next_frame_by_gt_flow_reproduces_frame(moving_cars):
-    seq = SyntheticSequence(2, 2, 96, 288, seed=11, moving_cars=moving_cars)
+def test_warping_next_frame_by_gt_flow_reproduces_frame(moving_cars, style):
+    seq = SyntheticSequence(2, 2, 96, 288, seed=11, moving_cars=moving_cars, style=style)
     first, second = seq.frame(0), seq.frame(1)
     grid = render.pixel_grid(96, 288).reshape(96, 288, 2).astype(np.float32)
     coords = grid + first["flow"]
@@ -139,10 +151,17 @@ def test_warping_next_frame_by_gt_flow_reproduces_frame(moving_cars):
     assert np.abs(second["rgb"].astype(np.float32) / 255 - image_t).mean(axis=2)[visible].mean() > 3 * error[
         visible].mean()
     if moving_cars:
-        car_pixels = np.isin(first["prim"], render.PRIM_FIRST_BOX + np.flatnonzero(
-            np.any(seq.scene.box_velocity != 0, axis=1)))
+        car_pixels = np.isin(first["prim"], render.PRIM_FIRST_BOX + _moving_boxes(seq.scene))
         assert (car_pixels & visible).sum() > 50  # moving cars are in view and checked too
         assert error[car_pixels & visible].mean() < 0.03
+
+
+def _moving_boxes(scene):
+    """Indices of the boxes that move: with a velocity, or driving along the street."""
+    moving = np.any(scene.box_velocity != 0, axis=1)
+    if scene.tracks is not None:
+        moving[scene.tracks.box] = True
+    return np.flatnonzero(moving)
 
 
 def test_occlusion_is_exact_for_pure_rotation(static_sequence):
@@ -158,7 +177,7 @@ def test_occlusion_is_exact_for_pure_rotation(static_sequence):
 
 def test_occlusion_marks_points_hidden_behind_a_near_box():
     # One box 5 m ahead, camera sliding 0.5 m to the right: background just left of the box gets hidden.
-    seq = SyntheticSequence(0, 2, H, W, seed=0)
+    seq = SyntheticSequence(0, 2, H, W, seed=0, style="classic")
     box = np.array([[-1.0, -1.0, 5.0], [0.0, 1.65, 6.0]])
     scene = dataclasses.replace(seq.scene, box_min=box[:1], box_max=box[1:], box_velocity=np.zeros((1, 3)),
                                 box_kind=np.zeros(1, np.int32), box_tint=np.ones((1, 3)),
@@ -198,10 +217,15 @@ def test_generate_layout_and_ground_truth_files(tmp_path):
     drive = date / drive_name(1)
     expected = {f"image_02/data/{i:010d}.png" for i in range(3)}
     expected |= {f"proj_depth/groundtruth/image_02/{i:010d}.png" for i in range(3)}
+    expected |= {f"obj_map/{i:010d}.png" for i in range(3)}
     for i in range(2):
         expected |= {f"flow_occ/{i:010d}.png", f"flow_noc/{i:010d}.png", f"flow/{i:010d}.flo",
                      f"occlusion/{i:010d}.png"}
     assert set(_all_files(drive)) == expected | {"poses.txt"}
+    for i in range(3):
+        obj_map = cv2.imread(str(drive / "obj_map" / f"{i:010d}.png"), cv2.IMREAD_UNCHANGED)
+        assert obj_map.dtype == np.uint8 and obj_map.shape == (32, 96)
+        np.testing.assert_array_equal(obj_map, seq.frame(i)["obj_map"])
 
     np.testing.assert_array_equal(formats.read_poses_file(str(drive / "poses.txt")), seq.poses)
     for i in range(2):
@@ -230,7 +254,7 @@ def test_same_seed_gives_same_bytes(tmp_path):
     generate(str(tmp_path / "b"), seed=4, **args)
     generate(str(tmp_path / "c"), seed=5, **args)
     files = _all_files(tmp_path / "a")
-    assert files == _all_files(tmp_path / "b") and len(files) == 16
+    assert files == _all_files(tmp_path / "b") and len(files) == 19
     _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "b", files, shallow=False)
     assert not mismatch and not errors
     _, mismatch, _ = filecmp.cmpfiles(tmp_path / "a", tmp_path / "c", files, shallow=False)
@@ -259,6 +283,7 @@ def test_worker_processes_write_the_same_bytes(tmp_path):
     (dict(workers=0), "workers must be an integer >= 1, got 0"),
     (dict(frame_rate=0.0), "frame_rate must be a finite number of frames per second > 0, got 0.0"),
     (dict(frame_rate=float("nan")), "frame_rate must be .* got nan"),
+    (dict(style="Kitti"), "style must be one of kitti, classic, got 'Kitti'"),
 ])
 def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
     args = dict(sequences=1, frames=2, height=16, width=32, seed=0)
@@ -278,3 +303,181 @@ def test_cli_writes_dataset_and_rejects_bad_sizes(tmp_path):
     assert os.path.isfile(tmp_path / "2000_01_01" / drive_name(0) / "flow_occ" / "0000000000.png")
     bad = subprocess.run(command[:-3] + ["--height=0"], capture_output=True, text=True, env=env, timeout=120)
     assert bad.returncode != 0 and "height must be an integer >= 1, got 0" in bad.stdout + bad.stderr
+    bad = subprocess.run(command + ["--style=sketch"], capture_output=True, text=True, env=env, timeout=120)
+    assert bad.returncode != 0 and "style must be one of kitti, classic, got 'sketch'" in bad.stdout + bad.stderr
+    classic = tmp_path / "classic"
+    command[3] = f"--out={classic}"
+    done = subprocess.run(command + ["--style=classic"], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    image = cv2.imread(str(classic / "2000_01_01" / drive_name(0) / "image_02" / "data" / "0000000000.png"))
+    np.testing.assert_array_equal(image[..., ::-1], SyntheticSequence(0, 2, 32, 64, seed=1, moving_cars=True,
+                                                                      style="classic").frame(0)["rgb"])
+
+
+def _digest(sequence):
+    """sha256 of a sequence's poses and every frame's image, depth, primitives, flow and masks."""
+    h = hashlib.sha256(sequence.poses.tobytes())
+    for i in range(sequence.frames):
+        out = sequence.frame(i)
+        for key in ("rgb", "depth", "prim", "flow", "occluded", "in_view"):
+            if key in out:
+                h.update(np.ascontiguousarray(out[key]).tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("kwargs, digest", [
+    (dict(index=0, frames=3, height=32, width=96, seed=4),
+     "ac8f0aa0e9524d56e1217056c930e352eaea960e00e89f3418ae7b7ca5ceb48a"),
+    (dict(index=1, frames=3, height=48, width=160, seed=9, frame_rate=30.0),
+     "b854f18c441e3c1e601980155dc540c85e1718411122ddc8df32c6368e98fc04"),
+])
+def test_classic_style_reproduces_its_recorded_output(kwargs, digest):
+    # Digests recorded with the renderer as it was before the kitti style existed: the classic scenes, and the
+    # demo's learning test measured on them, stay valid bit for bit.
+    assert _digest(SyntheticSequence(moving_cars=True, style="classic", **kwargs)) == digest
+
+
+def test_kitti_style_is_a_pure_function_of_the_seed():
+    args = dict(index=0, frames=3, height=32, width=96, moving_cars=True, style="kitti")
+    first, again = SyntheticSequence(seed=4, **args), SyntheticSequence(seed=4, **args)
+    assert _digest(first) == _digest(again)
+    assert _digest(SyntheticSequence(seed=5, **args)) != _digest(first)
+    assert SyntheticSequence(seed=4, **dict(args, style="classic")).poses.tolist() != first.poses.tolist()
+
+
+def test_kitti_is_the_default_style():
+    args = dict(index=0, frames=3, height=32, width=96, seed=4, moving_cars=True)
+    assert _digest(SyntheticSequence(**args)) == _digest(SyntheticSequence(style="kitti", **args))
+
+
+def test_obj_map_marks_car_instances(moving_sequence):
+    scene = moving_sequence.scene
+    cars = np.flatnonzero(scene.box_kind == scene_lib.KIND_CAR)
+    for i in range(moving_sequence.frames):
+        out = moving_sequence.frame(i)
+        obj_map, box = out["obj_map"], out["prim"] - render.PRIM_FIRST_BOX
+        assert obj_map.dtype == np.uint8 and obj_map.shape == (H, W)
+        on_car = np.isin(box, cars)
+        np.testing.assert_array_equal(obj_map > 0, on_car)
+        # Instance k is the car's rank among the cars, plus one (mod 255).
+        rank = np.searchsorted(cars, box[on_car])
+        np.testing.assert_array_equal(obj_map[on_car], rank % 255 + 1)
+        assert len(np.unique(obj_map[on_car])) >= 2  # several cars in view, told apart
+
+
+def test_obj_map_wraps_after_255_cars():
+    scene = SyntheticSequence(0, 2, 16, 32, seed=0, style="classic").scene
+    many = dataclasses.replace(scene, box_kind=np.full(300, scene_lib.KIND_CAR, np.int32))
+    prim = render.PRIM_FIRST_BOX + np.array([0, 254, 255, 299])
+    np.testing.assert_array_equal(render.object_map(many, prim), [1, 255, 1, 45])
+    assert render.object_map(many, np.array([render.PRIM_GROUND, render.PRIM_BACKGROUND])).tolist() == [0, 0]
+
+
+def _road_local_contrast(rgb, prim):
+    """Std of a 9x9 high-pass of the grayscale image over ground pixels at least 4 pixels inside the ground."""
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    high_pass = gray - cv2.blur(gray, (9, 9))
+    ground = cv2.erode((prim == render.PRIM_GROUND).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    return high_pass[ground].std()
+
+
+def test_kitti_road_has_several_times_the_local_contrast_of_classic():
+    contrast = {}
+    for style in STYLES:
+        values = []
+        for seed in range(3):
+            out = SyntheticSequence(0, 2, 96, 320, seed=seed, moving_cars=True, style=style).frame(0)
+            values.append(_road_local_contrast(out["rgb"], out["prim"]))
+        contrast[style] = np.median(values)
+    # Measured: classic 0.031, kitti 0.093 (3.0 times).
+    assert contrast["kitti"] > 2.8 * contrast["classic"]
+
+
+def test_kitti_intensities_stay_inside_the_range():
+    # No clipping plateaus: texture, tint and shading keep every pixel off 0 and 255.
+    for seed in range(3):
+        sequence = SyntheticSequence(0, 12, 96, 320, seed=seed, moving_cars=True, style="kitti")
+        for i in (0, 11):
+            rgb = sequence.frame(i)["rgb"]
+            assert rgb.min() > 0 and rgb.max() < 255
+
+
+def _steps_and_yaw(poses):
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    forward = poses[:, :3, 2]  # the camera's z axis in the world
+    yaw = np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
+    return steps, yaw
+
+
+def test_kitti_speeds_range_from_near_stops_to_fast():
+    steps = []
+    for seed in range(6):
+        poses = scene_lib.kitti_trajectory(np.random.default_rng([seed, 0]), 60).poses
+        seed_steps, _ = _steps_and_yaw(poses)
+        steps.append(seed_steps)
+        # Speed changes slowly: at most 0.6 m/s per 0.1 s frame (6 m/s^2).
+        assert np.abs(np.diff(seed_steps)).max() < 0.06
+    steps = np.concatenate(steps)
+    assert steps.min() < 0.3 and steps.max() > 1.2
+    assert steps.max() <= scene_lib.MAX_SPEED_MPS / 10.0 + 0.01
+
+
+def test_kitti_drives_turn_at_realistic_yaw_rates():
+    turns = []
+    for seed in range(6):
+        poses = scene_lib.kitti_trajectory(np.random.default_rng([seed, 0]), 100).poses
+        _, yaw = _steps_and_yaw(poses)
+        turns.append(np.rad2deg(yaw.max() - yaw.min()))
+        # A car at up to 15 m/s on a 50 m radius: under 20 degrees per second, 2 per 0.1 s frame.
+        assert np.rad2deg(np.abs(np.diff(yaw))).max() < 2.0
+    assert max(turns) > 20.0 and min(turns) < max(turns)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kitti_camera_stays_in_its_lane_and_outside_every_box(seed):
+    sequence = SyntheticSequence(0, 80, 16, 48, seed=seed, moving_cars=True, style="kitti")
+    scene = sequence.scene
+    for i, pose in enumerate(sequence.street_poses):
+        yaw, origin = scene.box_poses(i)
+        local = np.einsum("bji,bj->bi", scene_lib.rotation_yaw(yaw), pose[:3, 3] - origin)  # R^T (c - o)
+        margin = 0.5  # metres of clearance around the camera
+        inside = np.all((local > scene.box_min - margin) & (local < scene.box_max + margin), axis=1)
+        assert not inside.any(), f"frame {i}: camera within {margin} m of boxes {np.flatnonzero(inside)}"
+        d, _, _ = scene.street_coordinates(pose[None, 0, 3], pose[None, 2, 3])
+        assert scene_lib.OWN_LANE_X[0] < d[0] < scene_lib.OWN_LANE_X[1]
+
+
+def test_street_path_projection_inverts_its_points():
+    path = scene_lib.street_path(np.random.default_rng(3), -40.0, 600.0)
+    assert np.any(path.curvature != 0) and np.any(path.curvature == 0)
+    s = np.linspace(-40.0, 600.0, 2001)
+    d = np.linspace(-30.0, 30.0, 2001)[np.random.default_rng(0).permutation(2001)]
+    x, z, heading = path.point(s, d)
+    d_back, s_back, heading_back = path.project(x, z)
+    np.testing.assert_allclose(d_back, d, atol=1e-3)
+    np.testing.assert_allclose(s_back, s, atol=1e-3)
+    np.testing.assert_allclose(heading_back, heading, atol=1e-5)
+    # The heading is continuous and stays within MAX_HEADING.
+    assert np.abs(np.diff(heading)).max() < 0.01 and np.abs(heading).max() <= scene_lib.MAX_HEADING + 1e-9
+
+
+def test_kitti_shadows_only_darken_the_ground():
+    sequence = SyntheticSequence(0, 2, 96, 320, seed=2, style="kitti")
+    lit = dataclasses.replace(sequence.scene, shadow=None)
+    pose = sequence.street_poses[0]
+    shaded = render.render_frame(sequence.scene, 0, pose, sequence._grid)
+    unshaded = render.render_frame(lit, 0, pose, sequence._grid)
+    darker = shaded["rgb"].astype(int).sum(axis=-1) < unshaded["rgb"].astype(int).sum(axis=-1) - 6
+    assert darker.mean() > 0.02  # shadows are in view
+    assert np.all(shaded["prim"][darker] == render.PRIM_GROUND)
+    assert np.all(shaded["rgb"] <= unshaded["rgb"])
+
+
+@pytest.mark.parametrize("make", [
+    lambda: check_arguments(1, 2, 16, 32, 0, style="photoreal"),
+    lambda: SyntheticSequence(0, 2, 16, 32, 0, style="photoreal"),
+    lambda: scene_lib.make_drive(np.random.default_rng(0), 2, False, style="photoreal"),
+])
+def test_unknown_style_is_rejected(make):
+    with pytest.raises(ValueError, match="style must be one of kitti, classic, got 'photoreal'"):
+        make()

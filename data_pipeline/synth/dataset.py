@@ -12,6 +12,8 @@ so sequences are independent of how many others are generated) and the layout of
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow_noc/%010d.png    valid where not occluded and in view
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow/%010d.flo        .flo, i -> i+1
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/occlusion/%010d.png   uint8, 255 = pixel of frame i hidden in i + 1
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/obj_map/%010d.png     uint8, every frame: 0 = not a car,
+                                                                     k = car instance (index among cars % 255) + 1
 
 Nothing written depends on the time or the machine: the same arguments give the same bytes.
 """
@@ -41,8 +43,11 @@ def _check_positive_int(value, name, minimum=1):
     return int(value)
 
 
-def check_arguments(sequences, frames, height, width, seed, frame_rate=scene_lib.KITTI_FRAME_RATE):
+def check_arguments(sequences, frames, height, width, seed, frame_rate=scene_lib.KITTI_FRAME_RATE,
+                    style=scene_lib.STYLES[0]):
     """Validates the generator's arguments; raises ValueError naming the bad one and what is expected."""
+    if style not in scene_lib.STYLES:
+        raise ValueError(f"style must be one of {', '.join(scene_lib.STYLES)}, got {style!r}")
     if isinstance(frame_rate, bool) or not isinstance(frame_rate, (int, float, np.integer, np.floating)) or not (
             np.isfinite(frame_rate) and frame_rate > 0):
         raise ValueError(f"frame_rate must be a finite number of frames per second > 0, got {frame_rate!r}")
@@ -66,7 +71,8 @@ class SyntheticSequence:
         street_poses: float64 [M, 4, 4] camera-to-world poses in the street frame.
     """
 
-    def __init__(self, index, frames, height, width, seed, moving_cars=False, frame_rate=scene_lib.KITTI_FRAME_RATE):
+    def __init__(self, index, frames, height, width, seed, moving_cars=False, frame_rate=scene_lib.KITTI_FRAME_RATE,
+                 style=scene_lib.STYLES[0]):
         """Builds the trajectory and the scene of sequence `index` of `seed`.
 
         Args:
@@ -76,19 +82,20 @@ class SyntheticSequence:
             width: image width (pixels).
             seed: non-negative integer.
             moving_cars: add independently moving cars.
-            frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame.
+            frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame
+                ("classic"), or up to 15 / frame_rate m ("kitti").
+            style: scene style, one of `scene.STYLES` (see the scene module).
 
         Raises:
             ValueError: an argument is out of range.
         """
-        check_arguments(1, frames, height, width, seed, frame_rate)
+        check_arguments(1, frames, height, width, seed, frame_rate, style)
         _check_positive_int(index, "index", 0)
-        self.index, self.frames, self.height, self.width = index, frames, height, width
+        self.index, self.frames, self.height, self.width, self.style = index, frames, height, width, style
         rng = np.random.default_rng([seed, index])
         self.P_rect_02 = scene_lib.kitti_intrinsics(height, width)
         self.K = self.P_rect_02[:, :3].copy()
-        self.street_poses = scene_lib.camera_trajectory(rng, frames, frame_rate)
-        self.scene = scene_lib.make_scene(rng, self.street_poses, moving_cars, frame_rate)
+        self.street_poses, self.scene = scene_lib.make_drive(rng, frames, moving_cars, frame_rate, style)
         self.poses = np.linalg.inv(self.street_poses[0]) @ self.street_poses
         self._grid = render.RayBundle(render.pixel_grid(height, width), self.K, height, width)
 
@@ -100,12 +107,14 @@ class SyntheticSequence:
 
         Returns:
             dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (metres, camera z), `prim` int32 [H, W]
-            (which surface each pixel sees), and for i < M - 1: `flow` float32 [H, W, 2], `occluded` bool
-            [H, W] (hidden in frame i + 1), `in_view` bool [H, W] (lands inside frame i + 1).
+            (which surface each pixel sees), `obj_map` uint8 [H, W] (car instances, `render.object_map`), and
+            for i < M - 1: `flow` float32 [H, W, 2], `occluded` bool [H, W] (hidden in frame i + 1), `in_view`
+            bool [H, W] (lands inside frame i + 1).
         """
         if not 0 <= i < self.frames:
             raise ValueError(f"frame index must be in [0, {self.frames}), got {i}")
         out = render.render_frame(self.scene, i, self.street_poses[i], self._grid)
+        out["obj_map"] = render.object_map(self.scene, out["prim"])
         if i + 1 < self.frames:
             out["flow"], out["occluded"], out["in_view"] = render.flow_and_occlusion(
                 self.scene, i, self.street_poses[i], self.street_poses[i + 1], out, self._grid)
@@ -155,6 +164,9 @@ def _write_frame(dirs, i, out):
     if not cv2.imwrite(image_path, out["rgb"][..., ::-1]):  # OpenCV writes BGR
         raise OSError(f"could not write {image_path}")
     formats.write_depth_png(os.path.join(dirs["proj_depth/groundtruth/image_02"], name + ".png"), out["depth"])
+    obj_map_path = os.path.join(dirs["obj_map"], name + ".png")
+    if not cv2.imwrite(obj_map_path, out["obj_map"]):
+        raise OSError(f"could not write {obj_map_path}")
     if "flow" not in out:
         return
     flow = out["flow"]
@@ -178,7 +190,8 @@ def write_sequence(sequence, date_dir):
     """
     drive_dir = os.path.join(date_dir, drive_name(sequence.index))
     dirs = {name: os.path.join(drive_dir, *name.split("/")) for name in
-            ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc", "flow", "occlusion")}
+            ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc", "flow", "occlusion",
+             "obj_map")}
     for path in dirs.values():
         os.makedirs(path, exist_ok=True)
     formats.write_poses_file(os.path.join(drive_dir, "poses.txt"), sequence.poses)
@@ -194,9 +207,9 @@ def write_sequence(sequence, date_dir):
     return drive_dir
 
 
-def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, date_dir):
+def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, style, date_dir):
     """Renders and writes drive `index` (a top-level function, so worker processes can run it)."""
-    sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars, frame_rate)
+    sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars, frame_rate, style)
     if index == 0:
         with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w", encoding="utf-8") as f:
             f.write(_calib_text(sequence.P_rect_02, height, width))
@@ -204,7 +217,7 @@ def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, d
 
 
 def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False, workers=1,
-             frame_rate=scene_lib.KITTI_FRAME_RATE):
+             frame_rate=scene_lib.KITTI_FRAME_RATE, style=scene_lib.STYLES[0]):
     """Renders `sequences` drives of `frames` frames into `out_dir` in the KITTI raw layout.
 
     Args:
@@ -217,7 +230,10 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False,
         moving_cars: add independently moving cars.
         workers: processes rendering drives in parallel (drives are independent, so the bytes do not
             depend on it); 1 renders in this process.
-        frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame.
+        frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame
+            ("classic"), or up to 15 / frame_rate m ("kitti").
+        style: scene style, one of `scene.STYLES`: "kitti" (curving streets, varied speeds, strong textures)
+            or "classic" (a straight street at a steady speed, weak textures).
 
     Returns:
         list of the N drive directories.
@@ -225,11 +241,12 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False,
     Raises:
         ValueError: an argument is out of range.
     """
-    check_arguments(sequences, frames, height, width, seed, frame_rate)
+    check_arguments(sequences, frames, height, width, seed, frame_rate, style)
     _check_positive_int(workers, "workers")
     date_dir = os.path.join(out_dir, DATE)
     os.makedirs(date_dir, exist_ok=True)
-    jobs = [(index, frames, height, width, seed, moving_cars, frame_rate, date_dir) for index in range(sequences)]
+    jobs = [(index, frames, height, width, seed, moving_cars, frame_rate, style, date_dir)
+            for index in range(sequences)]
     workers = min(workers, sequences)
     if workers == 1:
         return [_render_drive(*job) for job in jobs]

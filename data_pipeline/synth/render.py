@@ -3,20 +3,24 @@
 This module owns HOW a synthetic frame is drawn and how its ground truth follows from the geometry:
 
 * `cast_rays`: for a batch of pixel rays, the nearest hit among the far background plane, the ground plane
-  and the axis-aligned boxes (slab test). Boxes are culled per ray by projecting their corners into the
-  camera and keeping only the rays in the screen tiles of that bounding rectangle, so the cost grows with the
-  image area the boxes cover, not with the number of boxes times pixels.
-* `shade`: colour from world-space textures (mip-mapped, trilinear, so far surfaces do not alias) with a
-  fixed sun, so a surface point keeps its colour from frame to frame (brightness constancy holds exactly up
+  and the boxes (slab test in each box's own frame; a box may be turned about the vertical axis). Boxes are
+  culled per ray by projecting their corners into the camera and keeping only the rays in the screen tiles of
+  that bounding rectangle, so the cost grows with the image area the boxes cover, not with the number of
+  boxes times pixels.
+* `shade`: colour from textures in each surface's own coordinates (a box's frame, the street's arclength and
+  lateral offset; mip-mapped, trilinear, so far surfaces do not alias), a fixed sun and static ground
+  shadows, so a surface point keeps its colour from frame to frame (brightness constancy holds exactly up
   to texture filtering).
-* `render_frame`: image, depth and world hit points of one frame.
+* `render_frame`: image, depth and world hit points of one frame; `object_map`: its car instances.
 * `flow_and_occlusion`: forward flow frame i -> i+1 from the exact hit points, the poses and the boxes'
-  motion; occlusion by z-buffer consistency, exact: each point of frame i is moved to frame i+1 and a ray is
-  cast through its projection there; it is occluded when that ray hits something nearer than the point.
+  rigid motion; occlusion by z-buffer consistency, exact: each point of frame i is moved to frame i+1 and a
+  ray is cast through its projection there; it is occluded when that ray hits something nearer than the point.
 
 Ray parameterisation: the ray of pixel (x, y) is `o + s * R K^-1 (x, y, 1)`, so `s` is the depth (camera z)
 of the hit. Pixel centres are at integer coordinates, (0, 0) the top-left one.
 """
+import dataclasses
+
 import cv2
 import numpy as np
 
@@ -32,13 +36,47 @@ _NEAR = 0.05  # metres: box corners nearer than this make the box's screen recta
 _OCCLUSION_RTOL = 1e-4
 _REMAP_COLS = 1024  # cv2.remap wants maps below 32767 on each side: lookups are laid out in rows of this width
 
-# Direction towards the sun (y is down, so -y is up): light from above, a little from the right and behind.
-_SUN = np.array([0.35, -1.0, -0.25]) / np.linalg.norm([0.35, -1.0, -0.25])
 _GROUND_TINT = {"road": np.array([0.95, 0.95, 1.0]), "sidewalk": np.array([1.0, 0.92, 0.82])}
-_SUN32 = _SUN.astype(np.float32)
+_SUN32 = scene_lib.SUN.astype(np.float32)
 _SKY_TINT = np.array([0.72, 0.82, 1.0])
 # Band of car windows below the roof (metres), darkened on the side faces.
 _CAR_WINDOW_BAND = (0.1, 0.6)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Look:
+    """Shading constants of a scene style.
+
+    Attributes:
+        ambient, diffuse: light = ambient + diffuse * max(cos(normal, sun), 0) (the sky is not lit).
+        window: light factor of car windows.
+        tyre: light factor of the wheels on cars' sides (None: no wheels).
+        sill: light factor of the lowest `_SILL_M` of cars' sides and ends (None: not darkened).
+        taps: texture samples along a footprint's major axis where it is over `_ANISOTROPY` times its minor
+            axis (1: one isotropic sample, blurred to the major axis).
+        pillars: car windows are panes between pillars (False: a band all round).
+    """
+
+    ambient: float
+    diffuse: float
+    window: float
+    tyre: float = None
+    sill: float = None
+    taps: int = 1
+    pillars: bool = False
+
+
+# The kitti look keeps the darkest product of texture, tint and light near 0.04 and the brightest below 0.9.
+_LOOKS = {"classic": _Look(ambient=0.5, diffuse=0.5, window=0.25),
+          "kitti": _Look(ambient=0.6, diffuse=0.4, window=0.5, tyre=0.45, sill=0.7, taps=3, pillars=True)}
+_ANISOTROPY = 1.5
+# Wheels of a car centred on its frame's origin: centres this far ahead and behind, radius (metres).
+_WHEEL_Z, _WHEEL_RADIUS = 1.35, 0.33
+_SILL_M = 0.25
+# Car glass (kitti look): panes along the sides between |z| of these (metres, a B pillar in the middle) and
+# a windscreen and rear window narrower than the car by a pillar on each side.
+_SIDE_GLASS_Z = (0.07, 1.55)
+_END_GLASS_X = 0.75
 
 
 def pixel_grid(height, width):
@@ -116,7 +154,7 @@ class RayBundle:
         return indices, ids, offsets
 
 
-def _screen_rects(box_min, box_max, K, pose, height, width):
+def _screen_rects(corners, K, pose, height, width):
     """Where each box can appear: pixel rectangles, nearest camera depths and whether it can be seen at all.
 
     Each box is clipped to the half-space z >= _NEAR in front of the camera (its corners there and the points
@@ -125,14 +163,12 @@ def _screen_rects(box_min, box_max, K, pose, height, width):
     _NEAR are not searched for: inside the field of view they would need a box within 5 cm of the camera.
 
     Args:
-        box_min, box_max: [B, 3] world corners.
+        corners: [B, 8, 3] world corners (`scene.box_corners`).
         K: [3, 3]; pose: [4, 4] camera-to-world; height, width: image size.
 
     Returns:
         rects [B, 4] (x0, x1, y0, y1), nearest [B], seen [B] bool.
     """
-    corners = np.stack([np.stack([box_max[:, 0] if i & 1 else box_min[:, 0], box_max[:, 1] if i & 2 else box_min[:, 1],
-                                  box_max[:, 2] if i & 4 else box_min[:, 2]], axis=-1) for i in range(8)], axis=1)
     cam = (corners - pose[:3, 3]) @ pose[:3, :3]  # [B, 8, 3]
     front = cam[..., 2] >= _NEAR
     a, b = cam[:, _BOX_EDGES[:, 0]], cam[:, _BOX_EDGES[:, 1]]  # [B, 12, 3]
@@ -155,6 +191,11 @@ def _screen_rects(box_min, box_max, K, pose, height, width):
     return np.stack([x0, x1, y0, y1], axis=1), nearest, seen
 
 
+def _safe_inverse(values):
+    """1 / values, with |values| < 1e-12 replaced by 1e-12 (a ray parallel to a slab never enters it)."""
+    return np.float32(1.0) / np.where(np.abs(values) < 1e-12, np.float32(1e-12), values)
+
+
 def cast_rays(scene, frame, pose, bundle):
     """Nearest hit of each ray of `bundle` in the scene at time `frame`.
 
@@ -167,7 +208,8 @@ def cast_rays(scene, frame, pose, bundle):
     Returns:
         depth: float32 [N] camera z of the hit (the ray parameter).
         prim: intp [N] primitive id (PRIM_BACKGROUND, PRIM_GROUND, PRIM_FIRST_BOX + box index).
-        axis: intp [N] axis (0, 1, 2) of the hit surface's normal; 1 for the ground, 2 for the background.
+        axis: intp [N] axis (0, 1, 2) of the hit surface's normal in its box's frame; 1 for the ground, 2 for
+            the background.
         dirs: float32 [N, 3] world ray directions (camera z = 1).
     """
     origin = pose[:3, 3]
@@ -188,19 +230,36 @@ def cast_rays(scene, frame, pose, bundle):
 
     # Slab test against the boxes, front to back, each on the rays of its unoccluded screen tiles only.
     # One contiguous array per axis: reductions over a length-3 axis are slow in numpy.
-    inv = [np.float32(1.0) / np.where(np.abs(d) < 1e-12, np.float32(1e-12), d) for d in dirs.T]
-    box_min, box_max = scene.boxes_at(frame)
-    rects, nearest, seen = _screen_rects(box_min, box_max, bundle.K, pose, bundle.height, bundle.width)
+    axes = [np.ascontiguousarray(d) for d in dirs.T]
+    inv = [_safe_inverse(d) for d in axes]
+    yaw, box_origin = scene.box_poses(frame)
+    box_min, box_max = scene.box_min + box_origin, scene.box_max + box_origin  # world corners where yaw is 0
+    corners = scene_lib.box_corners(scene.box_min, scene.box_max, yaw, box_origin)
+    rects, nearest, seen = _screen_rects(corners, bundle.K, pose, bundle.height, bundle.width)
+    cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
     for b in sorted(np.flatnonzero(seen), key=lambda k: nearest[k]):
         idx, ids, offsets = bundle.candidates(rects[b], nearest[b], far)
         if idx.size == 0:
             continue
         # Box corners relative to the camera in float64 first, so float32 only ever holds small numbers.
-        lo = (box_min[b] - origin).astype(np.float32)
-        hi = (box_max[b] - origin).astype(np.float32)
+        if yaw[b] == 0.0:
+            lo = (box_min[b] - origin).astype(np.float32)
+            hi = (box_max[b] - origin).astype(np.float32)
+            inv_b = [inv[k][idx] for k in range(3)]
+        else:
+            # In the box's frame: the camera relative to its origin and the rays, turned by -yaw.
+            c, s = cos_yaw[b], sin_yaw[b]
+            rx, ry, rz = origin - box_origin[b]
+            camera = np.array([c * rx - s * rz, ry, s * rx + c * rz])
+            lo = (scene.box_min[b] - camera).astype(np.float32)
+            hi = (scene.box_max[b] - camera).astype(np.float32)
+            c, s = np.float32(c), np.float32(s)
+            dx, dz = axes[0][idx], axes[2][idx]
+            turned = _safe_inverse(np.concatenate([c * dx - s * dz, s * dx + c * dz]))
+            inv_b = [turned[:idx.size], inv[1][idx], turned[idx.size:]]
         entries, t_far = [], None
         for k in range(3):
-            inv_k = inv[k][idx]
+            inv_k = inv_b[k]
             a, c = lo[k] * inv_k, hi[k] * inv_k
             entries.append(np.minimum(a, c))
             exit_k = np.maximum(a, c)
@@ -247,11 +306,22 @@ def _sample_mipmapped(texture, u_m, v_m, footprint_m, texel_m):
     Returns:
         [n] float32 intensities.
     """
-    n = len(u_m)
+    if len(u_m) == 0:
+        return np.zeros(0, np.float32)
+    return _sample_levels(texture, u_m, v_m, *_mip_levels(texture, footprint_m, texel_m), texel_m)
+
+
+def _mip_levels(texture, footprint_m, texel_m):
+    """The two mip levels to blend for a footprint, and the weight of the coarser: (int32 [n], float32 [n])."""
     lod = np.clip(np.log2(np.maximum(footprint_m, np.float32(1e-9)) / np.float32(texel_m)), np.float32(0.0),
                   np.float32(texture.levels - 1))
     base = np.minimum(lod.astype(np.int32), texture.levels - 2)
-    frac = lod - base.astype(np.float32)
+    return base, lod - base.astype(np.float32)
+
+
+def _sample_levels(texture, u_m, v_m, base, frac, texel_m):
+    """Blend of bilinear lookups at levels `base` and `base + 1` with weights 1 - frac and frac. float32 [n]."""
+    n = len(u_m)
     rows = -(-n // _REMAP_COLS)
     out = np.zeros(n, np.float32)
     # Per-level tables, float32 so that no per-pixel operation is promoted to float64.
@@ -259,13 +329,39 @@ def _sample_mipmapped(texture, u_m, v_m, footprint_m, texel_m):
     size = texture.size.astype(np.float32)
     left = texture.left.astype(np.float32)
     for level, weight in ((base, 1.0 - frac), (base + 1, frac)):
-        level_size = size[level]
+        level_size, scale = size[level], inv_scale[level]
         # Texel centres are at k + 0.5; wrapping first keeps coordinates small (cv2.remap is fixed point).
-        col = _wrap(u_m * inv_scale[level] - np.float32(0.5), level_size) + left[level]
-        row = _wrap(v_m * inv_scale[level] - np.float32(0.5), level_size) + np.float32(1.0)
+        col = _wrap(u_m * scale - np.float32(0.5), level_size) + left[level]
+        row = _wrap(v_m * scale - np.float32(0.5), level_size) + np.float32(1.0)
         values = cv2.remap(texture.atlas, _remap_layout(col, rows), _remap_layout(row, rows), cv2.INTER_LINEAR)
         out += weight * values.ravel()[:n]
     return out
+
+
+def _sample_anisotropic(texture, u_m, v_m, minor_m, major_m, du, dv, texel_m, taps):
+    """Anisotropic lookup: `taps` trilinear samples spread along the footprint's major axis, averaged.
+
+    A pixel seen at a grazing angle covers an ellipse `major_m` long (along the ray's projection on the
+    surface) and `minor_m` wide; one isotropic sample blurred to `major_m` would also blur across it.
+
+    Args:
+        texture: scene.MipTexture; u_m, v_m: [n] metres (as `_sample_mipmapped`).
+        minor_m, major_m: [n] axes of the pixel's footprint, metres.
+        du, dv: [n] unit direction of the major axis in (u, v).
+        texel_m: metres per texel at level 0.
+        taps: samples per pixel.
+
+    Returns:
+        [n] float32 intensities.
+    """
+    if len(u_m) == 0:
+        return np.zeros(0, np.float32)
+    spread = (np.arange(taps, dtype=np.float32) + np.float32(0.5)) / np.float32(taps) - np.float32(0.5)
+    along = spread[:, None] * major_m[None, :]  # [taps, n]
+    base, frac = _mip_levels(texture, np.maximum(minor_m, major_m / np.float32(taps)), texel_m)
+    values = _sample_levels(texture, (u_m + along * du).ravel(), (v_m + along * dv).ravel(), np.tile(base, taps),
+                            np.tile(frac, taps), texel_m)
+    return values.reshape(taps, -1).mean(axis=0)
 
 
 # Materials, in the order of the per-pixel material index used by `shade`.
@@ -275,8 +371,25 @@ _BACKGROUND, _ROAD, _SIDEWALK, _FACADE, _CAR = range(len(_MATERIALS))
 _TEXEL_M = {name: scene_lib.TEXEL_M * (64 if name == "background" else 1) for name in _MATERIALS}
 
 
+def _sample_shadow(shadow, d, s):
+    """Bilinear lookup of a scene.ShadowMap at street coordinates (d, s) [n]: sunlit fraction, float32 [n]."""
+    rows, cols = shadow.coverage.shape
+    col = (d - np.float32(shadow.d0)) / np.float32(shadow.texel)
+    row = (s - np.float32(shadow.s0)) / np.float32(shadow.texel)
+    c0, r0 = np.floor(col), np.floor(row)
+    fc, fr = col - c0, row - r0
+    c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
+    covered = np.zeros(len(d), np.float32)
+    for dr, dc, weight in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+        r, c = r0 + dr, c0 + dc
+        inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+        texel = shadow.coverage[np.where(inside, r, 0), np.where(inside, c, 0)]
+        covered += np.where(inside, weight * texel.astype(np.float32), np.float32(0.0))
+    return np.float32(1.0) - covered / np.float32(255.0)
+
+
 def shade(scene, frame, K, origin, depth, prim, axis, dirs):
-    """Colours of ray hits: world-space texture, per-object tint and a fixed sun.
+    """Colours of ray hits: texture in each surface's own coordinates, per-object tint and a fixed sun.
 
     Works on one contiguous array per coordinate and sorts pixels by material once, so each texture is
     sampled on a contiguous run (fancy indexing of [N, 3] arrays is what makes numpy shading slow).
@@ -291,10 +404,12 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
     Returns:
         [N, 3] float32 RGB in [0, 1].
     """
+    look = _LOOKS[scene.style]
     boxes = len(scene.box_kind)
+    yaw, box_origin = scene.box_poses(frame)
     # Per-primitive tables (background, ground, boxes...), gathered per pixel with `prim`.
-    velocity = np.zeros((boxes + PRIM_FIRST_BOX, 3), np.float32)
-    velocity[PRIM_FIRST_BOX:] = frame * scene.box_velocity
+    centre = np.zeros((boxes + PRIM_FIRST_BOX, 3), np.float32)
+    centre[PRIM_FIRST_BOX:] = box_origin
     tex_offset = np.zeros((boxes + PRIM_FIRST_BOX, 2), np.float32)
     tex_offset[PRIM_FIRST_BOX:] = scene.box_tex_offset
     tex_offset[PRIM_GROUND, 0] = 1.0 - scene_lib.CURB_LEFT  # the street fits one texture period
@@ -307,8 +422,24 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
     tint = tint.astype(np.float32)
 
     d = [np.ascontiguousarray(c) for c in dirs.T]
-    # Hit points; boxes are moved back to frame 0 so that their texture moves with them.
-    local = [np.float32(origin[k]) + depth * d[k] - np.take(velocity[:, k], prim) for k in range(3)]
+    # Hit points in their box's frame at frame 0, so that texture moves with the box.
+    local = [np.float32(origin[k]) + depth * d[k] - np.take(centre[:, k], prim) for k in range(3)]
+    sun = None
+    if np.any(yaw != 0.0):
+        cos_yaw = np.ones(boxes + PRIM_FIRST_BOX, np.float32)
+        sin_yaw = np.zeros(boxes + PRIM_FIRST_BOX, np.float32)
+        cos_yaw[PRIM_FIRST_BOX:], sin_yaw[PRIM_FIRST_BOX:] = np.cos(yaw), np.sin(yaw)
+        c, s = np.take(cos_yaw, prim), np.take(sin_yaw, prim)
+        local = [c * local[0] - s * local[2], local[1], s * local[0] + c * local[2]]
+        d = [c * d[0] - s * d[2], d[1], s * d[0] + c * d[2]]
+        # The sun in each primitive's frame, flattened for one gather per pixel with (prim, axis).
+        sun = np.stack([cos_yaw * _SUN32[0] - sin_yaw * _SUN32[2], np.full_like(cos_yaw, _SUN32[1]),
+                        sin_yaw * _SUN32[0] + cos_yaw * _SUN32[2]], axis=1).ravel()
+    ground = np.flatnonzero(prim == PRIM_GROUND)
+    heading = None
+    if scene.path is not None:
+        # The ground's coordinates are the street's: lateral offset for x, arclength for z.
+        local[0][ground], local[2][ground], heading = scene.street_coordinates(local[0][ground], local[2][ground])
     is_x, is_y = axis == 0, axis == 1
     along_normal = np.where(is_x, d[0], np.where(is_y, d[1], d[2]))
     # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and roofs.
@@ -326,20 +457,75 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
     order = np.argsort(material, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(material, minlength=len(_MATERIALS)))])
     value = np.empty(len(depth), np.float32)
+    if look.taps > 1:
+        minor = depth * np.sqrt(norm2) / focal
+        oblique = footprint > np.float32(_ANISOTROPY) * minor
+        # The major axis is the ray's projection on the face, in the face's (u, v) axes.
+        du = np.where(is_x, d[2], d[0])
+        dv = np.where(is_y, d[2], d[1])
+        if heading is not None:
+            # On the ground (u, v) = (lateral, arclength): world axes turned by the street's heading.
+            c, s = np.cos(heading), np.sin(heading)
+            gx, gz = du[ground], dv[ground]
+            du[ground], dv[ground] = c * gx - s * gz, s * gx + c * gz
+        length = np.maximum(np.sqrt(du * du + dv * dv), np.float32(1e-12))
+        du, dv = du / length, dv / length
     for m, name in enumerate(_MATERIALS):
         run = order[bounds[m]:bounds[m + 1]]
-        if run.size:
-            value[run] = _sample_mipmapped(scene.textures[name], u[run], v[run], footprint[run], _TEXEL_M[name])
+        if not run.size:
+            continue
+        texture = scene.textures[name]
+        if look.taps == 1:
+            value[run] = _sample_mipmapped(texture, u[run], v[run], footprint[run], _TEXEL_M[name])
+            continue
+        wide, narrow = run[oblique[run]], run[~oblique[run]]
+        value[narrow] = _sample_mipmapped(texture, u[narrow], v[narrow], footprint[narrow], _TEXEL_M[name])
+        value[wide] = _sample_anisotropic(texture, u[wide], v[wide], minor[wide], footprint[wide], du[wide], dv[wide],
+                                          _TEXEL_M[name], look.taps)
 
     below_roof = local[1] - np.take(roof_y, prim)
     window = ((material == _CAR) & ~is_y & (below_roof > _CAR_WINDOW_BAND[0])
               & (below_roof < _CAR_WINDOW_BAND[1]))
+    if look.pillars:
+        along_side = np.abs(local[2])
+        window &= np.where(is_x, (along_side > _SIDE_GLASS_Z[0]) & (along_side < _SIDE_GLASS_Z[1]),
+                           np.abs(local[0]) < _END_GLASS_X)
     # Lambert with a fixed sun; the outward normal is -sign(d_n) along `axis`. The sky is not lit.
-    light = np.float32(0.5) + np.float32(0.5) * np.maximum(-np.sign(along_normal) * np.take(_SUN32, axis), 0.0)
+    facing = np.take(_SUN32, axis) if sun is None else np.take(sun, prim * 3 + axis)
+    sunlit = np.maximum(-np.sign(along_normal) * facing, 0.0)
+    if scene.shadow is not None:
+        sunlit[ground] *= _sample_shadow(scene.shadow, local[0][ground], local[2][ground])
+    light = np.float32(look.ambient) + np.float32(look.diffuse) * sunlit
     light = np.where(prim == PRIM_BACKGROUND, np.float32(1.0), light)
-    light = np.where(window, np.float32(0.25) * light, light)
+    light = np.where(window, np.float32(look.window) * light, light)
+    car_height = np.float32(scene_lib.CAR_SIZE_HL[0])
+    if look.sill is not None:
+        sill = (material == _CAR) & ~is_y & (below_roof > car_height - np.float32(_SILL_M))
+        light = np.where(sill, np.float32(look.sill) * light, light)
+    if look.tyre is not None:
+        # Wheels on the cars' sides: discs at both axles (the car's frame is centred on it).
+        wheel_y = below_roof - (car_height - np.float32(_WHEEL_RADIUS))
+        wheel_z = np.abs(local[2]) - np.float32(_WHEEL_Z)
+        tyre = (material == _CAR) & is_x & (wheel_y * wheel_y + wheel_z * wheel_z < np.float32(_WHEEL_RADIUS**2))
+        light = np.where(tyre, np.float32(look.tyre) * light, light)
     tint_index = np.where(sidewalk, len(tint) - 1, prim)
     return np.clip((value * light)[:, None] * np.take(tint, tint_index, axis=0), 0.0, 1.0)
+
+
+def object_map(scene, prim):
+    """Car instances as KITTI flow 2015's obj_map: 0 off cars, k = (index among the cars % 255) + 1 on them.
+
+    Args:
+        scene: scene.Scene.
+        prim: int [...] primitive ids (`render_frame`'s `prim`).
+
+    Returns:
+        uint8 [...] of `prim`'s shape.
+    """
+    is_car = scene.box_kind == scene_lib.KIND_CAR
+    ids = np.zeros(len(is_car) + PRIM_FIRST_BOX, np.uint8)
+    ids[PRIM_FIRST_BOX:][is_car] = np.arange(is_car.sum()) % 255 + 1
+    return np.take(ids, prim)
 
 
 def render_frame(scene, frame, pose, grid):
@@ -368,6 +554,37 @@ def render_frame(scene, frame, pose, grid):
     }
 
 
+def _move_tracked(scene, frame, camera, camera_next, prim, offset, moved):
+    """Points on boxes that drive along the street, relative to the next camera: their boxes turn and move.
+
+    A point p of tracked box b goes to `R(yaw') R(yaw)^T (p - o) + o'` (pose (yaw, o) at `frame`, (yaw', o') at
+    `frame + 1`); relative to the cameras, `offset' = A offset + (A (camera - o) + o' - camera')`, the bracket
+    in float64.
+
+    Args:
+        scene: scene.Scene with `tracks`.
+        frame: frame index i; camera, camera_next: [3] camera centres at i and i + 1.
+        prim: [N] primitive ids; offset: float32 [N, 3] hit points relative to camera i (world axes).
+        moved: float32 [N, 3] the points relative to camera i + 1 for static geometry (updated in place).
+
+    Returns:
+        `moved`, with the tracked boxes' points replaced.
+    """
+    tracks = scene.tracks
+    yaw, origin = tracks.poses(scene.path, frame)
+    yaw_next, origin_next = tracks.poses(scene.path, frame + 1)
+    turn = scene_lib.rotation_yaw(yaw_next - yaw)  # [T, 3, 3]
+    bias = np.einsum("tij,tj->ti", turn, camera - origin) + origin_next - camera_next
+    slot = np.full(len(scene.box_kind) + PRIM_FIRST_BOX, -1)
+    slot[PRIM_FIRST_BOX + tracks.box] = np.arange(len(tracks.box))
+    on_track = np.flatnonzero(np.take(slot, prim) >= 0)
+    which = slot[prim[on_track]]
+    points = offset[on_track]
+    moved[on_track] = (np.einsum("nij,nj->ni", turn[which].astype(np.float32), points)
+                       + bias[which].astype(np.float32))
+    return moved
+
+
 def flow_and_occlusion(scene, frame, pose, pose_next, rendered, grid):
     """Exact forward flow frame -> frame + 1 and its occlusion mask.
 
@@ -392,6 +609,8 @@ def flow_and_occlusion(scene, frame, pose, pose_next, rendered, grid):
     shift[PRIM_FIRST_BOX:] = scene.box_velocity
     shift -= pose_next[:3, 3] - pose[:3, 3]
     moved = rendered["offset"] + np.take(shift.astype(np.float32), prim, axis=0)
+    if scene.tracks is not None:
+        moved = _move_tracked(scene, frame, pose[:3, 3], pose_next[:3, 3], prim, rendered["offset"], moved)
     cam = moved @ pose_next[:3, :3].astype(np.float32)
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
