@@ -199,6 +199,17 @@ def test_missing_eval_data_dir_fails_before_anything_is_written(tmp_path):
     assert not run_dir.exists()
 
 
+def test_progress_message_stands_on_its_own_line_over_the_bar():
+    stream = io.StringIO()
+    bar = reporting.ProgressBar(total=10, stream=stream, width=10)
+    bar.update(3, {"loss": 0.5, "|t|": 2e-3})
+    drawn = stream.getvalue()
+    assert drawn.endswith("loss 0.5 |t| 0.002")
+    bar.message("step 3: short")
+    # The text covers the whole bar (no bar characters left behind it) and ends its line.
+    assert stream.getvalue()[len(drawn):] == "\r" + "step 3: short".ljust(len(drawn) - 1) + "\n"
+
+
 # ----------------------------------------------------------------------------------- learning curves
 
 

@@ -29,8 +29,8 @@ from dfpnet_tf.losses import _as_rank4  # pylint: disable=protected-access
 KEYS = ("trans_mag", "pose_asym", "static_share", "disp_spread")
 # Short names of the progress line.
 SHORT_NAMES = {"trans_mag": "|t|", "pose_asym": "asym", "static_share": "static", "disp_spread": "spread"}
-# A pose difference below this (a thousandth of the smallest translation the pose head learns on the
-# synthetic drives) carries no order information; it keeps the asymmetry of two zero poses at 0.
+# A pose difference below this (1/2500 of the 2.5e-3 per frame the demo learns) carries no order
+# information; it keeps the asymmetry of two zero poses at 0.
 ASYMMETRY_EPSILON = 1e-6
 # Denominators of the per-example means: an example without valid pixels or with a zero map gives 0.
 _MIN_MASS = 1e-6
