@@ -39,6 +39,7 @@ flags.DEFINE_integer("width", 320, "Training and evaluation width (a multiple of
 flags.DEFINE_multi_string("extra", [], "Flags added to every row's training, e.g. --extra=--train=max_minutes=20.")
 flags.DEFINE_integer("jobs", 1, "Runs trained at the same time.")
 flags.DEFINE_list("only", [], "Train only these rows (default: every row of the file).")
+flags.DEFINE_bool("table_only", False, "Train nothing: print the table of what results.jsonl already holds.")
 
 # (metric, baseline file, key in the table); lower is better for all of them.
 METRICS = (("abs_rel", "depth"), ("abs_rel_fg", "depth"), ("epe", "flow"), ("epe_fg", "flow"), ("ate_mean", "pose"))
@@ -187,7 +188,8 @@ def main(argv):
     baselines = score_baselines(FLAGS.out)
     done = read_results(results_path)
     todo = [(name, row_flags, int(seed)) for name, row_flags in rows for seed in FLAGS.seeds
-            if (not FLAGS.only or name in FLAGS.only) and "metrics" not in done.get((name, int(seed)), {})]
+            if (not FLAGS.only or name in FLAGS.only) and "metrics" not in done.get((name, int(seed)), {})
+            and not FLAGS.table_only]
     print(f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, "
           f"{len(rows) * len(FLAGS.seeds) - len(todo)} already scored)", flush=True)
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, FLAGS.jobs)) as pool:

@@ -74,3 +74,8 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     # A second call finds every (row, seed) scored and trains nothing.
     second = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0 and "0 runs to train" in second.stdout, second.stdout[-2000:]
+    # --table_only with a new row trains nothing and leaves the unscored row out of the table.
+    rows.write_text("plain |\nssim | --train=loss.ssim_weight=0.85\nmore | --train=loss.auto_mask=true\n")
+    third = subprocess.run(command + ["--table_only"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert third.returncode == 0 and "0 runs to train" in third.stdout, third.stdout[-2000:]
+    assert "| ssim | 0 |" in third.stdout and "| more |" not in third.stdout
