@@ -190,8 +190,9 @@ def main(argv):
     todo = [(name, row_flags, int(seed)) for name, row_flags in rows for seed in FLAGS.seeds
             if (not FLAGS.only or name in FLAGS.only) and "metrics" not in done.get((name, int(seed)), {})
             and not FLAGS.table_only]
-    print(f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, "
-          f"{len(rows) * len(FLAGS.seeds) - len(todo)} already scored)", flush=True)
+    scored = sum("metrics" in done.get((name, int(seed)), {}) for name, _ in rows for seed in FLAGS.seeds)
+    print(f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, {scored} already scored)",
+          flush=True)
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, FLAGS.jobs)) as pool:
         futures = [pool.submit(train_and_score, name, row_flags, seed, FLAGS.out) for name, row_flags, seed in todo]
         for future in concurrent.futures.as_completed(futures):
