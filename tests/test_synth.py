@@ -7,6 +7,7 @@ and for the classic style the digest of its output recorded before the kitti sty
 import dataclasses
 import filecmp
 import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -481,3 +482,37 @@ def test_kitti_shadows_only_darken_the_ground():
 def test_unknown_style_is_rejected(make):
     with pytest.raises(ValueError, match="style must be one of kitti, classic, got 'photoreal'"):
         make()
+
+
+@pytest.mark.slow
+def test_informative_probe_recovers_a_known_shift():
+    """benchmarks/bench_informative.py's optimisation finds a uniform shift of a kitti frame; its scores are exact
+    on their own ground truth."""
+    bench_dir = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+    # In a subprocess: the benchmark defines absl flags that other tools imported by the tests define too.
+    code = f"""if True:
+        import json, sys
+        sys.path.insert(0, {bench_dir!r})
+        import cv2, numpy as np
+        import bench_informative as bench
+        from data_pipeline.synth import SyntheticSequence
+        rgb = SyntheticSequence(0, 2, 96, 320, seed=2, style="kitti").frame(0)["rgb"]
+        # Frame t + 1 is frame t moved by (-3, +2) pixels, so the flow t -> t + 1 is (-3, +2) everywhere.
+        moved = cv2.warpAffine(rgb, np.float32([[1, 0, -3], [0, 1, 2]]), (320, 96), borderMode=cv2.BORDER_REFLECT)
+        flow, loss = bench.optimise_flow(rgb, moved, 150, 0.25, 8, 4)
+        truth = np.broadcast_to(np.float32([-3.0, 2.0]), flow.shape)
+        inside = np.zeros(flow.shape[:2], bool)
+        inside[8:-8, 8:-8] = True
+        varied = np.stack(np.meshgrid(np.arange(320.0), np.arange(96.0)), -1).astype(np.float32)
+        print(json.dumps(dict(shift=bench.flow_scores(flow, truth, inside), loss=loss,
+                              exact=bench.flow_scores(varied, varied, inside),
+                              opposite=bench.flow_scores(-varied, varied, inside))))
+    """
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    scores = json.loads(done.stdout.strip().splitlines()[-1])
+    assert scores["shift"]["zero_epe"] == pytest.approx(np.hypot(3.0, 2.0), rel=1e-6)
+    assert scores["shift"]["epe"] < 0.3
+    assert scores["exact"]["epe"] == 0.0 and scores["exact"]["correlation"] == pytest.approx(1.0)
+    assert scores["opposite"]["correlation"] == pytest.approx(-1.0)

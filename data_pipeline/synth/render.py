@@ -66,9 +66,12 @@ class _Look:
     pillars: bool = False
 
 
-# The kitti look keeps the darkest product of texture, tint and light near 0.04 and the brightest below 0.9.
+# With kitti textures in (0.12, 0.9) and tints of at least 0.4, the kitti look keeps every pixel off 0 and 1:
+# the darkest product (a tyre's lowest part on a dark car, facing away from the sun) is about 0.01, the
+# brightest 0.9.
 _LOOKS = {"classic": _Look(ambient=0.5, diffuse=0.5, window=0.25),
           "kitti": _Look(ambient=0.6, diffuse=0.4, window=0.5, tyre=0.45, sill=0.7, taps=3, pillars=True)}
+# Footprints less elongated than this are sampled once: extra taps would barely sharpen them.
 _ANISOTROPY = 1.5
 # Wheels of a car centred on its frame's origin: centres this far ahead and behind, radius (metres).
 _WHEEL_Z, _WHEEL_RADIUS = 1.35, 0.33
