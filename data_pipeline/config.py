@@ -45,6 +45,13 @@ class DataConfig:
       strict: raise on the first corrupt image instead of skipping it.
       validate: `"header"` checks each PNG's signature, IHDR and trailing IEND chunk (fast, catches
         truncation); `"decode"` also decodes every image with OpenCV during the scan (slow, thorough).
+      decode_check_files: with `validate="header"`, files of each dataset (frames and ground truth, evenly
+        spread over the scan) that are decoded up front, which finds pixel data corrupt behind sound
+        headers before training; 0 turns the check off. Not used with `strict` or `validate="decode"`.
+      max_bad_fraction: largest fraction of a dataset's files that may fail to decode (in the up-front
+        sample, or later while training) before the pipeline stops with an error naming examples; below
+        it, the pairs using such a file are skipped and the file is logged with its reason. A dataset none
+        of whose pairs decodes always stops.
       kitti_cameras: comma-separated KITTI raw cameras, `"02"` (left colour) and optionally `"03"`.
       skip_static: drop KITTI raw pairs whose camera moved less than `static_min_motion_m`.
       static_min_motion_m: ego-motion threshold between the two frames of a pair, metres.
@@ -79,6 +86,8 @@ class DataConfig:
     cache_path: str = ""
     strict: bool = False
     validate: str = "header"
+    decode_check_files: int = 64
+    max_bad_fraction: float = 0.25
     kitti_cameras: str = "02"
     skip_static: bool = True
     static_min_motion_m: float = 0.1
@@ -108,6 +117,13 @@ class DataConfig:
             raise ValueError(f"DataConfig.hue={self.hue!r}: expected a hue delta in [0, 0.5]")
         if self.validate not in _VALIDATE_MODES:
             raise ValueError(f"DataConfig.validate={self.validate!r}: expected one of {_VALIDATE_MODES}")
+        if isinstance(self.decode_check_files, bool) or not isinstance(self.decode_check_files, int) \
+                or self.decode_check_files < 0:
+            raise ValueError(f"DataConfig.decode_check_files={self.decode_check_files!r}: expected an integer >= 0 "
+                             "(files decoded up front per dataset; 0 turns the check off)")
+        if not 0.0 <= self.max_bad_fraction <= 1.0:
+            raise ValueError(f"DataConfig.max_bad_fraction={self.max_bad_fraction!r}: expected a fraction in [0, 1] "
+                             "of a dataset's files that may fail to decode")
         if self.cityscapes_stride < 1:
             raise ValueError(f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected >= 1")
         if not 0.0 <= self.cityscapes_crop_bottom < 1.0:

@@ -3,7 +3,13 @@
 These run inside `Dataset.map` with `num_parallel_calls=AUTOTUNE`, so they avoid `tf.numpy_function`
 (which holds the GIL and serialises the pipeline). The encodings match `dfpnet_tf.formats`, which the tests
 use as the independent oracle.
+
+`file_error` and `pair_errors` are the eager counterparts that say why a file or a pair fails to decode:
+the pipeline calls them on a sample before training and on every pair that fails while training.
 """
+import re
+from typing import List, Tuple
+
 import tensorflow as tf
 
 from data_pipeline import records
@@ -92,3 +98,57 @@ def read_flow(path: tf.Tensor, invalid_path: tf.Tensor, hw: tf.Tensor, encoding:
         raise ValueError(f"flow encoding {encoding!r}: expected {records.FLOW_KITTI_PNG!r} or {records.FLOW_FLO!r}")
     packed = _optional(path, hw, 3, decode)
     return packed[..., :2], packed[..., 2:]
+
+
+# An eager op error reads "{{function_node __wrapped__DecodePng_...}} Invalid PNG data [Op:DecodePng]"; the
+# reason is the middle.
+_OP_ERROR_NOISE = re.compile(r"\{\{function_node [^}]*\}\}|\[Op:[^\]]*\]( name: \S*)?")
+
+
+def error_text(error: Exception) -> str:
+    """The one-line gist of an exception: TF's node names and op tags stripped, the first line kept."""
+    text = error.message if isinstance(error, tf.errors.OpError) else str(error)
+    lines = _OP_ERROR_NOISE.sub("", text).strip().splitlines()
+    return lines[0].strip() if lines else type(error).__name__
+
+
+def file_error(path: str, image_hw: Tuple[int, int]) -> str:
+    """Why the pipeline cannot decode one file, or "" when it can.
+
+    Args:
+      path: a PNG (image or ground truth) or a Sintel .flo file.
+      image_hw: the size of the pair's frames, which a .flo file must match.
+
+    Returns:
+      "" for a sound file, else the reason, e.g. "cannot decode (Invalid PNG. Failed to initialize decoder.)".
+    """
+    if path.endswith(".flo"):
+        return records.check_flo(path, image_hw)
+    try:
+        tf.io.decode_png(tf.io.read_file(path))
+    except tf.errors.OpError as error:
+        return f"cannot decode ({error_text(error)})"
+    return ""
+
+
+def pair_errors(record: records.PairRecord) -> List[Tuple[str, str]]:
+    """Why a pair failed to load: [(path, reason)] for each of its files that fails, at least one entry.
+
+    A pair fails without any file failing on its own when a frame was replaced by one of another size
+    after the scan; the entry then names the frame and both sizes.
+    """
+    paths = record.files()
+    errors = []
+    for path in paths:
+        reason = file_error(path, record.image_hw)
+        if reason:
+            errors.append((path, reason))
+    if errors:
+        return errors
+    for path in paths:
+        if path.endswith(".png"):
+            height, width = (int(v) for v in tf.shape(tf.io.decode_png(tf.io.read_file(path)))[:2])
+            if (height, width) != tuple(record.image_hw):
+                return [(path, f"is {height}x{width} now, the scan found {record.image_hw[0]}x{record.image_hw[1]} "
+                               "(the file changed on disk since the scan)")]
+    return [(record.image_t, "the pair failed to load although each of its files decodes on its own")]

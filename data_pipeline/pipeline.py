@@ -9,6 +9,11 @@ A weighted mix interleaves sources with `choose_from_datasets`, the choice of el
 last cut to `epochs * pairs // batch` batches, so no batch straddles two stages. After `batch()` a
 stateless rotation by 0/90/180/270 degrees is applied to each whole batch, seeded by the batch index.
 
+A pair that fails to load (corrupt pixel data behind a sound PNG header, a file changed since the scan) is
+dropped, and its file is named in a warning; too many of them stop the pipeline with an error naming
+examples (`_BadPairs`, `DataConfig.max_bad_fraction`). Before any of that, `plan_stages` decodes a sample of
+each dataset's files, so a dataset whose every PNG is corrupt stops before training starts.
+
 Everything is a function of (seed, epoch, index) and the iterator state, so `tf.train.Checkpoint(iterator=
 iter(ds))` resumes exactly. With `cache=True` the decoded, resized pairs of a source are read once and kept
 (in memory, or in `cache_path`); the epoch's data then travels through the flat_map input, so an iterator
@@ -16,7 +21,7 @@ checkpoint holds a copy of the cached source: use it for datasets that fit in me
 """
 import dataclasses
 import os
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 import tensorflow as tf
@@ -72,8 +77,8 @@ def plan_stages(config: DataConfig) -> List[StagePlan]:
       [StagePlan]; a config without `stages` gives one endless stage of `config.dataset`.
 
     Raises:
-      ValueError: an unknown dataset name (listing the known ones), a dataset without a directory, or a
-        dataset with no usable pair.
+      ValueError: an unknown dataset name (listing the known ones), a dataset without a directory, a
+        dataset with no usable pair, or one with too many files that fail to decode (`_decode_sample`).
       FileNotFoundError: from the readers.
     """
     if config.stages:
@@ -89,11 +94,160 @@ def plan_stages(config: DataConfig) -> List[StagePlan]:
         for name, weight in mix:
             if name not in scans:
                 scans[name] = registry.scan_dataset(name, dirs[name], config)
+                # `validate="decode"` has decoded every file already; strict mode stops at the first bad
+                # file wherever it is met, so an endless stream of failures cannot arise there.
+                if config.validate == "header" and not config.strict:
+                    _decode_sample(scans[name], config.decode_check_files, config.max_bad_fraction)
                 logging.info("dataset %s: %d pairs in %d sequences, %d skipped", name,
                              len(scans[name].records), scans[name].num_sequences, len(scans[name].skipped))
             sources.append((name, weight, scans[name]))
         plans.append(StagePlan(sources, epochs, sum(len(scan.records) for _, _, scan in sources)))
     return plans
+
+
+def _files_of(scan: records.ScanResult) -> Dict[str, Tuple[int, int]]:
+    """Every file the pairs of a scan read, in record order, with the size of its pair's frames."""
+    return {path: record.image_hw for record in scan.records for path in record.files()}
+
+
+def _examples(bad: Dict[str, str], count: int = 3) -> str:
+    return "; ".join(f"{path}: {reason}" for path, reason in list(bad.items())[:count])
+
+
+def _decode_sample(scan: records.ScanResult, count: int, max_bad_fraction: float) -> None:
+    """Decodes `count` files spread evenly over a scan; drops the pairs that use one that fails.
+
+    The header check of the scan passes a PNG whose pixel data is corrupt, and a dataset made only of such
+    files would otherwise be found only by tf.data, pair after pair, while training. The default 64
+    KITTI-sized files took 3.5 s on the shared 2-core machine at load 7, once per dataset and run.
+
+    Args:
+      scan: the scan to check; its `records` and `skipped` are updated in place.
+      count: files to decode; 0 checks nothing.
+      max_bad_fraction: largest fraction of the sample that may fail.
+
+    Raises:
+      ValueError: more than `max_bad_fraction` of the sample fails to decode, or no pair is left.
+    """
+    files = _files_of(scan)
+    paths = list(files)
+    count = min(count, len(paths))
+    if count == 0:
+        return
+    picks = sorted({int(i) for i in np.linspace(0, len(paths) - 1, count).round()})
+    bad = {}
+    for i in picks:
+        reason = decode.file_error(paths[i], files[paths[i]])
+        if reason:
+            bad[paths[i]] = reason
+    if not bad:
+        return
+    if len(bad) > max_bad_fraction * len(picks):
+        raise ValueError(
+            f"dataset {scan.name!r} at {scan.root}: {len(bad)} of the {len(picks)} files decoded as a sample cannot "
+            f"be decoded, more than max_bad_fraction={max_bad_fraction:g} of them, e.g. {_examples(bad)}; their "
+            "headers are sound, so the pixel data is corrupt (`dfpnet-data inspect --validate=decode` lists every "
+            "bad file)")
+    for path, reason in bad.items():
+        logging.warning("skipping %s: %s", path, reason)
+        scan.skipped.append(records.Skipped(path, reason))
+    scan.records = [r for r in scan.records if not bad.keys() & set(r.files())]
+    if not scan.records:
+        raise ValueError(f"dataset {scan.name!r} at {scan.root}: no pair is left without a file that fails to "
+                         f"decode, e.g. {_examples(bad)}")
+
+
+class _BadPairs:
+    """The pairs of one source that failed to load while training: names their files, says when to stop.
+
+    `report` runs (through `tf.py_function`) only for a pair that failed, so a sound dataset never calls
+    it. Its record of bad files lives in Python and is not part of an iterator checkpoint: after a resume
+    the same files are found, and named, again.
+
+    Args:
+      scan: the source's scan.
+      max_bad_fraction: largest fraction of the source's files that may fail before the pipeline stops.
+      strict: stop at the first pair that fails.
+    """
+
+    def __init__(self, scan: records.ScanResult, max_bad_fraction: float, strict: bool):
+        self._scan = scan
+        self._max_bad_fraction = max_bad_fraction
+        self._strict = strict
+        self._num_files = len(_files_of(scan))
+        self._bad: Dict[str, str] = {}
+        self._failed: Set[int] = set()
+        self._stop = ""
+
+    def report(self, index) -> Tuple[bool, str]:
+        """Logs pair `index` the first time it fails; returns (stop, the one-line error when stopping)."""
+        if self._stop:
+            # tf.data may still be making the elements it prefetched when the error is raised.
+            return True, self._stop
+        index = int(index)
+        record = self._scan.records[index]
+        if index not in self._failed:
+            self._failed.add(index)
+            errors = decode.pair_errors(record)
+            self._bad.update((path, reason) for path, reason in errors if path not in self._bad)
+            logging.warning("dataset %s: skipping the pair %s -> %s: %s (%d of %d files fail so far; more than "
+                            "max_bad_fraction=%g of them stop the run)", self._scan.name, record.image_t,
+                            record.image_t1, _examples(dict(errors)), len(self._bad), self._num_files,
+                            self._max_bad_fraction)
+        self._stop = self._stop_message()
+        if self._stop:
+            logging.error("%s", self._stop)
+        return bool(self._stop), self._stop
+
+    def _stop_message(self) -> str:
+        where = f"dataset {self._scan.name!r} at {self._scan.root}"
+        if self._strict:
+            path, reason = next(iter(self._bad.items()))
+            return f"{path}: {reason} (strict mode; set strict=False to skip such files)"
+        if len(self._bad) > self._max_bad_fraction * self._num_files:
+            return (f"{where}: {len(self._bad)} of its {self._num_files} files cannot be decoded, more than "
+                    f"max_bad_fraction={self._max_bad_fraction:g} of them, e.g. {_examples(self._bad)}")
+        if len(self._failed) == len(self._scan.records):
+            return f"{where}: none of its {len(self._failed)} pairs loads, e.g. {_examples(self._bad)}"
+        return ""
+
+
+def _skip_bad_pairs(keys: tf.data.Dataset, make: Callable, index_of: Callable, bad_pairs: _BadPairs) -> tf.data.Dataset:
+    """`keys.map(make)` that drops each element whose making fails, and reports it to `bad_pairs`.
+
+    tf.data's own `ignore_errors` names neither the file nor the count and, over an endless stream whose
+    every element fails, never returns. Here every element is made inside a one-element dataset of its
+    own: when making it fails, that dataset is empty and a marker takes its place, which carries the
+    record index to `bad_pairs.report`; the report may stop the pipeline with an error.
+
+    Args:
+      keys: dataset of tuples, the arguments of `make`.
+      make: `make(*key) -> element`.
+      index_of: `index_of(*key)` -> the record index of the element.
+      bad_pairs: the source's `_BadPairs`.
+
+    Returns:
+      The dataset of made elements, in the order of `keys`.
+    """
+    def attempt(*key):
+        made = tf.data.Dataset.from_tensors(key).map(lambda *k: (True, make(*k))).ignore_errors()
+        blank = tf.nest.map_structure(lambda spec: tf.zeros([d or 0 for d in spec.shape], spec.dtype),
+                                      made.element_spec[1])
+        marker = tf.data.Dataset.from_tensors((False, blank))
+        index = index_of(*key)
+        return made.concatenate(marker).take(1).map(lambda ok, element: (ok, index, element))
+
+    def check(ok, index, element):
+        def report():
+            stop, message = tf.py_function(bad_pairs.report, [index], [tf.bool, tf.string])
+            with tf.control_dependencies([tf.debugging.Assert(tf.logical_not(stop), [message])]):
+                return tf.identity(ok)
+        return tf.cond(ok, lambda: ok, report), element
+
+    # Block length 1 over one-element datasets keeps the order of `keys`.
+    attempted = keys.interleave(attempt, cycle_length=tf.data.AUTOTUNE, block_length=1,
+                                num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+    return attempted.map(check).filter(lambda ok, element: ok).map(lambda ok, element: element)
 
 
 def _gt_keys(scan: records.ScanResult) -> List[str]:
@@ -187,23 +341,21 @@ def _source_stream(scan, config, base_seed, gt_keys) -> tf.data.Dataset:
         return tf.random.experimental.stateless_fold_in(
             tf.random.experimental.stateless_fold_in(base_seed, epoch), tf.cast(index, tf.int64))
 
+    bad_pairs = _BadPairs(scan, config.max_bad_fraction, config.strict)
     if not config.cache:
         def epoch_indices(epoch):
             order = tf.cast(_permutation(n, base_seed, epoch, config.shuffle), tf.int64)
             return tf.data.Dataset.from_tensor_slices((tf.fill([n], epoch), order))
         stream = tf.data.Dataset.counter().flat_map(epoch_indices)
-        stream = stream.map(lambda epoch, index: apply(load(index), element_seed(epoch, index)),
-                            num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
-        return stream if config.strict else stream.ignore_errors(log_warning=True)
+        return _skip_bad_pairs(stream, lambda epoch, index: apply(load(index), element_seed(epoch, index)),
+                               lambda epoch, index: index, bad_pairs)
 
     def load_uint8(index):
         element = load(index)
         element["rgb"] = tf.cast(tf.round(element["rgb"] * 255.0), tf.uint8)
         return index, element
 
-    loaded = tf.data.Dataset.range(n).map(load_uint8, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
-    if not config.strict:
-        loaded = loaded.ignore_errors(log_warning=True)
+    loaded = _skip_bad_pairs(tf.data.Dataset.range(n), load_uint8, lambda index: index, bad_pairs)
     loaded = loaded.cache(config.cache_path).batch(n)
 
     def epoch_elements(data, epoch):
@@ -294,5 +446,8 @@ def build_dataset(config: DataConfig, batch_size: int, seed: int = 0,
             num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
     options = tf.data.Options()
     options.deterministic = True
+    # The bad-pair report (`_BadPairs`) is a py_function, which tf.data counts as state it cannot save; its
+    # state is meant to be rebuilt after a resume, so an iterator checkpoint leaves it out.
+    options.experimental_external_state_policy = tf.data.experimental.ExternalStatePolicy.IGNORE
     batched = batched.with_options(options).prefetch(tf.data.AUTOTUNE)
     return batched, pairs_per_epoch_of(plans)

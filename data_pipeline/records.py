@@ -10,8 +10,15 @@ file is found before training rather than halfway through an epoch:
 - `validate="decode"`: additionally decodes every image with OpenCV (slow; for a one-off `inspect`).
 
 A bad file is skipped and recorded in `ScanResult.skipped` with its reason, and a warning is logged; with
-`strict=True` it raises `ValueError` instead. Pairs that would use a skipped frame are not formed.
+`strict=True` it raises `ValueError` instead. Pairs that would use a skipped frame are not formed. A frame
+whose size differs from the other frames of its sequence is such a bad file: its pairs are left out and the
+rest of the sequence is kept.
+
+The header check cannot see corrupt pixel data behind a sound header; `data_pipeline.pipeline` decodes a
+sample of the files up front and names any file that fails to decode later (docs/DESIGN.md "Errors and
+faults").
 """
+import collections
 import dataclasses
 import os
 import struct
@@ -61,6 +68,10 @@ class PairRecord:
     def K_matrix(self) -> np.ndarray:
         """Returns K as a [3, 3] float64 array."""
         return np.asarray(self.K, np.float64).reshape(3, 3)
+
+    def files(self) -> List[str]:
+        """Every file the pipeline reads for this pair: both frames, then the ground truth it has."""
+        return [p for p in (self.image_t, self.image_t1, self.depth_gt, self.flow_gt, self.flow_invalid) if p]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +147,7 @@ class FileChecker:
 
     def flo_ok(self, path: str, image_hw: Tuple[int, int]) -> bool:
         """Checks a .flo header and length against the image size; records a skip if it is bad."""
-        reason = _check_flo(path, image_hw)
+        reason = check_flo(path, image_hw)
         if reason:
             self.skip(path, reason)
         return not reason
@@ -171,7 +182,7 @@ def _check_png(path: str, decode: bool) -> Tuple[str, Optional[Tuple[int, int]]]
     return "", (int(height), int(width))
 
 
-def _check_flo(path: str, image_hw: Tuple[int, int]) -> str:
+def check_flo(path: str, image_hw: Tuple[int, int]) -> str:
     """Returns "" for a .flo file whose header and length match `image_hw`, else the reason."""
     try:
         size = os.path.getsize(path)
@@ -196,6 +207,10 @@ def frame_pairs(frames: Sequence[Tuple[int, str]], stride: int, checker: FileChe
                 sequence: str) -> List[Tuple[int, int, Tuple[int, int]]]:
     """Forms the pairs (frames[i], frames[j]) whose frame numbers differ by exactly `stride`.
 
+    The frames of a sequence come from one camera, so they share one size: the size most of its sound
+    frames have (the earliest frame's on a tie). A frame of another size is skipped with both sizes in
+    its reason, and its pairs are left out; the other pairs of the sequence are kept.
+
     Args:
       frames: (frame number, path) of one sequence, any order.
       stride: frame-number step from I_t to I_t+1.
@@ -206,27 +221,28 @@ def frame_pairs(frames: Sequence[Tuple[int, str]], stride: int, checker: FileChe
       [(i, j, (height, width))] positions into `frames` sorted by frame number, in frame order.
 
     Raises:
-      ValueError: the two frames of a pair differ in size.
+      ValueError: in strict mode, on the first bad frame (a frame of another size included).
     """
     ordered = sorted(frames)
     if len(ordered) < 2:
         checker.skip(sequence, f"sequence has {len(ordered)} frame(s); a pair needs at least 2")
         return []
     position = {number: i for i, (number, _) in enumerate(ordered)}
-    pairs = []
-    for i, (number, path) in enumerate(ordered):
-        j = position.get(number + stride)
-        if j is None:
-            continue
-        size_t = checker.png_size(path)
-        size_t1 = checker.png_size(ordered[j][1])
-        if size_t is None or size_t1 is None:
-            continue
-        if size_t != size_t1:
-            raise ValueError(f"the frames of a pair differ in size: {path} is {size_t[0]}x{size_t[1]}, "
-                             f"{ordered[j][1]} is {size_t1[0]}x{size_t1[1]} (height x width)")
-        pairs.append((i, j, size_t))
-    if not pairs and len(ordered) >= 2:
+    candidates = [(i, position[number + stride]) for i, (number, _) in enumerate(ordered)
+                  if number + stride in position]
+    used = sorted({k for pair in candidates for k in pair})
+    sizes = {k: checker.png_size(ordered[k][1]) for k in used}
+    counts = collections.Counter(size for size in sizes.values() if size is not None)
+    expected = counts.most_common(1)[0][0] if counts else None
+    for k in used:
+        size = sizes[k]
+        if size is not None and size != expected:
+            checker.skip(ordered[k][1], f"frames differ in size: the other frames of this sequence are "
+                                        f"{expected[0]}x{expected[1]}, this one is {size[0]}x{size[1]} "
+                                        "(height x width); its pairs are left out")
+    pairs = [(i, j, expected) for i, j in candidates
+             if expected is not None and sizes[i] == expected and sizes[j] == expected]
+    if not pairs:
         checker.skip(sequence, f"no two readable frames {stride} apart among {len(ordered)} frames")
     return pairs
 
