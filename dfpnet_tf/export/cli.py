@@ -8,10 +8,14 @@ with `--quantize`, also `DIR/tflite/<signature>.<quantize>.tflite`. Each TFLite 
 beside the reloaded SavedModel on synthetic frames and must agree within `tflite.TOLERANCES`;
 otherwise the command fails naming the signature and output.
 
+Everything is written into a hidden sibling of DIR first, which then replaces DIR in one rename
+(`savedmodel.atomic_directory`): an export that fails or is killed leaves the previous DIR as it was, or
+no DIR. The run's newest checkpoint that can be read is exported; damaged newer ones are skipped with a
+warning naming each.
+
 `--untrained_config=tiny|default` exports a freshly initialised model instead of a checkpoint: for
 latency and size measurements and for tests, never for predictions.
 """
-import json
 import os
 import sys
 
@@ -21,8 +25,9 @@ from dfpnet_tf import cli_help
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("checkpoint", None, "Run directory written by dfpnet-train (config.json, checkpoints/); "
-                    "its latest checkpoint is exported.")
-flags.DEFINE_string("out", None, "Output directory of the SavedModel (created).")
+                    "its newest checkpoint that can be read is exported.")
+flags.DEFINE_string("out", None, "Output directory of the SavedModel (created, or replaced once the new export "
+                    "is complete).")
 flags.DEFINE_boolean("tflite", False, "Also write one TFLite model per signature under OUT/tflite/.")
 flags.DEFINE_enum("quantize", "none", ["none", "dynamic", "int8"],
                   "With --tflite, also write quantised models: dynamic-range (int8 weights) or full int8 "
@@ -39,22 +44,19 @@ def load_run(run_dir):
     """The model and its `DFPNetConfig` from a run directory (INTERFACES.md "Run directory").
 
     Raises:
-      FileNotFoundError: no such directory, or no config.json in it.
+      FileNotFoundError: no such directory, no config.json in it, or no checkpoint.
+      ValueError: config.json is not valid or does not fit the checkpoints, or no checkpoint can be read.
     """
     # Imported here: the training package is only needed for --checkpoint.
-    from dfpnet_tf.model import DFPNetConfig  # pylint: disable=import-outside-toplevel
-    from dfpnet_tf.training.checkpoint import load_model_from_run  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
 
     if not os.path.isdir(run_dir):
         raise FileNotFoundError(f"run directory {run_dir!r} does not exist (expected the --out of dfpnet-train)")
     config_path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(config_path):
         raise FileNotFoundError(f"no config.json in run directory {run_dir!r} (expected one written by dfpnet-train)")
-    with open(config_path, encoding="utf-8") as f:
-        resolved = json.load(f)
-    if "model" not in resolved:
-        raise ValueError(f"{config_path!r} has no 'model' section; it has {sorted(resolved)}")
-    return load_model_from_run(run_dir), DFPNetConfig.from_dict(resolved["model"])
+    config = checkpoint.run_model_config(run_dir)
+    return checkpoint.load_model_from_run(run_dir), config
 
 
 def untrained_model(preset):
@@ -68,37 +70,50 @@ def untrained_model(preset):
 def export(model, config, out_dir, tflite=False, quantize="none", tflite_size=(192, 608), check=True):
     """SavedModel, then optionally TFLite models and their check against the reloaded SavedModel.
 
+    Everything goes to a staging directory beside `out_dir`, which replaces `out_dir` only once it is
+    complete (`savedmodel.atomic_directory`).
+
     Returns:
       `(ok, report)`: `report` maps a TFLite file name to `{output: statistics}`; `ok` is False when a
       checked model is out of tolerance.
     """
     from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
+
+    report, ok = {}, True
+    with savedmodel.atomic_directory(out_dir) as staging:
+        serving = savedmodel.export_saved_model(model, config, staging, atomic=False)
+        if tflite:
+            ok = _export_tflite(serving, staging, quantize, tflite_size, check, report)
+    logging.info("SavedModel with signatures %s written to %s", serving.signatures, out_dir)
+    return ok, report
+
+
+def _export_tflite(serving, export_dir, quantize, tflite_size, check, report):
+    """Writes the TFLite models under `export_dir/tflite/`, checks them, fills `report`; returns whether all agree."""
+    from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
     from dfpnet_tf.export import tflite as tflite_lib  # pylint: disable=import-outside-toplevel
 
-    serving = savedmodel.export_saved_model(model, config, out_dir)
-    logging.info("SavedModel with signatures %s written to %s", serving.signatures, out_dir)
-    report, ok = {}, True
-    if not tflite:
-        return ok, report
-    tflite_dir = os.path.join(out_dir, "tflite")
+    ok = True
+    tflite_dir = os.path.join(export_dir, "tflite")
     modes = ("none",) if quantize == "none" else ("none", quantize)
-    loaded = savedmodel.load_serving_model(out_dir, required=serving.signatures) if check else None
+    loaded = savedmodel.load_serving_model(export_dir, required=serving.signatures) if check else None
     for mode in modes:
         paths = tflite_lib.export_tflite(serving, tflite_dir, quantize=mode, height=tflite_size[0],
                                          width=tflite_size[1])
         for signature, path in paths.items():
+            name = os.path.basename(path)
             size_mb = os.path.getsize(path) / 2**20
             if not check:
-                logging.info("%s: %.2f MiB", path, size_mb)
+                logging.info("%s: %.2f MiB", name, size_mb)
                 continue
             passed, entries = tflite_lib.check_against_saved_model(loaded, path, signature, mode)
-            report[os.path.basename(path)] = entries
+            report[name] = entries
             ok = ok and passed
-            for name, entry in entries.items():
+            for output, entry in entries.items():
                 verdict = "ok" if entry["value"] <= entry["bound"] else "OUT OF TOLERANCE"
-                logging.info("%s (%.2f MiB) %s: %s = %.3g (bound %.3g) %s", os.path.basename(path), size_mb, name,
+                logging.info("%s (%.2f MiB) %s: %s = %.3g (bound %.3g) %s", name, size_mb, output,
                              entry["statistic"], entry["value"], entry["bound"], verdict)
-    return ok, report
+    return ok
 
 
 def main(argv):

@@ -16,9 +16,17 @@ is needed and the flow rescaling is exact per axis.
 
 The SavedModel holds the model's variables and the four signature functions only (no Keras metadata), so it
 loads with plain `tf.saved_model.load` in a process that never imports this project.
+
+An export is written into a hidden staging sibling of its directory and moved into place by one rename
+(`atomic_directory`), so a reader never sees a half-written export and a failed or killed one leaves the
+previous export whole.
 """
+import contextlib
+import ctypes
 import json
 import os
+import shutil
+import uuid
 
 import tensorflow as tf
 
@@ -251,18 +259,119 @@ class DFPNetServing:
         return {s: self.function(s, input_shape).get_concrete_function() for s in self.signatures}
 
 
-def export_saved_model(model, config, out_dir, multiple=SIZE_MULTIPLE):
+_STAGING = "partial"
+_REPLACED = "replaced"
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _sibling(out_dir, kind, pid=None):
+    """A hidden directory name beside `out_dir`: `.NAME.KIND-PID-RANDOM`."""
+    parent, name = os.path.split(out_dir)
+    return os.path.join(parent, f".{name}.{kind}-{os.getpid() if pid is None else pid}-{uuid.uuid4().hex[:8]}")
+
+
+def _remove_abandoned_siblings(out_dir):
+    """Deletes the staging and replaced siblings of `out_dir` left by exports whose process is gone (kill -9)."""
+    parent, name = os.path.split(out_dir)
+    for entry in os.listdir(parent):
+        for kind in (_STAGING, _REPLACED):
+            head = f".{name}.{kind}-"
+            if not entry.startswith(head):
+                continue
+            pid_text = entry[len(head):].split("-", 1)[0]
+            if not pid_text.isdigit() or _process_alive(int(pid_text)):
+                continue
+            shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
+
+
+def _process_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        pass
+    return True
+
+
+def _exchange(a, b):
+    """Swaps two directories in one step (Linux renameat2 RENAME_EXCHANGE); False where that is unavailable."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError, TypeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    renameat2.restype = ctypes.c_int
+    return renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0
+
+
+def _install(staging, out_dir):
+    """Puts the complete `staging` directory at `out_dir`, replacing what was there, and removes the old one."""
+    if not os.path.lexists(out_dir):
+        os.rename(staging, out_dir)
+        return
+    if _exchange(staging, out_dir):
+        shutil.rmtree(staging)  # now the previous export
+        return
+    # Without an atomic swap, `out_dir` is absent between the two renames; the previous export is then
+    # whole under the `replaced` name, which the next export removes.
+    replaced = _sibling(out_dir, _REPLACED)
+    os.rename(out_dir, replaced)
+    os.rename(staging, out_dir)
+    shutil.rmtree(replaced)
+
+
+@contextlib.contextmanager
+def atomic_directory(out_dir):
+    """Yields an empty staging directory beside `out_dir`, which replaces `out_dir` when the block succeeds.
+
+    The staging directory is on the same file system (a sibling), so the final move is a rename. On an
+    exception it is deleted and `out_dir` is left as it was; after a kill -9 it stays behind under a
+    hidden name, and the next export to `out_dir` deletes it.
+
+    Args:
+      out_dir: the directory to create or replace.
+
+    Yields:
+      The path of the staging directory.
+
+    Raises:
+      FileExistsError: `out_dir` exists and is not a directory.
+    """
+    out_dir = os.path.abspath(out_dir)
+    if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        raise FileExistsError(f"--out {out_dir} exists and is not a directory; expected a directory or nothing there")
+    os.makedirs(os.path.dirname(out_dir), exist_ok=True)
+    _remove_abandoned_siblings(out_dir)
+    staging = _sibling(out_dir, _STAGING)
+    os.mkdir(staging)
+    try:
+        yield staging
+        _install(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
+def export_saved_model(model, config, out_dir, multiple=SIZE_MULTIPLE, atomic=True):
     """Writes the SavedModel with the per-task signatures.
 
     Args:
       model: a `tf.keras.Model` from `build_dfpnet` (any subset of heads; usually all three).
       config: the model's `DFPNetConfig` (recorded in `METADATA_FILE`), or None.
-      out_dir: directory to write (created; an existing SavedModel there is overwritten).
+      out_dir: directory to write.
       multiple: the network's size multiple.
+      atomic: write through `atomic_directory`, so that `out_dir` (created, or replaced when it exists)
+        holds either the previous export or the new one; False writes straight into `out_dir` (a caller's
+        own staging directory).
 
     Returns:
       The `DFPNetServing` that was exported (reusable for TFLite conversion).
     """
+    if atomic:
+        with atomic_directory(out_dir) as staging:
+            return export_saved_model(model, config, staging, multiple, atomic=False)
     serving = DFPNetServing(model, multiple)
     os.makedirs(out_dir, exist_ok=True)
     tf.saved_model.save(serving.module(), out_dir, signatures=serving.concrete_functions())

@@ -3,26 +3,110 @@
 - Writing: `tf.train.Checkpoint.write` puts the shards under temporary names and renames them, and the
   manager rewrites the `checkpoint` index file atomically after the shards are complete, so a `kill -9`
   during a save leaves the previous checkpoint as the latest. Weights are checked first: a checkpoint
-  with a non-finite model or optimizer variable is never written.
-- Resuming: `restore_latest` restores the newest readable checkpoint (falling back to older ones if the
-  newest is unreadable); a run directory that has one therefore resumes by itself.
+  with a non-finite model or optimizer variable is never written. A save that fails (a full disk)
+  removes what it wrote, `ckpt-N_temp/` included, and raises `OSError`: the previous checkpoints and the
+  index stay as they were.
+- Resuming: `restore_latest` restores the newest checkpoint that can be read, newest first, logging each
+  one it skips and why (any exception while reading it: a truncated shard, a checksum error, a missing
+  file); a run directory that has one therefore resumes by itself. `restore_model_weights` falls back
+  the same way. A checkpoint whose variables have other shapes than the model is no reason to fall
+  back (every checkpoint of the run has those shapes): it raises `CheckpointMismatchError`.
 - Non-chief workers of a MultiWorkerMirroredStrategy must take part in saving; they write to a scratch
   directory that is removed at the end.
 - `load_model_from_run(run_dir)` rebuilds the model from `RUN/config.json` and restores its weights only,
   for evaluation and export.
 """
+import collections
+import glob
+import json
 import os
+import re
 import shutil
-from typing import Optional
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 import tensorflow as tf
 from absl import logging
 
+from data_pipeline.decode import error_text
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, select_heads
 from dfpnet_tf.training import config as config_lib
 
 CHECKPOINT_DIR = "checkpoints"
+_PREFIX_RE = re.compile(r"^ckpt-(\d+)\.index$")
+
+
+class CheckpointMismatchError(ValueError):
+    """The variables of a checkpoint have other shapes than those of the model it is restored into."""
+
+
+def _shape_mismatch(model: tf.keras.Model, prefix: str) -> str:
+    """"" when the checkpoint's model variables have the shapes of `model`'s, else what differs.
+
+    Compared as multisets of shapes, read from the `.index` file alone: enough to tell an edited width or
+    depth from a damaged file, which is all the caller needs to decide between falling back and stopping.
+    """
+    try:
+        stored = tf.train.list_variables(prefix)
+    except Exception:  # pylint: disable=broad-except  # an unreadable index is damage, not a mismatch
+        return ""
+    saved = collections.Counter(
+        tuple(shape) for name, shape in stored
+        if name.startswith("model/") and name.endswith("/.ATTRIBUTES/VARIABLE_VALUE") and ".OPTIMIZER_SLOT" not in name)
+    built = collections.Counter(tuple(v.shape.as_list()) for v in model.variables)
+    if saved == built:
+        return ""
+    return (f"the checkpoint holds {sum(saved.values())} model variables and the model {sum(built.values())}; "
+            f"shapes only in the checkpoint: {sorted((saved - built).elements())[:3]}, only in the model: "
+            f"{sorted((built - saved).elements())[:3]}")
+
+
+def checkpoint_prefixes(directory: str) -> List[str]:
+    """The checkpoints of a directory, newest first: those of its index, else the `ckpt-N` files on disk.
+
+    A missing or unreadable index (which TF reports as no checkpoint at all) does not hide checkpoint
+    files that are still there.
+    """
+    state = tf.train.get_checkpoint_state(directory)
+    if state is not None and state.all_model_checkpoint_paths:
+        return [os.path.join(directory, p) for p in reversed(state.all_model_checkpoint_paths)]
+    numbers = []
+    for path in glob.glob(os.path.join(directory, "ckpt-*.index")):
+        match = _PREFIX_RE.match(os.path.basename(path))
+        if match:
+            numbers.append(int(match.group(1)))
+    numbers.sort(reverse=True)
+    if numbers:
+        logging.warning("the index %s lists no checkpoint; trying the checkpoint files found beside it",
+                        os.path.join(directory, "checkpoint"))
+    return [os.path.join(directory, f"ckpt-{n}") for n in numbers]
+
+
+def _restore_newest(prefixes: List[str], restore: Callable[[str], Any], model: tf.keras.Model, directory: str) -> str:
+    """Runs `restore(prefix)` over `prefixes` until one succeeds; returns that prefix.
+
+    Raises:
+      CheckpointMismatchError: a checkpoint's model variables have other shapes than `model`'s.
+      ValueError: no checkpoint could be read; the message lists each with its reason.
+    """
+    failures = []
+    for prefix in prefixes:
+        # Checked before restoring: a restore that fails half-way leaves TF warnings about unrestored
+        # values, printed when Python exits, after the error message.
+        mismatch = _shape_mismatch(model, prefix)
+        if mismatch:
+            raise CheckpointMismatchError(f"checkpoint {prefix} does not fit the model: {mismatch}")
+        try:
+            restore(prefix)
+        except Exception as error:  # pylint: disable=broad-except  # any damage means: try an older one
+            reason = f"{type(error).__name__}: {error_text(error)}"
+            logging.warning("skipping checkpoint %s: it cannot be read (%s); trying an older one", prefix, reason)
+            failures.append(f"{os.path.basename(prefix)} ({reason})")
+            continue
+        if failures:
+            logging.warning("restored %s, the newest checkpoint that can be read", prefix)
+        return prefix
+    raise ValueError(f"no checkpoint of {directory} can be read: {'; '.join(failures)}")
 
 
 def _all_finite(variables) -> Optional[str]:
@@ -53,32 +137,33 @@ class RunCheckpoints:
         self._optimizer = optimizer
         self._step = step
         self._chief = chief
+        self._keep = keep
         self._last_saved_step = None
         self.checkpoint = tf.train.Checkpoint(
             model=model, optimizer=optimizer, step=step, epoch=epoch, iterator=iterator
         )
-        run_checkpoints = os.path.join(run_dir, CHECKPOINT_DIR)
-        self.directory = run_checkpoints if chief else os.path.join(run_dir, f".scratch_{task}", CHECKPOINT_DIR)
-        self.manager = tf.train.CheckpointManager(self.checkpoint, self.directory, max_to_keep=keep)
         # Every task resumes from the chief's checkpoints (a shared file system is assumed across workers).
-        self._resume_manager = (
-            self.manager if chief else tf.train.CheckpointManager(self.checkpoint, run_checkpoints, max_to_keep=keep)
-        )
+        self._resume_directory = os.path.join(run_dir, CHECKPOINT_DIR)
+        self.directory = self._resume_directory if chief else os.path.join(run_dir, f".scratch_{task}", CHECKPOINT_DIR)
+        self.manager = tf.train.CheckpointManager(self.checkpoint, self.directory, max_to_keep=keep)
 
     def restore_latest(self) -> Optional[str]:
-        """Restores the newest readable checkpoint of the run; returns its path, or None if there is none."""
-        candidates = list(reversed(self._resume_manager.checkpoints))
-        for path in candidates:
-            try:
-                self.checkpoint.restore(path).assert_existing_objects_matched()
-            except (tf.errors.OpError, ValueError, AssertionError) as error:
-                logging.warning("checkpoint %s is unreadable (%s); trying an older one", path, error)
-                continue
-            logging.info("resumed from %s at step %d", path, int(self._step.numpy()))
-            return path
-        if candidates:
-            raise RuntimeError(f"no checkpoint of {self.directory} could be restored (tried {candidates})")
-        return None
+        """Restores the newest checkpoint of the run that can be read.
+
+        Returns:
+          its prefix, or None when the run has no checkpoint.
+
+        Raises:
+          CheckpointMismatchError: the checkpoints hold a model of other shapes.
+          ValueError: the run has checkpoints and none can be read (each named with its reason).
+        """
+        prefixes = checkpoint_prefixes(self._resume_directory)
+        if not prefixes:
+            return None
+        path = _restore_newest(prefixes, lambda p: self.checkpoint.restore(p).assert_existing_objects_matched(),
+                               self._model, self._resume_directory)
+        logging.info("resumed from %s at step %d", path, int(self._step.numpy()))
+        return path
 
     def save(self) -> Optional[str]:
         """Writes a checkpoint at the current step unless a weight is non-finite; returns its path or None."""
@@ -89,9 +174,41 @@ class RunCheckpoints:
         step = int(self._step.numpy())
         if step == self._last_saved_step:
             return self.manager.latest_checkpoint
-        path = self.manager.save(checkpoint_number=step)
+        before = set(os.listdir(self.directory)) if os.path.isdir(self.directory) else set()
+        try:
+            path = self.manager.save(checkpoint_number=step)
+        except Exception as error:  # pylint: disable=broad-except  # whatever failed, undo the partial save
+            path = self._undo_failed_save(step, before, error)
         self._last_saved_step = step
         return path
+
+    def _undo_failed_save(self, step: int, before, error: Exception) -> str:
+        """Cleans up after `manager.save` raised; returns the prefix if the index records it after all.
+
+        The manager updates its in-memory list before it writes the index, so it is rebuilt from the index
+        on disk, which is what a resume will read.
+
+        Raises:
+          OSError: the checkpoint was not written (always, unless the index lists it).
+        """
+        prefix = os.path.join(self.directory, f"ckpt-{step}")
+        self.manager = tf.train.CheckpointManager(self.checkpoint, self.directory, max_to_keep=self._keep)
+        if prefix in self.manager.checkpoints:
+            # Only the second rewrite of the index, after old checkpoints were swept, failed.
+            logging.warning("checkpoint %s was written and indexed, but saving it ended with %s: %s", prefix,
+                            type(error).__name__, error_text(error))
+            return prefix
+        added = set(os.listdir(self.directory)) - before if os.path.isdir(self.directory) else set()
+        for name in added:
+            target = os.path.join(self.directory, name)
+            if os.path.isdir(target):
+                shutil.rmtree(target, ignore_errors=True)
+            else:
+                os.remove(target)
+        shutil.rmtree(prefix + "_temp", ignore_errors=True)
+        raise OSError(f"cannot write checkpoint {prefix} ({type(error).__name__}: {error_text(error)}); the previous "
+                      f"checkpoints and the index are as they were (latest: {self.manager.latest_checkpoint})"
+                      ) from error
 
     def cleanup(self):
         """Removes the scratch directory of a non-chief worker."""
@@ -109,21 +226,70 @@ def restore_model_weights(model: tf.keras.Model, path: str) -> str:
 
     Args:
       model: a model built with the same `DFPNetConfig` as the run.
-      path: a checkpoint prefix, or a run directory (its latest checkpoint).
+      path: a checkpoint prefix, or a run directory: its newest checkpoint that can be read, falling back
+        over damaged ones as `RunCheckpoints.restore_latest` does.
 
     Returns:
       the checkpoint prefix that was read.
 
     Raises:
       FileNotFoundError: no checkpoint at `path`.
+      CheckpointMismatchError: the checkpoint's variables have other shapes than `model`'s.
+      ValueError: no checkpoint can be read (each named with its reason).
     """
-    prefix = latest_checkpoint(path) if os.path.isdir(path) else path
-    if prefix is None or not tf.io.gfile.exists(prefix + ".index"):
+    if os.path.isdir(path):
+        directory = os.path.join(path, CHECKPOINT_DIR)
+        prefixes = checkpoint_prefixes(directory)
+    else:
+        directory = os.path.dirname(path)
+        prefixes = [path] if tf.io.gfile.exists(path + ".index") else []
+    if not prefixes:
         raise FileNotFoundError(
             f"no checkpoint at {path}: expected a run directory with {CHECKPOINT_DIR}/ or a checkpoint prefix"
         )
-    tf.train.Checkpoint(model=model).restore(prefix).expect_partial().assert_existing_objects_matched()
-    return prefix
+
+    def restore(prefix):
+        tf.train.Checkpoint(model=model).restore(prefix).expect_partial().assert_existing_objects_matched()
+
+    return _restore_newest(prefixes, restore, model, directory)
+
+
+def read_run_config(run_dir: str) -> Dict[str, Any]:
+    """`RUN/config.json` as a dict with a "model" section, every defect named with the file.
+
+    Raises:
+      FileNotFoundError: no config.json.
+      ValueError: config.json is not JSON, or has no "model" section.
+    """
+    path = os.path.join(run_dir, config_lib.CONFIG_FILE)
+    try:
+        values = config_lib.read_run_config(run_dir)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not valid JSON ({error}); expected the configuration dfpnet-train "
+                         "writes") from error
+    if not isinstance(values, dict) or not isinstance(values.get("model"), dict):
+        found = sorted(values) if isinstance(values, dict) else type(values).__name__
+        raise ValueError(f"{path} has no 'model' section (found {found}); expected the configuration "
+                         "dfpnet-train writes")
+    return values
+
+
+def run_model_config(run_dir: str) -> DFPNetConfig:
+    """The `DFPNetConfig` of a run directory.
+
+    Raises:
+      FileNotFoundError: no config.json.
+      ValueError: config.json is not JSON, or its "model" section is not a valid `DFPNetConfig` (named).
+    """
+    return _model_config(read_run_config(run_dir), run_dir)
+
+
+def _model_config(values: Dict[str, Any], run_dir: str) -> DFPNetConfig:
+    try:
+        return DFPNetConfig.from_dict(values["model"])
+    except (TypeError, ValueError) as error:
+        path = os.path.join(run_dir, config_lib.CONFIG_FILE)
+        raise ValueError(f"{path}: its 'model' section is not a valid DFPNetConfig ({error})") from error
 
 
 def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf.keras.Model:
@@ -140,14 +306,22 @@ def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf
 
     Raises:
       FileNotFoundError: no config.json, or no checkpoint in `run_dir` (unless `untrained`).
+      ValueError: config.json is not valid, describes a model that does not fit the checkpoints (naming
+        config.json and the shapes), or no checkpoint can be read.
     """
-    values = config_lib.read_run_config(run_dir)
+    values = read_run_config(run_dir)
+    model_config = _model_config(values, run_dir)
     if untrained:
         # The seed the training loop sets before it builds the model.
-        tf.keras.utils.set_random_seed(int(values.get("train", {}).get("seed", 0)))
-    model = build_dfpnet(DFPNetConfig.from_dict(values["model"]))
+        tf.keras.utils.set_random_seed(int((values.get("train") or {}).get("seed", 0)))
+    model = build_dfpnet(model_config)
     if not untrained:
-        restore_model_weights(model, run_dir)
+        try:
+            restore_model_weights(model, run_dir)
+        except CheckpointMismatchError as error:
+            path = os.path.join(run_dir, config_lib.CONFIG_FILE)
+            raise CheckpointMismatchError(f"{path} describes another model than the run's checkpoints hold (was its "
+                                          f"'model' section edited after training?): {error}") from error
     if heads is not None:
         model = select_heads(model, heads)
     return model

@@ -1,0 +1,527 @@
+"""Bad input and faults (issue 16): corrupt images, damaged checkpoints, a full disk, a killed export.
+
+Each case asserts the exit code or the exception, the one-line message (what was received, what was
+expected), and that nothing was lost: the pairs that decode still arrive, the previous checkpoint or
+export is still there and still loads.
+"""
+import glob
+import hashlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import tensorflow as tf
+from tensorflow.python.checkpoint import checkpoint_management
+from tensorflow.python.ops import gen_io_ops
+
+import test_data_fixtures as fx
+from data_pipeline import DataConfig, build_dataset, plan_stages, scan_dataset
+from dfpnet_tf.export import savedmodel
+from dfpnet_tf.model import DFPNetConfig, build_dfpnet
+from dfpnet_tf.training import checkpoint as checkpoint_lib
+from test_data_pipeline import _corrupt_body, _levels
+from test_export_cli import _export, _fake_run
+from test_training import _small_model
+from test_training_resume import _env, _run
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+HW = (64, 128)
+DATE = "2011_09_26"
+
+
+def _drive(tmp_path, frames, corrupt=(), hw=HW):
+    """A KITTI raw drive of `frames` flat frames; the frames numbered in `corrupt` get zeroed pixel data."""
+    root = str(tmp_path / "kitti")
+    drive = fx.make_kitti_raw(root, drives=((DATE, "0001", frames),), hw=hw)[0]
+    paths = [os.path.join(drive, "image_02", "data", f"{n:010d}.png") for n in range(frames)]
+    for n in corrupt:
+        _corrupt_body(paths[n])
+    return root, paths
+
+
+def _config(root, **overrides):
+    values = dict(dataset="kitti_raw", data_dir=root, height=HW[0], width=HW[1], augment=False, shuffle=False)
+    values.update(overrides)
+    return DataConfig(**values)
+
+
+def _pairs_without(frames, bad):
+    return [(fx.frame_level(n), fx.frame_level(n + 1)) for n in range(frames - 1) if n not in bad and n + 1 not in bad]
+
+
+# ------------------------------------------------------------------------------------- corrupt images
+
+@pytest.mark.slow
+def test_all_corrupt_drive_stops_training_at_once_naming_the_files(tmp_path):
+    root, paths = _drive(tmp_path, 8, corrupt=range(8))
+    run_dir = tmp_path / "run"
+    start = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "dfpnet_tf.training.cli", f"--run_dir={run_dir}", "--model_preset=tiny",
+         "--data=dataset=kitti_raw", f"--data=data_dir={root}", f"--data=height={HW[0]}", f"--data=width={HW[1]}",
+         "--train=batch_size=1", "--train=epochs=1", "--train=image_every=0", "--train=progress=false"],
+        cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    elapsed = time.monotonic() - start
+    assert proc.returncode != 0, proc.stderr[-3000:]
+    assert "8 of the 8 files decoded as a sample cannot be decoded, more than max_bad_fraction=0.25" in proc.stderr
+    assert f"{paths[0]}: cannot decode (" in proc.stderr
+    # tf.data's error-skipping stage, which looped for ever writing these, is gone.
+    assert "ignore_errors" not in proc.stderr and "Error raised with error message" not in proc.stderr
+    assert not (run_dir / "checkpoints").exists()
+    assert elapsed < 240, f"took {elapsed:.0f} s"
+
+
+_ITERATE = """
+import sys
+from data_pipeline import DataConfig, build_dataset
+config = DataConfig(dataset="kitti_raw", data_dir=sys.argv[1], height=64, width=128, augment=False,
+                    decode_check_files=0, max_bad_fraction=float(sys.argv[2]))
+for batch in build_dataset(config, batch_size=1)[0].take(50):
+    pass
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fraction, message", [
+    ("0.25", "of its 8 files cannot be decoded, more than max_bad_fraction=0.25 of them, e.g. "),
+    ("1.0", "none of its 7 pairs loads, e.g. "),
+])
+def test_all_corrupt_drive_found_only_by_tf_data_stops_instead_of_hanging(tmp_path, fraction, message):
+    root, paths = _drive(tmp_path, 8, corrupt=range(8))
+    proc = subprocess.run([sys.executable, "-c", _ITERATE, root, fraction], cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode != 0
+    assert "InvalidArgumentError" in proc.stderr and message in proc.stderr, proc.stderr[-3000:]
+    assert f"{paths[0]}: cannot decode (" in proc.stderr
+
+
+@pytest.mark.parametrize("cache", [False, True])
+def test_one_corrupt_file_is_named_once_per_pair_and_the_others_arrive(tmp_path, caplog, cache):
+    root, paths = _drive(tmp_path, 10, corrupt=[4])
+    config = _config(root, decode_check_files=0, cache=cache)
+    with caplog.at_level(logging.WARNING):
+        levels = [lv for b in build_dataset(config, batch_size=1)[0].take(14) for lv in _levels(b)]
+    assert levels == _pairs_without(10, {4}) * 2  # two epochs of the 7 pairs without frame 4
+    skips = [r.getMessage() for r in caplog.records if "skipping the pair" in r.getMessage()]
+    assert len(skips) == 2, skips  # pairs 3 -> 4 and 4 -> 5, the first time only
+    assert all(f"{paths[4]}: cannot decode (" in s and "(1 of 10 files fail so far" in s for s in skips)
+
+
+def test_the_up_front_sample_finds_a_corrupt_file_before_training(tmp_path, caplog):
+    root, paths = _drive(tmp_path, 10, corrupt=[4])
+    with caplog.at_level(logging.WARNING):
+        scan = plan_stages(_config(root))[0].sources[0][2]
+    assert [(r.image_t, r.image_t1) for r in scan.records] == [(paths[n], paths[n + 1]) for n in (0, 1, 2, 5, 6, 7, 8)]
+    assert [s.path for s in scan.skipped] == [paths[4]] and scan.skipped[0].reason.startswith("cannot decode (")
+    assert f"skipping {paths[4]}: cannot decode" in caplog.text
+
+
+def test_too_many_corrupt_files_in_the_sample_stop_with_examples(tmp_path):
+    root, paths = _drive(tmp_path, 10, corrupt=[2, 5, 8])
+    with pytest.raises(ValueError) as error:
+        build_dataset(_config(root), batch_size=1)
+    message = str(error.value)
+    assert "\n" not in message
+    assert "3 of the 10 files decoded as a sample cannot be decoded, more than max_bad_fraction=0.25" in message
+    assert f"e.g. {paths[2]}: cannot decode (" in message
+    # A higher bound accepts the same dataset, without the three frames.
+    scan = plan_stages(_config(root, max_bad_fraction=0.5))[0].sources[0][2]
+    assert len(scan.records) == 9 - 6
+
+
+def test_strict_mode_stops_at_the_first_corrupt_pair_naming_the_file(tmp_path):
+    root, paths = _drive(tmp_path, 10, corrupt=[4])
+    with pytest.raises(tf.errors.InvalidArgumentError) as error:
+        list(build_dataset(_config(root, strict=True), batch_size=1)[0].take(9))
+    assert f"{paths[4]}: cannot decode (" in error.value.message
+    assert "strict mode; set strict=False to skip such files" in error.value.message
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("max_bad_fraction", 1.5, "max_bad_fraction=1.5: expected a fraction in [0, 1]"),
+    ("max_bad_fraction", float("nan"), "max_bad_fraction=nan: expected a fraction in [0, 1]"),
+    ("decode_check_files", -1, "decode_check_files=-1: expected an integer >= 0"),
+])
+def test_decode_fault_settings_are_validated(field, value, message):
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        DataConfig(**{field: value})
+
+
+def test_a_frame_of_another_size_mid_drive_skips_its_pairs_only(tmp_path):
+    root, paths = _drive(tmp_path, 6)
+    fx.write_png(paths[3], fx.flat_frame(3, (64, 120)))
+    scan = scan_dataset("kitti_raw", root, DataConfig())
+    assert [(r.image_t, r.image_t1) for r in scan.records] == [(paths[n], paths[n + 1]) for n in (0, 1, 4)]
+    assert [(s.path, s.reason) for s in scan.skipped] == [
+        (paths[3], "frames differ in size: the other frames of this sequence are 64x128, this one is 64x120 "
+                   "(height x width); its pairs are left out")]
+    with pytest.raises(ValueError, match="0000000003.png: frames differ in size.*64x128.*64x120.*strict mode"):
+        scan_dataset("kitti_raw", root, DataConfig(strict=True))
+
+
+# ---------------------------------------------------------------------------------- checkpoints: read
+
+def _keeper(run_dir, model=None):
+    """RunCheckpoints over a small Dense model (or `model`) with fresh step, epoch and iterator."""
+    if model is None:
+        model, optimizer = _small_model()
+    else:
+        optimizer = tf.keras.optimizers.Adam(1e-3)
+        optimizer.build(model.trainable_variables)
+    step, epoch = tf.Variable(0, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
+    keeper = checkpoint_lib.RunCheckpoints(str(run_dir), model, optimizer, step, epoch, iter(tf.data.Dataset.range(9)))
+    return keeper, model, step
+
+
+def _save_at(keeper, model, step, number):
+    """Sets the weights to `number` everywhere, saves at step `number`; returns the weights."""
+    for variable in model.weights:
+        variable.assign(tf.fill(variable.shape, float(number)))
+    step.assign(number)
+    assert keeper.save().endswith(f"ckpt-{number}")
+    return [w.numpy() for w in model.weights]
+
+
+def _damage(prefix, how):
+    data = glob.glob(prefix + ".data-*")[0]
+    if how == "truncated data":
+        fx.truncate(data)
+    elif how == "flipped data bytes":
+        # The epoch counter, the first tensor of the shard. (Flipped bytes inside the iterator state, the
+        # next one, can crash TF's RestoreV2 outright: docs/DESIGN.md "Errors and faults".)
+        raw = bytearray(open(data, "rb").read())
+        raw[0:8] = bytes(b ^ 0xFF for b in raw[0:8])
+        open(data, "wb").write(bytes(raw))
+    elif how == "missing data":
+        os.remove(data)
+    elif how == "empty index":
+        open(prefix + ".index", "wb").close()
+
+
+@pytest.mark.parametrize("how, reason", [("truncated data", "IndexError: Read less bytes than requested"),
+                                         ("flipped data bytes", "DataLossError: "),
+                                         ("missing data", "OpError: "),
+                                         ("empty index", "OpError: file is too short to be an sstable")])
+def test_resume_falls_back_over_a_damaged_newest_checkpoint_and_says_so(tmp_path, caplog, how, reason):
+    keeper, model, step = _keeper(tmp_path)
+    older = _save_at(keeper, model, step, 3)
+    _save_at(keeper, model, step, 6)
+    _damage(str(tmp_path / "checkpoints" / "ckpt-6"), how)
+    resumed, fresh_model, fresh_step = _keeper(tmp_path)
+    with caplog.at_level(logging.WARNING):
+        assert resumed.restore_latest() == str(tmp_path / "checkpoints" / "ckpt-3")
+    assert int(fresh_step.numpy()) == 3
+    for got, expected in zip(fresh_model.weights, older):
+        np.testing.assert_array_equal(got.numpy(), expected)
+    skipped = [r.getMessage() for r in caplog.records if r.getMessage().startswith("skipping checkpoint")]
+    assert len(skipped) == 1 and f"{tmp_path}/checkpoints/ckpt-6: it cannot be read ({reason}" in skipped[0], skipped
+    if how == "missing data":
+        assert "ckpt-6.data-00000-of-00001; No such file or directory); trying an older one" in skipped[0]
+
+
+def test_every_checkpoint_damaged_is_one_error_naming_each_with_its_reason(tmp_path):
+    keeper, model, step = _keeper(tmp_path)
+    for number in (3, 6):
+        _save_at(keeper, model, step, number)
+        _damage(str(tmp_path / "checkpoints" / f"ckpt-{number}"), "truncated data")
+    with pytest.raises(ValueError) as error:
+        _keeper(tmp_path)[0].restore_latest()
+    assert str(error.value) == (f"no checkpoint of {tmp_path}/checkpoints can be read: ckpt-6 (IndexError: Read less "
+                                "bytes than requested); ckpt-3 (IndexError: Read less bytes than requested)")
+
+
+def test_an_unreadable_index_does_not_hide_the_checkpoint_files(tmp_path, caplog):
+    keeper, model, step = _keeper(tmp_path)
+    _save_at(keeper, model, step, 3)
+    newest = _save_at(keeper, model, step, 6)
+    (tmp_path / "checkpoints" / "checkpoint").write_text("model_checkpoint_path: \"ckpt-6\n{{{")
+    resumed, fresh_model, fresh_step = _keeper(tmp_path)
+    with caplog.at_level(logging.WARNING):
+        assert resumed.restore_latest().endswith("ckpt-6")
+    assert int(fresh_step.numpy()) == 6 and np.array_equal(fresh_model.weights[0].numpy(), newest[0])
+    assert "lists no checkpoint; trying the checkpoint files found beside it" in caplog.text
+
+
+def test_a_checkpoint_of_another_model_shape_is_a_mismatch_not_damage(tmp_path):
+    keeper, model, step = _keeper(tmp_path)
+    _save_at(keeper, model, step, 3)
+    inputs = tf.keras.Input((3,))
+    wider = tf.keras.Model(inputs, tf.keras.layers.Dense(5)(inputs))
+    with pytest.raises(checkpoint_lib.CheckpointMismatchError, match=r"ckpt-3 does not fit the model: .*"
+                       r"only in the checkpoint: \[\(2,\), \(3, 2\)\], only in the model: \[\(3, 5\), \(5,\)\]"):
+        _keeper(tmp_path, wider)[0].restore_latest()
+
+
+def test_export_weights_fall_back_over_a_damaged_checkpoint(tmp_path, caplog):
+    keeper, model, step = _keeper(tmp_path)
+    older = _save_at(keeper, model, step, 3)
+    _save_at(keeper, model, step, 6)
+    _damage(str(tmp_path / "checkpoints" / "ckpt-6"), "truncated data")
+    fresh, _ = _small_model()
+    with caplog.at_level(logging.WARNING):
+        assert checkpoint_lib.restore_model_weights(fresh, str(tmp_path)).endswith("ckpt-3")
+    np.testing.assert_array_equal(fresh.weights[0].numpy(), older[0])
+    assert "ckpt-6: it cannot be read (IndexError: Read less bytes than requested)" in caplog.text
+
+
+@pytest.mark.slow
+def test_a_training_run_resumes_from_the_checkpoint_before_a_truncated_one(tmp_path):
+    run_dir = tmp_path / "run"
+    assert _run(run_dir) == {"resumed_from": 0, "step": 16}
+    _damage(str(run_dir / "checkpoints" / "ckpt-16"), "truncated data")
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "tests", "test_training_support.py"), "run",
+                           str(run_dir)], env=_env(), cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"resumed_from": 12, "step": 16}
+    assert f"skipping checkpoint {run_dir}/checkpoints/ckpt-16: it cannot be read (IndexError" in proc.stderr
+    steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 17)), "steps 13-16 are logged once, by the resumed run"
+
+
+# ------------------------------------------------------------------------------- checkpoints: write
+
+def _snapshot(directory):
+    """{name: bytes} of the entries of `directory` (None for a subdirectory)."""
+    paths = {name: os.path.join(directory, name) for name in os.listdir(directory)}
+    return {name: None if os.path.isdir(path) else open(path, "rb").read() for name, path in paths.items()}
+
+
+def _raise_disk_full(*args, **kwargs):
+    raise tf.errors.ResourceExhaustedError(None, None, "/x/ckpt-6_temp/part-00000-of-00001; No space left on device")
+
+
+@pytest.mark.parametrize("stage, target", [("the shards", (gen_io_ops, "merge_v2_checkpoints")),
+                                           ("the index", (checkpoint_management, "update_checkpoint_state_internal"))])
+def test_a_failed_save_leaves_the_previous_checkpoints_and_index_as_they_were(tmp_path, monkeypatch, stage, target):
+    keeper, model, step = _keeper(tmp_path)
+    older = _save_at(keeper, model, step, 3)
+    directory = str(tmp_path / "checkpoints")
+    before = _snapshot(directory)
+    monkeypatch.setattr(*target, _raise_disk_full)
+    step.assign(6)
+    with pytest.raises(OSError) as error:
+        keeper.save()
+    assert str(error.value) == (f"cannot write checkpoint {directory}/ckpt-6 (ResourceExhaustedError: /x/ckpt-6_temp/"
+                                "part-00000-of-00001; No space left on device); the previous checkpoints and the "
+                                f"index are as they were (latest: {directory}/ckpt-3)")
+    assert _snapshot(directory) == before  # no ckpt-6 file, no ckpt-6_temp/, the same index
+    monkeypatch.undo()
+    resumed, fresh_model, _ = _keeper(tmp_path)
+    assert resumed.restore_latest().endswith("ckpt-3")
+    np.testing.assert_array_equal(fresh_model.weights[0].numpy(), older[0])
+    assert keeper.save().endswith("ckpt-6")  # the next save, once there is room, works
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs mounted in tmp_path (skips where mounting is not permitted)."""
+    mount_point = tmp_path / "disk"
+    mount_point.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount_point)],
+                             capture_output=True, text=True, check=False)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(["umount", str(mount_point)], check=False)
+
+
+def _wide_model():
+    inputs = tf.keras.Input((3,))
+    return tf.keras.Model(inputs, tf.keras.layers.Dense(12000)(inputs))
+
+
+def test_a_full_disk_leaves_the_previous_checkpoint_and_no_temp_directory(small_disk):
+    # 48k weights + Adam's two slots: one 576 KB checkpoint fits in 1 MiB, a second one does not.
+    keeper, model, step = _keeper(small_disk / "run", _wide_model())
+    older = _save_at(keeper, model, step, 3)
+    directory = str(small_disk / "run" / "checkpoints")
+    before = _snapshot(directory)
+    step.assign(6)
+    with pytest.raises(OSError, match=r"cannot write checkpoint .*ckpt-6 \(ResourceExhaustedError: .*No space left "
+                                      r"on device\); the previous checkpoints and the index are as they were"):
+        keeper.save()
+    assert _snapshot(directory) == before
+    resumed, fresh_model, fresh_step = _keeper(small_disk / "run", _wide_model())
+    assert resumed.restore_latest().endswith("ckpt-3") and int(fresh_step.numpy()) == 3
+    np.testing.assert_array_equal(fresh_model.weights[0].numpy(), older[0])
+
+
+# --------------------------------------------------------------------------------- run configuration
+
+def test_an_invalid_config_json_is_named_in_one_line(tmp_path):
+    (tmp_path / "config.json").write_text('{"model": {"encoder_widths": [8, 8,]}}')
+    with pytest.raises(ValueError) as error:
+        checkpoint_lib.load_model_from_run(str(tmp_path))
+    assert str(error.value) == (f"{tmp_path}/config.json is not valid JSON (Expecting value: line 1 column 36 "
+                                "(char 35)); expected the configuration dfpnet-train writes")
+    (tmp_path / "config.json").write_text('{"train": {}}')
+    with pytest.raises(ValueError, match=r"config.json has no 'model' section \(found \['train'\]\)"):
+        checkpoint_lib.load_model_from_run(str(tmp_path))
+    (tmp_path / "config.json").write_text('{"model": {"encoder_width": 8}}')
+    with pytest.raises(ValueError, match=r"config.json: its 'model' section is not a valid DFPNetConfig \(unknown "
+                                         r"DFPNetConfig keys \['encoder_width'\]"):
+        checkpoint_lib.load_model_from_run(str(tmp_path))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A run directory of the tiny DFPNet with two checkpoints (7, then 9 of other weights); the weights of 7."""
+    run_dir = str(tmp_path_factory.mktemp("tiny_run") / "run")
+    config = DFPNetConfig.tiny()
+    tf.keras.utils.set_random_seed(11)
+    model = build_dfpnet(config)
+    _fake_run(run_dir, model, config)
+    at_7 = model.get_weights()
+    model.set_weights([w + 0.5 for w in at_7])
+    tf.train.CheckpointManager(tf.train.Checkpoint(model=model), os.path.join(run_dir, "checkpoints"), 2).save(
+        checkpoint_number=9)
+    model.set_weights(at_7)
+    return run_dir, model
+
+
+def _copy_run(run_dir, destination):
+    subprocess.run(["cp", "-r", run_dir, str(destination)], check=True)
+    return str(destination)
+
+
+@pytest.mark.slow
+def test_a_config_json_edited_to_another_width_is_named_on_load_and_export(tiny_run, tmp_path):
+    run_dir = _copy_run(tiny_run[0], tmp_path / "run")
+    path = os.path.join(run_dir, "config.json")
+    values = json.load(open(path))
+    values["model"]["encoder_widths"] = [16, 16, 16, 16, 16]
+    json.dump(values, open(path, "w"))
+    with pytest.raises(checkpoint_lib.CheckpointMismatchError) as error:
+        checkpoint_lib.load_model_from_run(run_dir)
+    message = str(error.value)
+    assert message.startswith(f"{path} describes another model than the run's checkpoints hold (was its 'model' "
+                              f"section edited after training?): checkpoint {run_dir}/checkpoints/ckpt-9 does not fit")
+    assert "shapes only in the checkpoint: [(3, 3, 1, 8)" in message and "\n" not in message
+    done = _export(f"--checkpoint={run_dir}", f"--out={tmp_path / 'export'}")
+    assert done.returncode == 1 and done.stderr.strip().splitlines()[-1] == f"dfpnet-export: error: {message}"
+    assert "Traceback" not in done.stderr and not (tmp_path / "export").exists()
+
+
+@pytest.mark.slow
+def test_export_falls_back_over_a_truncated_checkpoint_and_says_so(tiny_run, tmp_path):
+    run_dir = _copy_run(tiny_run[0], tmp_path / "run")
+    _damage(os.path.join(run_dir, "checkpoints", "ckpt-9"), "truncated data")
+    out = tmp_path / "export"
+    done = _export(f"--checkpoint={run_dir}", f"--out={out}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (f"skipping checkpoint {run_dir}/checkpoints/ckpt-9: it cannot be read (IndexError: Read less bytes than "
+            "requested); trying an older one") in done.stderr
+    loaded = savedmodel.load_serving_model(str(out), required=("pose",))
+    image_t = np.random.default_rng(0).integers(0, 256, (1, 64, 128, 3), dtype=np.uint8)
+    image_t1 = np.roll(image_t, 2, axis=2)
+    got = loaded.signatures["pose"](image_t=tf.constant(image_t), image_t1=tf.constant(image_t1))["pose"]
+    expected = savedmodel.DFPNetServing(tiny_run[1]).serve("pose", image_t, image_t1)["pose"]  # checkpoint 7
+    np.testing.assert_allclose(got.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_export_of_an_invalid_config_json_is_one_line(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text("{")
+    done = _export(f"--checkpoint={tmp_path / 'run'}", f"--out={tmp_path / 'export'}")
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines()[-1] == (
+        f"dfpnet-export: error: {tmp_path}/run/config.json is not valid JSON (Expecting property name enclosed in "
+        "double quotes: line 1 column 2 (char 1)); expected the configuration dfpnet-train writes")
+
+
+# ------------------------------------------------------------------------------------------ export
+
+def _tree(directory):
+    """{relative path: sha256} of every file under `directory`."""
+    digests = {}
+    for base, _, files in os.walk(directory):
+        for name in files:
+            path = os.path.join(base, name)
+            digests[os.path.relpath(path, directory)] = hashlib.sha256(open(path, "rb").read()).hexdigest()
+    return digests
+
+
+def _siblings(out):
+    return sorted(p for p in os.listdir(os.path.dirname(out)) if p.startswith(f".{os.path.basename(out)}."))
+
+
+@pytest.mark.parametrize("swap", ["exchange", "two renames"])
+def test_a_failed_export_leaves_the_previous_one_and_a_complete_one_replaces_it(tmp_path, monkeypatch, swap):
+    if swap == "two renames":
+        monkeypatch.setattr(savedmodel, "_exchange", lambda a, b: False)
+    out = str(tmp_path / "export")
+    with savedmodel.atomic_directory(out) as staging:
+        open(os.path.join(staging, "old"), "w").close()
+    with pytest.raises(RuntimeError, match="converter failed"):
+        with savedmodel.atomic_directory(out) as staging:
+            open(os.path.join(staging, "new"), "w").close()
+            raise RuntimeError("converter failed")
+    assert os.listdir(out) == ["old"] and _siblings(out) == []
+    with savedmodel.atomic_directory(out) as staging:
+        open(os.path.join(staging, "new"), "w").close()
+        assert os.listdir(out) == ["old"]  # replaced only once the new export is complete
+    assert os.listdir(out) == ["new"] and _siblings(out) == []
+    assert oct(os.stat(out).st_mode & 0o777) == oct(0o777 & ~_umask())
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_the_staging_directory_of_a_killed_export_is_removed_by_the_next_one(tmp_path):
+    out = str(tmp_path / "export")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    abandoned = os.path.join(tmp_path, f".export.partial-{dead.stdout.strip()}-0123abcd")
+    running = os.path.join(tmp_path, f".export.partial-{os.getpid()}-4567cdef")  # a live process's
+    for path in (abandoned, running):
+        os.makedirs(os.path.join(path, "variables"))
+    with savedmodel.atomic_directory(out):
+        pass
+    assert _siblings(out) == [os.path.basename(running)]
+    open(tmp_path / "file", "w").close()
+    with pytest.raises(FileExistsError, match=f"--out {tmp_path}/file exists and is not a directory"):
+        with savedmodel.atomic_directory(str(tmp_path / "file")):
+            pass
+
+
+def _kill_mid_export(out):
+    """Starts an export (with TFLite, so it runs for a while after the SavedModel), kills it with SIGKILL once
+    its staging directory holds saved_model.pb."""
+    proc = subprocess.Popen([sys.executable, "-m", "dfpnet_tf.export.cli", "--untrained_config=tiny", f"--out={out}",
+                             "--tflite", "--check=false"], env=_env(), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pattern = os.path.join(os.path.dirname(out), f".{os.path.basename(out)}.partial-{proc.pid}-*", "saved_model.pb")
+    deadline = time.monotonic() + 600
+    try:
+        while not glob.glob(pattern) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the export ended before it could be killed"
+
+
+@pytest.mark.slow
+def test_kill_9_mid_export_leaves_nothing_or_the_previous_export_intact(tmp_path):
+    out = str(tmp_path / "export")
+    _kill_mid_export(out)
+    assert not os.path.exists(out)
+    done = _export("--untrained_config=tiny", f"--out={out}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert _siblings(out) == []  # the killed export's staging directory is gone
+    previous = _tree(out)
+    _kill_mid_export(out)
+    assert _tree(out) == previous
+    savedmodel.load_serving_model(out, required=savedmodel.SIGNATURES)
