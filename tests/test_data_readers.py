@@ -170,11 +170,12 @@ def test_short_sequence_is_skipped_and_counted(tmp_path):
     assert "1 frame(s)" in scan.skipped[0].reason
 
 
-def test_pair_with_frames_of_different_sizes_raises(tmp_path):
+def test_pair_with_frames_of_different_sizes_raises_in_strict_mode(tmp_path):
+    # By default the odd frame's pairs are skipped with both sizes (tests/test_bad_input.py); strict stops.
     drive = fx.make_kitti_raw(str(tmp_path))[0]
     fx.write_png(os.path.join(drive, "image_02", "data", "0000000001.png"), fx.flat_frame(1, (64, 90)))
     with pytest.raises(ValueError, match="differ in size.*64x96.*64x90"):
-        scan_dataset("kitti_raw", str(tmp_path), DataConfig())
+        scan_dataset("kitti_raw", str(tmp_path), DataConfig(strict=True))
 
 
 def test_unknown_dataset_lists_known_names(tmp_path):
