@@ -8,9 +8,9 @@ Charbonnier penalty `dfpnet_tf.losses.charbonnier_penalty` is averaged over the 
 image. Data on which a photometric loss can learn flow lets this optimisation find the ground-truth motion;
 data whose texture is too weak for the motion leaves it near zero flow.
 
-Printed per scene style and frame rate: the end-point error of zero flow and of the optimised flow, and the
-correlation of the optimised flow with the ground truth (u and v pooled), on the pixels that are visible in
-both frames, per pair and as the median over the pairs. The median time `SyntheticSequence.frame` takes per
+Printed per scene style and frame rate: the end-point error of zero flow and of the optimised flow, their
+ratio, and the correlation of the optimised flow with the ground truth (u and v pooled), on the pixels that
+are visible in both frames, per pair and as the median over the pairs. The median time `SyntheticSequence.frame` takes per
 frame (rendering and ground truth; the configurations render in turn, pair by pair, so they share the load) is
 a figure too, with the reference convolution of benchmarks/common.py timed beside it. Pairs are taken at the
 same times of the drive for every frame rate (10 Hz: KITTI).
@@ -166,12 +166,27 @@ def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels):
 
 
 def flow_scores(flow, gt, valid):
-    """EPE of `flow` and of zero flow, and the correlation of `flow` with `gt` (u and v pooled), on `valid`."""
-    error = np.linalg.norm(flow - gt, axis=-1)[valid]
+    """Scores of `flow` [H, W, 2] against `gt` [H, W, 2] on the pixels of `valid` [H, W]: EPE of zero flow and
+    of `flow`, their ratio (comparable across motions of different sizes; 0 for no motion), and the correlation
+    of `flow` with `gt` (u and v pooled; 0 where either is constant)."""
+    zero_epe = float(np.linalg.norm(gt, axis=-1)[valid].mean())
+    epe = float(np.linalg.norm(flow - gt, axis=-1)[valid].mean())
     predicted, truth = flow[valid].ravel(), gt[valid].ravel()
     correlation = float(np.corrcoef(predicted, truth)[0, 1]) if predicted.std() > 0 and truth.std() > 0 else 0.0
-    return {"zero_epe": float(np.linalg.norm(gt, axis=-1)[valid].mean()), "epe": float(error.mean()),
+    return {"zero_epe": zero_epe, "epe": epe, "epe_ratio": epe / zero_epe if zero_epe > 0 else 0.0,
             "correlation": correlation}
+
+
+_SCORES = ("zero_epe", "epe", "epe_ratio", "correlation")
+
+
+def _header():
+    return f"{'zero-flow EPE':>14s} {'optimised EPE':>14s} {'EPE ratio':>10s} {'correlation':>12s}"
+
+
+def _scores_line(scores):
+    return (f"{scores['zero_epe']:14.2f} {scores['epe']:14.2f} {scores['epe_ratio']:10.3f} "
+            f"{scores['correlation']:12.3f}")
 
 
 def _probe(label, pairs, result):
@@ -180,13 +195,12 @@ def _probe(label, pairs, result):
     for rgb_t, rgb_t1, gt, valid, start in pairs:
         flow, loss = optimise_flow(rgb_t, rgb_t1, FLAGS.steps, FLAGS.learning_rate, FLAGS.grid_stride, FLAGS.levels)
         rows.append(dict(flow_scores(flow, gt, valid), pair=start, loss=loss, visible=float(valid.mean())))
-    medians = {key: statistics.median(row[key] for row in rows) for key in ("zero_epe", "epe", "correlation")}
+    medians = {key: statistics.median(row[key] for row in rows) for key in _SCORES}
     print(f"\n{label}: {len(rows)} pairs, {FLAGS.height}x{FLAGS.width}, {FLAGS.steps} Adam steps")
-    print(f"{'pair':>6s} {'zero-flow EPE':>14s} {'optimised EPE':>14s} {'correlation':>12s} {'visible':>8s}")
+    print(f"{'pair':>6s} {_header()} {'visible':>8s}")
     for row in rows:
-        print(f"{row['pair']:6d} {row['zero_epe']:14.2f} {row['epe']:14.2f} {row['correlation']:12.3f} "
-              f"{row['visible']:8.2f}")
-    print(f"{'median':>6s} {medians['zero_epe']:14.2f} {medians['epe']:14.2f} {medians['correlation']:12.3f}")
+        print(f"{row['pair']:6d} {_scores_line(row)} {row['visible']:8.2f}")
+    print(f"{'median':>6s} {_scores_line(medians)}")
     result.detail(label, {"median": medians, "pairs": rows})
     return medians
 
@@ -225,11 +239,9 @@ def main(argv):
                                  "time", dict(settings, style=style, frame_rate=rate), reference,
                                  frames_timed=len(seconds[style, rate])))
     print(f"\nsummary (medians over pairs; render time: median over the {2 * FLAGS.pairs} rendered frames)")
-    print(f"{'style':>8s} {'rate':>5s} {'zero-flow EPE':>14s} {'optimised EPE':>14s} {'correlation':>12s} "
-          f"{'render ms':>10s}")
-    for style, rate, medians, seconds in summary:
-        print(f"{style:>8s} {rate:5g} {medians['zero_epe']:14.2f} {medians['epe']:14.2f} "
-              f"{medians['correlation']:12.3f} {1000 * seconds:10.1f}")
+    print(f"{'style':>8s} {'rate':>5s} {_header()} {'render ms':>10s}")
+    for style, rate, medians, render_s in summary:
+        print(f"{style:>8s} {rate:5g} {_scores_line(medians)} {1000 * render_s:10.1f}")
     result.finish()
 
 

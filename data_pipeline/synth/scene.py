@@ -540,9 +540,11 @@ class StreetPath:
 
 def street_path(rng, s_from, s_to):
     """Alternating straights (10-70 m) and arcs (radius 50-250 m, turning 10-35 degrees), heading within
-    +-MAX_HEADING, covering arclengths [s_from, s_to]; it starts at the world origin. StreetPath."""
+    +-MAX_HEADING, covering arclengths [s_from, s_to]; it starts at the world origin along +z. StreetPath.
+
+    Boxes along a straight of heading exactly 0 are axis-aligned, which the renderer tests for fastest."""
     starts, xs, zs, headings, curvatures = [], [], [], [], []
-    s, x, z, psi = s_from, 0.0, 0.0, rng.uniform(-0.15, 0.15)
+    s, x, z, psi = s_from, 0.0, 0.0, 0.0
     straight = rng.random() < 0.5
     while not starts or s < s_to:
         if straight:
