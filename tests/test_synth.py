@@ -390,7 +390,7 @@ def test_kitti_road_has_several_times_the_local_contrast_of_classic():
             out = SyntheticSequence(0, 2, 96, 320, seed=seed, moving_cars=True, style=style).frame(0)
             values.append(_road_local_contrast(out["rgb"], out["prim"]))
         contrast[style] = np.median(values)
-    # Measured: classic 0.031, kitti 0.092 (3.0 times).
+    # Measured: classic 0.031, kitti 0.098 (3.2 times).
     assert contrast["kitti"] > 2.8 * contrast["classic"]
 
 

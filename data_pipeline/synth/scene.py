@@ -435,6 +435,10 @@ MAX_BUILDING_SAGITTA_M = 0.8
 # Fastest camera speed of the kitti style, m/s (KITTI's city and residential drives reach about 15).
 MAX_SPEED_MPS = 15.0
 SHADOW_TEXEL_M = 0.2
+# Gaps between cars (metres): parked ones close up as in the classic style; oncoming traffic is a car every
+# 40 m or so, as on KITTI's city streets, not a queue.
+PARKED_GAP_M = (1.0, 12.0)
+ONCOMING_GAP_M = (8.0, 60.0)
 # `StreetPath.project` keeps its answer exact up to this lateral distance from the street (beyond the widest
 # street, its buildings and their shadows); farther points get coordinates of a nearby piece.
 _PROJECT_REACH_M = 80.0
@@ -893,15 +897,16 @@ def _kitti_buildings(rng, path, s_from, s_to, side):
     return boxes
 
 
-def _kitti_cars(rng, s_from, s_to, lane):
-    """Arclengths of the centres of cars along a lane (spacing as `_parked_cars`), for a lane (d_lo, d_hi)."""
+def _kitti_cars(rng, s_from, s_to, lane, gap):
+    """Cars along a lane (d_lo, d_hi): each slot of a car and a gap drawn from `gap` (metres) holds one with
+    probability 0.6. Returns (arclengths of their centres, the lane's centre d, its half width)."""
     _, length = CAR_SIZE_HL
     centres = []
     s = s_from + rng.uniform(0.0, 10.0)
     while s < s_to:
         if rng.random() < 0.6:
             centres.append(s + 0.5 * length)
-        s += length + rng.uniform(1.0, 12.0)
+        s += length + rng.uniform(*gap)
     return centres, 0.5 * (lane[0] + lane[1]), 0.5 * (lane[1] - lane[0])
 
 
@@ -933,7 +938,7 @@ def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
         placed += new
         kinds += [KIND_BUILDING] * len(new)
     for lane in (PARKED_RIGHT_X, PARKED_LEFT_X):
-        centres, d, half_width = _kitti_cars(rng, -20.0, s_end + STREET_AHEAD_M, lane)
+        centres, d, half_width = _kitti_cars(rng, -20.0, s_end + STREET_AHEAD_M, lane, PARKED_GAP_M)
         placed += [_placed_box(path, c, d, *_car_extent(half_width)) for c in centres]
         kinds += [KIND_CAR] * len(centres)
     static = len(placed)
@@ -948,7 +953,7 @@ def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
         track_d.append(0.5 * (OWN_LANE_X[0] + OWN_LANE_X[1]))
         oncoming_speed = -rng.uniform(0.6, 1.5) * per_frame
         s_far = s_end + STREET_AHEAD_M - oncoming_speed * frames
-        centres, d, _ = _kitti_cars(rng, 5.0, s_far, ONCOMING_LANE_X)
+        centres, d, _ = _kitti_cars(rng, 5.0, s_far, ONCOMING_LANE_X, ONCOMING_GAP_M)
         track_s0 += centres
         track_speed += [oncoming_speed] * len(centres)
         track_d += [d] * len(centres)
