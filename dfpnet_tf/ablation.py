@@ -28,18 +28,24 @@ from absl import app, flags
 from dfpnet_tf.evaluation.baselines import DRIVE_GLOB, write_baselines
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row).")
-flags.DEFINE_string("base", os.path.join("experiments", "demo.cfg"), "Base training experiment of every row.")
-flags.DEFINE_string("out", None, "Directory for the runs, results.jsonl and table.md.")
-flags.DEFINE_string("train_dir", None, "Training data: a synthetic dataset root (dfpnet-synth --out).")
-flags.DEFINE_string("test_dir", None, "Held-out synthetic dataset root; its first drive is scored.")
-flags.DEFINE_list("seeds", ["0", "1"], "Training seeds (TrainConfig.seed: initialisation and data order).")
-flags.DEFINE_integer("height", 96, "Training and evaluation height (a multiple of 32).")
-flags.DEFINE_integer("width", 320, "Training and evaluation width (a multiple of 32).")
-flags.DEFINE_multi_string("extra", [], "Flags added to every row's training, e.g. --extra=--train=max_minutes=20.")
-flags.DEFINE_integer("jobs", 1, "Runs trained at the same time.")
-flags.DEFINE_list("only", [], "Train only these rows (default: every row of the file).")
-flags.DEFINE_bool("table_only", False, "Train nothing: print the table of what results.jsonl already holds.")
+
+
+def define_flags():
+    """Registers the driver's flags. Called only when it runs as a script: tests import this module next to
+    other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
+    flags.DEFINE_string("rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row).")
+    flags.DEFINE_string("base", os.path.join("experiments", "demo.cfg"), "Base training experiment of every row.")
+    flags.DEFINE_string("out", None, "Directory for the runs, results.jsonl and table.md.")
+    flags.DEFINE_string("train_dir", None, "Training data: a synthetic dataset root (dfpnet-synth --out).")
+    flags.DEFINE_string("test_dir", None, "Held-out synthetic dataset root; its first drive is scored.")
+    flags.DEFINE_list("seeds", ["0", "1"], "Training seeds (TrainConfig.seed: initialisation and data order).")
+    flags.DEFINE_integer("height", 96, "Training and evaluation height (a multiple of 32).")
+    flags.DEFINE_integer("width", 320, "Training and evaluation width (a multiple of 32).")
+    flags.DEFINE_multi_string("extra", [], "Flags added to every row's training, e.g. --extra=--train=max_minutes=20.")
+    flags.DEFINE_integer("jobs", 1, "Runs trained at the same time.")
+    flags.DEFINE_list("only", [], "Train only these rows (default: every row of the file).")
+    flags.DEFINE_bool("table_only", False, "Train nothing: print the table of what results.jsonl already holds.")
+
 
 # (metric, baseline file, key in the table); lower is better for all of them.
 METRICS = (("abs_rel", "depth"), ("abs_rel_fg", "depth"), ("epe", "flow"), ("epe_fg", "flow"), ("ate_mean", "pose"))
@@ -210,6 +216,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 

@@ -45,7 +45,10 @@ def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     result = json.loads(out.read_text())
     assert result["replicas"] == [2, 1]
     assert result["num_weights"] > 10
-    np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
+    # The first step: the same weights and batch, so the same loss up to the order of the cross-replica sum.
+    np.testing.assert_allclose(result["loss"][0][0], result["loss"][1][0], rtol=1e-5)
+    # The second: the two replicas' loss against the single replica's at the very same weights.
+    np.testing.assert_allclose(result["loss"][0][1], result["one_at_two_weights"], rtol=1e-5)
     assert min(result["max_update"]) > 1e-3, "the steps must move the weights for the comparison to mean anything"
     # The update of one step from the same weights: equal up to the order of the cross-replica sum.
     assert result["max_update_diff"][0] <= 1e-5, result

@@ -96,6 +96,14 @@ def _replicas(out_path):
             step_losses.append(float(step_fn(iterator, tf.constant(1.0))["loss"]))
             updates.append([w - w0 for w, w0 in zip(model.get_weights(), initial)])
         results[name] = (strategy.num_replicas_in_sync, step_losses, updates)
+        if name == "one":
+            # The single-replica loss of the second batch at the weights the two replicas reached after
+            # their first step. The second steps of "two" and "one" start up to 4e-7 apart (the summation
+            # order), which moves this loss by about 1e-5 (3e-5 relative, measured), more than the bound;
+            # at the same weights the two agree to the last bit.
+            model.set_weights([w0 + u for w0, u in zip(initial, results["two"][2][0])])
+            second = iter(pair_dataset(images, 4).skip(1))
+            results["one_at_two_weights"] = float(step_fn(second, tf.constant(1.0))["loss"])
     def max_diff(name, k):
         return max(float(np.max(np.abs(a - b))) for a, b in zip(results[name][2][k], results["one"][2][k]))
 
@@ -103,6 +111,7 @@ def _replicas(out_path):
     with open(out_path, "w", encoding="utf-8") as f:
         json.dump({"replicas": [results["two"][0], results["one"][0]],
                    "loss": [results["two"][1], results["one"][1]],
+                   "one_at_two_weights": results["one_at_two_weights"],
                    "max_update": [max(float(np.max(np.abs(u))) for u in results["one"][2][k]) for k in range(2)],
                    "max_update_diff": diffs, "num_weights": len(initial),
                    "micro_loss": results["micro"][1], "micro_update_diff": max_diff("micro", 0)}, f)
