@@ -225,12 +225,17 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         """))
     driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL)
     try:
-        for _ in range(300):
-            if started.exists():
-                break
+        # Only once the stage runs is run_all's SIGINT handler in place: a signal sent earlier (the imports
+        # of a crowded machine can take longer than the 30 s this loop once allowed) hits Python's default
+        # handler and the driver exits 1 with a KeyboardInterrupt.
+        deadline = time.monotonic() + 300
+        while not started.exists() and time.monotonic() < deadline and driver.poll() is None:
             time.sleep(0.1)
+        assert started.exists(), f"the fake stage never started (driver exit code {driver.poll()})"
         driver.send_signal(signal.SIGINT)
-        assert driver.wait(timeout=30) == 130
+        # The driver may take up to 10 s to stop the stage (SIGTERM, then SIGKILL) and up to 20 s for the two
+        # git calls of the report (10 s timeout each) before it exits; 30 s, the old bound, left no margin.
+        assert driver.wait(timeout=120) == 130
     finally:
         if driver.poll() is None:
             driver.kill()

@@ -38,7 +38,9 @@ def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
     command = [sys.executable, "-m", "dfpnet_tf.demo", f"--out={out}",
                "--flagfile_path=experiments/learning_test.cfg", "--train_minutes=0"]
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
+    # A guard against a hang, not a speed requirement: the run is a fixed 400 steps. They took about 10
+    # minutes on an idle machine, 25 to 30 when the same machine's reference convolution ran 4x slower.
+    result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     with open(out / "results.json", encoding="utf-8") as f:
         results = json.load(f)
