@@ -14,7 +14,7 @@ short strings so that they fit a flagfile line:
 import dataclasses
 from typing import Any, Dict, List, Tuple
 
-from dfpnet_tf.configs import check_known_keys
+from dfpnet_tf.configs import check_finite_numbers, check_known_keys
 
 _VALIDATE_MODES = ("header", "decode")
 
@@ -100,6 +100,7 @@ class DataConfig:
     sintel_nominal_focal: float = 0.0
 
     def __post_init__(self):
+        check_finite_numbers(self)
         for name in ("height", "width"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0 or value % 32:

@@ -31,6 +31,7 @@ from typing import Dict, Mapping, Tuple
 import tensorflow as tf
 
 from dfpnet_tf import geometry, sampling
+from dfpnet_tf.configs import check_finite_numbers
 
 # Numerical floor of the masked means: an example whose mask is empty contributes 0, not NaN.
 _MIN_MASS = 1e-6
@@ -90,6 +91,7 @@ class LossConfig:
     normalize_depth: bool = False
 
     def __post_init__(self):
+        check_finite_numbers(self)
         object.__setattr__(self, "loss_levels", tuple(int(level) for level in self.loss_levels))
         if not self.loss_levels:
             raise ValueError("loss_levels must name at least one level; received an empty sequence")

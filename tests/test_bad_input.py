@@ -525,3 +525,153 @@ def test_kill_9_mid_export_leaves_nothing_or_the_previous_export_intact(tmp_path
     _kill_mid_export(out)
     assert _tree(out) == previous
     savedmodel.load_serving_model(out, required=savedmodel.SIGNATURES)
+
+
+# ------------------------------------------------------------------------------------- runs that stop
+
+def _train_command(run_dir, *extra):
+    """dfpnet-train on the smoke experiment's synthetic drives, made long enough to be stopped by hand."""
+    return [sys.executable, "-m", "dfpnet_tf.training.cli", "--flagfile=experiments/smoke.cfg", f"--run_dir={run_dir}",
+            "--train=epochs=1", "--train=steps_per_epoch=1000", "--train=checkpoint_every=1000", "--train=log_every=1",
+            "--train=image_every=0", "--train=progress=false", *extra]
+
+
+def _logged_steps(run_dir):
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line)["step"] for line in f if line.strip()]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_in_training_writes_a_checkpoint_and_the_run_resumes_from_it(tmp_path, signum, status):
+    run_dir = str(tmp_path / "run")
+    proc = subprocess.Popen(_train_command(run_dir), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 600
+        while len(_logged_steps(run_dir)) < 2 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert proc.poll() is None, "the run ended before the signal"
+        proc.send_signal(signum)
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == status, stderr[-3000:]
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr
+    line = stderr.strip().splitlines()[-1]
+    assert line.startswith(f"dfpnet-train: stopped by {signal.Signals(signum).name} at step "), line
+    stopped_at = int(line.split(" at step ")[1].split(";")[0])
+    # The checkpoint is the step it stopped at (checkpoint_every=1000 would have written none before 1000).
+    assert checkpoint_lib.latest_checkpoint(run_dir).endswith(f"ckpt-{stopped_at}")
+    assert _logged_steps(run_dir)[-1] == stopped_at
+    if signum == signal.SIGINT:
+        resumed = subprocess.run(_train_command(run_dir, f"--train=max_steps={stopped_at + 1}"), cwd=ROOT, env=_env(),
+                                 capture_output=True, text=True, timeout=600)
+        assert resumed.returncode == 0, resumed.stderr[-3000:]
+        assert f"finished at step {stopped_at + 1} (resumed from {stopped_at})" in resumed.stderr
+        assert _logged_steps(run_dir) == list(range(1, stopped_at + 2))
+
+
+def test_the_first_signal_asks_for_a_stop_and_leaves_the_second_to_the_system():
+    from dfpnet_tf.training import interrupt
+
+    before = signal.getsignal(signal.SIGINT)
+    with interrupt.StopRequest() as stop:
+        assert stop.received is None
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.1)  # Python runs the handler between two bytecodes of the main thread
+        assert stop.received == "SIGTERM"
+        # A second signal would now end the process at once: both are back to the system's default action.
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_DFL and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGINT) is before
+    assert interrupt.exit_code("SIGINT") == 130 and interrupt.exit_code("SIGTERM") == 143
+    assert interrupt.StopRequest(enabled=False).__enter__().received is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("override, message", [
+    ("--train=learning_rate=inf", "TrainConfig.learning_rate must be a finite number; received inf"),
+    ("--train=loss.lambda_p=nan", "LossConfig.lambda_p must be a finite number; received nan"),
+    ("--data=max_bad_fraction=nan", "DataConfig.max_bad_fraction must be a finite number; received nan"),
+])
+def test_a_non_finite_setting_is_refused_before_anything_is_written(tmp_path, override, message):
+    run_dir = tmp_path / "run"
+    done = subprocess.run(_train_command(run_dir, override), cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert not run_dir.exists()
+
+
+@pytest.mark.slow
+def test_micro_batches_that_do_not_divide_the_batch_stop_before_config_json(tmp_path):
+    run_dir = tmp_path / "run"
+    done = subprocess.run(_train_command(run_dir, "--train=micro_batches=3"), cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert done.stderr.strip().splitlines()[-1] == (
+        "dfpnet-train: error: batch_size=2 does not split evenly across 1 replicas x micro_batches=3; expected a "
+        "multiple of 3")
+    assert not (run_dir / "config.json").exists()
+
+
+@pytest.mark.slow
+def test_a_run_whose_every_step_was_skipped_raises_instead_of_returning(tmp_path):
+    import test_training_support as support
+    from dfpnet_tf.training import config as config_lib
+    from dfpnet_tf.training import loop, reporting
+
+    images = support.smooth_pairs(4, seed=2)
+    images[:, 3, 3, 0] = np.nan  # every batch
+    train_config = config_lib.TrainConfig(epochs=1, batch_size=2, steps_per_epoch=3, log_every=1, image_every=0,
+                                          max_nonfinite_steps=5, progress=False)
+    with pytest.raises(loop.NonFiniteLossError, match=r"every one of the 3 steps of this run \(steps 1-3\)"):
+        loop.train(str(tmp_path), support.tiny_model_config(), train_config, dataset=support.pair_dataset(images, 2))
+    # Every step was logged, as strict JSON, with its skip counted.
+    with open(tmp_path / "metrics.jsonl", encoding="utf-8") as f:
+        lines = f.read().splitlines()
+    records = [json.loads(line, parse_constant=lambda name: pytest.fail(f"{name} in metrics.jsonl")) for line in lines]
+    assert records == reporting.read_metrics(str(tmp_path))
+    assert [r["nonfinite_skipped"] for r in records] == [1, 2, 3]
+
+
+def test_metrics_log_writes_non_finite_values_as_null_and_names_them(tmp_path):
+    from dfpnet_tf.training import reporting
+
+    log = reporting.MetricsLog(str(tmp_path))
+    log.write({"step": 1, "loss": float("nan"), "grad_norm": float("inf"), "lr": 1e-3})
+    log.write({"step": 2, "loss": 0.5})
+    text = (tmp_path / "metrics.jsonl").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert reporting.read_metrics(str(tmp_path)) == [
+        {"step": 1, "loss": None, "grad_norm": None, "lr": 1e-3, "nonfinite": ["grad_norm", "loss"]},
+        {"step": 2, "loss": 0.5}]
+    # A file written before (Python's NaN) is rewritten strictly on resume.
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "loss": NaN}\n{"step": 3, "loss": 1.0}\n')
+    reporting.MetricsLog(str(tmp_path), resume_step=2)
+    assert (tmp_path / "metrics.jsonl").read_text() == '{"loss": null, "nonfinite": ["loss"], "step": 1}\n'
+
+
+def test_a_truncated_video_is_read_up_to_the_cut_with_both_frame_counts_named(tmp_path, caplog):
+    import cv2
+    from dfpnet_tf.export import infer
+
+    path = str(tmp_path / "clip.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 64))
+    rng = np.random.default_rng(0)
+    for _ in range(17):
+        writer.write(rng.integers(0, 256, (64, 128, 3), dtype=np.uint8))
+    writer.release()
+    with caplog.at_level(logging.WARNING):
+        assert len(list(infer.iter_frames(path))) == 17
+    assert "header announces" not in caplog.text
+    data = open(path, "rb").read()
+    cut = str(tmp_path / "cut.avi")
+    open(cut, "wb").write(data[: len(data) // 2])
+    with caplog.at_level(logging.WARNING):
+        read = len(list(infer.iter_frames(cut)))
+    assert 0 < read < 17
+    assert f"video {cut} ends after {read} of the 17 frames its header announces" in caplog.text

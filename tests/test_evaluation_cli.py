@@ -75,7 +75,21 @@ def test_depth_files_bad_input(tmp_path):
     assert "non-finite" in result.stderr
     (tmp_path / "empty").mkdir()
     result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path / 'empty'}", expect_ok=False)
-    assert "FileNotFoundError" in result.stderr
+    # A user error is one line, without a traceback (DFPNET_TRACEBACK=1 asks for one).
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"dfpnet-eval: error: depth ground-truth directory '{tmp_path / 'empty'}' holds no .png file")
+    assert "Traceback" not in result.stderr
+    result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", "--task=depth",
+                             f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path / 'empty'}"], capture_output=True,
+                            text=True, env=dict(_ENV, DFPNET_TRACEBACK="1"), timeout=120)
+    assert result.returncode != 0 and "Traceback" in result.stderr and "FileNotFoundError" in result.stderr
+    # H and W swapped: refused, not stretched to the ground truth's shape and scored.
+    np.save(str(tmp_path / "swapped.npy"), np.ascontiguousarray(np.transpose(preds, (0, 2, 1))))
+    result = _eval("--task=depth", f"--pred={tmp_path / 'swapped.npy'}", f"--gt={gt_dir}", expect_ok=False)
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"dfpnet-eval: error: {gt_dir / '0000000000.png'} (prediction {tmp_path / 'swapped.npy'}[0]): the prediction "
+        "is 48x20 (H x W, aspect 0.417) but its ground truth is 40x96 (aspect 2.400); expected the same aspect ratio "
+        "within a factor 1.1, since resizing would stretch it (are H and W swapped?)")
     result = _eval("--task=depth", f"--gt={gt_dir}", expect_ok=False)
     assert "either --pred" in result.stderr
 

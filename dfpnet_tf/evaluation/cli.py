@@ -159,8 +159,10 @@ def depth_from_files() -> Tuple[common.Summary, prediction_files.Pairing]:
     evaluator = _depth_evaluator(FLAGS.pred_is_disparity)
     for index, gt_index in pairing.pairs:
         gt = gts[gt_index]
-        evaluator.add(predictions.load(index), gt.load(), name=f"{gt.name} (prediction {predictions.names[index]})",
-                      objects=_read_objects(gt.objects))
+        name = f"{gt.name} (prediction {predictions.names[index]})"
+        prediction, gt_depth = predictions.load(index), gt.load()
+        common.check_same_aspect(name, np.shape(prediction)[:2], np.shape(gt_depth)[:2])
+        evaluator.add(prediction, gt_depth, name=name, objects=_read_objects(gt.objects))
     return evaluator.summary(), pairing
 
 

@@ -59,6 +59,27 @@ def object_mask(objects: np.ndarray, shape: Tuple[int, int], name: str = "object
     return objects > 0
 
 
+# How far (as a factor) the aspect ratio of a prediction file may differ from its ground truth's and still be
+# resized to it: KITTI's 1216x352 benchmark crops against 1242x375 frames differ by 4 %, a model's 320x96
+# output by 0.6 %; H and W swapped, or a crop of another shape, differ by far more and are refused.
+ASPECT_TOLERANCE = 1.1
+
+
+def check_same_aspect(name: str, pred_hw: Tuple[int, int], gt_hw: Tuple[int, int],
+                      tolerance: float = ASPECT_TOLERANCE) -> None:
+    """Raises ValueError when a prediction's aspect ratio is not the ground truth's (within `tolerance`).
+
+    Resizing a prediction of another shape would stretch it silently and score the stretched map.
+    """
+    (h, w), (gt_h, gt_w) = pred_hw, gt_hw
+    ratio = (w / h) / (gt_w / gt_h)
+    if max(ratio, 1.0 / ratio) > tolerance:
+        raise ValueError(
+            f"{name}: the prediction is {h}x{w} (H x W, aspect {w / h:.3f}) but its ground truth is {gt_h}x{gt_w} "
+            f"(aspect {gt_w / gt_h:.3f}); expected the same aspect ratio within a factor {tolerance:g}, since "
+            "resizing would stretch it (are H and W swapped?)")
+
+
 def check_same_count(pred_name: str, num_pred: int, gt_name: str, num_gt: int) -> None:
     """Raises `ValueError` naming both sides when predictions and ground truth differ in number."""
     if num_pred != num_gt:

@@ -125,6 +125,7 @@ def iter_frames(input_path):
     try:
         if not capture.isOpened():
             raise ValueError(f"cannot open video {input_path!r} (not a video OpenCV can decode)")
+        expected = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         index = 0
         while True:
             ok, bgr = capture.read()
@@ -134,6 +135,10 @@ def iter_frames(input_path):
             index += 1
         if index == 0:
             raise ValueError(f"cannot read any frame from video {input_path!r} (corrupt or not a video)")
+        if 0 < index < expected:
+            # A file cut short (an interrupted copy or recording) still decodes up to the cut; say so.
+            logging.warning("video %s ends after %d of the %d frames its header announces (truncated or damaged?); "
+                            "the %d frames read are used", input_path, index, expected, index)
     finally:
         capture.release()
 

@@ -12,7 +12,7 @@ Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`
 import dataclasses
 from typing import Any, Dict, Tuple
 
-from dfpnet_tf.configs import check_known_keys
+from dfpnet_tf.configs import check_finite_numbers, check_known_keys
 
 NUM_LEVELS = 5  # paper section 4.3: "We use 5 pyramid levels".
 SIZE_MULTIPLE = 2**NUM_LEVELS  # H and W must halve cleanly five times.
@@ -65,6 +65,7 @@ class DFPNetConfig:
     xla_cost_volume: bool = True
 
     def __post_init__(self):
+        check_finite_numbers(self)
         # Tuples, so that a config built from JSON lists is hashable and compares equal to the original.
         for name in ("encoder_widths", "depth_widths", "flow_widths", "pose_widths"):
             widths = tuple(int(w) for w in getattr(self, name))

@@ -11,6 +11,7 @@ multi-task `TF_CONFIG` every worker runs this same command (MultiWorkerMirroredS
 """
 import dataclasses
 import os
+import sys
 
 from absl import app, flags, logging
 
@@ -19,6 +20,7 @@ from data_pipeline.synth import dataset as synth
 from dfpnet_tf import cli_help
 from dfpnet_tf.model import DFPNetConfig
 from dfpnet_tf.training import config as config_lib
+from dfpnet_tf.training import interrupt
 from dfpnet_tf.training import loop
 from dfpnet_tf.training import strategy as strategy_lib
 
@@ -78,7 +80,12 @@ def main(argv):
         result = loop.train(FLAGS.run_dir, model_config, train_config, data_config, strategy=strategy)
     except loop.NonFiniteLossError as error:
         logging.error("%s", error)
-        raise SystemExit(f"dfpnet-train: {error}") from None
+        raise SystemExit(f"dfpnet-train: error: {error}") from None
+    if result.interrupted_by:
+        # The shell's status of a process stopped by that signal, so that scripts do not carry on.
+        sys.stderr.write(f"dfpnet-train: stopped by {result.interrupted_by} at step {result.step}; the checkpoint of "
+                         f"that step is in {FLAGS.run_dir}, and the same command resumes from it\n")
+        sys.exit(interrupt.exit_code(result.interrupted_by))
     logging.info("finished at step %d (resumed from %d); last loss %.5f", result.step, result.resumed_from,
                  result.logs.get("loss", float("nan")))
 

@@ -15,7 +15,7 @@ import typing
 from typing import Any, Dict, Iterable, Tuple
 
 from dfpnet_tf import losses
-from dfpnet_tf.configs import check_known_keys
+from dfpnet_tf.configs import check_finite_numbers, check_known_keys
 
 CONFIG_FILE = "config.json"
 
@@ -102,6 +102,7 @@ class TrainConfig:
     eval_max_pairs: int = 8
 
     def __post_init__(self):
+        check_finite_numbers(self)
         object.__setattr__(self, "devices", tuple(self.devices))
         if isinstance(self.loss, dict):
             object.__setattr__(self, "loss", losses.LossConfig(**self.loss))

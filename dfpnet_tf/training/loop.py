@@ -25,7 +25,7 @@ from dfpnet_tf import losses
 from dfpnet_tf.model import build_dfpnet
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
-from dfpnet_tf.training import curves, health, reporting
+from dfpnet_tf.training import curves, health, interrupt, reporting
 from dfpnet_tf.training import step as step_lib
 from dfpnet_tf.training import strategy as strategy_lib
 
@@ -45,6 +45,8 @@ class TrainResult:
       nonfinite_skipped: updates skipped by this process because of a non-finite loss or gradient.
       model: the trained Keras model.
       out_of_time: True when `TrainConfig.max_minutes` ran out before the planned total.
+      interrupted_by: "SIGINT" or "SIGTERM" when a signal stopped the run before the planned total (after a
+        checkpoint at the step it stopped at), else None.
     """
 
     step: int
@@ -53,6 +55,7 @@ class TrainResult:
     nonfinite_skipped: int
     model: tf.keras.Model
     out_of_time: bool = False
+    interrupted_by: Optional[str] = None
 
 
 def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int):
@@ -83,6 +86,20 @@ def _check_existing_config(run_dir, model_config):
         raise ValueError(
             f"{run_dir} holds a run of a different model ({path} model section {saved}); requested "
             f"{model_config.to_dict()}. Use a new run directory."
+        )
+
+
+def _check_weights_finite(model: tf.keras.Model, step: int) -> None:
+    """Raises NonFiniteLossError instead of checkpointing weights that hold inf or nan.
+
+    The train step applies only finite gradients, but a finite gradient can still overflow a weight; a
+    checkpoint of such weights would poison every resume, so the run stops with the previous one kept.
+    """
+    bad = [v.name for v in model.weights if not bool(tf.reduce_all(tf.math.is_finite(v)))]
+    if bad:
+        raise NonFiniteLossError(
+            f"not checkpointing step {step}: {len(bad)} weights hold inf or nan (e.g. {bad[0]}); the previous "
+            "checkpoints are kept. Consider a lower learning rate."
         )
 
 
@@ -165,6 +182,8 @@ def train(
     tf.keras.utils.set_random_seed(train_config.seed)
     chief = strategy_lib.is_chief(strategy)
     batch_size = train_config.batch_size
+    # Before anything is built or written (the step builder checks it too, for its other callers).
+    step_lib.check_batch_split(batch_size, strategy.num_replicas_in_sync, train_config.micro_batches)
 
     if dataset is None:
         from data_pipeline import build_dataset  # the data engineer's pipeline; in-memory tests skip it
@@ -241,83 +260,100 @@ def train(
     skipped = 0
     interval_start, interval_steps = time.monotonic(), 0
     current = start_step
-    while current < total_steps:
-        epoch_index = current // steps_per_epoch
-        lambda_sd = losses.smoothness_weight(
-            epoch_index, train_config.epochs, train_config.loss.lambda_sd, train_config.smoothness_start_fraction
-        )
-        occlusion_mask = losses.occlusion_mask_weight(
-            epoch_index, train_config.epochs, train_config.occlusion_start_fraction
-        )
-        raw = step_fn(iterator, lambda_sd, occlusion_mask)
-        current += 1
-        step.assign(current)
-        epoch.assign(current // steps_per_epoch)
-        interval_steps += 1
-        logs = {key: float(value) for key, value in raw.items()}
-        logs["lambda_sd"] = float(lambda_sd)
-        logs["occlusion_mask"] = float(occlusion_mask)
-        logs["lr"] = float(schedule(current - 1))
-
-        if logs["finite"] < 0.5:
-            consecutive_nonfinite += 1
-            skipped += 1
-            logging.warning(
-                "step %d: non-finite input, prediction, loss or gradient (loss=%s, grad_norm=%s); update skipped "
-                "(%d in a row)",
-                current, logs["loss"], logs["grad_norm"], consecutive_nonfinite,
+    # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others (interrupt.py).
+    multi_worker = isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy)
+    with interrupt.StopRequest(enabled=not multi_worker) as stop_request:
+        while current < total_steps:
+            epoch_index = current // steps_per_epoch
+            lambda_sd = losses.smoothness_weight(
+                epoch_index, train_config.epochs, train_config.loss.lambda_sd, train_config.smoothness_start_fraction
             )
-            if consecutive_nonfinite >= train_config.max_nonfinite_steps:
-                if progress:
-                    progress.close()
-                raise NonFiniteLossError(
-                    f"stopping at step {current}: {consecutive_nonfinite} consecutive steps had a non-finite input, "
-                    f"prediction, loss or gradient (last loss={logs['loss']}, grad_norm={logs['grad_norm']}), the limit "
-                    f"max_nonfinite_steps={train_config.max_nonfinite_steps}. Every one of these updates was "
-                    f"skipped; the last checkpoint ({checkpoints.manager.latest_checkpoint}) has finite weights. "
-                    "Check the data for NaN/Inf and consider a lower learning rate."
+            occlusion_mask = losses.occlusion_mask_weight(
+                epoch_index, train_config.epochs, train_config.occlusion_start_fraction
+            )
+            raw = step_fn(iterator, lambda_sd, occlusion_mask)
+            current += 1
+            step.assign(current)
+            epoch.assign(current // steps_per_epoch)
+            interval_steps += 1
+            logs = {key: float(value) for key, value in raw.items()}
+            logs["lambda_sd"] = float(lambda_sd)
+            logs["occlusion_mask"] = float(occlusion_mask)
+            logs["lr"] = float(schedule(current - 1))
+
+            if logs["finite"] < 0.5:
+                consecutive_nonfinite += 1
+                skipped += 1
+                logging.warning(
+                    "step %d: non-finite input, prediction, loss or gradient (loss=%s, grad_norm=%s); update skipped "
+                    "(%d in a row)",
+                    current, logs["loss"], logs["grad_norm"], consecutive_nonfinite,
                 )
-        else:
-            consecutive_nonfinite = 0
+                if consecutive_nonfinite >= train_config.max_nonfinite_steps:
+                    if progress:
+                        progress.close()
+                    raise NonFiniteLossError(
+                        f"stopping at step {current}: {consecutive_nonfinite} consecutive steps had a non-finite "
+                        f"input, prediction, loss or gradient (last loss={logs['loss']}, "
+                        f"grad_norm={logs['grad_norm']}), the limit "
+                        f"max_nonfinite_steps={train_config.max_nonfinite_steps}. Every one of these updates was "
+                        f"skipped; the last checkpoint ({checkpoints.manager.latest_checkpoint}) has finite weights. "
+                        "Check the data for NaN/Inf and consider a lower learning rate."
+                    )
+            else:
+                consecutive_nonfinite = 0
 
-        if chief and (current % train_config.log_every == 0 or current == total_steps):
-            now = time.monotonic()
-            record = {key: logs[key] for key in ("loss",) + step_lib.SUMMED
-                      + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
-            record["steps_per_sec"] = interval_steps / max(now - interval_start, 1e-9)
-            interval_start, interval_steps = now, 0
-            board.scalars(current, {_board_name(k): v for k, v in record.items()})
-            board.scalars(current, {"nonfinite_skipped": float(skipped)})
-            record.update(step=current, epoch=current // steps_per_epoch, nonfinite_skipped=skipped)
-            metrics.write(record)
-            if not progress:
-                logging.info("step %d/%d %s", current, total_steps, reporting.format_values(_progress_values(logs)))
-            warning = collapse.update(current, logs)
-            if warning:
-                _warn(progress, f"step {current}: {warning}")
-        if learning_curves is not None and (current % train_config.eval_every == 0 or current == total_steps):
-            # The evaluation's time is not the training's: it stays out of the next steps_per_sec.
-            interval_start += _held_out_evaluation(learning_curves, current, progress)
-        if picture_fn is not None and current % train_config.image_every == 0:
-            board.images(current, picture_fn(sample))
-        if progress:
-            progress.update(current, _progress_values(logs))
+            if chief and (current % train_config.log_every == 0 or current == total_steps):
+                now = time.monotonic()
+                record = {key: logs[key] for key in ("loss",) + step_lib.SUMMED
+                          + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
+                record["steps_per_sec"] = interval_steps / max(now - interval_start, 1e-9)
+                interval_start, interval_steps = now, 0
+                board.scalars(current, {_board_name(k): v for k, v in record.items()})
+                board.scalars(current, {"nonfinite_skipped": float(skipped)})
+                record.update(step=current, epoch=current // steps_per_epoch, nonfinite_skipped=skipped)
+                metrics.write(record)
+                if not progress:
+                    logging.info("step %d/%d %s", current, total_steps, reporting.format_values(_progress_values(logs)))
+                warning = collapse.update(current, logs)
+                if warning:
+                    _warn(progress, f"step {current}: {warning}")
+            if learning_curves is not None and (current % train_config.eval_every == 0 or current == total_steps):
+                # The evaluation's time is not the training's: it stays out of the next steps_per_sec.
+                interval_start += _held_out_evaluation(learning_curves, current, progress)
+            if picture_fn is not None and current % train_config.image_every == 0:
+                board.images(current, picture_fn(sample))
+            if progress:
+                progress.update(current, _progress_values(logs))
 
-        out_of_time = deadline is not None and current < total_steps and time.monotonic() >= deadline
-        if (current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps
-                or out_of_time):
-            checkpoints.save()
-        if out_of_time:
-            logging.warning(
-                "stopping at step %d of %d: the time budget max_minutes=%g ran out (checkpoint written; running the "
-                "same command again resumes from it)", current, total_steps, train_config.max_minutes,
-            )
-            break
+            out_of_time = deadline is not None and current < total_steps and time.monotonic() >= deadline
+            interrupted = stop_request.received is not None and current < total_steps
+            if (current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps
+                    or out_of_time or interrupted):
+                _check_weights_finite(model, current)
+                checkpoints.save()
+            if out_of_time:
+                logging.warning(
+                    "stopping at step %d of %d: the time budget max_minutes=%g ran out (checkpoint written; "
+                    "running the same command again resumes from it)", current, total_steps, train_config.max_minutes,
+                )
+                break
+            if interrupted:
+                logging.warning("stopping at step %d of %d on %s (checkpoint %s written; running the same "
+                                "command again resumes from it)", current, total_steps, stop_request.received,
+                                checkpoints.manager.latest_checkpoint)
+                break
 
     if progress:
         progress.close()
     if board:
         board.flush()
     checkpoints.cleanup()
+    if current > start_step and skipped == current - start_step:
+        raise NonFiniteLossError(
+            f"every one of the {skipped} steps of this run (steps {start_step + 1}-{current}) had a non-finite input, "
+            f"prediction, loss or gradient and was skipped, so the weights never changed; last loss={logs['loss']}. "
+            "Check the data for NaN/Inf and consider a lower learning rate."
+        )
     return TrainResult(step=current, resumed_from=start_step, logs=logs, nonfinite_skipped=skipped, model=model,
-                       out_of_time=out_of_time)
+                       out_of_time=out_of_time, interrupted_by=stop_request.received if current < total_steps else None)

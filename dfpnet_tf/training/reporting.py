@@ -45,16 +45,41 @@ class MetricsLog:
                     except json.JSONDecodeError:
                         continue  # a line cut short by a kill
                     if record.get("step", 0) <= resume_step:
-                        kept.append(json.dumps(record, sort_keys=True))
+                        kept.append(json.dumps(strict_json_record(record), sort_keys=True, allow_nan=False))
             tmp = self.path + ".tmp"
             with open(tmp, "w", encoding="utf-8") as f:
                 f.writelines(line + "\n" for line in kept)
             os.replace(tmp, self.path)
 
     def write(self, record: Mapping[str, object]):
-        """Appends one record (flushed, so that a killed run keeps what it logged)."""
+        """Appends one record (flushed, so that a killed run keeps what it logged).
+
+        The file is strict JSON (`strict_json_record`): a non-finite value is written as null and named
+        under `"nonfinite"`, since Python's `NaN` and `Infinity` are rejected by most other parsers.
+        """
         with open(self.path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(dict(record), sort_keys=True) + "\n")
+            f.write(json.dumps(strict_json_record(record), sort_keys=True, allow_nan=False) + "\n")
+
+
+def strict_json_record(record: Mapping[str, object]) -> Dict[str, object]:
+    """`record` with each non-finite float value replaced by None, their keys listed under `"nonfinite"`.
+
+    Args:
+      record: a flat dict of JSON-ready values.
+
+    Returns:
+      a new dict; `"nonfinite"` (sorted keys) is present only when a value was replaced.
+    """
+    out, replaced = {}, []
+    for key, value in record.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            out[key] = None
+            replaced.append(key)
+        else:
+            out[key] = value
+    if replaced:
+        out["nonfinite"] = sorted(replaced)
+    return out
 
 
 def read_metrics(run_dir: str, filename: str = METRICS_FILE):

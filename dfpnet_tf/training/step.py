@@ -185,6 +185,15 @@ def _replica_slice(batch: Mapping[str, tf.Tensor], global_batch_size: int) -> Di
     return {key: batch[key][start : start + share] for key in BATCH_KEYS}
 
 
+def check_batch_split(global_batch_size: int, replicas: int, micro_batches: int) -> None:
+    """Raises ValueError unless the global batch splits evenly into `replicas` x `micro_batches` slices."""
+    if micro_batches < 1 or global_batch_size % (replicas * micro_batches):
+        raise ValueError(
+            f"batch_size={global_batch_size} does not split evenly across {replicas} replicas x micro_batches="
+            f"{micro_batches}; expected a multiple of {replicas * max(micro_batches, 1)}"
+        )
+
+
 def make_distributed_step(
     strategy: tf.distribute.Strategy,
     model: tf.keras.Model,
@@ -210,12 +219,7 @@ def make_distributed_step(
     Raises:
       ValueError: when the global batch does not split evenly across the replicas and micro-batches.
     """
-    replicas = strategy.num_replicas_in_sync
-    if micro_batches < 1 or global_batch_size % (replicas * micro_batches):
-        raise ValueError(
-            f"global batch {global_batch_size} does not split evenly across {replicas} replicas x {micro_batches} "
-            f"micro-batches; use a multiple of {replicas * max(micro_batches, 1)}"
-        )
+    check_batch_split(global_batch_size, strategy.num_replicas_in_sync, micro_batches)
 
     def replica_fn(batch, lambda_sd, occlusion_mask):
         return train_step(_replica_slice(batch, global_batch_size), model, optimizer, loss_config, lambda_sd,
