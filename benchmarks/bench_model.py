@@ -2,7 +2,7 @@
 
 The reference is the GFLOP/s of the large 3x3 convolution of benchmarks/common.py (float32, oneDNN)
 measured in the same process, the machine's practical ceiling for convolution-dominated networks
-(REFERENCE.md section 1: about 380 GFLOP/s on two cores). The model's FLOPs come from
+(docs/CONVENTIONS.md, 'The stack': about 380 GFLOP/s on two cores). The model's FLOPs come from
 `dfpnet_tf.model.stats.count_flops` (graph-based count that includes cost volumes, warps and normalisation).
 Both are timed as compiled `tf.function`s, after warm-up, in interleaved rounds; every ratio (latency in
 reference calls, fraction of the reference GFLOP/s) is the median over rounds of the per-round ratio, which

@@ -1,7 +1,7 @@
 """What every benchmark shares: the reference convolution, machine facts, figures with ratios, the JSON file.
 
 The reference is ONE large 3x3 convolution, float32 `[4, 96, 304, 128] -> 128` channels (34.4 GFLOPs a call,
-oneDNN), the machine's practical ceiling for convolution-heavy work (REFERENCE.md section 1: about
+oneDNN), the machine's practical ceiling for convolution-heavy work (docs/CONVENTIONS.md, 'The stack': about
 380 GFLOP/s on two idle cores). The machine is shared, so absolute times move with the load; every
 benchmark therefore times the reference in its own process, next to its own figures, and gives every
 figure also as a ratio to it:

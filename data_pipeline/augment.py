@@ -8,7 +8,7 @@ axes of K and rotates flow vectors. Keys: `rgb` [..., H, W, 6] float32 in [0, 1]
 
 Randomness comes only from `tf.random.stateless_*` ops of an explicit seed [2], so that a pair's
 augmentation depends on (seed, epoch, element index) alone and a checkpointed iterator resumes exactly
-(REFERENCE.md section 6).
+(docs/CONVENTIONS.md, 'The stack').
 """
 import tensorflow as tf
 
@@ -75,7 +75,7 @@ def photometric(element: dict, seed: tf.Tensor, prob: float, brightness: float, 
     """Random brightness, contrast, saturation and hue, with ONE draw of parameters for both frames.
 
     Sharing the draw keeps the brightness constancy the photometric losses rely on. Runs on RGB, before
-    grayscale conversion (REFERENCE.md section 6).
+    grayscale conversion (docs/CONVENTIONS.md, 'Geometry').
 
     Args:
       element: dict with `rgb` [H, W, 6] in [0, 1].
@@ -139,7 +139,7 @@ def rotate_quarter_turns(batch: dict, k: tf.Tensor) -> dict:
     """Rotates a whole batch by k quarter turns counter-clockwise (`tf.image.rot90`), K and flow with it.
 
     A 192x608 batch turned by 90 or 270 degrees becomes 608x192: all elements still share one shape, and
-    the fully convolutional network accepts it (REFERENCE.md section 5).
+    the fully convolutional network accepts it (docs/CONVENTIONS.md, 'Sizes').
 
     Args:
       batch: batched dict, images [B, H, W, C], K [B, 3, 3].

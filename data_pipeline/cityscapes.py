@@ -1,4 +1,4 @@
-"""Reader for the Cityscapes sequence layout (REFERENCE.md section 3).
+"""Reader for the Cityscapes sequence layout (docs/CONVENTIONS.md, 'Dataset files').
 
 Images:      <root>/leftImg8bit_sequence/<split>/<city>/<city>_<seq>_<frame>_leftImg8bit.png (30-frame snippets)
 Intrinsics:  <root>/camera/<split>/<city>/<city>_<seq>_<frame>_camera.json, `intrinsic: {fx, fy, u0, v0}`.

@@ -1,4 +1,4 @@
-"""Readers for the KITTI raw and KITTI odometry layouts (REFERENCE.md section 3), and the synthetic set.
+"""Readers for the KITTI raw and KITTI odometry layouts (docs/CONVENTIONS.md, 'Dataset files'), and the synthetic set.
 
 KITTI raw:      <root>/<date>/<date>_drive_<id>_sync/image_02/data/%010d.png, calibration
                 <root>/<date>/calib_cam_to_cam.txt (P_rect_02 / P_rect_03: 3x4, intrinsics = left 3x3).

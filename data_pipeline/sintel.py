@@ -1,4 +1,4 @@
-"""Reader for the MPI Sintel layout (REFERENCE.md section 3), clean and final passes.
+"""Reader for the MPI Sintel layout (docs/CONVENTIONS.md, 'Dataset files'), clean and final passes.
 
 Images:      <root>/<split>/{clean,final}/<scene>/frame_%04d.png
 Flow:        <root>/<split>/flow/<scene>/frame_%04d.flo (frame i -> i+1), where present

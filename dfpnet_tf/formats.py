@@ -1,7 +1,7 @@
 """File formats shared by the synthetic renderer, the data pipeline, evaluation and inference.
 
 This module owns the on-disk encodings of ground truth, exactly as the public datasets ship them
-(REFERENCE.md section 3):
+(docs/CONVENTIONS.md, 'Dataset files'):
 
 - Middlebury ``.flo`` optical flow (Sintel): read and written with OpenCV. A pixel with ``|u|`` or ``|v|``
   above ``UNKNOWN_FLOW_THRESHOLD`` (1e9; the Middlebury tools write 1e10) has unknown flow: it reads as NaN in

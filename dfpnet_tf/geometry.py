@@ -1,6 +1,6 @@
 """Pure TensorFlow geometry shared by the losses, the flow decoder, the data pipeline and the evaluation.
 
-This module owns the project's conventions (REFERENCE.md section 2) and nothing else: pose vectors and
+This module owns the project's conventions (docs/CONVENTIONS.md, 'Geometry') and nothing else: pose vectors and
 matrices, back-projection and projection (paper eq. 2), rigid flow, intrinsics under image transforms, the
 cost volume and the Charbonnier penalty (paper eq. 4). Every function is a pure function of tensors: batch-size
 agnostic, safe inside `tf.function`, differentiable where it makes sense. Bilinear sampling lives in
@@ -444,7 +444,7 @@ def cost_volume(f1, f2, max_displacement=4, compiled=False):
     """Correlation of two feature maps over a square window of displacements (PWC-Net's cost volume).
 
     Written in core TF ops (pad plus shifted products) because `tfa.layers.CorrelationCost` does not load
-    with tensorflow-cpu (REFERENCE.md section 1). The gradient is written by hand (`tf.custom_gradient`):
+    with tensorflow-cpu (docs/CONVENTIONS.md, 'The stack'). The gradient is written by hand (`tf.custom_gradient`):
     autodiff of the 81 shifted products keeps 81 slices of [B, H, W, C] for the backward pass and turns
     each into a zero-padded [B, H + 2d, W + 2d, C] gradient before summing them; the hand-written one
     keeps only f1 and f2 and sums 81 shifted products in place of each (equal to autodiff to float

@@ -1,6 +1,6 @@
 """Bilinear sampling and flow warping: the project's only import of TensorFlow Addons.
 
-TF Addons is end of life and does not import with TF >= 2.16 (REFERENCE.md section 1), so it is confined to
+TF Addons is end of life and does not import with TF >= 2.16 (docs/CONVENTIONS.md, 'The stack'), so it is confined to
 this adapter: moving to a newer TensorFlow means rewriting these two functions and nothing else. The
 adapter also owns the conversion between the project's flow convention, `(u, v) = (dx, dy)` added to the
 pixel position, and `tfa.image.dense_image_warp`'s, `(dy, dx)` subtracted from it.
@@ -11,7 +11,7 @@ import warnings
 import tensorflow as tf
 
 with warnings.catch_warnings():
-    # TF Addons warns of its end of life on every import; REFERENCE.md records the decision once.
+    # TF Addons warns of its end of life on every import; docs/CONVENTIONS.md, 'The stack', says why it stays.
     warnings.simplefilter("ignore", UserWarning)
     import tensorflow_addons as tfa
 

@@ -1,4 +1,4 @@
-"""Writers of tiny datasets in the real on-disk layouts (REFERENCE.md section 3), for the data tests.
+"""Writers of tiny datasets in the real on-disk layouts (docs/CONVENTIONS.md, 'Dataset files'), for the data tests.
 
 Every frame is a flat colour whose grey level encodes its frame number (`frame_level`), so tests can
 read back which frame landed where. Calibration files use the real line formats (KITTI raw

@@ -1,4 +1,4 @@
-"""Evaluation of DFPNet (paper section 5) by the protocols of REFERENCE.md section 4.
+"""Evaluation of DFPNet (paper section 5) by the protocols of docs/CONVENTIONS.md, 'Evaluation protocols'.
 
 Modules: `depth` (Eigen / Godard protocol, Tables 1-2), `flow` (EPE and Fl, Tables 3 and Sintel, KITTI
 2015's Fl-bg / Fl-fg), `pose` (5-frame ATE), `ground_truth` (velodyne, Eigen splits, KITTI depth PNG,

@@ -170,7 +170,7 @@ def depth_from_model(predictor) -> common.Summary:
     """Depth metrics of a model on `--dataset`."""
     items = datasets.depth_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.split,
                                  cityscapes_keep_rows=FLAGS.cityscapes_keep_rows, matlab_offset=FLAGS.matlab_offset)
-    # The model's `depth` output is resized (REFERENCE.md section 4), never its disparity.
+    # The model's `depth` output is resized (docs/CONVENTIONS.md, 'Evaluation protocols'), never its disparity.
     evaluator = _depth_evaluator(is_disparity=False)
     for item in items[: FLAGS.max_items]:
         image_t = _keep_top(datasets.read_rgb(item.image_t), item.keep_rows)

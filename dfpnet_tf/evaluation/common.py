@@ -1,9 +1,9 @@
 """Shared pieces of the evaluation metrics: input checks, the empty-mask policy and the per-image mean.
 
 Every metric in this package is computed per image (or per pose window) and then averaged over images,
-never pooled over pixels (REFERENCE.md section 4). An image whose valid-pixel mask is empty cannot take part
-in that mean; the policy is explicit (`NoValidPixelsError` by default, or skip-and-report) so that no number
-is ever averaged over zero pixels in silence.
+never pooled over pixels (docs/CONVENTIONS.md, 'Evaluation protocols'). An image whose valid-pixel mask
+is empty cannot take part in that mean; the policy is explicit (`NoValidPixelsError` by default, or
+skip-and-report) so that no number is ever averaged over zero pixels in silence.
 """
 import dataclasses
 import logging

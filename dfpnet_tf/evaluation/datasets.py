@@ -178,7 +178,7 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
             prefix, frame = match.group(1), int(match.group(2))
             image_dir = os.path.join(data_dir, "leftImg8bit_sequence", cityscapes_split, city)
             image = os.path.join(image_dir, f"{prefix}_{frame:06d}_leftImg8bit.png")
-            # Every second frame: Cityscapes runs at 17 fps, KITTI at 10 (REFERENCE.md section 3).
+            # Every second frame: Cityscapes runs at 17 fps, KITTI at 10 (docs/CONVENTIONS.md, 'Dataset files').
             partner = os.path.join(image_dir, f"{prefix}_{frame + 2:06d}_leftImg8bit.png")
             if not os.path.isfile(partner):
                 partner = os.path.join(image_dir, f"{prefix}_{frame - 2:06d}_leftImg8bit.png")

@@ -1,7 +1,7 @@
 """Monocular depth metrics by the Godard et al. (monodepth2) protocol, paper section 5.1, Tables 1 and 2.
 
-Owns the protocol of REFERENCE.md section 4: validity `min_depth < gt < max_depth`, the Garg crop on the
-ground-truth size, bilinear resize of the prediction to the ground-truth size, per-image median scaling, the
+Owns the protocol of docs/CONVENTIONS.md, 'Evaluation protocols': validity `min_depth < gt < max_depth`,
+the Garg crop on the ground-truth size, bilinear resize of the prediction to the ground-truth size, per-image median scaling, the
 clamp to `[min_depth, max_depth]`, the seven metrics per image and their mean over images. Where an object
 map exists (the synthetic drives' cars), also the AbsRel on object pixels (`abs_rel_fg`), averaged over the
 images that have such pixels. Pure numpy (cv2 for the resize); ground-truth readers live in `ground_truth.py`.

@@ -1,7 +1,7 @@
 """Optical-flow metrics: end-point error and the KITTI outlier rate, paper section 5.2, Tables 3 and 4.
 
-Owns REFERENCE.md section 4 for flow: EPE is the mean over valid pixels of `||f - f_gt||_2`; a pixel is a
-KITTI outlier (Fl, the paper's "ER") when its EPE is above 3 px AND above 5% of `|f_gt|`. Both are computed
+Owns docs/CONVENTIONS.md, 'Evaluation protocols', for flow: EPE is the mean over valid pixels of
+`||f - f_gt||_2`; a pixel is a KITTI outlier (Fl, the paper's "ER") when its EPE is above 3 px AND above 5% of `|f_gt|`. Both are computed
 per image and then averaged over images. Fl is reported in percent, the unit of the paper's Table 3.
 Ground truth that Middlebury marks unknown (NaN, or `|value| > 1e9`) is not a valid pixel.
 

@@ -1,6 +1,6 @@
 """Camera-pose metric: absolute trajectory error over 5-frame snippets, paper section 5.3 (pose table).
 
-Owns the Zhou et al. (SfMLearner) protocol of REFERENCE.md section 4: for every window of `snippet`
+Owns the Zhou et al. (SfMLearner) protocol of docs/CONVENTIONS.md, 'Evaluation protocols': for every window of `snippet`
 consecutive frames, both trajectories are expressed relative to the window's first frame, their first
 positions aligned, the prediction scaled by `s = sum(gt . pred) / sum(pred . pred)`, and
 `ATE = sqrt(sum ||s pred - gt||^2) / snippet`; the report is the mean and (population) std over windows.

@@ -1,8 +1,8 @@
 """TFLite models of the DFPNet signatures: conversion at a fixed size, quantisation, and the agreement check.
 
 One `.tflite` per signature, converted from the same serving graph as the SavedModel
-(`savedmodel.DFPNetServing`) but traced at a fixed `[1, 192, 608, 3]` uint8 input (REFERENCE.md
-section 6: TFLite wants fixed shapes; 192x608 is a multiple of 32, so the traced graph has no resize).
+(`savedmodel.DFPNetServing`) but traced at a fixed `[1, 192, 608, 3]` uint8 input (docs/CONVENTIONS.md,
+'Sizes': TFLite wants fixed shapes; 192x608 is a multiple of 32, so the traced graph has no resize).
 Inputs stay uint8 RGB and the grayscale conversion is inside the model, so a TFLite caller feeds camera
 frames as they come.
 
@@ -41,7 +41,7 @@ from tensorflow.lite.tools import flatbuffer_utils
 from dfpnet_tf.export.savedmodel import INPUT_NAMES
 
 QUANTIZATIONS = ("none", "dynamic", "int8")
-TFLITE_HEIGHT = 192  # REFERENCE.md section 6 / paper section 4.2: the training size.
+TFLITE_HEIGHT = 192  # docs/CONVENTIONS.md, 'Sizes' / paper section 4.2: the training size.
 TFLITE_WIDTH = 608
 REPRESENTATIVE_PAIRS = 16
 
