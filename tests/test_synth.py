@@ -6,6 +6,7 @@ and for the classic style the digest of its output recorded before the kitti sty
 """
 import dataclasses
 import filecmp
+import glob
 import hashlib
 import json
 import os
@@ -222,7 +223,10 @@ def test_generate_layout_and_ground_truth_files(tmp_path):
     for i in range(2):
         expected |= {f"flow_occ/{i:010d}.png", f"flow_noc/{i:010d}.png", f"flow/{i:010d}.flo",
                      f"occlusion/{i:010d}.png"}
+    expected |= {f"oxts/data/{i:010d}.txt" for i in range(3)} | {"oxts/timestamps.txt", "image_02/timestamps.txt"}
     assert set(_all_files(drive)) == expected | {"poses.txt"}
+    assert sorted(os.listdir(date)) == sorted([drive_name(0), drive_name(1), "calib_cam_to_cam.txt",
+                                               "calib_imu_to_velo.txt", "calib_velo_to_cam.txt"])
     for i in range(3):
         obj_map = cv2.imread(str(drive / "obj_map" / f"{i:010d}.png"), cv2.IMREAD_UNCHANGED)
         assert obj_map.dtype == np.uint8 and obj_map.shape == (32, 96)
@@ -255,7 +259,7 @@ def test_same_seed_gives_same_bytes(tmp_path):
     generate(str(tmp_path / "b"), seed=4, **args)
     generate(str(tmp_path / "c"), seed=5, **args)
     files = _all_files(tmp_path / "a")
-    assert files == _all_files(tmp_path / "b") and len(files) == 19
+    assert files == _all_files(tmp_path / "b") and len(files) == 26  # 19 images and ground truth, 7 OXTS and calib
     _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "b", files, shallow=False)
     assert not mismatch and not errors
     _, mismatch, _ = filecmp.cmpfiles(tmp_path / "a", tmp_path / "c", files, shallow=False)
@@ -516,3 +520,71 @@ def test_informative_probe_recovers_a_known_shift():
     assert scores["shift"]["epe"] < 0.3
     assert scores["exact"]["epe"] == 0.0 and scores["exact"]["correlation"] == pytest.approx(1.0)
     assert scores["opposite"]["correlation"] == pytest.approx(-1.0)
+
+
+def _kitti_devkit_camera_poses(drive_dir, date_dir):
+    """Camera-2 poses from OXTS packets and the three calibration files, derived the way pykitti and the KITTI
+    devkit do it, written here from their description and independently of data_pipeline.oxts."""
+    def calib(name):
+        values = {}
+        for line in open(os.path.join(date_dir, name)):
+            key, _, rest = line.partition(":")
+            try:
+                values[key] = np.array([float(v) for v in rest.split()])
+            except ValueError:
+                pass
+        return values
+
+    def rt(R, t):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.reshape(R, (3, 3)), t
+        return T
+
+    imu_to_velo, velo_to_cam, cam_to_cam = (calib(n) for n in ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt",
+                                                                "calib_cam_to_cam.txt"))
+    P2 = cam_to_cam["P_rect_02"].reshape(3, 4)
+    T2 = np.eye(4)
+    T2[0, 3] = P2[0, 3] / P2[0, 0]
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = cam_to_cam["R_rect_00"].reshape(3, 3)
+    T_cam2_imu = T2 @ R_rect @ rt(velo_to_cam["R"], velo_to_cam["T"]) @ rt(imu_to_velo["R"], imu_to_velo["T"])
+    names = sorted(glob.glob(os.path.join(drive_dir, "oxts", "data", "*.txt")))
+    packets = [np.array(open(n).read().split(), dtype=np.float64) for n in names]
+    er = 6378137.0
+    scale = np.cos(packets[0][0] * np.pi / 180.0)
+    poses, origin = [], None
+    for p in packets:
+        lat, lon, alt, roll, pitch, yaw = p[:6]
+        t = np.array([scale * lon * np.pi * er / 180.0, scale * er * np.log(np.tan((90.0 + lat) * np.pi / 360.0)), alt])
+        origin = t if origin is None else origin
+        rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+        ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
+        rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        poses.append(rt(rz @ ry @ rx, t - origin) @ np.linalg.inv(T_cam2_imu))  # T_w_cam2
+    return np.stack([np.linalg.inv(poses[0]) @ pose for pose in poses]), packets
+
+
+@pytest.mark.parametrize("style, frame_rate", [("kitti", 10.0), ("classic", 30.0)])
+def test_oxts_packets_give_back_the_drive_poses_by_the_kitti_derivation(tmp_path, style, frame_rate):
+    from data_pipeline import oxts
+
+    drive = generate(str(tmp_path), sequences=1, frames=12, height=32, width=96, seed=4, frame_rate=frame_rate,
+                     style=style)[0]
+    date_dir = str(tmp_path / "2000_01_01")
+    poses = formats.read_poses_file(os.path.join(drive, "poses.txt"))
+    derived, packets = _kitti_devkit_camera_poses(drive, date_dir)
+    assert len(packets) == 12 and all(len(p) == 30 for p in packets)
+    # Positions to 1 micrometre (the packets print latitude and longitude to 1e-12 degrees), rotations to 1e-9.
+    np.testing.assert_allclose(derived[:, :3, 3], poses[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(derived[:, :3, :3], poses[:, :3, :3], atol=1e-9)
+    # The project's own reader agrees with the independent derivation.
+    ours = oxts.camera_poses(oxts.read_packets(drive), oxts.read_rig_transform(date_dir))
+    np.testing.assert_allclose(ours, derived, atol=1e-7)  # Mercator coordinates of ~5e6 m: float64 round-off
+    # The forward speed of each packet is the distance to the next frame's IMU position times the frame rate.
+    distance = np.linalg.norm(np.diff([oxts.imu_poses(np.array(packets))[i, :3, 3] for i in range(12)], axis=0), axis=1)
+    np.testing.assert_allclose(np.linalg.norm([p[8:11] for p in packets[:-1]], axis=1), distance * frame_rate,
+                               rtol=1e-6, atol=1e-6)
+    stamps = open(os.path.join(drive, "oxts", "timestamps.txt")).read().splitlines()
+    assert stamps == open(os.path.join(drive, "image_02", "timestamps.txt")).read().splitlines()
+    assert stamps[0] == "2000-01-01 00:00:00.000000000" and len(stamps) == 12
+    assert stamps[3] == f"2000-01-01 00:00:00.{round(3e9 / frame_rate):09d}"

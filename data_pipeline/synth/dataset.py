@@ -4,9 +4,11 @@ This module owns the argument checks, the seeding (sequence k of seed S uses `nu
 so sequences are independent of how many others are generated) and the layout of docs/INTERFACES.md
 "Synthetic dataset on disk":
 
-    OUT/2000_01_01/calib_cam_to_cam.txt
+    OUT/2000_01_01/calib_cam_to_cam.txt, calib_imu_to_velo.txt, calib_velo_to_cam.txt
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/image_02/data/%010d.png               uint8 RGB
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/poses.txt                              KITTI odometry poses
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/oxts/data/%010d.txt     OXTS packets of the same poses
+    OUT/2000_01_01/2000_01_01_drive_%04d_sync/{oxts,image_02}/timestamps.txt
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/proj_depth/groundtruth/image_02/%010d.png   uint16 depth*256
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow_occ/%010d.png    KITTI flow PNG, i -> i+1, all pixels valid
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/flow_noc/%010d.png    valid where not occluded and in view
@@ -24,6 +26,7 @@ import os
 import cv2
 import numpy as np
 
+from data_pipeline import oxts
 from data_pipeline.synth import render
 from data_pipeline.synth import scene as scene_lib
 from dfpnet_tf import formats
@@ -92,6 +95,7 @@ class SyntheticSequence:
         check_arguments(1, frames, height, width, seed, frame_rate, style)
         _check_positive_int(index, "index", 0)
         self.index, self.frames, self.height, self.width, self.style = index, frames, height, width, style
+        self.frame_rate = float(frame_rate)
         rng = np.random.default_rng([seed, index])
         self.P_rect_02 = scene_lib.kitti_intrinsics(height, width)
         self.K = self.P_rect_02[:, :3].copy()
@@ -179,6 +183,21 @@ def _write_frame(dirs, i, out):
         raise OSError(f"could not write {occlusion_path}")
 
 
+def _write_oxts(drive_dir, sequence):
+    """oxts/data/%010d.txt packets whose standard KITTI derivation gives back `sequence.poses`, and the
+    timestamps of the packets and of the images (`data_pipeline.oxts`)."""
+    os.makedirs(os.path.join(drive_dir, "oxts", "data"), exist_ok=True)
+    packets = oxts.packets_from_camera_poses(sequence.poses, oxts.kitti_rig_transform(sequence.P_rect_02),
+                                             sequence.frame_rate)
+    for i, packet in enumerate(packets):
+        with open(os.path.join(drive_dir, "oxts", "data", f"{i:010d}.txt"), "w", encoding="utf-8") as f:
+            f.write(oxts.packet_text(packet))
+    stamps = oxts.timestamps_text(sequence.frames, sequence.frame_rate)
+    for folder in ("oxts", "image_02"):
+        with open(os.path.join(drive_dir, folder, "timestamps.txt"), "w", encoding="utf-8") as f:
+            f.write(stamps)
+
+
 def write_sequence(sequence, date_dir):
     """Writes one `SyntheticSequence` into `date_dir/<drive>/` (layout in the module docstring).
 
@@ -195,6 +214,7 @@ def write_sequence(sequence, date_dir):
     for path in dirs.values():
         os.makedirs(path, exist_ok=True)
     formats.write_poses_file(os.path.join(drive_dir, "poses.txt"), sequence.poses)
+    _write_oxts(drive_dir, sequence)
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as writer:
         pending = collections.deque()
         for i in range(sequence.frames):
@@ -211,8 +231,10 @@ def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, s
     """Renders and writes drive `index` (a top-level function, so worker processes can run it)."""
     sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars, frame_rate, style)
     if index == 0:
-        with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w", encoding="utf-8") as f:
-            f.write(_calib_text(sequence.P_rect_02, height, width))
+        texts = dict(oxts.calib_texts(), **{"calib_cam_to_cam.txt": _calib_text(sequence.P_rect_02, height, width)})
+        for name, text in texts.items():
+            with open(os.path.join(date_dir, name), "w", encoding="utf-8") as f:
+                f.write(text)
     return write_sequence(sequence, date_dir)
 
 
