@@ -675,3 +675,18 @@ def test_a_truncated_video_is_read_up_to_the_cut_with_both_frame_counts_named(tm
         read = len(list(infer.iter_frames(cut)))
     assert 0 < read < 17
     assert f"video {cut} ends after {read} of the 17 frames its header announces" in caplog.text
+
+
+def test_a_run_directory_whose_config_json_is_not_json_is_named_when_training_resumes(tmp_path):
+    import test_training_support as support
+    from dfpnet_tf.training import config as config_lib
+    from dfpnet_tf.training import loop
+
+    (tmp_path / "config.json").write_text('{"model": ')
+    train_config = config_lib.TrainConfig(epochs=1, batch_size=2, steps_per_epoch=1, progress=False)
+    with pytest.raises(ValueError) as error:
+        loop.train(str(tmp_path), support.tiny_model_config(), train_config,
+                   dataset=support.pair_dataset(support.smooth_pairs(2, seed=1), 2))
+    assert str(error.value) == (f"{tmp_path}/config.json is not valid JSON (Expecting value: line 1 column 11 (char "
+                                "10)); expected the configuration dfpnet-train writes")
+    assert (tmp_path / "config.json").read_text() == '{"model": '  # left as it was

@@ -18,7 +18,6 @@
 """
 import collections
 import glob
-import json
 import os
 import re
 import shutil
@@ -262,11 +261,7 @@ def read_run_config(run_dir: str) -> Dict[str, Any]:
       ValueError: config.json is not JSON, or has no "model" section.
     """
     path = os.path.join(run_dir, config_lib.CONFIG_FILE)
-    try:
-        values = config_lib.read_run_config(run_dir)
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(f"{path} is not valid JSON ({error}); expected the configuration dfpnet-train "
-                         "writes") from error
+    values = config_lib.read_run_config(run_dir)
     if not isinstance(values, dict) or not isinstance(values.get("model"), dict):
         found = sorted(values) if isinstance(values, dict) else type(values).__name__
         raise ValueError(f"{path} has no 'model' section (found {found}); expected the configuration "

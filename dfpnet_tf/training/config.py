@@ -259,9 +259,14 @@ def read_run_config(run_dir: str) -> Dict[str, Any]:
 
     Raises:
       FileNotFoundError: naming the missing file.
+      ValueError: the file is not JSON (named, with the parser's reason).
     """
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} not found: expected the resolved configuration of a dfpnet-train run")
-    with open(path, encoding="utf-8") as f:
-        return json.load(f)
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not valid JSON ({error}); expected the configuration dfpnet-train "
+                         "writes") from error
