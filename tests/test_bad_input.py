@@ -690,3 +690,21 @@ def test_a_run_directory_whose_config_json_is_not_json_is_named_when_training_re
     assert str(error.value) == (f"{tmp_path}/config.json is not valid JSON (Expecting value: line 1 column 11 (char "
                                 "10)); expected the configuration dfpnet-train writes")
     assert (tmp_path / "config.json").read_text() == '{"model": '  # left as it was
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", [
+    ["-m", "data_pipeline.inspect_cli", "inspect", "--dataset=kitti_raw", "--data_dir=DIR"],
+    ["-m", "dfpnet_tf.training.cli", "--run_dir=RUN", "--model_preset=tiny", "--data=dataset=kitti_raw",
+     "--data=data_dir=DIR", "--data=height=64", "--data=width=128"],
+])
+def test_a_missing_dataset_is_one_line_without_a_traceback(tmp_path, command):
+    missing, run_dir = tmp_path / "no_such_dataset", tmp_path / "run"
+    args = [a.replace("DIR", str(missing)).replace("RUN", str(run_dir)) for a in command]
+    done = subprocess.run([sys.executable, *args], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    tool = "dfpnet-data" if "inspect" in args else "dfpnet-train"
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert done.stderr.strip().splitlines()[-1] == (
+        f"{tool}: error: directory {missing} not found; expected the KITTI raw layout "
+        "<root>/<date>/<date>_drive_<id>_sync/image_02/data/%010d.png with <root>/<date>/calib_cam_to_cam.txt")
+    assert not run_dir.exists()
