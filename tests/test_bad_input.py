@@ -708,3 +708,13 @@ def test_a_missing_dataset_is_one_line_without_a_traceback(tmp_path, command):
         f"{tool}: error: directory {missing} not found; expected the KITTI raw layout "
         "<root>/<date>/<date>_drive_<id>_sync/image_02/data/%010d.png with <root>/<date>/calib_cam_to_cam.txt")
     assert not run_dir.exists()
+
+
+@pytest.mark.parametrize("flag, message", [
+    ("--height=100", "--height=100: expected a positive multiple of 32 (the encoder halves it 5 times)"),
+    ("--batch=0", "--batch=0: expected a positive integer"),
+])
+def test_dfpnet_summary_refuses_a_size_the_encoder_cannot_take_in_one_line(flag, message):
+    done = subprocess.run([sys.executable, "-m", "dfpnet_tf.model.summary", flag], cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1 and done.stderr.strip().splitlines()[-1] == f"dfpnet-summary: error: {message}"

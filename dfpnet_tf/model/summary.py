@@ -24,6 +24,13 @@ flags.DEFINE_bool("tiny", False, "Summarise DFPNetConfig.tiny() instead of the d
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    # Checked here: the model's own size check would surface wrapped in Keras' layer-call message.
+    for name, multiple, expected in (("height", 32, "a positive multiple of 32 (the encoder halves it 5 times)"),
+                                     ("width", 32, "a positive multiple of 32 (the encoder halves it 5 times)"),
+                                     ("batch", 1, "a positive integer")):
+        value = getattr(FLAGS, name)
+        if value < 1 or value % multiple:
+            raise ValueError(f"--{name}={value}: expected {expected}")
     config = DFPNetConfig.tiny() if FLAGS.tiny else DFPNetConfig()
     summary = summarize(config, FLAGS.height, FLAGS.width, FLAGS.batch)
     if FLAGS.json:
