@@ -85,9 +85,11 @@ def read_rig_transform(date_dir: str) -> np.ndarray:
       FileNotFoundError: a calibration file is missing.
       ValueError: a file lacks a key it needs (R, T, R_rect_00, P_rect_02).
     """
+    files = {name: formats.read_calib_file(os.path.join(date_dir, name))
+             for name in ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt", "calib_cam_to_cam.txt")}
+
     def entry(name, key, size):
-        path = os.path.join(date_dir, name)
-        values = formats.read_calib_file(path)
+        path, values = os.path.join(date_dir, name), files[name]
         if key not in values or values[key].size != size:
             raise ValueError(f"{path}: expected a line '{key}:' with {size} numbers; found keys {sorted(values)}")
         return values[key]
