@@ -100,7 +100,6 @@ class DataConfig:
     sintel_nominal_focal: float = 0.0
 
     def __post_init__(self):
-        check_finite_numbers(self)
         for name in ("height", "width"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0 or value % 32:
@@ -135,6 +134,8 @@ class DataConfig:
                 raise ValueError(f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "
                                  "'02' and/or '03' (KITTI raw colour cameras)")
 
+        # After the range checks, whose messages name the expected range (nan fails them too).
+        check_finite_numbers(self)
     def to_dict(self) -> Dict[str, Any]:
         """Returns a JSON-serialisable dict of every field."""
         return dataclasses.asdict(self)

@@ -596,7 +596,7 @@ def test_the_first_signal_asks_for_a_stop_and_leaves_the_second_to_the_system():
 @pytest.mark.parametrize("override, message", [
     ("--train=learning_rate=inf", "TrainConfig.learning_rate must be a finite number; received inf"),
     ("--train=loss.lambda_p=nan", "LossConfig.lambda_p must be a finite number; received nan"),
-    ("--data=max_bad_fraction=nan", "DataConfig.max_bad_fraction must be a finite number; received nan"),
+    ("--data=max_bad_fraction=nan", "max_bad_fraction=nan: expected a fraction in [0, 1]"),
 ])
 def test_a_non_finite_setting_is_refused_before_anything_is_written(tmp_path, override, message):
     run_dir = tmp_path / "run"
