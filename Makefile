@@ -3,15 +3,22 @@
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+# TF_BUILD=gpu installs the CUDA build of the same TensorFlow release instead of tensorflow-cpu (setup.py).
+TF_BUILD ?= cpu
+OTHER_TF := $(if $(filter gpu,$(TF_BUILD)),tensorflow-cpu,tensorflow)
+STAMP := $(VENV)/.installed-$(TF_BUILD)
 DEMO_DIR ?= demo_out
 
 .PHONY: test test-fast demo bench clean
 
+# Both TensorFlow builds install the `tensorflow` module: the one left over from the other build is removed
+# first, or it would shadow the new one.
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -e ".[test]"
+	$(BIN)/python -m pip uninstall -y $(OTHER_TF)
+	DFPNET_TF_BUILD=$(TF_BUILD) $(BIN)/python -m pip install -e ".[test]"
+	rm -f $(VENV)/.installed $(VENV)/.installed-*
 	touch $(STAMP)
 
 # The whole suite, slow tests included, two workers (the machine has two cores).

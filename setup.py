@@ -1,5 +1,19 @@
 """Installs dfpnet_tf (model, losses, training, evaluation, export) and data_pipeline (readers, synth)."""
+import os
+
 from setuptools import find_packages, setup
+
+# Which build of the same TensorFlow release to install: DFPNET_TF_BUILD=cpu (default) or gpu (`make
+# TF_BUILD=gpu`). The two wheels install the same `tensorflow` module, so exactly one is ever required;
+# an extra could only add the GPU wheel next to the CPU one, never replace it.
+TENSORFLOW_BUILDS = {
+    "cpu": "tensorflow-cpu>=2.15,<2.16",
+    # The CUDA and cuDNN libraries come as pip wheels with the `and-cuda` extra (Linux x86-64 only).
+    "gpu": "tensorflow[and-cuda]>=2.15,<2.16",
+}
+TENSORFLOW_BUILD = os.environ.get("DFPNET_TF_BUILD", "cpu")
+if TENSORFLOW_BUILD not in TENSORFLOW_BUILDS:
+    raise SystemExit(f"DFPNET_TF_BUILD={TENSORFLOW_BUILD!r}: expected one of {', '.join(TENSORFLOW_BUILDS)}")
 
 setup(
     name="dfpnet-tf",
@@ -13,7 +27,7 @@ setup(
     # TF 2.15 is the last release whose tf.keras is Keras 2 and that TF Addons supports (docs/DESIGN.md).
     python_requires=">=3.9,<3.12",
     install_requires=[
-        "tensorflow-cpu>=2.15,<2.16",
+        TENSORFLOW_BUILDS[TENSORFLOW_BUILD],
         "tensorflow-addons==0.23.0",
         "numpy<2",
         "opencv-python-headless>=4.8,<5",
