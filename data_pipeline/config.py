@@ -53,7 +53,8 @@ class DataConfig:
         it, the pairs using such a file are skipped and the file is logged with its reason. A dataset none
         of whose pairs decodes always stops.
       kitti_cameras: comma-separated KITTI raw cameras, `"02"` (left colour) and optionally `"03"`.
-      skip_static: drop KITTI raw pairs whose camera moved less than `static_min_motion_m`.
+      skip_static: drop KITTI raw pairs whose camera moved less than `static_min_motion_m`, and video
+        pairs whose frames differ less than `static_min_image_diff`.
       static_min_motion_m: ego-motion threshold between the two frames of a pair, metres.
       test_split_file: KITTI raw: a split file whose drives are excluded from training (Eigen test files
         `"2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"` or scene lists `"2011_09_26_drive_0002"`).
@@ -65,6 +66,19 @@ class DataConfig:
       sintel_split: Sintel split directory (`training` or `test`).
       sintel_nominal_focal: Sintel focal length in pixels to use when `camdata_left/` is missing;
         0 requires the camera files.
+      intrinsics: video: a text file holding the camera's K in pixels of the source frames, as a 3x3
+        matrix or one line `fx fy cx cy`; it takes precedence over `fov_deg`.
+      fov_deg: video: horizontal field of view in degrees, used (principal point at the image centre)
+        when `intrinsics` is empty; 0 = not given. One of the two is required.
+      frame_stride: video: use every N-th frame of each video or frame folder; pairs are consecutive
+        used frames.
+      target_fps: video: pick the frame step as round(video fps / target_fps) instead of `frame_stride`
+        (videos only: a frame folder records no frame rate); 0 = off.
+      static_min_image_diff: video: with `skip_static`, a pair is static, and left out, when the mean
+        |I_t - I_t+1| of its frames as grey levels in [0, 1], resized to 64x36, is below this.
+      video_crop_bottom: video: fraction of rows cut off the bottom (a bonnet or dashboard in view).
+      video_cache_dir: video: where decoded frames are cached as PNG; empty = `$XDG_CACHE_HOME/dfpnet-tf/video`
+        (`~/.cache/dfpnet-tf/video` without XDG_CACHE_HOME).
     """
 
     dataset: str = "synthetic"
@@ -98,6 +112,13 @@ class DataConfig:
     cityscapes_crop_bottom: float = 0.25
     sintel_split: str = "training"
     sintel_nominal_focal: float = 0.0
+    intrinsics: str = ""
+    fov_deg: float = 0.0
+    frame_stride: int = 1
+    target_fps: float = 0.0
+    static_min_image_diff: float = 0.01
+    video_crop_bottom: float = 0.0
+    video_cache_dir: str = ""
 
     def __post_init__(self):
         for name in ("height", "width"):
@@ -129,6 +150,23 @@ class DataConfig:
         if not 0.0 <= self.cityscapes_crop_bottom < 1.0:
             raise ValueError(f"DataConfig.cityscapes_crop_bottom={self.cityscapes_crop_bottom!r}: "
                              "expected a fraction in [0, 1)")
+        if not 0.0 <= self.fov_deg < 180.0:
+            raise ValueError(f"DataConfig.fov_deg={self.fov_deg!r}: expected a horizontal field of view in "
+                             "degrees in (0, 180), or 0 when `intrinsics` gives K")
+        if isinstance(self.frame_stride, bool) or not isinstance(self.frame_stride, int) or self.frame_stride < 1:
+            raise ValueError(f"DataConfig.frame_stride={self.frame_stride!r}: expected an integer >= 1 "
+                             "(use every N-th frame)")
+        if not self.target_fps >= 0.0:
+            raise ValueError(f"DataConfig.target_fps={self.target_fps!r}: expected a frame rate > 0, or 0 to use "
+                             "frame_stride")
+        if self.target_fps > 0.0 and self.frame_stride != 1:
+            raise ValueError(f"DataConfig.target_fps={self.target_fps!r} and frame_stride={self.frame_stride!r}: "
+                             "expected one of the two (target_fps picks the frame step itself)")
+        if not 0.0 <= self.static_min_image_diff < 1.0:
+            raise ValueError(f"DataConfig.static_min_image_diff={self.static_min_image_diff!r}: expected a mean "
+                             "grey-level difference in [0, 1) (images in [0, 1])")
+        if not 0.0 <= self.video_crop_bottom < 1.0:
+            raise ValueError(f"DataConfig.video_crop_bottom={self.video_crop_bottom!r}: expected a fraction in [0, 1)")
         for camera in self.camera_list():
             if camera not in ("02", "03"):
                 raise ValueError(f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "

@@ -1,11 +1,13 @@
 """`dfpnet-data inspect`: checks a dataset on disk before a long run.
 
     dfpnet-data inspect --dataset=kitti_raw --data_dir=/data/kitti_raw [--json]
+    dfpnet-data inspect --dataset=video --data_dir=clip.mp4 --data=fov_deg=90 --data=frame_stride=3
 
-Reports the sequences, pairs, files skipped (each with its reason) and pairs excluded on purpose, the
-image sizes, and the K of the first pair before and after cropping/resizing to the training size. With
-`--json` it prints one JSON object with the keys `dataset`, `data_dir`, `sequences`, `pairs`, `skipped`
-(list of {path, reason}), `excluded`, `image_size` ([h, w] of the first pair), `image_sizes`
+Reports the sequences, pairs, files skipped (each with its reason), pairs excluded on purpose and warnings,
+the image sizes, and the K of the first pair before and after cropping/resizing to the training size. Any
+other DataConfig field is set as in dfpnet-train, `--data=field=value` (repeatable). With `--json` it
+prints one JSON object with the keys `dataset`, `data_dir`, `sequences`, `pairs`, `skipped` (list of
+{path, reason}), `excluded`, `warnings`, `image_size` ([h, w] of the first pair), `image_sizes`
 ({"HxW": pairs}), `training_size`, `K` ({"original", "resized"} 3x3 lists) and `ground_truth`.
 Exit status 1 when the dataset has no usable pair.
 """
@@ -28,6 +30,8 @@ flags.DEFINE_bool("skip_static", True, "KITTI raw: leave out pairs whose camera 
 flags.DEFINE_string("test_split_file", "", "KITTI raw: split file whose drives are excluded.")
 flags.DEFINE_string("cityscapes_split", "train", "Cityscapes split directory.")
 flags.DEFINE_float("sintel_nominal_focal", 0.0, "Sintel focal length (px) to use without camdata_left/.")
+flags.DEFINE_multi_string("data", [], "DataConfig override field=value (repeatable), applied after the flags "
+                          "above, e.g. fov_deg=90 or intrinsics=K.txt for dataset=video.")
 FLAGS = flags.FLAGS
 
 
@@ -51,6 +55,7 @@ def build_report(config):
         "pairs": len(result.records),
         "skipped": [{"path": s.path, "reason": s.reason} for s in result.skipped],
         "excluded": dict(result.excluded),
+        "warnings": list(result.warnings),
         "image_size": None,
         "image_sizes": dict(sizes),
         "training_size": [config.height, config.width],
@@ -78,6 +83,8 @@ def _print_text(report):
         print(f"    skipped {skip['path']}: {skip['reason']}")
     for reason, count in report["excluded"].items():
         print(f"  excluded on purpose: {count} {reason}")
+    for warning in report["warnings"]:
+        print(f"  warning: {warning}")
     print(f"  image sizes (HxW: pairs): {report['image_sizes']}")
     print(f"  ground truth: {report['ground_truth']}")
     if report["K"]:
@@ -101,6 +108,10 @@ def main(argv):
                         validate=FLAGS.validate, kitti_cameras=FLAGS.kitti_cameras, skip_static=FLAGS.skip_static,
                         test_split_file=FLAGS.test_split_file, cityscapes_split=FLAGS.cityscapes_split,
                         sintel_nominal_focal=FLAGS.sintel_nominal_focal)
+    if FLAGS.data:
+        from dfpnet_tf.training.config import apply_overrides
+
+        config = apply_overrides(config, FLAGS.data, "data")
     report = build_report(config)
     if FLAGS.json:
         print(json.dumps(report, indent=2))

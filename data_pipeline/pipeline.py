@@ -98,8 +98,9 @@ def plan_stages(config: DataConfig) -> List[StagePlan]:
                 # file wherever it is met, so an endless stream of failures cannot arise there.
                 if config.validate == "header" and not config.strict:
                     _decode_sample(scans[name], config.decode_check_files, config.max_bad_fraction)
-                logging.info("dataset %s: %d pairs in %d sequences, %d skipped", name,
-                             len(scans[name].records), scans[name].num_sequences, len(scans[name].skipped))
+                logging.info("dataset %s: %d pairs in %d sequences, %d skipped, excluded on purpose: %s, %d warning(s)",
+                             name, len(scans[name].records), scans[name].num_sequences, len(scans[name].skipped),
+                             scans[name].excluded or "none", len(scans[name].warnings))
             sources.append((name, weight, scans[name]))
         plans.append(StagePlan(sources, epochs, sum(len(scan.records) for _, _, scan in sources)))
     return plans

@@ -97,6 +97,8 @@ class ScanResult:
       crop_bottom: fraction of rows cut off the bottom of every image before resizing.
       excluded: pairs or sequences left out on purpose (not defects), counted by reason, e.g.
         `{"static pairs": 12, "test split drives": 3}`.
+      warnings: problems that leave the data usable, each one line (a truncated video whose decoded
+        frames are kept).
     """
 
     name: str
@@ -108,10 +110,16 @@ class ScanResult:
     flow_format: str = ""
     crop_bottom: float = 0.0
     excluded: Dict[str, int] = dataclasses.field(default_factory=dict)
+    warnings: List[str] = dataclasses.field(default_factory=list)
 
     def exclude(self, reason: str, count: int = 1) -> None:
         """Counts `count` pairs or sequences left out on purpose for `reason`."""
         self.excluded[reason] = self.excluded.get(reason, 0) + count
+
+    def warn(self, message: str) -> None:
+        """Logs `message` as a warning and keeps it in `warnings`."""
+        logging.warning("%s", message)
+        self.warnings.append(message)
 
 
 class FileChecker:

@@ -8,7 +8,7 @@ import dataclasses
 import functools
 from typing import Callable, Dict, List
 
-from data_pipeline import cityscapes, kitti, sintel
+from data_pipeline import cityscapes, kitti, sintel, video
 from data_pipeline.config import DataConfig
 from data_pipeline.records import ScanResult
 
@@ -81,3 +81,6 @@ register_dataset("sintel_final", functools.partial(sintel.scan_sintel, render_pa
                  "MPI Sintel final pass: <split>/final/<scene>/frame_%04d.png, flow/, camdata_left/")
 register_dataset("synthetic", functools.partial(kitti.scan_kitti_raw, name="synthetic"),
                  "dfpnet-synth output (KITTI raw layout with proj_depth/, flow_occ/, poses.txt ground truth)")
+register_dataset("video", functools.partial(video.scan_video, name="video"),
+                 "one's own footage: a video file, a folder of frames, or a folder of several; needs intrinsics "
+                 "or fov_deg")
