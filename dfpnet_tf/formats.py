@@ -9,7 +9,10 @@ This module owns the on-disk encodings of ground truth, exactly as the public da
 - KITTI flow 2015 PNG: uint16, 3 channels, ``u = (R - 2^15) / 64``, ``v = (G - 2^15) / 64``, valid = ``B > 0``.
 - KITTI depth PNG: uint16, ``depth = value / 256`` metres, 0 = invalid.
 - KITTI odometry poses: one line per frame, 12 floats, row-major 3x4 camera-to-world matrix.
-- KITTI calibration text (``calib_cam_to_cam.txt``, odometry ``calib.txt``): ``key: v1 v2 ...`` lines.
+- KITTI calibration text (``calib_cam_to_cam.txt``, odometry ``calib.txt``): ``key: v1 v2 ...`` lines; a
+  camera's intrinsics are the left 3x3 of its 3x4 projection (``P_rect_02`` / ``P2``).
+- Intrinsics file (``read_intrinsics``): a KITTI calibration text as above, or 9 numbers (a row-major 3x3 K) or
+  4 (``fx fy cx cy``), the layout of the video data set's ``intrinsics`` file.
 - KITTI flow 2015 object map (``obj_map/%06d_10.png``; the synthetic drives' ``obj_map/%010d.png``): uint8,
   one channel, 0 = background, k > 0 = object (car) k.
 
@@ -322,6 +325,60 @@ def read_calib_file(path):
     if not calib:
         raise ValueError(f"{path!r} holds no numeric 'key: values' lines (expected KITTI calibration text)")
     return calib
+
+
+# Projection keys of camera 2 (left colour), most specific first: KITTI raw, then KITTI odometry.
+CAMERA_PROJECTION_KEYS = ("P_rect_02", "P2")
+
+
+def projection_intrinsics(calib, key, path):
+    """The left 3x3 of the 3x4 projection ``key`` of a calibration dict (``read_calib_file``).
+
+    Raises:
+        ValueError: ``key`` is absent (the keys present are named) or does not hold 12 numbers.
+    """
+    if key not in calib:
+        raise ValueError(f"{path!r} has no {key!r} entry (a 3x4 projection, 12 numbers); keys present: {sorted(calib)}")
+    if calib[key].size != 12:
+        raise ValueError(f"{path!r} entry {key!r} holds {calib[key].size} numbers; expected 12 (a 3x4 projection)")
+    return calib[key].reshape(3, 4)[:, :3].copy()
+
+
+def read_intrinsics(path, key=None):
+    """Reads a camera's 3x3 intrinsics K (pixels) from a file.
+
+    Args:
+        path: a KITTI calibration text (``calib_cam_to_cam.txt``: ``P_rect_02``; odometry ``calib.txt``: ``P2``),
+            or a text file of 9 numbers, a row-major 3x3 K, or 4, ``fx fy cx cy`` (separated by spaces or
+            commas, ``#`` starts a comment).
+        key: the projection of a calibration text to use; default the first of ``CAMERA_PROJECTION_KEYS`` present.
+
+    Returns:
+        float64 [3, 3].
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: neither 9 numbers nor a calibration text with the projection.
+    """
+    _require_file(path)
+    with open(path, "r", encoding="utf-8") as f:
+        text = f.read()
+    if ":" not in text:
+        try:
+            values = [float(v) for line in text.splitlines() for v in line.split("#")[0].replace(",", " ").split()]
+        except ValueError as e:
+            raise ValueError(f"{path!r}: not an intrinsics file of numbers ({e})") from None
+        if len(values) == 4:
+            fx, fy, cx, cy = values
+            return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        if len(values) != 9:
+            raise ValueError(f"{path!r} holds {len(values)} numbers; expected 9 (a row-major 3x3 K), 4 (fx fy cx cy) "
+                             "or a KITTI calibration text (P_rect_02: / P2:)")
+        return np.asarray(values, dtype=np.float64).reshape(3, 3)
+    calib = read_calib_file(path)
+    if key is None:
+        key = next((k for k in CAMERA_PROJECTION_KEYS if k in calib), CAMERA_PROJECTION_KEYS[0])
+    return projection_intrinsics(calib, key, path)
 
 
 def read_obj_map(path):

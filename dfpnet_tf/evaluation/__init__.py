@@ -4,8 +4,8 @@ Modules: `depth` (Eigen / Godard protocol, Tables 1-2), `flow` (EPE and Fl, Tabl
 2015's Fl-bg / Fl-fg), `pose` (5-frame ATE), `ground_truth` (velodyne, Eigen splits, KITTI depth PNG,
 Cityscapes disparity, flow files, object maps), `tables` (Markdown rows), `datasets` (model-mode test sets),
 `prediction_files` (file-mode predictions, dfpnet-infer's output included, and their pairing with the ground
-truth), `predict` (run dirs and SavedModels; imports TensorFlow, so it is not imported here) and `cli`
-(`dfpnet-eval`).
+truth), `metric_scale` (depth to metres from the camera height above a fitted ground plane), `predict` (run
+dirs and SavedModels; imports TensorFlow, so it is not imported here) and `cli` (`dfpnet-eval`).
 """
 from dfpnet_tf.evaluation.common import NoValidPixelsError, Summary
 from dfpnet_tf.evaluation.depth import (DEPTH_KEYS, DEPTH_OBJECT_KEYS, DepthEvaluator, evaluate_depth,

@@ -17,6 +17,16 @@ noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose). Where
 flow 2015 `obj_map/`, the synthetic drives' cars) also `fl_bg, fl_fg, epe_fg` (and their `_noc`) with
 KITTI 2015's Fl-bg / Fl-fg / Fl-all table, and `abs_rel_fg` (depth); without object maps these keys are
 absent. Eigen-split frames come by name (`--split=eigen`, from `data_pipeline/splits/`) or from a file.
+
+Depth scaling (`--scaling`): `median` (the protocol's per-image ratio to the ground truth, the default), `none`
+(the prediction as it is; `--median_scaling=false` still means this), or `camera_height` with
+`--camera_height_m=H`: each prediction is brought to metres by the ground plane fitted to its own lower rows
+(`metric_scale.py`), never by the ground truth. That fit needs the intrinsics of the prediction's pixels: they
+are the camera's K (`--intrinsics=FILE`, in pixels of the ground truth / input frames; by default the dataset's
+own calibration: KITTI raw's or a synthetic drive's `calib_cam_to_cam.txt` `P_rect_02` (`P_rect_03` for
+image_03 / right-side frames), Cityscapes' camera JSON) resized to the prediction's size. An image whose fit
+fails is left out of the means and named; the JSON then also holds `camera_height_m`, `scale_fit_failures`,
+`scale_median`, `scale_p90_over_p10`, `scale_std_over_mean`, `scale_per_image` and `scale_fit_failed`.
 """
 import dataclasses
 import json
@@ -27,7 +37,8 @@ import numpy as np
 from absl import app, flags, logging
 
 from dfpnet_tf import cli_help, formats
-from dfpnet_tf.evaluation import common, datasets, depth, flow, ground_truth, pose, prediction_files, tables
+from dfpnet_tf.evaluation import (common, datasets, depth, flow, ground_truth, metric_scale, pose, prediction_files,
+                                  tables)
 
 FLAGS = flags.FLAGS
 
@@ -78,7 +89,18 @@ flags.DEFINE_integer("max_items", None, "Model mode: evaluate only the first N i
 flags.DEFINE_enum("crop", "garg", list(depth.CROPS), "Depth evaluation crop on the ground-truth size.")
 flags.DEFINE_float("min_depth", depth.MIN_DEPTH, "Depth: valid ground truth is above this; predictions clamp to it.")
 flags.DEFINE_float("max_depth", depth.MAX_DEPTH, "Depth: valid ground truth is below this; predictions clamp to it.")
-flags.DEFINE_bool("median_scaling", True, "Depth: per-image median scaling of the prediction.")
+flags.DEFINE_bool("median_scaling", True, "Depth: per-image median scaling of the prediction; false = --scaling=none "
+                  "(kept for old command lines; give --scaling instead).")
+SCALINGS = ("median", "camera_height", "none")
+flags.DEFINE_enum("scaling", "median", list(SCALINGS), "Depth: how the prediction is scaled before the metrics: "
+                  "median (ratio of medians to the ground truth, per image), camera_height (to metres by the ground "
+                  "plane fitted to the prediction and --camera_height_m; no ground truth used), none.")
+flags.DEFINE_float("camera_height_m", None, "Depth, --scaling=camera_height: the camera's height above the ground in "
+                   "metres (KITTI and the synthetic drives: 1.65).")
+flags.DEFINE_string("intrinsics", None, "Depth, --scaling=camera_height: the camera's K in pixels of the ground truth "
+                    "(file mode) or of the input frames (model mode): a KITTI calibration text (P_rect_02 / P2), 9 "
+                    "numbers (row-major 3x3) or 4 (fx fy cx cy). Default: the dataset's calibration "
+                    "(calib_cam_to_cam.txt of a KITTI raw / synthetic day, Cityscapes camera JSON).")
 flags.DEFINE_bool("matlab_offset", True, "Velodyne ground truth: pixel = round(x) - 1 as in the Eigen split ground "
                   "truth of monodepth2 (the published numbers); false = round(x).")
 flags.DEFINE_float("cityscapes_keep_rows", 0.75, "Cityscapes: fraction of rows kept from the top of the ground truth "
@@ -99,10 +121,59 @@ def _keep_top(array: np.ndarray, fraction: Optional[float]) -> np.ndarray:
     return array[: max(1, int(round(fraction * array.shape[0])))]
 
 
+def depth_scaling() -> str:
+    """The depth scaling the flags ask for: `--scaling`, or `none` for an old `--median_scaling=false` alone.
+
+    Raises:
+        app.UsageError: `--scaling` and `--median_scaling` disagree, or `--camera_height_m` is missing or unused.
+    """
+    scaling = FLAGS.scaling
+    if FLAGS["median_scaling"].present:
+        implied = "median" if FLAGS.median_scaling else "none"
+        if FLAGS["scaling"].present and scaling != implied:
+            raise app.UsageError(f"--median_scaling={str(FLAGS.median_scaling).lower()} means --scaling={implied}, "
+                                 f"but --scaling={scaling} was given; give --scaling alone")
+        scaling = implied
+    if scaling == "camera_height" and FLAGS.camera_height_m is None:
+        raise app.UsageError("--scaling=camera_height needs --camera_height_m (the camera's height above the ground "
+                             "in metres, e.g. 1.65 for KITTI)")
+    if scaling != "camera_height" and (FLAGS.camera_height_m is not None or FLAGS.intrinsics):
+        raise app.UsageError(f"--camera_height_m and --intrinsics are for --scaling=camera_height, not "
+                             f"--scaling={scaling}")
+    if FLAGS.camera_height_m is not None and not FLAGS.camera_height_m > 0:
+        raise app.UsageError(f"--camera_height_m={FLAGS.camera_height_m} is not a positive height in metres")
+    return scaling
+
+
 def _depth_evaluator(is_disparity: bool) -> depth.DepthEvaluator:
+    scaling = depth_scaling()
     return depth.DepthEvaluator(crop=FLAGS.crop, min_depth=FLAGS.min_depth, max_depth=FLAGS.max_depth,
-                                median_scaling=FLAGS.median_scaling, is_disparity=is_disparity,
-                                skip_empty=FLAGS.skip_empty)
+                                median_scaling=scaling == "median", is_disparity=is_disparity,
+                                skip_empty=FLAGS.skip_empty,
+                                camera_height_m=FLAGS.camera_height_m if scaling == "camera_height" else None)
+
+
+def _prediction_intrinsics(load_intrinsics: Optional[Callable[[], np.ndarray]], image_hw: Tuple[int, int],
+                           prediction: np.ndarray, name: str) -> Optional[np.ndarray]:
+    """K in pixels of `prediction` for the camera-height fit (None in the other scalings).
+
+    Args:
+        load_intrinsics: the dataset's K of an `image_hw` image, or None where the dataset has none.
+        image_hw: (height, width) the dataset's K (or `--intrinsics`) is in pixels of.
+        prediction: [h, w] (or [h, w, 1]) prediction.
+        name: how errors refer to the image.
+    """
+    if depth_scaling() != "camera_height":
+        return None
+    if FLAGS.intrinsics:
+        K = formats.read_intrinsics(FLAGS.intrinsics)
+    elif load_intrinsics is not None:
+        K = load_intrinsics()
+    else:
+        raise app.UsageError(f"{name}: --scaling=camera_height needs the camera intrinsics and this ground truth "
+                             "comes without a calibration; give --intrinsics=FILE (a KITTI calib text, or 9 or 4 "
+                             "numbers)")
+    return metric_scale.intrinsics_for_size(K, image_hw, np.shape(prediction)[:2])
 
 
 @dataclasses.dataclass
@@ -112,6 +183,7 @@ class _DepthGroundTruth:
     name: str
     load: Callable[[], np.ndarray]
     objects: Optional[str] = None
+    load_intrinsics: Optional[Callable[[], np.ndarray]] = None
 
 
 def _depth_gt_from_files() -> List[_DepthGroundTruth]:
@@ -119,19 +191,25 @@ def _depth_gt_from_files() -> List[_DepthGroundTruth]:
     if FLAGS.gt_type == "depth_png":
         files = ground_truth.depth_png_files(FLAGS.gt)
         objects = _object_maps(FLAGS.gt, files)
-        return [_DepthGroundTruth(path, lambda p=path: formats.read_depth_png(p), o) for path, o in zip(files, objects)]
+        camera = ground_truth.depth_png_camera(FLAGS.gt)
+        intrinsics = None if camera is None else (lambda: ground_truth.kitti_raw_intrinsics(*camera))
+        return [_DepthGroundTruth(path, lambda p=path: formats.read_depth_png(p), o, intrinsics)
+                for path, o in zip(files, objects)]
     if FLAGS.obj_map:
         raise app.UsageError(f"--obj_map needs --gt_type=depth_png (uint16 PNGs named like the maps), not "
                              f"--gt_type={FLAGS.gt_type}")
     if FLAGS.gt_type == "velodyne":
         return [_DepthGroundTruth(f"{folder} {frame} {side}",
                                   lambda f=folder, i=frame, c=(2 if side == "l" else 3): ground_truth.kitti_velodyne_depth(
-                                      FLAGS.gt, f, i, c, FLAGS.matlab_offset))
+                                      FLAGS.gt, f, i, c, FLAGS.matlab_offset),
+                                  load_intrinsics=lambda f=folder, c=(2 if side == "l" else 3):
+                                  ground_truth.kitti_raw_intrinsics(os.path.join(FLAGS.gt, os.path.dirname(f)), c))
                 for folder, frame, side in ground_truth.read_eigen_split(FLAGS.split)]
     if not FLAGS.camera_dir:
         raise app.UsageError("--gt_type=cityscapes needs --camera_dir")
     return [_DepthGroundTruth(disparity, lambda d=disparity, c=camera: _keep_top(ground_truth.cityscapes_depth(d, c),
-                                                                                FLAGS.cityscapes_keep_rows))
+                                                                                FLAGS.cityscapes_keep_rows),
+                              load_intrinsics=lambda c=camera: ground_truth.cityscapes_intrinsics(c))
             for disparity, camera in ground_truth.cityscapes_pairs(FLAGS.gt, FLAGS.camera_dir)]
 
 
@@ -147,8 +225,8 @@ def _read_objects(path: Optional[str]) -> Optional[np.ndarray]:
     return None if path is None else formats.read_obj_map(path)
 
 
-def depth_from_files() -> Tuple[common.Summary, prediction_files.Pairing]:
-    """Depth metrics of `--pred` against `--gt`, and how the predictions were paired with the ground truth."""
+def depth_from_files() -> Tuple[depth.DepthEvaluator, prediction_files.Pairing]:
+    """The depth evaluation of `--pred` against `--gt`, and how the predictions were paired with the ground truth."""
     predictions = prediction_files.depth_predictions(prediction_files.resolve(FLAGS.pred, "depth"))
     gts = _depth_gt_from_files()
     if predictions.frames is not None and FLAGS.gt_type != "depth_png":
@@ -162,12 +240,13 @@ def depth_from_files() -> Tuple[common.Summary, prediction_files.Pairing]:
         name = f"{gt.name} (prediction {predictions.names[index]})"
         prediction, gt_depth = predictions.load(index), gt.load()
         common.check_same_aspect(name, np.shape(prediction)[:2], np.shape(gt_depth)[:2])
-        evaluator.add(prediction, gt_depth, name=name, objects=_read_objects(gt.objects))
-    return evaluator.summary(), pairing
+        evaluator.add(prediction, gt_depth, name=name, objects=_read_objects(gt.objects),
+                      intrinsics=_prediction_intrinsics(gt.load_intrinsics, np.shape(gt_depth)[:2], prediction, name))
+    return evaluator, pairing
 
 
-def depth_from_model(predictor) -> common.Summary:
-    """Depth metrics of a model on `--dataset`."""
+def depth_from_model(predictor) -> depth.DepthEvaluator:
+    """The depth evaluation of a model on `--dataset`."""
     items = datasets.depth_items(FLAGS.dataset, FLAGS.data_dir, FLAGS.split,
                                  cityscapes_keep_rows=FLAGS.cityscapes_keep_rows, matlab_offset=FLAGS.matlab_offset)
     # The model's `depth` output is resized (docs/CONVENTIONS.md, 'Evaluation protocols'), never its disparity.
@@ -177,9 +256,11 @@ def depth_from_model(predictor) -> common.Summary:
         image_t1 = _keep_top(datasets.read_rgb(item.image_t1), item.keep_rows)
         gt = _keep_top(item.load_gt(), item.keep_rows)
         objects = _read_objects(item.objects)
-        evaluator.add(predictor.depth(image_t, image_t1), gt, name=item.name,
-                      objects=None if objects is None else _keep_top(objects, item.keep_rows))
-    return evaluator.summary()
+        prediction = predictor.depth(image_t, image_t1)
+        evaluator.add(prediction, gt, name=item.name,
+                      objects=None if objects is None else _keep_top(objects, item.keep_rows),
+                      intrinsics=_prediction_intrinsics(item.load_intrinsics, image_t.shape[:2], prediction, item.name))
+    return evaluator
 
 
 def _flow_report(occ: flow.FlowEvaluator, noc: Optional[flow.FlowEvaluator]
@@ -315,12 +396,17 @@ def evaluate() -> Tuple[Dict[str, float], str]:
     pairing = None
     if FLAGS.task == "depth":
         if predictor is None:
-            summary, pairing = depth_from_files()
+            evaluator, pairing = depth_from_files()
         else:
-            summary = depth_from_model(predictor)
+            evaluator = depth_from_model(predictor)
+        summary = evaluator.summary()
         cityscapes = (FLAGS.gt_type == "cityscapes") if predictor is None else FLAGS.dataset == "cityscapes"
         table = tables.depth_table(summary.metrics, FLAGS.name, FLAGS.train_data, num_parameters, cityscapes)
-        return summary.metrics, table + "\n\n" + _report([summary], pairing=pairing)
+        markdown = table + "\n\n" + _report([summary], pairing=pairing)
+        if depth_scaling() != "camera_height":
+            return summary.metrics, markdown
+        report = evaluator.scale_report()
+        return {**summary.metrics, **report}, markdown + "\n\n" + tables.scale_table(report)
     if FLAGS.task == "flow":
         if predictor is None:
             metrics, sintel, summaries, pairing = flow_from_files()

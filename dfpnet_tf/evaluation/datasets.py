@@ -49,6 +49,7 @@ class DepthItem:
         keep_rows: if set, only the top `keep_rows` rows of the image and ground truth are used (Cityscapes
             drops the ego car at the bottom).
         objects: path of the ground truth's object map (`obj_map/`, 0 = background), where the drive has one.
+        load_intrinsics: returns the [3, 3] K of `image_t`'s pixels (keeping the top rows leaves it unchanged).
     """
 
     name: str
@@ -57,6 +58,7 @@ class DepthItem:
     load_gt: Callable[[], np.ndarray]
     keep_rows: Optional[float] = None
     objects: Optional[str] = None
+    load_intrinsics: Optional[Callable[[], np.ndarray]] = None
 
 
 @dataclasses.dataclass
@@ -146,7 +148,10 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
                 raise FileNotFoundError(f"{name}: no image {frame:010d}.png/.jpg in {image_dir!r}")
             load = (lambda f=folder, i=frame, c=cam: ground_truth.kitti_velodyne_depth(
                 data_dir, f, i, c, matlab_offset))
-            items.append(DepthItem(name, image, _partner(image_dir, frame, 10, name), load))
+            intrinsics = (lambda d=os.path.join(data_dir, os.path.dirname(folder)), c=cam:
+                          ground_truth.kitti_raw_intrinsics(d, c))
+            items.append(DepthItem(name, image, _partner(image_dir, frame, 10, name), load,
+                                   load_intrinsics=intrinsics))
         return items
     if dataset in ("kitti_raw", "synthetic"):
         items = []
@@ -163,7 +168,9 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
                     raise FileNotFoundError(f"{name}: depth ground truth {gt_path!r} has no image in {image_dir!r}")
                 items.append(DepthItem(name, image, _partner(image_dir, frame, 10, name),
                                        lambda p=gt_path: formats.read_depth_png(p),
-                                       objects=_object_map(drive, gt_path)))
+                                       objects=_object_map(drive, gt_path),
+                                       load_intrinsics=lambda d=os.path.dirname(drive):
+                                       ground_truth.kitti_raw_intrinsics(d, 2)))
         return _nonempty(items, "proj_depth/groundtruth/image_02 depth PNG", data_dir)
     if dataset == "cityscapes":
         items = []
@@ -187,7 +194,8 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
                     raise FileNotFoundError(f"Cityscapes frame {path!r} (partner of {disparity!r}) does not exist")
             items.append(DepthItem(stem, image, partner,
                                    lambda d=disparity, c=camera: ground_truth.cityscapes_depth(d, c),
-                                   keep_rows=cityscapes_keep_rows))
+                                   keep_rows=cityscapes_keep_rows,
+                                   load_intrinsics=lambda c=camera: ground_truth.cityscapes_intrinsics(c)))
         return items
     raise ValueError(f"unknown depth dataset {dataset!r}; expected one of {DEPTH_DATASETS}")
 

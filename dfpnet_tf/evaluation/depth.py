@@ -5,13 +5,19 @@ the Garg crop on the ground-truth size, bilinear resize of the prediction to the
 clamp to `[min_depth, max_depth]`, the seven metrics per image and their mean over images. Where an object
 map exists (the synthetic drives' cars), also the AbsRel on object pixels (`abs_rel_fg`), averaged over the
 images that have such pixels. Pure numpy (cv2 for the resize); ground-truth readers live in `ground_truth.py`.
+
+Instead of the median ratio, which reads the ground truth, the prediction may be scaled to metres by the
+camera's known height above the ground (`DepthEvaluator(camera_height_m=...)`, `metric_scale.py`): the factor
+comes from the prediction and its intrinsics alone. An image whose ground-plane fit fails is left out of the
+means and listed with its error (`DepthEvaluator.fit_failures`), never scaled by its ground truth instead.
 """
+import logging
 from typing import Dict, Iterable, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
-from dfpnet_tf.evaluation import common
+from dfpnet_tf.evaluation import common, metric_scale
 
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 # Only where an object map exists (the synthetic drives' cars); absent (never 0) without one.
@@ -114,7 +120,7 @@ def prediction_to_depth(pred: np.ndarray, height: int, width: int, is_disparity:
 
 def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", min_depth: float = MIN_DEPTH,
                          max_depth: float = MAX_DEPTH, median_scaling: bool = True, is_disparity: bool = False,
-                         name: str = "image", objects: Optional[np.ndarray] = None
+                         name: str = "image", objects: Optional[np.ndarray] = None, scale: Optional[float] = None
                          ) -> Tuple[Optional[Dict[str, float]], float]:
     """The protocol for one image.
 
@@ -132,11 +138,15 @@ def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", m
         is_disparity: whether `pred` is a disparity.
         name: how errors refer to this image.
         objects: [H, W] object map of the ground truth's size (0 = background, > 0 = object), or None.
+        scale: a factor fixed without the ground truth (the camera-height fit), applied instead of the
+            median ratio; needs `median_scaling=False`.
 
     Returns:
-        (metrics dict, or None when no pixel is valid; the median-scaling ratio, 1.0 without scaling). The
+        (metrics dict, or None when no pixel is valid; the factor applied: the median ratio, `scale`, or 1.0). The
         dict has `abs_rel_fg` only when `objects` is given and covers at least one evaluated pixel.
     """
+    if scale is not None and (median_scaling or not (np.isfinite(scale) and scale > 0)):
+        raise ValueError(f"{name}: a fixed scale ({scale}) needs median_scaling=False and a positive finite factor")
     gt = np.asarray(gt, dtype=np.float32)
     if gt.ndim == 3 and gt.shape[-1] == 1:
         gt = gt[..., 0]
@@ -150,7 +160,10 @@ def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", m
         return None, 1.0
     gt_valid = gt[mask].astype(np.float64)
     pred_valid = depth[mask].astype(np.float64)
-    ratio = float(np.median(gt_valid) / np.median(pred_valid)) if median_scaling else 1.0
+    if median_scaling:
+        ratio = float(np.median(gt_valid) / np.median(pred_valid))
+    else:
+        ratio = 1.0 if scale is None else float(scale)
     pred_valid = np.clip(pred_valid * ratio, min_depth, max_depth)
     metrics = depth_metrics(gt_valid, pred_valid)
     if objects is not None:
@@ -167,29 +180,93 @@ class DepthEvaluator:
     Args:
         crop, min_depth, max_depth, median_scaling, is_disparity: as in `evaluate_depth_image`.
         skip_empty: leave out (and report) images with no valid pixel instead of raising.
+        camera_height_m: scale each prediction to metres by this camera height above the ground
+            (`metric_scale.camera_height_scale` on the prediction at its own resolution) instead of by the
+            ground truth; needs `median_scaling=False` and the intrinsics of every image in `add`.
+        ground_plane: the ground-plane fit's settings, with `camera_height_m`.
+
+    Attributes:
+        ratios: the factor applied to each evaluated image (median ratio, fitted scale or 1.0).
+        fits: with `camera_height_m`, (image name, `GroundPlaneFit`) of each image whose fit succeeded.
+        fit_failures: with `camera_height_m`, (image name, error message) of each image left out for it.
     """
 
     def __init__(self, crop: str = "garg", min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
-                 median_scaling: bool = True, is_disparity: bool = False, skip_empty: bool = False):
+                 median_scaling: bool = True, is_disparity: bool = False, skip_empty: bool = False,
+                 camera_height_m: Optional[float] = None,
+                 ground_plane: metric_scale.GroundPlaneConfig = metric_scale.GroundPlaneConfig()):
         if crop not in CROPS:
             raise ValueError(f"unknown crop {crop!r}; expected one of {CROPS}")
         if not 0 <= min_depth < max_depth:
             raise ValueError(f"depth range ({min_depth}, {max_depth}) is empty; expected 0 <= min < max")
+        if camera_height_m is not None:
+            if median_scaling:
+                raise ValueError("camera_height_m scales by the camera height: it needs median_scaling=False, "
+                                 "not both scalings")
+            if not (np.isfinite(camera_height_m) and camera_height_m > 0):
+                raise ValueError(f"camera_height_m is {camera_height_m}; expected a positive height in metres")
         self._kwargs = dict(crop=crop, min_depth=min_depth, max_depth=max_depth, median_scaling=median_scaling,
                             is_disparity=is_disparity)
+        self._camera_height_m = camera_height_m
+        self._ground_plane = ground_plane
         self._mean = common.MeanOverImages(DEPTH_KEYS, skip_empty=skip_empty, optional_keys=DEPTH_OBJECT_KEYS)
         self.ratios = []
+        self.fits = []
+        self.fit_failures = []
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, name: str = "image", objects: Optional[np.ndarray] = None) -> None:
-        """Evaluates one image (see `evaluate_depth_image`) and records its metrics."""
-        metrics, ratio = evaluate_depth_image(pred, gt, name=name, objects=objects, **self._kwargs)
+    def add(self, pred: np.ndarray, gt: np.ndarray, name: str = "image", objects: Optional[np.ndarray] = None,
+            intrinsics: Optional[np.ndarray] = None) -> None:
+        """Evaluates one image (see `evaluate_depth_image`) and records its metrics.
+
+        Args:
+            pred, gt, name, objects: as in `evaluate_depth_image`.
+            intrinsics: [3, 3] K in pixels of `pred` (its own resolution); needed with `camera_height_m`.
+        """
+        scale = None
+        if self._camera_height_m is not None:
+            if intrinsics is None:
+                raise ValueError(f"{name}: scaling by the camera height needs the intrinsics of the prediction")
+            # The fit runs on the prediction as it is, before the resize to the ground truth's size.
+            pred_hw = np.shape(pred)[:2]
+            as_depth = prediction_to_depth(pred, *pred_hw, is_disparity=self._kwargs["is_disparity"],
+                                           name=f"{name}: prediction")
+            try:
+                fit = metric_scale.camera_height_scale(as_depth, intrinsics, self._camera_height_m,
+                                                       self._ground_plane, name=name)
+            except metric_scale.GroundPlaneError as error:
+                logging.warning("%s; left out of the means", error)
+                self.fit_failures.append((name, str(error)))
+                return
+            self.fits.append((name, fit))
+            scale = fit.scale
+        metrics, ratio = evaluate_depth_image(pred, gt, name=name, objects=objects, scale=scale, **self._kwargs)
         if metrics is not None:
             self.ratios.append(ratio)
         self._mean.add(metrics, name)
 
     def summary(self) -> common.Summary:
-        """Means over the images added so far (raises `NoValidPixelsError` if there are none)."""
+        """Means over the images added so far.
+
+        Raises:
+            GroundPlaneError: with `camera_height_m`, the fit failed on every image.
+            NoValidPixelsError: no image could be evaluated.
+        """
+        if self._camera_height_m is not None and self.fit_failures and not self.fits:
+            first = self.fit_failures[0][1]
+            raise metric_scale.GroundPlaneError(
+                f"the ground-plane fit failed on all {len(self.fit_failures)} image(s); first, {first}")
         return self._mean.summary()
+
+    def scale_report(self) -> Dict[str, object]:
+        """With `camera_height_m`: the per-image factors, their spread and the failed fits, for the JSON."""
+        report: Dict[str, object] = {"camera_height_m": self._camera_height_m,
+                                     "scale_fit_failures": len(self.fit_failures)}
+        if self.fits:
+            report.update(metric_scale.scale_spread([fit.scale for _, fit in self.fits]))
+        report["scale_per_image"] = [{"image": name, "scale": fit.scale, "inlier_share": fit.inlier_share,
+                                      "tilt_deg": fit.tilt_deg} for name, fit in self.fits]
+        report["scale_fit_failed"] = [{"image": name, "error": error} for name, error in self.fit_failures]
+        return report
 
 
 def evaluate_depth(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], names: Optional[Iterable[str]] = None,

@@ -4,7 +4,8 @@ Owns: KITTI raw velodyne scans projected into camera 2 (the Eigen split ground t
 `export_gt_depth.py` builds it), the Eigen split file (a path, or the name of a split shipped in
 `data_pipeline/splits/`), KITTI-depth / synthetic uint16 depth PNG folders, Cityscapes disparity turned into
 metres, folders of flow ground truth (KITTI flow PNG or Sintel `.flo`) and the object maps beside them (KITTI
-flow 2015 `obj_map/`, the synthetic drives' `obj_map/`).
+flow 2015 `obj_map/`, the synthetic drives' `obj_map/`), and the intrinsics of the camera each ground truth
+belongs to (KITTI raw's `calib_cam_to_cam.txt`, Cityscapes' camera JSON), for metric scaling by the camera height.
 File formats the project shares (PNG depth, flow PNG, `.flo`, calib text) are read by `dfpnet_tf.formats`;
 only the formats no other part reads (velodyne `.bin`, Cityscapes disparity and camera JSON) are read here.
 """
@@ -255,6 +256,50 @@ def cityscapes_pairs(disparity_dir: str, camera_dir: str) -> List[Tuple[str, str
     if not pairs:
         raise FileNotFoundError(f"Cityscapes disparity directory {disparity_dir!r} holds no *_disparity.png")
     return pairs
+
+
+# ---------------------------------------------------------------------------------------- intrinsics
+
+
+def kitti_raw_intrinsics(date_dir: str, cam: int = 2) -> np.ndarray:
+    """K of camera `cam` of a KITTI raw (or synthetic) day, in pixels of its rectified images.
+
+    Args:
+        date_dir: `<root>/<date>`, holding `calib_cam_to_cam.txt`.
+        cam: camera index (2 = left colour, 3 = right colour).
+
+    Returns:
+        [3, 3] float64, the left 3x3 of `P_rect_0<cam>`.
+    """
+    path = os.path.join(date_dir, "calib_cam_to_cam.txt")
+    return formats.projection_intrinsics(formats.read_calib_file(path), f"P_rect_0{cam}", path)
+
+
+def depth_png_camera(gt_directory: str) -> Optional[Tuple[str, int]]:
+    """(day folder, camera) of a KITTI-depth / synthetic ground-truth folder laid out as KITTI raw, else None.
+
+    `<root>/<date>/<drive>_sync/proj_depth/groundtruth/image_0<cam>` -> (`<root>/<date>`, cam), when that day
+    folder holds `calib_cam_to_cam.txt`.
+    """
+    parts = os.path.normpath(os.path.abspath(gt_directory)).split(os.sep)
+    if parts[-3:-1] != ["proj_depth", "groundtruth"] or parts[-1] not in ("image_02", "image_03"):
+        return None
+    date_dir = os.sep.join(parts[:-4])
+    if not os.path.isfile(os.path.join(date_dir, "calib_cam_to_cam.txt")):
+        return None
+    return date_dir, int(parts[-1][-1])
+
+
+def cityscapes_intrinsics(camera_path: str) -> np.ndarray:
+    """K of a Cityscapes frame from its camera JSON (`intrinsic: {fx, fy, u0, v0}`), in pixels of the frame."""
+    with open(camera_path, encoding="utf-8") as handle:
+        camera = json.load(handle)
+    try:
+        intrinsic = camera["intrinsic"]
+        fx, fy, u0, v0 = (float(intrinsic[key]) for key in ("fx", "fy", "u0", "v0"))
+    except (KeyError, TypeError) as error:
+        raise ValueError(f"{camera_path!r} lacks intrinsic.fx, fy, u0 or v0") from error
+    return np.array([[fx, 0.0, u0], [0.0, fy, v0], [0.0, 0.0, 1.0]])
 
 
 # ----------------------------------------------------------------------------------------------- flow

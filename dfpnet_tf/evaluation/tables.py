@@ -6,6 +6,7 @@ metrics), Table 3 (KITTI flow: Size, EPE, ER %), the Sintel table (EPE) and the 
 sequence). The paper prints delta < 1.25 only; the other two deltas are in the JSON. Where object maps
 exist, the KITTI flow 2015 benchmark's own layout is printed too: Fl-bg, Fl-fg, Fl-all (and EPE) over all
 and over non-occluded pixels.
+With depth scaled by the camera height, the fitted factors: their spread and one row per image.
 """
 from typing import Dict, List, Optional, Sequence
 
@@ -73,3 +74,24 @@ def pose_table(per_sequence: Dict[str, Dict[str, float]], name: str) -> str:
     columns = list(per_sequence)
     cells = [name] + [f"{per_sequence[c]['ate_mean']:.3f} ± {per_sequence[c]['ate_std']:.3f}" for c in columns]
     return "\n".join(_header([""] + columns) + [_row(cells)])
+
+
+def scale_table(report: Dict[str, object]) -> str:
+    """The camera-height scaling of a depth evaluation (`DepthEvaluator.scale_report`): spread, then one row per image.
+
+    A line with the camera height, the median factor and its spread (90th over 10th percentile, std over mean)
+    and the failed fits (named, with their errors: they are left out of the means), then the per-image table:
+    image, factor, inlier share of the ground plane, its tilt from the camera's down axis.
+    """
+    fits, failed = report["scale_per_image"], report["scale_fit_failed"]
+    lines = [f"scaled to metres by the camera height {report['camera_height_m']:g} m (ground plane fitted to each "
+             f"prediction): {len(fits)} fit(s), {report['scale_fit_failures']} failed"
+             + (" and left out of the means" if failed else "")]
+    if fits:
+        lines[0] += (f"; scale median {report['scale_median']:.4g}, p90/p10 {report['scale_p90_over_p10']:.3f}, "
+                     f"std/mean {report['scale_std_over_mean']:.3f}")
+    lines += [f"fit failed: {entry['image']}: {entry['error']}" for entry in failed]
+    lines += [""] + _header(["image", "scale", "inlier share", "tilt (deg)"])
+    lines += [_row([entry["image"], f"{entry['scale']:.4g}", f"{entry['inlier_share']:.2f}",
+                    f"{entry['tilt_deg']:.2f}"]) for entry in fits]
+    return "\n".join(lines)

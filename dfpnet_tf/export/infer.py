@@ -1,6 +1,7 @@
 """`dfpnet-infer`: runs an exported DFPNet SavedModel over a video or a folder of frames and writes pictures.
 
     dfpnet-infer --model=EXPORT_DIR --input=VIDEO_OR_FRAME_DIR --out=OUT [--tasks=depth,flow,pose]
+        [--camera_height_m=H (--intrinsics=FILE | --fov_deg=N)]
 
 Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNNNNN` = index t:
 
@@ -15,6 +16,22 @@ Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNN
     trajectory.txt         KITTI odometry format: camera-to-world 3x4 per FRAME (frame 0 = identity)
     trajectory.png         top-down plot of the camera centres
     pairs.txt              index, then the names of frames t and t+1
+
+With `--camera_height_m=H` (the camera's height above a flat ground, in metres), also in metres:
+
+    depth_metric/NNNNNN.npy  float32 [H, W] depth of frame t in metres: depth/NNNNNN.npy times the scale of t
+    metric_scale.txt         one line per pair: index, scale, `fit` or `median`, inlier share of the plane
+    trajectory_metric.txt    KITTI odometry format, like trajectory.txt, each pair's translation times the
+                             scale of its frame t (depth and pose share one scale through view synthesis)
+
+The scale of frame t comes from its predicted depth alone: the ground plane fitted to its lower rows
+(`dfpnet_tf.evaluation.metric_scale`) puts the camera at height H. A frame whose fit fails (no ground in
+view) takes the median of the fitted scales (`median` in metric_scale.txt, inlier share nan, and a warning);
+when no frame fits, the run fails after writing the other files. The fit needs the camera's K in pixels of
+the input frames (the SavedModel carries none, and its depth is at the input resolution): `--intrinsics` (a
+KITTI calibration text, `P_rect_02` / `P2`; 9 numbers, a row-major 3x3; or 4, `fx fy cx cy`) or `--fov_deg`
+(horizontal field of view, square pixels, centred principal point). `write_metric_outputs` does the same on
+an existing OUT.
 
 `dfpnet-eval --pred` takes these as they are: OUT (or OUT/depth, OUT/flow, OUT/trajectory.txt) against a
 ground-truth folder, pairing each file with the ground truth of frame t's name through pairs.txt.
@@ -37,6 +54,7 @@ import numpy as np
 from dfpnet_tf import cli_help
 from dfpnet_tf import formats
 from dfpnet_tf import visualize
+from dfpnet_tf.evaluation import metric_scale
 
 TASKS = ("depth", "flow", "pose")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
@@ -50,6 +68,13 @@ flags.DEFINE_list("tasks", list(TASKS), f"Comma-separated subset of {','.join(TA
 flags.DEFINE_integer("batch_size", 1, "Frame pairs per network call (pairs of one size are batched together).",
                      lower_bound=1)
 flags.DEFINE_boolean("progress", True, "Show a progress bar on stderr.")
+flags.DEFINE_float("camera_height_m", None, "Also write depth and trajectory in metres (depth_metric/, "
+                   "trajectory_metric.txt, metric_scale.txt), scaled so that the camera sits this many metres above "
+                   "the ground plane fitted to each frame's depth (KITTI: 1.65). Needs --intrinsics or --fov_deg.")
+flags.DEFINE_string("intrinsics", None, "With --camera_height_m: the camera's K in pixels of the input frames, a KITTI "
+                    "calibration text (P_rect_02: or P2:), 9 numbers (row-major 3x3) or 4 (fx fy cx cy).")
+flags.DEFINE_float("fov_deg", None, "With --camera_height_m, instead of --intrinsics: the horizontal field of view in "
+                   "degrees (square pixels, principal point at the centre).")
 
 
 def check_tasks(tasks):
@@ -200,6 +225,88 @@ def accumulate_poses(pose_vectors):
     return np.stack(poses)
 
 
+# --- metric scale -------------------------------------------------------------------------------------
+
+
+def check_metric_options(camera_height_m, intrinsics=None, fov_deg=None):
+    """Raises ValueError unless the metric options are complete: a positive height and exactly one source of K."""
+    if camera_height_m is None:
+        if intrinsics is not None or fov_deg is not None:
+            raise ValueError("--intrinsics and --fov_deg are for --camera_height_m, which was not given")
+        return
+    if not camera_height_m > 0:
+        raise ValueError(f"--camera_height_m={camera_height_m} is not a positive height in metres")
+    if (intrinsics is None) == (fov_deg is None):
+        raise ValueError("--camera_height_m needs the camera intrinsics: give --intrinsics=FILE (K in pixels of the "
+                         "input frames) or --fov_deg=N (horizontal field of view), one of them")
+
+
+def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None,
+                         config=metric_scale.GroundPlaneConfig()):
+    """Writes the metric files of the module docstring from an output folder's depth/ and pose_vectors.txt.
+
+    Args:
+      out_dir: a dfpnet-infer output folder (pairs.txt, depth/NNNNNN.npy, and pose_vectors.txt if pose ran).
+      camera_height_m: the camera's height above the ground in metres.
+      intrinsics: [3, 3] K in pixels of the depth maps (the input frames), or None with `fov_deg`.
+      fov_deg: horizontal field of view in degrees, K made for each depth map's size; or None with `intrinsics`.
+      config: the ground-plane fit's settings.
+
+    Returns:
+      [N] float64 scale per pair (fitted, or the median of the fitted ones where the fit failed).
+
+    Raises:
+      FileNotFoundError: out_dir has no depth/ maps for its pairs.
+      ValueError: incomplete options, or the fit failed on every frame (the first error is named).
+    """
+    check_metric_options(camera_height_m, intrinsics, fov_deg)
+    with open(os.path.join(out_dir, "pairs.txt"), encoding="utf-8") as f:
+        stems = [line.split()[0] for line in f if line.strip()]
+    paths = [os.path.join(out_dir, "depth", stem + ".npy") for stem in stems]
+    missing = [path for path in paths if not os.path.isfile(path)]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} depth map(s) of pairs.txt missing, first {missing[0]!r}; the metric "
+                                "scale needs the depth task")
+    scales, shares, failures = [], [], []
+    for stem, path in zip(stems, paths):
+        depth = np.load(path)
+        K = (metric_scale.intrinsics_from_fov(fov_deg, *depth.shape[:2]) if intrinsics is None
+             else np.asarray(intrinsics, np.float64))
+        try:
+            fit = metric_scale.camera_height_scale(depth, K, camera_height_m, config, name=f"frame pair {stem}")
+        except metric_scale.GroundPlaneError as error:
+            failures.append(str(error))
+            scales.append(np.nan)
+            shares.append(np.nan)
+            continue
+        scales.append(fit.scale)
+        shares.append(fit.inlier_share)
+    scales = np.asarray(scales)
+    fitted = np.isfinite(scales)
+    if not fitted.any():
+        raise ValueError(f"the ground-plane fit failed on all {len(stems)} frame(s), so no metric scale was written; "
+                         f"first, {failures[0]}")
+    for error in failures:
+        logging.warning("%s; this frame takes the median scale of the fitted frames", error)
+    scales[~fitted] = np.median(scales[fitted])
+    os.makedirs(os.path.join(out_dir, "depth_metric"), exist_ok=True)
+    lines = []
+    for stem, path, scale, share, ok in zip(stems, paths, scales, shares, fitted):
+        np.save(os.path.join(out_dir, "depth_metric", stem + ".npy"), (np.load(path) * scale).astype(np.float32))
+        lines.append(f"{stem} {scale:.9g} {'fit' if ok else 'median'} {share:.4f}")
+    with open(os.path.join(out_dir, "metric_scale.txt"), "w", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")
+    vectors_path = os.path.join(out_dir, "pose_vectors.txt")
+    if os.path.isfile(vectors_path):
+        vectors = np.loadtxt(vectors_path, ndmin=2)
+        if vectors.shape[0] != len(stems):
+            raise ValueError(f"{vectors_path!r} holds {vectors.shape[0]} pose(s) for the {len(stems)} pairs of "
+                             "pairs.txt")
+        vectors[:, :3] *= scales[:, None]
+        formats.write_poses_file(os.path.join(out_dir, "trajectory_metric.txt"), accumulate_poses(vectors))
+    return scales
+
+
 # --- progress -----------------------------------------------------------------------------------------
 
 
@@ -263,7 +370,8 @@ def _imwrite(path, image):
         raise OSError(f"OpenCV could not write {path!r}")
 
 
-def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, progress=True):
+def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, progress=True, camera_height_m=None,
+                  intrinsics=None, fov_deg=None):
     """Runs the exported model over every consecutive frame pair of `input_path` and writes the outputs.
 
     Args:
@@ -273,9 +381,13 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
       tasks: subset of `TASKS`.
       batch_size: pairs per call.
       progress: draw a progress bar on stderr.
+      camera_height_m: if set, also write the metric outputs (`write_metric_outputs`); needs the depth task.
+      intrinsics: with `camera_height_m`: [3, 3] K in pixels of the input frames; or
+      fov_deg: with `camera_height_m`: the horizontal field of view in degrees.
 
     Returns:
-      Dict: `pairs` (number processed), `signature`, and `trajectory` ([N + 1, 4, 4]) when pose was asked.
+      Dict: `pairs` (number processed), `signature`, `trajectory` ([N + 1, 4, 4]) when pose was asked, and
+      `metric_scales` ([N]) with `camera_height_m`.
 
     Raises:
       FileNotFoundError / ValueError: bad model directory or input, as the module docstring says.
@@ -284,6 +396,10 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1; received {batch_size}")
     signature = signature_for(tasks)
+    check_metric_options(camera_height_m, intrinsics, fov_deg)
+    if camera_height_m is not None and "depth" not in tasks:
+        raise ValueError(f"--camera_height_m fits the scale on the predicted depth: --tasks must include depth, "
+                         f"received {tasks}")
     total = inspect_input(input_path)
     # TensorFlow is imported only now: the frame and pose helpers above need none of it, and a bad
     # --input is reported before TF spends seconds initialising.
@@ -339,6 +455,8 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
         formats.write_poses_file(os.path.join(out_dir, "trajectory.txt"), trajectory)
         _imwrite(os.path.join(out_dir, "trajectory.png"), visualize.draw_trajectory(trajectory[:, :3, 3]))
         summary["trajectory"] = trajectory
+    if camera_height_m is not None:
+        summary["metric_scales"] = write_metric_outputs(out_dir, camera_height_m, intrinsics, fov_deg)
     return summary
 
 
@@ -349,11 +467,17 @@ def main(argv):
         if not getattr(FLAGS, name):
             raise app.UsageError(f"--{name} is required")
     try:
-        summary = run_inference(FLAGS.model, FLAGS.input, FLAGS.out, FLAGS.tasks, FLAGS.batch_size, FLAGS.progress)
+        intrinsics = formats.read_intrinsics(FLAGS.intrinsics) if FLAGS.intrinsics else None
+        summary = run_inference(FLAGS.model, FLAGS.input, FLAGS.out, FLAGS.tasks, FLAGS.batch_size, FLAGS.progress,
+                                FLAGS.camera_height_m, intrinsics, FLAGS.fov_deg)
     except (FileNotFoundError, ValueError, OSError) as error:
         # A clear one-line error for bad input, not a traceback.
         sys.exit(f"dfpnet-infer: error: {error}")
     logging.info("wrote %d frame pairs (signature %s) to %s", summary["pairs"], summary["signature"], FLAGS.out)
+    if "metric_scales" in summary:
+        spread = metric_scale.scale_spread(summary["metric_scales"])
+        logging.info("metric scale per frame: median %.4g, p90/p10 %.3f, std/mean %.3f (metric_scale.txt)",
+                     spread["scale_median"], spread["scale_p90_over_p10"], spread["scale_std_over_mean"])
 
 
 def run():
