@@ -1,5 +1,6 @@
 """Tests of dfpnet_tf.model: shapes at every level and both orientations, parameter budget, per-head
 sub-models that share weights, serialisation, input checks and the FLOP counter."""
+import dataclasses
 import json
 import os
 import subprocess
@@ -72,6 +73,32 @@ def test_output_ranges(tiny_model):
     for key in ["occlusion"] + [f"occlusion_level{l}" for l in range(1, NUM_LEVELS + 1)]:
         occlusion = out[key].numpy()
         assert occlusion.min() >= 0.0 and occlusion.max() <= 1.0, key
+
+
+def test_initial_depth_sets_every_disparity_bias():
+    """initial_depth: each logit bias maps to exactly that depth; an untrained net predicts about it."""
+    from dfpnet_tf.model import depth_head
+
+    config = dataclasses.replace(DFPNetConfig.tiny(), min_depth=0.01, initial_depth=0.2)
+    tf.keras.utils.set_random_seed(1)
+    model = build_dfpnet(config)
+    head = model.get_layer("depth_head")
+    biases = {layer.name: layer.bias.numpy() for layer in head.layers if layer.name.endswith("_logits")}
+    assert len(biases) == NUM_LEVELS + 1, sorted(biases)
+    disparity = layers.BoundedDisparity(config.min_depth, config.max_depth)(tf.constant(depth_head.initial_logit(config)))
+    np.testing.assert_allclose(1.0 / disparity.numpy(), 0.2, rtol=1e-6)
+    for name, bias in biases.items():
+        np.testing.assert_allclose(bias, depth_head.initial_logit(config), rtol=1e-6, err_msg=name)
+    median = np.median(model(_pair(1, 64, 96), training=False)["depth"].numpy())
+    # The default midpoint would give 2 * min_depth = 0.02; the random kernels spread the logits about the bias.
+    assert 0.1 < median < 0.4, median
+    assert depth_head.initial_logit(DFPNetConfig.tiny()) == 0.0
+
+
+@pytest.mark.parametrize("value", [0.05, 100.0, 150.0, -1.0])
+def test_initial_depth_outside_the_range_is_refused(value):
+    with pytest.raises(ValueError, match=f"initial_depth must be 0 .* received {value}"):
+        DFPNetConfig(initial_depth=value)
 
 
 def test_flow_is_upsampled_level1_flow_in_input_pixels(tiny_model):

@@ -37,6 +37,10 @@ class DFPNetConfig:
       leaky_relu_slope: negative slope of every LeakyReLU.
       min_depth: smallest depth the bounded disparity can express (model units, metres on KITTI).
       max_depth: largest depth the bounded disparity can express.
+      initial_depth: depth an untrained depth head predicts, set through the bias of every disparity logit
+        (0: bias 0, the sigmoid's midpoint, which is a depth of about 2 * min_depth). Monocular training
+        keeps roughly the scale it starts at, so at the midpoint everything nearer than half the initial
+        depth presses against min_depth (docs/DESIGN.md, "The depth floor").
       max_displacement: search radius d of the flow cost volume, (2d + 1)^2 channels.
       pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts near-identity
         motion (SfMLearner / monodepth2 use 0.01).
@@ -59,6 +63,7 @@ class DFPNetConfig:
     leaky_relu_slope: float = 0.1
     min_depth: float = 0.1
     max_depth: float = 100.0
+    initial_depth: float = 0.0
     max_displacement: int = 4
     pose_scale: float = 0.01
     pose_antisymmetric: bool = False
@@ -83,6 +88,11 @@ class DFPNetConfig:
         if not 0.0 < self.min_depth < self.max_depth:
             raise ValueError(
                 f"need 0 < min_depth < max_depth; received min_depth={self.min_depth}, max_depth={self.max_depth}"
+            )
+        if self.initial_depth and not self.min_depth < self.initial_depth < self.max_depth:
+            raise ValueError(
+                f"initial_depth must be 0 (the sigmoid's midpoint) or inside (min_depth, max_depth) = "
+                f"({self.min_depth}, {self.max_depth}); received {self.initial_depth}"
             )
         if self.max_displacement < 0:
             raise ValueError(f"max_displacement must be >= 0; received {self.max_displacement}")

@@ -9,7 +9,10 @@ disparity.
 
 Parameterisation: disparity = 1/max_depth + (1/min_depth - 1/max_depth) * sigmoid(logits), depth =
 1 / disparity, so depth is positive and bounded in [min_depth, max_depth] (`layers.BoundedDisparity`).
+With `initial_depth`, every logit convolution's bias starts at the logit of that depth's disparity.
 """
+import math
+
 import tensorflow as tf
 
 from dfpnet_tf.model import layers
@@ -19,9 +22,19 @@ from dfpnet_tf.model.encoder import level_key
 CONVS_PER_LEVEL = 2
 
 
+def initial_logit(config):
+    """The logit whose bounded disparity is `1 / config.initial_depth` (0 when initial_depth is 0)."""
+    if not config.initial_depth:
+        return 0.0
+    min_disp, max_disp = 1.0 / config.max_depth, 1.0 / config.min_depth
+    fraction = (1.0 / config.initial_depth - min_disp) / (max_disp - min_disp)
+    return math.log(fraction / (1.0 - fraction))
+
+
 def _predict_disparity(x, config, name):
     """3x3 convolution to one logit channel, then the bounded sigmoid: `[B, h, w, 1]` disparity."""
-    logits = tf.keras.layers.Conv2D(1, 3, padding="same", name=f"{name}_logits")(x)
+    logits = tf.keras.layers.Conv2D(1, 3, padding="same", name=f"{name}_logits",
+                                    bias_initializer=tf.keras.initializers.Constant(initial_logit(config)))(x)
     return layers.BoundedDisparity(config.min_depth, config.max_depth, name=f"disparity_{name}")(logits)
 
 
