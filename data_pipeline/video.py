@@ -30,7 +30,7 @@ the container's CAP_PROP_FRAME_COUNT, both counts go into `ScanResult.warnings` 
 used. A frame of a folder that OpenCV cannot decode is skipped, and its pairs are left out.
 
 Intrinsics, in this order: `DataConfig.intrinsics`, a file with a 3x3 K or one line `fx fy cx cy`
-(`read_intrinsics_file`); else `fov_deg`, the horizontal field of view (`intrinsics_from_fov`); else
+(`formats.read_intrinsics`); else `fov_deg`, the horizontal field of view (`formats.intrinsics_from_fov`); else
 `ValueError`. Both are in pixels of the source frames, which is what the cache stores, so a record's K is
 the source K; the pipeline updates it with every crop and resize, as for every dataset.
 
@@ -54,6 +54,7 @@ import numpy as np
 from absl import logging
 
 from data_pipeline import records
+from dfpnet_tf import formats
 from data_pipeline.config import DataConfig
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".ts",
@@ -82,64 +83,6 @@ class _Source:
 # ---------------------------------------------------------------------------------------------- intrinsics
 
 
-def read_intrinsics_file(path: str) -> np.ndarray:
-    """Reads a camera's K from a text file.
-
-    The file holds 9 numbers, a row-major 3x3 K (usually 3 lines of 3), or 4 numbers `fx fy cx cy`, in
-    pixels of the source frames. Numbers may be separated by spaces or commas; `#` starts a comment.
-
-    Returns:
-      K [3, 3] float64.
-
-    Raises:
-      FileNotFoundError: no such file.
-      ValueError: a token that is not a number, another count of numbers, fx or fy not > 0, or a 3x3 whose
-        last row is not `0 0 1`.
-    """
-    records.require_file(path, f"the camera intrinsics: {_INTRINSICS_LAYOUT}")
-    numbers = []
-    with open(path, "r", encoding="utf-8") as f:
-        for line_number, line in enumerate(f, start=1):
-            for token in line.split("#")[0].replace(",", " ").split():
-                try:
-                    numbers.append(float(token))
-                except ValueError:
-                    raise ValueError(f"{path} line {line_number}: {token!r} is not a number; expected "
-                                     f"{_INTRINSICS_LAYOUT}") from None
-    if len(numbers) == 4:
-        fx, fy, cx, cy = numbers
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    elif len(numbers) == 9:
-        K = np.array(numbers).reshape(3, 3)
-        if K[1, 0] != 0.0 or list(K[2]) != [0.0, 0.0, 1.0]:
-            raise ValueError(f"{path}: K has the rows {K[1].tolist()} and {K[2].tolist()}; expected "
-                             "[0, fy, cy] and [0, 0, 1]")
-    else:
-        raise ValueError(f"{path} holds {len(numbers)} numbers; expected {_INTRINSICS_LAYOUT}")
-    if not np.all(np.isfinite(K)) or not (K[0, 0] > 0.0 and K[1, 1] > 0.0):
-        raise ValueError(f"{path}: fx={K[0, 0]}, fy={K[1, 1]}, cx={K[0, 2]}, cy={K[1, 2]}; expected finite "
-                         "numbers with fx > 0 and fy > 0")
-    return K
-
-
-def intrinsics_from_fov(fov_deg: float, image_hw: Tuple[int, int]) -> np.ndarray:
-    """K of a camera with horizontal field of view `fov_deg`, square pixels and the principal point centred.
-
-    The image spans x in [-0.5, W - 0.5] (pixel centres at integers), so fx = fy = (W / 2) / tan(fov / 2)
-    and (cx, cy) = ((W - 1) / 2, (H - 1) / 2).
-
-    Args:
-      fov_deg: horizontal field of view in degrees, in (0, 180).
-      image_hw: (height, width) of the frames.
-
-    Returns:
-      K [3, 3] float64.
-    """
-    h, w = image_hw
-    f = (w / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
-    return np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
 def _intrinsics_source(config: DataConfig) -> Callable[[Tuple[int, int], str], np.ndarray]:
     """Returns `K_of(image_hw, source)` from the config, checked before any frame is decoded.
 
@@ -148,7 +91,8 @@ def _intrinsics_source(config: DataConfig) -> Callable[[Tuple[int, int], str], n
       FileNotFoundError: the intrinsics file is missing.
     """
     if config.intrinsics:
-        K = read_intrinsics_file(config.intrinsics)
+        records.require_file(config.intrinsics, f"the camera intrinsics: {_INTRINSICS_LAYOUT}")
+        K = formats.read_intrinsics(config.intrinsics)
         if config.fov_deg:
             logging.warning("video: K from %s; fov_deg=%g is not used", config.intrinsics, config.fov_deg)
 
@@ -161,7 +105,7 @@ def _intrinsics_source(config: DataConfig) -> Callable[[Tuple[int, int], str], n
             return K
         return from_file
     if config.fov_deg:
-        return lambda image_hw, source: intrinsics_from_fov(config.fov_deg, image_hw)
+        return lambda image_hw, source: formats.intrinsics_from_fov(config.fov_deg, *image_hw)
     raise ValueError(_NO_INTRINSICS)
 
 

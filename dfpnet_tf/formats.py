@@ -344,6 +344,10 @@ def projection_intrinsics(calib, key, path):
     return calib[key].reshape(3, 4)[:, :3].copy()
 
 
+INTRINSICS_LAYOUT = ("9 numbers (a row-major 3x3 K), 4 (fx fy cx cy) or a KITTI calibration text "
+                     "(P_rect_02: / P2:), in pixels")
+
+
 def read_intrinsics(path, key=None):
     """Reads a camera's 3x3 intrinsics K (pixels) from a file.
 
@@ -358,27 +362,62 @@ def read_intrinsics(path, key=None):
 
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: neither 9 numbers nor a calibration text with the projection.
+        ValueError: a token that is not a number (with its line), another count of numbers, a 3x3 whose rows
+            are not ``[0, fy, cy]`` and ``[0, 0, 1]``, fx or fy not > 0, or a calibration text without the
+            projection.
     """
     _require_file(path)
     with open(path, "r", encoding="utf-8") as f:
         text = f.read()
-    if ":" not in text:
-        try:
-            values = [float(v) for line in text.splitlines() for v in line.split("#")[0].replace(",", " ").split()]
-        except ValueError as e:
-            raise ValueError(f"{path!r}: not an intrinsics file of numbers ({e})") from None
-        if len(values) == 4:
-            fx, fy, cx, cy = values
-            return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        if len(values) != 9:
-            raise ValueError(f"{path!r} holds {len(values)} numbers; expected 9 (a row-major 3x3 K), 4 (fx fy cx cy) "
-                             "or a KITTI calibration text (P_rect_02: / P2:)")
-        return np.asarray(values, dtype=np.float64).reshape(3, 3)
-    calib = read_calib_file(path)
-    if key is None:
-        key = next((k for k in CAMERA_PROJECTION_KEYS if k in calib), CAMERA_PROJECTION_KEYS[0])
-    return projection_intrinsics(calib, key, path)
+    if ":" in text:
+        calib = read_calib_file(path)
+        if key is None:
+            key = next((k for k in CAMERA_PROJECTION_KEYS if k in calib), CAMERA_PROJECTION_KEYS[0])
+        return projection_intrinsics(calib, key, path)
+    numbers = []
+    for line_number, line in enumerate(text.splitlines(), start=1):
+        for token in line.split("#")[0].replace(",", " ").split():
+            try:
+                numbers.append(float(token))
+            except ValueError:
+                raise ValueError(f"{path} line {line_number}: {token!r} is not a number; expected "
+                                 f"{INTRINSICS_LAYOUT}") from None
+    if len(numbers) == 4:
+        fx, fy, cx, cy = numbers
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif len(numbers) == 9:
+        K = np.asarray(numbers, dtype=np.float64).reshape(3, 3)
+        if K[1, 0] != 0.0 or list(K[2]) != [0.0, 0.0, 1.0]:
+            raise ValueError(f"{path}: K has the rows {K[1].tolist()} and {K[2].tolist()}; expected "
+                             "[0, fy, cy] and [0, 0, 1]")
+    else:
+        raise ValueError(f"{path} holds {len(numbers)} numbers; expected {INTRINSICS_LAYOUT}")
+    if not np.all(np.isfinite(K)) or not (K[0, 0] > 0.0 and K[1, 1] > 0.0):
+        raise ValueError(f"{path}: fx={K[0, 0]}, fy={K[1, 1]}, cx={K[0, 2]}, cy={K[1, 2]}; expected finite "
+                         "numbers with fx > 0 and fy > 0")
+    return K
+
+
+def intrinsics_from_fov(fov_deg, height, width):
+    """A pinhole K with square pixels, the horizontal field of view `fov_deg` and the principal point centred.
+
+    The image spans x in [-0.5, W - 0.5] (pixel centres at integers), so ``fx = fy = (W / 2) / tan(fov / 2)``
+    and ``(cx, cy) = ((W - 1) / 2, (H - 1) / 2)``.
+
+    Args:
+        fov_deg: horizontal field of view in degrees, in (0, 180).
+        height, width: image size in pixels.
+
+    Returns:
+        float64 [3, 3].
+
+    Raises:
+        ValueError: `fov_deg` outside (0, 180).
+    """
+    if not 0 < fov_deg < 180:
+        raise ValueError(f"horizontal field of view {fov_deg} degrees is outside (0, 180)")
+    focal = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2)
+    return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
 
 
 def read_obj_map(path):

@@ -14,6 +14,7 @@ import pytest
 
 import test_data_fixtures as fx
 from data_pipeline import DataConfig, scan_dataset, video
+from dfpnet_tf import formats
 
 HW = (64, 128)
 FOV90_K = np.array([[64.0, 0.0, 63.5], [0.0, 64.0, 31.5], [0.0, 0.0, 1.0]])  # (128 / 2) / tan(45 deg) = 64
@@ -232,7 +233,7 @@ def test_intrinsics_file_as_3x3_or_one_line_takes_precedence_over_fov(tmp_path, 
 
 
 @pytest.mark.parametrize("text, message", [
-    ("100 101 60 30 1\n", r"K.txt holds 5 numbers; expected a 3x3 K \(row-major, 9 numbers\) or one line"),
+    ("100 101 60 30 1\n", r"K.txt holds 5 numbers; expected 9 numbers \(a row-major 3x3 K\), 4 \(fx fy cx cy\)"),
     ("100 0 60\n0 100 30\n0 1 1\n", r"K has the rows \[0.0, 100.0, 30.0\] and \[0.0, 1.0, 1.0\]; expected"),
     ("100 100 60 thirty\n", "K.txt line 1: 'thirty' is not a number"),
     ("-100 100 60 30\n", "fx=-100.0, fy=100.0, cx=60.0, cy=30.0; expected finite numbers with fx > 0"),
@@ -288,8 +289,8 @@ def test_static_threshold_is_the_mean_grey_difference_in_0_1_at_64x36():
 
 
 def test_intrinsics_from_fov_centres_the_principal_point():
-    np.testing.assert_allclose(video.intrinsics_from_fov(90.0, HW), FOV90_K, rtol=0, atol=1e-12)
-    K = video.intrinsics_from_fov(60.0, (720, 1280))
+    np.testing.assert_allclose(formats.intrinsics_from_fov(90.0, *HW), FOV90_K, rtol=0, atol=1e-12)
+    K = formats.intrinsics_from_fov(60.0, 720, 1280)
     assert K[0, 0] == pytest.approx(640 * 3 ** 0.5) and (K[0, 2], K[1, 2]) == (639.5, 359.5)
 
 

@@ -147,10 +147,10 @@ def test_intrinsics_for_another_size_and_from_a_field_of_view():
     # A road rendered at the resized K fits with that K to the same factor.
     small = _road_depth(intrinsics=resized, height=48, width=320) * 3.0
     assert metric_scale.camera_height_scale(small, resized, CAMERA_HEIGHT).scale == pytest.approx(1 / 3.0, rel=1e-6)
-    fov = metric_scale.intrinsics_from_fov(90.0, 60, 100)
+    fov = formats.intrinsics_from_fov(90.0, 60, 100)
     np.testing.assert_allclose(fov, [[50, 0, 49.5], [0, 50, 29.5], [0, 0, 1]])
     with pytest.raises(ValueError, match="outside"):
-        metric_scale.intrinsics_from_fov(180.0, 60, 100)
+        formats.intrinsics_from_fov(180.0, 60, 100)
 
 
 def test_scale_spread():

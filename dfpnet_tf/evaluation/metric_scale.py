@@ -125,22 +125,6 @@ def intrinsics_for_size(K: np.ndarray, from_hw: Tuple[int, int], to_hw: Tuple[in
     return resized
 
 
-def intrinsics_from_fov(fov_deg: float, height: int, width: int) -> np.ndarray:
-    """A pinhole K with square pixels, the horizontal field of view `fov_deg` and the principal point centred.
-
-    Args:
-        fov_deg: horizontal field of view in degrees, in (0, 180).
-        height, width: image size in pixels.
-
-    Returns:
-        [3, 3] float64: `fx = fy = (W / 2) / tan(fov / 2)`, `cx = (W - 1) / 2`, `cy = (H - 1) / 2`.
-    """
-    if not 0 < fov_deg < 180:
-        raise ValueError(f"horizontal field of view {fov_deg} degrees is outside (0, 180)")
-    focal = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2)
-    return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
-
-
 def _check_intrinsics(K: np.ndarray) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):

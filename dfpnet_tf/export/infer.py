@@ -270,7 +270,7 @@ def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None
     scales, shares, failures = [], [], []
     for stem, path in zip(stems, paths):
         depth = np.load(path)
-        K = (metric_scale.intrinsics_from_fov(fov_deg, *depth.shape[:2]) if intrinsics is None
+        K = (formats.intrinsics_from_fov(fov_deg, *depth.shape[:2]) if intrinsics is None
              else np.asarray(intrinsics, np.float64))
         try:
             fit = metric_scale.camera_height_scale(depth, K, camera_height_m, config, name=f"frame pair {stem}")
