@@ -142,6 +142,26 @@ def test_occlusion_image_and_trajectory_plot():
 # --- frames and bad input -------------------------------------------------------------------------------
 
 
+def test_depth_video_joins_the_depth_pictures_in_pair_order(tmp_path):
+    (tmp_path / "depth").mkdir()
+    colours = [(0, 0, 255), (0, 255, 0), (255, 0, 0)]
+    for k, colour in enumerate(colours):
+        cv2.imwrite(str(tmp_path / "depth" / f"{k:06d}.png"), np.full((48, 64, 3), colour, np.uint8))
+    (tmp_path / "pairs.txt").write_text("".join(f"{k:06d} a b\n" for k in range(3)))
+    assert infer.write_depth_video(str(tmp_path), fps=5.0) == 3
+    video = cv2.VideoCapture(str(tmp_path / "depth.mp4"))
+    assert video.get(cv2.CAP_PROP_FPS) == pytest.approx(5.0)
+    for colour in colours:
+        ok, frame = video.read()
+        assert ok and frame.shape == (48, 64, 3)
+        np.testing.assert_allclose(frame.reshape(-1, 3).mean(axis=0), colour, atol=12)  # lossy codec
+    assert not video.read()[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["depth", "depth.mp4", "pairs.txt"]  # no partial file
+    (tmp_path / "depth" / "000001.png").unlink()
+    with pytest.raises(FileNotFoundError, match="1 depth picture.*000001.png"):
+        infer.write_depth_video(str(tmp_path))
+
+
 def test_frame_folder_video_and_their_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         list(infer.iter_frames(str(tmp_path / "missing")))
@@ -235,6 +255,10 @@ def test_infer_on_a_video_writes_every_expected_file(model_dir, tmp_path):
     np.testing.assert_allclose(trajectory, infer.accumulate_poses(vectors), atol=1e-6)
     assert cv2.imread(str(out / "trajectory.png")).shape == (512, 512, 3)
     assert (out / "pairs.txt").read_text().split("\n")[0] == "000000 frame000000 frame000001"
+    video = cv2.VideoCapture(str(out / "depth.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    assert (int(video.get(cv2.CAP_PROP_FRAME_WIDTH)), int(video.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (100, 60)
+    video.release()
 
 
 @pytest.mark.slow

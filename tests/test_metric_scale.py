@@ -313,6 +313,7 @@ def test_infer_writes_metric_depth_scales_and_trajectory(tmp_path):
     trajectory = formats.read_poses_file(str(out / "trajectory_metric.txt"))
     np.testing.assert_allclose(trajectory, infer.accumulate_poses(metric_vectors), atol=1e-5)
     assert np.linalg.norm(trajectory[1, :3, 3]) == pytest.approx(0.8, rel=1e-5)
+    assert cv2.imread(str(out / "trajectory_metric.png")).shape == (512, 512, 3)
 
 
 def test_infer_metric_fallback_and_errors(tmp_path):

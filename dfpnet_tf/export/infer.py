@@ -15,6 +15,8 @@ Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNN
     pose_vectors.txt       one line per pair: tx ty tz rx ry rz of T_{t->t+1}
     trajectory.txt         KITTI odometry format: camera-to-world 3x4 per FRAME (frame 0 = identity)
     trajectory.png         top-down plot of the camera centres
+    depth.mp4              the depth pictures as a video (MPEG-4 part 2, `--depth_video_fps`), unless
+                           `--nodepth_video`
     pairs.txt              index, then the names of frames t and t+1
 
 With `--camera_height_m=H` (the camera's height above a flat ground, in metres), also in metres:
@@ -23,6 +25,7 @@ With `--camera_height_m=H` (the camera's height above a flat ground, in metres),
     metric_scale.txt         one line per pair: index, scale, `fit` or `median`, inlier share of the plane
     trajectory_metric.txt    KITTI odometry format, like trajectory.txt, each pair's translation times the
                              scale of its frame t (depth and pose share one scale through view synthesis)
+    trajectory_metric.png    its top-down plot, the extent in metres
 
 The scale of frame t comes from its predicted depth alone: the ground plane fitted to its lower rows
 (`dfpnet_tf.evaluation.metric_scale`) puts the camera at height H. A frame whose fit fails (no ground in
@@ -68,6 +71,8 @@ flags.DEFINE_list("tasks", list(TASKS), f"Comma-separated subset of {','.join(TA
 flags.DEFINE_integer("batch_size", 1, "Frame pairs per network call (pairs of one size are batched together).",
                      lower_bound=1)
 flags.DEFINE_boolean("progress", True, "Show a progress bar on stderr.")
+flags.DEFINE_boolean("depth_video", True, "With the depth task, also write the depth pictures as OUT/depth.mp4.")
+flags.DEFINE_float("depth_video_fps", 10.0, "Frame rate of depth.mp4 (KITTI's 10 Hz).", lower_bound=0.1)
 flags.DEFINE_float("camera_height_m", None, "Also write depth and trajectory in metres (depth_metric/, "
                    "trajectory_metric.txt, metric_scale.txt), scaled so that the camera sits this many metres above "
                    "the ground plane fitted to each frame's depth (KITTI: 1.65). Needs --intrinsics or --fov_deg.")
@@ -303,8 +308,45 @@ def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None
             raise ValueError(f"{vectors_path!r} holds {vectors.shape[0]} pose(s) for the {len(stems)} pairs of "
                              "pairs.txt")
         vectors[:, :3] *= scales[:, None]
-        formats.write_poses_file(os.path.join(out_dir, "trajectory_metric.txt"), accumulate_poses(vectors))
+        trajectory = accumulate_poses(vectors)
+        formats.write_poses_file(os.path.join(out_dir, "trajectory_metric.txt"), trajectory)
+        _imwrite(os.path.join(out_dir, "trajectory_metric.png"), visualize.draw_trajectory(trajectory[:, :3, 3]))
     return scales
+
+
+def write_depth_video(out_dir, fps=10.0):
+    """Joins `out_dir/depth/*.png` (in pairs.txt order) into `out_dir/depth.mp4`; returns the frames written.
+
+    MPEG-4 part 2 (`mp4v`) is the codec OpenCV's own FFmpeg build writes everywhere, without a system codec.
+    The video is written under a temporary name and renamed, so a crash leaves no truncated depth.mp4.
+
+    Raises:
+      FileNotFoundError: a depth picture of pairs.txt is missing.
+      OSError: OpenCV cannot open a video writer here.
+    """
+    with open(os.path.join(out_dir, "pairs.txt"), encoding="utf-8") as f:
+        stems = [line.split()[0] for line in f if line.strip()]
+    paths = [os.path.join(out_dir, "depth", stem + ".png") for stem in stems]
+    missing = [path for path in paths if not os.path.isfile(path)]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} depth picture(s) of pairs.txt missing, first {missing[0]!r}")
+    final = os.path.join(out_dir, "depth.mp4")
+    partial = os.path.join(out_dir, f".depth.{os.getpid()}.mp4")
+    writer = None
+    try:
+        for path in paths:
+            image = cv2.imread(path, cv2.IMREAD_COLOR)
+            if writer is None:
+                height, width = image.shape[:2]
+                writer = cv2.VideoWriter(partial, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
+                if not writer.isOpened():
+                    raise OSError(f"OpenCV cannot write an mp4v video at {partial!r}")
+            writer.write(image)
+    finally:
+        if writer is not None:
+            writer.release()
+    os.replace(partial, final)
+    return len(paths)
 
 
 # --- progress -----------------------------------------------------------------------------------------
@@ -371,7 +413,7 @@ def _imwrite(path, image):
 
 
 def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, progress=True, camera_height_m=None,
-                  intrinsics=None, fov_deg=None):
+                  intrinsics=None, fov_deg=None, depth_video_fps=None):
     """Runs the exported model over every consecutive frame pair of `input_path` and writes the outputs.
 
     Args:
@@ -384,6 +426,7 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
       camera_height_m: if set, also write the metric outputs (`write_metric_outputs`); needs the depth task.
       intrinsics: with `camera_height_m`: [3, 3] K in pixels of the input frames; or
       fov_deg: with `camera_height_m`: the horizontal field of view in degrees.
+      depth_video_fps: with the depth task, also write depth.mp4 at this frame rate (None: no video).
 
     Returns:
       Dict: `pairs` (number processed), `signature`, `trajectory` ([N + 1, 4, 4]) when pose was asked, and
@@ -457,6 +500,8 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
         summary["trajectory"] = trajectory
     if camera_height_m is not None:
         summary["metric_scales"] = write_metric_outputs(out_dir, camera_height_m, intrinsics, fov_deg)
+    if depth_video_fps and "depth" in tasks and pair_lines:
+        summary["depth_video_frames"] = write_depth_video(out_dir, depth_video_fps)
     return summary
 
 
@@ -469,7 +514,8 @@ def main(argv):
     try:
         intrinsics = formats.read_intrinsics(FLAGS.intrinsics) if FLAGS.intrinsics else None
         summary = run_inference(FLAGS.model, FLAGS.input, FLAGS.out, FLAGS.tasks, FLAGS.batch_size, FLAGS.progress,
-                                FLAGS.camera_height_m, intrinsics, FLAGS.fov_deg)
+                                FLAGS.camera_height_m, intrinsics, FLAGS.fov_deg,
+                                FLAGS.depth_video_fps if FLAGS.depth_video else None)
     except (FileNotFoundError, ValueError, OSError) as error:
         # A clear one-line error for bad input, not a traceback.
         sys.exit(f"dfpnet-infer: error: {error}")
