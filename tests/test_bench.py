@@ -255,3 +255,32 @@ def test_result_file_replaces_a_refined_figure(tmp_path):
     assert data["figures"][0]["steps"] == 2 and not data["complete"]
     result.finish()
     assert json.loads(path.read_text())["complete"]
+
+
+def test_profile_self_times_subtract_nested_events_exactly():
+    import bench_profile  # pylint: disable=import-outside-toplevel
+
+    # A parent [0, 100) holding two children [10, 30) and [40, 90); the second holds [50, 60); then a sibling.
+    events = [("parent", 0, 100), ("a", 10, 20), ("b", 40, 50), ("c", 50, 10), ("next", 100, 5)]
+    assert sorted(bench_profile.self_times(events)) == sorted(
+        [("parent", 30), ("a", 20), ("b", 40), ("c", 10), ("next", 5)])
+
+
+@pytest.mark.parametrize("scope,op_type,family", [
+    ("dfpnet/encoder/l1_0_conv/Conv2D", "Conv2D", "convolution"),
+    ("gradients/dfpnet/encoder/l1_0_conv/Conv2D_grad/Conv2DBackpropFilter", "Conv2DBackpropFilter", "convolution"),
+    ("dfpnet/encoder/l1_0_gn/moments/mean", "Mean", "GroupNorm"),
+    ("dfpnet/flow_head/l4_warp/dense_image_warp/GatherV2", "GatherV2", "warp (bilinear gather)"),
+    ("dfpnet/flow_head/l3_cost_volume/strided_slice", "StridedSlice", "cost volume"),
+    ("dfpnet/depth_head/l2_up_features/resize/ResizeBilinear", "ResizeBilinear", "resize / pool"),
+    ("dfpnet/pose_head/l1_pool/Mean", "Mean", "resize / pool"),
+    ("dfpnet/depth_head/l2_concat/concat", "ConcatV2", "concat / slice / pad"),
+    ("dfpnet/encoder/l1_0_act/LeakyRelu", "LeakyRelu", "activation"),
+    ("Adam/update_3/ResourceApplyAdam", "ResourceApplyAdam", "optimizer"),
+    ("dfpnet/flow_head/cluster_0", "_XlaRun", "cost volume"),
+    ("truediv_3", "RealDiv", "other"),
+])
+def test_profile_families_follow_scope_then_type(scope, op_type, family):
+    import bench_profile  # pylint: disable=import-outside-toplevel
+
+    assert bench_profile.family_of(scope, op_type) == family
