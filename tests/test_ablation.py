@@ -79,3 +79,18 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     third = subprocess.run(command + ["--table_only"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert third.returncode == 0 and "0 runs to train" in third.stdout, third.stdout[-2000:]
     assert "| ssim | 0 |" in third.stdout and "| more |" not in third.stdout
+
+
+def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
+    """A typo in a row would only show after an hour of training the rows before it."""
+    from dfpnet_tf.model import DFPNetConfig  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.training import config as train_config  # pylint: disable=import-outside-toplevel
+
+    rows = ablation.read_rows(os.path.join(ROOT, "experiments", "ablation_10hz.txt"))
+    assert {"demo_recipe", "paper", "pose_scale_10x", "floor_free"} <= {name for name, _ in rows}
+    for name, flags in rows:
+        model = [f[len("--model="):] for f in flags if f.startswith("--model=")]
+        train = [f[len("--train="):] for f in flags if f.startswith("--train=")]
+        assert len(model) + len(train) == len(flags), (name, flags)
+        train_config.apply_overrides(DFPNetConfig.tiny(), model, "model")
+        train_config.apply_overrides(train_config.TrainConfig(), train, "train")
