@@ -59,7 +59,9 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
         subprocess.run([sys.executable, "-m", "data_pipeline.synth.cli", f"--out={out}", f"--sequences={sequences}",
                         "--frames=6", "--height=64", "--width=128", f"--seed={seed}"], cwd=ROOT, env=env, check=True,
                        capture_output=True)
-    rows = _write(tmp_path / "rows.txt", "plain |\nssim | --train=loss.ssim_weight=0.85\n")
+    # One row trained: the table of several rows is test_table_gives_means_and_ratios_to_the_baselines, and each
+    # row costs a training and three evaluation processes.
+    rows = _write(tmp_path / "rows.txt", "ssim | --train=loss.ssim_weight=0.85\n")
     command = [sys.executable, "-m", "dfpnet_tf.ablation", f"--rows={rows}", f"--out={tmp_path / 'study'}",
                f"--train_dir={data}", f"--test_dir={held_out}", "--seeds=0", "--height=64", "--width=128",
                "--base=experiments/smoke.cfg", "--extra=--train=epochs=1", "--extra=--train=steps_per_epoch=2"]
@@ -67,15 +69,16 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     with open(tmp_path / "study" / "results.jsonl", encoding="utf-8") as f:
         records = [json.loads(line) for line in f]
-    assert sorted(r["row"] for r in records) == ["plain", "ssim"]
-    for record in records:
-        assert record["metrics"]["abs_rel"] > 0 and record["metrics"]["epe"] > 0, record
-    assert "| plain | 0 |" in first.stdout and "| ssim | 0 |" in first.stdout
+    assert [r["row"] for r in records] == ["ssim"]
+    with open(os.path.join(records[0]["run_dir"], "config.json"), encoding="utf-8") as f:
+        assert json.load(f)["train"]["loss"]["ssim_weight"] == 0.85  # the row's flag reached the training
+    assert records[0]["metrics"]["abs_rel"] > 0 and records[0]["metrics"]["epe"] > 0, records
+    assert "| ssim | 0 |" in first.stdout
     # A second call finds every (row, seed) scored and trains nothing.
     second = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0 and "0 runs to train" in second.stdout, second.stdout[-2000:]
     # --table_only with a new row trains nothing and leaves the unscored row out of the table.
-    rows.write_text("plain |\nssim | --train=loss.ssim_weight=0.85\nmore | --train=loss.auto_mask=true\n")
+    rows.write_text("ssim | --train=loss.ssim_weight=0.85\nmore | --train=loss.auto_mask=true\n")
     third = subprocess.run(command + ["--table_only"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert third.returncode == 0 and "0 runs to train" in third.stdout, third.stdout[-2000:]
     assert "| ssim | 0 |" in third.stdout and "| more |" not in third.stdout
