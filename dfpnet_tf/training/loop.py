@@ -186,7 +186,7 @@ def train(
     step_lib.check_batch_split(batch_size, strategy.num_replicas_in_sync, train_config.micro_batches)
 
     if dataset is None:
-        from data_pipeline import build_dataset  # the data engineer's pipeline; in-memory tests skip it
+        from data_pipeline import build_dataset  # data_pipeline's tf.data input; in-memory tests skip it
 
         if data_config is None:
             raise ValueError("train() needs a data_config or a dataset; received neither")
