@@ -40,15 +40,21 @@ from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import step as step_lib
 
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("mode", "forward", ["forward", "train"], "What to profile.")
-flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration before the --model overrides.")
-flags.DEFINE_multi_string("model", [], "DFPNetConfig field=value overrides, as in dfpnet-train.")
-flags.DEFINE_multi_string("loss", [], "LossConfig field=value overrides (train mode), as --train=loss.FIELD=VALUE.")
-flags.DEFINE_integer("batch", 1, "Pairs per call.")
-flags.DEFINE_integer("height", 192, "Image height (multiple of 32).")
-flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
-flags.DEFINE_integer("calls", 3, "Profiled calls (after 2 warm-up calls).")
-flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
+
+
+def define_flags():
+    """Registers the flags; only when run as a script, so that importing the module (its tests) defines none
+    that another tool imported in the same process already has (`--model`)."""
+    flags.DEFINE_enum("mode", "forward", ["forward", "train"], "What to profile.")
+    flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration before the --model overrides.")
+    flags.DEFINE_multi_string("model", [], "DFPNetConfig field=value overrides, as in dfpnet-train.")
+    flags.DEFINE_multi_string("loss", [], "LossConfig field=value overrides (train mode), as --train=loss.FIELD=VALUE.")
+    flags.DEFINE_integer("batch", 1, "Pairs per call.")
+    flags.DEFINE_integer("height", 192, "Image height (multiple of 32).")
+    flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
+    flags.DEFINE_integer("calls", 3, "Profiled calls (after 2 warm-up calls).")
+    flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
+
 
 # (family, op-type pattern, scope pattern): the first row that matches both names an op's family. Scopes
 # come before types where a layer is built from generic ops (GroupNorm is means, subtractions and
@@ -225,4 +231,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

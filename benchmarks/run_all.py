@@ -240,10 +240,12 @@ def run_stage(stage, parts_dir, logs_dir, deadline, clock, python=sys.executable
         # A session of its own, so that stopping the stage also stops its workers (bench_synth forks two).
         proc = subprocess.Popen(command, cwd=REPO_DIR, env=env, stdout=subprocess.PIPE, stderr=stderr_log,
                                 text=True, start_new_session=True)
-        reader = _Echo(proc.stdout, log_path, stage.name, echo)
-        reader.start()
-        last_beat = start
+        # From here on a Ctrl-C must reach the handler below, which stops the child: the child may already
+        # be running its benchmark while this thread is still starting the reader.
         try:
+            reader = _Echo(proc.stdout, log_path, stage.name, echo)
+            reader.start()
+            last_beat = start
             while reaped is None:
                 # wait4 rather than Popen.wait: it also returns the child's resource use (its peak RSS).
                 pid, status, rusage = os.wait4(proc.pid, os.WNOHANG)

@@ -213,14 +213,16 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         import time
         result.add(common.figure("first", 1.0, "s", "time", {{"size": 3}}, reference))
         open({str(started)!r}, "w").close()
-        time.sleep(120)
+        time.sleep(900)
         """)
     (tmp_path / "driver.py").write_text(textwrap.dedent(f"""\
         import sys
         sys.path.insert(0, {BENCH_DIR!r})
         import run_all
         stage = run_all.Stage("slow", {slow.script!r}, (), "sleeps")
-        report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=120, heartbeat_s=1000)
+        # A budget far beyond the test's own waits: on a crowded machine the stage once started so late that
+        # the 120 s budget stopped it before the signal came, and the driver exited 1 (budget), not 130.
+        report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=900, heartbeat_s=1000)
         sys.exit(status)
         """))
     driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL)
@@ -284,3 +286,11 @@ def test_profile_families_follow_scope_then_type(scope, op_type, family):
     import bench_profile  # pylint: disable=import-outside-toplevel
 
     assert bench_profile.family_of(scope, op_type) == family
+
+
+def test_profile_module_can_be_imported_beside_the_tools():
+    """Its flags are registered only when it runs as a script (`--model` is also dfpnet-infer's flag)."""
+    from dfpnet_tf.export import infer  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+    import bench_profile  # pylint: disable=import-outside-toplevel
+
+    assert callable(bench_profile.define_flags)
