@@ -213,16 +213,14 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         import time
         result.add(common.figure("first", 1.0, "s", "time", {{"size": 3}}, reference))
         open({str(started)!r}, "w").close()
-        time.sleep(900)
+        time.sleep(120)
         """)
     (tmp_path / "driver.py").write_text(textwrap.dedent(f"""\
         import sys
         sys.path.insert(0, {BENCH_DIR!r})
         import run_all
         stage = run_all.Stage("slow", {slow.script!r}, (), "sleeps")
-        # A budget far beyond the test's own waits: on a crowded machine the stage once started so late that
-        # the 120 s budget stopped it before the signal came, and the driver exited 1 (budget), not 130.
-        report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=900, heartbeat_s=1000)
+        report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=120, heartbeat_s=1000)
         sys.exit(status)
         """))
     driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL)
