@@ -216,7 +216,11 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         time.sleep(120)
         """)
     (tmp_path / "driver.py").write_text(textwrap.dedent(f"""\
+        import signal
         import sys
+        # A suite started in the background by a non-interactive shell (`make test &`) inherits SIGINT as
+        # ignored, and so would this driver, which Ctrl-C is meant to reach: give it Python's default handler.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.path.insert(0, {BENCH_DIR!r})
         import run_all
         stage = run_all.Stage("slow", {slow.script!r}, (), "sleeps")
