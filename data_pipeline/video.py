@@ -66,7 +66,6 @@ _MANIFEST = "manifest.json"
 _THUMBS = "thumbs.npz"
 _LAYOUT = ("a video file (anything OpenCV reads), a folder of frames (png, jpg, ...) or a folder holding "
            "several of either")
-_INTRINSICS_LAYOUT = "a 3x3 K (row-major, 9 numbers) or one line 'fx fy cx cy', in pixels of the source frames"
 _NO_INTRINSICS = ("dataset 'video' needs the camera intrinsics: set --data=intrinsics=FILE (a 3x3 K or one line "
                   "'fx fy cx cy', pixels of the source frames) or --data=fov_deg=N (horizontal field of view)")
 
@@ -91,7 +90,7 @@ def _intrinsics_source(config: DataConfig) -> Callable[[Tuple[int, int], str], n
       FileNotFoundError: the intrinsics file is missing.
     """
     if config.intrinsics:
-        records.require_file(config.intrinsics, f"the camera intrinsics: {_INTRINSICS_LAYOUT}")
+        records.require_file(config.intrinsics, f"the camera intrinsics: {formats.INTRINSICS_LAYOUT}")
         K = formats.read_intrinsics(config.intrinsics)
         if config.fov_deg:
             logging.warning("video: K from %s; fov_deg=%g is not used", config.intrinsics, config.fov_deg)
