@@ -21,13 +21,14 @@ $(STAMP): setup.py
 	rm -f $(VENV)/.installed $(VENV)/.installed-*
 	touch $(STAMP)
 
-# The whole suite, slow tests included, two workers (the machine has two cores).
+# The whole suite, slow tests included, two workers (the machine has two cores). With worksteal, a worker
+# that runs out of tests takes queued ones from the other instead of idling behind a long test.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 tests
+	$(BIN)/python -m pytest -n 2 --dist worksteal tests
 
 # The quick loop during development: everything not marked slow.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -m "not slow" tests
+	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not slow" tests
 
 demo: $(STAMP)
 	$(BIN)/python -m dfpnet_tf.demo --out=$(DEMO_DIR)

@@ -50,6 +50,7 @@ def test_table_gives_means_and_ratios_to_the_baselines():
     assert len(lines) == 4  # the failed row has no scores
 
 
+@pytest.mark.long(minutes=7.5)
 @pytest.mark.slow
 def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     data = tmp_path / "data"

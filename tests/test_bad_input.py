@@ -270,6 +270,7 @@ def test_export_weights_fall_back_over_a_damaged_checkpoint(tmp_path, caplog):
     assert "ckpt-6: it cannot be read (IndexError: Read less bytes than requested)" in caplog.text
 
 
+@pytest.mark.long(minutes=6.5)
 @pytest.mark.slow
 def test_a_training_run_resumes_from_the_checkpoint_before_a_truncated_one(tmp_path):
     run_dir = tmp_path / "run"
@@ -513,6 +514,7 @@ def _kill_mid_export(out):
     assert proc.returncode == -signal.SIGKILL, "the export ended before it could be killed"
 
 
+@pytest.mark.long(minutes=5.2)
 @pytest.mark.slow
 def test_kill_9_mid_export_leaves_nothing_or_the_previous_export_intact(tmp_path):
     out = str(tmp_path / "export")
@@ -544,6 +546,7 @@ def _logged_steps(run_dir):
         return [json.loads(line)["step"] for line in f if line.strip()]
 
 
+@pytest.mark.long(minutes=6.4)
 @pytest.mark.slow
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_in_training_writes_a_checkpoint_and_the_run_resumes_from_it(tmp_path, signum, status):

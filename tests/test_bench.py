@@ -180,6 +180,7 @@ def test_list_prints_the_stages_without_running_them():
     assert "--batch=4" in out and "--micro_batches=2" in out
 
 
+@pytest.mark.long(minutes=14)
 @pytest.mark.slow
 def test_smoke_preset_runs_every_benchmark(tmp_path):
     """Every real benchmark at tiny sizes through run_all: one JSON, every figure with ratio and settings."""

@@ -373,3 +373,15 @@ def test_depth_velodyne_split_by_name_and_unknown_split(tmp_path):
     result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path}", "--gt_type=velodyne",
                    "--split=eigen_typo", expect_ok=False)
     assert "'eigen_typo' is neither a shipped split (eigen, eigen_benchmark" in result.stderr
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--task=depth,depth"], "--task=depth,depth: expected depth, flow or pose, each at most once"),
+    (["--task=depth,normals"], "--task=depth,normals: expected depth, flow or pose, each at most once"),
+    (["--task=depth,flow", "--pred=p.npy", "--gt=g"], "prediction-file mode scores one task per call"),
+    (["--task=depth,flow", "--model=m", "--dataset=synthetic", "--data_dir=d", "--json_out=out.json"],
+     "--json_out=out.json with 2 tasks: expected a path with {task} in it"),
+])
+def test_a_bad_task_list_is_named(args, message):
+    result = _eval(*args, expect_ok=False)
+    assert message in result.stderr, result.stderr

@@ -151,13 +151,11 @@ def _eval(*args):
 
 @pytest.mark.slow
 def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
-    outputs = {}
-    for task in ("depth", "flow", "pose"):
-        out = tmp_path / f"{task}.json"
-        result = _eval(f"--task={task}", f"--model={saved_model}", "--dataset=synthetic", f"--data_dir={synthetic}",
-                       f"--json_out={out}")
-        outputs[task] = json.loads(out.read_text())
-        assert "| DFPNet (Ours) |" in result.stdout
+    # All three tasks in one call (one model load): one table and one JSON per task.
+    result = _eval("--task=depth,flow,pose", f"--model={saved_model}", "--dataset=synthetic",
+                   f"--data_dir={synthetic}", f"--json_out={tmp_path / '{task}.json'}")
+    assert result.stdout.count("| DFPNet (Ours) |") >= 3
+    outputs = {task: json.loads((tmp_path / f"{task}.json").read_text()) for task in ("depth", "flow", "pose")}
     # Depth: the stand-in is half the ground truth before PNG quantisation; median scaling removes the half.
     drive = os.path.join(synthetic, _DRIVE)
     preds, gts = [], []

@@ -156,6 +156,7 @@ def test_repair_leaves_float_models_alone_and_the_runner_reports_bad_input(tmp_p
         tflite.run_in_subprocess(str(tmp_path / "missing.tflite"), tflite.synthetic_frame_pairs(1, 32, 32))
 
 
+@pytest.mark.long(minutes=5.7)
 @pytest.mark.slow
 @pytest.mark.parametrize("config_name", ["tiny", "default"])
 def test_int8_serving_default_runs_in_a_subprocess_and_agrees_with_the_serving_graph(config_name):

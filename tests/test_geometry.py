@@ -182,8 +182,9 @@ def test_cost_volume_value_and_gradient_match_autodiff(shape, d, compiled):
 def test_cost_volume_gradient_matches_finite_differences(compiled):
     rng = np.random.default_rng(8)
     f1, f2 = (tf.constant(rng.normal(size=(1, 4, 5, 2))) for _ in range(2))  # float64
-    theoretical, numerical = tf.test.compute_gradient(
-        lambda a, b: geometry.cost_volume(a, b, 2, compiled=compiled), [f1, f2])
+    # One graph call per probe: eagerly, each of the hundreds of probes ran the 25 shifted products op by op.
+    volume = tf.function(lambda a, b: geometry.cost_volume(a, b, 2, compiled=compiled))
+    theoretical, numerical = tf.test.compute_gradient(volume, [f1, f2])
     for t, n in zip(theoretical, numerical):
         assert np.abs(t).max() > 0.1
         np.testing.assert_allclose(t, n, atol=1e-8)

@@ -270,7 +270,7 @@ def test_infer_on_a_folder_with_one_task_writes_only_that_task(model_dir, tmp_pa
     out = tmp_path / "out"
     done = _infer(f"--model={model_dir}", f"--input={frames}", f"--out={out}", "--tasks=depth", "--batch_size=2")
     assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(os.listdir(out)) == ["depth", "pairs.txt"]
+    assert sorted(os.listdir(out)) == ["depth", "depth.mp4", "pairs.txt"]  # the depth video comes with depth
     assert sorted(os.listdir(out / "depth")) == ["000000.npy", "000000.png", "000001.npy", "000001.png"]
 
 

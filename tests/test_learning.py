@@ -32,6 +32,7 @@ MEASURED_FRACTION = {"abs_rel": 0.2734 / 0.3470, "epe": 2.3992 / 3.2312, "ate_me
 REQUIRED_FRACTION = {metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()}
 
 
+@pytest.mark.long(minutes=43)
 @pytest.mark.slow
 def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
     out = tmp_path / "learn"

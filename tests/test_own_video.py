@@ -49,6 +49,7 @@ def _write_clip(tmp_path):
     return clip
 
 
+@pytest.mark.long(minutes=10)
 @pytest.mark.slow
 def test_a_clip_trains_fine_tunes_exports_and_runs(tmp_path):
     clip = _write_clip(tmp_path)

@@ -21,11 +21,10 @@ from dfpnet_tf.model import DFPNetConfig, build_dfpnet, model_heads
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import loop, reporting, strategy as strategy_lib
+import test_training_support as support  # shared helpers, no tests of its own
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-sys.path.insert(0, HERE)
-import test_training_support as support  # noqa: E402  (shared helpers, no tests of its own)
 
 
 # ---------------------------------------------------------------------------------------------- configs

@@ -36,6 +36,7 @@ def _free_ports(count):
     return ports
 
 
+@pytest.mark.long(minutes=6.2)
 @pytest.mark.slow
 def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     out = tmp_path / "out.json"

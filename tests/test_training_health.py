@@ -6,7 +6,6 @@ import json
 import logging
 import math
 import os
-import sys
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
@@ -18,10 +17,7 @@ import tensorflow as tf
 from data_pipeline.synth import dataset as synth
 from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import curves, health, loop, reporting
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-import test_training_support as support  # noqa: E402  (shared helpers, no tests of its own)
+import test_training_support as support  # shared helpers, no tests of its own
 
 H, W = 16, 24
 

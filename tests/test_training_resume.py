@@ -43,6 +43,7 @@ def _latest_step(run_dir):
     return None
 
 
+@pytest.mark.long(minutes=6.3)
 @pytest.mark.slow
 def test_kill_9_then_resume_is_bitwise_equal(tmp_path):
     reference_dir, killed_dir = tmp_path / "reference", tmp_path / "killed"

@@ -233,7 +233,9 @@ def make_distributed_step(
 
     if run_eagerly:
         return step
-    return tf.function(step)
+    # The step has no Python control flow on tensors (its conditionals are tf.cond and tf.while_loop), so
+    # AutoGraph would only re-parse every function it calls (about 10 % of the tiny model's trace time).
+    return tf.function(step, autograph=False)
 
 
 def make_picture_fn(model: tf.keras.Model, loss_config: losses.LossConfig, run_eagerly: bool = False):
@@ -260,4 +262,4 @@ def make_picture_fn(model: tf.keras.Model, loss_config: losses.LossConfig, run_e
             "reconstructed": views["reconstructed"],
         }
 
-    return pictures if run_eagerly else tf.function(pictures)
+    return pictures if run_eagerly else tf.function(pictures, autograph=False)
