@@ -140,11 +140,11 @@ def main(argv):
           f"--data=data_dir={train_dir}", f"--data=height={FLAGS.height}", f"--data=width={FLAGS.width}",
           f"--train=max_minutes={FLAGS.train_minutes}")
 
-    for task in HEADLINE:
-        for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
-            _tool("dfpnet_tf.evaluation.cli", f"--task={task}", f"--model={run_dir}", "--dataset=synthetic",
-                  f"--data_dir={test_dir}", f"--json_out={os.path.join(eval_dir, prefix + task + '.json')}",
-                  "--train_data=synthetic", *extra)
+    # One evaluation per model for all three tasks: the model is built and traced once, not once per task.
+    for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
+        _tool("dfpnet_tf.evaluation.cli", f"--task={','.join(HEADLINE)}", f"--model={run_dir}", "--dataset=synthetic",
+              f"--data_dir={test_dir}", f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
+              "--train_data=synthetic", *extra)
 
     baseline_dir = os.path.join(out, "baselines")
     drive = write_baselines(test_dir, baseline_dir, FLAGS.height, FLAGS.width)

@@ -2,6 +2,8 @@
 
     dfpnet-eval --task=depth|flow|pose (--pred=FILES --gt=GROUND_TRUTH | --model=RUN_OR_SAVEDMODEL
         --dataset=NAME --data_dir=DIR) [--json_out=metrics.json]
+    dfpnet-eval --task=depth,flow,pose --model=RUN_OR_SAVEDMODEL --dataset=synthetic --data_dir=DIR
+        [--json_out=eval/{task}.json]
 
 Two modes, one per source of predictions:
 
@@ -10,6 +12,9 @@ Two modes, one per source of predictions:
   `--task=pose --pred=poses.txt --gt=poses.txt`; `--pred` may also be a `dfpnet-infer --out` folder (or its
   `depth/`, `flow/`, `trajectory.txt`) as it is (`prediction_files.py`);
 - a model: `--model=RUN_DIR_OR_SAVEDMODEL --dataset=NAME --data_dir=DIR` (see `datasets.py` for the sets).
+  Several tasks may be given at once (`--task=depth,flow,pose`, on a dataset that has all three ground
+  truths): the model is loaded and traced once for all of them, and `--json_out` names one file per task
+  through `{task}`.
 
 Both print a Markdown table shaped like the paper's (`tables.py`) and, with `--json_out`, write the
 metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `epe_noc, fl_noc` where
@@ -42,7 +47,9 @@ from dfpnet_tf.evaluation import (common, datasets, depth, flow, ground_truth, m
 
 FLAGS = flags.FLAGS
 
-flags.DEFINE_enum("task", None, ["depth", "flow", "pose"], "Which table to compute.")
+TASKS = ("depth", "flow", "pose")
+flags.DEFINE_list("task", None, "Which table to compute: depth, flow or pose; in model mode also several, comma "
+                  "separated (one model load for all; --json_out then needs {task}).")
 # Prediction-file mode.
 flags.DEFINE_string("pred", None, "Prediction file mode: depth .npy [N, H, W] (or [N, H, W, 1]), row i for the i-th "
                     "ground-truth image in sorted order (split order for velodyne), or a directory of one .npy per "
@@ -110,7 +117,8 @@ flags.DEFINE_bool("skip_empty", False, "Leave out (and report) images without an
 # Report.
 flags.DEFINE_string("name", "DFPNet (Ours)", "Row label in the printed table.")
 flags.DEFINE_string("train_data", "-", "Training data for the tables' Dataset column, e.g. CS+K.")
-flags.DEFINE_string("json_out", None, "Write the metrics as JSON to this path.")
+flags.DEFINE_string("json_out", None, "Write the metrics as JSON to this path; with several tasks, a path with "
+                    "{task} in it, e.g. eval/{task}.json.")
 
 
 def _keep_top(array: np.ndarray, fraction: Optional[float]) -> np.ndarray:
@@ -359,10 +367,37 @@ def _report(summaries: List[common.Summary], unit: str = "image(s)",
     return "\n".join(lines)
 
 
-def evaluate() -> Tuple[Dict[str, float], str]:
-    """Runs the evaluation the flags ask for; returns (JSON metrics, printed Markdown)."""
-    if FLAGS.task is None:
+def requested_tasks() -> List[str]:
+    """The tasks of `--task`, checked: each one of TASKS, none twice, one only in prediction-file mode, and a
+    `--json_out` with `{task}` when there are several.
+
+    Raises:
+        app.UsageError: naming the value received and what is expected.
+    """
+    tasks = FLAGS.task or []
+    if not tasks:
         raise app.UsageError("--task is required (depth, flow or pose)")
+    unknown = [task for task in tasks if task not in TASKS]
+    if unknown or len(set(tasks)) != len(tasks):
+        raise app.UsageError(f"--task={','.join(tasks)}: expected depth, flow or pose, each at most once")
+    if len(tasks) > 1:
+        if FLAGS.pred:
+            raise app.UsageError(f"--task={','.join(tasks)}: prediction-file mode scores one task per call")
+        if FLAGS.json_out and "{task}" not in FLAGS.json_out:
+            raise app.UsageError(f"--json_out={FLAGS.json_out} with {len(tasks)} tasks: expected a path with "
+                                 "{task} in it, e.g. eval/{task}.json")
+    return tasks
+
+
+def evaluate(task: Optional[str] = None, predictor=None) -> Tuple[Dict[str, float], str]:
+    """Runs the evaluation the flags ask for; returns (JSON metrics, printed Markdown).
+
+    Args:
+        task: one of TASKS; default: the only one of `--task`.
+        predictor: model mode: a predictor already loaded for `--model` (`load_model_predictor`), shared by
+            the tasks of one call; default: loaded here.
+    """
+    task = task or requested_tasks()[0]
     if bool(FLAGS.pred) == bool(FLAGS.model):
         raise app.UsageError("give either --pred with --gt (prediction files) or --model with --dataset and "
                              "--data_dir (model mode), not both nor neither")
@@ -376,25 +411,15 @@ def evaluate() -> Tuple[Dict[str, float], str]:
         if FLAGS.pred_is_disparity:
             raise app.UsageError("--pred_is_disparity describes a --pred file; model mode evaluates the model's depth")
         allowed = {"depth": datasets.DEPTH_DATASETS, "flow": datasets.FLOW_DATASETS,
-                   "pose": datasets.POSE_DATASETS}[FLAGS.task]
+                   "pose": datasets.POSE_DATASETS}[task]
         if FLAGS.dataset not in allowed:
-            raise app.UsageError(f"--dataset={FLAGS.dataset} has no {FLAGS.task} ground truth; expected one of "
+            raise app.UsageError(f"--dataset={FLAGS.dataset} has no {task} ground truth; expected one of "
                                  f"{allowed}")
-        # Imported here so that file mode never loads TensorFlow.
-        from dfpnet_tf.evaluation import predict  # pylint: disable=import-outside-toplevel
-        input_hw = None
-        if FLAGS.input_height or FLAGS.input_width:
-            if not (FLAGS.input_height and FLAGS.input_width):
-                raise app.UsageError("give both --input_height and --input_width, or neither")
-            input_hw = (FLAGS.input_height, FLAGS.input_width)
-        if FLAGS.untrained and predict.model_kind(FLAGS.model, need_checkpoint=False) != "run":
-            raise app.UsageError(f"--untrained needs a training run directory as --model; {FLAGS.model} is a "
-                                 "SavedModel")
-        predictor = predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained)
+        predictor = predictor or load_model_predictor()
         num_parameters = predictor.num_parameters
 
     pairing = None
-    if FLAGS.task == "depth":
+    if task == "depth":
         if predictor is None:
             evaluator, pairing = depth_from_files()
         else:
@@ -407,7 +432,7 @@ def evaluate() -> Tuple[Dict[str, float], str]:
             return summary.metrics, markdown
         report = evaluator.scale_report()
         return {**summary.metrics, **report}, markdown + "\n\n" + tables.scale_table(report)
-    if FLAGS.task == "flow":
+    if task == "flow":
         if predictor is None:
             metrics, sintel, summaries, pairing = flow_from_files()
         else:
@@ -427,19 +452,48 @@ def evaluate() -> Tuple[Dict[str, float], str]:
     return summary.metrics, table + "\n\n" + _report([summary], f"{pose.SNIPPET}-frame window(s)")
 
 
+def load_model_predictor():
+    """The predictor of `--model` (model mode), at `--input_height` x `--input_width` if given.
+
+    Raises:
+        app.UsageError: only one of the two sizes, or `--untrained` with a SavedModel.
+    """
+    # Imported here so that file mode never loads TensorFlow.
+    from dfpnet_tf.evaluation import predict  # pylint: disable=import-outside-toplevel
+    input_hw = None
+    if FLAGS.input_height or FLAGS.input_width:
+        if not (FLAGS.input_height and FLAGS.input_width):
+            raise app.UsageError("give both --input_height and --input_width, or neither")
+        input_hw = (FLAGS.input_height, FLAGS.input_width)
+    if FLAGS.untrained and predict.model_kind(FLAGS.model, need_checkpoint=False) != "run":
+        raise app.UsageError(f"--untrained needs a training run directory as --model; {FLAGS.model} is a "
+                             "SavedModel")
+    return predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained)
+
+
+def _write_json(path: str, metrics: Dict[str, float]) -> None:
+    directory = os.path.dirname(path)
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    with open(path, "w", encoding="utf-8") as handle:
+        json.dump(metrics, handle, indent=2)
+    logging.info("wrote %s", path)
+
+
 def main(argv):
-    """Evaluates, prints the Markdown table and writes `--json_out`."""
+    """Evaluates each task, prints its Markdown table and writes its `--json_out`."""
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    metrics, markdown = evaluate()
-    print(markdown)
-    if FLAGS.json_out:
-        directory = os.path.dirname(FLAGS.json_out)
-        if directory:
-            os.makedirs(directory, exist_ok=True)
-        with open(FLAGS.json_out, "w", encoding="utf-8") as handle:
-            json.dump(metrics, handle, indent=2)
-        logging.info("wrote %s", FLAGS.json_out)
+    tasks = requested_tasks()
+    # Several tasks share one model: it is built, restored and traced once.
+    predictor = None
+    if len(tasks) > 1 and FLAGS.model and not FLAGS.pred:
+        predictor = load_model_predictor()
+    for task in tasks:
+        metrics, markdown = evaluate(task, predictor)
+        print(markdown)
+        if FLAGS.json_out:
+            _write_json(FLAGS.json_out.replace("{task}", task), metrics)
 
 
 def run():
