@@ -396,3 +396,18 @@ def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
     assert compiled_cost_volumes(False) == NUM_LEVELS
     # Training runs plain ops, whose rounding does not depend on how the batch is split over replicas.
     assert compiled_cost_volumes(True) == 0
+
+
+@pytest.mark.parametrize("shape,groups", [((3, 8, 12, 32), 8), ((2, 5, 7, 16), 4), ((1, 4, 4, 8), 8)])
+def test_group_norm_equals_keras_group_normalization(shape, groups):
+    from dfpnet_tf.model.layers import GroupNorm  # pylint: disable=import-outside-toplevel
+    rng = np.random.default_rng(3)
+    x = tf.constant(rng.normal(1.0, 3.0, size=shape).astype(np.float32))
+    ours, keras = GroupNorm(groups=groups), tf.keras.layers.GroupNormalization(groups=groups)
+    weights = [rng.uniform(0.5, 2.0, shape[-1]).astype(np.float32), rng.normal(size=shape[-1]).astype(np.float32)]
+    for layer in (ours, keras):
+        layer.build(x.shape)
+        layer.set_weights(weights)
+    np.testing.assert_allclose(ours(x).numpy(), keras(x).numpy(), rtol=0, atol=1e-5)
+    # Same variables under the same names, so checkpoints of either layer restore into the other.
+    assert [v.name for v in ours.weights] == [v.name.replace("group_normalization", "group_norm") for v in keras.weights]

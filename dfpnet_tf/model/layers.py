@@ -30,8 +30,32 @@ def conv_gn_act(x, filters, config, name, strides=1):
       [B, H / strides, W / strides, filters] Keras tensor.
     """
     x = tf.keras.layers.Conv2D(filters, 3, strides=strides, padding="same", use_bias=False, name=f"{name}_conv")(x)
-    x = tf.keras.layers.GroupNormalization(groups=config.groups, name=f"{name}_gn")(x)
+    x = GroupNorm(groups=config.groups, name=f"{name}_gn")(x)
     return tf.keras.layers.LeakyReLU(alpha=config.leaky_relu_slope, name=f"{name}_act")(x)
+
+
+@tf.keras.utils.register_keras_serializable(package=_PACKAGE)
+class GroupNorm(tf.keras.layers.GroupNormalization):
+    """Keras' GroupNormalization (same weights, same values to float rounding) in fewer ops.
+
+    Keras' layer supports a mask: without one it builds a tensor of ones of the input's size and takes
+    frequency-weighted moments over it, three extra full-size products per layer. The network never masks,
+    so this one takes plain moments per group and applies gamma and beta folded into one scale and one
+    offset per (sample, channel). The graph of a training step has fewer nodes (less trace and Grappler time
+    at every start of a tool) and the forward pass fewer full-size passes over its activations.
+    """
+
+    def call(self, inputs, mask=None):
+        if mask is not None or not (self.center and self.scale) or self.axis not in (-1, inputs.shape.rank - 1):
+            return super().call(inputs, mask=mask)
+        shape = tf.shape(inputs)
+        channels = inputs.shape[-1]
+        grouped_shape = [self.groups, channels // self.groups]
+        grouped = tf.reshape(inputs, tf.concat([shape[:-1], grouped_shape], axis=0))
+        mean, variance = tf.nn.moments(grouped, axes=[1, 2, 4], keepdims=True)
+        scale = tf.math.rsqrt(variance + self.epsilon) * tf.reshape(self.gamma, grouped_shape)
+        offset = tf.reshape(self.beta, grouped_shape) - mean * scale
+        return tf.reshape(grouped * scale + offset, shape)
 
 
 def spatial_dropout(x, config, name, paired=False):
