@@ -17,14 +17,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Measured by this test's command, `python -m dfpnet_tf.demo --out=OUT
 # --flagfile_path=experiments/learning_test.cfg --train_minutes=0`, with Adam at 2e-3 (experiments/demo.cfg),
-# twice on the same code (docs/RESULTS.md, "Learning test"): run 1 at 2026-12-14 02:33 UTC (the same training
-# through `dfpnet-train` and scored by `dfpnet-eval` as the demo does), run 2 by this test at 02:46 UTC, both
-# with other jobs on the machine. Scores (run 1, run 2): AbsRel 0.2600, 0.2734 (constant depth 0.3470,
-# untrained 0.3677); EPE 2.3740, 2.3992 (zero flow 3.2312, untrained 7.3799); ATE 0.0410, 0.0745 (zero motion
-# 0.3485, untrained 0.3792). The untrained scores and the data agree bit for bit; the trained ones do not,
-# despite op determinism (docs/RESULTS.md), so the thresholds are set from the worse run: its trained score
-# as a fraction of the better of the untrained model and the trivial baseline. (At the paper's 5e-4 the
-# flow ended 11 % better to 2.5 % worse than zero flow in five runs, and one of them failed this test in CI.)
+# twice on the same code (docs/RESULTS.md, "Learning test"): once as `dfpnet-train` scored by `dfpnet-eval`
+# as the demo does, once by this test. Scores (run 1, run 2): AbsRel 0.2600, 0.2734 (constant depth 0.3470,
+# untrained 0.3677); EPE 2.3740, 2.3992 (zero flow 3.2312, untrained 7.3799); ATE 0.0410, 0.0745 (zero
+# motion 0.3485, untrained 0.3792). The untrained scores and the data agree bit for bit; the trained ones do
+# not, despite op determinism (docs/RESULTS.md), so the thresholds are set from the worse run: its trained
+# score as a fraction of the better of the untrained model and the trivial baseline. (At the paper's 5e-4
+# the flow ended 11 % better to 2.5 % worse than zero flow in five runs.)
 MEASURED_FRACTION = {"abs_rel": 0.2734 / 0.3470, "epe": 2.3992 / 3.2312, "ate_mean": 0.0745 / 0.3485}
 # The margin: at least half of each measured improvement must remain (a fraction halfway between the
 # measured one and 1, the score of no learning): AbsRel <= 0.894, EPE <= 0.871, ATE <= 0.607 of the better
