@@ -222,3 +222,28 @@ def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
     _eval("--task=pose", f"--model={run}", "--untrained", "--dataset=synthetic", f"--data_dir={synthetic}",
           f"--json_out={out}")
     assert set(json.loads(out.read_text())) == {"ate_mean", "ate_std"}
+
+
+_COUNT_LOADS = """
+import sys
+from absl import app
+from dfpnet_tf.evaluation import cli, predict
+loads = []
+load = predict.load_predictor
+predict.load_predictor = lambda *args, **kwargs: loads.append(args) or load(*args, **kwargs)
+sys.argv = ["dfpnet-eval", *sys.argv[1:]]
+try:
+    app.run(cli.main)
+finally:
+    print("loads:", len(loads))
+"""
+
+
+@pytest.mark.slow
+def test_several_tasks_load_the_model_once(tmp_path, saved_model, synthetic):
+    result = subprocess.run([sys.executable, "-c", _COUNT_LOADS, "--task=depth,flow,pose", f"--model={saved_model}",
+                             "--dataset=synthetic", f"--data_dir={synthetic}", f"--json_out={tmp_path / '{task}.json'}"],
+                            capture_output=True, text=True, env=_ENV, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "loads: 1" in result.stdout, result.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["depth.json", "flow.json", "pose.json"]

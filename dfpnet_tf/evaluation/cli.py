@@ -368,8 +368,10 @@ def _report(summaries: List[common.Summary], unit: str = "image(s)",
 
 
 def requested_tasks() -> List[str]:
-    """The tasks of `--task`, checked: each one of TASKS, none twice, one only in prediction-file mode, and a
-    `--json_out` with `{task}` when there are several.
+    """The tasks of `--task`, with every flag they depend on checked before anything is loaded: each task one
+    of TASKS and none twice; prediction files (`--pred`, `--gt`, one task) or a model (`--model`,
+    `--dataset` with the tasks' ground truth, `--data_dir`), not both; a `--json_out` with `{task}` when
+    there are several tasks.
 
     Raises:
         app.UsageError: naming the value received and what is expected.
@@ -386,6 +388,23 @@ def requested_tasks() -> List[str]:
         if FLAGS.json_out and "{task}" not in FLAGS.json_out:
             raise app.UsageError(f"--json_out={FLAGS.json_out} with {len(tasks)} tasks: expected a path with "
                                  "{task} in it, e.g. eval/{task}.json")
+    if bool(FLAGS.pred) == bool(FLAGS.model):
+        raise app.UsageError("give either --pred with --gt (prediction files) or --model with --dataset and "
+                             "--data_dir (model mode), not both nor neither")
+    if FLAGS.pred:
+        if not FLAGS.gt:
+            raise app.UsageError("--pred needs --gt")
+        return tasks
+    if not FLAGS.dataset or not FLAGS.data_dir:
+        raise app.UsageError("--model needs --dataset and --data_dir")
+    if FLAGS.pred_is_disparity:
+        raise app.UsageError("--pred_is_disparity describes a --pred file; model mode evaluates the model's depth")
+    for task in tasks:
+        allowed = {"depth": datasets.DEPTH_DATASETS, "flow": datasets.FLOW_DATASETS,
+                   "pose": datasets.POSE_DATASETS}[task]
+        if FLAGS.dataset not in allowed:
+            raise app.UsageError(f"--dataset={FLAGS.dataset} has no {task} ground truth; expected one of "
+                                 f"{allowed}")
     return tasks
 
 
@@ -393,28 +412,14 @@ def evaluate(task: Optional[str] = None, predictor=None) -> Tuple[Dict[str, floa
     """Runs the evaluation the flags ask for; returns (JSON metrics, printed Markdown).
 
     Args:
-        task: one of TASKS; default: the only one of `--task`.
-        predictor: model mode: a predictor already loaded for `--model` (`load_model_predictor`), shared by
-            the tasks of one call; default: loaded here.
+        task: one of `requested_tasks()`; default: the only one of `--task` (its flags checked here).
+        predictor: model mode: the predictor of `--model` (`load_model_predictor`), shared by the tasks of
+            one call; default: loaded here.
     """
-    task = task or requested_tasks()[0]
-    if bool(FLAGS.pred) == bool(FLAGS.model):
-        raise app.UsageError("give either --pred with --gt (prediction files) or --model with --dataset and "
-                             "--data_dir (model mode), not both nor neither")
-    predictor, num_parameters = None, None
-    if FLAGS.pred:
-        if not FLAGS.gt:
-            raise app.UsageError("--pred needs --gt")
-    else:
-        if not FLAGS.dataset or not FLAGS.data_dir:
-            raise app.UsageError("--model needs --dataset and --data_dir")
-        if FLAGS.pred_is_disparity:
-            raise app.UsageError("--pred_is_disparity describes a --pred file; model mode evaluates the model's depth")
-        allowed = {"depth": datasets.DEPTH_DATASETS, "flow": datasets.FLOW_DATASETS,
-                   "pose": datasets.POSE_DATASETS}[task]
-        if FLAGS.dataset not in allowed:
-            raise app.UsageError(f"--dataset={FLAGS.dataset} has no {task} ground truth; expected one of "
-                                 f"{allowed}")
+    if task is None:
+        task = requested_tasks()[0]
+    num_parameters = None
+    if FLAGS.model:
         predictor = predictor or load_model_predictor()
         num_parameters = predictor.num_parameters
 
@@ -485,10 +490,8 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     tasks = requested_tasks()
-    # Several tasks share one model: it is built, restored and traced once.
-    predictor = None
-    if len(tasks) > 1 and FLAGS.model and not FLAGS.pred:
-        predictor = load_model_predictor()
+    # The tasks share one model: it is built, restored and traced once.
+    predictor = load_model_predictor() if FLAGS.model else None
     for task in tasks:
         metrics, markdown = evaluate(task, predictor)
         print(markdown)
