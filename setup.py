@@ -33,7 +33,8 @@ setup(
         "opencv-python-headless>=4.8,<5",
         "absl-py>=2,<3",
     ],
-    extras_require={"test": ["pytest", "pytest-xdist"]},
+    # pyflakes: tests/test_static.py, so that an undefined name fails in seconds, not at the end of a run.
+    extras_require={"test": ["pytest", "pytest-xdist", "pyflakes>=3,<5"]},
     entry_points={
         "console_scripts": [
             "dfpnet-summary=dfpnet_tf.model.summary:run",

@@ -20,7 +20,6 @@ iter(ds))` resumes exactly. With `cache=True` the decoded, resized pairs of a so
 checkpoint holds a copy of the cached source: use it for datasets that fit in memory.
 """
 import dataclasses
-import os
 from typing import Callable, Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np

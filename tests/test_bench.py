@@ -5,6 +5,7 @@ TensorFlow): a benchmark that succeeds, one that fails after writing a figure, o
 one that outlives the budget. The slow test runs every real benchmark through run_all at the `smoke`
 preset's tiny sizes.
 """
+import importlib
 import json
 import os
 import re
@@ -293,7 +294,7 @@ def test_profile_families_follow_scope_then_type(scope, op_type, family):
 
 def test_profile_module_can_be_imported_beside_the_tools():
     """Its flags are registered only when it runs as a script (`--model` is also dfpnet-infer's flag)."""
-    from dfpnet_tf.export import infer  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+    importlib.import_module("dfpnet_tf.export.infer")  # registers its flags
     import bench_profile  # pylint: disable=import-outside-toplevel
 
     assert callable(bench_profile.define_flags)

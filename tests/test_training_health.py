@@ -6,6 +6,7 @@ import json
 import logging
 import math
 import os
+import sys
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 

@@ -217,7 +217,6 @@ def cast_rays(scene, frame, pose, bundle):
     """
     origin = pose[:3, 3]
     dirs = bundle.cam_dirs @ pose[:3, :3].T.astype(np.float32)  # tile order until the end
-    count = bundle.count
     # Background plane z = background_z: every ray inside a KITTI-like field of view points forwards.
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(dirs[:, 2] > 1e-9, np.float32(scene.background_z - origin[2]) / dirs[:, 2],

@@ -13,7 +13,7 @@ import dataclasses
 import glob
 import os
 import re
-from typing import Callable, List, Optional, Tuple
+from typing import Callable, List, Optional
 
 import cv2
 import numpy as np

@@ -162,7 +162,6 @@ class CheckInputSize(tf.keras.layers.Layer):
                     f"{width // self.multiple * self.multiple}"
                 )
             return inputs
-        dynamic = tf.shape(inputs)
         hw = tf.shape(inputs)[1:3]
         message = f"DFPNet input height and width must be multiples of {self.multiple}; received HxW ="
         checks = [tf.debugging.Assert(tf.reduce_all(tf.math.floormod(hw, self.multiple) == 0), [message, hw])]
