@@ -34,9 +34,13 @@ flags.DEFINE_integer("height", 96, "Height of the rendered frames (a multiple of
 flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 32).")
 flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
 flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
-flags.DEFINE_integer("test_frames", 12, "Frames of the held-out test drive.")
-flags.DEFINE_float("frame_rate", 30.0, "Frame rate of the rendered drives (dfpnet-synth --frame_rate; KITTI: 10). "
-                   "The camera drives at about 10 m/s, so 30 Hz gives a third of KITTI's motion per pair.")
+flags.DEFINE_integer("test_frames", 20, "Frames of the held-out test drive.")
+flags.DEFINE_integer("test_seed", 5, "Seed of the held-out test drive (the training drives use seed 0). Seed 5 was "
+                     "only ever scored, never tuned on (docs/RESULTS.md).")
+flags.DEFINE_enum("style", "kitti", ["kitti", "classic"], "Scene style of the rendered drives (dfpnet-synth --style): "
+                  "kitti has varied speeds, turns, shadows and object masks.")
+flags.DEFINE_float("frame_rate", 10.0, "Frame rate of the rendered drives (dfpnet-synth --frame_rate), KITTI's 10 "
+                   "by default.")
 flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
                    "run stops with a checkpoint when it runs out. 0 = no budget.")
 
@@ -54,7 +58,7 @@ def _tool(module, *args):
 def _render(out_dir, sequences, frames, seed):
     """Renders the drives, or reuses the ones a previous demo rendered into `out_dir` with the same arguments."""
     args = [f"--sequences={sequences}", f"--frames={frames}", f"--height={FLAGS.height}", f"--width={FLAGS.width}",
-            f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}", "--moving_cars", "--style=classic"]
+            f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}", "--moving_cars", f"--style={FLAGS.style}"]
     record = os.path.join(out_dir, "dfpnet_synth_args.json")
     if glob.glob(os.path.join(out_dir, DRIVE_GLOB)):
         previous = None
@@ -73,6 +77,8 @@ def _render(out_dir, sequences, frames, seed):
 
 # The headline metric of each task in results.json, and the baseline it has to beat (lower is better).
 HEADLINE = {"depth": ("abs_rel", "constant_depth"), "flow": ("epe", "zero_flow"), "pose": ("ate_mean", "zero_motion")}
+# Scores on the cars alone (the drives' object masks), reported with their ratio to the same baseline.
+OBJECT_METRICS = {"abs_rel_fg": "constant_depth", "epe_fg": "zero_flow"}
 
 
 def _read_json(path):
@@ -82,7 +88,7 @@ def _read_json(path):
 
 def _results(eval_dir):
     """results.json: every table of the trained model, the untrained model and the baselines, and a verdict."""
-    results = {"model": {}, "untrained": {}, "baselines": {}, "ahead": {}}
+    results = {"model": {}, "untrained": {}, "baselines": {}, "ahead": {}, "ratio_to_baseline": {}}
     for task, (metric, baseline) in HEADLINE.items():
         results["model"].update(_read_json(os.path.join(eval_dir, f"{task}.json")))
         results["untrained"].update(_read_json(os.path.join(eval_dir, f"untrained_{task}.json")))
@@ -91,6 +97,10 @@ def _results(eval_dir):
         rivals = (results["untrained"][metric], results["baselines"][baseline][metric])
         results["ahead"][metric] = bool(all(model < rival for rival in rivals))
     results["ahead_of_every_baseline"] = all(results["ahead"].values())
+    for metric, baseline in dict(HEADLINE.values(), **OBJECT_METRICS).items():
+        reference = results["baselines"][baseline].get(metric)
+        if metric in results["model"] and reference:
+            results["ratio_to_baseline"][metric] = results["model"][metric] / reference
     return results
 
 
@@ -101,6 +111,8 @@ def _summary(results):
     rows.append(f"  {'trivial baseline':18s} " + "".join(
         f"{results['baselines'][baseline][metric]:10.4f}" for metric, baseline in HEADLINE.values()))
     rows.append("  (constant median depth, zero flow, zero motion; lower is better)")
+    rows.append("  Trained / baseline: " + ", ".join(
+        f"{metric} {ratio:.2f}x" for metric, ratio in results["ratio_to_baseline"].items()) + " (_fg: the cars alone)")
     verdict = "ahead of" if results["ahead_of_every_baseline"] else "NOT ahead of"
     rows.append(f"  The trained model is {verdict} the untrained model and every baseline on all three tasks: "
                 + ", ".join(f"{metric} {'yes' if ahead else 'no'}" for metric, ahead in results["ahead"].items()))
@@ -134,7 +146,7 @@ def main(argv):
     os.makedirs(eval_dir, exist_ok=True)
 
     _render(train_dir, FLAGS.train_sequences, FLAGS.train_frames, seed=0)
-    _render(test_dir, 1, FLAGS.test_frames, seed=1)
+    _render(test_dir, 1, FLAGS.test_frames, seed=FLAGS.test_seed)
 
     _tool("dfpnet_tf.training.cli", f"--flagfile={FLAGS.flagfile_path}", f"--run_dir={run_dir}",
           f"--data=data_dir={train_dir}", f"--data=height={FLAGS.height}", f"--data=width={FLAGS.width}",
