@@ -398,6 +398,33 @@ def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
     assert compiled_cost_volumes(True) == 0
 
 
+def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
+    """`build_dfpnet(precision="mixed_bfloat16")`: the convolutions compute in bfloat16, the variables and
+    every output are float32 (layers.FLOAT32 on the prediction paths), the global policy is restored, and
+    with the same weights the predictions stay within bfloat16 rounding of the float32 model's."""
+    config = DFPNetConfig.tiny()
+    exact_model = build_dfpnet(config)
+    mixed_model = build_dfpnet(config, precision="mixed_bfloat16")
+    assert tf.keras.mixed_precision.global_policy().name == "float32"
+    mixed_model.set_weights(exact_model.get_weights())
+    convs = [layer for layer in mixed_model.submodules if isinstance(layer, tf.keras.layers.Conv2D)]
+    assert sum(layer.compute_dtype == "bfloat16" for layer in convs) > len(convs) // 2
+    float32_kinds = (layers.CostVolume, layers.WarpByFlow, layers.GroupNorm, layers.BoundedDisparity)
+    assert all(layer.compute_dtype == "float32" for layer in mixed_model.submodules
+               if isinstance(layer, float32_kinds))
+    assert {v.dtype.name for v in mixed_model.variables} == {"float32"}
+    frames = np.random.default_rng(0).random((1, 64, 96, 2)).astype(np.float32)
+    exact, mixed = exact_model(frames, training=False), mixed_model(frames, training=False)
+    assert {value.dtype.name for value in mixed.values()} == {"float32"}
+    # The mean difference relative to the mean magnitude: measured at random initialisation (four
+    # initialisations) 0.1-0.3 % for depth, 0.3-0.7 % for occlusion, 1.6-2.5 % for pose and 1.9-4.7 % for the
+    # flow, whose untrained values are small and carry the rounding of every residual update.
+    for key in ("depth", "flow", "pose", "occlusion"):
+        a, b = exact[key].numpy(), mixed[key].numpy()
+        relative = float(np.abs(a - b).mean() / np.abs(a).mean())
+        assert 0.0 < relative <= 0.1, (key, relative)  # > 0: the convolutions really ran in bfloat16
+
+
 @pytest.mark.parametrize("shape,groups", [((3, 8, 12, 32), 8), ((2, 5, 7, 16), 4), ((1, 4, 4, 8), 8)])
 def test_group_norm_equals_keras_group_normalization(shape, groups):
     from dfpnet_tf.model.layers import GroupNorm  # pylint: disable=import-outside-toplevel

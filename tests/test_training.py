@@ -58,7 +58,8 @@ def test_overrides_parse_types_and_nested_fields():
     "override, message",
     [("epochs", "field=value"), ("epoch=3", "no field 'epoch'"), ("epochs=three", "expected an integer"),
      ("deterministic=maybe", "expected a boolean"), ("epochs=0", "epochs must be >= 1"),
-     ("loss.lambda_vs=-1", "lambda_vs must be >= 0")],
+     ("loss.lambda_vs=-1", "lambda_vs must be >= 0"),
+     ("precision=mixed_float16", r"precision must be one of \('float32', 'mixed_bfloat16'\); received 'mixed_float16'")],
 )
 def test_bad_overrides_name_the_problem(override, message):
     with pytest.raises(ValueError, match=message):
@@ -191,6 +192,36 @@ def test_short_run_learns(tmp_path):
     assert result.step == 40 and checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-40")
     assert os.listdir(tmp_path / "tensorboard")
     assert json.loads((tmp_path / "config.json").read_text())["train"]["steps_per_epoch"] == 40
+
+
+@pytest.mark.slow
+def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path):
+    """TrainConfig.precision: the run trains with bfloat16 convolutions, its checkpoint holds float32
+    variables, and the model the evaluation tools load from it (float32 throughout) predicts what the
+    training model predicts, up to bfloat16 rounding."""
+    images = support.smooth_pairs(2, seed=1)
+    train_config = config_lib.TrainConfig(
+        epochs=1, batch_size=2, steps_per_epoch=40, log_every=4, image_every=0, checkpoint_every=1000,
+        progress=False, precision="mixed_bfloat16",
+    )
+    result = loop.train(str(tmp_path), support.tiny_model_config(), train_config,
+                        dataset=support.pair_dataset(images, 2))
+    assert tf.keras.mixed_precision.global_policy().name == "float32"  # the run leaves the policy as it was
+    records = reporting.read_metrics(str(tmp_path))
+    first, last = records[0], records[-1]
+    assert all(np.isfinite(r["loss"]) for r in records)
+    assert last["loss"] < 0.75 * first["loss"], (first, last)
+    assert result.step == 40
+    loaded = checkpoint_lib.load_model_from_run(str(tmp_path))
+    assert {v.dtype.name for v in loaded.variables} == {"float32"}
+    assert all(layer.compute_dtype == "float32" for layer in loaded.submodules if hasattr(layer, "compute_dtype"))
+    mixed = build_dfpnet(support.tiny_model_config(), precision="mixed_bfloat16")
+    mixed.set_weights(loaded.get_weights())
+    frames = images[:1]
+    exact, rounded = loaded(frames, training=False), mixed(frames, training=False)
+    for key in ("depth", "flow", "pose"):  # bounds as in test_model's mixed-precision test
+        a, b = exact[key].numpy(), rounded[key].numpy()
+        assert float(np.abs(a - b).mean() / np.abs(a).mean()) <= 0.1, key
 
 
 def test_time_budget_stops_with_a_checkpoint_and_the_same_command_resumes(tmp_path):

@@ -34,7 +34,8 @@ def initial_logit(config):
 def _predict_disparity(x, config, name):
     """3x3 convolution to one logit channel, then the bounded sigmoid: `[B, h, w, 1]` disparity."""
     logits = tf.keras.layers.Conv2D(1, 3, padding="same", name=f"{name}_logits",
-                                    bias_initializer=tf.keras.initializers.Constant(initial_logit(config)))(x)
+                                    bias_initializer=tf.keras.initializers.Constant(initial_logit(config)),
+                                    **layers.FLOAT32)(x)
     return layers.BoundedDisparity(config.min_depth, config.max_depth, name=f"disparity_{name}")(logits)
 
 

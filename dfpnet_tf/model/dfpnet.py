@@ -9,6 +9,8 @@ heads=("depth",))` builds only what depth needs, and `select_heads(model, heads)
 reuses the SAME part models (and so the same weights) as a built model while computing no unused head.
 A depth-only model encodes I_t alone; flow and pose encode both frames in one batched pass.
 """
+import contextlib
+
 import tensorflow as tf
 
 from dfpnet_tf.model import layers
@@ -52,13 +54,27 @@ def _assemble(parts, heads, name):
     return tf.keras.Model(image_pair, outputs, name=name)
 
 
-def build_dfpnet(config, heads=HEADS, name="dfpnet"):
+@contextlib.contextmanager
+def _keras_policy(precision):
+    """Layers created inside compute in `precision` (a Keras policy name); the global policy is restored."""
+    previous = tf.keras.mixed_precision.global_policy()
+    tf.keras.mixed_precision.set_global_policy(precision)
+    try:
+        yield
+    finally:
+        tf.keras.mixed_precision.set_global_policy(previous)
+
+
+def build_dfpnet(config, heads=HEADS, name="dfpnet", precision="float32"):
     """Builds DFPNet with fresh weights.
 
     Args:
       config: `DFPNetConfig`.
       heads: any non-empty subset of ("depth", "flow", "pose").
       name: model name.
+      precision: Keras policy of the layers, "float32" or a mixed policy such as "mixed_bfloat16"
+        (`TrainConfig.precision`): the variables and every output are float32 either way
+        (`layers.FLOAT32` keeps the predictions, warps and cost volumes in float32).
 
     Returns:
       `tf.keras.Model` from `[B, H, W, 2]` (gray I_t, gray I_t+1; H, W multiples of 32) to a dict with
@@ -71,10 +87,11 @@ def build_dfpnet(config, heads=HEADS, name="dfpnet"):
     """
     heads = _check_heads(heads)
     builders = {"depth": build_depth_head, "flow": build_flow_head, "pose": build_pose_head}
-    parts = {"encoder": build_encoder(config, name=PART_NAMES["encoder"])}
-    for head in heads:
-        parts[head] = builders[head](config, name=PART_NAMES[head])
-    return _assemble(parts, heads, name)
+    with _keras_policy(precision):
+        parts = {"encoder": build_encoder(config, name=PART_NAMES["encoder"])}
+        for head in heads:
+            parts[head] = builders[head](config, name=PART_NAMES[head])
+        return _assemble(parts, heads, name)
 
 
 def select_heads(model, heads, name=None):

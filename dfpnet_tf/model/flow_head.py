@@ -87,12 +87,14 @@ def build_flow_head(config, name="flow_head"):
             x = layers.conv_gn_act(x, config.flow_widths[level - 1], config, f"l{level}_{i}")
         x = layers.spatial_dropout(x, config, f"l{level}_dropout")
         delta = tf.keras.layers.Conv2D(2, 3, padding="same", kernel_initializer=_residual_init(),
-                                       name=f"l{level}_flow")(x)
-        flow = delta if level == NUM_LEVELS else tf.keras.layers.Add(name=f"l{level}_flow_update")([up_flow, delta])
-        occlusion = tf.keras.layers.Conv2D(1, 3, padding="same", activation="sigmoid", name=f"l{level}_occlusion")(x)
+                                       name=f"l{level}_flow", **layers.FLOAT32)(x)
+        flow = delta if level == NUM_LEVELS else tf.keras.layers.Add(
+            name=f"l{level}_flow_update", **layers.FLOAT32)([up_flow, delta])
+        occlusion = tf.keras.layers.Conv2D(1, 3, padding="same", activation="sigmoid", name=f"l{level}_occlusion",
+                                           **layers.FLOAT32)(x)
         outputs[f"flow_level{level}"] = flow
         outputs[f"occlusion_level{level}"] = occlusion
     outputs["flow"] = layers.upsample_flow2x(flow, "flow")
     # Bilinear interpolation is a convex combination, so the mask stays in [0, 1].
-    outputs["occlusion"] = layers.upsample2x(occlusion, "occlusion")
+    outputs["occlusion"] = layers.upsample2x(occlusion, "occlusion", **layers.FLOAT32)
     return tf.keras.Model(inputs, outputs, name=name)

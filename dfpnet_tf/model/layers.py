@@ -13,6 +13,14 @@ from dfpnet_tf import geometry, sampling
 
 _PACKAGE = "dfpnet_tf"
 
+# Layer arguments that keep a layer in float32 whatever the global Keras policy: under a mixed policy
+# (TrainConfig.precision) the convolutions compute in bfloat16, while everything that carries a value the
+# losses or the geometry read exactly (flow in pixels, disparity, pose, the warps, the cost volume, the
+# normalisation's moments) stays in float32. bfloat16 keeps 8 bits of mantissa: a flow of 100 px would be
+# off by up to 0.25 px, and a sample coordinate near x = 300 by 1 px. Keras casts a layer's floating
+# inputs to its own compute dtype, so the boundaries need no explicit casts.
+FLOAT32 = {"dtype": "float32"}
+
 
 def conv_gn_act(x, filters, config, name, strides=1):
     """3x3 convolution, GroupNormalization, LeakyReLU (the paper's block "throughout the network").
@@ -44,6 +52,9 @@ class GroupNorm(tf.keras.layers.GroupNormalization):
     offset per (sample, channel). The graph of a training step has fewer nodes (less trace and Grappler time
     at every start of a tool) and the forward pass fewer full-size passes over its activations.
     """
+
+    def __init__(self, **kwargs):
+        super().__init__(**{**FLOAT32, **kwargs})
 
     def call(self, inputs, mask=None):
         if mask is not None or not (self.center and self.scale) or self.axis not in (-1, inputs.shape.rank - 1):
@@ -113,9 +124,10 @@ class PairedSpatialDropout(tf.keras.layers.Layer):
         return {**super().get_config(), "rate": self.rate}
 
 
-def upsample2x(x, name):
-    """Bilinear 2x upsampling with half-pixel centres: coarse pixel i covers fine pixels 2i and 2i + 1."""
-    return tf.keras.layers.UpSampling2D(size=2, interpolation="bilinear", name=name)(x)
+def upsample2x(x, name, **kwargs):
+    """Bilinear 2x upsampling with half-pixel centres: coarse pixel i covers fine pixels 2i and 2i + 1.
+    `kwargs` go to the layer (`**FLOAT32` for a prediction)."""
+    return tf.keras.layers.UpSampling2D(size=2, interpolation="bilinear", name=name, **kwargs)(x)
 
 
 def upsample_flow2x(flow, name):
@@ -128,8 +140,8 @@ def upsample_flow2x(flow, name):
     Returns:
       [B, 2h, 2w, 2] in pixels of the fine level.
     """
-    flow = upsample2x(flow, f"{name}_resize")
-    return tf.keras.layers.Rescaling(2.0, name=f"{name}_scale")(flow)
+    flow = upsample2x(flow, f"{name}_resize", **FLOAT32)
+    return tf.keras.layers.Rescaling(2.0, name=f"{name}_scale", **FLOAT32)(flow)
 
 
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
@@ -242,7 +254,7 @@ class CostVolume(tf.keras.layers.Layer):
     """
 
     def __init__(self, max_displacement, use_xla=False, xla_in_training=False, **kwargs):
-        super().__init__(**kwargs)
+        super().__init__(**{**FLOAT32, **kwargs})
         self.max_displacement = int(max_displacement)
         self.use_xla = bool(use_xla)
         self.xla_in_training = bool(xla_in_training)
@@ -286,6 +298,9 @@ class WarpByFlow(tf.keras.layers.Layer):
     Inputs are `[features [B, H, W, C], flow [B, H, W, 2]]`; returns `[B, H, W, C]`.
     """
 
+    def __init__(self, **kwargs):
+        super().__init__(**{**FLOAT32, **kwargs})
+
     def call(self, inputs):
         features, flow = inputs
         warped, _ = sampling.warp_with_flow(features, flow)
@@ -301,7 +316,7 @@ class BoundedDisparity(tf.keras.layers.Layer):
     """
 
     def __init__(self, min_depth, max_depth, **kwargs):
-        super().__init__(**kwargs)
+        super().__init__(**{**FLOAT32, **kwargs})
         self.min_depth = float(min_depth)
         self.max_depth = float(max_depth)
 
@@ -317,6 +332,9 @@ class BoundedDisparity(tf.keras.layers.Layer):
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
 class Reciprocal(tf.keras.layers.Layer):
     """Depth = 1 / disparity (the disparity is bounded away from 0 by `BoundedDisparity`)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**{**FLOAT32, **kwargs})
 
     def call(self, inputs):
         return tf.math.reciprocal(inputs)

@@ -46,9 +46,10 @@ def _pose_decoder(config, name):
             y = layers.conv_gn_act(y, width, config, f"l{level}_{i}")
         x = layers.spatial_dropout(y, config, f"l{level}_dropout")
         pooled = tf.keras.layers.GlobalAveragePooling2D(name=f"l{level}_pool")(x)
-        delta = tf.keras.layers.Dense(6, name=f"l{level}_pose")(pooled)
-        delta = tf.keras.layers.Rescaling(config.pose_scale, name=f"l{level}_pose_scale")(delta)
-        pose = delta if level == NUM_LEVELS else tf.keras.layers.Add(name=f"l{level}_pose_update")([pose, delta])
+        delta = tf.keras.layers.Dense(6, name=f"l{level}_pose", **layers.FLOAT32)(pooled)
+        delta = tf.keras.layers.Rescaling(config.pose_scale, name=f"l{level}_pose_scale", **layers.FLOAT32)(delta)
+        pose = delta if level == NUM_LEVELS else tf.keras.layers.Add(
+            name=f"l{level}_pose_update", **layers.FLOAT32)([pose, delta])
         outputs[f"pose_level{level}"] = pose
     outputs["pose"] = pose
     return tf.keras.Model(inputs, outputs, name=name)
@@ -65,8 +66,8 @@ def _antisymmetric(config, name):
     ahead, behind = decoder(inputs), decoder(swapped)
     outputs = {}
     for key in ahead:
-        difference = tf.keras.layers.Subtract(name=f"{key}_difference")([ahead[key], behind[key]])
-        outputs[key] = tf.keras.layers.Rescaling(0.5, name=key)(difference)
+        difference = tf.keras.layers.Subtract(name=f"{key}_difference", **layers.FLOAT32)([ahead[key], behind[key]])
+        outputs[key] = tf.keras.layers.Rescaling(0.5, name=key, **layers.FLOAT32)(difference)
     return tf.keras.Model(inputs, outputs, name=name)
 
 

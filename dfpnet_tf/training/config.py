@@ -18,6 +18,8 @@ from dfpnet_tf import losses
 from dfpnet_tf.configs import check_finite_numbers, check_known_keys
 
 CONFIG_FILE = "config.json"
+# TrainConfig.precision: the Keras mixed-precision policies a training run may build its model under.
+PRECISIONS = ("float32", "mixed_bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +46,12 @@ class TrainConfig:
       loss: weights and constants of the objective.
       seed: seed of the model initialisation and of the data order.
       deterministic: enable `tf.config.experimental.enable_op_determinism` (bitwise reproducible runs).
+      precision: Keras policy of the model during training (PRECISIONS). "float32" (the paper's), or
+        "mixed_bfloat16": convolutions compute in bfloat16, variables and every prediction, warp, cost volume,
+        normalisation and loss stay in float32 (`model.layers.FLOAT32`). bfloat16 has float32's exponent range,
+        so no loss scaling is needed; checkpoints are the same float32 variables either way, so evaluation and
+        export (which build the model in float32) read them unchanged. Mixed float16 would need dynamic loss
+        scaling in the train step and is not offered.
       run_eagerly: run the train step eagerly (debugging) instead of as a `tf.function`.
       devices: devices of the MirroredStrategy; empty = every visible GPU, else the CPU.
       checkpoint_every: steps between checkpoints (also written at every epoch end and at the end).
@@ -84,6 +92,7 @@ class TrainConfig:
     loss: losses.LossConfig = dataclasses.field(default_factory=losses.LossConfig)
     seed: int = 0
     deterministic: bool = False
+    precision: str = "float32"
     run_eagerly: bool = False
     devices: Tuple[str, ...] = ()
     checkpoint_every: int = 1000
@@ -122,6 +131,8 @@ class TrainConfig:
         for name in ("smoothness_start_fraction", "occlusion_start_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]; received {getattr(self, name)}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}; received {self.precision!r}")
         if not self.collapse_asymmetry > 0:
             raise ValueError(f"TrainConfig.collapse_asymmetry must be > 0; received {self.collapse_asymmetry}")
         if self.eval_every and not self.eval_data_dir:

@@ -209,7 +209,7 @@ def train(
         config_lib.write_run_config(run_dir, model_config, train_config, data_config)
 
     with strategy.scope():
-        model = build_dfpnet(model_config)
+        model = build_dfpnet(model_config, precision=train_config.precision)
         optimizer = tf.keras.optimizers.Adam(
             learning_rate_schedule(train_config, steps_per_epoch),
             beta_1=train_config.beta1,
