@@ -247,7 +247,17 @@ def _skip_bad_pairs(keys: tf.data.Dataset, make: Callable, index_of: Callable, b
     # Block length 1 over one-element datasets keeps the order of `keys`.
     attempted = keys.interleave(attempt, cycle_length=tf.data.AUTOTUNE, block_length=1,
                                 num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
-    return attempted.map(check).filter(lambda ok, element: ok).map(lambda ok, element: element)
+    # Named functions, not two lambdas on one line: AutoGraph finds a lambda's source by its line and
+    # cannot tell two there apart (it warns and runs them unconverted).
+    def kept(ok, element):
+        del element
+        return ok
+
+    def payload(ok, element):
+        del ok
+        return element
+
+    return attempted.map(check).filter(kept).map(payload)
 
 
 def _gt_keys(scan: records.ScanResult) -> List[str]:

@@ -9,7 +9,19 @@ the gaps at the end (a stable sort: within each group the collection order stays
 
 Test modules import their shared helpers (`import test_training_support as support`) without touching
 `sys.path`: pytest's default import mode puts this directory on it, since `tests/` is not a package.
+
+The `rng` fixture gives each test its own numpy generator, seeded from the test's id, so that a test draws
+the same values whichever tests ran before it and on whichever worker.
 """
+import zlib
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def rng(request):
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode("utf-8")))
 
 
 def _start_rank(item):

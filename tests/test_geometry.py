@@ -7,19 +7,18 @@ import tensorflow as tf
 
 from dfpnet_tf import geometry, sampling
 
-RNG = np.random.default_rng(0)
 K_NP = np.array([[60.0, 0.0, 31.5], [0.0, 58.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
 
 
-def random_poses(n, max_angle):
-    axis = RNG.normal(size=(n, 3))
+def random_poses(rng, n, max_angle):
+    axis = rng.normal(size=(n, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    angle = RNG.uniform(0.0, max_angle, size=(n, 1))
-    return np.concatenate([RNG.normal(size=(n, 3)), axis * angle], axis=1).astype(np.float32)
+    angle = rng.uniform(0.0, max_angle, size=(n, 1))
+    return np.concatenate([rng.normal(size=(n, 3)), axis * angle], axis=1).astype(np.float32)
 
 
-def test_pose_round_trip_and_rodrigues_oracle():
-    poses = random_poses(32, 3.0)
+def test_pose_round_trip_and_rodrigues_oracle(rng):
+    poses = random_poses(rng, 32, 3.0)
     poses[0, 3:] = 0.0  # the identity rotation takes the small-angle branch
     poses[1, 3:] = [1e-6, -2e-6, 0.0]
     mats = geometry.pose_vec_to_mat(poses).numpy()
@@ -32,21 +31,21 @@ def test_pose_round_trip_and_rodrigues_oracle():
     np.testing.assert_allclose(back, poses, atol=2e-4)
 
 
-def test_inverse_and_compose():
-    mats = geometry.pose_vec_to_mat(random_poses(8, 1.0))
+def test_inverse_and_compose(rng):
+    mats = geometry.pose_vec_to_mat(random_poses(rng, 8, 1.0))
     product = geometry.compose_pose_mats(mats, geometry.invert_pose_mat(mats)).numpy()
     np.testing.assert_allclose(product, np.tile(np.eye(4), (8, 1, 1)), atol=1e-5)
-    a, b = geometry.pose_vec_to_mat(random_poses(2, 1.0)).numpy()
+    a, b = geometry.pose_vec_to_mat(random_poses(rng, 2, 1.0)).numpy()
     point = np.array([0.3, -1.0, 4.0, 1.0])
     ab = geometry.compose_pose_mats(a[None], b[None]).numpy()[0]
     np.testing.assert_allclose(ab @ point, a @ (b @ point), atol=1e-5)
 
 
-def test_bilinear_sample_matches_cv2_remap():
-    image = RNG.uniform(size=(1, 24, 32, 3)).astype(np.float32)
+def test_bilinear_sample_matches_cv2_remap(rng):
+    image = rng.uniform(size=(1, 24, 32, 3)).astype(np.float32)
     # cv2.remap quantises sample positions to 1/32 pixel (INTER_TAB_SIZE), so the oracle is exact only on
     # that lattice; coordinates are drawn on it to compare the interpolation itself.
-    coords = np.round(RNG.uniform(0, [31, 23], size=(1, 20, 30, 2)) * 32) / 32
+    coords = np.round(rng.uniform(0, [31, 23], size=(1, 20, 30, 2)) * 32) / 32
     coords = coords.astype(np.float32)
     values, valid = sampling.bilinear_sample(image, coords)
     expected = cv2.remap(image[0], coords[0, ..., 0], coords[0, ..., 1], cv2.INTER_LINEAR,
@@ -76,8 +75,8 @@ def test_non_finite_coordinates_are_invalid_samples_not_crashes():
     assert np.all(np.isfinite(warped.numpy()))
 
 
-def test_warp_with_flow_convention():
-    image = RNG.uniform(size=(2, 8, 10, 1)).astype(np.float32)
+def test_warp_with_flow_convention(rng):
+    image = rng.uniform(size=(2, 8, 10, 1)).astype(np.float32)
     flow = np.zeros((2, 8, 10, 2), np.float32)
     flow[..., 0] = 2.0  # u: sample two columns to the right
     flow[..., 1] = -1.0  # v: one row up
@@ -87,12 +86,12 @@ def test_warp_with_flow_convention():
     assert valid.numpy()[:, 1:, :8].min() == 1
 
 
-def test_identity_pose_gives_identity_warp_and_zero_flow():
-    depth = RNG.uniform(1.0, 50.0, size=(2, 48, 64, 1)).astype(np.float32)
+def test_identity_pose_gives_identity_warp_and_zero_flow(rng):
+    depth = rng.uniform(1.0, 50.0, size=(2, 48, 64, 1)).astype(np.float32)
     identity = geometry.pose_vec_to_mat(np.zeros((2, 6), np.float32))
     flow = geometry.rigid_flow(depth, identity, K_NP).numpy()
     assert np.abs(flow).max() < 1e-3
-    image = RNG.uniform(size=(2, 48, 64, 1)).astype(np.float32)
+    image = rng.uniform(size=(2, 48, 64, 1)).astype(np.float32)
     coords, z = geometry.source_coords(depth, identity, np.tile(K_NP, (2, 1, 1)))
     warped, valid = sampling.bilinear_sample(image, coords)
     np.testing.assert_allclose(warped.numpy(), image, atol=1e-3)
@@ -110,23 +109,23 @@ def test_fronto_parallel_plane_sideways_translation_gives_constant_flow():
     np.testing.assert_allclose(flow[..., 1], 0.0, atol=1e-3)
 
 
-def test_backproject_project_round_trip_dynamic_shapes():
+def test_backproject_project_round_trip_dynamic_shapes(rng):
     @tf.function(input_signature=[tf.TensorSpec([None, None, None, 1]), tf.TensorSpec([None, 3, 3])])
     def round_trip(depth, K):
         pixels, z = geometry.project(geometry.backproject(depth, K), K)
         return pixels, z
 
     for batch, h, w in [(1, 32, 64), (3, 64, 32)]:
-        depth = RNG.uniform(1.0, 30.0, size=(batch, h, w, 1)).astype(np.float32)
+        depth = rng.uniform(1.0, 30.0, size=(batch, h, w, 1)).astype(np.float32)
         pixels, z = round_trip(depth, np.tile(K_NP, (batch, 1, 1)))
         np.testing.assert_allclose(pixels.numpy(), geometry.pixel_grid(batch, h, w).numpy(), atol=2e-3)
         np.testing.assert_allclose(z.numpy(), depth, rtol=1e-5)
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_cost_volume_matches_numpy_loop(compiled):
-    f1 = RNG.normal(size=(2, 7, 9, 5)).astype(np.float32)
-    f2 = RNG.normal(size=(2, 7, 9, 5)).astype(np.float32)
+def test_cost_volume_matches_numpy_loop(compiled, rng):
+    f1 = rng.normal(size=(2, 7, 9, 5)).astype(np.float32)
+    f2 = rng.normal(size=(2, 7, 9, 5)).astype(np.float32)
     d = 4
     volume = geometry.cost_volume(f1, f2, d, compiled=compiled).numpy()
     assert volume.shape == (2, 7, 9, 81)
@@ -256,10 +255,10 @@ def test_charbonnier_value():
                                rtol=1e-6)
 
 
-def test_gradients_through_projection_and_sampling_are_finite():
-    image = tf.constant(RNG.uniform(size=(2, 32, 48, 1)), tf.float32)
-    depth = tf.Variable(RNG.uniform(2.0, 20.0, size=(2, 32, 48, 1)), dtype=tf.float32)
-    pose = tf.Variable(np.concatenate([np.zeros((1, 6)), random_poses(1, 0.05)]), dtype=tf.float32)
+def test_gradients_through_projection_and_sampling_are_finite(rng):
+    image = tf.constant(rng.uniform(size=(2, 32, 48, 1)), tf.float32)
+    depth = tf.Variable(rng.uniform(2.0, 20.0, size=(2, 32, 48, 1)), dtype=tf.float32)
+    pose = tf.Variable(np.concatenate([np.zeros((1, 6)), random_poses(rng, 1, 0.05)]), dtype=tf.float32)
     with tf.GradientTape() as tape:
         coords, _ = geometry.source_coords(depth, geometry.pose_vec_to_mat(pose), K_NP)
         warped, valid = sampling.bilinear_sample(image, coords)
