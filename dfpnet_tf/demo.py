@@ -28,21 +28,26 @@ from absl import app, flags
 from dfpnet_tf.evaluation.baselines import DRIVE_GLOB, write_baselines
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("out", "demo_out", "Directory for everything the demo writes.")
-flags.DEFINE_string("flagfile_path", os.path.join("experiments", "demo.cfg"), "Training experiment of the demo.")
-flags.DEFINE_integer("height", 96, "Height of the rendered frames (a multiple of 32).")
-flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 32).")
-flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
-flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
-flags.DEFINE_integer("test_frames", 20, "Frames of the held-out test drive.")
-flags.DEFINE_integer("test_seed", 5, "Seed of the held-out test drive (the training drives use seed 0). Seed 5 was "
-                     "only ever scored, never tuned on (docs/RESULTS.md).")
-flags.DEFINE_enum("style", "kitti", ["kitti", "classic"], "Scene style of the rendered drives (dfpnet-synth --style): "
-                  "kitti has varied speeds, turns, shadows and object masks.")
-flags.DEFINE_float("frame_rate", 10.0, "Frame rate of the rendered drives (dfpnet-synth --frame_rate), KITTI's 10 "
-                   "by default.")
-flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
-                   "run stops with a checkpoint when it runs out. 0 = no budget.")
+
+
+def define_flags():
+    """Registers the demo's flags. Called only when it runs as a script: tests import this module next to
+    other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
+    flags.DEFINE_string("out", "demo_out", "Directory for everything the demo writes.")
+    flags.DEFINE_string("flagfile_path", os.path.join("experiments", "demo.cfg"), "Training experiment of the demo.")
+    flags.DEFINE_integer("height", 96, "Height of the rendered frames (a multiple of 32).")
+    flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 32).")
+    flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
+    flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
+    flags.DEFINE_integer("test_frames", 20, "Frames of the held-out test drive.")
+    flags.DEFINE_integer("test_seed", 5, "Seed of the held-out test drive (the training drives use seed 0). Seed 5 was "
+                         "only ever scored, never tuned on (docs/RESULTS.md).")
+    flags.DEFINE_enum("style", "kitti", ["kitti", "classic"], "Scene style of the rendered drives (dfpnet-synth --style): "
+                      "kitti has varied speeds, turns, shadows and object masks.")
+    flags.DEFINE_float("frame_rate", 10.0, "Frame rate of the rendered drives (dfpnet-synth --frame_rate), KITTI's 10 "
+                       "by default.")
+    flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
+                       "run stops with a checkpoint when it runs out. 0 = no budget.")
 
 
 def _tool(module, *args):
@@ -187,6 +192,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 
