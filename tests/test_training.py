@@ -147,6 +147,19 @@ def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path):
     assert np.all(np.isfinite(fresh_model.weights[0].numpy()))
 
 
+def test_checkpoints_of_a_relative_run_directory_are_found(tmp_path, monkeypatch):
+    """`make demo` trains into the relative demo_out/run: the prefixes must name files that exist."""
+    monkeypatch.chdir(tmp_path)
+    model, optimizer = _small_model()
+    step, epoch = tf.Variable(7, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
+    directory = os.path.join("demo_out", "run", "checkpoints")
+    checkpoint_lib.RunCheckpoints(os.path.join("demo_out", "run"), model, optimizer, step, epoch,
+                                  iter(tf.data.Dataset.range(3))).save()
+    prefixes = checkpoint_lib.checkpoint_prefixes(directory)
+    assert prefixes == [os.path.join(directory, "ckpt-7")]
+    assert os.path.exists(prefixes[0] + ".index")
+
+
 @pytest.mark.slow
 def test_load_model_from_run_restores_the_weights(tmp_path):
     model_config = support.tiny_model_config()

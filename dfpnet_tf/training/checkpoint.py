@@ -68,7 +68,9 @@ def checkpoint_prefixes(directory: str) -> List[str]:
     """
     state = tf.train.get_checkpoint_state(directory)
     if state is not None and state.all_model_checkpoint_paths:
-        return [os.path.join(directory, p) for p in reversed(state.all_model_checkpoint_paths)]
+        # TF has already joined relative entries to `directory`: joining again would double a relative
+        # run directory (`make demo`'s demo_out/run/checkpoints).
+        return list(reversed(state.all_model_checkpoint_paths))
     numbers = []
     for path in glob.glob(os.path.join(directory, "ckpt-*.index")):
         match = _PREFIX_RE.match(os.path.basename(path))
