@@ -1,5 +1,6 @@
-"""Static checks of the source tree: names used but never defined or imported, imports never used, and
-variables assigned but never read. Each would otherwise surface only when its line runs, which for a
+"""Checks of the source tree that need no model: pyflakes (names used but never defined or imported,
+imports never used, variables assigned but never read), and the collection of the whole suite in one
+process (absl flags registered twice). Each would otherwise surface only when its line runs, which for a
 fixture of a slow test can be an hour into `make test`."""
 import os
 import subprocess
