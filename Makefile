@@ -8,6 +8,7 @@ TF_BUILD ?= cpu
 OTHER_TF := $(if $(filter gpu,$(TF_BUILD)),tensorflow-cpu,tensorflow)
 STAMP := $(VENV)/.installed-$(TF_BUILD)
 DEMO_DIR ?= demo_out
+DEMO_FLAGS ?=
 
 .PHONY: test test-fast demo bench clean
 
@@ -30,8 +31,9 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not slow" tests
 
+# DEMO_FLAGS passes flags to the demo, e.g. DEMO_FLAGS=--train_minutes=0 to train without the time budget.
 demo: $(STAMP)
-	$(BIN)/python -m dfpnet_tf.demo --out=$(DEMO_DIR)
+	$(BIN)/python -m dfpnet_tf.demo --out=$(DEMO_DIR) $(DEMO_FLAGS)
 
 # Every benchmark, one after another in one process tree (benchmarks/run_all.py): a progress line per
 # stage, one JSON with every figure, its settings and its ratio to the reference convolution. Training is

@@ -10,6 +10,8 @@ before and after the timed steps (its pooled median gives the ratios).
 
     python benchmarks/bench_train.py --batch=16 --height=192 --width=608 --steps=5 [--micro_batches=2]
         [--json_out=PATH]
+    python benchmarks/bench_train.py --model_preset=tiny --batch=4 --height=64 --width=224 --steps=5 \
+        --model=encoder_widths=16,32,32,48,64 --loss=loss_levels=0,1,2,3   # the demo's model, as in demo.cfg
 
 Prints one JSON line with the medians and the ratios.
 """
@@ -28,6 +30,7 @@ from absl import app, flags
 import common
 from dfpnet_tf import losses
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
+from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import step as step_lib
 
 FLAGS = flags.FLAGS
@@ -35,7 +38,9 @@ flags.DEFINE_integer("batch", 16, "Global batch (pairs per step).")
 flags.DEFINE_integer("height", 192, "Image height (multiple of 32).")
 flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
 flags.DEFINE_integer("steps", 5, "Timed steps (after 2 warm-up steps).")
-flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration.")
+flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration before the --model overrides.")
+flags.DEFINE_multi_string("model", [], "DFPNetConfig field=value overrides, as in dfpnet-train.")
+flags.DEFINE_multi_string("loss", [], "LossConfig field=value overrides, as --train=loss.FIELD=VALUE.")
 flags.DEFINE_integer("micro_batches", 1, "Gradient-accumulation slices per step (TrainConfig.micro_batches).")
 flags.DEFINE_integer("reference_repeats", 5, "Timed calls of the reference convolution, before and after the steps.")
 flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
@@ -91,12 +96,13 @@ def count_step_flops(model, loss_config, batch, height, width):
 def main(argv):
     del argv
     batch, height, width = FLAGS.batch, FLAGS.height, FLAGS.width
-    settings = {"model": FLAGS.model_preset, "batch": batch, "micro_batches": FLAGS.micro_batches,
+    settings = {"model": FLAGS.model_preset, "model_overrides": FLAGS.model, "loss_overrides": FLAGS.loss, "batch": batch, "micro_batches": FLAGS.micro_batches,
                 "height": height, "width": width, "warmup_steps": 2, "timed_steps": FLAGS.steps,
                 "strategy": "MirroredStrategy (default devices)", "data": "random in-memory pairs"}
     result = common.ResultFile(FLAGS.json_out, "train", settings)
-    model_config = DFPNetConfig.tiny() if FLAGS.model_preset == "tiny" else DFPNetConfig()
-    loss_config = losses.LossConfig()
+    base = DFPNetConfig.tiny() if FLAGS.model_preset == "tiny" else DFPNetConfig()
+    model_config = config_lib.apply_overrides(base, FLAGS.model, "model")
+    loss_config = config_lib.apply_overrides(losses.LossConfig(), FLAGS.loss, "loss")
     strategy = tf.distribute.MirroredStrategy()
     with strategy.scope():
         model = build_dfpnet(model_config)

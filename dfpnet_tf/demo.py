@@ -18,6 +18,7 @@ A second `make demo` resumes the run directory (a finished run is not retrained)
 import glob
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -109,6 +110,20 @@ def _results(eval_dir):
     return results
 
 
+def _training_extent(run_dir):
+    """{"steps": trained, "planned_steps": of the schedule (None when the epoch length came from the data)}.
+
+    Read from the run's files rather than from the trainer's log: the newest checkpoint's number is its step,
+    and config.json holds the schedule.
+    """
+    numbers = [int(m.group(1)) for path in glob.glob(os.path.join(run_dir, "checkpoints", "ckpt-*.index"))
+               if (m := re.search(r"ckpt-(\d+)\.index$", path))]
+    with open(os.path.join(run_dir, "config.json"), encoding="utf-8") as f:
+        train = json.load(f)["train"]
+    planned = train["max_steps"] or (train["epochs"] * train["steps_per_epoch"] if train["steps_per_epoch"] else None)
+    return {"steps": max(numbers, default=0), "planned_steps": planned}
+
+
 def _summary(results):
     rows = [f"  {'':18s} " + "".join(f"{metric:>10s}" for metric, _ in HEADLINE.values())]
     for label, values in (("DFPNet (trained)", results["model"]), ("untrained model", results["untrained"])):
@@ -121,6 +136,11 @@ def _summary(results):
     verdict = "ahead of" if results["ahead_of_every_baseline"] else "NOT ahead of"
     rows.append(f"  The trained model is {verdict} the untrained model and every baseline on all three tasks: "
                 + ", ".join(f"{metric} {'yes' if ahead else 'no'}" for metric, ahead in results["ahead"].items()))
+    extent = results.get("training")
+    if extent and extent["planned_steps"] and extent["steps"] < extent["planned_steps"]:
+        rows.append(f"  Training stopped at step {extent['steps']} of {extent['planned_steps']}: the wall-clock budget "
+                    "(--train_minutes) ran out first, so these are the scores of a shortened run. "
+                    "`make demo DEMO_FLAGS=--train_minutes=0` trains the whole schedule (it resumes this run).")
     return "\n".join(rows)
 
 
@@ -182,6 +202,7 @@ def main(argv):
     _overview(drive, inference_dir, os.path.join(out, "overview.png"))
 
     results = _results(eval_dir)
+    results["training"] = _training_extent(run_dir)
     with open(os.path.join(out, "results.json"), "w", encoding="utf-8") as f:
         json.dump(results, f, indent=2, sort_keys=True)
     print("\nDemo results on the held-out synthetic drive (exact ground truth):")

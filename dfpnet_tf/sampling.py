@@ -88,7 +88,26 @@ def warp_with_flow(image, flow):
     flow = _finite_or(flow, 0.0)
     # dense_image_warp computes image(p - f) with f = (dy, dx).
     warped = tfa.image.dense_image_warp(image, -flow[..., ::-1])
-    shape = tf.shape(flow)
-    target = geometry.pixel_grid(shape[0], shape[1], shape[2]) + flow
     image_shape = tf.shape(image)
-    return warped, _inside(target, image_shape[1], image_shape[2]) * finite
+    return warped, _flow_inside(flow, image_shape[1], image_shape[2]) * finite
+
+
+def _flow_inside(flow, height, width):
+    shape = tf.shape(flow)
+    return _inside(geometry.pixel_grid(shape[0], shape[1], shape[2]) + flow, height, width)
+
+
+def flow_inside(flow):
+    """Where a flow lands inside the frame it points into: the border part of `warp_with_flow`'s `valid`.
+
+    Args:
+      flow: [B, H, W, 2] `(u, v)` in pixels, into a frame of the same size.
+
+    Returns:
+      [B, H, W, 1] float32, 1 where `p + flow(p)` lies within the pixel centres (0 where it is not finite).
+    """
+    flow = tf.convert_to_tensor(flow, tf.float32)
+    _check(flow, "flow", 4, 2, "[B, H, W, 2]")
+    finite = tf.cast(tf.reduce_all(tf.math.is_finite(flow), axis=-1, keepdims=True), tf.float32)
+    shape = tf.shape(flow)
+    return _flow_inside(_finite_or(flow, 0.0), shape[1], shape[2]) * finite

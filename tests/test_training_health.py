@@ -76,10 +76,25 @@ def test_disparity_spread_exact_cases():
     np.testing.assert_allclose(health.disparity_spread(two_valued).numpy(), [0.5], rtol=1e-6)
 
 
+def test_flow_inside_share_exact_cases():
+    flow = np.zeros((2, 4, 5, 2), np.float32)
+    flow[1, ..., 0] = 2.0  # 2 px to the right: the last two of five columns land outside
+    np.testing.assert_allclose(health.flow_inside_share(flow).numpy(), [1.0, 3.0 / 5.0])
+    flow[1, ..., 0] = 0.0
+    flow[1, :1, :, 1] = -0.5  # the top row points half a pixel above the first pixel centre
+    np.testing.assert_allclose(health.flow_inside_share(flow).numpy(), [1.0, 3.0 / 4.0])
+    # Out of the frame everywhere, or not finite: nothing left for L_ir.
+    np.testing.assert_array_equal(health.flow_inside_share(np.full((1, 4, 5, 2), 100.0, np.float32)).numpy(), [0.0])
+    np.testing.assert_array_equal(health.flow_inside_share(np.full((1, 4, 5, 2), np.nan, np.float32)).numpy(), [0.0])
+    with pytest.raises(ValueError, match=r"flow must have shape \[B, H, W, 2\]; received shape \[1, 4, 5, 3\]"):
+        health.flow_inside_share(np.zeros((1, 4, 5, 3), np.float32))
+
+
 def _passes(pose, depth=10.0, disparity=None):
     pose = tf.constant([pose], tf.float32)
     forward = {"pose": pose, "depth": tf.fill([1, H, W, 1], depth),
-               "disparity": tf.fill([1, H, W, 1], 1.0 / depth) if disparity is None else disparity}
+               "disparity": tf.fill([1, H, W, 1], 1.0 / depth) if disparity is None else disparity,
+               "flow": tf.zeros([1, H, W, 2])}
     return forward, {"pose": -pose}
 
 
@@ -97,6 +112,7 @@ def test_health_terms_of_an_exact_rigid_motion():
     assert values["pose_asym"][0] == 0.0
     np.testing.assert_allclose(values["disp_spread"], [0.0], atol=1e-6)  # a constant 0.1 map, up to round-off
     assert values["static_share"][0] == 0.0
+    assert values["flow_inside"][0] == 1.0  # a zero flow stays in the frame
     # A static scene (the source is the target) with the same predicted motion: staying still wins at
     # every valid pixel.
     static = np.concatenate([target, target], axis=-1)
@@ -105,7 +121,8 @@ def test_health_terms_of_an_exact_rigid_motion():
     # The measures carry no gradient into the network.
     pose = tf.Variable([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     with tf.GradientTape() as tape:
-        forward = {"pose": pose, "depth": tf.fill([1, H, W, 1], 10.0), "disparity": tf.fill([1, H, W, 1], 0.1)}
+        forward = {"pose": pose, "depth": tf.fill([1, H, W, 1], 10.0), "disparity": tf.fill([1, H, W, 1], 0.1),
+                   "flow": tf.zeros([1, H, W, 2])}
         total = tf.add_n([tf.reduce_sum(v) for v in health.health_terms(frames, _intrinsics(), forward,
                                                                         {"pose": -pose}).values()])
     assert tape.gradient(total, pose) is None
@@ -150,6 +167,27 @@ def test_collapse_warning_names_an_order_blind_pose():
     assert list(warnings) == [250]
     assert warnings[250].startswith("pose order-blind: the order asymmetry") and "is 5 over steps 150-250" in warnings[250]
     assert "mean |t| 2.0e-02 per frame" in warnings[250]
+
+
+def test_flow_warning_fires_once_per_episode_of_a_flow_outside_the_frame():
+    detector = _detector()
+    warnings = {}
+    # A healthy pose throughout; the flow leaves the frame from step 150 on, comes back at 350, leaves at 400.
+    inside = {150: 0.1, 200: 0.0, 250: 0.0, 300: 0.0, 350: 0.9, 400: 0.2, 450: 0.2, 500: 0.2}
+    for step in range(50, 501, 50):
+        message = detector.update(step, {"trans_mag": 3e-3, "pose_asym": 0.0, "flow_inside": inside.get(step, 1.0)})
+        if message is not None:
+            warnings[step] = message
+    assert list(warnings) == [250, 500]
+    assert warnings[250].startswith("flow leaving the frame: only 3.3% of the pixels land inside the next frame "
+                                    "over steps 150-250 (below collapse_flow_inside=0.5)")
+    assert "lr_warmup_steps" in warnings[250] and warnings[250].endswith("see docs/DESIGN.md 'Training health'")
+    # Both at once: one line with both warnings.
+    detector = _detector(warmup_steps=0, patience=1)
+    both = detector.update(1, {"trans_mag": 1e-5, "pose_asym": 0.0, "flow_inside": 0.0})
+    assert both.startswith("pose collapsing toward zero motion") and "; flow leaving the frame" in both
+    with pytest.raises(ValueError, match="0 <= min_flow_inside <= 1; received 100, 0.0005, 0.9, 3, 1.5"):
+        _detector(min_flow_inside=1.5)
 
 
 def test_no_collapse_warning_on_a_healthy_history():

@@ -10,25 +10,30 @@ zero motion, or that ignores the order of its two frames, still lowers L_vs whil
   negated pose, large when it gets the same pose (order-blind);
 - `static_share`: the share of valid pixels where the unwarped source frame is closer to the target than
   the source warped by depth and pose;
-- `disparity_spread`: std / mean of the disparity map (0 = flat).
+- `disparity_spread`: std / mean of the disparity map (0 = flat);
+- `flow_inside_share`: the share of pixels whose forward flow lands inside the next frame. L_ir is a mean
+  over those pixels only, so a flow that leaves the frame everywhere makes L_ir exactly 0, with no gradient
+  to bring it back (docs/DESIGN.md, "Training health").
 
-`health_terms` evaluates all four on the outputs of the two passes; `CollapseDetector` reads the logged
-values and says, once per episode, when the pose collapses toward zero motion or is order-blind.
+`health_terms` evaluates all five on the outputs of the two passes; `CollapseDetector` reads the logged
+values and says, once per episode, when the pose collapses toward zero motion or is order-blind, and when
+the flow has left the frame.
 """
 import collections
 import dataclasses
-from typing import Deque, Dict, Mapping, Optional
+from typing import Deque, Dict, Mapping, Optional, Tuple
 
 import tensorflow as tf
 
-from dfpnet_tf import geometry, losses
+from dfpnet_tf import geometry, losses, sampling
 # The losses' shape check, so that both name a wrong input the same way.
 from dfpnet_tf.losses import _as_rank4  # pylint: disable=protected-access
 
 # Keys of `health_terms`, in the order they are reported.
-KEYS = ("trans_mag", "pose_asym", "static_share", "disp_spread")
+KEYS = ("trans_mag", "pose_asym", "static_share", "disp_spread", "flow_inside")
 # Short names of the progress line.
-SHORT_NAMES = {"trans_mag": "|t|", "pose_asym": "asym", "static_share": "static", "disp_spread": "spread"}
+SHORT_NAMES = {"trans_mag": "|t|", "pose_asym": "asym", "static_share": "static", "disp_spread": "spread",
+               "flow_inside": "inside"}
 # A pose difference below this (1/2500 of the 2.5e-3 per frame the demo learns) carries no order
 # information; it keeps the asymmetry of two zero poses at 0.
 ASYMMETRY_EPSILON = 1e-6
@@ -119,8 +124,20 @@ def disparity_spread(disparity):
     return tf.sqrt(variance) / tf.maximum(mean, _MIN_MASS)
 
 
+def flow_inside_share(flow):
+    """Share of the pixels whose flow lands inside the frame it points into (`sampling.flow_inside`).
+
+    Args:
+      flow: [B, H, W, 2] forward flow `(u, v)` in pixels.
+
+    Returns:
+      [B] share in [0, 1]: 1 when every pixel stays in the frame, 0 when L_ir has no pixel left.
+    """
+    return tf.reduce_mean(sampling.flow_inside(flow), axis=[1, 2, 3])
+
+
 def health_terms(frames, K, forward, backward) -> Dict[str, tf.Tensor]:
-    """The four measures of one batch, from the outputs of the two passes (no model call).
+    """The five measures of one batch, from the outputs of the two passes (no model call).
 
     `static_share` warps I_t+1 into I_t with the full-resolution depth and the forward pose through
     `losses.synthesize_view`, the warp of L_vs, because it needs that warp's validity mask, which the
@@ -129,7 +146,8 @@ def health_terms(frames, K, forward, backward) -> Dict[str, tf.Tensor]:
     Args:
       frames: [B, H, W, 2c] (I_t, I_t+1) stacked on the last axis, the network input.
       K: [B, 3, 3] intrinsics.
-      forward: model outputs on (I_t, I_t+1): `pose` [B, 6], `depth` and `disparity` [B, H, W, 1].
+      forward: model outputs on (I_t, I_t+1): `pose` [B, 6], `depth` and `disparity` [B, H, W, 1], `flow`
+        [B, H, W, 2].
       backward: model outputs on (I_t+1, I_t): `pose` [B, 6].
 
     Returns:
@@ -146,6 +164,7 @@ def health_terms(frames, K, forward, backward) -> Dict[str, tf.Tensor]:
         "pose_asym": order_asymmetry(pose_forward, tf.stop_gradient(backward["pose"])),
         "static_share": static_share(frame_t, frame_t1, warped, valid),
         "disp_spread": disparity_spread(tf.stop_gradient(forward["disparity"])),
+        "flow_inside": flow_inside_share(tf.stop_gradient(forward["flow"])),
     }
 
 
@@ -157,11 +176,13 @@ class _Reading:
 
 
 class CollapseDetector:
-    """Watches the logged `trans_mag` and `pose_asym` and warns once per episode of pose collapse.
+    """Watches the logged `trans_mag`, `pose_asym` and `flow_inside`, and warns once per episode of collapse.
 
     After `warmup_steps`, an episode starts when `patience` consecutive readings all have a translation
     below `min_translation`, or all have an order asymmetry above `max_asymmetry`. `update` then returns one
-    message; it returns None for the rest of the episode, which ends at the first healthy reading.
+    message; it returns None for the rest of the episode, which ends at the first healthy reading. The flow
+    has episodes of its own: `patience` consecutive readings with `flow_inside` below `min_flow_inside`
+    (a reading without `flow_inside` counts as a flow inside the frame).
 
     Args:
       warmup_steps: readings at or before this step are ignored (an untrained free pose head is
@@ -169,29 +190,40 @@ class CollapseDetector:
       min_translation: mean |t| per frame below which the pose counts as collapsing to zero motion.
       max_asymmetry: order asymmetry above which the pose counts as order-blind.
       patience: consecutive readings that must agree before warning.
+      min_flow_inside: share of pixels whose flow stays in the frame below which the flow counts as gone.
     """
 
-    def __init__(self, warmup_steps: int, min_translation: float, max_asymmetry: float, patience: int):
-        if warmup_steps < 0 or min_translation < 0 or not max_asymmetry > 0 or patience < 1:
+    def __init__(self, warmup_steps: int, min_translation: float, max_asymmetry: float, patience: int,
+                 min_flow_inside: float = 0.5):
+        if (warmup_steps < 0 or min_translation < 0 or not max_asymmetry > 0 or patience < 1
+                or not 0 <= min_flow_inside <= 1):
             raise ValueError(
-                f"need warmup_steps >= 0, min_translation >= 0, max_asymmetry > 0 and patience >= 1; received "
-                f"{warmup_steps}, {min_translation}, {max_asymmetry}, {patience}"
+                f"need warmup_steps >= 0, min_translation >= 0, max_asymmetry > 0, patience >= 1 and "
+                f"0 <= min_flow_inside <= 1; received {warmup_steps}, {min_translation}, {max_asymmetry}, "
+                f"{patience}, {min_flow_inside}"
             )
         self._warmup = warmup_steps
         self._min_translation = min_translation
         self._max_asymmetry = max_asymmetry
         self._window: Deque[_Reading] = collections.deque(maxlen=patience)
         self._in_episode = False
+        self._min_flow_inside = min_flow_inside
+        self._flow_window: Deque[Tuple[int, float]] = collections.deque(maxlen=patience)
+        self._flow_in_episode = False
 
     def update(self, step: int, values: Mapping[str, float]) -> Optional[str]:
         """Records one logged step; returns the warning that opens an episode, else None.
 
         Args:
           step: the step of the reading.
-          values: holds `trans_mag` and `pose_asym` of that step.
+          values: holds `trans_mag` and `pose_asym` of that step, and optionally `flow_inside`.
         """
         if step <= self._warmup:
             return None
+        messages = [m for m in (self._pose_update(step, values), self._flow_update(step, values)) if m]
+        return "; ".join(messages) if messages else None
+
+    def _pose_update(self, step: int, values: Mapping[str, float]) -> Optional[str]:
         reading = _Reading(step, float(values["trans_mag"]), float(values["pose_asym"]))
         self._window.append(reading)
         if not self._unhealthy(reading):
@@ -206,6 +238,25 @@ class CollapseDetector:
             return None
         self._in_episode = True
         return self._message(collapsed)
+
+    def _flow_update(self, step: int, values: Mapping[str, float]) -> Optional[str]:
+        inside = float(values.get("flow_inside", 1.0))
+        if inside >= self._min_flow_inside:
+            self._flow_in_episode = False
+            self._flow_window.clear()
+            return None
+        self._flow_window.append((step, inside))
+        if len(self._flow_window) < self._flow_window.maxlen or self._flow_in_episode:
+            return None
+        self._flow_in_episode = True
+        readings = list(self._flow_window)
+        mean = sum(share for _, share in readings) / len(readings)
+        return (
+            f"flow leaving the frame: only {mean:.1%} of the pixels land inside the next frame over steps "
+            f"{readings[0][0]}-{readings[-1][0]} (below collapse_flow_inside={self._min_flow_inside:g}); L_ir "
+            f"is a mean over those pixels, so it has almost nothing left to learn from and the flow does not "
+            f"come back; a learning-rate warm-up (lr_warmup_steps) prevents it; see {DESIGN_SECTION}"
+        )
 
     def _unhealthy(self, reading: _Reading) -> bool:
         return reading.trans_mag < self._min_translation or reading.pose_asym > self._max_asymmetry
