@@ -387,42 +387,6 @@ def occlusion_loss(occlusion, target):
     return tf.reduce_mean(bce, axis=[1, 2, 3])
 
 
-def _switched_on(epoch, num_epochs, value, start_fraction):
-    epoch = tf.cast(epoch, tf.float32)
-    switch = tf.cast(start_fraction * num_epochs, tf.float32)
-    return tf.where(epoch < switch, 0.0, tf.cast(value, tf.float32))
-
-
-def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
-    """Paper section 4.1: lambda_sd is 0 for the first half of the epochs, then `lambda_sd`.
-
-    Args:
-      epoch: 0-based epoch index (Python number or scalar tensor).
-      num_epochs: total number of epochs of the run.
-      lambda_sd: weight once switched on.
-      start_fraction: fraction of the epochs before the switch (paper: 0.5).
-
-    Returns:
-      scalar float32 tensor: 0 while `epoch < start_fraction * num_epochs`, else `lambda_sd`.
-    """
-    return _switched_on(epoch, num_epochs, lambda_sd, start_fraction)
-
-
-def occlusion_mask_weight(epoch, num_epochs, start_fraction=0.5):
-    """How much the predicted occlusion masks L_ir: 0 for the first `start_fraction` of the epochs, then 1.
-
-    An untrained flow is forward-backward inconsistent almost everywhere, so the occlusion target, and the
-    head that learns it, first call nearly every pixel occluded; masking L_ir with that mask from the start
-    leaves a few arbitrary pixels to drive the flow, which then drifts until its warps leave the image
-    (measured: docs/DESIGN.md). The head trains from the first step; the mask applies once the flow is
-    meaningful (UFlow delays its occlusion masking the same way).
-
-    Returns:
-      scalar float32 tensor, 0 or 1 (the `occlusion_mask` argument of `dfpnet_objective`).
-    """
-    return _switched_on(epoch, num_epochs, 1.0, start_fraction)
-
-
 def _level_output(outputs, name, level, size, upsample):
     """The output `name` at `level`; with `upsample`, resized to `size` (flow rescaled to those pixels)."""
     if level == 0:
@@ -486,9 +450,10 @@ def dfpnet_objective(
         (and their `_level{l}` versions for the levels in `config.loss_levels`), `pose` [B, 6].
       outputs_backward: model outputs on (I_t+1, I_t), same keys.
       config: weights and constants.
-      lambda_sd: scalar, the scheduled smoothness weight (`smoothness_weight`).
-      occlusion_mask: scalar in [0, 1], how much the predicted occlusion masks L_ir (`occlusion_mask_weight`);
-        0 weights L_ir by `inside` alone. The occlusion head's own term is unaffected.
+      lambda_sd: scalar, the scheduled smoothness weight (`training.schedule.smoothness_weight`).
+      occlusion_mask: scalar in [0, 1], how much the predicted occlusion masks L_ir
+        (`training.schedule.occlusion_mask_weight`); 0 weights L_ir by `inside` alone. The occlusion head's
+        own term is unaffected.
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
@@ -557,27 +522,6 @@ def dfpnet_objective(
     return total, terms, pictures
 
 
-def split_passes(outputs: Mapping[str, tf.Tensor], batch: int) -> Tuple[Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
-    """Splits the outputs of one model call on `concat([pairs, flipped pairs])` into the two passes.
-
-    Args:
-      outputs: dict of tensors with a leading axis of 2B.
-      batch: B (Python int or scalar tensor).
-
-    Returns:
-      (forward outputs, backward outputs), each a dict of tensors with leading axis B.
-    """
-    forward = {key: value[:batch] for key, value in outputs.items()}
-    backward = {key: value[batch:] for key, value in outputs.items()}
-    return forward, backward
-
-
-def flip_pairs(frames: tf.Tensor) -> tf.Tensor:
-    """[B, H, W, 2c] (I_t, I_t+1) -> (I_t+1, I_t), the input of the second pass (section 3.3.4)."""
-    c = frames.shape[-1] // 2
-    return tf.concat([frames[..., c:], frames[..., :c]], axis=-1)
-
-
 __all__ = (
     "LossConfig",
     "charbonnier_penalty",
@@ -592,9 +536,5 @@ __all__ = (
     "pose_consistency_loss",
     "forward_backward_occlusion",
     "occlusion_loss",
-    "smoothness_weight",
-    "occlusion_mask_weight",
     "dfpnet_objective",
-    "split_passes",
-    "flip_pairs",
 )

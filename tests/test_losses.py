@@ -8,6 +8,7 @@ import pytest
 import tensorflow as tf
 
 from dfpnet_tf import geometry, losses
+from dfpnet_tf.training import schedule
 
 H, W = 16, 24
 
@@ -183,7 +184,7 @@ def test_occlusion_loss_is_cross_entropy():
     [(0, 50, 0.0), (24, 50, 0.0), (25, 50, 1.0), (49, 50, 1.0), (0, 1, 0.0), (2, 5, 0.0), (3, 5, 1.0)],
 )
 def test_lambda_sd_switches_at_half_the_epochs(epoch, num_epochs, expected):
-    assert float(losses.smoothness_weight(epoch, num_epochs)) == expected
+    assert float(schedule.smoothness_weight(epoch, num_epochs)) == expected
 
 
 def test_bad_shapes_raise_clear_errors():
@@ -288,8 +289,8 @@ def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
 
 
 def test_occlusion_mask_schedule():
-    assert [float(losses.occlusion_mask_weight(e, 4)) for e in range(4)] == [0.0, 0.0, 1.0, 1.0]
-    assert float(losses.occlusion_mask_weight(0, 4, start_fraction=0.0)) == 1.0
+    assert [float(schedule.occlusion_mask_weight(e, 4)) for e in range(4)] == [0.0, 0.0, 1.0, 1.0]
+    assert float(schedule.occlusion_mask_weight(0, 4, start_fraction=0.0)) == 1.0
 
 
 def test_loss_resolution_is_checked():

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from dfpnet_tf import losses
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, model_heads
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import loop, reporting, strategy as strategy_lib
+from dfpnet_tf.training import schedule as schedule_lib
 import test_training_support as support  # shared helpers, no tests of its own
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -72,13 +72,13 @@ def test_from_dict_rejects_unknown_keys():
 
 
 def test_learning_rate_decays_by_0_9_per_epoch():
-    schedule = loop.learning_rate_schedule(config_lib.TrainConfig(), steps_per_epoch=10)
+    schedule = schedule_lib.learning_rate_schedule(config_lib.TrainConfig(), steps_per_epoch=10)
     got = [float(schedule(s)) for s in (0, 9, 10, 19, 20, 495)]
     np.testing.assert_allclose(got, [5e-4, 5e-4, 4.5e-4, 4.5e-4, 4.05e-4, 5e-4 * 0.9**49], rtol=1e-5)
 
 
 def test_lambda_sd_schedule_of_a_50_epoch_run():
-    weights = [float(losses.smoothness_weight(e, 50)) for e in range(50)]
+    weights = [float(schedule_lib.smoothness_weight(e, 50)) for e in range(50)]
     assert weights == [0.0] * 25 + [1.0] * 25
 
 

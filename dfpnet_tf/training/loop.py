@@ -1,12 +1,15 @@
 """`train()`: the custom training loop of DFPNet under a `tf.distribute` strategy (paper section 4.1).
 
-The loop owns the schedule around the train step: the epoch counter (`step // steps_per_epoch`), the
-smoothness switch (lambda_sd = 0 for the first half of the epochs), Adam's learning rate decayed by 0.9 at
-every epoch boundary, checkpoints every `checkpoint_every` steps and at every epoch end, automatic resume,
-the non-finite guard (a skipped update is logged; `max_nonfinite_steps` in a row stop the run with
-`NonFiniteLossError`), the reports (metrics.jsonl, TensorBoard, progress bar) with the health measures of
-`health` and their pose-collapse warning, and the optional held-out evaluation of `curves` (every
-`eval_every` steps; a failed evaluation is a warning, never the end of the run).
+`_build_run` makes everything before the first step: the strategy checks, the seeding, the dataset, the
+model and Adam, the checkpoints with automatic resume, the step function and the reporters. Each step then
+takes its weights from `schedule.step_weights` (the epoch counter `step // steps_per_epoch`, the smoothness
+switch with lambda_sd = 0 for the first half of the epochs, Adam's learning rate decayed by 0.9 at every
+epoch boundary), passes the non-finite guard (`_NonFiniteGuard`: a skipped update is logged;
+`max_nonfinite_steps` in a row stop the run with `NonFiniteLossError`), is reported (`_Reporter`:
+metrics.jsonl, TensorBoard, progress bar, the health measures of `health` and their pose-collapse warning,
+and the optional held-out evaluation of `curves` every `eval_every` steps, a failed evaluation being a
+warning, never the end of the run), and is checkpointed every `checkpoint_every` steps and at every epoch
+end (and when the time budget runs out or a signal stops the run).
 
 The data arrive as GLOBAL batches from a local `tf.data` iterator (checkpointed with the rest); the
 train step gives each replica its slice. Every worker of a multi-worker run reads the same global batch,
@@ -16,16 +19,15 @@ import dataclasses
 import json
 import os
 import time
-from typing import Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import tensorflow as tf
 from absl import logging
 
-from dfpnet_tf import losses
 from dfpnet_tf.model import build_dfpnet
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
-from dfpnet_tf.training import curves, health, interrupt, reporting
+from dfpnet_tf.training import curves, health, interrupt, reporting, schedule
 from dfpnet_tf.training import step as step_lib
 from dfpnet_tf.training import strategy as strategy_lib
 
@@ -56,13 +58,6 @@ class TrainResult:
     model: tf.keras.Model
     out_of_time: bool = False
     interrupted_by: Optional[str] = None
-
-
-def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int):
-    """Adam's learning rate: `learning_rate * lr_decay_rate ** floor(step / steps_per_epoch)`."""
-    return tf.keras.optimizers.schedules.ExponentialDecay(
-        config.learning_rate, decay_steps=steps_per_epoch, decay_rate=config.lr_decay_rate, staircase=True
-    )
 
 
 def _board_name(key: str) -> str:
@@ -141,6 +136,299 @@ def _held_out_evaluation(learning_curves: curves.LearningCurves, step: int,
     return time.monotonic() - start
 
 
+class _NonFiniteGuard:
+    """Counts the updates skipped for a non-finite step and stops the run when there are too many.
+
+    Args:
+      limit: `TrainConfig.max_nonfinite_steps`, the non-finite steps in a row that stop the run.
+      checkpoints: the run's `RunCheckpoints` (the error names its latest checkpoint).
+      progress: the progress bar, closed before the error, or None.
+    """
+
+    def __init__(self, limit: int, checkpoints: checkpoint_lib.RunCheckpoints,
+                 progress: Optional[reporting.ProgressBar]):
+        self._limit = limit
+        self._checkpoints = checkpoints
+        self._progress = progress
+        self._consecutive = 0
+        self.skipped = 0
+
+    def update(self, current: int, logs: Dict[str, float]) -> None:
+        """Counts step `current`; raises NonFiniteLossError on the `limit`-th non-finite step in a row."""
+        if logs["finite"] < 0.5:
+            self._consecutive += 1
+            self.skipped += 1
+            logging.warning(
+                "step %d: non-finite input, prediction, loss or gradient (loss=%s, grad_norm=%s); update skipped "
+                "(%d in a row)",
+                current, logs["loss"], logs["grad_norm"], self._consecutive,
+            )
+            if self._consecutive >= self._limit:
+                if self._progress:
+                    self._progress.close()
+                raise NonFiniteLossError(
+                    f"stopping at step {current}: {self._consecutive} consecutive steps had a non-finite "
+                    f"input, prediction, loss or gradient (last loss={logs['loss']}, "
+                    f"grad_norm={logs['grad_norm']}), the limit "
+                    f"max_nonfinite_steps={self._limit}. Every one of these updates was "
+                    f"skipped; the last checkpoint ({self._checkpoints.manager.latest_checkpoint}) has finite "
+                    "weights. Check the data for NaN/Inf and consider a lower learning rate."
+                )
+        else:
+            self._consecutive = 0
+
+    def check_run(self, start_step: int, current: int, logs: Dict[str, float]) -> None:
+        """Raises NonFiniteLossError when every step of this run (steps start_step+1..current) was skipped."""
+        if current > start_step and self.skipped == current - start_step:
+            raise NonFiniteLossError(
+                f"every one of the {self.skipped} steps of this run (steps {start_step + 1}-{current}) had a "
+                f"non-finite input, prediction, loss or gradient and was skipped, so the weights never changed; "
+                f"last loss={logs['loss']}. Check the data for NaN/Inf and consider a lower learning rate."
+            )
+
+
+class _Reporter:
+    """The per-step reports: metrics.jsonl, TensorBoard, log or progress bar, collapse warning, pictures.
+
+    It also runs the held-out evaluation every `eval_every` steps. Only the chief writes (the others hold
+    None).
+
+    Building it opens the logs, takes the picture sample, and evaluates the untrained model on the held-out
+    set when a fresh run has one (the start of the learning curves).
+
+    Args:
+      run_dir: the run directory.
+      train_config: `TrainConfig` (the reporting intervals and the collapse thresholds).
+      chief: whether this process writes.
+      model: the model being trained.
+      dataset: the training dataset (its first batch gives the picture sample).
+      held_out: `curves.HeldOutSet`, or None without held-out evaluation.
+      input_hw: (height, width) of the training frames, for the held-out evaluation.
+      start_step, total_steps, steps_per_epoch: the run's first step, planned total and epoch length.
+    """
+
+    def __init__(self, run_dir, train_config, chief, model, dataset, held_out, input_hw, start_step, total_steps,
+                 steps_per_epoch):
+        self._config = train_config
+        self._total_steps = total_steps
+        self._steps_per_epoch = steps_per_epoch
+        self._metrics = reporting.MetricsLog(run_dir, resume_step=start_step) if chief else None
+        self._board = reporting.TensorBoardLog(run_dir) if chief else None
+        self._picture_fn = None
+        if chief and train_config.image_every:
+            self._picture_fn = step_lib.make_picture_fn(model, train_config.loss, run_eagerly=train_config.run_eagerly)
+            sample = next(iter(dataset.take(1)))
+            self._sample = {key: sample[key][:2] for key in step_lib.BATCH_KEYS}
+        self.progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
+        self._collapse = health.CollapseDetector(train_config.collapse_warmup_steps, train_config.collapse_translation,
+                                                 train_config.collapse_asymmetry, train_config.collapse_patience)
+        self._curves = None
+        if held_out is not None:
+            self._curves = curves.LearningCurves(run_dir, held_out, model, input_hw, resume_step=start_step)
+            if start_step == 0:
+                _held_out_evaluation(self._curves, 0, self.progress)  # the untrained model starts the curves
+        self._interval_start, self._interval_steps = time.monotonic(), 0
+
+    def report(self, current: int, logs: Dict[str, float], skipped: int) -> None:
+        """Reports step `current` (its logs, and the updates skipped so far) where its intervals say."""
+        config, last = self._config, current == self._total_steps
+        self._interval_steps += 1
+        if self._metrics is not None and (current % config.log_every == 0 or last):
+            self._log(current, logs, skipped)
+        if self._curves is not None and (current % config.eval_every == 0 or last):
+            # The evaluation's time is not the training's: it stays out of the next steps_per_sec.
+            self._interval_start += _held_out_evaluation(self._curves, current, self.progress)
+        if self._picture_fn is not None and current % config.image_every == 0:
+            self._board.images(current, self._picture_fn(self._sample))
+        if self.progress:
+            self.progress.update(current, _progress_values(logs))
+
+    def _log(self, current: int, logs: Dict[str, float], skipped: int) -> None:
+        """One line of metrics.jsonl and TensorBoard scalars, the log line, and the pose-collapse check."""
+        now = time.monotonic()
+        record = {key: logs[key] for key in ("loss",) + step_lib.SUMMED
+                  + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
+        record["steps_per_sec"] = self._interval_steps / max(now - self._interval_start, 1e-9)
+        self._interval_start, self._interval_steps = now, 0
+        self._board.scalars(current, {_board_name(k): v for k, v in record.items()})
+        self._board.scalars(current, {"nonfinite_skipped": float(skipped)})
+        record.update(step=current, epoch=current // self._steps_per_epoch, nonfinite_skipped=skipped)
+        self._metrics.write(record)
+        if not self.progress:
+            logging.info("step %d/%d %s", current, self._total_steps, reporting.format_values(_progress_values(logs)))
+        warning = self._collapse.update(current, logs)
+        if warning:
+            _warn(self.progress, f"step {current}: {warning}")
+
+    def close(self) -> None:
+        """Ends the progress line and flushes TensorBoard."""
+        if self.progress:
+            self.progress.close()
+        if self._board:
+            self._board.flush()
+
+
+@dataclasses.dataclass
+class _Run:
+    """What `_build_run` builds for the loop of `train()`."""
+
+    strategy: tf.distribute.Strategy
+    model: tf.keras.Model
+    step: tf.Variable
+    epoch: tf.Variable
+    iterator: Any
+    checkpoints: checkpoint_lib.RunCheckpoints
+    step_fn: Callable[..., Dict[str, tf.Tensor]]
+    learning_rate: tf.keras.optimizers.schedules.LearningRateSchedule
+    steps_per_epoch: int
+    total_steps: int
+    start_step: int
+    reporter: _Reporter
+    guard: _NonFiniteGuard
+    deadline: Optional[float]
+
+
+def _check_strategy(strategy: tf.distribute.Strategy, train_config: config_lib.TrainConfig) -> None:
+    """Raises ValueError for the options a strategy cannot run."""
+    if train_config.max_minutes and isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy):
+        raise ValueError(
+            f"max_minutes={train_config.max_minutes} cannot be used with MultiWorkerMirroredStrategy (TF_CONFIG is "
+            "set): workers would stop at different steps and hang each other's all-reduce; bound the run with "
+            "max_steps instead"
+        )
+
+
+def _training_data(train_config, data_config, dataset, pairs_per_epoch) -> Tuple[tf.data.Dataset, int]:
+    """(dataset of GLOBAL batches, steps per epoch): the given dataset, else one built from `data_config`."""
+    batch_size = train_config.batch_size
+    if dataset is None:
+        from data_pipeline import build_dataset  # data_pipeline's tf.data input; in-memory tests skip it
+
+        if data_config is None:
+            raise ValueError("train() needs a data_config or a dataset; received neither")
+        dataset, pairs_per_epoch = build_dataset(data_config, batch_size, seed=train_config.seed)
+    steps_per_epoch = train_config.steps_per_epoch or (pairs_per_epoch or 0) // batch_size
+    if steps_per_epoch < 1:
+        raise ValueError(
+            f"cannot derive the epoch length: steps_per_epoch={train_config.steps_per_epoch}, "
+            f"pairs_per_epoch={pairs_per_epoch}, batch_size={batch_size}"
+        )
+    return dataset, steps_per_epoch
+
+
+def _build_model(model_config, train_config, strategy, learning_rate) -> Tuple[tf.keras.Model, Any]:
+    """The model and its built Adam optimizer, under the strategy's scope."""
+    with strategy.scope():
+        model = build_dfpnet(model_config, precision=train_config.precision)
+        optimizer = tf.keras.optimizers.Adam(
+            learning_rate,
+            beta_1=train_config.beta1,
+            beta_2=train_config.beta2,
+            epsilon=train_config.adam_epsilon,
+        )
+        optimizer.build(model.trainable_variables)
+    return model, optimizer
+
+
+def _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy) -> _Run:
+    """Everything `train()` needs before its first step; arguments and errors as in `train()`.
+
+    In this order: checks and seeding, the data, the held-out set and the run config, the model and
+    optimizer, the checkpoints and their restore, the step function, and the reporters.
+    """
+    strategy = strategy or strategy_lib.make_strategy(train_config.devices)
+    _check_strategy(strategy, train_config)
+    if train_config.deterministic:
+        tf.config.experimental.enable_op_determinism()
+    tf.keras.utils.set_random_seed(train_config.seed)
+    chief = strategy_lib.is_chief(strategy)
+    # Before anything is built or written (the step builder checks it too, for its other callers).
+    step_lib.check_batch_split(train_config.batch_size, strategy.num_replicas_in_sync, train_config.micro_batches)
+    dataset, steps_per_epoch = _training_data(train_config, data_config, dataset, pairs_per_epoch)
+    total_steps = train_config.max_steps or train_config.epochs * steps_per_epoch
+
+    _check_existing_config(run_dir, model_config)
+    held_out = input_hw = None
+    if chief and train_config.eval_every:
+        # Read before anything is written: a missing or malformed held-out set fails the run at once.
+        held_out = curves.HeldOutSet(train_config.eval_data_dir, train_config.eval_max_pairs)
+        input_hw = _input_size(dataset, data_config)
+    if chief:
+        config_lib.write_run_config(run_dir, model_config, train_config, data_config)
+
+    learning_rate = schedule.learning_rate_schedule(train_config, steps_per_epoch)
+    model, optimizer = _build_model(model_config, train_config, strategy, learning_rate)
+    step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+    epoch = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
+    iterator = iter(dataset)
+    checkpoints = checkpoint_lib.RunCheckpoints(
+        run_dir, model, optimizer, step, epoch, iterator, keep=train_config.keep_checkpoints, chief=chief,
+        task=strategy_lib.task_label(strategy),
+    )
+    restored = checkpoints.restore_latest()
+    if restored is None and train_config.init_from:
+        prefix = checkpoint_lib.restore_model_weights(model, train_config.init_from)
+        logging.info("initialised the model from %s", prefix)
+    start_step = int(step.numpy())
+
+    step_fn = step_lib.make_distributed_step(
+        strategy, model, optimizer, train_config.loss, train_config.batch_size,
+        run_eagerly=train_config.run_eagerly, micro_batches=train_config.micro_batches,
+    )
+    reporter = _Reporter(run_dir, train_config, chief, model, dataset, held_out, input_hw, start_step, total_steps,
+                         steps_per_epoch)
+    guard = _NonFiniteGuard(train_config.max_nonfinite_steps, checkpoints, reporter.progress)
+    deadline = time.monotonic() + 60.0 * train_config.max_minutes if train_config.max_minutes else None
+    return _Run(strategy, model, step, epoch, iterator, checkpoints, step_fn, learning_rate, steps_per_epoch,
+                total_steps, start_step, reporter, guard, deadline)
+
+
+def _run_step(run: _Run, train_config: config_lib.TrainConfig, done: int) -> Dict[str, float]:
+    """Runs step `done + 1` with its scheduled weights and advances the step and epoch counters.
+
+    Returns:
+      the step's logs as floats, with its `lambda_sd`, `occlusion_mask` and `lr`.
+    """
+    weights = schedule.step_weights(done, train_config, run.steps_per_epoch, run.learning_rate)
+    raw = run.step_fn(run.iterator, weights["lambda_sd"], weights["occlusion_mask"])
+    run.step.assign(done + 1)
+    run.epoch.assign((done + 1) // run.steps_per_epoch)
+    logs = {key: float(value) for key, value in raw.items()}
+    logs.update({key: float(value) for key, value in weights.items()})
+    return logs
+
+
+def _checkpoint_if_due(run: _Run, train_config: config_lib.TrainConfig, current: int,
+                       signal: Optional[str]) -> Tuple[bool, bool]:
+    """Checkpoints after step `current` when one is due, and says whether the run stops there.
+
+    A checkpoint is due every `checkpoint_every` steps, at every epoch end, at the last step, and before
+    stopping early.
+
+    Args:
+      signal: the name of the signal received so far, or None.
+
+    Returns:
+      (out_of_time, interrupted): whether the run stops here because `max_minutes` ran out or on `signal`.
+    """
+    out_of_time = run.deadline is not None and current < run.total_steps and time.monotonic() >= run.deadline
+    interrupted = signal is not None and current < run.total_steps
+    if (current % train_config.checkpoint_every == 0 or current % run.steps_per_epoch == 0
+            or current == run.total_steps or out_of_time or interrupted):
+        _check_weights_finite(run.model, current)
+        run.checkpoints.save()
+    if out_of_time:
+        logging.warning(
+            "stopping at step %d of %d: the time budget max_minutes=%g ran out (checkpoint written; "
+            "running the same command again resumes from it)", current, run.total_steps, train_config.max_minutes,
+        )
+    elif interrupted:
+        logging.warning("stopping at step %d of %d on %s (checkpoint %s written; running the same "
+                        "command again resumes from it)", current, run.total_steps, signal,
+                        run.checkpoints.manager.latest_checkpoint)
+    return out_of_time, interrupted
+
+
 def train(
     run_dir: str,
     model_config,
@@ -170,190 +458,23 @@ def train(
       ValueError: inconsistent configuration (batch not divisible by replicas, unknown epoch length, a run
         directory that holds a different model).
     """
-    strategy = strategy or strategy_lib.make_strategy(train_config.devices)
-    if train_config.max_minutes and isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy):
-        raise ValueError(
-            f"max_minutes={train_config.max_minutes} cannot be used with MultiWorkerMirroredStrategy (TF_CONFIG is "
-            "set): workers would stop at different steps and hang each other's all-reduce; bound the run with "
-            "max_steps instead"
-        )
-    if train_config.deterministic:
-        tf.config.experimental.enable_op_determinism()
-    tf.keras.utils.set_random_seed(train_config.seed)
-    chief = strategy_lib.is_chief(strategy)
-    batch_size = train_config.batch_size
-    # Before anything is built or written (the step builder checks it too, for its other callers).
-    step_lib.check_batch_split(batch_size, strategy.num_replicas_in_sync, train_config.micro_batches)
-
-    if dataset is None:
-        from data_pipeline import build_dataset  # data_pipeline's tf.data input; in-memory tests skip it
-
-        if data_config is None:
-            raise ValueError("train() needs a data_config or a dataset; received neither")
-        dataset, pairs_per_epoch = build_dataset(data_config, batch_size, seed=train_config.seed)
-    steps_per_epoch = train_config.steps_per_epoch or (pairs_per_epoch or 0) // batch_size
-    if steps_per_epoch < 1:
-        raise ValueError(
-            f"cannot derive the epoch length: steps_per_epoch={train_config.steps_per_epoch}, "
-            f"pairs_per_epoch={pairs_per_epoch}, batch_size={batch_size}"
-        )
-    total_steps = train_config.max_steps or train_config.epochs * steps_per_epoch
-
-    _check_existing_config(run_dir, model_config)
-    held_out = None
-    if chief and train_config.eval_every:
-        # Read before anything is written: a missing or malformed held-out set fails the run at once.
-        held_out = curves.HeldOutSet(train_config.eval_data_dir, train_config.eval_max_pairs)
-        input_hw = _input_size(dataset, data_config)
-    if chief:
-        config_lib.write_run_config(run_dir, model_config, train_config, data_config)
-
-    with strategy.scope():
-        model = build_dfpnet(model_config, precision=train_config.precision)
-        optimizer = tf.keras.optimizers.Adam(
-            learning_rate_schedule(train_config, steps_per_epoch),
-            beta_1=train_config.beta1,
-            beta_2=train_config.beta2,
-            epsilon=train_config.adam_epsilon,
-        )
-        optimizer.build(model.trainable_variables)
-    step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
-    epoch = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
-    iterator = iter(dataset)
-
-    checkpoints = checkpoint_lib.RunCheckpoints(
-        run_dir, model, optimizer, step, epoch, iterator, keep=train_config.keep_checkpoints, chief=chief,
-        task=strategy_lib.task_label(strategy),
-    )
-    restored = checkpoints.restore_latest()
-    if restored is None and train_config.init_from:
-        prefix = checkpoint_lib.restore_model_weights(model, train_config.init_from)
-        logging.info("initialised the model from %s", prefix)
-    start_step = int(step.numpy())
-
-    metrics = reporting.MetricsLog(run_dir, resume_step=start_step) if chief else None
-    board = reporting.TensorBoardLog(run_dir) if chief else None
-    step_fn = step_lib.make_distributed_step(
-        strategy, model, optimizer, train_config.loss, batch_size, run_eagerly=train_config.run_eagerly,
-        micro_batches=train_config.micro_batches,
-    )
-    picture_fn = None
-    if chief and train_config.image_every:
-        picture_fn = step_lib.make_picture_fn(model, train_config.loss, run_eagerly=train_config.run_eagerly)
-        sample = next(iter(dataset.take(1)))
-        sample = {key: sample[key][:2] for key in step_lib.BATCH_KEYS}
-    schedule = learning_rate_schedule(train_config, steps_per_epoch)
-    progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
-    collapse = health.CollapseDetector(train_config.collapse_warmup_steps, train_config.collapse_translation,
-                                       train_config.collapse_asymmetry, train_config.collapse_patience)
-    learning_curves = None
-    if held_out is not None:
-        learning_curves = curves.LearningCurves(run_dir, held_out, model, input_hw, resume_step=start_step)
-        if start_step == 0:
-            _held_out_evaluation(learning_curves, 0, progress)  # the untrained model starts the curves
-
-    deadline = time.monotonic() + 60.0 * train_config.max_minutes if train_config.max_minutes else None
-    out_of_time = False
-
-    logs: Dict[str, float] = {}
-    consecutive_nonfinite = 0
-    skipped = 0
-    interval_start, interval_steps = time.monotonic(), 0
-    current = start_step
+    run = _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy)
+    current, logs, out_of_time = run.start_step, {}, False
     # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others (interrupt.py).
-    multi_worker = isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy)
+    multi_worker = isinstance(run.strategy, tf.distribute.MultiWorkerMirroredStrategy)
     with interrupt.StopRequest(enabled=not multi_worker) as stop_request:
-        while current < total_steps:
-            epoch_index = current // steps_per_epoch
-            lambda_sd = losses.smoothness_weight(
-                epoch_index, train_config.epochs, train_config.loss.lambda_sd, train_config.smoothness_start_fraction
-            )
-            occlusion_mask = losses.occlusion_mask_weight(
-                epoch_index, train_config.epochs, train_config.occlusion_start_fraction
-            )
-            raw = step_fn(iterator, lambda_sd, occlusion_mask)
+        while current < run.total_steps:
+            logs = _run_step(run, train_config, current)
             current += 1
-            step.assign(current)
-            epoch.assign(current // steps_per_epoch)
-            interval_steps += 1
-            logs = {key: float(value) for key, value in raw.items()}
-            logs["lambda_sd"] = float(lambda_sd)
-            logs["occlusion_mask"] = float(occlusion_mask)
-            logs["lr"] = float(schedule(current - 1))
-
-            if logs["finite"] < 0.5:
-                consecutive_nonfinite += 1
-                skipped += 1
-                logging.warning(
-                    "step %d: non-finite input, prediction, loss or gradient (loss=%s, grad_norm=%s); update skipped "
-                    "(%d in a row)",
-                    current, logs["loss"], logs["grad_norm"], consecutive_nonfinite,
-                )
-                if consecutive_nonfinite >= train_config.max_nonfinite_steps:
-                    if progress:
-                        progress.close()
-                    raise NonFiniteLossError(
-                        f"stopping at step {current}: {consecutive_nonfinite} consecutive steps had a non-finite "
-                        f"input, prediction, loss or gradient (last loss={logs['loss']}, "
-                        f"grad_norm={logs['grad_norm']}), the limit "
-                        f"max_nonfinite_steps={train_config.max_nonfinite_steps}. Every one of these updates was "
-                        f"skipped; the last checkpoint ({checkpoints.manager.latest_checkpoint}) has finite weights. "
-                        "Check the data for NaN/Inf and consider a lower learning rate."
-                    )
-            else:
-                consecutive_nonfinite = 0
-
-            if chief and (current % train_config.log_every == 0 or current == total_steps):
-                now = time.monotonic()
-                record = {key: logs[key] for key in ("loss",) + step_lib.SUMMED
-                          + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
-                record["steps_per_sec"] = interval_steps / max(now - interval_start, 1e-9)
-                interval_start, interval_steps = now, 0
-                board.scalars(current, {_board_name(k): v for k, v in record.items()})
-                board.scalars(current, {"nonfinite_skipped": float(skipped)})
-                record.update(step=current, epoch=current // steps_per_epoch, nonfinite_skipped=skipped)
-                metrics.write(record)
-                if not progress:
-                    logging.info("step %d/%d %s", current, total_steps, reporting.format_values(_progress_values(logs)))
-                warning = collapse.update(current, logs)
-                if warning:
-                    _warn(progress, f"step {current}: {warning}")
-            if learning_curves is not None and (current % train_config.eval_every == 0 or current == total_steps):
-                # The evaluation's time is not the training's: it stays out of the next steps_per_sec.
-                interval_start += _held_out_evaluation(learning_curves, current, progress)
-            if picture_fn is not None and current % train_config.image_every == 0:
-                board.images(current, picture_fn(sample))
-            if progress:
-                progress.update(current, _progress_values(logs))
-
-            out_of_time = deadline is not None and current < total_steps and time.monotonic() >= deadline
-            interrupted = stop_request.received is not None and current < total_steps
-            if (current % train_config.checkpoint_every == 0 or current % steps_per_epoch == 0 or current == total_steps
-                    or out_of_time or interrupted):
-                _check_weights_finite(model, current)
-                checkpoints.save()
-            if out_of_time:
-                logging.warning(
-                    "stopping at step %d of %d: the time budget max_minutes=%g ran out (checkpoint written; "
-                    "running the same command again resumes from it)", current, total_steps, train_config.max_minutes,
-                )
-                break
-            if interrupted:
-                logging.warning("stopping at step %d of %d on %s (checkpoint %s written; running the same "
-                                "command again resumes from it)", current, total_steps, stop_request.received,
-                                checkpoints.manager.latest_checkpoint)
+            run.guard.update(current, logs)
+            run.reporter.report(current, logs, run.guard.skipped)
+            out_of_time, interrupted = _checkpoint_if_due(run, train_config, current, stop_request.received)
+            if out_of_time or interrupted:
                 break
 
-    if progress:
-        progress.close()
-    if board:
-        board.flush()
-    checkpoints.cleanup()
-    if current > start_step and skipped == current - start_step:
-        raise NonFiniteLossError(
-            f"every one of the {skipped} steps of this run (steps {start_step + 1}-{current}) had a non-finite input, "
-            f"prediction, loss or gradient and was skipped, so the weights never changed; last loss={logs['loss']}. "
-            "Check the data for NaN/Inf and consider a lower learning rate."
-        )
-    return TrainResult(step=current, resumed_from=start_step, logs=logs, nonfinite_skipped=skipped, model=model,
-                       out_of_time=out_of_time, interrupted_by=stop_request.received if current < total_steps else None)
+    run.reporter.close()
+    run.checkpoints.cleanup()
+    run.guard.check_run(run.start_step, current, logs)
+    return TrainResult(step=current, resumed_from=run.start_step, logs=logs, nonfinite_skipped=run.guard.skipped,
+                       model=run.model, out_of_time=out_of_time,
+                       interrupted_by=stop_request.received if current < run.total_steps else None)

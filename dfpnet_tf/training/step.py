@@ -10,7 +10,10 @@ is applied, or skipped, in one cross-replica `tf.cond` (the pattern of Keras' Lo
 conditional `merge_call` is not allowed inside a replica). A skipped update still advances
 `optimizer.iterations`, so the learning-rate clock stays equal to the step count.
 
-`make_distributed_step` wraps it for a strategy: each call pulls one GLOBAL batch from a local,
+`flip_pairs` builds the input of the second pass and `split_passes` cuts the model's outputs back into the
+two passes; `forward_two_passes` does both around one model call.
+
+`make_distributed_step` wraps `train_step` for a strategy: each call pulls one GLOBAL batch from a local,
 checkpointable `tf.data` iterator and hands replica r its slice r; it is a `tf.function` unless
 `run_eagerly`.
 """
@@ -28,6 +31,27 @@ TERMS = ("vs", "ir", "sd", "p", "occ")
 SUMMED = TERMS + health.KEYS
 
 
+def flip_pairs(frames: tf.Tensor) -> tf.Tensor:
+    """[B, H, W, 2c] (I_t, I_t+1) -> (I_t+1, I_t), the input of the second pass (section 3.3.4)."""
+    c = frames.shape[-1] // 2
+    return tf.concat([frames[..., c:], frames[..., :c]], axis=-1)
+
+
+def split_passes(outputs: Mapping[str, tf.Tensor], batch: int) -> Tuple[Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
+    """Splits the outputs of one model call on `concat([pairs, flipped pairs])` into the two passes.
+
+    Args:
+      outputs: dict of tensors with a leading axis of 2B.
+      batch: B (Python int or scalar tensor).
+
+    Returns:
+      (forward outputs, backward outputs), each a dict of tensors with leading axis B.
+    """
+    forward = {key: value[:batch] for key, value in outputs.items()}
+    backward = {key: value[batch:] for key, value in outputs.items()}
+    return forward, backward
+
+
 def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool) -> Tuple[Dict, Dict]:
     """One model call on [pairs; flipped pairs].
 
@@ -40,8 +64,8 @@ def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool)
       (outputs on (I_t, I_t+1), outputs on (I_t+1, I_t)), dicts of tensors with leading axis B.
     """
     batch = tf.shape(frames)[0]
-    outputs = model(tf.concat([frames, losses.flip_pairs(frames)], axis=0), training=training)
-    return losses.split_passes(outputs, batch)
+    outputs = model(tf.concat([frames, flip_pairs(frames)], axis=0), training=training)
+    return split_passes(outputs, batch)
 
 
 def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size):
@@ -127,7 +151,7 @@ def train_step(
       global_batch_size: examples per step summed over all replicas.
       micro_batches: slices of the replica's share whose gradients are accumulated one after the other
         (memory / micro_batches, same update); must divide b.
-      occlusion_mask: scalar, the scheduled weight of the occlusion mask in L_ir (`losses.occlusion_mask_weight`).
+      occlusion_mask: scalar, the scheduled weight of the occlusion mask in L_ir (`schedule.occlusion_mask_weight`).
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
