@@ -77,6 +77,26 @@ def test_learning_rate_decays_by_0_9_per_epoch():
     np.testing.assert_allclose(got, [5e-4, 5e-4, 4.5e-4, 4.5e-4, 4.05e-4, 5e-4 * 0.9**49], rtol=1e-5)
 
 
+def test_learning_rate_warmup_ramps_linearly_then_follows_the_decay():
+    config = config_lib.TrainConfig(learning_rate=2e-3, lr_warmup_steps=4)
+    schedule = schedule_lib.learning_rate_schedule(config, steps_per_epoch=10)
+    got = [float(schedule(s)) for s in (0, 1, 2, 3, 9, 10, 25)]
+    np.testing.assert_allclose(got, [5e-4, 1e-3, 1.5e-3, 2e-3, 2e-3, 1.8e-3, 2e-3 * 0.9**2], rtol=1e-5)
+    # Adam's first two updates move a weight by about the rate whatever the gradient (m / sqrt(v) = 1 for
+    # a constant gradient): by the warmed-up 5e-4 and 1e-3, not by 2e-3.
+    optimizer = tf.keras.optimizers.Adam(schedule)
+    variable = tf.Variable(1.0)
+    optimizer.apply_gradients([(tf.constant(3.0), variable)])
+    np.testing.assert_allclose(float(variable), 1.0 - 5e-4, rtol=1e-6)
+    optimizer.apply_gradients([(tf.constant(3.0), variable)])
+    np.testing.assert_allclose(float(variable), 1.0 - 1.5e-3, rtol=1e-6)
+    assert config_lib.TrainConfig().lr_warmup_steps == 0  # the paper has none
+    with pytest.raises(ValueError, match="lr_warmup_steps must be >= 0; received -1"):
+        config_lib.TrainConfig(lr_warmup_steps=-1)
+    with pytest.raises(ValueError, match=r"collapse_flow_inside must be in \[0, 1\]; received 2"):
+        config_lib.TrainConfig(collapse_flow_inside=2.0)
+
+
 def test_lambda_sd_schedule_of_a_50_epoch_run():
     weights = [float(schedule_lib.smoothness_weight(e, 50)) for e in range(50)]
     assert weights == [0.0] * 25 + [1.0] * 25

@@ -38,6 +38,9 @@ class TrainConfig:
         Single-worker only: workers that stopped at different steps would hang each other's all-reduce.
       learning_rate: Adam's initial learning rate (paper: 5e-4).
       lr_decay_rate: learning rate factor per epoch (paper: 0.9), applied at epoch boundaries.
+      lr_warmup_steps: steps over which the learning rate ramps linearly up to its schedule (paper: none,
+        0). Adam's first updates are about the learning rate in every weight whatever the gradient; at
+        2e-3 they can throw the flow out of the frame for good (docs/DESIGN.md, "Training health").
       beta1, beta2: Adam moments (paper: 0.9, 0.999).
       adam_epsilon: Adam's epsilon (Keras default; the paper does not give one).
       smoothness_start_fraction: fraction of the epochs with lambda_sd = 0 (paper: 0.5).
@@ -70,6 +73,8 @@ class TrainConfig:
       collapse_asymmetry: order asymmetry `|pose(a,b) + pose(b,a)| / |pose(a,b) - pose(b,a)|` above which the
         pose counts as order-blind (0 = a flip negates the pose, about 1 = unrelated poses).
       collapse_patience: consecutive logged steps that must agree before the warning (once per episode).
+      collapse_flow_inside: share of pixels whose flow lands in the next frame (`flow_inside`) below which
+        the flow counts as having left the frame.
       eval_every: steps between held-out evaluations (depth AbsRel, flow EPE, pose ATE) written to
         `RUN/eval_curve.jsonl` and drawn into `RUN/learning_curves.png`; 0 = none.
       eval_data_dir: the held-out set of `eval_every`, in the synthetic layout (`dfpnet-synth --seed=1`).
@@ -84,6 +89,7 @@ class TrainConfig:
     max_minutes: float = 0.0
     learning_rate: float = 5e-4
     lr_decay_rate: float = 0.9
+    lr_warmup_steps: int = 0
     beta1: float = 0.9
     beta2: float = 0.999
     adam_epsilon: float = 1e-7
@@ -106,6 +112,7 @@ class TrainConfig:
     collapse_translation: float = 5e-4
     collapse_asymmetry: float = 0.9
     collapse_patience: int = 3
+    collapse_flow_inside: float = 0.5
     eval_every: int = 0
     eval_data_dir: str = ""
     eval_max_pairs: int = 8
@@ -120,7 +127,7 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; received {getattr(self, name)}")
         for name in ("steps_per_epoch", "max_steps", "image_every", "max_minutes", "collapse_warmup_steps",
-                     "collapse_translation", "eval_every"):
+                     "collapse_translation", "eval_every", "lr_warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0; received {getattr(self, name)}")
         if not self.learning_rate > 0 or not 0 < self.lr_decay_rate <= 1:
@@ -128,7 +135,7 @@ class TrainConfig:
                 f"need learning_rate > 0 and 0 < lr_decay_rate <= 1; received {self.learning_rate}, "
                 f"{self.lr_decay_rate}"
             )
-        for name in ("smoothness_start_fraction", "occlusion_start_fraction"):
+        for name in ("smoothness_start_fraction", "occlusion_start_fraction", "collapse_flow_inside"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]; received {getattr(self, name)}")
         if self.precision not in PRECISIONS:

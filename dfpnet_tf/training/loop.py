@@ -221,7 +221,8 @@ class _Reporter:
             self._sample = {key: sample[key][:2] for key in step_lib.BATCH_KEYS}
         self.progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
         self._collapse = health.CollapseDetector(train_config.collapse_warmup_steps, train_config.collapse_translation,
-                                                 train_config.collapse_asymmetry, train_config.collapse_patience)
+                                                 train_config.collapse_asymmetry, train_config.collapse_patience,
+                                                 train_config.collapse_flow_inside)
         self._curves = None
         if held_out is not None:
             self._curves = curves.LearningCurves(run_dir, held_out, model, input_hw, resume_step=start_step)

@@ -1,7 +1,7 @@
 """The per-step schedules of training (paper section 4.1): learning rate, smoothness and occlusion mask.
 
 This module owns what changes with the step count: Adam's learning rate, decayed by `lr_decay_rate` at
-every epoch boundary (`learning_rate_schedule`); lambda_sd, 0 for the first half of the epochs
+every epoch boundary, after an optional linear warm-up (`learning_rate_schedule`); lambda_sd, 0 for the first half of the epochs
 (`smoothness_weight`); and the weight of the occlusion mask in L_ir, off for the first epochs
 (`occlusion_mask_weight`). `step_weights` gives all three for one step, as the loop uses them.
 """
@@ -13,10 +13,30 @@ from dfpnet_tf.training import config as config_lib
 
 
 def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int):
-    """Adam's learning rate: `learning_rate * lr_decay_rate ** floor(step / steps_per_epoch)`."""
-    return tf.keras.optimizers.schedules.ExponentialDecay(
+    """Adam's learning rate: `learning_rate * lr_decay_rate ** floor(step / steps_per_epoch)`, times
+    `min(1, (step + 1) / lr_warmup_steps)` when a warm-up is set."""
+    decay = tf.keras.optimizers.schedules.ExponentialDecay(
         config.learning_rate, decay_steps=steps_per_epoch, decay_rate=config.lr_decay_rate, staircase=True
     )
+    return LinearWarmup(decay, config.lr_warmup_steps) if config.lr_warmup_steps else decay
+
+
+class LinearWarmup(tf.keras.optimizers.schedules.LearningRateSchedule):
+    """`schedule(step)` scaled by `min(1, (step + 1) / steps)`: the first update already moves (step 0 is
+    the first step), and from step `steps - 1` on the schedule is unchanged."""
+
+    def __init__(self, schedule: tf.keras.optimizers.schedules.LearningRateSchedule, steps: int):
+        if steps < 1:
+            raise ValueError(f"LinearWarmup needs steps >= 1; received {steps}")
+        self.schedule = schedule
+        self.steps = steps
+
+    def __call__(self, step):
+        ramp = tf.minimum((tf.cast(step, tf.float32) + 1.0) / float(self.steps), 1.0)
+        return ramp * self.schedule(step)
+
+    def get_config(self):
+        return {"schedule": tf.keras.optimizers.schedules.serialize(self.schedule), "steps": self.steps}
 
 
 def _switched_on(epoch, num_epochs, value, start_fraction):
