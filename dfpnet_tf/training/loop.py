@@ -4,9 +4,9 @@
 model and Adam, the checkpoints with automatic resume, the step function and the reporters. Each step then
 takes its weights from `schedule.step_weights` (the epoch counter `step // steps_per_epoch`, the smoothness
 switch with lambda_sd = 0 for the first half of the epochs, Adam's learning rate decayed by 0.9 at every
-epoch boundary), passes the non-finite guard (`_NonFiniteGuard`: a skipped update is logged;
+epoch boundary after an optional warm-up), passes the non-finite guard (`_NonFiniteGuard`: a skipped update is logged;
 `max_nonfinite_steps` in a row stop the run with `NonFiniteLossError`), is reported (`_Reporter`:
-metrics.jsonl, TensorBoard, progress bar, the health measures of `health` and their pose-collapse warning,
+metrics.jsonl, TensorBoard, progress bar, the health measures of `health` and their collapse warnings,
 and the optional held-out evaluation of `curves` every `eval_every` steps, a failed evaluation being a
 warning, never the end of the run), and is checkpointed every `checkpoint_every` steps and at every epoch
 end (and when the time budget runs out or a signal stops the run).
