@@ -1,4 +1,5 @@
 """Installs dfpnet_tf (model, losses, training, evaluation, export) and data_pipeline (readers, synth)."""
+
 import os
 
 from setuptools import find_packages, setup
@@ -13,7 +14,9 @@ TENSORFLOW_BUILDS = {
 }
 TENSORFLOW_BUILD = os.environ.get("DFPNET_TF_BUILD", "cpu")
 if TENSORFLOW_BUILD not in TENSORFLOW_BUILDS:
-    raise SystemExit(f"DFPNET_TF_BUILD={TENSORFLOW_BUILD!r}: expected one of {', '.join(TENSORFLOW_BUILDS)}")
+    raise SystemExit(
+        f"DFPNET_TF_BUILD={TENSORFLOW_BUILD!r}: expected one of {', '.join(TENSORFLOW_BUILDS)}"
+    )
 
 setup(
     name="dfpnet-tf",
@@ -21,7 +24,9 @@ setup(
     description="DFPNet: unsupervised monocular depth, optical flow and camera pose, in TensorFlow 2 / Keras",
     long_description=open("README.md", encoding="utf-8").read(),
     long_description_content_type="text/markdown",
-    packages=find_packages(include=["dfpnet_tf", "dfpnet_tf.*", "data_pipeline", "data_pipeline.*"]),
+    packages=find_packages(
+        include=["dfpnet_tf", "dfpnet_tf.*", "data_pipeline", "data_pipeline.*"]
+    ),
     # The standard KITTI split lists (data_pipeline/splits/README.md), resolved by name (--split=eigen).
     package_data={"data_pipeline": ["splits/README.md", "splits/*/*.txt"]},
     # TF 2.15 is the last release whose tf.keras is Keras 2 and that TF Addons supports (docs/DESIGN.md).

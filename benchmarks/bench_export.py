@@ -12,6 +12,7 @@ written as it is measured, like the printed table.
 
     python benchmarks/bench_export.py ... [--json_out=PATH]
 """
+
 import functools
 import os
 import shutil
@@ -21,10 +22,10 @@ import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-from absl import app, flags
-import tensorflow as tf
-
 import common
+import tensorflow as tf
+from absl import app, flags
+
 from dfpnet_tf.export import savedmodel, tflite
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
 
@@ -35,10 +36,20 @@ flags.DEFINE_integer("width", 608, "Input width.")
 flags.DEFINE_integer("repeats", 15, "Timed calls per model; the median is reported.")
 flags.DEFINE_integer("warmup", 3, "Untimed calls before timing.")
 flags.DEFINE_integer("threads", 2, "TFLite interpreter threads (the machine has 2 cores).")
-flags.DEFINE_list("quantize", ["dynamic"], "TFLite quantisations to measure besides float32 (dynamic, int8).")
-flags.DEFINE_string("out_dir", None, "Where to write the exports (default: a temporary directory, removed at the end).")
-flags.DEFINE_integer("reference_repeats", 5, "Timed calls of the reference convolution before each runtime's rows.")
-flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
+flags.DEFINE_list(
+    "quantize", ["dynamic"], "TFLite quantisations to measure besides float32 (dynamic, int8)."
+)
+flags.DEFINE_string(
+    "out_dir",
+    None,
+    "Where to write the exports (default: a temporary directory, removed at the end).",
+)
+flags.DEFINE_integer(
+    "reference_repeats", 5, "Timed calls of the reference convolution before each runtime's rows."
+)
+flags.DEFINE_string(
+    "json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py)."
+)
 
 
 def _median_ms(call, repeats, warmup):
@@ -53,7 +64,11 @@ def _median_ms(call, repeats, warmup):
 
 
 def _dir_size(path):
-    return sum(os.path.getsize(os.path.join(root, name)) for root, _, names in os.walk(path) for name in names)
+    return sum(
+        os.path.getsize(os.path.join(root, name))
+        for root, _, names in os.walk(path)
+        for name in names
+    )
 
 
 def main(argv):
@@ -68,14 +83,23 @@ def main(argv):
 
 def _run(out_dir):
     config = DFPNetConfig() if FLAGS.config == "default" else DFPNetConfig.tiny()
-    settings = {"config": FLAGS.config, "input": f"1x{FLAGS.height}x{FLAGS.width}x3 uint8", "repeats": FLAGS.repeats,
-                "warmup": FLAGS.warmup, "tflite_threads": FLAGS.threads, "weights": "untrained (seed 0)"}
+    settings = {
+        "config": FLAGS.config,
+        "input": f"1x{FLAGS.height}x{FLAGS.width}x3 uint8",
+        "repeats": FLAGS.repeats,
+        "warmup": FLAGS.warmup,
+        "tflite_threads": FLAGS.threads,
+        "weights": "untrained (seed 0)",
+    }
     result = common.ResultFile(FLAGS.json_out, "export", settings)
     model_dir = os.path.join(out_dir, "saved_model")
     tf.keras.utils.set_random_seed(0)
     model = build_dfpnet(config)
-    print(f"config={FLAGS.config} params={model.count_params()} input=1x{FLAGS.height}x{FLAGS.width}x3 uint8 "
-          f"repeats={FLAGS.repeats} tflite_threads={FLAGS.threads}", flush=True)
+    print(
+        f"config={FLAGS.config} params={model.count_params()} input=1x{FLAGS.height}x{FLAGS.width}x3 uint8 "
+        f"repeats={FLAGS.repeats} tflite_threads={FLAGS.threads}",
+        flush=True,
+    )
     serving = savedmodel.export_saved_model(model, config, model_dir)
     loaded = savedmodel.load_serving_model(model_dir, required=serving.signatures)
     pair = tflite.synthetic_frame_pairs(1, FLAGS.height, FLAGS.width, seed=0)[0]
@@ -87,38 +111,78 @@ def _run(out_dir):
     def report(signature, runtime, ms, reference, size=None, ops=None, variables=None):
         # Printed and written as measured, so that a later crash (a TFLite kernel aborting, say) keeps the
         # rows so far.
-        print(f"{signature:16s} {runtime:16s} {ms:10.1f} {ms / saved_ms['serving_default']:7.2f} "
-              f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "
-              f"{'' if ops is None else ops:>10} {'' if variables is None else variables:>10}", flush=True)
+        print(
+            f"{signature:16s} {runtime:16s} {ms:10.1f} {ms / saved_ms['serving_default']:7.2f} "
+            f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "
+            f"{'' if ops is None else ops:>10} {'' if variables is None else variables:>10}",
+            flush=True,
+        )
         row = dict(settings, signature=signature, runtime=runtime)
-        result.add(common.figure(f"export latency, {signature}, {runtime}", ms, "ms", "time", row, reference,
-                                 x_serving_default=ms / saved_ms["serving_default"],
-                                 x_saved_model=ms / saved_ms[signature], graph_ops=ops, variables=variables))
+        result.add(
+            common.figure(
+                f"export latency, {signature}, {runtime}",
+                ms,
+                "ms",
+                "time",
+                row,
+                reference,
+                x_serving_default=ms / saved_ms["serving_default"],
+                x_saved_model=ms / saved_ms[signature],
+                graph_ops=ops,
+                variables=variables,
+            )
+        )
         if size is not None:
-            result.add(common.figure(f"export size, {signature}, {runtime}", size / 2**20, "MiB", "size", row,
-                                     ratio=size / saved_size, ratio_of="SavedModel directory size"))
+            result.add(
+                common.figure(
+                    f"export size, {signature}, {runtime}",
+                    size / 2**20,
+                    "MiB",
+                    "size",
+                    row,
+                    ratio=size / saved_size,
+                    ratio_of="SavedModel directory size",
+                )
+            )
 
     saved_size = _dir_size(model_dir)
     result.detail("saved_model_mib", round(saved_size / 2**20, 3))
-    print(f"\nSavedModel directory: {saved_size / 2**20:.2f} MiB (all four signatures, one copy of the weights)")
-    print(f"{'signature':16s} {'runtime':16s} {'median ms':>10s} {'x full':>7s} {'x SavedModel':>13s} "
-          f"{'size MiB':>9s} {'graph ops':>10s} {'variables':>10s}")
+    print(
+        f"\nSavedModel directory: {saved_size / 2**20:.2f} MiB (all four signatures, one copy of the weights)"
+    )
+    print(
+        f"{'signature':16s} {'runtime':16s} {'median ms':>10s} {'x full':>7s} {'x SavedModel':>13s} "
+        f"{'size MiB':>9s} {'graph ops':>10s} {'variables':>10s}"
+    )
     signatures = ["serving_default"] + [s for s in serving.signatures if s != "serving_default"]
-    reference = result.add_reference(conv.measure(FLAGS.reference_repeats, label="before SavedModel"))
+    reference = result.add_reference(
+        conv.measure(FLAGS.reference_repeats, label="before SavedModel")
+    )
     for signature in signatures:
         function = serving.function(signature).get_concrete_function()
         call = functools.partial(loaded.signatures[signature], **inputs)
         saved_ms[signature] = _median_ms(call, FLAGS.repeats, FLAGS.warmup)
-        report(signature, "SavedModel", saved_ms[signature], reference, None, len(function.graph.get_operations()),
-               len(function.variables))
+        report(
+            signature,
+            "SavedModel",
+            saved_ms[signature],
+            reference,
+            None,
+            len(function.graph.get_operations()),
+            len(function.variables),
+        )
     ratio = saved_ms["depth"] / saved_ms["serving_default"]
     verdict = "met" if ratio <= 0.5 else "NOT met"
-    print(f"depth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {verdict})", flush=True)
+    print(
+        f"depth / serving_default (SavedModel) = {ratio:.2f} (target <= 0.5: {verdict})", flush=True
+    )
     result.detail("depth_over_serving_default_saved_model", ratio)
 
     for mode in ["none"] + [q for q in FLAGS.quantize if q != "none"]:
         runtime = f"TFLite {'float32' if mode == 'none' else mode}"
-        reference = result.add_reference(conv.measure(FLAGS.reference_repeats, label=f"before {runtime}"))
+        reference = result.add_reference(
+            conv.measure(FLAGS.reference_repeats, label=f"before {runtime}")
+        )
         for signature in signatures:
             flatbuffer = tflite.convert(serving, signature, FLAGS.height, FLAGS.width, mode)
             runner = tflite.load_tflite(flatbuffer, num_threads=FLAGS.threads)

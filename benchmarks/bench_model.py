@@ -11,6 +11,7 @@ is robust to other processes slowing the machine down for a while.
     python benchmarks/bench_model.py --height=192 --width=608 --rounds=15 [--model_preset=tiny]
         [--json_out=PATH]
 """
+
 import dataclasses
 import json
 import os
@@ -18,11 +19,11 @@ import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-from absl import app, flags
+import common
 import numpy as np
 import tensorflow as tf
+from absl import app, flags
 
-import common
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, select_heads
 from dfpnet_tf.model.stats import count_flops
 
@@ -30,11 +31,19 @@ FLAGS = flags.FLAGS
 flags.DEFINE_integer("height", 192, "Input height.")
 flags.DEFINE_integer("width", 608, "Input width.")
 flags.DEFINE_integer("batch", 1, "Batch size of the model forward pass.")
-flags.DEFINE_integer("rounds", 15, "Timed rounds; each round times every variant and the reference once.")
+flags.DEFINE_integer(
+    "rounds", 15, "Timed rounds; each round times every variant and the reference once."
+)
 flags.DEFINE_integer("warmup", 3, "Untimed calls of each function before timing.")
-flags.DEFINE_bool("heads_alone", True, "Also time the depth-only, flow-only and pose-only sub-models.")
-flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration (DFPNetConfig() or .tiny()).")
-flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
+flags.DEFINE_bool(
+    "heads_alone", True, "Also time the depth-only, flow-only and pose-only sub-models."
+)
+flags.DEFINE_enum(
+    "model_preset", "paper", ["paper", "tiny"], "Model configuration (DFPNetConfig() or .tiny())."
+)
+flags.DEFINE_string(
+    "json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py)."
+)
 
 
 def _block(out):
@@ -49,8 +58,13 @@ def _timed(fn):
 
 def main(argv):
     del argv
-    settings = {"model": FLAGS.model_preset, "input_shape": [FLAGS.batch, FLAGS.height, FLAGS.width, 2],
-                "rounds": FLAGS.rounds, "warmup": FLAGS.warmup, "training": False}
+    settings = {
+        "model": FLAGS.model_preset,
+        "input_shape": [FLAGS.batch, FLAGS.height, FLAGS.width, 2],
+        "rounds": FLAGS.rounds,
+        "warmup": FLAGS.warmup,
+        "training": False,
+    }
     result = common.ResultFile(FLAGS.json_out, "model", settings)
     tf.keras.utils.set_random_seed(0)
     reference = common.ReferenceConv()
@@ -71,8 +85,11 @@ def main(argv):
         fn = tf.function(lambda v=variant: v(x, training=False), autograph=False)
         functions[name] = lambda fn=fn: _timed(fn)
         flops[name] = count_flops(variant, FLAGS.height, FLAGS.width, FLAGS.batch)["total"]
-    print(f"model={FLAGS.model_preset} params={model.count_params()} input={settings['input_shape']}: "
-          f"{len(variants)} variants, {FLAGS.rounds} rounds", flush=True)
+    print(
+        f"model={FLAGS.model_preset} params={model.count_params()} input={settings['input_shape']}: "
+        f"{len(variants)} variants, {FLAGS.rounds} rounds",
+        flush=True,
+    )
 
     for fn in functions.values():
         for _ in range(FLAGS.warmup):
@@ -83,11 +100,20 @@ def main(argv):
     for round_index in range(FLAGS.rounds):
         for name, fn in functions.items():
             seconds[name].append(fn())
-        print(f"round {round_index + 1}/{FLAGS.rounds}: full {1e3 * seconds['full'][-1]:.1f} ms, "
-              f"reference {1e3 * seconds['reference_conv'][-1]:.1f} ms", flush=True)
+        print(
+            f"round {round_index + 1}/{FLAGS.rounds}: full {1e3 * seconds['full'][-1]:.1f} ms, "
+            f"reference {1e3 * seconds['reference_conv'][-1]:.1f} ms",
+            flush=True,
+        )
     ref = np.asarray(seconds["reference_conv"])
-    ref_entry = result.add_reference(common.reference_from_times(list(ref), "interleaved with the model rounds"))
-    results = {"input_shape": settings["input_shape"], "rounds": FLAGS.rounds, "model": FLAGS.model_preset}
+    ref_entry = result.add_reference(
+        common.reference_from_times(list(ref), "interleaved with the model rounds")
+    )
+    results = {
+        "input_shape": settings["input_shape"],
+        "rounds": FLAGS.rounds,
+        "model": FLAGS.model_preset,
+    }
     for name, times in seconds.items():
         times = np.asarray(times)
         entry = {
@@ -100,12 +126,30 @@ def main(argv):
             ratios = (flops[name] / times) / (flops["reference_conv"] / ref)
             entry["fraction_of_reference"] = float(np.median(ratios))
             entry["latency_in_reference_calls"] = float(np.median(times / ref))
-            result.add(common.figure(f"forward latency, {name}", entry["median_ms"], "ms", "time", settings,
-                                     ref_entry, ratio=entry["latency_in_reference_calls"],
-                                     times_ms=[round(1e3 * t, 2) for t in times]))
-            result.add(common.figure(f"achieved GFLOP/s, {name}", entry["gflop_per_s"], "GFLOP/s", "gflops",
-                                     settings, ref_entry, ratio=entry["fraction_of_reference"],
-                                     gflop=entry["gflops"]))
+            result.add(
+                common.figure(
+                    f"forward latency, {name}",
+                    entry["median_ms"],
+                    "ms",
+                    "time",
+                    settings,
+                    ref_entry,
+                    ratio=entry["latency_in_reference_calls"],
+                    times_ms=[round(1e3 * t, 2) for t in times],
+                )
+            )
+            result.add(
+                common.figure(
+                    f"achieved GFLOP/s, {name}",
+                    entry["gflop_per_s"],
+                    "GFLOP/s",
+                    "gflops",
+                    settings,
+                    ref_entry,
+                    ratio=entry["fraction_of_reference"],
+                    gflop=entry["gflops"],
+                )
+            )
         results[name] = entry
     result.detail("variants", results)
     result.finish()

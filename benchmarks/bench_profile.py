@@ -18,6 +18,7 @@ each family's share of the summed op time, and the wall time per call beside it.
 
 Prints a Markdown table and one JSON line (also to --json_out).
 """
+
 import collections
 import glob
 import json
@@ -29,11 +30,11 @@ import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
+import common
 import numpy as np
 import tensorflow as tf
 from absl import app, flags
 
-import common
 from dfpnet_tf import losses
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
 from dfpnet_tf.training import config as config_lib
@@ -46,14 +47,25 @@ def define_flags():
     """Registers the flags; only when run as a script, so that importing the module (its tests) defines none
     that another tool imported in the same process already has (`--model`)."""
     flags.DEFINE_enum("mode", "forward", ["forward", "train"], "What to profile.")
-    flags.DEFINE_enum("model_preset", "paper", ["paper", "tiny"], "Model configuration before the --model overrides.")
-    flags.DEFINE_multi_string("model", [], "DFPNetConfig field=value overrides, as in dfpnet-train.")
-    flags.DEFINE_multi_string("loss", [], "LossConfig field=value overrides (train mode), as --train=loss.FIELD=VALUE.")
+    flags.DEFINE_enum(
+        "model_preset",
+        "paper",
+        ["paper", "tiny"],
+        "Model configuration before the --model overrides.",
+    )
+    flags.DEFINE_multi_string(
+        "model", [], "DFPNetConfig field=value overrides, as in dfpnet-train."
+    )
+    flags.DEFINE_multi_string(
+        "loss", [], "LossConfig field=value overrides (train mode), as --train=loss.FIELD=VALUE."
+    )
     flags.DEFINE_integer("batch", 1, "Pairs per call.")
     flags.DEFINE_integer("height", 192, "Image height (multiple of 32).")
     flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
     flags.DEFINE_integer("calls", 3, "Profiled calls (after 2 warm-up calls).")
-    flags.DEFINE_string("json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py).")
+    flags.DEFINE_string(
+        "json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py)."
+    )
 
 
 # (family, op-type pattern, scope pattern): the first row that matches both names an op's family. Scopes
@@ -67,16 +79,26 @@ FAMILIES = (
     ("warp (bilinear gather)", r"", r"warp|bilinear_sample|sampling"),
     ("cost volume", r"", r"cost_volume|correlation"),
     ("activation", r"LeakyRelu|Sigmoid|Relu|Tanh", r""),
-    ("cost volume", r"XlaRun|XlaLaunch|XlaCompile", r""),  # the XLA-compiled cost volume (xla_cost_volume)
+    (
+        "cost volume",
+        r"XlaRun|XlaLaunch|XlaCompile",
+        r"",
+    ),  # the XLA-compiled cost volume (xla_cost_volume)
     ("resize / pool", r"Resize|AvgPool|AreaResize", r""),
     ("resize / pool", r"Mean", r"_pool(/|$)"),
-    ("losses", r"", r"(^|/)(loss|losses|objective|dfpnet_objective|view_synthesis|smoothness|charbonnier)"),
+    (
+        "losses",
+        r"",
+        r"(^|/)(loss|losses|objective|dfpnet_objective|view_synthesis|smoothness|charbonnier)",
+    ),
     ("concat / slice / pad", r"Concat|Slice|Pack|Unpack|Split|Pad|Transpose|Reshape|Tile", r""),
     ("other", r"", r""),
 )
 _COMPILED = [(family, re.compile(op), re.compile(scope)) for family, op, scope in FAMILIES]
 # Executor bookkeeping and function-call wrappers: their self time is scheduling overhead, reported apart.
-_OVERHEAD = re.compile(r"^(ExecutorState|EagerExecute|EagerLocalExecute|TFE_|.*PartitionedCall$|.*While$|.*If$)")
+_OVERHEAD = re.compile(
+    r"^(ExecutorState|EagerExecute|EagerLocalExecute|TFE_|.*PartitionedCall$|.*While$|.*If$)"
+)
 
 
 def family_of(scope, op_type):
@@ -107,7 +129,9 @@ def self_times(events):
 
 def read_trace(log_dir):
     """Summed self time in seconds per (family, op type) from the profiler's host plane, and the overhead."""
-    from tensorflow.tsl.profiler.protobuf import xplane_pb2  # pylint: disable=import-outside-toplevel
+    from tensorflow.tsl.profiler.protobuf import (
+        xplane_pb2,  # pylint: disable=import-outside-toplevel
+    )
 
     paths = glob.glob(os.path.join(log_dir, "**", "*.xplane.pb"), recursive=True)
     if len(paths) != 1:
@@ -117,14 +141,19 @@ def read_trace(log_dir):
         space.ParseFromString(f.read())
     host = [plane for plane in space.planes if plane.name == "/host:CPU"]
     if not host:
-        raise RuntimeError(f"no /host:CPU plane in {paths[0]}; planes: {[p.name for p in space.planes]}")
+        raise RuntimeError(
+            f"no /host:CPU plane in {paths[0]}; planes: {[p.name for p in space.planes]}"
+        )
     plane = host[0]
     per_op = collections.Counter()
     overhead = 0.0
     for line in plane.lines:
         if line.name == "python":
             continue  # the Python thread's events wrap whole calls
-        events = [(plane.event_metadata[e.metadata_id].name, e.offset_ps, e.duration_ps) for e in line.events]
+        events = [
+            (plane.event_metadata[e.metadata_id].name, e.offset_ps, e.duration_ps)
+            for e in line.events
+        ]
         for name, seconds in self_times(events):
             seconds /= 1e12
             scope, _, op_type = name.rpartition(":")
@@ -161,8 +190,14 @@ def _train_call(model_config):
         optimizer = tf.keras.optimizers.Adam(5e-4)
         optimizer.build(model.trainable_variables)
     height, width = FLAGS.height, FLAGS.width
-    K = np.array([[0.58 * width, 0, (width - 1) / 2], [0, 1.92 * height, (height - 1) / 2], [0, 0, 1]], np.float32)
-    element = {"image": _frames(FLAGS.batch, height, width), "K": np.repeat(K[None], FLAGS.batch, axis=0)}
+    K = np.array(
+        [[0.58 * width, 0, (width - 1) / 2], [0, 1.92 * height, (height - 1) / 2], [0, 0, 1]],
+        np.float32,
+    )
+    element = {
+        "image": _frames(FLAGS.batch, height, width),
+        "K": np.repeat(K[None], FLAGS.batch, axis=0),
+    }
     iterator = iter(tf.data.Dataset.from_tensors(element).repeat())
     step_fn = step_lib.make_distributed_step(strategy, model, optimizer, loss_config, FLAGS.batch)
     lambda_sd = tf.constant(1.0)
@@ -193,15 +228,30 @@ def table(per_op, overhead, calls):
     for (family, _), seconds in per_op.items():
         by_family[family] += seconds
     total = sum(by_family.values()) + overhead
-    lines = ["| family | op time per call (ms) | share | heaviest op types (ms per call) |", "| --- | --- | --- | --- |"]
+    lines = [
+        "| family | op time per call (ms) | share | heaviest op types (ms per call) |",
+        "| --- | --- | --- | --- |",
+    ]
     rows = {}
     for family, seconds in sorted(by_family.items(), key=lambda kv: -kv[1]):
-        ops = sorted(((op, s) for (f, op), s in per_op.items() if f == family), key=lambda kv: -kv[1])[:3]
+        ops = sorted(
+            ((op, s) for (f, op), s in per_op.items() if f == family), key=lambda kv: -kv[1]
+        )[:3]
         heaviest = ", ".join(f"{op} {1e3 * s / calls:.1f}" for op, s in ops)
-        lines.append(f"| {family} | {1e3 * seconds / calls:.1f} | {seconds / total:.3f} | {heaviest} |")
-        rows[family] = {"ms_per_call": round(1e3 * seconds / calls, 2), "share": round(seconds / total, 4)}
-    lines.append(f"| executor overhead | {1e3 * overhead / calls:.1f} | {overhead / total:.3f} | - |")
-    rows["executor overhead"] = {"ms_per_call": round(1e3 * overhead / calls, 2), "share": round(overhead / total, 4)}
+        lines.append(
+            f"| {family} | {1e3 * seconds / calls:.1f} | {seconds / total:.3f} | {heaviest} |"
+        )
+        rows[family] = {
+            "ms_per_call": round(1e3 * seconds / calls, 2),
+            "share": round(seconds / total, 4),
+        }
+    lines.append(
+        f"| executor overhead | {1e3 * overhead / calls:.1f} | {overhead / total:.3f} | - |"
+    )
+    rows["executor overhead"] = {
+        "ms_per_call": round(1e3 * overhead / calls, 2),
+        "share": round(overhead / total, 4),
+    }
     return "\n".join(lines), rows, total
 
 
@@ -209,9 +259,17 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     model_config = _model_config()
-    settings = {"mode": FLAGS.mode, "model": FLAGS.model_preset, "model_overrides": FLAGS.model,
-                "loss_overrides": FLAGS.loss, "batch": FLAGS.batch, "height": FLAGS.height, "width": FLAGS.width,
-                "profiled_calls": FLAGS.calls, "warmup_calls": 2}
+    settings = {
+        "mode": FLAGS.mode,
+        "model": FLAGS.model_preset,
+        "model_overrides": FLAGS.model,
+        "loss_overrides": FLAGS.loss,
+        "batch": FLAGS.batch,
+        "height": FLAGS.height,
+        "width": FLAGS.width,
+        "profiled_calls": FLAGS.calls,
+        "warmup_calls": 2,
+    }
     result = common.ResultFile(FLAGS.json_out, "profile", settings)
     conv = common.ReferenceConv()
     reference = result.add_reference(conv.measure(3, label="before the profile"))
@@ -219,14 +277,25 @@ def main(argv):
     times, per_op, overhead = profile(call, FLAGS.calls)
     text, rows, total = table(per_op, overhead, FLAGS.calls)
     wall = statistics.median(times)
-    result.add(common.figure(f"{FLAGS.mode} wall time per call under the profiler (median)", wall, "s", "time",
-                             settings, reference, call_times_s=[round(t, 3) for t in times]))
+    result.add(
+        common.figure(
+            f"{FLAGS.mode} wall time per call under the profiler (median)",
+            wall,
+            "s",
+            "time",
+            settings,
+            reference,
+            call_times_s=[round(t, 3) for t in times],
+        )
+    )
     result.detail("families", rows)
     result.finish()
     print(text)
-    print(f"\nwall time per call {1e3 * wall:.0f} ms (median of {len(times)}); summed op time per call "
-          f"{1e3 * total / FLAGS.calls:.0f} ms over the intra-op threads; reference convolution "
-          f"{reference['gflop_per_s']:.1f} GFLOP/s")
+    print(
+        f"\nwall time per call {1e3 * wall:.0f} ms (median of {len(times)}); summed op time per call "
+        f"{1e3 * total / FLAGS.calls:.0f} ms over the intra-op threads; reference convolution "
+        f"{reference['gflop_per_s']:.1f} GFLOP/s"
+    )
     print(json.dumps({"settings": settings, "wall_s": round(wall, 4), "families": rows}))
 
 

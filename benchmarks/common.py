@@ -19,6 +19,7 @@ the figures measured so far. `run_all.py` gathers these files into one.
 TensorFlow is imported only when the reference is built, so that `run_all.py` (which only reads and writes
 JSON) stays a light parent process.
 """
+
 import datetime
 import importlib.metadata
 import json
@@ -28,7 +29,15 @@ import statistics
 import time
 
 REFERENCE_SHAPE = (4, 96, 304, 128)
-REFERENCE_FLOPS = 2 * REFERENCE_SHAPE[0] * REFERENCE_SHAPE[1] * REFERENCE_SHAPE[2] * 3 * 3 * REFERENCE_SHAPE[3] ** 2
+REFERENCE_FLOPS = (
+    2
+    * REFERENCE_SHAPE[0]
+    * REFERENCE_SHAPE[1]
+    * REFERENCE_SHAPE[2]
+    * 3
+    * 3
+    * REFERENCE_SHAPE[3] ** 2
+)
 
 RATIO_DEFINITIONS = {
     "time": "time / median time of one reference convolution call (the figure in reference calls)",
@@ -185,23 +194,33 @@ def figure(name, value, unit, kind, settings, reference=None, ratio=None, ratio_
             raise ValueError(f"size figure {name!r} needs an explicit ratio and ratio_of")
         if kind == "memory":
             if unit not in _MEMORY_UNITS:
-                raise ValueError(f"memory figure {name!r} has unit {unit!r}, expected one of {list(_MEMORY_UNITS)}")
+                raise ValueError(
+                    f"memory figure {name!r} has unit {unit!r}, expected one of {list(_MEMORY_UNITS)}"
+                )
             total = memory_total_bytes()
             ratio = None if total is None else value * _MEMORY_UNITS[unit] / total
         else:
             if reference is None:
-                raise ValueError(f"{kind} figure {name!r} needs a reference measured in the same process")
+                raise ValueError(
+                    f"{kind} figure {name!r} needs a reference measured in the same process"
+                )
             if kind == "time":
                 if unit not in _TIME_UNITS:
-                    raise ValueError(f"time figure {name!r} has unit {unit!r}, expected one of {list(_TIME_UNITS)}")
+                    raise ValueError(
+                        f"time figure {name!r} has unit {unit!r}, expected one of {list(_TIME_UNITS)}"
+                    )
                 ratio = value * _TIME_UNITS[unit] / reference["median_s"]
             elif kind == "rate":
                 if not unit.endswith("/s"):
-                    raise ValueError(f"rate figure {name!r} has unit {unit!r}, expected '<items>/s'")
+                    raise ValueError(
+                        f"rate figure {name!r} has unit {unit!r}, expected '<items>/s'"
+                    )
                 ratio = value * reference["median_s"]
             else:
                 if unit != "GFLOP/s":
-                    raise ValueError(f"gflops figure {name!r} has unit {unit!r}, expected 'GFLOP/s'")
+                    raise ValueError(
+                        f"gflops figure {name!r} has unit {unit!r}, expected 'GFLOP/s'"
+                    )
                 ratio = value / reference["gflop_per_s"]
     entry = {
         "name": name,
@@ -213,8 +232,11 @@ def figure(name, value, unit, kind, settings, reference=None, ratio=None, ratio_
         "settings": dict(settings),
     }
     if reference is not None:
-        entry["reference"] = {"label": reference.get("label", ""), "median_s": reference["median_s"],
-                              "gflop_per_s": reference["gflop_per_s"]}
+        entry["reference"] = {
+            "label": reference.get("label", ""),
+            "median_s": reference["median_s"],
+            "gflop_per_s": reference["gflop_per_s"],
+        }
     entry.update(extra)
     return entry
 

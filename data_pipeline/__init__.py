@@ -7,6 +7,7 @@ Public entry points (docs/INTERFACES.md):
   known_datasets()           the registry's names.
 The synthetic renderer lives in `data_pipeline.synth` and is not imported here.
 """
+
 import importlib
 
 # Loaded on first use, so that `data_pipeline.synth` (numpy and OpenCV only) starts without TensorFlow.

@@ -10,6 +10,7 @@ Randomness comes only from `tf.random.stateless_*` ops of an explicit seed [2], 
 augmentation depends on (seed, epoch, element index) alone and a checkpointed iterator resumes exactly
 (docs/CONVENTIONS.md, 'The stack').
 """
+
 import tensorflow as tf
 
 from dfpnet_tf import geometry
@@ -58,7 +59,10 @@ def resize(element: dict, height: int, width: int) -> dict:
     out = dict(element)
     in_hw = tf.shape(element["rgb"])[:2]
     out["rgb"] = tf.clip_by_value(
-        tf.image.resize(element["rgb"], (height, width), method="bilinear", antialias=True), 0.0, 1.0)
+        tf.image.resize(element["rgb"], (height, width), method="bilinear", antialias=True),
+        0.0,
+        1.0,
+    )
     for key in _GT_KEYS:
         if key in element:
             out[key] = tf.image.resize(element[key], (height, width), method="nearest")
@@ -70,8 +74,15 @@ def resize(element: dict, height: int, width: int) -> dict:
     return out
 
 
-def photometric(element: dict, seed: tf.Tensor, prob: float, brightness: float, contrast: float,
-                saturation: float, hue: float) -> dict:
+def photometric(
+    element: dict,
+    seed: tf.Tensor,
+    prob: float,
+    brightness: float,
+    contrast: float,
+    saturation: float,
+    hue: float,
+) -> dict:
     """Random brightness, contrast, saturation and hue, with ONE draw of parameters for both frames.
 
     Sharing the draw keeps the brightness constancy the photometric losses rely on. Runs on RGB, before
@@ -91,11 +102,15 @@ def photometric(element: dict, seed: tf.Tensor, prob: float, brightness: float, 
     """
     u = tf.random.stateless_uniform([5], seed=seed)
     rgb = element["rgb"]
-    frames = tf.stack([rgb[..., :3], rgb[..., 3:]])  # [2, H, W, 3]: adjust_* then treat each frame alike
+    frames = tf.stack(
+        [rgb[..., :3], rgb[..., 3:]]
+    )  # [2, H, W, 3]: adjust_* then treat each frame alike
 
     def jitter():
         x = tf.clip_by_value(frames * (1.0 + brightness * (2.0 * u[1] - 1.0)), 0.0, 1.0)
-        mean = tf.reduce_mean(x, axis=[1, 2], keepdims=True)  # per frame and channel, as adjust_contrast
+        mean = tf.reduce_mean(
+            x, axis=[1, 2], keepdims=True
+        )  # per frame and channel, as adjust_contrast
         x = tf.clip_by_value((x - mean) * (1.0 + contrast * (2.0 * u[2] - 1.0)) + mean, 0.0, 1.0)
         # Saturation and hue in one HSV round trip (tf.image.adjust_* would convert twice).
         hsv = tf.image.rgb_to_hsv(x)
@@ -175,6 +190,7 @@ def to_network_input(element: dict) -> dict:
     """Adds `image` [..., H, W, 2] = (gray I_t, gray I_t+1), ITU-R 601 weights (`tf.image.rgb_to_grayscale`)."""
     out = dict(element)
     rgb = element["rgb"]
-    out["image"] = tf.concat([tf.image.rgb_to_grayscale(rgb[..., :3]), tf.image.rgb_to_grayscale(rgb[..., 3:])],
-                             axis=-1)
+    out["image"] = tf.concat(
+        [tf.image.rgb_to_grayscale(rgb[..., :3]), tf.image.rgb_to_grayscale(rgb[..., 3:])], axis=-1
+    )
     return out

@@ -11,6 +11,7 @@ Pairs are (frame f, frame f + stride) for every f whose partner exists (stride 2
 fps, close to KITTI's 10 fps). The bottom `cityscapes_crop_bottom` of each image (the ego car) is cut off
 by the pipeline before resizing; a bottom crop keeps K unchanged.
 """
+
 import json
 import os
 import re
@@ -21,8 +22,10 @@ import numpy as np
 from data_pipeline import records
 from data_pipeline.config import DataConfig
 
-_LAYOUT = ("the Cityscapes layout <root>/leftImg8bit_sequence/<split>/<city>/<city>_<seq>_<frame>_leftImg8bit.png "
-           "with <root>/camera/<split>/<city>/<city>_<seq>_<frame>_camera.json")
+_LAYOUT = (
+    "the Cityscapes layout <root>/leftImg8bit_sequence/<split>/<city>/<city>_<seq>_<frame>_leftImg8bit.png "
+    "with <root>/camera/<split>/<city>/<city>_<seq>_<frame>_camera.json"
+)
 _IMAGE_RE = re.compile(r"^(?P<city>.+)_(?P<seq>\d{6})_(?P<frame>\d{6})_leftImg8bit\.png$")
 _CAMERA_RE = re.compile(r"^(?P<city>.+)_(?P<seq>\d{6})_(?P<frame>\d{6})_camera\.json$")
 
@@ -42,7 +45,9 @@ def read_camera_json(path: str) -> Tuple[np.ndarray, float]:
         intrinsic = camera["intrinsic"]
         fx, fy, u0, v0 = (float(intrinsic[key]) for key in ("fx", "fy", "u0", "v0"))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{path}: not a Cityscapes camera file with 'intrinsic': {{fx, fy, u0, v0}} ({e!r})")
+        raise ValueError(
+            f"{path}: not a Cityscapes camera file with 'intrinsic': {{fx, fy, u0, v0}} ({e!r})"
+        )
     baseline = float(camera.get("extrinsic", {}).get("baseline", 0.0))
     return np.array([[fx, 0.0, u0], [0.0, fy, v0], [0.0, 0.0, 1.0]]), baseline
 
@@ -64,7 +69,9 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
     camera_root = os.path.join(root, "camera", split)
     disparity_root = os.path.join(root, "disparity", split)
     records.require_dir(image_root, _LAYOUT)
-    records.require_dir(camera_root, f"one <city>/<city>_<seq>_<frame>_camera.json per snippet ({_LAYOUT})")
+    records.require_dir(
+        camera_root, f"one <city>/<city>_<seq>_<frame>_camera.json per snippet ({_LAYOUT})"
+    )
     result = records.ScanResult(name=name, root=root, crop_bottom=config.cityscapes_crop_bottom)
     checker = records.FileChecker(result, config.validate, config.strict)
     cities = sorted(c for c in os.listdir(image_root) if os.path.isdir(os.path.join(image_root, c)))
@@ -82,33 +89,51 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
         for snippet in sorted(snippets):
             result.num_sequences += 1
             frames = sorted(snippets[snippet])
-            pairs = records.frame_pairs(frames, config.cityscapes_stride, checker,
-                                        os.path.join(image_root, city, snippet))
+            pairs = records.frame_pairs(
+                frames, config.cityscapes_stride, checker, os.path.join(image_root, city, snippet)
+            )
             camera_cache: Dict[str, Tuple[np.ndarray, float]] = {}
             for i, j, hw in pairs:
                 number, path_t = frames[i]
                 camera_path = cameras.get((snippet, number)) or cameras.get((snippet, None))
                 if camera_path is None:
-                    expected = os.path.join(camera_root, city, f"{snippet}_{number:06d}_camera.json")
-                    raise FileNotFoundError(f"file {expected} not found (nor any camera file of snippet "
-                                            f"{snippet}); expected the Cityscapes camera intrinsics json")
+                    expected = os.path.join(
+                        camera_root, city, f"{snippet}_{number:06d}_camera.json"
+                    )
+                    raise FileNotFoundError(
+                        f"file {expected} not found (nor any camera file of snippet "
+                        f"{snippet}); expected the Cityscapes camera intrinsics json"
+                    )
                 if camera_path not in camera_cache:
                     camera_cache[camera_path] = read_camera_json(camera_path)
                 K, baseline = camera_cache[camera_path]
-                depth_path = os.path.join(disparity_root, city, f"{snippet}_{number:06d}_disparity.png")
+                depth_path = os.path.join(
+                    disparity_root, city, f"{snippet}_{number:06d}_disparity.png"
+                )
                 depth, scale = "", 0.0
                 if os.path.exists(depth_path) and baseline > 0:
                     size = checker.png_size(depth_path)
                     if size is None:
                         continue
                     if size != hw:
-                        checker.skip(depth_path, f"disparity is {size[0]}x{size[1]} but the image is "
-                                                 f"{hw[0]}x{hw[1]}")
+                        checker.skip(
+                            depth_path,
+                            f"disparity is {size[0]}x{size[1]} but the image is "
+                            f"{hw[0]}x{hw[1]}",
+                        )
                         continue
                     depth, scale = depth_path, float(baseline * K[0, 0])
-                result.records.append(records.PairRecord(
-                    image_t=path_t, image_t1=frames[j][1], K=tuple(K.ravel()), image_hw=hw,
-                    sequence=snippet, depth_gt=depth, depth_scale=scale))
+                result.records.append(
+                    records.PairRecord(
+                        image_t=path_t,
+                        image_t1=frames[j][1],
+                        K=tuple(K.ravel()),
+                        image_hw=hw,
+                        sequence=snippet,
+                        depth_gt=depth,
+                        depth_scale=scale,
+                    )
+                )
     if any(r.depth_gt for r in result.records):
         result.depth_format = records.DEPTH_CITYSCAPES_DISPARITY
     return result

@@ -11,6 +11,7 @@ short strings so that they fit a flagfile line:
 - `data_dirs="cityscapes=/data/cs,kitti_raw=/data/kitti"`: where each named dataset lives (a single
   dataset may use `data_dir` instead).
 """
+
 import dataclasses
 from typing import Any, Dict, List, Tuple
 
@@ -124,8 +125,10 @@ class DataConfig:
         for name in ("height", "width"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0 or value % 32:
-                raise ValueError(f"DataConfig.{name}={value!r}: expected a positive multiple of 32 "
-                                 "(the network downsamples by 2^5)")
+                raise ValueError(
+                    f"DataConfig.{name}={value!r}: expected a positive multiple of 32 "
+                    "(the network downsamples by 2^5)"
+                )
         for name in ("photometric_prob", "flip_prob", "rotate_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -133,47 +136,81 @@ class DataConfig:
         for name in ("brightness", "contrast", "saturation"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:
-                raise ValueError(f"DataConfig.{name}={value!r}: expected a jitter amplitude in [0, 1)")
+                raise ValueError(
+                    f"DataConfig.{name}={value!r}: expected a jitter amplitude in [0, 1)"
+                )
         if not 0.0 <= self.hue <= 0.5:
             raise ValueError(f"DataConfig.hue={self.hue!r}: expected a hue delta in [0, 0.5]")
         if self.validate not in _VALIDATE_MODES:
-            raise ValueError(f"DataConfig.validate={self.validate!r}: expected one of {_VALIDATE_MODES}")
-        if isinstance(self.decode_check_files, bool) or not isinstance(self.decode_check_files, int) \
-                or self.decode_check_files < 0:
-            raise ValueError(f"DataConfig.decode_check_files={self.decode_check_files!r}: expected an integer >= 0 "
-                             "(files decoded up front per dataset; 0 turns the check off)")
+            raise ValueError(
+                f"DataConfig.validate={self.validate!r}: expected one of {_VALIDATE_MODES}"
+            )
+        if (
+            isinstance(self.decode_check_files, bool)
+            or not isinstance(self.decode_check_files, int)
+            or self.decode_check_files < 0
+        ):
+            raise ValueError(
+                f"DataConfig.decode_check_files={self.decode_check_files!r}: expected an integer >= 0 "
+                "(files decoded up front per dataset; 0 turns the check off)"
+            )
         if not 0.0 <= self.max_bad_fraction <= 1.0:
-            raise ValueError(f"DataConfig.max_bad_fraction={self.max_bad_fraction!r}: expected a fraction in [0, 1] "
-                             "of a dataset's files that may fail to decode")
+            raise ValueError(
+                f"DataConfig.max_bad_fraction={self.max_bad_fraction!r}: expected a fraction in [0, 1] "
+                "of a dataset's files that may fail to decode"
+            )
         if self.cityscapes_stride < 1:
-            raise ValueError(f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected >= 1")
+            raise ValueError(
+                f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected >= 1"
+            )
         if not 0.0 <= self.cityscapes_crop_bottom < 1.0:
-            raise ValueError(f"DataConfig.cityscapes_crop_bottom={self.cityscapes_crop_bottom!r}: "
-                             "expected a fraction in [0, 1)")
+            raise ValueError(
+                f"DataConfig.cityscapes_crop_bottom={self.cityscapes_crop_bottom!r}: "
+                "expected a fraction in [0, 1)"
+            )
         if not 0.0 <= self.fov_deg < 180.0:
-            raise ValueError(f"DataConfig.fov_deg={self.fov_deg!r}: expected a horizontal field of view in "
-                             "degrees in (0, 180), or 0 when `intrinsics` gives K")
-        if isinstance(self.frame_stride, bool) or not isinstance(self.frame_stride, int) or self.frame_stride < 1:
-            raise ValueError(f"DataConfig.frame_stride={self.frame_stride!r}: expected an integer >= 1 "
-                             "(use every N-th frame)")
+            raise ValueError(
+                f"DataConfig.fov_deg={self.fov_deg!r}: expected a horizontal field of view in "
+                "degrees in (0, 180), or 0 when `intrinsics` gives K"
+            )
+        if (
+            isinstance(self.frame_stride, bool)
+            or not isinstance(self.frame_stride, int)
+            or self.frame_stride < 1
+        ):
+            raise ValueError(
+                f"DataConfig.frame_stride={self.frame_stride!r}: expected an integer >= 1 "
+                "(use every N-th frame)"
+            )
         if not self.target_fps >= 0.0:
-            raise ValueError(f"DataConfig.target_fps={self.target_fps!r}: expected a frame rate > 0, or 0 to use "
-                             "frame_stride")
+            raise ValueError(
+                f"DataConfig.target_fps={self.target_fps!r}: expected a frame rate > 0, or 0 to use "
+                "frame_stride"
+            )
         if self.target_fps > 0.0 and self.frame_stride != 1:
-            raise ValueError(f"DataConfig.target_fps={self.target_fps!r} and frame_stride={self.frame_stride!r}: "
-                             "expected one of the two (target_fps picks the frame step itself)")
+            raise ValueError(
+                f"DataConfig.target_fps={self.target_fps!r} and frame_stride={self.frame_stride!r}: "
+                "expected one of the two (target_fps picks the frame step itself)"
+            )
         if not 0.0 <= self.static_min_image_diff < 1.0:
-            raise ValueError(f"DataConfig.static_min_image_diff={self.static_min_image_diff!r}: expected a mean "
-                             "grey-level difference in [0, 1) (images in [0, 1])")
+            raise ValueError(
+                f"DataConfig.static_min_image_diff={self.static_min_image_diff!r}: expected a mean "
+                "grey-level difference in [0, 1) (images in [0, 1])"
+            )
         if not 0.0 <= self.video_crop_bottom < 1.0:
-            raise ValueError(f"DataConfig.video_crop_bottom={self.video_crop_bottom!r}: expected a fraction in [0, 1)")
+            raise ValueError(
+                f"DataConfig.video_crop_bottom={self.video_crop_bottom!r}: expected a fraction in [0, 1)"
+            )
         for camera in self.camera_list():
             if camera not in ("02", "03"):
-                raise ValueError(f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "
-                                 "'02' and/or '03' (KITTI raw colour cameras)")
+                raise ValueError(
+                    f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "
+                    "'02' and/or '03' (KITTI raw colour cameras)"
+                )
 
         # After the range checks, whose messages name the expected range (nan fails them too).
         check_finite_numbers(self)
+
     def to_dict(self) -> Dict[str, Any]:
         """Returns a JSON-serialisable dict of every field."""
         return dataclasses.asdict(self)
@@ -197,7 +234,9 @@ def parse_mix(spec: str) -> List[Tuple[str, float]]:
     """
     entries = [part.strip() for part in spec.split(",") if part.strip()]
     if not entries:
-        raise ValueError(f"dataset spec {spec!r} names no dataset; expected 'name' or 'name:w,name:w'")
+        raise ValueError(
+            f"dataset spec {spec!r} names no dataset; expected 'name' or 'name:w,name:w'"
+        )
     parsed = []
     for entry in entries:
         name, _, weight_text = entry.partition(":")
@@ -205,10 +244,14 @@ def parse_mix(spec: str) -> List[Tuple[str, float]]:
         try:
             weight = float(weight_text) if weight_text.strip() else 1.0
         except ValueError:
-            raise ValueError(f"dataset spec {spec!r}: weight {weight_text!r} of {name!r} is not a number")
+            raise ValueError(
+                f"dataset spec {spec!r}: weight {weight_text!r} of {name!r} is not a number"
+            )
         if not weight > 0.0:
-            raise ValueError(f"dataset spec {spec!r}: weight of {name!r} is {weight}; expected > 0 "
-                             "(remove the dataset instead of giving it weight 0)")
+            raise ValueError(
+                f"dataset spec {spec!r}: weight of {name!r} is {weight}; expected > 0 "
+                "(remove the dataset instead of giving it weight 0)"
+            )
         parsed.append((name, weight))
     names = [name for name, _ in parsed]
     if len(set(names)) != len(names):

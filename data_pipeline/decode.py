@@ -7,6 +7,7 @@ use as the independent oracle.
 `file_error` and `pair_errors` are the eager counterparts that say why a file or a pair fails to decode:
 the pipeline calls them on a sample before training and on every pair that fails while training.
 """
+
 import re
 from typing import List, Tuple
 
@@ -34,9 +35,11 @@ def read_rgb(path: tf.Tensor) -> tf.Tensor:
 
 def _optional(path, hw, channels, decode_fn):
     """`decode_fn(path)` when `path` is non-empty, else zeros [H, W, channels] (0 = no ground truth)."""
-    return tf.cond(tf.equal(path, ""),
-                   lambda: tf.zeros(tf.concat([hw, [channels]], 0), tf.float32),
-                   lambda: tf.ensure_shape(decode_fn(path), [None, None, channels]))
+    return tf.cond(
+        tf.equal(path, ""),
+        lambda: tf.zeros(tf.concat([hw, [channels]], 0), tf.float32),
+        lambda: tf.ensure_shape(decode_fn(path), [None, None, channels]),
+    )
 
 
 def read_depth(path: tf.Tensor, scale: tf.Tensor, hw: tf.Tensor, encoding: str) -> tf.Tensor:
@@ -51,6 +54,7 @@ def read_depth(path: tf.Tensor, scale: tf.Tensor, hw: tf.Tensor, encoding: str) 
     Returns:
       [H, W, 1] float32 metres, 0 = invalid.
     """
+
     def kitti(p):
         raw = tf.io.decode_png(tf.io.read_file(p), channels=1, dtype=tf.uint16)
         return tf.cast(raw, tf.float32) / _KITTI_DEPTH_SCALE
@@ -80,22 +84,35 @@ def read_flow(path: tf.Tensor, invalid_path: tf.Tensor, hw: tf.Tensor, encoding:
       (flow [H, W, 2] float32 (u, v) pixels, valid [H, W, 1] float32 in {0, 1}).
     """
     if encoding == records.FLOW_KITTI_PNG:
+
         def decode(p):
             # TF decodes in file order R, G, B (unlike OpenCV's BGR): R = u, G = v, B = valid.
-            raw = tf.cast(tf.io.decode_png(tf.io.read_file(p), channels=3, dtype=tf.uint16), tf.float32)
+            raw = tf.cast(
+                tf.io.decode_png(tf.io.read_file(p), channels=3, dtype=tf.uint16), tf.float32
+            )
             valid = tf.cast(raw[..., 2:3] > 0, tf.float32)
-            return tf.concat([(raw[..., :2] - _KITTI_FLOW_OFFSET) / _KITTI_FLOW_SCALE * valid, valid], -1)
+            return tf.concat(
+                [(raw[..., :2] - _KITTI_FLOW_OFFSET) / _KITTI_FLOW_SCALE * valid, valid], -1
+            )
     elif encoding == records.FLOW_FLO:
+
         def decode(p):
             values = tf.io.decode_raw(tf.io.read_file(p), tf.float32, little_endian=True)
             flow = tf.reshape(values[_FLO_HEADER_FLOATS:], tf.concat([hw, [2]], 0))
+
             def mask(q):
                 return tf.cast(tf.io.decode_png(tf.io.read_file(q), channels=1) == 0, tf.float32)
-            valid = tf.cond(tf.equal(invalid_path, ""), lambda: tf.ones(tf.concat([hw, [1]], 0)),
-                            lambda: mask(invalid_path))
+
+            valid = tf.cond(
+                tf.equal(invalid_path, ""),
+                lambda: tf.ones(tf.concat([hw, [1]], 0)),
+                lambda: mask(invalid_path),
+            )
             return tf.concat([flow, valid], -1)
     else:
-        raise ValueError(f"flow encoding {encoding!r}: expected {records.FLOW_KITTI_PNG!r} or {records.FLOW_FLO!r}")
+        raise ValueError(
+            f"flow encoding {encoding!r}: expected {records.FLOW_KITTI_PNG!r} or {records.FLOW_FLO!r}"
+        )
     packed = _optional(path, hw, 3, decode)
     return packed[..., :2], packed[..., 2:]
 
@@ -149,6 +166,13 @@ def pair_errors(record: records.PairRecord) -> List[Tuple[str, str]]:
         if path.endswith(".png"):
             height, width = (int(v) for v in tf.shape(tf.io.decode_png(tf.io.read_file(path)))[:2])
             if (height, width) != tuple(record.image_hw):
-                return [(path, f"is {height}x{width} now, the scan found {record.image_hw[0]}x{record.image_hw[1]} "
-                               "(the file changed on disk since the scan)")]
-    return [(record.image_t, "the pair failed to load although each of its files decodes on its own")]
+                return [
+                    (
+                        path,
+                        f"is {height}x{width} now, the scan found {record.image_hw[0]}x{record.image_hw[1]} "
+                        "(the file changed on disk since the scan)",
+                    )
+                ]
+    return [
+        (record.image_t, "the pair failed to load although each of its files decodes on its own")
+    ]

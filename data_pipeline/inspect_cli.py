@@ -11,6 +11,7 @@ prints one JSON object with the keys `dataset`, `data_dir`, `sequences`, `pairs`
 ({"HxW": pairs}), `training_size`, `K` ({"original", "resized"} 3x3 lists) and `ground_truth`.
 Exit status 1 when the dataset has no usable pair.
 """
+
 import collections
 import json
 import sys
@@ -24,14 +25,22 @@ flags.DEFINE_string("data_dir", None, "Root directory of the dataset.")
 flags.DEFINE_bool("json", False, "Print the report as one JSON object instead of text.")
 flags.DEFINE_integer("height", 192, "Training height used to show the resized K.")
 flags.DEFINE_integer("width", 608, "Training width used to show the resized K.")
-flags.DEFINE_string("validate", "header", "'header' (PNG signature, IHDR, IEND) or 'decode' (also decode each PNG).")
+flags.DEFINE_string(
+    "validate", "header", "'header' (PNG signature, IHDR, IEND) or 'decode' (also decode each PNG)."
+)
 flags.DEFINE_string("kitti_cameras", "02", "KITTI raw cameras, '02' or '02,03'.")
 flags.DEFINE_bool("skip_static", True, "KITTI raw: leave out pairs whose camera did not move.")
 flags.DEFINE_string("test_split_file", "", "KITTI raw: split file whose drives are excluded.")
 flags.DEFINE_string("cityscapes_split", "train", "Cityscapes split directory.")
-flags.DEFINE_float("sintel_nominal_focal", 0.0, "Sintel focal length (px) to use without camdata_left/.")
-flags.DEFINE_multi_string("data", [], "DataConfig override field=value (repeatable), applied after the flags "
-                          "above, e.g. fov_deg=90 or intrinsics=K.txt for dataset=video.")
+flags.DEFINE_float(
+    "sintel_nominal_focal", 0.0, "Sintel focal length (px) to use without camdata_left/."
+)
+flags.DEFINE_multi_string(
+    "data",
+    [],
+    "DataConfig override field=value (repeatable), applied after the flags "
+    "above, e.g. fov_deg=90 or intrinsics=K.txt for dataset=video.",
+)
 FLAGS = flags.FLAGS
 
 
@@ -67,10 +76,16 @@ def build_report(config):
         h, w = first.image_hw
         kept = int(round(h * (1.0 - result.crop_bottom)))
         K = first.K_matrix()
-        resized = geometry.resize_intrinsics(geometry.crop_intrinsics(K.astype(np.float32), 0, 0), (kept, w),
-                                             (config.height, config.width))
+        resized = geometry.resize_intrinsics(
+            geometry.crop_intrinsics(K.astype(np.float32), 0, 0),
+            (kept, w),
+            (config.height, config.width),
+        )
         report["image_size"] = [h, w]
-        report["K"] = {"original": K.tolist(), "resized": np.asarray(resized, np.float64).round(6).tolist()}
+        report["K"] = {
+            "original": K.tolist(),
+            "resized": np.asarray(resized, np.float64).round(6).tolist(),
+        }
         if result.crop_bottom:
             report["crop_bottom"] = {"fraction": result.crop_bottom, "rows_kept": kept}
     return report
@@ -78,7 +93,9 @@ def build_report(config):
 
 def _print_text(report):
     print(f"dataset {report['dataset']} at {report['data_dir']}")
-    print(f"  sequences: {report['sequences']}   pairs: {report['pairs']}   skipped: {len(report['skipped'])}")
+    print(
+        f"  sequences: {report['sequences']}   pairs: {report['pairs']}   skipped: {len(report['skipped'])}"
+    )
     for skip in report["skipped"]:
         print(f"    skipped {skip['path']}: {skip['reason']}")
     for reason, count in report["excluded"].items():
@@ -98,16 +115,26 @@ def _print_text(report):
 
 def main(argv):
     if len(argv) != 2 or argv[1] != "inspect":
-        raise app.UsageError(f"expected the command 'inspect', got {argv[1:]}; "
-                             "usage: dfpnet-data inspect --dataset=NAME --data_dir=DIR [--json]")
+        raise app.UsageError(
+            f"expected the command 'inspect', got {argv[1:]}; "
+            "usage: dfpnet-data inspect --dataset=NAME --data_dir=DIR [--json]"
+        )
     if not FLAGS.data_dir:
         raise app.UsageError("--data_dir is required")
     from data_pipeline.config import DataConfig
 
-    config = DataConfig(dataset=FLAGS.dataset, data_dir=FLAGS.data_dir, height=FLAGS.height, width=FLAGS.width,
-                        validate=FLAGS.validate, kitti_cameras=FLAGS.kitti_cameras, skip_static=FLAGS.skip_static,
-                        test_split_file=FLAGS.test_split_file, cityscapes_split=FLAGS.cityscapes_split,
-                        sintel_nominal_focal=FLAGS.sintel_nominal_focal)
+    config = DataConfig(
+        dataset=FLAGS.dataset,
+        data_dir=FLAGS.data_dir,
+        height=FLAGS.height,
+        width=FLAGS.width,
+        validate=FLAGS.validate,
+        kitti_cameras=FLAGS.kitti_cameras,
+        skip_static=FLAGS.skip_static,
+        test_split_file=FLAGS.test_split_file,
+        cityscapes_split=FLAGS.cityscapes_split,
+        sintel_nominal_focal=FLAGS.sintel_nominal_focal,
+    )
     if FLAGS.data:
         from dfpnet_tf.training.config import apply_overrides
 

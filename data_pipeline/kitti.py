@@ -11,6 +11,7 @@ Ground truth inside a raw drive is picked up wherever it exists, so the same rea
 split (`DataConfig.test_split_file`: a split file, or the name of one shipped in `data_pipeline/splits/`,
 such as "eigen") are left out.
 """
+
 import os
 import re
 from typing import Dict, List, Optional, Set
@@ -21,9 +22,13 @@ from data_pipeline import records, splits
 from data_pipeline.config import DataConfig
 from dfpnet_tf import formats
 
-_RAW_LAYOUT = ("the KITTI raw layout <root>/<date>/<date>_drive_<id>_sync/image_02/data/%010d.png with "
-               "<root>/<date>/calib_cam_to_cam.txt")
-_ODOMETRY_LAYOUT = "the KITTI odometry layout <root>/sequences/NN/image_2/%06d.png with sequences/NN/calib.txt"
+_RAW_LAYOUT = (
+    "the KITTI raw layout <root>/<date>/<date>_drive_<id>_sync/image_02/data/%010d.png with "
+    "<root>/<date>/calib_cam_to_cam.txt"
+)
+_ODOMETRY_LAYOUT = (
+    "the KITTI odometry layout <root>/sequences/NN/image_2/%06d.png with sequences/NN/calib.txt"
+)
 _DRIVE_RE = re.compile(r"^(?P<date>\d{4}_\d{2}_\d{2})_drive_(?P<id>\d+)_sync$")
 _RAW_FRAME_RE = re.compile(r"^(\d{10})\.png$")
 _ODOMETRY_FRAME_RE = re.compile(r"^(\d{6})\.png$")
@@ -36,17 +41,22 @@ def _frame_number(pattern):
     def parse(name: str) -> Optional[int]:
         match = pattern.match(name)
         return int(match.group(1)) if match else None
+
     return parse
 
 
 def _intrinsics_from_projection(calib: Dict[str, np.ndarray], key: str, path: str) -> np.ndarray:
     """Returns the left 3x3 of the 3x4 projection `key` in a KITTI calibration dict."""
     if key not in calib:
-        raise ValueError(f"{path}: no '{key}:' line (expected 12 numbers, a 3x4 projection matrix); "
-                         f"found keys {sorted(calib)}")
+        raise ValueError(
+            f"{path}: no '{key}:' line (expected 12 numbers, a 3x4 projection matrix); "
+            f"found keys {sorted(calib)}"
+        )
     values = calib[key]
     if values.size != 12:
-        raise ValueError(f"{path}: '{key}:' holds {values.size} numbers, expected 12 (a 3x4 matrix)")
+        raise ValueError(
+            f"{path}: '{key}:' holds {values.size} numbers, expected 12 (a 3x4 matrix)"
+        )
     return values.reshape(3, 4)[:, :3]
 
 
@@ -70,10 +80,12 @@ def read_test_split_drives(path: str) -> Set[str]:
             if not line.strip():
                 continue
             name = os.path.basename(line.split()[0].rstrip("/"))
-            name = name[:-len("_sync")] if name.endswith("_sync") else name
+            name = name[: -len("_sync")] if name.endswith("_sync") else name
             if not re.match(r"^\d{4}_\d{2}_\d{2}_drive_\d+$", name):
-                raise ValueError(f"{path} line {line_number}: {line.strip()!r} names no KITTI drive "
-                                 "(expected '<date>_drive_<id>' first)")
+                raise ValueError(
+                    f"{path} line {line_number}: {line.strip()!r} names no KITTI drive "
+                    "(expected '<date>_drive_<id>' first)"
+                )
             drives.add(name)
     return drives
 
@@ -150,24 +162,30 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
             if match and os.path.isdir(os.path.join(date_dir, drive)):
                 drives.append((date_dir, drive))
     if not drives:
-        raise FileNotFoundError(f"no <date>/<date>_drive_<id>_sync directory under {root}; expected {_RAW_LAYOUT}")
+        raise FileNotFoundError(
+            f"no <date>/<date>_drive_<id>_sync directory under {root}; expected {_RAW_LAYOUT}"
+        )
     calibs = {}
     cameras = config.camera_list()
     for date_dir, drive in drives:
-        if drive[:-len("_sync")] in excluded:
+        if drive[: -len("_sync")] in excluded:
             result.exclude("drives of the test split")
             continue
         drive_dir = os.path.join(date_dir, drive)
         if date_dir not in calibs:
             calib_path = os.path.join(date_dir, "calib_cam_to_cam.txt")
-            records.require_file(calib_path, "the KITTI raw camera calibration with 'P_rect_02:' (12 numbers)")
+            records.require_file(
+                calib_path, "the KITTI raw camera calibration with 'P_rect_02:' (12 numbers)"
+            )
             calibs[date_dir] = (calib_path, formats.read_calib_file(calib_path))
         calib_path, calib = calibs[date_dir]
         motion = None
         for camera in cameras:
             result.num_sequences += 1
             image_dir = os.path.join(drive_dir, f"image_{camera}", "data")
-            records.require_dir(image_dir, f"the frames of camera {camera} as %010d.png ({_RAW_LAYOUT})")
+            records.require_dir(
+                image_dir, f"the frames of camera {camera} as %010d.png ({_RAW_LAYOUT})"
+            )
             K = _intrinsics_from_projection(calib, f"P_rect_{camera}", calib_path)
             frames = records.list_numbered_files(image_dir, _frame_number(_RAW_FRAME_RE))
             pairs = records.frame_pairs(frames, 1, checker, image_dir)
@@ -176,7 +194,8 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
                 if motion is None:
                     raise FileNotFoundError(
                         f"skip_static needs the camera motion of {drive_dir}: neither poses.txt nor oxts/data/ "
-                        "found (set skip_static=False to keep every pair)")
+                        "found (set skip_static=False to keep every pair)"
+                    )
             depth_dir = os.path.join(drive_dir, "proj_depth", "groundtruth", f"image_{camera}")
             flow_dir = os.path.join(drive_dir, "flow_occ") if camera == "02" else ""
             for i, j, hw in pairs:
@@ -185,19 +204,36 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
                 if config.skip_static:
                     moved = motion.distance(n_t, n_t1)
                     if moved is None:
-                        checker.skip(path_t, "no camera motion recorded for this pair (poses.txt/oxts too short)")
+                        checker.skip(
+                            path_t,
+                            "no camera motion recorded for this pair (poses.txt/oxts too short)",
+                        )
                         continue
                     if moved < config.static_min_motion_m:
                         # A property of the recording, not a defect: counted, not logged as a skip.
-                        result.exclude(f"static pairs (camera moved < {config.static_min_motion_m} m)")
+                        result.exclude(
+                            f"static pairs (camera moved < {config.static_min_motion_m} m)"
+                        )
                         continue
                 depth = _optional_png(checker, os.path.join(depth_dir, f"{n_t:010d}.png"), hw)
-                flow = _optional_png(checker, os.path.join(flow_dir, f"{n_t:010d}.png"), hw) if flow_dir else ""
+                flow = (
+                    _optional_png(checker, os.path.join(flow_dir, f"{n_t:010d}.png"), hw)
+                    if flow_dir
+                    else ""
+                )
                 if depth is None or flow is None:
                     continue
-                result.records.append(records.PairRecord(
-                    image_t=path_t, image_t1=path_t1, K=tuple(K.ravel()), image_hw=hw,
-                    sequence=f"{drive}/image_{camera}", depth_gt=depth, flow_gt=flow))
+                result.records.append(
+                    records.PairRecord(
+                        image_t=path_t,
+                        image_t1=path_t1,
+                        K=tuple(K.ravel()),
+                        image_hw=hw,
+                        sequence=f"{drive}/image_{camera}",
+                        depth_gt=depth,
+                        flow_gt=flow,
+                    )
+                )
     if any(r.depth_gt for r in result.records):
         result.depth_format = records.DEPTH_KITTI_PNG
     if any(r.flow_gt for r in result.records):
@@ -206,19 +242,24 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
 
 
 def _optional_png(checker: records.FileChecker, path: str, image_hw) -> Optional[str]:
-    """"" when a ground-truth file does not exist, its path when it is sound, None when it is corrupt."""
+    """ "" when a ground-truth file does not exist, its path when it is sound, None when it is corrupt."""
     if not os.path.exists(path):
         return ""
     size = checker.png_size(path)
     if size is None:
         return None
     if size != tuple(image_hw):
-        checker.skip(path, f"ground truth is {size[0]}x{size[1]} but the image is {image_hw[0]}x{image_hw[1]}")
+        checker.skip(
+            path,
+            f"ground truth is {size[0]}x{size[1]} but the image is {image_hw[0]}x{image_hw[1]}",
+        )
         return None
     return path
 
 
-def scan_kitti_odometry(root: str, config: DataConfig, name: str = "kitti_odometry") -> records.ScanResult:
+def scan_kitti_odometry(
+    root: str, config: DataConfig, name: str = "kitti_odometry"
+) -> records.ScanResult:
     """Lists the consecutive pairs of the KITTI odometry sequences under `root`.
 
     Args:
@@ -233,10 +274,13 @@ def scan_kitti_odometry(root: str, config: DataConfig, name: str = "kitti_odomet
     sequences_dir = os.path.join(root, "sequences")
     records.require_dir(sequences_dir, _ODOMETRY_LAYOUT)
     wanted = [s.strip() for s in config.odometry_sequences.split(",") if s.strip()]
-    names = wanted or sorted(d for d in os.listdir(sequences_dir)
-                             if os.path.isdir(os.path.join(sequences_dir, d)))
+    names = wanted or sorted(
+        d for d in os.listdir(sequences_dir) if os.path.isdir(os.path.join(sequences_dir, d))
+    )
     if not names:
-        raise FileNotFoundError(f"no sequence directory in {sequences_dir}; expected {_ODOMETRY_LAYOUT}")
+        raise FileNotFoundError(
+            f"no sequence directory in {sequences_dir}; expected {_ODOMETRY_LAYOUT}"
+        )
     result = records.ScanResult(name=name, root=root)
     checker = records.FileChecker(result, config.validate, config.strict)
     for sequence in names:
@@ -245,10 +289,19 @@ def scan_kitti_odometry(root: str, config: DataConfig, name: str = "kitti_odomet
         image_dir = os.path.join(sequence_dir, "image_2")
         records.require_dir(image_dir, f"the left colour frames as %06d.png ({_ODOMETRY_LAYOUT})")
         calib_path = os.path.join(sequence_dir, "calib.txt")
-        records.require_file(calib_path, "the KITTI odometry calibration with a 'P2:' line (12 numbers)")
+        records.require_file(
+            calib_path, "the KITTI odometry calibration with a 'P2:' line (12 numbers)"
+        )
         K = _intrinsics_from_projection(formats.read_calib_file(calib_path), "P2", calib_path)
         frames = records.list_numbered_files(image_dir, _frame_number(_ODOMETRY_FRAME_RE))
         for i, j, hw in records.frame_pairs(frames, 1, checker, image_dir):
-            result.records.append(records.PairRecord(
-                image_t=frames[i][1], image_t1=frames[j][1], K=tuple(K.ravel()), image_hw=hw, sequence=sequence))
+            result.records.append(
+                records.PairRecord(
+                    image_t=frames[i][1],
+                    image_t1=frames[j][1],
+                    K=tuple(K.ravel()),
+                    image_hw=hw,
+                    sequence=sequence,
+                )
+            )
     return result

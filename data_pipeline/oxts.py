@@ -12,6 +12,7 @@ with the inverse of `T_cam2_imu`, the rig's transform from IMU to rectified came
 `camera_poses` runs that derivation; `packets_from_camera_poses` inverts it, so that `dfpnet-synth` can
 write packets from which the same derivation gives back its drive's poses.
 """
+
 import math
 import os
 from typing import Dict, Optional, Sequence, Tuple
@@ -23,18 +24,65 @@ from dfpnet_tf import formats
 
 EARTH_RADIUS_M = 6378137.0  # the WGS84 equatorial radius both KITTI tools use
 NUM_FIELDS = 30
-FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af", "al",
-          "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat", "numsats", "posmode",
-          "velmode", "orimode")
+FIELDS = (
+    "lat",
+    "lon",
+    "alt",
+    "roll",
+    "pitch",
+    "yaw",
+    "vn",
+    "ve",
+    "vf",
+    "vl",
+    "vu",
+    "ax",
+    "ay",
+    "az",
+    "af",
+    "al",
+    "au",
+    "wx",
+    "wy",
+    "wz",
+    "wf",
+    "wl",
+    "wu",
+    "pos_accuracy",
+    "vel_accuracy",
+    "navstat",
+    "numsats",
+    "posmode",
+    "velmode",
+    "orimode",
+)
 GRAVITY_M_S2 = 9.81
 # KITTI's 2011_09_26 rig (its calib_imu_to_velo.txt and calib_velo_to_cam.txt) as plausible extrinsics for
 # the synthetic drives, whose camera 2 has that day's rectified intrinsics and baseline. KITTI prints the
 # rotations to 7 digits, orthonormal only to ~1e-6; made orthonormal and written with 13 digits, they
 # let the derivation give the drive's poses back to ~1e-10 instead of ~1e-4 m over a 100 m drive.
-_KITTI_R_VELO_IMU_PRINTED = [9.999976e-01, 7.553071e-04, -2.035826e-03, -7.854027e-04, 9.998898e-01, -1.482298e-02,
-                             2.024406e-03, 1.482454e-02, 9.998881e-01]
-_KITTI_R_CAM0_VELO_PRINTED = [7.533745e-03, -9.999714e-01, -6.166020e-04, 1.480249e-02, 7.280733e-04, -9.998902e-01,
-                              9.998621e-01, 7.523790e-03, 1.480755e-02]
+_KITTI_R_VELO_IMU_PRINTED = [
+    9.999976e-01,
+    7.553071e-04,
+    -2.035826e-03,
+    -7.854027e-04,
+    9.998898e-01,
+    -1.482298e-02,
+    2.024406e-03,
+    1.482454e-02,
+    9.998881e-01,
+]
+_KITTI_R_CAM0_VELO_PRINTED = [
+    7.533745e-03,
+    -9.999714e-01,
+    -6.166020e-04,
+    1.480249e-02,
+    7.280733e-04,
+    -9.998902e-01,
+    9.998621e-01,
+    7.523790e-03,
+    1.480755e-02,
+]
 KITTI_T_VELO_IMU = np.array([-8.086759e-01, 3.195559e-01, -7.997231e-01])
 KITTI_T_CAM0_VELO = np.array([-4.069766e-03, -7.631618e-02, -2.717806e-01])
 
@@ -55,8 +103,9 @@ KITTI_R_VELO_IMU = _orthonormal(np.reshape(_KITTI_R_VELO_IMU_PRINTED, (3, 3)))
 KITTI_R_CAM0_VELO = _orthonormal(np.reshape(_KITTI_R_CAM0_VELO_PRINTED, (3, 3)))
 
 
-def rig_transform(T_velo_imu: np.ndarray, T_cam0_velo: np.ndarray, R_rect_00: np.ndarray,
-                  P_rect_02: np.ndarray) -> np.ndarray:
+def rig_transform(
+    T_velo_imu: np.ndarray, T_cam0_velo: np.ndarray, R_rect_00: np.ndarray, P_rect_02: np.ndarray
+) -> np.ndarray:
     """`T_cam2_imu`: IMU coordinates to rectified camera 2 coordinates.
 
     `T_cam2_imu = T2 @ R_rect_00 @ T_cam0_velo @ T_velo_imu`, where T2 is the translation of camera 2 from
@@ -74,8 +123,12 @@ def rig_transform(T_velo_imu: np.ndarray, T_cam0_velo: np.ndarray, R_rect_00: np
 
 def kitti_rig_transform(P_rect_02: np.ndarray) -> np.ndarray:
     """`T_cam2_imu` of the rig `calib_texts` writes, with camera 2's projection `P_rect_02` (R_rect_00 = I)."""
-    return rig_transform(_transform(KITTI_R_VELO_IMU, KITTI_T_VELO_IMU),
-                         _transform(KITTI_R_CAM0_VELO, KITTI_T_CAM0_VELO), np.eye(3), P_rect_02)
+    return rig_transform(
+        _transform(KITTI_R_VELO_IMU, KITTI_T_VELO_IMU),
+        _transform(KITTI_R_CAM0_VELO, KITTI_T_CAM0_VELO),
+        np.eye(3),
+        P_rect_02,
+    )
 
 
 def read_rig_transform(date_dir: str) -> np.ndarray:
@@ -85,17 +138,25 @@ def read_rig_transform(date_dir: str) -> np.ndarray:
       FileNotFoundError: a calibration file is missing.
       ValueError: a file lacks a key it needs (R, T, R_rect_00, P_rect_02).
     """
-    files = {name: formats.read_calib_file(os.path.join(date_dir, name))
-             for name in ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt", "calib_cam_to_cam.txt")}
+    files = {
+        name: formats.read_calib_file(os.path.join(date_dir, name))
+        for name in ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt", "calib_cam_to_cam.txt")
+    }
 
     def entry(name, key, size):
         path, values = os.path.join(date_dir, name), files[name]
         if key not in values or values[key].size != size:
-            raise ValueError(f"{path}: expected a line '{key}:' with {size} numbers; found keys {sorted(values)}")
+            raise ValueError(
+                f"{path}: expected a line '{key}:' with {size} numbers; found keys {sorted(values)}"
+            )
         return values[key]
 
-    imu_to_velo = _transform(entry("calib_imu_to_velo.txt", "R", 9), entry("calib_imu_to_velo.txt", "T", 3))
-    velo_to_cam = _transform(entry("calib_velo_to_cam.txt", "R", 9), entry("calib_velo_to_cam.txt", "T", 3))
+    imu_to_velo = _transform(
+        entry("calib_imu_to_velo.txt", "R", 9), entry("calib_imu_to_velo.txt", "T", 3)
+    )
+    velo_to_cam = _transform(
+        entry("calib_velo_to_cam.txt", "R", 9), entry("calib_velo_to_cam.txt", "T", 3)
+    )
     R_rect_00 = entry("calib_cam_to_cam.txt", "R_rect_00", 9).reshape(3, 3)
     P_rect_02 = entry("calib_cam_to_cam.txt", "P_rect_02", 12).reshape(3, 4)
     return rig_transform(imu_to_velo, velo_to_cam, R_rect_00, P_rect_02)
@@ -113,8 +174,11 @@ def _rotation_from_euler(roll, pitch, yaw) -> np.ndarray:
 
 def _euler_from_rotation(R) -> Tuple[float, float, float]:
     """(roll, pitch, yaw) with `R = Rz(yaw) Ry(pitch) Rx(roll)`, pitch in [-pi/2, pi/2]."""
-    return (math.atan2(R[2, 1], R[2, 2]), math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2])),
-            math.atan2(R[1, 0], R[0, 0]))
+    return (
+        math.atan2(R[2, 1], R[2, 2]),
+        math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2])),
+        math.atan2(R[1, 0], R[0, 0]),
+    )
 
 
 def imu_poses(packets: np.ndarray) -> np.ndarray:
@@ -127,8 +191,13 @@ def imu_poses(packets: np.ndarray) -> np.ndarray:
     scale = math.cos(math.radians(packets[0, 0]))
     poses, origin = [], None
     for lat, lon, alt, roll, pitch, yaw in packets[:, :6]:
-        t = np.array([scale * math.radians(lon) * EARTH_RADIUS_M,
-                      scale * EARTH_RADIUS_M * math.log(math.tan(math.radians(90.0 + lat) / 2.0)), alt])
+        t = np.array(
+            [
+                scale * math.radians(lon) * EARTH_RADIUS_M,
+                scale * EARTH_RADIUS_M * math.log(math.tan(math.radians(90.0 + lat) / 2.0)),
+                alt,
+            ]
+        )
         origin = t if origin is None else origin
         poses.append(_transform(_rotation_from_euler(roll, pitch, yaw), t - origin))
     return np.stack(poses)
@@ -153,23 +222,31 @@ def read_packets(drive_dir: str, count: Optional[int] = None) -> np.ndarray:
     """
     data_dir = os.path.join(drive_dir, "oxts", "data")
     if not os.path.isdir(data_dir):
-        raise FileNotFoundError(f"{data_dir} does not exist (expected KITTI raw OXTS packets %010d.txt)")
+        raise FileNotFoundError(
+            f"{data_dir} does not exist (expected KITTI raw OXTS packets %010d.txt)"
+        )
     names = sorted(n for n in os.listdir(data_dir) if n.endswith(".txt"))[:count]
     packets = []
     for name in names:
         path = os.path.join(data_dir, name)
         values = np.loadtxt(path, dtype=np.float64).ravel()
         if values.size != NUM_FIELDS:
-            raise ValueError(f"{path}: {values.size} numbers; expected an OXTS packet of {NUM_FIELDS}")
+            raise ValueError(
+                f"{path}: {values.size} numbers; expected an OXTS packet of {NUM_FIELDS}"
+            )
         packets.append(values)
     if not packets:
         raise FileNotFoundError(f"{data_dir} holds no packet (expected %010d.txt files)")
     return np.stack(packets)
 
 
-def packets_from_camera_poses(poses: np.ndarray, T_cam2_imu: np.ndarray, frame_rate: float,
-                              origin: Sequence[float] = (49.011, 8.4235, 112.0), heading: float = 0.3
-                              ) -> np.ndarray:
+def packets_from_camera_poses(
+    poses: np.ndarray,
+    T_cam2_imu: np.ndarray,
+    frame_rate: float,
+    origin: Sequence[float] = (49.011, 8.4235, 112.0),
+    heading: float = 0.3,
+) -> np.ndarray:
     """[N, 30] OXTS packets whose standard derivation (`camera_poses`) gives back `poses`.
 
     Args:
@@ -205,7 +282,10 @@ def packets_from_camera_poses(poses: np.ndarray, T_cam2_imu: np.ndarray, frame_r
     acceleration = np.concatenate([accel_step, accel_step[-1:]], axis=0) + [0.0, 0.0, GRAVITY_M_S2]
     rotations = [_orthonormal(pose[:3, :3]) for pose in imu]
     # Body angular rates from each frame to the next (the last repeats the one before).
-    rates = [cv2.Rodrigues(rotations[i].T @ rotations[i + 1])[0].ravel() * frame_rate for i in range(n - 1)]
+    rates = [
+        cv2.Rodrigues(rotations[i].T @ rotations[i + 1])[0].ravel() * frame_rate
+        for i in range(n - 1)
+    ]
     rates = np.array(rates + rates[-1:]) if rates else np.zeros((1, 3))
     packets = np.zeros((n, NUM_FIELDS))
     for i, R in enumerate(rotations):
@@ -243,13 +323,18 @@ def timestamps_text(count: int, frame_rate: float, start: str = "2000-01-01 00:0
 
 def calib_texts() -> Dict[str, str]:
     """calib_imu_to_velo.txt and calib_velo_to_cam.txt of the KITTI 2011_09_26 rig, in KITTI's key order."""
+
     def numbers(values):
         return " ".join(f"{v:.12e}" for v in np.ravel(values))
 
     return {
-        "calib_imu_to_velo.txt": (f"calib_time: 01-Jan-2000 00:00:00\nR: {numbers(KITTI_R_VELO_IMU)}\n"
-                                  f"T: {numbers(KITTI_T_VELO_IMU)}\n"),
-        "calib_velo_to_cam.txt": (f"calib_time: 01-Jan-2000 00:00:00\nR: {numbers(KITTI_R_CAM0_VELO)}\n"
-                                  f"T: {numbers(KITTI_T_CAM0_VELO)}\ndelta_f: {numbers([0.0, 0.0])}\n"
-                                  f"delta_c: {numbers([0.0, 0.0])}\n"),
+        "calib_imu_to_velo.txt": (
+            f"calib_time: 01-Jan-2000 00:00:00\nR: {numbers(KITTI_R_VELO_IMU)}\n"
+            f"T: {numbers(KITTI_T_VELO_IMU)}\n"
+        ),
+        "calib_velo_to_cam.txt": (
+            f"calib_time: 01-Jan-2000 00:00:00\nR: {numbers(KITTI_R_CAM0_VELO)}\n"
+            f"T: {numbers(KITTI_T_CAM0_VELO)}\ndelta_f: {numbers([0.0, 0.0])}\n"
+            f"delta_c: {numbers([0.0, 0.0])}\n"
+        ),
     }

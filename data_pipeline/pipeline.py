@@ -19,6 +19,7 @@ iter(ds))` resumes exactly. With `cache=True` the decoded, resized pairs of a so
 (in memory, or in `cache_path`); the epoch's data then travels through the flat_map input, so an iterator
 checkpoint holds a copy of the cached source: use it for datasets that fit in memory.
 """
+
 import dataclasses
 from typing import Callable, Dict, List, Optional, Sequence, Set, Tuple
 
@@ -61,11 +62,15 @@ def _resolve_dirs(config: DataConfig, names: Sequence[str]) -> Dict[str, str]:
         elif len(unique) == 1 and config.data_dir:
             resolved[name] = config.data_dir
         else:
-            raise ValueError(f"no directory for dataset {name!r}: set DataConfig.data_dirs='{name}=DIR,...'"
-                             + ("" if len(unique) > 1 else " or DataConfig.data_dir"))
+            raise ValueError(
+                f"no directory for dataset {name!r}: set DataConfig.data_dirs='{name}=DIR,...'"
+                + ("" if len(unique) > 1 else " or DataConfig.data_dir")
+            )
     unused = sorted(set(dirs) - set(unique))
     if unused:
-        raise ValueError(f"data_dirs names {unused}, which no dataset spec uses (datasets: {unique})")
+        raise ValueError(
+            f"data_dirs names {unused}, which no dataset spec uses (datasets: {unique})"
+        )
     return resolved
 
 
@@ -97,9 +102,15 @@ def plan_stages(config: DataConfig) -> List[StagePlan]:
                 # file wherever it is met, so an endless stream of failures cannot arise there.
                 if config.validate == "header" and not config.strict:
                     _decode_sample(scans[name], config.decode_check_files, config.max_bad_fraction)
-                logging.info("dataset %s: %d pairs in %d sequences, %d skipped, excluded on purpose: %s, %d warning(s)",
-                             name, len(scans[name].records), scans[name].num_sequences, len(scans[name].skipped),
-                             scans[name].excluded or "none", len(scans[name].warnings))
+                logging.info(
+                    "dataset %s: %d pairs in %d sequences, %d skipped, excluded on purpose: %s, %d warning(s)",
+                    name,
+                    len(scans[name].records),
+                    scans[name].num_sequences,
+                    len(scans[name].skipped),
+                    scans[name].excluded or "none",
+                    len(scans[name].warnings),
+                )
             sources.append((name, weight, scans[name]))
         plans.append(StagePlan(sources, epochs, sum(len(scan.records) for _, _, scan in sources)))
     return plans
@@ -147,14 +158,17 @@ def _decode_sample(scan: records.ScanResult, count: int, max_bad_fraction: float
             f"dataset {scan.name!r} at {scan.root}: {len(bad)} of the {len(picks)} files decoded as a sample cannot "
             f"be decoded, more than max_bad_fraction={max_bad_fraction:g} of them, e.g. {_examples(bad)}; their "
             "headers are sound, so the pixel data is corrupt (`dfpnet-data inspect --validate=decode` lists every "
-            "bad file)")
+            "bad file)"
+        )
     for path, reason in bad.items():
         logging.warning("skipping %s: %s", path, reason)
         scan.skipped.append(records.Skipped(path, reason))
     scan.records = [r for r in scan.records if not bad.keys() & set(r.files())]
     if not scan.records:
-        raise ValueError(f"dataset {scan.name!r} at {scan.root}: no pair is left without a file that fails to "
-                         f"decode, e.g. {_examples(bad)}")
+        raise ValueError(
+            f"dataset {scan.name!r} at {scan.root}: no pair is left without a file that fails to "
+            f"decode, e.g. {_examples(bad)}"
+        )
 
 
 class _BadPairs:
@@ -190,10 +204,17 @@ class _BadPairs:
             self._failed.add(index)
             errors = decode.pair_errors(record)
             self._bad.update((path, reason) for path, reason in errors if path not in self._bad)
-            logging.warning("dataset %s: skipping the pair %s -> %s: %s (%d of %d files fail so far; more than "
-                            "max_bad_fraction=%g of them stop the run)", self._scan.name, record.image_t,
-                            record.image_t1, _examples(dict(errors)), len(self._bad), self._num_files,
-                            self._max_bad_fraction)
+            logging.warning(
+                "dataset %s: skipping the pair %s -> %s: %s (%d of %d files fail so far; more than "
+                "max_bad_fraction=%g of them stop the run)",
+                self._scan.name,
+                record.image_t,
+                record.image_t1,
+                _examples(dict(errors)),
+                len(self._bad),
+                self._num_files,
+                self._max_bad_fraction,
+            )
         self._stop = self._stop_message()
         if self._stop:
             logging.error("%s", self._stop)
@@ -205,14 +226,20 @@ class _BadPairs:
             path, reason = next(iter(self._bad.items()))
             return f"{path}: {reason} (strict mode; set strict=False to skip such files)"
         if len(self._bad) > self._max_bad_fraction * self._num_files:
-            return (f"{where}: {len(self._bad)} of its {self._num_files} files cannot be decoded, more than "
-                    f"max_bad_fraction={self._max_bad_fraction:g} of them, e.g. {_examples(self._bad)}")
+            return (
+                f"{where}: {len(self._bad)} of its {self._num_files} files cannot be decoded, more than "
+                f"max_bad_fraction={self._max_bad_fraction:g} of them, e.g. {_examples(self._bad)}"
+            )
         if len(self._failed) == len(self._scan.records):
-            return f"{where}: none of its {len(self._failed)} pairs loads, e.g. {_examples(self._bad)}"
+            return (
+                f"{where}: none of its {len(self._failed)} pairs loads, e.g. {_examples(self._bad)}"
+            )
         return ""
 
 
-def _skip_bad_pairs(keys: tf.data.Dataset, make: Callable, index_of: Callable, bad_pairs: _BadPairs) -> tf.data.Dataset:
+def _skip_bad_pairs(
+    keys: tf.data.Dataset, make: Callable, index_of: Callable, bad_pairs: _BadPairs
+) -> tf.data.Dataset:
     """`keys.map(make)` that drops each element whose making fails, and reports it to `bad_pairs`.
 
     tf.data's own `ignore_errors` names neither the file nor the count and, over an endless stream whose
@@ -229,10 +256,12 @@ def _skip_bad_pairs(keys: tf.data.Dataset, make: Callable, index_of: Callable, b
     Returns:
       The dataset of made elements, in the order of `keys`.
     """
+
     def attempt(*key):
         made = tf.data.Dataset.from_tensors(key).map(lambda *k: (True, make(*k))).ignore_errors()
-        blank = tf.nest.map_structure(lambda spec: tf.zeros([d or 0 for d in spec.shape], spec.dtype),
-                                      made.element_spec[1])
+        blank = tf.nest.map_structure(
+            lambda spec: tf.zeros([d or 0 for d in spec.shape], spec.dtype), made.element_spec[1]
+        )
         marker = tf.data.Dataset.from_tensors((False, blank))
         index = index_of(*key)
         return made.concatenate(marker).take(1).map(lambda ok, element: (ok, index, element))
@@ -242,11 +271,18 @@ def _skip_bad_pairs(keys: tf.data.Dataset, make: Callable, index_of: Callable, b
             stop, message = tf.py_function(bad_pairs.report, [index], [tf.bool, tf.string])
             with tf.control_dependencies([tf.debugging.Assert(tf.logical_not(stop), [message])]):
                 return tf.identity(ok)
+
         return tf.cond(ok, lambda: ok, report), element
 
     # Block length 1 over one-element datasets keeps the order of `keys`.
-    attempted = keys.interleave(attempt, cycle_length=tf.data.AUTOTUNE, block_length=1,
-                                num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+    attempted = keys.interleave(
+        attempt,
+        cycle_length=tf.data.AUTOTUNE,
+        block_length=1,
+        num_parallel_calls=tf.data.AUTOTUNE,
+        deterministic=True,
+    )
+
     # Named functions, not two lambdas on one line: AutoGraph finds a lambda's source by its line and
     # cannot tell two there apart (it warns and runs them unconverted).
     def kept(ok, element):
@@ -297,16 +333,25 @@ def _loader(scan: records.ScanResult, config: DataConfig, gt_keys: Sequence[str]
         rgb_t = decode.read_rgb(tables["image_t"][index])
         rgb_t1 = decode.read_rgb(tables["image_t1"][index])
         hw = tables["hw"][index]
-        tf.debugging.assert_equal(tf.shape(rgb_t), tf.shape(rgb_t1), message=(
-            "the two frames of a pair differ in size (they changed on disk since the scan)"))
-        element = {"rgb": tf.image.convert_image_dtype(tf.concat([rgb_t, rgb_t1], -1), tf.float32),
-                   "K": tables["K"][index]}
+        tf.debugging.assert_equal(
+            tf.shape(rgb_t),
+            tf.shape(rgb_t1),
+            message=(
+                "the two frames of a pair differ in size (they changed on disk since the scan)"
+            ),
+        )
+        element = {
+            "rgb": tf.image.convert_image_dtype(tf.concat([rgb_t, rgb_t1], -1), tf.float32),
+            "K": tables["K"][index],
+        }
         if "depth_gt" in own:
-            element["depth_gt"] = decode.read_depth(tables["depth_gt"][index], tables["depth_scale"][index], hw,
-                                                    scan.depth_format)
+            element["depth_gt"] = decode.read_depth(
+                tables["depth_gt"][index], tables["depth_scale"][index], hw, scan.depth_format
+            )
         if "flow_gt" in own:
             element["flow_gt"], element["flow_valid"] = decode.read_flow(
-                tables["flow_gt"][index], tables["flow_invalid"][index], hw, scan.flow_format)
+                tables["flow_gt"][index], tables["flow_invalid"][index], hw, scan.flow_format
+            )
         element = augment.crop_bottom(element, scan.crop_bottom)
         element = augment.resize(element, config.height, config.width)
         element["rgb"] = tf.round(element["rgb"] * 255.0) / 255.0
@@ -322,13 +367,22 @@ def _loader(scan: records.ScanResult, config: DataConfig, gt_keys: Sequence[str]
 
 def _augmenter(config: DataConfig):
     """Returns `apply(element, seed)`: photometric jitter and flip (if enabled), then grayscale."""
+
     def apply(element, seed):
         if config.augment:
             seeds = tf.random.experimental.stateless_split(seed, 2)
-            element = augment.photometric(element, seeds[0], config.photometric_prob, config.brightness,
-                                          config.contrast, config.saturation, config.hue)
+            element = augment.photometric(
+                element,
+                seeds[0],
+                config.photometric_prob,
+                config.brightness,
+                config.contrast,
+                config.saturation,
+                config.hue,
+            )
             element = augment.random_flip(element, seeds[1], config.flip_prob)
         return augment.to_network_input(element)
+
     return apply
 
 
@@ -349,16 +403,23 @@ def _source_stream(scan, config, base_seed, gt_keys) -> tf.data.Dataset:
 
     def element_seed(epoch, index):
         return tf.random.experimental.stateless_fold_in(
-            tf.random.experimental.stateless_fold_in(base_seed, epoch), tf.cast(index, tf.int64))
+            tf.random.experimental.stateless_fold_in(base_seed, epoch), tf.cast(index, tf.int64)
+        )
 
     bad_pairs = _BadPairs(scan, config.max_bad_fraction, config.strict)
     if not config.cache:
+
         def epoch_indices(epoch):
             order = tf.cast(_permutation(n, base_seed, epoch, config.shuffle), tf.int64)
             return tf.data.Dataset.from_tensor_slices((tf.fill([n], epoch), order))
+
         stream = tf.data.Dataset.counter().flat_map(epoch_indices)
-        return _skip_bad_pairs(stream, lambda epoch, index: apply(load(index), element_seed(epoch, index)),
-                               lambda epoch, index: index, bad_pairs)
+        return _skip_bad_pairs(
+            stream,
+            lambda epoch, index: apply(load(index), element_seed(epoch, index)),
+            lambda epoch, index: index,
+            bad_pairs,
+        )
 
     def load_uint8(index):
         element = load(index)
@@ -373,29 +434,38 @@ def _source_stream(scan, config, base_seed, gt_keys) -> tf.data.Dataset:
         # `indices` is range(n) unless a file failed to decode; permute positions, seed by record index.
         positions = _permutation(tf.shape(indices)[0], base_seed, epoch, config.shuffle)
         picked = {key: tf.gather(value, positions) for key, value in elements.items()}
-        return tf.data.Dataset.from_tensor_slices((tf.fill(tf.shape(positions), epoch),
-                                                   tf.gather(indices, positions), picked))
+        return tf.data.Dataset.from_tensor_slices(
+            (tf.fill(tf.shape(positions), epoch), tf.gather(indices, positions), picked)
+        )
 
     def finish(epoch, index, element):
         element = dict(element)
         element["rgb"] = tf.cast(element["rgb"], tf.float32) / 255.0
         return apply(element, element_seed(epoch, index))
 
-    stream = tf.data.Dataset.zip((loaded.repeat(), tf.data.Dataset.counter())).flat_map(epoch_elements)
+    stream = tf.data.Dataset.zip((loaded.repeat(), tf.data.Dataset.counter())).flat_map(
+        epoch_elements
+    )
     return stream.map(finish, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
 
 
-def _stage_stream(stage: StagePlan, stage_index: int, config: DataConfig, seed: int, gt_keys) -> tf.data.Dataset:
+def _stage_stream(
+    stage: StagePlan, stage_index: int, config: DataConfig, seed: int, gt_keys
+) -> tf.data.Dataset:
     """Unbatched endless stream of a stage: one source, or a stateless weighted choice among several."""
-    streams = [_source_stream(scan, config, [seed, stage_index * 1000 + i], gt_keys)
-               for i, (_, _, scan) in enumerate(stage.sources)]
+    streams = [
+        _source_stream(scan, config, [seed, stage_index * 1000 + i], gt_keys)
+        for i, (_, _, scan) in enumerate(stage.sources)
+    ]
     if len(streams) == 1:
         return streams[0]
     logits = tf.math.log(tf.constant([[w for _, w, _ in stage.sources]], tf.float32))
     mix_seed = tf.constant([seed, _SALT_MIX + stage_index], tf.int64)
     choices = tf.data.Dataset.counter().map(
         lambda j: tf.random.stateless_categorical(
-            logits, 1, seed=tf.random.experimental.stateless_fold_in(mix_seed, j), dtype=tf.int64)[0, 0])
+            logits, 1, seed=tf.random.experimental.stateless_fold_in(mix_seed, j), dtype=tf.int64
+        )[0, 0]
+    )
     return tf.data.Dataset.choose_from_datasets(streams, choices, stop_on_empty_dataset=True)
 
 
@@ -413,8 +483,9 @@ def pairs_per_epoch_of(plans: Sequence[StagePlan]) -> int:
     return int(round(pairs / epochs))
 
 
-def build_dataset(config: DataConfig, batch_size: int, seed: int = 0,
-                  plans: Optional[Sequence[StagePlan]] = None) -> Tuple[tf.data.Dataset, int]:
+def build_dataset(
+    config: DataConfig, batch_size: int, seed: int = 0, plans: Optional[Sequence[StagePlan]] = None
+) -> Tuple[tf.data.Dataset, int]:
     """Builds the training input pipeline.
 
     Args:
@@ -436,24 +507,35 @@ def build_dataset(config: DataConfig, batch_size: int, seed: int = 0,
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size={batch_size!r}: expected a positive integer")
     plans = list(plans) if plans is not None else plan_stages(config)
-    gt_keys = [k for k in GT_KEYS if any(k in _gt_keys(scan) for p in plans for _, _, scan in p.sources)]
+    gt_keys = [
+        k for k in GT_KEYS if any(k in _gt_keys(scan) for p in plans for _, _, scan in p.sources)
+    ]
     batched = None
     for index, stage in enumerate(plans):
-        stage_ds = _stage_stream(stage, index, config, seed, gt_keys).batch(batch_size, drop_remainder=True)
+        stage_ds = _stage_stream(stage, index, config, seed, gt_keys).batch(
+            batch_size, drop_remainder=True
+        )
         if stage.epochs is not None:
             steps = stage.epochs * stage.pairs_per_epoch // batch_size
             if steps < 1:
-                raise ValueError(f"stage {index} ({[n for n, _, _ in stage.sources]}) has "
-                                 f"{stage.pairs_per_epoch} pairs x {stage.epochs} epochs, fewer than one batch "
-                                 f"of {batch_size}")
+                raise ValueError(
+                    f"stage {index} ({[n for n, _, _ in stage.sources]}) has "
+                    f"{stage.pairs_per_epoch} pairs x {stage.epochs} epochs, fewer than one batch "
+                    f"of {batch_size}"
+                )
             stage_ds = stage_ds.take(steps)
         batched = stage_ds if batched is None else batched.concatenate(stage_ds)
     if config.augment and config.rotate_prob > 0.0:
         rotation_seed = tf.constant([seed, _SALT_ROTATION], tf.int64)
         batched = batched.enumerate().map(
             lambda step, batch: augment.random_rotation(
-                batch, tf.random.experimental.stateless_fold_in(rotation_seed, step), config.rotate_prob),
-            num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+                batch,
+                tf.random.experimental.stateless_fold_in(rotation_seed, step),
+                config.rotate_prob,
+            ),
+            num_parallel_calls=tf.data.AUTOTUNE,
+            deterministic=True,
+        )
     options = tf.data.Options()
     options.deterministic = True
     # The bad-pair report (`_BadPairs`) is a py_function, which tf.data counts as state it cannot save; its

@@ -18,6 +18,7 @@ The header check cannot see corrupt pixel data behind a sound header; `data_pipe
 sample of the files up front and names any file that fails to decode later (docs/DESIGN.md "Errors and
 faults").
 """
+
 import collections
 import dataclasses
 import os
@@ -33,10 +34,12 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _FLO_MAGIC = 202021.25
 
 # Ground-truth encodings the tf.data decoders know (data_pipeline.decode).
-DEPTH_KITTI_PNG = "kitti_depth_png"            # uint16, depth * 256, 0 = invalid
-DEPTH_CITYSCAPES_DISPARITY = "cityscapes_disparity"  # uint16, d = (p - 1) / 256, depth = baseline fx / d
-FLOW_KITTI_PNG = "kitti_flow_png"              # uint16 RGB, (value - 2^15) / 64, B = valid
-FLOW_FLO = "flo"                               # Middlebury .flo, float32
+DEPTH_KITTI_PNG = "kitti_depth_png"  # uint16, depth * 256, 0 = invalid
+DEPTH_CITYSCAPES_DISPARITY = (
+    "cityscapes_disparity"  # uint16, d = (p - 1) / 256, depth = baseline fx / d
+)
+FLOW_KITTI_PNG = "kitti_flow_png"  # uint16 RGB, (value - 2^15) / 64, B = valid
+FLOW_FLO = "flo"  # Middlebury .flo, float32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +74,11 @@ class PairRecord:
 
     def files(self) -> List[str]:
         """Every file the pipeline reads for this pair: both frames, then the ground truth it has."""
-        return [p for p in (self.image_t, self.image_t1, self.depth_gt, self.flow_gt, self.flow_invalid) if p]
+        return [
+            p
+            for p in (self.image_t, self.image_t1, self.depth_gt, self.flow_gt, self.flow_invalid)
+            if p
+        ]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,8 +218,9 @@ def check_flo(path: str, image_hw: Tuple[int, int]) -> str:
     return ""
 
 
-def frame_pairs(frames: Sequence[Tuple[int, str]], stride: int, checker: FileChecker,
-                sequence: str) -> List[Tuple[int, int, Tuple[int, int]]]:
+def frame_pairs(
+    frames: Sequence[Tuple[int, str]], stride: int, checker: FileChecker, sequence: str
+) -> List[Tuple[int, int, Tuple[int, int]]]:
     """Forms the pairs (frames[i], frames[j]) whose frame numbers differ by exactly `stride`.
 
     The frames of a sequence come from one camera, so they share one size: the size most of its sound
@@ -236,8 +244,11 @@ def frame_pairs(frames: Sequence[Tuple[int, str]], stride: int, checker: FileChe
         checker.skip(sequence, f"sequence has {len(ordered)} frame(s); a pair needs at least 2")
         return []
     position = {number: i for i, (number, _) in enumerate(ordered)}
-    candidates = [(i, position[number + stride]) for i, (number, _) in enumerate(ordered)
-                  if number + stride in position]
+    candidates = [
+        (i, position[number + stride])
+        for i, (number, _) in enumerate(ordered)
+        if number + stride in position
+    ]
     used = sorted({k for pair in candidates for k in pair})
     sizes = {k: checker.png_size(ordered[k][1]) for k in used}
     counts = collections.Counter(size for size in sizes.values() if size is not None)
@@ -245,17 +256,25 @@ def frame_pairs(frames: Sequence[Tuple[int, str]], stride: int, checker: FileChe
     for k in used:
         size = sizes[k]
         if size is not None and size != expected:
-            checker.skip(ordered[k][1], f"frames differ in size: the other frames of this sequence are "
-                                        f"{expected[0]}x{expected[1]}, this one is {size[0]}x{size[1]} "
-                                        "(height x width); its pairs are left out")
-    pairs = [(i, j, expected) for i, j in candidates
-             if expected is not None and sizes[i] == expected and sizes[j] == expected]
+            checker.skip(
+                ordered[k][1],
+                f"frames differ in size: the other frames of this sequence are "
+                f"{expected[0]}x{expected[1]}, this one is {size[0]}x{size[1]} "
+                "(height x width); its pairs are left out",
+            )
+    pairs = [
+        (i, j, expected)
+        for i, j in candidates
+        if expected is not None and sizes[i] == expected and sizes[j] == expected
+    ]
     if not pairs:
         checker.skip(sequence, f"no two readable frames {stride} apart among {len(ordered)} frames")
     return pairs
 
 
-def list_numbered_files(directory: str, parse: Callable[[str], Optional[int]]) -> List[Tuple[int, str]]:
+def list_numbered_files(
+    directory: str, parse: Callable[[str], Optional[int]]
+) -> List[Tuple[int, str]]:
     """Lists `(number, path)` of the files in `directory` whose name `parse` maps to a frame number."""
     found = []
     with os.scandir(directory) as entries:

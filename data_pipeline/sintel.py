@@ -8,6 +8,7 @@ Intrinsics:  <root>/<split>/camdata_left/<scene>/frame_%04d.cam (from the Sintel
              nominal K (focal `sintel_nominal_focal`, principal point at the image centre) is used only if
              the config asks for it; otherwise the missing directory raises `FileNotFoundError`.
 """
+
 import os
 import re
 import struct
@@ -39,7 +40,9 @@ def read_cam_file(path: str) -> np.ndarray:
     return np.frombuffer(data, dtype="<f8", count=9, offset=4).reshape(3, 3).astype(np.float64)
 
 
-def scan_sintel(root: str, config: DataConfig, render_pass: str, name: str = "") -> records.ScanResult:
+def scan_sintel(
+    root: str, config: DataConfig, render_pass: str, name: str = ""
+) -> records.ScanResult:
     """Lists the consecutive pairs of every Sintel scene of one render pass.
 
     Args:
@@ -62,7 +65,8 @@ def scan_sintel(root: str, config: DataConfig, render_pass: str, name: str = "")
     if not os.path.isdir(camera_dir) and config.sintel_nominal_focal <= 0:
         raise FileNotFoundError(
             f"directory {camera_dir} not found; expected the Sintel camera files <scene>/frame_%04d.cam (from "
-            "MPI-Sintel-depth-training), or set sintel_nominal_focal to use a nominal K")
+            "MPI-Sintel-depth-training), or set sintel_nominal_focal to use a nominal K"
+        )
     result = records.ScanResult(name=name or f"sintel_{render_pass}", root=root)
     checker = records.FileChecker(result, config.validate, config.strict)
     scenes = sorted(s for s in os.listdir(pass_dir) if os.path.isdir(os.path.join(pass_dir, s)))
@@ -72,7 +76,8 @@ def scan_sintel(root: str, config: DataConfig, render_pass: str, name: str = "")
         result.num_sequences += 1
         frames = records.list_numbered_files(
             os.path.join(pass_dir, scene),
-            lambda n: int(_FRAME_RE.match(n).group(1)) if _FRAME_RE.match(n) else None)
+            lambda n: int(_FRAME_RE.match(n).group(1)) if _FRAME_RE.match(n) else None,
+        )
         for i, j, hw in records.frame_pairs(frames, 1, checker, os.path.join(pass_dir, scene)):
             number, path_t = frames[i]
             K = _intrinsics(camera_dir, scene, number, hw, config)
@@ -88,13 +93,23 @@ def scan_sintel(root: str, config: DataConfig, render_pass: str, name: str = "")
                 if size is None:
                     continue
                 if size != hw:
-                    checker.skip(invalid, f"mask is {size[0]}x{size[1]} but the image is {hw[0]}x{hw[1]}")
+                    checker.skip(
+                        invalid, f"mask is {size[0]}x{size[1]} but the image is {hw[0]}x{hw[1]}"
+                    )
                     continue
             else:
                 invalid = ""
-            result.records.append(records.PairRecord(
-                image_t=path_t, image_t1=frames[j][1], K=tuple(K.ravel()), image_hw=hw,
-                sequence=f"{render_pass}/{scene}", flow_gt=flow, flow_invalid=invalid if flow else ""))
+            result.records.append(
+                records.PairRecord(
+                    image_t=path_t,
+                    image_t1=frames[j][1],
+                    K=tuple(K.ravel()),
+                    image_hw=hw,
+                    sequence=f"{render_pass}/{scene}",
+                    flow_gt=flow,
+                    flow_invalid=invalid if flow else "",
+                )
+            )
     if any(r.flow_gt for r in result.records):
         result.flow_format = records.FLOW_FLO
     return result
@@ -106,5 +121,7 @@ def _intrinsics(camera_dir, scene, number, hw, config):
         f = config.sintel_nominal_focal
         return np.array([[f, 0.0, (hw[1] - 1) / 2.0], [0.0, f, (hw[0] - 1) / 2.0], [0.0, 0.0, 1.0]])
     path = os.path.join(camera_dir, scene, f"frame_{number:04d}.cam")
-    records.require_file(path, "the Sintel camera file of this frame (float32 tag, 3x3 and 3x4 float64)")
+    records.require_file(
+        path, "the Sintel camera file of this frame (float32 tag, 3x3 and 3x4 float64)"
+    )
     return read_cam_file(path)

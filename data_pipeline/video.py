@@ -39,6 +39,7 @@ frame rate; a pair is two consecutive used frames. Static pairs: with `skip_stat
 differ by less than `static_min_image_diff` (`mean_abs_diff`: grey levels in [0, 1], both frames
 area-resized to 64x36) is left out and counted in `ScanResult.excluded`.
 """
+
 import dataclasses
 import hashlib
 import json
@@ -54,20 +55,39 @@ import numpy as np
 from absl import logging
 
 from data_pipeline import records
-from dfpnet_tf import formats
 from data_pipeline.config import DataConfig
+from dfpnet_tf import formats
 
-VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".ts",
-                    ".mts", ".m2ts", ".3gp", ".ogv")
+VIDEO_EXTENSIONS = (
+    ".mp4",
+    ".avi",
+    ".mov",
+    ".mkv",
+    ".webm",
+    ".m4v",
+    ".mpg",
+    ".mpeg",
+    ".wmv",
+    ".flv",
+    ".ts",
+    ".mts",
+    ".m2ts",
+    ".3gp",
+    ".ogv",
+)
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 THUMB_HW = (36, 64)  # (height, width) of the grey frames the static test compares
 _CACHE_VERSION = 1
 _MANIFEST = "manifest.json"
 _THUMBS = "thumbs.npz"
-_LAYOUT = ("a video file (anything OpenCV reads), a folder of frames (png, jpg, ...) or a folder holding "
-           "several of either")
-_NO_INTRINSICS = ("dataset 'video' needs the camera intrinsics: set --data=intrinsics=FILE (a 3x3 K or one line "
-                  "'fx fy cx cy', pixels of the source frames) or --data=fov_deg=N (horizontal field of view)")
+_LAYOUT = (
+    "a video file (anything OpenCV reads), a folder of frames (png, jpg, ...) or a folder holding "
+    "several of either"
+)
+_NO_INTRINSICS = (
+    "dataset 'video' needs the camera intrinsics: set --data=intrinsics=FILE (a 3x3 K or one line "
+    "'fx fy cx cy', pixels of the source frames) or --data=fov_deg=N (horizontal field of view)"
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,18 +110,25 @@ def _intrinsics_source(config: DataConfig) -> Callable[[Tuple[int, int], str], n
       FileNotFoundError: the intrinsics file is missing.
     """
     if config.intrinsics:
-        records.require_file(config.intrinsics, f"the camera intrinsics: {formats.INTRINSICS_LAYOUT}")
+        records.require_file(
+            config.intrinsics, f"the camera intrinsics: {formats.INTRINSICS_LAYOUT}"
+        )
         K = formats.read_intrinsics(config.intrinsics)
         if config.fov_deg:
-            logging.warning("video: K from %s; fov_deg=%g is not used", config.intrinsics, config.fov_deg)
+            logging.warning(
+                "video: K from %s; fov_deg=%g is not used", config.intrinsics, config.fov_deg
+            )
 
         def from_file(image_hw, source):
             h, w = image_hw
             if not (-0.5 <= K[0, 2] <= w - 0.5 and -0.5 <= K[1, 2] <= h - 0.5):
-                raise ValueError(f"{config.intrinsics}: the principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside "
-                                 f"the {w}x{h} (width x height) frames of {source}; expected K in pixels of the "
-                                 "source frames")
+                raise ValueError(
+                    f"{config.intrinsics}: the principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside "
+                    f"the {w}x{h} (width x height) frames of {source}; expected K in pixels of the "
+                    "source frames"
+                )
             return K
+
         return from_file
     if config.fov_deg:
         return lambda image_hw, source: formats.intrinsics_from_fov(config.fov_deg, *image_hw)
@@ -134,7 +161,9 @@ def mean_abs_diff(thumb_a: np.ndarray, thumb_b: np.ndarray) -> float:
 
 def _name_key(name: str):
     """Sort key: file name with its digit runs compared as numbers (frame_2 before frame_10)."""
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)], name
+    return [
+        int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)
+    ], name
 
 
 def _has_extension(name: str, extensions) -> bool:
@@ -143,13 +172,19 @@ def _has_extension(name: str, extensions) -> bool:
 
 def _frame_files(directory: str) -> List[str]:
     """Image files of `directory`, in name order."""
-    names = [n for n in os.listdir(directory) if not n.startswith(".") and _has_extension(n, IMAGE_EXTENSIONS)
-             and os.path.isfile(os.path.join(directory, n))]
+    names = [
+        n
+        for n in os.listdir(directory)
+        if not n.startswith(".")
+        and _has_extension(n, IMAGE_EXTENSIONS)
+        and os.path.isfile(os.path.join(directory, n))
+    ]
     return [os.path.join(directory, n) for n in sorted(names, key=_name_key)]
 
 
-def _find_sources(root: str, cache_root: str, result: records.ScanResult,
-                  checker: records.FileChecker) -> List[_Source]:
+def _find_sources(
+    root: str, cache_root: str, result: records.ScanResult, checker: records.FileChecker
+) -> List[_Source]:
     """The sequences of `data_dir` (see the module docstring), in name order."""
     if os.path.isfile(root):
         return [_Source(os.path.abspath(root), "video")]
@@ -178,8 +213,10 @@ def _find_sources(root: str, cache_root: str, result: records.ScanResult,
     if others:
         result.exclude("files that are neither a video nor a frame (by extension)", others)
     if not sources and not result.skipped:
-        raise FileNotFoundError(f"no video (by extension: {', '.join(VIDEO_EXTENSIONS)}) and no frame in {root}; "
-                                f"expected {_LAYOUT}")
+        raise FileNotFoundError(
+            f"no video (by extension: {', '.join(VIDEO_EXTENSIONS)}) and no frame in {root}; "
+            f"expected {_LAYOUT}"
+        )
     return sources
 
 
@@ -191,7 +228,9 @@ def _signature(source: _Source) -> Dict[str, object]:
     digest = hashlib.sha1()
     for path in source.frames:
         stat = os.stat(path)
-        digest.update(f"{os.path.basename(path)}\t{stat.st_size}\t{stat.st_mtime_ns}\n".encode("utf-8"))
+        digest.update(
+            f"{os.path.basename(path)}\t{stat.st_size}\t{stat.st_mtime_ns}\n".encode("utf-8")
+        )
     return {"frames": len(source.frames), "listing_sha1": digest.hexdigest()}
 
 
@@ -203,8 +242,11 @@ def default_cache_dir() -> str:
 
 def cache_dir(config: DataConfig) -> str:
     """The absolute cache directory of the config (`video_cache_dir`, else `default_cache_dir()`)."""
-    return os.path.abspath(os.path.expanduser(config.video_cache_dir) if config.video_cache_dir
-                           else default_cache_dir())
+    return os.path.abspath(
+        os.path.expanduser(config.video_cache_dir)
+        if config.video_cache_dir
+        else default_cache_dir()
+    )
 
 
 def entry_dir(cache_root: str, source_path: str, step: int) -> str:
@@ -224,14 +266,24 @@ def _frame_step(source: _Source, config: DataConfig, fps: float) -> int:
     if not config.target_fps:
         return config.frame_stride
     if source.kind != "video":
-        raise ValueError(f"target_fps={config.target_fps:g} needs the frame rate of the source, which the frame "
-                         f"folder {source.path} does not record; set frame_stride=N (every N-th frame) instead")
+        raise ValueError(
+            f"target_fps={config.target_fps:g} needs the frame rate of the source, which the frame "
+            f"folder {source.path} does not record; set frame_stride=N (every N-th frame) instead"
+        )
     if not (math.isfinite(fps) and fps > 0.0):
-        raise ValueError(f"target_fps={config.target_fps:g}: the container of {source.path} records no frame rate "
-                         f"(CAP_PROP_FPS = {fps}); set frame_stride=N (every N-th frame) instead")
+        raise ValueError(
+            f"target_fps={config.target_fps:g}: the container of {source.path} records no frame rate "
+            f"(CAP_PROP_FPS = {fps}); set frame_stride=N (every N-th frame) instead"
+        )
     step = max(1, int(round(fps / config.target_fps)))
-    logging.info("video %s: %.4g fps, every %d-th frame gives %.4g fps (target_fps=%g)", source.path, fps, step,
-                 fps / step, config.target_fps)
+    logging.info(
+        "video %s: %.4g fps, every %d-th frame gives %.4g fps (target_fps=%g)",
+        source.path,
+        fps,
+        step,
+        fps / step,
+        config.target_fps,
+    )
     return step
 
 
@@ -240,7 +292,9 @@ def _frame_step(source: _Source, config: DataConfig, fps: float) -> int:
 
 def _write_png(path: str, image: np.ndarray) -> None:
     if not cv2.imwrite(path, image):
-        raise OSError(f"cannot write the cached frame {path} (is the disk of video_cache_dir full?)")
+        raise OSError(
+            f"cannot write the cached frame {path} (is the disk of video_cache_dir full?)"
+        )
 
 
 def _decode_video(capture, step: int, directory: str):
@@ -305,7 +359,7 @@ def _remove_stale_temporaries(cache_root: str, entry_name: str) -> None:
     for name in os.listdir(cache_root):
         if not name.startswith(prefix):
             continue
-        pid_text = name[len(prefix):].split("-", 1)[0]
+        pid_text = name[len(prefix) :].split("-", 1)[0]
         try:
             os.kill(int(pid_text), 0)
             continue  # still running: a decode in progress
@@ -313,7 +367,9 @@ def _remove_stale_temporaries(cache_root: str, entry_name: str) -> None:
             pass
         except (ValueError, PermissionError):
             continue
-        logging.info("video: removing %s, left by an interrupted decode", os.path.join(cache_root, name))
+        logging.info(
+            "video: removing %s, left by an interrupted decode", os.path.join(cache_root, name)
+        )
         shutil.rmtree(os.path.join(cache_root, name), ignore_errors=True)
 
 
@@ -354,8 +410,11 @@ def _prepare(source: _Source, config: DataConfig, cache_root: str, checker: reco
         if source.kind == "video":
             capture = cv2.VideoCapture(source.path)
             if not capture.isOpened():
-                checker.skip(source.path, "OpenCV cannot open it as a video (an unknown format, or a corrupt or "
-                                          "truncated file)")
+                checker.skip(
+                    source.path,
+                    "OpenCV cannot open it as a video (an unknown format, or a corrupt or "
+                    "truncated file)",
+                )
                 return None
             fps = float(capture.get(cv2.CAP_PROP_FPS))
             reported = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -363,12 +422,22 @@ def _prepare(source: _Source, config: DataConfig, cache_root: str, checker: reco
         entry = entry_dir(cache_root, source.path, step)
         signature = _signature(source)
         manifest = _read_manifest(entry)
-        if manifest and manifest.get("version") == _CACHE_VERSION and manifest.get("signature") == signature:
+        if (
+            manifest
+            and manifest.get("version") == _CACHE_VERSION
+            and manifest.get("signature") == signature
+        ):
             logging.info("video: %s: reusing the frames cached in %s", source.path, entry)
             return manifest, entry
-        in_place = source.kind == "frames" and all(p.lower().endswith(".png") for p in source.frames)
-        logging.info("video: %s: %s into %s", source.path,
-                     "reading the frames for the static-pair test" if in_place else "decoding the frames", entry)
+        in_place = source.kind == "frames" and all(
+            p.lower().endswith(".png") for p in source.frames
+        )
+        logging.info(
+            "video: %s: %s into %s",
+            source.path,
+            "reading the frames for the static-pair test" if in_place else "decoding the frames",
+            entry,
+        )
 
         def build(directory):
             unreadable, decoded = [], len(source.frames)
@@ -376,11 +445,24 @@ def _prepare(source: _Source, config: DataConfig, cache_root: str, checker: reco
                 frames, thumbs, decoded = _decode_video(capture, step, directory)
             else:
                 frames, thumbs, unreadable = _read_folder(source, step, directory, in_place)
-            np.savez(os.path.join(directory, _THUMBS), numbers=np.array([n for n, _ in frames], np.int64),
-                     thumbs=np.stack(thumbs) if thumbs else np.zeros((0,) + THUMB_HW, np.uint8))
-            return {"version": _CACHE_VERSION, "source": source.path, "kind": source.kind, "signature": signature,
-                    "step": step, "fps": fps, "frame_count_reported": reported, "frames_decoded": decoded,
-                    "in_place": in_place, "frames": frames, "unreadable": unreadable}
+            np.savez(
+                os.path.join(directory, _THUMBS),
+                numbers=np.array([n for n, _ in frames], np.int64),
+                thumbs=np.stack(thumbs) if thumbs else np.zeros((0,) + THUMB_HW, np.uint8),
+            )
+            return {
+                "version": _CACHE_VERSION,
+                "source": source.path,
+                "kind": source.kind,
+                "signature": signature,
+                "step": step,
+                "fps": fps,
+                "frame_count_reported": reported,
+                "frames_decoded": decoded,
+                "in_place": in_place,
+                "frames": frames,
+                "unreadable": unreadable,
+            }
 
         return _build_entry(entry, build), entry
     finally:
@@ -427,26 +509,43 @@ def scan_video(root: str, config: DataConfig, name: str = "video") -> records.Sc
         if source.kind == "video":
             decoded, reported = manifest["frames_decoded"], manifest["frame_count_reported"]
             if decoded < 2:
-                checker.skip(source.path, f"{decoded} decodable frame(s) (the container reports {reported}); a pair "
-                                          "needs at least 2")
+                checker.skip(
+                    source.path,
+                    f"{decoded} decodable frame(s) (the container reports {reported}); a pair "
+                    "needs at least 2",
+                )
                 continue
             if decoded < reported:
-                result.warn(f"{source.path}: the container reports {reported} frames (CAP_PROP_FRAME_COUNT) but "
-                            f"{decoded} decode: the file is truncated or corrupt; the {decoded} decoded frames "
-                            "are used")
+                result.warn(
+                    f"{source.path}: the container reports {reported} frames (CAP_PROP_FRAME_COUNT) but "
+                    f"{decoded} decode: the file is truncated or corrupt; the {decoded} decoded frames "
+                    "are used"
+                )
         folder = source.path if manifest["in_place"] else entry
-        frames = [(number, os.path.join(folder, file_name)) for number, file_name in manifest["frames"]]
+        frames = [
+            (number, os.path.join(folder, file_name)) for number, file_name in manifest["frames"]
+        ]
         with np.load(os.path.join(entry, _THUMBS)) as data:
             thumbs = dict(zip(data["numbers"].tolist(), data["thumbs"]))
         sequence = os.path.basename(source.path)
         Ks: Dict[Tuple[int, int], np.ndarray] = {}
         for i, j, hw in records.frame_pairs(frames, 1, checker, source.path):
             (n_t, path_t), (n_t1, path_t1) = frames[i], frames[j]
-            if config.skip_static and mean_abs_diff(thumbs[n_t], thumbs[n_t1]) < config.static_min_image_diff:
+            if (
+                config.skip_static
+                and mean_abs_diff(thumbs[n_t], thumbs[n_t1]) < config.static_min_image_diff
+            ):
                 result.exclude(static_reason)
                 continue
             if hw not in Ks:
                 Ks[hw] = K_of(hw, source.path)
-            result.records.append(records.PairRecord(image_t=path_t, image_t1=path_t1, K=tuple(Ks[hw].ravel()),
-                                                     image_hw=hw, sequence=sequence))
+            result.records.append(
+                records.PairRecord(
+                    image_t=path_t,
+                    image_t1=path_t1,
+                    K=tuple(Ks[hw].ravel()),
+                    image_hw=hw,
+                    sequence=sequence,
+                )
+            )
     return result

@@ -15,6 +15,7 @@ command). Every score goes to `OUT/results.jsonl` as it comes, so an interrupted
 and a rerun skips the (row, seed) pairs already scored. The table printed at the end (and written to
 `OUT/table.md`) gives each metric and its ratio to the baseline, as the mean over the seeds and per seed.
 """
+
 import concurrent.futures
 import glob
 import json
@@ -33,22 +34,42 @@ FLAGS = flags.FLAGS
 def define_flags():
     """Registers the driver's flags. Called only when it runs as a script: tests import this module next to
     other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
-    flags.DEFINE_string("rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row).")
-    flags.DEFINE_string("base", os.path.join("experiments", "demo.cfg"), "Base training experiment of every row.")
+    flags.DEFINE_string(
+        "rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row)."
+    )
+    flags.DEFINE_string(
+        "base", os.path.join("experiments", "demo.cfg"), "Base training experiment of every row."
+    )
     flags.DEFINE_string("out", None, "Directory for the runs, results.jsonl and table.md.")
-    flags.DEFINE_string("train_dir", None, "Training data: a synthetic dataset root (dfpnet-synth --out).")
-    flags.DEFINE_string("test_dir", None, "Held-out synthetic dataset root; its first drive is scored.")
-    flags.DEFINE_list("seeds", ["0", "1"], "Training seeds (TrainConfig.seed: initialisation and data order).")
+    flags.DEFINE_string(
+        "train_dir", None, "Training data: a synthetic dataset root (dfpnet-synth --out)."
+    )
+    flags.DEFINE_string(
+        "test_dir", None, "Held-out synthetic dataset root; its first drive is scored."
+    )
+    flags.DEFINE_list(
+        "seeds", ["0", "1"], "Training seeds (TrainConfig.seed: initialisation and data order)."
+    )
     flags.DEFINE_integer("height", 96, "Training and evaluation height (a multiple of 32).")
     flags.DEFINE_integer("width", 320, "Training and evaluation width (a multiple of 32).")
-    flags.DEFINE_multi_string("extra", [], "Flags added to every row's training, e.g. --extra=--train=max_minutes=20.")
+    flags.DEFINE_multi_string(
+        "extra", [], "Flags added to every row's training, e.g. --extra=--train=max_minutes=20."
+    )
     flags.DEFINE_integer("jobs", 1, "Runs trained at the same time.")
     flags.DEFINE_list("only", [], "Train only these rows (default: every row of the file).")
-    flags.DEFINE_bool("table_only", False, "Train nothing: print the table of what results.jsonl already holds.")
+    flags.DEFINE_bool(
+        "table_only", False, "Train nothing: print the table of what results.jsonl already holds."
+    )
 
 
 # (metric, baseline file, key in the table); lower is better for all of them.
-METRICS = (("abs_rel", "depth"), ("abs_rel_fg", "depth"), ("epe", "flow"), ("epe_fg", "flow"), ("ate_mean", "pose"))
+METRICS = (
+    ("abs_rel", "depth"),
+    ("abs_rel_fg", "depth"),
+    ("epe", "flow"),
+    ("epe_fg", "flow"),
+    ("ate_mean", "pose"),
+)
 
 
 def read_rows(path):
@@ -63,7 +84,9 @@ def read_rows(path):
                 raise ValueError(f"{path}:{number}: expected `name | flags`; received {line!r}")
             name, flag_text = (part.strip() for part in line.split("|", 1))
             if not name or not name.replace("_", "").replace("-", "").isalnum():
-                raise ValueError(f"{path}:{number}: row name must be letters, digits, _ or -; received {name!r}")
+                raise ValueError(
+                    f"{path}:{number}: row name must be letters, digits, _ or -; received {name!r}"
+                )
             if name in dict(rows):
                 raise ValueError(f"{path}:{number}: row {name!r} appears twice")
             rows.append((name, shlex.split(flag_text)))
@@ -78,7 +101,9 @@ def _run(command, log_path):
         log.write(f"$ {' '.join(shlex.quote(c) for c in command)}\n")
         log.flush()
         env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"))
-        return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
+        return subprocess.run(
+            command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False
+        ).returncode
 
 
 def _evaluate_run(run_dir, test_dir, log_path):
@@ -86,8 +111,19 @@ def _evaluate_run(run_dir, test_dir, log_path):
     metrics = {}
     for task in ("depth", "flow", "pose"):
         json_out = os.path.join(run_dir, f"eval_{task}.json")
-        code = _run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", f"--task={task}", f"--model={run_dir}",
-                     "--dataset=synthetic", f"--data_dir={test_dir}", f"--json_out={json_out}"], log_path)
+        code = _run(
+            [
+                sys.executable,
+                "-m",
+                "dfpnet_tf.evaluation.cli",
+                f"--task={task}",
+                f"--model={run_dir}",
+                "--dataset=synthetic",
+                f"--data_dir={test_dir}",
+                f"--json_out={json_out}",
+            ],
+            log_path,
+        )
         if code:
             return None
         with open(json_out, encoding="utf-8") as f:
@@ -100,10 +136,25 @@ def train_and_score(name, row_flags, seed, out, log_name="log.txt"):
     run_dir = os.path.join(out, name, f"seed{seed}")
     os.makedirs(run_dir, exist_ok=True)
     log_path = os.path.join(run_dir, log_name)
-    command = [sys.executable, "-m", "dfpnet_tf.training.cli", f"--flagfile={FLAGS.base}", f"--run_dir={run_dir}",
-               f"--data=data_dir={FLAGS.train_dir}", f"--data=height={FLAGS.height}",
-               f"--data=width={FLAGS.width}", f"--train=seed={seed}", *row_flags, *FLAGS.extra]
-    record = {"row": name, "seed": int(seed), "flags": row_flags + list(FLAGS.extra), "run_dir": run_dir}
+    command = [
+        sys.executable,
+        "-m",
+        "dfpnet_tf.training.cli",
+        f"--flagfile={FLAGS.base}",
+        f"--run_dir={run_dir}",
+        f"--data=data_dir={FLAGS.train_dir}",
+        f"--data=height={FLAGS.height}",
+        f"--data=width={FLAGS.width}",
+        f"--train=seed={seed}",
+        *row_flags,
+        *FLAGS.extra,
+    ]
+    record = {
+        "row": name,
+        "seed": int(seed),
+        "flags": row_flags + list(FLAGS.extra),
+        "run_dir": run_dir,
+    }
     if _run(command, log_path):
         return dict(record, error=f"training failed; see {log_path}")
     metrics = _evaluate_run(run_dir, FLAGS.test_dir, log_path)
@@ -123,14 +174,27 @@ def score_baselines(out):
     results = {}
     log_path = os.path.join(out, "baselines_log.txt")
     for task, pred, gt in (
-        ("depth", os.path.join(baseline_dir, "constant_depth.npy"),
-         os.path.join(drive, "proj_depth", "groundtruth", "image_02")),
+        (
+            "depth",
+            os.path.join(baseline_dir, "constant_depth.npy"),
+            os.path.join(drive, "proj_depth", "groundtruth", "image_02"),
+        ),
         ("flow", os.path.join(baseline_dir, "zero_flow"), os.path.join(drive, "flow_occ")),
         ("pose", os.path.join(baseline_dir, "zero_motion.txt"), os.path.join(drive, "poses.txt")),
     ):
         json_out = os.path.join(baseline_dir, f"{task}.json")
-        if _run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={pred}", f"--gt={gt}",
-                 f"--json_out={json_out}"], log_path):
+        if _run(
+            [
+                sys.executable,
+                "-m",
+                "dfpnet_tf.evaluation.cli",
+                f"--task={task}",
+                f"--pred={pred}",
+                f"--gt={gt}",
+                f"--json_out={json_out}",
+            ],
+            log_path,
+        ):
             raise SystemExit(f"scoring the {task} baseline failed; see {log_path}")
         with open(json_out, encoding="utf-8") as f:
             results[task] = json.load(f)
@@ -155,8 +219,11 @@ def table(rows, records, baselines):
     present = [m for m, _ in METRICS if any(m in r.get("metrics", {}) for r in records.values())]
     header = "| row | seeds | " + " | ".join(f"{m} (x baseline)" for m in present) + " |"
     lines = [header, "|" + " --- |" * (2 + len(present))]
-    lines.append("| baseline | - | " + " | ".join(
-        f"{baselines[dict(METRICS)[m]].get(m, float('nan')):.4f}" for m in present) + " |")
+    lines.append(
+        "| baseline | - | "
+        + " | ".join(f"{baselines[dict(METRICS)[m]].get(m, float('nan')):.4f}" for m in present)
+        + " |"
+    )
     for name, _ in rows:
         runs = [r for (row, _), r in sorted(records.items()) if row == name and "metrics" in r]
         if not runs:
@@ -184,7 +251,9 @@ def main(argv):
             raise app.UsageError(f"--{name} is required")
     for name in ("train_dir", "test_dir"):
         if not glob.glob(os.path.join(getattr(FLAGS, name), DRIVE_GLOB)):
-            raise app.UsageError(f"--{name}={getattr(FLAGS, name)} holds no synthetic drive ({DRIVE_GLOB})")
+            raise app.UsageError(
+                f"--{name}={getattr(FLAGS, name)} holds no synthetic drive ({DRIVE_GLOB})"
+            )
     rows = read_rows(FLAGS.rows)
     unknown = sorted(set(FLAGS.only) - {name for name, _ in rows})
     if unknown:
@@ -193,22 +262,43 @@ def main(argv):
     results_path = os.path.join(FLAGS.out, "results.jsonl")
     baselines = score_baselines(FLAGS.out)
     done = read_results(results_path)
-    todo = [(name, row_flags, int(seed)) for name, row_flags in rows for seed in FLAGS.seeds
-            if (not FLAGS.only or name in FLAGS.only) and "metrics" not in done.get((name, int(seed)), {})
-            and not FLAGS.table_only]
-    scored = sum("metrics" in done.get((name, int(seed)), {}) for name, _ in rows for seed in FLAGS.seeds)
-    print(f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, {scored} already scored)",
-          flush=True)
+    todo = [
+        (name, row_flags, int(seed))
+        for name, row_flags in rows
+        for seed in FLAGS.seeds
+        if (not FLAGS.only or name in FLAGS.only)
+        and "metrics" not in done.get((name, int(seed)), {})
+        and not FLAGS.table_only
+    ]
+    scored = sum(
+        "metrics" in done.get((name, int(seed)), {}) for name, _ in rows for seed in FLAGS.seeds
+    )
+    print(
+        f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, {scored} already scored)",
+        flush=True,
+    )
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, FLAGS.jobs)) as pool:
-        futures = [pool.submit(train_and_score, name, row_flags, seed, FLAGS.out) for name, row_flags, seed in todo]
+        futures = [
+            pool.submit(train_and_score, name, row_flags, seed, FLAGS.out)
+            for name, row_flags, seed in todo
+        ]
         for future in concurrent.futures.as_completed(futures):
             record = future.result()
             with open(results_path, "a", encoding="utf-8") as f:
                 f.write(json.dumps(record, sort_keys=True) + "\n")
-            print(f"{record['row']} seed {record['seed']}: "
-                  + (record["error"] if "error" in record else
-                     ", ".join(f"{m} {record['metrics'][m]:.4f}" for m, _ in METRICS if m in record["metrics"])),
-                  flush=True)
+            print(
+                f"{record['row']} seed {record['seed']}: "
+                + (
+                    record["error"]
+                    if "error" in record
+                    else ", ".join(
+                        f"{m} {record['metrics'][m]:.4f}"
+                        for m, _ in METRICS
+                        if m in record["metrics"]
+                    )
+                ),
+                flush=True,
+            )
     text = table(rows, read_results(results_path), baselines)
     with open(os.path.join(FLAGS.out, "table.md"), "w", encoding="utf-8") as f:
         f.write(text + "\n")

@@ -11,6 +11,7 @@ bad data, a missing or unreadable file) ends the tool with one line, `TOOL: erro
 exit status 1, with no traceback unless the environment sets `DFPNET_TRACEBACK=1`. Any other exception is
 a bug and keeps its traceback.
 """
+
 import os
 import sys
 from typing import Callable, List, Tuple, Type
@@ -53,6 +54,7 @@ def one_line_errors(main: Callable[[List[str]], None], tool: str) -> Callable[[L
     Returns:
         the wrapped `main`; with `DFPNET_TRACEBACK=1` in the environment, user errors propagate unchanged.
     """
+
     def wrapped(argv):
         try:
             return main(argv)

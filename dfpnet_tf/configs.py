@@ -1,5 +1,6 @@
 """What the configuration dataclasses (model, training, data) share: reading them back from JSON dicts, and
 refusing non-finite numbers before anything is built."""
+
 import dataclasses
 import math
 from typing import Any, Mapping
@@ -10,7 +11,9 @@ def check_known_keys(cls, values: Mapping[str, Any]) -> None:
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} keys {unknown}; expected a subset of {sorted(known)}")
+        raise ValueError(
+            f"unknown {cls.__name__} keys {unknown}; expected a subset of {sorted(known)}"
+        )
 
 
 def check_finite_numbers(config) -> None:
@@ -24,4 +27,6 @@ def check_finite_numbers(config) -> None:
         values = value if isinstance(value, (tuple, list)) else (value,)
         for item in values:
             if isinstance(item, float) and not math.isfinite(item):
-                raise ValueError(f"{type(config).__name__}.{field.name} must be a finite number; received {value!r}")
+                raise ValueError(
+                    f"{type(config).__name__}.{field.name} must be a finite number; received {value!r}"
+                )

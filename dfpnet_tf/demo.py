@@ -15,6 +15,7 @@ repeated by hand:
 
 A second `make demo` resumes the run directory (a finished run is not retrained) and repeats the evaluation.
 """
+
 import glob
 import json
 import os
@@ -35,20 +36,38 @@ def define_flags():
     """Registers the demo's flags. Called only when it runs as a script: tests import this module next to
     other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
     flags.DEFINE_string("out", "demo_out", "Directory for everything the demo writes.")
-    flags.DEFINE_string("flagfile_path", os.path.join("experiments", "demo.cfg"), "Training experiment of the demo.")
+    flags.DEFINE_string(
+        "flagfile_path", os.path.join("experiments", "demo.cfg"), "Training experiment of the demo."
+    )
     flags.DEFINE_integer("height", 96, "Height of the rendered frames (a multiple of 32).")
     flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 32).")
     flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
     flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
     flags.DEFINE_integer("test_frames", 20, "Frames of the held-out test drive.")
-    flags.DEFINE_integer("test_seed", 5, "Seed of the held-out test drive (the training drives use seed 0). Seed 5 was "
-                         "only ever scored, never tuned on (docs/RESULTS.md).")
-    flags.DEFINE_enum("style", "kitti", ["kitti", "classic"], "Scene style of the rendered drives (dfpnet-synth --style): "
-                      "kitti has varied speeds, turns, shadows and object masks.")
-    flags.DEFINE_float("frame_rate", 10.0, "Frame rate of the rendered drives (dfpnet-synth --frame_rate), KITTI's 10 "
-                       "by default.")
-    flags.DEFINE_float("train_minutes", 13.0, "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
-                       "run stops with a checkpoint when it runs out. 0 = no budget.")
+    flags.DEFINE_integer(
+        "test_seed",
+        5,
+        "Seed of the held-out test drive (the training drives use seed 0). Seed 5 was "
+        "only ever scored, never tuned on (docs/RESULTS.md).",
+    )
+    flags.DEFINE_enum(
+        "style",
+        "kitti",
+        ["kitti", "classic"],
+        "Scene style of the rendered drives (dfpnet-synth --style): "
+        "kitti has varied speeds, turns, shadows and object masks.",
+    )
+    flags.DEFINE_float(
+        "frame_rate",
+        10.0,
+        "Frame rate of the rendered drives (dfpnet-synth --frame_rate), KITTI's 10 " "by default.",
+    )
+    flags.DEFINE_float(
+        "train_minutes",
+        13.0,
+        "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
+        "run stops with a checkpoint when it runs out. 0 = no budget.",
+    )
 
 
 def _tool(module, *args):
@@ -63,8 +82,16 @@ def _tool(module, *args):
 
 def _render(out_dir, sequences, frames, seed):
     """Renders the drives, or reuses the ones a previous demo rendered into `out_dir` with the same arguments."""
-    args = [f"--sequences={sequences}", f"--frames={frames}", f"--height={FLAGS.height}", f"--width={FLAGS.width}",
-            f"--seed={seed}", f"--frame_rate={FLAGS.frame_rate}", "--moving_cars", f"--style={FLAGS.style}"]
+    args = [
+        f"--sequences={sequences}",
+        f"--frames={frames}",
+        f"--height={FLAGS.height}",
+        f"--width={FLAGS.width}",
+        f"--seed={seed}",
+        f"--frame_rate={FLAGS.frame_rate}",
+        "--moving_cars",
+        f"--style={FLAGS.style}",
+    ]
     record = os.path.join(out_dir, "dfpnet_synth_args.json")
     if glob.glob(os.path.join(out_dir, DRIVE_GLOB)):
         previous = None
@@ -72,8 +99,10 @@ def _render(out_dir, sequences, frames, seed):
             with open(record, encoding="utf-8") as f:
                 previous = json.load(f)
         if previous != args:
-            raise SystemExit(f"{out_dir} holds synthetic drives rendered with {previous or 'unrecorded arguments'}, "
-                             f"but this demo needs {args}: pass another --out or remove {out_dir}")
+            raise SystemExit(
+                f"{out_dir} holds synthetic drives rendered with {previous or 'unrecorded arguments'}, "
+                f"but this demo needs {args}: pass another --out or remove {out_dir}"
+            )
         print(f"\n(reusing the synthetic drives in {out_dir})")
         return
     _tool("data_pipeline.synth.cli", f"--out={out_dir}", *args)
@@ -82,7 +111,11 @@ def _render(out_dir, sequences, frames, seed):
 
 
 # The headline metric of each task in results.json, and the baseline it has to beat (lower is better).
-HEADLINE = {"depth": ("abs_rel", "constant_depth"), "flow": ("epe", "zero_flow"), "pose": ("ate_mean", "zero_motion")}
+HEADLINE = {
+    "depth": ("abs_rel", "constant_depth"),
+    "flow": ("epe", "zero_flow"),
+    "pose": ("ate_mean", "zero_motion"),
+}
 # Scores on the cars alone (the drives' object masks), reported with their ratio to the same baseline.
 OBJECT_METRICS = {"abs_rel_fg": "constant_depth", "epe_fg": "zero_flow"}
 
@@ -116,31 +149,58 @@ def _training_extent(run_dir):
     Read from the run's files rather than from the trainer's log: the newest checkpoint's number is its step,
     and config.json holds the schedule.
     """
-    numbers = [int(m.group(1)) for path in glob.glob(os.path.join(run_dir, "checkpoints", "ckpt-*.index"))
-               if (m := re.search(r"ckpt-(\d+)\.index$", path))]
+    numbers = [
+        int(m.group(1))
+        for path in glob.glob(os.path.join(run_dir, "checkpoints", "ckpt-*.index"))
+        if (m := re.search(r"ckpt-(\d+)\.index$", path))
+    ]
     with open(os.path.join(run_dir, "config.json"), encoding="utf-8") as f:
         train = json.load(f)["train"]
-    planned = train["max_steps"] or (train["epochs"] * train["steps_per_epoch"] if train["steps_per_epoch"] else None)
+    planned = train["max_steps"] or (
+        train["epochs"] * train["steps_per_epoch"] if train["steps_per_epoch"] else None
+    )
     return {"steps": max(numbers, default=0), "planned_steps": planned}
 
 
 def _summary(results):
     rows = [f"  {'':18s} " + "".join(f"{metric:>10s}" for metric, _ in HEADLINE.values())]
-    for label, values in (("DFPNet (trained)", results["model"]), ("untrained model", results["untrained"])):
-        rows.append(f"  {label:18s} " + "".join(f"{values[metric]:10.4f}" for metric, _ in HEADLINE.values()))
-    rows.append(f"  {'trivial baseline':18s} " + "".join(
-        f"{results['baselines'][baseline][metric]:10.4f}" for metric, baseline in HEADLINE.values()))
+    for label, values in (
+        ("DFPNet (trained)", results["model"]),
+        ("untrained model", results["untrained"]),
+    ):
+        rows.append(
+            f"  {label:18s} "
+            + "".join(f"{values[metric]:10.4f}" for metric, _ in HEADLINE.values())
+        )
+    rows.append(
+        f"  {'trivial baseline':18s} "
+        + "".join(
+            f"{results['baselines'][baseline][metric]:10.4f}"
+            for metric, baseline in HEADLINE.values()
+        )
+    )
     rows.append("  (constant median depth, zero flow, zero motion; lower is better)")
-    rows.append("  Trained / baseline: " + ", ".join(
-        f"{metric} {ratio:.2f}x" for metric, ratio in results["ratio_to_baseline"].items()) + " (_fg: the cars alone)")
+    rows.append(
+        "  Trained / baseline: "
+        + ", ".join(
+            f"{metric} {ratio:.2f}x" for metric, ratio in results["ratio_to_baseline"].items()
+        )
+        + " (_fg: the cars alone)"
+    )
     verdict = "ahead of" if results["ahead_of_every_baseline"] else "NOT ahead of"
-    rows.append(f"  The trained model is {verdict} the untrained model and every baseline on all three tasks: "
-                + ", ".join(f"{metric} {'yes' if ahead else 'no'}" for metric, ahead in results["ahead"].items()))
+    rows.append(
+        f"  The trained model is {verdict} the untrained model and every baseline on all three tasks: "
+        + ", ".join(
+            f"{metric} {'yes' if ahead else 'no'}" for metric, ahead in results["ahead"].items()
+        )
+    )
     extent = results.get("training")
     if extent and extent["planned_steps"] and extent["steps"] < extent["planned_steps"]:
-        rows.append(f"  Training stopped at step {extent['steps']} of {extent['planned_steps']}: the wall-clock budget "
-                    "(--train_minutes) ran out first, so these are the scores of a shortened run. "
-                    "`make demo DEMO_FLAGS=--train_minutes=0` trains the whole schedule (it resumes this run).")
+        rows.append(
+            f"  Training stopped at step {extent['steps']} of {extent['planned_steps']}: the wall-clock budget "
+            "(--train_minutes) ran out first, so these are the scores of a shortened run. "
+            "`make demo DEMO_FLAGS=--train_minutes=0` trains the whole schedule (it resumes this run)."
+        )
     return "\n".join(rows)
 
 
@@ -155,7 +215,9 @@ def _overview(drive, inference_dir, path, index=3):
     for kind in ("depth", "flow", "occlusion"):
         panel = cv2.imread(os.path.join(inference_dir, kind, stem))
         if panel is None:
-            raise FileNotFoundError(f"dfpnet-infer did not write {os.path.join(inference_dir, kind, stem)}")
+            raise FileNotFoundError(
+                f"dfpnet-infer did not write {os.path.join(inference_dir, kind, stem)}"
+            )
         panels.append(panel)
     cv2.imwrite(path, np.concatenate(panels, axis=0))
 
@@ -173,32 +235,69 @@ def main(argv):
     _render(train_dir, FLAGS.train_sequences, FLAGS.train_frames, seed=0)
     _render(test_dir, 1, FLAGS.test_frames, seed=FLAGS.test_seed)
 
-    _tool("dfpnet_tf.training.cli", f"--flagfile={FLAGS.flagfile_path}", f"--run_dir={run_dir}",
-          f"--data=data_dir={train_dir}", f"--data=height={FLAGS.height}", f"--data=width={FLAGS.width}",
-          f"--train=max_minutes={FLAGS.train_minutes}")
+    _tool(
+        "dfpnet_tf.training.cli",
+        f"--flagfile={FLAGS.flagfile_path}",
+        f"--run_dir={run_dir}",
+        f"--data=data_dir={train_dir}",
+        f"--data=height={FLAGS.height}",
+        f"--data=width={FLAGS.width}",
+        f"--train=max_minutes={FLAGS.train_minutes}",
+    )
 
     # One evaluation per model for all three tasks: the model is built and traced once, not once per task.
     for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
-        _tool("dfpnet_tf.evaluation.cli", f"--task={','.join(HEADLINE)}", f"--model={run_dir}", "--dataset=synthetic",
-              f"--data_dir={test_dir}", f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
-              "--train_data=synthetic", *extra)
+        _tool(
+            "dfpnet_tf.evaluation.cli",
+            f"--task={','.join(HEADLINE)}",
+            f"--model={run_dir}",
+            "--dataset=synthetic",
+            f"--data_dir={test_dir}",
+            f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
+            "--train_data=synthetic",
+            *extra,
+        )
 
     baseline_dir = os.path.join(out, "baselines")
     drive = write_baselines(test_dir, baseline_dir, FLAGS.height, FLAGS.width)
     for label, task, pred, gt in (
-        ("constant depth", "depth", os.path.join(baseline_dir, "constant_depth.npy"),
-         os.path.join(drive, "proj_depth", "groundtruth", "image_02")),
-        ("zero flow", "flow", os.path.join(baseline_dir, "zero_flow"), os.path.join(drive, "flow_occ")),
-        ("zero motion", "pose", os.path.join(baseline_dir, "zero_motion.txt"), os.path.join(drive, "poses.txt")),
+        (
+            "constant depth",
+            "depth",
+            os.path.join(baseline_dir, "constant_depth.npy"),
+            os.path.join(drive, "proj_depth", "groundtruth", "image_02"),
+        ),
+        (
+            "zero flow",
+            "flow",
+            os.path.join(baseline_dir, "zero_flow"),
+            os.path.join(drive, "flow_occ"),
+        ),
+        (
+            "zero motion",
+            "pose",
+            os.path.join(baseline_dir, "zero_motion.txt"),
+            os.path.join(drive, "poses.txt"),
+        ),
     ):
-        _tool("dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={pred}", f"--gt={gt}",
-              f"--json_out={os.path.join(eval_dir, f'baseline_{task}.json')}", f"--name={label}")
+        _tool(
+            "dfpnet_tf.evaluation.cli",
+            f"--task={task}",
+            f"--pred={pred}",
+            f"--gt={gt}",
+            f"--json_out={os.path.join(eval_dir, f'baseline_{task}.json')}",
+            f"--name={label}",
+        )
 
     savedmodel = os.path.join(out, "savedmodel")
     inference_dir = os.path.join(out, "inference")
     _tool("dfpnet_tf.export.cli", f"--checkpoint={run_dir}", f"--out={savedmodel}")
-    _tool("dfpnet_tf.export.infer", f"--model={savedmodel}", f"--input={os.path.join(drive, 'image_02', 'data')}",
-          f"--out={inference_dir}")
+    _tool(
+        "dfpnet_tf.export.infer",
+        f"--model={savedmodel}",
+        f"--input={os.path.join(drive, 'image_02', 'data')}",
+        f"--out={inference_dir}",
+    )
     _overview(drive, inference_dir, os.path.join(out, "overview.png"))
 
     results = _results(eval_dir)
@@ -207,9 +306,11 @@ def main(argv):
         json.dump(results, f, indent=2, sort_keys=True)
     print("\nDemo results on the held-out synthetic drive (exact ground truth):")
     print(_summary(results))
-    print(f"\nEverything is under {out}/: results.json, overview.png, run/ (checkpoints, metrics.jsonl, "
-          "tensorboard/), eval/ (every table as JSON), savedmodel/, inference/ (depth, flow, occlusion pictures "
-          "and the trajectory).")
+    print(
+        f"\nEverything is under {out}/: results.json, overview.png, run/ (checkpoints, metrics.jsonl, "
+        "tensorboard/), eval/ (every table as JSON), savedmodel/, inference/ (depth, flow, occlusion pictures "
+        "and the trajectory)."
+    )
 
 
 def run():

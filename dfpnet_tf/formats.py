@@ -19,6 +19,7 @@ This module owns the on-disk encodings of ground truth, exactly as the public da
 Every reader raises ``FileNotFoundError`` naming the path when the file is missing and ``ValueError`` when
 the file exists but cannot be parsed. Arrays are numpy; nothing here imports TensorFlow.
 """
+
 import os
 
 import cv2
@@ -38,7 +39,9 @@ _UNKNOWN_FLOW_VALUE = 1e10
 def _require_file(path):
     """Raises FileNotFoundError naming `path` and what was expected there."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"no file at {path!r} (expected {os.path.basename(path)!r} to exist)")
+        raise FileNotFoundError(
+            f"no file at {path!r} (expected {os.path.basename(path)!r} to exist)"
+        )
 
 
 def _read_png(path, dtype, channels, what):
@@ -50,8 +53,10 @@ def _read_png(path, dtype, channels, what):
     found = 1 if raw.ndim == 2 else raw.shape[2]
     if raw.dtype != dtype or raw.ndim not in (2, 3) or found != channels:
         layout = "single-channel" if channels == 1 else f"{channels}-channel"
-        raise ValueError(f"{path!r} is not a {what}: expected {layout} {np.dtype(dtype)}, got {raw.dtype} with "
-                         f"shape {raw.shape}")
+        raise ValueError(
+            f"{path!r} is not a {what}: expected {layout} {np.dtype(dtype)}, got {raw.dtype} with "
+            f"shape {raw.shape}"
+        )
     return raw
 
 
@@ -68,7 +73,9 @@ def _check_flow_array(flow, what):
 def _check_write(ok, path):
     """Raises OSError when OpenCV reports that it could not write `path`."""
     if not ok:
-        raise OSError(f"OpenCV could not write {path!r} (does the directory exist and is it writable?)")
+        raise OSError(
+            f"OpenCV could not write {path!r} (does the directory exist and is it writable?)"
+        )
 
 
 def known_flow_mask(flow):
@@ -102,8 +109,10 @@ def read_flo(path):
     _require_file(path)
     flow = cv2.readOpticalFlow(path)
     if flow is None:
-        raise ValueError(f"{path!r} is not a Middlebury .flo file (float32 magic 202021.25, int32 width, "
-                         "int32 height, then width*height*2 float32)")
+        raise ValueError(
+            f"{path!r} is not a Middlebury .flo file (float32 magic 202021.25, int32 width, "
+            "int32 height, then width*height*2 float32)"
+        )
     flow = np.asarray(flow, dtype=np.float32)
     unknown = ~known_flow_mask(flow)
     if unknown.any():
@@ -173,12 +182,16 @@ def write_kitti_flow_png(path, flow, valid=None):
         valid = np.ones((height, width), dtype=bool)
     valid = np.asarray(valid)
     if valid.shape != (height, width):
-        raise ValueError(f"write_kitti_flow_png({path!r}): valid must have shape {(height, width)} to match "
-                         f"flow {flow.shape}, got {valid.shape}")
+        raise ValueError(
+            f"write_kitti_flow_png({path!r}): valid must have shape {(height, width)} to match "
+            f"flow {flow.shape}, got {valid.shape}"
+        )
     valid = valid.astype(bool)
     all_valid = bool(valid.all())
     if not np.isfinite(flow if all_valid else flow[valid]).all():
-        raise ValueError(f"write_kitti_flow_png({path!r}): flow has non-finite values at valid pixels")
+        raise ValueError(
+            f"write_kitti_flow_png({path!r}): flow has non-finite values at valid pixels"
+        )
     # float64: in float32, value * 64 + 2^15 keeps only 8 fractional bits and would round a second time.
     scaled = flow.astype(np.float64)
     if not all_valid:
@@ -230,9 +243,13 @@ def write_depth_png(path, depth):
     if depth.ndim == 3 and depth.shape[2] == 1:
         depth = depth[..., 0]
     if depth.ndim != 2 or depth.size == 0:
-        raise ValueError(f"write_depth_png({path!r}): depth must have shape [H, W] or [H, W, 1], got {depth.shape}")
+        raise ValueError(
+            f"write_depth_png({path!r}): depth must have shape [H, W] or [H, W, 1], got {depth.shape}"
+        )
     with np.errstate(invalid="ignore"):
-        scaled = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0) * _KITTI_DEPTH_SCALE)
+        scaled = np.round(
+            np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0) * _KITTI_DEPTH_SCALE
+        )
     encodable = (scaled >= 1) & (scaled <= _UINT16_MAX)
     _check_write(cv2.imwrite(path, np.where(encodable, scaled, 0).astype(np.uint16)), path)
 
@@ -258,7 +275,9 @@ def read_poses_file(path):
                 continue
             fields = line.split()
             if len(fields) != 12:
-                raise ValueError(f"{path!r} line {line_number}: expected 12 numbers (a 3x4 pose), got {len(fields)}")
+                raise ValueError(
+                    f"{path!r} line {line_number}: expected 12 numbers (a 3x4 pose), got {len(fields)}"
+                )
             try:
                 rows.append([float(v) for v in fields])
             except ValueError as e:
@@ -284,8 +303,10 @@ def write_poses_file(path, poses):
     """
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[0] == 0 or poses.shape[1:] not in ((4, 4), (3, 4)):
-        raise ValueError(f"write_poses_file({path!r}): poses must have shape [N, 4, 4] or [N, 3, 4] with N >= 1, "
-                         f"got {poses.shape}")
+        raise ValueError(
+            f"write_poses_file({path!r}): poses must have shape [N, 4, 4] or [N, 3, 4] with N >= 1, "
+            f"got {poses.shape}"
+        )
     if not np.all(np.isfinite(poses)):
         raise ValueError(f"write_poses_file({path!r}): poses hold non-finite values")
     with open(path, "w", encoding="utf-8") as f:
@@ -317,13 +338,17 @@ def read_calib_file(path):
                 continue
             key, sep, values = line.partition(":")
             if not sep:
-                raise ValueError(f"{path!r} line {line_number}: expected 'key: v1 v2 ...', got {line.strip()!r}")
+                raise ValueError(
+                    f"{path!r} line {line_number}: expected 'key: v1 v2 ...', got {line.strip()!r}"
+                )
             try:
                 calib[key.strip()] = np.array([float(v) for v in values.split()], dtype=np.float64)
             except ValueError:
                 continue
     if not calib:
-        raise ValueError(f"{path!r} holds no numeric 'key: values' lines (expected KITTI calibration text)")
+        raise ValueError(
+            f"{path!r} holds no numeric 'key: values' lines (expected KITTI calibration text)"
+        )
     return calib
 
 
@@ -338,14 +363,20 @@ def projection_intrinsics(calib, key, path):
         ValueError: ``key`` is absent (the keys present are named) or does not hold 12 numbers.
     """
     if key not in calib:
-        raise ValueError(f"{path!r} has no {key!r} entry (a 3x4 projection, 12 numbers); keys present: {sorted(calib)}")
+        raise ValueError(
+            f"{path!r} has no {key!r} entry (a 3x4 projection, 12 numbers); keys present: {sorted(calib)}"
+        )
     if calib[key].size != 12:
-        raise ValueError(f"{path!r} entry {key!r} holds {calib[key].size} numbers; expected 12 (a 3x4 projection)")
+        raise ValueError(
+            f"{path!r} entry {key!r} holds {calib[key].size} numbers; expected 12 (a 3x4 projection)"
+        )
     return calib[key].reshape(3, 4)[:, :3].copy()
 
 
-INTRINSICS_LAYOUT = ("9 numbers (a row-major 3x3 K), 4 (fx fy cx cy) or a KITTI calibration text "
-                     "(P_rect_02: / P2:), in pixels")
+INTRINSICS_LAYOUT = (
+    "9 numbers (a row-major 3x3 K), 4 (fx fy cx cy) or a KITTI calibration text "
+    "(P_rect_02: / P2:), in pixels"
+)
 
 
 def read_intrinsics(path, key=None):
@@ -380,21 +411,27 @@ def read_intrinsics(path, key=None):
             try:
                 numbers.append(float(token))
             except ValueError:
-                raise ValueError(f"{path} line {line_number}: {token!r} is not a number; expected "
-                                 f"{INTRINSICS_LAYOUT}") from None
+                raise ValueError(
+                    f"{path} line {line_number}: {token!r} is not a number; expected "
+                    f"{INTRINSICS_LAYOUT}"
+                ) from None
     if len(numbers) == 4:
         fx, fy, cx, cy = numbers
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     elif len(numbers) == 9:
         K = np.asarray(numbers, dtype=np.float64).reshape(3, 3)
         if K[1, 0] != 0.0 or list(K[2]) != [0.0, 0.0, 1.0]:
-            raise ValueError(f"{path}: K has the rows {K[1].tolist()} and {K[2].tolist()}; expected "
-                             "[0, fy, cy] and [0, 0, 1]")
+            raise ValueError(
+                f"{path}: K has the rows {K[1].tolist()} and {K[2].tolist()}; expected "
+                "[0, fy, cy] and [0, 0, 1]"
+            )
     else:
         raise ValueError(f"{path} holds {len(numbers)} numbers; expected {INTRINSICS_LAYOUT}")
     if not np.all(np.isfinite(K)) or not (K[0, 0] > 0.0 and K[1, 1] > 0.0):
-        raise ValueError(f"{path}: fx={K[0, 0]}, fy={K[1, 1]}, cx={K[0, 2]}, cy={K[1, 2]}; expected finite "
-                         "numbers with fx > 0 and fy > 0")
+        raise ValueError(
+            f"{path}: fx={K[0, 0]}, fy={K[1, 1]}, cx={K[0, 2]}, cy={K[1, 2]}; expected finite "
+            "numbers with fx > 0 and fy > 0"
+        )
     return K
 
 
@@ -417,7 +454,9 @@ def intrinsics_from_fov(fov_deg, height, width):
     if not 0 < fov_deg < 180:
         raise ValueError(f"horizontal field of view {fov_deg} degrees is outside (0, 180)")
     focal = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2)
-    return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return np.array(
+        [[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
+    )
 
 
 def read_obj_map(path):
@@ -433,4 +472,6 @@ def read_obj_map(path):
         FileNotFoundError: the file does not exist.
         ValueError: the file is not a single-channel uint8 PNG.
     """
-    return _read_png(path, np.uint8, 1, "KITTI object map (obj_map: 0 = background, k > 0 = object k)")
+    return _read_png(
+        path, np.uint8, 1, "KITTI object map (obj_map: 0 = background, k > 0 = object k)"
+    )

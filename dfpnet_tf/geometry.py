@@ -28,7 +28,7 @@ def _check_last_dims(tensor, name, rank, last_dims, layout):
         raise ValueError(f"{name} must have shape {layout}; received shape {shape.as_list()}")
     if shape.rank is None:
         return
-    trailing = shape.as_list()[rank - len(last_dims):]
+    trailing = shape.as_list()[rank - len(last_dims) :]
     for got, want in zip(trailing, last_dims):
         if got is not None and want is not None and got != want:
             raise ValueError(f"{name} must have shape {layout}; received shape {shape.as_list()}")
@@ -36,7 +36,9 @@ def _check_last_dims(tensor, name, rank, last_dims, layout):
 
 def _check_intrinsics(K):
     if K.shape.rank is not None and (K.shape.rank < 2 or K.shape.as_list()[-2:] != [3, 3]):
-        raise ValueError(f"intrinsics K must have shape [..., 3, 3]; received shape {K.shape.as_list()}")
+        raise ValueError(
+            f"intrinsics K must have shape [..., 3, 3]; received shape {K.shape.as_list()}"
+        )
 
 
 def _skew(v):
@@ -44,7 +46,8 @@ def _skew(v):
     x, y, z = tf.unstack(v, axis=-1)
     zero = tf.zeros_like(x)
     return tf.stack(
-        [tf.stack([zero, -z, y], -1), tf.stack([z, zero, -x], -1), tf.stack([-y, x, zero], -1)], axis=-2
+        [tf.stack([zero, -z, y], -1), tf.stack([z, zero, -x], -1), tf.stack([-y, x, zero], -1)],
+        axis=-2,
     )
 
 
@@ -90,7 +93,9 @@ def mat_to_pose_vec(mat):
     mat = tf.convert_to_tensor(mat, tf.float32)
     _check_last_dims(mat, "pose matrix", 3, [4, 4], "[B, 4, 4]")
     r = mat[:, :3, :3]
-    v = tf.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=-1)
+    v = tf.stack(
+        [r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=-1
+    )
     # The 1e-20 keeps the gradient of the square root finite at the identity; it moves sin by < 1e-10.
     sin_theta = 0.5 * tf.sqrt(tf.reduce_sum(tf.square(v), axis=-1) + 1e-20)
     cos_theta = 0.5 * (tf.linalg.trace(r) - 1.0)
@@ -263,7 +268,11 @@ def _unpack(K):
 def _pack(fx, fy, cx, cy):
     zero = tf.zeros_like(fx)
     one = tf.ones_like(fx)
-    rows = [tf.stack([fx, zero, cx], -1), tf.stack([zero, fy, cy], -1), tf.stack([zero, zero, one], -1)]
+    rows = [
+        tf.stack([fx, zero, cx], -1),
+        tf.stack([zero, fy, cy], -1),
+        tf.stack([zero, zero, one], -1),
+    ]
     return tf.stack(rows, axis=-2)
 
 
@@ -435,8 +444,10 @@ def _cost_volume_gradients(g, f1, f2, d, spread, transpose):
 
 _KERNELS = {
     False: (_correlate, _spread, _transpose_displacements),
-    True: tuple(tf.function(kernel, jit_compile=True, reduce_retracing=True)
-                for kernel in (_correlate, _spread, _transpose_displacements)),
+    True: tuple(
+        tf.function(kernel, jit_compile=True, reduce_retracing=True)
+        for kernel in (_correlate, _spread, _transpose_displacements)
+    ),
 }
 
 

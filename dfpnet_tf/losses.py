@@ -25,6 +25,7 @@ weight, range or size is read from anywhere but the arguments.
 Charbonnier terms are reported minus their floor `epsilon^alpha` (the value at a zero difference): a
 perfect reconstruction then costs exactly 0, and the gradient is that of eq. 4 unchanged.
 """
+
 import dataclasses
 from typing import Dict, Mapping, Tuple
 
@@ -97,9 +98,13 @@ class LossConfig:
             raise ValueError("loss_levels must name at least one level; received an empty sequence")
         for level in self.loss_levels:
             if not 0 <= level <= 5:
-                raise ValueError(f"loss_levels entries must be in 0..5; received {self.loss_levels}")
+                raise ValueError(
+                    f"loss_levels entries must be in 0..5; received {self.loss_levels}"
+                )
         if self.loss_resolution not in LOSS_RESOLUTIONS:
-            raise ValueError(f"loss_resolution must be one of {LOSS_RESOLUTIONS}; received {self.loss_resolution!r}")
+            raise ValueError(
+                f"loss_resolution must be one of {LOSS_RESOLUTIONS}; received {self.loss_resolution!r}"
+            )
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ValueError(f"ssim_weight must be in [0, 1]; received {self.ssim_weight}")
         for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ"):
@@ -116,7 +121,9 @@ def _as_rank4(tensor, name, last=None):
     """Converts to float32 and checks for [B, H, W, C] (C == `last` if given), naming what was received."""
     tensor = tf.convert_to_tensor(tensor, tf.float32)
     shape = tensor.shape
-    if shape.rank is not None and (shape.rank != 4 or (last is not None and shape[-1] not in (None, last))):
+    if shape.rank is not None and (
+        shape.rank != 4 or (last is not None and shape[-1] not in (None, last))
+    ):
         layout = f"[B, H, W, {last}]" if last is not None else "[B, H, W, C]"
         raise ValueError(f"{name} must have shape {layout}; received shape {shape.as_list()}")
     return tensor
@@ -198,7 +205,9 @@ def photometric_error(target, warped, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_w
     """
     target = _as_rank4(target, "target")
     warped = _as_rank4(warped, "warped")
-    error = tf.reduce_mean(charbonnier_penalty(target - warped, alpha, beta, epsilon), axis=-1, keepdims=True)
+    error = tf.reduce_mean(
+        charbonnier_penalty(target - warped, alpha, beta, epsilon), axis=-1, keepdims=True
+    )
     if ssim_weight > 0.0:
         structural = tf.reduce_mean(dssim(target, warped), axis=-1, keepdims=True)
         error = (1.0 - ssim_weight) * error + ssim_weight * structural
@@ -253,11 +262,15 @@ def _photometric(target, warped, weight, names, alpha, beta, epsilon, ssim_weigh
     warped = _as_rank4(warped, names[1])
     weight = _as_rank4(weight, names[2], 1)
     if ssim_weight > 0.0:
-        return masked_mean(photometric_error(target, warped, alpha, beta, epsilon, ssim_weight), weight)
+        return masked_mean(
+            photometric_error(target, warped, alpha, beta, epsilon, ssim_weight), weight
+        )
     return masked_mean(charbonnier_penalty(target - warped, alpha, beta, epsilon), weight)
 
 
-def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
+def view_synthesis_loss(
+    target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0
+):
     """L_vs, eq. 1 with the Charbonnier penalty of eq. 4, mean over the valid pixels of each example.
 
     Args:
@@ -270,11 +283,21 @@ def view_synthesis_loss(target, synthesized, valid, alpha=0.45, beta=1.0, epsilo
     Returns:
       [B] per-example loss.
     """
-    return _photometric(target, synthesized, valid, ("target", "synthesized", "valid"), alpha, beta, epsilon,
-                        ssim_weight)
+    return _photometric(
+        target,
+        synthesized,
+        valid,
+        ("target", "synthesized", "valid"),
+        alpha,
+        beta,
+        epsilon,
+        ssim_weight,
+    )
 
 
-def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
+def flow_reconstruction_loss(
+    target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0
+):
     """L_ir, eq. 3 with the Charbonnier penalty of eq. 4, weighted mean over pixels.
 
     Args:
@@ -288,8 +311,16 @@ def flow_reconstruction_loss(target, reconstructed, weight, alpha=0.45, beta=1.0
     Returns:
       [B] per-example loss.
     """
-    return _photometric(target, reconstructed, weight, ("target", "reconstructed", "weight"), alpha, beta, epsilon,
-                        ssim_weight)
+    return _photometric(
+        target,
+        reconstructed,
+        weight,
+        ("target", "reconstructed", "weight"),
+        alpha,
+        beta,
+        epsilon,
+        ssim_weight,
+    )
 
 
 def smoothness_loss(disparity, image):
@@ -320,7 +351,9 @@ def smoothness_loss(disparity, image):
     gy = tf.reduce_mean(tf.abs(image[:, 1:] - image[:, :-1]), axis=-1, keepdims=True)
     wx = tf.exp(-10.0 * tf.maximum(gx[:, :, 1:], gx[:, :, :-1]))
     wy = tf.exp(-10.0 * tf.maximum(gy[:, 1:], gy[:, :-1]))
-    return 0.5 * (tf.reduce_mean(d2x * wx, axis=[1, 2, 3]) + tf.reduce_mean(d2y * wy, axis=[1, 2, 3]))
+    return 0.5 * (
+        tf.reduce_mean(d2x * wx, axis=[1, 2, 3]) + tf.reduce_mean(d2y * wy, axis=[1, 2, 3])
+    )
 
 
 def pose_consistency_loss(pose_forward, pose_backward, alpha=0.45, beta=1.0, epsilon=1e-7):
@@ -337,9 +370,15 @@ def pose_consistency_loss(pose_forward, pose_backward, alpha=0.45, beta=1.0, eps
     pose_forward = tf.convert_to_tensor(pose_forward, tf.float32)
     pose_backward = tf.convert_to_tensor(pose_backward, tf.float32)
     for name, pose in (("pose_forward", pose_forward), ("pose_backward", pose_backward)):
-        if pose.shape.rank is not None and (pose.shape.rank != 2 or pose.shape[-1] not in (None, 6)):
-            raise ValueError(f"{name} must have shape [B, 6]; received shape {pose.shape.as_list()}")
-    product = tf.matmul(geometry.pose_vec_to_mat(pose_forward), geometry.pose_vec_to_mat(pose_backward))
+        if pose.shape.rank is not None and (
+            pose.shape.rank != 2 or pose.shape[-1] not in (None, 6)
+        ):
+            raise ValueError(
+                f"{name} must have shape [B, 6]; received shape {pose.shape.as_list()}"
+            )
+    product = tf.matmul(
+        geometry.pose_vec_to_mat(pose_forward), geometry.pose_vec_to_mat(pose_backward)
+    )
     residual = product - tf.eye(4, dtype=tf.float32)
     return tf.reduce_mean(charbonnier_penalty(residual, alpha, beta, epsilon), axis=[1, 2])
 
@@ -364,7 +403,9 @@ def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=
     flow_backward = tf.stop_gradient(flow_backward)
     backward_at_target, inside = sampling.warp_with_flow(flow_backward, flow_forward)
     mismatch = tf.reduce_sum(tf.square(flow_forward + backward_at_target), axis=-1, keepdims=True)
-    magnitude = tf.reduce_sum(tf.square(flow_forward) + tf.square(backward_at_target), axis=-1, keepdims=True)
+    magnitude = tf.reduce_sum(
+        tf.square(flow_forward) + tf.square(backward_at_target), axis=-1, keepdims=True
+    )
     inconsistent = tf.cast(mismatch > alpha1 * magnitude + alpha2, tf.float32)
     return tf.maximum(inconsistent, 1.0 - inside)
 
@@ -400,8 +441,20 @@ def _level_output(outputs, name, level, size, upsample):
     return value
 
 
-def _pass_terms(target, source, K, depth, pose_mat, flow, flow_other, occlusion, disparity, smooth_image, config,
-                occlusion_mask):
+def _pass_terms(
+    target,
+    source,
+    K,
+    depth,
+    pose_mat,
+    flow,
+    flow_other,
+    occlusion,
+    disparity,
+    smooth_image,
+    config,
+    occlusion_mask,
+):
     """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
     if config.normalize_depth:
         depth = depth / tf.maximum(tf.reduce_mean(depth, axis=[1, 2, 3], keepdims=True), 1e-7)
@@ -464,7 +517,9 @@ def dfpnet_objective(
     frames = _as_rank4(frames, "frames")
     channels = frames.shape[-1]
     if channels is None or channels % 2:
-        raise ValueError(f"frames must stack two frames on the last axis (even C); received shape {frames.shape}")
+        raise ValueError(
+            f"frames must stack two frames on the last axis (even C); received shape {frames.shape}"
+        )
     c = channels // 2
     frame_t, frame_t1 = frames[..., :c], frames[..., c:]
     size = tf.shape(frames)[1:3]
@@ -479,7 +534,11 @@ def dfpnet_objective(
     at_input = config.loss_resolution == "input"
     for level in config.loss_levels:
         # Smoothness acts at the level's own resolution in both modes, on the image resized to it.
-        disparity = outputs_forward["disparity"] if level == 0 else outputs_forward[f"disparity_level{level}"]
+        disparity = (
+            outputs_forward["disparity"]
+            if level == 0
+            else outputs_forward[f"disparity_level{level}"]
+        )
         level_size = tf.shape(disparity)[1:3]
         if level == 0 or at_input:
             level_t, level_t1, level_K = frame_t, frame_t1, K
@@ -497,9 +556,23 @@ def dfpnet_objective(
             flow_other = _level_output(other, "flow", level, size, at_input)
             occlusion = _level_output(out, "occlusion", level, size, at_input)
             disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
-            image = target if level == 0 or not at_input else tf.image.resize(target, level_size, method="area")
+            image = (
+                target
+                if level == 0 or not at_input
+                else tf.image.resize(target, level_size, method="area")
+            )
             terms, pass_pictures = _pass_terms(
-                target, source, level_K, depth, pose_mat, flow, flow_other, occlusion, disparity, image, config,
+                target,
+                source,
+                level_K,
+                depth,
+                pose_mat,
+                flow,
+                flow_other,
+                occlusion,
+                disparity,
+                image,
+                config,
                 tf.cast(occlusion_mask, tf.float32),
             )
             per_pass.append(terms)
@@ -510,7 +583,9 @@ def dfpnet_objective(
 
     num_levels = float(len(config.loss_levels))
     terms = {key: value / num_levels for key, value in sums.items()}
-    terms["p"] = pose_consistency_loss(pose_forward, pose_backward, config.alpha, config.beta, config.epsilon)
+    terms["p"] = pose_consistency_loss(
+        pose_forward, pose_backward, config.alpha, config.beta, config.epsilon
+    )
     lambda_sd = tf.cast(lambda_sd, tf.float32)
     total = (
         config.lambda_vs * terms["vs"]

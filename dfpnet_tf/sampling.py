@@ -35,7 +35,9 @@ def _finite_or(tensor, fallback):
 
 def _check(tensor, name, rank, last, layout):
     shape = tensor.shape
-    if shape.rank is not None and (shape.rank != rank or (last is not None and shape[-1] not in (None, last))):
+    if shape.rank is not None and (
+        shape.rank != rank or (last is not None and shape[-1] not in (None, last))
+    ):
         raise ValueError(f"{name} must have shape {layout}; received shape {shape.as_list()}")
 
 

@@ -16,6 +16,7 @@ here imports TensorFlow.
 - Occlusion is the network's soft probability p as gray `round(255 p)` (white = occluded), not a binary mask.
 - The trajectory is the camera centres seen from above: x (right) across, z (forward) up the picture.
 """
+
 import cv2
 import numpy as np
 
@@ -35,7 +36,11 @@ def _check_map(array, channels, what):
     if array.ndim == 3 and array.shape[-1] == 1 and channels == 1:
         array = array[..., 0]
     expected = (2,) if channels == 1 else (3,)
-    if array.ndim not in expected or (channels > 1 and array.shape[-1] != channels) or 0 in array.shape:
+    if (
+        array.ndim not in expected
+        or (channels > 1 and array.shape[-1] != channels)
+        or 0 in array.shape
+    ):
         layout = "[H, W] or [H, W, 1]" if channels == 1 else f"[H, W, {channels}]"
         raise ValueError(f"{what} must have shape {layout} with H, W > 0; received {array.shape}")
     return array.astype(np.float32)
@@ -110,7 +115,9 @@ def flow_to_color(flow, max_magnitude=None):
     weight = (position - lower)[..., None]
     colour = (1.0 - weight) * wheel[lower] + weight * wheel[upper]
     inside = (radius <= 1.0)[..., None]
-    colour = np.where(inside, 1.0 - radius[..., None] * (1.0 - colour), colour * _OUT_OF_RANGE_DIMMING)
+    colour = np.where(
+        inside, 1.0 - radius[..., None] * (1.0 - colour), colour * _OUT_OF_RANGE_DIMMING
+    )
     rgb = np.floor(255.0 * colour).astype(np.uint8)
     rgb[~known] = 0
     return np.ascontiguousarray(rgb[..., ::-1])
@@ -146,7 +153,9 @@ def draw_trajectory(positions, size=512, margin=32):
     """
     positions = np.asarray(positions, np.float64)
     if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] == 0:
-        raise ValueError(f"positions must have shape [N, 3] with N >= 1; received {positions.shape}")
+        raise ValueError(
+            f"positions must have shape [N, 3] with N >= 1; received {positions.shape}"
+        )
     if not np.all(np.isfinite(positions)):
         raise ValueError("positions hold non-finite values")
     if size <= 2 * margin:
@@ -173,5 +182,7 @@ def draw_trajectory(positions, size=512, margin=32):
     cv2.circle(canvas, tuple(int(v) for v in path[0]), 5, (0, 160, 0), -1)
     cv2.circle(canvas, tuple(int(v) for v in path[-1]), 5, (0, 0, 255), -1)
     label = f"x right, z up; extent {extent:.3g} (model units), {len(plane)} frames"
-    cv2.putText(canvas, label, (8, size - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(
+        canvas, label, (8, size - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA
+    )
     return canvas

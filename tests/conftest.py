@@ -13,6 +13,7 @@ Test modules import their shared helpers (`import test_training_support as suppo
 The `rng` fixture gives each test its own numpy generator, seeded from the test's id, so that a test draws
 the same values whichever tests ran before it and on whichever worker.
 """
+
 import zlib
 
 import numpy as np

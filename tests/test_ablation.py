@@ -1,4 +1,5 @@
 """The ablation driver (`python -m dfpnet_tf.ablation`): its rows file, its table, and one tiny study end to end."""
+
 import json
 import os
 import subprocess
@@ -18,16 +19,25 @@ def _write(path, text):
 
 
 def test_rows_file_parses_names_and_flags(tmp_path):
-    path = _write(tmp_path / "rows.txt", "# comment\n\nrecipe |\nno_ssim | --train=loss.ssim_weight=0 --model=x=1\n")
-    assert ablation.read_rows(path) == [("recipe", []), ("no_ssim", ["--train=loss.ssim_weight=0", "--model=x=1"])]
+    path = _write(
+        tmp_path / "rows.txt",
+        "# comment\n\nrecipe |\nno_ssim | --train=loss.ssim_weight=0 --model=x=1\n",
+    )
+    assert ablation.read_rows(path) == [
+        ("recipe", []),
+        ("no_ssim", ["--train=loss.ssim_weight=0", "--model=x=1"]),
+    ]
 
 
-@pytest.mark.parametrize("text,message", [
-    ("recipe --flag\n", "expected `name | flags`"),
-    ("a b | --x\n", "row name must be"),
-    ("a |\na | --x\n", "appears twice"),
-    ("# nothing\n", "names no rows"),
-])
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ("recipe --flag\n", "expected `name | flags`"),
+        ("a b | --x\n", "row name must be"),
+        ("a |\na | --x\n", "appears twice"),
+        ("# nothing\n", "names no rows"),
+    ],
+)
 def test_bad_rows_files_are_refused_naming_the_line(tmp_path, text, message):
     with pytest.raises(ValueError, match=message):
         ablation.read_rows(_write(tmp_path / "rows.txt", text))
@@ -36,17 +46,30 @@ def test_bad_rows_files_are_refused_naming_the_line(tmp_path, text, message):
 def test_table_gives_means_and_ratios_to_the_baselines():
     rows = [("recipe", []), ("off", ["--x"])]
     records = {
-        ("recipe", 0): {"row": "recipe", "seed": 0, "metrics": {"abs_rel": 0.1, "epe": 1.0, "ate_mean": 0.01}},
-        ("recipe", 1): {"row": "recipe", "seed": 1, "metrics": {"abs_rel": 0.3, "epe": 3.0, "ate_mean": 0.03}},
+        ("recipe", 0): {
+            "row": "recipe",
+            "seed": 0,
+            "metrics": {"abs_rel": 0.1, "epe": 1.0, "ate_mean": 0.01},
+        },
+        ("recipe", 1): {
+            "row": "recipe",
+            "seed": 1,
+            "metrics": {"abs_rel": 0.3, "epe": 3.0, "ate_mean": 0.03},
+        },
         ("off", 0): {"row": "off", "seed": 0, "error": "training failed"},
     }
     baselines = {"depth": {"abs_rel": 0.4}, "flow": {"epe": 4.0}, "pose": {"ate_mean": 0.2}}
     text = ablation.table(rows, records, baselines)
     lines = text.splitlines()
-    assert lines[0] == "| row | seeds | abs_rel (x baseline) | epe (x baseline) | ate_mean (x baseline) |"
+    assert (
+        lines[0]
+        == "| row | seeds | abs_rel (x baseline) | epe (x baseline) | ate_mean (x baseline) |"
+    )
     assert lines[2] == "| baseline | - | 0.4000 | 4.0000 | 0.2000 |"
-    assert lines[3] == ("| recipe | 0,1 | 0.2000 (0.50x; 0.25 / 0.75) | 2.0000 (0.50x; 0.25 / 0.75) "
-                        "| 0.0200 (0.10x; 0.05 / 0.15) |")
+    assert lines[3] == (
+        "| recipe | 0,1 | 0.2000 (0.50x; 0.25 / 0.75) | 2.0000 (0.50x; 0.25 / 0.75) "
+        "| 0.0200 (0.10x; 0.05 / 0.15) |"
+    )
     assert len(lines) == 4  # the failed row has no scores
 
 
@@ -57,22 +80,50 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     held_out = tmp_path / "held_out"
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
     for out, seed, sequences in ((data, 0, 1), (held_out, 1, 1)):
-        subprocess.run([sys.executable, "-m", "data_pipeline.synth.cli", f"--out={out}", f"--sequences={sequences}",
-                        "--frames=6", "--height=64", "--width=128", f"--seed={seed}"], cwd=ROOT, env=env, check=True,
-                       capture_output=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "data_pipeline.synth.cli",
+                f"--out={out}",
+                f"--sequences={sequences}",
+                "--frames=6",
+                "--height=64",
+                "--width=128",
+                f"--seed={seed}",
+            ],
+            cwd=ROOT,
+            env=env,
+            check=True,
+            capture_output=True,
+        )
     # One row trained: the table of several rows is test_table_gives_means_and_ratios_to_the_baselines, and each
     # row costs a training and three evaluation processes.
     rows = _write(tmp_path / "rows.txt", "ssim | --train=loss.ssim_weight=0.85\n")
-    command = [sys.executable, "-m", "dfpnet_tf.ablation", f"--rows={rows}", f"--out={tmp_path / 'study'}",
-               f"--train_dir={data}", f"--test_dir={held_out}", "--seeds=0", "--height=64", "--width=128",
-               "--base=experiments/smoke.cfg", "--extra=--train=epochs=1", "--extra=--train=steps_per_epoch=2"]
+    command = [
+        sys.executable,
+        "-m",
+        "dfpnet_tf.ablation",
+        f"--rows={rows}",
+        f"--out={tmp_path / 'study'}",
+        f"--train_dir={data}",
+        f"--test_dir={held_out}",
+        "--seeds=0",
+        "--height=64",
+        "--width=128",
+        "--base=experiments/smoke.cfg",
+        "--extra=--train=epochs=1",
+        "--extra=--train=steps_per_epoch=2",
+    ]
     first = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     with open(tmp_path / "study" / "results.jsonl", encoding="utf-8") as f:
         records = [json.loads(line) for line in f]
     assert [r["row"] for r in records] == ["ssim"]
     with open(os.path.join(records[0]["run_dir"], "config.json"), encoding="utf-8") as f:
-        assert json.load(f)["train"]["loss"]["ssim_weight"] == 0.85  # the row's flag reached the training
+        assert (
+            json.load(f)["train"]["loss"]["ssim_weight"] == 0.85
+        )  # the row's flag reached the training
     assert records[0]["metrics"]["abs_rel"] > 0 and records[0]["metrics"]["epe"] > 0, records
     assert "| ssim | 0 |" in first.stdout
     # A second call finds every (row, seed) scored and trains nothing.
@@ -80,7 +131,9 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     assert second.returncode == 0 and "0 runs to train" in second.stdout, second.stdout[-2000:]
     # --table_only with a new row trains nothing and leaves the unscored row out of the table.
     rows.write_text("ssim | --train=loss.ssim_weight=0.85\nmore | --train=loss.auto_mask=true\n")
-    third = subprocess.run(command + ["--table_only"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    third = subprocess.run(
+        command + ["--table_only"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
     assert third.returncode == 0 and "0 runs to train" in third.stdout, third.stdout[-2000:]
     assert "| ssim | 0 |" in third.stdout and "| more |" not in third.stdout
 
@@ -93,8 +146,8 @@ def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
     rows = ablation.read_rows(os.path.join(ROOT, "experiments", "ablation_10hz.txt"))
     assert {"demo_recipe", "paper", "pose_scale_10x", "floor_free"} <= {name for name, _ in rows}
     for name, flags in rows:
-        model = [f[len("--model="):] for f in flags if f.startswith("--model=")]
-        train = [f[len("--train="):] for f in flags if f.startswith("--train=")]
+        model = [f[len("--model=") :] for f in flags if f.startswith("--model=")]
+        train = [f[len("--train=") :] for f in flags if f.startswith("--train=")]
         assert len(model) + len(train) == len(flags), (name, flags)
         train_config.apply_overrides(DFPNetConfig.tiny(), model, "model")
         train_config.apply_overrides(train_config.TrainConfig(), train, "train")

@@ -5,6 +5,7 @@ TensorFlow): a benchmark that succeeds, one that fails after writing a figure, o
 one that outlives the budget. The slow test runs every real benchmark through run_all at the `smoke`
 preset's tiny sizes.
 """
+
 import importlib
 import json
 import os
@@ -29,14 +30,17 @@ _REFERENCE = common.reference_from_times([0.5, 0.4, 0.6], "test")  # median 0.5 
 def _fake_benchmark(tmp_path, name, body):
     """A benchmark script that builds a ResultFile like the real ones, then runs `body`."""
     path = tmp_path / f"{name}.py"
-    path.write_text(textwrap.dedent(f"""\
+    path.write_text(
+        textwrap.dedent(f"""\
         import sys
         sys.path.insert(0, {BENCH_DIR!r})
         import common
         json_out = sys.argv[-1].split("=", 1)[1]
         result = common.ResultFile(json_out, {name!r}, {{"size": 3}})
         reference = result.add_reference(common.reference_from_times([0.25, 0.25], "fake"))
-        """) + textwrap.dedent(body))
+        """)
+        + textwrap.dedent(body)
+    )
     return run_all.Stage(name, str(path), (), f"fake benchmark {name}")
 
 
@@ -44,10 +48,18 @@ def test_figure_ratios_follow_their_definitions():
     settings = {"batch": 4}
     time_fig = common.figure("latency", 250.0, "ms", "time", settings, _REFERENCE)
     assert time_fig["ratio"] == pytest.approx(0.5)  # 0.25 s in reference calls of 0.5 s
-    assert time_fig["settings"] == settings and time_fig["reference"]["median_s"] == pytest.approx(0.5)
-    assert common.figure("step", 2.0, "s", "time", settings, _REFERENCE)["ratio"] == pytest.approx(4.0)
-    assert common.figure("pairs", 30.0, "pairs/s", "rate", settings, _REFERENCE)["ratio"] == pytest.approx(15.0)
-    gflops = common.figure("gf", _REFERENCE["gflop_per_s"] / 4, "GFLOP/s", "gflops", settings, _REFERENCE)
+    assert time_fig["settings"] == settings and time_fig["reference"]["median_s"] == pytest.approx(
+        0.5
+    )
+    assert common.figure("step", 2.0, "s", "time", settings, _REFERENCE)["ratio"] == pytest.approx(
+        4.0
+    )
+    assert common.figure("pairs", 30.0, "pairs/s", "rate", settings, _REFERENCE)[
+        "ratio"
+    ] == pytest.approx(15.0)
+    gflops = common.figure(
+        "gf", _REFERENCE["gflop_per_s"] / 4, "GFLOP/s", "gflops", settings, _REFERENCE
+    )
     assert gflops["ratio"] == pytest.approx(0.25)
     total = common.memory_total_bytes()
     memory = common.figure("rss", 1.0, "GiB", "memory", settings)
@@ -56,14 +68,17 @@ def test_figure_ratios_follow_their_definitions():
     assert size["ratio"] == 0.1 and "the directory" in size["ratio_definition"]
 
 
-@pytest.mark.parametrize("args, message", [
-    (("x", 1.0, "ms", "speed", {}, _REFERENCE), "kind 'speed'"),
-    (("x", 1.0, "min", "time", {}, _REFERENCE), "unit 'min'"),
-    (("x", 1.0, "pairs", "rate", {}, _REFERENCE), "unit 'pairs'"),
-    (("x", 1.0, "TFLOP/s", "gflops", {}, _REFERENCE), "unit 'TFLOP/s'"),
-    (("x", 1.0, "ms", "time", {}), "needs a reference"),
-    (("x", 1.0, "MiB", "size", {}), "explicit ratio"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("x", 1.0, "ms", "speed", {}, _REFERENCE), "kind 'speed'"),
+        (("x", 1.0, "min", "time", {}, _REFERENCE), "unit 'min'"),
+        (("x", 1.0, "pairs", "rate", {}, _REFERENCE), "unit 'pairs'"),
+        (("x", 1.0, "TFLOP/s", "gflops", {}, _REFERENCE), "unit 'TFLOP/s'"),
+        (("x", 1.0, "ms", "time", {}), "needs a reference"),
+        (("x", 1.0, "MiB", "size", {}), "explicit ratio"),
+    ],
+)
 def test_figure_rejects_bad_input(args, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         common.figure(*args)
@@ -103,56 +118,81 @@ def test_preset_flags_exist_in_their_scripts(preset):
 
 
 def test_run_keeps_figures_of_failed_stages_and_fails_at_the_end(tmp_path, capsys):
-    ok = _fake_benchmark(tmp_path, "ok", """\
+    ok = _fake_benchmark(
+        tmp_path,
+        "ok",
+        """\
         print("measuring", flush=True)
         result.add(common.figure("latency", 100.0, "ms", "time", {"size": 3}, reference))
         result.finish()
-        """)
-    crash = _fake_benchmark(tmp_path, "crash", """\
+        """,
+    )
+    crash = _fake_benchmark(
+        tmp_path,
+        "crash",
+        """\
         result.add(common.figure("rate", 8.0, "pairs/s", "rate", {"size": 3}, reference))
         print("about to fail", file=sys.stderr, flush=True)
         sys.exit(3)
-        """)
+        """,
+    )
     (tmp_path / "silent.py").write_text("print('nothing measured')\n")
-    silent = run_all.Stage("silent", str(tmp_path / "silent.py"), (), "exits 0 without writing its JSON")
+    silent = run_all.Stage(
+        "silent", str(tmp_path / "silent.py"), (), "exits 0 without writing its JSON"
+    )
     after = _fake_benchmark(tmp_path, "after", "result.finish()\n")
     out = tmp_path / "out" / "bench.json"
-    report, status = run_all.run([ok, crash, silent, after], str(out), budget_s=120, heartbeat_s=1000)
+    report, status = run_all.run(
+        [ok, crash, silent, after], str(out), budget_s=120, heartbeat_s=1000
+    )
 
     assert status == 1 and not report["ok"] and report["complete"] and report["within_budget"]
     assert json.loads(out.read_text()) == json.loads(json.dumps(report))
     assert [s["name"] for s in report["stages"]] == ["ok", "crash", "silent", "after"]  # carried on
     errors = {e["stage"]: e["error"] for e in report["errors"]}
     assert set(errors) == {"crash", "silent"}
-    assert errors["crash"].startswith("exit code 3; its JSON is incomplete") and "about to fail" in errors["crash"]
+    assert (
+        errors["crash"].startswith("exit code 3; its JSON is incomplete")
+        and "about to fail" in errors["crash"]
+    )
     assert errors["silent"].startswith("wrote no JSON")
     figures = {(f["benchmark"], f["name"]): f for f in report["figures"]}
     assert set(figures) == {("ok", "latency"), ("crash", "rate")}
     assert figures[("ok", "latency")]["ratio"] == pytest.approx(0.4)  # 0.1 s / 0.25 s
     assert figures[("crash", "rate")]["ratio"] == pytest.approx(2.0)  # 8 pairs/s * 0.25 s
     assert all(f["settings"] == {"size": 3} for f in figures.values())
-    assert report["machine"]["cpu_count"] == os.cpu_count() and len(report["machine"]["load_average_1_5_15"]) == 3
+    assert (
+        report["machine"]["cpu_count"] == os.cpu_count()
+        and len(report["machine"]["load_average_1_5_15"]) == 3
+    )
     assert len(report["reference_convolution"]["measurements"]) == 3  # ok, crash, after
     ok_stage = report["stages"][0]
-    assert ok_stage["returncode"] == 0 and ok_stage["error"] is None and ok_stage["peak_rss_gib"] > 0
+    assert (
+        ok_stage["returncode"] == 0 and ok_stage["error"] is None and ok_stage["peak_rss_gib"] > 0
+    )
     assert "measuring" in open(ok_stage["log"]).read()
     assert "ok| measuring" in capsys.readouterr().out
 
 
 def test_budget_stops_a_stage_and_its_workers_and_skips_the_rest(tmp_path):
     pid_file = tmp_path / "worker.pid"
-    slow = _fake_benchmark(tmp_path, "slow", f"""\
+    slow = _fake_benchmark(
+        tmp_path,
+        "slow",
+        f"""\
         import subprocess, time
         worker = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
         open({str(pid_file)!r}, "w").write(str(worker.pid))
         result.add(common.figure("first", 1.0, "s", "time", {{"size": 3}}, reference))
         time.sleep(120)
-        """)
+        """,
+    )
     never = _fake_benchmark(tmp_path, "never", "result.finish()\n")
     start = time.monotonic()
     budget = run_all.STOP_MARGIN_S + 3  # 3 s for the stage
-    report, status = run_all.run([slow, never], str(tmp_path / "bench.json"), budget_s=budget, heartbeat_s=1000,
-                                 echo=False)
+    report, status = run_all.run(
+        [slow, never], str(tmp_path / "bench.json"), budget_s=budget, heartbeat_s=1000, echo=False
+    )
     assert time.monotonic() - start < budget + 5
     assert status == 1 and not report["ok"] and report["within_budget"]
     slow_stage, never_stage = report["stages"]
@@ -174,8 +214,13 @@ def test_budget_stops_a_stage_and_its_workers_and_skips_the_rest(tmp_path):
 
 
 def test_list_prints_the_stages_without_running_them():
-    out = subprocess.run([sys.executable, os.path.join(BENCH_DIR, "run_all.py"), "--list"], capture_output=True,
-                         text=True, timeout=60, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, os.path.join(BENCH_DIR, "run_all.py"), "--list"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
     for stage in run_all.PRESETS["default"]:
         assert stage.name in out and os.path.basename(stage.script) in out
     assert "--batch=4" in out and "--micro_batches=2" in out
@@ -186,8 +231,18 @@ def test_list_prints_the_stages_without_running_them():
 def test_smoke_preset_runs_every_benchmark(tmp_path):
     """Every real benchmark at tiny sizes through run_all: one JSON, every figure with ratio and settings."""
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, os.path.join(BENCH_DIR, "run_all.py"), "--preset=smoke", f"--out={out}",
-                           "--budget_s=1200"], capture_output=True, text=True, timeout=1500)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(BENCH_DIR, "run_all.py"),
+            "--preset=smoke",
+            f"--out={out}",
+            "--budget_s=1200",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1500,
+    )
     report = json.loads(out.read_text())
     assert proc.returncode == 0, (report["errors"], proc.stdout[-3000:])
     assert report["ok"] and not report["errors"]
@@ -211,13 +266,18 @@ def test_smoke_preset_runs_every_benchmark(tmp_path):
 def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
     """Ctrl-C (SIGINT to run_all) stops the running benchmark; the JSON keeps what was measured."""
     started = tmp_path / "started"
-    slow = _fake_benchmark(tmp_path, "slow", f"""\
+    slow = _fake_benchmark(
+        tmp_path,
+        "slow",
+        f"""\
         import time
         result.add(common.figure("first", 1.0, "s", "time", {{"size": 3}}, reference))
         open({str(started)!r}, "w").close()
         time.sleep(120)
-        """)
-    (tmp_path / "driver.py").write_text(textwrap.dedent(f"""\
+        """,
+    )
+    (tmp_path / "driver.py").write_text(
+        textwrap.dedent(f"""\
         import signal
         import sys
         # A suite started in the background by a non-interactive shell (`make test &`) inherits SIGINT as
@@ -228,8 +288,11 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         stage = run_all.Stage("slow", {slow.script!r}, (), "sleeps")
         report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=120, heartbeat_s=1000)
         sys.exit(status)
-        """))
-    driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL)
+        """)
+    )
+    driver = subprocess.Popen(
+        [sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL
+    )
     try:
         # Only once the stage runs is run_all's SIGINT handler in place: a signal sent earlier (the imports
         # of a crowded machine can take longer than the 30 s this loop once allowed) hits Python's default
@@ -246,7 +309,9 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         if driver.poll() is None:
             driver.kill()
     report = json.loads((tmp_path / "bench.json").read_text())
-    assert not report["complete"] and report["errors"] == [{"stage": "slow", "error": "interrupted (Ctrl-C)"}]
+    assert not report["complete"] and report["errors"] == [
+        {"stage": "slow", "error": "interrupted (Ctrl-C)"}
+    ]
     assert [f["name"] for f in report["figures"]] == ["first"]
 
 
@@ -269,23 +334,39 @@ def test_profile_self_times_subtract_nested_events_exactly():
     # A parent [0, 100) holding two children [10, 30) and [40, 90); the second holds [50, 60); then a sibling.
     events = [("parent", 0, 100), ("a", 10, 20), ("b", 40, 50), ("c", 50, 10), ("next", 100, 5)]
     assert sorted(bench_profile.self_times(events)) == sorted(
-        [("parent", 30), ("a", 20), ("b", 40), ("c", 10), ("next", 5)])
+        [("parent", 30), ("a", 20), ("b", 40), ("c", 10), ("next", 5)]
+    )
 
 
-@pytest.mark.parametrize("scope,op_type,family", [
-    ("dfpnet/encoder/l1_0_conv/Conv2D", "Conv2D", "convolution"),
-    ("gradients/dfpnet/encoder/l1_0_conv/Conv2D_grad/Conv2DBackpropFilter", "Conv2DBackpropFilter", "convolution"),
-    ("dfpnet/encoder/l1_0_gn/moments/mean", "Mean", "GroupNorm"),
-    ("dfpnet/flow_head/l4_warp/dense_image_warp/GatherV2", "GatherV2", "warp (bilinear gather)"),
-    ("dfpnet/flow_head/l3_cost_volume/strided_slice", "StridedSlice", "cost volume"),
-    ("dfpnet/depth_head/l2_up_features/resize/ResizeBilinear", "ResizeBilinear", "resize / pool"),
-    ("dfpnet/pose_head/l1_pool/Mean", "Mean", "resize / pool"),
-    ("dfpnet/depth_head/l2_concat/concat", "ConcatV2", "concat / slice / pad"),
-    ("dfpnet/encoder/l1_0_act/LeakyRelu", "LeakyRelu", "activation"),
-    ("Adam/update_3/ResourceApplyAdam", "ResourceApplyAdam", "optimizer"),
-    ("dfpnet/flow_head/cluster_0", "_XlaRun", "cost volume"),
-    ("truediv_3", "RealDiv", "other"),
-])
+@pytest.mark.parametrize(
+    "scope,op_type,family",
+    [
+        ("dfpnet/encoder/l1_0_conv/Conv2D", "Conv2D", "convolution"),
+        (
+            "gradients/dfpnet/encoder/l1_0_conv/Conv2D_grad/Conv2DBackpropFilter",
+            "Conv2DBackpropFilter",
+            "convolution",
+        ),
+        ("dfpnet/encoder/l1_0_gn/moments/mean", "Mean", "GroupNorm"),
+        (
+            "dfpnet/flow_head/l4_warp/dense_image_warp/GatherV2",
+            "GatherV2",
+            "warp (bilinear gather)",
+        ),
+        ("dfpnet/flow_head/l3_cost_volume/strided_slice", "StridedSlice", "cost volume"),
+        (
+            "dfpnet/depth_head/l2_up_features/resize/ResizeBilinear",
+            "ResizeBilinear",
+            "resize / pool",
+        ),
+        ("dfpnet/pose_head/l1_pool/Mean", "Mean", "resize / pool"),
+        ("dfpnet/depth_head/l2_concat/concat", "ConcatV2", "concat / slice / pad"),
+        ("dfpnet/encoder/l1_0_act/LeakyRelu", "LeakyRelu", "activation"),
+        ("Adam/update_3/ResourceApplyAdam", "ResourceApplyAdam", "optimizer"),
+        ("dfpnet/flow_head/cluster_0", "_XlaRun", "cost volume"),
+        ("truediv_3", "RealDiv", "other"),
+    ],
+)
 def test_profile_families_follow_scope_then_type(scope, op_type, family):
     import bench_profile  # pylint: disable=import-outside-toplevel
 

@@ -5,6 +5,7 @@ read back which frame landed where. Calibration files use the real line formats 
 calib_cam_to_cam.txt with its calib_time line, odometry calib.txt, Cityscapes camera json, Sintel .cam),
 with values scaled to the fixture size. The module also checks the writers themselves.
 """
+
 import json
 import os
 import struct
@@ -62,8 +63,15 @@ def write_kitti_raw_calib(path, K=KITTI_K, baseline_px=-18.7):
             f.write(_kitti_line(f"P_rect_{camera}", P))
 
 
-def make_kitti_raw(root, drives=(("2011_09_26", "0001", 4),), hw=(64, 96), cameras=("02",), speed=1.0,
-                   with_gt=False, motion="poses"):
+def make_kitti_raw(
+    root,
+    drives=(("2011_09_26", "0001", 4),),
+    hw=(64, 96),
+    cameras=("02",),
+    speed=1.0,
+    with_gt=False,
+    motion="poses",
+):
     """Writes KITTI raw drives: frames, calibration, camera motion (poses.txt or oxts) and optional GT.
 
     Args:
@@ -86,7 +94,10 @@ def make_kitti_raw(root, drives=(("2011_09_26", "0001", 4),), hw=(64, 96), camer
         out.append(drive_dir)
         for camera in cameras:
             for n in range(frames):
-                write_png(os.path.join(drive_dir, f"image_{camera}", "data", f"{n:010d}.png"), flat_frame(n, hw))
+                write_png(
+                    os.path.join(drive_dir, f"image_{camera}", "data", f"{n:010d}.png"),
+                    flat_frame(n, hw),
+                )
         if motion == "poses":
             poses = np.tile(np.eye(4), (frames, 1, 1))
             poses[:, 2, 3] = speed * np.arange(frames)
@@ -102,7 +113,9 @@ def make_kitti_raw(root, drives=(("2011_09_26", "0001", 4),), hw=(64, 96), camer
             for n in range(frames):
                 depth = np.full(hw, 5.0 + n, np.float32)
                 depth[0, :] = 0.0  # a row without measurement
-                path = os.path.join(drive_dir, "proj_depth", "groundtruth", "image_02", f"{n:010d}.png")
+                path = os.path.join(
+                    drive_dir, "proj_depth", "groundtruth", "image_02", f"{n:010d}.png"
+                )
                 os.makedirs(os.path.dirname(path), exist_ok=True)
                 formats.write_depth_png(path, depth)
                 flow = np.zeros(hw + (2,), np.float32)
@@ -134,13 +147,33 @@ def write_cityscapes_camera(path, camera=CITYSCAPES_CAMERA):
     """Writes a Cityscapes camera json (intrinsic fx, fy, u0, v0; extrinsic with the baseline)."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as f:
-        json.dump({"extrinsic": {"baseline": camera["baseline"], "pitch": 0.038, "roll": 0.0, "x": 1.7,
-                                 "y": 0.1, "yaw": -0.0195, "z": 1.18},
-                   "intrinsic": {k: camera[k] for k in ("fx", "fy", "u0", "v0")}}, f, indent=2)
+        json.dump(
+            {
+                "extrinsic": {
+                    "baseline": camera["baseline"],
+                    "pitch": 0.038,
+                    "roll": 0.0,
+                    "x": 1.7,
+                    "y": 0.1,
+                    "yaw": -0.0195,
+                    "z": 1.18,
+                },
+                "intrinsic": {k: camera[k] for k in ("fx", "fy", "u0", "v0")},
+            },
+            f,
+            indent=2,
+        )
 
 
-def make_cityscapes(root, split="train", city="aachen", snippets=(("000000", 5),), hw=(64, 128),
-                    camera_frame=19, disparity=None):
+def make_cityscapes(
+    root,
+    split="train",
+    city="aachen",
+    snippets=(("000000", 5),),
+    hw=(64, 128),
+    camera_frame=19,
+    disparity=None,
+):
     """Writes Cityscapes sequence snippets with one camera json per snippet (for frame `camera_frame`).
 
     Args:
@@ -149,12 +182,20 @@ def make_cityscapes(root, split="train", city="aachen", snippets=(("000000", 5),
     for seq, frames in snippets:
         for n in range(frames):
             name = f"{city}_{seq}_{n:06d}"
-            write_png(os.path.join(root, "leftImg8bit_sequence", split, city, f"{name}_leftImg8bit.png"),
-                      flat_frame(n, hw))
+            write_png(
+                os.path.join(root, "leftImg8bit_sequence", split, city, f"{name}_leftImg8bit.png"),
+                flat_frame(n, hw),
+            )
             if disparity is not None:
-                write_png(os.path.join(root, "disparity", split, city, f"{name}_disparity.png"),
-                          np.full(hw, disparity, np.uint16))
-        write_cityscapes_camera(os.path.join(root, "camera", split, city, f"{city}_{seq}_{camera_frame:06d}_camera.json"))
+                write_png(
+                    os.path.join(root, "disparity", split, city, f"{name}_disparity.png"),
+                    np.full(hw, disparity, np.uint16),
+                )
+        write_cityscapes_camera(
+            os.path.join(
+                root, "camera", split, city, f"{city}_{seq}_{camera_frame:06d}_camera.json"
+            )
+        )
 
 
 def write_sintel_cam(path, K):
@@ -166,7 +207,9 @@ def write_sintel_cam(path, K):
         f.write(np.eye(4)[:3].astype("<f8").tobytes())
 
 
-def make_sintel(root, scenes=(("alley_1", 3),), hw=(64, 96), passes=("clean", "final"), with_cam=True):
+def make_sintel(
+    root, scenes=(("alley_1", 3),), hw=(64, 96), passes=("clean", "final"), with_cam=True
+):
     """Writes Sintel training scenes: both passes, .flo flow, invalid masks and camdata_left .cam files."""
     for scene, frames in scenes:
         for render_pass in passes:
@@ -174,7 +217,9 @@ def make_sintel(root, scenes=(("alley_1", 3),), hw=(64, 96), passes=("clean", "f
                 image = flat_frame(n, hw)
                 if render_pass == "final":
                     image = image + 1  # the passes differ, so a test can tell which one it read
-                write_png(os.path.join(root, "training", render_pass, scene, f"frame_{n:04d}.png"), image)
+                write_png(
+                    os.path.join(root, "training", render_pass, scene, f"frame_{n:04d}.png"), image
+                )
         for n in range(1, frames + 1):
             if n < frames:
                 flow = np.zeros(hw + (2,), np.float32)
@@ -184,10 +229,14 @@ def make_sintel(root, scenes=(("alley_1", 3),), hw=(64, 96), passes=("clean", "f
                 formats.write_flo(path, flow)
                 invalid = np.zeros(hw, np.uint8)
                 invalid[-1, :] = 255
-                write_png(os.path.join(root, "training", "invalid", scene, f"frame_{n:04d}.png"), invalid)
+                write_png(
+                    os.path.join(root, "training", "invalid", scene, f"frame_{n:04d}.png"), invalid
+                )
             if with_cam:
-                write_sintel_cam(os.path.join(root, "training", "camdata_left", scene, f"frame_{n:04d}.cam"),
-                                 KITTI_K * [[1 + n / 100], [1], [1]])
+                write_sintel_cam(
+                    os.path.join(root, "training", "camdata_left", scene, f"frame_{n:04d}.cam"),
+                    KITTI_K * [[1 + n / 100], [1], [1]],
+                )
 
 
 def truncate(path, keep_fraction=0.5):

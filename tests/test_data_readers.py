@@ -1,20 +1,28 @@
 """Readers on tiny fixtures in the real layouts: pair order, intrinsics, options and every bad input."""
+
 import os
 
 import cv2
 import numpy as np
 import pytest
-
 import test_data_fixtures as fx
+
 from data_pipeline import DataConfig, known_datasets, scan_dataset
-from data_pipeline.records import DEPTH_CITYSCAPES_DISPARITY, DEPTH_KITTI_PNG, FLOW_FLO, FLOW_KITTI_PNG
+from data_pipeline.records import (
+    DEPTH_CITYSCAPES_DISPARITY,
+    DEPTH_KITTI_PNG,
+    FLOW_FLO,
+    FLOW_KITTI_PNG,
+)
 
 
 def _frames(record):
     """(frame number of I_t, frame number of I_t+1) from the file names."""
+
     def number(path):
         stem = os.path.basename(path).split(".")[0]
         return int(stem.replace("frame_", "").split("_")[-2 if "leftImg8bit" in stem else -1])
+
     return number(record.image_t), number(record.image_t1)
 
 
@@ -37,12 +45,23 @@ def test_kitti_raw_camera_3_is_optional(tmp_path):
 
 @pytest.mark.parametrize("motion", ["poses", "oxts"])
 def test_kitti_raw_skips_static_pairs_from_poses_or_oxts(tmp_path, motion):
-    fx.make_kitti_raw(str(tmp_path / "moving"), drives=(("2011_09_26", "0001", 4),), speed=1.0, motion=motion)
-    fx.make_kitti_raw(str(tmp_path / "moving"), drives=(("2011_09_26", "0002", 4),), speed=0.02, motion=motion)
+    fx.make_kitti_raw(
+        str(tmp_path / "moving"), drives=(("2011_09_26", "0001", 4),), speed=1.0, motion=motion
+    )
+    fx.make_kitti_raw(
+        str(tmp_path / "moving"), drives=(("2011_09_26", "0002", 4),), speed=0.02, motion=motion
+    )
     scan = scan_dataset("kitti_raw", str(tmp_path / "moving"), DataConfig())
     assert [r.sequence[:26] for r in scan.records] == ["2011_09_26_drive_0001_sync"] * 3
     assert sum(scan.excluded.values()) == 3 and not scan.skipped
-    assert len(scan_dataset("kitti_raw", str(tmp_path / "moving"), DataConfig(skip_static=False)).records) == 6
+    assert (
+        len(
+            scan_dataset(
+                "kitti_raw", str(tmp_path / "moving"), DataConfig(skip_static=False)
+            ).records
+        )
+        == 6
+    )
 
 
 def test_kitti_raw_skip_static_without_motion_data_names_the_files(tmp_path):
@@ -52,9 +71,13 @@ def test_kitti_raw_skip_static_without_motion_data_names_the_files(tmp_path):
     assert len(scan_dataset("kitti_raw", str(tmp_path), DataConfig(skip_static=False)).records) == 3
 
 
-@pytest.mark.parametrize("line", ["2011_09_26/2011_09_26_drive_0002_sync 0000000069 l", "2011_09_26_drive_0002"])
+@pytest.mark.parametrize(
+    "line", ["2011_09_26/2011_09_26_drive_0002_sync 0000000069 l", "2011_09_26_drive_0002"]
+)
 def test_kitti_raw_excludes_the_drives_of_a_test_split(tmp_path, line):
-    fx.make_kitti_raw(str(tmp_path / "data"), drives=(("2011_09_26", "0001", 3), ("2011_09_26", "0002", 3)))
+    fx.make_kitti_raw(
+        str(tmp_path / "data"), drives=(("2011_09_26", "0001", 3), ("2011_09_26", "0002", 3))
+    )
     split = tmp_path / "test_files.txt"
     split.write_text(line + "\n")
     scan = scan_dataset("kitti_raw", str(tmp_path / "data"), DataConfig(test_split_file=str(split)))
@@ -74,22 +97,36 @@ def test_synthetic_reads_kitti_layout_with_ground_truth(tmp_path):
 def test_kitti_odometry_reads_p2(tmp_path):
     fx.make_kitti_odometry(str(tmp_path), sequences=(("00", 3), ("01", 2)))
     scan = scan_dataset("kitti_odometry", str(tmp_path), DataConfig())
-    assert [(r.sequence, _frames(r)) for r in scan.records] == [("00", (0, 1)), ("00", (1, 2)), ("01", (0, 1))]
+    assert [(r.sequence, _frames(r)) for r in scan.records] == [
+        ("00", (0, 1)),
+        ("00", (1, 2)),
+        ("01", (0, 1)),
+    ]
     np.testing.assert_allclose(scan.records[0].K_matrix(), fx.KITTI_K, rtol=1e-9)
     only = scan_dataset("kitti_odometry", str(tmp_path), DataConfig(odometry_sequences="01"))
     assert [r.sequence for r in only.records] == ["01"]
 
 
 def test_cityscapes_stride_two_camera_json_and_disparity(tmp_path):
-    fx.make_cityscapes(str(tmp_path), snippets=(("000000", 5), ("000001", 3)), disparity=1 + 256 * 4)
+    fx.make_cityscapes(
+        str(tmp_path), snippets=(("000000", 5), ("000001", 3)), disparity=1 + 256 * 4
+    )
     scan = scan_dataset("cityscapes", str(tmp_path), DataConfig())
     assert [(r.sequence, _frames(r)) for r in scan.records] == [
-        ("aachen_000000", (0, 2)), ("aachen_000000", (1, 3)), ("aachen_000000", (2, 4)), ("aachen_000001", (0, 2))]
+        ("aachen_000000", (0, 2)),
+        ("aachen_000000", (1, 3)),
+        ("aachen_000000", (2, 4)),
+        ("aachen_000001", (0, 2)),
+    ]
     c = fx.CITYSCAPES_CAMERA
-    np.testing.assert_allclose(scan.records[0].K_matrix(), [[c["fx"], 0, c["u0"]], [0, c["fy"], c["v0"]], [0, 0, 1]])
+    np.testing.assert_allclose(
+        scan.records[0].K_matrix(), [[c["fx"], 0, c["u0"]], [0, c["fy"], c["v0"]], [0, 0, 1]]
+    )
     assert scan.crop_bottom == 0.25 and scan.depth_format == DEPTH_CITYSCAPES_DISPARITY
     assert scan.records[0].depth_scale == pytest.approx(c["baseline"] * c["fx"])
-    assert len(scan_dataset("cityscapes", str(tmp_path), DataConfig(cityscapes_stride=1)).records) == 6
+    assert (
+        len(scan_dataset("cityscapes", str(tmp_path), DataConfig(cityscapes_stride=1)).records) == 6
+    )
 
 
 def test_cityscapes_without_camera_file_raises(tmp_path):
@@ -106,7 +143,9 @@ def test_sintel_passes_flow_and_camera_files(tmp_path, name, offset):
     scan = scan_dataset(name, str(tmp_path), DataConfig())
     assert [_frames(r) for r in scan.records] == [(1, 2), (2, 3)]
     assert cv2.imread(scan.records[0].image_t)[0, 0, 0] == fx.frame_level(1) + offset
-    assert scan.flow_format == FLOW_FLO and scan.records[1].flow_gt.endswith("flow/alley_1/frame_0002.flo")
+    assert scan.flow_format == FLOW_FLO and scan.records[1].flow_gt.endswith(
+        "flow/alley_1/frame_0002.flo"
+    )
     np.testing.assert_allclose(scan.records[1].K_matrix(), fx.KITTI_K * [[1.02], [1], [1]])
 
 
@@ -115,13 +154,23 @@ def test_sintel_without_camdata_needs_a_nominal_focal(tmp_path):
     with pytest.raises(FileNotFoundError, match="camdata_left"):
         scan_dataset("sintel_clean", str(tmp_path), DataConfig())
     scan = scan_dataset("sintel_clean", str(tmp_path), DataConfig(sintel_nominal_focal=50.0))
-    np.testing.assert_allclose(scan.records[0].K_matrix(), [[50, 0, 47.5], [0, 50, 31.5], [0, 0, 1]])
+    np.testing.assert_allclose(
+        scan.records[0].K_matrix(), [[50, 0, 47.5], [0, 50, 31.5], [0, 0, 1]]
+    )
 
 
 # ---- bad input ---------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name,layout", [("kitti_raw", "calib_cam_to_cam"), ("kitti_odometry", "sequences/NN"),
-                                         ("cityscapes", "leftImg8bit_sequence"), ("sintel_clean", "frame_%04d")])
+
+@pytest.mark.parametrize(
+    "name,layout",
+    [
+        ("kitti_raw", "calib_cam_to_cam"),
+        ("kitti_odometry", "sequences/NN"),
+        ("cityscapes", "leftImg8bit_sequence"),
+        ("sintel_clean", "frame_%04d"),
+    ],
+)
 def test_missing_directory_names_path_and_layout(tmp_path, name, layout):
     missing = str(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError) as error:
@@ -146,7 +195,9 @@ def test_truncated_png_is_skipped_with_reason_or_raises_when_strict(tmp_path):
     fx.truncate(bad)
     scan = scan_dataset("kitti_raw", str(tmp_path), DataConfig())
     assert [_frames(r) for r in scan.records] == [(0, 1), (3, 4)]
-    assert [(s.path, s.reason) for s in scan.skipped] == [(bad, "truncated PNG (no IEND chunk at the end)")]
+    assert [(s.path, s.reason) for s in scan.skipped] == [
+        (bad, "truncated PNG (no IEND chunk at the end)")
+    ]
     with pytest.raises(ValueError, match="0000000002.png.*truncated"):
         scan_dataset("kitti_raw", str(tmp_path), DataConfig(strict=True))
 
@@ -157,7 +208,9 @@ def test_corrupt_png_body_is_found_by_decode_validation(tmp_path):
     data = bytearray(open(bad, "rb").read())
     data[40:-20] = bytes(len(data) - 60)  # zero the compressed pixels, keep the header and IEND
     open(bad, "wb").write(bytes(data))
-    assert len(scan_dataset("kitti_raw", str(tmp_path), DataConfig()).records) == 2  # the header looks sound
+    assert (
+        len(scan_dataset("kitti_raw", str(tmp_path), DataConfig()).records) == 2
+    )  # the header looks sound
     with pytest.raises(ValueError, match="no usable pair"):
         scan_dataset("kitti_raw", str(tmp_path), DataConfig(validate="decode"))
 
@@ -173,7 +226,9 @@ def test_short_sequence_is_skipped_and_counted(tmp_path):
 def test_pair_with_frames_of_different_sizes_raises_in_strict_mode(tmp_path):
     # By default the odd frame's pairs are skipped with both sizes (tests/test_bad_input.py); strict stops.
     drive = fx.make_kitti_raw(str(tmp_path))[0]
-    fx.write_png(os.path.join(drive, "image_02", "data", "0000000001.png"), fx.flat_frame(1, (64, 90)))
+    fx.write_png(
+        os.path.join(drive, "image_02", "data", "0000000001.png"), fx.flat_frame(1, (64, 90))
+    )
     with pytest.raises(ValueError, match="differ in size.*64x96.*64x90"):
         scan_dataset("kitti_raw", str(tmp_path), DataConfig(strict=True))
 
@@ -181,7 +236,14 @@ def test_pair_with_frames_of_different_sizes_raises_in_strict_mode(tmp_path):
 def test_unknown_dataset_lists_known_names(tmp_path):
     with pytest.raises(ValueError) as error:
         scan_dataset("kitty", str(tmp_path), DataConfig())
-    for name in ("kitti_raw", "kitti_odometry", "cityscapes", "sintel_clean", "sintel_final", "synthetic"):
+    for name in (
+        "kitti_raw",
+        "kitti_odometry",
+        "cityscapes",
+        "sintel_clean",
+        "sintel_final",
+        "synthetic",
+    ):
         assert name in str(error.value) and name in known_datasets()
 
 

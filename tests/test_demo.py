@@ -1,5 +1,6 @@
 """The demo's verdict (results.json) from the evaluation tables, without training: which scores are ahead
 of every rival, and each score's ratio to its trivial baseline, the cars included when the drive has them."""
+
 import json
 
 from dfpnet_tf import demo
@@ -36,7 +37,9 @@ def test_results_give_the_verdict_and_the_ratios_cars_included(tmp_path):
 def test_a_model_behind_a_rival_is_not_ahead_and_a_drive_without_cars_has_no_car_ratio(tmp_path):
     _tables(tmp_path, {"abs_rel": 0.42})
     results = demo._results(str(tmp_path))  # pylint: disable=protected-access
-    assert results["ahead"]["abs_rel"] is False  # behind the constant map (0.4), ahead of untrained (0.45)
+    assert (
+        results["ahead"]["abs_rel"] is False
+    )  # behind the constant map (0.4), ahead of untrained (0.45)
     assert not results["ahead_of_every_baseline"]
     assert "abs_rel_fg" not in results["ratio_to_baseline"]
 
@@ -54,17 +57,21 @@ def test_a_run_cut_by_the_time_budget_is_named_in_the_summary(tmp_path):
     results = demo._results(str(tmp_path))  # pylint: disable=protected-access
     schedule = {"max_steps": 0, "epochs": 4, "steps_per_epoch": 150}
     results["training"] = demo._training_extent(  # pylint: disable=protected-access
-        _run_dir(tmp_path / "cut", [150, 231], schedule))
+        _run_dir(tmp_path / "cut", [150, 231], schedule)
+    )
     assert results["training"] == {"steps": 231, "planned_steps": 600}
     assert "Training stopped at step 231 of 600" in demo._summary(results)  # pylint: disable=protected-access
     results["training"] = demo._training_extent(  # pylint: disable=protected-access
-        _run_dir(tmp_path / "whole", [450, 600], schedule))
+        _run_dir(tmp_path / "whole", [450, 600], schedule)
+    )
     assert results["training"] == {"steps": 600, "planned_steps": 600}
     assert "Training stopped" not in demo._summary(results)  # pylint: disable=protected-access
     # max_steps bounds the schedule when set; an epoch length left to the data gives no planned total.
     capped = demo._training_extent(  # pylint: disable=protected-access
-        _run_dir(tmp_path / "capped", [10], dict(schedule, max_steps=40)))
+        _run_dir(tmp_path / "capped", [10], dict(schedule, max_steps=40))
+    )
     assert capped == {"steps": 10, "planned_steps": 40}
     unknown = demo._training_extent(  # pylint: disable=protected-access
-        _run_dir(tmp_path / "unknown", [10], dict(schedule, steps_per_epoch=0)))
+        _run_dir(tmp_path / "unknown", [10], dict(schedule, steps_per_epoch=0))
+    )
     assert unknown == {"steps": 10, "planned_steps": None}

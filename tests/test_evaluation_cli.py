@@ -1,4 +1,5 @@
 """`dfpnet-eval` in prediction-file mode, run as a subprocess on files the tests write (issue 7, point 4)."""
+
 import json
 import os
 import subprocess
@@ -15,8 +16,13 @@ _ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
 
 
 def _eval(*args, expect_ok=True):
-    result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args], capture_output=True,
-                            text=True, env=_ENV, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args],
+        capture_output=True,
+        text=True,
+        env=_ENV,
+        timeout=120,
+    )
     assert (result.returncode == 0) == expect_ok, result.stdout + result.stderr
     return result
 
@@ -40,8 +46,13 @@ def _depth_fixture(tmp_path, count=3):
 def test_depth_files_json_matches_library(tmp_path):
     gt_dir, preds, gts = _depth_fixture(tmp_path)
     out = tmp_path / "out" / "depth.json"
-    result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={gt_dir}", f"--json_out={out}",
-                   "--train_data=K")
+    result = _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={gt_dir}",
+        f"--json_out={out}",
+        "--train_data=K",
+    )
     metrics = json.loads(out.read_text())
     assert list(metrics) == ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"]
     expected = depth.evaluate_depth(list(preds), gts).metrics
@@ -55,9 +66,19 @@ def test_depth_files_disparity_flag(tmp_path):
     gt_dir, preds, _ = _depth_fixture(tmp_path, count=2)
     np.save(str(tmp_path / "disp.npy"), 1.0 / preds)
     out_depth, out_disp = tmp_path / "a.json", tmp_path / "b.json"
-    _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={gt_dir}", f"--json_out={out_depth}")
-    _eval("--task=depth", f"--pred={tmp_path / 'disp.npy'}", f"--gt={gt_dir}", "--pred_is_disparity",
-          f"--json_out={out_disp}")
+    _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={gt_dir}",
+        f"--json_out={out_depth}",
+    )
+    _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'disp.npy'}",
+        f"--gt={gt_dir}",
+        "--pred_is_disparity",
+        f"--json_out={out_disp}",
+    )
     with_depth, with_disp = json.loads(out_depth.read_text()), json.loads(out_disp.read_text())
     # Resizing a disparity then inverting is not resizing the depth: close, not equal.
     assert with_disp["abs_rel"] == pytest.approx(with_depth["abs_rel"], rel=0.2)
@@ -67,29 +88,57 @@ def test_depth_files_disparity_flag(tmp_path):
 def test_depth_files_bad_input(tmp_path):
     gt_dir, preds, _ = _depth_fixture(tmp_path, count=2)
     np.save(str(tmp_path / "three.npy"), np.ones((3, 20, 48), np.float32))
-    result = _eval("--task=depth", f"--pred={tmp_path / 'three.npy'}", f"--gt={gt_dir}", expect_ok=False)
+    result = _eval(
+        "--task=depth", f"--pred={tmp_path / 'three.npy'}", f"--gt={gt_dir}", expect_ok=False
+    )
     assert "3 prediction(s) in" in result.stderr and "2 ground-truth item(s) in" in result.stderr
     preds[1, 3, 4] = np.nan
     np.save(str(tmp_path / "nan.npy"), preds)
-    result = _eval("--task=depth", f"--pred={tmp_path / 'nan.npy'}", f"--gt={gt_dir}", expect_ok=False)
+    result = _eval(
+        "--task=depth", f"--pred={tmp_path / 'nan.npy'}", f"--gt={gt_dir}", expect_ok=False
+    )
     assert "non-finite" in result.stderr
     (tmp_path / "empty").mkdir()
-    result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path / 'empty'}", expect_ok=False)
+    result = _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={tmp_path / 'empty'}",
+        expect_ok=False,
+    )
     # A user error is one line, without a traceback (DFPNET_TRACEBACK=1 asks for one).
     assert result.stderr.strip().splitlines()[-1] == (
-        f"dfpnet-eval: error: depth ground-truth directory '{tmp_path / 'empty'}' holds no .png file")
+        f"dfpnet-eval: error: depth ground-truth directory '{tmp_path / 'empty'}' holds no .png file"
+    )
     assert "Traceback" not in result.stderr
-    result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", "--task=depth",
-                             f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path / 'empty'}"], capture_output=True,
-                            text=True, env=dict(_ENV, DFPNET_TRACEBACK="1"), timeout=120)
-    assert result.returncode != 0 and "Traceback" in result.stderr and "FileNotFoundError" in result.stderr
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dfpnet_tf.evaluation.cli",
+            "--task=depth",
+            f"--pred={tmp_path / 'preds.npy'}",
+            f"--gt={tmp_path / 'empty'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=dict(_ENV, DFPNET_TRACEBACK="1"),
+        timeout=120,
+    )
+    assert (
+        result.returncode != 0
+        and "Traceback" in result.stderr
+        and "FileNotFoundError" in result.stderr
+    )
     # H and W swapped: refused, not stretched to the ground truth's shape and scored.
     np.save(str(tmp_path / "swapped.npy"), np.ascontiguousarray(np.transpose(preds, (0, 2, 1))))
-    result = _eval("--task=depth", f"--pred={tmp_path / 'swapped.npy'}", f"--gt={gt_dir}", expect_ok=False)
+    result = _eval(
+        "--task=depth", f"--pred={tmp_path / 'swapped.npy'}", f"--gt={gt_dir}", expect_ok=False
+    )
     assert result.stderr.strip().splitlines()[-1] == (
         f"dfpnet-eval: error: {gt_dir / '0000000000.png'} (prediction {tmp_path / 'swapped.npy'}[0]): the prediction "
         "is 48x20 (H x W, aspect 0.417) but its ground truth is 40x96 (aspect 2.400); expected the same aspect ratio "
-        "within a factor 1.1, since resizing would stretch it (are H and W swapped?)")
+        "within a factor 1.1, since resizing would stretch it (are H and W swapped?)"
+    )
     result = _eval("--task=depth", f"--gt={gt_dir}", expect_ok=False)
     assert "either --pred" in result.stderr
 
@@ -119,7 +168,9 @@ def test_flow_files_occ_and_noc(tmp_path):
     occ = flow.evaluate_flow(preds, gts, occ_valid).metrics
     noc = flow.evaluate_flow(preds, gts, noc_valid).metrics
     assert metrics["epe"] == pytest.approx(occ["epe"]) and metrics["fl"] == pytest.approx(occ["fl"])
-    assert metrics["epe_noc"] == pytest.approx(noc["epe"]) and metrics["fl_noc"] == pytest.approx(noc["fl"])
+    assert metrics["epe_noc"] == pytest.approx(noc["epe"]) and metrics["fl_noc"] == pytest.approx(
+        noc["fl"]
+    )
     assert "| DFPNet (Ours) (noc) |" in result.stdout and "ER (%)" in result.stdout
 
 
@@ -150,32 +201,50 @@ def test_pose_files_scaled_copy_has_zero_ate(tmp_path):
     formats.write_poses_file(str(tmp_path / "09.txt"), poses)
     formats.write_poses_file(str(tmp_path / "pred.txt"), scaled)
     out = tmp_path / "pose.json"
-    result = _eval("--task=pose", f"--pred={tmp_path / 'pred.txt'}", f"--gt={tmp_path / '09.txt'}",
-                   f"--json_out={out}")
+    result = _eval(
+        "--task=pose",
+        f"--pred={tmp_path / 'pred.txt'}",
+        f"--gt={tmp_path / '09.txt'}",
+        f"--json_out={out}",
+    )
     metrics = json.loads(out.read_text())
     assert list(metrics) == ["ate_mean", "ate_std"]
     assert metrics["ate_mean"] == pytest.approx(0.0, abs=1e-9)
     assert "|  | Seq 09 |" in result.stdout and "evaluated 3 5-frame window(s)" in result.stdout
     formats.write_poses_file(str(tmp_path / "short.txt"), scaled[:6])
-    result = _eval("--task=pose", f"--pred={tmp_path / 'short.txt'}", f"--gt={tmp_path / '09.txt'}",
-                   expect_ok=False)
+    result = _eval(
+        "--task=pose",
+        f"--pred={tmp_path / 'short.txt'}",
+        f"--gt={tmp_path / '09.txt'}",
+        expect_ok=False,
+    )
     assert "6 prediction(s)" in result.stderr and "7 ground-truth" in result.stderr
 
 
 def test_depth_files_velodyne_ground_truth(tmp_path):
     import test_evaluation_ground_truth as velodyne_fixture  # pylint: disable=import-outside-toplevel
+
     velodyne_fixture._write_kitti_raw(str(tmp_path), velodyne_fixture._POINTS)
     split = tmp_path / "test_files.txt"
     split.write_text(f"{velodyne_fixture._DRIVE} 0 l\n")
     np.save(str(tmp_path / "preds.npy"), np.full((1, 12, 20), 3.0, np.float32))
     out = tmp_path / "eigen.json"
-    _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path}", "--gt_type=velodyne",
-          f"--split_file={split}", "--crop=none", f"--json_out={out}")
+    _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={tmp_path}",
+        "--gt_type=velodyne",
+        f"--split_file={split}",
+        "--crop=none",
+        f"--json_out={out}",
+    )
     # Two lidar pixels, 10 m and 5 m; a constant prediction is scaled to their median 7.5 m.
     metrics = json.loads(out.read_text())
     assert metrics["abs_rel"] == pytest.approx((2.5 / 10 + 2.5 / 5) / 2)
     assert metrics["rmse"] == pytest.approx(2.5)
-    assert metrics["a1"] == 0.0 and metrics["a2"] == 1.0  # ratios 1.33 and 1.5: above 1.25, below 1.5625
+    assert (
+        metrics["a1"] == 0.0 and metrics["a2"] == 1.0
+    )  # ratios 1.33 and 1.5: above 1.25, below 1.5625
 
 
 def test_depth_files_cityscapes_table(tmp_path):
@@ -186,12 +255,20 @@ def test_depth_files_cityscapes_table(tmp_path):
     raw[6:] = 513  # the bottom quarter (ego car) is cut off and would not match the prediction
     assert cv2.imwrite(str(disparity_dir / "bonn_000001_000019_disparity.png"), raw)
     (camera_dir / "bonn_000001_000019_camera.json").write_text(
-        json.dumps({"extrinsic": {"baseline": 0.25}, "intrinsic": {"fx": 100.0}}))
+        json.dumps({"extrinsic": {"baseline": 0.25}, "intrinsic": {"fx": 100.0}})
+    )
     np.save(str(tmp_path / "preds.npy"), np.full((1, 6, 16), 3.0, np.float32))
     out = tmp_path / "cs.json"
-    result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path / 'disparity'}",
-                   "--gt_type=cityscapes", f"--camera_dir={tmp_path / 'camera'}", "--crop=none", "--train_data=CS",
-                   f"--json_out={out}")
+    result = _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={tmp_path / 'disparity'}",
+        "--gt_type=cityscapes",
+        f"--camera_dir={tmp_path / 'camera'}",
+        "--crop=none",
+        "--train_data=CS",
+        f"--json_out={out}",
+    )
     assert json.loads(out.read_text())["abs_rel"] == pytest.approx(0.0, abs=1e-7)
     assert "| DFPNet (Ours) | CS | 0.000 |" in result.stdout  # Table 2 has no model-size column
 
@@ -204,7 +281,9 @@ def test_flow_files_middlebury_unknown_ground_truth_is_left_out(tmp_path):
     gt = np.zeros((4, 4, 2), np.float32)
     gt[:2] = 1e10
     assert cv2.writeOpticalFlow(str(gt_dir / "frame_0001.flo"), gt)
-    assert cv2.writeOpticalFlow(str(pred_dir / "frame_0001.flo"), np.full((4, 4, 2), [3.0, 4.0], np.float32))
+    assert cv2.writeOpticalFlow(
+        str(pred_dir / "frame_0001.flo"), np.full((4, 4, 2), [3.0, 4.0], np.float32)
+    )
     out = tmp_path / "sintel.json"
     _eval("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", f"--json_out={out}")
     assert json.loads(out.read_text()) == {"epe": pytest.approx(5.0), "fl": pytest.approx(100.0)}
@@ -240,23 +319,43 @@ def _kitti_2015_fixture(root, count=2):
 def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
     training, expected = _kitti_2015_fixture(tmp_path)
     out = tmp_path / "kitti2015.json"
-    result = _eval("--task=flow", f"--pred={tmp_path / 'pred'}", f"--gt={training / 'flow_occ'}", f"--json_out={out}")
+    result = _eval(
+        "--task=flow",
+        f"--pred={tmp_path / 'pred'}",
+        f"--gt={training / 'flow_occ'}",
+        f"--json_out={out}",
+    )
     metrics = json.loads(out.read_text())
     for suffix, items in (("", expected["occ"]), ("_noc", expected["noc"])):
-        library = flow.evaluate_flow(*zip(*[item[:3] for item in items]), objects=[item[3] for item in items]).metrics
+        library = flow.evaluate_flow(
+            *zip(*[item[:3] for item in items]), objects=[item[3] for item in items]
+        ).metrics
         for key in ("epe", "fl", "fl_bg", "fl_fg", "epe_fg"):
             assert metrics[key + suffix] == pytest.approx(library[key], rel=1e-6), key + suffix
     assert metrics["fl_fg"] > metrics["fl_bg"]
     assert "| All pixels |" in result.stdout and "| Non-occluded pixels |" in result.stdout
-    assert "Fl-bg (%)" in result.stdout and "fl_fg over the 2 of 2 image(s) with object pixels" in result.stdout
+    assert (
+        "Fl-bg (%)" in result.stdout
+        and "fl_fg over the 2 of 2 image(s) with object pixels" in result.stdout
+    )
     # Without obj_map/ the object columns are absent, not zero.
     os.rename(training / "obj_map", tmp_path / "elsewhere")
-    _eval("--task=flow", f"--pred={tmp_path / 'pred'}", f"--gt={training / 'flow_occ'}", f"--json_out={out}")
+    _eval(
+        "--task=flow",
+        f"--pred={tmp_path / 'pred'}",
+        f"--gt={training / 'flow_occ'}",
+        f"--json_out={out}",
+    )
     assert list(json.loads(out.read_text())) == ["epe", "fl", "epe_noc", "fl_noc"]
     # An explicit --obj_map that lacks a file names it.
     os.remove(tmp_path / "elsewhere" / "000001_10.png")
-    result = _eval("--task=flow", f"--pred={tmp_path / 'pred'}", f"--gt={training / 'flow_occ'}",
-                   f"--obj_map={tmp_path / 'elsewhere'}", expect_ok=False)
+    result = _eval(
+        "--task=flow",
+        f"--pred={tmp_path / 'pred'}",
+        f"--gt={training / 'flow_occ'}",
+        f"--obj_map={tmp_path / 'elsewhere'}",
+        expect_ok=False,
+    )
     assert "1 object map(s) missing" in result.stderr and "000001_10.png" in result.stderr
 
 
@@ -290,11 +389,17 @@ def test_depth_and_flow_files_on_synthetic_car_pixels(tmp_path):
     depth_preds = rng.uniform(1.0, 9.0, size=(4, 16, 24)).astype(np.float32)
     np.save(str(tmp_path / "depth.npy"), depth_preds)
     out = tmp_path / "depth.json"
-    result = _eval("--task=depth", f"--pred={tmp_path / 'depth.npy'}",
-                   f"--gt={drive / 'proj_depth' / 'groundtruth' / 'image_02'}", f"--json_out={out}", "--crop=none")
+    result = _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'depth.npy'}",
+        f"--gt={drive / 'proj_depth' / 'groundtruth' / 'image_02'}",
+        f"--json_out={out}",
+        "--crop=none",
+    )
     metrics = json.loads(out.read_text())
-    library = depth.evaluate_depth(list(depth_preds), [t[0] for t in truth], objects=[t[2] for t in truth],
-                                   crop="none")
+    library = depth.evaluate_depth(
+        list(depth_preds), [t[0] for t in truth], objects=[t[2] for t in truth], crop="none"
+    )
     assert list(metrics) == list(depth.DEPTH_KEYS) + ["abs_rel_fg"]
     assert metrics["abs_rel_fg"] == pytest.approx(library.metrics["abs_rel_fg"], rel=1e-9)
     assert "abs_rel_fg over the 3 of 4 image(s) with object pixels" in result.stdout
@@ -306,13 +411,19 @@ def test_depth_and_flow_files_on_synthetic_car_pixels(tmp_path):
         formats.write_flo(str(pred_dir / f"{i:010d}.flo"), flow_preds[-1])
     _eval("--task=flow", f"--pred={pred_dir}", f"--gt={drive / 'flow_occ'}", f"--json_out={out}")
     metrics = json.loads(out.read_text())
-    library = flow.evaluate_flow(flow_preds, [t[1] for t in truth[:3]], objects=[t[2] for t in truth[:3]]).metrics
+    library = flow.evaluate_flow(
+        flow_preds, [t[1] for t in truth[:3]], objects=[t[2] for t in truth[:3]]
+    ).metrics
     assert metrics["epe_fg"] == pytest.approx(library["epe_fg"], rel=1e-6)
     # Without obj_map/ (a drive rendered before the maps existed) the keys are absent.
     no_objects, _ = _synthetic_drive(tmp_path / "old", with_objects=False)
     os.rmdir(no_objects / "obj_map")
-    _eval("--task=depth", f"--pred={tmp_path / 'depth.npy'}",
-          f"--gt={no_objects / 'proj_depth' / 'groundtruth' / 'image_02'}", f"--json_out={out}")
+    _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'depth.npy'}",
+        f"--gt={no_objects / 'proj_depth' / 'groundtruth' / 'image_02'}",
+        f"--json_out={out}",
+    )
     assert list(json.loads(out.read_text())) == list(depth.DEPTH_KEYS)
 
 
@@ -329,7 +440,9 @@ def _infer_output(out, drive, truth):
         np.save(str(out / "depth" / f"{k:06d}.npy"), depths[-1])
         assert cv2.imwrite(str(out / "depth" / f"{k:06d}.png"), np.zeros((16, 24, 3), np.uint8))
         formats.write_flo(str(out / "flow" / f"{k:06d}.flo"), flows[-1])
-        assert cv2.imwrite(str(out / "flow" / f"{k:06d}.png"), np.zeros((16, 24, 3), np.uint8))  # the picture
+        assert cv2.imwrite(
+            str(out / "flow" / f"{k:06d}.png"), np.zeros((16, 24, 3), np.uint8)
+        )  # the picture
         lines.append(f"{k:06d} {names[k]} {names[k + 1]}")
     (out / "pairs.txt").write_text("\n".join(lines) + "\n")
     return depths, flows
@@ -341,23 +454,49 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
     depths, flows = _infer_output(out, drive, truth)
     gt_depth = drive / "proj_depth" / "groundtruth" / "image_02"
     # Frames 0..2 have a prediction; frame 3, the last, ends no pair: it is left out and reported.
-    expected = depth.evaluate_depth(depths, [t[0] for t in truth[:3]], objects=[t[2] for t in truth[:3]]).metrics
+    expected = depth.evaluate_depth(
+        depths, [t[0] for t in truth[:3]], objects=[t[2] for t in truth[:3]]
+    ).metrics
     for pred in (out, out / "depth"):
-        result = _eval("--task=depth", f"--pred={pred}", f"--gt={gt_depth}", f"--json_out={tmp_path / 'd.json'}")
+        result = _eval(
+            "--task=depth",
+            f"--pred={pred}",
+            f"--gt={gt_depth}",
+            f"--json_out={tmp_path / 'd.json'}",
+        )
         metrics = json.loads((tmp_path / "d.json").read_text())
         assert metrics == {key: pytest.approx(value, rel=1e-9) for key, value in expected.items()}
-        assert "1 ground-truth item(s) without a prediction left out: 0000000003.png" in result.stdout
-    expected = flow.evaluate_flow(flows, [t[1] for t in truth[:3]], objects=[t[2] for t in truth[:3]]).metrics
-    result = _eval("--task=flow", f"--pred={out / 'flow'}", f"--gt={drive / 'flow_occ'}",
-                   f"--json_out={tmp_path / 'f.json'}")
+        assert (
+            "1 ground-truth item(s) without a prediction left out: 0000000003.png" in result.stdout
+        )
+    expected = flow.evaluate_flow(
+        flows, [t[1] for t in truth[:3]], objects=[t[2] for t in truth[:3]]
+    ).metrics
+    result = _eval(
+        "--task=flow",
+        f"--pred={out / 'flow'}",
+        f"--gt={drive / 'flow_occ'}",
+        f"--json_out={tmp_path / 'f.json'}",
+    )
     metrics = json.loads((tmp_path / "f.json").read_text())
     assert metrics == {key: pytest.approx(value, rel=1e-6) for key, value in expected.items()}
     assert "without a prediction" not in result.stdout
     # Shifted names pair with other frames' ground truth: the pairing is by name, not by order.
-    (out / "pairs.txt").write_text("000000 0000000001.png x\n000001 0000000002.png x\n000002 missing.png x\n")
-    result = _eval("--task=flow", f"--pred={out}", f"--gt={drive / 'flow_occ'}", f"--json_out={tmp_path / 'f.json'}")
-    shifted = flow.evaluate_flow(flows[:2], [t[1] for t in truth[1:3]], objects=[t[2] for t in truth[1:3]]).metrics
-    assert json.loads((tmp_path / "f.json").read_text())["epe"] == pytest.approx(shifted["epe"], rel=1e-6)
+    (out / "pairs.txt").write_text(
+        "000000 0000000001.png x\n000001 0000000002.png x\n000002 missing.png x\n"
+    )
+    result = _eval(
+        "--task=flow",
+        f"--pred={out}",
+        f"--gt={drive / 'flow_occ'}",
+        f"--json_out={tmp_path / 'f.json'}",
+    )
+    shifted = flow.evaluate_flow(
+        flows[:2], [t[1] for t in truth[1:3]], objects=[t[2] for t in truth[1:3]]
+    ).metrics
+    assert json.loads((tmp_path / "f.json").read_text())["epe"] == pytest.approx(
+        shifted["epe"], rel=1e-6
+    )
     assert "1 prediction(s) for frames without ground truth ignored: 000002.flo" in result.stdout
     (out / "pairs.txt").write_text("000000 a.png b.png\n")
     result = _eval("--task=flow", f"--pred={out}", f"--gt={drive / 'flow_occ'}", expect_ok=False)
@@ -367,21 +506,53 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
 def test_depth_velodyne_split_by_name_and_unknown_split(tmp_path):
     np.save(str(tmp_path / "preds.npy"), np.ones((697, 4, 4), np.float32))
     # The shipped Eigen split resolves by name: its first frame's drive is then looked for under --gt.
-    result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path}", "--gt_type=velodyne",
-                   "--split=eigen", expect_ok=False)
+    result = _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={tmp_path}",
+        "--gt_type=velodyne",
+        "--split=eigen",
+        expect_ok=False,
+    )
     assert "2011_09_26/calib_velo_to_cam.txt" in result.stderr
-    result = _eval("--task=depth", f"--pred={tmp_path / 'preds.npy'}", f"--gt={tmp_path}", "--gt_type=velodyne",
-                   "--split=eigen_typo", expect_ok=False)
+    result = _eval(
+        "--task=depth",
+        f"--pred={tmp_path / 'preds.npy'}",
+        f"--gt={tmp_path}",
+        "--gt_type=velodyne",
+        "--split=eigen_typo",
+        expect_ok=False,
+    )
     assert "'eigen_typo' is neither a shipped split (eigen, eigen_benchmark" in result.stderr
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--task=depth,depth"], "--task=depth,depth: expected depth, flow or pose, each at most once"),
-    (["--task=depth,normals"], "--task=depth,normals: expected depth, flow or pose, each at most once"),
-    (["--task=depth,flow", "--pred=p.npy", "--gt=g"], "prediction-file mode scores one task per call"),
-    (["--task=depth,flow", "--model=m", "--dataset=synthetic", "--data_dir=d", "--json_out=out.json"],
-     "--json_out=out.json with 2 tasks: expected a path with {task} in it"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (
+            ["--task=depth,depth"],
+            "--task=depth,depth: expected depth, flow or pose, each at most once",
+        ),
+        (
+            ["--task=depth,normals"],
+            "--task=depth,normals: expected depth, flow or pose, each at most once",
+        ),
+        (
+            ["--task=depth,flow", "--pred=p.npy", "--gt=g"],
+            "prediction-file mode scores one task per call",
+        ),
+        (
+            [
+                "--task=depth,flow",
+                "--model=m",
+                "--dataset=synthetic",
+                "--data_dir=d",
+                "--json_out=out.json",
+            ],
+            "--json_out=out.json with 2 tasks: expected a path with {task} in it",
+        ),
+    ],
+)
 def test_a_bad_task_list_is_named(args, message):
     result = _eval(*args, expect_ok=False)
     assert message in result.stderr, result.stderr

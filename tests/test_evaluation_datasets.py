@@ -1,15 +1,15 @@
 """Model-mode test sets of dfpnet_tf.evaluation.datasets on tiny fixtures in each dataset's real layout."""
+
 import json
 import os
 
 import cv2
 import numpy as np
 import pytest
+import test_evaluation_ground_truth as velodyne_fixture
 
 from dfpnet_tf import formats
 from dfpnet_tf.evaluation import datasets
-
-import test_evaluation_ground_truth as velodyne_fixture
 
 
 def _png(path, hw=(8, 16), value=0):
@@ -49,14 +49,28 @@ def test_kitti_eigen_items(tmp_path):
 def test_cityscapes_items_pair_every_second_frame(tmp_path):
     root = str(tmp_path)
     for frame in (19, 21):
-        _png(os.path.join(root, "leftImg8bit_sequence", "test", "bonn", f"bonn_000001_{frame:06d}_leftImg8bit.png"))
+        _png(
+            os.path.join(
+                root,
+                "leftImg8bit_sequence",
+                "test",
+                "bonn",
+                f"bonn_000001_{frame:06d}_leftImg8bit.png",
+            )
+        )
     disparity = os.path.join(root, "disparity", "test", "bonn", "bonn_000001_000019_disparity.png")
     os.makedirs(os.path.dirname(disparity))
     assert cv2.imwrite(disparity, np.full((8, 16), 257, np.uint16))  # 1 px disparity
     camera = os.path.join(root, "camera", "test", "bonn", "bonn_000001_000019_camera.json")
     os.makedirs(os.path.dirname(camera))
     with open(camera, "w") as f:
-        json.dump({"extrinsic": {"baseline": 0.25}, "intrinsic": {"fx": 100.0, "fy": 100.0, "u0": 8, "v0": 4}}, f)
+        json.dump(
+            {
+                "extrinsic": {"baseline": 0.25},
+                "intrinsic": {"fx": 100.0, "fy": 100.0, "u0": 8, "v0": 4},
+            },
+            f,
+        )
     (item,) = datasets.depth_items("cityscapes", root)
     assert item.image_t1.endswith("bonn_000001_000021_leftImg8bit.png") and item.keep_rows == 0.75
     np.testing.assert_allclose(item.load_gt(), np.full((8, 16), 25.0))
@@ -66,15 +80,23 @@ def test_kitti_flow_and_sintel_items(tmp_path):
     kitti = tmp_path / "kitti"
     for sub in ("flow_occ", "flow_noc"):
         os.makedirs(kitti / "training" / sub)
-        formats.write_kitti_flow_png(str(kitti / "training" / sub / "000000_10.png"), np.zeros((8, 16, 2)))
+        formats.write_kitti_flow_png(
+            str(kitti / "training" / sub / "000000_10.png"), np.zeros((8, 16, 2))
+        )
     (item,) = datasets.flow_items("kitti_flow", str(kitti))
-    assert item.image_t.endswith("image_2/000000_10.png") and item.image_t1.endswith("image_2/000000_11.png")
+    assert item.image_t.endswith("image_2/000000_10.png") and item.image_t1.endswith(
+        "image_2/000000_11.png"
+    )
     assert item.gt_noc.endswith("flow_noc/000000_10.png")
     sintel = tmp_path / "sintel"
     os.makedirs(sintel / "training" / "flow" / "alley_1")
-    formats.write_flo(str(sintel / "training" / "flow" / "alley_1" / "frame_0003.flo"), np.zeros((8, 16, 2)))
+    formats.write_flo(
+        str(sintel / "training" / "flow" / "alley_1" / "frame_0003.flo"), np.zeros((8, 16, 2))
+    )
     (item,) = datasets.flow_items("sintel", str(sintel), "final")
-    assert item.image_t.endswith("final/alley_1/frame_0003.png") and item.image_t1.endswith("frame_0004.png")
+    assert item.image_t.endswith("final/alley_1/frame_0003.png") and item.image_t1.endswith(
+        "frame_0004.png"
+    )
     assert item.gt_noc is None
     with pytest.raises(FileNotFoundError, match="flow_occ"):
         datasets.flow_items("kitti_flow", str(tmp_path / "nothing"))
@@ -86,11 +108,14 @@ def test_object_maps_of_kitti_flow_and_synthetic_drives(tmp_path):
     formats.write_kitti_flow_png(str(training / "flow_occ" / "000000_10.png"), np.zeros((8, 16, 2)))
     assert datasets.flow_items("kitti_flow", str(tmp_path / "kitti"))[0].objects is None
     os.makedirs(training / "obj_map")
-    with pytest.raises(FileNotFoundError, match=r"1 object map\(s\) missing.*obj_map/000000_10.png"):
+    with pytest.raises(
+        FileNotFoundError, match=r"1 object map\(s\) missing.*obj_map/000000_10.png"
+    ):
         datasets.flow_items("kitti_flow", str(tmp_path / "kitti"))
     assert cv2.imwrite(str(training / "obj_map" / "000000_10.png"), np.zeros((8, 16), np.uint8))
     assert datasets.flow_items("kitti_flow", str(tmp_path / "kitti"))[0].objects == str(
-        training / "obj_map" / "000000_10.png")
+        training / "obj_map" / "000000_10.png"
+    )
 
     root = tmp_path / "synth"
     drive = root / "2000_01_01" / "2000_01_01_drive_0000_sync"
@@ -107,8 +132,11 @@ def test_object_maps_of_kitti_flow_and_synthetic_drives(tmp_path):
     for frame in range(2):
         assert cv2.imwrite(str(drive / "obj_map" / f"{frame:010d}.png"), np.ones((8, 16), np.uint8))
     assert [item.objects for item in datasets.depth_items("synthetic", str(root))] == [
-        str(drive / "obj_map" / f"{frame:010d}.png") for frame in range(2)]
-    assert datasets.flow_items("synthetic", str(root))[0].objects == str(drive / "obj_map" / "0000000000.png")
+        str(drive / "obj_map" / f"{frame:010d}.png") for frame in range(2)
+    ]
+    assert datasets.flow_items("synthetic", str(root))[0].objects == str(
+        drive / "obj_map" / "0000000000.png"
+    )
 
 
 def test_kitti_odometry_sequence(tmp_path):

@@ -4,6 +4,7 @@ The shared readers (`dfpnet_tf.formats`) are checked here too, against files wri
 (issue 7, point 5): `.flo` against `cv2.readOpticalFlow`, KITTI flow and depth PNGs against uint16 arrays
 the test encodes by hand.
 """
+
 import json
 import os
 
@@ -31,7 +32,9 @@ def _write_kitti_raw(root, points):
         f.write("delta_f: 0 0\ndelta_c: 0 0\n")
     with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w") as f:
         f.write("calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n")
-        f.write("S_rect_00: 40 24\nR_rect_00: 1 0 0 0 1 0 0 0 1\nP_rect_00: 100 0 20 0 0 100 10 0 0 0 1 0\n")
+        f.write(
+            "S_rect_00: 40 24\nR_rect_00: 1 0 0 0 1 0 0 0 1\nP_rect_00: 100 0 20 0 0 100 10 0 0 0 1 0\n"
+        )
         f.write("S_rect_02: 4.000000e+01 2.400000e+01\nR_rect_02: 1 0 0 0 1 0 0 0 1\n")
         f.write("P_rect_02: 1.0e+02 0 2.0e+01 0 0 1.0e+02 1.0e+01 0 0 0 1 0\n")
     scan = np.asarray(points, np.float32)
@@ -39,12 +42,17 @@ def _write_kitti_raw(root, points):
 
 
 _POINTS = [
-    [10.0, 0.0, 0.0, 0.5],     # camera (0, 0, 10): pixel (20, 10), depth 10
-    [20.0, 0.0, 0.0, 0.5],     # same pixel, farther: hidden
-    [5.0, -0.5, 0.25, 0.5],    # camera (0.5, -0.25, 5): pixel (30, 5), depth 5
-    [10.0, -0.04, 0.0, 0.5],   # pixel x = 20.4 rounds to 20, y 10, depth 10 -> same pixel as the first
-    [-5.0, 0.0, 0.0, 0.5],     # behind the scanner
-    [1.0, -10.0, 0.0, 0.5],    # pixel x = 1020: outside the 40 x 24 image
+    [10.0, 0.0, 0.0, 0.5],  # camera (0, 0, 10): pixel (20, 10), depth 10
+    [20.0, 0.0, 0.0, 0.5],  # same pixel, farther: hidden
+    [5.0, -0.5, 0.25, 0.5],  # camera (0.5, -0.25, 5): pixel (30, 5), depth 5
+    [
+        10.0,
+        -0.04,
+        0.0,
+        0.5,
+    ],  # pixel x = 20.4 rounds to 20, y 10, depth 10 -> same pixel as the first
+    [-5.0, 0.0, 0.0, 0.5],  # behind the scanner
+    [1.0, -10.0, 0.0, 0.5],  # pixel x = 1020: outside the 40 x 24 image
 ]
 
 
@@ -57,7 +65,11 @@ def test_velodyne_projection_keeps_nearest_point(tmp_path):
     expected[5 - 1, 30 - 1] = 5.0
     np.testing.assert_allclose(gt, expected)
     zero_based = ground_truth.kitti_velodyne_depth(str(tmp_path), _DRIVE, 0, matlab_offset=False)
-    assert zero_based[10, 20] == 10.0 and zero_based[5, 30] == 5.0 and np.count_nonzero(zero_based) == 2
+    assert (
+        zero_based[10, 20] == 10.0
+        and zero_based[5, 30] == 5.0
+        and np.count_nonzero(zero_based) == 2
+    )
 
 
 def test_velodyne_bad_input(tmp_path):
@@ -69,14 +81,18 @@ def test_velodyne_bad_input(tmp_path):
     with pytest.raises(ValueError, match="multiple of 4"):
         ground_truth.read_velodyne_points(str(broken))
     with pytest.raises(ValueError, match="'P_rect_03'"):
-        ground_truth.velodyne_projection(formats.read_calib_file(str(tmp_path / _DATE / "calib_velo_to_cam.txt")),
-                                         formats.read_calib_file(str(tmp_path / _DATE / "calib_cam_to_cam.txt")),
-                                         cam=3)
+        ground_truth.velodyne_projection(
+            formats.read_calib_file(str(tmp_path / _DATE / "calib_velo_to_cam.txt")),
+            formats.read_calib_file(str(tmp_path / _DATE / "calib_cam_to_cam.txt")),
+            cam=3,
+        )
 
 
 def test_read_eigen_split_both_formats(tmp_path):
     split = tmp_path / "test_files.txt"
-    split.write_text(f"{_DRIVE} 69 l\n\n{_DRIVE}/image_03/data/0000000012.png {_DRIVE}/image_02/data/0000000012.png\n")
+    split.write_text(
+        f"{_DRIVE} 69 l\n\n{_DRIVE}/image_03/data/0000000012.png {_DRIVE}/image_02/data/0000000012.png\n"
+    )
     assert ground_truth.read_eigen_split(str(split)) == [(_DRIVE, 69, "l"), (_DRIVE, 12, "r")]
     split.write_text("nonsense\n")
     with pytest.raises(ValueError, match="test_files.txt:1: cannot parse"):
@@ -91,8 +107,12 @@ def test_cityscapes_disparity_to_depth(tmp_path):
     disparity = tmp_path / "aachen_000000_000019_disparity.png"
     camera = tmp_path / "aachen_000000_000019_camera.json"
     assert cv2.imwrite(str(disparity), raw)
-    camera.write_text(json.dumps({"extrinsic": {"baseline": 0.2}, "intrinsic": {"fx": 1000.0, "fy": 1000.0}}))
-    np.testing.assert_allclose(ground_truth.cityscapes_depth(str(disparity), str(camera)), [[0, 0, 200, 100]])
+    camera.write_text(
+        json.dumps({"extrinsic": {"baseline": 0.2}, "intrinsic": {"fx": 1000.0, "fy": 1000.0}})
+    )
+    np.testing.assert_allclose(
+        ground_truth.cityscapes_depth(str(disparity), str(camera)), [[0, 0, 200, 100]]
+    )
     camera.write_text(json.dumps({"intrinsic": {"fx": 1.0}}))
     with pytest.raises(ValueError, match="baseline"):
         ground_truth.cityscapes_depth(str(disparity), str(camera))
@@ -103,8 +123,12 @@ def test_cityscapes_pairs_match_by_name(tmp_path):
         os.makedirs(tmp_path / kind / "bonn")
         (tmp_path / kind / "bonn" / f"bonn_000001_000019{suffix}").write_text("x")
     pairs = ground_truth.cityscapes_pairs(str(tmp_path / "disparity"), str(tmp_path / "camera"))
-    assert pairs == [(str(tmp_path / "disparity" / "bonn" / "bonn_000001_000019_disparity.png"),
-                      str(tmp_path / "camera" / "bonn" / "bonn_000001_000019_camera.json"))]
+    assert pairs == [
+        (
+            str(tmp_path / "disparity" / "bonn" / "bonn_000001_000019_disparity.png"),
+            str(tmp_path / "camera" / "bonn" / "bonn_000001_000019_camera.json"),
+        )
+    ]
     os.remove(tmp_path / "camera" / "bonn" / "bonn_000001_000019_camera.json")
     with pytest.raises(FileNotFoundError, match="no camera file"):
         ground_truth.cityscapes_pairs(str(tmp_path / "disparity"), str(tmp_path / "camera"))
@@ -114,8 +138,10 @@ def test_depth_png_reader_against_cv2_uint16(tmp_path):
     raw = np.array([[0, 256, 1000], [65535, 1, 12800]], np.uint16)
     assert cv2.imwrite(str(tmp_path / "0000000005.png"), raw)
     assert ground_truth.depth_png_files(str(tmp_path)) == [str(tmp_path / "0000000005.png")]
-    np.testing.assert_array_equal(ground_truth.read_depth_png(str(tmp_path / "0000000005.png")),
-                                  raw.astype(np.float32) / 256.0)
+    np.testing.assert_array_equal(
+        ground_truth.read_depth_png(str(tmp_path / "0000000005.png")),
+        raw.astype(np.float32) / 256.0,
+    )
 
 
 def test_empty_or_missing_ground_truth_directory(tmp_path):
@@ -148,7 +174,9 @@ def test_kitti_flow_png_reader_against_cv2_uint16(tmp_path):
     u = np.array([[0.0, -1.5, 100.25]])
     v = np.array([[2.0, 0.015625, -300.0]])
     valid = np.array([[1, 0, 1]], np.uint16)
-    bgr = np.stack([valid, (v * 64 + 2 ** 15).astype(np.uint16), (u * 64 + 2 ** 15).astype(np.uint16)], axis=-1)
+    bgr = np.stack(
+        [valid, (v * 64 + 2**15).astype(np.uint16), (u * 64 + 2**15).astype(np.uint16)], axis=-1
+    )
     path = str(tmp_path / "000000_10.png")
     assert cv2.imwrite(path, bgr)
     flow, mask = ground_truth.read_flow(path)

@@ -1,4 +1,5 @@
 """Metrics of dfpnet_tf.evaluation against hand-computed answers on tiny inputs (issue 7, point 5)."""
+
 import math
 
 import numpy as np
@@ -63,9 +64,13 @@ def test_clamp_after_scaling_and_no_scaling():
 def test_prediction_resized_and_disparity_inverted():
     gt = np.full((8, 16), 4.0)
     disparity = np.full((4, 8), 0.25)  # depth 4 everywhere once inverted
-    metrics, _ = depth.evaluate_depth_image(disparity, gt, crop="none", median_scaling=False, is_disparity=True)
+    metrics, _ = depth.evaluate_depth_image(
+        disparity, gt, crop="none", median_scaling=False, is_disparity=True
+    )
     assert metrics["rmse"] == pytest.approx(0.0, abs=1e-6)
-    np.testing.assert_allclose(depth.prediction_to_depth(np.full((4, 8, 1), 2.0), 8, 16), np.full((8, 16), 2.0))
+    np.testing.assert_allclose(
+        depth.prediction_to_depth(np.full((4, 8, 1), 2.0), 8, 16), np.full((8, 16), 2.0)
+    )
 
 
 def test_mean_over_images_not_pooled_over_pixels():
@@ -110,10 +115,16 @@ def test_depth_abs_rel_on_object_pixels_uses_the_image_median_ratio():
     assert ratio == pytest.approx(15.0)
     assert metrics["abs_rel_fg"] == pytest.approx((5 / 20 + 25 / 40) / 2)
     assert metrics["abs_rel"] == pytest.approx((0.5 + 0.5 + 5 / 20 + 25 / 40) / 4)
-    metrics, _ = depth.evaluate_depth_image(pred, gt, crop="none", objects=np.zeros((1, 5), np.uint8))
+    metrics, _ = depth.evaluate_depth_image(
+        pred, gt, crop="none", objects=np.zeros((1, 5), np.uint8)
+    )
     assert "abs_rel_fg" not in metrics
-    summary = depth.evaluate_depth([pred, pred, pred], [gt, gt, gt], crop="none",
-                                   objects=[objects, np.zeros((1, 5), np.uint8), objects])
+    summary = depth.evaluate_depth(
+        [pred, pred, pred],
+        [gt, gt, gt],
+        crop="none",
+        objects=[objects, np.zeros((1, 5), np.uint8), objects],
+    )
     assert summary.metrics["abs_rel_fg"] == pytest.approx((5 / 20 + 25 / 40) / 2)
     assert summary.optional_counts == {"abs_rel_fg": 2} and summary.num_images == 3
     assert "abs_rel_fg" not in depth.evaluate_depth([pred], [gt], crop="none").metrics
@@ -146,7 +157,9 @@ def test_flow_metrics_hand_computed():
     assert m == {"epe": pytest.approx(3.0), "fl": 0.0}
     # EPE of exactly 3 px is not an outlier (strict inequality).
     assert flow.flow_metrics(np.array([[[3.0, 0.0]]]), np.zeros((1, 1, 2)))["fl"] == 0.0
-    assert flow.flow_metrics(np.array([[[3.0, 4.0]]]), np.zeros((1, 1, 2)))["epe"] == pytest.approx(5.0)
+    assert flow.flow_metrics(np.array([[[3.0, 4.0]]]), np.zeros((1, 1, 2)))["epe"] == pytest.approx(
+        5.0
+    )
 
 
 def test_flow_per_image_mean_and_empty():
@@ -181,20 +194,44 @@ def test_flow_unknown_ground_truth_is_not_a_valid_pixel():
 def test_flow_background_and_object_metrics_hand_computed():
     gt = np.zeros((1, 5, 2))
     pred = np.zeros((1, 5, 2))
-    pred[0, :, 0] = [4.0, 0.0, 5.0, 1.0, 9.0]  # EPE 4 (outlier), 0, 5 (outlier), 1, 9 (invalid pixel)
+    pred[0, :, 0] = [
+        4.0,
+        0.0,
+        5.0,
+        1.0,
+        9.0,
+    ]  # EPE 4 (outlier), 0, 5 (outlier), 1, 9 (invalid pixel)
     objects = np.array([[0, 0, 2, 2, 2]], np.uint8)
     valid = np.array([[True, True, True, True, False]])
     m = flow.flow_metrics(pred, gt, valid, objects)
-    assert m == {"epe": pytest.approx(2.5), "fl": 50.0, "fl_bg": 50.0, "fl_fg": 50.0, "epe_fg": pytest.approx(3.0)}
+    assert m == {
+        "epe": pytest.approx(2.5),
+        "fl": 50.0,
+        "fl_bg": 50.0,
+        "fl_fg": 50.0,
+        "epe_fg": pytest.approx(3.0),
+    }
     # Regions without valid pixels leave their keys out rather than reporting 0.
-    assert set(flow.flow_metrics(pred, gt, valid, np.zeros((1, 5), np.uint8))) == {"epe", "fl", "fl_bg"}
-    assert set(flow.flow_metrics(pred, gt, valid, np.full((1, 5), 7, np.uint8))) == {"epe", "fl", "fl_fg", "epe_fg"}
+    assert set(flow.flow_metrics(pred, gt, valid, np.zeros((1, 5), np.uint8))) == {
+        "epe",
+        "fl",
+        "fl_bg",
+    }
+    assert set(flow.flow_metrics(pred, gt, valid, np.full((1, 5), 7, np.uint8))) == {
+        "epe",
+        "fl",
+        "fl_fg",
+        "epe_fg",
+    }
     with pytest.raises(ValueError, match=r"object map has shape \(1, 4\); expected \(1, 5\)"):
         flow.flow_metrics(pred, gt, valid, objects[:, :4])
     # Object metrics average over the images that have object pixels only; without maps they are absent.
-    summary = flow.evaluate_flow([pred, pred], [gt, gt], [valid, valid],
-                                 objects=[objects, np.zeros((1, 5), np.uint8)])
-    assert summary.metrics["fl_bg"] == pytest.approx(50.0) and summary.metrics["epe_fg"] == pytest.approx(3.0)
+    summary = flow.evaluate_flow(
+        [pred, pred], [gt, gt], [valid, valid], objects=[objects, np.zeros((1, 5), np.uint8)]
+    )
+    assert summary.metrics["fl_bg"] == pytest.approx(50.0) and summary.metrics[
+        "epe_fg"
+    ] == pytest.approx(3.0)
     assert summary.optional_counts == {"fl_bg": 2, "fl_fg": 1, "epe_fg": 1}
     assert set(flow.evaluate_flow([pred], [gt], [valid]).metrics) == {"epe", "fl"}
 
@@ -237,7 +274,9 @@ def test_ate_zero_for_scaled_copy_with_rotations():
 def test_ate_hand_computed():
     # Prediction without motion: no scale helps, ATE = sqrt(0 + 1 + 4 + 9 + 16) / 5.
     gt = _translations([[i, 0, 0] for i in range(5)])
-    assert pose.ate_per_snippet(gt, _translations(np.zeros((5, 3))))[0] == pytest.approx(math.sqrt(30) / 5)
+    assert pose.ate_per_snippet(gt, _translations(np.zeros((5, 3))))[0] == pytest.approx(
+        math.sqrt(30) / 5
+    )
     # Prediction 0,1,2,3,5: s = 34/39, residual s*p - g.
     pred = _translations([[x, 0, 0] for x in (0, 1, 2, 3, 5)])
     s = 34 / 39
@@ -282,22 +321,46 @@ def test_chain_relative_poses_forward_motion():
 
 
 def test_tables_shaped_like_the_paper():
-    metrics = {"abs_rel": 0.257, "sq_rel": 3.107, "rmse": 7.845, "rmse_log": 0.326, "a1": 0.651, "a2": 0.9,
-               "a3": 0.95}
+    metrics = {
+        "abs_rel": 0.257,
+        "sq_rel": 3.107,
+        "rmse": 7.845,
+        "rmse_log": 0.326,
+        "a1": 0.651,
+        "a2": 0.9,
+        "a3": 0.95,
+    }
     kitti = tables.depth_table(metrics, "DFPNet (Ours)", "CS+K", 8_412_345).splitlines()
-    assert kitti[0] == ("|  | Dataset | Model Size | Abs Rel ↓ | Sq Rel ↓ | RMSE ↓ | RMSE log ↓ | "
-                        "Acc (δ < 1.25) ↑ |")
+    assert kitti[0] == (
+        "|  | Dataset | Model Size | Abs Rel ↓ | Sq Rel ↓ | RMSE ↓ | RMSE log ↓ | "
+        "Acc (δ < 1.25) ↑ |"
+    )
     assert kitti[2] == "| DFPNet (Ours) | CS+K | 8.4M | 0.257 | 3.107 | 7.845 | 0.326 | 0.651 |"
     cityscapes = tables.depth_table(metrics, "DFPNet (Ours)", "CS", cityscapes=True).splitlines()
     assert cityscapes[2] == "| DFPNet (Ours) | CS | 0.257 | 3.107 | 7.845 | 0.326 | 0.651 |"
-    rows = tables.kitti_flow_table({"epe": 3.861, "fl": 10.171, "epe_noc": 2.0, "fl_noc": 5.0}, "X").splitlines()
+    rows = tables.kitti_flow_table(
+        {"epe": 3.861, "fl": 10.171, "epe_noc": 2.0, "fl_noc": 5.0}, "X"
+    ).splitlines()
     assert rows[0] == "|  | Size | EPE ↓ | ER (%) ↓ |"
     assert rows[2:] == ["| X | - | 3.86 | 10.17 |", "| X (noc) | - | 2.00 | 5.00 |"]
     assert tables.sintel_flow_table({"epe": 4.48}, "X").splitlines()[2] == "| X | 4.48 |"
-    kitti_2015 = tables.kitti_2015_flow_table({"epe": 3.0, "fl": 10.0, "fl_bg": 8.0, "fl_fg": 20.0, "epe_fg": 6.0,
-                                               "epe_noc": 2.0, "fl_noc": 5.0, "fl_bg_noc": 4.0}, "X").splitlines()
+    kitti_2015 = tables.kitti_2015_flow_table(
+        {
+            "epe": 3.0,
+            "fl": 10.0,
+            "fl_bg": 8.0,
+            "fl_fg": 20.0,
+            "epe_fg": 6.0,
+            "epe_noc": 2.0,
+            "fl_noc": 5.0,
+            "fl_bg_noc": 4.0,
+        },
+        "X",
+    ).splitlines()
     assert kitti_2015[0] == "| X | Fl-bg (%) ↓ | Fl-fg (%) ↓ | Fl-all (%) ↓ | EPE ↓ | EPE fg ↓ |"
-    assert kitti_2015[2:] == ["| All pixels | 8.00 | 20.00 | 10.00 | 3.00 | 6.00 |",
-                              "| Non-occluded pixels | 4.00 | - | 5.00 | 2.00 | - |"]
+    assert kitti_2015[2:] == [
+        "| All pixels | 8.00 | 20.00 | 10.00 | 3.00 | 6.00 |",
+        "| Non-occluded pixels | 4.00 | - | 5.00 | 2.00 | - |",
+    ]
     rows = tables.pose_table({"Seq 09": {"ate_mean": 0.0654, "ate_std": 0.0312}}, "X").splitlines()
     assert rows[0] == "|  | Seq 09 |" and rows[2] == "| X | 0.065 ± 0.031 |"

@@ -4,6 +4,7 @@ The SavedModel is a stand-in written by the test with exactly the signatures of 
 (`depth`, `flow`, `pose`; inputs `image_t`, `image_t1` uint8 RGB), whose outputs are known functions of the
 input, so the evaluation's answers are known too.
 """
+
 import json
 import os
 import subprocess
@@ -37,15 +38,22 @@ def _write_synthetic(root):
     poses = np.tile(np.eye(4), (_FRAMES, 1, 1))
     for i in range(_FRAMES):
         rgb = rng.integers(0, 256, size=(_H, _W, 3), dtype=np.uint8)
-        assert cv2.imwrite(os.path.join(drive, "image_02/data", f"{i:010d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        formats.write_depth_png(os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png"), _gt_depth(rgb))
+        assert cv2.imwrite(
+            os.path.join(drive, "image_02/data", f"{i:010d}.png"),
+            cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+        )
+        formats.write_depth_png(
+            os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png"), _gt_depth(rgb)
+        )
         poses[i, 2, 3] = float(i)
         if i < _FRAMES - 1:
             flow = np.broadcast_to(np.array(_FLOW), (_H, _W, 2))
             noc = np.ones((_H, _W), bool)
             noc[:, -2:] = False
             formats.write_kitti_flow_png(os.path.join(drive, "flow_occ", f"{i:010d}.png"), flow)
-            formats.write_kitti_flow_png(os.path.join(drive, "flow_noc", f"{i:010d}.png"), flow, noc)
+            formats.write_kitti_flow_png(
+                os.path.join(drive, "flow_noc", f"{i:010d}.png"), flow, noc
+            )
     formats.write_poses_file(os.path.join(drive, "poses.txt"), poses)
     return drive
 
@@ -67,21 +75,33 @@ class _StandIn(tf.Module):
             "pose": tf.tile(tf.constant([[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]]), [shape[0], 1]),
         }
 
-    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
-                                  tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1")])
+    @tf.function(
+        input_signature=[
+            tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
+            tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1"),
+        ]
+    )
     def depth(self, image_t, image_t1):
         del image_t1
         return {"depth": self._outputs(image_t)["depth"]}
 
-    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
-                                  tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1")])
+    @tf.function(
+        input_signature=[
+            tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
+            tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1"),
+        ]
+    )
     def flow(self, image_t, image_t1):
         del image_t1
         out = self._outputs(image_t)
         return {"flow": out["flow"], "occlusion": out["occlusion"]}
 
-    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
-                                  tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1")])
+    @tf.function(
+        input_signature=[
+            tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t"),
+            tf.TensorSpec([None, None, None, 3], tf.uint8, name="image_t1"),
+        ]
+    )
     def pose(self, image_t, image_t1):
         del image_t1
         return {"pose": self._outputs(image_t)["pose"]}
@@ -91,8 +111,16 @@ class _StandIn(tf.Module):
 def saved_model(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("export") / "saved_model")
     module = _StandIn()
-    tf.saved_model.save(module, path, signatures={"serving_default": module.depth, "depth": module.depth,
-                                                  "flow": module.flow, "pose": module.pose})
+    tf.saved_model.save(
+        module,
+        path,
+        signatures={
+            "serving_default": module.depth,
+            "depth": module.depth,
+            "flow": module.flow,
+            "pose": module.pose,
+        },
+    )
     return path
 
 
@@ -131,7 +159,9 @@ def test_saved_model_predictor(saved_model):
 def test_synthetic_test_sets(synthetic):
     items = datasets.depth_items("synthetic", synthetic)
     assert len(items) == _FRAMES
-    assert items[-1].image_t1.endswith(f"{_FRAMES - 2:010d}.png")  # the last frame pairs with the previous one
+    assert items[-1].image_t1.endswith(
+        f"{_FRAMES - 2:010d}.png"
+    )  # the last frame pairs with the previous one
     flows = datasets.flow_items("synthetic", synthetic)
     assert len(flows) == _FRAMES - 1 and all(item.gt_noc for item in flows)
     sequence = datasets.pose_sequence("synthetic", synthetic)
@@ -143,8 +173,13 @@ def test_synthetic_test_sets(synthetic):
 
 
 def _eval(*args):
-    result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args], capture_output=True,
-                            text=True, env=_ENV, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args],
+        capture_output=True,
+        text=True,
+        env=_ENV,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     return result
 
@@ -152,34 +187,54 @@ def _eval(*args):
 @pytest.mark.slow
 def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
     # All three tasks in one call (one model load): one table and one JSON per task.
-    result = _eval("--task=depth,flow,pose", f"--model={saved_model}", "--dataset=synthetic",
-                   f"--data_dir={synthetic}", f"--json_out={tmp_path / '{task}.json'}")
+    result = _eval(
+        "--task=depth,flow,pose",
+        f"--model={saved_model}",
+        "--dataset=synthetic",
+        f"--data_dir={synthetic}",
+        f"--json_out={tmp_path / '{task}.json'}",
+    )
     assert result.stdout.count("| DFPNet (Ours) |") >= 3
-    outputs = {task: json.loads((tmp_path / f"{task}.json").read_text()) for task in ("depth", "flow", "pose")}
+    outputs = {
+        task: json.loads((tmp_path / f"{task}.json").read_text())
+        for task in ("depth", "flow", "pose")
+    }
     # Depth: the stand-in is half the ground truth before PNG quantisation; median scaling removes the half.
     drive = os.path.join(synthetic, _DRIVE)
     preds, gts = [], []
     for i in range(_FRAMES):
         rgb = datasets.read_rgb(os.path.join(drive, "image_02/data", f"{i:010d}.png"))
         preds.append(0.5 * _gt_depth(rgb))
-        gts.append(formats.read_depth_png(os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png")))
+        gts.append(
+            formats.read_depth_png(
+                os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png")
+            )
+        )
     expected = depth.evaluate_depth(preds, gts).metrics
     assert outputs["depth"] == pytest.approx(expected, rel=1e-3, abs=1e-7)  # float32 model outputs
     assert outputs["depth"]["abs_rel"] < 1e-3 and outputs["depth"]["a1"] == 1.0
-    assert outputs["flow"] == pytest.approx({"epe": 0.0, "fl": 0.0, "epe_noc": 0.0, "fl_noc": 0.0}, abs=1e-6)
+    assert outputs["flow"] == pytest.approx(
+        {"epe": 0.0, "fl": 0.0, "epe_noc": 0.0, "fl_noc": 0.0}, abs=1e-6
+    )
     assert list(outputs["pose"]) == ["ate_mean", "ate_std"]
     assert outputs["pose"]["ate_mean"] == pytest.approx(0.0, abs=1e-6)
 
 
 @pytest.mark.slow
 def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
-    from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.model import (  # pylint: disable=import-outside-toplevel
+        DFPNetConfig,
+        build_dfpnet,
+    )
+
     config = DFPNetConfig.tiny()
     model = build_dfpnet(config)
     # A run directory as dfpnet-train writes it (docs/INTERFACES.md): config.json and a checkpoint with model=.
     run = tmp_path / "run"
     run.mkdir()
-    (run / "config.json").write_text(json.dumps({"model": config.to_dict(), "data": {"height": 32, "width": 64}}))
+    (run / "config.json").write_text(
+        json.dumps({"model": config.to_dict(), "data": {"height": 32, "width": 64}})
+    )
     tf.train.CheckpointManager(tf.train.Checkpoint(model=model), str(run / "checkpoints"), 1).save()
     predictor = predict.load_predictor(str(run))
     assert isinstance(predictor, predict.KerasPredictor)
@@ -189,9 +244,13 @@ def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
     image_t, image_t1 = datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1)
     # The restored weights are the saved ones: same outputs as the original model on the same input.
     reference = predict.KerasPredictor(model, (32, 64))
-    np.testing.assert_allclose(predictor.depth(image_t, image_t1), reference.depth(image_t, image_t1), rtol=1e-5)
+    np.testing.assert_allclose(
+        predictor.depth(image_t, image_t1), reference.depth(image_t, image_t1), rtol=1e-5
+    )
     assert predictor.depth(image_t, image_t1).shape == (32, 64)
-    big = np.repeat(np.repeat(image_t, 2, axis=0), 2, axis=1)  # 64 x 128 frames: resized to 32 x 64 and back
+    big = np.repeat(
+        np.repeat(image_t, 2, axis=0), 2, axis=1
+    )  # 64 x 128 frames: resized to 32 x 64 and back
     assert predictor.flow(big, big).shape == (64, 128, 2)
     transform = predictor.pose(image_t, image_t1)
     assert transform.shape == (4, 4) and np.allclose(transform[3], [0, 0, 0, 1])
@@ -203,13 +262,20 @@ def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
 
 @pytest.mark.slow
 def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
-    from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.model import (  # pylint: disable=import-outside-toplevel
+        DFPNetConfig,
+        build_dfpnet,
+    )
+
     config = DFPNetConfig.tiny()
     run = tmp_path / "run"
     run.mkdir()
     # config.json only, as a run directory is before its first checkpoint; seed 3 as TrainConfig.seed.
-    (run / "config.json").write_text(json.dumps({"model": config.to_dict(), "train": {"seed": 3},
-                                                 "data": {"height": 32, "width": 64}}))
+    (run / "config.json").write_text(
+        json.dumps(
+            {"model": config.to_dict(), "train": {"seed": 3}, "data": {"height": 32, "width": 64}}
+        )
+    )
     with pytest.raises(FileNotFoundError, match="neither a SavedModel directory"):
         predict.load_predictor(str(run))
     tf.keras.utils.set_random_seed(3)
@@ -217,10 +283,18 @@ def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
     untrained = predict.load_predictor(str(run), untrained=True)
     item = datasets.depth_items("synthetic", synthetic)[0]
     image_t, image_t1 = datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1)
-    np.testing.assert_array_equal(untrained.depth(image_t, image_t1), initial.depth(image_t, image_t1))
+    np.testing.assert_array_equal(
+        untrained.depth(image_t, image_t1), initial.depth(image_t, image_t1)
+    )
     out = tmp_path / "pose.json"
-    _eval("--task=pose", f"--model={run}", "--untrained", "--dataset=synthetic", f"--data_dir={synthetic}",
-          f"--json_out={out}")
+    _eval(
+        "--task=pose",
+        f"--model={run}",
+        "--untrained",
+        "--dataset=synthetic",
+        f"--data_dir={synthetic}",
+        f"--json_out={out}",
+    )
     assert set(json.loads(out.read_text())) == {"ate_mean", "ate_std"}
 
 
@@ -241,9 +315,22 @@ finally:
 
 @pytest.mark.slow
 def test_several_tasks_load_the_model_once(tmp_path, saved_model, synthetic):
-    result = subprocess.run([sys.executable, "-c", _COUNT_LOADS, "--task=depth,flow,pose", f"--model={saved_model}",
-                             "--dataset=synthetic", f"--data_dir={synthetic}", f"--json_out={tmp_path / '{task}.json'}"],
-                            capture_output=True, text=True, env=_ENV, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            _COUNT_LOADS,
+            "--task=depth,flow,pose",
+            f"--model={saved_model}",
+            "--dataset=synthetic",
+            f"--data_dir={synthetic}",
+            f"--json_out={tmp_path / '{task}.json'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=_ENV,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "loads: 1" in result.stdout, result.stdout
     assert sorted(p.name for p in tmp_path.iterdir()) == ["depth.json", "flow.json", "pose.json"]

@@ -1,4 +1,5 @@
 """Tests of dfpnet_tf.export.savedmodel: the serving graph, the per-task signatures and the SavedModel."""
+
 import json
 import os
 import subprocess
@@ -28,8 +29,14 @@ def _frames(batch, height, width, seed=0):
 
 @pytest.mark.parametrize(
     "size, expected",
-    [((192, 608), (192, 608)), ((70, 100), (64, 96)), ((80, 112), (96, 128)), ((375, 1242), (384, 1248)),
-     ((5, 15), (32, 32)), ((48, 47), (64, 32))],
+    [
+        ((192, 608), (192, 608)),
+        ((70, 100), (64, 96)),
+        ((80, 112), (96, 128)),
+        ((375, 1242), (384, 1248)),
+        ((5, 15), (32, 32)),
+        ((48, 47), (64, 32)),
+    ],
 )
 def test_network_size_rounds_to_nearest_multiple_of_32(size, expected):
     assert savedmodel.network_size(*size) == expected
@@ -54,8 +61,12 @@ def test_preprocess_gray_matches_opencv_and_resizes():
 def test_postprocess_rescales_flow_per_axis_and_keeps_pose():
     flow = np.zeros((1, 64, 96, 2), np.float32)
     flow[..., 0], flow[..., 1] = 3.0, -2.0
-    outputs = {"flow": flow, "depth": np.full((1, 64, 96, 1), 7.0, np.float32),
-               "occlusion": np.full((1, 64, 96, 1), 0.25, np.float32), "pose": np.arange(6, dtype=np.float32)[None]}
+    outputs = {
+        "flow": flow,
+        "depth": np.full((1, 64, 96, 1), 7.0, np.float32),
+        "occlusion": np.full((1, 64, 96, 1), 0.25, np.float32),
+        "pose": np.arange(6, dtype=np.float32)[None],
+    }
     result = savedmodel.postprocess(outputs, (70, 100), (64, 96))
     assert result["flow"].shape == (1, 70, 100, 2)
     np.testing.assert_allclose(result["flow"][..., 0], 3.0 * 100 / 96, rtol=1e-6)
@@ -101,7 +112,9 @@ def test_serving_matches_keras_at_a_multiple_of_32(serving):
     keras = serving.model(pair, training=False)
     for signature in serving.signatures:
         result = serving.serve(signature, image_t, image_t1)
-        expected_keys = {k for h in savedmodel.signature_heads(signature) for k in savedmodel.HEAD_OUTPUTS[h]}
+        expected_keys = {
+            k for h in savedmodel.signature_heads(signature) for k in savedmodel.HEAD_OUTPUTS[h]
+        }
         assert set(result) == expected_keys
         for key, value in result.items():
             np.testing.assert_allclose(value.numpy(), keras[key].numpy(), rtol=1e-5, atol=1e-6)
@@ -115,15 +128,22 @@ def test_serving_at_other_sizes_runs_the_net_at_the_nearest_multiple(serving):
     assert result["occlusion"].shape == (1, 70, 100, 1) and result["pose"].shape == (1, 6)
     pair = tf.image.resize(savedmodel.preprocess(image_t, image_t1)[0], (64, 96))
     keras = serving.model(pair, training=False)
-    flow = tf.image.resize(keras["flow"], (70, 100)).numpy() * np.array([100 / 96, 70 / 64], np.float32)
+    flow = tf.image.resize(keras["flow"], (70, 100)).numpy() * np.array(
+        [100 / 96, 70 / 64], np.float32
+    )
     np.testing.assert_allclose(result["flow"].numpy(), flow, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(result["pose"].numpy(), keras["pose"].numpy(), rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signature, parts", [("depth", ("encoder", "depth_head")),
-                                              ("flow", ("encoder", "flow_head")),
-                                              ("pose", ("encoder", "pose_head"))])
+@pytest.mark.parametrize(
+    "signature, parts",
+    [
+        ("depth", ("encoder", "depth_head")),
+        ("flow", ("encoder", "flow_head")),
+        ("pose", ("encoder", "pose_head")),
+    ],
+)
 def test_task_signature_contains_only_its_head(serving, signature, parts):
     function = serving.function(signature).get_concrete_function()
     layers = {layer.name: layer for layer in serving.model.layers}
@@ -132,7 +152,9 @@ def test_task_signature_contains_only_its_head(serving, signature, parts):
     others = {"depth_head", "flow_head", "pose_head"} - set(parts)
     names = [op.name for op in function.graph.get_operations()]
     assert not [n for n in names if any(f"/{other}/" in n for other in others)]
-    assert [n for n in names if f"/{parts[1]}/" in n]  # the positive control: the scope names are as assumed
+    assert [
+        n for n in names if f"/{parts[1]}/" in n
+    ]  # the positive control: the scope names are as assumed
 
 
 @pytest.mark.slow
@@ -173,9 +195,21 @@ def test_saved_model_loads_and_agrees_in_a_fresh_process(serving, tmp_path):
     script = tmp_path / "fresh.py"
     script.write_text(FRESH_PROCESS)
     # cwd outside the repository, so the project cannot be imported by accident from the working dir.
-    done = subprocess.run([sys.executable, str(script), model_dir, str(tmp_path / "frames.npz"),
-                           str(tmp_path / "out.npz")], capture_output=True, text=True, env=ENV, cwd=str(tmp_path),
-                          timeout=300, check=False)
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(script),
+            model_dir,
+            str(tmp_path / "frames.npz"),
+            str(tmp_path / "out.npz"),
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        cwd=str(tmp_path),
+        timeout=300,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["signatures"] == sorted(savedmodel.SIGNATURES)
@@ -185,4 +219,6 @@ def test_saved_model_loads_and_agrees_in_a_fresh_process(serving, tmp_path):
     for signature in savedmodel.SIGNATURES:
         eager = serving.serve(signature, image_t, image_t1)
         for key, value in eager.items():
-            np.testing.assert_allclose(fresh[f"{signature}/{key}"], value.numpy(), rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(
+                fresh[f"{signature}/{key}"], value.numpy(), rtol=1e-4, atol=1e-5
+            )

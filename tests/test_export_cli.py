@@ -1,4 +1,5 @@
 """Tests of the dfpnet-export command line (dfpnet_tf.export.cli) on a run directory."""
+
 import json
 import os
 import subprocess
@@ -15,8 +16,14 @@ ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
 
 
 def _export(*args):
-    return subprocess.run([sys.executable, "-m", "dfpnet_tf.export.cli", *args], capture_output=True, text=True,
-                          env=ENV, timeout=600, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "dfpnet_tf.export.cli", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+        check=False,
+    )
 
 
 def _fake_run(run_dir, model, config):
@@ -24,7 +31,9 @@ def _fake_run(run_dir, model, config):
     os.makedirs(run_dir)
     with open(os.path.join(run_dir, "config.json"), "w", encoding="utf-8") as f:
         json.dump({"model": config.to_dict(), "train": {}, "data": {}}, f)
-    manager = tf.train.CheckpointManager(tf.train.Checkpoint(model=model), os.path.join(run_dir, "checkpoints"), 1)
+    manager = tf.train.CheckpointManager(
+        tf.train.Checkpoint(model=model), os.path.join(run_dir, "checkpoints"), 1
+    )
     manager.save(checkpoint_number=7)
 
 
@@ -42,7 +51,9 @@ def test_export_from_a_run_directory_restores_its_weights(tmp_path):
     rng = np.random.default_rng(0)
     image_t = rng.integers(0, 256, (1, 64, 96, 3), dtype=np.uint8)
     image_t1 = np.roll(image_t, 1, axis=1)
-    exported = loaded.signatures["pose"](image_t=tf.constant(image_t), image_t1=tf.constant(image_t1))["pose"]
+    exported = loaded.signatures["pose"](
+        image_t=tf.constant(image_t), image_t1=tf.constant(image_t1)
+    )["pose"]
     # The checkpoint's weights, not a fresh initialisation: the pose equals the saved model's own.
     expected = savedmodel.DFPNetServing(model).serve("pose", image_t, image_t1)["pose"]
     np.testing.assert_allclose(exported.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
@@ -53,7 +64,9 @@ def test_export_from_a_run_directory_restores_its_weights(tmp_path):
 @pytest.mark.slow
 def test_export_bad_run_directories_fail_with_a_clear_message(tmp_path):
     done = _export(f"--checkpoint={tmp_path / 'nope'}", f"--out={tmp_path / 'o'}")
-    assert done.returncode != 0 and "does not exist" in done.stderr and "Traceback" not in done.stderr
+    assert (
+        done.returncode != 0 and "does not exist" in done.stderr and "Traceback" not in done.stderr
+    )
     (tmp_path / "run").mkdir()
     done = _export(f"--checkpoint={tmp_path / 'run'}", f"--out={tmp_path / 'o'}")
     assert done.returncode != 0 and "config.json" in done.stderr and "Traceback" not in done.stderr

@@ -1,4 +1,5 @@
 """Tests of dfpnet_tf.export.tflite: conversion per signature, quantisation, agreement with the SavedModel."""
+
 import os
 
 import numpy as np
@@ -21,7 +22,9 @@ def test_synthetic_frame_pairs_are_textured_deterministic_and_moving():
         np.testing.assert_array_equal(a, c)
         np.testing.assert_array_equal(b, d)
         assert a.min() == 0 and a.max() >= 254  # stretched to the full range
-        assert np.abs(np.diff(a.astype(np.float32), axis=2)).mean() > 1.0  # texture, not a flat frame
+        assert (
+            np.abs(np.diff(a.astype(np.float32), axis=2)).mean() > 1.0
+        )  # texture, not a flat frame
         assert not np.array_equal(a, b)  # the second frame moved
 
 
@@ -47,7 +50,9 @@ def test_bad_quantize_and_filenames():
 def exported(tmp_path_factory):
     tf.keras.utils.set_random_seed(1)
     model_dir = str(tmp_path_factory.mktemp("export"))
-    serving = savedmodel.export_saved_model(build_dfpnet(DFPNetConfig.tiny()), DFPNetConfig.tiny(), model_dir)
+    serving = savedmodel.export_saved_model(
+        build_dfpnet(DFPNetConfig.tiny()), DFPNetConfig.tiny(), model_dir
+    )
     return serving, savedmodel.load_serving_model(model_dir, required=savedmodel.SIGNATURES)
 
 
@@ -65,9 +70,14 @@ def test_float32_tflite_matches_the_saved_model(exported):
     runner = tflite.load_tflite(flatbuffer)
     details = runner.get_input_details()
     assert set(details) == {"image_t", "image_t1"}
-    assert list(details["image_t"]["shape"]) == [1, HEIGHT, WIDTH, 3] and details["image_t"]["dtype"] == np.uint8
+    assert (
+        list(details["image_t"]["shape"]) == [1, HEIGHT, WIDTH, 3]
+        and details["image_t"]["dtype"] == np.uint8
+    )
     pairs = tflite.synthetic_frame_pairs(2, HEIGHT, WIDTH, seed=9)
-    ok, report = tflite.check_against_saved_model(loaded, flatbuffer, "serving_default", "none", pairs)
+    ok, report = tflite.check_against_saved_model(
+        loaded, flatbuffer, "serving_default", "none", pairs
+    )
     assert set(report) == {"depth", "flow", "occlusion", "pose"}
     assert ok, report
 
@@ -81,8 +91,12 @@ def test_the_check_fails_for_a_model_of_other_weights(exported, pose_float32):
     bias = serving.model.get_layer("pose_head").get_layer("l1_pose").bias
     original = bias.numpy()
     try:
-        bias.assign(original + 0.1)  # times pose_scale 0.01: 1e-3 on every pose entry, 10x the bound
-        ok, report = tflite.check_against_saved_model(loaded, tflite.convert(serving, "pose", HEIGHT, WIDTH), "pose")
+        bias.assign(
+            original + 0.1
+        )  # times pose_scale 0.01: 1e-3 on every pose entry, 10x the bound
+        ok, report = tflite.check_against_saved_model(
+            loaded, tflite.convert(serving, "pose", HEIGHT, WIDTH), "pose"
+        )
     finally:
         bias.assign(original)
     assert not ok, report
@@ -90,7 +104,9 @@ def test_the_check_fails_for_a_model_of_other_weights(exported, pose_float32):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("quantize", ["dynamic", "int8"])
-def test_quantized_pose_tflite_is_smaller_and_within_its_sanity_bounds(exported, pose_float32, quantize, tmp_path):
+def test_quantized_pose_tflite_is_smaller_and_within_its_sanity_bounds(
+    exported, pose_float32, quantize, tmp_path
+):
     serving, loaded = exported
     paths = tflite.export_tflite(serving, str(tmp_path), ["pose"], quantize, HEIGHT, WIDTH)
     assert paths["pose"].endswith(f"pose.{quantize}.tflite")
@@ -116,7 +132,9 @@ def _guarded_function(height, width):
 
 
 def _int8_without_repair(function, pairs):
-    converter = tf.lite.TFLiteConverter.from_concrete_functions([function.get_concrete_function()], tf.Module())
+    converter = tf.lite.TFLiteConverter.from_concrete_functions(
+        [function.get_concrete_function()], tf.Module()
+    )
     converter.optimizations = [tf.lite.Optimize.DEFAULT]
     converter.representative_dataset = lambda: ({"image_t": a, "image_t1": b} for a, b in pairs)
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
@@ -147,13 +165,19 @@ def test_the_is_finite_subtraction_aborts_int8_tflite_and_the_repair_is_exact():
 
 def test_repair_leaves_float_models_alone_and_the_runner_reports_bad_input(tmp_path):
     flatbuffer = tf.lite.TFLiteConverter.from_concrete_functions(
-        [_guarded_function(32, 32).get_concrete_function()], tf.Module()).convert()
-    assert tflite.repair_self_differences(flatbuffer) == (flatbuffer, 0)  # float32 SUB: nothing to repair
+        [_guarded_function(32, 32).get_concrete_function()], tf.Module()
+    ).convert()
+    assert tflite.repair_self_differences(flatbuffer) == (
+        flatbuffer,
+        0,
+    )  # float32 SUB: nothing to repair
     tflite.check_int8_sub_kernels(flatbuffer)
     with pytest.raises(ValueError, match="at least one"):
         tflite.run_in_subprocess(flatbuffer, [])
     with pytest.raises(FileNotFoundError, match="no TFLite model"):
-        tflite.run_in_subprocess(str(tmp_path / "missing.tflite"), tflite.synthetic_frame_pairs(1, 32, 32))
+        tflite.run_in_subprocess(
+            str(tmp_path / "missing.tflite"), tflite.synthetic_frame_pairs(1, 32, 32)
+        )
 
 
 @pytest.mark.long(minutes=5.7)
@@ -168,10 +192,13 @@ def test_int8_serving_default_runs_in_a_subprocess_and_agrees_with_the_serving_g
     flatbuffer = tflite.convert(serving, "serving_default", HEIGHT, WIDTH, "int8")
     # The guards of the four feature warps (levels 4..1); unrepaired, their multipliers were 3.5-7.9 here.
     assert tflite.repair_self_differences(flatbuffer)[1] == 4
-    reference = serving.function("serving_default", (1, HEIGHT, WIDTH, 3))  # the graph the SavedModel stores
+    reference = serving.function(
+        "serving_default", (1, HEIGHT, WIDTH, 3)
+    )  # the graph the SavedModel stores
     pairs = tflite.synthetic_frame_pairs(2, HEIGHT, WIDTH, seed=9)
-    ok, report = tflite.check_against_saved_model(reference, flatbuffer, "serving_default", "int8", pairs,
-                                                  isolated=True)
+    ok, report = tflite.check_against_saved_model(
+        reference, flatbuffer, "serving_default", "int8", pairs, isolated=True
+    )
     assert set(report) == {"depth", "flow", "occlusion", "pose"}
     assert ok, report
     assert all(entry["value"] > 0.0 for entry in report.values())  # really quantised

@@ -1,4 +1,5 @@
 """Tests for dfpnet_tf.formats: round trips, and byte-level checks against files written directly with cv2."""
+
 import struct
 
 import cv2
@@ -38,15 +39,21 @@ def test_flo_unknown_flow_is_nan_on_read_and_1e10_on_write(tmp_path):
     path.write_bytes(struct.pack("<fii", 202021.25, 2, 2) + values.astype("<f4").tobytes())
     flow = formats.read_flo(str(path))
     np.testing.assert_array_equal(formats.known_flow_mask(flow), [[True, False], [False, True]])
-    assert np.isnan(flow[0, 1]).all() and np.isnan(flow[1, 0]).all()  # both channels, though only u is -1e10
+    assert (
+        np.isnan(flow[0, 1]).all() and np.isnan(flow[1, 0]).all()
+    )  # both channels, though only u is -1e10
     np.testing.assert_array_equal(flow[0, 0], [1.5, -2.0])
     np.testing.assert_array_equal(flow[1, 1], [3.0, 1e9])  # the threshold itself is still known
     out = str(tmp_path / "written.flo")
     formats.write_flo(out, flow)
     written = np.frombuffer(open(out, "rb").read()[12:], dtype="<f4").reshape(2, 2, 2)
-    np.testing.assert_array_equal(written, [[[1.5, -2.0], [1e10, 1e10]], [[1e10, 1e10], [3.0, 1e9]]])
+    np.testing.assert_array_equal(
+        written, [[[1.5, -2.0], [1e10, 1e10]], [[1e10, 1e10], [3.0, 1e9]]]
+    )
     np.testing.assert_array_equal(np.isnan(formats.read_flo(out)), np.isnan(flow))
-    np.testing.assert_array_equal(formats.known_flow_mask(np.array([[[np.inf, 0.0], [-1e9, 1e9]]])), [[False, True]])
+    np.testing.assert_array_equal(
+        formats.known_flow_mask(np.array([[[np.inf, 0.0], [-1e9, 1e9]]])), [[False, True]]
+    )
 
 
 def test_obj_map_reader(tmp_path):
@@ -102,10 +109,10 @@ def test_kitti_flow_png_error_is_at_most_half_a_64th(tmp_path):
 def test_read_kitti_flow_png_against_cv2_written_file(tmp_path):
     # A KITTI flow PNG written directly with cv2: BGR order, so channel 0 = valid, 1 = v, 2 = u.
     bgr = np.zeros((2, 2, 3), np.uint16)
-    bgr[0, 0] = (1, 2**15 + 64, 2**15 - 128)   # u = -2, v = +1, valid
-    bgr[0, 1] = (1, 2**15, 2**15 + 32)         # u = 0.5, v = 0, valid
+    bgr[0, 0] = (1, 2**15 + 64, 2**15 - 128)  # u = -2, v = +1, valid
+    bgr[0, 1] = (1, 2**15, 2**15 + 32)  # u = 0.5, v = 0, valid
     bgr[1, 0] = (0, 2**15 + 640, 2**15 + 640)  # invalid: flow reads as 0
-    bgr[1, 1] = (1, 0, 65535)                  # extremes: u = 511.984375, v = -512
+    bgr[1, 1] = (1, 0, 65535)  # extremes: u = 511.984375, v = -512
     path = str(tmp_path / "k.png")
     assert cv2.imwrite(path, bgr)
     flow, valid = formats.read_kitti_flow_png(path)
@@ -124,7 +131,9 @@ def test_write_kitti_flow_png_bytes_match_kitti_encoding(tmp_path):
     raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.shape == (1, 2, 3)
     np.testing.assert_array_equal(raw[0, 0], [1, 2**15 + 64, 2**15 - 128])
-    np.testing.assert_array_equal(raw[0, 1], [0, 0, 0])  # invalid pixels are all zero, as in the devkit
+    np.testing.assert_array_equal(
+        raw[0, 1], [0, 0, 0]
+    )  # invalid pixels are all zero, as in the devkit
 
 
 def test_depth_png_round_trip_and_invalid(tmp_path):
@@ -163,18 +172,30 @@ def test_read_poses_kitti_text(tmp_path):
 
 def test_read_calib_file(tmp_path):
     path = tmp_path / "calib_cam_to_cam.txt"
-    path.write_text("calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n"
-                    "S_rect_02: 1.242000e+03 3.750000e+02\n"
-                    "P_rect_02: 721.5 0 609.5 44.8 0 721.5 172.8 0.2 0 0 1 0.0027\n")
+    path.write_text(
+        "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n"
+        "S_rect_02: 1.242000e+03 3.750000e+02\n"
+        "P_rect_02: 721.5 0 609.5 44.8 0 721.5 172.8 0.2 0 0 1 0.0027\n"
+    )
     calib = formats.read_calib_file(str(path))
     assert "calib_time" not in calib
     np.testing.assert_array_equal(calib["S_rect_02"], [1242.0, 375.0])
-    np.testing.assert_array_equal(calib["P_rect_02"].reshape(3, 4)[:, :3],
-                                  [[721.5, 0, 609.5], [0, 721.5, 172.8], [0, 0, 1]])
+    np.testing.assert_array_equal(
+        calib["P_rect_02"].reshape(3, 4)[:, :3], [[721.5, 0, 609.5], [0, 721.5, 172.8], [0, 0, 1]]
+    )
 
 
-@pytest.mark.parametrize("reader", [formats.read_flo, formats.read_kitti_flow_png, formats.read_depth_png,
-                                    formats.read_poses_file, formats.read_calib_file, formats.read_obj_map])
+@pytest.mark.parametrize(
+    "reader",
+    [
+        formats.read_flo,
+        formats.read_kitti_flow_png,
+        formats.read_depth_png,
+        formats.read_poses_file,
+        formats.read_calib_file,
+        formats.read_obj_map,
+    ],
+)
 def test_readers_name_missing_path(tmp_path, reader):
     missing = str(tmp_path / "nope" / "missing.file")
     with pytest.raises(FileNotFoundError, match="missing.file"):
@@ -184,7 +205,12 @@ def test_readers_name_missing_path(tmp_path, reader):
 def test_readers_reject_unparsable_files(tmp_path):
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"not a real file")
-    for reader in (formats.read_flo, formats.read_kitti_flow_png, formats.read_depth_png, formats.read_obj_map):
+    for reader in (
+        formats.read_flo,
+        formats.read_kitti_flow_png,
+        formats.read_depth_png,
+        formats.read_obj_map,
+    ):
         with pytest.raises(ValueError, match="junk.bin"):
             reader(str(junk))
     gray8 = str(tmp_path / "gray8.png")

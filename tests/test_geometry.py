@@ -48,8 +48,13 @@ def test_bilinear_sample_matches_cv2_remap(rng):
     coords = np.round(rng.uniform(0, [31, 23], size=(1, 20, 30, 2)) * 32) / 32
     coords = coords.astype(np.float32)
     values, valid = sampling.bilinear_sample(image, coords)
-    expected = cv2.remap(image[0], coords[0, ..., 0], coords[0, ..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+    expected = cv2.remap(
+        image[0],
+        coords[0, ..., 0],
+        coords[0, ..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     assert values.shape == (1, 20, 30, 3)
     assert np.abs(values.numpy()[0] - expected).max() <= 1e-4
     assert valid.numpy().min() == 1.0
@@ -57,7 +62,9 @@ def test_bilinear_sample_matches_cv2_remap(rng):
 
 def test_bilinear_sample_flags_outside_samples():
     image = np.ones((2, 4, 5, 1), np.float32)
-    coords = np.array([[[[-0.5, 1.0], [4.0, 3.0], [4.01, 1.0], [2.0, 3.5]]]], np.float32).repeat(2, 0)
+    coords = np.array([[[[-0.5, 1.0], [4.0, 3.0], [4.01, 1.0], [2.0, 3.5]]]], np.float32).repeat(
+        2, 0
+    )
     _, valid = sampling.bilinear_sample(image, coords)
     np.testing.assert_array_equal(valid.numpy()[..., 0], [[[0, 1, 0, 0]], [[0, 1, 0, 0]]])
 
@@ -110,7 +117,9 @@ def test_fronto_parallel_plane_sideways_translation_gives_constant_flow():
 
 
 def test_backproject_project_round_trip_dynamic_shapes(rng):
-    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 1]), tf.TensorSpec([None, 3, 3])])
+    @tf.function(
+        input_signature=[tf.TensorSpec([None, None, None, 1]), tf.TensorSpec([None, 3, 3])]
+    )
     def round_trip(depth, K):
         pixels, z = geometry.project(geometry.backproject(depth, K), K)
         return pixels, z
@@ -118,7 +127,9 @@ def test_backproject_project_round_trip_dynamic_shapes(rng):
     for batch, h, w in [(1, 32, 64), (3, 64, 32)]:
         depth = rng.uniform(1.0, 30.0, size=(batch, h, w, 1)).astype(np.float32)
         pixels, z = round_trip(depth, np.tile(K_NP, (batch, 1, 1)))
-        np.testing.assert_allclose(pixels.numpy(), geometry.pixel_grid(batch, h, w).numpy(), atol=2e-3)
+        np.testing.assert_allclose(
+            pixels.numpy(), geometry.pixel_grid(batch, h, w).numpy(), atol=2e-3
+        )
         np.testing.assert_allclose(z.numpy(), depth, rtol=1e-5)
 
 
@@ -137,7 +148,9 @@ def test_cost_volume_matches_numpy_loop(compiled, rng):
                     for dx in range(-d, d + 1):
                         yy, xx = y + dy, x + dx
                         if 0 <= yy < 7 and 0 <= xx < 9:
-                            expected[b, y, x, (dy + d) * 9 + dx + d] = np.mean(f1[b, y, x] * f2[b, yy, xx])
+                            expected[b, y, x, (dy + d) * 9 + dx + d] = np.mean(
+                                f1[b, y, x] * f2[b, yy, xx]
+                            )
     np.testing.assert_allclose(volume, expected, atol=1e-5)
 
 
@@ -146,8 +159,11 @@ def _autodiff_cost_volume(f1, f2, d):
     hand-written gradient replaced)."""
     h, w = f1.shape[1], f1.shape[2]
     padded = tf.pad(f2, [[0, 0], [d, d], [d, d], [0, 0]])
-    costs = [tf.reduce_mean(f1 * padded[:, dy : dy + h, dx : dx + w, :], axis=-1)
-             for dy in range(2 * d + 1) for dx in range(2 * d + 1)]
+    costs = [
+        tf.reduce_mean(f1 * padded[:, dy : dy + h, dx : dx + w, :], axis=-1)
+        for dy in range(2 * d + 1)
+        for dx in range(2 * d + 1)
+    ]
     return tf.stack(costs, axis=-1)
 
 
@@ -163,12 +179,16 @@ def _value_and_gradients(fn, f1, f2, upstream):
 # Sizes smaller than the window (5 x 3 with d = 4) put every pixel near a border, where shifted reads fall
 # outside the image; d = 0 is the plain channel mean.
 @pytest.mark.parametrize("compiled", [False, True])
-@pytest.mark.parametrize("shape, d", [((2, 7, 9, 5), 4), ((2, 5, 3, 4), 4), ((3, 6, 8, 3), 2), ((1, 4, 5, 2), 0)])
+@pytest.mark.parametrize(
+    "shape, d", [((2, 7, 9, 5), 4), ((2, 5, 3, 4), 4), ((3, 6, 8, 3), 2), ((1, 4, 5, 2), 0)]
+)
 def test_cost_volume_value_and_gradient_match_autodiff(shape, d, compiled):
     rng = np.random.default_rng(7)
     f1, f2 = (rng.normal(size=shape).astype(np.float32) for _ in range(2))
     upstream = rng.normal(size=shape[:3] + ((2 * d + 1) ** 2,)).astype(np.float32)
-    got = _value_and_gradients(lambda a, b: geometry.cost_volume(a, b, d, compiled=compiled), f1, f2, upstream)
+    got = _value_and_gradients(
+        lambda a, b: geometry.cost_volume(a, b, d, compiled=compiled), f1, f2, upstream
+    )
     want = _value_and_gradients(lambda a, b: _autodiff_cost_volume(a, b, d), f1, f2, upstream)
     for name, g, w in zip(("volume", "d f1", "d f2"), got, want):
         # float32 rounding of sums of (2d + 1)^2 terms, relative to the largest entry.
@@ -207,9 +227,13 @@ def test_cost_volume_of_a_batch_is_the_batch_of_cost_volumes_bitwise(compiled):
         return [volume] + tape.gradient(loss, [a, b])
 
     whole = value_and_gradients(f1, f2, upstream)
-    halves = [value_and_gradients(f1[i : i + 2], f2[i : i + 2], upstream[i : i + 2]) for i in (0, 2)]
+    halves = [
+        value_and_gradients(f1[i : i + 2], f2[i : i + 2], upstream[i : i + 2]) for i in (0, 2)
+    ]
     for name, w, a, b in zip(("volume", "d f1", "d f2"), whole, *halves):
-        np.testing.assert_array_equal(w.numpy(), np.concatenate([a.numpy(), b.numpy()]), err_msg=name)
+        np.testing.assert_array_equal(
+            w.numpy(), np.concatenate([a.numpy(), b.numpy()]), err_msg=name
+        )
 
 
 def test_cost_volume_gradient_is_hand_written():
@@ -237,28 +261,41 @@ def test_cost_volume_layer_compiles_training_kernels_only_when_asked():
 
     def compiled_calls(layer):
         graph = tf.function(lambda: layer([f1, f2], training=True)).get_concrete_function().graph
-        return [op.get_attr("f").name for op in graph.get_operations()
-                if op.type in ("PartitionedCall", "StatefulPartitionedCall")]
+        return [
+            op.get_attr("f").name
+            for op in graph.get_operations()
+            if op.type in ("PartitionedCall", "StatefulPartitionedCall")
+        ]
 
     assert compiled_calls(layers.CostVolume(2, use_xla=True)) == []
-    assert any("_correlate" in name for name in compiled_calls(layers.CostVolume(2, use_xla=True, xla_in_training=True)))
+    assert any(
+        "_correlate" in name
+        for name in compiled_calls(layers.CostVolume(2, use_xla=True, xla_in_training=True))
+    )
     assert compiled_calls(layers.CostVolume(2, use_xla=False, xla_in_training=True)) == []
-    np.testing.assert_allclose(layers.CostVolume(2, use_xla=True, xla_in_training=True)([f1, f2], training=True),
-                               geometry.cost_volume(f1, f2, 2), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        layers.CostVolume(2, use_xla=True, xla_in_training=True)([f1, f2], training=True),
+        geometry.cost_volume(f1, f2, 2),
+        rtol=1e-5,
+        atol=1e-6,
+    )
 
 
 def test_charbonnier_value():
     x = np.array([0.0, 0.5, -2.0], np.float32)
     expected = (x.astype(np.float64) ** 2 + 1e-7) ** 0.45
     np.testing.assert_allclose(geometry.charbonnier(x).numpy(), expected, rtol=1e-6)
-    np.testing.assert_allclose(geometry.charbonnier(x, alpha=0.5, beta=4.0, epsilon=0.0).numpy(), [0, 1, 4],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        geometry.charbonnier(x, alpha=0.5, beta=4.0, epsilon=0.0).numpy(), [0, 1, 4], rtol=1e-6
+    )
 
 
 def test_gradients_through_projection_and_sampling_are_finite(rng):
     image = tf.constant(rng.uniform(size=(2, 32, 48, 1)), tf.float32)
     depth = tf.Variable(rng.uniform(2.0, 20.0, size=(2, 32, 48, 1)), dtype=tf.float32)
-    pose = tf.Variable(np.concatenate([np.zeros((1, 6)), random_poses(rng, 1, 0.05)]), dtype=tf.float32)
+    pose = tf.Variable(
+        np.concatenate([np.zeros((1, 6)), random_poses(rng, 1, 0.05)]), dtype=tf.float32
+    )
     with tf.GradientTape() as tape:
         coords, _ = geometry.source_coords(depth, geometry.pose_vec_to_mat(pose), K_NP)
         warped, valid = sampling.bilinear_sample(image, coords)
@@ -289,8 +326,12 @@ def test_rotate_intrinsics_follows_rot90_pixels(k):
     point = np.linalg.inv(K_NP) @ np.array([x, y, 1.0]) * 6.0
     rotated = tf.image.rot90(_bright_pixel_image(h, w, x, y), k).numpy()[..., 0]
     ry, rx = np.unravel_index(np.argmax(rotated), rotated.shape)
-    rolled = [point, [point[1], -point[0], point[2]], [-point[0], -point[1], point[2]],
-              [-point[1], point[0], point[2]]][k]
+    rolled = [
+        point,
+        [point[1], -point[0], point[2]],
+        [-point[0], -point[1], point[2]],
+        [-point[1], point[0], point[2]],
+    ][k]
     K_rot = geometry.rotate_intrinsics(K_NP, k, h, w).numpy()
     np.testing.assert_allclose(_project_np(K_rot, np.array(rolled)), [rx, ry], atol=1e-4)
 
@@ -299,8 +340,10 @@ def test_rotate_intrinsics_with_tensor_k_on_batch():
     ks = tf.constant([0, 1, 2, 3])
     batched = geometry.rotate_intrinsics(np.tile(K_NP, (4, 1, 1)), 1, 48, 64).numpy()
     for k in range(4):
-        np.testing.assert_allclose(geometry.rotate_intrinsics(K_NP, ks[k], 48, 64).numpy(),
-                                   geometry.rotate_intrinsics(K_NP, k, 48, 64).numpy())
+        np.testing.assert_allclose(
+            geometry.rotate_intrinsics(K_NP, ks[k], 48, 64).numpy(),
+            geometry.rotate_intrinsics(K_NP, k, 48, 64).numpy(),
+        )
     np.testing.assert_allclose(batched[2], geometry.rotate_intrinsics(K_NP, 1, 48, 64).numpy())
 
 
@@ -342,6 +385,8 @@ def test_bad_shapes_name_received_and_expected():
     with pytest.raises(ValueError, match=r"\[\.\.\., 3, 3\].*\[4, 4\]"):
         geometry.resize_intrinsics(np.eye(4, dtype=np.float32), (4, 4), (8, 8))
     with pytest.raises(ValueError, match=r"\[B, h, w, 2\].*\[1, 4, 4, 3\]"):
-        sampling.bilinear_sample(np.ones((1, 4, 4, 1), np.float32), np.ones((1, 4, 4, 3), np.float32))
+        sampling.bilinear_sample(
+            np.ones((1, 4, 4, 1), np.float32), np.ones((1, 4, 4, 3), np.float32)
+        )
     with pytest.raises(ValueError, match=r"f2 .*\[1, 4, 4, 3\]"):
         geometry.cost_volume(np.ones((1, 4, 4, 2), np.float32), np.ones((1, 4, 4, 3), np.float32))

@@ -6,6 +6,7 @@ loss functions in place of network outputs. If any link disagreed on a conventio
 channel order, K under resize, pixel centres, pair order), the ground truth would not beat the trivial
 predictions by a wide margin.
 """
+
 import os
 
 import numpy as np
@@ -27,8 +28,9 @@ def synthetic_root(tmp_path_factory):
 
 
 def _pipeline_batch(root, height, width):
-    config = DataConfig(dataset="synthetic", data_dir=root, height=height, width=width, augment=False,
-                        shuffle=False)
+    config = DataConfig(
+        dataset="synthetic", data_dir=root, height=height, width=width, augment=False, shuffle=False
+    )
     dataset, pairs = build_dataset(config, batch_size=3, seed=0)
     assert pairs == 3
     return next(iter(dataset))
@@ -77,5 +79,7 @@ def test_ground_truth_beats_trivial_predictions_in_every_loss(synthetic_root, he
     assert float(tf.reduce_mean(tf.boolean_mask(error, valid))) < 0.05 * (height / 96.0) + 0.05
 
     # Forward-backward pose consistency holds for the true pair of poses.
-    p = losses.pose_consistency_loss(geometry.mat_to_pose_vec(T_gt), geometry.mat_to_pose_vec(wrong_direction))
+    p = losses.pose_consistency_loss(
+        geometry.mat_to_pose_vec(T_gt), geometry.mat_to_pose_vec(wrong_direction)
+    )
     assert float(tf.reduce_max(p)) < 1e-4

@@ -1,4 +1,5 @@
 """Tests of dfpnet-infer (dfpnet_tf.export.infer) and the pictures of dfpnet_tf.export.visualize."""
+
 import io
 import os
 import subprocess
@@ -8,8 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dfpnet_tf import formats
-from dfpnet_tf import visualize
+from dfpnet_tf import formats, visualize
 from dfpnet_tf.export import infer
 
 ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
@@ -19,7 +19,11 @@ HEIGHT, WIDTH = 64, 96
 def _textured(seed, height=HEIGHT, width=WIDTH):
     rng = np.random.default_rng(seed)
     coarse = rng.uniform(0, 255, (8, 12, 3)).astype(np.float32)
-    return cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC).clip(0, 255).astype(np.uint8)
+    return (
+        cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+        .clip(0, 255)
+        .astype(np.uint8)
+    )
 
 
 def _write_video(path, frames, fps=10.0):
@@ -39,7 +43,9 @@ def test_pose_vector_to_matrix_matches_the_geometry_module():
 
     from dfpnet_tf import geometry  # pylint: disable=import-outside-toplevel
 
-    vectors = np.array([[0.1, -0.2, 0.3, 0.05, -0.4, 0.2], [0, 0, 0, 0, 0, 0], [1, 2, 3, 1.0, 0.5, -0.7]])
+    vectors = np.array(
+        [[0.1, -0.2, 0.3, 0.05, -0.4, 0.2], [0, 0, 0, 0, 0, 0], [1, 2, 3, 1.0, 0.5, -0.7]]
+    )
     expected = geometry.pose_vec_to_mat(tf.constant(vectors, tf.float32)).numpy()
     for vector, matrix in zip(vectors, expected):
         np.testing.assert_allclose(infer.pose_vector_to_matrix(vector), matrix, atol=1e-6)
@@ -49,7 +55,9 @@ def test_accumulate_poses_forward_motion_gives_camera_centres_on_the_z_axis():
     # Camera moving 1 unit forward per frame: a point 5 ahead in camera t is 4 ahead in camera t+1.
     trajectory = infer.accumulate_poses(np.tile([0, 0, -1.0, 0, 0, 0], (3, 1)))
     assert trajectory.shape == (4, 4, 4)
-    np.testing.assert_allclose(trajectory[:, :3, 3], [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 0, 3]], atol=1e-12)
+    np.testing.assert_allclose(
+        trajectory[:, :3, 3], [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 0, 3]], atol=1e-12
+    )
     np.testing.assert_allclose(trajectory[:, :3, :3], np.tile(np.eye(3), (4, 1, 1)), atol=1e-12)
 
 
@@ -65,7 +73,9 @@ def test_accumulate_poses_recovers_a_known_trajectory():
     for k in range(5):
         relative = np.linalg.inv(world[k + 1]) @ world[k]  # T_{k->k+1}: camera k to camera k+1
         vectors.append(np.concatenate([relative[:3, 3], cv2.Rodrigues(relative[:3, :3])[0][:, 0]]))
-    np.testing.assert_allclose(infer.accumulate_poses(np.array(vectors)), np.array(world), atol=1e-9)
+    np.testing.assert_allclose(
+        infer.accumulate_poses(np.array(vectors)), np.array(world), atol=1e-9
+    )
     with pytest.raises(ValueError, match=r"\[N, 6\]"):
         infer.accumulate_poses(np.zeros((3, 7)))
 
@@ -78,24 +88,36 @@ def test_flow_colour_wheel_has_the_middlebury_hues():
     assert wheel.shape == (55, 3)
     # Ramp starts (RY 15, YG 6, GC 4, CB 11, BM 13, MR 6): red, yellow, green, cyan, blue, magenta.
     starts = np.cumsum([0, 15, 6, 4, 11, 13])
-    np.testing.assert_array_equal(wheel[starts], [[255, 0, 0], [255, 255, 0], [0, 255, 0], [0, 255, 255],
-                                                  [0, 0, 255], [255, 0, 255]])
+    np.testing.assert_array_equal(
+        wheel[starts],
+        [[255, 0, 0], [255, 255, 0], [0, 255, 0], [0, 255, 255], [0, 0, 255], [255, 0, 255]],
+    )
     # Inside a ramp one channel moves by floor(255 i / n): RY row 13 = floor(255 * 13 / 15) = 221 green.
-    np.testing.assert_array_equal(wheel[[13, 27, 40, 54]], [[255, 221, 0], [0, 209, 255], [78, 0, 255], [255, 0, 43]])
+    np.testing.assert_array_equal(
+        wheel[[13, 27, 40, 54]], [[255, 221, 0], [0, 209, 255], [78, 0, 255], [255, 0, 43]]
+    )
 
 
 def test_flow_colours_follow_the_middlebury_coding():
     # Hand-derived from the coding (hue index = (atan2(-v, -u) / pi + 1) / 2 * 54, linear between the two
     # neighbouring hues, then faded to white by 1 - r (1 - colour), floor(255 x)); image y points down.
     expected_rgb = {
-        (1.0, 0.0): (255, 0, 0),     # right: index 0, red
-        (0.0, 1.0): (255, 229, 0),   # down: index 13.5, between (255, 221, 0) and (255, 238, 0): yellow
+        (1.0, 0.0): (255, 0, 0),  # right: index 0, red
+        (0.0, 1.0): (
+            255,
+            229,
+            0,
+        ),  # down: index 13.5, between (255, 221, 0) and (255, 238, 0): yellow
         (-1.0, 0.0): (0, 209, 255),  # left: index 27, cyan-blue
-        (0.0, -1.0): (88, 0, 255),   # up: index 40.5, between (78, 0, 255) and (98, 0, 255): blue-violet
+        (0.0, -1.0): (
+            88,
+            0,
+            255,
+        ),  # up: index 40.5, between (78, 0, 255) and (98, 0, 255): blue-violet
         (0.5, 0.0): (255, 127, 127),  # right at half the maximum: halfway to white, floor(127.5)
         (0.0, 0.0): (255, 255, 255),  # still: white
-        (2.0, 0.0): (191, 0, 0),      # beyond the maximum: dimmed to floor(0.75 * 255)
-        (1e10, 0.0): (0, 0, 0),       # Middlebury's unknown flow: black
+        (2.0, 0.0): (191, 0, 0),  # beyond the maximum: dimmed to floor(0.75 * 255)
+        (1e10, 0.0): (0, 0, 0),  # Middlebury's unknown flow: black
         (np.nan, 0.0): (0, 0, 0),
     }
     flow = np.array([list(expected_rgb)], np.float32)
@@ -103,8 +125,10 @@ def test_flow_colours_follow_the_middlebury_coding():
     np.testing.assert_array_equal(bgr[0, :, ::-1], np.array(list(expected_rgb.values())))
     # Default normalisation: the largest known magnitude (4 px here; the unknown 1e10 does not count).
     field = np.array([[[4.0, 0.0], [2.0, 0.0], [0.0, 4.0], [1e10, 1e10]]], np.float32)
-    np.testing.assert_array_equal(visualize.flow_to_color(field)[0, :, ::-1],
-                                  [[255, 0, 0], [255, 127, 127], [255, 229, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(
+        visualize.flow_to_color(field)[0, :, ::-1],
+        [[255, 0, 0], [255, 127, 127], [255, 229, 0], [0, 0, 0]],
+    )
     with pytest.raises(ValueError, match=r"\[H, W, 2\]"):
         visualize.flow_to_color(np.zeros((4, 4, 3)))
     with pytest.raises(ValueError, match="max_magnitude must be positive"):
@@ -124,8 +148,10 @@ def test_colorize_depth_is_the_opencv_colour_map_of_normalised_inverse_depth():
 
 def test_occlusion_image_and_trajectory_plot():
     # A soft map: round(255 p), not a binary mask.
-    np.testing.assert_array_equal(visualize.occlusion_to_image(np.array([[0.0, 0.25, 0.5, 1.0, 1.5]])),
-                                  [[0, 64, 128, 255, 255]])
+    np.testing.assert_array_equal(
+        visualize.occlusion_to_image(np.array([[0.0, 0.25, 0.5, 1.0, 1.5]])),
+        [[0, 64, 128, 255, 255]],
+    )
     positions = np.stack([np.zeros(11), np.zeros(11), np.linspace(0, 10, 11)], axis=-1)
     picture = visualize.draw_trajectory(positions, size=200, margin=20)
     assert picture.shape == (200, 200, 3) and picture.dtype == np.uint8
@@ -146,7 +172,9 @@ def test_depth_video_joins_the_depth_pictures_in_pair_order(tmp_path):
     (tmp_path / "depth").mkdir()
     colours = [(0, 0, 255), (0, 255, 0), (255, 0, 0)]
     for k, colour in enumerate(colours):
-        cv2.imwrite(str(tmp_path / "depth" / f"{k:06d}.png"), np.full((48, 64, 3), colour, np.uint8))
+        cv2.imwrite(
+            str(tmp_path / "depth" / f"{k:06d}.png"), np.full((48, 64, 3), colour, np.uint8)
+        )
     (tmp_path / "pairs.txt").write_text("".join(f"{k:06d} a b\n" for k in range(3)))
     assert infer.write_depth_video(str(tmp_path), fps=5.0) == 3
     video = cv2.VideoCapture(str(tmp_path / "depth.mp4"))
@@ -154,9 +182,15 @@ def test_depth_video_joins_the_depth_pictures_in_pair_order(tmp_path):
     for colour in colours:
         ok, frame = video.read()
         assert ok and frame.shape == (48, 64, 3)
-        np.testing.assert_allclose(frame.reshape(-1, 3).mean(axis=0), colour, atol=12)  # lossy codec
+        np.testing.assert_allclose(
+            frame.reshape(-1, 3).mean(axis=0), colour, atol=12
+        )  # lossy codec
     assert not video.read()[0]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["depth", "depth.mp4", "pairs.txt"]  # no partial file
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "depth",
+        "depth.mp4",
+        "pairs.txt",
+    ]  # no partial file
     (tmp_path / "depth" / "000001.png").unlink()
     with pytest.raises(FileNotFoundError, match="1 depth picture.*000001.png"):
         infer.write_depth_video(str(tmp_path))
@@ -191,7 +225,11 @@ def test_frame_folder_video_and_their_errors(tmp_path):
     video = tmp_path / "clip.avi"
     _write_video(video, [_textured(k) for k in range(3)])
     assert infer.inspect_input(str(video)) == 3
-    assert [name for name, _ in infer.iter_frames(str(video))] == ["frame000000", "frame000001", "frame000002"]
+    assert [name for name, _ in infer.iter_frames(str(video))] == [
+        "frame000000",
+        "frame000001",
+        "frame000002",
+    ]
     with pytest.raises(ValueError, match="fewer than two frames"):
         list(infer.iter_pairs(iter([("only", _textured(0))])))
 
@@ -214,8 +252,14 @@ def test_tasks_signatures_and_progress_bar():
 
 
 def _infer(*args):
-    return subprocess.run([sys.executable, "-m", "dfpnet_tf.export.infer", *args], capture_output=True, text=True,
-                          env=ENV, timeout=300, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "dfpnet_tf.export.infer", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=300,
+        check=False,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +267,10 @@ def model_dir(tmp_path_factory):
     import tensorflow as tf  # pylint: disable=import-outside-toplevel
 
     from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
-    from dfpnet_tf.model import DFPNetConfig, build_dfpnet  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.model import (  # pylint: disable=import-outside-toplevel
+        DFPNetConfig,
+        build_dfpnet,
+    )
 
     tf.keras.utils.set_random_seed(0)
     path = str(tmp_path_factory.mktemp("model"))
@@ -246,7 +293,10 @@ def test_infer_on_a_video_writes_every_expected_file(model_dir, tmp_path):
         assert cv2.imread(str(out / "depth" / f"{k:06d}.png")).shape == (60, 100, 3)
         assert formats.read_flo(str(out / "flow" / f"{k:06d}.flo")).shape == (60, 100, 2)
         assert cv2.imread(str(out / "flow" / f"{k:06d}.png")).shape == (60, 100, 3)
-        assert cv2.imread(str(out / "occlusion" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED).shape == (60, 100)
+        assert cv2.imread(str(out / "occlusion" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED).shape == (
+            60,
+            100,
+        )
     assert not (out / "depth" / "000003.npy").exists()
     trajectory = formats.read_poses_file(str(out / "trajectory.txt"))
     assert trajectory.shape == (4, 4, 4)
@@ -257,7 +307,10 @@ def test_infer_on_a_video_writes_every_expected_file(model_dir, tmp_path):
     assert (out / "pairs.txt").read_text().split("\n")[0] == "000000 frame000000 frame000001"
     video = cv2.VideoCapture(str(out / "depth.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
-    assert (int(video.get(cv2.CAP_PROP_FRAME_WIDTH)), int(video.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (100, 60)
+    assert (
+        int(video.get(cv2.CAP_PROP_FRAME_WIDTH)),
+        int(video.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+    ) == (100, 60)
     video.release()
 
 
@@ -268,18 +321,39 @@ def test_infer_on_a_folder_with_one_task_writes_only_that_task(model_dir, tmp_pa
     for k in range(3):
         cv2.imwrite(str(frames / f"{k:04d}.png"), _textured(k))
     out = tmp_path / "out"
-    done = _infer(f"--model={model_dir}", f"--input={frames}", f"--out={out}", "--tasks=depth", "--batch_size=2")
+    done = _infer(
+        f"--model={model_dir}",
+        f"--input={frames}",
+        f"--out={out}",
+        "--tasks=depth",
+        "--batch_size=2",
+    )
     assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(os.listdir(out)) == ["depth", "depth.mp4", "pairs.txt"]  # the depth video comes with depth
-    assert sorted(os.listdir(out / "depth")) == ["000000.npy", "000000.png", "000001.npy", "000001.png"]
+    assert sorted(os.listdir(out)) == [
+        "depth",
+        "depth.mp4",
+        "pairs.txt",
+    ]  # the depth video comes with depth
+    assert sorted(os.listdir(out / "depth")) == [
+        "000000.npy",
+        "000000.png",
+        "000001.npy",
+        "000001.png",
+    ]
 
 
 @pytest.mark.slow
 def test_infer_bad_input_fails_with_a_clear_message(model_dir, tmp_path):
     video = tmp_path / "tiny.avi"
     _write_video(video, [_textured(k) for k in range(2)])
-    done = _infer(f"--model={tmp_path / 'no_model'}", f"--input={video}", f"--out={tmp_path / 'o1'}")
-    assert done.returncode != 0 and "model directory" in done.stderr and "does not exist" in done.stderr
+    done = _infer(
+        f"--model={tmp_path / 'no_model'}", f"--input={video}", f"--out={tmp_path / 'o1'}"
+    )
+    assert (
+        done.returncode != 0
+        and "model directory" in done.stderr
+        and "does not exist" in done.stderr
+    )
     corrupt = tmp_path / "corrupt"
     corrupt.mkdir()
     (corrupt / "saved_model.pb").write_bytes(b"\x00garbage")
@@ -303,42 +377,84 @@ def test_eval_scores_infer_output_as_it_is_on_a_synthetic_drive(model_dir, tmp_p
     from dfpnet_tf.evaluation import depth, flow, pose  # pylint: disable=import-outside-toplevel
 
     synth = tmp_path / "synth"
-    done = subprocess.run([sys.executable, "-m", "data_pipeline.synth.cli", f"--out={synth}", "--sequences=1",
-                           "--frames=6", "--height=64", "--width=128", "--seed=3"], capture_output=True, text=True,
-                          env=ENV, timeout=300, check=False)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "data_pipeline.synth.cli",
+            f"--out={synth}",
+            "--sequences=1",
+            "--frames=6",
+            "--height=64",
+            "--width=128",
+            "--seed=3",
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=300,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     drive = synth / "2000_01_01" / "2000_01_01_drive_0000_sync"
     out = tmp_path / "infer"
-    done = _infer(f"--model={model_dir}", f"--input={drive / 'image_02' / 'data'}", f"--out={out}", "--noprogress")
+    done = _infer(
+        f"--model={model_dir}",
+        f"--input={drive / 'image_02' / 'data'}",
+        f"--out={out}",
+        "--noprogress",
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert (out / "flow" / "000000.png").exists()  # the pictures stay beside the .flo files
 
     def evaluate(task, gt):
-        result = subprocess.run([sys.executable, "-m", "dfpnet_tf.evaluation.cli", f"--task={task}", f"--pred={out}",
-                                 f"--gt={gt}", f"--json_out={tmp_path / task}.json"], capture_output=True, text=True,
-                                env=ENV, timeout=300, check=False)
+        result = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "dfpnet_tf.evaluation.cli",
+                f"--task={task}",
+                f"--pred={out}",
+                f"--gt={gt}",
+                f"--json_out={tmp_path / task}.json",
+            ],
+            capture_output=True,
+            text=True,
+            env=ENV,
+            timeout=300,
+            check=False,
+        )
         assert result.returncode == 0, result.stdout + result.stderr
         return json.loads((tmp_path / f"{task}.json").read_text()), result.stdout
 
     # The oracle pairs pair k (frames k, k+1) with the ground truth of frame k by hand.
     objects_dir = drive / "obj_map"
-    objects = ([formats.read_obj_map(str(objects_dir / f"{k:010d}.png")) for k in range(5)]
-               if objects_dir.is_dir() else None)
+    objects = (
+        [formats.read_obj_map(str(objects_dir / f"{k:010d}.png")) for k in range(5)]
+        if objects_dir.is_dir()
+        else None
+    )
     depth_dir = drive / "proj_depth" / "groundtruth" / "image_02"
     metrics, stdout = evaluate("depth", depth_dir)
-    expected = depth.evaluate_depth([np.load(out / "depth" / f"{k:06d}.npy") for k in range(5)],
-                                    [formats.read_depth_png(str(depth_dir / f"{k:010d}.png")) for k in range(5)],
-                                    objects=objects).metrics
+    expected = depth.evaluate_depth(
+        [np.load(out / "depth" / f"{k:06d}.npy") for k in range(5)],
+        [formats.read_depth_png(str(depth_dir / f"{k:010d}.png")) for k in range(5)],
+        objects=objects,
+    ).metrics
     assert metrics == {key: pytest.approx(value, rel=1e-9) for key, value in expected.items()}
     assert "left out: 0000000005.png" in stdout
     metrics, _ = evaluate("flow", drive / "flow_occ")
     predictions = [formats.read_flo(str(out / "flow" / f"{k:06d}.flo")) for k in range(5)]
     for suffix, gt_dir in (("", "flow_occ"), ("_noc", "flow_noc")):
-        gts, valids = zip(*[formats.read_kitti_flow_png(str(drive / gt_dir / f"{k:010d}.png")) for k in range(5)])
+        gts, valids = zip(
+            *[formats.read_kitti_flow_png(str(drive / gt_dir / f"{k:010d}.png")) for k in range(5)]
+        )
         expected = flow.evaluate_flow(predictions, gts, valids, objects=objects).metrics
         for key, value in expected.items():
             assert metrics[key + suffix] == pytest.approx(value, rel=1e-6), key + suffix
     metrics, _ = evaluate("pose", drive / "poses.txt")
-    expected = pose.evaluate_pose(formats.read_poses_file(str(drive / "poses.txt")),
-                                  formats.read_poses_file(str(out / "trajectory.txt"))).metrics
+    expected = pose.evaluate_pose(
+        formats.read_poses_file(str(drive / "poses.txt")),
+        formats.read_poses_file(str(out / "trajectory.txt")),
+    ).metrics
     assert metrics == {key: pytest.approx(value, rel=1e-9) for key, value in expected.items()}

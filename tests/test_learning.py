@@ -6,6 +6,7 @@ demo's experiment shortened to 400 steps, with op determinism and no wall-clock 
 steps whatever the machine's load). The thresholds come from measured runs of that command
 (MEASURED_FRACTION) and keep half of each measured improvement as the required margin.
 """
+
 import json
 import os
 import subprocess
@@ -23,24 +24,38 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bit; the trained ones do not, despite op determinism (docs/RESULTS.md), so the thresholds are set from the
 # worse run of each metric: its trained score as a fraction of the better of the untrained model and the
 # trivial baseline.
-MEASURED_FRACTION = {"abs_rel": 0.1460 / 0.3910, "epe": 0.9743 / 1.3999, "ate_mean": 0.01479 / 0.1854}
+MEASURED_FRACTION = {
+    "abs_rel": 0.1460 / 0.3910,
+    "epe": 0.9743 / 1.3999,
+    "ate_mean": 0.01479 / 0.1854,
+}
 # The margin: at least half of each measured improvement must remain (a fraction halfway between the
 # measured one and 1, the score of no learning): AbsRel <= 0.687, EPE <= 0.848, ATE <= 0.540 of the better
 # of the two.
-REQUIRED_FRACTION = {metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()}
+REQUIRED_FRACTION = {
+    metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()
+}
 
 
 @pytest.mark.long(minutes=43)
 @pytest.mark.slow
 def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
     out = tmp_path / "learn"
-    command = [sys.executable, "-m", "dfpnet_tf.demo", f"--out={out}",
-               "--flagfile_path=experiments/learning_test.cfg", "--train_minutes=0"]
+    command = [
+        sys.executable,
+        "-m",
+        "dfpnet_tf.demo",
+        f"--out={out}",
+        "--flagfile_path=experiments/learning_test.cfg",
+        "--train_minutes=0",
+    ]
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
     # A guard against a hang, not a speed requirement: the run is a fixed 400 steps. They took about 10
     # minutes on an idle machine, 25 to 30 when the same machine's reference convolution ran 4x slower, and
     # about 50 with another run beside them.
-    result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600)
+    result = subprocess.run(
+        command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600
+    )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     with open(out / "results.json", encoding="utf-8") as f:
         results = json.load(f)
@@ -50,5 +65,7 @@ def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
         best_other = min(results["untrained"][metric], results["baselines"][baseline][metric])
         report[metric] = results["model"][metric] / best_other
     failed = {m: round(f, 3) for m, f in report.items() if not f <= REQUIRED_FRACTION[m]}
-    assert not failed, (f"trained / best(untrained, baseline) = {report}; required at most {REQUIRED_FRACTION}; "
-                        f"results: {json.dumps(results, indent=1)[:3000]}")
+    assert not failed, (
+        f"trained / best(untrained, baseline) = {report}; required at most {REQUIRED_FRACTION}; "
+        f"results: {json.dumps(results, indent=1)[:3000]}"
+    )

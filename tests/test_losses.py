@@ -1,4 +1,5 @@
 """Exact cases for the loss terms of dfpnet_tf.losses (paper eq. 1-7), with numpy oracles."""
+
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -71,16 +72,24 @@ def test_view_synthesis_fronto_parallel_plane_under_translation():
     # Column W - 3 lands exactly on the last pixel centre, where rounding decides: leave it out.
     valid_np = valid.numpy()
     assert valid_np[:, :, : W - 3].min() == 1.0 and valid_np[:, :, W - 2 :].max() == 0.0
-    np.testing.assert_allclose(losses.view_synthesis_loss(target, synthesized, valid).numpy(), 0.0, atol=1e-4)
+    np.testing.assert_allclose(
+        losses.view_synthesis_loss(target, synthesized, valid).numpy(), 0.0, atol=1e-4
+    )
     # With the wrong pose the same pixels disagree, and the loss equals the numpy mean over the mask.
-    wrong, wrong_valid = losses.synthesize_view(source, depth, geometry.pose_vec_to_mat(tf.zeros([1, 6])), _intrinsics())
+    wrong, wrong_valid = losses.synthesize_view(
+        source, depth, geometry.pose_vec_to_mat(tf.zeros([1, 6])), _intrinsics()
+    )
     expected = _np_charbonnier(target - source).mean()
-    np.testing.assert_allclose(losses.view_synthesis_loss(target, wrong, wrong_valid).numpy(), [expected], rtol=1e-4)
+    np.testing.assert_allclose(
+        losses.view_synthesis_loss(target, wrong, wrong_valid).numpy(), [expected], rtol=1e-4
+    )
 
 
 def test_view_synthesis_masks_points_behind_the_source_camera():
     depth = np.full((1, H, W, 1), 1.0, np.float32)
-    T = geometry.pose_vec_to_mat(tf.constant([[0.0, 0, -2.0, 0, 0, 0]]))  # moves every point behind the camera
+    T = geometry.pose_vec_to_mat(
+        tf.constant([[0.0, 0, -2.0, 0, 0, 0]])
+    )  # moves every point behind the camera
     _, valid = losses.synthesize_view(_texture(), depth, T, _intrinsics())
     assert float(tf.reduce_max(valid)) == 0.0
 
@@ -158,7 +167,9 @@ def test_pose_consistency_known_value():
     residual = np.zeros((4, 4))
     residual[0, 3], residual[2, 3] = 0.5, -0.2
     expected = _np_charbonnier(residual).mean()
-    np.testing.assert_allclose(losses.pose_consistency_loss(forward, backward).numpy(), [expected], rtol=1e-5)
+    np.testing.assert_allclose(
+        losses.pose_consistency_loss(forward, backward).numpy(), [expected], rtol=1e-5
+    )
 
 
 def test_forward_backward_occlusion_exact_inverse_flows():
@@ -169,7 +180,9 @@ def test_forward_backward_occlusion_exact_inverse_flows():
     expected[:, :, W - 3 :] = 1.0  # p + 3 leaves the image: no correspondence
     np.testing.assert_array_equal(occ, expected)
     # Backward flow that does not come back: everything occluded.
-    np.testing.assert_array_equal(losses.forward_backward_occlusion(flow, flow).numpy(), np.ones_like(expected))
+    np.testing.assert_array_equal(
+        losses.forward_backward_occlusion(flow, flow).numpy(), np.ones_like(expected)
+    )
 
 
 def test_occlusion_loss_is_cross_entropy():
@@ -181,7 +194,15 @@ def test_occlusion_loss_is_cross_entropy():
 
 @pytest.mark.parametrize(
     "epoch, num_epochs, expected",
-    [(0, 50, 0.0), (24, 50, 0.0), (25, 50, 1.0), (49, 50, 1.0), (0, 1, 0.0), (2, 5, 0.0), (3, 5, 1.0)],
+    [
+        (0, 50, 0.0),
+        (24, 50, 0.0),
+        (25, 50, 1.0),
+        (49, 50, 1.0),
+        (0, 1, 0.0),
+        (2, 5, 0.0),
+        (3, 5, 1.0),
+    ],
 )
 def test_lambda_sd_switches_at_half_the_epochs(epoch, num_epochs, expected):
     assert float(schedule.smoothness_weight(epoch, num_epochs)) == expected
@@ -189,7 +210,9 @@ def test_lambda_sd_switches_at_half_the_epochs(epoch, num_epochs, expected):
 
 def test_bad_shapes_raise_clear_errors():
     with pytest.raises(ValueError, match=r"depth must have shape \[B, H, W, 1\]"):
-        losses.synthesize_view(_texture(), np.ones((1, H, W, 2), np.float32), tf.eye(4)[None], _intrinsics())
+        losses.synthesize_view(
+            _texture(), np.ones((1, H, W, 2), np.float32), tf.eye(4)[None], _intrinsics()
+        )
     with pytest.raises(ValueError, match=r"pose_forward must have shape \[B, 6\]"):
         losses.pose_consistency_loss(np.zeros((1, 7), np.float32), np.zeros((1, 6), np.float32))
     with pytest.raises(ValueError, match="loss_levels"):
@@ -216,7 +239,9 @@ def test_objective_of_a_perfect_prediction_is_zero_except_occluded_borders():
     flow = np.zeros((2, H, W, 2), np.float32)
     pose = np.zeros((2, 6), np.float32)
     out = _fake_outputs(depth, flow, pose)
-    total, terms, pictures = losses.dfpnet_objective(frames, _intrinsics(2), out, out, losses.LossConfig(), 1.0)
+    total, terms, pictures = losses.dfpnet_objective(
+        frames, _intrinsics(2), out, out, losses.LossConfig(), 1.0
+    )
     assert total.shape == (2,)
     for key in ("vs", "ir", "sd", "p"):
         np.testing.assert_allclose(terms[key].numpy(), 0.0, atol=1e-5, err_msg=key)
@@ -232,10 +257,16 @@ def _shifted_pair_outputs(flow_x_level1):
     frame_t, frame_t1 = wide[:, :, 2:], wide[:, :, :-2]  # content moves 2 px to the right: u = +2
     frames = np.concatenate([frame_t, frame_t1], axis=-1)
     depth = np.full((1, H, W, 1), 4.0, np.float32)
-    out = _fake_outputs(depth, np.tile(np.array([2.0, 0.0], np.float32), (1, H, W, 1)), np.zeros((1, 6), np.float32))
+    out = _fake_outputs(
+        depth, np.tile(np.array([2.0, 0.0], np.float32), (1, H, W, 1)), np.zeros((1, 6), np.float32)
+    )
     flow1 = np.tile(np.array([flow_x_level1, 0.0], np.float32), (1, H // 2, W // 2, 1))
-    out.update(depth_level1=tf.constant(depth[:, ::2, ::2]), disparity_level1=tf.constant(1.0 / depth[:, ::2, ::2]),
-               flow_level1=tf.constant(flow1), occlusion_level1=tf.zeros((1, H // 2, W // 2, 1)))
+    out.update(
+        depth_level1=tf.constant(depth[:, ::2, ::2]),
+        disparity_level1=tf.constant(1.0 / depth[:, ::2, ::2]),
+        flow_level1=tf.constant(flow1),
+        occlusion_level1=tf.zeros((1, H // 2, W // 2, 1)),
+    )
     backward = dict(out, flow=-out["flow"], flow_level1=-out["flow_level1"])
     return frames, out, backward
 
@@ -260,11 +291,17 @@ def test_level_resolution_scores_the_level_on_downsampled_frames():
     small = tf.image.resize(frames, (H // 2, W // 2), method="area")
     K1 = geometry.resize_intrinsics(_intrinsics(), (H, W), (H // 2, W // 2))
     expected = []
-    for target, source, out in ((small[..., :1], small[..., 1:], forward), (small[..., 1:], small[..., :1], backward)):
-        synthesized, valid = losses.synthesize_view(source, out["depth_level1"],
-                                                    geometry.pose_vec_to_mat(out["pose"]), K1)
+    for target, source, out in (
+        (small[..., :1], small[..., 1:], forward),
+        (small[..., 1:], small[..., :1], backward),
+    ):
+        synthesized, valid = losses.synthesize_view(
+            source, out["depth_level1"], geometry.pose_vec_to_mat(out["pose"]), K1
+        )
         expected.append(losses.view_synthesis_loss(target, synthesized, valid))
-    np.testing.assert_allclose(terms["vs"].numpy(), 0.5 * (expected[0] + expected[1]).numpy(), rtol=1e-6)
+    np.testing.assert_allclose(
+        terms["vs"].numpy(), 0.5 * (expected[0] + expected[1]).numpy(), rtol=1e-6
+    )
 
 
 def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
@@ -274,17 +311,24 @@ def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
     frames = np.concatenate([frame_t, frame_t1], axis=-1)
     occlusion = np.zeros((1, H, W, 1), np.float32)
     occlusion[:, :, : W // 2] = 0.9
-    out = _fake_outputs(np.full((1, H, W, 1), 3.0, np.float32), np.zeros((1, H, W, 2), np.float32),
-                        np.zeros((1, 6), np.float32))
+    out = _fake_outputs(
+        np.full((1, H, W, 1), 3.0, np.float32),
+        np.zeros((1, H, W, 2), np.float32),
+        np.zeros((1, 6), np.float32),
+    )
     out["occlusion"] = tf.constant(occlusion)
     error = _np_charbonnier(frame_t - frame_t1)
     terms = {}
     for mask in (0.0, 1.0):
-        _, terms[mask], _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 0.0, mask)
+        _, terms[mask], _ = losses.dfpnet_objective(
+            frames, _intrinsics(), out, out, losses.LossConfig(), 0.0, mask
+        )
     # The backward pass of the same outputs has the same occlusion and the mirrored error.
     np.testing.assert_allclose(terms[0.0]["ir"].numpy(), error.mean(), rtol=1e-4)
     weights = 1.0 - occlusion
-    np.testing.assert_allclose(terms[1.0]["ir"].numpy(), (error * weights).sum() / weights.sum(), rtol=1e-4)
+    np.testing.assert_allclose(
+        terms[1.0]["ir"].numpy(), (error * weights).sum() / weights.sum(), rtol=1e-4
+    )
     np.testing.assert_allclose(terms[0.0]["occ"].numpy(), terms[1.0]["occ"].numpy())
 
 
@@ -304,8 +348,15 @@ def test_objective_weights_and_schedule():
     frames = np.concatenate([frame_t, frame_t1], axis=-1)
     rng = np.random.default_rng(7)
     depth = rng.uniform(2, 4, (1, H, W, 1)).astype(np.float32)
-    out_f = _fake_outputs(depth, np.zeros((1, H, W, 2), np.float32), np.array([[0.1, 0, 0, 0, 0.05, 0]], np.float32), 0.3)
-    out_b = _fake_outputs(depth[:, ::-1].copy(), np.zeros((1, H, W, 2), np.float32), np.zeros((1, 6), np.float32), 0.3)
+    out_f = _fake_outputs(
+        depth,
+        np.zeros((1, H, W, 2), np.float32),
+        np.array([[0.1, 0, 0, 0, 0.05, 0]], np.float32),
+        0.3,
+    )
+    out_b = _fake_outputs(
+        depth[:, ::-1].copy(), np.zeros((1, H, W, 2), np.float32), np.zeros((1, 6), np.float32), 0.3
+    )
     config = losses.LossConfig(lambda_vs=2.0, lambda_ir=3.0, lambda_p=5.0, lambda_occ=0.5)
     K = _intrinsics()
     total0, terms, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, 0.0)
@@ -317,7 +368,9 @@ def test_objective_weights_and_schedule():
     swapped = np.concatenate([frame_t1, frame_t], axis=-1)
     _, terms_swapped, _ = losses.dfpnet_objective(swapped, K, out_b, out_f, config, 0.0)
     for key in ("vs", "ir", "sd", "occ"):
-        np.testing.assert_allclose(terms_swapped[key].numpy(), terms[key].numpy(), rtol=1e-6, err_msg=key)
+        np.testing.assert_allclose(
+            terms_swapped[key].numpy(), terms[key].numpy(), rtol=1e-6, err_msg=key
+        )
 
 
 def test_objective_gradient_does_not_reach_occlusion_through_the_mask():
@@ -344,7 +397,9 @@ def test_non_finite_predictions_give_a_non_finite_loss_not_a_crash():
     flow = np.zeros((1, H, W, 2), np.float32)
     flow[0, 2, 2, 0] = np.inf
     out = _fake_outputs(depth, flow, np.zeros((1, 6), np.float32))
-    total, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 1.0)
+    total, terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(), 1.0
+    )
     assert not np.isfinite(total.numpy()).all()
     synthesized, valid = losses.synthesize_view(frame, depth, tf.eye(4)[None], _intrinsics())
     assert valid.numpy()[0, 3, 3, 0] == 0.0 and np.isfinite(synthesized.numpy()[0, 4:, 4:]).all()
@@ -356,8 +411,12 @@ def test_dssim_is_zero_on_equal_images_and_exact_on_constants():
     # Two constant images a, b: the variances vanish, SSIM = (2ab + c1) / (a^2 + b^2 + c1). In float32 the
     # variances come out as E[x^2] - E[x]^2 ~ 1e-8 instead of 0, against c2 = 9e-4: hence rtol 5e-4.
     a, b, c1 = 0.2, 0.7, 0.01**2
-    got = losses.dssim(np.full((1, 4, 5, 1), a, np.float32), np.full((1, 4, 5, 1), b, np.float32)).numpy()
-    np.testing.assert_allclose(got, 0.5 * (1.0 - (2 * a * b + c1) / (a * a + b * b + c1)), rtol=5e-4)
+    got = losses.dssim(
+        np.full((1, 4, 5, 1), a, np.float32), np.full((1, 4, 5, 1), b, np.float32)
+    ).numpy()
+    np.testing.assert_allclose(
+        got, 0.5 * (1.0 - (2 * a * b + c1) / (a * a + b * b + c1)), rtol=5e-4
+    )
 
 
 def test_photometric_error_blends_charbonnier_and_dssim():
@@ -365,7 +424,9 @@ def test_photometric_error_blends_charbonnier_and_dssim():
     charb = _np_charbonnier(x - y).mean(axis=-1, keepdims=True)
     np.testing.assert_allclose(losses.photometric_error(x, y).numpy(), charb, rtol=1e-4, atol=1e-6)
     blended = losses.photometric_error(x, y, ssim_weight=0.85).numpy()
-    np.testing.assert_allclose(blended, 0.15 * charb + 0.85 * losses.dssim(x, y).numpy(), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        blended, 0.15 * charb + 0.85 * losses.dssim(x, y).numpy(), rtol=1e-4, atol=1e-6
+    )
     with pytest.raises(ValueError, match="ssim_weight must be in"):
         losses.LossConfig(ssim_weight=1.5)
 
@@ -385,9 +446,13 @@ def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
     frame = _texture(batch=1)
     frames = np.concatenate([frame, frame], axis=-1)
     pose = np.array([[0.3, 0.0, 0.5, 0.0, 0.05, 0.0]], np.float32)
-    out = _fake_outputs(np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose)
+    out = _fake_outputs(
+        np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose
+    )
     _, plain, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 0.0)
-    _, masked, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(auto_mask=True), 0.0)
+    _, masked, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(auto_mask=True), 0.0
+    )
     assert float(plain["vs"][0]) > 0.05
     assert float(masked["vs"][0]) == 0.0
 
@@ -395,7 +460,9 @@ def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
 def test_normalized_depth_makes_view_synthesis_blind_to_the_depth_scale():
     # A source that is a ramp across x, so that where a pixel lands (which the depth scale changes) shows.
     frame_t = np.full((1, H, W, 1), 0.5, np.float32)
-    frame_t1 = np.tile(np.linspace(0.0, 1.0, W, dtype=np.float32)[None, None, :, None], (1, H, 1, 1))
+    frame_t1 = np.tile(
+        np.linspace(0.0, 1.0, W, dtype=np.float32)[None, None, :, None], (1, H, 1, 1)
+    )
     frames = np.concatenate([frame_t, frame_t1], axis=-1)
     ramp = np.linspace(2.0, 8.0, H * W, dtype=np.float32).reshape(1, H, W, 1)
     pose = np.array([[0.5, 0.0, 0.1, 0.0, 0.01, 0.0]], np.float32)

@@ -1,5 +1,6 @@
 """Tests of dfpnet_tf.model: shapes at every level and both orientations, parameter budget, per-head
 sub-models that share weights, serialisation, input checks and the FLOP counter."""
+
 import dataclasses
 import json
 import os
@@ -11,14 +12,25 @@ import pytest
 import tensorflow as tf
 
 from dfpnet_tf import geometry
-from dfpnet_tf.model import DFPNetConfig, NUM_LEVELS, build_dfpnet, model_heads, select_heads
-from dfpnet_tf.model import layers, stats
+from dfpnet_tf.model import (
+    NUM_LEVELS,
+    DFPNetConfig,
+    build_dfpnet,
+    layers,
+    model_heads,
+    select_heads,
+    stats,
+)
 from dfpnet_tf.model.encoder import build_encoder, encode_frame_pair
 from dfpnet_tf.model.stats import count_flops, count_params
 
 PAPER_PARAMS = 8.4e6
 HEAD_LAYERS = {"depth": "depth_head", "flow": "flow_head", "pose": "pose_head"}
-HEAD_OUTPUT_PREFIXES = {"depth": ("depth", "disparity"), "flow": ("flow", "occlusion"), "pose": ("pose",)}
+HEAD_OUTPUT_PREFIXES = {
+    "depth": ("depth", "disparity"),
+    "flow": ("flow", "occlusion"),
+    "pose": ("pose",),
+}
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +80,9 @@ def test_output_ranges(tiny_model):
     out = tiny_model(_pair(2, 64, 96), training=False)
     for key in ["depth"] + [f"depth_level{l}" for l in range(1, NUM_LEVELS + 1)]:
         depth = out[key].numpy()
-        assert depth.min() >= config.min_depth * (1 - 1e-5) and depth.max() <= config.max_depth * (1 + 1e-5), key
+        assert depth.min() >= config.min_depth * (1 - 1e-5) and depth.max() <= config.max_depth * (
+            1 + 1e-5
+        ), key
     np.testing.assert_allclose(out["depth"].numpy() * out["disparity"].numpy(), 1.0, rtol=1e-5)
     for key in ["occlusion"] + [f"occlusion_level{l}" for l in range(1, NUM_LEVELS + 1)]:
         occlusion = out[key].numpy()
@@ -83,9 +97,13 @@ def test_initial_depth_sets_every_disparity_bias():
     tf.keras.utils.set_random_seed(1)
     model = build_dfpnet(config)
     head = model.get_layer("depth_head")
-    biases = {layer.name: layer.bias.numpy() for layer in head.layers if layer.name.endswith("_logits")}
+    biases = {
+        layer.name: layer.bias.numpy() for layer in head.layers if layer.name.endswith("_logits")
+    }
     assert len(biases) == NUM_LEVELS + 1, sorted(biases)
-    disparity = layers.BoundedDisparity(config.min_depth, config.max_depth)(tf.constant(depth_head.initial_logit(config)))
+    disparity = layers.BoundedDisparity(config.min_depth, config.max_depth)(
+        tf.constant(depth_head.initial_logit(config))
+    )
     np.testing.assert_allclose(1.0 / disparity.numpy(), 0.2, rtol=1e-6)
     for name, bias in biases.items():
         np.testing.assert_allclose(bias, depth_head.initial_logit(config), rtol=1e-6, err_msg=name)
@@ -112,11 +130,14 @@ def test_pose_levels_update_from_coarse_to_fine(tiny_model):
     # The pose output is the finest level's, and every level changes it (a residual per level).
     np.testing.assert_array_equal(out["pose"].numpy(), out["pose_level1"].numpy())
     for level in range(1, NUM_LEVELS):
-        assert not np.allclose(out[f"pose_level{level}"].numpy(), out[f"pose_level{level + 1}"].numpy())
+        assert not np.allclose(
+            out[f"pose_level{level}"].numpy(), out[f"pose_level{level + 1}"].numpy()
+        )
 
 
 def test_antisymmetric_pose_head_negates_the_flipped_pair_at_every_level(tiny_model):
     import dataclasses
+
     tf.keras.utils.set_random_seed(2)
     config = dataclasses.replace(DFPNetConfig.tiny(), pose_antisymmetric=True)
     model = build_dfpnet(config)
@@ -127,7 +148,10 @@ def test_antisymmetric_pose_head_negates_the_flipped_pair_at_every_level(tiny_mo
         assert np.abs(ahead[key].numpy()).max() > 1e-4  # not trivially zero
         np.testing.assert_allclose(ahead[key].numpy(), -behind[key].numpy(), atol=1e-7)
     # The default head has no such constraint: an untrained one gives nearly the same vector both ways.
-    plain_ahead, plain_behind = tiny_model(pair, training=False), tiny_model(pair[..., ::-1], training=False)
+    plain_ahead, plain_behind = (
+        tiny_model(pair, training=False),
+        tiny_model(pair[..., ::-1], training=False),
+    )
     assert not np.allclose(plain_ahead["pose"].numpy(), -plain_behind["pose"].numpy(), atol=1e-5)
 
 
@@ -162,7 +186,9 @@ def test_keras_get_config_from_config_round_trip(tiny_model):
     b = clone(x, training=False)
     assert sorted(a) == sorted(b)
     for key in a:
-        np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key)
+        np.testing.assert_allclose(
+            a[key].numpy(), b[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key
+        )
 
 
 @pytest.mark.parametrize("head", ["depth", "flow", "pose"])
@@ -180,7 +206,9 @@ def test_single_head_model_equals_full_model_and_has_no_other_head(tiny_model, h
     alone = sub(x, training=False)
     assert set(alone) == {k for k in full if k.startswith(HEAD_OUTPUT_PREFIXES[head])}
     for key in alone:
-        np.testing.assert_allclose(alone[key].numpy(), full[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key)
+        np.testing.assert_allclose(
+            alone[key].numpy(), full[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key
+        )
 
 
 def test_depth_only_model_runs_the_encoder_on_one_frame(tiny_model, tiny_flops):
@@ -212,9 +240,18 @@ def test_joint_encoding_equals_separate_encoding():
     alone_t1 = encoder(x[..., 1:2], training=False)
     for level in range(1, NUM_LEVELS + 1):
         key = f"level{level}"
-        assert tuple(out["t"][key].shape) == (2, 64 // 2**level, 64 // 2**level, config.encoder_widths[level - 1])
-        np.testing.assert_allclose(out["t"][key].numpy(), alone_t[key].numpy(), rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(out["t1"][key].numpy(), alone_t1[key].numpy(), rtol=1e-5, atol=1e-5)
+        assert tuple(out["t"][key].shape) == (
+            2,
+            64 // 2**level,
+            64 // 2**level,
+            config.encoder_widths[level - 1],
+        )
+        np.testing.assert_allclose(
+            out["t"][key].numpy(), alone_t[key].numpy(), rtol=1e-5, atol=1e-5
+        )
+        np.testing.assert_allclose(
+            out["t1"][key].numpy(), alone_t1[key].numpy(), rtol=1e-5, atol=1e-5
+        )
 
 
 def test_dropout_shares_one_mask_per_pair():
@@ -259,7 +296,9 @@ def test_size_not_multiple_of_32_raises_naming_the_size(tiny_model, height, widt
 def test_size_check_in_a_graph_with_unknown_size(tiny_model):
     # The pose-only sub-model: the same input check, the smallest graph to trace.
     pose_only = select_heads(tiny_model, ("pose",))
-    forward = tf.function(lambda x: pose_only(x)["pose"], input_signature=[tf.TensorSpec([1, None, None, 2])])
+    forward = tf.function(
+        lambda x: pose_only(x)["pose"], input_signature=[tf.TensorSpec([1, None, None, 2])]
+    )
     assert forward(tf.zeros([1, 64, 64, 2])).shape == (1, 6)
     with pytest.raises(tf.errors.InvalidArgumentError, match="multiples of 32"):
         forward(tf.zeros([1, 64, 80, 2]))
@@ -267,7 +306,9 @@ def test_size_check_in_a_graph_with_unknown_size(tiny_model):
 
 def test_wrong_channel_count_raises(tiny_model):
     # Keras' own input_spec check fires first; its message names both shapes.
-    with pytest.raises(ValueError, match=r"expected shape=\(None, None, None, 2\), found shape=\(1, 64, 64, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"expected shape=\(None, None, None, 2\), found shape=\(1, 64, 64, 3\)"
+    ):
         tiny_model(tf.zeros([1, 64, 64, 3]))
 
 
@@ -275,7 +316,9 @@ def test_flow_upsampling_doubles_constant_flow():
     flow = tf.keras.Input(shape=(None, None, 2))
     model = tf.keras.Model(flow, layers.upsample_flow2x(flow, "up"))
     constant = tf.ones([1, 4, 6, 2]) * tf.constant([1.5, -0.25])
-    np.testing.assert_allclose(model(constant).numpy(), np.broadcast_to([3.0, -0.5], (1, 8, 12, 2)), atol=1e-6)
+    np.testing.assert_allclose(
+        model(constant).numpy(), np.broadcast_to([3.0, -0.5], (1, 8, 12, 2)), atol=1e-6
+    )
 
 
 def test_cost_volume_and_warp_layers_call_the_geometry_core():
@@ -284,9 +327,13 @@ def test_cost_volume_and_warp_layers_call_the_geometry_core():
     cost = layers.CostVolume(2)([f1, f2])
     np.testing.assert_allclose(cost.numpy(), geometry.cost_volume(f1, f2, 2).numpy())
     # The XLA-compiled form computes the same values (up to float summation order).
-    np.testing.assert_allclose(layers.CostVolume(2, use_xla=True)([f1, f2]).numpy(), cost.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(
+        layers.CostVolume(2, use_xla=True)([f1, f2]).numpy(), cost.numpy(), rtol=1e-5
+    )
     # Zero displacement channel, (dy + d) * (2d + 1) + (dx + d) = 12, is the channel mean of f1 * f2.
-    np.testing.assert_allclose(cost.numpy()[..., 12], np.mean(f1.numpy() * f2.numpy(), axis=-1), rtol=1e-6)
+    np.testing.assert_allclose(
+        cost.numpy()[..., 12], np.mean(f1.numpy() * f2.numpy(), axis=-1), rtol=1e-6
+    )
     # An integer flow of one pixel right: out(y, x) = f2(y, x + 1).
     shift = tf.ones([1, 8, 8, 2]) * tf.constant([1.0, 0.0])
     warped = layers.WarpByFlow()([f2, shift]).numpy()
@@ -295,7 +342,9 @@ def test_cost_volume_and_warp_layers_call_the_geometry_core():
 
 def test_flop_count_of_one_convolution_is_exact():
     image = tf.keras.Input(shape=(None, None, 2))
-    model = tf.keras.Model(image, tf.keras.layers.Conv2D(16, 3, padding="same", use_bias=False)(image))
+    model = tf.keras.Model(
+        image, tf.keras.layers.Conv2D(16, 3, padding="same", use_bias=False)(image)
+    )
     flops = count_flops(model, 32, 64)
     assert flops["by_kind"] == {"conv": 2 * 32 * 64 * 16 * 3 * 3 * 2}
 
@@ -309,8 +358,14 @@ def test_flop_count_of_one_warp_follows_its_rule():
     def forward(x, f):
         return model([x, f])
 
-    graph = forward.get_concrete_function(tf.TensorSpec([1, 16, 32, 3]), tf.TensorSpec([1, 16, 32, 2])).graph
-    calls = [op for op in graph.get_operations() if op.type in ("PartitionedCall", "StatefulPartitionedCall")]
+    graph = forward.get_concrete_function(
+        tf.TensorSpec([1, 16, 32, 3]), tf.TensorSpec([1, 16, 32, 2])
+    ).graph
+    calls = [
+        op
+        for op in graph.get_operations()
+        if op.type in ("PartitionedCall", "StatefulPartitionedCall")
+    ]
     assert [stats._call_flops(op) for op in calls] == [("warp", 16 * 32 * (9 * 3 + 30))]
 
 
@@ -327,7 +382,8 @@ def test_flop_count_includes_the_cost_volumes(tiny_flops):
     flops = tiny_flops
     # Each cost volume: (2d + 1)^2 products per pixel and channel, and the channel means over them.
     cost = sum(
-        config.cost_volume_channels * (64 // 2**l) ** 2 * config.encoder_widths[l - 1] for l in range(1, NUM_LEVELS + 1)
+        config.cost_volume_channels * (64 // 2**l) ** 2 * config.encoder_widths[l - 1]
+        for l in range(1, NUM_LEVELS + 1)
     )
     assert flops["by_kind"]["reduction"] >= cost
     assert flops["by_part"]["flow_head"] >= 2 * cost
@@ -343,13 +399,31 @@ def test_flop_count_includes_the_cost_volumes(tiny_flops):
 def test_summary_cli_json(tiny_model):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
     result = subprocess.run(
-        [sys.executable, "-m", "dfpnet_tf.model.summary", "--height=64", "--width=96", "--json", "--tiny"],
-        capture_output=True, text=True, check=True, env=env, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "dfpnet_tf.model.summary",
+            "--height=64",
+            "--width=96",
+            "--json",
+            "--tiny",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=env,
+        timeout=120,
     )
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["total_params"] == sum(summary["params_by_part"].values())
     assert summary["total_params"] == tiny_model.count_params()
-    assert set(summary["params_by_part"]) == {"encoder", "depth_head", "flow_head", "pose_head", "other"}
+    assert set(summary["params_by_part"]) == {
+        "encoder",
+        "depth_head",
+        "flow_head",
+        "pose_head",
+        "other",
+    }
     assert summary["flops"] == sum(summary["flops_by_part"].values()) > 0
     assert summary["input_shape"] == [1, 64, 96, 2]
 
@@ -389,8 +463,16 @@ def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
     x = _pair(1, 64, 64, seed=13)
 
     def compiled_cost_volumes(training):
-        graph = tf.function(lambda: flow_only(x, training=training)["flow"]).get_concrete_function().graph
-        calls = [op for op in graph.get_operations() if op.type in ("PartitionedCall", "StatefulPartitionedCall")]
+        graph = (
+            tf.function(lambda: flow_only(x, training=training)["flow"])
+            .get_concrete_function()
+            .graph
+        )
+        calls = [
+            op
+            for op in graph.get_operations()
+            if op.type in ("PartitionedCall", "StatefulPartitionedCall")
+        ]
         return sum("cost_volume" in op.get_attr("f").name for op in calls)
 
     assert compiled_cost_volumes(False) == NUM_LEVELS
@@ -409,9 +491,17 @@ def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
     mixed_model.set_weights(exact_model.get_weights())
     convs = [layer for layer in mixed_model.submodules if isinstance(layer, tf.keras.layers.Conv2D)]
     assert sum(layer.compute_dtype == "bfloat16" for layer in convs) > len(convs) // 2
-    float32_kinds = (layers.CostVolume, layers.WarpByFlow, layers.GroupNorm, layers.BoundedDisparity)
-    assert all(layer.compute_dtype == "float32" for layer in mixed_model.submodules
-               if isinstance(layer, float32_kinds))
+    float32_kinds = (
+        layers.CostVolume,
+        layers.WarpByFlow,
+        layers.GroupNorm,
+        layers.BoundedDisparity,
+    )
+    assert all(
+        layer.compute_dtype == "float32"
+        for layer in mixed_model.submodules
+        if isinstance(layer, float32_kinds)
+    )
     assert {v.dtype.name for v in mixed_model.variables} == {"float32"}
     frames = np.random.default_rng(0).random((1, 64, 96, 2)).astype(np.float32)
     exact, mixed = exact_model(frames, training=False), mixed_model(frames, training=False)
@@ -422,19 +512,30 @@ def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
     for key in ("depth", "flow", "pose", "occlusion"):
         a, b = exact[key].numpy(), mixed[key].numpy()
         relative = float(np.abs(a - b).mean() / np.abs(a).mean())
-        assert 0.0 < relative <= 0.1, (key, relative)  # > 0: the convolutions really ran in bfloat16
+        assert 0.0 < relative <= 0.1, (
+            key,
+            relative,
+        )  # > 0: the convolutions really ran in bfloat16
 
 
-@pytest.mark.parametrize("shape,groups", [((3, 8, 12, 32), 8), ((2, 5, 7, 16), 4), ((1, 4, 4, 8), 8)])
+@pytest.mark.parametrize(
+    "shape,groups", [((3, 8, 12, 32), 8), ((2, 5, 7, 16), 4), ((1, 4, 4, 8), 8)]
+)
 def test_group_norm_equals_keras_group_normalization(shape, groups):
     from dfpnet_tf.model.layers import GroupNorm  # pylint: disable=import-outside-toplevel
+
     rng = np.random.default_rng(3)
     x = tf.constant(rng.normal(1.0, 3.0, size=shape).astype(np.float32))
     ours, keras = GroupNorm(groups=groups), tf.keras.layers.GroupNormalization(groups=groups)
-    weights = [rng.uniform(0.5, 2.0, shape[-1]).astype(np.float32), rng.normal(size=shape[-1]).astype(np.float32)]
+    weights = [
+        rng.uniform(0.5, 2.0, shape[-1]).astype(np.float32),
+        rng.normal(size=shape[-1]).astype(np.float32),
+    ]
     for layer in (ours, keras):
         layer.build(x.shape)
         layer.set_weights(weights)
     np.testing.assert_allclose(ours(x).numpy(), keras(x).numpy(), rtol=0, atol=1e-5)
     # Same variables under the same names, so checkpoints of either layer restore into the other.
-    assert [v.name for v in ours.weights] == [v.name.replace("group_normalization", "group_norm") for v in keras.weights]
+    assert [v.name for v in ours.weights] == [
+        v.name.replace("group_normalization", "group_norm") for v in keras.weights
+    ]

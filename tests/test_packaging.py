@@ -1,4 +1,5 @@
 """setup.py: exactly one TensorFlow build is required, chosen by DFPNET_TF_BUILD (the Makefile's TF_BUILD)."""
+
 import os
 import subprocess
 import sys
@@ -14,23 +15,34 @@ def _egg_info(tmp_path, build):
     env.pop("DFPNET_TF_BUILD", None)
     if build is not None:
         env["DFPNET_TF_BUILD"] = build
-    proc = subprocess.run([sys.executable, "setup.py", "-q", "egg_info", f"--egg-base={tmp_path}"], cwd=ROOT,
-                          env=env, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "setup.py", "-q", "egg_info", f"--egg-base={tmp_path}"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if proc.returncode:
         return proc.returncode, proc.stderr
     with open(tmp_path / "dfpnet_tf.egg-info" / "requires.txt", encoding="utf-8") as f:
         return 0, [line.strip() for line in f if line.strip() and not line.startswith("[")]
 
 
-@pytest.mark.parametrize("build,wanted,unwanted", [
-    (None, "tensorflow-cpu", "tensorflow[and-cuda]"),
-    ("cpu", "tensorflow-cpu", "tensorflow[and-cuda]"),
-    ("gpu", "tensorflow[and-cuda]", "tensorflow-cpu"),
-])
+@pytest.mark.parametrize(
+    "build,wanted,unwanted",
+    [
+        (None, "tensorflow-cpu", "tensorflow[and-cuda]"),
+        ("cpu", "tensorflow-cpu", "tensorflow[and-cuda]"),
+        ("gpu", "tensorflow[and-cuda]", "tensorflow-cpu"),
+    ],
+)
 def test_one_tensorflow_build_is_required(tmp_path, build, wanted, unwanted):
     code, requires = _egg_info(tmp_path, build)
     assert code == 0, requires
-    tensorflow = [r for r in requires if r.startswith("tensorflow") and not r.startswith("tensorflow-addons")]
+    tensorflow = [
+        r for r in requires if r.startswith("tensorflow") and not r.startswith("tensorflow-addons")
+    ]
     assert len(tensorflow) == 1 and tensorflow[0].startswith(wanted), requires
     assert "<2.16" in tensorflow[0] and ">=2.15" in tensorflow[0]
     assert not any(r.startswith(unwanted) for r in requires)

@@ -2,6 +2,7 @@
 imports never used, variables assigned but never read), and the collection of the whole suite in one
 process (absl flags registered twice). Each would otherwise surface only when its line runs, which for a
 fixture of a slow test can be an hour into `make test`."""
+
 import os
 import subprocess
 import sys
@@ -43,8 +44,9 @@ def test_the_check_can_fail(tmp_path):
     collect = _Collect()
     api.checkRecursive([str(tmp_path)], collect)
     assert any("undefined name 'sys'" in message for message in collect.messages), collect.messages
-    assert any("'os' imported but unused" in message for message in collect.messages), collect.messages
-
+    assert any(
+        "'os' imported but unused" in message for message in collect.messages
+    ), collect.messages
 
 
 def test_every_test_module_collects_in_one_process():
@@ -52,7 +54,21 @@ def test_every_test_module_collects_in_one_process():
     into one process: two tools that define the same flag at import cannot both be imported there. The
     tools that tests import register their flags in `define_flags()`, when run as scripts."""
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    done = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
-                           os.path.join(ROOT, "tests")], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=600)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "--collect-only",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            os.path.join(ROOT, "tests"),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0 and "error" not in done.stdout.splitlines()[-1], done.stdout[-3000:]

@@ -4,6 +4,7 @@ Oracles: a brute-force ray caster (every box against every ray, float64, no cull
 `dfpnet_tf.geometry.rigid_flow`, the file formats' readers, exact cases (a pure rotation occludes nothing),
 and for the classic style the digest of its output recorded before the kitti style existed.
 """
+
 import dataclasses
 import filecmp
 import glob
@@ -17,8 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from data_pipeline.synth import SyntheticSequence, check_arguments, drive_name, generate
-from data_pipeline.synth import render
+from data_pipeline.synth import SyntheticSequence, check_arguments, drive_name, generate, render
 from data_pipeline.synth import scene as scene_lib
 from dfpnet_tf import formats
 
@@ -39,8 +39,14 @@ def static_sequence(request):
 def _brute_force_depth(scene, frame, K, pose, points):
     """Nearest hit depth of each ray, testing every box against every ray in its frame, float64 (no culling)."""
     origin = pose[:3, 3]
-    cam = np.stack([(points[:, 0] - K[0, 2]) / K[0, 0], (points[:, 1] - K[1, 2]) / K[1, 1],
-                    np.ones(len(points))], axis=1)
+    cam = np.stack(
+        [
+            (points[:, 0] - K[0, 2]) / K[0, 0],
+            (points[:, 1] - K[1, 2]) / K[1, 1],
+            np.ones(len(points)),
+        ],
+        axis=1,
+    )
     dirs = cam @ pose[:3, :3].T
     depth = (scene.background_z - origin[2]) / dirs[:, 2]
     with np.errstate(divide="ignore"):
@@ -68,7 +74,9 @@ def test_culled_ray_casting_matches_brute_force(moving_sequence):
     seq = moving_sequence
     for i in (0, 3):
         out = seq.frame(i)
-        depth, prim = _brute_force_depth(seq.scene, i, seq.K, seq.street_poses[i], render.pixel_grid(H, W))
+        depth, prim = _brute_force_depth(
+            seq.scene, i, seq.K, seq.street_poses[i], render.pixel_grid(H, W)
+        )
         # Primitive ids can differ only where two surfaces meet within float32 round-off.
         assert np.mean(out["prim"].ravel() == prim) > 0.999
         same = out["prim"].ravel() == prim
@@ -97,7 +105,9 @@ def test_classic_camera_moves_about_a_metre_per_frame():
     assert angle < 2.0
     K = sequence.K
     # KITTI's P_rect_02 scaled from 1242x375: fx = 721.5377 * W / 1242.
-    assert K[0, 0] == pytest.approx(721.5377 * W / 1242) and K[1, 1] == pytest.approx(721.5377 * H / 375)
+    assert K[0, 0] == pytest.approx(721.5377 * W / 1242) and K[1, 1] == pytest.approx(
+        721.5377 * H / 375
+    )
 
 
 @pytest.mark.parametrize("style", STYLES)
@@ -128,8 +138,11 @@ def test_static_flow_equals_geometry_rigid_flow(static_sequence):
     for i in range(seq.frames - 1):
         out = seq.frame(i)
         T = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i]  # T_{i -> i+1}
-        flow = geometry.rigid_flow(tf.constant(out["depth"][None, :, :, None], tf.float32),
-                                   tf.constant(T[None], tf.float32), tf.constant(seq.K[None], tf.float32))
+        flow = geometry.rigid_flow(
+            tf.constant(out["depth"][None, :, :, None], tf.float32),
+            tf.constant(T[None], tf.float32),
+            tf.constant(seq.K[None], tf.float32),
+        )
         np.testing.assert_allclose(flow.numpy()[0], out["flow"], atol=2e-3)
         assert np.abs(out["flow"]).max() > 2.0  # the comparison is not between two zero fields
 
@@ -142,7 +155,9 @@ def test_warping_next_frame_by_gt_flow_reproduces_frame(moving_cars, style):
     grid = render.pixel_grid(96, 288).reshape(96, 288, 2).astype(np.float32)
     coords = grid + first["flow"]
     image_t = first["rgb"].astype(np.float32) / 255
-    warped = cv2.remap(second["rgb"].astype(np.float32) / 255, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR)
+    warped = cv2.remap(
+        second["rgb"].astype(np.float32) / 255, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR
+    )
     error = np.abs(warped - image_t).mean(axis=2)
     visible = first["in_view"] & ~first["occluded"]
     # Away from the image border, where bilinear sampling reads outside the image.
@@ -150,8 +165,10 @@ def test_warping_next_frame_by_gt_flow_reproduces_frame(moving_cars, style):
     assert visible.mean() > 0.5
     assert error[visible].mean() < 0.02
     # Without the flow the same pixels differ a lot: the test is not trivially satisfied.
-    assert np.abs(second["rgb"].astype(np.float32) / 255 - image_t).mean(axis=2)[visible].mean() > 3 * error[
-        visible].mean()
+    assert (
+        np.abs(second["rgb"].astype(np.float32) / 255 - image_t).mean(axis=2)[visible].mean()
+        > 3 * error[visible].mean()
+    )
     if moving_cars:
         car_pixels = np.isin(first["prim"], render.PRIM_FIRST_BOX + _moving_boxes(seq.scene))
         assert (car_pixels & visible).sum() > 50  # moving cars are in view and checked too
@@ -172,7 +189,9 @@ def test_occlusion_is_exact_for_pure_rotation(static_sequence):
     rotated = seq.street_poses[0].copy()
     rotated[:3, :3] = rotated[:3, :3] @ cv2.Rodrigues(np.array([0.01, 0.03, 0.005]))[0]
     out = render.render_frame(seq.scene, 0, seq.street_poses[0], seq._grid)
-    flow, occluded, in_view = render.flow_and_occlusion(seq.scene, 0, seq.street_poses[0], rotated, out, seq._grid)
+    flow, occluded, in_view = render.flow_and_occlusion(
+        seq.scene, 0, seq.street_poses[0], rotated, out, seq._grid
+    )
     assert in_view.mean() > 0.8
     assert not occluded.any()
 
@@ -181,9 +200,15 @@ def test_occlusion_marks_points_hidden_behind_a_near_box():
     # One box 5 m ahead, camera sliding 0.5 m to the right: background just left of the box gets hidden.
     seq = SyntheticSequence(0, 2, H, W, seed=0, style="classic")
     box = np.array([[-1.0, -1.0, 5.0], [0.0, 1.65, 6.0]])
-    scene = dataclasses.replace(seq.scene, box_min=box[:1], box_max=box[1:], box_velocity=np.zeros((1, 3)),
-                                box_kind=np.zeros(1, np.int32), box_tint=np.ones((1, 3)),
-                                box_tex_offset=np.zeros((1, 2)))
+    scene = dataclasses.replace(
+        seq.scene,
+        box_min=box[:1],
+        box_max=box[1:],
+        box_velocity=np.zeros((1, 3)),
+        box_kind=np.zeros(1, np.int32),
+        box_tint=np.ones((1, 3)),
+        box_tex_offset=np.zeros((1, 2)),
+    )
     pose0 = np.eye(4)
     pose1 = np.eye(4)
     pose1[0, 3] = 0.5
@@ -205,11 +230,15 @@ def test_occlusion_marks_points_hidden_behind_a_near_box():
 
 
 def _all_files(root):
-    return sorted(os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs)
+    return sorted(
+        os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs
+    )
 
 
 def test_generate_layout_and_ground_truth_files(tmp_path):
-    drives = generate(str(tmp_path), sequences=2, frames=3, height=32, width=96, seed=7, moving_cars=True)
+    drives = generate(
+        str(tmp_path), sequences=2, frames=3, height=32, width=96, seed=7, moving_cars=True
+    )
     date = tmp_path / "2000_01_01"
     assert drives == [str(date / drive_name(0)), str(date / drive_name(1))]
     calib = formats.read_calib_file(str(date / "calib_cam_to_cam.txt"))
@@ -221,12 +250,26 @@ def test_generate_layout_and_ground_truth_files(tmp_path):
     expected |= {f"proj_depth/groundtruth/image_02/{i:010d}.png" for i in range(3)}
     expected |= {f"obj_map/{i:010d}.png" for i in range(3)}
     for i in range(2):
-        expected |= {f"flow_occ/{i:010d}.png", f"flow_noc/{i:010d}.png", f"flow/{i:010d}.flo",
-                     f"occlusion/{i:010d}.png"}
-    expected |= {f"oxts/data/{i:010d}.txt" for i in range(3)} | {"oxts/timestamps.txt", "image_02/timestamps.txt"}
+        expected |= {
+            f"flow_occ/{i:010d}.png",
+            f"flow_noc/{i:010d}.png",
+            f"flow/{i:010d}.flo",
+            f"occlusion/{i:010d}.png",
+        }
+    expected |= {f"oxts/data/{i:010d}.txt" for i in range(3)} | {
+        "oxts/timestamps.txt",
+        "image_02/timestamps.txt",
+    }
     assert set(_all_files(drive)) == expected | {"poses.txt"}
-    assert sorted(os.listdir(date)) == sorted([drive_name(0), drive_name(1), "calib_cam_to_cam.txt",
-                                               "calib_imu_to_velo.txt", "calib_velo_to_cam.txt"])
+    assert sorted(os.listdir(date)) == sorted(
+        [
+            drive_name(0),
+            drive_name(1),
+            "calib_cam_to_cam.txt",
+            "calib_imu_to_velo.txt",
+            "calib_velo_to_cam.txt",
+        ]
+    )
     for i in range(3):
         obj_map = cv2.imread(str(drive / "obj_map" / f"{i:010d}.png"), cv2.IMREAD_UNCHANGED)
         assert obj_map.dtype == np.uint8 and obj_map.shape == (32, 96)
@@ -238,11 +281,15 @@ def test_generate_layout_and_ground_truth_files(tmp_path):
         name = f"{i:010d}"
         rgb = cv2.imread(str(drive / "image_02" / "data" / f"{name}.png"))[..., ::-1]
         np.testing.assert_array_equal(rgb, out["rgb"])
-        depth = formats.read_depth_png(str(drive / "proj_depth" / "groundtruth" / "image_02" / f"{name}.png"))
+        depth = formats.read_depth_png(
+            str(drive / "proj_depth" / "groundtruth" / "image_02" / f"{name}.png")
+        )
         encodable = out["depth"] < 255
         assert np.all(depth[~encodable] == 0) and np.all(depth[encodable] > 0)
         np.testing.assert_allclose(depth[encodable], out["depth"][encodable], atol=1 / 512 + 1e-6)
-        np.testing.assert_array_equal(formats.read_flo(str(drive / "flow" / f"{name}.flo")), out["flow"])
+        np.testing.assert_array_equal(
+            formats.read_flo(str(drive / "flow" / f"{name}.flo")), out["flow"]
+        )
         flow_occ, valid_occ = formats.read_kitti_flow_png(str(drive / "flow_occ" / f"{name}.png"))
         assert valid_occ.all()
         np.testing.assert_allclose(flow_occ, out["flow"], atol=1 / 128 + 1e-6)
@@ -259,7 +306,9 @@ def test_same_seed_gives_same_bytes(tmp_path):
     generate(str(tmp_path / "b"), seed=4, **args)
     generate(str(tmp_path / "c"), seed=5, **args)
     files = _all_files(tmp_path / "a")
-    assert files == _all_files(tmp_path / "b") and len(files) == 26  # 19 images and ground truth, 7 OXTS and calib
+    assert (
+        files == _all_files(tmp_path / "b") and len(files) == 26
+    )  # 19 images and ground truth, 7 OXTS and calib
     _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "b", files, shallow=False)
     assert not mismatch and not errors
     _, mismatch, _ = filecmp.cmpfiles(tmp_path / "a", tmp_path / "c", files, shallow=False)
@@ -270,26 +319,37 @@ def test_worker_processes_write_the_same_bytes(tmp_path):
     args = dict(sequences=2, frames=2, height=32, width=64, seed=3, moving_cars=True)
     generate(str(tmp_path / "serial"), workers=1, **args)
     drives = generate(str(tmp_path / "parallel"), workers=2, **args)
-    assert [os.path.basename(d) for d in drives] == ["2000_01_01_drive_0000_sync", "2000_01_01_drive_0001_sync"]
+    assert [os.path.basename(d) for d in drives] == [
+        "2000_01_01_drive_0000_sync",
+        "2000_01_01_drive_0001_sync",
+    ]
     files = _all_files(tmp_path / "serial")
     assert files == _all_files(tmp_path / "parallel")
-    _, mismatch, errors = filecmp.cmpfiles(tmp_path / "serial", tmp_path / "parallel", files, shallow=False)
+    _, mismatch, errors = filecmp.cmpfiles(
+        tmp_path / "serial", tmp_path / "parallel", files, shallow=False
+    )
     assert not mismatch and not errors
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(height=0), "height must be an integer >= 1, got 0"),
-    (dict(width=-4), "width must be an integer >= 1, got -4"),
-    (dict(frames=0), "frames .* >= 2, got 0"),
-    (dict(frames=1), "frames .* >= 2, got 1"),
-    (dict(sequences=0), "sequences must be an integer >= 1, got 0"),
-    (dict(seed=-1), "seed must be an integer >= 0, got -1"),
-    (dict(height=2.5), "height must be an integer"),
-    (dict(workers=0), "workers must be an integer >= 1, got 0"),
-    (dict(frame_rate=0.0), "frame_rate must be a finite number of frames per second > 0, got 0.0"),
-    (dict(frame_rate=float("nan")), "frame_rate must be .* got nan"),
-    (dict(style="Kitti"), "style must be one of kitti, classic, got 'Kitti'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(height=0), "height must be an integer >= 1, got 0"),
+        (dict(width=-4), "width must be an integer >= 1, got -4"),
+        (dict(frames=0), "frames .* >= 2, got 0"),
+        (dict(frames=1), "frames .* >= 2, got 1"),
+        (dict(sequences=0), "sequences must be an integer >= 1, got 0"),
+        (dict(seed=-1), "seed must be an integer >= 0, got -1"),
+        (dict(height=2.5), "height must be an integer"),
+        (dict(workers=0), "workers must be an integer >= 1, got 0"),
+        (
+            dict(frame_rate=0.0),
+            "frame_rate must be a finite number of frames per second > 0, got 0.0",
+        ),
+        (dict(frame_rate=float("nan")), "frame_rate must be .* got nan"),
+        (dict(style="Kitti"), "style must be one of kitti, classic, got 'Kitti'"),
+    ],
+)
 def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
     args = dict(sequences=1, frames=2, height=16, width=32, seed=0)
     args.update(kwargs)
@@ -301,22 +361,47 @@ def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
 @pytest.mark.slow
 def test_cli_writes_dataset_and_rejects_bad_sizes(tmp_path):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    command = [sys.executable, "-m", "data_pipeline.synth.cli", f"--out={tmp_path}", "--sequences=1", "--frames=2",
-               "--height=32", "--width=64", "--seed=1", "--moving_cars"]
+    command = [
+        sys.executable,
+        "-m",
+        "data_pipeline.synth.cli",
+        f"--out={tmp_path}",
+        "--sequences=1",
+        "--frames=2",
+        "--height=32",
+        "--width=64",
+        "--seed=1",
+        "--moving_cars",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     assert os.path.isfile(tmp_path / "2000_01_01" / drive_name(0) / "flow_occ" / "0000000000.png")
-    bad = subprocess.run(command[:-3] + ["--height=0"], capture_output=True, text=True, env=env, timeout=120)
-    assert bad.returncode != 0 and "height must be an integer >= 1, got 0" in bad.stdout + bad.stderr
-    bad = subprocess.run(command + ["--style=sketch"], capture_output=True, text=True, env=env, timeout=120)
-    assert bad.returncode != 0 and "style must be one of kitti, classic, got 'sketch'" in bad.stdout + bad.stderr
+    bad = subprocess.run(
+        command[:-3] + ["--height=0"], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert (
+        bad.returncode != 0 and "height must be an integer >= 1, got 0" in bad.stdout + bad.stderr
+    )
+    bad = subprocess.run(
+        command + ["--style=sketch"], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert (
+        bad.returncode != 0
+        and "style must be one of kitti, classic, got 'sketch'" in bad.stdout + bad.stderr
+    )
     classic = tmp_path / "classic"
     command[3] = f"--out={classic}"
-    done = subprocess.run(command + ["--style=classic"], capture_output=True, text=True, env=env, timeout=120)
+    done = subprocess.run(
+        command + ["--style=classic"], capture_output=True, text=True, env=env, timeout=120
+    )
     assert done.returncode == 0, done.stderr
-    image = cv2.imread(str(classic / "2000_01_01" / drive_name(0) / "image_02" / "data" / "0000000000.png"))
-    np.testing.assert_array_equal(image[..., ::-1], SyntheticSequence(0, 2, 32, 64, seed=1, moving_cars=True,
-                                                                      style="classic").frame(0)["rgb"])
+    image = cv2.imread(
+        str(classic / "2000_01_01" / drive_name(0) / "image_02" / "data" / "0000000000.png")
+    )
+    np.testing.assert_array_equal(
+        image[..., ::-1],
+        SyntheticSequence(0, 2, 32, 64, seed=1, moving_cars=True, style="classic").frame(0)["rgb"],
+    )
 
 
 def _digest(sequence):
@@ -330,12 +415,19 @@ def _digest(sequence):
     return h.hexdigest()
 
 
-@pytest.mark.parametrize("kwargs, digest", [
-    (dict(index=0, frames=3, height=32, width=96, seed=4),
-     "ac8f0aa0e9524d56e1217056c930e352eaea960e00e89f3418ae7b7ca5ceb48a"),
-    (dict(index=1, frames=3, height=48, width=160, seed=9, frame_rate=30.0),
-     "b854f18c441e3c1e601980155dc540c85e1718411122ddc8df32c6368e98fc04"),
-])
+@pytest.mark.parametrize(
+    "kwargs, digest",
+    [
+        (
+            dict(index=0, frames=3, height=32, width=96, seed=4),
+            "ac8f0aa0e9524d56e1217056c930e352eaea960e00e89f3418ae7b7ca5ceb48a",
+        ),
+        (
+            dict(index=1, frames=3, height=48, width=160, seed=9, frame_rate=30.0),
+            "b854f18c441e3c1e601980155dc540c85e1718411122ddc8df32c6368e98fc04",
+        ),
+    ],
+)
 def test_classic_style_reproduces_its_recorded_output(kwargs, digest):
     # Digests recorded with the renderer as it was before the kitti style existed: the classic scenes, and the
     # demo's learning test measured on them, stay valid bit for bit.
@@ -347,7 +439,10 @@ def test_kitti_style_is_a_pure_function_of_the_seed():
     first, again = SyntheticSequence(seed=4, **args), SyntheticSequence(seed=4, **args)
     assert _digest(first) == _digest(again)
     assert _digest(SyntheticSequence(seed=5, **args)) != _digest(first)
-    assert SyntheticSequence(seed=4, **dict(args, style="classic")).poses.tolist() != first.poses.tolist()
+    assert (
+        SyntheticSequence(seed=4, **dict(args, style="classic")).poses.tolist()
+        != first.poses.tolist()
+    )
 
 
 def test_kitti_is_the_default_style():
@@ -375,14 +470,18 @@ def test_obj_map_wraps_after_255_cars():
     many = dataclasses.replace(scene, box_kind=np.full(300, scene_lib.KIND_CAR, np.int32))
     prim = render.PRIM_FIRST_BOX + np.array([0, 254, 255, 299])
     np.testing.assert_array_equal(render.object_map(many, prim), [1, 255, 1, 45])
-    assert render.object_map(many, np.array([render.PRIM_GROUND, render.PRIM_BACKGROUND])).tolist() == [0, 0]
+    assert render.object_map(
+        many, np.array([render.PRIM_GROUND, render.PRIM_BACKGROUND])
+    ).tolist() == [0, 0]
 
 
 def _road_local_contrast(rgb, prim):
     """Std of a 9x9 high-pass of the grayscale image over ground pixels at least 4 pixels inside the ground."""
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
     high_pass = gray - cv2.blur(gray, (9, 9))
-    ground = cv2.erode((prim == render.PRIM_GROUND).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    ground = cv2.erode(
+        (prim == render.PRIM_GROUND).astype(np.uint8), np.ones((9, 9), np.uint8)
+    ).astype(bool)
     return high_pass[ground].std()
 
 
@@ -391,7 +490,9 @@ def test_kitti_road_has_several_times_the_local_contrast_of_classic():
     for style in STYLES:
         values = []
         for seed in range(3):
-            out = SyntheticSequence(0, 2, 96, 320, seed=seed, moving_cars=True, style=style).frame(0)
+            out = SyntheticSequence(0, 2, 96, 320, seed=seed, moving_cars=True, style=style).frame(
+                0
+            )
             values.append(_road_local_contrast(out["rgb"], out["prim"]))
         contrast[style] = np.median(values)
     # Measured: classic 0.031, kitti 0.098 (3.2 times).
@@ -444,10 +545,14 @@ def test_kitti_camera_stays_in_its_lane_and_outside_every_box(seed):
     scene = sequence.scene
     for i, pose in enumerate(sequence.street_poses):
         yaw, origin = scene.box_poses(i)
-        local = np.einsum("bji,bj->bi", scene_lib.rotation_yaw(yaw), pose[:3, 3] - origin)  # R^T (c - o)
+        local = np.einsum(
+            "bji,bj->bi", scene_lib.rotation_yaw(yaw), pose[:3, 3] - origin
+        )  # R^T (c - o)
         margin = 0.5  # metres of clearance around the camera
         inside = np.all((local > scene.box_min - margin) & (local < scene.box_max + margin), axis=1)
-        assert not inside.any(), f"frame {i}: camera within {margin} m of boxes {np.flatnonzero(inside)}"
+        assert (
+            not inside.any()
+        ), f"frame {i}: camera within {margin} m of boxes {np.flatnonzero(inside)}"
         d, _, _ = scene.street_coordinates(pose[None, 0, 3], pose[None, 2, 3])
         assert scene_lib.OWN_LANE_X[0] < d[0] < scene_lib.OWN_LANE_X[1]
 
@@ -463,7 +568,10 @@ def test_street_path_projection_inverts_its_points():
     np.testing.assert_allclose(s_back, s, atol=1e-3)
     np.testing.assert_allclose(heading_back, heading, atol=1e-5)
     # The heading is continuous and stays within MAX_HEADING.
-    assert np.abs(np.diff(heading)).max() < 0.01 and np.abs(heading).max() <= scene_lib.MAX_HEADING + 1e-9
+    assert (
+        np.abs(np.diff(heading)).max() < 0.01
+        and np.abs(heading).max() <= scene_lib.MAX_HEADING + 1e-9
+    )
 
 
 def test_kitti_shadows_only_darken_the_ground():
@@ -478,11 +586,14 @@ def test_kitti_shadows_only_darken_the_ground():
     assert np.all(shaded["rgb"] <= unshaded["rgb"])
 
 
-@pytest.mark.parametrize("make", [
-    lambda: check_arguments(1, 2, 16, 32, 0, style="photoreal"),
-    lambda: SyntheticSequence(0, 2, 16, 32, 0, style="photoreal"),
-    lambda: scene_lib.make_drive(np.random.default_rng(0), 2, False, style="photoreal"),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: check_arguments(1, 2, 16, 32, 0, style="photoreal"),
+        lambda: SyntheticSequence(0, 2, 16, 32, 0, style="photoreal"),
+        lambda: scene_lib.make_drive(np.random.default_rng(0), 2, False, style="photoreal"),
+    ],
+)
 def test_unknown_style_is_rejected(make):
     with pytest.raises(ValueError, match="style must be one of kitti, classic, got 'photoreal'"):
         make()
@@ -492,7 +603,9 @@ def test_unknown_style_is_rejected(make):
 def test_informative_probe_recovers_a_known_shift():
     """benchmarks/bench_informative.py's optimisation finds a uniform shift of a kitti frame; its scores are exact
     on their own ground truth."""
-    bench_dir = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+    bench_dir = os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"
+    )
     # In a subprocess: the benchmark defines absl flags that other tools imported by the tests define too.
     code = f"""if True:
         import json, sys
@@ -513,7 +626,9 @@ def test_informative_probe_recovers_a_known_shift():
                               opposite=bench.flow_scores(-varied, varied, inside))))
     """
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     scores = json.loads(done.stdout.strip().splitlines()[-1])
     assert scores["shift"]["zero_epe"] == pytest.approx(np.hypot(3.0, 2.0), rel=1e-6)
@@ -525,6 +640,7 @@ def test_informative_probe_recovers_a_known_shift():
 def _kitti_devkit_camera_poses(drive_dir, date_dir):
     """Camera-2 poses from OXTS packets and the three calibration files, derived the way pykitti and the KITTI
     devkit do it, written here from their description and independently of data_pipeline.oxts."""
+
     def calib(name):
         values = {}
         for line in open(os.path.join(date_dir, name)):
@@ -540,14 +656,20 @@ def _kitti_devkit_camera_poses(drive_dir, date_dir):
         T[:3, :3], T[:3, 3] = np.reshape(R, (3, 3)), t
         return T
 
-    imu_to_velo, velo_to_cam, cam_to_cam = (calib(n) for n in ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt",
-                                                                "calib_cam_to_cam.txt"))
+    imu_to_velo, velo_to_cam, cam_to_cam = (
+        calib(n) for n in ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt", "calib_cam_to_cam.txt")
+    )
     P2 = cam_to_cam["P_rect_02"].reshape(3, 4)
     T2 = np.eye(4)
     T2[0, 3] = P2[0, 3] / P2[0, 0]
     R_rect = np.eye(4)
     R_rect[:3, :3] = cam_to_cam["R_rect_00"].reshape(3, 3)
-    T_cam2_imu = T2 @ R_rect @ rt(velo_to_cam["R"], velo_to_cam["T"]) @ rt(imu_to_velo["R"], imu_to_velo["T"])
+    T_cam2_imu = (
+        T2
+        @ R_rect
+        @ rt(velo_to_cam["R"], velo_to_cam["T"])
+        @ rt(imu_to_velo["R"], imu_to_velo["T"])
+    )
     names = sorted(glob.glob(os.path.join(drive_dir, "oxts", "data", "*.txt")))
     packets = [np.array(open(n).read().split(), dtype=np.float64) for n in names]
     er = 6378137.0
@@ -555,21 +677,41 @@ def _kitti_devkit_camera_poses(drive_dir, date_dir):
     poses, origin = [], None
     for p in packets:
         lat, lon, alt, roll, pitch, yaw = p[:6]
-        t = np.array([scale * lon * np.pi * er / 180.0, scale * er * np.log(np.tan((90.0 + lat) * np.pi / 360.0)), alt])
+        t = np.array(
+            [
+                scale * lon * np.pi * er / 180.0,
+                scale * er * np.log(np.tan((90.0 + lat) * np.pi / 360.0)),
+                alt,
+            ]
+        )
         origin = t if origin is None else origin
-        rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
-        ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
+        rx = np.array(
+            [[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]]
+        )
+        ry = np.array(
+            [[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]]
+        )
         rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
         poses.append(rt(rz @ ry @ rx, t - origin) @ np.linalg.inv(T_cam2_imu))  # T_w_cam2
     return np.stack([np.linalg.inv(poses[0]) @ pose for pose in poses]), packets
 
 
 @pytest.mark.parametrize("style, frame_rate", [("kitti", 10.0), ("classic", 30.0)])
-def test_oxts_packets_give_back_the_drive_poses_by_the_kitti_derivation(tmp_path, style, frame_rate):
+def test_oxts_packets_give_back_the_drive_poses_by_the_kitti_derivation(
+    tmp_path, style, frame_rate
+):
     from data_pipeline import oxts
 
-    drive = generate(str(tmp_path), sequences=1, frames=12, height=32, width=96, seed=4, frame_rate=frame_rate,
-                     style=style)[0]
+    drive = generate(
+        str(tmp_path),
+        sequences=1,
+        frames=12,
+        height=32,
+        width=96,
+        seed=4,
+        frame_rate=frame_rate,
+        style=style,
+    )[0]
     date_dir = str(tmp_path / "2000_01_01")
     poses = formats.read_poses_file(os.path.join(drive, "poses.txt"))
     derived, packets = _kitti_devkit_camera_poses(drive, date_dir)
@@ -579,11 +721,19 @@ def test_oxts_packets_give_back_the_drive_poses_by_the_kitti_derivation(tmp_path
     np.testing.assert_allclose(derived[:, :3, :3], poses[:, :3, :3], atol=1e-9)
     # The project's own reader agrees with the independent derivation.
     ours = oxts.camera_poses(oxts.read_packets(drive), oxts.read_rig_transform(date_dir))
-    np.testing.assert_allclose(ours, derived, atol=1e-7)  # Mercator coordinates of ~5e6 m: float64 round-off
+    np.testing.assert_allclose(
+        ours, derived, atol=1e-7
+    )  # Mercator coordinates of ~5e6 m: float64 round-off
     # The forward speed of each packet is the distance to the next frame's IMU position times the frame rate.
-    distance = np.linalg.norm(np.diff([oxts.imu_poses(np.array(packets))[i, :3, 3] for i in range(12)], axis=0), axis=1)
-    np.testing.assert_allclose(np.linalg.norm([p[8:11] for p in packets[:-1]], axis=1), distance * frame_rate,
-                               rtol=1e-6, atol=1e-6)
+    distance = np.linalg.norm(
+        np.diff([oxts.imu_poses(np.array(packets))[i, :3, 3] for i in range(12)], axis=0), axis=1
+    )
+    np.testing.assert_allclose(
+        np.linalg.norm([p[8:11] for p in packets[:-1]], axis=1),
+        distance * frame_rate,
+        rtol=1e-6,
+        atol=1e-6,
+    )
     stamps = open(os.path.join(drive, "oxts", "timestamps.txt")).read().splitlines()
     assert stamps == open(os.path.join(drive, "image_02", "timestamps.txt")).read().splitlines()
     assert stamps[0] == "2000-01-01 00:00:00.000000000" and len(stamps) == 12

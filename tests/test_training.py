@@ -3,6 +3,7 @@
 The multi-replica, multi-worker and kill -9 tests live in test_training_distributed.py and
 test_training_resume.py (subprocesses).
 """
+
 import dataclasses
 import io
 import json
@@ -15,13 +16,14 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np
 import pytest
 import tensorflow as tf
+import test_training_support as support  # shared helpers, no tests of its own
 
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, model_heads
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
-from dfpnet_tf.training import loop, reporting, strategy as strategy_lib
+from dfpnet_tf.training import loop, reporting
 from dfpnet_tf.training import schedule as schedule_lib
-import test_training_support as support  # shared helpers, no tests of its own
+from dfpnet_tf.training import strategy as strategy_lib
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -32,34 +34,63 @@ ROOT = os.path.dirname(HERE)
 
 def test_train_config_defaults_follow_the_paper():
     c = config_lib.TrainConfig()
-    assert (c.batch_size, c.epochs, c.learning_rate, c.lr_decay_rate, c.beta1, c.beta2) == (16, 50, 5e-4, 0.9, 0.9, 0.999)
+    assert (c.batch_size, c.epochs, c.learning_rate, c.lr_decay_rate, c.beta1, c.beta2) == (
+        16,
+        50,
+        5e-4,
+        0.9,
+        0.9,
+        0.999,
+    )
     assert c.smoothness_start_fraction == 0.5
-    assert (c.loss.lambda_vs, c.loss.lambda_ir, c.loss.lambda_p, c.loss.lambda_sd) == (1.0, 1.0, 1.0, 1.0)
+    assert (c.loss.lambda_vs, c.loss.lambda_ir, c.loss.lambda_p, c.loss.lambda_sd) == (
+        1.0,
+        1.0,
+        1.0,
+        1.0,
+    )
     assert (c.loss.alpha, c.loss.beta, c.loss.epsilon) == (0.45, 1.0, 1e-7)
 
 
 def test_overrides_parse_types_and_nested_fields():
     c = config_lib.apply_overrides(
         config_lib.TrainConfig(),
-        ["epochs=3", "learning_rate=1e-3", "deterministic=true", "devices=/cpu:0,/cpu:1", "loss.lambda_occ=0.25",
-         "loss.loss_levels=0,2", "init_from=runs/a"],
+        [
+            "epochs=3",
+            "learning_rate=1e-3",
+            "deterministic=true",
+            "devices=/cpu:0,/cpu:1",
+            "loss.lambda_occ=0.25",
+            "loss.loss_levels=0,2",
+            "init_from=runs/a",
+        ],
         "train",
     )
     assert c.epochs == 3 and c.learning_rate == 1e-3 and c.deterministic is True
     assert c.devices == ("/cpu:0", "/cpu:1")
     assert c.loss.lambda_occ == 0.25 and c.loss.loss_levels == (0, 2)
     assert c.init_from == "runs/a"
-    m = config_lib.apply_overrides(DFPNetConfig.tiny(), ["dropout_rate=0", "encoder_widths=8,8,16,16,32"], "model")
+    m = config_lib.apply_overrides(
+        DFPNetConfig.tiny(), ["dropout_rate=0", "encoder_widths=8,8,16,16,32"], "model"
+    )
     assert m.dropout_rate == 0.0 and m.encoder_widths == (8, 8, 16, 16, 32)
     assert config_lib.TrainConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
 
 
 @pytest.mark.parametrize(
     "override, message",
-    [("epochs", "field=value"), ("epoch=3", "no field 'epoch'"), ("epochs=three", "expected an integer"),
-     ("deterministic=maybe", "expected a boolean"), ("epochs=0", "epochs must be >= 1"),
-     ("loss.lambda_vs=-1", "lambda_vs must be >= 0"),
-     ("precision=mixed_float16", r"precision must be one of \('float32', 'mixed_bfloat16'\); received 'mixed_float16'")],
+    [
+        ("epochs", "field=value"),
+        ("epoch=3", "no field 'epoch'"),
+        ("epochs=three", "expected an integer"),
+        ("deterministic=maybe", "expected a boolean"),
+        ("epochs=0", "epochs must be >= 1"),
+        ("loss.lambda_vs=-1", "lambda_vs must be >= 0"),
+        (
+            "precision=mixed_float16",
+            r"precision must be one of \('float32', 'mixed_bfloat16'\); received 'mixed_float16'",
+        ),
+    ],
 )
 def test_bad_overrides_name_the_problem(override, message):
     with pytest.raises(ValueError, match=message):
@@ -74,14 +105,18 @@ def test_from_dict_rejects_unknown_keys():
 def test_learning_rate_decays_by_0_9_per_epoch():
     schedule = schedule_lib.learning_rate_schedule(config_lib.TrainConfig(), steps_per_epoch=10)
     got = [float(schedule(s)) for s in (0, 9, 10, 19, 20, 495)]
-    np.testing.assert_allclose(got, [5e-4, 5e-4, 4.5e-4, 4.5e-4, 4.05e-4, 5e-4 * 0.9**49], rtol=1e-5)
+    np.testing.assert_allclose(
+        got, [5e-4, 5e-4, 4.5e-4, 4.5e-4, 4.05e-4, 5e-4 * 0.9**49], rtol=1e-5
+    )
 
 
 def test_learning_rate_warmup_ramps_linearly_then_follows_the_decay():
     config = config_lib.TrainConfig(learning_rate=2e-3, lr_warmup_steps=4)
     schedule = schedule_lib.learning_rate_schedule(config, steps_per_epoch=10)
     got = [float(schedule(s)) for s in (0, 1, 2, 3, 9, 10, 25)]
-    np.testing.assert_allclose(got, [5e-4, 1e-3, 1.5e-3, 2e-3, 2e-3, 1.8e-3, 2e-3 * 0.9**2], rtol=1e-5)
+    np.testing.assert_allclose(
+        got, [5e-4, 1e-3, 1.5e-3, 2e-3, 2e-3, 1.8e-3, 2e-3 * 0.9**2], rtol=1e-5
+    )
     # Adam's first two updates move a weight by about the rate whatever the gradient (m / sqrt(v) = 1 for
     # a constant gradient): by the warmed-up 5e-4 and 1e-3, not by 2e-3.
     optimizer = tf.keras.optimizers.Adam(schedule)
@@ -108,7 +143,10 @@ def test_no_tf_config_means_mirrored(monkeypatch):
     monkeypatch.setenv("TF_CONFIG", "{not json")
     with pytest.raises(ValueError, match="TF_CONFIG is not valid JSON"):
         strategy_lib.cluster_spec_from_env()
-    monkeypatch.setenv("TF_CONFIG", json.dumps({"cluster": {"worker": ["a:1", "b:2"]}, "task": {"type": "worker", "index": 1}}))
+    monkeypatch.setenv(
+        "TF_CONFIG",
+        json.dumps({"cluster": {"worker": ["a:1", "b:2"]}, "task": {"type": "worker", "index": 1}}),
+    )
     assert strategy_lib.cluster_spec_from_env()["task"]["index"] == 1
 
 
@@ -121,7 +159,9 @@ def test_progress_bar_line_has_counts_and_eta():
     assert line.startswith("step 0/100 [>") and "ETA ?" in line and "loss 0.5" in line
     bar._t0 -= 10.0  # 10 s elapsed, 20 steps done: 2 step/s, 80 steps left = 40 s
     line = bar.line(20, {})
-    assert "[==>       ]" in line and " 20%" in line and "2.00 step/s" in line and "ETA 0:40" in line
+    assert (
+        "[==>       ]" in line and " 20%" in line and "2.00 step/s" in line and "ETA 0:40" in line
+    )
 
 
 def test_metrics_log_drops_records_beyond_the_resume_step(tmp_path):
@@ -160,8 +200,9 @@ def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path):
     fresh_model, fresh_optimizer = _small_model()
     fresh_step, fresh_epoch = tf.Variable(0, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
     fresh_iterator = iter(tf.data.Dataset.range(10))
-    restorer = checkpoint_lib.RunCheckpoints(str(tmp_path), fresh_model, fresh_optimizer, fresh_step, fresh_epoch,
-                                             fresh_iterator)
+    restorer = checkpoint_lib.RunCheckpoints(
+        str(tmp_path), fresh_model, fresh_optimizer, fresh_step, fresh_epoch, fresh_iterator
+    )
     assert restorer.restore_latest().endswith("ckpt-3")
     assert int(fresh_step.numpy()) == 3 and int(next(fresh_iterator)) == 0
     assert np.all(np.isfinite(fresh_model.weights[0].numpy()))
@@ -173,8 +214,14 @@ def test_checkpoints_of_a_relative_run_directory_are_found(tmp_path, monkeypatch
     model, optimizer = _small_model()
     step, epoch = tf.Variable(7, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
     directory = os.path.join("demo_out", "run", "checkpoints")
-    checkpoint_lib.RunCheckpoints(os.path.join("demo_out", "run"), model, optimizer, step, epoch,
-                                  iter(tf.data.Dataset.range(3))).save()
+    checkpoint_lib.RunCheckpoints(
+        os.path.join("demo_out", "run"),
+        model,
+        optimizer,
+        step,
+        epoch,
+        iter(tf.data.Dataset.range(3)),
+    ).save()
     prefixes = checkpoint_lib.checkpoint_prefixes(directory)
     assert prefixes == [os.path.join(directory, "ckpt-7")]
     assert os.path.exists(prefixes[0] + ".index")
@@ -188,7 +235,9 @@ def test_load_model_from_run_restores_the_weights(tmp_path):
     optimizer.build(model.trainable_variables)
     config_lib.write_run_config(str(tmp_path), model_config, config_lib.TrainConfig(), None)
     step, epoch = tf.Variable(5, dtype=tf.int64), tf.Variable(1, dtype=tf.int64)
-    checkpoint_lib.RunCheckpoints(str(tmp_path), model, optimizer, step, epoch, iter(tf.data.Dataset.range(3))).save()
+    checkpoint_lib.RunCheckpoints(
+        str(tmp_path), model, optimizer, step, epoch, iter(tf.data.Dataset.range(3))
+    ).save()
     loaded = checkpoint_lib.load_model_from_run(str(tmp_path))
     for a, b in zip(model.weights, loaded.weights):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
@@ -199,7 +248,9 @@ def test_load_model_from_run_restores_the_weights(tmp_path):
 def test_load_model_from_run_without_checkpoint_fails_clearly(tmp_path):
     with pytest.raises(FileNotFoundError, match="config.json"):
         checkpoint_lib.load_model_from_run(str(tmp_path))
-    config_lib.write_run_config(str(tmp_path), support.tiny_model_config(), config_lib.TrainConfig(), None)
+    config_lib.write_run_config(
+        str(tmp_path), support.tiny_model_config(), config_lib.TrainConfig(), None
+    )
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         checkpoint_lib.load_model_from_run(str(tmp_path))
 
@@ -211,11 +262,20 @@ def test_load_model_from_run_without_checkpoint_fails_clearly(tmp_path):
 def test_short_run_learns(tmp_path):
     images = support.smooth_pairs(2, seed=1)
     train_config = config_lib.TrainConfig(
-        epochs=1, batch_size=2, steps_per_epoch=40, log_every=4, image_every=20, checkpoint_every=1000,
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=40,
+        log_every=4,
+        image_every=20,
+        checkpoint_every=1000,
         progress=False,
     )
-    result = loop.train(str(tmp_path), support.tiny_model_config(), train_config,
-                        dataset=support.pair_dataset(images, 2))
+    result = loop.train(
+        str(tmp_path),
+        support.tiny_model_config(),
+        train_config,
+        dataset=support.pair_dataset(images, 2),
+    )
     records = reporting.read_metrics(str(tmp_path))
     assert [r["step"] for r in records] == list(range(4, 41, 4))
     first, last = records[0], records[-1]
@@ -234,12 +294,24 @@ def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path)
     training model predicts, up to bfloat16 rounding."""
     images = support.smooth_pairs(2, seed=1)
     train_config = config_lib.TrainConfig(
-        epochs=1, batch_size=2, steps_per_epoch=40, log_every=4, image_every=0, checkpoint_every=1000,
-        progress=False, precision="mixed_bfloat16",
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=40,
+        log_every=4,
+        image_every=0,
+        checkpoint_every=1000,
+        progress=False,
+        precision="mixed_bfloat16",
     )
-    result = loop.train(str(tmp_path), support.tiny_model_config(), train_config,
-                        dataset=support.pair_dataset(images, 2))
-    assert tf.keras.mixed_precision.global_policy().name == "float32"  # the run leaves the policy as it was
+    result = loop.train(
+        str(tmp_path),
+        support.tiny_model_config(),
+        train_config,
+        dataset=support.pair_dataset(images, 2),
+    )
+    assert (
+        tf.keras.mixed_precision.global_policy().name == "float32"
+    )  # the run leaves the policy as it was
     records = reporting.read_metrics(str(tmp_path))
     first, last = records[0], records[-1]
     assert all(np.isfinite(r["loss"]) for r in records)
@@ -247,7 +319,11 @@ def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path)
     assert result.step == 40
     loaded = checkpoint_lib.load_model_from_run(str(tmp_path))
     assert {v.dtype.name for v in loaded.variables} == {"float32"}
-    assert all(layer.compute_dtype == "float32" for layer in loaded.submodules if hasattr(layer, "compute_dtype"))
+    assert all(
+        layer.compute_dtype == "float32"
+        for layer in loaded.submodules
+        if hasattr(layer, "compute_dtype")
+    )
     mixed = build_dfpnet(support.tiny_model_config(), precision="mixed_bfloat16")
     mixed.set_weights(loaded.get_weights())
     frames = images[:1]
@@ -260,25 +336,47 @@ def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path)
 def test_time_budget_stops_with_a_checkpoint_and_the_same_command_resumes(tmp_path):
     images = support.smooth_pairs(2, seed=3)
     budget = config_lib.TrainConfig(
-        epochs=1, batch_size=2, steps_per_epoch=6, log_every=1, image_every=0, checkpoint_every=1000,
-        progress=False, max_minutes=1e-6,  # runs out during the first step
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=6,
+        log_every=1,
+        image_every=0,
+        checkpoint_every=1000,
+        progress=False,
+        max_minutes=1e-6,  # runs out during the first step
     )
-    result = loop.train(str(tmp_path), support.tiny_model_config(), budget, dataset=support.pair_dataset(images, 2))
+    result = loop.train(
+        str(tmp_path), support.tiny_model_config(), budget, dataset=support.pair_dataset(images, 2)
+    )
     assert result.out_of_time and result.step == 1
     assert checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-1")
     unbounded = dataclasses.replace(budget, max_minutes=0.0)
-    result = loop.train(str(tmp_path), support.tiny_model_config(), unbounded,
-                        dataset=support.pair_dataset(images, 2))
+    result = loop.train(
+        str(tmp_path),
+        support.tiny_model_config(),
+        unbounded,
+        dataset=support.pair_dataset(images, 2),
+    )
     assert not result.out_of_time and (result.resumed_from, result.step) == (1, 6)
 
 
 def test_time_budget_is_refused_under_multi_worker(monkeypatch, tmp_path):
-    budget = config_lib.TrainConfig(epochs=1, batch_size=2, steps_per_epoch=2, max_minutes=5.0, progress=False)
-    monkeypatch.setattr(tf.distribute, "MultiWorkerMirroredStrategy", type(tf.distribute.get_strategy()))
-    with pytest.raises(ValueError, match="max_minutes=5.0 cannot be used with MultiWorkerMirroredStrategy"):
-        loop.train(str(tmp_path), support.tiny_model_config(), budget,
-                   dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2),
-                   strategy=tf.distribute.get_strategy())
+    budget = config_lib.TrainConfig(
+        epochs=1, batch_size=2, steps_per_epoch=2, max_minutes=5.0, progress=False
+    )
+    monkeypatch.setattr(
+        tf.distribute, "MultiWorkerMirroredStrategy", type(tf.distribute.get_strategy())
+    )
+    with pytest.raises(
+        ValueError, match="max_minutes=5.0 cannot be used with MultiWorkerMirroredStrategy"
+    ):
+        loop.train(
+            str(tmp_path),
+            support.tiny_model_config(),
+            budget,
+            dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2),
+            strategy=tf.distribute.get_strategy(),
+        )
 
 
 @pytest.mark.slow
@@ -287,11 +385,22 @@ def test_nan_batch_is_skipped_and_a_streak_stops_the_run(tmp_path):
     images[0:2, 5, 5, 0] = np.nan  # batch 1: NaN
     images[4:8, 0, 0, 1] = np.nan  # batches 3 and 4: NaN
     train_config = config_lib.TrainConfig(
-        epochs=1, batch_size=2, steps_per_epoch=8, log_every=1, image_every=0, max_nonfinite_steps=2,
-        checkpoint_every=2, progress=False,
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=8,
+        log_every=1,
+        image_every=0,
+        max_nonfinite_steps=2,
+        checkpoint_every=2,
+        progress=False,
     )
     with pytest.raises(loop.NonFiniteLossError, match="stopping at step 4: 2 consecutive steps"):
-        loop.train(str(tmp_path), support.tiny_model_config(), train_config, dataset=support.pair_dataset(images, 2))
+        loop.train(
+            str(tmp_path),
+            support.tiny_model_config(),
+            train_config,
+            dataset=support.pair_dataset(images, 2),
+        )
     records = reporting.read_metrics(str(tmp_path))
     assert [r["nonfinite_skipped"] for r in records] == [1, 1, 2]
     assert np.isfinite(records[1]["loss"])
@@ -305,8 +414,18 @@ def test_nan_batch_is_skipped_and_a_streak_stops_the_run(tmp_path):
 def test_cli_smoke_flagfile_writes_a_run(tmp_path):
     run_dir = tmp_path / "smoke"
     proc = subprocess.run(
-        [sys.executable, "-m", "dfpnet_tf.training.cli", "--flagfile=experiments/smoke.cfg", f"--run_dir={run_dir}"],
-        cwd=ROOT, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2"), capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "dfpnet_tf.training.cli",
+            "--flagfile=experiments/smoke.cfg",
+            f"--run_dir={run_dir}",
+        ],
+        cwd=ROOT,
+        env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2"),
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     resolved = json.loads((run_dir / "config.json").read_text())
@@ -314,7 +433,18 @@ def test_cli_smoke_flagfile_writes_a_run(tmp_path):
     assert resolved["model"] == DFPNetConfig.tiny().to_dict()
     records = reporting.read_metrics(str(run_dir))
     assert records[-1]["step"] == 12 and records[-1]["epoch"] == 2
-    for key in ("loss", "vs", "ir", "sd", "p", "occ", "lr", "lambda_sd", "grad_norm", "steps_per_sec"):
+    for key in (
+        "loss",
+        "vs",
+        "ir",
+        "sd",
+        "p",
+        "occ",
+        "lr",
+        "lambda_sd",
+        "grad_norm",
+        "steps_per_sec",
+    ):
         assert np.isfinite(records[-1][key]), key
     assert [r["lambda_sd"] for r in records if r["step"] <= 6] == [0.0] * 3
     assert records[-1]["lambda_sd"] == 1.0
@@ -325,8 +455,18 @@ def test_cli_smoke_flagfile_writes_a_run(tmp_path):
 @pytest.mark.slow
 def test_cli_rejects_a_bad_override(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "dfpnet_tf.training.cli", f"--run_dir={tmp_path}", "--train=epochz=3"],
-        cwd=ROOT, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2"), capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "dfpnet_tf.training.cli",
+            f"--run_dir={tmp_path}",
+            "--train=epochz=3",
+        ],
+        cwd=ROOT,
+        env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2"),
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode != 0
     assert "no field 'epochz'" in proc.stderr

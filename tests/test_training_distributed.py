@@ -3,6 +3,7 @@
 Each case runs in fresh subprocesses (tests/test_training_support.py): logical devices and collectives
 can only be configured before TensorFlow initialises.
 """
+
 import json
 import os
 import socket
@@ -40,8 +41,14 @@ def _free_ports(count):
 @pytest.mark.slow
 def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     out = tmp_path / "out.json"
-    proc = subprocess.run([sys.executable, SUPPORT, "replicas", str(out)], env=_env(), cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, SUPPORT, "replicas", str(out)],
+        env=_env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     result = json.loads(out.read_text())
     assert result["replicas"] == [2, 1]
@@ -50,7 +57,9 @@ def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     np.testing.assert_allclose(result["loss"][0][0], result["loss"][1][0], rtol=1e-5)
     # The second: the two replicas' loss against the single replica's at the very same weights.
     np.testing.assert_allclose(result["loss"][0][1], result["one_at_two_weights"], rtol=1e-5)
-    assert min(result["max_update"]) > 1e-3, "the steps must move the weights for the comparison to mean anything"
+    assert (
+        min(result["max_update"]) > 1e-3
+    ), "the steps must move the weights for the comparison to mean anything"
     # The update of one step from the same weights: equal up to the order of the cross-replica sum.
     assert result["max_update_diff"][0] <= 1e-5, result
     # After two steps: the second starts from weights ~1e-7 apart, and the objective's hard masks (inside
@@ -71,10 +80,16 @@ def test_multi_worker_mirrored_two_local_workers_end_equal(tmp_path):
     for index in range(2):
         tf_config = json.dumps({"cluster": cluster, "task": {"type": "worker", "index": index}})
         out = tmp_path / f"weights_{index}.npz"
-        procs.append(subprocess.Popen(
-            [sys.executable, SUPPORT, "worker", str(run_dir), str(out)], env=_env(TF_CONFIG=tf_config), cwd=ROOT,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        ))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, SUPPORT, "worker", str(run_dir), str(out)],
+                env=_env(TF_CONFIG=tf_config),
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+        )
     outputs = []
     try:
         for proc in procs:

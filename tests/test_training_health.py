@@ -1,6 +1,7 @@
 """Training health: the four measures with exact answers, the pose-collapse detector, the held-out learning
 curves (eval_curve.jsonl, learning_curves.png), their configuration, and a short run that reports them all.
 """
+
 import io
 import json
 import logging
@@ -14,17 +15,19 @@ import cv2
 import numpy as np
 import pytest
 import tensorflow as tf
+import test_training_support as support  # shared helpers, no tests of its own
 
 from data_pipeline.synth import dataset as synth
 from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import curves, health, loop, reporting
-import test_training_support as support  # shared helpers, no tests of its own
 
 H, W = 16, 24
 
 
 def _intrinsics():
-    return np.array([[[20.0, 0.0, (W - 1) / 2], [0.0, 20.0, (H - 1) / 2], [0.0, 0.0, 1.0]]], np.float32)
+    return np.array(
+        [[[20.0, 0.0, (W - 1) / 2], [0.0, 20.0, (H - 1) / 2], [0.0, 0.0, 1.0]]], np.float32
+    )
 
 
 def _texture(seed=0):
@@ -61,16 +64,23 @@ def test_static_share_counts_valid_pixels_where_the_unwarped_source_is_closer():
     source = np.full((1, 2, 2, 1), 0.5, np.float32)
     warped = np.array([0.0, 1.0, 0.2, 0.7], np.float32).reshape(1, 2, 2, 1)
     # |I_t - I_s| = 0.5 beats |I_t - warped| at the pixels 1.0 and 0.7: two of four.
-    np.testing.assert_allclose(health.static_share(target, source, warped, np.ones((1, 2, 2, 1))).numpy(), [0.5])
+    np.testing.assert_allclose(
+        health.static_share(target, source, warped, np.ones((1, 2, 2, 1))).numpy(), [0.5]
+    )
     valid = np.array([1.0, 1.0, 1.0, 0.0], np.float32).reshape(1, 2, 2, 1)
-    np.testing.assert_allclose(health.static_share(target, source, warped, valid).numpy(), [1.0 / 3.0], rtol=1e-6)
+    np.testing.assert_allclose(
+        health.static_share(target, source, warped, valid).numpy(), [1.0 / 3.0], rtol=1e-6
+    )
     assert health.static_share(target, source, warped, np.zeros((1, 2, 2, 1))).numpy()[0] == 0.0
     # A perfect warp beats staying still wherever the unwarped source differs: 0.
     assert health.static_share(target, source, target, np.ones((1, 2, 2, 1))).numpy()[0] == 0.0
 
 
 def test_disparity_spread_exact_cases():
-    assert health.disparity_spread(np.full((2, 4, 4, 1), 3.0, np.float32)).numpy().tolist() == [0.0, 0.0]
+    assert health.disparity_spread(np.full((2, 4, 4, 1), 3.0, np.float32)).numpy().tolist() == [
+        0.0,
+        0.0,
+    ]
     two_valued = np.ones((1, 4, 4, 1), np.float32)
     two_valued[:, :2] = 3.0  # mean 2, std 1
     np.testing.assert_allclose(health.disparity_spread(two_valued).numpy(), [0.5], rtol=1e-6)
@@ -84,17 +94,26 @@ def test_flow_inside_share_exact_cases():
     flow[1, :1, :, 1] = -0.5  # the top row points half a pixel above the first pixel centre
     np.testing.assert_allclose(health.flow_inside_share(flow).numpy(), [1.0, 3.0 / 4.0])
     # Out of the frame everywhere, or not finite: nothing left for L_ir.
-    np.testing.assert_array_equal(health.flow_inside_share(np.full((1, 4, 5, 2), 100.0, np.float32)).numpy(), [0.0])
-    np.testing.assert_array_equal(health.flow_inside_share(np.full((1, 4, 5, 2), np.nan, np.float32)).numpy(), [0.0])
-    with pytest.raises(ValueError, match=r"flow must have shape \[B, H, W, 2\]; received shape \[1, 4, 5, 3\]"):
+    np.testing.assert_array_equal(
+        health.flow_inside_share(np.full((1, 4, 5, 2), 100.0, np.float32)).numpy(), [0.0]
+    )
+    np.testing.assert_array_equal(
+        health.flow_inside_share(np.full((1, 4, 5, 2), np.nan, np.float32)).numpy(), [0.0]
+    )
+    with pytest.raises(
+        ValueError, match=r"flow must have shape \[B, H, W, 2\]; received shape \[1, 4, 5, 3\]"
+    ):
         health.flow_inside_share(np.zeros((1, 4, 5, 3), np.float32))
 
 
 def _passes(pose, depth=10.0, disparity=None):
     pose = tf.constant([pose], tf.float32)
-    forward = {"pose": pose, "depth": tf.fill([1, H, W, 1], depth),
-               "disparity": tf.fill([1, H, W, 1], 1.0 / depth) if disparity is None else disparity,
-               "flow": tf.zeros([1, H, W, 2])}
+    forward = {
+        "pose": pose,
+        "depth": tf.fill([1, H, W, 1], depth),
+        "disparity": tf.fill([1, H, W, 1], 1.0 / depth) if disparity is None else disparity,
+        "flow": tf.zeros([1, H, W, 2]),
+    }
     return forward, {"pose": -pose}
 
 
@@ -106,11 +125,16 @@ def test_health_terms_of_an_exact_rigid_motion():
     source[:, :, 2:] = target[:, :, :-2]
     frames = np.concatenate([target, source], axis=-1)
     forward, backward = _passes([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    values = {k: v.numpy() for k, v in health.health_terms(frames, _intrinsics(), forward, backward).items()}
+    values = {
+        k: v.numpy()
+        for k, v in health.health_terms(frames, _intrinsics(), forward, backward).items()
+    }
     assert set(values) == set(health.KEYS)
     np.testing.assert_allclose(values["trans_mag"], [1.0])
     assert values["pose_asym"][0] == 0.0
-    np.testing.assert_allclose(values["disp_spread"], [0.0], atol=1e-6)  # a constant 0.1 map, up to round-off
+    np.testing.assert_allclose(
+        values["disp_spread"], [0.0], atol=1e-6
+    )  # a constant 0.1 map, up to round-off
     assert values["static_share"][0] == 0.0
     assert values["flow_inside"][0] == 1.0  # a zero flow stays in the frame
     # A static scene (the source is the target) with the same predicted motion: staying still wins at
@@ -121,10 +145,20 @@ def test_health_terms_of_an_exact_rigid_motion():
     # The measures carry no gradient into the network.
     pose = tf.Variable([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     with tf.GradientTape() as tape:
-        forward = {"pose": pose, "depth": tf.fill([1, H, W, 1], 10.0), "disparity": tf.fill([1, H, W, 1], 0.1),
-                   "flow": tf.zeros([1, H, W, 2])}
-        total = tf.add_n([tf.reduce_sum(v) for v in health.health_terms(frames, _intrinsics(), forward,
-                                                                        {"pose": -pose}).values()])
+        forward = {
+            "pose": pose,
+            "depth": tf.fill([1, H, W, 1], 10.0),
+            "disparity": tf.fill([1, H, W, 1], 0.1),
+            "flow": tf.zeros([1, H, W, 2]),
+        }
+        total = tf.add_n(
+            [
+                tf.reduce_sum(v)
+                for v in health.health_terms(
+                    frames, _intrinsics(), forward, {"pose": -pose}
+                ).values()
+            ]
+        )
     assert tape.gradient(total, pose) is None
 
 
@@ -153,19 +187,27 @@ def test_collapse_warning_fires_once_per_episode_of_zero_motion():
     # Readings at or before the warm-up (50, 100) do not count; 150, 200, 250 make the first episode.
     assert list(warnings) == [250]
     message = warnings[250]
-    assert "pose collapsing toward zero motion: mean |t| 2.0e-04 per frame over steps 150-250" in message
+    assert (
+        "pose collapsing toward zero motion: mean |t| 2.0e-04 per frame over steps 150-250"
+        in message
+    )
     assert "the order asymmetry is 0.97 (order-blind)" in message
     assert message.endswith("see docs/DESIGN.md 'Training health'") and "\n" not in message
     # A healthy reading ends the episode; the next collapse is a new one.
     detector = _detector()
-    history = zero_motion[:5] + [(300, 3e-3, 0.0)] + [(step, 1e-4, 0.0) for step in (350, 400, 450, 500)]
+    history = (
+        zero_motion[:5] + [(300, 3e-3, 0.0)] + [(step, 1e-4, 0.0) for step in (350, 400, 450, 500)]
+    )
     assert list(_feed(detector, history)) == [250, 450]
 
 
 def test_collapse_warning_names_an_order_blind_pose():
     warnings = _feed(_detector(), [(step, 0.02, 5.0) for step in range(150, 301, 50)])
     assert list(warnings) == [250]
-    assert warnings[250].startswith("pose order-blind: the order asymmetry") and "is 5 over steps 150-250" in warnings[250]
+    assert (
+        warnings[250].startswith("pose order-blind: the order asymmetry")
+        and "is 5 over steps 150-250" in warnings[250]
+    )
     assert "mean |t| 2.0e-02 per frame" in warnings[250]
 
 
@@ -175,27 +217,45 @@ def test_flow_warning_fires_once_per_episode_of_a_flow_outside_the_frame():
     # A healthy pose throughout; the flow leaves the frame from step 150 on, comes back at 350, leaves at 400.
     inside = {150: 0.1, 200: 0.0, 250: 0.0, 300: 0.0, 350: 0.9, 400: 0.2, 450: 0.2, 500: 0.2}
     for step in range(50, 501, 50):
-        message = detector.update(step, {"trans_mag": 3e-3, "pose_asym": 0.0, "flow_inside": inside.get(step, 1.0)})
+        message = detector.update(
+            step, {"trans_mag": 3e-3, "pose_asym": 0.0, "flow_inside": inside.get(step, 1.0)}
+        )
         if message is not None:
             warnings[step] = message
     assert list(warnings) == [250, 500]
-    assert warnings[250].startswith("flow leaving the frame: only 3.3% of the pixels land inside the next frame "
-                                    "over steps 150-250 (below collapse_flow_inside=0.5)")
-    assert "lr_warmup_steps" in warnings[250] and warnings[250].endswith("see docs/DESIGN.md 'Training health'")
+    assert warnings[250].startswith(
+        "flow leaving the frame: only 3.3% of the pixels land inside the next frame "
+        "over steps 150-250 (below collapse_flow_inside=0.5)"
+    )
+    assert "lr_warmup_steps" in warnings[250] and warnings[250].endswith(
+        "see docs/DESIGN.md 'Training health'"
+    )
     # Both at once: one line with both warnings.
     detector = _detector(warmup_steps=0, patience=1)
     both = detector.update(1, {"trans_mag": 1e-5, "pose_asym": 0.0, "flow_inside": 0.0})
-    assert both.startswith("pose collapsing toward zero motion") and "; flow leaving the frame" in both
-    with pytest.raises(ValueError, match="0 <= min_flow_inside <= 1; received 100, 0.0005, 0.9, 3, 1.5"):
+    assert (
+        both.startswith("pose collapsing toward zero motion") and "; flow leaving the frame" in both
+    )
+    with pytest.raises(
+        ValueError, match="0 <= min_flow_inside <= 1; received 100, 0.0005, 0.9, 3, 1.5"
+    ):
         _detector(min_flow_inside=1.5)
 
 
 def test_no_collapse_warning_on_a_healthy_history():
     rng = np.random.default_rng(0)
-    healthy = [(step, float(rng.uniform(1.5e-3, 4e-3)), float(rng.uniform(0.0, 0.3))) for step in range(50, 5001, 50)]
+    healthy = [
+        (step, float(rng.uniform(1.5e-3, 4e-3)), float(rng.uniform(0.0, 0.3)))
+        for step in range(50, 5001, 50)
+    ]
     assert _feed(_detector(), healthy) == {}
     # Mixed evidence is not a collapse: a low translation at one reading, order-blind at another.
-    assert _feed(_detector(warmup_steps=0, patience=2), [(1, 1e-4, 0.0), (2, 3e-3, 5.0), (3, 1e-4, 0.0)]) == {}
+    assert (
+        _feed(
+            _detector(warmup_steps=0, patience=2), [(1, 1e-4, 0.0), (2, 3e-3, 5.0), (3, 1e-4, 0.0)]
+        )
+        == {}
+    )
     with pytest.raises(ValueError, match="patience >= 1"):
         _detector(patience=0)
 
@@ -210,27 +270,47 @@ def test_eval_every_without_eval_data_dir_is_a_config_error():
     with pytest.raises(ValueError, match="eval_every=5 needs eval_data_dir"):
         config_lib.apply_overrides(config_lib.TrainConfig(), ["eval_every=5"], "train")
     # Fields checked together can be given in either order.
-    for overrides in (["eval_every=5", "eval_data_dir=held_out"], ["eval_data_dir=held_out", "eval_every=5"]):
+    for overrides in (
+        ["eval_every=5", "eval_data_dir=held_out"],
+        ["eval_data_dir=held_out", "eval_every=5"],
+    ):
         c = config_lib.apply_overrides(config_lib.TrainConfig(), overrides, "train")
         assert (c.eval_every, c.eval_data_dir) == (5, "held_out")
-    for override, message in (("eval_max_pairs=0", "eval_max_pairs must be >= 1"),
-                              ("collapse_patience=0", "collapse_patience must be >= 1"),
-                              ("collapse_translation=-1", "collapse_translation must be >= 0"),
-                              ("collapse_asymmetry=0", "collapse_asymmetry must be > 0")):
+    for override, message in (
+        ("eval_max_pairs=0", "eval_max_pairs must be >= 1"),
+        ("collapse_patience=0", "collapse_patience must be >= 1"),
+        ("collapse_translation=-1", "collapse_translation must be >= 0"),
+        ("collapse_asymmetry=0", "collapse_asymmetry must be > 0"),
+    ):
         with pytest.raises(ValueError, match=message):
             config_lib.apply_overrides(config_lib.TrainConfig(), [override], "train")
     c = config_lib.TrainConfig()
-    assert (c.eval_every, c.eval_max_pairs, c.collapse_warmup_steps, c.collapse_patience) == (0, 8, 100, 3)
+    assert (c.eval_every, c.eval_max_pairs, c.collapse_warmup_steps, c.collapse_patience) == (
+        0,
+        8,
+        100,
+        3,
+    )
     assert config_lib.TrainConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
 
 
 def test_missing_eval_data_dir_fails_before_anything_is_written(tmp_path):
     run_dir = tmp_path / "run"
-    train_config = config_lib.TrainConfig(epochs=1, batch_size=2, steps_per_epoch=2, progress=False, eval_every=1,
-                                          eval_data_dir=str(tmp_path / "nowhere"))
+    train_config = config_lib.TrainConfig(
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=2,
+        progress=False,
+        eval_every=1,
+        eval_data_dir=str(tmp_path / "nowhere"),
+    )
     with pytest.raises(FileNotFoundError, match="eval_data_dir .*nowhere' does not exist"):
-        loop.train(str(run_dir), support.tiny_model_config(), train_config,
-                   dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2))
+        loop.train(
+            str(run_dir),
+            support.tiny_model_config(),
+            train_config,
+            dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2),
+        )
     assert not run_dir.exists()
 
 
@@ -242,7 +322,7 @@ def test_progress_message_stands_on_its_own_line_over_the_bar():
     assert drawn.endswith("loss 0.5 |t| 0.002")
     bar.message("step 3: short")
     # The text covers the whole bar (no bar characters left behind it) and ends its line.
-    assert stream.getvalue()[len(drawn):] == "\r" + "step 3: short".ljust(len(drawn) - 1) + "\n"
+    assert stream.getvalue()[len(drawn) :] == "\r" + "step 3: short".ljust(len(drawn) - 1) + "\n"
 
 
 # ----------------------------------------------------------------------------------- learning curves
@@ -264,7 +344,9 @@ def test_held_out_set_scores_ground_truth_as_perfect_and_baselines_as_not(held_o
     poses = held_out.pose_gt
     relative = np.stack([np.linalg.inv(poses[i + 1]) @ poses[i] for i in range(len(poses) - 1)])
     perfect = held_out.score(depths, flows, relative)
-    assert perfect["abs_rel"] < 1e-3 and perfect["epe"] < 1e-2 and perfect["ate_mean"] < 1e-9, perfect
+    assert (
+        perfect["abs_rel"] < 1e-3 and perfect["epe"] < 1e-2 and perfect["ate_mean"] < 1e-9
+    ), perfect
     baselines = held_out.baselines()
     assert set(baselines) == set(curves.METRICS)
     assert all(baselines[m] > 10 * perfect[m] + 1e-3 for m in curves.METRICS), (baselines, perfect)
@@ -278,16 +360,18 @@ def test_axis_ticks_are_round_and_cover_the_data():
 
 
 def test_learning_curves_png_has_one_panel_per_metric(tmp_path):
-    records = [{"step": 0, "abs_rel": 0.37, "epe": 7.4, "ate_mean": 0.38},
-               {"step": 100, "abs_rel": 0.30, "epe": 3.0, "ate_mean": 0.10},
-               {"step": 200, "abs_rel": 0.27, "epe": 2.4, "ate_mean": 0.07}]
+    records = [
+        {"step": 0, "abs_rel": 0.37, "epe": 7.4, "ate_mean": 0.38},
+        {"step": 100, "abs_rel": 0.30, "epe": 3.0, "ate_mean": 0.10},
+        {"step": 200, "abs_rel": 0.27, "epe": 2.4, "ate_mean": 0.07},
+    ]
     baselines = {"abs_rel": 0.347, "epe": 3.23, "ate_mean": 0.348}
     path = str(tmp_path / curves.CURVES_FILE)
     curves.draw_learning_curves(records, baselines, path)
     image = cv2.imread(path)
     assert image is not None and image.shape == (curves.PANEL_HEIGHT, 3 * curves.PANEL_WIDTH, 3)
     for panel in range(3):
-        part = image[:, panel * curves.PANEL_WIDTH:(panel + 1) * curves.PANEL_WIDTH].astype(int)
+        part = image[:, panel * curves.PANEL_WIDTH : (panel + 1) * curves.PANEL_WIDTH].astype(int)
         for colour in (curves._CURVE, curves._BASELINE):
             assert np.any(np.abs(part - np.array(colour)).sum(axis=-1) < 30), (panel, colour)
     assert not os.path.exists(path + ".tmp.png")
@@ -315,9 +399,18 @@ def short_run(tmp_path_factory, held_out_dir):
     threshold every pose falls below, so that the warning must fire (once)."""
     run_dir = str(tmp_path_factory.mktemp("run"))
     train_config = config_lib.TrainConfig(
-        epochs=1, batch_size=2, steps_per_epoch=6, log_every=2, image_every=0, checkpoint_every=1000,
-        eval_every=3, eval_data_dir=held_out_dir, eval_max_pairs=4,
-        collapse_warmup_steps=0, collapse_translation=1.0, collapse_patience=1,
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=6,
+        log_every=2,
+        image_every=0,
+        checkpoint_every=1000,
+        eval_every=3,
+        eval_data_dir=held_out_dir,
+        eval_max_pairs=4,
+        collapse_warmup_steps=0,
+        collapse_translation=1.0,
+        collapse_patience=1,
     )
     stream = io.StringIO()
     records = []
@@ -328,8 +421,12 @@ def short_run(tmp_path_factory, held_out_dir):
         patch.setattr(curves.HeldOutSet, "score", _failing_third_call(curves.HeldOutSet.score))
         logging.getLogger().addHandler(handler)
         try:
-            result = loop.train(run_dir, support.tiny_model_config(), train_config,
-                                dataset=support.pair_dataset(support.smooth_pairs(4, seed=1), 2))
+            result = loop.train(
+                run_dir,
+                support.tiny_model_config(),
+                train_config,
+                dataset=support.pair_dataset(support.smooth_pairs(4, seed=1), 2),
+            )
         finally:
             logging.getLogger().removeHandler(handler)
     warnings = [r.getMessage() for r in records if r.levelno == logging.WARNING]
@@ -345,7 +442,11 @@ def test_short_run_logs_the_health_measures(short_run):
     for record in records:
         for key in health.KEYS:
             assert math.isfinite(record[key]), (key, record)
-        assert record["trans_mag"] > 0 and record["pose_asym"] >= 0 and 0 <= record["static_share"] <= 1
+        assert (
+            record["trans_mag"] > 0
+            and record["pose_asym"] >= 0
+            and 0 <= record["static_share"] <= 1
+        )
         assert record["disp_spread"] > 0
     # The progress line carries them under short names.
     last_line = progress.split("\r")[-1]
@@ -368,7 +469,9 @@ def test_short_run_warns_once_of_the_collapse(short_run):
 def test_short_run_writes_the_eval_curve_and_survives_a_failed_evaluation(short_run, held_out_dir):
     run_dir, _, progress, warnings = short_run
     header, *evaluations = reporting.read_metrics(run_dir, curves.EVAL_CURVE_FILE)
-    assert header["eval_data_dir"] == held_out_dir and set(header["baselines"]) == set(curves.METRICS)
+    assert header["eval_data_dir"] == held_out_dir and set(header["baselines"]) == set(
+        curves.METRICS
+    )
     assert header["pairs"] == {"depth": 4, "flow": 4, "pose_frames": 5}
     # Step 0 (the untrained model) and the last step; the evaluation at step 3 failed.
     assert [r["step"] for r in evaluations] == [0, 6]
@@ -376,7 +479,9 @@ def test_short_run_writes_the_eval_curve_and_survives_a_failed_evaluation(short_
         for key in curves.METRICS:
             assert math.isfinite(record[key]) and record[key] >= 0, (key, record)
     failed = [w for w in warnings if "held-out evaluation failed" in w]
-    assert failed == ["step 3: the held-out evaluation failed (RuntimeError: ground truth unreadable); training goes on"]
+    assert failed == [
+        "step 3: the held-out evaluation failed (RuntimeError: ground truth unreadable); training goes on"
+    ]
     assert "step 6 held-out: depth AbsRel" in progress and "(zero flow " in progress
     image = cv2.imread(os.path.join(run_dir, curves.CURVES_FILE))
     assert image is not None and image.shape == (curves.PANEL_HEIGHT, 3 * curves.PANEL_WIDTH, 3)

@@ -4,6 +4,7 @@ Three subprocesses of tests/test_training_support.py `run` (determinism on, seed
 16 steps, a checkpoint every 4): one uninterrupted; one killed with SIGKILL as soon as its first
 checkpoint is on disk; the same run directory resumed to the end.
 """
+
 import json
 import os
 import signal
@@ -27,8 +28,14 @@ def _env():
 
 
 def _run(run_dir):
-    proc = subprocess.run([sys.executable, SUPPORT, "run", str(run_dir)], env=_env(), cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, SUPPORT, "run", str(run_dir)],
+        env=_env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -50,11 +57,18 @@ def test_kill_9_then_resume_is_bitwise_equal(tmp_path):
     reference = _run(reference_dir)
     assert reference == {"resumed_from": 0, "step": TOTAL_STEPS}
 
-    proc = subprocess.Popen([sys.executable, SUPPORT, "run", str(killed_dir)], env=_env(), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, SUPPORT, "run", str(killed_dir)],
+        env=_env(),
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 900
     try:
-        while _latest_step(killed_dir) is None and proc.poll() is None and time.monotonic() < deadline:
+        while (
+            _latest_step(killed_dir) is None and proc.poll() is None and time.monotonic() < deadline
+        ):
             time.sleep(0.02)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
@@ -67,8 +81,12 @@ def test_kill_9_then_resume_is_bitwise_equal(tmp_path):
     resumed = _run(killed_dir)
     # Resumed exactly at the last checkpoint: nothing lost before it.
     assert resumed == {"resumed_from": checkpoint_step, "step": TOTAL_STEPS}
-    steps = [json.loads(line)["step"] for line in (killed_dir / "metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(1, TOTAL_STEPS + 1)), "every step is logged exactly once across kill and resume"
+    steps = [
+        json.loads(line)["step"] for line in (killed_dir / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert steps == list(
+        range(1, TOTAL_STEPS + 1)
+    ), "every step is logged exactly once across kill and resume"
 
     expected = np.load(reference_dir / "final_weights.npz")
     got = np.load(killed_dir / "final_weights.npz")
@@ -76,6 +94,10 @@ def test_kill_9_then_resume_is_bitwise_equal(tmp_path):
     for key in expected.files:
         np.testing.assert_array_equal(got[key], expected[key], err_msg=key)
     # The metrics of both runs agree too (same batches in the same order after the resume).
-    reference_losses = [json.loads(l)["loss"] for l in (reference_dir / "metrics.jsonl").read_text().splitlines()]
-    killed_losses = [json.loads(l)["loss"] for l in (killed_dir / "metrics.jsonl").read_text().splitlines()]
+    reference_losses = [
+        json.loads(l)["loss"] for l in (reference_dir / "metrics.jsonl").read_text().splitlines()
+    ]
+    killed_losses = [
+        json.loads(l)["loss"] for l in (killed_dir / "metrics.jsonl").read_text().splitlines()
+    ]
     assert killed_losses == reference_losses

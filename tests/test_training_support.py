@@ -9,6 +9,7 @@ collectives are configured before TensorFlow initialises), so they run this file
 
 It holds no tests itself.
 """
+
 import dataclasses
 import json
 import os
@@ -28,9 +29,13 @@ def smooth_pairs(count, height=SIZE, width=SIZE, shift=2, seed=0):
     rng = np.random.default_rng(seed)
     pairs = []
     for _ in range(count):
-        canvas = cv2.GaussianBlur(rng.uniform(0, 1, (height, width + 8)).astype(np.float32), (0, 0), 2.0)
+        canvas = cv2.GaussianBlur(
+            rng.uniform(0, 1, (height, width + 8)).astype(np.float32), (0, 0), 2.0
+        )
         canvas = (canvas - canvas.min()) / (canvas.max() - canvas.min())
-        pairs.append(np.stack([canvas[:, 4 : 4 + width], canvas[:, 4 - shift : 4 - shift + width]], axis=-1))
+        pairs.append(
+            np.stack([canvas[:, 4 : 4 + width], canvas[:, 4 - shift : 4 - shift + width]], axis=-1)
+        )
     return np.stack(pairs).astype(np.float32)
 
 
@@ -44,7 +49,9 @@ def pair_dataset(images, batch_size):
     import tensorflow as tf
 
     elements = {"image": images, "K": intrinsics(len(images), images.shape[1], images.shape[2])}
-    return tf.data.Dataset.from_tensor_slices(elements).repeat().batch(batch_size, drop_remainder=True)
+    return (
+        tf.data.Dataset.from_tensor_slices(elements).repeat().batch(batch_size, drop_remainder=True)
+    )
 
 
 def tiny_model_config():
@@ -80,16 +87,25 @@ def _replicas(out_path):
     tf.keras.utils.set_random_seed(0)
     initial = build_dfpnet(tiny_model_config()).get_weights()
     results = {}
-    for name, devices, micro_batches in (("two", ["/cpu:0", "/cpu:1"], 1), ("one", ["/cpu:0"], 1),
-                                         ("micro", ["/cpu:0"], 2)):
+    for name, devices, micro_batches in (
+        ("two", ["/cpu:0", "/cpu:1"], 1),
+        ("one", ["/cpu:0"], 1),
+        ("micro", ["/cpu:0"], 2),
+    ):
         strategy = tf.distribute.MirroredStrategy(devices)
         with strategy.scope():
             model = build_dfpnet(tiny_model_config())
             model.set_weights(initial)
             optimizer = tf.keras.optimizers.SGD(learning_rate=0.1)
             optimizer.build(model.trainable_variables)
-        step_fn = step.make_distributed_step(strategy, model, optimizer, losses.LossConfig(), global_batch_size=4,
-                                             micro_batches=micro_batches)
+        step_fn = step.make_distributed_step(
+            strategy,
+            model,
+            optimizer,
+            losses.LossConfig(),
+            global_batch_size=4,
+            micro_batches=micro_batches,
+        )
         iterator = iter(pair_dataset(images, 4))
         step_losses, updates = [], []
         for _ in range(2):
@@ -104,17 +120,29 @@ def _replicas(out_path):
             model.set_weights([w0 + u for w0, u in zip(initial, results["two"][2][0])])
             second = iter(pair_dataset(images, 4).skip(1))
             results["one_at_two_weights"] = float(step_fn(second, tf.constant(1.0))["loss"])
+
     def max_diff(name, k):
-        return max(float(np.max(np.abs(a - b))) for a, b in zip(results[name][2][k], results["one"][2][k]))
+        return max(
+            float(np.max(np.abs(a - b))) for a, b in zip(results[name][2][k], results["one"][2][k])
+        )
 
     diffs = [max_diff("two", k) for k in range(2)]
     with open(out_path, "w", encoding="utf-8") as f:
-        json.dump({"replicas": [results["two"][0], results["one"][0]],
-                   "loss": [results["two"][1], results["one"][1]],
-                   "one_at_two_weights": results["one_at_two_weights"],
-                   "max_update": [max(float(np.max(np.abs(u))) for u in results["one"][2][k]) for k in range(2)],
-                   "max_update_diff": diffs, "num_weights": len(initial),
-                   "micro_loss": results["micro"][1], "micro_update_diff": max_diff("micro", 0)}, f)
+        json.dump(
+            {
+                "replicas": [results["two"][0], results["one"][0]],
+                "loss": [results["two"][1], results["one"][1]],
+                "one_at_two_weights": results["one_at_two_weights"],
+                "max_update": [
+                    max(float(np.max(np.abs(u))) for u in results["one"][2][k]) for k in range(2)
+                ],
+                "max_update_diff": diffs,
+                "num_weights": len(initial),
+                "micro_loss": results["micro"][1],
+                "micro_update_diff": max_diff("micro", 0),
+            },
+            f,
+        )
 
 
 def _deterministic_run(run_dir):
@@ -122,8 +150,16 @@ def _deterministic_run(run_dir):
 
     images = smooth_pairs(8, seed=5)
     train_config = config.TrainConfig(
-        epochs=2, batch_size=2, steps_per_epoch=8, checkpoint_every=4, keep_checkpoints=10, log_every=1,
-        image_every=0, deterministic=True, seed=7, progress=False,
+        epochs=2,
+        batch_size=2,
+        steps_per_epoch=8,
+        checkpoint_every=4,
+        keep_checkpoints=10,
+        log_every=1,
+        image_every=0,
+        deterministic=True,
+        seed=7,
+        progress=False,
     )
     result = loop.train(run_dir, tiny_model_config(), train_config, dataset=pair_dataset(images, 2))
     np.savez(os.path.join(run_dir, "final_weights.npz"), **weights_of(result.model))
@@ -137,10 +173,21 @@ def _worker(run_dir, out_path):
     multi_worker = strategy.make_strategy()
     images = smooth_pairs(6, seed=9)
     train_config = config.TrainConfig(
-        epochs=1, batch_size=2, steps_per_epoch=3, checkpoint_every=2, log_every=1, image_every=0, progress=False
+        epochs=1,
+        batch_size=2,
+        steps_per_epoch=3,
+        checkpoint_every=2,
+        log_every=1,
+        image_every=0,
+        progress=False,
     )
-    result = loop.train(run_dir, tiny_model_config(), train_config, dataset=pair_dataset(images, 2),
-                        strategy=multi_worker)
+    result = loop.train(
+        run_dir,
+        tiny_model_config(),
+        train_config,
+        dataset=pair_dataset(images, 2),
+        strategy=multi_worker,
+    )
     np.savez(out_path, **weights_of(result.model))
     print(json.dumps({"step": result.step, "loss": result.logs["loss"]}))
 

@@ -4,6 +4,7 @@ Owns the mapping from a split's name to its file, so that `dfpnet-eval --split=e
 reader's `DataConfig.test_split_file="eigen"` take a name where they take a path. Nothing here imports
 TensorFlow.
 """
+
 import os
 
 _DIRECTORY = os.path.dirname(os.path.abspath(__file__))
@@ -35,5 +36,7 @@ def split_path(name_or_path: str) -> str:
         return os.path.join(_DIRECTORY, SPLITS[name_or_path])
     if os.path.isfile(name_or_path):
         return name_or_path
-    raise FileNotFoundError(f"split {name_or_path!r} is neither a shipped split ({', '.join(SPLITS)}) nor an "
-                            "existing split file (lines like '2011_09_26/2011_09_26_drive_0002_sync 69 l')")
+    raise FileNotFoundError(
+        f"split {name_or_path!r} is neither a shipped split ({', '.join(SPLITS)}) nor an "
+        "existing split file (lines like '2011_09_26/2011_09_26_drive_0002_sync 69 l')"
+    )

@@ -4,6 +4,13 @@
 renders the same frames in memory. `scene` builds the geometry, `render` ray-casts it, `dataset` writes it,
 `cli` is `dfpnet-synth`.
 """
-from data_pipeline.synth.dataset import DATE, SyntheticSequence, check_arguments, drive_name, generate
+
+from data_pipeline.synth.dataset import (
+    DATE,
+    SyntheticSequence,
+    check_arguments,
+    drive_name,
+    generate,
+)
 
 __all__ = ["DATE", "SyntheticSequence", "check_arguments", "drive_name", "generate"]

@@ -19,6 +19,7 @@ so sequences are independent of how many others are generated) and the layout of
 
 Nothing written depends on the time or the machine: the same arguments give the same bytes.
 """
+
 import collections
 import concurrent.futures
 import os
@@ -46,14 +47,26 @@ def _check_positive_int(value, name, minimum=1):
     return int(value)
 
 
-def check_arguments(sequences, frames, height, width, seed, frame_rate=scene_lib.KITTI_FRAME_RATE,
-                    style=scene_lib.STYLES[0]):
+def check_arguments(
+    sequences,
+    frames,
+    height,
+    width,
+    seed,
+    frame_rate=scene_lib.KITTI_FRAME_RATE,
+    style=scene_lib.STYLES[0],
+):
     """Validates the generator's arguments; raises ValueError naming the bad one and what is expected."""
     if style not in scene_lib.STYLES:
         raise ValueError(f"style must be one of {', '.join(scene_lib.STYLES)}, got {style!r}")
-    if isinstance(frame_rate, bool) or not isinstance(frame_rate, (int, float, np.integer, np.floating)) or not (
-            np.isfinite(frame_rate) and frame_rate > 0):
-        raise ValueError(f"frame_rate must be a finite number of frames per second > 0, got {frame_rate!r}")
+    if (
+        isinstance(frame_rate, bool)
+        or not isinstance(frame_rate, (int, float, np.integer, np.floating))
+        or not (np.isfinite(frame_rate) and frame_rate > 0)
+    ):
+        raise ValueError(
+            f"frame_rate must be a finite number of frames per second > 0, got {frame_rate!r}"
+        )
     _check_positive_int(sequences, "sequences")
     # One flow ground truth needs two frames.
     _check_positive_int(frames, "frames (a sequence needs at least 2 frames for one flow pair)", 2)
@@ -74,8 +87,17 @@ class SyntheticSequence:
         street_poses: float64 [M, 4, 4] camera-to-world poses in the street frame.
     """
 
-    def __init__(self, index, frames, height, width, seed, moving_cars=False, frame_rate=scene_lib.KITTI_FRAME_RATE,
-                 style=scene_lib.STYLES[0]):
+    def __init__(
+        self,
+        index,
+        frames,
+        height,
+        width,
+        seed,
+        moving_cars=False,
+        frame_rate=scene_lib.KITTI_FRAME_RATE,
+        style=scene_lib.STYLES[0],
+    ):
         """Builds the trajectory and the scene of sequence `index` of `seed`.
 
         Args:
@@ -94,12 +116,20 @@ class SyntheticSequence:
         """
         check_arguments(1, frames, height, width, seed, frame_rate, style)
         _check_positive_int(index, "index", 0)
-        self.index, self.frames, self.height, self.width, self.style = index, frames, height, width, style
+        self.index, self.frames, self.height, self.width, self.style = (
+            index,
+            frames,
+            height,
+            width,
+            style,
+        )
         self.frame_rate = float(frame_rate)
         rng = np.random.default_rng([seed, index])
         self.P_rect_02 = scene_lib.kitti_intrinsics(height, width)
         self.K = self.P_rect_02[:, :3].copy()
-        self.street_poses, self.scene = scene_lib.make_drive(rng, frames, moving_cars, frame_rate, style)
+        self.street_poses, self.scene = scene_lib.make_drive(
+            rng, frames, moving_cars, frame_rate, style
+        )
         self.poses = np.linalg.inv(self.street_poses[0]) @ self.street_poses
         self._grid = render.RayBundle(render.pixel_grid(height, width), self.K, height, width)
 
@@ -121,7 +151,8 @@ class SyntheticSequence:
         out["obj_map"] = render.object_map(self.scene, out["prim"])
         if i + 1 < self.frames:
             out["flow"], out["occluded"], out["in_view"] = render.flow_and_occlusion(
-                self.scene, i, self.street_poses[i], self.street_poses[i + 1], out, self._grid)
+                self.scene, i, self.street_poses[i], self.street_poses[i + 1], out, self._grid
+            )
         del out["offset"]
         return out
 
@@ -134,7 +165,7 @@ def _calib_text(P_rect_02, height, width):
     """
     fx = scene_lib.KITTI_P_RECT_02[0, 0]
     # Rectified baselines of KITTI's cameras 0..3 (P_rect_0k[0, 3] / fx), metres.
-    tx = {0: 0.0, 1: -3.875744e+02 / fx, 2: 4.485728e+01 / fx, 3: -3.395242e+02 / fx}
+    tx = {0: 0.0, 1: -3.875744e02 / fx, 2: 4.485728e01 / fx, 3: -3.395242e02 / fx}
 
     def numbers(values):
         # KITTI prints 7 significant digits; 13 keep the file's K equal to the rendering K to 1e-12.
@@ -167,7 +198,9 @@ def _write_frame(dirs, i, out):
     image_path = os.path.join(dirs["image_02/data"], name + ".png")
     if not cv2.imwrite(image_path, out["rgb"][..., ::-1]):  # OpenCV writes BGR
         raise OSError(f"could not write {image_path}")
-    formats.write_depth_png(os.path.join(dirs["proj_depth/groundtruth/image_02"], name + ".png"), out["depth"])
+    formats.write_depth_png(
+        os.path.join(dirs["proj_depth/groundtruth/image_02"], name + ".png"), out["depth"]
+    )
     obj_map_path = os.path.join(dirs["obj_map"], name + ".png")
     if not cv2.imwrite(obj_map_path, out["obj_map"]):
         raise OSError(f"could not write {obj_map_path}")
@@ -175,8 +208,9 @@ def _write_frame(dirs, i, out):
         return
     flow = out["flow"]
     formats.write_kitti_flow_png(os.path.join(dirs["flow_occ"], name + ".png"), flow)
-    formats.write_kitti_flow_png(os.path.join(dirs["flow_noc"], name + ".png"), flow,
-                                 out["in_view"] & ~out["occluded"])
+    formats.write_kitti_flow_png(
+        os.path.join(dirs["flow_noc"], name + ".png"), flow, out["in_view"] & ~out["occluded"]
+    )
     formats.write_flo(os.path.join(dirs["flow"], name + ".flo"), flow)
     occlusion_path = os.path.join(dirs["occlusion"], name + ".png")
     if not cv2.imwrite(occlusion_path, out["occluded"].astype(np.uint8) * 255):
@@ -187,10 +221,13 @@ def _write_oxts(drive_dir, sequence):
     """oxts/data/%010d.txt packets whose standard KITTI derivation gives back `sequence.poses`, and the
     timestamps of the packets and of the images (`data_pipeline.oxts`)."""
     os.makedirs(os.path.join(drive_dir, "oxts", "data"), exist_ok=True)
-    packets = oxts.packets_from_camera_poses(sequence.poses, oxts.kitti_rig_transform(sequence.P_rect_02),
-                                             sequence.frame_rate)
+    packets = oxts.packets_from_camera_poses(
+        sequence.poses, oxts.kitti_rig_transform(sequence.P_rect_02), sequence.frame_rate
+    )
     for i, packet in enumerate(packets):
-        with open(os.path.join(drive_dir, "oxts", "data", f"{i:010d}.txt"), "w", encoding="utf-8") as f:
+        with open(
+            os.path.join(drive_dir, "oxts", "data", f"{i:010d}.txt"), "w", encoding="utf-8"
+        ) as f:
             f.write(oxts.packet_text(packet))
     stamps = oxts.timestamps_text(sequence.frames, sequence.frame_rate)
     for folder in ("oxts", "image_02"):
@@ -208,9 +245,18 @@ def write_sequence(sequence, date_dir):
         the drive directory.
     """
     drive_dir = os.path.join(date_dir, drive_name(sequence.index))
-    dirs = {name: os.path.join(drive_dir, *name.split("/")) for name in
-            ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc", "flow", "occlusion",
-             "obj_map")}
+    dirs = {
+        name: os.path.join(drive_dir, *name.split("/"))
+        for name in (
+            "image_02/data",
+            "proj_depth/groundtruth/image_02",
+            "flow_occ",
+            "flow_noc",
+            "flow",
+            "occlusion",
+            "obj_map",
+        )
+    }
     for path in dirs.values():
         os.makedirs(path, exist_ok=True)
     formats.write_poses_file(os.path.join(drive_dir, "poses.txt"), sequence.poses)
@@ -231,15 +277,28 @@ def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, s
     """Renders and writes drive `index` (a top-level function, so worker processes can run it)."""
     sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars, frame_rate, style)
     if index == 0:
-        texts = dict(oxts.calib_texts(), **{"calib_cam_to_cam.txt": _calib_text(sequence.P_rect_02, height, width)})
+        texts = dict(
+            oxts.calib_texts(),
+            **{"calib_cam_to_cam.txt": _calib_text(sequence.P_rect_02, height, width)},
+        )
         for name, text in texts.items():
             with open(os.path.join(date_dir, name), "w", encoding="utf-8") as f:
                 f.write(text)
     return write_sequence(sequence, date_dir)
 
 
-def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False, workers=1,
-             frame_rate=scene_lib.KITTI_FRAME_RATE, style=scene_lib.STYLES[0]):
+def generate(
+    out_dir,
+    sequences,
+    frames,
+    height,
+    width,
+    seed,
+    moving_cars=False,
+    workers=1,
+    frame_rate=scene_lib.KITTI_FRAME_RATE,
+    style=scene_lib.STYLES[0],
+):
     """Renders `sequences` drives of `frames` frames into `out_dir` in the KITTI raw layout.
 
     Args:
@@ -267,8 +326,10 @@ def generate(out_dir, sequences, frames, height, width, seed, moving_cars=False,
     _check_positive_int(workers, "workers")
     date_dir = os.path.join(out_dir, DATE)
     os.makedirs(date_dir, exist_ok=True)
-    jobs = [(index, frames, height, width, seed, moving_cars, frame_rate, style, date_dir)
-            for index in range(sequences)]
+    jobs = [
+        (index, frames, height, width, seed, moving_cars, frame_rate, style, date_dir)
+        for index in range(sequences)
+    ]
     workers = min(workers, sequences)
     if workers == 1:
         return [_render_drive(*job) for job in jobs]

@@ -19,6 +19,7 @@ This module owns HOW a synthetic frame is drawn and how its ground truth follows
 Ray parameterisation: the ray of pixel (x, y) is `o + s * R K^-1 (x, y, 1)`, so `s` is the depth (camera z)
 of the hit. Pixel centres are at integer coordinates, (0, 0) the top-left one.
 """
+
 import dataclasses
 
 import cv2
@@ -69,8 +70,10 @@ class _Look:
 # With kitti textures in (0.12, 0.9) and tints of at least 0.4, the kitti look keeps every pixel off 0 and 1:
 # the darkest product (a tyre's lowest part on a dark car, facing away from the sun) is about 0.01, the
 # brightest 0.9.
-_LOOKS = {"classic": _Look(ambient=0.5, diffuse=0.5, window=0.25),
-          "kitti": _Look(ambient=0.6, diffuse=0.4, window=0.5, tyre=0.45, sill=0.7, taps=3, pillars=True)}
+_LOOKS = {
+    "classic": _Look(ambient=0.5, diffuse=0.5, window=0.25),
+    "kitti": _Look(ambient=0.6, diffuse=0.4, window=0.5, tyre=0.45, sill=0.7, taps=3, pillars=True),
+}
 # Footprints less elongated than this are sampled once: extra taps would barely sharpen them.
 _ANISOTROPY = 1.5
 # Wheels of a car centred on its frame's origin: centres this far ahead and behind, radius (metres).
@@ -125,8 +128,14 @@ class RayBundle:
         self.inverse[self.order] = np.arange(self.count)
         self.starts = np.searchsorted(key[self.order], np.arange(self.rows * self.cols + 1))
         sorted_points = points[self.order]
-        self.cam_dirs = np.stack([(sorted_points[:, 0] - K[0, 2]) / K[0, 0], (sorted_points[:, 1] - K[1, 2]) / K[1, 1],
-                                  np.ones(self.count)], axis=1).astype(np.float32)
+        self.cam_dirs = np.stack(
+            [
+                (sorted_points[:, 0] - K[0, 2]) / K[0, 0],
+                (sorted_points[:, 1] - K[1, 2]) / K[1, 1],
+                np.ones(self.count),
+            ],
+            axis=1,
+        ).astype(np.float32)
 
     def tile_far(self, depth_sorted):
         """Farthest depth in each tile ([T]; -inf for empty tiles) from tile-order depths [N]."""
@@ -149,7 +158,9 @@ class RayBundle:
         x0, x1, y0, y1 = rect
         tx0, tx1 = (min(max(int(np.floor((v + 0.5) / _TILE)), 0), self.cols - 1) for v in (x0, x1))
         ty0, ty1 = (min(max(int(np.floor((v + 0.5) / _TILE)), 0), self.rows - 1) for v in (y0, y1))
-        ids = (np.arange(ty0, ty1 + 1)[:, None] * self.cols + np.arange(tx0, tx1 + 1)[None, :]).ravel()
+        ids = (
+            np.arange(ty0, ty1 + 1)[:, None] * self.cols + np.arange(tx0, tx1 + 1)[None, :]
+        ).ravel()
         ids = ids[far[ids] > nearest]
         lengths = self.starts[ids + 1] - self.starts[ids]
         offsets = np.cumsum(lengths) - lengths
@@ -219,10 +230,16 @@ def cast_rays(scene, frame, pose, bundle):
     dirs = bundle.cam_dirs @ pose[:3, :3].T.astype(np.float32)  # tile order until the end
     # Background plane z = background_z: every ray inside a KITTI-like field of view points forwards.
     with np.errstate(divide="ignore", invalid="ignore"):
-        depth = np.where(dirs[:, 2] > 1e-9, np.float32(scene.background_z - origin[2]) / dirs[:, 2],
-                         np.float32(1e9))
-        ground = np.where(dirs[:, 1] > 1e-12, np.float32(scene.ground_y - origin[1]) / dirs[:, 1],
-                          np.float32(np.inf))
+        depth = np.where(
+            dirs[:, 2] > 1e-9,
+            np.float32(scene.background_z - origin[2]) / dirs[:, 2],
+            np.float32(1e9),
+        )
+        ground = np.where(
+            dirs[:, 1] > 1e-12,
+            np.float32(scene.ground_y - origin[1]) / dirs[:, 1],
+            np.float32(np.inf),
+        )
     on_ground = ground < depth
     depth = np.where(on_ground, ground, depth)
     # intp indices: numpy gathers with any other integer type first convert them, at a cost.
@@ -235,7 +252,10 @@ def cast_rays(scene, frame, pose, bundle):
     axes = [np.ascontiguousarray(d) for d in dirs.T]
     inv = [_safe_inverse(d) for d in axes]
     yaw, box_origin = scene.box_poses(frame)
-    box_min, box_max = scene.box_min + box_origin, scene.box_max + box_origin  # world corners where yaw is 0
+    box_min, box_max = (
+        scene.box_min + box_origin,
+        scene.box_max + box_origin,
+    )  # world corners where yaw is 0
     corners = scene_lib.box_corners(scene.box_min, scene.box_max, yaw, box_origin)
     rects, nearest, seen = _screen_rects(corners, bundle.K, pose, bundle.height, bundle.width)
     cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
@@ -258,7 +278,7 @@ def cast_rays(scene, frame, pose, bundle):
             c, s = np.float32(c), np.float32(s)
             dx, dz = axes[0][idx], axes[2][idx]
             turned = _safe_inverse(np.concatenate([c * dx - s * dz, s * dx + c * dz]))
-            inv_b = [turned[:idx.size], inv[1][idx], turned[idx.size:]]
+            inv_b = [turned[: idx.size], inv[1][idx], turned[idx.size :]]
         entries, t_far = [], None
         for k in range(3):
             inv_k = inv_b[k]
@@ -291,7 +311,7 @@ def _wrap(values, period):
 def _remap_layout(values, rows):
     """[n] -> float32 [rows, _REMAP_COLS], zero padded (cv2.remap wants maps below 32767 per side)."""
     padded = np.zeros(rows * _REMAP_COLS, np.float32)
-    padded[:len(values)] = values
+    padded[: len(values)] = values
     return padded.reshape(rows, _REMAP_COLS)
 
 
@@ -315,8 +335,11 @@ def _sample_mipmapped(texture, u_m, v_m, footprint_m, texel_m):
 
 def _mip_levels(texture, footprint_m, texel_m):
     """The two mip levels to blend for a footprint, and the weight of the coarser: (int32 [n], float32 [n])."""
-    lod = np.clip(np.log2(np.maximum(footprint_m, np.float32(1e-9)) / np.float32(texel_m)), np.float32(0.0),
-                  np.float32(texture.levels - 1))
+    lod = np.clip(
+        np.log2(np.maximum(footprint_m, np.float32(1e-9)) / np.float32(texel_m)),
+        np.float32(0.0),
+        np.float32(texture.levels - 1),
+    )
     base = np.minimum(lod.astype(np.int32), texture.levels - 2)
     return base, lod - base.astype(np.float32)
 
@@ -327,7 +350,7 @@ def _sample_levels(texture, u_m, v_m, base, frac, texel_m):
     rows = -(-n // _REMAP_COLS)
     out = np.zeros(n, np.float32)
     # Per-level tables, float32 so that no per-pixel operation is promoted to float64.
-    inv_scale = (1.0 / (texel_m * 2.0**np.arange(texture.levels))).astype(np.float32)
+    inv_scale = (1.0 / (texel_m * 2.0 ** np.arange(texture.levels))).astype(np.float32)
     size = texture.size.astype(np.float32)
     left = texture.left.astype(np.float32)
     for level, weight in ((base, 1.0 - frac), (base + 1, frac)):
@@ -335,7 +358,9 @@ def _sample_levels(texture, u_m, v_m, base, frac, texel_m):
         # Texel centres are at k + 0.5; wrapping first keeps coordinates small (cv2.remap is fixed point).
         col = _wrap(u_m * scale - np.float32(0.5), level_size) + left[level]
         row = _wrap(v_m * scale - np.float32(0.5), level_size) + np.float32(1.0)
-        values = cv2.remap(texture.atlas, _remap_layout(col, rows), _remap_layout(row, rows), cv2.INTER_LINEAR)
+        values = cv2.remap(
+            texture.atlas, _remap_layout(col, rows), _remap_layout(row, rows), cv2.INTER_LINEAR
+        )
         out += weight * values.ravel()[:n]
     return out
 
@@ -358,11 +383,19 @@ def _sample_anisotropic(texture, u_m, v_m, minor_m, major_m, du, dv, texel_m, ta
     """
     if len(u_m) == 0:
         return np.zeros(0, np.float32)
-    spread = (np.arange(taps, dtype=np.float32) + np.float32(0.5)) / np.float32(taps) - np.float32(0.5)
+    spread = (np.arange(taps, dtype=np.float32) + np.float32(0.5)) / np.float32(taps) - np.float32(
+        0.5
+    )
     along = spread[:, None] * major_m[None, :]  # [taps, n]
     base, frac = _mip_levels(texture, np.maximum(minor_m, major_m / np.float32(taps)), texel_m)
-    values = _sample_levels(texture, (u_m + along * du).ravel(), (v_m + along * dv).ravel(), np.tile(base, taps),
-                            np.tile(frac, taps), texel_m)
+    values = _sample_levels(
+        texture,
+        (u_m + along * du).ravel(),
+        (v_m + along * dv).ravel(),
+        np.tile(base, taps),
+        np.tile(frac, taps),
+        texel_m,
+    )
     return values.reshape(taps, -1).mean(axis=0)
 
 
@@ -382,7 +415,12 @@ def _sample_shadow(shadow, d, s):
     fc, fr = col - c0, row - r0
     c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
     covered = np.zeros(len(d), np.float32)
-    for dr, dc, weight in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+    for dr, dc, weight in (
+        (0, 0, (1 - fr) * (1 - fc)),
+        (0, 1, (1 - fr) * fc),
+        (1, 0, fr * (1 - fc)),
+        (1, 1, fr * fc),
+    ):
         r, c = r0 + dr, c0 + dc
         inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
         texel = shadow.coverage[np.where(inside, r, 0), np.where(inside, c, 0)]
@@ -415,12 +453,17 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
     tex_offset = np.zeros((boxes + PRIM_FIRST_BOX, 2), np.float32)
     tex_offset[PRIM_FIRST_BOX:] = scene.box_tex_offset
     tex_offset[PRIM_GROUND, 0] = 1.0 - scene_lib.CURB_LEFT  # the street fits one texture period
-    material_of = np.array([_BACKGROUND, _ROAD] + [_CAR if k == scene_lib.KIND_CAR else _FACADE
-                                                   for k in scene.box_kind], np.int8)
+    material_of = np.array(
+        [_BACKGROUND, _ROAD]
+        + [_CAR if k == scene_lib.KIND_CAR else _FACADE for k in scene.box_kind],
+        np.int8,
+    )
     roof_y = np.zeros(boxes + PRIM_FIRST_BOX, np.float32)
     roof_y[PRIM_FIRST_BOX:] = scene.box_min[:, 1]
     # Tint per primitive, and one extra row for the sidewalk (a ground pixel outside the curbs).
-    tint = np.concatenate([[_SKY_TINT, _GROUND_TINT["road"]], scene.box_tint, [_GROUND_TINT["sidewalk"]]])
+    tint = np.concatenate(
+        [[_SKY_TINT, _GROUND_TINT["road"]], scene.box_tint, [_GROUND_TINT["sidewalk"]]]
+    )
     tint = tint.astype(np.float32)
 
     d = [np.ascontiguousarray(c) for c in dirs.T]
@@ -435,26 +478,40 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         local = [c * local[0] - s * local[2], local[1], s * local[0] + c * local[2]]
         d = [c * d[0] - s * d[2], d[1], s * d[0] + c * d[2]]
         # The sun in each primitive's frame, flattened for one gather per pixel with (prim, axis).
-        sun = np.stack([cos_yaw * _SUN32[0] - sin_yaw * _SUN32[2], np.full_like(cos_yaw, _SUN32[1]),
-                        sin_yaw * _SUN32[0] + cos_yaw * _SUN32[2]], axis=1).ravel()
+        sun = np.stack(
+            [
+                cos_yaw * _SUN32[0] - sin_yaw * _SUN32[2],
+                np.full_like(cos_yaw, _SUN32[1]),
+                sin_yaw * _SUN32[0] + cos_yaw * _SUN32[2],
+            ],
+            axis=1,
+        ).ravel()
     ground = np.flatnonzero(prim == PRIM_GROUND)
     heading = None
     if scene.path is not None:
         # The ground's coordinates are the street's: lateral offset for x, arclength for z.
-        local[0][ground], local[2][ground], heading = scene.street_coordinates(local[0][ground], local[2][ground])
+        local[0][ground], local[2][ground], heading = scene.street_coordinates(
+            local[0][ground], local[2][ground]
+        )
     is_x, is_y = axis == 0, axis == 1
     along_normal = np.where(is_x, d[0], np.where(is_y, d[1], d[2]))
     # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and roofs.
     u = np.where(is_x, local[2], local[0]) + np.take(tex_offset[:, 0], prim)
     v = np.where(is_y, local[2], local[1]) + np.take(tex_offset[:, 1], prim)
-    sidewalk = (prim == PRIM_GROUND) & ((local[0] < scene_lib.CURB_LEFT) | (local[0] > scene_lib.CURB_RIGHT))
+    sidewalk = (prim == PRIM_GROUND) & (
+        (local[0] < scene_lib.CURB_LEFT) | (local[0] > scene_lib.CURB_RIGHT)
+    )
     material = np.where(sidewalk, np.int8(_SIDEWALK), np.take(material_of, prim))
     u = np.where(sidewalk, local[0], u)
     # Footprint of one pixel on the surface: the ray's spread over the cosine to the surface normal,
     # (depth |d| / f) / (|d_n| / |d|) with d the ray direction and d_n its component along the normal.
     norm2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     focal = np.float32(np.sqrt(K[0, 0] * K[1, 1]))
-    footprint = depth * norm2 / (focal * np.maximum(np.abs(along_normal), np.float32(0.05) * np.sqrt(norm2)))
+    footprint = (
+        depth
+        * norm2
+        / (focal * np.maximum(np.abs(along_normal), np.float32(0.05) * np.sqrt(norm2)))
+    )
 
     order = np.argsort(material, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(material, minlength=len(_MATERIALS)))])
@@ -473,7 +530,7 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         length = np.maximum(np.sqrt(du * du + dv * dv), np.float32(1e-12))
         du, dv = du / length, dv / length
     for m, name in enumerate(_MATERIALS):
-        run = order[bounds[m]:bounds[m + 1]]
+        run = order[bounds[m] : bounds[m + 1]]
         if not run.size:
             continue
         texture = scene.textures[name]
@@ -481,17 +538,35 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
             value[run] = _sample_mipmapped(texture, u[run], v[run], footprint[run], _TEXEL_M[name])
             continue
         wide, narrow = run[oblique[run]], run[~oblique[run]]
-        value[narrow] = _sample_mipmapped(texture, u[narrow], v[narrow], footprint[narrow], _TEXEL_M[name])
-        value[wide] = _sample_anisotropic(texture, u[wide], v[wide], minor[wide], footprint[wide], du[wide], dv[wide],
-                                          _TEXEL_M[name], look.taps)
+        value[narrow] = _sample_mipmapped(
+            texture, u[narrow], v[narrow], footprint[narrow], _TEXEL_M[name]
+        )
+        value[wide] = _sample_anisotropic(
+            texture,
+            u[wide],
+            v[wide],
+            minor[wide],
+            footprint[wide],
+            du[wide],
+            dv[wide],
+            _TEXEL_M[name],
+            look.taps,
+        )
 
     below_roof = local[1] - np.take(roof_y, prim)
-    window = ((material == _CAR) & ~is_y & (below_roof > _CAR_WINDOW_BAND[0])
-              & (below_roof < _CAR_WINDOW_BAND[1]))
+    window = (
+        (material == _CAR)
+        & ~is_y
+        & (below_roof > _CAR_WINDOW_BAND[0])
+        & (below_roof < _CAR_WINDOW_BAND[1])
+    )
     if look.pillars:
         along_side = np.abs(local[2])
-        window &= np.where(is_x, (along_side > _SIDE_GLASS_Z[0]) & (along_side < _SIDE_GLASS_Z[1]),
-                           np.abs(local[0]) < _END_GLASS_X)
+        window &= np.where(
+            is_x,
+            (along_side > _SIDE_GLASS_Z[0]) & (along_side < _SIDE_GLASS_Z[1]),
+            np.abs(local[0]) < _END_GLASS_X,
+        )
     # Lambert with a fixed sun; the outward normal is -sign(d_n) along `axis`. The sky is not lit.
     facing = np.take(_SUN32, axis) if sun is None else np.take(sun, prim * 3 + axis)
     sunlit = np.maximum(-np.sign(along_normal) * facing, 0.0)
@@ -508,7 +583,11 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         # Wheels on the cars' sides: discs at both axles (the car's frame is centred on it).
         wheel_y = below_roof - (car_height - np.float32(_WHEEL_RADIUS))
         wheel_z = np.abs(local[2]) - np.float32(_WHEEL_Z)
-        tyre = (material == _CAR) & is_x & (wheel_y * wheel_y + wheel_z * wheel_z < np.float32(_WHEEL_RADIUS**2))
+        tyre = (
+            (material == _CAR)
+            & is_x
+            & (wheel_y * wheel_y + wheel_z * wheel_z < np.float32(_WHEEL_RADIUS**2))
+        )
         light = np.where(tyre, np.float32(look.tyre) * light, light)
     tint_index = np.where(sidewalk, len(tint) - 1, prim)
     return np.clip((value * light)[:, None] * np.take(tint, tint_index, axis=0), 0.0, 1.0)
@@ -545,7 +624,9 @@ def render_frame(scene, frame, pose, grid):
     """
     height, width = grid.height, grid.width
     if grid.count != height * width:
-        raise ValueError(f"render_frame needs the full pixel grid ({height * width} rays), got {grid.count} rays")
+        raise ValueError(
+            f"render_frame needs the full pixel grid ({height * width} rays), got {grid.count} rays"
+        )
     depth, prim, axis, dirs = cast_rays(scene, frame, pose, grid)
     rgb = shade(scene, frame, grid.K, pose[:3, 3], depth, prim, axis, dirs)
     return {
@@ -582,8 +663,9 @@ def _move_tracked(scene, frame, camera, camera_next, prim, offset, moved):
     on_track = np.flatnonzero(np.take(slot, prim) >= 0)
     which = slot[prim[on_track]]
     points = offset[on_track]
-    moved[on_track] = (np.einsum("nij,nj->ni", turn[which].astype(np.float32), points)
-                       + bias[which].astype(np.float32))
+    moved[on_track] = np.einsum("nij,nj->ni", turn[which].astype(np.float32), points) + bias[
+        which
+    ].astype(np.float32)
     return moved
 
 
@@ -612,18 +694,30 @@ def flow_and_occlusion(scene, frame, pose, pose_next, rendered, grid):
     shift -= pose_next[:3, 3] - pose[:3, 3]
     moved = rendered["offset"] + np.take(shift.astype(np.float32), prim, axis=0)
     if scene.tracks is not None:
-        moved = _move_tracked(scene, frame, pose[:3, 3], pose_next[:3, 3], prim, rendered["offset"], moved)
+        moved = _move_tracked(
+            scene, frame, pose[:3, 3], pose_next[:3, 3], prim, rendered["offset"], moved
+        )
     cam = moved @ pose_next[:3, :3].astype(np.float32)
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        pixels = np.stack([K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]], axis=1)
+        pixels = np.stack(
+            [K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]], axis=1
+        )
     flow = pixels - grid.points
-    in_view = ((z > 0.0) & (pixels[:, 0] >= 0.0) & (pixels[:, 0] <= width - 1)
-               & (pixels[:, 1] >= 0.0) & (pixels[:, 1] <= height - 1))
+    in_view = (
+        (z > 0.0)
+        & (pixels[:, 0] >= 0.0)
+        & (pixels[:, 0] <= width - 1)
+        & (pixels[:, 1] >= 0.0)
+        & (pixels[:, 1] <= height - 1)
+    )
     occluded = np.zeros(len(prim), bool)
     if np.any(in_view):
         landed = RayBundle(pixels[in_view], K, height, width)
         seen_depth, _, _, _ = cast_rays(scene, frame + 1, pose_next, landed)
         occluded[in_view] = z[in_view] > seen_depth * np.float32(1.0 + _OCCLUSION_RTOL)
-    return (flow.reshape(height, width, 2).astype(np.float32), occluded.reshape(height, width),
-            in_view.reshape(height, width))
+    return (
+        flow.reshape(height, width, 2).astype(np.float32),
+        occluded.reshape(height, width),
+        in_view.reshape(height, width),
+    )

@@ -19,15 +19,20 @@ y down, z forward), metres, with the ground the plane y = `CAMERA_HEIGHT`; the w
 re-expressed relative to the first camera, as KITTI's. Every random choice comes from one
 `numpy.random.Generator`, so a scene is a pure function of its seed.
 """
+
 import dataclasses
 
 import cv2
 import numpy as np
 
 # KITTI raw 2011_09_26 calib_cam_to_cam.txt, rectified camera 2 (left colour) at its native 1242x375.
-KITTI_P_RECT_02 = np.array([[7.215377e+02, 0.0, 6.095593e+02, 4.485728e+01],
-                            [0.0, 7.215377e+02, 1.728540e+02, 2.163791e-01],
-                            [0.0, 0.0, 1.0, 2.745884e-03]])
+KITTI_P_RECT_02 = np.array(
+    [
+        [7.215377e02, 0.0, 6.095593e02, 4.485728e01],
+        [0.0, 7.215377e02, 1.728540e02, 2.163791e-01],
+        [0.0, 0.0, 1.0, 2.745884e-03],
+    ]
+)
 KITTI_SIZE_WH = (1242, 375)
 # KITTI raw records at 10 Hz; the default frame rate of the synthetic drives.
 KITTI_FRAME_RATE = 10.0
@@ -123,7 +128,9 @@ def camera_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
         phase = rng.uniform(0.0, 2.0 * np.pi)
         return amplitude * np.sin(2.0 * np.pi * t / period + phase)
 
-    speed = rng.uniform(0.8, 1.2) + 0.15 * np.sin(2.0 * np.pi * t / rng.uniform(40, 80) + rng.uniform(0, 6.3))
+    speed = rng.uniform(0.8, 1.2) + 0.15 * np.sin(
+        2.0 * np.pi * t / rng.uniform(40, 80) + rng.uniform(0, 6.3)
+    )
     speed = speed * (KITTI_FRAME_RATE / frame_rate)
     # Zero-mean yaw keeps the camera in its lane (a yaw bias would drift it sideways without bound).
     yaw = wave(np.deg2rad(rng.uniform(0.5, 2.0)), 30.0, 80.0)
@@ -209,8 +216,20 @@ def box_corners(box_min, box_max, yaw, origin):
         box_min, box_max: [B, 3] corners in the boxes' frames; yaw [B]; origin [B, 3]: the boxes' poses
             (`Scene.box_poses`).
     """
-    corners = np.stack([np.stack([box_max[:, 0] if i & 1 else box_min[:, 0], box_max[:, 1] if i & 2 else box_min[:, 1],
-                                  box_max[:, 2] if i & 4 else box_min[:, 2]], axis=-1) for i in range(8)], axis=1)
+    corners = np.stack(
+        [
+            np.stack(
+                [
+                    box_max[:, 0] if i & 1 else box_min[:, 0],
+                    box_max[:, 1] if i & 2 else box_min[:, 1],
+                    box_max[:, 2] if i & 4 else box_min[:, 2],
+                ],
+                axis=-1,
+            )
+            for i in range(8)
+        ],
+        axis=1,
+    )
     turned = np.flatnonzero(yaw != 0.0)
     corners[turned] = np.einsum("tij,tkj->tki", rotation_yaw(yaw[turned]), corners[turned])
     return corners + origin[:, None, :]
@@ -220,7 +239,10 @@ def rotation_yaw(yaw):
     """[..., 3, 3] rotation about the vertical axis that turns +z towards +x by `yaw` (rad), as a camera yaw."""
     c, s = np.cos(yaw), np.sin(yaw)
     zero, one = np.zeros_like(c), np.ones_like(c)
-    return np.stack([np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)], -2)
+    return np.stack(
+        [np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)],
+        -2,
+    )
 
 
 def _periodic_noise(rng, size, octaves):
@@ -243,7 +265,7 @@ def _periodic_noise(rng, size, octaves):
         padded = np.pad(lattice, pad, mode="wrap")
         step = size // cells
         up = cv2.resize(padded, ((cells + 2 * pad) * step,) * 2, interpolation=cv2.INTER_CUBIC)
-        total += amplitude * up[pad * step:pad * step + size, pad * step:pad * step + size]
+        total += amplitude * up[pad * step : pad * step + size, pad * step : pad * step + size]
     return (total - total.mean()) / (total.std() + 1e-6)
 
 
@@ -281,11 +303,14 @@ def _mip_texture(texture, levels):
     left, column = [], 0
     for level in pyramid:
         n = level.shape[0]
-        atlas[:n + 2, column:column + n + 2] = np.pad(level, 1, mode="wrap")
+        atlas[: n + 2, column : column + n + 2] = np.pad(level, 1, mode="wrap")
         left.append(column + 1)
         column += n + 2
-    return MipTexture(atlas=atlas, left=np.array(left, np.int64),
-                      size=np.array([p.shape[0] for p in pyramid], np.float64))
+    return MipTexture(
+        atlas=atlas,
+        left=np.array(left, np.int64),
+        size=np.array([p.shape[0] for p in pyramid], np.float64),
+    )
 
 
 def make_textures(rng, levels=5):
@@ -330,13 +355,23 @@ def make_textures(rng, levels=5):
     facade = np.where(mortar, 0.8, 0.55 + 0.06 * brick_tone + 0.04 * fine)
     # Windows: 1.28 m wide on a 2.56 m pitch, 1.6 m tall on 20.48 / 6 = 3.41 m floors.
     floor_h = s * TEXEL_M / 6.0
-    window = (np.mod(u, 2.56) > 0.64) & (np.mod(u, 2.56) < 1.92) & (np.mod(v, floor_h) > 0.9) & (
-        np.mod(v, floor_h) < 2.5)
+    window = (
+        (np.mod(u, 2.56) > 0.64)
+        & (np.mod(u, 2.56) < 1.92)
+        & (np.mod(v, floor_h) > 0.9)
+        & (np.mod(v, floor_h) < 2.5)
+    )
     facade = np.where(window, 0.15 + 0.08 * fine, facade)
 
     car = 0.75 + 0.06 * _periodic_noise(rng, s, [(32, 1.0), (128, 0.5)])
     background = 0.7 + 0.12 * _periodic_noise(rng, s, [(4, 1.0), (16, 0.5), (64, 0.25)])
-    textures = {"road": road, "sidewalk": sidewalk, "facade": facade, "car": car, "background": background}
+    textures = {
+        "road": road,
+        "sidewalk": sidewalk,
+        "facade": facade,
+        "car": car,
+        "background": background,
+    }
     return {name: _mip_texture(np.clip(t, 0.0, 1.3), levels) for name, t in textures.items()}
 
 
@@ -351,7 +386,12 @@ def _buildings_along(rng, z_from, z_to, side):
         height = rng.uniform(6.0, 25.0)
         near = (CURB_RIGHT + setback) if side > 0 else (CURB_LEFT - setback)
         far = near + side * depth
-        boxes.append([[min(near, far), CAMERA_HEIGHT - height, z], [max(near, far), CAMERA_HEIGHT, z + length]])
+        boxes.append(
+            [
+                [min(near, far), CAMERA_HEIGHT - height, z],
+                [max(near, far), CAMERA_HEIGHT, z + length],
+            ]
+        )
         # Gaps between buildings (side streets, courtyards) half of the time.
         z += length + (rng.uniform(2.0, 15.0) if rng.random() < 0.5 else 0.0)
     return boxes
@@ -364,7 +404,9 @@ def _parked_cars(rng, z_from, z_to, x_range):
     z = z_from + rng.uniform(0.0, 10.0)
     while z < z_to:
         if rng.random() < 0.6:
-            boxes.append([[x_range[0], CAMERA_HEIGHT - height, z], [x_range[1], CAMERA_HEIGHT, z + length]])
+            boxes.append(
+                [[x_range[0], CAMERA_HEIGHT - height, z], [x_range[1], CAMERA_HEIGHT, z + length]]
+            )
         z += length + rng.uniform(1.0, 12.0)
     return boxes
 
@@ -398,13 +440,23 @@ def make_scene(rng, poses, moving_cars, frame_rate=KITTI_FRAME_RATE):
     add(_parked_cars(rng, -20.0, z_end + STREET_AHEAD_M, PARKED_LEFT_X), KIND_CAR)
     if moving_cars:
         height, length = CAR_SIZE_HL
-        speeds = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) if frames > 1 else np.ones(1)
+        speeds = (
+            np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) if frames > 1 else np.ones(1)
+        )
         # The car ahead is always faster than the camera, so it never comes closer than its start distance.
         per_frame = KITTI_FRAME_RATE / frame_rate
         lead_speed = float(speeds.max()) + rng.uniform(0.1, 0.4) * per_frame
         z0 = rng.uniform(12.0, 30.0)
-        add([[[OWN_LANE_X[0], CAMERA_HEIGHT - height, z0], [OWN_LANE_X[1], CAMERA_HEIGHT, z0 + length]]],
-            KIND_CAR, (0.0, 0.0, lead_speed))
+        add(
+            [
+                [
+                    [OWN_LANE_X[0], CAMERA_HEIGHT - height, z0],
+                    [OWN_LANE_X[1], CAMERA_HEIGHT, z0 + length],
+                ]
+            ],
+            KIND_CAR,
+            (0.0, 0.0, lead_speed),
+        )
         # Oncoming cars share one speed so that they never run into each other.
         oncoming_speed = -rng.uniform(0.6, 1.5) * per_frame
         z_far = z_end + STREET_AHEAD_M - oncoming_speed * frames
@@ -416,10 +468,17 @@ def make_scene(rng, poses, moving_cars, frame_rate=KITTI_FRAME_RATE):
     building_tints = rng.uniform(0.55, 1.0, (count, 3)) * rng.uniform(0.8, 1.0, (count, 1))
     car_colours = rng.uniform(0.1, 1.0, (count, 3))
     tints = np.where((kinds == KIND_CAR)[:, None], car_colours, building_tints)
-    return Scene(box_min=boxes[:, 0], box_max=boxes[:, 1], box_velocity=np.asarray(velocities, np.float64),
-                 box_kind=kinds, box_tint=tints, box_tex_offset=rng.uniform(0.0, 20.48, (count, 2)),
-                 ground_y=CAMERA_HEIGHT, background_z=z_end + BACKGROUND_MARGIN_M,
-                 textures=make_textures(rng))
+    return Scene(
+        box_min=boxes[:, 0],
+        box_max=boxes[:, 1],
+        box_velocity=np.asarray(velocities, np.float64),
+        box_kind=kinds,
+        box_tint=tints,
+        box_tex_offset=rng.uniform(0.0, 20.48, (count, 2)),
+        ground_y=CAMERA_HEIGHT,
+        background_z=z_end + BACKGROUND_MARGIN_M,
+        textures=make_textures(rng),
+    )
 
 
 # --- The "kitti" style: a curving street, a drive of varying speed, textures with contrast at every scale. ---
@@ -527,7 +586,9 @@ class StreetPath:
                 along = turn / f32(kappa)
                 heading = f32(psi0) + turn
             lo = -np.inf if k == 0 else 0.0
-            outside = np.maximum(np.maximum(f32(lo) - along, along - f32(ends[k] - self.start[k])), f32(0.0))
+            outside = np.maximum(
+                np.maximum(f32(lo) - along, along - f32(ends[k] - self.start[k])), f32(0.0)
+            )
             better = outside < best_outside[near]
             chosen = near[better]
             best_outside[chosen] = outside[better]
@@ -539,7 +600,7 @@ class StreetPath:
     def max_curvature(self, s_from, s_to):
         """Largest |curvature| of the pieces that overlap [s_from, s_to]."""
         first, last = self._piece(np.array([s_from, s_to]))
-        return float(np.abs(self.curvature[first:last + 1]).max())
+        return float(np.abs(self.curvature[first : last + 1]).max())
 
 
 def street_path(rng, s_from, s_to):
@@ -636,7 +697,9 @@ def kitti_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
     path = street_path(rng, -STREET_BEHIND_M, ahead)
 
     def wave(amplitude, period_lo, period_hi, x):
-        return amplitude * np.sin(2.0 * np.pi * x / rng.uniform(period_lo, period_hi) + rng.uniform(0.0, 2.0 * np.pi))
+        return amplitude * np.sin(
+            2.0 * np.pi * x / rng.uniform(period_lo, period_hi) + rng.uniform(0.0, 2.0 * np.pi)
+        )
 
     wander = rng.uniform(0.05, 0.3)
     wander_period = rng.uniform(40.0, 120.0)
@@ -652,7 +715,9 @@ def kitti_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
     x, z, heading = path.point(arclength, lateral)
     poses = np.tile(np.eye(4), (frames, 1, 1))
     for k in range(frames):
-        poses[k, :3, :3] = _rotation_yaw_pitch_roll(heading[k] + np.arctan(lateral_slope[k]), pitch[k], roll[k])
+        poses[k, :3, :3] = _rotation_yaw_pitch_roll(
+            heading[k] + np.arctan(lateral_slope[k]), pitch[k], roll[k]
+        )
         poses[k, :3, 3] = [x[k], bounce[k], z[k]]
     return KittiDrive(path=path, arclength=arclength, poses=poses)
 
@@ -718,7 +783,9 @@ def make_shadow_map(path, box_min, box_max, yaw, origin, ground_y, texel=SHADOW_
     height = ground_y - box_min[:, 1]
     slope = SUN[[0, 2]] / -SUN[1]
     shifted = footprints - height[:, None, None] * slope
-    corners = np.concatenate([footprints, shifted], axis=1).reshape(-1, 2)  # [B * 8, 2] world (x, z)
+    corners = np.concatenate([footprints, shifted], axis=1).reshape(
+        -1, 2
+    )  # [B * 8, 2] world (x, z)
     d, s, _ = path.project(corners[:, 0], corners[:, 1])
     street = np.stack([d, s], axis=1).astype(np.float64)
     lo = street.min(axis=0) - 1.0
@@ -748,7 +815,9 @@ def _cell_tones(rng, u, v, cell_u, cell_v, shift_u=None):
         u = u + shift_u
     cols, rows = int(round(period / cell_u)), int(round(period / cell_v))
     table = rng.standard_normal((rows, cols)).astype(np.float32)
-    return table[np.floor(v / cell_v).astype(np.int64) % rows, np.floor(u / cell_u).astype(np.int64) % cols]
+    return table[
+        np.floor(v / cell_v).astype(np.int64) % rows, np.floor(u / cell_u).astype(np.int64) % cols
+    ]
 
 
 def _random_rectangles(rng, coords, count, half_u, half_v, tone):
@@ -822,7 +891,9 @@ def make_kitti_textures(rng, levels=5):
     road = 0.42 + 0.1 * coarse + 0.18 * medium + 0.1 * fine
     road -= 0.12 * _smoothstep(0.6, 1.4, noise([(8, 1.0), (32, 0.6)]))  # oil stains, damp patches
     road += _random_rectangles(rng, coords, 40, (0.2, 1.5), (0.3, 2.5), (0.08, 0.18))  # repairs
-    road -= 0.15 * np.exp(-(noise([(16, 1.0), (64, 0.5)]) / 0.08) ** 2)  # cracks along the zero crossings
+    road -= 0.15 * np.exp(
+        -((noise([(16, 1.0), (64, 0.5)]) / 0.08) ** 2)
+    )  # cracks along the zero crossings
     x = u + CURB_LEFT - 1.0
     centre = (np.abs(x - LANE_DIVIDER_X) < 0.06) & (np.mod(v, 5.12) < 2.56)
     edges = (np.abs(x - (CURB_LEFT + 0.25)) < 0.08) | (np.abs(x - (CURB_RIGHT - 0.25)) < 0.08)
@@ -830,16 +901,29 @@ def make_kitti_textures(rng, levels=5):
 
     slab = 0.64
     joints = (np.mod(u, slab) < 0.04) | (np.mod(v, slab) < 0.04)
-    sidewalk = 0.58 + 0.1 * _cell_tones(rng, u, v, slab, slab) + 0.07 * coarse + 0.06 * medium + 0.05 * fine
+    sidewalk = (
+        0.58
+        + 0.1 * _cell_tones(rng, u, v, slab, slab)
+        + 0.07 * coarse
+        + 0.06 * medium
+        + 0.05 * fine
+    )
     sidewalk = np.where(joints, 0.3 + 0.03 * fine, sidewalk)
 
     brick_w, brick_h = 0.32, 0.08
     course = np.floor(v / brick_h)
     shift = 0.5 * brick_w * np.mod(course, 2)
     mortar = (np.mod(u + shift, brick_w) < 0.02) | (np.mod(v, brick_h) < 0.016)
-    streaks = noise([(64, 1.0), (128, 0.5)])[:1] * _smoothstep(-0.5, 1.0, coarse)  # rain streaks run down
-    facade = (0.52 + 0.05 * _cell_tones(rng, u, v, brick_w, brick_h, shift) + 0.1 * coarse + 0.05 * streaks
-              + 0.03 * fine)
+    streaks = noise([(64, 1.0), (128, 0.5)])[:1] * _smoothstep(
+        -0.5, 1.0, coarse
+    )  # rain streaks run down
+    facade = (
+        0.52
+        + 0.05 * _cell_tones(rng, u, v, brick_w, brick_h, shift)
+        + 0.1 * coarse
+        + 0.05 * streaks
+        + 0.03 * fine
+    )
     facade = np.where(mortar, facade + 0.12, facade)
     floor_h = period / 6.0
     floor = np.floor(v / floor_h).astype(np.int64)
@@ -860,15 +944,26 @@ def make_kitti_textures(rng, levels=5):
     facade = np.where(pane, glass, facade)
 
     car = 0.6 + 0.1 * noise([(8, 1.0), (16, 0.8), (32, 0.6)]) + 0.04 * medium + 0.02 * fine
-    car += _random_rectangles(rng, coords, 12, (0.15, 0.8), (0.05, 0.3), (0.06, 0.14))  # panels, decals
+    car += _random_rectangles(
+        rng, coords, 12, (0.15, 0.8), (0.05, 0.3), (0.06, 0.14)
+    )  # panels, decals
     seams = (np.mod(u, 1.05) < 0.03) | (np.abs(np.mod(v, 0.7) - 0.35) < 0.015)
     car = np.where(seams, car - 0.15, car)
     background = 0.62 + 0.12 * _periodic_noise(rng, s, [(4, 1.0), (16, 0.5), (64, 0.25)])
-    textures = {"road": road, "sidewalk": sidewalk, "facade": facade, "car": car, "background": background}
+    textures = {
+        "road": road,
+        "sidewalk": sidewalk,
+        "facade": facade,
+        "car": car,
+        "background": background,
+    }
     # A smooth squash into [0.12, 0.9] rather than a clip: no flat plateaus where the layers add up.
     low, high = 0.12, 0.9
     middle, half = 0.5 * (low + high), 0.5 * (high - low)
-    return {name: _mip_texture(middle + half * np.tanh((t - middle) / half), levels) for name, t in textures.items()}
+    return {
+        name: _mip_texture(middle + half * np.tanh((t - middle) / half), levels)
+        for name, t in textures.items()
+    }
 
 
 def _placed_box(path, s_mid, d, extent_min, extent_max):
@@ -891,8 +986,15 @@ def _kitti_buildings(rng, path, s_from, s_to, side):
         height = rng.uniform(6.0, 25.0)
         near = (CURB_RIGHT + setback) if side > 0 else (CURB_LEFT - setback)
         lo, hi = sorted([0.0, side * depth])
-        boxes.append(_placed_box(path, s + 0.5 * length, near, [lo, CAMERA_HEIGHT - height, -0.5 * length],
-                                 [hi, CAMERA_HEIGHT, 0.5 * length]))
+        boxes.append(
+            _placed_box(
+                path,
+                s + 0.5 * length,
+                near,
+                [lo, CAMERA_HEIGHT - height, -0.5 * length],
+                [hi, CAMERA_HEIGHT, 0.5 * length],
+            )
+        )
         s += length + (rng.uniform(2.0, 15.0) if rng.random() < 0.5 else 0.0)
     return boxes
 
@@ -912,7 +1014,11 @@ def _kitti_cars(rng, s_from, s_to, lane, gap):
 
 def _car_extent(half_width):
     height, length = CAR_SIZE_HL
-    return [-half_width, CAMERA_HEIGHT - height, -0.5 * length], [half_width, CAMERA_HEIGHT, 0.5 * length]
+    return [-half_width, CAMERA_HEIGHT - height, -0.5 * length], [
+        half_width,
+        CAMERA_HEIGHT,
+        0.5 * length,
+    ]
 
 
 def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
@@ -957,8 +1063,12 @@ def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
         track_s0 += centres
         track_speed += [oncoming_speed] * len(centres)
         track_d += [d] * len(centres)
-    tracks = Tracks(box=np.arange(static, static + len(track_s0)), s0=np.array(track_s0, np.float64),
-                    speed=np.array(track_speed, np.float64), d=np.array(track_d, np.float64))
+    tracks = Tracks(
+        box=np.arange(static, static + len(track_s0)),
+        s0=np.array(track_s0, np.float64),
+        speed=np.array(track_speed, np.float64),
+        d=np.array(track_d, np.float64),
+    )
     lane_half = 0.5 * (OWN_LANE_X[1] - OWN_LANE_X[0])
     placed += [(*_car_extent(lane_half), 0.0, [0.0, 0.0, 0.0]) for _ in track_s0]
     kinds += [KIND_CAR] * len(track_s0)
@@ -976,12 +1086,25 @@ def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
     tints = np.where((kinds == KIND_CAR)[:, None], car_colours, building_tints)
     # The far background lies beyond every camera and box, whichever way the street turns.
     far_z = max(float(drive.poses[:, 2, 3].max()), float(origin[:, 2].max()))
-    return Scene(box_min=box_min, box_max=box_max, box_velocity=np.zeros((count, 3)), box_kind=kinds,
-                 box_tint=tints, box_tex_offset=rng.uniform(0.0, 20.48, (count, 2)), ground_y=CAMERA_HEIGHT,
-                 background_z=far_z + BACKGROUND_MARGIN_M, textures=make_kitti_textures(rng), style="kitti",
-                 box_yaw=yaw, box_origin=origin, path=path, tracks=tracks if len(track_s0) else None,
-                 shadow=make_shadow_map(path, box_min[:static], box_max[:static], yaw[:static], origin[:static],
-                                        CAMERA_HEIGHT))
+    return Scene(
+        box_min=box_min,
+        box_max=box_max,
+        box_velocity=np.zeros((count, 3)),
+        box_kind=kinds,
+        box_tint=tints,
+        box_tex_offset=rng.uniform(0.0, 20.48, (count, 2)),
+        ground_y=CAMERA_HEIGHT,
+        background_z=far_z + BACKGROUND_MARGIN_M,
+        textures=make_kitti_textures(rng),
+        style="kitti",
+        box_yaw=yaw,
+        box_origin=origin,
+        path=path,
+        tracks=tracks if len(track_s0) else None,
+        shadow=make_shadow_map(
+            path, box_min[:static], box_max[:static], yaw[:static], origin[:static], CAMERA_HEIGHT
+        ),
+    )
 
 
 def make_drive(rng, frames, moving_cars, frame_rate=KITTI_FRAME_RATE, style=STYLES[0]):

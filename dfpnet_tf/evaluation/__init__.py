@@ -7,11 +7,28 @@ Cityscapes disparity, flow files, object maps), `tables` (Markdown rows), `datas
 truth), `metric_scale` (depth to metres from the camera height above a fitted ground plane), `predict` (run
 dirs and SavedModels; imports TensorFlow, so it is not imported here) and `cli` (`dfpnet-eval`).
 """
+
 from dfpnet_tf.evaluation.common import NoValidPixelsError, Summary
-from dfpnet_tf.evaluation.depth import (DEPTH_KEYS, DEPTH_OBJECT_KEYS, DepthEvaluator, evaluate_depth,
-                                        evaluate_depth_image)
-from dfpnet_tf.evaluation.flow import FLOW_KEYS, FLOW_OBJECT_KEYS, FlowEvaluator, evaluate_flow, flow_metrics
-from dfpnet_tf.evaluation.pose import POSE_KEYS, ate_per_snippet, chain_relative_poses, evaluate_pose
+from dfpnet_tf.evaluation.depth import (
+    DEPTH_KEYS,
+    DEPTH_OBJECT_KEYS,
+    DepthEvaluator,
+    evaluate_depth,
+    evaluate_depth_image,
+)
+from dfpnet_tf.evaluation.flow import (
+    FLOW_KEYS,
+    FLOW_OBJECT_KEYS,
+    FlowEvaluator,
+    evaluate_flow,
+    flow_metrics,
+)
+from dfpnet_tf.evaluation.pose import (
+    POSE_KEYS,
+    ate_per_snippet,
+    chain_relative_poses,
+    evaluate_pose,
+)
 
 __all__ = [
     "DEPTH_KEYS",

@@ -4,6 +4,7 @@ A constant depth map (median scaling makes it the drive's median depth), zero fl
 in the files `dfpnet-eval` reads in prediction-file mode, so that the baselines are scored by exactly the
 command that scores the model.
 """
+
 import glob
 import os
 
@@ -38,11 +39,20 @@ def write_baselines(test_dir, baseline_dir, height, width):
     drive = drives[0]
     os.makedirs(os.path.join(baseline_dir, "zero_flow"), exist_ok=True)
     frames = len(formats.read_poses_file(os.path.join(drive, "poses.txt")))
-    formats.write_poses_file(os.path.join(baseline_dir, "zero_motion.txt"), np.tile(np.eye(4)[None, :3], (frames, 1, 1)))
-    depth_files = sorted(glob.glob(os.path.join(drive, "proj_depth", "groundtruth", "image_02", "*.png")))
+    formats.write_poses_file(
+        os.path.join(baseline_dir, "zero_motion.txt"), np.tile(np.eye(4)[None, :3], (frames, 1, 1))
+    )
+    depth_files = sorted(
+        glob.glob(os.path.join(drive, "proj_depth", "groundtruth", "image_02", "*.png"))
+    )
     flow_files = sorted(glob.glob(os.path.join(drive, "flow_occ", "*.png")))
-    np.save(os.path.join(baseline_dir, "constant_depth.npy"), np.ones((len(depth_files), height, width), np.float32))
+    np.save(
+        os.path.join(baseline_dir, "constant_depth.npy"),
+        np.ones((len(depth_files), height, width), np.float32),
+    )
     for path in flow_files:
         name = os.path.splitext(os.path.basename(path))[0] + ".flo"
-        formats.write_flo(os.path.join(baseline_dir, "zero_flow", name), np.zeros((height, width, 2), np.float32))
+        formats.write_flo(
+            os.path.join(baseline_dir, "zero_flow", name), np.zeros((height, width, 2), np.float32)
+        )
     return drive

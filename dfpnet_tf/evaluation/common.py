@@ -5,6 +5,7 @@ never pooled over pixels (docs/CONVENTIONS.md, 'Evaluation protocols'). An image
 is empty cannot take part in that mean; the policy is explicit (`NoValidPixelsError` by default, or
 skip-and-report) so that no number is ever averaged over zero pixels in silence.
 """
+
 import dataclasses
 import logging
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -44,10 +45,13 @@ def check_finite(name: str, array: np.ndarray) -> None:
         bad = np.argwhere(~finite)
         raise ValueError(
             f"{name} has {bad.shape[0]} non-finite value(s) (first at index {tuple(bad[0].tolist())}, "
-            f"value {array[tuple(bad[0])]}); expected only finite numbers")
+            f"value {array[tuple(bad[0])]}); expected only finite numbers"
+        )
 
 
-def object_mask(objects: np.ndarray, shape: Tuple[int, int], name: str = "object map") -> np.ndarray:
+def object_mask(
+    objects: np.ndarray, shape: Tuple[int, int], name: str = "object map"
+) -> np.ndarray:
     """Object pixels (`objects > 0`) of an object map as bool [H, W]; `ValueError` unless its shape is `shape`.
 
     Object maps are KITTI flow 2015's `obj_map/` and the synthetic drives' car instances: 0 = background,
@@ -55,7 +59,9 @@ def object_mask(objects: np.ndarray, shape: Tuple[int, int], name: str = "object
     """
     objects = np.asarray(objects)
     if objects.shape != tuple(shape):
-        raise ValueError(f"{name} has shape {objects.shape}; expected {tuple(shape)} (the ground truth's H, W)")
+        raise ValueError(
+            f"{name} has shape {objects.shape}; expected {tuple(shape)} (the ground truth's H, W)"
+        )
     return objects > 0
 
 
@@ -65,8 +71,9 @@ def object_mask(objects: np.ndarray, shape: Tuple[int, int], name: str = "object
 ASPECT_TOLERANCE = 1.1
 
 
-def check_same_aspect(name: str, pred_hw: Tuple[int, int], gt_hw: Tuple[int, int],
-                      tolerance: float = ASPECT_TOLERANCE) -> None:
+def check_same_aspect(
+    name: str, pred_hw: Tuple[int, int], gt_hw: Tuple[int, int], tolerance: float = ASPECT_TOLERANCE
+) -> None:
     """Raises ValueError when a prediction's aspect ratio is not the ground truth's (within `tolerance`).
 
     Resizing a prediction of another shape would stretch it silently and score the stretched map.
@@ -77,7 +84,8 @@ def check_same_aspect(name: str, pred_hw: Tuple[int, int], gt_hw: Tuple[int, int
         raise ValueError(
             f"{name}: the prediction is {h}x{w} (H x W, aspect {w / h:.3f}) but its ground truth is {gt_h}x{gt_w} "
             f"(aspect {gt_w / gt_h:.3f}); expected the same aspect ratio within a factor {tolerance:g}, since "
-            "resizing would stretch it (are H and W swapped?)")
+            "resizing would stretch it (are H and W swapped?)"
+        )
 
 
 def check_same_count(pred_name: str, num_pred: int, gt_name: str, num_gt: int) -> None:
@@ -85,7 +93,8 @@ def check_same_count(pred_name: str, num_pred: int, gt_name: str, num_gt: int) -
     if num_pred != num_gt:
         raise ValueError(
             f"{num_pred} prediction(s) in {pred_name} but {num_gt} ground-truth item(s) in {gt_name}; "
-            "expected one prediction per ground-truth item")
+            "expected one prediction per ground-truth item"
+        )
 
 
 class MeanOverImages:
@@ -99,7 +108,9 @@ class MeanOverImages:
             that carry it, after `keys`, and left out of the summary when none does.
     """
 
-    def __init__(self, keys: Sequence[str], skip_empty: bool = False, optional_keys: Sequence[str] = ()):
+    def __init__(
+        self, keys: Sequence[str], skip_empty: bool = False, optional_keys: Sequence[str] = ()
+    ):
         self._keys = tuple(keys)
         self._optional_keys = tuple(optional_keys)
         self._skip_empty = skip_empty
@@ -116,7 +127,8 @@ class MeanOverImages:
             if not self._skip_empty:
                 raise NoValidPixelsError(
                     f"{name}: no valid ground-truth pixel inside the evaluation mask; refusing to average "
-                    "over zero pixels (pass skip_empty=True / --skip_empty to leave such images out)")
+                    "over zero pixels (pass skip_empty=True / --skip_empty to leave such images out)"
+                )
             logging.warning("%s: no valid ground-truth pixel, left out of the mean", name)
             self._skipped.append(name)
             return
@@ -133,7 +145,8 @@ class MeanOverImages:
         if not self._per_image:
             raise NoValidPixelsError(
                 f"no image could be evaluated ({len(self._skipped)} image(s) had no valid ground-truth pixel"
-                f"{': ' + ', '.join(self._skipped[:5]) if self._skipped else ''}); nothing to average")
+                f"{': ' + ', '.join(self._skipped[:5]) if self._skipped else ''}); nothing to average"
+            )
         metrics = {k: float(np.mean([m[k] for m in self._per_image])) for k in self._keys}
         counts = {}
         for key in self._optional_keys:
@@ -141,5 +154,10 @@ class MeanOverImages:
             counts[key] = len(values)
             if values:
                 metrics[key] = float(np.mean(values))
-        return Summary(metrics=metrics, num_images=len(self._per_image), skipped=list(self._skipped),
-                       per_image=list(self._per_image), optional_counts=counts)
+        return Summary(
+            metrics=metrics,
+            num_images=len(self._per_image),
+            skipped=list(self._skipped),
+            per_image=list(self._per_image),
+            optional_counts=counts,
+        )

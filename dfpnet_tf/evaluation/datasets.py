@@ -9,6 +9,7 @@ used here on purpose: it is infinite, batched and resized, while the protocols n
 full-resolution ground truth. Items are listed eagerly (so an empty set fails at once with
 `FileNotFoundError`) and loaded lazily.
 """
+
 import dataclasses
 import glob
 import os
@@ -93,15 +94,19 @@ def _frame_path(directory: str, frame: int, digits: int) -> Optional[str]:
 def _partner(directory: str, frame: int, digits: int, name: str) -> str:
     partner = _frame_path(directory, frame + 1, digits) or _frame_path(directory, frame - 1, digits)
     if partner is None:
-        raise FileNotFoundError(f"{name}: neither frame {frame + 1} nor {frame - 1} exists in {directory!r}; "
-                                "the network needs a pair")
+        raise FileNotFoundError(
+            f"{name}: neither frame {frame + 1} nor {frame - 1} exists in {directory!r}; "
+            "the network needs a pair"
+        )
     return partner
 
 
 def _drive_dirs(data_dir: str) -> List[str]:
     drives = sorted(glob.glob(os.path.join(data_dir, "*", "*_drive_*_sync")))
     if not drives:
-        raise FileNotFoundError(f"no KITTI raw drive ('<date>/<date>_drive_<id>_sync') under {data_dir!r}")
+        raise FileNotFoundError(
+            f"no KITTI raw drive ('<date>/<date>_drive_<id>_sync') under {data_dir!r}"
+        )
     return drives
 
 
@@ -120,8 +125,14 @@ def _nonempty(items: list, what: str, where: str) -> list:
     return items
 
 
-def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, cityscapes_split: str = "test",
-                cityscapes_keep_rows: float = 0.75, matlab_offset: bool = True) -> List[DepthItem]:
+def depth_items(
+    dataset: str,
+    data_dir: str,
+    split_file: Optional[str] = None,
+    cityscapes_split: str = "test",
+    cityscapes_keep_rows: float = 0.75,
+    matlab_offset: bool = True,
+) -> List[DepthItem]:
     """The depth test set of `dataset`.
 
     Args:
@@ -146,12 +157,21 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
             image = _frame_path(image_dir, frame, 10)
             if image is None:
                 raise FileNotFoundError(f"{name}: no image {frame:010d}.png/.jpg in {image_dir!r}")
-            load = (lambda f=folder, i=frame, c=cam: ground_truth.kitti_velodyne_depth(
-                data_dir, f, i, c, matlab_offset))
-            intrinsics = (lambda d=os.path.join(data_dir, os.path.dirname(folder)), c=cam:
-                          ground_truth.kitti_raw_intrinsics(d, c))
-            items.append(DepthItem(name, image, _partner(image_dir, frame, 10, name), load,
-                                   load_intrinsics=intrinsics))
+            load = lambda f=folder, i=frame, c=cam: ground_truth.kitti_velodyne_depth(
+                data_dir, f, i, c, matlab_offset
+            )
+            intrinsics = lambda d=os.path.join(
+                data_dir, os.path.dirname(folder)
+            ), c=cam: ground_truth.kitti_raw_intrinsics(d, c)
+            items.append(
+                DepthItem(
+                    name,
+                    image,
+                    _partner(image_dir, frame, 10, name),
+                    load,
+                    load_intrinsics=intrinsics,
+                )
+            )
         return items
     if dataset in ("kitti_raw", "synthetic"):
         items = []
@@ -165,23 +185,36 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
                 name = f"{os.path.basename(drive)} {frame}"
                 image = _frame_path(image_dir, frame, 10)
                 if image is None:
-                    raise FileNotFoundError(f"{name}: depth ground truth {gt_path!r} has no image in {image_dir!r}")
-                items.append(DepthItem(name, image, _partner(image_dir, frame, 10, name),
-                                       lambda p=gt_path: formats.read_depth_png(p),
-                                       objects=_object_map(drive, gt_path),
-                                       load_intrinsics=lambda d=os.path.dirname(drive):
-                                       ground_truth.kitti_raw_intrinsics(d, 2)))
+                    raise FileNotFoundError(
+                        f"{name}: depth ground truth {gt_path!r} has no image in {image_dir!r}"
+                    )
+                items.append(
+                    DepthItem(
+                        name,
+                        image,
+                        _partner(image_dir, frame, 10, name),
+                        lambda p=gt_path: formats.read_depth_png(p),
+                        objects=_object_map(drive, gt_path),
+                        load_intrinsics=lambda d=os.path.dirname(
+                            drive
+                        ): ground_truth.kitti_raw_intrinsics(d, 2),
+                    )
+                )
         return _nonempty(items, "proj_depth/groundtruth/image_02 depth PNG", data_dir)
     if dataset == "cityscapes":
         items = []
-        pairs = ground_truth.cityscapes_pairs(os.path.join(data_dir, "disparity", cityscapes_split),
-                                              os.path.join(data_dir, "camera", cityscapes_split))
+        pairs = ground_truth.cityscapes_pairs(
+            os.path.join(data_dir, "disparity", cityscapes_split),
+            os.path.join(data_dir, "camera", cityscapes_split),
+        )
         for disparity, camera in pairs:
             city = os.path.basename(os.path.dirname(disparity))
             stem = os.path.basename(disparity)[: -len("_disparity.png")]
             match = re.fullmatch(r"(.+)_(\d+)", stem)
             if match is None:
-                raise ValueError(f"cannot read the frame number of {disparity!r}; expected <city>_<seq>_<frame>")
+                raise ValueError(
+                    f"cannot read the frame number of {disparity!r}; expected <city>_<seq>_<frame>"
+                )
             prefix, frame = match.group(1), int(match.group(2))
             image_dir = os.path.join(data_dir, "leftImg8bit_sequence", cityscapes_split, city)
             image = os.path.join(image_dir, f"{prefix}_{frame:06d}_leftImg8bit.png")
@@ -191,11 +224,19 @@ def depth_items(dataset: str, data_dir: str, split_file: Optional[str] = None, c
                 partner = os.path.join(image_dir, f"{prefix}_{frame - 2:06d}_leftImg8bit.png")
             for path in (image, partner):
                 if not os.path.isfile(path):
-                    raise FileNotFoundError(f"Cityscapes frame {path!r} (partner of {disparity!r}) does not exist")
-            items.append(DepthItem(stem, image, partner,
-                                   lambda d=disparity, c=camera: ground_truth.cityscapes_depth(d, c),
-                                   keep_rows=cityscapes_keep_rows,
-                                   load_intrinsics=lambda c=camera: ground_truth.cityscapes_intrinsics(c)))
+                    raise FileNotFoundError(
+                        f"Cityscapes frame {path!r} (partner of {disparity!r}) does not exist"
+                    )
+            items.append(
+                DepthItem(
+                    stem,
+                    image,
+                    partner,
+                    lambda d=disparity, c=camera: ground_truth.cityscapes_depth(d, c),
+                    keep_rows=cityscapes_keep_rows,
+                    load_intrinsics=lambda c=camera: ground_truth.cityscapes_intrinsics(c),
+                )
+            )
         return items
     raise ValueError(f"unknown depth dataset {dataset!r}; expected one of {DEPTH_DATASETS}")
 
@@ -214,23 +255,38 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
     if dataset == "kitti_flow":
         training = os.path.join(data_dir, "training")
         items = []
-        for gt in ground_truth.list_files(os.path.join(training, "flow_occ"), (".png",), "KITTI flow_occ"):
+        for gt in ground_truth.list_files(
+            os.path.join(training, "flow_occ"), (".png",), "KITTI flow_occ"
+        ):
             base = os.path.basename(gt)
             prefix = base[: -len("_10.png")]
             noc = os.path.join(training, "flow_noc", base)
-            items.append(FlowItem(prefix, os.path.join(training, "image_2", f"{prefix}_10.png"),
-                                  os.path.join(training, "image_2", f"{prefix}_11.png"), gt,
-                                  noc if os.path.isfile(noc) else None, _object_map(training, gt)))
+            items.append(
+                FlowItem(
+                    prefix,
+                    os.path.join(training, "image_2", f"{prefix}_10.png"),
+                    os.path.join(training, "image_2", f"{prefix}_11.png"),
+                    gt,
+                    noc if os.path.isfile(noc) else None,
+                    _object_map(training, gt),
+                )
+            )
         return items
     if dataset == "sintel":
         items = []
         flow_root = os.path.join(data_dir, "training", "flow")
         for gt in sorted(glob.glob(os.path.join(flow_root, "*", "frame_*.flo"))):
             scene = os.path.basename(os.path.dirname(gt))
-            frame = int(os.path.basename(gt)[len("frame_"):-len(".flo")])
+            frame = int(os.path.basename(gt)[len("frame_") : -len(".flo")])
             image_dir = os.path.join(data_dir, "training", sintel_pass, scene)
-            items.append(FlowItem(f"{scene} {frame}", os.path.join(image_dir, f"frame_{frame:04d}.png"),
-                                  os.path.join(image_dir, f"frame_{frame + 1:04d}.png"), gt))
+            items.append(
+                FlowItem(
+                    f"{scene} {frame}",
+                    os.path.join(image_dir, f"frame_{frame:04d}.png"),
+                    os.path.join(image_dir, f"frame_{frame + 1:04d}.png"),
+                    gt,
+                )
+            )
         return _nonempty(items, "training/flow/<scene>/frame_*.flo", data_dir)
     if dataset == "synthetic":
         items = []
@@ -242,9 +298,16 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
             for gt in ground_truth.list_files(occ_dir, (".png",), "synthetic flow_occ"):
                 frame = int(os.path.splitext(os.path.basename(gt))[0])
                 noc = os.path.join(drive, "flow_noc", os.path.basename(gt))
-                items.append(FlowItem(f"{os.path.basename(drive)} {frame}", os.path.join(image_dir, f"{frame:010d}.png"),
-                                      os.path.join(image_dir, f"{frame + 1:010d}.png"), gt,
-                                      noc if os.path.isfile(noc) else None, _object_map(drive, gt)))
+                items.append(
+                    FlowItem(
+                        f"{os.path.basename(drive)} {frame}",
+                        os.path.join(image_dir, f"{frame:010d}.png"),
+                        os.path.join(image_dir, f"{frame + 1:010d}.png"),
+                        gt,
+                        noc if os.path.isfile(noc) else None,
+                        _object_map(drive, gt),
+                    )
+                )
         return _nonempty(items, "flow_occ PNG", data_dir)
     raise ValueError(f"unknown flow dataset {dataset!r}; expected one of {FLOW_DATASETS}")
 
@@ -261,21 +324,31 @@ def pose_sequence(dataset: str, data_dir: str, sequence: Optional[str] = None) -
     """
     if dataset == "kitti_odometry":
         sequence = sequence or "09"
-        images = ground_truth.list_files(os.path.join(data_dir, "sequences", sequence, "image_2"),
-                                         IMAGE_EXTENSIONS, f"KITTI odometry sequence {sequence}")
-        return PoseSequence(f"Seq {sequence}", images, os.path.join(data_dir, "poses", f"{sequence}.txt"))
+        images = ground_truth.list_files(
+            os.path.join(data_dir, "sequences", sequence, "image_2"),
+            IMAGE_EXTENSIONS,
+            f"KITTI odometry sequence {sequence}",
+        )
+        return PoseSequence(
+            f"Seq {sequence}", images, os.path.join(data_dir, "poses", f"{sequence}.txt")
+        )
     if dataset == "synthetic":
         drives = _drive_dirs(data_dir)
         ids = [os.path.basename(d)[: -len("_sync")].rsplit("_", 1)[-1] for d in drives]
         if sequence is None:
             if len(drives) > 1:
-                raise ValueError(f"{data_dir!r} holds {len(drives)} drives {ids}; choose one with --sequence")
+                raise ValueError(
+                    f"{data_dir!r} holds {len(drives)} drives {ids}; choose one with --sequence"
+                )
             drive = drives[0]
         elif sequence in ids:
             drive = drives[ids.index(sequence)]
         else:
-            raise FileNotFoundError(f"no drive {sequence!r} under {data_dir!r}; drives present: {ids}")
-        images = ground_truth.list_files(os.path.join(drive, "image_02", "data"), IMAGE_EXTENSIONS,
-                                         "synthetic image_02")
+            raise FileNotFoundError(
+                f"no drive {sequence!r} under {data_dir!r}; drives present: {ids}"
+            )
+        images = ground_truth.list_files(
+            os.path.join(drive, "image_02", "data"), IMAGE_EXTENSIONS, "synthetic image_02"
+        )
         return PoseSequence(os.path.basename(drive), images, os.path.join(drive, "poses.txt"))
     raise ValueError(f"unknown pose dataset {dataset!r}; expected one of {POSE_DATASETS}")

@@ -11,6 +11,7 @@ camera's known height above the ground (`DepthEvaluator(camera_height_m=...)`, `
 comes from the prediction and its intrinsics alone. An image whose ground-plane fit fails is left out of the
 means and listed with its error (`DepthEvaluator.fit_failures`), never scaled by its ground truth instead.
 """
+
 import logging
 from typing import Dict, Iterable, Optional, Sequence, Tuple
 
@@ -48,7 +49,8 @@ def crop_mask(height: int, width: int, crop: str = "garg") -> np.ndarray:
         mask[:] = True
         return mask
     top, bottom, left, right = np.array(
-        [0.40810811 * height, 0.99189189 * height, 0.03594771 * width, 0.96405229 * width]).astype(np.int32)
+        [0.40810811 * height, 0.99189189 * height, 0.03594771 * width, 0.96405229 * width]
+    ).astype(np.int32)
     mask[top:bottom, left:right] = True
     return mask
 
@@ -73,22 +75,25 @@ def depth_metrics(gt: np.ndarray, pred: np.ndarray) -> Dict[str, float]:
     gt = np.asarray(gt, dtype=np.float64)
     pred = np.asarray(pred, dtype=np.float64)
     if gt.shape != pred.shape or gt.ndim != 1 or gt.size == 0:
-        raise ValueError(f"expected two equal non-empty 1-D arrays, got gt {gt.shape} and pred {pred.shape}")
+        raise ValueError(
+            f"expected two equal non-empty 1-D arrays, got gt {gt.shape} and pred {pred.shape}"
+        )
     thresh = np.maximum(gt / pred, pred / gt)
     diff = gt - pred
     return {
         "abs_rel": float(np.mean(np.abs(diff) / gt)),
-        "sq_rel": float(np.mean(diff ** 2 / gt)),
-        "rmse": float(np.sqrt(np.mean(diff ** 2))),
+        "sq_rel": float(np.mean(diff**2 / gt)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
         "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
         "a1": float(np.mean(thresh < 1.25)),
-        "a2": float(np.mean(thresh < 1.25 ** 2)),
-        "a3": float(np.mean(thresh < 1.25 ** 3)),
+        "a2": float(np.mean(thresh < 1.25**2)),
+        "a3": float(np.mean(thresh < 1.25**3)),
     }
 
 
-def prediction_to_depth(pred: np.ndarray, height: int, width: int, is_disparity: bool = False,
-                        name: str = "prediction") -> np.ndarray:
+def prediction_to_depth(
+    pred: np.ndarray, height: int, width: int, is_disparity: bool = False, name: str = "prediction"
+) -> np.ndarray:
     """Brings one prediction to a depth map of the ground-truth size.
 
     A disparity is resized first and inverted afterwards, as monodepth2 does (`1 / resize(disp)`), so that
@@ -112,16 +117,26 @@ def prediction_to_depth(pred: np.ndarray, height: int, width: int, is_disparity:
     common.check_finite(name, pred)
     if np.any(pred <= 0):
         kind = "disparity" if is_disparity else "depth"
-        raise ValueError(f"{name} has {int(np.sum(pred <= 0))} non-positive {kind} value(s) "
-                         f"(min {float(pred.min())}); expected a strictly positive {kind}")
+        raise ValueError(
+            f"{name} has {int(np.sum(pred <= 0))} non-positive {kind} value(s) "
+            f"(min {float(pred.min())}); expected a strictly positive {kind}"
+        )
     resized = resize_to(pred, height, width)
     return (1.0 / resized).astype(np.float32) if is_disparity else resized
 
 
-def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", min_depth: float = MIN_DEPTH,
-                         max_depth: float = MAX_DEPTH, median_scaling: bool = True, is_disparity: bool = False,
-                         name: str = "image", objects: Optional[np.ndarray] = None, scale: Optional[float] = None
-                         ) -> Tuple[Optional[Dict[str, float]], float]:
+def evaluate_depth_image(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    crop: str = "garg",
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    median_scaling: bool = True,
+    is_disparity: bool = False,
+    name: str = "image",
+    objects: Optional[np.ndarray] = None,
+    scale: Optional[float] = None,
+) -> Tuple[Optional[Dict[str, float]], float]:
     """The protocol for one image.
 
     With an object map, `abs_rel_fg` is the AbsRel over the evaluated pixels (valid and inside the crop)
@@ -146,7 +161,9 @@ def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", m
         dict has `abs_rel_fg` only when `objects` is given and covers at least one evaluated pixel.
     """
     if scale is not None and (median_scaling or not (np.isfinite(scale) and scale > 0)):
-        raise ValueError(f"{name}: a fixed scale ({scale}) needs median_scaling=False and a positive finite factor")
+        raise ValueError(
+            f"{name}: a fixed scale ({scale}) needs median_scaling=False and a positive finite factor"
+        )
     gt = np.asarray(gt, dtype=np.float32)
     if gt.ndim == 3 and gt.shape[-1] == 1:
         gt = gt[..., 0]
@@ -169,8 +186,11 @@ def evaluate_depth_image(pred: np.ndarray, gt: np.ndarray, crop: str = "garg", m
     if objects is not None:
         foreground = common.object_mask(objects, (height, width), f"{name}: object map")[mask]
         if foreground.any():
-            metrics["abs_rel_fg"] = float(np.mean(np.abs(gt_valid[foreground] - pred_valid[foreground])
-                                                  / gt_valid[foreground]))
+            metrics["abs_rel_fg"] = float(
+                np.mean(
+                    np.abs(gt_valid[foreground] - pred_valid[foreground]) / gt_valid[foreground]
+                )
+            )
     return metrics, ratio
 
 
@@ -191,31 +211,57 @@ class DepthEvaluator:
         fit_failures: with `camera_height_m`, (image name, error message) of each image left out for it.
     """
 
-    def __init__(self, crop: str = "garg", min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
-                 median_scaling: bool = True, is_disparity: bool = False, skip_empty: bool = False,
-                 camera_height_m: Optional[float] = None,
-                 ground_plane: metric_scale.GroundPlaneConfig = metric_scale.GroundPlaneConfig()):
+    def __init__(
+        self,
+        crop: str = "garg",
+        min_depth: float = MIN_DEPTH,
+        max_depth: float = MAX_DEPTH,
+        median_scaling: bool = True,
+        is_disparity: bool = False,
+        skip_empty: bool = False,
+        camera_height_m: Optional[float] = None,
+        ground_plane: metric_scale.GroundPlaneConfig = metric_scale.GroundPlaneConfig(),
+    ):
         if crop not in CROPS:
             raise ValueError(f"unknown crop {crop!r}; expected one of {CROPS}")
         if not 0 <= min_depth < max_depth:
-            raise ValueError(f"depth range ({min_depth}, {max_depth}) is empty; expected 0 <= min < max")
+            raise ValueError(
+                f"depth range ({min_depth}, {max_depth}) is empty; expected 0 <= min < max"
+            )
         if camera_height_m is not None:
             if median_scaling:
-                raise ValueError("camera_height_m scales by the camera height: it needs median_scaling=False, "
-                                 "not both scalings")
+                raise ValueError(
+                    "camera_height_m scales by the camera height: it needs median_scaling=False, "
+                    "not both scalings"
+                )
             if not (np.isfinite(camera_height_m) and camera_height_m > 0):
-                raise ValueError(f"camera_height_m is {camera_height_m}; expected a positive height in metres")
-        self._kwargs = dict(crop=crop, min_depth=min_depth, max_depth=max_depth, median_scaling=median_scaling,
-                            is_disparity=is_disparity)
+                raise ValueError(
+                    f"camera_height_m is {camera_height_m}; expected a positive height in metres"
+                )
+        self._kwargs = dict(
+            crop=crop,
+            min_depth=min_depth,
+            max_depth=max_depth,
+            median_scaling=median_scaling,
+            is_disparity=is_disparity,
+        )
         self._camera_height_m = camera_height_m
         self._ground_plane = ground_plane
-        self._mean = common.MeanOverImages(DEPTH_KEYS, skip_empty=skip_empty, optional_keys=DEPTH_OBJECT_KEYS)
+        self._mean = common.MeanOverImages(
+            DEPTH_KEYS, skip_empty=skip_empty, optional_keys=DEPTH_OBJECT_KEYS
+        )
         self.ratios = []
         self.fits = []
         self.fit_failures = []
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, name: str = "image", objects: Optional[np.ndarray] = None,
-            intrinsics: Optional[np.ndarray] = None) -> None:
+    def add(
+        self,
+        pred: np.ndarray,
+        gt: np.ndarray,
+        name: str = "image",
+        objects: Optional[np.ndarray] = None,
+        intrinsics: Optional[np.ndarray] = None,
+    ) -> None:
         """Evaluates one image (see `evaluate_depth_image`) and records its metrics.
 
         Args:
@@ -225,21 +271,30 @@ class DepthEvaluator:
         scale = None
         if self._camera_height_m is not None:
             if intrinsics is None:
-                raise ValueError(f"{name}: scaling by the camera height needs the intrinsics of the prediction")
+                raise ValueError(
+                    f"{name}: scaling by the camera height needs the intrinsics of the prediction"
+                )
             # The fit runs on the prediction as it is, before the resize to the ground truth's size.
             pred_hw = np.shape(pred)[:2]
-            as_depth = prediction_to_depth(pred, *pred_hw, is_disparity=self._kwargs["is_disparity"],
-                                           name=f"{name}: prediction")
+            as_depth = prediction_to_depth(
+                pred,
+                *pred_hw,
+                is_disparity=self._kwargs["is_disparity"],
+                name=f"{name}: prediction",
+            )
             try:
-                fit = metric_scale.camera_height_scale(as_depth, intrinsics, self._camera_height_m,
-                                                       self._ground_plane, name=name)
+                fit = metric_scale.camera_height_scale(
+                    as_depth, intrinsics, self._camera_height_m, self._ground_plane, name=name
+                )
             except metric_scale.GroundPlaneError as error:
                 logging.warning("%s; left out of the means", error)
                 self.fit_failures.append((name, str(error)))
                 return
             self.fits.append((name, fit))
             scale = fit.scale
-        metrics, ratio = evaluate_depth_image(pred, gt, name=name, objects=objects, scale=scale, **self._kwargs)
+        metrics, ratio = evaluate_depth_image(
+            pred, gt, name=name, objects=objects, scale=scale, **self._kwargs
+        )
         if metrics is not None:
             self.ratios.append(ratio)
         self._mean.add(metrics, name)
@@ -254,23 +309,40 @@ class DepthEvaluator:
         if self._camera_height_m is not None and self.fit_failures and not self.fits:
             first = self.fit_failures[0][1]
             raise metric_scale.GroundPlaneError(
-                f"the ground-plane fit failed on all {len(self.fit_failures)} image(s); first, {first}")
+                f"the ground-plane fit failed on all {len(self.fit_failures)} image(s); first, {first}"
+            )
         return self._mean.summary()
 
     def scale_report(self) -> Dict[str, object]:
         """With `camera_height_m`: the per-image factors, their spread and the failed fits, for the JSON."""
-        report: Dict[str, object] = {"camera_height_m": self._camera_height_m,
-                                     "scale_fit_failures": len(self.fit_failures)}
+        report: Dict[str, object] = {
+            "camera_height_m": self._camera_height_m,
+            "scale_fit_failures": len(self.fit_failures),
+        }
         if self.fits:
             report.update(metric_scale.scale_spread([fit.scale for _, fit in self.fits]))
-        report["scale_per_image"] = [{"image": name, "scale": fit.scale, "inlier_share": fit.inlier_share,
-                                      "tilt_deg": fit.tilt_deg} for name, fit in self.fits]
-        report["scale_fit_failed"] = [{"image": name, "error": error} for name, error in self.fit_failures]
+        report["scale_per_image"] = [
+            {
+                "image": name,
+                "scale": fit.scale,
+                "inlier_share": fit.inlier_share,
+                "tilt_deg": fit.tilt_deg,
+            }
+            for name, fit in self.fits
+        ]
+        report["scale_fit_failed"] = [
+            {"image": name, "error": error} for name, error in self.fit_failures
+        ]
         return report
 
 
-def evaluate_depth(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], names: Optional[Iterable[str]] = None,
-                   objects: Optional[Sequence[np.ndarray]] = None, **kwargs) -> common.Summary:
+def evaluate_depth(
+    preds: Sequence[np.ndarray],
+    gts: Sequence[np.ndarray],
+    names: Optional[Iterable[str]] = None,
+    objects: Optional[Sequence[np.ndarray]] = None,
+    **kwargs,
+) -> common.Summary:
     """Evaluates equal-length sequences of predictions and ground truths.
 
     Args:

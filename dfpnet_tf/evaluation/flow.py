@@ -10,6 +10,7 @@ split is added: Fl-bg over the background (map 0), Fl-fg over the objects (map >
 pixels; Fl-all is `fl`. Each is per image over that image's valid pixels of the region, averaged over the
 images that have such pixels. Pure numpy; the file readers are `dfpnet_tf.formats`.
 """
+
 from typing import Dict, Iterable, Optional, Sequence
 
 import cv2
@@ -25,8 +26,12 @@ OUTLIER_PIXELS = 3.0
 OUTLIER_RELATIVE = 0.05
 
 
-def flow_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None,
-                 objects: Optional[np.ndarray] = None) -> Optional[Dict[str, float]]:
+def flow_metrics(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    valid: Optional[np.ndarray] = None,
+    objects: Optional[np.ndarray] = None,
+) -> Optional[Dict[str, float]]:
     """EPE and Fl of one image over its valid pixels.
 
     Args:
@@ -45,12 +50,16 @@ def flow_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] =
     if gt.ndim != 3 or gt.shape[-1] != 2:
         raise ValueError(f"ground-truth flow has shape {gt.shape}; expected [H, W, 2]")
     if pred.shape != gt.shape:
-        raise ValueError(f"predicted flow has shape {pred.shape} but ground truth has shape {gt.shape}; "
-                         "expected the same [H, W, 2]")
+        raise ValueError(
+            f"predicted flow has shape {pred.shape} but ground truth has shape {gt.shape}; "
+            "expected the same [H, W, 2]"
+        )
     common.check_finite("predicted flow", pred)
     mask = np.ones(gt.shape[:2], dtype=bool) if valid is None else np.asarray(valid).astype(bool)
     if mask.shape != gt.shape[:2]:
-        raise ValueError(f"valid mask has shape {mask.shape}; expected {gt.shape[:2]} (the flow's H, W)")
+        raise ValueError(
+            f"valid mask has shape {mask.shape}; expected {gt.shape[:2]} (the flow's H, W)"
+        )
     mask &= formats.known_flow_mask(gt)
     if not mask.any():
         return None
@@ -97,10 +106,18 @@ class FlowEvaluator:
     """
 
     def __init__(self, skip_empty: bool = False):
-        self._mean = common.MeanOverImages(FLOW_KEYS, skip_empty=skip_empty, optional_keys=FLOW_OBJECT_KEYS)
+        self._mean = common.MeanOverImages(
+            FLOW_KEYS, skip_empty=skip_empty, optional_keys=FLOW_OBJECT_KEYS
+        )
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None, name: str = "image",
-            objects: Optional[np.ndarray] = None) -> None:
+    def add(
+        self,
+        pred: np.ndarray,
+        gt: np.ndarray,
+        valid: Optional[np.ndarray] = None,
+        name: str = "image",
+        objects: Optional[np.ndarray] = None,
+    ) -> None:
         """Evaluates one image (see `flow_metrics`) and records its metrics."""
         try:
             metrics = flow_metrics(pred, gt, valid, objects)
@@ -113,9 +130,14 @@ class FlowEvaluator:
         return self._mean.summary()
 
 
-def evaluate_flow(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray],
-                  valids: Optional[Sequence[Optional[np.ndarray]]] = None, names: Optional[Iterable[str]] = None,
-                  skip_empty: bool = False, objects: Optional[Sequence[np.ndarray]] = None) -> common.Summary:
+def evaluate_flow(
+    preds: Sequence[np.ndarray],
+    gts: Sequence[np.ndarray],
+    valids: Optional[Sequence[Optional[np.ndarray]]] = None,
+    names: Optional[Iterable[str]] = None,
+    skip_empty: bool = False,
+    objects: Optional[Sequence[np.ndarray]] = None,
+) -> common.Summary:
     """Evaluates equal-length sequences of flow predictions and ground truths.
 
     Args:

@@ -9,6 +9,7 @@ belongs to (KITTI raw's `calib_cam_to_cam.txt`, Cityscapes' camera JSON), for me
 File formats the project shares (PNG depth, flow PNG, `.flo`, calib text) are read by `dfpnet_tf.formats`;
 only the formats no other part reads (velodyne `.bin`, Cityscapes disparity and camera JSON) are read here.
 """
+
 import json
 import os
 from typing import List, Optional, Sequence, Tuple
@@ -33,7 +34,9 @@ def list_files(directory: str, extensions: Sequence[str], what: str) -> List[str
         raise FileNotFoundError(f"{what} directory {directory!r} does not exist")
     names = sorted(n for n in os.listdir(directory) if n.lower().endswith(tuple(extensions)))
     if not names:
-        raise FileNotFoundError(f"{what} directory {directory!r} holds no {'/'.join(extensions)} file")
+        raise FileNotFoundError(
+            f"{what} directory {directory!r} holds no {'/'.join(extensions)} file"
+        )
     return [os.path.join(directory, n) for n in names]
 
 
@@ -53,22 +56,29 @@ def read_velodyne_points(path: str) -> np.ndarray:
         raise FileNotFoundError(f"velodyne scan {path!r} does not exist")
     raw = np.fromfile(path, dtype=np.float32)
     if raw.size % 4:
-        raise ValueError(f"velodyne scan {path!r} holds {raw.size} float32 values; expected a multiple of 4 "
-                         "(x, y, z, reflectance per point)")
+        raise ValueError(
+            f"velodyne scan {path!r} holds {raw.size} float32 values; expected a multiple of 4 "
+            "(x, y, z, reflectance per point)"
+        )
     return raw.reshape(-1, 4)
 
 
 def _calib_matrix(calib: dict, key: str, size: int, path: str) -> np.ndarray:
     if key not in calib:
-        raise ValueError(f"calibration {path!r} has no {key!r} entry; keys present: {sorted(calib)}")
+        raise ValueError(
+            f"calibration {path!r} has no {key!r} entry; keys present: {sorted(calib)}"
+        )
     value = np.asarray(calib[key], dtype=np.float64).ravel()
     if value.size != size:
-        raise ValueError(f"calibration {path!r} entry {key!r} has {value.size} values; expected {size}")
+        raise ValueError(
+            f"calibration {path!r} entry {key!r} has {value.size} values; expected {size}"
+        )
     return value
 
 
-def velodyne_projection(velo_to_cam: dict, cam_to_cam: dict, cam: int = 2,
-                        source: str = "calibration") -> Tuple[np.ndarray, Tuple[int, int]]:
+def velodyne_projection(
+    velo_to_cam: dict, cam_to_cam: dict, cam: int = 2, source: str = "calibration"
+) -> Tuple[np.ndarray, Tuple[int, int]]:
     """The 3x4 matrix from velodyne points to rectified camera-`cam` pixels, and that image's size.
 
     `P_rect_0cam @ R_rect_00 @ [R | T]_velo->cam`, the chain of the KITTI raw devkit.
@@ -92,8 +102,12 @@ def velodyne_projection(velo_to_cam: dict, cam_to_cam: dict, cam: int = 2,
     return proj @ rect @ velo, (int(round(height)), int(round(width)))
 
 
-def velodyne_depth_map(points: np.ndarray, projection: np.ndarray, image_hw: Tuple[int, int],
-                       matlab_offset: bool = True) -> np.ndarray:
+def velodyne_depth_map(
+    points: np.ndarray,
+    projection: np.ndarray,
+    image_hw: Tuple[int, int],
+    matlab_offset: bool = True,
+) -> np.ndarray:
     """Sparse depth map of a velodyne scan, keeping the nearest point per pixel.
 
     Args:
@@ -129,8 +143,9 @@ def velodyne_depth_map(points: np.ndarray, projection: np.ndarray, image_hw: Tup
     return nearest.astype(np.float32)
 
 
-def kitti_velodyne_depth(raw_dir: str, drive_folder: str, frame: int, cam: int = 2,
-                         matlab_offset: bool = True) -> np.ndarray:
+def kitti_velodyne_depth(
+    raw_dir: str, drive_folder: str, frame: int, cam: int = 2, matlab_offset: bool = True
+) -> np.ndarray:
     """Eigen-split ground truth of one KITTI raw frame.
 
     Args:
@@ -146,9 +161,12 @@ def kitti_velodyne_depth(raw_dir: str, drive_folder: str, frame: int, cam: int =
     date_dir = os.path.join(raw_dir, os.path.dirname(drive_folder.rstrip("/")))
     velo_calib = os.path.join(date_dir, "calib_velo_to_cam.txt")
     cam_calib = os.path.join(date_dir, "calib_cam_to_cam.txt")
-    projection, image_hw = velodyne_projection(formats.read_calib_file(velo_calib),
-                                               formats.read_calib_file(cam_calib), cam,
-                                               source=f"{velo_calib} / {cam_calib}")
+    projection, image_hw = velodyne_projection(
+        formats.read_calib_file(velo_calib),
+        formats.read_calib_file(cam_calib),
+        cam,
+        source=f"{velo_calib} / {cam_calib}",
+    )
     scan = os.path.join(raw_dir, drive_folder, "velodyne_points", "data", f"{frame:010d}.bin")
     return velodyne_depth_map(read_velodyne_points(scan), projection, image_hw, matlab_offset)
 
@@ -182,8 +200,10 @@ def read_eigen_split(path: str) -> List[Tuple[str, int, str]]:
                     side = {"image_02": "l", "image_03": "r"}[image_dir]
                     frames.append(("/".join(parts[:-3]), int(os.path.splitext(parts[-1])[0]), side))
             except (KeyError, IndexError, ValueError) as error:
-                raise ValueError(f"{path}:{number}: cannot parse {line.strip()!r}; expected "
-                                 "'<date>/<drive>_sync <frame> l|r' or '<drive>/image_02/data/<frame>.png'") from error
+                raise ValueError(
+                    f"{path}:{number}: cannot parse {line.strip()!r}; expected "
+                    "'<date>/<drive>_sync <frame> l|r' or '<drive>/image_02/data/<frame>.png'"
+                ) from error
     if not frames:
         raise ValueError(f"split file {path!r} lists no frame")
     return frames
@@ -218,8 +238,10 @@ def cityscapes_depth(disparity_path: str, camera_path: str) -> np.ndarray:
         raise FileNotFoundError(f"Cityscapes camera file {camera_path!r} does not exist")
     raw = cv2.imread(disparity_path, cv2.IMREAD_UNCHANGED)
     if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{disparity_path!r} is not a single-channel uint16 PNG "
-                         f"(read {None if raw is None else (raw.dtype, raw.shape)})")
+        raise ValueError(
+            f"{disparity_path!r} is not a single-channel uint16 PNG "
+            f"(read {None if raw is None else (raw.dtype, raw.shape)})"
+        )
     with open(camera_path, encoding="utf-8") as handle:
         camera = json.load(handle)
     try:
@@ -251,10 +273,14 @@ def cityscapes_pairs(disparity_dir: str, camera_dir: str) -> List[Tuple[str, str
             relative = os.path.relpath(root, disparity_dir)
             camera = os.path.join(camera_dir, relative, stem + "_camera.json")
             if not os.path.isfile(camera):
-                raise FileNotFoundError(f"no camera file {camera!r} for disparity {os.path.join(root, name)!r}")
+                raise FileNotFoundError(
+                    f"no camera file {camera!r} for disparity {os.path.join(root, name)!r}"
+                )
             pairs.append((os.path.join(root, name), camera))
     if not pairs:
-        raise FileNotFoundError(f"Cityscapes disparity directory {disparity_dir!r} holds no *_disparity.png")
+        raise FileNotFoundError(
+            f"Cityscapes disparity directory {disparity_dir!r} holds no *_disparity.png"
+        )
     return pairs
 
 
@@ -318,11 +344,15 @@ def flow_files(directory: str, what: str = "flow ground-truth") -> List[str]:
     files = list_files(directory, FLOW_EXTENSIONS, what)
     stems = {os.path.splitext(f)[0] for f in files if f.lower().endswith(".flo")}
     if stems:
-        files = [f for f in files if f.lower().endswith(".flo") or os.path.splitext(f)[0] not in stems]
+        files = [
+            f for f in files if f.lower().endswith(".flo") or os.path.splitext(f)[0] not in stems
+        ]
     kinds = {os.path.splitext(f)[1].lower() for f in files}
     if len(kinds) > 1:
-        raise ValueError(f"{what} directory {directory!r} mixes {sorted(kinds)} files (PNGs that are not pictures "
-                         "of a .flo of the same name); expected one kind")
+        raise ValueError(
+            f"{what} directory {directory!r} mixes {sorted(kinds)} files (PNGs that are not pictures "
+            "of a .flo of the same name); expected one kind"
+        )
     return files
 
 
@@ -384,7 +414,9 @@ def object_map_files(objects_directory: str, gt_files: Sequence[str]) -> List[st
     paths = [os.path.join(objects_directory, os.path.basename(path)) for path in gt_files]
     missing = [path for path in paths if not os.path.isfile(path)]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} object map(s) missing in {objects_directory!r} for the "
-                                f"{len(paths)} ground-truth file(s), first {missing[0]!r} (expected an obj_map PNG "
-                                "of the same name as each ground-truth file)")
+        raise FileNotFoundError(
+            f"{len(missing)} object map(s) missing in {objects_directory!r} for the "
+            f"{len(paths)} ground-truth file(s), first {missing[0]!r} (expected an obj_map PNG "
+            "of the same name as each ground-truth file)"
+        )
     return paths

@@ -28,6 +28,7 @@ A fit that cannot find the ground raises `GroundPlaneError` (a `ValueError`) say
 few valid points, no ground-like plane among the hypotheses, too small an inlier share, a plane through the
 camera, or a refit that leaves the ground-like range.
 """
+
 import dataclasses
 from typing import Sequence, Tuple
 
@@ -73,13 +74,25 @@ class GroundPlaneConfig:
         for name in ("rows", "columns", "threshold", "min_inlier_share"):
             value = getattr(self, name)
             if not (np.isfinite(value) and 0 < value <= 1):
-                raise ValueError(f"GroundPlaneConfig.{name} is {value}; expected a fraction in (0, 1]")
+                raise ValueError(
+                    f"GroundPlaneConfig.{name} is {value}; expected a fraction in (0, 1]"
+                )
         if not 0 < self.max_tilt_deg < 90:
-            raise ValueError(f"GroundPlaneConfig.max_tilt_deg is {self.max_tilt_deg}; expected an angle in (0, 90)")
-        lowest_values = (("iterations", 1), ("min_points", 3), ("refits", 0), ("max_points", 3), ("score_points", 3))
+            raise ValueError(
+                f"GroundPlaneConfig.max_tilt_deg is {self.max_tilt_deg}; expected an angle in (0, 90)"
+            )
+        lowest_values = (
+            ("iterations", 1),
+            ("min_points", 3),
+            ("refits", 0),
+            ("max_points", 3),
+            ("score_points", 3),
+        )
         for name, lowest in lowest_values:
             if int(getattr(self, name)) < lowest:
-                raise ValueError(f"GroundPlaneConfig.{name} is {getattr(self, name)}; expected >= {lowest}")
+                raise ValueError(
+                    f"GroundPlaneConfig.{name} is {getattr(self, name)}; expected >= {lowest}"
+                )
 
 
 @dataclasses.dataclass
@@ -103,7 +116,9 @@ class GroundPlaneFit:
     num_points: int
 
 
-def intrinsics_for_size(K: np.ndarray, from_hw: Tuple[int, int], to_hw: Tuple[int, int]) -> np.ndarray:
+def intrinsics_for_size(
+    K: np.ndarray, from_hw: Tuple[int, int], to_hw: Tuple[int, int]
+) -> np.ndarray:
     """K of an image resized from `from_hw` to `to_hw` (half-pixel centres, as `cv2.resize` and `tf.image.resize`).
 
     The numpy counterpart of `dfpnet_tf.geometry.resize_intrinsics`, for callers that do not load TensorFlow:
@@ -120,7 +135,11 @@ def intrinsics_for_size(K: np.ndarray, from_hw: Tuple[int, int], to_hw: Tuple[in
     K = _check_intrinsics(K)
     sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
     resized = K.copy()
-    resized[0, 0], resized[0, 1], resized[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    resized[0, 0], resized[0, 1], resized[0, 2] = (
+        K[0, 0] * sx,
+        K[0, 1] * sx,
+        (K[0, 2] + 0.5) * sx - 0.5,
+    )
     resized[1, 1], resized[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
     return resized
 
@@ -130,11 +149,15 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):
         raise ValueError(f"intrinsics have shape {K.shape}; expected a finite [3, 3] matrix")
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise ValueError(f"intrinsics {K.tolist()} are not a pinhole K (fx, fy > 0, last row 0 0 1)")
+        raise ValueError(
+            f"intrinsics {K.tolist()} are not a pinhole K (fx, fy > 0, last row 0 0 1)"
+        )
     return K
 
 
-def ground_points(depth: np.ndarray, K: np.ndarray, rows: float = 0.4, columns: float = 1.0) -> np.ndarray:
+def ground_points(
+    depth: np.ndarray, K: np.ndarray, rows: float = 0.4, columns: float = 1.0
+) -> np.ndarray:
     """Back-projects the lower band of a depth map to 3-D camera points (x right, y down, z forward).
 
     Args:
@@ -156,8 +179,8 @@ def ground_points(depth: np.ndarray, K: np.ndarray, rows: float = 0.4, columns: 
     top = height - max(1, int(round(rows * height)))
     band = max(1, int(round(columns * width)))
     left = (width - band) // 2
-    v, u = np.mgrid[top:height, left:left + band].astype(np.float64)
-    z = depth[top:, left:left + band].astype(np.float64)
+    v, u = np.mgrid[top:height, left : left + band].astype(np.float64)
+    z = depth[top:, left : left + band].astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     pixels = np.stack([u[valid], v[valid], np.ones(int(valid.sum()))], axis=-1)
     return (pixels @ np.linalg.inv(K).T) * z[valid][:, None]
@@ -168,7 +191,9 @@ def _oriented(normal: np.ndarray, offset: float) -> Tuple[np.ndarray, float]:
     return (-normal, -offset) if normal[1] < 0 else (normal, offset)
 
 
-def _planes_through(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _planes_through(
+    a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The planes through triples of points, normals towards positive y.
 
     Args:
@@ -201,8 +226,12 @@ def _is_ground_like(normals: np.ndarray, offsets, min_cos_tilt: float):
     return np.logical_and(normals[..., 1] >= min_cos_tilt, np.asarray(offsets) > 0)
 
 
-def fit_ground_plane(points: np.ndarray, camera_height_m: float, config: GroundPlaneConfig = GroundPlaneConfig(),
-                     name: str = "depth map") -> GroundPlaneFit:
+def fit_ground_plane(
+    points: np.ndarray,
+    camera_height_m: float,
+    config: GroundPlaneConfig = GroundPlaneConfig(),
+    name: str = "depth map",
+) -> GroundPlaneFit:
     """Fits the ground plane to camera points and returns the scale that puts the camera at `camera_height_m`.
 
     Args:
@@ -223,8 +252,10 @@ def fit_ground_plane(points: np.ndarray, camera_height_m: float, config: GroundP
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"{name}: points have shape {points.shape}; expected [P, 3]")
     if points.shape[0] < config.min_points:
-        raise GroundPlaneError(f"{name}: {points.shape[0]} valid point(s) in the bottom {config.rows:.0%} of the "
-                               f"image; expected at least {config.min_points} to fit the ground plane")
+        raise GroundPlaneError(
+            f"{name}: {points.shape[0]} valid point(s) in the bottom {config.rows:.0%} of the "
+            f"image; expected at least {config.min_points} to fit the ground plane"
+        )
     rng = np.random.default_rng(config.seed)
     if points.shape[0] > config.max_points:
         points = points[rng.choice(points.shape[0], config.max_points, replace=False)]
@@ -240,11 +271,17 @@ def fit_ground_plane(points: np.ndarray, camera_height_m: float, config: GroundP
         raise GroundPlaneError(
             f"{name}: none of {config.iterations} planes through 3 of its {points.shape[0]} lower points lies below "
             f"the camera with a normal within {config.max_tilt_deg:g} degrees of the down axis (+y); expected a "
-            "ground plane in the bottom of the image")
+            "ground plane in the bottom of the image"
+        )
 
-    scored = points[:config.score_points] if points.shape[0] <= config.score_points else points[
-        rng.choice(points.shape[0], config.score_points, replace=False)]
-    counts = np.count_nonzero(np.abs(scored @ normals.T - offsets) < config.threshold * offsets, axis=0)
+    scored = (
+        points[: config.score_points]
+        if points.shape[0] <= config.score_points
+        else points[rng.choice(points.shape[0], config.score_points, replace=False)]
+    )
+    counts = np.count_nonzero(
+        np.abs(scored @ normals.T - offsets) < config.threshold * offsets, axis=0
+    )
     best = int(np.argmax(counts))
     normal, offset = normals[best], float(offsets[best])
     for _ in range(config.refits + 1):
@@ -256,21 +293,38 @@ def fit_ground_plane(points: np.ndarray, camera_height_m: float, config: GroundP
     tilt = float(np.degrees(np.arccos(np.clip(normal[1], -1.0, 1.0))))
     spread = float(np.median(np.linalg.norm(points, axis=1)))
     if offset <= 1e-3 * spread:
-        raise GroundPlaneError(f"{name}: the fitted plane passes {offset:.3g} from the camera centre, against a median "
-                               f"point distance of {spread:.3g}: it holds the viewing rays, not the ground below them")
+        raise GroundPlaneError(
+            f"{name}: the fitted plane passes {offset:.3g} from the camera centre, against a median "
+            f"point distance of {spread:.3g}: it holds the viewing rays, not the ground below them"
+        )
     if not _is_ground_like(normal, offset, min_cos_tilt):
-        raise GroundPlaneError(f"{name}: the refitted plane's normal is {tilt:.1f} degrees from the down axis; "
-                               f"expected at most {config.max_tilt_deg:g} for a ground below the camera")
+        raise GroundPlaneError(
+            f"{name}: the refitted plane's normal is {tilt:.1f} degrees from the down axis; "
+            f"expected at most {config.max_tilt_deg:g} for a ground below the camera"
+        )
     if share < config.min_inlier_share:
-        raise GroundPlaneError(f"{name}: the best ground plane holds {share:.1%} of the {points.shape[0]} lower points "
-                               f"(from {hypotheses} ground-like hypotheses); expected at least "
-                               f"{config.min_inlier_share:.0%}")
-    return GroundPlaneFit(scale=float(camera_height_m / offset), distance=float(offset), normal=normal,
-                          tilt_deg=tilt, inlier_share=share, num_points=int(points.shape[0]))
+        raise GroundPlaneError(
+            f"{name}: the best ground plane holds {share:.1%} of the {points.shape[0]} lower points "
+            f"(from {hypotheses} ground-like hypotheses); expected at least "
+            f"{config.min_inlier_share:.0%}"
+        )
+    return GroundPlaneFit(
+        scale=float(camera_height_m / offset),
+        distance=float(offset),
+        normal=normal,
+        tilt_deg=tilt,
+        inlier_share=share,
+        num_points=int(points.shape[0]),
+    )
 
 
-def camera_height_scale(depth: np.ndarray, K: np.ndarray, camera_height_m: float,
-                        config: GroundPlaneConfig = GroundPlaneConfig(), name: str = "depth map") -> GroundPlaneFit:
+def camera_height_scale(
+    depth: np.ndarray,
+    K: np.ndarray,
+    camera_height_m: float,
+    config: GroundPlaneConfig = GroundPlaneConfig(),
+    name: str = "depth map",
+) -> GroundPlaneFit:
     """The factor that brings `depth` to metres, from the camera's height above the ground (module docstring).
 
     Args:
@@ -286,7 +340,9 @@ def camera_height_scale(depth: np.ndarray, K: np.ndarray, camera_height_m: float
     Raises:
         GroundPlaneError: no ground plane found (the message says what was found).
     """
-    return fit_ground_plane(ground_points(depth, K, config.rows, config.columns), camera_height_m, config, name)
+    return fit_ground_plane(
+        ground_points(depth, K, config.rows, config.columns), camera_height_m, config, name
+    )
 
 
 def scale_spread(scales: Sequence[float]) -> dict:
@@ -302,5 +358,8 @@ def scale_spread(scales: Sequence[float]) -> dict:
     if scales.ndim != 1 or scales.size == 0:
         raise ValueError(f"scale factors have shape {scales.shape}; expected a non-empty list")
     p10, p90 = np.percentile(scales, [10, 90])
-    return {"scale_median": float(np.median(scales)), "scale_p90_over_p10": float(p90 / p10),
-            "scale_std_over_mean": float(np.std(scales) / np.mean(scales))}
+    return {
+        "scale_median": float(np.median(scales)),
+        "scale_p90_over_p10": float(p90 / p10),
+        "scale_std_over_mean": float(np.std(scales) / np.mean(scales)),
+    }

@@ -6,6 +6,7 @@ positions aligned, the prediction scaled by `s = sum(gt . pred) / sum(pred . pre
 `ATE = sqrt(sum ||s pred - gt||^2) / snippet`; the report is the mean and (population) std over windows.
 Also turns the network's relative poses `T_{t->t+1}` into a camera-to-world trajectory. Pure numpy.
 """
+
 from typing import Dict
 
 import numpy as np
@@ -19,7 +20,9 @@ SNIPPET = 5
 def _check_poses(name: str, poses: np.ndarray) -> np.ndarray:
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)):
-        raise ValueError(f"{name} has shape {poses.shape}; expected [N, 4, 4] or [N, 3, 4] pose matrices")
+        raise ValueError(
+            f"{name} has shape {poses.shape}; expected [N, 4, 4] or [N, 3, 4] pose matrices"
+        )
     common.check_finite(name, poses)
     if poses.shape[1] == 3:
         bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (poses.shape[0], 1, 4))
@@ -49,10 +52,12 @@ def snippet_ate(gt_poses: np.ndarray, pred_poses: np.ndarray) -> float:
     denominator = float(np.sum(pred_xyz * pred_xyz))
     scale = float(np.sum(gt_xyz * pred_xyz)) / denominator if denominator > 0 else 0.0
     error = scale * pred_xyz - gt_xyz
-    return float(np.sqrt(np.sum(error ** 2)) / gt_xyz.shape[0])
+    return float(np.sqrt(np.sum(error**2)) / gt_xyz.shape[0])
 
 
-def ate_per_snippet(gt_poses: np.ndarray, pred_poses: np.ndarray, snippet: int = SNIPPET) -> np.ndarray:
+def ate_per_snippet(
+    gt_poses: np.ndarray, pred_poses: np.ndarray, snippet: int = SNIPPET
+) -> np.ndarray:
     """ATE of every window of `snippet` consecutive frames (stride 1).
 
     Args:
@@ -65,16 +70,26 @@ def ate_per_snippet(gt_poses: np.ndarray, pred_poses: np.ndarray, snippet: int =
     """
     gt_poses = _check_poses("ground-truth poses", gt_poses)
     pred_poses = _check_poses("predicted poses", pred_poses)
-    common.check_same_count("predicted poses", pred_poses.shape[0], "ground-truth poses", gt_poses.shape[0])
+    common.check_same_count(
+        "predicted poses", pred_poses.shape[0], "ground-truth poses", gt_poses.shape[0]
+    )
     if snippet < 2:
         raise ValueError(f"snippet length {snippet} is too short; expected at least 2 frames")
     if gt_poses.shape[0] < snippet:
-        raise ValueError(f"{gt_poses.shape[0]} pose(s) is fewer than one snippet of {snippet} frames")
-    return np.array([snippet_ate(gt_poses[i:i + snippet], pred_poses[i:i + snippet])
-                     for i in range(gt_poses.shape[0] - snippet + 1)])
+        raise ValueError(
+            f"{gt_poses.shape[0]} pose(s) is fewer than one snippet of {snippet} frames"
+        )
+    return np.array(
+        [
+            snippet_ate(gt_poses[i : i + snippet], pred_poses[i : i + snippet])
+            for i in range(gt_poses.shape[0] - snippet + 1)
+        ]
+    )
 
 
-def evaluate_pose(gt_poses: np.ndarray, pred_poses: np.ndarray, snippet: int = SNIPPET) -> common.Summary:
+def evaluate_pose(
+    gt_poses: np.ndarray, pred_poses: np.ndarray, snippet: int = SNIPPET
+) -> common.Summary:
     """Mean and std of the snippet ATE over all windows of a sequence.
 
     Args:
@@ -87,9 +102,13 @@ def evaluate_pose(gt_poses: np.ndarray, pred_poses: np.ndarray, snippet: int = S
         holds one `{"ate": ...}` per window.
     """
     errors = ate_per_snippet(gt_poses, pred_poses, snippet)
-    metrics: Dict[str, float] = {"ate_mean": float(np.mean(errors)), "ate_std": float(np.std(errors))}
-    return common.Summary(metrics=metrics, num_images=int(errors.size),
-                          per_image=[{"ate": float(e)} for e in errors])
+    metrics: Dict[str, float] = {
+        "ate_mean": float(np.mean(errors)),
+        "ate_std": float(np.std(errors)),
+    }
+    return common.Summary(
+        metrics=metrics, num_images=int(errors.size), per_image=[{"ate": float(e)} for e in errors]
+    )
 
 
 def chain_relative_poses(relative: np.ndarray) -> np.ndarray:

@@ -6,6 +6,7 @@ by `dfpnet_tf.training.checkpoint.load_model_from_run`; its frames are resized t
 (a multiple of 32) and turned into the stacked grayscale input of docs/INTERFACES.md. A SavedModel
 (`saved_model.pb`) is called through its `depth`, `flow` and `pose` signatures, which resize internally.
 """
+
 import abc
 import json
 import os
@@ -47,12 +48,17 @@ def _check_frames(image_t: np.ndarray, image_t1: np.ndarray) -> None:
         if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
             raise ValueError(f"{name} is {image.dtype} {image.shape}; expected uint8 RGB [H, W, 3]")
     if image_t.shape != image_t1.shape:
-        raise ValueError(f"frames differ in size: image_t {image_t.shape}, image_t1 {image_t1.shape}")
+        raise ValueError(
+            f"frames differ in size: image_t {image_t.shape}, image_t1 {image_t1.shape}"
+        )
 
 
 def _pose_matrix(pose_vector) -> np.ndarray:
-    return geometry.pose_vec_to_mat(tf.reshape(tf.cast(pose_vector, tf.float32), [1, 6]))[0].numpy().astype(
-        np.float64)
+    return (
+        geometry.pose_vec_to_mat(tf.reshape(tf.cast(pose_vector, tf.float32), [1, 6]))[0]
+        .numpy()
+        .astype(np.float64)
+    )
 
 
 class KerasPredictor(Predictor):
@@ -75,8 +81,9 @@ class KerasPredictor(Predictor):
     def _run(self, image_t: np.ndarray, image_t1: np.ndarray) -> dict:
         _check_frames(image_t, image_t1)
         pair = tf.stack([tf.convert_to_tensor(image_t), tf.convert_to_tensor(image_t1)])
-        pair = tf.image.resize(tf.image.convert_image_dtype(pair, tf.float32), self._input_hw,
-                               method="bilinear")
+        pair = tf.image.resize(
+            tf.image.convert_image_dtype(pair, tf.float32), self._input_hw, method="bilinear"
+        )
         gray = tf.image.rgb_to_grayscale(pair)  # [2, h, w, 1], ITU-R 601 weights
         stacked = tf.concat([gray[0], gray[1]], axis=-1)[None]
         return self._forward(stacked)
@@ -103,17 +110,23 @@ class SavedModelPredictor(Predictor):
         self._loaded = tf.saved_model.load(path)
         self._path = path
         # A restored object is not a tf.Module; the signatures' captured variables are what the model uses.
-        variables = {id(v): v for signature in self._loaded.signatures.values()
-                     for v in signature.trainable_variables}
+        variables = {
+            id(v): v
+            for signature in self._loaded.signatures.values()
+            for v in signature.trainable_variables
+        }
         self.num_parameters = int(sum(np.prod(v.shape) for v in variables.values())) or None
 
     def _call(self, task: str, image_t: np.ndarray, image_t1: np.ndarray) -> dict:
         _check_frames(image_t, image_t1)
         if task not in self._loaded.signatures:
-            raise ValueError(f"SavedModel {self._path!r} has no {task!r} signature; it has "
-                             f"{sorted(self._loaded.signatures)}")
-        return self._loaded.signatures[task](image_t=tf.constant(image_t[None]),
-                                             image_t1=tf.constant(image_t1[None]))
+            raise ValueError(
+                f"SavedModel {self._path!r} has no {task!r} signature; it has "
+                f"{sorted(self._loaded.signatures)}"
+            )
+        return self._loaded.signatures[task](
+            image_t=tf.constant(image_t[None]), image_t1=tf.constant(image_t1[None])
+        )
 
     def depth(self, image_t, image_t1):
         return self._call("depth", image_t, image_t1)["depth"][0, ..., 0].numpy()
@@ -137,8 +150,10 @@ def model_kind(path: str, need_checkpoint: bool = True) -> str:
     has_checkpoints = os.path.isdir(os.path.join(path, "checkpoints")) or not need_checkpoint
     if os.path.isfile(os.path.join(path, "config.json")) and has_checkpoints:
         return "run"
-    raise FileNotFoundError(f"{path!r} is neither a SavedModel directory (saved_model.pb) nor a training run "
-                            "directory (config.json and checkpoints/)")
+    raise FileNotFoundError(
+        f"{path!r} is neither a SavedModel directory (saved_model.pb) nor a training run "
+        "directory (config.json and checkpoints/)"
+    )
 
 
 def run_input_size(run_dir: str) -> Tuple[int, int]:
@@ -149,7 +164,9 @@ def run_input_size(run_dir: str) -> Tuple[int, int]:
     return int(data.get("height", DEFAULT_INPUT_HW[0])), int(data.get("width", DEFAULT_INPUT_HW[1]))
 
 
-def load_predictor(path: str, input_hw: Optional[Tuple[int, int]] = None, untrained: bool = False) -> Predictor:
+def load_predictor(
+    path: str, input_hw: Optional[Tuple[int, int]] = None, untrained: bool = False
+) -> Predictor:
     """Loads a SavedModel or the latest checkpoint of a training run, whichever `path` is.
 
     Args:
@@ -159,9 +176,12 @@ def load_predictor(path: str, input_hw: Optional[Tuple[int, int]] = None, untrai
     """
     if model_kind(path, need_checkpoint=not untrained) == "saved_model":
         if untrained:
-            raise ValueError(f"untrained=True needs a training run directory; {path!r} is a SavedModel")
+            raise ValueError(
+                f"untrained=True needs a training run directory; {path!r} is a SavedModel"
+            )
         return SavedModelPredictor(path)
     # Imported here: the training package is only needed (and only has to exist) for run directories.
     from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
+
     model = checkpoint.load_model_from_run(path, untrained=untrained)
     return KerasPredictor(model, input_hw or run_input_size(path))

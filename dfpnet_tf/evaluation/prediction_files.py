@@ -17,6 +17,7 @@ ground truth without a prediction (the last frame of a drive ends no pair) and p
 truth (KITTI flow's `_11` frames) are left out, and reported. Everywhere else the i-th prediction in sorted
 order pairs with the i-th ground-truth item and the counts must agree.
 """
+
 import dataclasses
 import os
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
@@ -64,11 +65,15 @@ class Pairing:
         """Lines for the printed report; none when every item was paired."""
         lines = []
         if self.unpredicted:
-            lines.append(f"{len(self.unpredicted)} ground-truth item(s) without a prediction left out: "
-                         + _first(self.unpredicted))
+            lines.append(
+                f"{len(self.unpredicted)} ground-truth item(s) without a prediction left out: "
+                + _first(self.unpredicted)
+            )
         if self.unmatched:
-            lines.append(f"{len(self.unmatched)} prediction(s) for frames without ground truth ignored: "
-                         + _first(self.unmatched))
+            lines.append(
+                f"{len(self.unmatched)} prediction(s) for frames without ground truth ignored: "
+                + _first(self.unmatched)
+            )
         return lines
 
 
@@ -88,13 +93,17 @@ def resolve(path: str, task: str) -> str:
         FileNotFoundError: `path` does not exist, or is a dfpnet-infer folder without this task's output.
     """
     if not os.path.exists(path):
-        raise FileNotFoundError(f"--pred {path!r} does not exist (expected a prediction file or folder, or a "
-                                "dfpnet-infer --out folder)")
+        raise FileNotFoundError(
+            f"--pred {path!r} does not exist (expected a prediction file or folder, or a "
+            "dfpnet-infer --out folder)"
+        )
     if os.path.isdir(path) and os.path.isfile(os.path.join(path, INFER_PAIRS)):
         inner = os.path.join(path, INFER_OUTPUTS[task])
         if not os.path.exists(inner):
-            raise FileNotFoundError(f"{path!r} is a dfpnet-infer output folder without {INFER_OUTPUTS[task]!r}; "
-                                    f"run dfpnet-infer with --tasks including {task}")
+            raise FileNotFoundError(
+                f"{path!r} is a dfpnet-infer output folder without {INFER_OUTPUTS[task]!r}; "
+                f"run dfpnet-infer with --tasks including {task}"
+            )
         return inner
     return path
 
@@ -112,8 +121,10 @@ def read_infer_pairs(path: str) -> Dict[str, str]:
             if not fields:
                 continue
             if len(fields) != 3:
-                raise ValueError(f"{path}:{number}: {line.strip()!r} is not 'index frame_t frame_t1' "
-                                 "(dfpnet-infer's pairs.txt)")
+                raise ValueError(
+                    f"{path}:{number}: {line.strip()!r} is not 'index frame_t frame_t1' "
+                    "(dfpnet-infer's pairs.txt)"
+                )
             frames[fields[0]] = os.path.splitext(fields[1])[0]
     return frames
 
@@ -126,8 +137,10 @@ def _frames_of(folder: str, files: Sequence[str]) -> Optional[List[str]]:
     frames = read_infer_pairs(pairs_path)
     missing = [f for f in files if _stem(f) not in frames]
     if missing:
-        raise ValueError(f"{len(missing)} prediction(s) in {folder!r} have no line in {pairs_path!r}, first "
-                         f"{os.path.basename(missing[0])!r}; expected dfpnet-infer's NNNNNN files and pairs.txt")
+        raise ValueError(
+            f"{len(missing)} prediction(s) in {folder!r} have no line in {pairs_path!r}, first "
+            f"{os.path.basename(missing[0])!r}; expected dfpnet-infer's NNNNNN files and pairs.txt"
+        )
     return [frames[_stem(f)] for f in files]
 
 
@@ -145,9 +158,13 @@ def depth_predictions(path: str) -> Predictions:
     if stack.ndim == 4 and stack.shape[-1] == 1:
         stack = stack[..., 0]
     if stack.ndim != 3:
-        raise ValueError(f"{path!r} holds an array of shape {stack.shape}; expected [N, H, W] or [N, H, W, 1] (or "
-                         "give a folder of one [H, W] .npy per frame)")
-    return Predictions([f"{path}[{i}]" for i in range(stack.shape[0])], lambda i: np.asarray(stack[i]))
+        raise ValueError(
+            f"{path!r} holds an array of shape {stack.shape}; expected [N, H, W] or [N, H, W, 1] (or "
+            "give a folder of one [H, W] .npy per frame)"
+        )
+    return Predictions(
+        [f"{path}[{i}]" for i in range(stack.shape[0])], lambda i: np.asarray(stack[i])
+    )
 
 
 def flow_predictions(path: str) -> Predictions:
@@ -161,7 +178,9 @@ def flow_predictions(path: str) -> Predictions:
     return Predictions(files, load, _frames_of(path, files))
 
 
-def pair(predictions: Predictions, gt_names: Sequence[str], pred_source: str, gt_source: str) -> Pairing:
+def pair(
+    predictions: Predictions, gt_names: Sequence[str], pred_source: str, gt_source: str
+) -> Pairing:
     """Pairs predictions with ground-truth items (module docstring).
 
     Args:
@@ -184,10 +203,15 @@ def pair(predictions: Predictions, gt_names: Sequence[str], pred_source: str, gt
         else:
             unmatched.append(predictions.names[i])
     if not pairs:
-        raise ValueError(f"none of the {len(predictions.names)} prediction(s) in {pred_source} is for a frame with "
-                         f"ground truth in {gt_source}: frames {_first(predictions.frames)} (dfpnet-infer's pairs.txt) "
-                         f"against ground truth {_first(list(gt_names))}; expected ground-truth files named after "
-                         "the frames")
+        raise ValueError(
+            f"none of the {len(predictions.names)} prediction(s) in {pred_source} is for a frame with "
+            f"ground truth in {gt_source}: frames {_first(predictions.frames)} (dfpnet-infer's pairs.txt) "
+            f"against ground truth {_first(list(gt_names))}; expected ground-truth files named after "
+            "the frames"
+        )
     paired = {j for _, j in pairs}
-    return Pairing(sorted(pairs, key=lambda p: p[1]), [n for j, n in enumerate(gt_names) if j not in paired],
-                   unmatched)
+    return Pairing(
+        sorted(pairs, key=lambda p: p[1]),
+        [n for j, n in enumerate(gt_names) if j not in paired],
+        unmatched,
+    )

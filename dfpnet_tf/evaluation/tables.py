@@ -8,12 +8,18 @@ exist, the KITTI flow 2015 benchmark's own layout is printed too: Fl-bg, Fl-fg, 
 and over non-occluded pixels.
 With depth scaled by the camera height, the fitted factors: their spread and one row per image.
 """
+
 from typing import Dict, List, Optional, Sequence
 
 TABLES = ("kitti_depth", "cityscapes_depth", "kitti_flow", "kitti_2015_flow", "sintel_flow", "pose")
 
-_DEPTH_COLUMNS = (("abs_rel", "Abs Rel ↓"), ("sq_rel", "Sq Rel ↓"), ("rmse", "RMSE ↓"),
-                  ("rmse_log", "RMSE log ↓"), ("a1", "Acc (δ < 1.25) ↑"))
+_DEPTH_COLUMNS = (
+    ("abs_rel", "Abs Rel ↓"),
+    ("sq_rel", "Sq Rel ↓"),
+    ("rmse", "RMSE ↓"),
+    ("rmse_log", "RMSE log ↓"),
+    ("a1", "Acc (δ < 1.25) ↑"),
+)
 
 
 def format_model_size(num_parameters: Optional[int]) -> str:
@@ -29,22 +35,50 @@ def _header(names: Sequence[str]) -> List[str]:
     return [_row(names), _row(["---"] + [":---:"] * (len(names) - 1))]
 
 
-def depth_table(metrics: Dict[str, float], name: str, train_data: str = "-",
-                num_parameters: Optional[int] = None, cityscapes: bool = False) -> str:
+def depth_table(
+    metrics: Dict[str, float],
+    name: str,
+    train_data: str = "-",
+    num_parameters: Optional[int] = None,
+    cityscapes: bool = False,
+) -> str:
     """Header and one row of Table 1 (KITTI) or, with `cityscapes`, Table 2 (no model-size column)."""
-    names = ["", "Dataset"] + ([] if cityscapes else ["Model Size"]) + [title for _, title in _DEPTH_COLUMNS]
+    names = (
+        ["", "Dataset"]
+        + ([] if cityscapes else ["Model Size"])
+        + [title for _, title in _DEPTH_COLUMNS]
+    )
     cells = [name, train_data] + ([] if cityscapes else [format_model_size(num_parameters)])
     cells += [f"{metrics[key]:.3f}" for key, _ in _DEPTH_COLUMNS]
     return "\n".join(_header(names) + [_row(cells)])
 
 
-def kitti_flow_table(metrics: Dict[str, float], name: str, num_parameters: Optional[int] = None) -> str:
+def kitti_flow_table(
+    metrics: Dict[str, float], name: str, num_parameters: Optional[int] = None
+) -> str:
     """Header and row(s) of Table 3; a second row `<name> (noc)` when the `_noc` metrics are present."""
     lines = _header(["", "Size", "EPE ↓", "ER (%) ↓"])
-    lines.append(_row([name, format_model_size(num_parameters), f"{metrics['epe']:.2f}", f"{metrics['fl']:.2f}"]))
+    lines.append(
+        _row(
+            [
+                name,
+                format_model_size(num_parameters),
+                f"{metrics['epe']:.2f}",
+                f"{metrics['fl']:.2f}",
+            ]
+        )
+    )
     if "epe_noc" in metrics:
-        lines.append(_row([f"{name} (noc)", format_model_size(num_parameters), f"{metrics['epe_noc']:.2f}",
-                           f"{metrics['fl_noc']:.2f}"]))
+        lines.append(
+            _row(
+                [
+                    f"{name} (noc)",
+                    format_model_size(num_parameters),
+                    f"{metrics['epe_noc']:.2f}",
+                    f"{metrics['fl_noc']:.2f}",
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -72,7 +106,9 @@ def sintel_flow_table(metrics: Dict[str, float], name: str) -> str:
 def pose_table(per_sequence: Dict[str, Dict[str, float]], name: str) -> str:
     """Header and one row of the pose table: one `mean ± std` ATE column per sequence (e.g. `Seq 09`)."""
     columns = list(per_sequence)
-    cells = [name] + [f"{per_sequence[c]['ate_mean']:.3f} ± {per_sequence[c]['ate_std']:.3f}" for c in columns]
+    cells = [name] + [
+        f"{per_sequence[c]['ate_mean']:.3f} ± {per_sequence[c]['ate_std']:.3f}" for c in columns
+    ]
     return "\n".join(_header([""] + columns) + [_row(cells)])
 
 
@@ -84,14 +120,27 @@ def scale_table(report: Dict[str, object]) -> str:
     image, factor, inlier share of the ground plane, its tilt from the camera's down axis.
     """
     fits, failed = report["scale_per_image"], report["scale_fit_failed"]
-    lines = [f"scaled to metres by the camera height {report['camera_height_m']:g} m (ground plane fitted to each "
-             f"prediction): {len(fits)} fit(s), {report['scale_fit_failures']} failed"
-             + (" and left out of the means" if failed else "")]
+    lines = [
+        f"scaled to metres by the camera height {report['camera_height_m']:g} m (ground plane fitted to each "
+        f"prediction): {len(fits)} fit(s), {report['scale_fit_failures']} failed"
+        + (" and left out of the means" if failed else "")
+    ]
     if fits:
-        lines[0] += (f"; scale median {report['scale_median']:.4g}, p90/p10 {report['scale_p90_over_p10']:.3f}, "
-                     f"std/mean {report['scale_std_over_mean']:.3f}")
+        lines[0] += (
+            f"; scale median {report['scale_median']:.4g}, p90/p10 {report['scale_p90_over_p10']:.3f}, "
+            f"std/mean {report['scale_std_over_mean']:.3f}"
+        )
     lines += [f"fit failed: {entry['image']}: {entry['error']}" for entry in failed]
     lines += [""] + _header(["image", "scale", "inlier share", "tilt (deg)"])
-    lines += [_row([entry["image"], f"{entry['scale']:.4g}", f"{entry['inlier_share']:.2f}",
-                    f"{entry['tilt_deg']:.2f}"]) for entry in fits]
+    lines += [
+        _row(
+            [
+                entry["image"],
+                f"{entry['scale']:.4g}",
+                f"{entry['inlier_share']:.2f}",
+                f"{entry['tilt_deg']:.2f}",
+            ]
+        )
+        for entry in fits
+    ]
     return "\n".join(lines)

@@ -46,17 +46,16 @@ the heads instead of encoding the frames once per task.
 The SavedModel is loaded with plain `tf.saved_model.load`; any SavedModel with the INTERFACES.md
 signatures works, whatever produced it.
 """
+
 import os
 import sys
 import time
 
-from absl import app, flags, logging
 import cv2
 import numpy as np
+from absl import app, flags, logging
 
-from dfpnet_tf import cli_help
-from dfpnet_tf import formats
-from dfpnet_tf import visualize
+from dfpnet_tf import cli_help, formats, visualize
 from dfpnet_tf.evaluation import metric_scale
 
 TASKS = ("depth", "flow", "pose")
@@ -64,22 +63,48 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("model", None, "SavedModel directory written by dfpnet-export.")
-flags.DEFINE_string("input", None, "A video file (anything OpenCV's VideoCapture reads) or a folder of frames "
-                    f"({', '.join(IMAGE_EXTENSIONS)}), taken in sorted file-name order.")
+flags.DEFINE_string(
+    "input",
+    None,
+    "A video file (anything OpenCV's VideoCapture reads) or a folder of frames "
+    f"({', '.join(IMAGE_EXTENSIONS)}), taken in sorted file-name order.",
+)
 flags.DEFINE_string("out", None, "Output directory (created).")
-flags.DEFINE_list("tasks", list(TASKS), f"Comma-separated subset of {','.join(TASKS)}: what to compute and write.")
-flags.DEFINE_integer("batch_size", 1, "Frame pairs per network call (pairs of one size are batched together).",
-                     lower_bound=1)
+flags.DEFINE_list(
+    "tasks", list(TASKS), f"Comma-separated subset of {','.join(TASKS)}: what to compute and write."
+)
+flags.DEFINE_integer(
+    "batch_size",
+    1,
+    "Frame pairs per network call (pairs of one size are batched together).",
+    lower_bound=1,
+)
 flags.DEFINE_boolean("progress", True, "Show a progress bar on stderr.")
-flags.DEFINE_boolean("depth_video", True, "With the depth task, also write the depth pictures as OUT/depth.mp4.")
-flags.DEFINE_float("depth_video_fps", 10.0, "Frame rate of depth.mp4 (KITTI's 10 Hz).", lower_bound=0.1)
-flags.DEFINE_float("camera_height_m", None, "Also write depth and trajectory in metres (depth_metric/, "
-                   "trajectory_metric.txt, metric_scale.txt), scaled so that the camera sits this many metres above "
-                   "the ground plane fitted to each frame's depth (KITTI: 1.65). Needs --intrinsics or --fov_deg.")
-flags.DEFINE_string("intrinsics", None, "With --camera_height_m: the camera's K in pixels of the input frames, a KITTI "
-                    "calibration text (P_rect_02: or P2:), 9 numbers (row-major 3x3) or 4 (fx fy cx cy).")
-flags.DEFINE_float("fov_deg", None, "With --camera_height_m, instead of --intrinsics: the horizontal field of view in "
-                   "degrees (square pixels, principal point at the centre).")
+flags.DEFINE_boolean(
+    "depth_video", True, "With the depth task, also write the depth pictures as OUT/depth.mp4."
+)
+flags.DEFINE_float(
+    "depth_video_fps", 10.0, "Frame rate of depth.mp4 (KITTI's 10 Hz).", lower_bound=0.1
+)
+flags.DEFINE_float(
+    "camera_height_m",
+    None,
+    "Also write depth and trajectory in metres (depth_metric/, "
+    "trajectory_metric.txt, metric_scale.txt), scaled so that the camera sits this many metres above "
+    "the ground plane fitted to each frame's depth (KITTI: 1.65). Needs --intrinsics or --fov_deg.",
+)
+flags.DEFINE_string(
+    "intrinsics",
+    None,
+    "With --camera_height_m: the camera's K in pixels of the input frames, a KITTI "
+    "calibration text (P_rect_02: or P2:), 9 numbers (row-major 3x3) or 4 (fx fy cx cy).",
+)
+flags.DEFINE_float(
+    "fov_deg",
+    None,
+    "With --camera_height_m, instead of --intrinsics: the horizontal field of view in "
+    "degrees (square pixels, principal point at the centre).",
+)
 
 
 def check_tasks(tasks):
@@ -103,7 +128,9 @@ def signature_for(tasks):
 def _frame_files(folder):
     names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTENSIONS))
     if not names:
-        raise ValueError(f"frame folder {folder!r} holds no image files (expected {', '.join(IMAGE_EXTENSIONS)})")
+        raise ValueError(
+            f"frame folder {folder!r} holds no image files (expected {', '.join(IMAGE_EXTENSIONS)})"
+        )
     return [os.path.join(folder, n) for n in names]
 
 
@@ -117,7 +144,9 @@ def inspect_input(input_path):
       ValueError: an empty folder, or a video OpenCV cannot open (named).
     """
     if not os.path.exists(input_path):
-        raise FileNotFoundError(f"input {input_path!r} does not exist (expected a video file or a folder of frames)")
+        raise FileNotFoundError(
+            f"input {input_path!r} does not exist (expected a video file or a folder of frames)"
+        )
     if os.path.isdir(input_path):
         return len(_frame_files(input_path))
     capture = cv2.VideoCapture(input_path)
@@ -164,11 +193,19 @@ def iter_frames(input_path):
             yield f"frame{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
         if index == 0:
-            raise ValueError(f"cannot read any frame from video {input_path!r} (corrupt or not a video)")
+            raise ValueError(
+                f"cannot read any frame from video {input_path!r} (corrupt or not a video)"
+            )
         if 0 < index < expected:
             # A file cut short (an interrupted copy or recording) still decodes up to the cut; say so.
-            logging.warning("video %s ends after %d of the %d frames its header announces (truncated or damaged?); "
-                            "the %d frames read are used", input_path, index, expected, index)
+            logging.warning(
+                "video %s ends after %d of the %d frames its header announces (truncated or damaged?); "
+                "the %d frames read are used",
+                input_path,
+                index,
+                expected,
+                index,
+            )
     finally:
         capture.release()
 
@@ -237,17 +274,22 @@ def check_metric_options(camera_height_m, intrinsics=None, fov_deg=None):
     """Raises ValueError unless the metric options are complete: a positive height and exactly one source of K."""
     if camera_height_m is None:
         if intrinsics is not None or fov_deg is not None:
-            raise ValueError("--intrinsics and --fov_deg are for --camera_height_m, which was not given")
+            raise ValueError(
+                "--intrinsics and --fov_deg are for --camera_height_m, which was not given"
+            )
         return
     if not camera_height_m > 0:
         raise ValueError(f"--camera_height_m={camera_height_m} is not a positive height in metres")
     if (intrinsics is None) == (fov_deg is None):
-        raise ValueError("--camera_height_m needs the camera intrinsics: give --intrinsics=FILE (K in pixels of the "
-                         "input frames) or --fov_deg=N (horizontal field of view), one of them")
+        raise ValueError(
+            "--camera_height_m needs the camera intrinsics: give --intrinsics=FILE (K in pixels of the "
+            "input frames) or --fov_deg=N (horizontal field of view), one of them"
+        )
 
 
-def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None,
-                         config=metric_scale.GroundPlaneConfig()):
+def write_metric_outputs(
+    out_dir, camera_height_m, intrinsics=None, fov_deg=None, config=metric_scale.GroundPlaneConfig()
+):
     """Writes the metric files of the module docstring from an output folder's depth/ and pose_vectors.txt.
 
     Args:
@@ -270,15 +312,22 @@ def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None
     paths = [os.path.join(out_dir, "depth", stem + ".npy") for stem in stems]
     missing = [path for path in paths if not os.path.isfile(path)]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} depth map(s) of pairs.txt missing, first {missing[0]!r}; the metric "
-                                "scale needs the depth task")
+        raise FileNotFoundError(
+            f"{len(missing)} depth map(s) of pairs.txt missing, first {missing[0]!r}; the metric "
+            "scale needs the depth task"
+        )
     scales, shares, failures = [], [], []
     for stem, path in zip(stems, paths):
         depth = np.load(path)
-        K = (formats.intrinsics_from_fov(fov_deg, *depth.shape[:2]) if intrinsics is None
-             else np.asarray(intrinsics, np.float64))
+        K = (
+            formats.intrinsics_from_fov(fov_deg, *depth.shape[:2])
+            if intrinsics is None
+            else np.asarray(intrinsics, np.float64)
+        )
         try:
-            fit = metric_scale.camera_height_scale(depth, K, camera_height_m, config, name=f"frame pair {stem}")
+            fit = metric_scale.camera_height_scale(
+                depth, K, camera_height_m, config, name=f"frame pair {stem}"
+            )
         except metric_scale.GroundPlaneError as error:
             failures.append(str(error))
             scales.append(np.nan)
@@ -289,15 +338,20 @@ def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None
     scales = np.asarray(scales)
     fitted = np.isfinite(scales)
     if not fitted.any():
-        raise ValueError(f"the ground-plane fit failed on all {len(stems)} frame(s), so no metric scale was written; "
-                         f"first, {failures[0]}")
+        raise ValueError(
+            f"the ground-plane fit failed on all {len(stems)} frame(s), so no metric scale was written; "
+            f"first, {failures[0]}"
+        )
     for error in failures:
         logging.warning("%s; this frame takes the median scale of the fitted frames", error)
     scales[~fitted] = np.median(scales[fitted])
     os.makedirs(os.path.join(out_dir, "depth_metric"), exist_ok=True)
     lines = []
     for stem, path, scale, share, ok in zip(stems, paths, scales, shares, fitted):
-        np.save(os.path.join(out_dir, "depth_metric", stem + ".npy"), (np.load(path) * scale).astype(np.float32))
+        np.save(
+            os.path.join(out_dir, "depth_metric", stem + ".npy"),
+            (np.load(path) * scale).astype(np.float32),
+        )
         lines.append(f"{stem} {scale:.9g} {'fit' if ok else 'median'} {share:.4f}")
     with open(os.path.join(out_dir, "metric_scale.txt"), "w", encoding="utf-8") as f:
         f.write("\n".join(lines) + "\n")
@@ -305,12 +359,17 @@ def write_metric_outputs(out_dir, camera_height_m, intrinsics=None, fov_deg=None
     if os.path.isfile(vectors_path):
         vectors = np.loadtxt(vectors_path, ndmin=2)
         if vectors.shape[0] != len(stems):
-            raise ValueError(f"{vectors_path!r} holds {vectors.shape[0]} pose(s) for the {len(stems)} pairs of "
-                             "pairs.txt")
+            raise ValueError(
+                f"{vectors_path!r} holds {vectors.shape[0]} pose(s) for the {len(stems)} pairs of "
+                "pairs.txt"
+            )
         vectors[:, :3] *= scales[:, None]
         trajectory = accumulate_poses(vectors)
         formats.write_poses_file(os.path.join(out_dir, "trajectory_metric.txt"), trajectory)
-        _imwrite(os.path.join(out_dir, "trajectory_metric.png"), visualize.draw_trajectory(trajectory[:, :3, 3]))
+        _imwrite(
+            os.path.join(out_dir, "trajectory_metric.png"),
+            visualize.draw_trajectory(trajectory[:, :3, 3]),
+        )
     return scales
 
 
@@ -329,7 +388,9 @@ def write_depth_video(out_dir, fps=10.0):
     paths = [os.path.join(out_dir, "depth", stem + ".png") for stem in stems]
     missing = [path for path in paths if not os.path.isfile(path)]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} depth picture(s) of pairs.txt missing, first {missing[0]!r}")
+        raise FileNotFoundError(
+            f"{len(missing)} depth picture(s) of pairs.txt missing, first {missing[0]!r}"
+        )
     final = os.path.join(out_dir, "depth.mp4")
     partial = os.path.join(out_dir, f".depth.{os.getpid()}.mp4")
     writer = None
@@ -338,7 +399,9 @@ def write_depth_video(out_dir, fps=10.0):
             image = cv2.imread(path, cv2.IMREAD_COLOR)
             if writer is None:
                 height, width = image.shape[:2]
-                writer = cv2.VideoWriter(partial, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
+                writer = cv2.VideoWriter(
+                    partial, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height)
+                )
                 if not writer.isOpened():
                     raise OSError(f"OpenCV cannot write an mp4v video at {partial!r}")
             writer.write(image)
@@ -403,8 +466,13 @@ def _write_pair_outputs(out_dir, index, outputs, tasks):
         _imwrite(os.path.join(out_dir, "depth", stem + ".png"), visualize.colorize_depth(depth))
     if "flow" in tasks:
         formats.write_flo(os.path.join(out_dir, "flow", stem + ".flo"), outputs["flow"])
-        _imwrite(os.path.join(out_dir, "flow", stem + ".png"), visualize.flow_to_color(outputs["flow"]))
-        _imwrite(os.path.join(out_dir, "occlusion", stem + ".png"), visualize.occlusion_to_image(outputs["occlusion"]))
+        _imwrite(
+            os.path.join(out_dir, "flow", stem + ".png"), visualize.flow_to_color(outputs["flow"])
+        )
+        _imwrite(
+            os.path.join(out_dir, "occlusion", stem + ".png"),
+            visualize.occlusion_to_image(outputs["occlusion"]),
+        )
 
 
 def _imwrite(path, image):
@@ -412,8 +480,18 @@ def _imwrite(path, image):
         raise OSError(f"OpenCV could not write {path!r}")
 
 
-def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, progress=True, camera_height_m=None,
-                  intrinsics=None, fov_deg=None, depth_video_fps=None):
+def run_inference(
+    model_dir,
+    input_path,
+    out_dir,
+    tasks=TASKS,
+    batch_size=1,
+    progress=True,
+    camera_height_m=None,
+    intrinsics=None,
+    fov_deg=None,
+    depth_video_fps=None,
+):
     """Runs the exported model over every consecutive frame pair of `input_path` and writes the outputs.
 
     Args:
@@ -441,14 +519,18 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
     signature = signature_for(tasks)
     check_metric_options(camera_height_m, intrinsics, fov_deg)
     if camera_height_m is not None and "depth" not in tasks:
-        raise ValueError(f"--camera_height_m fits the scale on the predicted depth: --tasks must include depth, "
-                         f"received {tasks}")
+        raise ValueError(
+            f"--camera_height_m fits the scale on the predicted depth: --tasks must include depth, "
+            f"received {tasks}"
+        )
     total = inspect_input(input_path)
     # TensorFlow is imported only now: the frame and pose helpers above need none of it, and a bad
     # --input is reported before TF spends seconds initialising.
     import tensorflow as tf  # pylint: disable=import-outside-toplevel
 
-    from dfpnet_tf.export.savedmodel import load_serving_model  # pylint: disable=import-outside-toplevel
+    from dfpnet_tf.export.savedmodel import (
+        load_serving_model,  # pylint: disable=import-outside-toplevel
+    )
 
     frames = iter_frames(input_path)
     loaded = load_serving_model(model_dir, required=(signature,))
@@ -496,10 +578,14 @@ def run_inference(model_dir, input_path, out_dir, tasks=TASKS, batch_size=1, pro
         np.savetxt(os.path.join(out_dir, "pose_vectors.txt"), vectors, fmt="%.9g")
         trajectory = accumulate_poses(vectors)
         formats.write_poses_file(os.path.join(out_dir, "trajectory.txt"), trajectory)
-        _imwrite(os.path.join(out_dir, "trajectory.png"), visualize.draw_trajectory(trajectory[:, :3, 3]))
+        _imwrite(
+            os.path.join(out_dir, "trajectory.png"), visualize.draw_trajectory(trajectory[:, :3, 3])
+        )
         summary["trajectory"] = trajectory
     if camera_height_m is not None:
-        summary["metric_scales"] = write_metric_outputs(out_dir, camera_height_m, intrinsics, fov_deg)
+        summary["metric_scales"] = write_metric_outputs(
+            out_dir, camera_height_m, intrinsics, fov_deg
+        )
     if depth_video_fps and "depth" in tasks and pair_lines:
         summary["depth_video_frames"] = write_depth_video(out_dir, depth_video_fps)
     return summary
@@ -513,17 +599,35 @@ def main(argv):
             raise app.UsageError(f"--{name} is required")
     try:
         intrinsics = formats.read_intrinsics(FLAGS.intrinsics) if FLAGS.intrinsics else None
-        summary = run_inference(FLAGS.model, FLAGS.input, FLAGS.out, FLAGS.tasks, FLAGS.batch_size, FLAGS.progress,
-                                FLAGS.camera_height_m, intrinsics, FLAGS.fov_deg,
-                                FLAGS.depth_video_fps if FLAGS.depth_video else None)
+        summary = run_inference(
+            FLAGS.model,
+            FLAGS.input,
+            FLAGS.out,
+            FLAGS.tasks,
+            FLAGS.batch_size,
+            FLAGS.progress,
+            FLAGS.camera_height_m,
+            intrinsics,
+            FLAGS.fov_deg,
+            FLAGS.depth_video_fps if FLAGS.depth_video else None,
+        )
     except (FileNotFoundError, ValueError, OSError) as error:
         # A clear one-line error for bad input, not a traceback.
         sys.exit(f"dfpnet-infer: error: {error}")
-    logging.info("wrote %d frame pairs (signature %s) to %s", summary["pairs"], summary["signature"], FLAGS.out)
+    logging.info(
+        "wrote %d frame pairs (signature %s) to %s",
+        summary["pairs"],
+        summary["signature"],
+        FLAGS.out,
+    )
     if "metric_scales" in summary:
         spread = metric_scale.scale_spread(summary["metric_scales"])
-        logging.info("metric scale per frame: median %.4g, p90/p10 %.3f, std/mean %.3f (metric_scale.txt)",
-                     spread["scale_median"], spread["scale_p90_over_p10"], spread["scale_std_over_mean"])
+        logging.info(
+            "metric scale per frame: median %.4g, p90/p10 %.3f, std/mean %.3f (metric_scale.txt)",
+            spread["scale_median"],
+            spread["scale_p90_over_p10"],
+            spread["scale_std_over_mean"],
+        )
 
 
 def run():

@@ -21,6 +21,7 @@ An export is written into a hidden staging sibling of its directory and moved in
 (`atomic_directory`), so a reader never sees a half-written export and a failed or killed one leaves the
 previous export whole.
 """
+
 import contextlib
 import ctypes
 import json
@@ -60,7 +61,9 @@ def signature_heads(signature, available=HEADS):
     if signature not in HEADS:
         raise ValueError(f"unknown signature {signature!r}; expected one of {SIGNATURES}")
     if signature not in available:
-        raise ValueError(f"signature {signature!r} needs the {signature} head; the model has only {tuple(available)}")
+        raise ValueError(
+            f"signature {signature!r} needs the {signature} head; the model has only {tuple(available)}"
+        )
     return (signature,)
 
 
@@ -90,7 +93,9 @@ def _check_frames(image_t, image_t1):
     """Static checks (what is known at trace time) and a run-time check that the two shapes agree."""
     for name, image in zip(INPUT_NAMES, (image_t, image_t1)):
         if image.dtype != tf.uint8:
-            raise ValueError(f"{name} must be uint8 RGB [B, H, W, 3]; received dtype {image.dtype.name}")
+            raise ValueError(
+                f"{name} must be uint8 RGB [B, H, W, 3]; received dtype {image.dtype.name}"
+            )
         if image.shape.rank != 4 or image.shape[-1] not in (None, 3):
             raise ValueError(f"{name} must be uint8 RGB [B, H, W, 3]; received shape {image.shape}")
     if image_t.shape.is_fully_defined() and image_t1.shape.is_fully_defined():
@@ -102,10 +107,13 @@ def _check_frames(image_t, image_t1):
     # Dynamic sizes: the same check, at run time (tf.errors.InvalidArgumentError with this message).
     return [
         tf.debugging.assert_equal(
-            tf.shape(image_t), tf.shape(image_t1),
+            tf.shape(image_t),
+            tf.shape(image_t1),
             message="image_t and image_t1 must have the same shape [B, H, W, 3]",
         ),
-        tf.debugging.assert_positive(tf.shape(image_t)[1:3], message="image_t height and width must be > 0"),
+        tf.debugging.assert_positive(
+            tf.shape(image_t)[1:3], message="image_t height and width must be > 0"
+        ),
     ]
 
 
@@ -201,7 +209,9 @@ class DFPNetServing:
         self.multiple = int(multiple)
         self.heads = model_heads(model)
         if not self.heads:
-            raise ValueError(f"model {model.name!r} has no DFPNet head (expected parts named like build_dfpnet's)")
+            raise ValueError(
+                f"model {model.name!r} has no DFPNet head (expected parts named like build_dfpnet's)"
+            )
         self.signatures = (DEFAULT_SIGNATURE,) + self.heads
         self.submodels = {}
         for signature in self.signatures:
@@ -268,7 +278,9 @@ _RENAME_EXCHANGE = 2  # linux/fs.h
 def _sibling(out_dir, kind, pid=None):
     """A hidden directory name beside `out_dir`: `.NAME.KIND-PID-RANDOM`."""
     parent, name = os.path.split(out_dir)
-    return os.path.join(parent, f".{name}.{kind}-{os.getpid() if pid is None else pid}-{uuid.uuid4().hex[:8]}")
+    return os.path.join(
+        parent, f".{name}.{kind}-{os.getpid() if pid is None else pid}-{uuid.uuid4().hex[:8]}"
+    )
 
 
 def _remove_abandoned_siblings(out_dir):
@@ -279,7 +291,7 @@ def _remove_abandoned_siblings(out_dir):
             head = f".{name}.{kind}-"
             if not entry.startswith(head):
                 continue
-            pid_text = entry[len(head):].split("-", 1)[0]
+            pid_text = entry[len(head) :].split("-", 1)[0]
             if not pid_text.isdigit() or _process_alive(int(pid_text)):
                 continue
             shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
@@ -301,7 +313,13 @@ def _exchange(a, b):
         renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
     except (AttributeError, OSError, TypeError):
         return False
-    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    renameat2.argtypes = [
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_uint,
+    ]
     renameat2.restype = ctypes.c_int
     return renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0
 
@@ -341,7 +359,9 @@ def atomic_directory(out_dir):
     """
     out_dir = os.path.abspath(out_dir)
     if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
-        raise FileExistsError(f"--out {out_dir} exists and is not a directory; expected a directory or nothing there")
+        raise FileExistsError(
+            f"--out {out_dir} exists and is not a directory; expected a directory or nothing there"
+        )
     os.makedirs(os.path.dirname(out_dir), exist_ok=True)
     _remove_abandoned_siblings(out_dir)
     staging = _sibling(out_dir, _STAGING)
@@ -414,7 +434,9 @@ def load_serving_model(model_dir, required=(DEFAULT_SIGNATURE,)):
         )
     try:
         loaded = tf.saved_model.load(model_dir)
-    except Exception as error:  # TF raises several types (DecodeError, OpError, ValueError) for a bad file.
+    except (
+        Exception
+    ) as error:  # TF raises several types (DecodeError, OpError, ValueError) for a bad file.
         raise ValueError(
             f"{model_dir!r} is not a loadable SavedModel (corrupt or incomplete): {type(error).__name__}: {error}"
         ) from error

@@ -27,6 +27,7 @@ Calibration sees `x - x` in [0, 0] and gives it a scale of about 7.8e-9; TFLite'
 more than about 1 px (s_x > 4.1e-3) died in the interpreter's first allocate/invoke. Giving `x - x` the
 scale and zero point of `x` changes no value (0 is exact at any scale) and makes that multiplier 2^-19.
 """
+
 import os
 import signal
 import subprocess
@@ -61,12 +62,24 @@ REPRESENTATIVE_PAIRS = 16
 # add their own rounding; pose because the trained pose is near zero (|t| ~ 1e-3), which makes its
 # relative error large: a model predicting still smaller motions could fail the pose bound.
 TOLERANCES = {
-    "none": {"depth": ("max_rel", 1e-3), "flow": ("max_abs", 0.05), "occlusion": ("max_abs", 1e-3),
-             "pose": ("max_abs", 1e-4)},
-    "dynamic": {"depth": ("mean_rel", 0.1), "flow": ("mean_rel", 0.15), "occlusion": ("mean_abs", 0.05),
-                "pose": ("mean_rel", 0.15)},
-    "int8": {"depth": ("mean_rel", 0.25), "flow": ("mean_rel", 0.75), "occlusion": ("mean_abs", 0.2),
-             "pose": ("mean_rel", 0.75)},
+    "none": {
+        "depth": ("max_rel", 1e-3),
+        "flow": ("max_abs", 0.05),
+        "occlusion": ("max_abs", 1e-3),
+        "pose": ("max_abs", 1e-4),
+    },
+    "dynamic": {
+        "depth": ("mean_rel", 0.1),
+        "flow": ("mean_rel", 0.15),
+        "occlusion": ("mean_abs", 0.05),
+        "pose": ("mean_rel", 0.15),
+    },
+    "int8": {
+        "depth": ("mean_rel", 0.25),
+        "flow": ("mean_rel", 0.75),
+        "occlusion": ("mean_abs", 0.2),
+        "pose": ("mean_rel", 0.75),
+    },
 }
 
 
@@ -96,7 +109,9 @@ def synthetic_frame_pairs(count, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, seed=
         frame = np.zeros((height, width, 3), np.float32)
         for octave in range(1, 6):
             cells = 2**octave
-            coarse = rng.uniform(-1.0, 1.0, (cells, cells * max(1, width // height), 3)).astype(np.float32)
+            coarse = rng.uniform(-1.0, 1.0, (cells, cells * max(1, width // height), 3)).astype(
+                np.float32
+            )
             frame += cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC) / octave
         frame = (frame - frame.min()) / max(float(frame.max() - frame.min()), 1e-6)
         image_t = np.clip(frame * 255.0, 0, 255).astype(np.uint8)
@@ -105,14 +120,21 @@ def synthetic_frame_pairs(count, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, seed=
         centre = ((width - 1) / 2.0, (height - 1) / 2.0)
         affine = cv2.getRotationMatrix2D(centre, 0.0, zoom)
         affine[:, 2] += shift
-        image_t1 = cv2.warpAffine(image_t, affine, (width, height), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_REFLECT)
+        image_t1 = cv2.warpAffine(
+            image_t, affine, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        )
         pairs.append((image_t[None], image_t1[None]))
     return pairs
 
 
-def convert(serving, signature, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, quantize="none",
-            representative_pairs=None):
+def convert(
+    serving,
+    signature,
+    height=TFLITE_HEIGHT,
+    width=TFLITE_WIDTH,
+    quantize="none",
+    representative_pairs=None,
+):
     """Converts one signature to a TFLite flatbuffer at a fixed input size, batch 1.
 
     Args:
@@ -135,7 +157,9 @@ def convert(serving, signature, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, quanti
     if quantize != "none":
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
     if quantize == "int8":
-        pairs = representative_pairs or synthetic_frame_pairs(REPRESENTATIVE_PAIRS, height, width, seed=1)
+        pairs = representative_pairs or synthetic_frame_pairs(
+            REPRESENTATIVE_PAIRS, height, width, seed=1
+        )
         for image_t, _ in pairs:
             if image_t.shape != (1, height, width, 3):
                 raise ValueError(
@@ -162,7 +186,10 @@ def convert(serving, signature, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, quanti
 # sub::Prepare -> PrepareGeneralSubOp -> QuantizeMultiplierSmallerThanOneExp -> abort). TF issue #60815
 # reports the ADD case on TF 2.12; PR #61698 names SUB as affected too.
 _SUB_LEFT_SHIFT = 20
-_EIGHT_BIT = (flatbuffer_utils.schema_fb.TensorType.INT8, flatbuffer_utils.schema_fb.TensorType.UINT8)
+_EIGHT_BIT = (
+    flatbuffer_utils.schema_fb.TensorType.INT8,
+    flatbuffer_utils.schema_fb.TensorType.UINT8,
+)
 
 
 def _sub_operators(model):
@@ -227,19 +254,26 @@ def check_int8_sub_kernels(flatbuffer):
         output = subgraph.tensors[operator.outputs[0]]
         if output.type not in _EIGHT_BIT:
             continue
-        scales = [_scale(subgraph.tensors[i]) for i in list(operator.inputs) + list(operator.outputs)]
+        scales = [
+            _scale(subgraph.tensors[i]) for i in list(operator.inputs) + list(operator.outputs)
+        ]
         if any(s is None for s in scales):
             bad.append(f"{output.name.decode()} (no per-tensor scale: {scales})")
             continue
         s1, s2, s_out = scales
-        multiplier = 2.0 * max(s1, s2) / ((1 << _SUB_LEFT_SHIFT) * s_out) if s_out > 0 else float("inf")
+        multiplier = (
+            2.0 * max(s1, s2) / ((1 << _SUB_LEFT_SHIFT) * s_out) if s_out > 0 else float("inf")
+        )
         if not (s1 > 0 and s2 > 0 and 0.0 < multiplier < 1.0):
-            bad.append(f"{output.name.decode()} (input scales {s1:.3g}, {s2:.3g}, output scale {s_out:.3g}: "
-                       f"output multiplier {multiplier:.3g})")
+            bad.append(
+                f"{output.name.decode()} (input scales {s1:.3g}, {s2:.3g}, output scale {s_out:.3g}: "
+                f"output multiplier {multiplier:.3g})"
+            )
     if bad:
         raise ValueError(
             f"{len(bad)} int8 SUB op(s) have a quantisation TFLite's SUB kernel aborts on (it needs "
-            f"2 * max(input scales) / (2^{_SUB_LEFT_SHIFT} * output scale) in (0, 1)): " + "; ".join(bad)
+            f"2 * max(input scales) / (2^{_SUB_LEFT_SHIFT} * output scale) in (0, 1)): "
+            + "; ".join(bad)
         )
 
 
@@ -249,7 +283,9 @@ def tflite_filename(signature, quantize="none"):
     return f"{signature}.tflite" if quantize == "none" else f"{signature}.{quantize}.tflite"
 
 
-def export_tflite(serving, out_dir, signatures=None, quantize="none", height=TFLITE_HEIGHT, width=TFLITE_WIDTH):
+def export_tflite(
+    serving, out_dir, signatures=None, quantize="none", height=TFLITE_HEIGHT, width=TFLITE_WIDTH
+):
     """Writes one `.tflite` per signature.
 
     Args:
@@ -264,7 +300,11 @@ def export_tflite(serving, out_dir, signatures=None, quantize="none", height=TFL
     """
     os.makedirs(out_dir, exist_ok=True)
     paths = {}
-    pairs = synthetic_frame_pairs(REPRESENTATIVE_PAIRS, height, width, seed=1) if quantize == "int8" else None
+    pairs = (
+        synthetic_frame_pairs(REPRESENTATIVE_PAIRS, height, width, seed=1)
+        if quantize == "int8"
+        else None
+    )
     for signature in signatures or serving.signatures:
         flatbuffer = convert(serving, signature, height, width, quantize, pairs)
         path = os.path.join(out_dir, tflite_filename(signature, quantize))
@@ -285,7 +325,9 @@ def load_tflite(path_or_bytes, num_threads=None):
       FileNotFoundError: a path that does not exist.
     """
     if isinstance(path_or_bytes, (bytes, bytearray)):
-        interpreter = tf.lite.Interpreter(model_content=bytes(path_or_bytes), num_threads=num_threads)
+        interpreter = tf.lite.Interpreter(
+            model_content=bytes(path_or_bytes), num_threads=num_threads
+        )
     else:
         if not os.path.isfile(path_or_bytes):
             raise FileNotFoundError(f"no TFLite model at {path_or_bytes!r}")
@@ -311,12 +353,18 @@ def agreement(reference, candidate):
         ref = np.asarray(ref, np.float64)
         cand = np.asarray(candidate[name], np.float64)
         if ref.shape != cand.shape:
-            raise ValueError(f"output {name!r}: shapes differ, reference {ref.shape} vs candidate {cand.shape}")
+            raise ValueError(
+                f"output {name!r}: shapes differ, reference {ref.shape} vs candidate {cand.shape}"
+            )
         diff = np.abs(cand - ref)
         scale = max(float(np.mean(np.abs(ref))), 1e-12)
-        stats[name] = {"max_abs": float(diff.max()), "mean_abs": float(diff.mean()),
-                       "max_rel": float(diff.max()) / scale, "mean_rel": float(diff.mean()) / scale,
-                       "scale": scale}
+        stats[name] = {
+            "max_abs": float(diff.max()),
+            "mean_abs": float(diff.mean()),
+            "max_rel": float(diff.max()) / scale,
+            "mean_rel": float(diff.mean()) / scale,
+            "scale": scale,
+        }
     return stats
 
 
@@ -333,15 +381,22 @@ def check_outputs(references, candidates, quantize="none"):
     """
     _check_quantize(quantize)
     if len(references) != len(candidates) or not references:
-        raise ValueError(f"need one candidate per reference (at least one); received {len(references)} "
-                         f"references and {len(candidates)} candidates")
+        raise ValueError(
+            f"need one candidate per reference (at least one); received {len(references)} "
+            f"references and {len(candidates)} candidates"
+        )
     report = {}
     for reference, candidate in zip(references, candidates):
         for name, stats in agreement(reference, candidate).items():
             statistic, bound = TOLERANCES[quantize][name]
             worst = report.get(name)
             if worst is None or stats[statistic] > worst["value"]:
-                report[name] = {**stats, "statistic": statistic, "bound": bound, "value": stats[statistic]}
+                report[name] = {
+                    **stats,
+                    "statistic": statistic,
+                    "bound": bound,
+                    "value": stats[statistic],
+                }
     ok = all(entry["value"] <= entry["bound"] for entry in report.values())
     return ok, report
 
@@ -352,7 +407,9 @@ def _input_size(tflite_model):
     return int(shape[1]), int(shape[2])
 
 
-def check_against_saved_model(saved_model, tflite_model, signature, quantize="none", pairs=None, isolated=False):
+def check_against_saved_model(
+    saved_model, tflite_model, signature, quantize="none", pairs=None, isolated=False
+):
     """Runs a TFLite model and the SavedModel signature on the same frames and checks `TOLERANCES`.
 
     Args:
@@ -373,9 +430,16 @@ def check_against_saved_model(saved_model, tflite_model, signature, quantize="no
     if pairs is None:
         height, width = _input_size(tflite_model)
         pairs = synthetic_frame_pairs(2, height, width, seed=2)
-    reference_fn = saved_model.signatures[signature] if hasattr(saved_model, "signatures") else saved_model
-    references = [{k: v.numpy() for k, v in reference_fn(image_t=tf.constant(a), image_t1=tf.constant(b)).items()}
-                  for a, b in pairs]
+    reference_fn = (
+        saved_model.signatures[signature] if hasattr(saved_model, "signatures") else saved_model
+    )
+    references = [
+        {
+            k: v.numpy()
+            for k, v in reference_fn(image_t=tf.constant(a), image_t1=tf.constant(b)).items()
+        }
+        for a, b in pairs
+    ]
     if isolated:
         candidates = run_in_subprocess(tflite_model, pairs)
     else:
@@ -432,7 +496,9 @@ def run_in_subprocess(tflite_model, pairs, num_threads=None, timeout=1200):
       RuntimeError: the child died (abort, segfault) or failed.
     """
     if not pairs:
-        raise ValueError("run_in_subprocess needs at least one (image_t, image_t1) pair; received none")
+        raise ValueError(
+            "run_in_subprocess needs at least one (image_t, image_t1) pair; received none"
+        )
     with tempfile.TemporaryDirectory(prefix="dfpnet_tflite_") as tmp:
         if isinstance(tflite_model, (bytes, bytearray)):
             model_path = os.path.join(tmp, "model.tflite")
@@ -444,13 +510,30 @@ def run_in_subprocess(tflite_model, pairs, num_threads=None, timeout=1200):
             model_path = tflite_model
         inputs_path = os.path.join(tmp, "inputs.npz")
         outputs_path = os.path.join(tmp, "outputs.npz")
-        np.savez(inputs_path, **{INPUT_NAMES[0]: np.stack([p[0] for p in pairs]),
-                                 INPUT_NAMES[1]: np.stack([p[1] for p in pairs])})
-        code = ("import sys; from dfpnet_tf.export.tflite import _run_saved_inputs; "
-                "_run_saved_inputs(sys.argv[1], sys.argv[2], sys.argv[3], "
-                "None if sys.argv[4] == 'None' else int(sys.argv[4]))")
-        command = [sys.executable, "-c", code, model_path, inputs_path, outputs_path, str(num_threads)]
-        result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, check=False)
+        np.savez(
+            inputs_path,
+            **{
+                INPUT_NAMES[0]: np.stack([p[0] for p in pairs]),
+                INPUT_NAMES[1]: np.stack([p[1] for p in pairs]),
+            },
+        )
+        code = (
+            "import sys; from dfpnet_tf.export.tflite import _run_saved_inputs; "
+            "_run_saved_inputs(sys.argv[1], sys.argv[2], sys.argv[3], "
+            "None if sys.argv[4] == 'None' else int(sys.argv[4]))"
+        )
+        command = [
+            sys.executable,
+            "-c",
+            code,
+            model_path,
+            inputs_path,
+            outputs_path,
+            str(num_threads),
+        ]
+        result = subprocess.run(
+            command, capture_output=True, text=True, timeout=timeout, check=False
+        )
         if result.returncode != 0 or not os.path.isfile(outputs_path):
             tail = "\n".join(result.stderr.strip().splitlines()[-15:])
             raise RuntimeError(

@@ -9,6 +9,7 @@ trainable parameters (the paper reports ~8.4 M): encoder 1.63 M, depth 1.64 M, f
 Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`, whose resolution is
 `H / 2^(i + 1)`; level 5 is the coarsest.
 """
+
 import dataclasses
 from typing import Any, Dict, Tuple
 
@@ -76,7 +77,9 @@ class DFPNetConfig:
             widths = tuple(int(w) for w in getattr(self, name))
             object.__setattr__(self, name, widths)
             if len(widths) != NUM_LEVELS:
-                raise ValueError(f"{name} needs {NUM_LEVELS} widths (levels 1..{NUM_LEVELS}); received {widths}")
+                raise ValueError(
+                    f"{name} needs {NUM_LEVELS} widths (levels 1..{NUM_LEVELS}); received {widths}"
+                )
             for w in widths:
                 self._check_width(name, w)
         self._check_width("depth_full_res_width", self.depth_full_res_width)
@@ -125,7 +128,9 @@ class DFPNetConfig:
 
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
 
     @classmethod
     def from_dict(cls, values: Dict[str, Any]) -> "DFPNetConfig":

@@ -11,6 +11,7 @@ Parameterisation: disparity = 1/max_depth + (1/min_depth - 1/max_depth) * sigmoi
 1 / disparity, so depth is positive and bounded in [min_depth, max_depth] (`layers.BoundedDisparity`).
 With `initial_depth`, every logit convolution's bias starts at the logit of that depth's disparity.
 """
+
 import math
 
 import tensorflow as tf
@@ -33,10 +34,17 @@ def initial_logit(config):
 
 def _predict_disparity(x, config, name):
     """3x3 convolution to one logit channel, then the bounded sigmoid: `[B, h, w, 1]` disparity."""
-    logits = tf.keras.layers.Conv2D(1, 3, padding="same", name=f"{name}_logits",
-                                    bias_initializer=tf.keras.initializers.Constant(initial_logit(config)),
-                                    **layers.FLOAT32)(x)
-    return layers.BoundedDisparity(config.min_depth, config.max_depth, name=f"disparity_{name}")(logits)
+    logits = tf.keras.layers.Conv2D(
+        1,
+        3,
+        padding="same",
+        name=f"{name}_logits",
+        bias_initializer=tf.keras.initializers.Constant(initial_logit(config)),
+        **layers.FLOAT32,
+    )(x)
+    return layers.BoundedDisparity(config.min_depth, config.max_depth, name=f"disparity_{name}")(
+        logits
+    )
 
 
 def build_depth_head(config, name="depth_head"):
@@ -65,7 +73,11 @@ def build_depth_head(config, name="depth_head"):
         else:
             skip = inputs["image"] if level == 0 else inputs[level_key(level)]
             x = tf.keras.layers.Concatenate(name=f"l{level}_concat")(
-                [layers.upsample2x(x, f"l{level}_up_features"), skip, layers.upsample2x(disparity, f"l{level}_up_disp")]
+                [
+                    layers.upsample2x(x, f"l{level}_up_features"),
+                    skip,
+                    layers.upsample2x(disparity, f"l{level}_up_disp"),
+                ]
             )
         if level == 0:
             # One convolution at the input resolution: it only sharpens edges against I_t, and a full

@@ -9,6 +9,7 @@ heads=("depth",))` builds only what depth needs, and `select_heads(model, heads)
 reuses the SAME part models (and so the same weights) as a built model while computing no unused head.
 A depth-only model encodes I_t alone; flow and pose encode both frames in one batched pass.
 """
+
 import contextlib
 
 import tensorflow as tf
@@ -28,7 +29,9 @@ def _check_heads(heads):
     heads = tuple(heads)
     unknown = [h for h in heads if h not in HEADS]
     if not heads or unknown or len(set(heads)) != len(heads):
-        raise ValueError(f"heads must be a non-empty subset of {HEADS} without repeats; received {heads}")
+        raise ValueError(
+            f"heads must be a non-empty subset of {HEADS} without repeats; received {heads}"
+        )
     # Canonical order, so ("pose", "depth") and ("depth", "pose") build the same graph.
     return tuple(h for h in HEADS if h in heads)
 
@@ -110,7 +113,9 @@ def select_heads(model, heads, name=None):
     available = {layer.name: layer for layer in model.layers}
     missing = [PART_NAMES[h] for h in ("encoder",) + heads if PART_NAMES[h] not in available]
     if missing:
-        raise ValueError(f"model {model.name!r} has no part {missing}; it has layers {sorted(available)}")
+        raise ValueError(
+            f"model {model.name!r} has no part {missing}; it has layers {sorted(available)}"
+        )
     parts = {"encoder": available[PART_NAMES["encoder"]]}
     parts.update({h: available[PART_NAMES[h]] for h in heads})
     return _assemble(parts, heads, name or "dfpnet_" + "_".join(heads))

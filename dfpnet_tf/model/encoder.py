@@ -10,6 +10,7 @@ frames are stacked on the batch axis, encoded with shared weights, and separated
 (paper: "The feature pyramid for both the images is extracted jointly ... Later, the two pyramids are
 separated").
 """
+
 import tensorflow as tf
 
 from dfpnet_tf.model import layers

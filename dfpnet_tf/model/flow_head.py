@@ -24,12 +24,12 @@ Which frame is warped: the paper writes that "a warp is applied to the feature s
 grid the flow is defined on, so, as in PWC-Net, the I_t+1 features are sampled at `p + F(p)` and compared
 with the I_t features at p. This is the only coherent reading with backward warping.
 """
+
 import tensorflow as tf
 
 from dfpnet_tf.model import layers
 from dfpnet_tf.model.config import NUM_LEVELS
 from dfpnet_tf.model.encoder import level_key
-
 
 
 def _residual_init():
@@ -44,13 +44,17 @@ def pair_inputs(config):
     for frame in ("t", "t1"):
         for level in range(1, NUM_LEVELS + 1):
             key = f"{frame}_{level_key(level)}"
-            inputs[key] = tf.keras.Input(shape=(None, None, config.encoder_widths[level - 1]), name=key)
+            inputs[key] = tf.keras.Input(
+                shape=(None, None, config.encoder_widths[level - 1]), name=key
+            )
     return inputs
 
 
 def _cost_volume(config, level):
     """The cost-volume layer of `level`."""
-    return layers.CostVolume(config.max_displacement, config.xla_cost_volume, name=f"l{level}_cost_volume")
+    return layers.CostVolume(
+        config.max_displacement, config.xla_cost_volume, name=f"l{level}_cost_volume"
+    )
 
 
 def build_flow_head(config, name="flow_head"):
@@ -74,7 +78,9 @@ def build_flow_head(config, name="flow_head"):
         features_t1 = inputs[f"t1_{level_key(level)}"]
         if level == NUM_LEVELS:
             cost = _cost_volume(config, level)([features_t, features_t1])
-            x = tf.keras.layers.Concatenate(name=f"l{level}_concat")([cost, features_t, features_t1])
+            x = tf.keras.layers.Concatenate(name=f"l{level}_concat")(
+                [cost, features_t, features_t1]
+            )
         else:
             up_flow = layers.upsample_flow2x(flow, f"l{level}_up_flow")
             up_features = layers.upsample2x(x, f"l{level}_up_features")
@@ -86,12 +92,24 @@ def build_flow_head(config, name="flow_head"):
         for i in range(config.flow_convs_per_level):
             x = layers.conv_gn_act(x, config.flow_widths[level - 1], config, f"l{level}_{i}")
         x = layers.spatial_dropout(x, config, f"l{level}_dropout")
-        delta = tf.keras.layers.Conv2D(2, 3, padding="same", kernel_initializer=_residual_init(),
-                                       name=f"l{level}_flow", **layers.FLOAT32)(x)
-        flow = delta if level == NUM_LEVELS else tf.keras.layers.Add(
-            name=f"l{level}_flow_update", **layers.FLOAT32)([up_flow, delta])
-        occlusion = tf.keras.layers.Conv2D(1, 3, padding="same", activation="sigmoid", name=f"l{level}_occlusion",
-                                           **layers.FLOAT32)(x)
+        delta = tf.keras.layers.Conv2D(
+            2,
+            3,
+            padding="same",
+            kernel_initializer=_residual_init(),
+            name=f"l{level}_flow",
+            **layers.FLOAT32,
+        )(x)
+        flow = (
+            delta
+            if level == NUM_LEVELS
+            else tf.keras.layers.Add(name=f"l{level}_flow_update", **layers.FLOAT32)(
+                [up_flow, delta]
+            )
+        )
+        occlusion = tf.keras.layers.Conv2D(
+            1, 3, padding="same", activation="sigmoid", name=f"l{level}_occlusion", **layers.FLOAT32
+        )(x)
         outputs[f"flow_level{level}"] = flow
         outputs[f"occlusion_level{level}"] = occlusion
     outputs["flow"] = layers.upsample_flow2x(flow, "flow")

@@ -5,6 +5,7 @@ model serves any input size that is a multiple of 32 (192x608 and its 90-degree 
 The geometry itself (cost volume, warping) is not written here: the layers call
 `dfpnet_tf.geometry.cost_volume` and `dfpnet_tf.sampling.warp_with_flow`.
 """
+
 import contextlib
 
 import tensorflow as tf
@@ -37,7 +38,9 @@ def conv_gn_act(x, filters, config, name, strides=1):
     Returns:
       [B, H / strides, W / strides, filters] Keras tensor.
     """
-    x = tf.keras.layers.Conv2D(filters, 3, strides=strides, padding="same", use_bias=False, name=f"{name}_conv")(x)
+    x = tf.keras.layers.Conv2D(
+        filters, 3, strides=strides, padding="same", use_bias=False, name=f"{name}_conv"
+    )(x)
     x = GroupNorm(groups=config.groups, name=f"{name}_gn")(x)
     return tf.keras.layers.LeakyReLU(alpha=config.leaky_relu_slope, name=f"{name}_act")(x)
 
@@ -57,7 +60,11 @@ class GroupNorm(tf.keras.layers.GroupNormalization):
         super().__init__(**{**FLOAT32, **kwargs})
 
     def call(self, inputs, mask=None):
-        if mask is not None or not (self.center and self.scale) or self.axis not in (-1, inputs.shape.rank - 1):
+        if (
+            mask is not None
+            or not (self.center and self.scale)
+            or self.axis not in (-1, inputs.shape.rank - 1)
+        ):
             return super().call(inputs, mask=mask)
         shape = tf.shape(inputs)
         channels = inputs.shape[-1]
@@ -111,8 +118,15 @@ class PairedSpatialDropout(tf.keras.layers.Layer):
 
         def dropped():
             shape = tf.shape(inputs)
-            with tf.control_dependencies([tf.debugging.assert_equal(
-                    shape[0] % 2, 0, message="PairedSpatialDropout needs an even batch (I_t stack, then I_t+1)")]):
+            with tf.control_dependencies(
+                [
+                    tf.debugging.assert_equal(
+                        shape[0] % 2,
+                        0,
+                        message="PairedSpatialDropout needs an even batch (I_t stack, then I_t+1)",
+                    )
+                ]
+            ):
                 half = shape[0] // 2
             keep = tf.random.uniform([half, 1, 1, shape[3]], dtype=inputs.dtype) >= self.rate
             scale = tf.cast(keep, inputs.dtype) / (1.0 - self.rate)
@@ -175,8 +189,14 @@ class CheckInputSize(tf.keras.layers.Layer):
                 )
             return inputs
         hw = tf.shape(inputs)[1:3]
-        message = f"DFPNet input height and width must be multiples of {self.multiple}; received HxW ="
-        checks = [tf.debugging.Assert(tf.reduce_all(tf.math.floormod(hw, self.multiple) == 0), [message, hw])]
+        message = (
+            f"DFPNet input height and width must be multiples of {self.multiple}; received HxW ="
+        )
+        checks = [
+            tf.debugging.Assert(
+                tf.reduce_all(tf.math.floormod(hw, self.multiple) == 0), [message, hw]
+            )
+        ]
         with tf.control_dependencies(checks):
             return tf.identity(inputs)
 
@@ -265,12 +285,20 @@ class CostVolume(tf.keras.layers.Layer):
         inference = training is None or (isinstance(training, bool) and not training)
         if self.use_xla and inference:
             return _cost_volume_xla(features_t, features_t1, self.max_displacement)
-        return geometry.cost_volume(features_t, features_t1, self.max_displacement,
-                                    compiled=self.use_xla and self.xla_in_training)
+        return geometry.cost_volume(
+            features_t,
+            features_t1,
+            self.max_displacement,
+            compiled=self.use_xla and self.xla_in_training,
+        )
 
     def get_config(self):
-        return {**super().get_config(), "max_displacement": self.max_displacement, "use_xla": self.use_xla,
-                "xla_in_training": self.xla_in_training}
+        return {
+            **super().get_config(),
+            "max_displacement": self.max_displacement,
+            "use_xla": self.use_xla,
+            "xla_in_training": self.xla_in_training,
+        }
 
 
 @contextlib.contextmanager

@@ -20,6 +20,7 @@ outputs `0.5 (g(t, t1) - g(t1, t))` at every level (same weights, twice the pose
 flipped pair then gets exactly the negated vector, the first-order inverse of the motion, from the first
 step on (docs/DESIGN.md, "What makes the demo learn").
 """
+
 import tensorflow as tf
 
 from dfpnet_tf.model import layers
@@ -38,7 +39,9 @@ def _pose_decoder(config, name):
         pair = tf.keras.layers.Concatenate(name=f"l{level}_pair")(
             [inputs[f"t_{level_key(level)}"], inputs[f"t1_{level_key(level)}"]]
         )
-        y = layers.conv_gn_act(pair, width, config, f"l{level}_0", strides=1 if level == NUM_LEVELS else 2)
+        y = layers.conv_gn_act(
+            pair, width, config, f"l{level}_0", strides=1 if level == NUM_LEVELS else 2
+        )
         if level < NUM_LEVELS:
             coarser = layers.ResizeLike(name=f"l{level}_up_features")([x, y])
             y = tf.keras.layers.Concatenate(name=f"l{level}_skip")([y, coarser])
@@ -47,9 +50,14 @@ def _pose_decoder(config, name):
         x = layers.spatial_dropout(y, config, f"l{level}_dropout")
         pooled = tf.keras.layers.GlobalAveragePooling2D(name=f"l{level}_pool")(x)
         delta = tf.keras.layers.Dense(6, name=f"l{level}_pose", **layers.FLOAT32)(pooled)
-        delta = tf.keras.layers.Rescaling(config.pose_scale, name=f"l{level}_pose_scale", **layers.FLOAT32)(delta)
-        pose = delta if level == NUM_LEVELS else tf.keras.layers.Add(
-            name=f"l{level}_pose_update", **layers.FLOAT32)([pose, delta])
+        delta = tf.keras.layers.Rescaling(
+            config.pose_scale, name=f"l{level}_pose_scale", **layers.FLOAT32
+        )(delta)
+        pose = (
+            delta
+            if level == NUM_LEVELS
+            else tf.keras.layers.Add(name=f"l{level}_pose_update", **layers.FLOAT32)([pose, delta])
+        )
         outputs[f"pose_level{level}"] = pose
     outputs["pose"] = pose
     return tf.keras.Model(inputs, outputs, name=name)
@@ -66,7 +74,9 @@ def _antisymmetric(config, name):
     ahead, behind = decoder(inputs), decoder(swapped)
     outputs = {}
     for key in ahead:
-        difference = tf.keras.layers.Subtract(name=f"{key}_difference", **layers.FLOAT32)([ahead[key], behind[key]])
+        difference = tf.keras.layers.Subtract(name=f"{key}_difference", **layers.FLOAT32)(
+            [ahead[key], behind[key]]
+        )
         outputs[key] = tf.keras.layers.Rescaling(0.5, name=key, **layers.FLOAT32)(difference)
     return tf.keras.Model(inputs, outputs, name=name)
 

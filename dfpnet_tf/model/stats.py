@@ -17,6 +17,7 @@ volumes (81 shifted products and channel means per level), the warps, GroupNorma
 the activations are all included; data movement (`Pad`, `StridedSlice`, `ConcatV2`, `GatherV2`, ...)
 counts 0. `summarize` reports the split by op kind.
 """
+
 import collections
 
 import numpy as np
@@ -61,7 +62,9 @@ def count_params(model):
 
 def _elements(shape):
     if not shape.is_fully_defined():
-        raise ValueError(f"cannot count FLOPs of a tensor of unknown shape {shape}; trace at a fixed size")
+        raise ValueError(
+            f"cannot count FLOPs of a tensor of unknown shape {shape}; trace at a fixed size"
+        )
     return int(np.prod(shape.as_list(), dtype=np.int64))
 
 
@@ -130,7 +133,9 @@ def count_flops(model, height, width, batch=1):
     # The XLA-compiled cost volume is a function call whose graph was traced with unknown sizes when the
     # model was built; the plain ops compute the same values and show their shapes.
     with layers.plain_cost_volumes(model):
-        graph = forward.get_concrete_function(tf.TensorSpec([batch, height, width, 2], tf.float32)).graph
+        graph = forward.get_concrete_function(
+            tf.TensorSpec([batch, height, width, 2], tf.float32)
+        ).graph
     present = {layer.name for layer in model.layers}
     by_part = collections.Counter({name: 0 for name in PART_NAMES.values() if name in present})
     by_part["other"] = 0

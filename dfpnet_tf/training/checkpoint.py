@@ -16,6 +16,7 @@
 - `load_model_from_run(run_dir)` rebuilds the model from `RUN/config.json` and restores its weights only,
   for evaluation and export.
 """
+
 import collections
 import glob
 import os
@@ -40,7 +41,7 @@ class CheckpointMismatchError(ValueError):
 
 
 def _shape_mismatch(model: tf.keras.Model, prefix: str) -> str:
-    """"" when the checkpoint's model variables have the shapes of `model`'s, else what differs.
+    """ "" when the checkpoint's model variables have the shapes of `model`'s, else what differs.
 
     Compared as multisets of shapes, read from the `.index` file alone: enough to tell an edited width or
     depth from a damaged file, which is all the caller needs to decide between falling back and stopping.
@@ -50,14 +51,20 @@ def _shape_mismatch(model: tf.keras.Model, prefix: str) -> str:
     except Exception:  # pylint: disable=broad-except  # an unreadable index is damage, not a mismatch
         return ""
     saved = collections.Counter(
-        tuple(shape) for name, shape in stored
-        if name.startswith("model/") and name.endswith("/.ATTRIBUTES/VARIABLE_VALUE") and ".OPTIMIZER_SLOT" not in name)
+        tuple(shape)
+        for name, shape in stored
+        if name.startswith("model/")
+        and name.endswith("/.ATTRIBUTES/VARIABLE_VALUE")
+        and ".OPTIMIZER_SLOT" not in name
+    )
     built = collections.Counter(tuple(v.shape.as_list()) for v in model.variables)
     if saved == built:
         return ""
-    return (f"the checkpoint holds {sum(saved.values())} model variables and the model {sum(built.values())}; "
-            f"shapes only in the checkpoint: {sorted((saved - built).elements())[:3]}, only in the model: "
-            f"{sorted((built - saved).elements())[:3]}")
+    return (
+        f"the checkpoint holds {sum(saved.values())} model variables and the model {sum(built.values())}; "
+        f"shapes only in the checkpoint: {sorted((saved - built).elements())[:3]}, only in the model: "
+        f"{sorted((built - saved).elements())[:3]}"
+    )
 
 
 def checkpoint_prefixes(directory: str) -> List[str]:
@@ -78,12 +85,16 @@ def checkpoint_prefixes(directory: str) -> List[str]:
             numbers.append(int(match.group(1)))
     numbers.sort(reverse=True)
     if numbers:
-        logging.warning("the index %s lists no checkpoint; trying the checkpoint files found beside it",
-                        os.path.join(directory, "checkpoint"))
+        logging.warning(
+            "the index %s lists no checkpoint; trying the checkpoint files found beside it",
+            os.path.join(directory, "checkpoint"),
+        )
     return [os.path.join(directory, f"ckpt-{n}") for n in numbers]
 
 
-def _restore_newest(prefixes: List[str], restore: Callable[[str], Any], model: tf.keras.Model, directory: str) -> str:
+def _restore_newest(
+    prefixes: List[str], restore: Callable[[str], Any], model: tf.keras.Model, directory: str
+) -> str:
     """Runs `restore(prefix)` over `prefixes` until one succeeds; returns that prefix.
 
     Raises:
@@ -101,7 +112,11 @@ def _restore_newest(prefixes: List[str], restore: Callable[[str], Any], model: t
             restore(prefix)
         except Exception as error:  # pylint: disable=broad-except  # any damage means: try an older one
             reason = f"{type(error).__name__}: {error_text(error)}"
-            logging.warning("skipping checkpoint %s: it cannot be read (%s); trying an older one", prefix, reason)
+            logging.warning(
+                "skipping checkpoint %s: it cannot be read (%s); trying an older one",
+                prefix,
+                reason,
+            )
             failures.append(f"{os.path.basename(prefix)} ({reason})")
             continue
         if failures:
@@ -133,7 +148,9 @@ class RunCheckpoints:
       task: name of this task (scratch directory suffix for non-chief workers).
     """
 
-    def __init__(self, run_dir, model, optimizer, step, epoch, iterator, keep=3, chief=True, task="local"):
+    def __init__(
+        self, run_dir, model, optimizer, step, epoch, iterator, keep=3, chief=True, task="local"
+    ):
         self._model = model
         self._optimizer = optimizer
         self._step = step
@@ -145,7 +162,11 @@ class RunCheckpoints:
         )
         # Every task resumes from the chief's checkpoints (a shared file system is assumed across workers).
         self._resume_directory = os.path.join(run_dir, CHECKPOINT_DIR)
-        self.directory = self._resume_directory if chief else os.path.join(run_dir, f".scratch_{task}", CHECKPOINT_DIR)
+        self.directory = (
+            self._resume_directory
+            if chief
+            else os.path.join(run_dir, f".scratch_{task}", CHECKPOINT_DIR)
+        )
         self.manager = tf.train.CheckpointManager(self.checkpoint, self.directory, max_to_keep=keep)
 
     def restore_latest(self) -> Optional[str]:
@@ -161,8 +182,12 @@ class RunCheckpoints:
         prefixes = checkpoint_prefixes(self._resume_directory)
         if not prefixes:
             return None
-        path = _restore_newest(prefixes, lambda p: self.checkpoint.restore(p).assert_existing_objects_matched(),
-                               self._model, self._resume_directory)
+        path = _restore_newest(
+            prefixes,
+            lambda p: self.checkpoint.restore(p).assert_existing_objects_matched(),
+            self._model,
+            self._resume_directory,
+        )
         logging.info("resumed from %s at step %d", path, int(self._step.numpy()))
         return path
 
@@ -170,7 +195,11 @@ class RunCheckpoints:
         """Writes a checkpoint at the current step unless a weight is non-finite; returns its path or None."""
         bad = _all_finite(self._model.variables) or _all_finite(self._optimizer.variables)
         if bad is not None:
-            logging.error("not writing a checkpoint at step %d: variable %s is not finite", int(self._step.numpy()), bad)
+            logging.error(
+                "not writing a checkpoint at step %d: variable %s is not finite",
+                int(self._step.numpy()),
+                bad,
+            )
             return None
         step = int(self._step.numpy())
         if step == self._last_saved_step:
@@ -193,11 +222,17 @@ class RunCheckpoints:
           OSError: the checkpoint was not written (always, unless the index lists it).
         """
         prefix = os.path.join(self.directory, f"ckpt-{step}")
-        self.manager = tf.train.CheckpointManager(self.checkpoint, self.directory, max_to_keep=self._keep)
+        self.manager = tf.train.CheckpointManager(
+            self.checkpoint, self.directory, max_to_keep=self._keep
+        )
         if prefix in self.manager.checkpoints:
             # Only the second rewrite of the index, after old checkpoints were swept, failed.
-            logging.warning("checkpoint %s was written and indexed, but saving it ended with %s: %s", prefix,
-                            type(error).__name__, error_text(error))
+            logging.warning(
+                "checkpoint %s was written and indexed, but saving it ended with %s: %s",
+                prefix,
+                type(error).__name__,
+                error_text(error),
+            )
             return prefix
         added = set(os.listdir(self.directory)) - before if os.path.isdir(self.directory) else set()
         for name in added:
@@ -207,9 +242,10 @@ class RunCheckpoints:
             else:
                 os.remove(target)
         shutil.rmtree(prefix + "_temp", ignore_errors=True)
-        raise OSError(f"cannot write checkpoint {prefix} ({type(error).__name__}: {error_text(error)}); the previous "
-                      f"checkpoints and the index are as they were (latest: {self.manager.latest_checkpoint})"
-                      ) from error
+        raise OSError(
+            f"cannot write checkpoint {prefix} ({type(error).__name__}: {error_text(error)}); the previous "
+            f"checkpoints and the index are as they were (latest: {self.manager.latest_checkpoint})"
+        ) from error
 
     def cleanup(self):
         """Removes the scratch directory of a non-chief worker."""
@@ -250,7 +286,9 @@ def restore_model_weights(model: tf.keras.Model, path: str) -> str:
         )
 
     def restore(prefix):
-        tf.train.Checkpoint(model=model).restore(prefix).expect_partial().assert_existing_objects_matched()
+        tf.train.Checkpoint(model=model).restore(
+            prefix
+        ).expect_partial().assert_existing_objects_matched()
 
     return _restore_newest(prefixes, restore, model, directory)
 
@@ -266,8 +304,10 @@ def read_run_config(run_dir: str) -> Dict[str, Any]:
     values = config_lib.read_run_config(run_dir)
     if not isinstance(values, dict) or not isinstance(values.get("model"), dict):
         found = sorted(values) if isinstance(values, dict) else type(values).__name__
-        raise ValueError(f"{path} has no 'model' section (found {found}); expected the configuration "
-                         "dfpnet-train writes")
+        raise ValueError(
+            f"{path} has no 'model' section (found {found}); expected the configuration "
+            "dfpnet-train writes"
+        )
     return values
 
 
@@ -286,7 +326,9 @@ def _model_config(values: Dict[str, Any], run_dir: str) -> DFPNetConfig:
         return DFPNetConfig.from_dict(values["model"])
     except (TypeError, ValueError) as error:
         path = os.path.join(run_dir, config_lib.CONFIG_FILE)
-        raise ValueError(f"{path}: its 'model' section is not a valid DFPNetConfig ({error})") from error
+        raise ValueError(
+            f"{path}: its 'model' section is not a valid DFPNetConfig ({error})"
+        ) from error
 
 
 def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf.keras.Model:
@@ -317,8 +359,10 @@ def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf
             restore_model_weights(model, run_dir)
         except CheckpointMismatchError as error:
             path = os.path.join(run_dir, config_lib.CONFIG_FILE)
-            raise CheckpointMismatchError(f"{path} describes another model than the run's checkpoints hold (was its "
-                                          f"'model' section edited after training?): {error}") from error
+            raise CheckpointMismatchError(
+                f"{path} describes another model than the run's checkpoints hold (was its "
+                f"'model' section edited after training?): {error}"
+            ) from error
     if heads is not None:
         model = select_heads(model, heads)
     return model

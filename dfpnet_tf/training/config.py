@@ -7,6 +7,7 @@ logging cadence, determinism, the pose-collapse warning, the held-out evaluation
 from absl multi-string flags (`--train=epochs=50 --train=loss.lambda_occ=0.2`), so there is one
 configuration system and no hand-copied flag per field.
 """
+
 import copy
 import dataclasses
 import json
@@ -122,12 +123,29 @@ class TrainConfig:
         object.__setattr__(self, "devices", tuple(self.devices))
         if isinstance(self.loss, dict):
             object.__setattr__(self, "loss", losses.LossConfig(**self.loss))
-        for name in ("epochs", "batch_size", "micro_batches", "checkpoint_every", "keep_checkpoints", "max_nonfinite_steps",
-                     "log_every", "collapse_patience", "eval_max_pairs"):
+        for name in (
+            "epochs",
+            "batch_size",
+            "micro_batches",
+            "checkpoint_every",
+            "keep_checkpoints",
+            "max_nonfinite_steps",
+            "log_every",
+            "collapse_patience",
+            "eval_max_pairs",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; received {getattr(self, name)}")
-        for name in ("steps_per_epoch", "max_steps", "image_every", "max_minutes", "collapse_warmup_steps",
-                     "collapse_translation", "eval_every", "lr_warmup_steps"):
+        for name in (
+            "steps_per_epoch",
+            "max_steps",
+            "image_every",
+            "max_minutes",
+            "collapse_warmup_steps",
+            "collapse_translation",
+            "eval_every",
+            "lr_warmup_steps",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0; received {getattr(self, name)}")
         if not self.learning_rate > 0 or not 0 < self.lr_decay_rate <= 1:
@@ -135,13 +153,21 @@ class TrainConfig:
                 f"need learning_rate > 0 and 0 < lr_decay_rate <= 1; received {self.learning_rate}, "
                 f"{self.lr_decay_rate}"
             )
-        for name in ("smoothness_start_fraction", "occlusion_start_fraction", "collapse_flow_inside"):
+        for name in (
+            "smoothness_start_fraction",
+            "occlusion_start_fraction",
+            "collapse_flow_inside",
+        ):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]; received {getattr(self, name)}")
         if self.precision not in PRECISIONS:
-            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}; received {self.precision!r}")
+            raise ValueError(
+                f"TrainConfig.precision must be one of {PRECISIONS}; received {self.precision!r}"
+            )
         if not self.collapse_asymmetry > 0:
-            raise ValueError(f"TrainConfig.collapse_asymmetry must be > 0; received {self.collapse_asymmetry}")
+            raise ValueError(
+                f"TrainConfig.collapse_asymmetry must be > 0; received {self.collapse_asymmetry}"
+            )
         if self.eval_every and not self.eval_data_dir:
             raise ValueError(
                 f"TrainConfig.eval_every={self.eval_every} needs eval_data_dir (a synthetic-layout held-out set, e.g. "
@@ -231,7 +257,9 @@ def _override(config, path, text, where):
     fields = {f.name: f for f in dataclasses.fields(config)}
     name = path[0]
     if name not in fields:
-        raise ValueError(f"{where}: {type(config).__name__} has no field {name!r}; fields are {sorted(fields)}")
+        raise ValueError(
+            f"{where}: {type(config).__name__} has no field {name!r}; fields are {sorted(fields)}"
+        )
     current = getattr(config, name)
     if len(path) > 1:
         if not dataclasses.is_dataclass(current):
@@ -281,10 +309,13 @@ def read_run_config(run_dir: str) -> Dict[str, Any]:
     """
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} not found: expected the resolved configuration of a dfpnet-train run")
+        raise FileNotFoundError(
+            f"{path} not found: expected the resolved configuration of a dfpnet-train run"
+        )
     try:
         with open(path, encoding="utf-8") as f:
             return json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(f"{path} is not valid JSON ({error}); expected the configuration dfpnet-train "
-                         "writes") from error
+        raise ValueError(
+            f"{path} is not valid JSON ({error}); expected the configuration dfpnet-train " "writes"
+        ) from error

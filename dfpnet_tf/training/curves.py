@@ -13,6 +13,7 @@ then holds one record per evaluation `{"step", "abs_rel", "epe", "ate_mean", "se
 evaluation `learning_curves.png` is redrawn with OpenCV: one panel per metric against the step, with the
 baseline as a dashed horizontal line.
 """
+
 import json
 import math
 import os
@@ -64,30 +65,58 @@ class HeldOutSet:
             )
         self.data_dir = data_dir
         depth_items = datasets.depth_items("synthetic", data_dir)
-        self.depth = [(datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1), item.load_gt(), item.name)
-                      for item in depth_items[:max_pairs]]
-        self.flow = [(datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1), *ground_truth.read_flow(item.gt),
-                      item.name) for item in datasets.flow_items("synthetic", data_dir)[:max_pairs]]
+        self.depth = [
+            (
+                datasets.read_rgb(item.image_t),
+                datasets.read_rgb(item.image_t1),
+                item.load_gt(),
+                item.name,
+            )
+            for item in depth_items[:max_pairs]
+        ]
+        self.flow = [
+            (
+                datasets.read_rgb(item.image_t),
+                datasets.read_rgb(item.image_t1),
+                *ground_truth.read_flow(item.gt),
+                item.name,
+            )
+            for item in datasets.flow_items("synthetic", data_dir)[:max_pairs]
+        ]
         # The first depth item is <drive>/image_02/data/<frame>.png; the drive id is the name's last field.
-        drive = os.path.basename(os.path.dirname(os.path.dirname(os.path.dirname(depth_items[0].image_t))))
-        sequence = datasets.pose_sequence("synthetic", data_dir, drive[: -len("_sync")].rsplit("_", 1)[-1])
+        drive = os.path.basename(
+            os.path.dirname(os.path.dirname(os.path.dirname(depth_items[0].image_t)))
+        )
+        sequence = datasets.pose_sequence(
+            "synthetic", data_dir, drive[: -len("_sync")].rsplit("_", 1)[-1]
+        )
         frames = min(max(max_pairs + 1, pose_lib.SNIPPET), len(sequence.images))
         self.pose_frames = [datasets.read_rgb(path) for path in sequence.images[:frames]]
         self.pose_gt = formats.read_poses_file(sequence.poses)[:frames]
 
     def describe(self) -> Dict[str, object]:
         """What the evaluation covers (the header record of `eval_curve.jsonl`)."""
-        return {"eval_data_dir": self.data_dir,
-                "pairs": {"depth": len(self.depth), "flow": len(self.flow), "pose_frames": len(self.pose_frames)}}
+        return {
+            "eval_data_dir": self.data_dir,
+            "pairs": {
+                "depth": len(self.depth),
+                "flow": len(self.flow),
+                "pose_frames": len(self.pose_frames),
+            },
+        }
 
-    def predictions(self, predictor: predict.Predictor) -> Tuple[List[np.ndarray], List[np.ndarray], np.ndarray]:
+    def predictions(
+        self, predictor: predict.Predictor
+    ) -> Tuple[List[np.ndarray], List[np.ndarray], np.ndarray]:
         """A model's predictions on the set: (depths, flows, [pose_frames - 1, 4, 4] relative poses)."""
         depths = [predictor.depth(image_t, image_t1) for image_t, image_t1, _, _ in self.depth]
         flows = [predictor.flow(image_t, image_t1) for image_t, image_t1, _, _, _ in self.flow]
         poses = [predictor.pose(a, b) for a, b in zip(self.pose_frames[:-1], self.pose_frames[1:])]
         return depths, flows, np.stack(poses)
 
-    def score(self, depths: Sequence[np.ndarray], flows: Sequence[np.ndarray], relative: np.ndarray) -> Dict[str, float]:
+    def score(
+        self, depths: Sequence[np.ndarray], flows: Sequence[np.ndarray], relative: np.ndarray
+    ) -> Dict[str, float]:
         """AbsRel, EPE and ATE of predictions in the order of `predictions`.
 
         Args:
@@ -131,12 +160,22 @@ class LearningCurves:
       resume_step: the step the run resumes from; evaluations logged beyond it are dropped.
     """
 
-    def __init__(self, run_dir: str, held_out: HeldOutSet, model: tf.keras.Model, input_hw: Tuple[int, int],
-                 resume_step: int = 0):
+    def __init__(
+        self,
+        run_dir: str,
+        held_out: HeldOutSet,
+        model: tf.keras.Model,
+        input_hw: Tuple[int, int],
+        resume_step: int = 0,
+    ):
         self._held_out = held_out
         self._predictor = predict.KerasPredictor(model, input_hw)
         self._log = reporting.MetricsLog(run_dir, resume_step, filename=EVAL_CURVE_FILE)
-        self._records = reporting.read_metrics(run_dir, EVAL_CURVE_FILE) if os.path.exists(self._log.path) else []
+        self._records = (
+            reporting.read_metrics(run_dir, EVAL_CURVE_FILE)
+            if os.path.exists(self._log.path)
+            else []
+        )
         header = json.loads(json.dumps(dict(held_out.describe(), baselines=held_out.baselines())))
         if header not in self._records:
             self._log.write(header)
@@ -147,11 +186,15 @@ class LearningCurves:
     def evaluate(self, step: int) -> Dict[str, float]:
         """Scores the model now, records it as `step`, redraws the curves; returns the record."""
         start = time.monotonic()
-        record = dict(step=step, **self._held_out.score(*self._held_out.predictions(self._predictor)))
+        record = dict(
+            step=step, **self._held_out.score(*self._held_out.predictions(self._predictor))
+        )
         record["seconds"] = time.monotonic() - start
         self._log.write(record)
         self._records.append(record)
-        draw_learning_curves([r for r in self._records if "step" in r], self.baselines, self.png_path)
+        draw_learning_curves(
+            [r for r in self._records if "step" in r], self.baselines, self.png_path
+        )
         return record
 
 
@@ -191,8 +234,9 @@ def _text(image, text, x, y, color=_BLACK, align="left"):
     cv2.putText(image, text, (int(x), int(y)), _FONT, _FONT_SCALE, color, 1, cv2.LINE_AA)
 
 
-def draw_panel(title: str, points: Sequence[Tuple[float, float]], baseline: Optional[float],
-               baseline_name: str) -> np.ndarray:
+def draw_panel(
+    title: str, points: Sequence[Tuple[float, float]], baseline: Optional[float], baseline_name: str
+) -> np.ndarray:
     """One metric against the step, with its baseline as a dashed line.
 
     Args:
@@ -236,7 +280,9 @@ def draw_panel(title: str, points: Sequence[Tuple[float, float]], baseline: Opti
         for x in range(left, right, 12):
             cv2.line(image, (x, y), (min(x + 7, right), y), _BASELINE, 1, cv2.LINE_AA)
         label_y = y - 5 if y - 5 > top + 12 else y + 15
-        _text(image, f"{baseline_name} {baseline:.4g}", right - 4, label_y, _BASELINE, align="right")
+        _text(
+            image, f"{baseline_name} {baseline:.4g}", right - 4, label_y, _BASELINE, align="right"
+        )
     corners = [pixel(s, v) for s, v in points]
     if len(corners) > 1:
         cv2.polylines(image, [np.array(corners, np.int32)], False, _CURVE, 2, cv2.LINE_AA)
@@ -245,7 +291,9 @@ def draw_panel(title: str, points: Sequence[Tuple[float, float]], baseline: Opti
     return image
 
 
-def draw_learning_curves(records: Sequence[Mapping[str, float]], baselines: Mapping[str, float], path: str) -> np.ndarray:
+def draw_learning_curves(
+    records: Sequence[Mapping[str, float]], baselines: Mapping[str, float], path: str
+) -> np.ndarray:
     """Writes `path`, a PNG of one panel per metric of `METRICS` side by side.
 
     Args:
@@ -256,8 +304,15 @@ def draw_learning_curves(records: Sequence[Mapping[str, float]], baselines: Mapp
     Returns:
       the [PANEL_HEIGHT, len(METRICS) * PANEL_WIDTH, 3] uint8 BGR picture.
     """
-    panels = [draw_panel(TITLES[m], [(r["step"], r[m]) for r in records if m in r], baselines.get(m), BASELINE_NAMES[m])
-              for m in METRICS]
+    panels = [
+        draw_panel(
+            TITLES[m],
+            [(r["step"], r[m]) for r in records if m in r],
+            baselines.get(m),
+            BASELINE_NAMES[m],
+        )
+        for m in METRICS
+    ]
     image = np.concatenate(panels, axis=1)
     tmp = path + ".tmp.png"  # the extension tells OpenCV the format
     if not cv2.imwrite(tmp, image):

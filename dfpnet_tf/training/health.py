@@ -19,6 +19,7 @@ zero motion, or that ignores the order of its two frames, still lowers L_vs whil
 values and says, once per episode, when the pose collapses toward zero motion or is order-blind, and when
 the flow has left the frame.
 """
+
 import collections
 import dataclasses
 from typing import Deque, Dict, Mapping, Optional, Tuple
@@ -26,14 +27,20 @@ from typing import Deque, Dict, Mapping, Optional, Tuple
 import tensorflow as tf
 
 from dfpnet_tf import geometry, losses, sampling
+
 # The losses' shape check, so that both name a wrong input the same way.
 from dfpnet_tf.losses import _as_rank4  # pylint: disable=protected-access
 
 # Keys of `health_terms`, in the order they are reported.
 KEYS = ("trans_mag", "pose_asym", "static_share", "disp_spread", "flow_inside")
 # Short names of the progress line.
-SHORT_NAMES = {"trans_mag": "|t|", "pose_asym": "asym", "static_share": "static", "disp_spread": "spread",
-               "flow_inside": "inside"}
+SHORT_NAMES = {
+    "trans_mag": "|t|",
+    "pose_asym": "asym",
+    "static_share": "static",
+    "disp_spread": "spread",
+    "flow_inside": "inside",
+}
 # A pose difference below this (1/2500 of the 2.5e-3 per frame the demo learns) carries no order
 # information; it keeps the asymmetry of two zero poses at 0.
 ASYMMETRY_EPSILON = 1e-6
@@ -107,7 +114,9 @@ def static_share(target, source, warped, valid):
     still = tf.abs(tf.reduce_mean(target - source, axis=-1, keepdims=True))
     moved = tf.abs(tf.reduce_mean(target - warped, axis=-1, keepdims=True))
     wins = tf.cast(still < moved, tf.float32) * valid
-    return tf.reduce_sum(wins, axis=[1, 2, 3]) / tf.maximum(tf.reduce_sum(valid, axis=[1, 2, 3]), _MIN_MASS)
+    return tf.reduce_sum(wins, axis=[1, 2, 3]) / tf.maximum(
+        tf.reduce_sum(valid, axis=[1, 2, 3]), _MIN_MASS
+    )
 
 
 def disparity_spread(disparity):
@@ -158,7 +167,9 @@ def health_terms(frames, K, forward, backward) -> Dict[str, tf.Tensor]:
     frame_t, frame_t1 = frames[..., :c], frames[..., c:]
     pose_forward = tf.stop_gradient(forward["pose"])
     depth = tf.stop_gradient(forward["depth"])
-    warped, valid = losses.synthesize_view(frame_t1, depth, geometry.pose_vec_to_mat(pose_forward), K)
+    warped, valid = losses.synthesize_view(
+        frame_t1, depth, geometry.pose_vec_to_mat(pose_forward), K
+    )
     return {
         "trans_mag": translation_magnitude(pose_forward),
         "pose_asym": order_asymmetry(pose_forward, tf.stop_gradient(backward["pose"])),
@@ -193,10 +204,21 @@ class CollapseDetector:
       min_flow_inside: share of pixels whose flow stays in the frame below which the flow counts as gone.
     """
 
-    def __init__(self, warmup_steps: int, min_translation: float, max_asymmetry: float, patience: int,
-                 min_flow_inside: float = 0.5):
-        if (warmup_steps < 0 or min_translation < 0 or not max_asymmetry > 0 or patience < 1
-                or not 0 <= min_flow_inside <= 1):
+    def __init__(
+        self,
+        warmup_steps: int,
+        min_translation: float,
+        max_asymmetry: float,
+        patience: int,
+        min_flow_inside: float = 0.5,
+    ):
+        if (
+            warmup_steps < 0
+            or min_translation < 0
+            or not max_asymmetry > 0
+            or patience < 1
+            or not 0 <= min_flow_inside <= 1
+        ):
             raise ValueError(
                 f"need warmup_steps >= 0, min_translation >= 0, max_asymmetry > 0, patience >= 1 and "
                 f"0 <= min_flow_inside <= 1; received {warmup_steps}, {min_translation}, {max_asymmetry}, "
@@ -220,7 +242,9 @@ class CollapseDetector:
         """
         if step <= self._warmup:
             return None
-        messages = [m for m in (self._pose_update(step, values), self._flow_update(step, values)) if m]
+        messages = [
+            m for m in (self._pose_update(step, values), self._flow_update(step, values)) if m
+        ]
         return "; ".join(messages) if messages else None
 
     def _pose_update(self, step: int, values: Mapping[str, float]) -> Optional[str]:

@@ -10,6 +10,7 @@ Signals are handled only in the main thread of the process (Python allows handle
 under MultiWorkerMirroredStrategy, whose workers must all stop at the same step: one worker that stopped
 alone would leave the others waiting in their all-reduce. There a signal keeps its default action.
 """
+
 import signal
 import threading
 from typing import Dict, Optional
@@ -49,8 +50,11 @@ class StopRequest:
         self.received = signal.Signals(signum).name
         for other in SIGNALS:
             signal.signal(other, signal.SIG_DFL)
-        logging.warning("%s received: stopping after this step with a checkpoint; a second Ctrl-C or SIGTERM ends "
-                        "the process at once, without one", self.received)
+        logging.warning(
+            "%s received: stopping after this step with a checkpoint; a second Ctrl-C or SIGTERM ends "
+            "the process at once, without one",
+            self.received,
+        )
 
     def __exit__(self, *exc_info):
         for signum, handler in self._previous.items():

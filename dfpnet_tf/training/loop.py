@@ -15,6 +15,7 @@ The data arrive as GLOBAL batches from a local `tf.data` iterator (checkpointed 
 train step gives each replica its slice. Every worker of a multi-worker run reads the same global batch,
 which keeps a multi-worker run numerically the same as a single-machine run of the same global batch.
 """
+
 import dataclasses
 import json
 import os
@@ -69,7 +70,9 @@ def _board_name(key: str) -> str:
 
 def _progress_values(logs: Dict[str, float]) -> Dict[str, float]:
     """The loss and the health measures under their short names, for the progress line."""
-    return dict({"loss": logs["loss"]}, **{health.SHORT_NAMES[key]: logs[key] for key in health.KEYS})
+    return dict(
+        {"loss": logs["loss"]}, **{health.SHORT_NAMES[key]: logs[key] for key in health.KEYS}
+    )
 
 
 def _check_existing_config(run_dir, model_config):
@@ -110,25 +113,32 @@ def _input_size(dataset: tf.data.Dataset, data_config) -> Tuple[int, int]:
     height, width = dataset.element_spec["image"].shape[1:3]
     if height is None or width is None:
         if data_config is None:
-            raise ValueError("the held-out evaluation needs the training frame size: the dataset's image shape is "
-                             f"{dataset.element_spec['image'].shape} and there is no data_config")
+            raise ValueError(
+                "the held-out evaluation needs the training frame size: the dataset's image shape is "
+                f"{dataset.element_spec['image'].shape} and there is no data_config"
+            )
         height, width = data_config.height, data_config.width
     return int(height), int(width)
 
 
-def _held_out_evaluation(learning_curves: curves.LearningCurves, step: int,
-                         progress: Optional[reporting.ProgressBar]) -> float:
+def _held_out_evaluation(
+    learning_curves: curves.LearningCurves, step: int, progress: Optional[reporting.ProgressBar]
+) -> float:
     """Evaluates on the held-out set; reports the result or the failure. Returns the seconds it took."""
     start = time.monotonic()
     try:
         record = learning_curves.evaluate(step)
     except Exception as error:  # pylint: disable=broad-except  # an evaluation must never stop the training
-        _warn(progress, f"step {step}: the held-out evaluation failed ({type(error).__name__}: {error}); "
-                        "training goes on")
+        _warn(
+            progress,
+            f"step {step}: the held-out evaluation failed ({type(error).__name__}: {error}); "
+            "training goes on",
+        )
         return time.monotonic() - start
     baselines = learning_curves.baselines
     text = f"step {step} held-out: " + ", ".join(
-        f"{curves.TITLES[m]} {record[m]:.4g} ({curves.BASELINE_NAMES[m]} {baselines[m]:.4g})" for m in curves.METRICS
+        f"{curves.TITLES[m]} {record[m]:.4g} ({curves.BASELINE_NAMES[m]} {baselines[m]:.4g})"
+        for m in curves.METRICS
     )
     logging.info("%s", text)
     if progress:
@@ -145,8 +155,12 @@ class _NonFiniteGuard:
       progress: the progress bar, closed before the error, or None.
     """
 
-    def __init__(self, limit: int, checkpoints: checkpoint_lib.RunCheckpoints,
-                 progress: Optional[reporting.ProgressBar]):
+    def __init__(
+        self,
+        limit: int,
+        checkpoints: checkpoint_lib.RunCheckpoints,
+        progress: Optional[reporting.ProgressBar],
+    ):
         self._limit = limit
         self._checkpoints = checkpoints
         self._progress = progress
@@ -161,7 +175,10 @@ class _NonFiniteGuard:
             logging.warning(
                 "step %d: non-finite input, prediction, loss or gradient (loss=%s, grad_norm=%s); update skipped "
                 "(%d in a row)",
-                current, logs["loss"], logs["grad_norm"], self._consecutive,
+                current,
+                logs["loss"],
+                logs["grad_norm"],
+                self._consecutive,
             )
             if self._consecutive >= self._limit:
                 if self._progress:
@@ -207,8 +224,19 @@ class _Reporter:
       start_step, total_steps, steps_per_epoch: the run's first step, planned total and epoch length.
     """
 
-    def __init__(self, run_dir, train_config, chief, model, dataset, held_out, input_hw, start_step, total_steps,
-                 steps_per_epoch):
+    def __init__(
+        self,
+        run_dir,
+        train_config,
+        chief,
+        model,
+        dataset,
+        held_out,
+        input_hw,
+        start_step,
+        total_steps,
+        steps_per_epoch,
+    ):
         self._config = train_config
         self._total_steps = total_steps
         self._steps_per_epoch = steps_per_epoch
@@ -216,18 +244,32 @@ class _Reporter:
         self._board = reporting.TensorBoardLog(run_dir) if chief else None
         self._picture_fn = None
         if chief and train_config.image_every:
-            self._picture_fn = step_lib.make_picture_fn(model, train_config.loss, run_eagerly=train_config.run_eagerly)
+            self._picture_fn = step_lib.make_picture_fn(
+                model, train_config.loss, run_eagerly=train_config.run_eagerly
+            )
             sample = next(iter(dataset.take(1)))
             self._sample = {key: sample[key][:2] for key in step_lib.BATCH_KEYS}
-        self.progress = reporting.ProgressBar(total_steps, start_step) if (chief and train_config.progress) else None
-        self._collapse = health.CollapseDetector(train_config.collapse_warmup_steps, train_config.collapse_translation,
-                                                 train_config.collapse_asymmetry, train_config.collapse_patience,
-                                                 train_config.collapse_flow_inside)
+        self.progress = (
+            reporting.ProgressBar(total_steps, start_step)
+            if (chief and train_config.progress)
+            else None
+        )
+        self._collapse = health.CollapseDetector(
+            train_config.collapse_warmup_steps,
+            train_config.collapse_translation,
+            train_config.collapse_asymmetry,
+            train_config.collapse_patience,
+            train_config.collapse_flow_inside,
+        )
         self._curves = None
         if held_out is not None:
-            self._curves = curves.LearningCurves(run_dir, held_out, model, input_hw, resume_step=start_step)
+            self._curves = curves.LearningCurves(
+                run_dir, held_out, model, input_hw, resume_step=start_step
+            )
             if start_step == 0:
-                _held_out_evaluation(self._curves, 0, self.progress)  # the untrained model starts the curves
+                _held_out_evaluation(
+                    self._curves, 0, self.progress
+                )  # the untrained model starts the curves
         self._interval_start, self._interval_steps = time.monotonic(), 0
 
     def report(self, current: int, logs: Dict[str, float], skipped: int) -> None:
@@ -247,16 +289,27 @@ class _Reporter:
     def _log(self, current: int, logs: Dict[str, float], skipped: int) -> None:
         """One line of metrics.jsonl and TensorBoard scalars, the log line, and the pose-collapse check."""
         now = time.monotonic()
-        record = {key: logs[key] for key in ("loss",) + step_lib.SUMMED
-                  + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")}
+        record = {
+            key: logs[key]
+            for key in ("loss",)
+            + step_lib.SUMMED
+            + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")
+        }
         record["steps_per_sec"] = self._interval_steps / max(now - self._interval_start, 1e-9)
         self._interval_start, self._interval_steps = now, 0
         self._board.scalars(current, {_board_name(k): v for k, v in record.items()})
         self._board.scalars(current, {"nonfinite_skipped": float(skipped)})
-        record.update(step=current, epoch=current // self._steps_per_epoch, nonfinite_skipped=skipped)
+        record.update(
+            step=current, epoch=current // self._steps_per_epoch, nonfinite_skipped=skipped
+        )
         self._metrics.write(record)
         if not self.progress:
-            logging.info("step %d/%d %s", current, self._total_steps, reporting.format_values(_progress_values(logs)))
+            logging.info(
+                "step %d/%d %s",
+                current,
+                self._total_steps,
+                reporting.format_values(_progress_values(logs)),
+            )
         warning = self._collapse.update(current, logs)
         if warning:
             _warn(self.progress, f"step {current}: {warning}")
@@ -299,11 +352,15 @@ def _check_strategy(strategy: tf.distribute.Strategy, train_config: config_lib.T
         )
 
 
-def _training_data(train_config, data_config, dataset, pairs_per_epoch) -> Tuple[tf.data.Dataset, int]:
+def _training_data(
+    train_config, data_config, dataset, pairs_per_epoch
+) -> Tuple[tf.data.Dataset, int]:
     """(dataset of GLOBAL batches, steps per epoch): the given dataset, else one built from `data_config`."""
     batch_size = train_config.batch_size
     if dataset is None:
-        from data_pipeline import build_dataset  # data_pipeline's tf.data input; in-memory tests skip it
+        from data_pipeline import (
+            build_dataset,
+        )  # data_pipeline's tf.data input; in-memory tests skip it
 
         if data_config is None:
             raise ValueError("train() needs a data_config or a dataset; received neither")
@@ -331,7 +388,9 @@ def _build_model(model_config, train_config, strategy, learning_rate) -> Tuple[t
     return model, optimizer
 
 
-def _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy) -> _Run:
+def _build_run(
+    run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy
+) -> _Run:
     """Everything `train()` needs before its first step; arguments and errors as in `train()`.
 
     In this order: checks and seeding, the data, the held-out set and the run config, the model and
@@ -344,7 +403,9 @@ def _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_
     tf.keras.utils.set_random_seed(train_config.seed)
     chief = strategy_lib.is_chief(strategy)
     # Before anything is built or written (the step builder checks it too, for its other callers).
-    step_lib.check_batch_split(train_config.batch_size, strategy.num_replicas_in_sync, train_config.micro_batches)
+    step_lib.check_batch_split(
+        train_config.batch_size, strategy.num_replicas_in_sync, train_config.micro_batches
+    )
     dataset, steps_per_epoch = _training_data(train_config, data_config, dataset, pairs_per_epoch)
     total_steps = train_config.max_steps or train_config.epochs * steps_per_epoch
 
@@ -363,7 +424,14 @@ def _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_
     epoch = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
     iterator = iter(dataset)
     checkpoints = checkpoint_lib.RunCheckpoints(
-        run_dir, model, optimizer, step, epoch, iterator, keep=train_config.keep_checkpoints, chief=chief,
+        run_dir,
+        model,
+        optimizer,
+        step,
+        epoch,
+        iterator,
+        keep=train_config.keep_checkpoints,
+        chief=chief,
         task=strategy_lib.task_label(strategy),
     )
     restored = checkpoints.restore_latest()
@@ -373,15 +441,46 @@ def _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_
     start_step = int(step.numpy())
 
     step_fn = step_lib.make_distributed_step(
-        strategy, model, optimizer, train_config.loss, train_config.batch_size,
-        run_eagerly=train_config.run_eagerly, micro_batches=train_config.micro_batches,
+        strategy,
+        model,
+        optimizer,
+        train_config.loss,
+        train_config.batch_size,
+        run_eagerly=train_config.run_eagerly,
+        micro_batches=train_config.micro_batches,
     )
-    reporter = _Reporter(run_dir, train_config, chief, model, dataset, held_out, input_hw, start_step, total_steps,
-                         steps_per_epoch)
+    reporter = _Reporter(
+        run_dir,
+        train_config,
+        chief,
+        model,
+        dataset,
+        held_out,
+        input_hw,
+        start_step,
+        total_steps,
+        steps_per_epoch,
+    )
     guard = _NonFiniteGuard(train_config.max_nonfinite_steps, checkpoints, reporter.progress)
-    deadline = time.monotonic() + 60.0 * train_config.max_minutes if train_config.max_minutes else None
-    return _Run(strategy, model, step, epoch, iterator, checkpoints, step_fn, learning_rate, steps_per_epoch,
-                total_steps, start_step, reporter, guard, deadline)
+    deadline = (
+        time.monotonic() + 60.0 * train_config.max_minutes if train_config.max_minutes else None
+    )
+    return _Run(
+        strategy,
+        model,
+        step,
+        epoch,
+        iterator,
+        checkpoints,
+        step_fn,
+        learning_rate,
+        steps_per_epoch,
+        total_steps,
+        start_step,
+        reporter,
+        guard,
+        deadline,
+    )
 
 
 def _run_step(run: _Run, train_config: config_lib.TrainConfig, done: int) -> Dict[str, float]:
@@ -399,8 +498,9 @@ def _run_step(run: _Run, train_config: config_lib.TrainConfig, done: int) -> Dic
     return logs
 
 
-def _checkpoint_if_due(run: _Run, train_config: config_lib.TrainConfig, current: int,
-                       signal: Optional[str]) -> Tuple[bool, bool]:
+def _checkpoint_if_due(
+    run: _Run, train_config: config_lib.TrainConfig, current: int, signal: Optional[str]
+) -> Tuple[bool, bool]:
     """Checkpoints after step `current` when one is due, and says whether the run stops there.
 
     A checkpoint is due every `checkpoint_every` steps, at every epoch end, at the last step, and before
@@ -412,21 +512,36 @@ def _checkpoint_if_due(run: _Run, train_config: config_lib.TrainConfig, current:
     Returns:
       (out_of_time, interrupted): whether the run stops here because `max_minutes` ran out or on `signal`.
     """
-    out_of_time = run.deadline is not None and current < run.total_steps and time.monotonic() >= run.deadline
+    out_of_time = (
+        run.deadline is not None and current < run.total_steps and time.monotonic() >= run.deadline
+    )
     interrupted = signal is not None and current < run.total_steps
-    if (current % train_config.checkpoint_every == 0 or current % run.steps_per_epoch == 0
-            or current == run.total_steps or out_of_time or interrupted):
+    if (
+        current % train_config.checkpoint_every == 0
+        or current % run.steps_per_epoch == 0
+        or current == run.total_steps
+        or out_of_time
+        or interrupted
+    ):
         _check_weights_finite(run.model, current)
         run.checkpoints.save()
     if out_of_time:
         logging.warning(
             "stopping at step %d of %d: the time budget max_minutes=%g ran out (checkpoint written; "
-            "running the same command again resumes from it)", current, run.total_steps, train_config.max_minutes,
+            "running the same command again resumes from it)",
+            current,
+            run.total_steps,
+            train_config.max_minutes,
         )
     elif interrupted:
-        logging.warning("stopping at step %d of %d on %s (checkpoint %s written; running the same "
-                        "command again resumes from it)", current, run.total_steps, signal,
-                        run.checkpoints.manager.latest_checkpoint)
+        logging.warning(
+            "stopping at step %d of %d on %s (checkpoint %s written; running the same "
+            "command again resumes from it)",
+            current,
+            run.total_steps,
+            signal,
+            run.checkpoints.manager.latest_checkpoint,
+        )
     return out_of_time, interrupted
 
 
@@ -459,7 +574,9 @@ def train(
       ValueError: inconsistent configuration (batch not divisible by replicas, unknown epoch length, a run
         directory that holds a different model).
     """
-    run = _build_run(run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy)
+    run = _build_run(
+        run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy
+    )
     current, logs, out_of_time = run.start_step, {}, False
     # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others (interrupt.py).
     multi_worker = isinstance(run.strategy, tf.distribute.MultiWorkerMirroredStrategy)
@@ -469,13 +586,21 @@ def train(
             current += 1
             run.guard.update(current, logs)
             run.reporter.report(current, logs, run.guard.skipped)
-            out_of_time, interrupted = _checkpoint_if_due(run, train_config, current, stop_request.received)
+            out_of_time, interrupted = _checkpoint_if_due(
+                run, train_config, current, stop_request.received
+            )
             if out_of_time or interrupted:
                 break
 
     run.reporter.close()
     run.checkpoints.cleanup()
     run.guard.check_run(run.start_step, current, logs)
-    return TrainResult(step=current, resumed_from=run.start_step, logs=logs, nonfinite_skipped=run.guard.skipped,
-                       model=run.model, out_of_time=out_of_time,
-                       interrupted_by=stop_request.received if current < run.total_steps else None)
+    return TrainResult(
+        step=current,
+        resumed_from=run.start_step,
+        logs=logs,
+        nonfinite_skipped=run.guard.skipped,
+        model=run.model,
+        out_of_time=out_of_time,
+        interrupted_by=stop_request.received if current < run.total_steps else None,
+    )

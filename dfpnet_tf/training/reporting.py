@@ -8,6 +8,7 @@
 - `ProgressBar` draws `step/total [=====>    ] ETA` on one console line, and prints warnings above it.
 Flow pictures use `dfpnet_tf.visualize.flow_to_color`, the colour wheel of dfpnet-infer's PNGs.
 """
+
 import json
 import math
 import os
@@ -45,7 +46,9 @@ class MetricsLog:
                     except json.JSONDecodeError:
                         continue  # a line cut short by a kill
                     if record.get("step", 0) <= resume_step:
-                        kept.append(json.dumps(strict_json_record(record), sort_keys=True, allow_nan=False))
+                        kept.append(
+                            json.dumps(strict_json_record(record), sort_keys=True, allow_nan=False)
+                        )
             tmp = self.path + ".tmp"
             with open(tmp, "w", encoding="utf-8") as f:
                 f.writelines(line + "\n" for line in kept)
@@ -111,7 +114,10 @@ class TensorBoardLog:
             for key, value in pictures.items():
                 if key == "flow":
                     # The same colour wheel as dfpnet-infer's pictures (OpenCV, BGR -> RGB).
-                    image = np.stack([visualize.flow_to_color(f)[..., ::-1] for f in value.numpy()]) / 255.0
+                    image = (
+                        np.stack([visualize.flow_to_color(f)[..., ::-1] for f in value.numpy()])
+                        / 255.0
+                    )
                 else:
                     image = tf.clip_by_value(value, 0.0, 1.0)
                 tf.summary.image(f"images/{key}", image, max_outputs=self._max_images)
@@ -153,7 +159,9 @@ class ProgressBar:
     def line(self, step: int, values: Dict[str, float]) -> str:
         done = min(step / self._total, 1.0)
         filled = int(self._width * done)
-        bar = "=" * filled + (">" if filled < self._width else "") + " " * (self._width - filled - 1)
+        bar = (
+            "=" * filled + (">" if filled < self._width else "") + " " * (self._width - filled - 1)
+        )
         elapsed = time.monotonic() - self._t0
         rate = (step - self._start) / elapsed if elapsed > 0 and step > self._start else 0.0
         eta = (self._total - step) / rate if rate > 0 else float("nan")

@@ -5,6 +5,7 @@ every epoch boundary, after an optional linear warm-up (`learning_rate_schedule`
 (`smoothness_weight`); and the weight of the occlusion mask in L_ir, off for the first epochs
 (`occlusion_mask_weight`). `step_weights` gives all three for one step, as the loop uses them.
 """
+
 from typing import Dict
 
 import tensorflow as tf
@@ -16,7 +17,10 @@ def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int)
     """Adam's learning rate: `learning_rate * lr_decay_rate ** floor(step / steps_per_epoch)`, times
     `min(1, (step + 1) / lr_warmup_steps)` when a warm-up is set."""
     decay = tf.keras.optimizers.schedules.ExponentialDecay(
-        config.learning_rate, decay_steps=steps_per_epoch, decay_rate=config.lr_decay_rate, staircase=True
+        config.learning_rate,
+        decay_steps=steps_per_epoch,
+        decay_rate=config.lr_decay_rate,
+        staircase=True,
     )
     return LinearWarmup(decay, config.lr_warmup_steps) if config.lr_warmup_steps else decay
 
@@ -36,7 +40,10 @@ class LinearWarmup(tf.keras.optimizers.schedules.LearningRateSchedule):
         return ramp * self.schedule(step)
 
     def get_config(self):
-        return {"schedule": tf.keras.optimizers.schedules.serialize(self.schedule), "steps": self.steps}
+        return {
+            "schedule": tf.keras.optimizers.schedules.serialize(self.schedule),
+            "steps": self.steps,
+        }
 
 
 def _switched_on(epoch, num_epochs, value, start_fraction):
@@ -75,8 +82,9 @@ def occlusion_mask_weight(epoch, num_epochs, start_fraction=0.5):
     return _switched_on(epoch, num_epochs, 1.0, start_fraction)
 
 
-def step_weights(step: int, train_config: config_lib.TrainConfig, steps_per_epoch: int,
-                 learning_rate) -> Dict[str, tf.Tensor]:
+def step_weights(
+    step: int, train_config: config_lib.TrainConfig, steps_per_epoch: int, learning_rate
+) -> Dict[str, tf.Tensor]:
     """The scheduled weights of one step.
 
     Args:
@@ -91,8 +99,14 @@ def step_weights(step: int, train_config: config_lib.TrainConfig, steps_per_epoc
     """
     epoch = step // steps_per_epoch
     return {
-        "lambda_sd": smoothness_weight(epoch, train_config.epochs, train_config.loss.lambda_sd,
-                                       train_config.smoothness_start_fraction),
-        "occlusion_mask": occlusion_mask_weight(epoch, train_config.epochs, train_config.occlusion_start_fraction),
+        "lambda_sd": smoothness_weight(
+            epoch,
+            train_config.epochs,
+            train_config.loss.lambda_sd,
+            train_config.smoothness_start_fraction,
+        ),
+        "occlusion_mask": occlusion_mask_weight(
+            epoch, train_config.epochs, train_config.occlusion_start_fraction
+        ),
         "lr": learning_rate(step),
     }

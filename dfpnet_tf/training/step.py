@@ -17,6 +17,7 @@ two passes; `forward_two_passes` does both around one model call.
 checkpointable `tf.data` iterator and hands replica r its slice r; it is a `tf.function` unless
 `run_eagerly`.
 """
+
 from typing import Callable, Dict, Mapping, Tuple
 
 import tensorflow as tf
@@ -37,7 +38,9 @@ def flip_pairs(frames: tf.Tensor) -> tf.Tensor:
     return tf.concat([frames[..., c:], frames[..., :c]], axis=-1)
 
 
-def split_passes(outputs: Mapping[str, tf.Tensor], batch: int) -> Tuple[Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
+def split_passes(
+    outputs: Mapping[str, tf.Tensor], batch: int
+) -> Tuple[Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
     """Splits the outputs of one model call on `concat([pairs, flipped pairs])` into the two passes.
 
     Args:
@@ -52,7 +55,9 @@ def split_passes(outputs: Mapping[str, tf.Tensor], batch: int) -> Tuple[Dict[str
     return forward, backward
 
 
-def forward_two_passes(model: tf.keras.Model, frames: tf.Tensor, training: bool) -> Tuple[Dict, Dict]:
+def forward_two_passes(
+    model: tf.keras.Model, frames: tf.Tensor, training: bool
+) -> Tuple[Dict, Dict]:
     """One model call on [pairs; flipped pairs].
 
     Args:
@@ -77,14 +82,17 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, g
     variables = model.trainable_variables
     with tf.GradientTape() as tape:
         forward, backward = forward_two_passes(model, frames, training=True)
-        per_example, terms, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, lambda_sd,
-                                                        occlusion_mask)
+        per_example, terms, _ = losses.dfpnet_objective(
+            frames, K, forward, backward, loss_config, lambda_sd, occlusion_mask
+        )
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
     grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
     # Outside the tape: the health measures reuse the passes' outputs and add nothing to the gradient.
     values = dict(terms, **health.health_terms(frames, K, forward, backward))
-    sums = {key: tf.reduce_sum(values[key]) / tf.cast(global_batch_size, tf.float32) for key in SUMMED}
+    sums = {
+        key: tf.reduce_sum(values[key]) / tf.cast(global_batch_size, tf.float32) for key in SUMMED
+    }
     # A non-finite prediction counts even where a mask hides it from the loss.
     predictions_finite = tf.reduce_all(
         [tf.reduce_all(tf.math.is_finite(v)) for out in (forward, backward) for v in out.values()]
@@ -92,8 +100,9 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, g
     return loss, sums, grads, 1.0 - tf.cast(predictions_finite, tf.float32)
 
 
-def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size,
-                           micro_batches):
+def _accumulated_gradients(
+    frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size, micro_batches
+):
     """`_local_gradients` summed over `micro_batches` equal slices, one after the other.
 
     A `tf.while_loop` with `parallel_iterations=1` runs the slices sequentially, so only one slice's
@@ -101,7 +110,9 @@ def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, occlusion_m
     update (the loss is a sum over examples; only the float summation order changes).
     """
     if micro_batches == 1:
-        return _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size)
+        return _local_gradients(
+            frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size
+        )
     share = tf.shape(frames)[0] // micro_batches
     variables = model.trainable_variables
     initial = (
@@ -114,8 +125,15 @@ def _accumulated_gradients(frames, K, model, loss_config, lambda_sd, occlusion_m
 
     def body(i, loss, sums, grads, nonfinite):
         start = i * share
-        part = _local_gradients(frames[start : start + share], K[start : start + share], model, loss_config,
-                                lambda_sd, occlusion_mask, global_batch_size)
+        part = _local_gradients(
+            frames[start : start + share],
+            K[start : start + share],
+            model,
+            loss_config,
+            lambda_sd,
+            occlusion_mask,
+            global_batch_size,
+        )
         return (
             i + 1,
             loss + part[0],
@@ -164,9 +182,13 @@ def train_step(
     variables = model.trainable_variables
     # A corrupt input (NaN/Inf pixel or intrinsics) skips the step. It is zeroed before the model sees it,
     # because the flow head's TF Addons warp turns a NaN coordinate into an out-of-range gather error.
-    inputs_finite = tf.reduce_all(tf.math.is_finite(batch["image"])) & tf.reduce_all(tf.math.is_finite(batch["K"]))
+    inputs_finite = tf.reduce_all(tf.math.is_finite(batch["image"])) & tf.reduce_all(
+        tf.math.is_finite(batch["K"])
+    )
     frames = tf.where(tf.math.is_finite(batch["image"]), batch["image"], 0.0)
-    K = tf.where(tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1]))
+    K = tf.where(
+        tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1])
+    )
     loss, sums, grads, nonfinite = _accumulated_gradients(
         frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size, micro_batches
     )
@@ -189,7 +211,9 @@ def train_step(
 
         def apply():
             distribution.extended.call_for_each_replica(
-                lambda g: optimizer.apply_gradients(zip(g, variables), skip_gradients_aggregation=True),
+                lambda g: optimizer.apply_gradients(
+                    zip(g, variables), skip_gradients_aggregation=True
+                ),
                 args=(grads,),
             )
 
@@ -246,8 +270,16 @@ def make_distributed_step(
     check_batch_split(global_batch_size, strategy.num_replicas_in_sync, micro_batches)
 
     def replica_fn(batch, lambda_sd, occlusion_mask):
-        return train_step(_replica_slice(batch, global_batch_size), model, optimizer, loss_config, lambda_sd,
-                          global_batch_size, micro_batches, occlusion_mask)
+        return train_step(
+            _replica_slice(batch, global_batch_size),
+            model,
+            optimizer,
+            loss_config,
+            lambda_sd,
+            global_batch_size,
+            micro_batches,
+            occlusion_mask,
+        )
 
     def step(iterator, lambda_sd, occlusion_mask=tf.constant(1.0)):
         batch = next(iterator)
@@ -262,7 +294,9 @@ def make_distributed_step(
     return tf.function(step, autograph=False)
 
 
-def make_picture_fn(model: tf.keras.Model, loss_config: losses.LossConfig, run_eagerly: bool = False):
+def make_picture_fn(
+    model: tf.keras.Model, loss_config: losses.LossConfig, run_eagerly: bool = False
+):
     """Builds `pictures(batch) -> dict` of [N, H, W, C] images for TensorBoard (inference mode).
 
     The keys: `input_t`, `input_t1` (gray), `disparity` (divided by its per-image max), `flow` and
@@ -273,7 +307,9 @@ def make_picture_fn(model: tf.keras.Model, loss_config: losses.LossConfig, run_e
     def pictures(batch):
         frames = batch["image"]
         forward, backward = forward_two_passes(model, frames, training=False)
-        _, _, views = losses.dfpnet_objective(frames, batch["K"], forward, backward, loss_config, 0.0)
+        _, _, views = losses.dfpnet_objective(
+            frames, batch["K"], forward, backward, loss_config, 0.0
+        )
         disparity = forward["disparity"]
         return {
             "input_t": frames[..., :1],

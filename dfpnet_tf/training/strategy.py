@@ -6,6 +6,7 @@ cluster, training grows past one machine with `MultiWorkerMirroredStrategy`: eve
 program, the chief writes the run directory, the others write their (required) checkpoint copies to a
 scratch directory.
 """
+
 import json
 import os
 from typing import Sequence
@@ -60,7 +61,9 @@ def is_chief(strategy: tf.distribute.Strategy) -> bool:
     if task_type == "chief":
         return True
     # Without an explicit chief, worker 0 plays its part (the TensorFlow convention).
-    return task_type == "worker" and task_id == 0 and "chief" not in resolver.cluster_spec().as_dict()
+    return (
+        task_type == "worker" and task_id == 0 and "chief" not in resolver.cluster_spec().as_dict()
+    )
 
 
 def task_label(strategy: tf.distribute.Strategy) -> str:
