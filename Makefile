@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed-$(TF_BUILD)
 DEMO_DIR ?= demo_out
 DEMO_FLAGS ?=
 
-.PHONY: test test-fast demo bench clean
+.PHONY: test test-fast lint format demo bench clean
 
 # Both TensorFlow builds install the `tensorflow` module: the one left over from the other build is removed
 # first, or it would shadow the new one.
@@ -26,6 +26,15 @@ $(STAMP): setup.py
 # that runs out of tests takes queued ones from the other instead of idling behind a long test.
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist worksteal tests
+
+# The formatter's check and the linter (ruff.toml); `make format` rewrites the tree the way lint wants it.
+lint: $(STAMP)
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
 
 # The quick loop during development: everything not marked slow.
 test-fast: $(STAMP)

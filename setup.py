@@ -39,7 +39,8 @@ setup(
         "absl-py>=2,<3",
     ],
     # pyflakes: tests/test_static.py, so that an undefined name fails in seconds, not at the end of a run.
-    extras_require={"test": ["pytest", "pytest-xdist", "pyflakes>=3,<5"]},
+    # ruff: `make lint`, pinned exactly because a formatter's output changes between its releases.
+    extras_require={"test": ["pytest", "pytest-xdist", "pyflakes>=3,<5", "ruff==0.8.6"]},
     entry_points={
         "console_scripts": [
             "dfpnet-summary=dfpnet_tf.model.summary:run",
