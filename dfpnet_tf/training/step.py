@@ -173,7 +173,8 @@ def train_step(
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
-      `occ` and the health measures `trans_mag`, `pose_asym`, `static_share`, `disp_spread`
+      `occ` and the health measures `trans_mag`, `pose_asym`, `static_share`, `disp_spread`,
+      `flow_inside`
       (`health.health_terms`; global means over examples), `grad_norm` (of the summed gradient), `finite`
       (1.0 if the update was applied; 0.0 when an input, a prediction, the loss or the gradient of any
       replica was not finite).
