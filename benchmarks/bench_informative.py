@@ -42,6 +42,13 @@ flags.DEFINE_float("learning_rate", 0.25, "Adam learning rate, in pixels of flow
 flags.DEFINE_integer(
     "grid_stride", 8, "The flow is defined on a grid this many times coarser than the image."
 )
+flags.DEFINE_enum(
+    "penalty",
+    "charbonnier",
+    ["charbonnier", "census"],
+    "Per-pixel penalty of L_ir: the paper's Charbonnier of the intensity difference, or the census "
+    "distance (LossConfig.ir_penalty).",
+)
 flags.DEFINE_integer("levels", 4, "Pyramid levels of the loss (levels 0 .. levels-1).")
 flags.DEFINE_integer("height", 96, "Image height.")
 flags.DEFINE_integer("width", 320, "Image width.")
@@ -145,7 +152,7 @@ def _read_pairs(data_dir, drive):
     return pairs
 
 
-def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels):
+def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels, penalty="charbonnier"):
     """Minimises the multi-scale L_ir over a coarse flow grid, from zero flow.
 
     Args:
@@ -154,6 +161,7 @@ def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels):
         learning_rate: Adam learning rate (pixels per step).
         grid_stride: the flow grid has ceil(H / grid_stride) x ceil(W / grid_stride) nodes.
         levels: pyramid levels of the loss.
+        penalty: "charbonnier" or "census", the per-pixel error of L_ir.
 
     Returns:
         (flow float32 [H, W, 2] in pixels, the final loss).
@@ -191,8 +199,12 @@ def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels):
             total = 0.0
             for level, size in enumerate(sizes):
                 warped, valid = sampling.warp_with_flow(pyramid[1][level], upsampled(size, level))
-                penalty = losses.charbonnier_penalty(pyramid[0][level] - warped)
-                total += losses.masked_mean(penalty, valid)[0]
+                if penalty == "census":
+                    error, interior = losses.census_error(pyramid[0][level], warped)
+                    valid = valid * interior
+                else:
+                    error = losses.charbonnier_penalty(pyramid[0][level] - warped)
+                total += losses.masked_mean(error, valid)[0]
             loss = total / len(sizes)
         optimizer.apply_gradients([(tape.gradient(loss, grid), grid)])
         return loss
@@ -242,7 +254,13 @@ def _probe(label, pairs, result):
     rows = []
     for rgb_t, rgb_t1, gt, valid, start in pairs:
         flow, loss = optimise_flow(
-            rgb_t, rgb_t1, FLAGS.steps, FLAGS.learning_rate, FLAGS.grid_stride, FLAGS.levels
+            rgb_t,
+            rgb_t1,
+            FLAGS.steps,
+            FLAGS.learning_rate,
+            FLAGS.grid_stride,
+            FLAGS.levels,
+            FLAGS.penalty,
         )
         rows.append(
             dict(flow_scores(flow, gt, valid), pair=start, loss=loss, visible=float(valid.mean()))
@@ -273,6 +291,7 @@ def main(argv):
         "learning_rate": FLAGS.learning_rate,
         "grid_stride": FLAGS.grid_stride,
         "levels": FLAGS.levels,
+        "penalty": FLAGS.penalty,
         "seed": FLAGS.seed,
         "drive": FLAGS.drive,
         "moving_cars": FLAGS.moving_cars,

@@ -40,6 +40,8 @@ _MIN_MASS = 1e-6
 _PROB_EPS = 1e-6
 # Where levels l >= 1 of `LossConfig.loss_levels` are scored (see `LossConfig`).
 LOSS_RESOLUTIONS = ("level", "input")
+# Per-pixel errors of L_ir (see `LossConfig.ir_penalty`).
+IR_PENALTIES = ("charbonnier", "census")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +75,9 @@ class LossConfig:
       normalize_depth: view synthesis uses each example's depth divided by its mean, so the translation
         is learned in units of the mean depth and the depth's overall scale (unobservable from monocular
         video) cannot squeeze the near road against the bounded disparity's floor. Not in the paper.
+      ir_penalty: per-pixel error of L_ir. "charbonnier": eq. 4 on the intensity difference (the paper).
+        "census": the census distance of 7x7 windows (`census_error`, UFlow's photometric term), which
+        compares the order of intensities around a pixel instead of the intensities. Not in the paper.
     """
 
     lambda_vs: float = 1.0
@@ -90,6 +95,7 @@ class LossConfig:
     ssim_weight: float = 0.0
     auto_mask: bool = False
     normalize_depth: bool = False
+    ir_penalty: str = "charbonnier"
 
     def __post_init__(self):
         check_finite_numbers(self)
@@ -104,6 +110,10 @@ class LossConfig:
         if self.loss_resolution not in LOSS_RESOLUTIONS:
             raise ValueError(
                 f"loss_resolution must be one of {LOSS_RESOLUTIONS}; received {self.loss_resolution!r}"
+            )
+        if self.ir_penalty not in IR_PENALTIES:
+            raise ValueError(
+                f"ir_penalty must be one of {IR_PENALTIES}; received {self.ir_penalty!r}"
             )
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ValueError(f"ssim_weight must be in [0, 1]; received {self.ssim_weight}")
@@ -214,6 +224,67 @@ def photometric_error(target, warped, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_w
     return error
 
 
+def census_transform(image, patch_size=7):
+    """Soft census signature of every pixel: its neighbours' differences from it, squashed to (-1, 1).
+
+    The image is averaged over channels and taken in 0..255 intensity units; for each of the
+    `patch_size`^2 positions of the window around a pixel, `d / sqrt(0.81 + d^2)` with d the neighbour minus
+    the centre (UFlow's soft census). Neighbours outside the image count as 0; `census_error` masks the
+    pixels that reach them.
+
+    Args:
+      image: [B, H, W, C] in [0, 1].
+      patch_size: odd window size.
+
+    Returns:
+      [B, H, W, patch_size^2].
+    """
+    image = _as_rank4(image, "image")
+    if patch_size < 1 or patch_size % 2 == 0:
+        raise ValueError(f"patch_size must be a positive odd number; received {patch_size}")
+    intensity = tf.reduce_mean(image, axis=-1, keepdims=True) * 255.0
+    positions = patch_size * patch_size
+    # A one-hot kernel per window position: the convolution copies each neighbour into its own channel.
+    kernel = tf.reshape(tf.eye(positions), [patch_size, patch_size, 1, positions])
+    neighbours = tf.nn.conv2d(intensity, kernel, strides=1, padding="SAME")
+    difference = neighbours - intensity
+    return difference * tf.math.rsqrt(0.81 + tf.square(difference))
+
+
+def census_error(target, warped, patch_size=7):
+    """Per-pixel census distance of two images, robustly penalised, and the pixels it is defined on.
+
+    The soft Hamming distance `h = sum_k s_k^2 / (0.1 + s_k^2)` of the two signatures (s = their
+    difference, k over the window) is penalised as `(h + 0.01)^0.4 - 0.01^0.4` (UFlow), then divided by
+    the penalty of a full mismatch, `(K + 0.01)^0.4` with K = patch_size^2, so that it lies in [0, 1) like
+    the Charbonnier penalty of intensities in [0, 1]. A census signature compares the ordering of
+    intensities, not the intensities, so it is unmoved by a change of brightness and little moved by one of contrast,
+    and its distance grows with every mismatched neighbour rather than with an intensity difference that
+    is small on a low-contrast surface.
+
+    Args:
+      target, warped: [B, H, W, C] images in [0, 1].
+      patch_size: odd census window size.
+
+    Returns:
+      error: [B, H, W, 1], exactly 0 where the two windows agree.
+      interior: [1, H, W, 1] float32, 0 within patch_size // 2 of the border, where
+        the window reaches outside the image.
+    """
+    target = _as_rank4(target, "target")
+    warped = _as_rank4(warped, "warped")
+    difference = census_transform(target, patch_size) - census_transform(warped, patch_size)
+    squared = tf.square(difference)
+    hamming = tf.reduce_sum(squared / (0.1 + squared), axis=-1, keepdims=True)
+    full_mismatch = (patch_size * patch_size + 0.01) ** 0.4
+    error = (tf.pow(hamming + 0.01, 0.4) - 0.01**0.4) / full_mismatch
+    radius = patch_size // 2
+    shape = tf.shape(target)
+    inner = tf.ones([1, shape[1] - 2 * radius, shape[2] - 2 * radius, 1], tf.float32)
+    interior = tf.pad(inner, [[0, 0], [radius, radius], [radius, radius], [0, 0]])
+    return error, interior
+
+
 def auto_mask(target, source, synthesized, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
     """1 where the synthesised view explains the target better than the unwarped source, without gradient.
 
@@ -296,7 +367,14 @@ def view_synthesis_loss(
 
 
 def flow_reconstruction_loss(
-    target, reconstructed, weight, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0
+    target,
+    reconstructed,
+    weight,
+    alpha=0.45,
+    beta=1.0,
+    epsilon=1e-7,
+    ssim_weight=0.0,
+    penalty="charbonnier",
 ):
     """L_ir, eq. 3 with the Charbonnier penalty of eq. 4, weighted mean over pixels.
 
@@ -307,10 +385,20 @@ def flow_reconstruction_loss(
         occluding everything is no way out of the loss.
       alpha, beta, epsilon: Charbonnier constants.
       ssim_weight: share of DSSIM in the per-pixel error (`photometric_error`; paper: 0).
+      penalty: "charbonnier" (eq. 4, the paper) or "census" (`census_error`; the Charbonnier constants and
+        `ssim_weight` then play no part, and the pixels within 3 of the border get no weight).
 
     Returns:
       [B] per-example loss.
     """
+    if penalty == "census":
+        target = _as_rank4(target, "target")
+        reconstructed = _as_rank4(reconstructed, "reconstructed")
+        weight = _as_rank4(weight, "weight", 1)
+        error, interior = census_error(target, reconstructed)
+        return masked_mean(error, weight * interior)
+    if penalty != "charbonnier":
+        raise ValueError(f"penalty must be one of {IR_PENALTIES}; received {penalty!r}")
     return _photometric(
         target,
         reconstructed,
@@ -469,7 +557,9 @@ def _pass_terms(
     visibility = tf.stop_gradient((1.0 - occlusion_mask * occlusion) * ir_inside)
     terms = {
         "vs": view_synthesis_loss(target, synthesized, vs_valid, *constants),
-        "ir": flow_reconstruction_loss(target, reconstructed, visibility, *constants),
+        "ir": flow_reconstruction_loss(
+            target, reconstructed, visibility, *constants, penalty=config.ir_penalty
+        ),
         "sd": smoothness_loss(disparity, smooth_image),
         "occ": occlusion_loss(occlusion, occlusion_target),
     }
@@ -603,6 +693,8 @@ __all__ = (
     "masked_mean",
     "dssim",
     "photometric_error",
+    "census_transform",
+    "census_error",
     "auto_mask",
     "synthesize_view",
     "view_synthesis_loss",

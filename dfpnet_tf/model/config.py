@@ -45,6 +45,8 @@ class DFPNetConfig:
       max_displacement: search radius d of the flow cost volume, (2d + 1)^2 channels.
       pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts near-identity
         motion (SfMLearner / monodepth2 use 0.01).
+      flow_init_scale: variance scale of the flow head's residual convolutions (Glorot uniform times this
+        factor; flow_head.py): how much random flow an untrained network predicts.
       pose_antisymmetric: the pose head outputs `0.5 (g(I_t, I_t+1) - g(I_t+1, I_t))` with one decoder g
         (pose_head.py), so it cannot give the same motion for a pair and its flip (docs/DESIGN.md).
       xla_cost_volume: in inference calls, compute the cost volumes as XLA-compiled functions (same values
@@ -68,6 +70,7 @@ class DFPNetConfig:
     max_displacement: int = 4
     pose_scale: float = 0.01
     pose_antisymmetric: bool = False
+    flow_init_scale: float = 1e-2
     xla_cost_volume: bool = True
 
     def __post_init__(self):
@@ -97,6 +100,8 @@ class DFPNetConfig:
                 f"initial_depth must be 0 (the sigmoid's midpoint) or inside (min_depth, max_depth) = "
                 f"({self.min_depth}, {self.max_depth}); received {self.initial_depth}"
             )
+        if self.flow_init_scale <= 0:
+            raise ValueError(f"flow_init_scale must be > 0; received {self.flow_init_scale}")
         if self.max_displacement < 0:
             raise ValueError(f"max_displacement must be >= 0; received {self.max_displacement}")
 

@@ -32,10 +32,12 @@ from dfpnet_tf.model.config import NUM_LEVELS
 from dfpnet_tf.model.encoder import level_key
 
 
-def _residual_init():
-    """Glorot uniform with 1e-2 of its variance (module docstring). A new instance per layer: Keras gives an
-    unseeded initialiser instance the same values on every call."""
-    return tf.keras.initializers.VarianceScaling(scale=1e-2, mode="fan_avg", distribution="uniform")
+def _residual_init(scale):
+    """Glorot uniform with `scale` of its variance (`DFPNetConfig.flow_init_scale`, module docstring). A new
+    instance per layer: Keras gives an unseeded initialiser instance the same values on every call."""
+    return tf.keras.initializers.VarianceScaling(
+        scale=scale, mode="fan_avg", distribution="uniform"
+    )
 
 
 def pair_inputs(config):
@@ -96,7 +98,7 @@ def build_flow_head(config, name="flow_head"):
             2,
             3,
             padding="same",
-            kernel_initializer=_residual_init(),
+            kernel_initializer=_residual_init(config.flow_init_scale),
             name=f"l{level}_flow",
             **layers.FLOAT32,
         )(x)
