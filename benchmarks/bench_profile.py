@@ -200,8 +200,8 @@ def _train_call(model_config):
     }
     iterator = iter(tf.data.Dataset.from_tensors(element).repeat())
     step_fn = step_lib.make_distributed_step(strategy, model, optimizer, loss_config, FLAGS.batch)
-    lambda_sd = tf.constant(1.0)
-    return lambda: step_fn(iterator, lambda_sd)["loss"].numpy()
+    weights = losses.default_weights(loss_config)
+    return lambda: step_fn(iterator, weights)["loss"].numpy()
 
 
 def profile(call, calls):

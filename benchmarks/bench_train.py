@@ -144,7 +144,7 @@ def main(argv):
     step_fn = step_lib.make_distributed_step(
         strategy, model, optimizer, loss_config, batch, micro_batches=FLAGS.micro_batches
     )
-    lambda_sd = tf.constant(1.0)
+    weights = losses.default_weights(loss_config)
     # Built before the steps so that its tensors (about 0.1 GiB) are part of the peak RSS either way.
     conv = common.ReferenceConv()
     references = [
@@ -152,11 +152,11 @@ def main(argv):
     ]
 
     t0 = time.perf_counter()
-    step_fn(iterator, lambda_sd)["loss"].numpy()
+    step_fn(iterator, weights)["loss"].numpy()
     first_step = time.perf_counter() - t0
     print(f"warm-up step 1 (trace + run): {first_step:.1f} s", flush=True)
     t0 = time.perf_counter()
-    step_fn(iterator, lambda_sd)["loss"].numpy()
+    step_fn(iterator, weights)["loss"].numpy()
     print(f"warm-up step 2: {time.perf_counter() - t0:.1f} s", flush=True)
     settings["params"] = int(sum(np.prod(v.shape) for v in model.trainable_variables))
 
@@ -208,7 +208,7 @@ def main(argv):
     times = []
     for index in range(FLAGS.steps):
         t0 = time.perf_counter()
-        step_fn(iterator, lambda_sd)["loss"].numpy()
+        step_fn(iterator, weights)["loss"].numpy()
         times.append(time.perf_counter() - t0)
         print(f"timed step {index + 1}/{FLAGS.steps}: {times[-1]:.2f} s", flush=True)
         add_step_figures(times, references[0])

@@ -27,7 +27,7 @@ perfect reconstruction then costs exactly 0, and the gradient is that of eq. 4 u
 """
 
 import dataclasses
-from typing import Dict, Mapping, Tuple
+from typing import Dict, Mapping, Optional, Tuple
 
 import tensorflow as tf
 
@@ -40,6 +40,8 @@ _MIN_MASS = 1e-6
 _PROB_EPS = 1e-6
 # Where levels l >= 1 of `LossConfig.loss_levels` are scored (see `LossConfig`).
 LOSS_RESOLUTIONS = ("level", "input")
+# The weights that the training schedule sets per step (`dfpnet_objective`'s `weights`).
+LOSS_WEIGHTS = ("lambda_sd", "occlusion_weight")
 # Per-pixel errors of L_ir (see `LossConfig.ir_penalty`).
 IR_PENALTIES = ("charbonnier", "census")
 
@@ -53,7 +55,8 @@ class LossConfig:
       lambda_ir: weight of flow image reconstruction (paper: 1).
       lambda_p: weight of forward-backward pose consistency (paper: 1).
       lambda_sd: weight of smoothness once it is switched on (paper: 0 for the first half of the epochs,
-        then 1); the training loop passes the scheduled value to `dfpnet_objective`.
+        then 1); the training schedule switches it on (`training.schedule.step_weights`) and passes the
+        value of each step in `dfpnet_objective`'s `weights`.
       lambda_occ: weight of the occlusion head's cross-entropy (not in the paper, which leaves the occlusion
         training open; see docs/DESIGN.md).
       alpha, beta, epsilon: generalised Charbonnier constants, eq. 4 (paper: 0.45, 1, 1e-7).
@@ -541,7 +544,7 @@ def _pass_terms(
     disparity,
     smooth_image,
     config,
-    occlusion_mask,
+    occlusion_weight,
 ):
     """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
     if config.normalize_depth:
@@ -554,7 +557,7 @@ def _pass_terms(
     occlusion_target = forward_backward_occlusion(
         flow, flow_other, config.occlusion_alpha1, config.occlusion_alpha2
     )
-    visibility = tf.stop_gradient((1.0 - occlusion_mask * occlusion) * ir_inside)
+    visibility = tf.stop_gradient((1.0 - occlusion_weight * occlusion) * ir_inside)
     terms = {
         "vs": view_synthesis_loss(target, synthesized, vs_valid, *constants),
         "ir": flow_reconstruction_loss(
@@ -571,14 +574,19 @@ def _pass_terms(
     return terms, pictures
 
 
+def default_weights(config: LossConfig) -> Dict[str, float]:
+    """The scheduled weights once every switch of the schedule is on: `config.lambda_sd` and a full
+    occlusion mask."""
+    return {"lambda_sd": config.lambda_sd, "occlusion_weight": 1.0}
+
+
 def dfpnet_objective(
     frames: tf.Tensor,
     K: tf.Tensor,
     outputs_forward: Mapping[str, tf.Tensor],
     outputs_backward: Mapping[str, tf.Tensor],
     config: LossConfig,
-    lambda_sd,
-    occlusion_mask=1.0,
+    weights: Optional[Mapping[str, tf.Tensor]] = None,
 ) -> Tuple[tf.Tensor, Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
     """Eq. 7 over the two passes (I_t, I_t+1) and (I_t+1, I_t).
 
@@ -593,10 +601,11 @@ def dfpnet_objective(
         (and their `_level{l}` versions for the levels in `config.loss_levels`), `pose` [B, 6].
       outputs_backward: model outputs on (I_t+1, I_t), same keys.
       config: weights and constants.
-      lambda_sd: scalar, the scheduled smoothness weight (`training.schedule.smoothness_weight`).
-      occlusion_mask: scalar in [0, 1], how much the predicted occlusion masks L_ir
-        (`training.schedule.occlusion_mask_weight`); 0 weights L_ir by `inside` alone. The occlusion head's
-        own term is unaffected.
+      weights: the weights the schedule sets per step (`training.schedule.step_weights`), scalars under
+        the keys of `LOSS_WEIGHTS`: `lambda_sd`, the smoothness weight, and `occlusion_weight` in [0, 1],
+        how much the predicted occlusion masks L_ir (0 weights L_ir by `inside` alone; the occlusion
+        head's own term is unaffected). None: `default_weights(config)`, the weights after the schedule's
+        switches.
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
@@ -604,6 +613,13 @@ def dfpnet_objective(
       pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
         `synthesized`, `reconstructed`, `occlusion_target`.
     """
+    weights = default_weights(config) if weights is None else weights
+    missing = set(LOSS_WEIGHTS) - set(weights)
+    if missing:
+        raise ValueError(
+            f"weights must hold {LOSS_WEIGHTS}; received {sorted(weights)}, missing {sorted(missing)}"
+        )
+    occlusion_weight = tf.cast(weights["occlusion_weight"], tf.float32)
     frames = _as_rank4(frames, "frames")
     channels = frames.shape[-1]
     if channels is None or channels % 2:
@@ -663,7 +679,7 @@ def dfpnet_objective(
                 disparity,
                 image,
                 config,
-                tf.cast(occlusion_mask, tf.float32),
+                occlusion_weight,
             )
             per_pass.append(terms)
             if level == config.loss_levels[0] and not pictures:
@@ -676,7 +692,7 @@ def dfpnet_objective(
     terms["p"] = pose_consistency_loss(
         pose_forward, pose_backward, config.alpha, config.beta, config.epsilon
     )
-    lambda_sd = tf.cast(lambda_sd, tf.float32)
+    lambda_sd = tf.cast(weights["lambda_sd"], tf.float32)
     total = (
         config.lambda_vs * terms["vs"]
         + config.lambda_ir * terms["ir"]
@@ -703,5 +719,7 @@ __all__ = (
     "pose_consistency_loss",
     "forward_backward_occlusion",
     "occlusion_loss",
+    "LOSS_WEIGHTS",
+    "default_weights",
     "dfpnet_objective",
 )

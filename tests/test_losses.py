@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from dfpnet_tf import geometry, losses
+from dfpnet_tf import geometry, losses, sampling
 from dfpnet_tf.training import schedule
 
 H, W = 16, 24
@@ -22,6 +22,11 @@ def _intrinsics(batch=1):
 def _texture(batch=1, channels=1, seed=0):
     rng = np.random.default_rng(seed)
     return rng.uniform(0.0, 1.0, (batch, H, W, channels)).astype(np.float32)
+
+
+def _weights(lambda_sd, occlusion_weight=1.0):
+    """The scheduled weights of `losses.dfpnet_objective`."""
+    return {"lambda_sd": lambda_sd, "occlusion_weight": occlusion_weight}
 
 
 def _np_charbonnier(d, alpha=0.45, beta=1.0, eps=1e-7):
@@ -100,7 +105,6 @@ def test_flow_reconstruction_exact_and_weighted():
     frame_t1[:, 1:, :] = frame_t[:, :-1, :]  # I_t(x, y) = I_t1(x, y + 1): flow (0, 1)
     flow = np.zeros((1, H, W, 2), np.float32)
     flow[..., 1] = 1.0
-    from dfpnet_tf import sampling
 
     reconstructed, inside = sampling.warp_with_flow(frame_t1, flow)
     np.testing.assert_allclose(
@@ -240,7 +244,7 @@ def test_objective_of_a_perfect_prediction_is_zero_except_occluded_borders():
     pose = np.zeros((2, 6), np.float32)
     out = _fake_outputs(depth, flow, pose)
     total, terms, pictures = losses.dfpnet_objective(
-        frames, _intrinsics(2), out, out, losses.LossConfig(), 1.0
+        frames, _intrinsics(2), out, out, losses.LossConfig(), _weights(1.0)
     )
     assert total.shape == (2,)
     for key in ("vs", "ir", "sd", "p"):
@@ -277,9 +281,13 @@ def test_multiscale_flow_is_in_level_pixels_in_both_resolutions(resolution):
     # or upsampled to the input (flow x 2), the exact level-1 flow reconstructs I_t; twice it does not.
     config = losses.LossConfig(loss_levels=(1,), loss_resolution=resolution)
     frames, forward, backward = _shifted_pair_outputs(1.0)
-    _, exact, _ = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, 0.0)
+    _, exact, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), forward, backward, config, _weights(0.0)
+    )
     frames, forward, backward = _shifted_pair_outputs(2.0)
-    _, wrong, _ = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, 0.0)
+    _, wrong, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), forward, backward, config, _weights(0.0)
+    )
     assert float(exact["ir"][0]) < 1e-4 and float(wrong["ir"][0]) > 0.1, (exact["ir"], wrong["ir"])
 
 
@@ -287,7 +295,9 @@ def test_level_resolution_scores_the_level_on_downsampled_frames():
     # loss_resolution="level" is eq. 1/3 on the frames resized to the level, with K resized alike.
     frames, forward, backward = _shifted_pair_outputs(1.0)
     config = losses.LossConfig(loss_levels=(1,), loss_resolution="level")
-    _, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, 0.0)
+    _, terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), forward, backward, config, _weights(0.0)
+    )
     small = tf.image.resize(frames, (H // 2, W // 2), method="area")
     K1 = geometry.resize_intrinsics(_intrinsics(), (H, W), (H // 2, W // 2))
     expected = []
@@ -321,7 +331,7 @@ def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
     terms = {}
     for mask in (0.0, 1.0):
         _, terms[mask], _ = losses.dfpnet_objective(
-            frames, _intrinsics(), out, out, losses.LossConfig(), 0.0, mask
+            frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0, mask)
         )
     # The backward pass of the same outputs has the same occlusion and the mirrored error.
     np.testing.assert_allclose(terms[0.0]["ir"].numpy(), error.mean(), rtol=1e-4)
@@ -333,8 +343,8 @@ def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
 
 
 def test_occlusion_mask_schedule():
-    assert [float(schedule.occlusion_mask_weight(e, 4)) for e in range(4)] == [0.0, 0.0, 1.0, 1.0]
-    assert float(schedule.occlusion_mask_weight(0, 4, start_fraction=0.0)) == 1.0
+    assert [float(schedule.occlusion_weight(e, 4)) for e in range(4)] == [0.0, 0.0, 1.0, 1.0]
+    assert float(schedule.occlusion_weight(0, 4, start_fraction=0.0)) == 1.0
 
 
 def test_loss_resolution_is_checked():
@@ -359,14 +369,14 @@ def test_objective_weights_and_schedule():
     )
     config = losses.LossConfig(lambda_vs=2.0, lambda_ir=3.0, lambda_p=5.0, lambda_occ=0.5)
     K = _intrinsics()
-    total0, terms, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, 0.0)
-    total1, _, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, 7.0)
+    total0, terms, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, _weights(0.0))
+    total1, _, _ = losses.dfpnet_objective(frames, K, out_f, out_b, config, _weights(7.0))
     expected0 = 2 * terms["vs"] + 3 * terms["ir"] + 5 * terms["p"] + 0.5 * terms["occ"]
     np.testing.assert_allclose(total0.numpy(), expected0.numpy(), rtol=1e-6)
     np.testing.assert_allclose((total1 - total0).numpy(), 7.0 * terms["sd"].numpy(), rtol=1e-5)
     # The two passes enter symmetrically: swapping frames and outputs leaves every pass-averaged term unchanged.
     swapped = np.concatenate([frame_t1, frame_t], axis=-1)
-    _, terms_swapped, _ = losses.dfpnet_objective(swapped, K, out_b, out_f, config, 0.0)
+    _, terms_swapped, _ = losses.dfpnet_objective(swapped, K, out_b, out_f, config, _weights(0.0))
     for key in ("vs", "ir", "sd", "occ"):
         np.testing.assert_allclose(
             terms_swapped[key].numpy(), terms[key].numpy(), rtol=1e-6, err_msg=key
@@ -382,7 +392,9 @@ def test_objective_gradient_does_not_reach_occlusion_through_the_mask():
     config = losses.LossConfig(lambda_occ=0.0)
     with tf.GradientTape() as tape:
         out = dict(out, occlusion=occlusion + 0.0)
-        total, _, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config, 1.0)
+        total, _, _ = losses.dfpnet_objective(
+            frames, _intrinsics(), out, out, config, _weights(1.0)
+        )
     grad = tape.gradient(total, occlusion)
     assert grad is None or float(tf.reduce_max(tf.abs(grad))) == 0.0
 
@@ -398,7 +410,7 @@ def test_non_finite_predictions_give_a_non_finite_loss_not_a_crash():
     flow[0, 2, 2, 0] = np.inf
     out = _fake_outputs(depth, flow, np.zeros((1, 6), np.float32))
     total, terms, _ = losses.dfpnet_objective(
-        frames, _intrinsics(), out, out, losses.LossConfig(), 1.0
+        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(1.0)
     )
     assert not np.isfinite(total.numpy()).all()
     synthesized, valid = losses.synthesize_view(frame, depth, tf.eye(4)[None], _intrinsics())
@@ -449,9 +461,11 @@ def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
     out = _fake_outputs(
         np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose
     )
-    _, plain, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, losses.LossConfig(), 0.0)
+    _, plain, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0)
+    )
     _, masked, _ = losses.dfpnet_objective(
-        frames, _intrinsics(), out, out, losses.LossConfig(auto_mask=True), 0.0
+        frames, _intrinsics(), out, out, losses.LossConfig(auto_mask=True), _weights(0.0)
     )
     assert float(plain["vs"][0]) > 0.05
     assert float(masked["vs"][0]) == 0.0
@@ -472,7 +486,114 @@ def test_normalized_depth_makes_view_synthesis_blind_to_the_depth_scale():
         config = losses.LossConfig(normalize_depth=normalize)
         for scale in (1.0, 3.0):
             out = _fake_outputs(scale * ramp, flow, pose)
-            _, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config, 0.0)
+            _, terms, _ = losses.dfpnet_objective(
+                frames, _intrinsics(), out, out, config, _weights(0.0)
+            )
             values[normalize, scale] = float(terms["vs"][0])
     np.testing.assert_allclose(values[True, 1.0], values[True, 3.0], rtol=1e-5)
     assert abs(values[False, 1.0] - values[False, 3.0]) > 1e-3
+
+
+def _np_census_error(x, y, patch=7):
+    """numpy oracle of `losses.census_error` for one-channel [1, H, W, 1] images, loop over the window."""
+    radius = patch // 2
+
+    def signature(image):
+        intensity = np.pad(image[0, :, :, 0].astype(np.float64) * 255.0, radius)
+        centre = intensity[radius:-radius, radius:-radius]
+        out = []
+        for dy in range(patch):
+            for dx in range(patch):
+                d = intensity[dy : dy + H, dx : dx + W] - centre
+                out.append(d / np.sqrt(0.81 + d * d))
+        return np.stack(out, axis=-1)
+
+    s = signature(x) - signature(y)
+    hamming = (s * s / (0.1 + s * s)).sum(axis=-1)
+    error = ((hamming + 0.01) ** 0.4 - 0.01**0.4) / (patch * patch + 0.01) ** 0.4
+    return error[None, :, :, None]
+
+
+def test_census_error_against_numpy_and_its_border():
+    x, y = _texture(seed=5), _texture(seed=6)
+    error, interior = losses.census_error(x, y)
+    np.testing.assert_allclose(error.numpy(), _np_census_error(x, y), rtol=1e-4, atol=1e-6)
+    assert 0.0 < float(tf.reduce_min(error)) and float(tf.reduce_max(error)) < 1.0
+    expected = np.zeros((1, H, W, 1), np.float32)
+    expected[:, 3:-3, 3:-3] = 1.0
+    np.testing.assert_array_equal(interior.numpy(), expected)
+    with pytest.raises(ValueError, match="patch_size must be a positive odd number; received 4"):
+        losses.census_transform(x, patch_size=4)
+
+
+def test_census_error_is_blind_to_brightness_and_zero_on_equal_images():
+    image = _texture(seed=7)
+    np.testing.assert_array_equal(losses.census_error(image, image)[0].numpy(), 0.0)
+    # An offset leaves every neighbour-minus-centre difference as it was (up to float32 rounding);
+    # the Charbonnier penalty of the same pair is the penalty of 0.2 everywhere.
+    # On the interior: at the border the zero padding counts as a neighbour, which the offset does move.
+    brighter = image + 0.2
+    error, interior = losses.census_error(image, brighter)
+    assert float(tf.reduce_max(error * interior)) < 1e-6
+    assert float(tf.reduce_min(losses.charbonnier_penalty(image - brighter))) > 0.2
+
+
+def test_census_flow_reconstruction_prefers_the_true_warp():
+    # I_t+1 is I_t shifted 2 px right, so the true flow is +2 in x; on random texture any other flow
+    # mismatches most of the window.
+    # Scored left of column W - 8: the census window of a pixel there stays clear of the wrapped columns
+    # and of the reconstruction's empty last two columns.
+    frame_t = _texture(seed=9)
+    frame_t1 = np.roll(frame_t, 2, axis=2)
+    weight = np.zeros((1, H, W, 1), np.float32)
+    weight[:, :, : W - 8] = 1.0
+    costs = {}
+    for u in (-2.0, 0.0, 2.0):
+        flow = np.zeros((1, H, W, 2), np.float32)
+        flow[..., 0] = u
+        reconstructed, inside = sampling.warp_with_flow(frame_t1, flow)
+        costs[u] = float(
+            losses.flow_reconstruction_loss(
+                frame_t, reconstructed, weight * inside, penalty="census"
+            )[0]
+        )
+    assert costs[2.0] < 1e-6 and min(costs[0.0], costs[-2.0]) > 0.3
+    with pytest.raises(ValueError, match="penalty must be one of"):
+        losses.flow_reconstruction_loss(frame_t, frame_t, weight, penalty="l1")
+    with pytest.raises(ValueError, match="ir_penalty must be one of .* received 'l1'"):
+        losses.LossConfig(ir_penalty="l1")
+
+
+def test_objective_uses_the_census_penalty_for_flow_only():
+    frame_t = _texture(seed=10)
+    frames = np.concatenate([frame_t, np.roll(frame_t, 1, axis=2)], axis=-1)
+    pose = np.array([[0.1, 0.0, 0.2, 0.0, 0.01, 0.0]], np.float32)
+    out = _fake_outputs(
+        np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose
+    )
+    _, plain, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0)
+    )
+    _, census, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(ir_penalty="census"), _weights(0.0)
+    )
+    assert float(census["vs"][0]) == float(plain["vs"][0])
+    assert float(census["ir"][0]) != float(plain["ir"][0]) and float(census["ir"][0]) > 0.0
+
+
+def test_objective_weights_default_to_the_switched_on_schedule_and_must_be_complete():
+    frame_t = _texture(seed=11)
+    frames = np.concatenate([frame_t, np.roll(frame_t, 1, axis=2)], axis=-1)
+    out = _fake_outputs(
+        np.full((1, H, W, 1), 4.0, np.float32),
+        np.zeros((1, H, W, 2), np.float32),
+        np.array([[0.1, 0.0, 0.2, 0.0, 0.01, 0.0]], np.float32),
+    )
+    config = losses.LossConfig(lambda_sd=0.3)
+    implicit, _, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config)
+    explicit, _, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, config, _weights(0.3, 1.0)
+    )
+    np.testing.assert_array_equal(implicit.numpy(), explicit.numpy())
+    with pytest.raises(ValueError, match=r"missing \['occlusion_weight'\]"):
+        losses.dfpnet_objective(frames, _intrinsics(), out, out, config, {"lambda_sd": 0.3})

@@ -113,6 +113,25 @@ def test_initial_depth_sets_every_disparity_bias():
     assert depth_head.initial_logit(DFPNetConfig.tiny()) == 0.0
 
 
+def test_flow_init_scale_sets_the_untrained_flow():
+    """The residual kernels' variance is scale x Glorot's, so their spread goes with sqrt(scale); the
+    untrained flow, a sum of those residuals, shrinks with it."""
+    rms = {}
+    for scale in (1e-2, 1e-4):
+        config = dataclasses.replace(DFPNetConfig.tiny(), flow_init_scale=scale)
+        tf.keras.utils.set_random_seed(3)
+        model = build_dfpnet(config)
+        kernel = model.get_layer("flow_head").get_layer("l3_flow").kernel.numpy()
+        fan_in, fan_out = kernel.shape[0] * kernel.shape[1] * kernel.shape[2], 9 * kernel.shape[3]
+        limit = np.sqrt(3.0 * scale / ((fan_in + fan_out) / 2.0))
+        assert np.abs(kernel).max() <= limit and np.abs(kernel).max() > 0.9 * limit
+        flow = model(_pair(1, 64, 96), training=False)["flow"].numpy()
+        rms[scale] = float(np.sqrt(np.mean(flow**2)))
+    assert 0.0 < rms[1e-4] < 0.3 * rms[1e-2], rms
+    with pytest.raises(ValueError, match="flow_init_scale must be > 0; received 0"):
+        DFPNetConfig(flow_init_scale=0)
+
+
 @pytest.mark.parametrize("value", [0.05, 100.0, 150.0, -1.0])
 def test_initial_depth_outside_the_range_is_refused(value):
     with pytest.raises(ValueError, match=f"initial_depth must be 0 .* received {value}"):

@@ -442,6 +442,7 @@ def test_cli_smoke_flagfile_writes_a_run(tmp_path):
         "occ",
         "lr",
         "lambda_sd",
+        "occlusion_weight",
         "grad_norm",
         "steps_per_sec",
     ):

@@ -109,7 +109,9 @@ def _replicas(out_path):
         iterator = iter(pair_dataset(images, 4))
         step_losses, updates = [], []
         for _ in range(2):
-            step_losses.append(float(step_fn(iterator, tf.constant(1.0))["loss"]))
+            step_losses.append(
+                float(step_fn(iterator, losses.default_weights(losses.LossConfig()))["loss"])
+            )
             updates.append([w - w0 for w, w0 in zip(model.get_weights(), initial)])
         results[name] = (strategy.num_replicas_in_sync, step_losses, updates)
         if name == "one":
@@ -119,7 +121,9 @@ def _replicas(out_path):
             # at the same weights the two agree to the last bit.
             model.set_weights([w0 + u for w0, u in zip(initial, results["two"][2][0])])
             second = iter(pair_dataset(images, 4).skip(1))
-            results["one_at_two_weights"] = float(step_fn(second, tf.constant(1.0))["loss"])
+            results["one_at_two_weights"] = float(
+                step_fn(second, losses.default_weights(losses.LossConfig()))["loss"]
+            )
 
     def max_diff(name, k):
         return max(

@@ -46,7 +46,7 @@ class TrainConfig:
       adam_epsilon: Adam's epsilon (Keras default; the paper does not give one).
       smoothness_start_fraction: fraction of the epochs with lambda_sd = 0 (paper: 0.5).
       occlusion_start_fraction: fraction of the epochs before the predicted occlusion masks L_ir (the
-        paper leaves it open; `schedule.occlusion_mask_weight` says why it is not 0).
+        paper leaves it open; `schedule.occlusion_weight` says why it is not 0).
       loss: weights and constants of the objective.
       seed: seed of the model initialisation and of the data order.
       deterministic: enable `tf.config.experimental.enable_op_determinism` (bitwise reproducible runs).

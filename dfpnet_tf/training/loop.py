@@ -293,7 +293,7 @@ class _Reporter:
             key: logs[key]
             for key in ("loss",)
             + step_lib.SUMMED
-            + ("grad_norm", "lr", "lambda_sd", "occlusion_mask")
+            + ("grad_norm", "lr", "lambda_sd", "occlusion_weight")
         }
         record["steps_per_sec"] = self._interval_steps / max(now - self._interval_start, 1e-9)
         self._interval_start, self._interval_steps = now, 0
@@ -487,10 +487,10 @@ def _run_step(run: _Run, train_config: config_lib.TrainConfig, done: int) -> Dic
     """Runs step `done + 1` with its scheduled weights and advances the step and epoch counters.
 
     Returns:
-      the step's logs as floats, with its `lambda_sd`, `occlusion_mask` and `lr`.
+      the step's logs as floats, with its `lambda_sd`, `occlusion_weight` and `lr`.
     """
     weights = schedule.step_weights(done, train_config, run.steps_per_epoch, run.learning_rate)
-    raw = run.step_fn(run.iterator, weights["lambda_sd"], weights["occlusion_mask"])
+    raw = run.step_fn(run.iterator, weights)
     run.step.assign(done + 1)
     run.epoch.assign((done + 1) // run.steps_per_epoch)
     logs = {key: float(value) for key, value in raw.items()}

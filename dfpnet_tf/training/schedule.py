@@ -3,7 +3,7 @@
 This module owns what changes with the step count: Adam's learning rate, decayed by `lr_decay_rate` at
 every epoch boundary, after an optional linear warm-up (`learning_rate_schedule`); lambda_sd, 0 for the first half of the epochs
 (`smoothness_weight`); and the weight of the occlusion mask in L_ir, off for the first epochs
-(`occlusion_mask_weight`). `step_weights` gives all three for one step, as the loop uses them.
+(`occlusion_weight`). `step_weights` gives all three for one step, as the loop uses them.
 """
 
 from typing import Dict
@@ -67,7 +67,7 @@ def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
     return _switched_on(epoch, num_epochs, lambda_sd, start_fraction)
 
 
-def occlusion_mask_weight(epoch, num_epochs, start_fraction=0.5):
+def occlusion_weight(epoch, num_epochs, start_fraction=0.5):
     """How much the predicted occlusion masks L_ir: 0 for the first `start_fraction` of the epochs, then 1.
 
     An untrained flow is forward-backward inconsistent almost everywhere, so the occlusion target, and the
@@ -77,7 +77,7 @@ def occlusion_mask_weight(epoch, num_epochs, start_fraction=0.5):
     meaningful (UFlow delays its occlusion masking the same way).
 
     Returns:
-      scalar float32 tensor, 0 or 1 (the `occlusion_mask` argument of `losses.dfpnet_objective`).
+      scalar float32 tensor, 0 or 1 (`occlusion_weight` of `losses.dfpnet_objective`'s weights).
     """
     return _switched_on(epoch, num_epochs, 1.0, start_fraction)
 
@@ -94,8 +94,8 @@ def step_weights(
       learning_rate: the run's `learning_rate_schedule`, the one its optimizer follows.
 
     Returns:
-      dict of scalar float32 tensors: `lambda_sd` and `occlusion_mask` (the train step's arguments) and
-      `lr`, the learning rate of this step.
+      dict of scalar float32 tensors: the loss weights `lambda_sd` and `occlusion_weight` (the keys of
+      `losses.LOSS_WEIGHTS`, which the train step takes) and `lr`, the learning rate of this step.
     """
     epoch = step // steps_per_epoch
     return {
@@ -105,7 +105,7 @@ def step_weights(
             train_config.loss.lambda_sd,
             train_config.smoothness_start_fraction,
         ),
-        "occlusion_mask": occlusion_mask_weight(
+        "occlusion_weight": occlusion_weight(
             epoch, train_config.epochs, train_config.occlusion_start_fraction
         ),
         "lr": learning_rate(step),

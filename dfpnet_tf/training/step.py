@@ -1,6 +1,6 @@
 """The train step: two passes, eq. 7, gradients all-reduced across replicas, non-finite updates skipped.
 
-`train_step(batch, model, optimizer, loss_config, lambda_sd, global_batch_size)` is the per-replica
+`train_step(batch, model, optimizer, loss_config, weights, global_batch_size)` is the per-replica
 function (STYLE.md example 6): one model call on the batch of 2B made of the pairs (I_t, I_t+1) and the
 flipped pairs (I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL batch
 (`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce. The health
@@ -73,7 +73,7 @@ def forward_two_passes(
     return split_passes(outputs, batch)
 
 
-def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size):
+def _local_gradients(frames, K, model, loss_config, weights, global_batch_size):
     """Loss, per-term sums, gradients and a non-finite flag of one (micro-)batch on this replica.
 
     The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up; so are
@@ -83,7 +83,7 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, g
     with tf.GradientTape() as tape:
         forward, backward = forward_two_passes(model, frames, training=True)
         per_example, terms, _ = losses.dfpnet_objective(
-            frames, K, forward, backward, loss_config, lambda_sd, occlusion_mask
+            frames, K, forward, backward, loss_config, weights
         )
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
@@ -101,7 +101,7 @@ def _local_gradients(frames, K, model, loss_config, lambda_sd, occlusion_mask, g
 
 
 def _accumulated_gradients(
-    frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size, micro_batches
+    frames, K, model, loss_config, weights, global_batch_size, micro_batches
 ):
     """`_local_gradients` summed over `micro_batches` equal slices, one after the other.
 
@@ -110,9 +110,7 @@ def _accumulated_gradients(
     update (the loss is a sum over examples; only the float summation order changes).
     """
     if micro_batches == 1:
-        return _local_gradients(
-            frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size
-        )
+        return _local_gradients(frames, K, model, loss_config, weights, global_batch_size)
     share = tf.shape(frames)[0] // micro_batches
     variables = model.trainable_variables
     initial = (
@@ -130,8 +128,7 @@ def _accumulated_gradients(
             K[start : start + share],
             model,
             loss_config,
-            lambda_sd,
-            occlusion_mask,
+            weights,
             global_batch_size,
         )
         return (
@@ -153,10 +150,9 @@ def train_step(
     model: tf.keras.Model,
     optimizer: tf.keras.optimizers.Optimizer,
     loss_config: losses.LossConfig,
-    lambda_sd: tf.Tensor,
+    weights: Mapping[str, tf.Tensor],
     global_batch_size: int,
     micro_batches: int = 1,
-    occlusion_mask=1.0,
 ) -> Dict[str, tf.Tensor]:
     """One update in replica context.
 
@@ -165,11 +161,11 @@ def train_step(
       model: DFPNet model (variables created under the strategy).
       optimizer: Keras optimizer, built on `model.trainable_variables`.
       loss_config: weights and constants of eq. 7.
-      lambda_sd: scalar, the scheduled smoothness weight.
+      weights: the step's scheduled loss weights, scalars under the keys of `losses.LOSS_WEIGHTS`
+        (`schedule.step_weights`).
       global_batch_size: examples per step summed over all replicas.
       micro_batches: slices of the replica's share whose gradients are accumulated one after the other
         (memory / micro_batches, same update); must divide b.
-      occlusion_mask: scalar, the scheduled weight of the occlusion mask in L_ir (`schedule.occlusion_mask_weight`).
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
@@ -191,7 +187,7 @@ def train_step(
         tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1])
     )
     loss, sums, grads, nonfinite = _accumulated_gradients(
-        frames, K, model, loss_config, lambda_sd, occlusion_mask, global_batch_size, micro_batches
+        frames, K, model, loss_config, weights, global_batch_size, micro_batches
     )
     grads = ctx.all_reduce(tf.distribute.ReduceOp.SUM, grads)
 
@@ -252,7 +248,7 @@ def make_distributed_step(
     run_eagerly: bool = False,
     micro_batches: int = 1,
 ) -> Callable[..., Dict[str, tf.Tensor]]:
-    """Builds `step(iterator, lambda_sd, occlusion_mask=1.0) -> logs` for the strategy.
+    """Builds `step(iterator, weights) -> logs` for the strategy.
 
     Args:
       strategy: the tf.distribute strategy the model and optimizer were built under.
@@ -262,37 +258,43 @@ def make_distributed_step(
       micro_batches: gradient-accumulation slices per replica (see `train_step`).
 
     Returns:
-      a function of a local `tf.data` iterator over GLOBAL batches, the scalar lambda_sd and the scalar
-      occlusion mask weight, returning the dict of `train_step` (host tensors).
+      a function of a local `tf.data` iterator over GLOBAL batches and the step's loss weights (a mapping
+      with the keys of `losses.LOSS_WEIGHTS`, numbers or scalar tensors; other keys are ignored),
+      returning the dict of `train_step` (host tensors).
 
     Raises:
       ValueError: when the global batch does not split evenly across the replicas and micro-batches.
     """
     check_batch_split(global_batch_size, strategy.num_replicas_in_sync, micro_batches)
 
-    def replica_fn(batch, lambda_sd, occlusion_mask):
+    def replica_fn(batch, weights):
         return train_step(
             _replica_slice(batch, global_batch_size),
             model,
             optimizer,
             loss_config,
-            lambda_sd,
+            weights,
             global_batch_size,
             micro_batches,
-            occlusion_mask,
         )
 
-    def step(iterator, lambda_sd, occlusion_mask=tf.constant(1.0)):
+    def step(iterator, weights):
         batch = next(iterator)
         batch = {key: batch[key] for key in BATCH_KEYS}
-        logs = strategy.run(replica_fn, args=(batch, lambda_sd, occlusion_mask))
+        logs = strategy.run(replica_fn, args=(batch, weights))
         return {key: strategy.experimental_local_results(value)[0] for key, value in logs.items()}
 
-    if run_eagerly:
-        return step
     # The step has no Python control flow on tensors (its conditionals are tf.cond and tf.while_loop), so
     # AutoGraph would only re-parse every function it calls (about 10 % of the tiny model's trace time).
-    return tf.function(step, autograph=False)
+    compiled = step if run_eagerly else tf.function(step, autograph=False)
+
+    def scheduled_step(iterator, weights):
+        # float32 tensors, so that a new value of a weight does not trace the step again.
+        return compiled(
+            iterator, {key: tf.cast(weights[key], tf.float32) for key in losses.LOSS_WEIGHTS}
+        )
+
+    return scheduled_step
 
 
 def make_picture_fn(
