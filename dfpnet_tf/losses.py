@@ -574,6 +574,69 @@ def _pass_terms(
     return terms, pictures
 
 
+def _split_frames(frames):
+    """The network input [B, H, W, 2c] cut into I_t and I_t+1, [B, H, W, c] each."""
+    frames = _as_rank4(frames, "frames")
+    channels = frames.shape[-1]
+    if channels is None or channels % 2:
+        raise ValueError(
+            f"frames must stack two frames on the last axis (even C); received shape {frames.shape}"
+        )
+    c = channels // 2
+    return frames[..., :c], frames[..., c:]
+
+
+def _level_terms(level, passes, K, config, occlusion_weight):
+    """The per-pass terms of one loss level, averaged over the two passes, and the first pass's pictures.
+
+    Args:
+      level: 0 (the full-resolution outputs) or l >= 1 (the `_level{l}` outputs).
+      passes: two (target frame, source frame, its outputs, the other pass's outputs, T_{t->s} [B, 4, 4]),
+        the frames at the input resolution.
+      K: intrinsics at the input resolution.
+      config: `LossConfig`; its `loss_resolution` says where a level l >= 1 is scored.
+      occlusion_weight: scalar, how much the predicted occlusion masks L_ir.
+
+    Returns:
+      (dict of [B]: vs, ir, sd, occ; the pictures of `_pass_terms` for the first pass).
+    """
+    at_input = config.loss_resolution == "input"
+    size = tf.shape(passes[0][0])[1:3]
+    per_pass, pictures = [], None
+    for target, source, out, other, pose_mat in passes:
+        # Smoothness acts at the level's own resolution in both modes, on the image resized to it.
+        disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
+        level_size = tf.shape(disparity)[1:3]
+        level_K = K
+        if level > 0:
+            if at_input:
+                image = tf.image.resize(target, level_size, method="area")
+            else:
+                target = tf.image.resize(target, level_size, method="area")
+                source = tf.image.resize(source, level_size, method="area")
+                level_K = geometry.resize_intrinsics(K, size, level_size)
+                image = target
+        else:
+            image = target
+        terms, pass_pictures = _pass_terms(
+            target,
+            source,
+            level_K,
+            _level_output(out, "depth", level, size, at_input),
+            pose_mat,
+            _level_output(out, "flow", level, size, at_input),
+            _level_output(other, "flow", level, size, at_input),
+            _level_output(out, "occlusion", level, size, at_input),
+            disparity,
+            image,
+            config,
+            occlusion_weight,
+        )
+        per_pass.append(terms)
+        pictures = pass_pictures if pictures is None else pictures
+    return {key: 0.5 * (per_pass[0][key] + per_pass[1][key]) for key in per_pass[0]}, pictures
+
+
 def default_weights(config: LossConfig) -> Dict[str, float]:
     """The scheduled weights once every switch of the schedule is on: `config.lambda_sd` and a full
     occlusion mask."""
@@ -619,73 +682,32 @@ def dfpnet_objective(
         raise ValueError(
             f"weights must hold {LOSS_WEIGHTS}; received {sorted(weights)}, missing {sorted(missing)}"
         )
-    occlusion_weight = tf.cast(weights["occlusion_weight"], tf.float32)
-    frames = _as_rank4(frames, "frames")
-    channels = frames.shape[-1]
-    if channels is None or channels % 2:
-        raise ValueError(
-            f"frames must stack two frames on the last axis (even C); received shape {frames.shape}"
-        )
-    c = channels // 2
-    frame_t, frame_t1 = frames[..., :c], frames[..., c:]
-    size = tf.shape(frames)[1:3]
-
+    frame_t, frame_t1 = _split_frames(frames)
     pose_forward = outputs_forward["pose"]
     pose_backward = outputs_backward["pose"]
-    pose_mat_forward = geometry.pose_vec_to_mat(pose_forward)
-    pose_mat_backward = geometry.pose_vec_to_mat(pose_backward)
-
+    passes = (
+        (
+            frame_t,
+            frame_t1,
+            outputs_forward,
+            outputs_backward,
+            geometry.pose_vec_to_mat(pose_forward),
+        ),
+        (
+            frame_t1,
+            frame_t,
+            outputs_backward,
+            outputs_forward,
+            geometry.pose_vec_to_mat(pose_backward),
+        ),
+    )
+    occlusion_weight = tf.cast(weights["occlusion_weight"], tf.float32)
     sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0}
-    pictures = {}
-    at_input = config.loss_resolution == "input"
+    pictures = None
     for level in config.loss_levels:
-        # Smoothness acts at the level's own resolution in both modes, on the image resized to it.
-        disparity = (
-            outputs_forward["disparity"]
-            if level == 0
-            else outputs_forward[f"disparity_level{level}"]
-        )
-        level_size = tf.shape(disparity)[1:3]
-        if level == 0 or at_input:
-            level_t, level_t1, level_K = frame_t, frame_t1, K
-        else:
-            level_t = tf.image.resize(frame_t, level_size, method="area")
-            level_t1 = tf.image.resize(frame_t1, level_size, method="area")
-            level_K = geometry.resize_intrinsics(K, size, level_size)
-        per_pass = []
-        for target, source, out, other, pose_mat in (
-            (level_t, level_t1, outputs_forward, outputs_backward, pose_mat_forward),
-            (level_t1, level_t, outputs_backward, outputs_forward, pose_mat_backward),
-        ):
-            depth = _level_output(out, "depth", level, size, at_input)
-            flow = _level_output(out, "flow", level, size, at_input)
-            flow_other = _level_output(other, "flow", level, size, at_input)
-            occlusion = _level_output(out, "occlusion", level, size, at_input)
-            disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
-            image = (
-                target
-                if level == 0 or not at_input
-                else tf.image.resize(target, level_size, method="area")
-            )
-            terms, pass_pictures = _pass_terms(
-                target,
-                source,
-                level_K,
-                depth,
-                pose_mat,
-                flow,
-                flow_other,
-                occlusion,
-                disparity,
-                image,
-                config,
-                occlusion_weight,
-            )
-            per_pass.append(terms)
-            if level == config.loss_levels[0] and not pictures:
-                pictures = pass_pictures
-        for key in sums:
-            sums[key] = sums[key] + 0.5 * (per_pass[0][key] + per_pass[1][key])
+        level_terms, level_pictures = _level_terms(level, passes, K, config, occlusion_weight)
+        sums = {key: sums[key] + level_terms[key] for key in sums}
+        pictures = level_pictures if pictures is None else pictures
 
     num_levels = float(len(config.loss_levels))
     terms = {key: value / num_levels for key, value in sums.items()}

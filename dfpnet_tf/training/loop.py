@@ -388,6 +388,43 @@ def _build_model(model_config, train_config, strategy, learning_rate) -> Tuple[t
     return model, optimizer
 
 
+def _start(strategy, train_config) -> tf.distribute.Strategy:
+    """The run's strategy, checked against the config, with determinism and seeds set before anything is
+    built."""
+    strategy = strategy or strategy_lib.make_strategy(train_config.devices)
+    _check_strategy(strategy, train_config)
+    if train_config.deterministic:
+        tf.config.experimental.enable_op_determinism()
+    tf.keras.utils.set_random_seed(train_config.seed)
+    # Before anything is built or written (the step builder checks it too, for its other callers).
+    step_lib.check_batch_split(
+        train_config.batch_size, strategy.num_replicas_in_sync, train_config.micro_batches
+    )
+    return strategy
+
+
+def _restored_checkpoints(run_dir, train_config, strategy, state) -> checkpoint_lib.RunCheckpoints:
+    """The run's checkpoints, with the latest one restored into `state` (model, optimizer, step, epoch,
+    iterator); a run with none starts from `init_from`'s weights when it names a checkpoint."""
+    model, optimizer, step, epoch, iterator = state
+    checkpoints = checkpoint_lib.RunCheckpoints(
+        run_dir,
+        model,
+        optimizer,
+        step,
+        epoch,
+        iterator,
+        keep=train_config.keep_checkpoints,
+        chief=strategy_lib.is_chief(strategy),
+        task=strategy_lib.task_label(strategy),
+    )
+    restored = checkpoints.restore_latest()
+    if restored is None and train_config.init_from:
+        prefix = checkpoint_lib.restore_model_weights(model, train_config.init_from)
+        logging.info("initialised the model from %s", prefix)
+    return checkpoints
+
+
 def _build_run(
     run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy
 ) -> _Run:
@@ -396,16 +433,8 @@ def _build_run(
     In this order: checks and seeding, the data, the held-out set and the run config, the model and
     optimizer, the checkpoints and their restore, the step function, and the reporters.
     """
-    strategy = strategy or strategy_lib.make_strategy(train_config.devices)
-    _check_strategy(strategy, train_config)
-    if train_config.deterministic:
-        tf.config.experimental.enable_op_determinism()
-    tf.keras.utils.set_random_seed(train_config.seed)
+    strategy = _start(strategy, train_config)
     chief = strategy_lib.is_chief(strategy)
-    # Before anything is built or written (the step builder checks it too, for its other callers).
-    step_lib.check_batch_split(
-        train_config.batch_size, strategy.num_replicas_in_sync, train_config.micro_batches
-    )
     dataset, steps_per_epoch = _training_data(train_config, data_config, dataset, pairs_per_epoch)
     total_steps = train_config.max_steps or train_config.epochs * steps_per_epoch
 
@@ -423,21 +452,9 @@ def _build_run(
     step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
     epoch = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
     iterator = iter(dataset)
-    checkpoints = checkpoint_lib.RunCheckpoints(
-        run_dir,
-        model,
-        optimizer,
-        step,
-        epoch,
-        iterator,
-        keep=train_config.keep_checkpoints,
-        chief=chief,
-        task=strategy_lib.task_label(strategy),
+    checkpoints = _restored_checkpoints(
+        run_dir, train_config, strategy, (model, optimizer, step, epoch, iterator)
     )
-    restored = checkpoints.restore_latest()
-    if restored is None and train_config.init_from:
-        prefix = checkpoint_lib.restore_model_weights(model, train_config.init_from)
-        logging.info("initialised the model from %s", prefix)
     start_step = int(step.numpy())
 
     step_fn = step_lib.make_distributed_step(
