@@ -9,7 +9,7 @@ bound). The reference is the large 3x3 convolution of benchmarks/common.py, time
 before and after the timed steps (its pooled median gives the ratios).
 
     python benchmarks/bench_train.py --batch=16 --height=192 --width=608 --steps=5 [--micro_batches=2]
-        [--json_out=PATH]
+        [--precision=mixed_bfloat16] [--json_out=PATH]
     python benchmarks/bench_train.py --model_preset=tiny --batch=4 --height=64 --width=224 --steps=5 \
         --model=encoder_widths=16,32,32,48,64 --loss=loss_levels=0,1,2,3   # the demo's model, as in demo.cfg
 
@@ -43,6 +43,13 @@ flags.DEFINE_enum(
     "model_preset", "paper", ["paper", "tiny"], "Model configuration before the --model overrides."
 )
 flags.DEFINE_multi_string("model", [], "DFPNetConfig field=value overrides, as in dfpnet-train.")
+flags.DEFINE_enum(
+    "precision",
+    "float32",
+    list(config_lib.PRECISIONS),
+    "Keras policy of the model (TrainConfig.precision); mixed_bfloat16 computes the convolutions in "
+    "bfloat16, which CPUs without AVX-512 BF16 emulate.",
+)
 flags.DEFINE_multi_string(
     "loss", [], "LossConfig field=value overrides, as --train=loss.FIELD=VALUE."
 )
@@ -115,6 +122,7 @@ def main(argv):
         "loss_overrides": FLAGS.loss,
         "batch": batch,
         "micro_batches": FLAGS.micro_batches,
+        "precision": FLAGS.precision,
         "height": height,
         "width": width,
         "warmup_steps": 2,
@@ -128,7 +136,7 @@ def main(argv):
     loss_config = config_lib.apply_overrides(losses.LossConfig(), FLAGS.loss, "loss")
     strategy = tf.distribute.MirroredStrategy()
     with strategy.scope():
-        model = build_dfpnet(model_config)
+        model = build_dfpnet(model_config, precision=FLAGS.precision)
         optimizer = tf.keras.optimizers.Adam(5e-4)
         optimizer.build(model.trainable_variables)
     rng = np.random.default_rng(0)

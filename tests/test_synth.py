@@ -416,22 +416,29 @@ def _digest(sequence):
 
 
 @pytest.mark.parametrize(
-    "kwargs, digest",
+    "kwargs, digests",
     [
         (
             dict(index=0, frames=3, height=32, width=96, seed=4),
-            "ac8f0aa0e9524d56e1217056c930e352eaea960e00e89f3418ae7b7ca5ceb48a",
+            {"ac8f0aa0e9524d56e1217056c930e352eaea960e00e89f3418ae7b7ca5ceb48a"},
         ),
         (
             dict(index=1, frames=3, height=48, width=160, seed=9, frame_rate=30.0),
-            "b854f18c441e3c1e601980155dc540c85e1718411122ddc8df32c6368e98fc04",
+            {
+                "b854f18c441e3c1e601980155dc540c85e1718411122ddc8df32c6368e98fc04",
+                "afb902a76fea28760d28a3ba8a0fac563fedaa7c3a7421a0adf07380f35a87c8",
+            },
         ),
     ],
 )
-def test_classic_style_reproduces_its_recorded_output(kwargs, digest):
+def test_classic_style_reproduces_its_recorded_output(kwargs, digests):
     # Digests recorded with the renderer as it was before the kitti style existed: the classic scenes, and the
-    # demo's learning test measured on them, stay valid bit for bit.
-    assert _digest(SyntheticSequence(moving_cars=True, style="classic", **kwargs)) == digest
+    # demo's learning test measured on them, stay valid bit for bit. The second scene has two: the first
+    # digest was recorded on the machines the suite ran on before, the second on an AMD EPYC without
+    # AVX-512, with the same code and packages. numpy dispatches its float64 transcendental functions by
+    # CPU feature (SVML with AVX-512, the C library without), and those differ in the last bits. Any change
+    # to the renderer changes both.
+    assert _digest(SyntheticSequence(moving_cars=True, style="classic", **kwargs)) in digests
 
 
 def test_kitti_style_is_a_pure_function_of_the_seed():
