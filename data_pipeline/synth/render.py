@@ -210,24 +210,8 @@ def _safe_inverse(values):
     return np.float32(1.0) / np.where(np.abs(values) < 1e-12, np.float32(1e-12), values)
 
 
-def cast_rays(scene, frame, pose, bundle):
-    """Nearest hit of each ray of `bundle` in the scene at time `frame`.
-
-    Args:
-        scene: scene.Scene.
-        frame: frame index (boxes move with `scene.box_velocity` per frame).
-        pose: [4, 4] camera-to-world.
-        bundle: RayBundle.
-
-    Returns:
-        depth: float32 [N] camera z of the hit (the ray parameter).
-        prim: intp [N] primitive id (PRIM_BACKGROUND, PRIM_GROUND, PRIM_FIRST_BOX + box index).
-        axis: intp [N] axis (0, 1, 2) of the hit surface's normal in its box's frame; 1 for the ground, 2 for
-            the background.
-        dirs: float32 [N, 3] world ray directions (camera z = 1).
-    """
-    origin = pose[:3, 3]
-    dirs = bundle.cam_dirs @ pose[:3, :3].T.astype(np.float32)  # tile order until the end
+def _cast_ground_and_background(scene, origin, dirs):
+    """Nearest hit of each ray on the background or ground plane: depth, prim and axis, as `cast_rays`."""
     # Background plane z = background_z: every ray inside a KITTI-like field of view points forwards.
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(
@@ -245,17 +229,63 @@ def cast_rays(scene, frame, pose, bundle):
     # intp indices: numpy gathers with any other integer type first convert them, at a cost.
     prim = np.where(on_ground, PRIM_GROUND, PRIM_BACKGROUND).astype(np.intp)
     axis = np.where(on_ground, 1, 2).astype(np.intp)
-    far = bundle.tile_far(depth)
+    return depth, prim, axis
 
-    # Slab test against the boxes, front to back, each on the rays of its unoccluded screen tiles only.
+
+def _box_slabs(box_min, box_max, box_origin, turn, origin, axes, inv, idx):
+    """One box's slabs relative to the camera, in the box's frame, and the inverse ray directions there.
+
+    Corners relative to the camera are taken in float64 first, so that float32 only ever holds small numbers.
+
+    Args:
+        box_min, box_max: [3] the box's corners in its frame; box_origin: [3] its frame's origin.
+        turn: (cos, sin) of the box's yaw, or None for a box with yaw 0.
+        origin: [3] camera centre; axes, inv: per axis, [N] ray directions and their inverses (tile order).
+        idx: [n] tile-order indices of the rays to test.
+
+    Returns:
+        (lo [3], hi [3], [inverse directions [n] per axis]), float32.
+    """
+    if turn is None:
+        lo = (box_min + box_origin - origin).astype(np.float32)
+        hi = (box_max + box_origin - origin).astype(np.float32)
+        return lo, hi, [inv[k][idx] for k in range(3)]
+    # In the box's frame: the camera relative to its origin and the rays, turned by -yaw.
+    c, s = turn
+    rx, ry, rz = origin - box_origin
+    camera = np.array([c * rx - s * rz, ry, s * rx + c * rz])
+    lo = (box_min - camera).astype(np.float32)
+    hi = (box_max - camera).astype(np.float32)
+    c, s = np.float32(c), np.float32(s)
+    dx, dz = axes[0][idx], axes[2][idx]
+    turned = _safe_inverse(np.concatenate([c * dx - s * dz, s * dx + c * dz]))
+    return lo, hi, [turned[: idx.size], inv[1][idx], turned[idx.size :]]
+
+
+def _slab_test(lo, hi, inv_b):
+    """Slab test of one box: the rays' entry parameters per axis, and where they enter and leave the box."""
+    entries, t_far = [], None
+    for k in range(3):
+        inv_k = inv_b[k]
+        a, c = lo[k] * inv_k, hi[k] * inv_k
+        entries.append(np.minimum(a, c))
+        exit_k = np.maximum(a, c)
+        t_far = exit_k if t_far is None else np.minimum(t_far, exit_k)
+    t_near = np.maximum(np.maximum(entries[0], entries[1]), entries[2])
+    return entries, t_near, t_far
+
+
+def _cast_boxes(scene, frame, pose, bundle, dirs, depth, prim, axis):
+    """Replaces the hits in `depth`, `prim`, `axis` (tile order, in place) by nearer hits on the boxes.
+
+    Boxes are tested front to back, each on the rays of its unoccluded screen tiles only.
+    """
+    origin = pose[:3, 3]
+    far = bundle.tile_far(depth)
     # One contiguous array per axis: reductions over a length-3 axis are slow in numpy.
     axes = [np.ascontiguousarray(d) for d in dirs.T]
     inv = [_safe_inverse(d) for d in axes]
     yaw, box_origin = scene.box_poses(frame)
-    box_min, box_max = (
-        scene.box_min + box_origin,
-        scene.box_max + box_origin,
-    )  # world corners where yaw is 0
     corners = scene_lib.box_corners(scene.box_min, scene.box_max, yaw, box_origin)
     rects, nearest, seen = _screen_rects(corners, bundle.K, pose, bundle.height, bundle.width)
     cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
@@ -263,30 +293,11 @@ def cast_rays(scene, frame, pose, bundle):
         idx, ids, offsets = bundle.candidates(rects[b], nearest[b], far)
         if idx.size == 0:
             continue
-        # Box corners relative to the camera in float64 first, so float32 only ever holds small numbers.
-        if yaw[b] == 0.0:
-            lo = (box_min[b] - origin).astype(np.float32)
-            hi = (box_max[b] - origin).astype(np.float32)
-            inv_b = [inv[k][idx] for k in range(3)]
-        else:
-            # In the box's frame: the camera relative to its origin and the rays, turned by -yaw.
-            c, s = cos_yaw[b], sin_yaw[b]
-            rx, ry, rz = origin - box_origin[b]
-            camera = np.array([c * rx - s * rz, ry, s * rx + c * rz])
-            lo = (scene.box_min[b] - camera).astype(np.float32)
-            hi = (scene.box_max[b] - camera).astype(np.float32)
-            c, s = np.float32(c), np.float32(s)
-            dx, dz = axes[0][idx], axes[2][idx]
-            turned = _safe_inverse(np.concatenate([c * dx - s * dz, s * dx + c * dz]))
-            inv_b = [turned[: idx.size], inv[1][idx], turned[idx.size :]]
-        entries, t_far = [], None
-        for k in range(3):
-            inv_k = inv_b[k]
-            a, c = lo[k] * inv_k, hi[k] * inv_k
-            entries.append(np.minimum(a, c))
-            exit_k = np.maximum(a, c)
-            t_far = exit_k if t_far is None else np.minimum(t_far, exit_k)
-        t_near = np.maximum(np.maximum(entries[0], entries[1]), entries[2])
+        turn = None if yaw[b] == 0.0 else (cos_yaw[b], sin_yaw[b])
+        lo, hi, inv_b = _box_slabs(
+            scene.box_min[b], scene.box_max[b], box_origin[b], turn, origin, axes, inv, idx
+        )
+        entries, t_near, t_far = _slab_test(lo, hi, inv_b)
         hit = np.flatnonzero((t_near <= t_far) & (t_near > 0.0) & (t_near < depth[idx]))
         if hit.size == 0:
             continue
@@ -298,6 +309,26 @@ def cast_rays(scene, frame, pose, bundle):
         axis[sel] = np.where(entries[0][hit] == t_hit, 0, np.where(entries[1][hit] == t_hit, 1, 2))
         far[ids] = np.maximum.reduceat(depth[idx], offsets)
 
+
+def cast_rays(scene, frame, pose, bundle):
+    """Nearest hit of each ray of `bundle` in the scene at time `frame`.
+
+    Args:
+        scene: scene.Scene.
+        frame: frame index (boxes move with `scene.box_velocity` per frame).
+        pose: [4, 4] camera-to-world.
+        bundle: RayBundle.
+
+    Returns:
+        depth: float32 [N] camera z of the hit (the ray parameter).
+        prim: intp [N] primitive id (PRIM_BACKGROUND, PRIM_GROUND, PRIM_FIRST_BOX + box index).
+        axis: intp [N] axis (0, 1, 2) of the hit surface's normal in its box's frame; 1 for the ground, 2 for
+            the background.
+        dirs: float32 [N, 3] world ray directions (camera z = 1).
+    """
+    dirs = bundle.cam_dirs @ pose[:3, :3].T.astype(np.float32)  # tile order until the end
+    depth, prim, axis = _cast_ground_and_background(scene, pose[:3, 3], dirs)
+    _cast_boxes(scene, frame, pose, bundle, dirs, depth, prim, axis)
     # Back to the caller's order.
     back = bundle.inverse
     return depth[back], prim[back], axis[back], np.take(dirs, back, axis=0)
@@ -428,6 +459,186 @@ def _sample_shadow(shadow, d, s):
     return np.float32(1.0) - covered / np.float32(255.0)
 
 
+def _primitive_tables(scene, box_origin):
+    """Per-primitive tables (background, ground, boxes...), gathered per pixel with `prim`.
+
+    Args:
+        scene: scene.Scene; box_origin: [B, 3] the boxes' origins at the frame.
+
+    Returns:
+        centre float32 [P, 3] origin of each primitive's frame, tex_offset float32 [P, 2] metres added to its
+        texture coordinates, material_of int8 [P] its material, roof_y float32 [P] its top (boxes), and
+        tint float32 [P + 1, 3] with one extra row for the sidewalk (a ground pixel outside the curbs).
+    """
+    boxes = len(scene.box_kind)
+    centre = np.zeros((boxes + PRIM_FIRST_BOX, 3), np.float32)
+    centre[PRIM_FIRST_BOX:] = box_origin
+    tex_offset = np.zeros((boxes + PRIM_FIRST_BOX, 2), np.float32)
+    tex_offset[PRIM_FIRST_BOX:] = scene.box_tex_offset
+    tex_offset[PRIM_GROUND, 0] = 1.0 - scene_lib.CURB_LEFT  # the street fits one texture period
+    material_of = np.array(
+        [_BACKGROUND, _ROAD]
+        + [_CAR if k == scene_lib.KIND_CAR else _FACADE for k in scene.box_kind],
+        np.int8,
+    )
+    roof_y = np.zeros(boxes + PRIM_FIRST_BOX, np.float32)
+    roof_y[PRIM_FIRST_BOX:] = scene.box_min[:, 1]
+    tint = np.concatenate(
+        [[_SKY_TINT, _GROUND_TINT["road"]], scene.box_tint, [_GROUND_TINT["sidewalk"]]]
+    )
+    return centre, tex_offset, material_of, roof_y, tint.astype(np.float32)
+
+
+def _into_box_frames(yaw, prim, local, d):
+    """Hit points and ray directions turned into their box's frame, and the sun in every primitive's frame.
+
+    Args:
+        yaw: [B] the boxes' yaw; prim: [N] primitive ids.
+        local: per axis, [N] hit points relative to their primitive's origin, in world axes.
+        d: per axis, [N] world ray directions.
+
+    Returns:
+        (local, d, sun): `local` and `d` as given and sun None when no box is turned (the world sun holds
+        for every primitive); else turned by -yaw, and sun float32 [P * 3], each primitive's sun flattened
+        for one gather per pixel with (prim, axis).
+    """
+    if not np.any(yaw != 0.0):
+        return local, d, None
+    cos_yaw = np.ones(len(yaw) + PRIM_FIRST_BOX, np.float32)
+    sin_yaw = np.zeros(len(yaw) + PRIM_FIRST_BOX, np.float32)
+    cos_yaw[PRIM_FIRST_BOX:], sin_yaw[PRIM_FIRST_BOX:] = np.cos(yaw), np.sin(yaw)
+    c, s = np.take(cos_yaw, prim), np.take(sin_yaw, prim)
+    local = [c * local[0] - s * local[2], local[1], s * local[0] + c * local[2]]
+    d = [c * d[0] - s * d[2], d[1], s * d[0] + c * d[2]]
+    sun = np.stack(
+        [
+            cos_yaw * _SUN32[0] - sin_yaw * _SUN32[2],
+            np.full_like(cos_yaw, _SUN32[1]),
+            sin_yaw * _SUN32[0] + cos_yaw * _SUN32[2],
+        ],
+        axis=1,
+    ).ravel()
+    return local, d, sun
+
+
+def _texture_coordinates(prim, local, is_x, is_y, tex_offset, material_of):
+    """Texture coordinates (u, v) in metres, material index int8 and sidewalk mask of each hit. [N] each."""
+    # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and roofs.
+    u = np.where(is_x, local[2], local[0]) + np.take(tex_offset[:, 0], prim)
+    v = np.where(is_y, local[2], local[1]) + np.take(tex_offset[:, 1], prim)
+    sidewalk = (prim == PRIM_GROUND) & (
+        (local[0] < scene_lib.CURB_LEFT) | (local[0] > scene_lib.CURB_RIGHT)
+    )
+    material = np.where(sidewalk, np.int8(_SIDEWALK), np.take(material_of, prim))
+    u = np.where(sidewalk, local[0], u)
+    return u, v, material, sidewalk
+
+
+def _major_axis(d, is_x, is_y, ground, heading):
+    """Unit direction (du, dv) [N] of each footprint's major axis: the ray projected on the face."""
+    du = np.where(is_x, d[2], d[0])
+    dv = np.where(is_y, d[2], d[1])
+    if heading is not None:
+        # On the ground (u, v) = (lateral, arclength): world axes turned by the street's heading.
+        c, s = np.cos(heading), np.sin(heading)
+        gx, gz = du[ground], dv[ground]
+        du[ground], dv[ground] = c * gx - s * gz, s * gx + c * gz
+    length = np.maximum(np.sqrt(du * du + dv * dv), np.float32(1e-12))
+    return du / length, dv / length
+
+
+def _sample_materials(textures, taps, material, u, v, footprint, anisotropy):
+    """Texture intensity of each hit, float32 [N], each material's texture sampled on its own contiguous run.
+
+    Args:
+        textures: dict material name -> MipTexture; taps: samples per oblique footprint (`_Look.taps`).
+        material: int8 [N]; u, v: [N] texture coordinates (metres); footprint: [N] metres per pixel.
+        anisotropy: None to sample every pixel once; else (minor [N], du [N], dv [N]): each footprint's minor
+            axis and the unit direction of its major axis, and footprints over `_ANISOTROPY` times longer
+            than wide take `taps` samples along it.
+    """
+    order = np.argsort(material, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(material, minlength=len(_MATERIALS)))])
+    value = np.empty(len(material), np.float32)
+    if anisotropy is not None:
+        minor, du, dv = anisotropy
+        oblique = footprint > np.float32(_ANISOTROPY) * minor
+    for m, name in enumerate(_MATERIALS):
+        run = order[bounds[m] : bounds[m + 1]]
+        if not run.size:
+            continue
+        texture = textures[name]
+        if anisotropy is None:
+            value[run] = _sample_mipmapped(texture, u[run], v[run], footprint[run], _TEXEL_M[name])
+            continue
+        wide, narrow = run[oblique[run]], run[~oblique[run]]
+        value[narrow] = _sample_mipmapped(
+            texture, u[narrow], v[narrow], footprint[narrow], _TEXEL_M[name]
+        )
+        value[wide] = _sample_anisotropic(
+            texture,
+            u[wide],
+            v[wide],
+            minor[wide],
+            footprint[wide],
+            du[wide],
+            dv[wide],
+            _TEXEL_M[name],
+            taps,
+        )
+    return value
+
+
+def _sunlight(scene, look, prim, axis, along_normal, sun, ground, local):
+    """Light factor of each hit before the cars' details: Lambert with a fixed sun, ground shadows. [N]."""
+    # The outward normal is -sign(d_n) along `axis`. The sky is not lit.
+    facing = np.take(_SUN32, axis) if sun is None else np.take(sun, prim * 3 + axis)
+    sunlit = np.maximum(-np.sign(along_normal) * facing, 0.0)
+    if scene.shadow is not None:
+        sunlit[ground] *= _sample_shadow(scene.shadow, local[0][ground], local[2][ground])
+    light = np.float32(look.ambient) + np.float32(look.diffuse) * sunlit
+    return np.where(prim == PRIM_BACKGROUND, np.float32(1.0), light)
+
+
+def _car_glass(look, material, is_x, is_y, local, below_roof):
+    """Where hits are on car windows: a band below the roof on the sides and ends, between pillars if any."""
+    window = (
+        (material == _CAR)
+        & ~is_y
+        & (below_roof > _CAR_WINDOW_BAND[0])
+        & (below_roof < _CAR_WINDOW_BAND[1])
+    )
+    if look.pillars:
+        along_side = np.abs(local[2])
+        window &= np.where(
+            is_x,
+            (along_side > _SIDE_GLASS_Z[0]) & (along_side < _SIDE_GLASS_Z[1]),
+            np.abs(local[0]) < _END_GLASS_X,
+        )
+    return window
+
+
+def _car_details(look, light, material, is_x, is_y, local, below_roof):
+    """`light` darkened on the cars' windows, sills and wheels, as far as the look has them. [N]."""
+    window = _car_glass(look, material, is_x, is_y, local, below_roof)
+    light = np.where(window, np.float32(look.window) * light, light)
+    car_height = np.float32(scene_lib.CAR_SIZE_HL[0])
+    if look.sill is not None:
+        sill = (material == _CAR) & ~is_y & (below_roof > car_height - np.float32(_SILL_M))
+        light = np.where(sill, np.float32(look.sill) * light, light)
+    if look.tyre is not None:
+        # Wheels on the cars' sides: discs at both axles (the car's frame is centred on it).
+        wheel_y = below_roof - (car_height - np.float32(_WHEEL_RADIUS))
+        wheel_z = np.abs(local[2]) - np.float32(_WHEEL_Z)
+        tyre = (
+            (material == _CAR)
+            & is_x
+            & (wheel_y * wheel_y + wheel_z * wheel_z < np.float32(_WHEEL_RADIUS**2))
+        )
+        light = np.where(tyre, np.float32(look.tyre) * light, light)
+    return light
+
+
 def shade(scene, frame, K, origin, depth, prim, axis, dirs):
     """Colours of ray hits: texture in each surface's own coordinates, per-object tint and a fixed sun.
 
@@ -445,47 +656,12 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         [N, 3] float32 RGB in [0, 1].
     """
     look = _LOOKS[scene.style]
-    boxes = len(scene.box_kind)
     yaw, box_origin = scene.box_poses(frame)
-    # Per-primitive tables (background, ground, boxes...), gathered per pixel with `prim`.
-    centre = np.zeros((boxes + PRIM_FIRST_BOX, 3), np.float32)
-    centre[PRIM_FIRST_BOX:] = box_origin
-    tex_offset = np.zeros((boxes + PRIM_FIRST_BOX, 2), np.float32)
-    tex_offset[PRIM_FIRST_BOX:] = scene.box_tex_offset
-    tex_offset[PRIM_GROUND, 0] = 1.0 - scene_lib.CURB_LEFT  # the street fits one texture period
-    material_of = np.array(
-        [_BACKGROUND, _ROAD]
-        + [_CAR if k == scene_lib.KIND_CAR else _FACADE for k in scene.box_kind],
-        np.int8,
-    )
-    roof_y = np.zeros(boxes + PRIM_FIRST_BOX, np.float32)
-    roof_y[PRIM_FIRST_BOX:] = scene.box_min[:, 1]
-    # Tint per primitive, and one extra row for the sidewalk (a ground pixel outside the curbs).
-    tint = np.concatenate(
-        [[_SKY_TINT, _GROUND_TINT["road"]], scene.box_tint, [_GROUND_TINT["sidewalk"]]]
-    )
-    tint = tint.astype(np.float32)
-
+    centre, tex_offset, material_of, roof_y, tint = _primitive_tables(scene, box_origin)
     d = [np.ascontiguousarray(c) for c in dirs.T]
     # Hit points in their box's frame at frame 0, so that texture moves with the box.
     local = [np.float32(origin[k]) + depth * d[k] - np.take(centre[:, k], prim) for k in range(3)]
-    sun = None
-    if np.any(yaw != 0.0):
-        cos_yaw = np.ones(boxes + PRIM_FIRST_BOX, np.float32)
-        sin_yaw = np.zeros(boxes + PRIM_FIRST_BOX, np.float32)
-        cos_yaw[PRIM_FIRST_BOX:], sin_yaw[PRIM_FIRST_BOX:] = np.cos(yaw), np.sin(yaw)
-        c, s = np.take(cos_yaw, prim), np.take(sin_yaw, prim)
-        local = [c * local[0] - s * local[2], local[1], s * local[0] + c * local[2]]
-        d = [c * d[0] - s * d[2], d[1], s * d[0] + c * d[2]]
-        # The sun in each primitive's frame, flattened for one gather per pixel with (prim, axis).
-        sun = np.stack(
-            [
-                cos_yaw * _SUN32[0] - sin_yaw * _SUN32[2],
-                np.full_like(cos_yaw, _SUN32[1]),
-                sin_yaw * _SUN32[0] + cos_yaw * _SUN32[2],
-            ],
-            axis=1,
-        ).ravel()
+    local, d, sun = _into_box_frames(yaw, prim, local, d)
     ground = np.flatnonzero(prim == PRIM_GROUND)
     heading = None
     if scene.path is not None:
@@ -495,14 +671,9 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         )
     is_x, is_y = axis == 0, axis == 1
     along_normal = np.where(is_x, d[0], np.where(is_y, d[1], d[2]))
-    # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and roofs.
-    u = np.where(is_x, local[2], local[0]) + np.take(tex_offset[:, 0], prim)
-    v = np.where(is_y, local[2], local[1]) + np.take(tex_offset[:, 1], prim)
-    sidewalk = (prim == PRIM_GROUND) & (
-        (local[0] < scene_lib.CURB_LEFT) | (local[0] > scene_lib.CURB_RIGHT)
+    u, v, material, sidewalk = _texture_coordinates(
+        prim, local, is_x, is_y, tex_offset, material_of
     )
-    material = np.where(sidewalk, np.int8(_SIDEWALK), np.take(material_of, prim))
-    u = np.where(sidewalk, local[0], u)
     # Footprint of one pixel on the surface: the ray's spread over the cosine to the surface normal,
     # (depth |d| / f) / (|d_n| / |d|) with d the ray direction and d_n its component along the normal.
     norm2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
@@ -512,83 +683,15 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         * norm2
         / (focal * np.maximum(np.abs(along_normal), np.float32(0.05) * np.sqrt(norm2)))
     )
-
-    order = np.argsort(material, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(material, minlength=len(_MATERIALS)))])
-    value = np.empty(len(depth), np.float32)
+    anisotropy = None
     if look.taps > 1:
         minor = depth * np.sqrt(norm2) / focal
-        oblique = footprint > np.float32(_ANISOTROPY) * minor
-        # The major axis is the ray's projection on the face, in the face's (u, v) axes.
-        du = np.where(is_x, d[2], d[0])
-        dv = np.where(is_y, d[2], d[1])
-        if heading is not None:
-            # On the ground (u, v) = (lateral, arclength): world axes turned by the street's heading.
-            c, s = np.cos(heading), np.sin(heading)
-            gx, gz = du[ground], dv[ground]
-            du[ground], dv[ground] = c * gx - s * gz, s * gx + c * gz
-        length = np.maximum(np.sqrt(du * du + dv * dv), np.float32(1e-12))
-        du, dv = du / length, dv / length
-    for m, name in enumerate(_MATERIALS):
-        run = order[bounds[m] : bounds[m + 1]]
-        if not run.size:
-            continue
-        texture = scene.textures[name]
-        if look.taps == 1:
-            value[run] = _sample_mipmapped(texture, u[run], v[run], footprint[run], _TEXEL_M[name])
-            continue
-        wide, narrow = run[oblique[run]], run[~oblique[run]]
-        value[narrow] = _sample_mipmapped(
-            texture, u[narrow], v[narrow], footprint[narrow], _TEXEL_M[name]
-        )
-        value[wide] = _sample_anisotropic(
-            texture,
-            u[wide],
-            v[wide],
-            minor[wide],
-            footprint[wide],
-            du[wide],
-            dv[wide],
-            _TEXEL_M[name],
-            look.taps,
-        )
+        anisotropy = (minor, *_major_axis(d, is_x, is_y, ground, heading))
+    value = _sample_materials(scene.textures, look.taps, material, u, v, footprint, anisotropy)
 
+    light = _sunlight(scene, look, prim, axis, along_normal, sun, ground, local)
     below_roof = local[1] - np.take(roof_y, prim)
-    window = (
-        (material == _CAR)
-        & ~is_y
-        & (below_roof > _CAR_WINDOW_BAND[0])
-        & (below_roof < _CAR_WINDOW_BAND[1])
-    )
-    if look.pillars:
-        along_side = np.abs(local[2])
-        window &= np.where(
-            is_x,
-            (along_side > _SIDE_GLASS_Z[0]) & (along_side < _SIDE_GLASS_Z[1]),
-            np.abs(local[0]) < _END_GLASS_X,
-        )
-    # Lambert with a fixed sun; the outward normal is -sign(d_n) along `axis`. The sky is not lit.
-    facing = np.take(_SUN32, axis) if sun is None else np.take(sun, prim * 3 + axis)
-    sunlit = np.maximum(-np.sign(along_normal) * facing, 0.0)
-    if scene.shadow is not None:
-        sunlit[ground] *= _sample_shadow(scene.shadow, local[0][ground], local[2][ground])
-    light = np.float32(look.ambient) + np.float32(look.diffuse) * sunlit
-    light = np.where(prim == PRIM_BACKGROUND, np.float32(1.0), light)
-    light = np.where(window, np.float32(look.window) * light, light)
-    car_height = np.float32(scene_lib.CAR_SIZE_HL[0])
-    if look.sill is not None:
-        sill = (material == _CAR) & ~is_y & (below_roof > car_height - np.float32(_SILL_M))
-        light = np.where(sill, np.float32(look.sill) * light, light)
-    if look.tyre is not None:
-        # Wheels on the cars' sides: discs at both axles (the car's frame is centred on it).
-        wheel_y = below_roof - (car_height - np.float32(_WHEEL_RADIUS))
-        wheel_z = np.abs(local[2]) - np.float32(_WHEEL_Z)
-        tyre = (
-            (material == _CAR)
-            & is_x
-            & (wheel_y * wheel_y + wheel_z * wheel_z < np.float32(_WHEEL_RADIUS**2))
-        )
-        light = np.where(tyre, np.float32(look.tyre) * light, light)
+    light = _car_details(look, light, material, is_x, is_y, local, below_roof)
     tint_index = np.where(sidewalk, len(tint) - 1, prim)
     return np.clip((value * light)[:, None] * np.take(tint, tint_index, axis=0), 0.0, 1.0)
 

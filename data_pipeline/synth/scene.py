@@ -853,6 +853,85 @@ def _window_columns(rng, u, width, gap):
     return inside, column
 
 
+def _kitti_road_texture(rng, coords, u, v, coarse, medium, fine):
+    """The kitti road texture [S, S]: asphalt, stains, repairs, cracks and worn lane markings."""
+    road = 0.42 + 0.1 * coarse + 0.18 * medium + 0.1 * fine
+    stains = _periodic_noise(rng, TEXTURE_SIZE, [(8, 1.0), (32, 0.6)])  # oil stains, damp patches
+    road -= 0.12 * _smoothstep(0.6, 1.4, stains)
+    road += _random_rectangles(rng, coords, 40, (0.2, 1.5), (0.3, 2.5), (0.08, 0.18))  # repairs
+    cracks = _periodic_noise(rng, TEXTURE_SIZE, [(16, 1.0), (64, 0.5)])
+    road -= 0.15 * np.exp(-((cracks / 0.08) ** 2))  # cracks along the noise's zero crossings
+    x = u + CURB_LEFT - 1.0
+    centre = (np.abs(x - LANE_DIVIDER_X) < 0.06) & (np.mod(v, 5.12) < 2.56)
+    edges = (np.abs(x - (CURB_LEFT + 0.25)) < 0.08) | (np.abs(x - (CURB_RIGHT - 0.25)) < 0.08)
+    return np.where(centre | edges, 0.8 - 0.12 * _smoothstep(0.3, 1.2, coarse) + 0.03 * fine, road)
+
+
+def _kitti_sidewalk_texture(rng, u, v, coarse, medium, fine):
+    """The kitti sidewalk texture [S, S]: slabs of varied tone between dark joints."""
+    slab = 0.64
+    joints = (np.mod(u, slab) < 0.04) | (np.mod(v, slab) < 0.04)
+    sidewalk = (
+        0.58
+        + 0.1 * _cell_tones(rng, u, v, slab, slab)
+        + 0.07 * coarse
+        + 0.06 * medium
+        + 0.05 * fine
+    )
+    return np.where(joints, 0.3 + 0.03 * fine, sidewalk)
+
+
+def _kitti_brick_wall(rng, u, v, coarse, fine):
+    """The kitti facade's wall [S, S]: bricks of varied tone in light mortar, weathered and rain-streaked."""
+    brick_w, brick_h = 0.32, 0.08
+    course = np.floor(v / brick_h)
+    shift = 0.5 * brick_w * np.mod(course, 2)
+    mortar = (np.mod(u + shift, brick_w) < 0.02) | (np.mod(v, brick_h) < 0.016)
+    # Rain streaks run down: one row of noise, the same all the way down the wall.
+    streaks = _periodic_noise(rng, TEXTURE_SIZE, [(64, 1.0), (128, 0.5)])[:1]
+    streaks = streaks * _smoothstep(-0.5, 1.0, coarse)
+    facade = (
+        0.52
+        + 0.05 * _cell_tones(rng, u, v, brick_w, brick_h, shift)
+        + 0.1 * coarse
+        + 0.05 * streaks
+        + 0.03 * fine
+    )
+    return np.where(mortar, facade + 0.12, facade)
+
+
+def _kitti_facade_texture(rng, u, v, coarse, medium, fine):
+    """The kitti facade texture [S, S]: brick wall, floor cornices, framed windows with glass and blinds."""
+    facade = _kitti_brick_wall(rng, u, v, coarse, fine)
+    floor_h = TEXTURE_SIZE * TEXEL_M / 6.0
+    floor = np.floor(v / floor_h).astype(np.int64)
+    in_floor = v - floor * floor_h
+    facade = np.where(in_floor < 0.18, 0.72 + 0.04 * medium, facade)  # cornice at every floor
+    window, column = _window_columns(rng, u, (0.7, 1.8), (0.6, 2.4))
+    framed = window & (in_floor > 0.82) & (in_floor < 2.58)
+    pane = window & (in_floor > 0.9) & (in_floor < 2.5)
+    # Frames 8 cm wide: the column shrunk by a frame on both sides is the pane.
+    pane &= np.roll(window, 2, axis=1) & np.roll(window, -2, axis=1)
+    facade = np.where(framed, 0.78 + 0.03 * fine, facade)
+    # Glass: dark, with reflections that vary from window to window and across each pane; some blinds down.
+    per_window = rng.standard_normal((6, 64)).astype(np.float32)
+    blind = np.clip(rng.uniform(-1.2, 0.6, (6, 64)), 0.0, None).astype(np.float32)
+    key = (floor % 6, column % 64)
+    glass = 0.22 + 0.06 * per_window[key] + 0.05 * medium + 0.04 * coarse
+    glass = np.where(in_floor > 2.5 - 1.6 * blind[key], 0.6 + 0.04 * medium, glass)
+    return np.where(pane, glass, facade)
+
+
+def _kitti_car_texture(rng, coords, u, v, medium, fine):
+    """The kitti car paint texture [S, S]: dirt over 0.3-2.5 m, panels and decals, seams, fine noise."""
+    dirt = _periodic_noise(rng, TEXTURE_SIZE, [(8, 1.0), (16, 0.8), (32, 0.6)])
+    car = 0.6 + 0.1 * dirt + 0.04 * medium + 0.02 * fine
+    # Panels and decals.
+    car += _random_rectangles(rng, coords, 12, (0.15, 0.8), (0.05, 0.3), (0.06, 0.14))
+    seams = (np.mod(u, 1.05) < 0.03) | (np.abs(np.mod(v, 0.7) - 0.35) < 0.015)
+    return np.where(seams, car - 0.15, car)
+
+
 def make_kitti_textures(rng, levels=5):
     """The kitti style's intensity textures: contrast at every scale, from 8 cm grain to 5 m blotches.
 
@@ -877,78 +956,16 @@ def make_kitti_textures(rng, levels=5):
         dict name -> MipTexture.
     """
     s = TEXTURE_SIZE
-    period = s * TEXEL_M
     coords = (np.arange(s, dtype=np.float32) + 0.5) * TEXEL_M
     u, v = np.meshgrid(coords, coords)
-
-    def noise(octaves):
-        return _periodic_noise(rng, s, octaves)
-
-    coarse = noise([(4, 1.0), (8, 0.8), (16, 0.6)])  # 5.1, 2.6 and 1.3 m
-    medium = noise([(32, 1.0), (64, 0.7)])  # 0.64 and 0.32 m
-    fine = noise([(128, 1.0), (256, 0.6)])  # grain of 16 and 8 cm
-
-    road = 0.42 + 0.1 * coarse + 0.18 * medium + 0.1 * fine
-    road -= 0.12 * _smoothstep(0.6, 1.4, noise([(8, 1.0), (32, 0.6)]))  # oil stains, damp patches
-    road += _random_rectangles(rng, coords, 40, (0.2, 1.5), (0.3, 2.5), (0.08, 0.18))  # repairs
-    road -= 0.15 * np.exp(
-        -((noise([(16, 1.0), (64, 0.5)]) / 0.08) ** 2)
-    )  # cracks along the zero crossings
-    x = u + CURB_LEFT - 1.0
-    centre = (np.abs(x - LANE_DIVIDER_X) < 0.06) & (np.mod(v, 5.12) < 2.56)
-    edges = (np.abs(x - (CURB_LEFT + 0.25)) < 0.08) | (np.abs(x - (CURB_RIGHT - 0.25)) < 0.08)
-    road = np.where(centre | edges, 0.8 - 0.12 * _smoothstep(0.3, 1.2, coarse) + 0.03 * fine, road)
-
-    slab = 0.64
-    joints = (np.mod(u, slab) < 0.04) | (np.mod(v, slab) < 0.04)
-    sidewalk = (
-        0.58
-        + 0.1 * _cell_tones(rng, u, v, slab, slab)
-        + 0.07 * coarse
-        + 0.06 * medium
-        + 0.05 * fine
-    )
-    sidewalk = np.where(joints, 0.3 + 0.03 * fine, sidewalk)
-
-    brick_w, brick_h = 0.32, 0.08
-    course = np.floor(v / brick_h)
-    shift = 0.5 * brick_w * np.mod(course, 2)
-    mortar = (np.mod(u + shift, brick_w) < 0.02) | (np.mod(v, brick_h) < 0.016)
-    streaks = noise([(64, 1.0), (128, 0.5)])[:1] * _smoothstep(
-        -0.5, 1.0, coarse
-    )  # rain streaks run down
-    facade = (
-        0.52
-        + 0.05 * _cell_tones(rng, u, v, brick_w, brick_h, shift)
-        + 0.1 * coarse
-        + 0.05 * streaks
-        + 0.03 * fine
-    )
-    facade = np.where(mortar, facade + 0.12, facade)
-    floor_h = period / 6.0
-    floor = np.floor(v / floor_h).astype(np.int64)
-    in_floor = v - floor * floor_h
-    facade = np.where(in_floor < 0.18, 0.72 + 0.04 * medium, facade)  # cornice at every floor
-    window, column = _window_columns(rng, u, (0.7, 1.8), (0.6, 2.4))
-    framed = window & (in_floor > 0.82) & (in_floor < 2.58)
-    pane = window & (in_floor > 0.9) & (in_floor < 2.5)
-    # Frames 8 cm wide: the column shrunk by a frame on both sides is the pane.
-    pane &= np.roll(window, 2, axis=1) & np.roll(window, -2, axis=1)
-    facade = np.where(framed, 0.78 + 0.03 * fine, facade)
-    # Glass: dark, with reflections that vary from window to window and across each pane; some blinds down.
-    per_window = rng.standard_normal((6, 64)).astype(np.float32)
-    blind = np.clip(rng.uniform(-1.2, 0.6, (6, 64)), 0.0, None).astype(np.float32)
-    key = (floor % 6, column % 64)
-    glass = 0.22 + 0.06 * per_window[key] + 0.05 * medium + 0.04 * coarse
-    glass = np.where(in_floor > 2.5 - 1.6 * blind[key], 0.6 + 0.04 * medium, glass)
-    facade = np.where(pane, glass, facade)
-
-    car = 0.6 + 0.1 * noise([(8, 1.0), (16, 0.8), (32, 0.6)]) + 0.04 * medium + 0.02 * fine
-    car += _random_rectangles(
-        rng, coords, 12, (0.15, 0.8), (0.05, 0.3), (0.06, 0.14)
-    )  # panels, decals
-    seams = (np.mod(u, 1.05) < 0.03) | (np.abs(np.mod(v, 0.7) - 0.35) < 0.015)
-    car = np.where(seams, car - 0.15, car)
+    coarse = _periodic_noise(rng, s, [(4, 1.0), (8, 0.8), (16, 0.6)])  # 5.1, 2.6 and 1.3 m
+    medium = _periodic_noise(rng, s, [(32, 1.0), (64, 0.7)])  # 0.64 and 0.32 m
+    fine = _periodic_noise(rng, s, [(128, 1.0), (256, 0.6)])  # grain of 16 and 8 cm
+    # One statement per texture, in this order: each draws from `rng`, so the order fixes the textures.
+    road = _kitti_road_texture(rng, coords, u, v, coarse, medium, fine)
+    sidewalk = _kitti_sidewalk_texture(rng, u, v, coarse, medium, fine)
+    facade = _kitti_facade_texture(rng, u, v, coarse, medium, fine)
+    car = _kitti_car_texture(rng, coords, u, v, medium, fine)
     background = 0.62 + 0.12 * _periodic_noise(rng, s, [(4, 1.0), (16, 0.5), (64, 0.25)])
     textures = {
         "road": road,
@@ -1021,6 +1038,50 @@ def _car_extent(half_width):
     ]
 
 
+def _kitti_static_boxes(rng, path, s_end):
+    """Buildings and parked cars up to `s_end` + STREET_AHEAD_M: (placed boxes, kinds), lists."""
+    placed, kinds = [], []
+    for side in (1, -1):
+        new = _kitti_buildings(rng, path, -30.0, s_end + STREET_AHEAD_M, side)
+        placed += new
+        kinds += [KIND_BUILDING] * len(new)
+    for lane in (PARKED_RIGHT_X, PARKED_LEFT_X):
+        centres, d, half_width = _kitti_cars(rng, -20.0, s_end + STREET_AHEAD_M, lane, PARKED_GAP_M)
+        placed += [_placed_box(path, c, d, *_car_extent(half_width)) for c in centres]
+        kinds += [KIND_CAR] * len(centres)
+    return placed, kinds
+
+
+def _kitti_traffic(rng, drive, frame_rate):
+    """The moving cars: a lead car in the camera's lane and oncoming cars. Lists (s0, speed, d) per car."""
+    frames = len(drive.arclength)
+    s_end = float(drive.arclength[-1])
+    per_frame = KITTI_FRAME_RATE / frame_rate
+    steps = np.diff(drive.arclength) if frames > 1 else np.zeros(1)
+    # The car ahead is always faster than the camera, so it never comes closer than its start distance.
+    lead_speed = float(steps.max()) + rng.uniform(0.1, 0.4) * per_frame
+    track_s0 = [rng.uniform(12.0, 30.0) + 0.5 * CAR_SIZE_HL[1]]
+    track_speed = [lead_speed]
+    track_d = [0.5 * (OWN_LANE_X[0] + OWN_LANE_X[1])]
+    oncoming_speed = -rng.uniform(0.6, 1.5) * per_frame
+    s_far = s_end + STREET_AHEAD_M - oncoming_speed * frames
+    centres, d, _ = _kitti_cars(rng, 5.0, s_far, ONCOMING_LANE_X, ONCOMING_GAP_M)
+    track_s0 += centres
+    track_speed += [oncoming_speed] * len(centres)
+    track_d += [d] * len(centres)
+    return track_s0, track_speed, track_d
+
+
+def _stack_boxes(placed):
+    """`_placed_box` tuples as arrays: box_min [B, 3], box_max [B, 3], yaw [B], origin [B, 3], float64."""
+    count = len(placed)
+    box_min = np.array([p[0] for p in placed], np.float64).reshape(count, 3)
+    box_max = np.array([p[1] for p in placed], np.float64).reshape(count, 3)
+    yaw = np.array([p[2] for p in placed], np.float64)
+    origin = np.array([p[3] for p in placed], np.float64).reshape(count, 3)
+    return box_min, box_max, yaw, origin
+
+
 def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
     """Builds the kitti-style street along `drive.path`, as `make_scene` builds the classic one.
 
@@ -1036,33 +1097,12 @@ def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
     Returns:
         Scene.
     """
-    path, frames = drive.path, len(drive.arclength)
-    s_end = float(drive.arclength[-1])
-    placed, kinds = [], []
-    for side in (1, -1):
-        new = _kitti_buildings(rng, path, -30.0, s_end + STREET_AHEAD_M, side)
-        placed += new
-        kinds += [KIND_BUILDING] * len(new)
-    for lane in (PARKED_RIGHT_X, PARKED_LEFT_X):
-        centres, d, half_width = _kitti_cars(rng, -20.0, s_end + STREET_AHEAD_M, lane, PARKED_GAP_M)
-        placed += [_placed_box(path, c, d, *_car_extent(half_width)) for c in centres]
-        kinds += [KIND_CAR] * len(centres)
+    path = drive.path
+    placed, kinds = _kitti_static_boxes(rng, path, float(drive.arclength[-1]))
     static = len(placed)
     track_s0, track_speed, track_d = [], [], []
     if moving_cars:
-        per_frame = KITTI_FRAME_RATE / frame_rate
-        steps = np.diff(drive.arclength) if frames > 1 else np.zeros(1)
-        # The car ahead is always faster than the camera, so it never comes closer than its start distance.
-        lead_speed = float(steps.max()) + rng.uniform(0.1, 0.4) * per_frame
-        track_s0.append(rng.uniform(12.0, 30.0) + 0.5 * CAR_SIZE_HL[1])
-        track_speed.append(lead_speed)
-        track_d.append(0.5 * (OWN_LANE_X[0] + OWN_LANE_X[1]))
-        oncoming_speed = -rng.uniform(0.6, 1.5) * per_frame
-        s_far = s_end + STREET_AHEAD_M - oncoming_speed * frames
-        centres, d, _ = _kitti_cars(rng, 5.0, s_far, ONCOMING_LANE_X, ONCOMING_GAP_M)
-        track_s0 += centres
-        track_speed += [oncoming_speed] * len(centres)
-        track_d += [d] * len(centres)
+        track_s0, track_speed, track_d = _kitti_traffic(rng, drive, frame_rate)
     tracks = Tracks(
         box=np.arange(static, static + len(track_s0)),
         s0=np.array(track_s0, np.float64),
@@ -1075,10 +1115,7 @@ def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
 
     count = len(kinds)
     kinds = np.asarray(kinds, np.int32)
-    box_min = np.array([p[0] for p in placed], np.float64).reshape(count, 3)
-    box_max = np.array([p[1] for p in placed], np.float64).reshape(count, 3)
-    yaw = np.array([p[2] for p in placed], np.float64)
-    origin = np.array([p[3] for p in placed], np.float64).reshape(count, 3)
+    box_min, box_max, yaw, origin = _stack_boxes(placed)
     if len(track_s0):
         yaw[tracks.box], origin[tracks.box] = tracks.poses(path, 0)
     building_tints = rng.uniform(0.6, 1.0, (count, 3)) * rng.uniform(0.85, 1.0, (count, 1))
