@@ -8,7 +8,8 @@ both feature sets, the upsampled flow and the upsampled estimator features of le
 residual that is added to the upsampled flow ("incrementally updated"), and, through a sigmoid, the
 occlusion mask of that level. The level-1 (H/2) flow and mask are upsampled 2x to the input resolution.
 
-Initialisation: the residual convolutions start 10x smaller than Glorot's (variance scale 1e-2). With the
+Initialisation: the residual convolutions start 10x smaller than Glorot's (variance scale 1e-2,
+`DFPNetConfig.flow_init_scale`). With the
 default initialiser each level adds about one level pixel of random flow, which the upsampling doubles five
 times: an untrained network then predicts about 23 input pixels of random flow (RMS, measured on the tiny
 preset), every warp of the estimator samples garbage, and training first spends its steps undoing that
