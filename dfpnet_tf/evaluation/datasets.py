@@ -125,6 +125,116 @@ def _nonempty(items: list, what: str, where: str) -> list:
     return items
 
 
+def _eigen_depth_items(data_dir: str, split_file: str, matlab_offset: bool) -> List[DepthItem]:
+    """The frames of the Eigen split `split_file` in KITTI raw, with velodyne ground truth.
+
+    Not checked for emptiness: the split file names its frames, and a missing one is an error here.
+    """
+    items = []
+    for folder, frame, side in ground_truth.read_eigen_split(split_file):
+        cam = 2 if side == "l" else 3
+        image_dir = os.path.join(data_dir, folder, f"image_0{cam}", "data")
+        name = f"{folder} {frame} {side}"
+        image = _frame_path(image_dir, frame, 10)
+        if image is None:
+            raise FileNotFoundError(f"{name}: no image {frame:010d}.png/.jpg in {image_dir!r}")
+        # Default arguments bind this iteration's values (a closure would see the last ones).
+        load = lambda f=folder, i=frame, c=cam: ground_truth.kitti_velodyne_depth(
+            data_dir, f, i, c, matlab_offset
+        )
+        intrinsics = lambda d=os.path.join(
+            data_dir, os.path.dirname(folder)
+        ), c=cam: ground_truth.kitti_raw_intrinsics(d, c)
+        items.append(
+            DepthItem(
+                name,
+                image,
+                _partner(image_dir, frame, 10, name),
+                load,
+                load_intrinsics=intrinsics,
+            )
+        )
+    return items
+
+
+def _projected_depth_items(data_dir: str) -> List[DepthItem]:
+    """Every frame with `proj_depth/groundtruth/image_02/<frame>.png` in a KITTI raw layout drive folder
+    (KITTI depth, the synthetic set), with the drive's object map where it has one."""
+    items = []
+    for drive in _drive_dirs(data_dir):
+        gt_dir = os.path.join(drive, "proj_depth", "groundtruth", "image_02")
+        if not os.path.isdir(gt_dir):
+            continue
+        image_dir = os.path.join(drive, "image_02", "data")
+        for gt_path in ground_truth.depth_png_files(gt_dir):
+            frame = int(os.path.splitext(os.path.basename(gt_path))[0])
+            name = f"{os.path.basename(drive)} {frame}"
+            image = _frame_path(image_dir, frame, 10)
+            if image is None:
+                raise FileNotFoundError(
+                    f"{name}: depth ground truth {gt_path!r} has no image in {image_dir!r}"
+                )
+            items.append(
+                DepthItem(
+                    name,
+                    image,
+                    _partner(image_dir, frame, 10, name),
+                    lambda p=gt_path: formats.read_depth_png(p),
+                    objects=_object_map(drive, gt_path),
+                    load_intrinsics=lambda d=os.path.dirname(
+                        drive
+                    ): ground_truth.kitti_raw_intrinsics(d, 2),
+                )
+            )
+    return _nonempty(items, "proj_depth/groundtruth/image_02 depth PNG", data_dir)
+
+
+def _cityscapes_depth_item(
+    data_dir: str, split: str, keep_rows: float, disparity: str, camera: str
+) -> DepthItem:
+    """The Cityscapes test item of one disparity file and its camera file: the sequence frame the
+    disparity belongs to, paired with the frame two ahead (or two behind where that one is missing)."""
+    city = os.path.basename(os.path.dirname(disparity))
+    stem = os.path.basename(disparity)[: -len("_disparity.png")]
+    match = re.fullmatch(r"(.+)_(\d+)", stem)
+    if match is None:
+        raise ValueError(
+            f"cannot read the frame number of {disparity!r}; expected <city>_<seq>_<frame>"
+        )
+    prefix, frame = match.group(1), int(match.group(2))
+    image_dir = os.path.join(data_dir, "leftImg8bit_sequence", split, city)
+    image = os.path.join(image_dir, f"{prefix}_{frame:06d}_leftImg8bit.png")
+    # Every second frame: Cityscapes runs at 17 fps, KITTI at 10 (docs/CONVENTIONS.md, 'Dataset files').
+    partner = os.path.join(image_dir, f"{prefix}_{frame + 2:06d}_leftImg8bit.png")
+    if not os.path.isfile(partner):
+        partner = os.path.join(image_dir, f"{prefix}_{frame - 2:06d}_leftImg8bit.png")
+    for path in (image, partner):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(
+                f"Cityscapes frame {path!r} (partner of {disparity!r}) does not exist"
+            )
+    return DepthItem(
+        stem,
+        image,
+        partner,
+        lambda d=disparity, c=camera: ground_truth.cityscapes_depth(d, c),
+        keep_rows=keep_rows,
+        load_intrinsics=lambda c=camera: ground_truth.cityscapes_intrinsics(c),
+    )
+
+
+def _cityscapes_depth_items(data_dir: str, split: str, keep_rows: float) -> List[DepthItem]:
+    """The Cityscapes test set of `split`: one item per disparity file with a camera file."""
+    pairs = ground_truth.cityscapes_pairs(
+        os.path.join(data_dir, "disparity", split),
+        os.path.join(data_dir, "camera", split),
+    )
+    return [
+        _cityscapes_depth_item(data_dir, split, keep_rows, disparity, camera)
+        for disparity, camera in pairs
+    ]
+
+
 def depth_items(
     dataset: str,
     data_dir: str,
@@ -149,95 +259,11 @@ def depth_items(
     if dataset == "kitti_eigen":
         if not split_file:
             raise ValueError("dataset kitti_eigen needs a split (--split=eigen, or a split file)")
-        items = []
-        for folder, frame, side in ground_truth.read_eigen_split(split_file):
-            cam = 2 if side == "l" else 3
-            image_dir = os.path.join(data_dir, folder, f"image_0{cam}", "data")
-            name = f"{folder} {frame} {side}"
-            image = _frame_path(image_dir, frame, 10)
-            if image is None:
-                raise FileNotFoundError(f"{name}: no image {frame:010d}.png/.jpg in {image_dir!r}")
-            load = lambda f=folder, i=frame, c=cam: ground_truth.kitti_velodyne_depth(
-                data_dir, f, i, c, matlab_offset
-            )
-            intrinsics = lambda d=os.path.join(
-                data_dir, os.path.dirname(folder)
-            ), c=cam: ground_truth.kitti_raw_intrinsics(d, c)
-            items.append(
-                DepthItem(
-                    name,
-                    image,
-                    _partner(image_dir, frame, 10, name),
-                    load,
-                    load_intrinsics=intrinsics,
-                )
-            )
-        return items
+        return _eigen_depth_items(data_dir, split_file, matlab_offset)
     if dataset in ("kitti_raw", "synthetic"):
-        items = []
-        for drive in _drive_dirs(data_dir):
-            gt_dir = os.path.join(drive, "proj_depth", "groundtruth", "image_02")
-            if not os.path.isdir(gt_dir):
-                continue
-            image_dir = os.path.join(drive, "image_02", "data")
-            for gt_path in ground_truth.depth_png_files(gt_dir):
-                frame = int(os.path.splitext(os.path.basename(gt_path))[0])
-                name = f"{os.path.basename(drive)} {frame}"
-                image = _frame_path(image_dir, frame, 10)
-                if image is None:
-                    raise FileNotFoundError(
-                        f"{name}: depth ground truth {gt_path!r} has no image in {image_dir!r}"
-                    )
-                items.append(
-                    DepthItem(
-                        name,
-                        image,
-                        _partner(image_dir, frame, 10, name),
-                        lambda p=gt_path: formats.read_depth_png(p),
-                        objects=_object_map(drive, gt_path),
-                        load_intrinsics=lambda d=os.path.dirname(
-                            drive
-                        ): ground_truth.kitti_raw_intrinsics(d, 2),
-                    )
-                )
-        return _nonempty(items, "proj_depth/groundtruth/image_02 depth PNG", data_dir)
+        return _projected_depth_items(data_dir)
     if dataset == "cityscapes":
-        items = []
-        pairs = ground_truth.cityscapes_pairs(
-            os.path.join(data_dir, "disparity", cityscapes_split),
-            os.path.join(data_dir, "camera", cityscapes_split),
-        )
-        for disparity, camera in pairs:
-            city = os.path.basename(os.path.dirname(disparity))
-            stem = os.path.basename(disparity)[: -len("_disparity.png")]
-            match = re.fullmatch(r"(.+)_(\d+)", stem)
-            if match is None:
-                raise ValueError(
-                    f"cannot read the frame number of {disparity!r}; expected <city>_<seq>_<frame>"
-                )
-            prefix, frame = match.group(1), int(match.group(2))
-            image_dir = os.path.join(data_dir, "leftImg8bit_sequence", cityscapes_split, city)
-            image = os.path.join(image_dir, f"{prefix}_{frame:06d}_leftImg8bit.png")
-            # Every second frame: Cityscapes runs at 17 fps, KITTI at 10 (docs/CONVENTIONS.md, 'Dataset files').
-            partner = os.path.join(image_dir, f"{prefix}_{frame + 2:06d}_leftImg8bit.png")
-            if not os.path.isfile(partner):
-                partner = os.path.join(image_dir, f"{prefix}_{frame - 2:06d}_leftImg8bit.png")
-            for path in (image, partner):
-                if not os.path.isfile(path):
-                    raise FileNotFoundError(
-                        f"Cityscapes frame {path!r} (partner of {disparity!r}) does not exist"
-                    )
-            items.append(
-                DepthItem(
-                    stem,
-                    image,
-                    partner,
-                    lambda d=disparity, c=camera: ground_truth.cityscapes_depth(d, c),
-                    keep_rows=cityscapes_keep_rows,
-                    load_intrinsics=lambda c=camera: ground_truth.cityscapes_intrinsics(c),
-                )
-            )
-        return items
+        return _cityscapes_depth_items(data_dir, cityscapes_split, cityscapes_keep_rows)
     raise ValueError(f"unknown depth dataset {dataset!r}; expected one of {DEPTH_DATASETS}")
 
 
