@@ -307,6 +307,19 @@ def write_metric_outputs(
       ValueError: incomplete options, or the fit failed on every frame (the first error is named).
     """
     check_metric_options(camera_height_m, intrinsics, fov_deg)
+    stems, paths = _depth_map_paths(out_dir)
+    scales, shares = _fit_scales(stems, paths, camera_height_m, intrinsics, fov_deg, config)
+    fitted = np.isfinite(scales)
+    scales[~fitted] = np.median(scales[fitted])
+    _write_metric_depth(out_dir, stems, paths, scales, shares, fitted)
+    vectors_path = os.path.join(out_dir, "pose_vectors.txt")
+    if os.path.isfile(vectors_path):
+        _write_metric_trajectory(out_dir, vectors_path, scales)
+    return scales
+
+
+def _depth_map_paths(out_dir):
+    """The stems of pairs.txt and the paths of their depth/NNNNNN.npy maps; FileNotFoundError if one is missing."""
     with open(os.path.join(out_dir, "pairs.txt"), encoding="utf-8") as f:
         stems = [line.split()[0] for line in f if line.strip()]
     paths = [os.path.join(out_dir, "depth", stem + ".npy") for stem in stems]
@@ -316,6 +329,15 @@ def write_metric_outputs(
             f"{len(missing)} depth map(s) of pairs.txt missing, first {missing[0]!r}; the metric "
             "scale needs the depth task"
         )
+    return stems, paths
+
+
+def _fit_scales(stems, paths, camera_height_m, intrinsics, fov_deg, config):
+    """Fits the ground-plane scale of every depth map: [N] scales and [N] inlier shares, nan where the fit failed.
+
+    The failures are logged as warnings (their frames take the median scale); ValueError, naming the first
+    failure, when no frame fits.
+    """
     scales, shares, failures = [], [], []
     for stem, path in zip(stems, paths):
         depth = np.load(path)
@@ -336,15 +358,18 @@ def write_metric_outputs(
         scales.append(fit.scale)
         shares.append(fit.inlier_share)
     scales = np.asarray(scales)
-    fitted = np.isfinite(scales)
-    if not fitted.any():
+    if not np.isfinite(scales).any():
         raise ValueError(
             f"the ground-plane fit failed on all {len(stems)} frame(s), so no metric scale was written; "
             f"first, {failures[0]}"
         )
     for error in failures:
         logging.warning("%s; this frame takes the median scale of the fitted frames", error)
-    scales[~fitted] = np.median(scales[fitted])
+    return scales, shares
+
+
+def _write_metric_depth(out_dir, stems, paths, scales, shares, fitted):
+    """Writes depth_metric/NNNNNN.npy (each depth map times its scale) and metric_scale.txt."""
     os.makedirs(os.path.join(out_dir, "depth_metric"), exist_ok=True)
     lines = []
     for stem, path, scale, share, ok in zip(stems, paths, scales, shares, fitted):
@@ -355,22 +380,23 @@ def write_metric_outputs(
         lines.append(f"{stem} {scale:.9g} {'fit' if ok else 'median'} {share:.4f}")
     with open(os.path.join(out_dir, "metric_scale.txt"), "w", encoding="utf-8") as f:
         f.write("\n".join(lines) + "\n")
-    vectors_path = os.path.join(out_dir, "pose_vectors.txt")
-    if os.path.isfile(vectors_path):
-        vectors = np.loadtxt(vectors_path, ndmin=2)
-        if vectors.shape[0] != len(stems):
-            raise ValueError(
-                f"{vectors_path!r} holds {vectors.shape[0]} pose(s) for the {len(stems)} pairs of "
-                "pairs.txt"
-            )
-        vectors[:, :3] *= scales[:, None]
-        trajectory = accumulate_poses(vectors)
-        formats.write_poses_file(os.path.join(out_dir, "trajectory_metric.txt"), trajectory)
-        _imwrite(
-            os.path.join(out_dir, "trajectory_metric.png"),
-            visualize.draw_trajectory(trajectory[:, :3, 3]),
+
+
+def _write_metric_trajectory(out_dir, vectors_path, scales):
+    """Writes trajectory_metric.txt and .png: the poses of `vectors_path`, each translation times its pair's scale."""
+    vectors = np.loadtxt(vectors_path, ndmin=2)
+    if vectors.shape[0] != len(scales):
+        raise ValueError(
+            f"{vectors_path!r} holds {vectors.shape[0]} pose(s) for the {len(scales)} pairs of "
+            "pairs.txt"
         )
-    return scales
+    vectors[:, :3] *= scales[:, None]
+    trajectory = accumulate_poses(vectors)
+    formats.write_poses_file(os.path.join(out_dir, "trajectory_metric.txt"), trajectory)
+    _imwrite(
+        os.path.join(out_dir, "trajectory_metric.png"),
+        visualize.draw_trajectory(trajectory[:, :3, 3]),
+    )
 
 
 def write_depth_video(out_dir, fps=10.0):
@@ -513,6 +539,43 @@ def run_inference(
     Raises:
       FileNotFoundError / ValueError: bad model directory or input, as the module docstring says.
     """
+    tasks, signature = _check_run_options(tasks, batch_size, camera_height_m, intrinsics, fov_deg)
+    total = inspect_input(input_path)
+    # TensorFlow is imported only now (savedmodel imports it): the frame and pose helpers above need none
+    # of it, and a bad --input is reported before TF spends seconds initialising.
+    from dfpnet_tf.export.savedmodel import (
+        load_serving_model,  # pylint: disable=import-outside-toplevel
+    )
+
+    frames = iter_frames(input_path)
+    loaded = load_serving_model(model_dir, required=(signature,))
+    function = loaded.signatures[signature]
+    _make_output_dirs(out_dir, tasks)
+    pose_vectors, pair_lines = _run_pairs(
+        function,
+        frames,
+        out_dir,
+        tasks,
+        batch_size,
+        ProgressBar(total - 1 if total else None, enabled=progress),
+    )
+
+    with open(os.path.join(out_dir, "pairs.txt"), "w", encoding="utf-8") as f:
+        f.write("\n".join(pair_lines) + "\n")
+    summary = {"pairs": len(pair_lines), "signature": signature}
+    if "pose" in tasks:
+        summary["trajectory"] = _write_pose_outputs(out_dir, pose_vectors)
+    if camera_height_m is not None:
+        summary["metric_scales"] = write_metric_outputs(
+            out_dir, camera_height_m, intrinsics, fov_deg
+        )
+    if depth_video_fps and "depth" in tasks and pair_lines:
+        summary["depth_video_frames"] = write_depth_video(out_dir, depth_video_fps)
+    return summary
+
+
+def _check_run_options(tasks, batch_size, camera_height_m, intrinsics, fov_deg):
+    """Checks `run_inference`'s options before any file is read: returns the canonical tasks and signature."""
     tasks = check_tasks(tasks)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1; received {batch_size}")
@@ -523,18 +586,11 @@ def run_inference(
             f"--camera_height_m fits the scale on the predicted depth: --tasks must include depth, "
             f"received {tasks}"
         )
-    total = inspect_input(input_path)
-    # TensorFlow is imported only now: the frame and pose helpers above need none of it, and a bad
-    # --input is reported before TF spends seconds initialising.
-    import tensorflow as tf  # pylint: disable=import-outside-toplevel
+    return tasks, signature
 
-    from dfpnet_tf.export.savedmodel import (
-        load_serving_model,  # pylint: disable=import-outside-toplevel
-    )
 
-    frames = iter_frames(input_path)
-    loaded = load_serving_model(model_dir, required=(signature,))
-    function = loaded.signatures[signature]
+def _make_output_dirs(out_dir, tasks):
+    """Creates out_dir and the folders of the tasks' per-pair files (pose writes only files at the top)."""
     for task in tasks:
         if task != "pose":
             os.makedirs(os.path.join(out_dir, task), exist_ok=True)
@@ -542,15 +598,28 @@ def run_inference(
         os.makedirs(os.path.join(out_dir, "occlusion"), exist_ok=True)
     os.makedirs(out_dir, exist_ok=True)
 
-    bar = ProgressBar(total - 1 if total else None, enabled=progress)
+
+def _predict_batch(function, batch):
+    """Runs the signature `function` on a batch of `iter_pairs` tuples (frames of one size); returns one dict
+    of numpy outputs per pair, batch axis removed."""
+    import tensorflow as tf  # pylint: disable=import-outside-toplevel
+
+    image_t = tf.constant(np.stack([item[2] for item in batch]))
+    image_t1 = tf.constant(np.stack([item[4] for item in batch]))
+    results = {k: v.numpy() for k, v in function(image_t=image_t, image_t1=image_t1).items()}
+    return [{k: v[b] for k, v in results.items()} for b in range(len(batch))]
+
+
+def _run_pairs(function, frames, out_dir, tasks, batch_size, bar):
+    """Runs `function` over the frame pairs of `frames`, writing each pair's files as its batch returns.
+
+    A batch is cut early where the frame size changes, since one call takes frames of one size. Returns the
+    pose vectors (when pose is a task) and the lines of pairs.txt, in pair order; closes `bar`.
+    """
     pose_vectors, pair_lines, batch = [], [], []
 
     def flush():
-        image_t = tf.constant(np.stack([item[2] for item in batch]))
-        image_t1 = tf.constant(np.stack([item[4] for item in batch]))
-        results = {k: v.numpy() for k, v in function(image_t=image_t, image_t1=image_t1).items()}
-        for b, item in enumerate(batch):
-            outputs = {k: v[b] for k, v in results.items()}
+        for item, outputs in zip(batch, _predict_batch(function, batch)):
             _write_pair_outputs(out_dir, item[0], outputs, tasks)
             if "pose" in tasks:
                 pose_vectors.append(outputs["pose"])
@@ -569,26 +638,19 @@ def run_inference(
             flush()
     finally:
         bar.close()
+    return pose_vectors, pair_lines
 
-    with open(os.path.join(out_dir, "pairs.txt"), "w", encoding="utf-8") as f:
-        f.write("\n".join(pair_lines) + "\n")
-    summary = {"pairs": len(pair_lines), "signature": signature}
-    if "pose" in tasks:
-        vectors = np.stack(pose_vectors)
-        np.savetxt(os.path.join(out_dir, "pose_vectors.txt"), vectors, fmt="%.9g")
-        trajectory = accumulate_poses(vectors)
-        formats.write_poses_file(os.path.join(out_dir, "trajectory.txt"), trajectory)
-        _imwrite(
-            os.path.join(out_dir, "trajectory.png"), visualize.draw_trajectory(trajectory[:, :3, 3])
-        )
-        summary["trajectory"] = trajectory
-    if camera_height_m is not None:
-        summary["metric_scales"] = write_metric_outputs(
-            out_dir, camera_height_m, intrinsics, fov_deg
-        )
-    if depth_video_fps and "depth" in tasks and pair_lines:
-        summary["depth_video_frames"] = write_depth_video(out_dir, depth_video_fps)
-    return summary
+
+def _write_pose_outputs(out_dir, pose_vectors):
+    """Writes pose_vectors.txt, trajectory.txt and trajectory.png; returns the [N + 1, 4, 4] trajectory."""
+    vectors = np.stack(pose_vectors)
+    np.savetxt(os.path.join(out_dir, "pose_vectors.txt"), vectors, fmt="%.9g")
+    trajectory = accumulate_poses(vectors)
+    formats.write_poses_file(os.path.join(out_dir, "trajectory.txt"), trajectory)
+    _imwrite(
+        os.path.join(out_dir, "trajectory.png"), visualize.draw_trajectory(trajectory[:, :3, 3])
+    )
+    return trajectory
 
 
 def main(argv):
