@@ -246,6 +246,32 @@ def fit_ground_plane(
     Raises:
         GroundPlaneError: too few points, or no ground-like plane (module docstring), named in the message.
     """
+    points = _checked_points(points, camera_height_m, config, name)
+    # One generator, drawn from in a fixed order (subset, triples, scored subset): one map, one fit.
+    rng = np.random.default_rng(config.seed)
+    if points.shape[0] > config.max_points:
+        points = points[rng.choice(points.shape[0], config.max_points, replace=False)]
+    min_cos_tilt = float(np.cos(np.deg2rad(config.max_tilt_deg)))
+    normal, offset, hypotheses = _best_hypothesis(points, rng, config, min_cos_tilt, name)
+    normal, offset = _refit(points, normal, offset, config)
+    share = float(np.mean(np.abs(points @ normal - offset) < config.threshold * offset))
+    tilt = float(np.degrees(np.arccos(np.clip(normal[1], -1.0, 1.0))))
+    _check_ground(points, normal, offset, share, tilt, hypotheses, min_cos_tilt, config, name)
+    return GroundPlaneFit(
+        scale=float(camera_height_m / offset),
+        distance=float(offset),
+        normal=normal,
+        tilt_deg=tilt,
+        inlier_share=share,
+        num_points=int(points.shape[0]),
+    )
+
+
+def _checked_points(
+    points: np.ndarray, camera_height_m: float, config: GroundPlaneConfig, name: str
+) -> np.ndarray:
+    """`points` as float64 [P, 3] after checking the height (ValueError), the shape (ValueError) and that
+    there are at least `config.min_points` of them (GroundPlaneError)."""
     if not (np.isfinite(camera_height_m) and camera_height_m > 0):
         raise ValueError(f"camera height {camera_height_m} m is not a positive number of metres")
     points = np.asarray(points, dtype=np.float64)
@@ -256,11 +282,21 @@ def fit_ground_plane(
             f"{name}: {points.shape[0]} valid point(s) in the bottom {config.rows:.0%} of the "
             f"image; expected at least {config.min_points} to fit the ground plane"
         )
-    rng = np.random.default_rng(config.seed)
-    if points.shape[0] > config.max_points:
-        points = points[rng.choice(points.shape[0], config.max_points, replace=False)]
-    min_cos_tilt = float(np.cos(np.deg2rad(config.max_tilt_deg)))
+    return points
 
+
+def _best_hypothesis(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    config: GroundPlaneConfig,
+    min_cos_tilt: float,
+    name: str,
+) -> Tuple[np.ndarray, float, int]:
+    """RANSAC: the ground-like plane through 3 points with the most inliers among the scored points.
+
+    Returns its normal and offset and the number of ground-like hypotheses; GroundPlaneError when there is
+    none.
+    """
     # All hypotheses at once: one [P, N] residual product instead of N passes over the points.
     triples = points[rng.integers(0, points.shape[0], size=(config.iterations, 3))]
     normals, offsets, spans = _planes_through(triples[:, 0], triples[:, 1], triples[:, 2])
@@ -283,14 +319,35 @@ def fit_ground_plane(
         np.abs(scored @ normals.T - offsets) < config.threshold * offsets, axis=0
     )
     best = int(np.argmax(counts))
-    normal, offset = normals[best], float(offsets[best])
+    return normals[best], float(offsets[best]), hypotheses
+
+
+def _refit(
+    points: np.ndarray, normal: np.ndarray, offset: float, config: GroundPlaneConfig
+) -> Tuple[np.ndarray, float]:
+    """Total-least-squares refits of the plane on its inliers among all the points, `config.refits + 1`
+    times; stops early, keeping the last plane, when fewer than 3 inliers are left to fit."""
     for _ in range(config.refits + 1):
         inliers = np.abs(points @ normal - offset) < config.threshold * offset
         if np.count_nonzero(inliers) < 3:
             break
         normal, offset = _least_squares_plane(points[inliers])
-    share = float(np.mean(np.abs(points @ normal - offset) < config.threshold * offset))
-    tilt = float(np.degrees(np.arccos(np.clip(normal[1], -1.0, 1.0))))
+    return normal, offset
+
+
+def _check_ground(
+    points: np.ndarray,
+    normal: np.ndarray,
+    offset: float,
+    share: float,
+    tilt: float,
+    hypotheses: int,
+    min_cos_tilt: float,
+    config: GroundPlaneConfig,
+    name: str,
+) -> None:
+    """Raises GroundPlaneError unless the refitted plane is ground: clear of the camera centre, ground-like
+    (below the camera, normal within the tilt bound) and holding at least `min_inlier_share` of the points."""
     spread = float(np.median(np.linalg.norm(points, axis=1)))
     if offset <= 1e-3 * spread:
         raise GroundPlaneError(
@@ -308,14 +365,6 @@ def fit_ground_plane(
             f"(from {hypotheses} ground-like hypotheses); expected at least "
             f"{config.min_inlier_share:.0%}"
         )
-    return GroundPlaneFit(
-        scale=float(camera_height_m / offset),
-        distance=float(offset),
-        normal=normal,
-        tilt_deg=tilt,
-        inlier_share=share,
-        num_points=int(points.shape[0]),
-    )
 
 
 def camera_height_scale(
