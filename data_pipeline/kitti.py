@@ -14,7 +14,7 @@ such as "eigen") are left out.
 
 import os
 import re
-from typing import Dict, List, Optional, Set
+from typing import Dict, List, Optional, Set, Tuple
 
 import numpy as np
 
@@ -152,6 +152,25 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
     result = records.ScanResult(name=name, root=root)
     checker = records.FileChecker(result, config.validate, config.strict)
     excluded = read_test_split_drives(config.test_split_file) if config.test_split_file else set()
+    drives = _raw_drives(root)
+    calibs = {}
+    cameras = config.camera_list()
+    for date_dir, drive in drives:
+        if drive[: -len("_sync")] in excluded:
+            result.exclude("drives of the test split")
+            continue
+        calib_path, calib = _date_calibration(calibs, date_dir)
+        _scan_raw_drive(result, checker, config, date_dir, drive, cameras, calib_path, calib)
+    if any(r.depth_gt for r in result.records):
+        result.depth_format = records.DEPTH_KITTI_PNG
+    if any(r.flow_gt for r in result.records):
+        result.flow_format = records.FLOW_KITTI_PNG
+    return result
+
+
+def _raw_drives(root: str) -> List[Tuple[str, str]]:
+    """(date folder, drive folder name) of every `<date>/<date>_drive_<id>_sync` under `root`, in name order;
+    FileNotFoundError when there is none."""
     drives = []
     for date in sorted(os.listdir(root)):
         date_dir = os.path.join(root, date)
@@ -165,80 +184,132 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
         raise FileNotFoundError(
             f"no <date>/<date>_drive_<id>_sync directory under {root}; expected {_RAW_LAYOUT}"
         )
-    calibs = {}
-    cameras = config.camera_list()
-    for date_dir, drive in drives:
-        if drive[: -len("_sync")] in excluded:
-            result.exclude("drives of the test split")
-            continue
-        drive_dir = os.path.join(date_dir, drive)
-        if date_dir not in calibs:
-            calib_path = os.path.join(date_dir, "calib_cam_to_cam.txt")
-            records.require_file(
-                calib_path, "the KITTI raw camera calibration with 'P_rect_02:' (12 numbers)"
-            )
-            calibs[date_dir] = (calib_path, formats.read_calib_file(calib_path))
-        calib_path, calib = calibs[date_dir]
-        motion = None
-        for camera in cameras:
-            result.num_sequences += 1
-            image_dir = os.path.join(drive_dir, f"image_{camera}", "data")
-            records.require_dir(
-                image_dir, f"the frames of camera {camera} as %010d.png ({_RAW_LAYOUT})"
-            )
-            K = _intrinsics_from_projection(calib, f"P_rect_{camera}", calib_path)
-            frames = records.list_numbered_files(image_dir, _frame_number(_RAW_FRAME_RE))
-            pairs = records.frame_pairs(frames, 1, checker, image_dir)
-            if config.skip_static and motion is None and pairs:
-                motion = _camera_motion(drive_dir, [n for n, _ in frames])
-                if motion is None:
-                    raise FileNotFoundError(
-                        f"skip_static needs the camera motion of {drive_dir}: neither poses.txt nor oxts/data/ "
-                        "found (set skip_static=False to keep every pair)"
-                    )
-            depth_dir = os.path.join(drive_dir, "proj_depth", "groundtruth", f"image_{camera}")
-            flow_dir = os.path.join(drive_dir, "flow_occ") if camera == "02" else ""
-            for i, j, hw in pairs:
-                n_t, path_t = frames[i]
-                n_t1, path_t1 = frames[j]
-                if config.skip_static:
-                    moved = motion.distance(n_t, n_t1)
-                    if moved is None:
-                        checker.skip(
-                            path_t,
-                            "no camera motion recorded for this pair (poses.txt/oxts too short)",
-                        )
-                        continue
-                    if moved < config.static_min_motion_m:
-                        # A property of the recording, not a defect: counted, not logged as a skip.
-                        result.exclude(
-                            f"static pairs (camera moved < {config.static_min_motion_m} m)"
-                        )
-                        continue
-                depth = _optional_png(checker, os.path.join(depth_dir, f"{n_t:010d}.png"), hw)
-                flow = (
-                    _optional_png(checker, os.path.join(flow_dir, f"{n_t:010d}.png"), hw)
-                    if flow_dir
-                    else ""
+    return drives
+
+
+def _date_calibration(calibs: dict, date_dir: str) -> Tuple[str, Dict[str, np.ndarray]]:
+    """(path, contents) of the calib_cam_to_cam.txt of `date_dir`, read once per date into `calibs`."""
+    if date_dir not in calibs:
+        calib_path = os.path.join(date_dir, "calib_cam_to_cam.txt")
+        records.require_file(
+            calib_path, "the KITTI raw camera calibration with 'P_rect_02:' (12 numbers)"
+        )
+        calibs[date_dir] = (calib_path, formats.read_calib_file(calib_path))
+    return calibs[date_dir]
+
+
+def _scan_raw_drive(
+    result: records.ScanResult,
+    checker: records.FileChecker,
+    config: DataConfig,
+    date_dir: str,
+    drive: str,
+    cameras: List[str],
+    calib_path: str,
+    calib: Dict[str, np.ndarray],
+) -> None:
+    """Appends the pair records of every camera of one drive to `result`.
+
+    The camera motion (for `skip_static`) is read once per drive, when the first camera with pairs needs it.
+    """
+    drive_dir = os.path.join(date_dir, drive)
+    motion = None
+    for camera in cameras:
+        result.num_sequences += 1
+        image_dir = os.path.join(drive_dir, f"image_{camera}", "data")
+        records.require_dir(
+            image_dir, f"the frames of camera {camera} as %010d.png ({_RAW_LAYOUT})"
+        )
+        K = _intrinsics_from_projection(calib, f"P_rect_{camera}", calib_path)
+        frames = records.list_numbered_files(image_dir, _frame_number(_RAW_FRAME_RE))
+        pairs = records.frame_pairs(frames, 1, checker, image_dir)
+        if config.skip_static and motion is None and pairs:
+            motion = _camera_motion(drive_dir, [n for n, _ in frames])
+            if motion is None:
+                raise FileNotFoundError(
+                    f"skip_static needs the camera motion of {drive_dir}: neither poses.txt nor oxts/data/ "
+                    "found (set skip_static=False to keep every pair)"
                 )
-                if depth is None or flow is None:
-                    continue
-                result.records.append(
-                    records.PairRecord(
-                        image_t=path_t,
-                        image_t1=path_t1,
-                        K=tuple(K.ravel()),
-                        image_hw=hw,
-                        sequence=f"{drive}/image_{camera}",
-                        depth_gt=depth,
-                        flow_gt=flow,
-                    )
-                )
-    if any(r.depth_gt for r in result.records):
-        result.depth_format = records.DEPTH_KITTI_PNG
-    if any(r.flow_gt for r in result.records):
-        result.flow_format = records.FLOW_KITTI_PNG
-    return result
+        for i, j, hw in pairs:
+            record = _raw_pair_record(
+                result,
+                checker,
+                config,
+                drive,
+                drive_dir,
+                camera,
+                K,
+                frames[i],
+                frames[j],
+                hw,
+                motion,
+            )
+            if record is not None:
+                result.records.append(record)
+
+
+def _raw_pair_record(
+    result: records.ScanResult,
+    checker: records.FileChecker,
+    config: DataConfig,
+    drive: str,
+    drive_dir: str,
+    camera: str,
+    K: np.ndarray,
+    frame_t: Tuple[int, str],
+    frame_t1: Tuple[int, str],
+    hw: Tuple[int, int],
+    motion: Optional[_CameraMotion],
+) -> Optional[records.PairRecord]:
+    """The record of the pair (frame_t, frame_t1) of one drive's camera, with the ground truth it has; None
+    when the pair is left out (static, without recorded motion, or with corrupt ground truth)."""
+    n_t, path_t = frame_t
+    n_t1, path_t1 = frame_t1
+    if config.skip_static and not _moves(result, checker, config, motion, n_t, n_t1, path_t):
+        return None
+    depth_dir = os.path.join(drive_dir, "proj_depth", "groundtruth", f"image_{camera}")
+    # The flow ground truth (flow_occ/) belongs to the left colour camera only.
+    flow_dir = os.path.join(drive_dir, "flow_occ") if camera == "02" else ""
+    depth = _optional_png(checker, os.path.join(depth_dir, f"{n_t:010d}.png"), hw)
+    flow = _optional_png(checker, os.path.join(flow_dir, f"{n_t:010d}.png"), hw) if flow_dir else ""
+    if depth is None or flow is None:
+        return None
+    return records.PairRecord(
+        image_t=path_t,
+        image_t1=path_t1,
+        K=tuple(K.ravel()),
+        image_hw=hw,
+        sequence=f"{drive}/image_{camera}",
+        depth_gt=depth,
+        flow_gt=flow,
+    )
+
+
+def _moves(
+    result: records.ScanResult,
+    checker: records.FileChecker,
+    config: DataConfig,
+    motion: _CameraMotion,
+    n_t: int,
+    n_t1: int,
+    path_t: str,
+) -> bool:
+    """Whether the camera moves at least `static_min_motion_m` from frame n_t to n_t1 (`skip_static`).
+
+    A pair without recorded motion is skipped (logged); a static pair is only counted as excluded.
+    """
+    moved = motion.distance(n_t, n_t1)
+    if moved is None:
+        checker.skip(
+            path_t,
+            "no camera motion recorded for this pair (poses.txt/oxts too short)",
+        )
+        return False
+    if moved < config.static_min_motion_m:
+        # A property of the recording, not a defect: counted, not logged as a skip.
+        result.exclude(f"static pairs (camera moved < {config.static_min_motion_m} m)")
+        return False
+    return True
 
 
 def _optional_png(checker: records.FileChecker, path: str, image_hw) -> Optional[str]:
