@@ -15,7 +15,7 @@ by the pipeline before resizing; a bottom crop keeps K unchanged.
 import json
 import os
 import re
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -78,13 +78,7 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
     if not cities:
         raise FileNotFoundError(f"no city directory in {image_root}; expected {_LAYOUT}")
     for city in cities:
-        snippets: Dict[str, List[Tuple[int, str]]] = {}
-        with os.scandir(os.path.join(image_root, city)) as entries:
-            for entry in entries:
-                match = _IMAGE_RE.match(entry.name)
-                if match:
-                    key = f"{match.group('city')}_{match.group('seq')}"
-                    snippets.setdefault(key, []).append((int(match.group("frame")), entry.path))
+        snippets = _city_snippets(os.path.join(image_root, city))
         cameras = _camera_files(os.path.join(camera_root, city))
         for snippet in sorted(snippets):
             result.num_sequences += 1
@@ -95,34 +89,15 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
             camera_cache: Dict[str, Tuple[np.ndarray, float]] = {}
             for i, j, hw in pairs:
                 number, path_t = frames[i]
-                camera_path = cameras.get((snippet, number)) or cameras.get((snippet, None))
-                if camera_path is None:
-                    expected = os.path.join(
-                        camera_root, city, f"{snippet}_{number:06d}_camera.json"
-                    )
-                    raise FileNotFoundError(
-                        f"file {expected} not found (nor any camera file of snippet "
-                        f"{snippet}); expected the Cityscapes camera intrinsics json"
-                    )
-                if camera_path not in camera_cache:
-                    camera_cache[camera_path] = read_camera_json(camera_path)
-                K, baseline = camera_cache[camera_path]
+                K, baseline = _snippet_camera(
+                    cameras, camera_cache, os.path.join(camera_root, city), snippet, number
+                )
                 depth_path = os.path.join(
                     disparity_root, city, f"{snippet}_{number:06d}_disparity.png"
                 )
-                depth, scale = "", 0.0
-                if os.path.exists(depth_path) and baseline > 0:
-                    size = checker.png_size(depth_path)
-                    if size is None:
-                        continue
-                    if size != hw:
-                        checker.skip(
-                            depth_path,
-                            f"disparity is {size[0]}x{size[1]} but the image is "
-                            f"{hw[0]}x{hw[1]}",
-                        )
-                        continue
-                    depth, scale = depth_path, float(baseline * K[0, 0])
+                depth = _disparity_ground_truth(checker, depth_path, hw, K, baseline)
+                if depth is None:
+                    continue
                 result.records.append(
                     records.PairRecord(
                         image_t=path_t,
@@ -130,13 +105,72 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
                         K=tuple(K.ravel()),
                         image_hw=hw,
                         sequence=snippet,
-                        depth_gt=depth,
-                        depth_scale=scale,
+                        depth_gt=depth[0],
+                        depth_scale=depth[1],
                     )
                 )
     if any(r.depth_gt for r in result.records):
         result.depth_format = records.DEPTH_CITYSCAPES_DISPARITY
     return result
+
+
+def _city_snippets(city_dir: str) -> Dict[str, List[Tuple[int, str]]]:
+    """Groups the frames of one city folder by snippet: {"<city>_<seq>": [(frame number, path)]}, unsorted."""
+    snippets: Dict[str, List[Tuple[int, str]]] = {}
+    with os.scandir(city_dir) as entries:
+        for entry in entries:
+            match = _IMAGE_RE.match(entry.name)
+            if match:
+                key = f"{match.group('city')}_{match.group('seq')}"
+                snippets.setdefault(key, []).append((int(match.group("frame")), entry.path))
+    return snippets
+
+
+def _snippet_camera(
+    cameras: Dict[Tuple[str, object], str],
+    camera_cache: Dict[str, Tuple[np.ndarray, float]],
+    camera_dir: str,
+    snippet: str,
+    number: int,
+) -> Tuple[np.ndarray, float]:
+    """(K, baseline) of frame `number` of `snippet`: from its own camera file, else its snippet's.
+
+    Each file is read once into `camera_cache`; FileNotFoundError when the snippet has no camera file.
+    """
+    camera_path = cameras.get((snippet, number)) or cameras.get((snippet, None))
+    if camera_path is None:
+        expected = os.path.join(camera_dir, f"{snippet}_{number:06d}_camera.json")
+        raise FileNotFoundError(
+            f"file {expected} not found (nor any camera file of snippet "
+            f"{snippet}); expected the Cityscapes camera intrinsics json"
+        )
+    if camera_path not in camera_cache:
+        camera_cache[camera_path] = read_camera_json(camera_path)
+    return camera_cache[camera_path]
+
+
+def _disparity_ground_truth(
+    checker: records.FileChecker,
+    depth_path: str,
+    hw: Tuple[int, int],
+    K: np.ndarray,
+    baseline: float,
+) -> Optional[Tuple[str, float]]:
+    """(disparity path, baseline * fx) of a pair's frame; ("", 0.0) when it has no disparity file or the
+    camera no baseline to turn disparity into depth; None when the file is corrupt or of another size than
+    the image (skipped, and so is the pair)."""
+    if not (os.path.exists(depth_path) and baseline > 0):
+        return "", 0.0
+    size = checker.png_size(depth_path)
+    if size is None:
+        return None
+    if size != hw:
+        checker.skip(
+            depth_path,
+            f"disparity is {size[0]}x{size[1]} but the image is {hw[0]}x{hw[1]}",
+        )
+        return None
+    return depth_path, float(baseline * K[0, 0])
 
 
 def _camera_files(directory: str) -> Dict[Tuple[str, object], str]:
