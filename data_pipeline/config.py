@@ -122,6 +122,19 @@ class DataConfig:
     video_cache_dir: str = ""
 
     def __post_init__(self):
+        # A fixed order, so that a config wrong in several places always reports the same field first.
+        self._check_image_size()
+        self._check_augmentation()
+        self._check_validation()
+        self._check_cityscapes()
+        self._check_video()
+        self._check_kitti_cameras()
+
+        # After the range checks, whose messages name the expected range (nan fails them too).
+        check_finite_numbers(self)
+
+    def _check_image_size(self):
+        """Height and width: positive multiples of 32, the network's stride."""
         for name in ("height", "width"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0 or value % 32:
@@ -129,6 +142,9 @@ class DataConfig:
                     f"DataConfig.{name}={value!r}: expected a positive multiple of 32 "
                     "(the network downsamples by 2^5)"
                 )
+
+    def _check_augmentation(self):
+        """Probabilities in [0, 1], jitter amplitudes in [0, 1), the hue delta in [0, 0.5]."""
         for name in ("photometric_prob", "flip_prob", "rotate_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -141,6 +157,9 @@ class DataConfig:
                 )
         if not 0.0 <= self.hue <= 0.5:
             raise ValueError(f"DataConfig.hue={self.hue!r}: expected a hue delta in [0, 0.5]")
+
+    def _check_validation(self):
+        """The scan's validation mode, the up-front decode sample and the tolerated share of bad files."""
         if self.validate not in _VALIDATE_MODES:
             raise ValueError(
                 f"DataConfig.validate={self.validate!r}: expected one of {_VALIDATE_MODES}"
@@ -159,6 +178,9 @@ class DataConfig:
                 f"DataConfig.max_bad_fraction={self.max_bad_fraction!r}: expected a fraction in [0, 1] "
                 "of a dataset's files that may fail to decode"
             )
+
+    def _check_cityscapes(self):
+        """The Cityscapes frame stride (>= 1) and bottom crop (a fraction in [0, 1))."""
         if self.cityscapes_stride < 1:
             raise ValueError(
                 f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected >= 1"
@@ -168,6 +190,10 @@ class DataConfig:
                 f"DataConfig.cityscapes_crop_bottom={self.cityscapes_crop_bottom!r}: "
                 "expected a fraction in [0, 1)"
             )
+
+    def _check_video(self):
+        """The video options: field of view, frame stride or target frame rate (not both), static
+        threshold and bottom crop."""
         if not 0.0 <= self.fov_deg < 180.0:
             raise ValueError(
                 f"DataConfig.fov_deg={self.fov_deg!r}: expected a horizontal field of view in "
@@ -201,15 +227,15 @@ class DataConfig:
             raise ValueError(
                 f"DataConfig.video_crop_bottom={self.video_crop_bottom!r}: expected a fraction in [0, 1)"
             )
+
+    def _check_kitti_cameras(self):
+        """KITTI raw cameras: only the colour cameras 02 and 03."""
         for camera in self.camera_list():
             if camera not in ("02", "03"):
                 raise ValueError(
                     f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "
                     "'02' and/or '03' (KITTI raw colour cameras)"
                 )
-
-        # After the range checks, whose messages name the expected range (nan fails them too).
-        check_finite_numbers(self)
 
     def to_dict(self) -> Dict[str, Any]:
         """Returns a JSON-serialisable dict of every field."""
