@@ -234,7 +234,16 @@ def main(argv):
 
     _render(train_dir, FLAGS.train_sequences, FLAGS.train_frames, seed=0)
     _render(test_dir, 1, FLAGS.test_frames, seed=FLAGS.test_seed)
+    _train(run_dir, train_dir)
+    _evaluate_models(run_dir, test_dir, eval_dir)
+    drive = _evaluate_baselines(test_dir, os.path.join(out, "baselines"), eval_dir)
+    inference_dir = _export_and_infer(out, run_dir, drive)
+    _overview(drive, inference_dir, os.path.join(out, "overview.png"))
+    _report(out, eval_dir, run_dir)
 
+
+def _train(run_dir, train_dir):
+    """Step 2: dfpnet-train on the rendered training drives, within the wall-clock budget."""
     _tool(
         "dfpnet_tf.training.cli",
         f"--flagfile={FLAGS.flagfile_path}",
@@ -245,6 +254,10 @@ def main(argv):
         f"--train=max_minutes={FLAGS.train_minutes}",
     )
 
+
+def _evaluate_models(run_dir, test_dir, eval_dir):
+    """Step 3, the models: dfpnet-eval of the trained and the untrained model on the test drive, one JSON per
+    task and model in `eval_dir`."""
     # One evaluation per model for all three tasks: the model is built and traced once, not once per task.
     for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
         _tool(
@@ -258,7 +271,10 @@ def main(argv):
             *extra,
         )
 
-    baseline_dir = os.path.join(out, "baselines")
+
+def _evaluate_baselines(test_dir, baseline_dir, eval_dir):
+    """Step 3, the baselines: writes the trivial predictions into `baseline_dir` and scores each with
+    dfpnet-eval in prediction-file mode; returns the test drive's folder."""
     drive = write_baselines(test_dir, baseline_dir, FLAGS.height, FLAGS.width)
     for label, task, pred, gt in (
         (
@@ -288,7 +304,12 @@ def main(argv):
             f"--json_out={os.path.join(eval_dir, f'baseline_{task}.json')}",
             f"--name={label}",
         )
+    return drive
 
+
+def _export_and_infer(out, run_dir, drive):
+    """Step 4: dfpnet-export of the run into out/savedmodel, and dfpnet-infer of it on the test drive's frames;
+    returns the inference folder."""
     savedmodel = os.path.join(out, "savedmodel")
     inference_dir = os.path.join(out, "inference")
     _tool("dfpnet_tf.export.cli", f"--checkpoint={run_dir}", f"--out={savedmodel}")
@@ -298,8 +319,11 @@ def main(argv):
         f"--input={os.path.join(drive, 'image_02', 'data')}",
         f"--out={inference_dir}",
     )
-    _overview(drive, inference_dir, os.path.join(out, "overview.png"))
+    return inference_dir
 
+
+def _report(out, eval_dir, run_dir):
+    """Step 5: writes out/results.json and prints the summary table and where everything is."""
     results = _results(eval_dir)
     results["training"] = _training_extent(run_dir)
     with open(os.path.join(out, "results.json"), "w", encoding="utf-8") as f:
