@@ -128,7 +128,8 @@ def _nonempty(items: list, what: str, where: str) -> list:
 def _eigen_depth_items(data_dir: str, split_file: str, matlab_offset: bool) -> List[DepthItem]:
     """The frames of the Eigen split `split_file` in KITTI raw, with velodyne ground truth.
 
-    Not checked for emptiness: the split file names its frames, and a missing one is an error here.
+    Not checked for emptiness here: `read_eigen_split` refuses a split without frames, and a listed frame
+    without its image raises.
     """
     items = []
     for folder, frame, side in ground_truth.read_eigen_split(split_file):
