@@ -602,6 +602,7 @@ def _make_output_dirs(out_dir, tasks):
 def _predict_batch(function, batch):
     """Runs the signature `function` on a batch of `iter_pairs` tuples (frames of one size); returns one dict
     of numpy outputs per pair, batch axis removed."""
+    # Not at the top of the module, for the reason run_inference gives: TF loads after the input is checked.
     import tensorflow as tf  # pylint: disable=import-outside-toplevel
 
     image_t = tf.constant(np.stack([item[2] for item in batch]))
