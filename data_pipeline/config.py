@@ -180,10 +180,14 @@ class DataConfig:
             )
 
     def _check_cityscapes(self):
-        """The Cityscapes frame stride (>= 1) and bottom crop (a fraction in [0, 1))."""
-        if self.cityscapes_stride < 1:
+        """The Cityscapes frame stride (an integer >= 1) and bottom crop (a fraction in [0, 1))."""
+        if (
+            isinstance(self.cityscapes_stride, bool)
+            or not isinstance(self.cityscapes_stride, int)
+            or self.cityscapes_stride < 1
+        ):
             raise ValueError(
-                f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected >= 1"
+                f"DataConfig.cityscapes_stride={self.cityscapes_stride!r}: expected an integer >= 1"
             )
         if not 0.0 <= self.cityscapes_crop_bottom < 1.0:
             raise ValueError(
@@ -229,7 +233,12 @@ class DataConfig:
             )
 
     def _check_kitti_cameras(self):
-        """KITTI raw cameras: only the colour cameras 02 and 03."""
+        """KITTI raw cameras: at least one, and only the colour cameras 02 and 03."""
+        if not self.camera_list():
+            raise ValueError(
+                f"DataConfig.kitti_cameras={self.kitti_cameras!r} names no camera: expected '02', "
+                "'03' or '02,03' (KITTI raw colour cameras)"
+            )
         for camera in self.camera_list():
             if camera not in ("02", "03"):
                 raise ValueError(

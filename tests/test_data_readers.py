@@ -253,3 +253,18 @@ def test_config_rejects_sizes_that_are_not_multiples_of_32():
     assert DataConfig.from_dict(DataConfig(width=96).to_dict()) == DataConfig(width=96)
     with pytest.raises(ValueError, match="unknown DataConfig keys"):
         DataConfig.from_dict({"heigth": 64})
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("kitti_cameras", "", r"kitti_cameras='' names no camera: expected '02', '03' or '02,03'"),
+        ("kitti_cameras", " , ", r"kitti_cameras=' , ' names no camera"),
+        ("kitti_cameras", "01", r"kitti_cameras='01': expected cameras '02' and/or '03'"),
+        ("cityscapes_stride", 1.5, r"cityscapes_stride=1.5: expected an integer >= 1"),
+        ("cityscapes_stride", 0, r"cityscapes_stride=0: expected an integer >= 1"),
+    ],
+)
+def test_config_refuses_bad_camera_and_stride_fields(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        DataConfig(**{field: value})

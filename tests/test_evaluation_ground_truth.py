@@ -97,6 +97,10 @@ def test_read_eigen_split_both_formats(tmp_path):
     split.write_text("nonsense\n")
     with pytest.raises(ValueError, match="test_files.txt:1: cannot parse"):
         ground_truth.read_eigen_split(str(split))
+    # A typo in the side would otherwise pick a camera silently.
+    split.write_text(f"{_DRIVE} 69 l\n{_DRIVE} 70 x\n")
+    with pytest.raises(ValueError, match=f"test_files.txt:2: cannot parse '{_DRIVE} 70 x'"):
+        ground_truth.read_eigen_split(str(split))
 
 
 # ----------------------------------------------------------------------------------- other depth kinds

@@ -422,6 +422,9 @@ def test_infer_metric_fallback_and_errors(tmp_path):
         np.save(str(out / "depth" / f"{k:06d}.npy"), np.full((HEIGHT, WIDTH), 3.0, np.float32))
     with pytest.raises(ValueError, match="failed on all 3 frame"):
         infer.write_metric_outputs(str(out), CAMERA_HEIGHT, intrinsics=K)
+    (out / "pairs.txt").write_text("\n")
+    with pytest.raises(ValueError, match="pairs.txt lists no frame pairs"):
+        infer.write_metric_outputs(str(out), CAMERA_HEIGHT, intrinsics=K)
     with pytest.raises(ValueError, match="--intrinsics=FILE .* or --fov_deg=N"):
         infer.check_metric_options(CAMERA_HEIGHT)
     with pytest.raises(ValueError, match="are for --camera_height_m"):

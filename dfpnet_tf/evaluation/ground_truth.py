@@ -193,6 +193,8 @@ def read_eigen_split(path: str) -> List[Tuple[str, int, str]]:
             try:
                 if len(fields) >= 2 and fields[1].lstrip("-").isdigit():
                     side = fields[2] if len(fields) > 2 else "l"
+                    if side not in ("l", "r"):
+                        raise ValueError(f"side {side!r} is neither l nor r")
                     frames.append((fields[0].rstrip("/"), int(fields[1]), side))
                 else:
                     parts = fields[0].split("/")

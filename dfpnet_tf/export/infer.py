@@ -304,7 +304,8 @@ def write_metric_outputs(
 
     Raises:
       FileNotFoundError: out_dir has no depth/ maps for its pairs.
-      ValueError: incomplete options, or the fit failed on every frame (the first error is named).
+      ValueError: incomplete options, a pairs.txt without pairs, or the fit failed on every frame (the
+        first error is named).
     """
     check_metric_options(camera_height_m, intrinsics, fov_deg)
     stems, paths = _depth_map_paths(out_dir)
@@ -319,9 +320,15 @@ def write_metric_outputs(
 
 
 def _depth_map_paths(out_dir):
-    """The stems of pairs.txt and the paths of their depth/NNNNNN.npy maps; FileNotFoundError if one is missing."""
+    """The stems of pairs.txt and the paths of their depth/NNNNNN.npy maps; ValueError if it lists none,
+    FileNotFoundError if a map is missing."""
     with open(os.path.join(out_dir, "pairs.txt"), encoding="utf-8") as f:
         stems = [line.split()[0] for line in f if line.strip()]
+    if not stems:
+        raise ValueError(
+            f"{os.path.join(out_dir, 'pairs.txt')} lists no frame pairs; expected one line per pair, "
+            "as dfpnet-infer writes it"
+        )
     paths = [os.path.join(out_dir, "depth", stem + ".npy") for stem in stems]
     missing = [path for path in paths if not os.path.isfile(path)]
     if missing:
@@ -352,6 +359,11 @@ def _fit_scales(stems, paths, camera_height_m, intrinsics, fov_deg, config):
             )
         except metric_scale.GroundPlaneError as error:
             failures.append(str(error))
+            scales.append(np.nan)
+            shares.append(np.nan)
+            continue
+        if not np.isfinite(fit.scale):
+            failures.append(f"frame pair {stem}: the fitted scale is {fit.scale}")
             scales.append(np.nan)
             shares.append(np.nan)
             continue
