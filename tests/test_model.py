@@ -288,8 +288,14 @@ def test_dropout_shares_one_mask_per_pair():
     plain = joint(x, training=False)
     for level in range(1, NUM_LEVELS + 1):
         key = f"level{level}"
-        np.testing.assert_array_equal(out["t"][key].numpy(), out["t1"][key].numpy())
+        # The same channels dropped in both frames, exactly; the kept values agree to float rounding. The
+        # two frames sit in different batch slots of one convolution call, which oneDNN may round
+        # differently: up to 1.3e-6 at levels 3-5 without any dropout on a CPU without AVX-512 (measured),
+        # while a mask of its own per frame changes them by about 0.7 relative.
+        dropped_t1 = np.all(out["t1"][key].numpy() == 0.0, axis=(1, 2))
+        np.testing.assert_allclose(out["t"][key].numpy(), out["t1"][key].numpy(), rtol=0, atol=1e-5)
         dropped = np.all(out["t"][key].numpy() == 0.0, axis=(1, 2))  # [pairs, C]
+        np.testing.assert_array_equal(dropped, dropped_t1)
         # Rate 0.5 on >= 8 channels: some channels dropped, and the four pairs do not all share one mask.
         assert dropped.any(), key
         assert not all(np.array_equal(dropped[0], dropped[i]) for i in range(1, 4)), key
