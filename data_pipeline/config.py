@@ -20,7 +20,7 @@ from dfpnet_tf.configs import check_finite_numbers, check_known_keys
 _VALIDATE_MODES = ("header", "decode")
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Configuration of the tf.data pipeline (readers, preprocessing, augmentation, mixing).
 

@@ -1,5 +1,6 @@
 """Readers on tiny fixtures in the real layouts: pair order, intrinsics, options and every bad input."""
 
+import dataclasses
 import os
 
 import cv2
@@ -268,3 +269,11 @@ def test_config_rejects_sizes_that_are_not_multiples_of_32():
 def test_config_refuses_bad_camera_and_stride_fields(field, value, message):
     with pytest.raises(ValueError, match=message):
         DataConfig(**{field: value})
+
+
+def test_data_config_is_frozen_and_replaced_whole():
+    # A config shared by the scan, the pipeline and the run's config.json cannot change under one of them.
+    config = DataConfig(height=64, width=96)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.height = 128
+    assert dataclasses.replace(config, height=128).height == 128 and config.height == 64
