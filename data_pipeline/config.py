@@ -13,15 +13,15 @@ short strings so that they fit a flagfile line:
 """
 
 import dataclasses
-from typing import Any, Dict, List, Tuple
+from typing import Dict, List, Tuple
 
-from dfpnet_tf.configs import check_finite_numbers, check_known_keys
+from dfpnet_tf.configs import JsonConfig, check_finite_numbers
 
 _VALIDATE_MODES = ("header", "decode")
 
 
 @dataclasses.dataclass(frozen=True)
-class DataConfig:
+class DataConfig(JsonConfig):
     """Configuration of the tf.data pipeline (readers, preprocessing, augmentation, mixing).
 
     Attributes:
@@ -245,16 +245,6 @@ class DataConfig:
                     f"DataConfig.kitti_cameras={self.kitti_cameras!r}: expected cameras "
                     "'02' and/or '03' (KITTI raw colour cameras)"
                 )
-
-    def to_dict(self) -> Dict[str, Any]:
-        """Returns a JSON-serialisable dict of every field."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: Dict[str, Any]) -> "DataConfig":
-        """Builds a config from `to_dict()` output; unknown keys raise `ValueError` listing the known ones."""
-        check_known_keys(cls, values)
-        return cls(**values)
 
     def camera_list(self) -> List[str]:
         """KITTI raw cameras as a list, e.g. `["02", "03"]`."""

@@ -3,7 +3,7 @@ refusing non-finite numbers before anything is built."""
 
 import dataclasses
 import math
-from typing import Any, Mapping
+from typing import Any, ClassVar, Dict, Mapping
 
 
 def check_known_keys(cls, values: Mapping[str, Any]) -> None:
@@ -14,6 +14,39 @@ def check_known_keys(cls, values: Mapping[str, Any]) -> None:
         raise ValueError(
             f"unknown {cls.__name__} keys {unknown}; expected a subset of {sorted(known)}"
         )
+
+
+class JsonConfig:
+    """`to_dict` / `from_dict` of the configuration dataclasses, which the run directory's config.json holds.
+
+    `to_dict` gives a JSON-ready dict: tuples become lists and nested configs nested dicts. `from_dict`
+    inverts it and refuses unknown keys by name (`check_known_keys`), nested configs included; a subclass
+    names its nested config fields and their classes in `NESTED`.
+    """
+
+    NESTED: ClassVar[Mapping[str, type]] = {}
+
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-ready dict of every field."""
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]):
+        """Inverse of `to_dict`; unknown keys raise a `ValueError` naming them."""
+        check_known_keys(cls, values)
+        values = dict(values)
+        for name, nested in cls.NESTED.items():
+            if name in values:
+                values[name] = nested.from_dict(values[name])
+        return cls(**values)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
 
 
 def check_finite_numbers(config) -> None:

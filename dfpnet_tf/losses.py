@@ -32,7 +32,7 @@ from typing import Dict, Mapping, Optional, Tuple
 import tensorflow as tf
 
 from dfpnet_tf import geometry, sampling
-from dfpnet_tf.configs import check_finite_numbers
+from dfpnet_tf.configs import JsonConfig, check_finite_numbers
 
 # Numerical floor of the masked means: an example whose mask is empty contributes 0, not NaN.
 _MIN_MASS = 1e-6
@@ -47,7 +47,7 @@ IR_PENALTIES = ("charbonnier", "census")
 
 
 @dataclasses.dataclass(frozen=True)
-class LossConfig:
+class LossConfig(JsonConfig):
     """Weights and constants of the objective (paper section 3.3 and 4.1).
 
     Attributes:

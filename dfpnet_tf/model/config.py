@@ -11,16 +11,16 @@ Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`
 """
 
 import dataclasses
-from typing import Any, Dict, Tuple
+from typing import Tuple
 
-from dfpnet_tf.configs import check_finite_numbers, check_known_keys
+from dfpnet_tf.configs import JsonConfig, check_finite_numbers
 
 NUM_LEVELS = 5  # paper section 4.3: "We use 5 pyramid levels".
 SIZE_MULTIPLE = 2**NUM_LEVELS  # H and W must halve cleanly five times.
 
 
 @dataclasses.dataclass(frozen=True)
-class DFPNetConfig:
+class DFPNetConfig(JsonConfig):
     """Widths and hyper-parameters of the DFPNet encoder and heads.
 
     Attributes:
@@ -130,15 +130,3 @@ class DFPNetConfig:
             groups=4,
             max_displacement=2,
         )
-
-    def to_dict(self) -> Dict[str, Any]:
-        """JSON-ready dict (tuples become lists)."""
-        return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
-        }
-
-    @classmethod
-    def from_dict(cls, values: Dict[str, Any]) -> "DFPNetConfig":
-        """Inverse of `to_dict`; unknown keys raise a `ValueError` naming them."""
-        check_known_keys(cls, values)
-        return cls(**values)

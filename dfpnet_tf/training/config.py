@@ -16,7 +16,7 @@ import typing
 from typing import Any, Dict, Iterable, Tuple
 
 from dfpnet_tf import losses
-from dfpnet_tf.configs import check_finite_numbers, check_known_keys
+from dfpnet_tf.configs import JsonConfig, check_finite_numbers
 
 CONFIG_FILE = "config.json"
 # TrainConfig.precision: the Keras mixed-precision policies a training run may build its model under.
@@ -24,7 +24,7 @@ PRECISIONS = ("float32", "mixed_bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(JsonConfig):
     """Schedule, optimiser and run-keeping of a training run.
 
     Attributes:
@@ -81,6 +81,9 @@ class TrainConfig:
       eval_data_dir: the held-out set of `eval_every`, in the synthetic layout (`dfpnet-synth --seed=1`).
       eval_max_pairs: frame pairs scored per task and evaluation (pose: at least one 5-frame snippet).
     """
+
+    # `from_dict` builds the nested loss config from its dict (`JsonConfig`).
+    NESTED = {"loss": losses.LossConfig}
 
     epochs: int = 50
     batch_size: int = 16
@@ -173,28 +176,6 @@ class TrainConfig:
                 f"TrainConfig.eval_every={self.eval_every} needs eval_data_dir (a synthetic-layout held-out set, e.g. "
                 "rendered by dfpnet-synth --seed=1); received none"
             )
-
-    def to_dict(self) -> Dict[str, Any]:
-        """JSON-ready dict (tuples become lists, the loss config a nested dict)."""
-        return _jsonable(dataclasses.asdict(self))
-
-    @classmethod
-    def from_dict(cls, values: Dict[str, Any]) -> "TrainConfig":
-        """Inverse of `to_dict`; unknown keys raise a `ValueError` naming them."""
-        check_known_keys(cls, values)
-        values = dict(values)
-        if "loss" in values:
-            check_known_keys(losses.LossConfig, values["loss"])
-            values["loss"] = losses.LossConfig(**values["loss"])
-        return cls(**values)
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
 
 
 def _parse_value(text: str, current: Any, field_type: Any, where: str) -> Any:
