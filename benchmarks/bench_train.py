@@ -98,7 +98,7 @@ def count_step_flops(model, loss_config, batch, height, width):
     def gradients(frames, K):
         with tf.GradientTape() as tape:
             forward, backward = step_lib.forward_two_passes(model, frames, training=True)
-            total, _, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config, 1.0)
+            total, _, _ = losses.dfpnet_objective(frames, K, forward, backward, loss_config)
             loss = tf.reduce_mean(total)
         return tape.gradient(loss, model.trainable_variables)
 

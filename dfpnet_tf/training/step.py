@@ -310,8 +310,9 @@ def make_picture_fn(
     def pictures(batch):
         frames = batch["image"]
         forward, backward = forward_two_passes(model, frames, training=False)
+        # The pictures do not depend on the scheduled weights.
         _, _, views = losses.dfpnet_objective(
-            frames, batch["K"], forward, backward, loss_config, 0.0
+            frames, batch["K"], forward, backward, loss_config, losses.default_weights(loss_config)
         )
         disparity = forward["disparity"]
         return {
