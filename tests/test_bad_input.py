@@ -18,20 +18,17 @@ import time
 import numpy as np
 import pytest
 import tensorflow as tf
-import test_data_fixtures as fx
+from support import fixtures as fx
+from support import processes, training
 from tensorflow.python.checkpoint import checkpoint_management
 from tensorflow.python.ops import gen_io_ops
-from test_data_pipeline import _corrupt_body, _levels
-from test_export_cli import _export, _fake_run
-from test_training import _small_model
-from test_training_resume import _env, _run
 
 from data_pipeline import DataConfig, build_dataset, plan_stages, scan_dataset
 from dfpnet_tf.export import savedmodel
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = processes.ROOT
 HW = (64, 128)
 DATE = "2011_09_26"
 
@@ -42,7 +39,7 @@ def _drive(tmp_path, frames, corrupt=(), hw=HW):
     drive = fx.make_kitti_raw(root, drives=((DATE, "0001", frames),), hw=hw)[0]
     paths = [os.path.join(drive, "image_02", "data", f"{n:010d}.png") for n in range(frames)]
     for n in corrupt:
-        _corrupt_body(paths[n])
+        fx.corrupt_body(paths[n])
     return root, paths
 
 
@@ -87,7 +84,7 @@ def test_all_corrupt_drive_stops_training_at_once_naming_the_files(tmp_path):
             "--train=progress=false",
         ],
         cwd=ROOT,
-        env=_env(),
+        env=processes.env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -135,7 +132,7 @@ def test_all_corrupt_drive_found_only_by_tf_data_stops_instead_of_hanging(
     proc = subprocess.run(
         [sys.executable, "-c", _ITERATE, root, fraction],
         cwd=ROOT,
-        env=_env(),
+        env=processes.env(),
         capture_output=True,
         text=True,
         timeout=180,
@@ -150,7 +147,9 @@ def test_one_corrupt_file_is_named_once_per_pair_and_the_others_arrive(tmp_path,
     root, paths = _drive(tmp_path, 10, corrupt=[4])
     config = _config(root, decode_check_files=0, cache=cache)
     with caplog.at_level(logging.WARNING):
-        levels = [lv for b in build_dataset(config, batch_size=1)[0].take(14) for lv in _levels(b)]
+        levels = [
+            lv for b in build_dataset(config, batch_size=1)[0].take(14) for lv in fx.frame_levels(b)
+        ]
     assert levels == _pairs_without(10, {4}) * 2  # two epochs of the 7 pairs without frame 4
     skips = [r.getMessage() for r in caplog.records if "skipping the pair" in r.getMessage()]
     assert len(skips) == 2, skips  # pairs 3 -> 4 and 4 -> 5, the first time only
@@ -235,7 +234,7 @@ def test_a_frame_of_another_size_mid_drive_skips_its_pairs_only(tmp_path):
 def _keeper(run_dir, model=None):
     """RunCheckpoints over a small Dense model (or `model`) with fresh step, epoch and iterator."""
     if model is None:
-        model, optimizer = _small_model()
+        model, optimizer = training.small_dense_model()
     else:
         optimizer = tf.keras.optimizers.Adam(1e-3)
         optimizer.build(model.trainable_variables)
@@ -352,7 +351,7 @@ def test_export_weights_fall_back_over_a_damaged_checkpoint(tmp_path, caplog):
     older = _save_at(keeper, model, step, 3)
     _save_at(keeper, model, step, 6)
     _damage(str(tmp_path / "checkpoints" / "ckpt-6"), "truncated data")
-    fresh, _ = _small_model()
+    fresh, _ = training.small_dense_model()
     with caplog.at_level(logging.WARNING):
         assert checkpoint_lib.restore_model_weights(fresh, str(tmp_path)).endswith("ckpt-3")
     np.testing.assert_array_equal(fresh.weights[0].numpy(), older[0])
@@ -363,16 +362,11 @@ def test_export_weights_fall_back_over_a_damaged_checkpoint(tmp_path, caplog):
 @pytest.mark.slow
 def test_a_training_run_resumes_from_the_checkpoint_before_a_truncated_one(tmp_path):
     run_dir = tmp_path / "run"
-    assert _run(run_dir) == {"resumed_from": 0, "step": 16}
+    assert processes.deterministic_run(run_dir) == {"resumed_from": 0, "step": 16}
     _damage(str(run_dir / "checkpoints" / "ckpt-16"), "truncated data")
     proc = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "tests", "test_training_support.py"),
-            "run",
-            str(run_dir),
-        ],
-        env=_env(),
+        processes.training_command("run", run_dir),
+        env=processes.support_env(),
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -514,7 +508,7 @@ def tiny_run(tmp_path_factory):
     config = DFPNetConfig.tiny()
     tf.keras.utils.set_random_seed(11)
     model = build_dfpnet(config)
-    _fake_run(run_dir, model, config)
+    training.fake_run_directory(run_dir, model, config)
     at_7 = model.get_weights()
     model.set_weights([w + 0.5 for w in at_7])
     tf.train.CheckpointManager(
@@ -544,7 +538,7 @@ def test_a_config_json_edited_to_another_width_is_named_on_load_and_export(tiny_
         f"section edited after training?): checkpoint {run_dir}/checkpoints/ckpt-9 does not fit"
     )
     assert "shapes only in the checkpoint: [(3, 3, 1, 8)" in message and "\n" not in message
-    done = _export(f"--checkpoint={run_dir}", f"--out={tmp_path / 'export'}")
+    done = processes.export_cli(f"--checkpoint={run_dir}", f"--out={tmp_path / 'export'}")
     assert (
         done.returncode == 1
         and done.stderr.strip().splitlines()[-1] == f"dfpnet-export: error: {message}"
@@ -557,7 +551,7 @@ def test_export_falls_back_over_a_truncated_checkpoint_and_says_so(tiny_run, tmp
     run_dir = _copy_run(tiny_run[0], tmp_path / "run")
     _damage(os.path.join(run_dir, "checkpoints", "ckpt-9"), "truncated data")
     out = tmp_path / "export"
-    done = _export(f"--checkpoint={run_dir}", f"--out={out}")
+    done = processes.export_cli(f"--checkpoint={run_dir}", f"--out={out}")
     assert done.returncode == 0, done.stderr[-3000:]
     assert (
         f"skipping checkpoint {run_dir}/checkpoints/ckpt-9: it cannot be read (IndexError: Read less bytes than "
@@ -579,7 +573,7 @@ def test_export_falls_back_over_a_truncated_checkpoint_and_says_so(tiny_run, tmp
 def test_export_of_an_invalid_config_json_is_one_line(tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text("{")
-    done = _export(f"--checkpoint={tmp_path / 'run'}", f"--out={tmp_path / 'export'}")
+    done = processes.export_cli(f"--checkpoint={tmp_path / 'run'}", f"--out={tmp_path / 'export'}")
     assert done.returncode == 1 and "Traceback" not in done.stderr
     assert done.stderr.strip().splitlines()[-1] == (
         f"dfpnet-export: error: {tmp_path}/run/config.json is not valid JSON (Expecting property name enclosed in "
@@ -671,7 +665,7 @@ def _kill_mid_export(out):
             "--tflite",
             "--check=false",
         ],
-        env=_env(),
+        env=processes.env(),
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -695,7 +689,7 @@ def test_kill_9_mid_export_leaves_nothing_or_the_previous_export_intact(tmp_path
     out = str(tmp_path / "export")
     _kill_mid_export(out)
     assert not os.path.exists(out)
-    done = _export("--untrained_config=tiny", f"--out={out}")
+    done = processes.export_cli("--untrained_config=tiny", f"--out={out}")
     assert done.returncode == 0, done.stderr[-3000:]
     assert _siblings(out) == []  # the killed export's staging directory is gone
     previous = _tree(out)
@@ -743,7 +737,7 @@ def test_a_signal_in_training_writes_a_checkpoint_and_the_run_resumes_from_it(
     proc = subprocess.Popen(
         _train_command(run_dir),
         cwd=ROOT,
-        env=_env(),
+        env=processes.env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -772,7 +766,7 @@ def test_a_signal_in_training_writes_a_checkpoint_and_the_run_resumes_from_it(
         resumed = subprocess.run(
             _train_command(run_dir, f"--train=max_steps={stopped_at + 1}"),
             cwd=ROOT,
-            env=_env(),
+            env=processes.env(),
             capture_output=True,
             text=True,
             timeout=600,
@@ -818,7 +812,7 @@ def test_a_non_finite_setting_is_refused_before_anything_is_written(tmp_path, ov
     done = subprocess.run(
         _train_command(run_dir, override),
         cwd=ROOT,
-        env=_env(),
+        env=processes.env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -835,7 +829,7 @@ def test_micro_batches_that_do_not_divide_the_batch_stop_before_config_json(tmp_
     done = subprocess.run(
         _train_command(run_dir, "--train=micro_batches=3"),
         cwd=ROOT,
-        env=_env(),
+        env=processes.env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -850,12 +844,10 @@ def test_micro_batches_that_do_not_divide_the_batch_stop_before_config_json(tmp_
 
 @pytest.mark.slow
 def test_a_run_whose_every_step_was_skipped_raises_instead_of_returning(tmp_path):
-    import test_training_support as support
-
     from dfpnet_tf.training import config as config_lib
     from dfpnet_tf.training import loop, reporting
 
-    images = support.smooth_pairs(4, seed=2)
+    images = training.smooth_pairs(4, seed=2)
     images[:, 3, 3, 0] = np.nan  # every batch
     train_config = config_lib.TrainConfig(
         epochs=1,
@@ -871,9 +863,9 @@ def test_a_run_whose_every_step_was_skipped_raises_instead_of_returning(tmp_path
     ):
         loop.train(
             str(tmp_path),
-            support.tiny_model_config(),
+            training.tiny_model_config(),
             train_config,
-            dataset=support.pair_dataset(images, 2),
+            dataset=training.pair_dataset(images, 2),
         )
     # Every step was logged, as strict JSON, with its skip counted.
     with open(tmp_path / "metrics.jsonl", encoding="utf-8") as f:
@@ -935,9 +927,9 @@ def test_a_truncated_video_is_read_up_to_the_cut_with_both_frame_counts_named(tm
     assert f"video {cut} ends after {read} of the 17 frames its header announces" in caplog.text
 
 
-def test_a_run_directory_whose_config_json_is_not_json_is_named_when_training_resumes(tmp_path):
-    import test_training_support as support
-
+def test_a_run_directory_whose_config_json_is_not_json_is_named_when_training_resumes(
+    tmp_path, smooth_pairs
+):
     from dfpnet_tf.training import config as config_lib
     from dfpnet_tf.training import loop
 
@@ -946,9 +938,9 @@ def test_a_run_directory_whose_config_json_is_not_json_is_named_when_training_re
     with pytest.raises(ValueError) as error:
         loop.train(
             str(tmp_path),
-            support.tiny_model_config(),
+            training.tiny_model_config(),
             train_config,
-            dataset=support.pair_dataset(support.smooth_pairs(2, seed=1), 2),
+            dataset=training.pair_dataset(smooth_pairs, 2),
         )
     assert str(error.value) == (
         f"{tmp_path}/config.json is not valid JSON (Expecting value: line 1 column 11 (char "
@@ -978,7 +970,12 @@ def test_a_missing_dataset_is_one_line_without_a_traceback(tmp_path, command):
     missing, run_dir = tmp_path / "no_such_dataset", tmp_path / "run"
     args = [a.replace("DIR", str(missing)).replace("RUN", str(run_dir)) for a in command]
     done = subprocess.run(
-        [sys.executable, *args], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300
+        [sys.executable, *args],
+        cwd=ROOT,
+        env=processes.env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     tool = "dfpnet-data" if "inspect" in args else "dfpnet-train"
     assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
@@ -1003,7 +1000,7 @@ def test_dfpnet_summary_refuses_a_size_the_encoder_cannot_take_in_one_line(flag,
     done = subprocess.run(
         [sys.executable, "-m", "dfpnet_tf.model.summary", flag],
         cwd=ROOT,
-        env=_env(),
+        env=processes.env(),
         capture_output=True,
         text=True,
         timeout=300,

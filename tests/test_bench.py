@@ -17,23 +17,30 @@ import textwrap
 import time
 
 import pytest
+from support import benchmarks
 
-BENCH_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
-sys.path.insert(0, BENCH_DIR)
-
-import common  # noqa: E402  (benchmarks/ is not a package: its scripts import each other as siblings)
-import run_all  # noqa: E402
+BENCH_DIR = benchmarks.BENCH_DIR
+# benchmarks/ is not a package: its scripts import each other as siblings (`import common`).
+common = benchmarks.load("common")
+run_all = benchmarks.load("run_all")
 
 _REFERENCE = common.reference_from_times([0.5, 0.4, 0.6], "test")  # median 0.5 s: 68.85 GFLOP/s
 
 
+@pytest.fixture
+def bench_pythonpath(monkeypatch):
+    """benchmarks/ on the PYTHONPATH of every subprocess the test starts, run_all's stages included: the
+    fake benchmarks import `common` as the real ones do."""
+    monkeypatch.setenv("PYTHONPATH", benchmarks.pythonpath())
+
+
 def _fake_benchmark(tmp_path, name, body):
-    """A benchmark script that builds a ResultFile like the real ones, then runs `body`."""
+    """A benchmark script that builds a ResultFile like the real ones, then runs `body` (run it under
+    `bench_pythonpath`)."""
     path = tmp_path / f"{name}.py"
     path.write_text(
         textwrap.dedent(f"""\
         import sys
-        sys.path.insert(0, {BENCH_DIR!r})
         import common
         json_out = sys.argv[-1].split("=", 1)[1]
         result = common.ResultFile(json_out, {name!r}, {{"size": 3}})
@@ -117,7 +124,9 @@ def test_preset_flags_exist_in_their_scripts(preset):
             assert name in defined, f"{preset}/{stage.name}: {arg} is not a flag of {stage.script}"
 
 
-def test_run_keeps_figures_of_failed_stages_and_fails_at_the_end(tmp_path, capsys):
+def test_run_keeps_figures_of_failed_stages_and_fails_at_the_end(
+    tmp_path, capsys, bench_pythonpath
+):
     ok = _fake_benchmark(
         tmp_path,
         "ok",
@@ -174,7 +183,7 @@ def test_run_keeps_figures_of_failed_stages_and_fails_at_the_end(tmp_path, capsy
     assert "ok| measuring" in capsys.readouterr().out
 
 
-def test_budget_stops_a_stage_and_its_workers_and_skips_the_rest(tmp_path):
+def test_budget_stops_a_stage_and_its_workers_and_skips_the_rest(tmp_path, bench_pythonpath):
     pid_file = tmp_path / "worker.pid"
     slow = _fake_benchmark(
         tmp_path,
@@ -263,7 +272,7 @@ def test_smoke_preset_runs_every_benchmark(tmp_path):
         assert report["results"][stage["name"]]["complete"], stage["name"]
 
 
-def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
+def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path, bench_pythonpath):
     """Ctrl-C (SIGINT to run_all) stops the running benchmark; the JSON keeps what was measured."""
     started = tmp_path / "started"
     slow = _fake_benchmark(
@@ -283,8 +292,7 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path):
         # A suite started in the background by a non-interactive shell (`make test &`) inherits SIGINT as
         # ignored, and so would this driver, which Ctrl-C is meant to reach: give it Python's default handler.
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        sys.path.insert(0, {BENCH_DIR!r})
-        import run_all
+        import run_all  # from benchmarks/, on PYTHONPATH (bench_pythonpath)
         stage = run_all.Stage("slow", {slow.script!r}, (), "sleeps")
         report, status = run_all.run([stage], {str(tmp_path / "bench.json")!r}, budget_s=120, heartbeat_s=1000)
         sys.exit(status)
@@ -329,7 +337,7 @@ def test_result_file_replaces_a_refined_figure(tmp_path):
 
 
 def test_profile_self_times_subtract_nested_events_exactly():
-    import bench_profile  # pylint: disable=import-outside-toplevel
+    bench_profile = benchmarks.load("bench_profile")
 
     # A parent [0, 100) holding two children [10, 30) and [40, 90); the second holds [50, 60); then a sibling.
     events = [("parent", 0, 100), ("a", 10, 20), ("b", 40, 50), ("c", 50, 10), ("next", 100, 5)]
@@ -368,7 +376,7 @@ def test_profile_self_times_subtract_nested_events_exactly():
     ],
 )
 def test_profile_families_follow_scope_then_type(scope, op_type, family):
-    import bench_profile  # pylint: disable=import-outside-toplevel
+    bench_profile = benchmarks.load("bench_profile")
 
     assert bench_profile.family_of(scope, op_type) == family
 
@@ -376,6 +384,6 @@ def test_profile_families_follow_scope_then_type(scope, op_type, family):
 def test_profile_module_can_be_imported_beside_the_tools():
     """Its flags are registered only when it runs as a script (`--model` is also dfpnet-infer's flag)."""
     importlib.import_module("dfpnet_tf.export.infer")  # registers its flags
-    import bench_profile  # pylint: disable=import-outside-toplevel
+    bench_profile = benchmarks.load("bench_profile")
 
     assert callable(bench_profile.define_flags)

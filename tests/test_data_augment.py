@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import tensorflow as tf
-import test_data_fixtures as fx
+from support import fixtures as fx
 
 from data_pipeline import DataConfig, augment, build_dataset, decode, records
 from dfpnet_tf import formats

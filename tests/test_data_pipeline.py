@@ -8,16 +8,9 @@ import sys
 import numpy as np
 import pytest
 import tensorflow as tf
-import test_data_fixtures as fx
+from support import fixtures as fx
 
 from data_pipeline import DataConfig, build_dataset, plan_stages
-
-
-def _levels(batch):
-    """Frame levels (0-255) of (I_t, I_t+1) of each element, read from the flat grey images."""
-    return [
-        tuple(int(round(v)) for v in row) for row in (batch["image"][:, 0, 0, :].numpy() * 255.0)
-    ]
 
 
 def _kitti(tmp_path, frames=5, **kwargs):
@@ -38,7 +31,7 @@ def test_pairs_arrive_in_order_as_gray_t_then_t1(tmp_path):
     dataset, pairs = build_dataset(config, batch_size=2)
     batches = list(dataset.take(4))
     assert pairs == 4
-    got = [levels for b in batches for levels in _levels(b)]
+    got = [levels for b in batches for levels in fx.frame_levels(b)]
     order = [(fx.frame_level(n), fx.frame_level(n + 1)) for n in range(4)]
     assert got == order + order  # epoch 0 then epoch 1, batches cross the epoch boundary
     assert batches[0]["image"].shape == (2, 64, 96, 2) and batches[0]["rgb"].shape == (2, 64, 96, 6)
@@ -52,7 +45,7 @@ def test_shuffle_is_a_per_epoch_permutation_fixed_by_the_seed(tmp_path):
 
     def order(seed):
         dataset, _ = build_dataset(config, batch_size=8, seed=seed)
-        return [levels[0] for b in dataset.take(3) for levels in _levels(b)]
+        return [levels[0] for b in dataset.take(3) for levels in fx.frame_levels(b)]
 
     a, b = order(1), order(2)
     assert a == order(1) and a != b
@@ -175,17 +168,9 @@ def test_unknown_dataset_and_missing_dirs_fail_early(tmp_path):
         build_dataset(DataConfig(dataset="kitti_raw", data_dir=str(tmp_path / "nowhere")), 1)
 
 
-def _corrupt_body(path):
-    data = bytearray(open(path, "rb").read())
-    data[40:-20] = bytes(
-        len(data) - 60
-    )  # header and IEND intact: passes the fast scan, fails to decode
-    open(path, "wb").write(bytes(data))
-
-
 def test_corrupt_png_found_only_at_decode_does_not_crash_the_epoch(tmp_path):
     root = _kitti(tmp_path, frames=4)
-    _corrupt_body(
+    fx.corrupt_body(
         os.path.join(
             root, "2011_09_26", "2011_09_26_drive_0001_sync", "image_02", "data", "0000000001.png"
         )
@@ -193,7 +178,9 @@ def test_corrupt_png_found_only_at_decode_does_not_crash_the_epoch(tmp_path):
     config = DataConfig(
         dataset="kitti_raw", data_dir=root, height=32, width=64, augment=False, shuffle=False
     )
-    levels = [lv for b in build_dataset(config, batch_size=1)[0].take(3) for lv in _levels(b)]
+    levels = [
+        lv for b in build_dataset(config, batch_size=1)[0].take(3) for lv in fx.frame_levels(b)
+    ]
     assert (
         levels == [(fx.frame_level(2), fx.frame_level(3))] * 3
     )  # the two pairs using frame 1 are dropped

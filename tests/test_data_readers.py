@@ -5,7 +5,7 @@ import os
 import cv2
 import numpy as np
 import pytest
-import test_data_fixtures as fx
+from support import fixtures as fx
 
 from data_pipeline import DataConfig, known_datasets, scan_dataset
 from data_pipeline.records import (

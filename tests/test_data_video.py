@@ -12,7 +12,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
-import test_data_fixtures as fx
+from support import fixtures as fx
 
 from data_pipeline import DataConfig, scan_dataset, video
 from dfpnet_tf import formats

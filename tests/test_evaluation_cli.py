@@ -8,23 +8,13 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from support import fixtures as fx
+from support.processes import eval_cli
 
 from dfpnet_tf import formats
 from dfpnet_tf.evaluation import depth, flow
 
 _ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-
-
-def _eval(*args, expect_ok=True):
-    result = subprocess.run(
-        [sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args],
-        capture_output=True,
-        text=True,
-        env=_ENV,
-        timeout=120,
-    )
-    assert (result.returncode == 0) == expect_ok, result.stdout + result.stderr
-    return result
 
 
 def _depth_fixture(tmp_path, count=3):
@@ -46,7 +36,7 @@ def _depth_fixture(tmp_path, count=3):
 def test_depth_files_json_matches_library(tmp_path):
     gt_dir, preds, gts = _depth_fixture(tmp_path)
     out = tmp_path / "out" / "depth.json"
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={gt_dir}",
@@ -66,13 +56,13 @@ def test_depth_files_disparity_flag(tmp_path):
     gt_dir, preds, _ = _depth_fixture(tmp_path, count=2)
     np.save(str(tmp_path / "disp.npy"), 1.0 / preds)
     out_depth, out_disp = tmp_path / "a.json", tmp_path / "b.json"
-    _eval(
+    eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={gt_dir}",
         f"--json_out={out_depth}",
     )
-    _eval(
+    eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'disp.npy'}",
         f"--gt={gt_dir}",
@@ -88,18 +78,18 @@ def test_depth_files_disparity_flag(tmp_path):
 def test_depth_files_bad_input(tmp_path):
     gt_dir, preds, _ = _depth_fixture(tmp_path, count=2)
     np.save(str(tmp_path / "three.npy"), np.ones((3, 20, 48), np.float32))
-    result = _eval(
+    result = eval_cli(
         "--task=depth", f"--pred={tmp_path / 'three.npy'}", f"--gt={gt_dir}", expect_ok=False
     )
     assert "3 prediction(s) in" in result.stderr and "2 ground-truth item(s) in" in result.stderr
     preds[1, 3, 4] = np.nan
     np.save(str(tmp_path / "nan.npy"), preds)
-    result = _eval(
+    result = eval_cli(
         "--task=depth", f"--pred={tmp_path / 'nan.npy'}", f"--gt={gt_dir}", expect_ok=False
     )
     assert "non-finite" in result.stderr
     (tmp_path / "empty").mkdir()
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={tmp_path / 'empty'}",
@@ -131,7 +121,7 @@ def test_depth_files_bad_input(tmp_path):
     )
     # H and W swapped: refused, not stretched to the ground truth's shape and scored.
     np.save(str(tmp_path / "swapped.npy"), np.ascontiguousarray(np.transpose(preds, (0, 2, 1))))
-    result = _eval(
+    result = eval_cli(
         "--task=depth", f"--pred={tmp_path / 'swapped.npy'}", f"--gt={gt_dir}", expect_ok=False
     )
     assert result.stderr.strip().splitlines()[-1] == (
@@ -139,7 +129,7 @@ def test_depth_files_bad_input(tmp_path):
         "is 48x20 (H x W, aspect 0.417) but its ground truth is 40x96 (aspect 2.400); expected the same aspect ratio "
         "within a factor 1.1, since resizing would stretch it (are H and W swapped?)"
     )
-    result = _eval("--task=depth", f"--gt={gt_dir}", expect_ok=False)
+    result = eval_cli("--task=depth", f"--gt={gt_dir}", expect_ok=False)
     assert "either --pred" in result.stderr
 
 
@@ -162,7 +152,7 @@ def test_flow_files_occ_and_noc(tmp_path):
         occ_valid.append(valid)
         noc_valid.append(noc)
     out = tmp_path / "flow.json"
-    result = _eval("--task=flow", f"--pred={pred_dir}", f"--gt={occ_dir}", f"--json_out={out}")
+    result = eval_cli("--task=flow", f"--pred={pred_dir}", f"--gt={occ_dir}", f"--json_out={out}")
     metrics = json.loads(out.read_text())
     assert list(metrics) == ["epe", "fl", "epe_noc", "fl_noc"]
     occ = flow.evaluate_flow(preds, gts, occ_valid).metrics
@@ -182,11 +172,11 @@ def test_flow_files_sintel_and_size_mismatch(tmp_path):
     assert cv2.writeOpticalFlow(str(gt_dir / "frame_0001.flo"), gt)
     formats.write_kitti_flow_png(str(pred_dir / "frame_0001.png"), np.full((8, 8, 2), [3.0, 4.0]))
     out = tmp_path / "sintel.json"
-    result = _eval("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", f"--json_out={out}")
+    result = eval_cli("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", f"--json_out={out}")
     assert json.loads(out.read_text()) == {"epe": pytest.approx(5.0), "fl": pytest.approx(100.0)}
     assert "|  | EPE ↓ |" in result.stdout
     formats.write_kitti_flow_png(str(pred_dir / "frame_0001.png"), np.zeros((8, 6, 2)))
-    result = _eval("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", expect_ok=False)
+    result = eval_cli("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", expect_ok=False)
     assert "(8, 6, 2) but ground truth has shape (8, 8, 2)" in result.stderr
 
 
@@ -201,7 +191,7 @@ def test_pose_files_scaled_copy_has_zero_ate(tmp_path):
     formats.write_poses_file(str(tmp_path / "09.txt"), poses)
     formats.write_poses_file(str(tmp_path / "pred.txt"), scaled)
     out = tmp_path / "pose.json"
-    result = _eval(
+    result = eval_cli(
         "--task=pose",
         f"--pred={tmp_path / 'pred.txt'}",
         f"--gt={tmp_path / '09.txt'}",
@@ -212,7 +202,7 @@ def test_pose_files_scaled_copy_has_zero_ate(tmp_path):
     assert metrics["ate_mean"] == pytest.approx(0.0, abs=1e-9)
     assert "|  | Seq 09 |" in result.stdout and "evaluated 3 5-frame window(s)" in result.stdout
     formats.write_poses_file(str(tmp_path / "short.txt"), scaled[:6])
-    result = _eval(
+    result = eval_cli(
         "--task=pose",
         f"--pred={tmp_path / 'short.txt'}",
         f"--gt={tmp_path / '09.txt'}",
@@ -221,15 +211,12 @@ def test_pose_files_scaled_copy_has_zero_ate(tmp_path):
     assert "6 prediction(s)" in result.stderr and "7 ground-truth" in result.stderr
 
 
-def test_depth_files_velodyne_ground_truth(tmp_path):
-    import test_evaluation_ground_truth as velodyne_fixture  # pylint: disable=import-outside-toplevel
-
-    velodyne_fixture._write_kitti_raw(str(tmp_path), velodyne_fixture._POINTS)
+def test_depth_files_velodyne_ground_truth(tmp_path, velodyne_drive):
     split = tmp_path / "test_files.txt"
-    split.write_text(f"{velodyne_fixture._DRIVE} 0 l\n")
+    split.write_text(f"{fx.VELODYNE_DRIVE} 0 l\n")
     np.save(str(tmp_path / "preds.npy"), np.full((1, 12, 20), 3.0, np.float32))
     out = tmp_path / "eigen.json"
-    _eval(
+    eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={tmp_path}",
@@ -259,7 +246,7 @@ def test_depth_files_cityscapes_table(tmp_path):
     )
     np.save(str(tmp_path / "preds.npy"), np.full((1, 6, 16), 3.0, np.float32))
     out = tmp_path / "cs.json"
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={tmp_path / 'disparity'}",
@@ -285,7 +272,7 @@ def test_flow_files_middlebury_unknown_ground_truth_is_left_out(tmp_path):
         str(pred_dir / "frame_0001.flo"), np.full((4, 4, 2), [3.0, 4.0], np.float32)
     )
     out = tmp_path / "sintel.json"
-    _eval("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", f"--json_out={out}")
+    eval_cli("--task=flow", f"--pred={pred_dir}", f"--gt={gt_dir}", f"--json_out={out}")
     assert json.loads(out.read_text()) == {"epe": pytest.approx(5.0), "fl": pytest.approx(100.0)}
 
 
@@ -319,7 +306,7 @@ def _kitti_2015_fixture(root, count=2):
 def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
     training, expected = _kitti_2015_fixture(tmp_path)
     out = tmp_path / "kitti2015.json"
-    result = _eval(
+    result = eval_cli(
         "--task=flow",
         f"--pred={tmp_path / 'pred'}",
         f"--gt={training / 'flow_occ'}",
@@ -340,7 +327,7 @@ def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
     )
     # Without obj_map/ the object columns are absent, not zero.
     os.rename(training / "obj_map", tmp_path / "elsewhere")
-    _eval(
+    eval_cli(
         "--task=flow",
         f"--pred={tmp_path / 'pred'}",
         f"--gt={training / 'flow_occ'}",
@@ -349,7 +336,7 @@ def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
     assert list(json.loads(out.read_text())) == ["epe", "fl", "epe_noc", "fl_noc"]
     # An explicit --obj_map that lacks a file names it.
     os.remove(tmp_path / "elsewhere" / "000001_10.png")
-    result = _eval(
+    result = eval_cli(
         "--task=flow",
         f"--pred={tmp_path / 'pred'}",
         f"--gt={training / 'flow_occ'}",
@@ -389,7 +376,7 @@ def test_depth_and_flow_files_on_synthetic_car_pixels(tmp_path):
     depth_preds = rng.uniform(1.0, 9.0, size=(4, 16, 24)).astype(np.float32)
     np.save(str(tmp_path / "depth.npy"), depth_preds)
     out = tmp_path / "depth.json"
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'depth.npy'}",
         f"--gt={drive / 'proj_depth' / 'groundtruth' / 'image_02'}",
@@ -409,7 +396,7 @@ def test_depth_and_flow_files_on_synthetic_car_pixels(tmp_path):
     for i in range(3):
         flow_preds.append(rng.normal(scale=2.0, size=(16, 24, 2)).astype(np.float32))
         formats.write_flo(str(pred_dir / f"{i:010d}.flo"), flow_preds[-1])
-    _eval("--task=flow", f"--pred={pred_dir}", f"--gt={drive / 'flow_occ'}", f"--json_out={out}")
+    eval_cli("--task=flow", f"--pred={pred_dir}", f"--gt={drive / 'flow_occ'}", f"--json_out={out}")
     metrics = json.loads(out.read_text())
     library = flow.evaluate_flow(
         flow_preds, [t[1] for t in truth[:3]], objects=[t[2] for t in truth[:3]]
@@ -418,7 +405,7 @@ def test_depth_and_flow_files_on_synthetic_car_pixels(tmp_path):
     # Without obj_map/ (a drive rendered before the maps existed) the keys are absent.
     no_objects, _ = _synthetic_drive(tmp_path / "old", with_objects=False)
     os.rmdir(no_objects / "obj_map")
-    _eval(
+    eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'depth.npy'}",
         f"--gt={no_objects / 'proj_depth' / 'groundtruth' / 'image_02'}",
@@ -458,7 +445,7 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
         depths, [t[0] for t in truth[:3]], objects=[t[2] for t in truth[:3]]
     ).metrics
     for pred in (out, out / "depth"):
-        result = _eval(
+        result = eval_cli(
             "--task=depth",
             f"--pred={pred}",
             f"--gt={gt_depth}",
@@ -472,7 +459,7 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
     expected = flow.evaluate_flow(
         flows, [t[1] for t in truth[:3]], objects=[t[2] for t in truth[:3]]
     ).metrics
-    result = _eval(
+    result = eval_cli(
         "--task=flow",
         f"--pred={out / 'flow'}",
         f"--gt={drive / 'flow_occ'}",
@@ -485,7 +472,7 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
     (out / "pairs.txt").write_text(
         "000000 0000000001.png x\n000001 0000000002.png x\n000002 missing.png x\n"
     )
-    result = _eval(
+    result = eval_cli(
         "--task=flow",
         f"--pred={out}",
         f"--gt={drive / 'flow_occ'}",
@@ -499,14 +486,14 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
     )
     assert "1 prediction(s) for frames without ground truth ignored: 000002.flo" in result.stdout
     (out / "pairs.txt").write_text("000000 a.png b.png\n")
-    result = _eval("--task=flow", f"--pred={out}", f"--gt={drive / 'flow_occ'}", expect_ok=False)
+    result = eval_cli("--task=flow", f"--pred={out}", f"--gt={drive / 'flow_occ'}", expect_ok=False)
     assert "have no line in" in result.stderr and "000001.flo" in result.stderr
 
 
 def test_depth_velodyne_split_by_name_and_unknown_split(tmp_path):
     np.save(str(tmp_path / "preds.npy"), np.ones((697, 4, 4), np.float32))
     # The shipped Eigen split resolves by name: its first frame's drive is then looked for under --gt.
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={tmp_path}",
@@ -515,7 +502,7 @@ def test_depth_velodyne_split_by_name_and_unknown_split(tmp_path):
         expect_ok=False,
     )
     assert "2011_09_26/calib_velo_to_cam.txt" in result.stderr
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={tmp_path}",
@@ -554,5 +541,5 @@ def test_depth_velodyne_split_by_name_and_unknown_split(tmp_path):
     ],
 )
 def test_a_bad_task_list_is_named(args, message):
-    result = _eval(*args, expect_ok=False)
+    result = eval_cli(*args, expect_ok=False)
     assert message in result.stderr, result.stderr

@@ -6,7 +6,7 @@ import os
 import cv2
 import numpy as np
 import pytest
-import test_evaluation_ground_truth as velodyne_fixture
+from support import fixtures as fx
 
 from dfpnet_tf import formats
 from dfpnet_tf.evaluation import datasets
@@ -27,21 +27,20 @@ def test_read_rgb_converts_bgr(tmp_path):
         datasets.read_rgb(str(tmp_path / "b.png"))
 
 
-def test_kitti_eigen_items(tmp_path):
-    root = str(tmp_path)
-    velodyne_fixture._write_kitti_raw(root, velodyne_fixture._POINTS)
-    image_dir = os.path.join(root, velodyne_fixture._DRIVE, "image_02", "data")
+def test_kitti_eigen_items(tmp_path, velodyne_drive):
+    root = velodyne_drive
+    image_dir = os.path.join(root, fx.VELODYNE_DRIVE, "image_02", "data")
     _png(os.path.join(image_dir, "0000000000.png"), (24, 40))
     _png(os.path.join(image_dir, "0000000001.png"), (24, 40))
     split = tmp_path / "test_files.txt"
-    split.write_text(f"{velodyne_fixture._DRIVE} 0 l\n")
+    split.write_text(f"{fx.VELODYNE_DRIVE} 0 l\n")
     (item,) = datasets.depth_items("kitti_eigen", root, str(split))
     assert item.image_t1.endswith("0000000001.png")
     gt = item.load_gt()
     assert gt.shape == (24, 40) and gt[9, 19] == 10.0 and np.count_nonzero(gt) == 2
     with pytest.raises(ValueError, match="split file"):
         datasets.depth_items("kitti_eigen", root)
-    split.write_text(f"{velodyne_fixture._DRIVE} 5 l\n")
+    split.write_text(f"{fx.VELODYNE_DRIVE} 5 l\n")
     with pytest.raises(FileNotFoundError, match="no image 0000000005"):
         datasets.depth_items("kitti_eigen", root, str(split))
 

@@ -11,60 +11,25 @@ import os
 import cv2
 import numpy as np
 import pytest
+from support import fixtures as fx
 
 from dfpnet_tf import formats
 from dfpnet_tf.evaluation import ground_truth
 
 # ------------------------------------------------------------------------------ velodyne (Eigen split)
 
-_DATE = "2011_09_26"
-_DRIVE = f"{_DATE}/{_DATE}_drive_0002_sync"
+_DATE, _DRIVE = fx.VELODYNE_DATE, fx.VELODYNE_DRIVE
 
 
-def _write_kitti_raw(root, points):
-    """KITTI raw layout with a toy calibration: camera looks along velodyne x, f = 100, c = (20, 10)."""
-    date_dir = os.path.join(root, _DATE)
-    os.makedirs(os.path.join(root, _DRIVE, "velodyne_points", "data"))
-    with open(os.path.join(date_dir, "calib_velo_to_cam.txt"), "w") as f:
-        # Velodyne (x forward, y left, z up) -> camera (x right, y down, z forward).
-        f.write("calib_time: 15-Mar-2012 11:37:16\n")
-        f.write("R: 0 -1 0 0 0 -1 1 0 0\nT: 0 0 0\n")
-        f.write("delta_f: 0 0\ndelta_c: 0 0\n")
-    with open(os.path.join(date_dir, "calib_cam_to_cam.txt"), "w") as f:
-        f.write("calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n")
-        f.write(
-            "S_rect_00: 40 24\nR_rect_00: 1 0 0 0 1 0 0 0 1\nP_rect_00: 100 0 20 0 0 100 10 0 0 0 1 0\n"
-        )
-        f.write("S_rect_02: 4.000000e+01 2.400000e+01\nR_rect_02: 1 0 0 0 1 0 0 0 1\n")
-        f.write("P_rect_02: 1.0e+02 0 2.0e+01 0 0 1.0e+02 1.0e+01 0 0 0 1 0\n")
-    scan = np.asarray(points, np.float32)
-    scan.tofile(os.path.join(root, _DRIVE, "velodyne_points", "data", "0000000000.bin"))
-
-
-_POINTS = [
-    [10.0, 0.0, 0.0, 0.5],  # camera (0, 0, 10): pixel (20, 10), depth 10
-    [20.0, 0.0, 0.0, 0.5],  # same pixel, farther: hidden
-    [5.0, -0.5, 0.25, 0.5],  # camera (0.5, -0.25, 5): pixel (30, 5), depth 5
-    [
-        10.0,
-        -0.04,
-        0.0,
-        0.5,
-    ],  # pixel x = 20.4 rounds to 20, y 10, depth 10 -> same pixel as the first
-    [-5.0, 0.0, 0.0, 0.5],  # behind the scanner
-    [1.0, -10.0, 0.0, 0.5],  # pixel x = 1020: outside the 40 x 24 image
-]
-
-
-def test_velodyne_projection_keeps_nearest_point(tmp_path):
-    _write_kitti_raw(str(tmp_path), _POINTS)
-    gt = ground_truth.kitti_velodyne_depth(str(tmp_path), _DRIVE, 0)
+def test_velodyne_projection_keeps_nearest_point(velodyne_drive):
+    # The points of fx.VELODYNE_POINTS, through its toy calibration (f = 100, c = (20, 10)).
+    gt = ground_truth.kitti_velodyne_depth(velodyne_drive, _DRIVE, 0)
     expected = np.zeros((24, 40), np.float32)
     # matlab_offset: the Eigen ground truth puts a point at round(x) - 1, round(y) - 1.
     expected[10 - 1, 20 - 1] = 10.0
     expected[5 - 1, 30 - 1] = 5.0
     np.testing.assert_allclose(gt, expected)
-    zero_based = ground_truth.kitti_velodyne_depth(str(tmp_path), _DRIVE, 0, matlab_offset=False)
+    zero_based = ground_truth.kitti_velodyne_depth(velodyne_drive, _DRIVE, 0, matlab_offset=False)
     assert (
         zero_based[10, 20] == 10.0
         and zero_based[5, 30] == 5.0
@@ -72,8 +37,7 @@ def test_velodyne_projection_keeps_nearest_point(tmp_path):
     )
 
 
-def test_velodyne_bad_input(tmp_path):
-    _write_kitti_raw(str(tmp_path), _POINTS)
+def test_velodyne_bad_input(tmp_path, velodyne_drive):
     with pytest.raises(FileNotFoundError, match="0000000007.bin"):
         ground_truth.kitti_velodyne_depth(str(tmp_path), _DRIVE, 7)
     broken = tmp_path / "broken.bin"

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 import tensorflow as tf
+from support.processes import eval_cli
 
 from dfpnet_tf import formats
 from dfpnet_tf.evaluation import datasets, depth, predict
@@ -172,27 +173,16 @@ def test_synthetic_test_sets(synthetic):
         datasets.depth_items("synthetic", os.path.join(synthetic, "missing"))
 
 
-def _eval(*args):
-    result = subprocess.run(
-        [sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args],
-        capture_output=True,
-        text=True,
-        env=_ENV,
-        timeout=300,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    return result
-
-
 @pytest.mark.slow
 def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
     # All three tasks in one call (one model load): one table and one JSON per task.
-    result = _eval(
+    result = eval_cli(
         "--task=depth,flow,pose",
         f"--model={saved_model}",
         "--dataset=synthetic",
         f"--data_dir={synthetic}",
         f"--json_out={tmp_path / '{task}.json'}",
+        timeout=300,
     )
     assert result.stdout.count("| DFPNet (Ours) |") >= 3
     outputs = {
@@ -287,13 +277,14 @@ def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
         untrained.depth(image_t, image_t1), initial.depth(image_t, image_t1)
     )
     out = tmp_path / "pose.json"
-    _eval(
+    eval_cli(
         "--task=pose",
         f"--model={run}",
         "--untrained",
         "--dataset=synthetic",
         f"--data_dir={synthetic}",
         f"--json_out={out}",
+        timeout=300,
     )
     assert set(json.loads(out.read_text())) == {"ate_mean", "ate_std"}
 

@@ -3,7 +3,7 @@
 import os
 
 import pytest
-import test_data_fixtures as fx
+from support import fixtures as fx
 
 from data_pipeline import DataConfig, kitti, scan_dataset, splits
 from dfpnet_tf.evaluation import ground_truth

@@ -12,7 +12,7 @@ import pytest
 import tensorflow as tf
 
 from dfpnet_tf.export import savedmodel
-from dfpnet_tf.model import DFPNetConfig, build_dfpnet
+from dfpnet_tf.model import DFPNetConfig
 
 ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
 
@@ -100,9 +100,8 @@ def test_load_serving_model_reports_missing_and_corrupt_dirs(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def serving():
-    tf.keras.utils.set_random_seed(0)
-    return savedmodel.DFPNetServing(build_dfpnet(DFPNetConfig.tiny()))
+def serving(tiny_model):
+    return savedmodel.DFPNetServing(tiny_model)  # conftest's, seed 0
 
 
 @pytest.mark.slow

@@ -2,39 +2,15 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import tensorflow as tf
+from support import training
+from support.processes import export_cli
 
 from dfpnet_tf.export import savedmodel
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
-
-ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
-
-
-def _export(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "dfpnet_tf.export.cli", *args],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        timeout=600,
-        check=False,
-    )
-
-
-def _fake_run(run_dir, model, config):
-    """A run directory as dfpnet-train lays it out (INTERFACES.md): config.json and a checkpoint of `model=`."""
-    os.makedirs(run_dir)
-    with open(os.path.join(run_dir, "config.json"), "w", encoding="utf-8") as f:
-        json.dump({"model": config.to_dict(), "train": {}, "data": {}}, f)
-    manager = tf.train.CheckpointManager(
-        tf.train.Checkpoint(model=model), os.path.join(run_dir, "checkpoints"), 1
-    )
-    manager.save(checkpoint_number=7)
 
 
 @pytest.mark.slow
@@ -43,9 +19,9 @@ def test_export_from_a_run_directory_restores_its_weights(tmp_path):
     tf.keras.utils.set_random_seed(11)
     model = build_dfpnet(config)
     run_dir = str(tmp_path / "run")
-    _fake_run(run_dir, model, config)
+    training.fake_run_directory(run_dir, model, config)
     out = str(tmp_path / "export")
-    done = _export(f"--checkpoint={run_dir}", f"--out={out}")
+    done = export_cli(f"--checkpoint={run_dir}", f"--out={out}")
     assert done.returncode == 0, done.stderr[-3000:]
     loaded = savedmodel.load_serving_model(out, required=savedmodel.SIGNATURES)
     rng = np.random.default_rng(0)
@@ -63,12 +39,12 @@ def test_export_from_a_run_directory_restores_its_weights(tmp_path):
 
 @pytest.mark.slow
 def test_export_bad_run_directories_fail_with_a_clear_message(tmp_path):
-    done = _export(f"--checkpoint={tmp_path / 'nope'}", f"--out={tmp_path / 'o'}")
+    done = export_cli(f"--checkpoint={tmp_path / 'nope'}", f"--out={tmp_path / 'o'}")
     assert (
         done.returncode != 0 and "does not exist" in done.stderr and "Traceback" not in done.stderr
     )
     (tmp_path / "run").mkdir()
-    done = _export(f"--checkpoint={tmp_path / 'run'}", f"--out={tmp_path / 'o'}")
+    done = export_cli(f"--checkpoint={tmp_path / 'run'}", f"--out={tmp_path / 'o'}")
     assert done.returncode != 0 and "config.json" in done.stderr and "Traceback" not in done.stderr
-    done = _export(f"--out={tmp_path / 'o'}")
+    done = export_cli(f"--out={tmp_path / 'o'}")
     assert done.returncode != 0 and "exactly one of --checkpoint" in done.stderr

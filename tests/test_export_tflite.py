@@ -47,12 +47,15 @@ def test_bad_quantize_and_filenames():
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    tf.keras.utils.set_random_seed(1)
+def tiny_model_seed():
+    """The seed of conftest's `tiny_model`, the model `exported` exports."""
+    return 1
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, tiny_model):
     model_dir = str(tmp_path_factory.mktemp("export"))
-    serving = savedmodel.export_saved_model(
-        build_dfpnet(DFPNetConfig.tiny()), DFPNetConfig.tiny(), model_dir
-    )
+    serving = savedmodel.export_saved_model(tiny_model, DFPNetConfig.tiny(), model_dir)
     return serving, savedmodel.load_serving_model(model_dir, required=savedmodel.SIGNATURES)
 
 

@@ -263,18 +263,12 @@ def _infer(*args):
 
 
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    import tensorflow as tf  # pylint: disable=import-outside-toplevel
-
+def model_dir(tmp_path_factory, tiny_model):
     from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
-    from dfpnet_tf.model import (  # pylint: disable=import-outside-toplevel
-        DFPNetConfig,
-        build_dfpnet,
-    )
+    from dfpnet_tf.model import DFPNetConfig  # pylint: disable=import-outside-toplevel
 
-    tf.keras.utils.set_random_seed(0)
     path = str(tmp_path_factory.mktemp("model"))
-    savedmodel.export_saved_model(build_dfpnet(DFPNetConfig.tiny()), DFPNetConfig.tiny(), path)
+    savedmodel.export_saved_model(tiny_model, DFPNetConfig.tiny(), path)  # conftest's, seed 0
     return path
 
 

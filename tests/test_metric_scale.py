@@ -12,7 +12,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from test_evaluation_cli import _eval
+from support.processes import eval_cli
 
 from dfpnet_tf import formats
 from dfpnet_tf.evaluation import depth, metric_scale
@@ -240,7 +240,7 @@ def test_eval_camera_height_scaling_in_file_mode(tmp_path):
     np.save(str(tmp_path / "preds.npy"), preds)
     expected = depth.evaluate_depth(list(metres), gts, median_scaling=False).metrics
     out = tmp_path / "metric.json"
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",
         f"--gt={gt_dir}",
@@ -279,7 +279,7 @@ def test_eval_camera_height_scaling_in_file_mode(tmp_path):
     )
     np.save(str(tmp_path / "half.npy"), half)
     out_half = tmp_path / "half.json"
-    _eval(
+    eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'half.npy'}",
         f"--gt={gt_dir}",
@@ -299,7 +299,7 @@ def test_eval_camera_height_scaling_in_file_mode(tmp_path):
     preds[1] = 4.0
     np.save(str(tmp_path / "wall.npy"), preds)
     out_wall = tmp_path / "wall.json"
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'wall.npy'}",
         f"--gt={gt_dir}",
@@ -322,11 +322,13 @@ def test_eval_scaling_flags(tmp_path):
     np.save(str(tmp_path / "preds.npy"), preds)
     pred, gt = f"--pred={tmp_path / 'preds.npy'}", f"--gt={gt_dir}"
     # --median_scaling=false alone still means no scaling.
-    _eval("--task=depth", pred, gt, "--median_scaling=false", f"--json_out={tmp_path / 'old.json'}")
-    _eval("--task=depth", pred, gt, "--scaling=none", f"--json_out={tmp_path / 'none.json'}")
+    eval_cli(
+        "--task=depth", pred, gt, "--median_scaling=false", f"--json_out={tmp_path / 'old.json'}"
+    )
+    eval_cli("--task=depth", pred, gt, "--scaling=none", f"--json_out={tmp_path / 'none.json'}")
     old, none = (json.loads((tmp_path / name).read_text()) for name in ("old.json", "none.json"))
     assert old == none and old["abs_rel"] == pytest.approx(0.5, rel=1e-6)
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         pred,
         gt,
@@ -339,16 +341,16 @@ def test_eval_scaling_flags(tmp_path):
         "--median_scaling=false means --scaling=none, but --scaling=camera_height was given"
         in result.stderr
     )
-    result = _eval("--task=depth", pred, gt, "--scaling=camera_height", expect_ok=False)
+    result = eval_cli("--task=depth", pred, gt, "--scaling=camera_height", expect_ok=False)
     assert "--scaling=camera_height needs --camera_height_m" in result.stderr
-    result = _eval("--task=depth", pred, gt, "--camera_height_m=1.65", expect_ok=False)
+    result = eval_cli("--task=depth", pred, gt, "--camera_height_m=1.65", expect_ok=False)
     assert "are for --scaling=camera_height, not --scaling=median" in result.stderr
     # Ground truth without a calibration beside it needs --intrinsics.
     bare = tmp_path / "bare"
     bare.mkdir()
     for path in sorted(gt_dir.iterdir()):
         (bare / path.name).write_bytes(path.read_bytes())
-    result = _eval(
+    result = eval_cli(
         "--task=depth",
         pred,
         f"--gt={bare}",

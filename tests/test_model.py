@@ -34,9 +34,9 @@ HEAD_OUTPUT_PREFIXES = {
 
 
 @pytest.fixture(scope="module")
-def tiny_model():
-    tf.keras.utils.set_random_seed(1)
-    return build_dfpnet(DFPNetConfig.tiny())
+def tiny_model_seed():
+    """The seed of conftest's `tiny_model` (the tiny DFPNet these tests share)."""
+    return 1
 
 
 @pytest.fixture(scope="module")

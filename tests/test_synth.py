@@ -17,6 +17,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from support import benchmarks
 
 from data_pipeline.synth import SyntheticSequence, check_arguments, drive_name, generate, render
 from data_pipeline.synth import scene as scene_lib
@@ -610,13 +611,10 @@ def test_unknown_style_is_rejected(make):
 def test_informative_probe_recovers_a_known_shift():
     """benchmarks/bench_informative.py's optimisation finds a uniform shift of a kitti frame; its scores are exact
     on their own ground truth."""
-    bench_dir = os.path.join(
-        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"
-    )
     # In a subprocess: the benchmark defines absl flags that other tools imported by the tests define too.
-    code = f"""if True:
-        import json, sys
-        sys.path.insert(0, {bench_dir!r})
+    # benchmarks/ is on its PYTHONPATH.
+    code = """if True:
+        import json
         import cv2, numpy as np
         import bench_informative as bench
         from data_pipeline.synth import SyntheticSequence
@@ -632,7 +630,7 @@ def test_informative_probe_recovers_a_known_shift():
                               exact=bench.flow_scores(varied, varied, inside),
                               opposite=bench.flow_scores(-varied, varied, inside))))
     """
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2", PYTHONPATH=benchmarks.pythonpath())
     done = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
     )

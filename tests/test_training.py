@@ -16,7 +16,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np
 import pytest
 import tensorflow as tf
-import test_training_support as support  # shared helpers, no tests of its own
+from support import training
 
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, model_heads
 from dfpnet_tf.training import checkpoint as checkpoint_lib
@@ -177,16 +177,8 @@ def test_metrics_log_drops_records_beyond_the_resume_step(tmp_path):
 # ------------------------------------------------------------------------------------------ checkpoints
 
 
-def _small_model():
-    inputs = tf.keras.Input((3,))
-    model = tf.keras.Model(inputs, tf.keras.layers.Dense(2)(inputs))
-    optimizer = tf.keras.optimizers.Adam(1e-3)
-    optimizer.build(model.trainable_variables)
-    return model, optimizer
-
-
 def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path):
-    model, optimizer = _small_model()
+    model, optimizer = training.small_dense_model()
     step, epoch = tf.Variable(3, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
     iterator = iter(tf.data.Dataset.range(10))
     keeper = checkpoint_lib.RunCheckpoints(str(tmp_path), model, optimizer, step, epoch, iterator)
@@ -197,7 +189,7 @@ def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path):
     assert checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-3")
     # The finite checkpoint restores everything, iterator position included.
     next(iterator), next(iterator)
-    fresh_model, fresh_optimizer = _small_model()
+    fresh_model, fresh_optimizer = training.small_dense_model()
     fresh_step, fresh_epoch = tf.Variable(0, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
     fresh_iterator = iter(tf.data.Dataset.range(10))
     restorer = checkpoint_lib.RunCheckpoints(
@@ -211,7 +203,7 @@ def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path):
 def test_checkpoints_of_a_relative_run_directory_are_found(tmp_path, monkeypatch):
     """`make demo` trains into the relative demo_out/run: the prefixes must name files that exist."""
     monkeypatch.chdir(tmp_path)
-    model, optimizer = _small_model()
+    model, optimizer = training.small_dense_model()
     step, epoch = tf.Variable(7, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
     directory = os.path.join("demo_out", "run", "checkpoints")
     checkpoint_lib.RunCheckpoints(
@@ -229,7 +221,7 @@ def test_checkpoints_of_a_relative_run_directory_are_found(tmp_path, monkeypatch
 
 @pytest.mark.slow
 def test_load_model_from_run_restores_the_weights(tmp_path):
-    model_config = support.tiny_model_config()
+    model_config = training.tiny_model_config()
     model = build_dfpnet(model_config)
     optimizer = tf.keras.optimizers.Adam(1e-3)
     optimizer.build(model.trainable_variables)
@@ -249,7 +241,7 @@ def test_load_model_from_run_without_checkpoint_fails_clearly(tmp_path):
     with pytest.raises(FileNotFoundError, match="config.json"):
         checkpoint_lib.load_model_from_run(str(tmp_path))
     config_lib.write_run_config(
-        str(tmp_path), support.tiny_model_config(), config_lib.TrainConfig(), None
+        str(tmp_path), training.tiny_model_config(), config_lib.TrainConfig(), None
     )
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         checkpoint_lib.load_model_from_run(str(tmp_path))
@@ -259,8 +251,8 @@ def test_load_model_from_run_without_checkpoint_fails_clearly(tmp_path):
 
 
 @pytest.mark.slow
-def test_short_run_learns(tmp_path):
-    images = support.smooth_pairs(2, seed=1)
+def test_short_run_learns(tmp_path, smooth_pairs):
+    images = smooth_pairs
     train_config = config_lib.TrainConfig(
         epochs=1,
         batch_size=2,
@@ -272,9 +264,9 @@ def test_short_run_learns(tmp_path):
     )
     result = loop.train(
         str(tmp_path),
-        support.tiny_model_config(),
+        training.tiny_model_config(),
         train_config,
-        dataset=support.pair_dataset(images, 2),
+        dataset=training.pair_dataset(images, 2),
     )
     records = reporting.read_metrics(str(tmp_path))
     assert [r["step"] for r in records] == list(range(4, 41, 4))
@@ -288,11 +280,11 @@ def test_short_run_learns(tmp_path):
 
 
 @pytest.mark.slow
-def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path):
+def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path, smooth_pairs):
     """TrainConfig.precision: the run trains with bfloat16 convolutions, its checkpoint holds float32
     variables, and the model the evaluation tools load from it (float32 throughout) predicts what the
     training model predicts, up to bfloat16 rounding."""
-    images = support.smooth_pairs(2, seed=1)
+    images = smooth_pairs
     train_config = config_lib.TrainConfig(
         epochs=1,
         batch_size=2,
@@ -305,9 +297,9 @@ def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path)
     )
     result = loop.train(
         str(tmp_path),
-        support.tiny_model_config(),
+        training.tiny_model_config(),
         train_config,
-        dataset=support.pair_dataset(images, 2),
+        dataset=training.pair_dataset(images, 2),
     )
     assert (
         tf.keras.mixed_precision.global_policy().name == "float32"
@@ -324,7 +316,7 @@ def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path)
         for layer in loaded.submodules
         if hasattr(layer, "compute_dtype")
     )
-    mixed = build_dfpnet(support.tiny_model_config(), precision="mixed_bfloat16")
+    mixed = build_dfpnet(training.tiny_model_config(), precision="mixed_bfloat16")
     mixed.set_weights(loaded.get_weights())
     frames = images[:1]
     exact, rounded = loaded(frames, training=False), mixed(frames, training=False)
@@ -334,7 +326,7 @@ def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path)
 
 
 def test_time_budget_stops_with_a_checkpoint_and_the_same_command_resumes(tmp_path):
-    images = support.smooth_pairs(2, seed=3)
+    images = training.smooth_pairs(2, seed=3)
     budget = config_lib.TrainConfig(
         epochs=1,
         batch_size=2,
@@ -346,16 +338,19 @@ def test_time_budget_stops_with_a_checkpoint_and_the_same_command_resumes(tmp_pa
         max_minutes=1e-6,  # runs out during the first step
     )
     result = loop.train(
-        str(tmp_path), support.tiny_model_config(), budget, dataset=support.pair_dataset(images, 2)
+        str(tmp_path),
+        training.tiny_model_config(),
+        budget,
+        dataset=training.pair_dataset(images, 2),
     )
     assert result.out_of_time and result.step == 1
     assert checkpoint_lib.latest_checkpoint(str(tmp_path)).endswith("ckpt-1")
     unbounded = dataclasses.replace(budget, max_minutes=0.0)
     result = loop.train(
         str(tmp_path),
-        support.tiny_model_config(),
+        training.tiny_model_config(),
         unbounded,
-        dataset=support.pair_dataset(images, 2),
+        dataset=training.pair_dataset(images, 2),
     )
     assert not result.out_of_time and (result.resumed_from, result.step) == (1, 6)
 
@@ -372,16 +367,16 @@ def test_time_budget_is_refused_under_multi_worker(monkeypatch, tmp_path):
     ):
         loop.train(
             str(tmp_path),
-            support.tiny_model_config(),
+            training.tiny_model_config(),
             budget,
-            dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2),
+            dataset=training.pair_dataset(training.smooth_pairs(2, seed=3), 2),
             strategy=tf.distribute.get_strategy(),
         )
 
 
 @pytest.mark.slow
 def test_nan_batch_is_skipped_and_a_streak_stops_the_run(tmp_path):
-    images = support.smooth_pairs(8, seed=2)
+    images = training.smooth_pairs(8, seed=2)
     images[0:2, 5, 5, 0] = np.nan  # batch 1: NaN
     images[4:8, 0, 0, 1] = np.nan  # batches 3 and 4: NaN
     train_config = config_lib.TrainConfig(
@@ -397,9 +392,9 @@ def test_nan_batch_is_skipped_and_a_streak_stops_the_run(tmp_path):
     with pytest.raises(loop.NonFiniteLossError, match="stopping at step 4: 2 consecutive steps"):
         loop.train(
             str(tmp_path),
-            support.tiny_model_config(),
+            training.tiny_model_config(),
             train_config,
-            dataset=support.pair_dataset(images, 2),
+            dataset=training.pair_dataset(images, 2),
         )
     records = reporting.read_metrics(str(tmp_path))
     assert [r["nonfinite_skipped"] for r in records] == [1, 1, 2]

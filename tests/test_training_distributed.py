@@ -1,28 +1,17 @@
 """Distributed training: 2 logical-CPU replicas vs 1, and MultiWorkerMirroredStrategy on loopback.
 
-Each case runs in fresh subprocesses (tests/test_training_support.py): logical devices and collectives
-can only be configured before TensorFlow initialises.
+Each case runs in fresh subprocesses (`python -m support.training`, tests/support/training.py): logical
+devices and collectives can only be configured before TensorFlow initialises.
 """
 
 import json
 import os
 import socket
 import subprocess
-import sys
 
 import numpy as np
 import pytest
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-SUPPORT = os.path.join(HERE, "test_training_support.py")
-ROOT = os.path.dirname(HERE)
-
-
-def _env(**extra):
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2", PYTHONPATH=ROOT)
-    env.pop("TF_CONFIG", None)
-    env.update(extra)
-    return env
+from support import processes
 
 
 def _free_ports(count):
@@ -42,9 +31,9 @@ def _free_ports(count):
 def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     out = tmp_path / "out.json"
     proc = subprocess.run(
-        [sys.executable, SUPPORT, "replicas", str(out)],
-        env=_env(),
-        cwd=ROOT,
+        processes.training_command("replicas", out),
+        env=processes.support_env(),
+        cwd=processes.ROOT,
         capture_output=True,
         text=True,
         timeout=900,
@@ -82,9 +71,9 @@ def test_multi_worker_mirrored_two_local_workers_end_equal(tmp_path):
         out = tmp_path / f"weights_{index}.npz"
         procs.append(
             subprocess.Popen(
-                [sys.executable, SUPPORT, "worker", str(run_dir), str(out)],
-                env=_env(TF_CONFIG=tf_config),
-                cwd=ROOT,
+                processes.training_command("worker", run_dir, out),
+                env=processes.support_env(TF_CONFIG=tf_config),
+                cwd=processes.ROOT,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,

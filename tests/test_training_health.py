@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import tensorflow as tf
-import test_training_support as support  # shared helpers, no tests of its own
+from support import training
 
 from data_pipeline.synth import dataset as synth
 from dfpnet_tf.training import config as config_lib
@@ -307,9 +307,9 @@ def test_missing_eval_data_dir_fails_before_anything_is_written(tmp_path):
     with pytest.raises(FileNotFoundError, match="eval_data_dir .*nowhere' does not exist"):
         loop.train(
             str(run_dir),
-            support.tiny_model_config(),
+            training.tiny_model_config(),
             train_config,
-            dataset=support.pair_dataset(support.smooth_pairs(2, seed=3), 2),
+            dataset=training.pair_dataset(training.smooth_pairs(2, seed=3), 2),
         )
     assert not run_dir.exists()
 
@@ -423,9 +423,9 @@ def short_run(tmp_path_factory, held_out_dir):
         try:
             result = loop.train(
                 run_dir,
-                support.tiny_model_config(),
+                training.tiny_model_config(),
                 train_config,
-                dataset=support.pair_dataset(support.smooth_pairs(4, seed=1), 2),
+                dataset=training.pair_dataset(training.smooth_pairs(4, seed=1), 2),
             )
         finally:
             logging.getLogger().removeHandler(handler)

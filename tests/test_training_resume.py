@@ -1,6 +1,6 @@
 """kill -9 in the middle of a run, then resume: no step lost beyond the last checkpoint, bitwise-equal weights.
 
-Three subprocesses of tests/test_training_support.py `run` (determinism on, seeds fixed, dropout off,
+Three subprocesses of tests/support/training.py `run` (determinism on, seeds fixed, dropout off,
 16 steps, a checkpoint every 4): one uninterrupted; one killed with SIGKILL as soon as its first
 checkpoint is on disk; the same run directory resumed to the end.
 """
@@ -9,35 +9,13 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
+from support import processes
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-SUPPORT = os.path.join(HERE, "test_training_support.py")
-ROOT = os.path.dirname(HERE)
 TOTAL_STEPS = 16
-
-
-def _env():
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2", PYTHONPATH=ROOT)
-    env.pop("TF_CONFIG", None)
-    return env
-
-
-def _run(run_dir):
-    proc = subprocess.run(
-        [sys.executable, SUPPORT, "run", str(run_dir)],
-        env=_env(),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def _latest_step(run_dir):
@@ -54,13 +32,13 @@ def _latest_step(run_dir):
 @pytest.mark.slow
 def test_kill_9_then_resume_is_bitwise_equal(tmp_path):
     reference_dir, killed_dir = tmp_path / "reference", tmp_path / "killed"
-    reference = _run(reference_dir)
+    reference = processes.deterministic_run(reference_dir)
     assert reference == {"resumed_from": 0, "step": TOTAL_STEPS}
 
     proc = subprocess.Popen(
-        [sys.executable, SUPPORT, "run", str(killed_dir)],
-        env=_env(),
-        cwd=ROOT,
+        processes.training_command("run", killed_dir),
+        env=processes.support_env(),
+        cwd=processes.ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -78,7 +56,7 @@ def test_kill_9_then_resume_is_bitwise_equal(tmp_path):
     assert checkpoint_step is not None and checkpoint_step < TOTAL_STEPS
     assert not (killed_dir / "final_weights.npz").exists()
 
-    resumed = _run(killed_dir)
+    resumed = processes.deterministic_run(killed_dir)
     # Resumed exactly at the last checkpoint: nothing lost before it.
     assert resumed == {"resumed_from": checkpoint_step, "step": TOTAL_STEPS}
     steps = [

@@ -1,13 +1,15 @@
-"""Shared pieces of the training tests: in-memory pairs, and a worker entry point for subprocess tests.
+"""Shared pieces of the training tests: in-memory pairs, small models, a fake run directory, and the
+entry point of the subprocess tests.
 
 Multi-replica, multi-worker and kill -9 tests need a fresh TensorFlow per process (logical devices and
-collectives are configured before TensorFlow initialises), so they run this file as a script:
+collectives are configured before TensorFlow initialises), so they run this module in a subprocess, with
+`tests/` on its PYTHONPATH (`processes.support_env()`, `processes.training_command(...)`):
 
-    python tests/test_training_support.py replicas OUT.json
-    python tests/test_training_support.py run RUN_DIR            (deterministic run; RUN_DIR/final_weights.npz)
-    python tests/test_training_support.py worker RUN_DIR OUT.npz  (under TF_CONFIG)
+    python -m support.training replicas OUT.json
+    python -m support.training run RUN_DIR            (deterministic run; RUN_DIR/final_weights.npz)
+    python -m support.training worker RUN_DIR OUT.npz  (under TF_CONFIG)
 
-It holds no tests itself.
+By hand, from the repository root: `PYTHONPATH=tests:. python -m support.training replicas OUT.json`.
 """
 
 import dataclasses
@@ -59,6 +61,30 @@ def tiny_model_config():
 
     # Dropout off: it draws stateful random numbers, which no checkpoint or replica split reproduces.
     return dataclasses.replace(DFPNetConfig.tiny(), dropout_rate=0.0)
+
+
+def small_dense_model():
+    """A Dense(2) model on 3 inputs and its built Adam optimizer: the cheapest thing to checkpoint."""
+    import tensorflow as tf
+
+    inputs = tf.keras.Input((3,))
+    model = tf.keras.Model(inputs, tf.keras.layers.Dense(2)(inputs))
+    optimizer = tf.keras.optimizers.Adam(1e-3)
+    optimizer.build(model.trainable_variables)
+    return model, optimizer
+
+
+def fake_run_directory(run_dir, model, config):
+    """A run directory as dfpnet-train lays it out (INTERFACES.md): config.json and a checkpoint of `model=`."""
+    import tensorflow as tf
+
+    os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "config.json"), "w", encoding="utf-8") as f:
+        json.dump({"model": config.to_dict(), "train": {}, "data": {}}, f)
+    manager = tf.train.CheckpointManager(
+        tf.train.Checkpoint(model=model), os.path.join(run_dir, "checkpoints"), 1
+    )
+    manager.save(checkpoint_number=7)
 
 
 def weights_of(model):
@@ -196,14 +222,17 @@ def _worker(run_dir, out_path):
     print(json.dumps({"step": result.step, "loss": result.logs["loss"]}))
 
 
-if __name__ == "__main__":
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    mode = sys.argv[1]
+def main(argv):
+    mode = argv[1] if len(argv) > 1 else None
     if mode == "replicas":
-        _replicas(sys.argv[2])
+        _replicas(argv[2])
     elif mode == "run":
-        _deterministic_run(sys.argv[2])
+        _deterministic_run(argv[2])
     elif mode == "worker":
-        _worker(sys.argv[2], sys.argv[3])
+        _worker(argv[2], argv[3])
     else:
         raise SystemExit(f"unknown mode {mode!r}; expected replicas, run or worker")
+
+
+if __name__ == "__main__":
+    main(sys.argv)
