@@ -49,15 +49,22 @@ def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     assert (
         min(result["max_update"]) > 1e-3
     ), "the steps must move the weights for the comparison to mean anything"
-    # The update of one step from the same weights: equal up to the order of the cross-replica sum.
-    assert result["max_update_diff"][0] <= 1e-5, result
-    # After two steps: the second starts from weights ~1e-7 apart, and the objective's hard masks (inside
-    # the image, forward-backward occlusion threshold) make its gradient discontinuous, so only a loose
-    # bound holds (measured 5e-5 on updates of 6e-2).
-    assert result["max_update_diff"][1] <= 1e-3, result
+    # The update of one step from the same weights: equal up to the order in which the examples'
+    # gradients are summed. Bounded relative to the largest update, because how far two summation orders
+    # drift apart depends on the CPU's kernels: 1.7e-5 on updates of 4.1e-2 (4e-4) on an AMD EPYC
+    # without AVX-512, with the loss equal to the last digit and the very same 1.7e-5 for two
+    # micro-batches on one replica, which has no cross-replica sum; under 1e-5 on updates of 6e-2 on the
+    # machines before. A slicing, scaling or all-reduce error moves the update by a sizeable fraction.
+    largest = max(result["max_update"])
+    assert result["max_update_diff"][0] <= 2e-3 * largest, result
+    # After two steps: the second starts from weights that differ by that much, and the objective's hard
+    # masks (inside the image, forward-backward occlusion threshold) make its gradient discontinuous, so
+    # only a loose bound holds: measured 3.6e-3 on updates of 4.2e-2 (0.085) on that AMD CPU, 5e-5 on
+    # updates of 6e-2 before.
+    assert result["max_update_diff"][1] <= 0.25 * largest, result
     # Gradient accumulation over 2 micro-batches: the same first update.
     np.testing.assert_allclose(result["micro_loss"][0], result["loss"][1][0], rtol=1e-5)
-    assert result["micro_update_diff"] <= 1e-5, result
+    assert result["micro_update_diff"] <= 2e-3 * largest, result
 
 
 @pytest.mark.slow
