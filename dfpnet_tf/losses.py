@@ -330,11 +330,19 @@ def synthesize_view(source, depth, T, K):
     return synthesized, inside * tf.cast(z > 0.0, tf.float32)
 
 
-def _photometric(target, warped, weight, names, alpha, beta, epsilon, ssim_weight=0.0):
-    """Eq. 1 and eq. 3 are the same penalty on different warps: Charbonnier (eq. 4), weighted mean -> [B]."""
+def _photometric(
+    target, warped, weight, names, alpha, beta, epsilon, ssim_weight=0.0, penalty="charbonnier"
+):
+    """Eq. 1 and eq. 3 are the same penalty on different warps, weighted mean -> [B]: Charbonnier (eq. 4),
+    optionally blended with DSSIM, or the census distance (`census_error`, whose border gets no weight)."""
     target = _as_rank4(target, names[0])
     warped = _as_rank4(warped, names[1])
     weight = _as_rank4(weight, names[2], 1)
+    if penalty == "census":
+        error, interior = census_error(target, warped)
+        return masked_mean(error, weight * interior)
+    if penalty != "charbonnier":
+        raise ValueError(f"penalty must be one of {IR_PENALTIES}; received {penalty!r}")
     if ssim_weight > 0.0:
         return masked_mean(
             photometric_error(target, warped, alpha, beta, epsilon, ssim_weight), weight
@@ -394,14 +402,6 @@ def flow_reconstruction_loss(
     Returns:
       [B] per-example loss.
     """
-    if penalty == "census":
-        target = _as_rank4(target, "target")
-        reconstructed = _as_rank4(reconstructed, "reconstructed")
-        weight = _as_rank4(weight, "weight", 1)
-        error, interior = census_error(target, reconstructed)
-        return masked_mean(error, weight * interior)
-    if penalty != "charbonnier":
-        raise ValueError(f"penalty must be one of {IR_PENALTIES}; received {penalty!r}")
     return _photometric(
         target,
         reconstructed,
@@ -411,6 +411,7 @@ def flow_reconstruction_loss(
         beta,
         epsilon,
         ssim_weight,
+        penalty,
     )
 
 

@@ -29,6 +29,11 @@ def _weights(lambda_sd, occlusion_weight=1.0):
     return {"lambda_sd": lambda_sd, "occlusion_weight": occlusion_weight}
 
 
+def _terms(frames, out, config, lambda_sd=0.0):
+    """The unweighted terms of `losses.dfpnet_objective` with `out` as the outputs of both passes."""
+    return losses.dfpnet_objective(frames, _intrinsics(), out, out, config, _weights(lambda_sd))[1]
+
+
 def _np_charbonnier(d, alpha=0.45, beta=1.0, eps=1e-7):
     d = np.asarray(d, np.float64)
     return (beta * d * d + eps) ** alpha - eps**alpha
@@ -461,12 +466,8 @@ def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
     out = _fake_outputs(
         np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose
     )
-    _, plain, _ = losses.dfpnet_objective(
-        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0)
-    )
-    _, masked, _ = losses.dfpnet_objective(
-        frames, _intrinsics(), out, out, losses.LossConfig(auto_mask=True), _weights(0.0)
-    )
+    plain = _terms(frames, out, losses.LossConfig())
+    masked = _terms(frames, out, losses.LossConfig(auto_mask=True))
     assert float(plain["vs"][0]) > 0.05
     assert float(masked["vs"][0]) == 0.0
 
@@ -571,12 +572,8 @@ def test_objective_uses_the_census_penalty_for_flow_only():
     out = _fake_outputs(
         np.full((1, H, W, 1), 4.0, np.float32), np.zeros((1, H, W, 2), np.float32), pose
     )
-    _, plain, _ = losses.dfpnet_objective(
-        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0)
-    )
-    _, census, _ = losses.dfpnet_objective(
-        frames, _intrinsics(), out, out, losses.LossConfig(ir_penalty="census"), _weights(0.0)
-    )
+    plain = _terms(frames, out, losses.LossConfig())
+    census = _terms(frames, out, losses.LossConfig(ir_penalty="census"))
     assert float(census["vs"][0]) == float(plain["vs"][0])
     assert float(census["ir"][0]) != float(plain["ir"][0]) and float(census["ir"][0]) > 0.0
 
