@@ -210,10 +210,11 @@ def _scan_raw_drive(
 ) -> None:
     """Appends the pair records of every camera of one drive to `result`.
 
-    The camera motion (for `skip_static`) is read once per drive, when the first camera with pairs needs it.
+    The camera motion (for `skip_static`) is read once per drive, for the frames of every camera: the
+    cameras of a drive need not hold the same frames.
     """
     drive_dir = os.path.join(date_dir, drive)
-    motion = None
+    listed = []
     for camera in cameras:
         result.num_sequences += 1
         image_dir = os.path.join(drive_dir, f"image_{camera}", "data")
@@ -222,14 +223,17 @@ def _scan_raw_drive(
         )
         K = _intrinsics_from_projection(calib, f"P_rect_{camera}", calib_path)
         frames = records.list_numbered_files(image_dir, _frame_number(_RAW_FRAME_RE))
-        pairs = records.frame_pairs(frames, 1, checker, image_dir)
-        if config.skip_static and motion is None and pairs:
-            motion = _camera_motion(drive_dir, [n for n, _ in frames])
-            if motion is None:
-                raise FileNotFoundError(
-                    f"skip_static needs the camera motion of {drive_dir}: neither poses.txt nor oxts/data/ "
-                    "found (set skip_static=False to keep every pair)"
-                )
+        listed.append((camera, K, frames, records.frame_pairs(frames, 1, checker, image_dir)))
+    motion = None
+    if config.skip_static and any(pairs for _, _, _, pairs in listed):
+        numbers = sorted({n for _, _, frames, _ in listed for n, _ in frames})
+        motion = _camera_motion(drive_dir, numbers)
+        if motion is None:
+            raise FileNotFoundError(
+                f"skip_static needs the camera motion of {drive_dir}: neither poses.txt nor oxts/data/ "
+                "found (set skip_static=False to keep every pair)"
+            )
+    for camera, K, frames, pairs in listed:
         for i, j, hw in pairs:
             record = _raw_pair_record(
                 result,

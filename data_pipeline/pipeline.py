@@ -178,6 +178,11 @@ class _BadPairs:
     it. Its record of bad files lives in Python and is not part of an iterator checkpoint: after a resume
     the same files are found, and named, again.
 
+    Once it has decided to stop, the stop message also goes into a lookup table that the graph reads
+    first (`stop_message`), so the pairs tf.data goes on prefetching fail without calling Python again. A
+    py_function still waiting for the GIL when the interpreter shuts down never gets it, and the
+    iterator's destructor then waits for it forever: a script that ended with this error hung at exit.
+
     Args:
       scan: the source's scan.
       max_bad_fraction: largest fraction of the source's files that may fail before the pipeline stops.
@@ -192,6 +197,15 @@ class _BadPairs:
         self._bad: Dict[str, str] = {}
         self._failed: Set[int] = set()
         self._stop = ""
+        # A lookup table, not a tf.Variable: a variable made under a distribution strategy's scope would
+        # be mirrored, a table is one resource on the host, as the input pipeline is.
+        self._stopped = tf.lookup.experimental.MutableHashTable(
+            tf.int64, tf.string, default_value=""
+        )
+
+    def stop_message(self) -> tf.Tensor:
+        """The stop message once `report` has decided to stop, else the empty string (read in the graph)."""
+        return self._stopped.lookup(tf.constant(0, tf.int64))
 
     def report(self, index) -> Tuple[bool, str]:
         """Logs pair `index` the first time it fails; returns (stop, the one-line error when stopping)."""
@@ -218,6 +232,7 @@ class _BadPairs:
         self._stop = self._stop_message()
         if self._stop:
             logging.error("%s", self._stop)
+            self._stopped.insert(tf.constant(0, tf.int64), tf.constant(self._stop))
         return bool(self._stop), self._stop
 
     def _stop_message(self) -> str:
@@ -267,8 +282,14 @@ def _skip_bad_pairs(
         return made.concatenate(marker).take(1).map(lambda ok, element: (ok, index, element))
 
     def check(ok, index, element):
+        def ask_python():
+            return tuple(tf.py_function(bad_pairs.report, [index], [tf.bool, tf.string]))
+
         def report():
-            stop, message = tf.py_function(bad_pairs.report, [index], [tf.bool, tf.string])
+            known = bad_pairs.stop_message()
+            stop, message = tf.cond(
+                tf.strings.length(known) > 0, lambda: (tf.constant(True), known), ask_python
+            )
             with tf.control_dependencies([tf.debugging.Assert(tf.logical_not(stop), [message])]):
                 return tf.identity(ok)
 

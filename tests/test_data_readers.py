@@ -45,6 +45,23 @@ def test_kitti_raw_camera_3_is_optional(tmp_path):
 
 
 @pytest.mark.parametrize("motion", ["poses", "oxts"])
+def test_kitti_raw_skip_static_reads_the_motion_of_every_cameras_frames(tmp_path, motion):
+    # Camera 02 lacks the drive's first frame; camera 03's first pair still has its recorded motion.
+    fx.make_kitti_raw(str(tmp_path), cameras=("02", "03"), speed=1.0, motion=motion)
+    drive = tmp_path / "2011_09_26" / "2011_09_26_drive_0001_sync"
+    os.remove(drive / "image_02" / "data" / "0000000000.png")
+    scan = scan_dataset("kitti_raw", str(tmp_path), DataConfig(kitti_cameras="02,03"))
+    assert [(r.sequence[-8:], _frames(r)) for r in scan.records] == [
+        ("image_02", (1, 2)),
+        ("image_02", (2, 3)),
+        ("image_03", (0, 1)),
+        ("image_03", (1, 2)),
+        ("image_03", (2, 3)),
+    ]
+    assert not scan.skipped
+
+
+@pytest.mark.parametrize("motion", ["poses", "oxts"])
 def test_kitti_raw_skips_static_pairs_from_poses_or_oxts(tmp_path, motion):
     fx.make_kitti_raw(
         str(tmp_path / "moving"), drives=(("2011_09_26", "0001", 4),), speed=1.0, motion=motion
