@@ -1,9 +1,10 @@
 """Measures the input pipeline's throughput in pairs/s at the training size, reading PNG files.
 
-Writes a KITTI-raw-layout dataset of textured 375x1242 frames (the KITTI camera size) with OpenCV into a
-temporary directory, then times `build_dataset` (batch 8, 192x608 by default) with full augmentation,
-without augmentation, and with the in-memory cache. Prints the median pairs/s over repeated timed runs.
-The reference convolution of benchmarks/common.py is timed before each setting, for the ratios.
+Writes a KITTI-raw-layout dataset of textured 375x1242 frames (the KITTI camera size) with OpenCV
+into a temporary directory, then times `build_dataset` (batch 8, 192x608 by default) with full
+augmentation, without augmentation, and with the in-memory cache. Prints the median pairs/s over
+repeated timed runs. The reference convolution of benchmarks/common.py is timed before each setting,
+for the ratios.
 
     .venv/bin/python benchmarks/bench_data.py [--frames=48] [--batches=12] [--repeats=3] [--json_out=PATH]
 """
@@ -42,7 +43,8 @@ _SOURCE_HW = (375, 1242)
 
 
 def _write_dataset(root, frames):
-    """Writes two drives of smooth random textures (PNG sizes like real street scenes, ~0.5-1 MB)."""
+    """Writes two drives of smooth random textures (PNG sizes like real street scenes, ~0.5-1
+    MB)."""
     rng = np.random.default_rng(0)
     date_dir = os.path.join(root, "2011_09_26")
     os.makedirs(date_dir, exist_ok=True)

@@ -1,14 +1,15 @@
-"""Latency and size of the exported DFPNet: per-signature SavedModel latency, TFLite against SavedModel.
+"""Latency and size of the exported DFPNet: per-signature SavedModel latency, TFLite against
+SavedModel.
 
     python benchmarks/bench_export.py [--config=default] [--height=192 --width=608] [--repeats=15]
 
 Exports a freshly initialised model of the chosen config (latency does not depend on the weights),
-reloads the SavedModel with plain `tf.saved_model.load`, and times every signature at batch 1 (median
-of `--repeats` calls after `--warmup`); then converts every signature to TFLite (float32, and the
-`--quantize` modes) and times it with `--threads` interpreter threads. Prints one table, and the
-depth / serving_default latency ratio that issue 8 targets (<= 0.5). The reference convolution of
-benchmarks/common.py is timed before each runtime's rows, for the ratios; with `--json_out` every row is
-written as it is measured, like the printed table.
+reloads the SavedModel with plain `tf.saved_model.load`, and times every signature at batch 1
+(median of `--repeats` calls after `--warmup`); then converts every signature to TFLite (float32,
+and the `--quantize` modes) and times it with `--threads` interpreter threads. Prints one table, and
+the depth / serving_default latency ratio that issue 8 targets (<= 0.5). The reference convolution
+of benchmarks/common.py is timed before each runtime's rows, for the ratios; with `--json_out` every
+row is written as it is measured, like the printed table.
 
     python benchmarks/bench_export.py ... [--json_out=PATH]
 """
@@ -109,8 +110,8 @@ def _run(out_dir):
     saved_ms = {}
 
     def report(signature, runtime, ms, reference, size=None, ops=None, variables=None):
-        # Printed and written as measured, so that a later crash (a TFLite kernel aborting, say) keeps the
-        # rows so far.
+        # Printed and written as measured, so that a later crash (a TFLite kernel aborting, say)
+        # keeps the rows so far.
         print(
             f"{signature:16s} {runtime:16s} {ms:10.1f} {ms / saved_ms['serving_default']:7.2f} "
             f"{ms / saved_ms[signature]:13.2f} {'' if size is None else f'{size / 2**20:.2f}':>9s} "

@@ -1,19 +1,22 @@
-"""How informative synthetic drives are for a photometric loss: a flow field optimised directly on frame pairs.
+"""How informative synthetic drives are for a photometric loss: a flow field optimised directly on
+frame pairs.
 
-No network: for each of a few pairs of one held-out drive, a flow field defined on a coarse grid (1/8 of the
-image by default, bilinearly upsampled) is optimised with Adam to minimise the multi-scale image
-reconstruction loss of DFPNet (L_ir on levels 0..3): at level l the grayscale frames are area-downsampled by
-2^l and the flow is divided by 2^l, `I_{t+1}` is warped with `dfpnet_tf.sampling.warp_with_flow`, and the
-Charbonnier penalty `dfpnet_tf.losses.charbonnier_penalty` is averaged over the pixels that land inside the
-image. Data on which a photometric loss can learn flow lets this optimisation find the ground-truth motion;
-data whose texture is too weak for the motion leaves it near zero flow.
+No network: for each of a few pairs of one held-out drive, a flow field defined on a coarse grid
+(1/8 of the image by default, bilinearly upsampled) is optimised with Adam to minimise the
+multi-scale image reconstruction loss of DFPNet (L_ir on levels 0..3): at level l the grayscale
+frames are area-downsampled by 2^l and the flow is divided by 2^l, `I_{t+1}` is warped with
+`dfpnet_tf.sampling.warp_with_flow`, and the Charbonnier penalty
+`dfpnet_tf.losses.charbonnier_penalty` is averaged over the pixels that land inside the image. Data
+on which a photometric loss can learn flow lets this optimisation find the ground-truth motion; data
+whose texture is too weak for the motion leaves it near zero flow.
 
-Printed per scene style and frame rate: the end-point error of zero flow and of the optimised flow, their
-ratio, and the correlation of the optimised flow with the ground truth (u and v pooled), on the pixels that
-are visible in both frames, per pair and as the median over the pairs. The median time `SyntheticSequence.frame` takes per
-frame (rendering and ground truth; the configurations render in turn, pair by pair, so they share the load) is
-a figure too, with the reference convolution of benchmarks/common.py timed beside it. Pairs are taken at the
-same times of the drive for every frame rate (10 Hz: KITTI).
+Printed per scene style and frame rate: the end-point error of zero flow and of the optimised flow,
+their ratio, and the correlation of the optimised flow with the ground truth (u and v pooled), on
+the pixels that are visible in both frames, per pair and as the median over the pairs. The median
+time `SyntheticSequence.frame` takes per frame (rendering and ground truth; the configurations
+render in turn, pair by pair, so they share the load) is a figure too, with the reference
+convolution of benchmarks/common.py timed beside it. Pairs are taken at the same times of the drive
+for every frame rate (10 Hz: KITTI).
 
     .venv/bin/python benchmarks/bench_informative.py [--styles=classic,kitti] [--frame_rates=10,30]
         [--pairs=8] [--steps=300] [--seed=7] [--data_dir=OUT] [--json_out=PATH]
@@ -74,8 +77,8 @@ FLAGS = flags.FLAGS
 
 
 def _pair_starts(frames, pairs, frame_rate):
-    """First frame of each pair, at `frame_rate`: `pairs` times spread evenly over a drive of `frames` frames at
-    10 Hz."""
+    """First frame of each pair, at `frame_rate`: `pairs` times spread evenly over a drive of
+    `frames` frames at 10 Hz."""
     last = max(frames - 2, 0) * frame_rate / 10.0
     return [int(round(s)) for s in np.linspace(0.0, last, pairs)]
 
@@ -83,12 +86,14 @@ def _pair_starts(frames, pairs, frame_rate):
 def _rendered_pairs(configs):
     """Renders the pairs of the held-out drive for every (style, frame rate) in `configs`.
 
-    The configurations take turns pair by pair, so that their render times share the machine's load alike.
+    The configurations take turns pair by pair, so that their render times share the machine's load
+    alike.
 
     Returns:
-        (pairs, seconds): dicts keyed by configuration. pairs: list of (rgb_t, rgb_t1 uint8 [H, W, 3], flow
-        float32 [H, W, 2], valid bool [H, W] = in view and not occluded, start frame); seconds: the time of
-        each `SyntheticSequence.frame` call (rendering and ground truth).
+        (pairs, seconds): dicts keyed by configuration. pairs: list of (rgb_t, rgb_t1 uint8
+        [H, W, 3], flow float32 [H, W, 2], valid bool [H, W] = in view and not occluded, start
+        frame); seconds: the time of each `SyntheticSequence.frame` call (rendering and ground
+        truth).
     """
     from data_pipeline.synth import SyntheticSequence
 
@@ -125,7 +130,8 @@ def _rendered_pairs(configs):
 
 
 def _read_pairs(data_dir, drive):
-    """The pairs of drive `drive` of a dfpnet-synth directory, chosen as `_rendered_pairs` chooses them."""
+    """The pairs of drive `drive` of a dfpnet-synth directory, chosen as `_rendered_pairs` chooses
+    them."""
     from data_pipeline.synth import DATE, drive_name
     from dfpnet_tf import formats
 
@@ -156,7 +162,8 @@ def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels, pena
     """Minimises the multi-scale L_ir over a coarse flow grid, from zero flow.
 
     Args:
-        rgb_t: uint8 [H, W, 3] frame t; rgb_t1: uint8 [H, W, 3] frame t + 1 (H and W divisible by 2^(levels-1)).
+        rgb_t: uint8 [H, W, 3] frame t; rgb_t1: uint8 [H, W, 3] frame t + 1 (H and W divisible by
+            2^(levels-1)).
         steps: Adam steps.
         learning_rate: Adam learning rate (pixels per step).
         grid_stride: the flow grid has ceil(H / grid_stride) x ceil(W / grid_stride) nodes.
@@ -216,9 +223,10 @@ def optimise_flow(rgb_t, rgb_t1, steps, learning_rate, grid_stride, levels, pena
 
 
 def flow_scores(flow, gt, valid):
-    """Scores of `flow` [H, W, 2] against `gt` [H, W, 2] on the pixels of `valid` [H, W]: EPE of zero flow and
-    of `flow`, their ratio (comparable across motions of different sizes; 0 for no motion), and the correlation
-    of `flow` with `gt` (u and v pooled; 0 where either is constant)."""
+    """Scores of `flow` [H, W, 2] against `gt` [H, W, 2] on the pixels of `valid` [H, W]: EPE of
+    zero flow and of `flow`, their ratio (comparable across motions of different sizes; 0 for no
+    motion), and the correlation of `flow` with `gt` (u and v pooled; 0 where either is
+    constant)."""
     zero_epe = float(np.linalg.norm(gt, axis=-1)[valid].mean())
     epe = float(np.linalg.norm(flow - gt, axis=-1)[valid].mean())
     predicted, truth = flow[valid].ravel(), gt[valid].ravel()

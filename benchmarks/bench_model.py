@@ -3,10 +3,11 @@
 The reference is the GFLOP/s of the large 3x3 convolution of benchmarks/common.py (float32, oneDNN)
 measured in the same process, the machine's practical ceiling for convolution-dominated networks
 (docs/CONVENTIONS.md, 'The stack': about 380 GFLOP/s on two cores). The model's FLOPs come from
-`dfpnet_tf.model.stats.count_flops` (graph-based count that includes cost volumes, warps and normalisation).
-Both are timed as compiled `tf.function`s, after warm-up, in interleaved rounds; every ratio (latency in
-reference calls, fraction of the reference GFLOP/s) is the median over rounds of the per-round ratio, which
-is robust to other processes slowing the machine down for a while.
+`dfpnet_tf.model.stats.count_flops` (graph-based count that includes cost volumes, warps and
+normalisation). Both are timed as compiled `tf.function`s, after warm-up, in interleaved rounds;
+every ratio (latency in reference calls, fraction of the reference GFLOP/s) is the median over
+rounds of the per-round ratio, which is robust to other processes slowing the machine down for a
+while.
 
     python benchmarks/bench_model.py --height=192 --width=608 --rounds=15 [--model_preset=tiny]
         [--json_out=PATH]
@@ -75,7 +76,8 @@ def main(argv):
     model = build_dfpnet(config)
     x = tf.random.uniform([FLAGS.batch, FLAGS.height, FLAGS.width, 2])
     variants = {"full": model}
-    # The same weights with plain-TF cost volumes (what training calls run): the XLA speed-up in context.
+    # The same weights with plain-TF cost volumes (what training calls run): the XLA speed-up in
+    # context.
     plain = build_dfpnet(dataclasses.replace(config, xla_cost_volume=False))
     plain.set_weights(model.get_weights())
     variants["full_plain_cost_volume"] = plain

@@ -1,16 +1,17 @@
-"""Where the time goes: the forward pass or the training step, profiled op by op and summed per op family.
+"""Where the time goes: the forward pass or the training step, profiled op by op and summed per op
+family.
 
 Runs the inference forward pass (`model(frames, training=False)` in one tf.function) or the real
-distributed training step (`training.step.make_distributed_step`: two passes, eq. 7, Adam) under the TF
-profiler, then reads the trace (the host plane of the `.xplane.pb`) and sums the SELF time of every
-TensorFlow op, that is its time minus the ops nested inside it on the same thread. Each op is put in one
-family by its op type and the Keras layer scope it runs in (`FAMILIES`, first match wins): convolutions
-(forward and both gradients), GroupNorm (every op under a `*_gn` layer), activations, warps (the bilinear
-gathers of `sampling.py`), cost volumes, resizes and pooling, concatenations and slices, the losses, the optimizer,
-and the rest.
+distributed training step (`training.step.make_distributed_step`: two passes, eq. 7, Adam) under the
+TF profiler, then reads the trace (the host plane of the `.xplane.pb`) and sums the SELF time of
+every TensorFlow op, that is its time minus the ops nested inside it on the same thread. Each op is
+put in one family by its op type and the Keras layer scope it runs in (`FAMILIES`, first match
+wins): convolutions (forward and both gradients), GroupNorm (every op under a `*_gn` layer),
+activations, warps (the bilinear gathers of `sampling.py`), cost volumes, resizes and pooling,
+concatenations and slices, the losses, the optimizer, and the rest.
 
-The op times of the intra-op threads run in parallel, so their sum exceeds the wall time; the table gives
-each family's share of the summed op time, and the wall time per call beside it.
+The op times of the intra-op threads run in parallel, so their sum exceeds the wall time; the table
+gives each family's share of the summed op time, and the wall time per call beside it.
 
     python benchmarks/bench_profile.py --mode=forward --model_preset=paper --height=192 --width=608
     python benchmarks/bench_profile.py --mode=train --model_preset=tiny --batch=4 --height=96 --width=320 \
@@ -44,8 +45,8 @@ FLAGS = flags.FLAGS
 
 
 def define_flags():
-    """Registers the flags; only when run as a script, so that importing the module (its tests) defines none
-    that another tool imported in the same process already has (`--model`)."""
+    """Registers the flags; only when run as a script, so that importing the module (its tests)
+    defines none that another tool imported in the same process already has (`--model`)."""
     flags.DEFINE_enum("mode", "forward", ["forward", "train"], "What to profile.")
     flags.DEFINE_enum(
         "model_preset",
@@ -68,9 +69,9 @@ def define_flags():
     )
 
 
-# (family, op-type pattern, scope pattern): the first row that matches both names an op's family. Scopes
-# come before types where a layer is built from generic ops (GroupNorm is means, subtractions and
-# products; the warp is gathers and arithmetic).
+# (family, op-type pattern, scope pattern): the first row that matches both names an op's family.
+# Scopes come before types where a layer is built from generic ops (GroupNorm is means, subtractions
+# and products; the warp is gathers and arithmetic).
 FAMILIES = (
     ("optimizer", r"", r"(^|/)(Adam|adam|update|ResourceApply)"),
     ("optimizer", r"^ResourceApply", r""),
@@ -95,7 +96,8 @@ FAMILIES = (
     ("other", r"", r""),
 )
 _COMPILED = [(family, re.compile(op), re.compile(scope)) for family, op, scope in FAMILIES]
-# Executor bookkeeping and function-call wrappers: their self time is scheduling overhead, reported apart.
+# Executor bookkeeping and function-call wrappers: their self time is scheduling overhead, reported
+# apart.
 _OVERHEAD = re.compile(
     r"^(ExecutorState|EagerExecute|EagerLocalExecute|TFE_|.*PartitionedCall$|.*While$|.*If$)"
 )
@@ -110,10 +112,11 @@ def family_of(scope, op_type):
 
 
 def self_times(events):
-    """Self time of each (name, start, duration) event on one thread: its duration minus its children's.
+    """Self time of each (name, start, duration) event on one thread: its duration minus its
+    children's.
 
-    Events on one thread nest properly (a child lies inside its parent), so one pass over the events in
-    start order with a stack of open events finds each event's direct children.
+    Events on one thread nest properly (a child lies inside its parent), so one pass over the events
+    in start order with a stack of open events finds each event's direct children.
     """
     result = []
     stack = []  # [name, end, self_time]
@@ -128,7 +131,8 @@ def self_times(events):
 
 
 def read_trace(log_dir):
-    """Summed self time in seconds per (family, op type) from the profiler's host plane, and the overhead."""
+    """Summed self time in seconds per (family, op type) from the profiler's host plane, and the
+    overhead."""
     from tensorflow.tsl.profiler.protobuf import (
         xplane_pb2,  # pylint: disable=import-outside-toplevel
     )
@@ -157,7 +161,8 @@ def read_trace(log_dir):
         for name, seconds in self_times(events):
             seconds /= 1e12
             scope, _, op_type = name.rpartition(":")
-            # Runtime events are C++ methods (`KernelAndDeviceFunc::Run`); ops are `scope/name:Type`.
+            # Runtime events are C++ methods (`KernelAndDeviceFunc::Run`); ops are
+            # `scope/name:Type`.
             if not scope or "::" in name or _OVERHEAD.match(op_type) or _OVERHEAD.match(name):
                 overhead += seconds
                 continue
@@ -223,7 +228,8 @@ def profile(call, calls):
 
 
 def table(per_op, overhead, calls):
-    """Markdown rows: family, ms per call, share of the summed op time, its three heaviest op types."""
+    """Markdown rows: family, ms per call, share of the summed op time, its three heaviest op
+    types."""
     by_family = collections.defaultdict(float)
     for (family, _), seconds in per_op.items():
         by_family[family] += seconds

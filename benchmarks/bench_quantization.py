@@ -1,4 +1,5 @@
-"""Quantisation error of the TFLite models: float32, dynamic-range and int8 against the float32 serving graph.
+"""Quantisation error of the TFLite models: float32, dynamic-range and int8 against the float32
+serving graph.
 
     python benchmarks/bench_quantization.py [--models=trained,default] [--run_dir=demo_out/run]
         [--test_dir=demo_out/synth_test] [--quantize=none,dynamic,int8] [--signature=serving_default]
@@ -6,25 +7,26 @@
 
 For each model, the `--signature` of the serving graph (`savedmodel.DFPNetServing`, the graph the
 SavedModel stores) is converted with `tflite.convert` exactly as `dfpnet-export --tflite` does (int8
-calibrated on `tflite.REPRESENTATIVE_PAIRS` synthetic noise pairs, or with `--calibration_dir` on frame
-pairs of synthetic drives), at the size of the test frames; every TFLite model runs in a child process
-(`tflite.run_in_subprocess`, so a kernel abort is reported, not fatal) on every test pair, and its outputs
-are compared with the float32 serving graph's on the same pairs:
+calibrated on `tflite.REPRESENTATIVE_PAIRS` synthetic noise pairs, or with `--calibration_dir` on
+frame pairs of synthetic drives), at the size of the test frames; every TFLite model runs in a child
+process (`tflite.run_in_subprocess`, so a kernel abort is reported, not fatal) on every test pair,
+and its outputs are compared with the float32 serving graph's on the same pairs:
 
-- `trained`: the run directory's model (`load_model_from_run`), on the synthetic test drive's frame pairs.
-- `default` / `tiny`: an untrained `DFPNetConfig()` / `DFPNetConfig.tiny()` (seed 0) on the same frames: its
-  activations have no learned ranges, so its figures say little about a trained model.
+- `trained`: the run directory's model (`load_model_from_run`), on the synthetic test drive's frame
+  pairs.
+- `default` / `tiny`: an untrained `DFPNetConfig()` / `DFPNetConfig.tiny()` (seed 0) on the same
+  frames: its activations have no learned ranges, so its figures say little about a trained model.
 
-With `--frames=synthetic` the test frames are `tflite.synthetic_frame_pairs` instead (by default the 2
-pairs at 64x128 of tests/test_export_tflite.py).
+With `--frames=synthetic` the test frames are `tflite.synthetic_frame_pairs` instead (by default the
+2 pairs at 64x128 of tests/test_export_tflite.py).
 
-Per output, over all pairs pooled: `mean_rel` = mean |q - f| / mean |f|, `max_abs` = max |q - f|, plus the
-output's own measures: flow end-point difference (px, mean and 99th percentile), depth mean |q - f| / f,
-occlusion mean |q - f|, pose translation / rotation max |q - f|. Where the test drive has ground-truth
-flow (`flow_occ`, its valid pixels), every mode's flow EPE against it is printed too, to set the
-quantisation error beside the model's own error. The `check` column is what `tflite.check_outputs` (the
-export's agreement check) sees: its statistic for the output, worst over the pairs, against
-`tflite.TOLERANCES`.
+Per output, over all pairs pooled: `mean_rel` = mean |q - f| / mean |f|, `max_abs` = max |q - f|,
+plus the output's own measures: flow end-point difference (px, mean and 99th percentile), depth mean
+|q - f| / f, occlusion mean |q - f|, pose translation / rotation max |q - f|. Where the test drive
+has ground-truth flow (`flow_occ`, its valid pixels), every mode's flow EPE against it is printed
+too, to set the quantisation error beside the model's own error. The `check` column is what
+`tflite.check_outputs` (the export's agreement check) sees: its statistic for the output, worst over
+the pairs, against `tflite.TOLERANCES`.
 """
 
 import os
@@ -75,7 +77,8 @@ flags.DEFINE_string(
 
 
 def _load_pairs(test_dir, max_pairs):
-    """Test frame pairs as uint8 `[1, H, W, 3]` and their ground-truth flow (`[H, W, 2]`, valid `[H, W]`)."""
+    """Test frame pairs as uint8 `[1, H, W, 3]` and their ground-truth flow (`[H, W, 2]`, valid
+    `[H, W]`)."""
     items = datasets.flow_items("synthetic", test_dir)
     if max_pairs:
         items = items[:max_pairs]
@@ -93,7 +96,8 @@ def _load_pairs(test_dir, max_pairs):
 
 
 def _calibration_pairs(calibration_dir, height, width):
-    """`tflite.REPRESENTATIVE_PAIRS` frame pairs spread evenly over the drives of `calibration_dir`."""
+    """`tflite.REPRESENTATIVE_PAIRS` frame pairs spread evenly over the drives of
+    `calibration_dir`."""
     items = datasets.flow_items("synthetic", calibration_dir)
     chosen = [items[int(i)] for i in np.linspace(0, len(items) - 1, tflite.REPRESENTATIVE_PAIRS)]
     pairs = [
@@ -122,7 +126,8 @@ def _flow_epe(flow, truths):
 
 
 def _measures(reference, candidate):
-    """The printed figures of one mode: per output, the `tflite.agreement` statistics and its own measures."""
+    """The printed figures of one mode: per output, the `tflite.agreement` statistics and its own
+    measures."""
     stats = tflite.agreement(reference, candidate)
     rows = {}
     for name, entry in stats.items():

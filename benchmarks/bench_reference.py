@@ -1,7 +1,7 @@
 """The reference convolution alone (benchmarks/common.py): its median call time and GFLOP/s.
 
-`run_all.py` runs it first and last, so the combined JSON shows how the machine's speed moved during the
-run; every other benchmark also times the reference itself, next to its own figures.
+`run_all.py` runs it first and last, so the combined JSON shows how the machine's speed moved during
+the run; every other benchmark also times the reference itself, next to its own figures.
 
     .venv/bin/python benchmarks/bench_reference.py [--repeats=10] [--json_out=PATH]
 """

@@ -2,9 +2,11 @@
 
 Two figures, each the median of `--repeats` runs:
   * render: `SyntheticSequence.frame` (ray casting, shading, flow, occlusion), in memory;
-  * end to end: `generate` writing every file of the KITTI raw layout (images, depth, flow PNGs, .flo, masks).
-Wall-clock and process CPU time are both printed: on a shared machine the wall clock includes waiting for a core.
-The reference convolution of benchmarks/common.py is timed before each run and at the end, for the ratios.
+  * end to end: `generate` writing every file of the KITTI raw layout (images, depth, flow PNGs,
+    .flo, masks).
+Wall-clock and process CPU time are both printed: on a shared machine the wall clock includes
+waiting for a core. The reference convolution of benchmarks/common.py is timed before each run and
+at the end, for the ratios.
 
     .venv/bin/python benchmarks/bench_synth.py --frames=40 --repeats=3 [--json_out=PATH]
 """
@@ -53,8 +55,8 @@ def main(argv):
         "moving_cars": FLAGS.moving_cars,
     }
     result = common.ResultFile(FLAGS.json_out, "synth", settings)
-    # The generator's worker processes are forked from this process: they run NumPy and OpenCV only, never
-    # TensorFlow, so the TF runtime loaded here for the reference does not reach into them.
+    # The generator's worker processes are forked from this process: they run NumPy and OpenCV only,
+    # never TensorFlow, so the TF runtime loaded here for the reference does not reach into them.
     conv = common.ReferenceConv()
     references = []
     render_runs, write_runs, parallel_runs = [], [], []

@@ -1,12 +1,13 @@
 """Training throughput of DFPNet on this machine: step time, pairs/s, peak RSS, achieved GFLOP/s.
 
-Runs the real distributed train step (`dfpnet_tf.training.step.make_distributed_step`: two passes, eq. 7,
-all-reduce, Adam) under the default MirroredStrategy on random in-memory pairs, at the paper's global batch
-16 and 192x608 (flags change them). FLOPs are counted from the traced gradient graph of one step with
-static shapes: every Conv2D / Conv2DBackpropInput / Conv2DBackpropFilter / MatMul / BatchMatMul, at
-2 * multiply-adds (elementwise work, sampling and the optimizer are left out, so the figure is a lower
-bound). The reference is the large 3x3 convolution of benchmarks/common.py, timed in the same process
-before and after the timed steps (its pooled median gives the ratios).
+Runs the real distributed train step (`dfpnet_tf.training.step.make_distributed_step`: two passes,
+eq. 7, all-reduce, Adam) under the default MirroredStrategy on random in-memory pairs, at the
+paper's global batch 16 and 192x608 (flags change them). FLOPs are counted from the traced gradient
+graph of one step with static shapes: every Conv2D / Conv2DBackpropInput / Conv2DBackpropFilter /
+MatMul / BatchMatMul, at 2 * multiply-adds (elementwise work, sampling and the optimizer are left
+out, so the figure is a lower bound). The reference is the large 3x3 convolution of
+benchmarks/common.py, timed in the same process before and after the timed steps (its pooled median
+gives the ratios).
 
     python benchmarks/bench_train.py --batch=16 --height=192 --width=608 --steps=5 [--micro_batches=2]
         [--precision=mixed_bfloat16] [--json_out=PATH]
@@ -153,7 +154,8 @@ def main(argv):
         strategy, model, optimizer, loss_config, batch, micro_batches=FLAGS.micro_batches
     )
     weights = losses.default_weights(loss_config)
-    # Built before the steps so that its tensors (about 0.1 GiB) are part of the peak RSS either way.
+    # Built before the steps so that its tensors (about 0.1 GiB) are part of the peak RSS either
+    # way.
     conv = common.ReferenceConv()
     references = [
         result.add_reference(conv.measure(FLAGS.reference_repeats, label="before the steps"))

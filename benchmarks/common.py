@@ -1,10 +1,11 @@
-"""What every benchmark shares: the reference convolution, machine facts, figures with ratios, the JSON file.
+"""What every benchmark shares: the reference convolution, machine facts, figures with ratios, the
+JSON file.
 
-The reference is ONE large 3x3 convolution, float32 `[4, 96, 304, 128] -> 128` channels (34.4 GFLOPs a call,
-oneDNN), the machine's practical ceiling for convolution-heavy work (docs/CONVENTIONS.md, 'The stack': about
-380 GFLOP/s on two idle cores). The machine is shared, so absolute times move with the load; every
-benchmark therefore times the reference in its own process, next to its own figures, and gives every
-figure also as a ratio to it:
+The reference is ONE large 3x3 convolution, float32 `[4, 96, 304, 128] -> 128` channels (34.4 GFLOPs
+a call, oneDNN), the machine's practical ceiling for convolution-heavy work (docs/CONVENTIONS.md,
+'The stack': about 380 GFLOP/s on two idle cores). The machine is shared, so absolute times move
+with the load; every benchmark therefore times the reference in its own process, next to its own
+figures, and gives every figure also as a ratio to it:
 
     time (latency, step time)      time / reference call time          "reference calls"
     rate (pairs/s, frames/s)       rate * reference call time          "per reference call"
@@ -12,12 +13,12 @@ figure also as a ratio to it:
     memory (peak RSS)              bytes / physical memory             "fraction of physical memory"
     size (model files)             bytes / a named size (explicit)     stated with the figure
 
-With `--json_out=PATH` a benchmark writes a `ResultFile`: its settings, machine facts, every reference
-measurement and every figure (each carrying its settings), rewritten after each figure so that a crash keeps
-the figures measured so far. `run_all.py` gathers these files into one.
+With `--json_out=PATH` a benchmark writes a `ResultFile`: its settings, machine facts, every
+reference measurement and every figure (each carrying its settings), rewritten after each figure so
+that a crash keeps the figures measured so far. `run_all.py` gathers these files into one.
 
-TensorFlow is imported only when the reference is built, so that `run_all.py` (which only reads and writes
-JSON) stays a light parent process.
+TensorFlow is imported only when the reference is built, so that `run_all.py` (which only reads and
+writes JSON) stays a light parent process.
 """
 
 import datetime
@@ -51,7 +52,8 @@ _MEMORY_UNITS = {"GiB": 2**30, "MiB": 2**20}
 
 
 class ReferenceConv:
-    """The reference convolution, built once per process (the first call traces and initialises oneDNN).
+    """The reference convolution, built once per process (the first call traces and initialises
+    oneDNN).
 
     Attributes:
       flops: FLOPs of one call (2 * multiply-adds).
@@ -70,7 +72,8 @@ class ReferenceConv:
         self._fn().numpy()
 
     def time_call(self):
-        """Seconds of one call, including copying the result to the host (so the work is finished)."""
+        """Seconds of one call, including copying the result to the host (so the work is
+        finished)."""
         start = time.perf_counter()
         self._fn().numpy()
         return time.perf_counter() - start
@@ -84,8 +87,8 @@ class ReferenceConv:
           label: where in the benchmark this measurement sits (e.g. "before SavedModel").
 
         Returns:
-          a reference dict: `median_s`, `gflop_per_s` (at the median), `times_s`, `repeats`, `shape`,
-          `gflop`, `label`, `load_average` (1-minute, when it was taken) and `utc`.
+          a reference dict: `median_s`, `gflop_per_s` (at the median), `times_s`, `repeats`,
+          `shape`, `gflop`, `label`, `load_average` (1-minute, when it was taken) and `utc`.
 
         Raises:
           ValueError: when `repeats` < 1.
@@ -117,7 +120,8 @@ def reference_from_times(times, label=""):
 
 
 def pooled_reference(references, label="pooled"):
-    """One reference dict from the calls of several measurements (e.g. before and after a timed section)."""
+    """One reference dict from the calls of several measurements (e.g. before and after a timed
+    section)."""
     times = [t for reference in references for t in reference["times_s"]]
     return reference_from_times(times, label)
 
@@ -139,7 +143,8 @@ def memory_total_bytes():
 
 
 def package_version(*names):
-    """The installed version of the first of `names` that is installed, else None (no import needed)."""
+    """The installed version of the first of `names` that is installed, else None (no import
+    needed)."""
     for name in names:
         try:
             return importlib.metadata.version(name)
@@ -168,23 +173,24 @@ def figure(name, value, unit, kind, settings, reference=None, ratio=None, ratio_
     Args:
       name: what was measured, e.g. "forward latency, full model".
       value: the figure, in `unit`.
-      unit: "s"/"ms" for kind "time", "<items>/s" for "rate", "GFLOP/s" for "gflops", "GiB"/"MiB" for
-        "memory" and "size".
+      unit: "s"/"ms" for kind "time", "<items>/s" for "rate", "GFLOP/s" for "gflops", "GiB"/"MiB"
+        for "memory" and "size".
       kind: one of `RATIO_DEFINITIONS`.
       settings: dict of the settings the figure was measured with (copied into the figure).
-      reference: a reference dict measured in the same process; needed for time, rate and gflops unless
-        `ratio` is given.
-      ratio: an explicit ratio (e.g. bench_model's per-round median), replacing the computed one; required
-        for kind "size".
+      reference: a reference dict measured in the same process; needed for time, rate and gflops
+        unless `ratio` is given.
+      ratio: an explicit ratio (e.g. bench_model's per-round median), replacing the computed one;
+        required for kind "size".
       ratio_of: for kind "size", what the size is divided by.
       **extra: further JSON-ready fields (e.g. the individual runs).
 
     Returns:
-      a JSON-ready dict: name, value, unit, kind, ratio, ratio_definition, settings, reference (median s
-      and GFLOP/s of the reference used), and `extra`.
+      a JSON-ready dict: name, value, unit, kind, ratio, ratio_definition, settings, reference
+      (median s and GFLOP/s of the reference used), and `extra`.
 
     Raises:
-      ValueError: for an unknown kind or unit, a missing reference, or a size without an explicit ratio.
+      ValueError: for an unknown kind or unit, a missing reference, or a size without an explicit
+        ratio.
     """
     if kind not in RATIO_DEFINITIONS:
         raise ValueError(f"figure kind {kind!r} is not one of {sorted(RATIO_DEFINITIONS)}")
@@ -245,8 +251,9 @@ class ResultFile:
     """The JSON result of one benchmark process, rewritten (atomically) after every change.
 
     Without a path it only collects; `data` is what is written:
-    `{benchmark, settings, machine, started_utc, references: [...], figures: [...], details: {...}, complete}`.
-    `complete` turns true with `finish()`, so a reader can tell a crashed benchmark's partial file.
+    `{benchmark, settings, machine, started_utc, references: [...], figures: [...], details: {...},
+    complete}`. `complete` turns true with `finish()`, so a reader can tell a crashed benchmark's
+    partial file.
     """
 
     def __init__(self, path, benchmark, settings):
@@ -269,7 +276,8 @@ class ResultFile:
         return reference
 
     def add(self, entry):
-        """Appends a figure, or replaces the figure of the same name (a figure refined as it is measured)."""
+        """Appends a figure, or replaces the figure of the same name (a figure refined as it is
+        measured)."""
         figures = self.data["figures"]
         for index, old in enumerate(figures):
             if old["name"] == entry["name"]:
@@ -297,7 +305,8 @@ class ResultFile:
 
 
 def write_json(path, data):
-    """Writes `data` to `path` through a temporary file and a rename, so a reader never sees half a file."""
+    """Writes `data` to `path` through a temporary file and a rename, so a reader never sees half a
+    file."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}"

@@ -1,23 +1,25 @@
 """`make bench`: every benchmark of the project in one process tree, gathered into ONE JSON file.
 
-Each benchmark runs as a child process of this one (separate processes keep each peak RSS separate and
-every TensorFlow runtime clean), one after another, with `--json_out` pointing into `<out dir>/parts/`;
-this process only starts them, shows their progress and assembles their files. It never imports
-TensorFlow. Every figure comes with the settings it was measured with and with a ratio to the reference
-convolution measured in the same process (benchmarks/common.py), so figures of runs under different loads
-can be compared; the reference alone also runs first and last, to show how the machine's speed moved.
+Each benchmark runs as a child process of this one (separate processes keep each peak RSS separate
+and every TensorFlow runtime clean), one after another, with `--json_out` pointing into
+`<out dir>/parts/`; this process only starts them, shows their progress and assembles their files.
+It never imports TensorFlow. Every figure comes with the settings it was measured with and with a
+ratio to the reference convolution measured in the same process (benchmarks/common.py), so figures
+of runs under different loads can be compared; the reference alone also runs first and last, to show
+how the machine's speed moved.
 
 The `default` preset fits the 15-minute budget of `make bench` on the 2-core machine: it keeps the
 full-size inference, data, synthesis and export benchmarks, with fewer timed repeats than their own
-defaults and TFLite in float32 only, and measures training at a REDUCED batch: 4 pairs in 2 micro-batches
-of 2 pairs (the paper's share per GPU; the full-size command, batch 16 in 8 micro-batches, takes about a
-minute per step). The `smoke` preset runs every benchmark at tiny sizes, for tests. The full-size commands
-of docs/RESULTS.md stay as they are.
+defaults and TFLite in float32 only, and measures training at a REDUCED batch: 4 pairs in 2
+micro-batches of 2 pairs (the paper's share per GPU; the full-size command, batch 16 in 8
+micro-batches, takes about a minute per step). The `smoke` preset runs every benchmark at tiny
+sizes, for tests. The full-size commands of docs/RESULTS.md stay as they are.
 
-A benchmark that fails (non-zero exit, a missing or incomplete JSON, a timeout) keeps the figures it wrote
-before failing; its error goes into the JSON and the run carries on; the exit status is then 1. A stage
-may use what is left of `--budget_s` minus `STOP_MARGIN_S` (for stopping a stage and writing the JSON): a
-stage still running then is stopped, and the stages after it are recorded as not run.
+A benchmark that fails (non-zero exit, a missing or incomplete JSON, a timeout) keeps the figures it
+wrote before failing; its error goes into the JSON and the run carries on; the exit status is
+then 1. A stage may use what is left of `--budget_s` minus `STOP_MARGIN_S` (for stopping a stage and
+writing the JSON): a stage still running then is stopped, and the stages after it are recorded as
+not run.
 
     .venv/bin/python benchmarks/run_all.py [--preset=default] [--out=bench_out/bench.json] [--budget_s=900]
         [--only=model,train] [--stage_flag=train:--steps=5] [--list]
@@ -43,8 +45,9 @@ FLAGS = flags.FLAGS
 
 
 def define_flags():
-    """Registers this script's flags. Called only when it runs as a script: tests import run_all next to
-    other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
+    """Registers this script's flags. Called only when it runs as a script: tests import run_all
+    next to other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are
+    process-global."""
     flags.DEFINE_enum(
         "preset",
         "default",
@@ -117,11 +120,12 @@ PRESETS = {
             "--width=608",
             "--rounds=5",
         ),
-        # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8 micro-batches), 3 timed
-        # steps. The slice of 2 pairs is the one of the full-size command, but the peak RSS is not: 4.2 GiB
-        # here against 7.0 GiB at batch 16 (docs/RESULTS.md), so neither figure stands for the other.
-        # Before the export: both write each figure as it is measured, but the export's first rows come
-        # sooner, so a budget running out during the export still leaves figures of both.
+        # REDUCED: batch 4 in 2 micro-batches of 2 pairs instead of the paper's 16 (8
+        # micro-batches), 3 timed steps. The slice of 2 pairs is the one of the full-size command,
+        # but the peak RSS is not: 4.2 GiB here against 7.0 GiB at batch 16 (docs/RESULTS.md), so
+        # neither figure stands for the other.
+        # Before the export: both write each figure as it is measured, but the export's first rows
+        # come sooner, so a budget running out during the export still leaves figures of both.
         _stage(
             "train",
             "bench_train.py",
@@ -134,7 +138,8 @@ PRESETS = {
             "--steps=3",
         ),
         # TFLite float32 only: each conversion of the full model takes about half a minute, and the
-        # dynamic-range models' interpreter slowed down by up to 60x when the machine was oversubscribed.
+        # dynamic-range models' interpreter slowed down by up to 60x when the machine was
+        # oversubscribed.
         _stage(
             "export",
             "bench_export.py",
@@ -306,7 +311,8 @@ def _read_json(path):
 
 
 class _Echo(threading.Thread):
-    """Copies a child's stdout to its log and to the console, indented, noting when the last line came."""
+    """Copies a child's stdout to its log and to the console, indented, noting when the last line
+    came."""
 
     def __init__(self, pipe, log_path, prefix, echo):
         super().__init__(daemon=True)
@@ -340,8 +346,8 @@ def run_stage(
 
     Returns:
       the stage record: name, description, command, started_utc, wall_s, returncode, timed_out,
-      peak_rss_gib (from the kernel's accounting of the child), log, result (the child's JSON, possibly
-      partial, or None) and error (None when the stage succeeded).
+      peak_rss_gib (from the kernel's accounting of the child), log, result (the child's JSON,
+      possibly partial, or None) and error (None when the stage succeeded).
     """
     json_path = os.path.join(parts_dir, f"{stage.name}.json")
     log_path = os.path.join(logs_dir, f"{stage.name}.log")
@@ -365,7 +371,8 @@ def run_stage(
     timed_out = False
     reaped = None
     with open(log_path, "a") as stderr_log:
-        # A session of its own, so that stopping the stage also stops its workers (bench_synth forks two).
+        # A session of its own, so that stopping the stage also stops its workers (bench_synth forks
+        # two).
         proc = subprocess.Popen(
             command,
             cwd=REPO_DIR,
@@ -375,14 +382,15 @@ def run_stage(
             text=True,
             start_new_session=True,
         )
-        # From here on a Ctrl-C must reach the handler below, which stops the child: the child may already
-        # be running its benchmark while this thread is still starting the reader.
+        # From here on a Ctrl-C must reach the handler below, which stops the child: the child may
+        # already be running its benchmark while this thread is still starting the reader.
         try:
             reader = _Echo(proc.stdout, log_path, stage.name, echo)
             reader.start()
             last_beat = start
             while reaped is None:
-                # wait4 rather than Popen.wait: it also returns the child's resource use (its peak RSS).
+                # wait4 rather than Popen.wait: it also returns the child's resource use
+                # (its peak RSS).
                 pid, status, rusage = os.wait4(proc.pid, os.WNOHANG)
                 if pid:
                     reaped = status, rusage
@@ -423,7 +431,8 @@ def run_stage(
 
 
 def _stop(pid):
-    """Stops the child `pid` and its process group: SIGTERM, SIGKILL after 10 s; returns its wait4 status.
+    """Stops the child `pid` and its process group: SIGTERM, SIGKILL after 10 s; returns its wait4
+    status.
 
     Returns:
       (status, rusage) of the reaped child.
@@ -471,7 +480,8 @@ def _stage_error(returncode, timed_out, result, allowed_s, log_path):
 
 
 def assemble(records, settings, started_utc, wall_s, budget_s, machine_start, complete):
-    """The combined JSON: run facts, machine, every stage record and every figure tagged by benchmark.
+    """The combined JSON: run facts, machine, every stage record and every figure tagged by
+    benchmark.
 
     Args:
       records: the stage records of `run_stage` (and of stages not run), in order.
@@ -541,7 +551,8 @@ def assemble(records, settings, started_utc, wall_s, budget_s, machine_start, co
 def run(
     stages, out_path, budget_s, python=sys.executable, heartbeat_s=60.0, echo=True, settings=None
 ):
-    """Runs `stages` in order within `budget_s` and writes the combined JSON to `out_path` after each stage.
+    """Runs `stages` in order within `budget_s` and writes the combined JSON to `out_path` after
+    each stage.
 
     Returns:
       (the combined dict, the exit status: 0 when every stage succeeded within the budget, 130 when

@@ -1,4 +1,5 @@
-"""Input pipeline of dfpnet-tf: dataset readers, augmentation, the dataset registry and tf.data assembly.
+"""Input pipeline of dfpnet-tf: dataset readers, augmentation, the dataset registry and tf.data
+assembly.
 
 Public entry points (docs/INTERFACES.md):
   DataConfig                 the pipeline's configuration dataclass;
@@ -10,7 +11,8 @@ The synthetic renderer lives in `data_pipeline.synth` and is not imported here.
 
 import importlib
 
-# Loaded on first use, so that `data_pipeline.synth` (numpy and OpenCV only) starts without TensorFlow.
+# Loaded on first use, so that `data_pipeline.synth` (numpy and OpenCV only) starts without
+# TensorFlow.
 _EXPORTS = {
     "DataConfig": "data_pipeline.config",
     "StagePlan": "data_pipeline.pipeline",

@@ -1,14 +1,14 @@
 """Preprocessing and augmentation of pairs, each a pure function of (element, stateless seed).
 
-Every function takes and returns the same dict (STYLE.md example 8) and updates the geometry with the
-pixels: resizing scales K (and flow vectors), a flip mirrors cx and negates u, a quarter turn swaps the
-axes of K and rotates flow vectors. Keys: `rgb` [..., H, W, 6] float32 in [0, 1] (RGB I_t, RGB I_t+1),
-`K` [..., 3, 3], and optionally `depth_gt` [..., H, W, 1], `flow_gt` [..., H, W, 2], `flow_valid`
-[..., H, W, 1]. `to_network_input` adds `image` [..., H, W, 2] (gray I_t, gray I_t+1).
+Every function takes and returns the same dict (STYLE.md example 8) and updates the geometry with
+the pixels: resizing scales K (and flow vectors), a flip mirrors cx and negates u, a quarter turn
+swaps the axes of K and rotates flow vectors. Keys: `rgb` [..., H, W, 6] float32 in [0, 1] (RGB I_t,
+RGB I_t+1), `K` [..., 3, 3], and optionally `depth_gt` [..., H, W, 1], `flow_gt` [..., H, W, 2],
+`flow_valid` [..., H, W, 1]. `to_network_input` adds `image` [..., H, W, 2] (gray I_t, gray I_t+1).
 
 Randomness comes only from `tf.random.stateless_*` ops of an explicit seed [2], so that a pair's
-augmentation depends on (seed, epoch, element index) alone and a checkpointed iterator resumes exactly
-(docs/CONVENTIONS.md, 'The stack').
+augmentation depends on (seed, epoch, element index) alone and a checkpointed iterator resumes
+exactly (docs/CONVENTIONS.md, 'The stack').
 """
 
 import tensorflow as tf
@@ -45,8 +45,8 @@ def resize(element: dict, height: int, width: int) -> dict:
     """Resizes a pair and its ground truth to the training size, with K scaled.
 
     Images use antialiased bilinear resizing (half-pixel centres, which `geometry.resize_intrinsics`
-    assumes); depth and flow use nearest neighbour so that no invalid (0) sample is blended into a valid
-    one, and flow vectors are scaled to pixels of the new size.
+    assumes); depth and flow use nearest neighbour so that no invalid (0) sample is blended into a
+    valid one, and flow vectors are scaled to pixels of the new size.
 
     Args:
       element: unbatched dict, images [h, w, C].
@@ -85,8 +85,8 @@ def photometric(
 ) -> dict:
     """Random brightness, contrast, saturation and hue, with ONE draw of parameters for both frames.
 
-    Sharing the draw keeps the brightness constancy the photometric losses rely on. Runs on RGB, before
-    grayscale conversion (docs/CONVENTIONS.md, 'Geometry').
+    Sharing the draw keeps the brightness constancy the photometric losses rely on. Runs on RGB,
+    before grayscale conversion (docs/CONVENTIONS.md, 'Geometry').
 
     Args:
       element: dict with `rgb` [H, W, 6] in [0, 1].
@@ -151,10 +151,11 @@ def random_flip(element: dict, seed: tf.Tensor, prob: float) -> dict:
 
 
 def rotate_quarter_turns(batch: dict, k: tf.Tensor) -> dict:
-    """Rotates a whole batch by k quarter turns counter-clockwise (`tf.image.rot90`), K and flow with it.
+    """Rotates a whole batch by k quarter turns counter-clockwise (`tf.image.rot90`), K and flow
+    with it.
 
-    A 192x608 batch turned by 90 or 270 degrees becomes 608x192: all elements still share one shape, and
-    the fully convolutional network accepts it (docs/CONVENTIONS.md, 'Sizes').
+    A 192x608 batch turned by 90 or 270 degrees becomes 608x192: all elements still share one shape,
+    and the fully convolutional network accepts it (docs/CONVENTIONS.md, 'Sizes').
 
     Args:
       batch: batched dict, images [B, H, W, C], K [B, 3, 3].
@@ -170,7 +171,8 @@ def rotate_quarter_turns(batch: dict, k: tf.Tensor) -> dict:
         if key in out:
             out[key] = tf.image.rot90(batch[key], k)
     if "flow_gt" in out:
-        # A pixel (x, y) moves to (y, W - 1 - x) per quarter turn, so a displacement (u, v) becomes (v, -u).
+        # A pixel (x, y) moves to (y, W - 1 - x) per quarter turn, so a displacement (u, v) becomes
+        # (v, -u).
         cos = tf.gather(tf.constant([1.0, 0.0, -1.0, 0.0]), k)
         sin = tf.gather(tf.constant([0.0, 1.0, 0.0, -1.0]), k)
         u, v = out["flow_gt"][..., 0:1], out["flow_gt"][..., 1:2]
@@ -180,14 +182,16 @@ def rotate_quarter_turns(batch: dict, k: tf.Tensor) -> dict:
 
 
 def random_rotation(batch: dict, seed: tf.Tensor, prob: float) -> dict:
-    """Rotates the batch with probability `prob`, by 90, 180 or 270 degrees uniformly (stateless `seed`)."""
+    """Rotates the batch with probability `prob`, by 90, 180 or 270 degrees uniformly (stateless
+    `seed`)."""
     u = tf.random.stateless_uniform([2], seed=seed)
     k = tf.where(u[0] < prob, 1 + tf.cast(tf.floor(u[1] * 3.0), tf.int32), 0)
     return rotate_quarter_turns(batch, tf.minimum(k, 3))
 
 
 def to_network_input(element: dict) -> dict:
-    """Adds `image` [..., H, W, 2] = (gray I_t, gray I_t+1), ITU-R 601 weights (`tf.image.rgb_to_grayscale`)."""
+    """Adds `image` [..., H, W, 2] = (gray I_t, gray I_t+1), ITU-R 601 weights
+    (`tf.image.rgb_to_grayscale`)."""
     out = dict(element)
     rgb = element["rgb"]
     out["image"] = tf.concat(

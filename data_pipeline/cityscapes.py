@@ -7,9 +7,9 @@ Intrinsics:  <root>/camera/<split>/<city>/<city>_<seq>_<frame>_camera.json, `int
 Depth:       <root>/disparity/<split>/<city>/<city>_<seq>_<frame>_disparity.png where present, uint16 with
              d = (p - 1) / 256 for p > 0 and depth = baseline * fx / d.
 
-Pairs are (frame f, frame f + stride) for every f whose partner exists (stride 2 by default: 17 fps -> 8.5
-fps, close to KITTI's 10 fps). The bottom `cityscapes_crop_bottom` of each image (the ego car) is cut off
-by the pipeline before resizing; a bottom crop keeps K unchanged.
+Pairs are (frame f, frame f + stride) for every f whose partner exists (stride 2 by default: 17 fps
+-> 8.5 fps, close to KITTI's 10 fps). The bottom `cityscapes_crop_bottom` of each image
+(the ego car) is cut off by the pipeline before resizing; a bottom crop keeps K unchanged.
 """
 
 import json
@@ -34,7 +34,8 @@ def read_camera_json(path: str) -> Tuple[np.ndarray, float]:
     """Reads a Cityscapes camera file.
 
     Returns:
-      (K [3, 3] float64 in pixels of the full 2048x1024 image, stereo baseline in metres (0 if absent)).
+      (K [3, 3] float64 in pixels of the full 2048x1024 image, stereo baseline in metres (0 if
+      absent)).
 
     Raises:
       ValueError: the file is not JSON or lacks `intrinsic.fx/fy/u0/v0`.
@@ -57,11 +58,13 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
 
     Args:
       root: directory holding `leftImg8bit_sequence/` and `camera/`.
-      config: uses `cityscapes_split`, `cityscapes_stride`, `cityscapes_crop_bottom`, `validate`, `strict`.
+      config: uses `cityscapes_split`, `cityscapes_stride`, `cityscapes_crop_bottom`, `validate`,
+        `strict`.
       name: registry name recorded in the result.
 
     Raises:
-      FileNotFoundError: the split's image or camera directory is missing, or a snippet has no camera file.
+      FileNotFoundError: the split's image or camera directory is missing, or a snippet has no
+        camera file.
       ValueError: a camera file cannot be parsed, or the frames of a pair differ in size.
     """
     split = config.cityscapes_split
@@ -115,7 +118,8 @@ def scan_cityscapes(root: str, config: DataConfig, name: str = "cityscapes") -> 
 
 
 def _city_snippets(city_dir: str) -> Dict[str, List[Tuple[int, str]]]:
-    """Groups the frames of one city folder by snippet: {"<city>_<seq>": [(frame number, path)]}, unsorted."""
+    """Groups the frames of one city folder by snippet: {"<city>_<seq>": [(frame number, path)]},
+    unsorted."""
     snippets: Dict[str, List[Tuple[int, str]]] = {}
     with os.scandir(city_dir) as entries:
         for entry in entries:
@@ -135,7 +139,8 @@ def _snippet_camera(
 ) -> Tuple[np.ndarray, float]:
     """(K, baseline) of frame `number` of `snippet`: from its own camera file, else its snippet's.
 
-    Each file is read once into `camera_cache`; FileNotFoundError when the snippet has no camera file.
+    Each file is read once into `camera_cache`; FileNotFoundError when the snippet has no camera
+    file.
     """
     camera_path = cameras.get((snippet, number)) or cameras.get((snippet, None))
     if camera_path is None:
@@ -156,9 +161,9 @@ def _disparity_ground_truth(
     K: np.ndarray,
     baseline: float,
 ) -> Optional[Tuple[str, float]]:
-    """(disparity path, baseline * fx) of a pair's frame; ("", 0.0) when it has no disparity file or the
-    camera no baseline to turn disparity into depth; None when the file is corrupt or of another size than
-    the image (skipped, and so is the pair)."""
+    """(disparity path, baseline * fx) of a pair's frame; ("", 0.0) when it has no disparity file or
+    the camera no baseline to turn disparity into depth; None when the file is corrupt or of another
+    size than the image (skipped, and so is the pair)."""
     if not (os.path.exists(depth_path) and baseline > 0):
         return "", 0.0
     size = checker.png_size(depth_path)

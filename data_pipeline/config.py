@@ -1,13 +1,14 @@
 """`DataConfig`: every knob of the input pipeline, and the parsing of its mix and stage specs.
 
 One typed dataclass (STYLE.md example 5). The training CLI maps absl flags onto its fields; the
-resolved config is written to the run directory through `to_dict()`. Multi-dataset setups are spelled as
-short strings so that they fit a flagfile line:
+resolved config is written to the run directory through `to_dict()`. Multi-dataset setups are
+spelled as short strings so that they fit a flagfile line:
 
 - `dataset="cityscapes"`: one dataset;
 - `dataset="cityscapes:0.6,kitti_raw:0.4"`: a weighted mix (weights are normalised);
-- `stages="cityscapes@25;kitti_raw@25"`: train on each spec in turn for that many epochs (the paper's
-  Cityscapes-then-KITTI schedule, section 4.2); each stage may itself be a mix; the last stage repeats;
+- `stages="cityscapes@25;kitti_raw@25"`: train on each spec in turn for that many epochs (the
+  paper's Cityscapes-then-KITTI schedule, section 4.2); each stage may itself be a mix; the last
+  stage repeats;
 - `data_dirs="cityscapes=/data/cs,kitti_raw=/data/kitti"`: where each named dataset lives (a single
   dataset may use `data_dir` instead).
 """
@@ -25,7 +26,8 @@ class DataConfig(JsonConfig):
     """Configuration of the tf.data pipeline (readers, preprocessing, augmentation, mixing).
 
     Attributes:
-      dataset: registry name, or a weighted mix `"name:weight,name:weight"`. Ignored when `stages` is set.
+      dataset: registry name, or a weighted mix `"name:weight,name:weight"`. Ignored when `stages`
+        is set.
       data_dir: root directory of the dataset when only one dataset is named.
       data_dirs: `"name=dir,name=dir"`, root of each named dataset (overrides `data_dir`).
       stages: `"spec@epochs;spec@epochs"`, each spec a name or a mix; empty for a single stage.
@@ -38,48 +40,52 @@ class DataConfig(JsonConfig):
       saturation: saturation factor drawn from `[1 - s, 1 + s]`.
       hue: hue delta drawn from `[-h, h]` (fraction of the hue circle).
       flip_prob: probability of a horizontal flip of a pair.
-      rotate_prob: probability that a batch is rotated; the quarter turn is then uniform in 90/180/270.
+      rotate_prob: probability that a batch is rotated; the quarter turn is then uniform in
+        90/180/270.
         The default 0.75 makes 0/90/180/270 equally likely.
       shuffle: shuffle the pairs of each epoch (a stateless permutation of (seed, epoch)).
       cache: keep the decoded, resized pairs in memory (or in `cache_path`) after the first epoch.
       cache_path: file prefix for an on-disk cache; empty keeps the cache in memory.
       strict: raise on the first corrupt image instead of skipping it.
       validate: `"header"` checks each PNG's signature, IHDR and trailing IEND chunk (fast, catches
-        truncation); `"decode"` also decodes every image with OpenCV during the scan (slow, thorough).
-      decode_check_files: with `validate="header"`, files of each dataset (frames and ground truth, evenly
-        spread over the scan) that are decoded up front, which finds pixel data corrupt behind sound
-        headers before training; 0 turns the check off. Not used with `strict` or `validate="decode"`.
-      max_bad_fraction: largest fraction of a dataset's files that may fail to decode (in the up-front
-        sample, or later while training) before the pipeline stops with an error naming examples; below
-        it, the pairs using such a file are skipped and the file is logged with its reason. A dataset none
-        of whose pairs decodes always stops.
+        truncation); `"decode"` also decodes every image with OpenCV during the scan (slow,
+        thorough).
+      decode_check_files: with `validate="header"`, files of each dataset (frames and ground truth,
+        evenly spread over the scan) that are decoded up front, which finds pixel data corrupt
+        behind sound headers before training; 0 turns the check off. Not used with `strict` or
+        `validate="decode"`.
+      max_bad_fraction: largest fraction of a dataset's files that may fail to decode (in the
+        up-front sample, or later while training) before the pipeline stops with an error naming
+        examples; below it, the pairs using such a file are skipped and the file is logged with its
+        reason. A dataset none of whose pairs decodes always stops.
       kitti_cameras: comma-separated KITTI raw cameras, `"02"` (left colour) and optionally `"03"`.
-      skip_static: drop KITTI raw pairs whose camera moved less than `static_min_motion_m`, and video
-        pairs whose frames differ less than `static_min_image_diff`.
+      skip_static: drop KITTI raw pairs whose camera moved less than `static_min_motion_m`, and
+        video pairs whose frames differ less than `static_min_image_diff`.
       static_min_motion_m: ego-motion threshold between the two frames of a pair, metres.
-      test_split_file: KITTI raw: a split file whose drives are excluded from training (Eigen test files
-        `"2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"` or scene lists `"2011_09_26_drive_0002"`).
+      test_split_file: KITTI raw: a split file whose drives are excluded from training (Eigen test
+        files `"2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"` or scene lists
+        `"2011_09_26_drive_0002"`).
       odometry_sequences: KITTI odometry: comma-separated sequence ids to read; empty reads all.
       cityscapes_split: Cityscapes split directory (`train`, `val`, `test`, `train_extra`).
-      cityscapes_stride: frame step between the two frames of a Cityscapes pair (2: 17 fps -> ~8.5 fps,
-        close to KITTI's 10 fps).
+      cityscapes_stride: frame step between the two frames of a Cityscapes pair (2: 17 fps -> ~8.5
+        fps, close to KITTI's 10 fps).
       cityscapes_crop_bottom: fraction of rows cut off the bottom (the ego car's bonnet).
       sintel_split: Sintel split directory (`training` or `test`).
       sintel_nominal_focal: Sintel focal length in pixels to use when `camdata_left/` is missing;
         0 requires the camera files.
       intrinsics: video: a text file holding the camera's K in pixels of the source frames, as a 3x3
         matrix or one line `fx fy cx cy`; it takes precedence over `fov_deg`.
-      fov_deg: video: horizontal field of view in degrees, used (principal point at the image centre)
-        when `intrinsics` is empty; 0 = not given. One of the two is required.
+      fov_deg: video: horizontal field of view in degrees, used (principal point at the image
+        centre) when `intrinsics` is empty; 0 = not given. One of the two is required.
       frame_stride: video: use every N-th frame of each video or frame folder; pairs are consecutive
         used frames.
-      target_fps: video: pick the frame step as round(video fps / target_fps) instead of `frame_stride`
-        (videos only: a frame folder records no frame rate); 0 = off.
-      static_min_image_diff: video: with `skip_static`, a pair is static, and left out, when the mean
-        |I_t - I_t+1| of its frames as grey levels in [0, 1], resized to 64x36, is below this.
+      target_fps: video: pick the frame step as round(video fps / target_fps) instead of
+        `frame_stride` (videos only: a frame folder records no frame rate); 0 = off.
+      static_min_image_diff: video: with `skip_static`, a pair is static, and left out, when the
+        mean |I_t - I_t+1| of its frames as grey levels in [0, 1], resized to 64x36, is below this.
       video_crop_bottom: video: fraction of rows cut off the bottom (a bonnet or dashboard in view).
-      video_cache_dir: video: where decoded frames are cached as PNG; empty = `$XDG_CACHE_HOME/dfpnet-tf/video`
-        (`~/.cache/dfpnet-tf/video` without XDG_CACHE_HOME).
+      video_cache_dir: video: where decoded frames are cached as PNG; empty =
+        `$XDG_CACHE_HOME/dfpnet-tf/video` (`~/.cache/dfpnet-tf/video` without XDG_CACHE_HOME).
     """
 
     dataset: str = "synthetic"
@@ -122,7 +128,8 @@ class DataConfig(JsonConfig):
     video_cache_dir: str = ""
 
     def __post_init__(self):
-        # A fixed order, so that a config wrong in several places always reports the same field first.
+        # A fixed order, so that a config wrong in several places always reports the same field
+        # first.
         self._check_image_size()
         self._check_augmentation()
         self._check_validation()
@@ -159,7 +166,8 @@ class DataConfig(JsonConfig):
             raise ValueError(f"DataConfig.hue={self.hue!r}: expected a hue delta in [0, 0.5]")
 
     def _check_validation(self):
-        """The scan's validation mode, the up-front decode sample and the tolerated share of bad files."""
+        """The scan's validation mode, the up-front decode sample and the tolerated share of bad
+        files."""
         if self.validate not in _VALIDATE_MODES:
             raise ValueError(
                 f"DataConfig.validate={self.validate!r}: expected one of {_VALIDATE_MODES}"
@@ -252,7 +260,8 @@ class DataConfig(JsonConfig):
 
 
 def parse_mix(spec: str) -> List[Tuple[str, float]]:
-    """Parses `"name"` or `"name:weight,name:weight"` into `[(name, weight)]` with weights summing to 1.
+    """Parses `"name"` or `"name:weight,name:weight"` into `[(name, weight)]` with weights summing
+    to 1.
 
     Raises:
       ValueError: an empty spec, a repeated name, or a weight that is not a positive number.

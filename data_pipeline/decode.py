@@ -1,11 +1,12 @@
 """tf.data-side decoders: images and ground truth from file paths, in core TF ops only.
 
 These run inside `Dataset.map` with `num_parallel_calls=AUTOTUNE`, so they avoid `tf.numpy_function`
-(which holds the GIL and serialises the pipeline). The encodings match `dfpnet_tf.formats`, which the tests
-use as the independent oracle.
+(which holds the GIL and serialises the pipeline). The encodings match `dfpnet_tf.formats`, which
+the tests use as the independent oracle.
 
-`file_error` and `pair_errors` are the eager counterparts that say why a file or a pair fails to decode:
-the pipeline calls them on a sample before training and on every pair that fails while training.
+`file_error` and `pair_errors` are the eager counterparts that say why a file or a pair fails to
+decode: the pipeline calls them on a sample before training and on every pair that fails while
+training.
 """
 
 import re
@@ -34,7 +35,8 @@ def read_rgb(path: tf.Tensor) -> tf.Tensor:
 
 
 def _optional(path, hw, channels, decode_fn):
-    """`decode_fn(path)` when `path` is non-empty, else zeros [H, W, channels] (0 = no ground truth)."""
+    """`decode_fn(path)` when `path` is non-empty, else zeros [H, W, channels] (0 = no ground
+    truth)."""
     return tf.cond(
         tf.equal(path, ""),
         lambda: tf.zeros(tf.concat([hw, [channels]], 0), tf.float32),
@@ -76,7 +78,8 @@ def read_flow(path: tf.Tensor, invalid_path: tf.Tensor, hw: tf.Tensor, encoding:
 
     Args:
       path: scalar string; "" gives zero flow, all invalid.
-      invalid_path: scalar string, a Sintel invalid mask (non-zero = invalid); "" = every pixel valid.
+      invalid_path: scalar string, a Sintel invalid mask (non-zero = invalid); "" = every pixel
+        valid.
       hw: [2] int32 image size.
       encoding: `records.FLOW_KITTI_PNG` or `records.FLOW_FLO`.
 
@@ -117,13 +120,14 @@ def read_flow(path: tf.Tensor, invalid_path: tf.Tensor, hw: tf.Tensor, encoding:
     return packed[..., :2], packed[..., 2:]
 
 
-# An eager op error reads "{{function_node __wrapped__DecodePng_...}} Invalid PNG data [Op:DecodePng]"; the
-# reason is the middle.
+# An eager op error reads "{{function_node __wrapped__DecodePng_...}} Invalid PNG data
+# [Op:DecodePng]"; the reason is the middle.
 _OP_ERROR_NOISE = re.compile(r"\{\{function_node [^}]*\}\}|\[Op:[^\]]*\]( name: \S*)?")
 
 
 def error_text(error: Exception) -> str:
-    """The one-line gist of an exception: TF's node names and op tags stripped, the first line kept."""
+    """The one-line gist of an exception: TF's node names and op tags stripped, the first line
+    kept."""
     text = error.message if isinstance(error, tf.errors.OpError) else str(error)
     lines = _OP_ERROR_NOISE.sub("", text).strip().splitlines()
     return lines[0].strip() if lines else type(error).__name__
@@ -137,7 +141,8 @@ def file_error(path: str, image_hw: Tuple[int, int]) -> str:
       image_hw: the size of the pair's frames, which a .flo file must match.
 
     Returns:
-      "" for a sound file, else the reason, e.g. "cannot decode (Invalid PNG. Failed to initialize decoder.)".
+      "" for a sound file, else the reason, e.g. "cannot decode (Invalid PNG. Failed to initialize
+      decoder.)".
     """
     if path.endswith(".flo"):
         return records.check_flo(path, image_hw)
@@ -149,10 +154,11 @@ def file_error(path: str, image_hw: Tuple[int, int]) -> str:
 
 
 def pair_errors(record: records.PairRecord) -> List[Tuple[str, str]]:
-    """Why a pair failed to load: [(path, reason)] for each of its files that fails, at least one entry.
+    """Why a pair failed to load: [(path, reason)] for each of its files that fails, at least one
+    entry.
 
-    A pair fails without any file failing on its own when a frame was replaced by one of another size
-    after the scan; the entry then names the frame and both sizes.
+    A pair fails without any file failing on its own when a frame was replaced by one of another
+    size after the scan; the entry then names the frame and both sizes.
     """
     paths = record.files()
     errors = []

@@ -3,12 +3,13 @@
     dfpnet-data inspect --dataset=kitti_raw --data_dir=/data/kitti_raw [--json]
     dfpnet-data inspect --dataset=video --data_dir=clip.mp4 --data=fov_deg=90 --data=frame_stride=3
 
-Reports the sequences, pairs, files skipped (each with its reason), pairs excluded on purpose and warnings,
-the image sizes, and the K of the first pair before and after cropping/resizing to the training size. Any
-other DataConfig field is set as in dfpnet-train, `--data=field=value` (repeatable). With `--json` it
-prints one JSON object with the keys `dataset`, `data_dir`, `sequences`, `pairs`, `skipped` (list of
-{path, reason}), `excluded`, `warnings`, `image_size` ([h, w] of the first pair), `image_sizes`
-({"HxW": pairs}), `training_size`, `K` ({"original", "resized"} 3x3 lists) and `ground_truth`.
+Reports the sequences, pairs, files skipped (each with its reason), pairs excluded on purpose and
+warnings, the image sizes, and the K of the first pair before and after cropping/resizing to the
+training size. Any other DataConfig field is set as in dfpnet-train, `--data=field=value`
+(repeatable). With `--json` it prints one JSON object with the keys `dataset`, `data_dir`,
+`sequences`, `pairs`, `skipped` (list of {path, reason}), `excluded`, `warnings`, `image_size` ([h,
+w] of the first pair), `image_sizes` ({"HxW": pairs}), `training_size`, `K` ({"original", "resized"}
+3x3 lists) and `ground_truth`.
 Exit status 1 when the dataset has no usable pair.
 """
 

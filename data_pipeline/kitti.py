@@ -1,15 +1,17 @@
-"""Readers for the KITTI raw and KITTI odometry layouts (docs/CONVENTIONS.md, 'Dataset files'), and the synthetic set.
+"""Readers for the KITTI raw and KITTI odometry layouts (docs/CONVENTIONS.md, 'Dataset files'), and
+the synthetic set.
 
 KITTI raw:      <root>/<date>/<date>_drive_<id>_sync/image_02/data/%010d.png, calibration
                 <root>/<date>/calib_cam_to_cam.txt (P_rect_02 / P_rect_03: 3x4, intrinsics = left 3x3).
-KITTI odometry: <root>/sequences/NN/image_2/%06d.png, calibration <root>/sequences/NN/calib.txt (P2).
+KITTI odometry: <root>/sequences/NN/image_2/%06d.png, calibration <root>/sequences/NN/calib.txt
+(P2).
 Synthetic:      the KITTI raw layout written by `dfpnet-synth` (docs/INTERFACES.md), with ground truth
                 proj_depth/groundtruth/image_02/, flow_occ/ and poses.txt inside each drive.
 
-Ground truth inside a raw drive is picked up wherever it exists, so the same reader serves real KITTI raw
-(with the depth-completion `proj_depth/` copied into the drives) and the synthetic set. The drives of a test
-split (`DataConfig.test_split_file`: a split file, or the name of one shipped in `data_pipeline/splits/`,
-such as "eigen") are left out.
+Ground truth inside a raw drive is picked up wherever it exists, so the same reader serves real
+KITTI raw (with the depth-completion `proj_depth/` copied into the drives) and the synthetic set.
+The drives of a test split (`DataConfig.test_split_file`: a split file, or the name of one shipped
+in `data_pipeline/splits/`, such as "eigen") are left out.
 """
 
 import os
@@ -32,7 +34,8 @@ _ODOMETRY_LAYOUT = (
 _DRIVE_RE = re.compile(r"^(?P<date>\d{4}_\d{2}_\d{2})_drive_(?P<id>\d+)_sync$")
 _RAW_FRAME_RE = re.compile(r"^(\d{10})\.png$")
 _ODOMETRY_FRAME_RE = re.compile(r"^(\d{6})\.png$")
-# KITTI raw OXTS records: fields 8 and 9 are the forward and leftward velocities (m/s); frames are 10 Hz.
+# KITTI raw OXTS records: fields 8 and 9 are the forward and leftward velocities (m/s); frames are
+# 10 Hz.
 _OXTS_VF, _OXTS_VL = 8, 9
 _KITTI_FRAME_PERIOD_S = 0.1
 
@@ -63,11 +66,12 @@ def _intrinsics_from_projection(calib: Dict[str, np.ndarray], key: str, path: st
 def read_test_split_drives(path: str) -> Set[str]:
     """Reads the drive names (`2011_09_26_drive_0002`) of a KITTI test split file.
 
-    Accepts Eigen-style file lists (`2011_09_26/2011_09_26_drive_0002_sync 0000000069 l`) and scene lists
-    (`2011_09_26_drive_0002`, one per line).
+    Accepts Eigen-style file lists (`2011_09_26/2011_09_26_drive_0002_sync 0000000069 l`) and scene
+    lists (`2011_09_26_drive_0002`, one per line).
 
     Args:
-      path: the split file, or the name of a split shipped in `data_pipeline/splits/` (e.g. "eigen").
+      path: the split file, or the name of a split shipped in `data_pipeline/splits/`
+        (e.g. "eigen").
 
     Raises:
       FileNotFoundError: `path` is neither a shipped split's name nor an existing file.
@@ -114,7 +118,8 @@ class _CameraMotion:
 
 
 def _camera_motion(drive_dir: str, numbers: List[int]) -> Optional[_CameraMotion]:
-    """Reads the camera motion of a drive from poses.txt, else oxts/data/; None when it has neither."""
+    """Reads the camera motion of a drive from poses.txt, else oxts/data/; None when it has
+    neither."""
     poses_path = os.path.join(drive_dir, "poses.txt")
     if os.path.isfile(poses_path):
         poses = formats.read_poses_file(poses_path)
@@ -136,8 +141,8 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
 
     Args:
       root: directory holding `<date>/` folders.
-      config: uses `kitti_cameras`, `skip_static`, `static_min_motion_m`, `test_split_file`, `validate`,
-        `strict`.
+      config: uses `kitti_cameras`, `skip_static`, `static_min_motion_m`, `test_split_file`,
+        `validate`, `strict`.
       name: registry name recorded in the result.
 
     Returns:
@@ -169,8 +174,8 @@ def scan_kitti_raw(root: str, config: DataConfig, name: str = "kitti_raw") -> re
 
 
 def _raw_drives(root: str) -> List[Tuple[str, str]]:
-    """(date folder, drive folder name) of every `<date>/<date>_drive_<id>_sync` under `root`, in name order;
-    FileNotFoundError when there is none."""
+    """(date folder, drive folder name) of every `<date>/<date>_drive_<id>_sync` under `root`, in
+    name order; FileNotFoundError when there is none."""
     drives = []
     for date in sorted(os.listdir(root)):
         date_dir = os.path.join(root, date)
@@ -188,7 +193,8 @@ def _raw_drives(root: str) -> List[Tuple[str, str]]:
 
 
 def _date_calibration(calibs: dict, date_dir: str) -> Tuple[str, Dict[str, np.ndarray]]:
-    """(path, contents) of the calib_cam_to_cam.txt of `date_dir`, read once per date into `calibs`."""
+    """(path, contents) of the calib_cam_to_cam.txt of `date_dir`, read once per date into
+    `calibs`."""
     if date_dir not in calibs:
         calib_path = os.path.join(date_dir, "calib_cam_to_cam.txt")
         records.require_file(
@@ -210,8 +216,8 @@ def _scan_raw_drive(
 ) -> None:
     """Appends the pair records of every camera of one drive to `result`.
 
-    The camera motion (for `skip_static`) is read once per drive, for the frames of every camera: the
-    cameras of a drive need not hold the same frames.
+    The camera motion (for `skip_static`) is read once per drive, for the frames of every camera:
+    the cameras of a drive need not hold the same frames.
     """
     drive_dir = os.path.join(date_dir, drive)
     listed = []
@@ -265,8 +271,9 @@ def _raw_pair_record(
     hw: Tuple[int, int],
     motion: Optional[_CameraMotion],
 ) -> Optional[records.PairRecord]:
-    """The record of the pair (frame_t, frame_t1) of one drive's camera, with the ground truth it has; None
-    when the pair is left out (static, without recorded motion, or with corrupt ground truth)."""
+    """The record of the pair (frame_t, frame_t1) of one drive's camera, with the ground truth it
+    has; None when the pair is left out (static, without recorded motion, or with corrupt ground
+    truth)."""
     n_t, path_t = frame_t
     n_t1, path_t1 = frame_t1
     if config.skip_static and not _moves(result, checker, config, motion, n_t, n_t1, path_t):
@@ -298,7 +305,8 @@ def _moves(
     n_t1: int,
     path_t: str,
 ) -> bool:
-    """Whether the camera moves at least `static_min_motion_m` from frame n_t to n_t1 (`skip_static`).
+    """Whether the camera moves at least `static_min_motion_m` from frame n_t to n_t1
+    (`skip_static`).
 
     A pair without recorded motion is skipped (logged); a static pair is only counted as excluded.
     """
@@ -317,7 +325,8 @@ def _moves(
 
 
 def _optional_png(checker: records.FileChecker, path: str, image_hw) -> Optional[str]:
-    """ "" when a ground-truth file does not exist, its path when it is sound, None when it is corrupt."""
+    """ "" when a ground-truth file does not exist, its path when it is sound, None when it is
+    corrupt."""
     if not os.path.exists(path):
         return ""
     size = checker.png_size(path)
@@ -343,7 +352,8 @@ def scan_kitti_odometry(
       name: registry name recorded in the result.
 
     Raises:
-      FileNotFoundError: `root/sequences`, a requested sequence, its image_2/ or its calib.txt is missing.
+      FileNotFoundError: `root/sequences`, a requested sequence, its image_2/ or its calib.txt is
+        missing.
       ValueError: calib.txt lacks P2, or the frames of a pair differ in size.
     """
     sequences_dir = os.path.join(root, "sequences")

@@ -1,16 +1,18 @@
-"""KITTI raw's OXTS GPS/IMU packets and IMU-Velodyne-camera calibration: camera poses from them, and back.
+"""KITTI raw's OXTS GPS/IMU packets and IMU-Velodyne-camera calibration: camera poses from them, and
+back.
 
-A KITTI raw drive records its motion as one OXTS packet per frame (`oxts/data/%010d.txt`, 30 numbers:
-latitude and longitude in degrees, altitude in metres, roll, pitch and yaw in radians, then velocities,
-accelerations, angular rates and status) and its sensor rig in `calib_imu_to_velo.txt` and
-`calib_velo_to_cam.txt` beside `calib_cam_to_cam.txt`. The field's tools (the KITTI devkit's
-`convertOxtsToPose`, pykitti's `poses_from_oxts`) derive the pose of the IMU in a local metric frame: a
-Mercator projection whose scale is fixed by the first packet's latitude, x east, y north, z up, origin at
-the first packet, rotation `Rz(yaw) Ry(pitch) Rx(roll)`. The pose of camera 2 is that IMU pose composed
-with the inverse of `T_cam2_imu`, the rig's transform from IMU to rectified camera 2 coordinates.
+A KITTI raw drive records its motion as one OXTS packet per frame (`oxts/data/%010d.txt`, 30
+numbers: latitude and longitude in degrees, altitude in metres, roll, pitch and yaw in radians, then
+velocities, accelerations, angular rates and status) and its sensor rig in `calib_imu_to_velo.txt`
+and `calib_velo_to_cam.txt` beside `calib_cam_to_cam.txt`. The field's tools (the KITTI devkit's
+`convertOxtsToPose`, pykitti's `poses_from_oxts`) derive the pose of the IMU in a local metric
+frame: a Mercator projection whose scale is fixed by the first packet's latitude, x east, y north, z
+up, origin at the first packet, rotation `Rz(yaw) Ry(pitch) Rx(roll)`. The pose of camera 2 is that
+IMU pose composed with the inverse of `T_cam2_imu`, the rig's transform from IMU to rectified camera
+2 coordinates.
 
-`camera_poses` runs that derivation; `packets_from_camera_poses` inverts it, so that `dfpnet-synth` can
-write packets from which the same derivation gives back its drive's poses.
+`camera_poses` runs that derivation; `packets_from_camera_poses` inverts it, so that `dfpnet-synth`
+can write packets from which the same derivation gives back its drive's poses.
 """
 
 import math
@@ -57,10 +59,11 @@ FIELDS = (
     "orimode",
 )
 GRAVITY_M_S2 = 9.81
-# KITTI's 2011_09_26 rig (its calib_imu_to_velo.txt and calib_velo_to_cam.txt) as plausible extrinsics for
-# the synthetic drives, whose camera 2 has that day's rectified intrinsics and baseline. KITTI prints the
-# rotations to 7 digits, orthonormal only to ~1e-6; made orthonormal and written with 13 digits, they
-# let the derivation give the drive's poses back to ~1e-10 instead of ~1e-4 m over a 100 m drive.
+# KITTI's 2011_09_26 rig (its calib_imu_to_velo.txt and calib_velo_to_cam.txt) as plausible
+# extrinsics for the synthetic drives, whose camera 2 has that day's rectified intrinsics and
+# baseline. KITTI prints the rotations to 7 digits, orthonormal only to ~1e-6; made orthonormal and
+# written with 13 digits, they let the derivation give the drive's poses back to ~1e-10 instead of
+# ~1e-4 m over a 100 m drive.
 _KITTI_R_VELO_IMU_PRINTED = [
     9.999976e-01,
     7.553071e-04,
@@ -94,7 +97,8 @@ def _transform(R, t) -> np.ndarray:
 
 
 def _orthonormal(R: np.ndarray) -> np.ndarray:
-    """The rotation nearest to R (the 7-digit printed KITTI rotations are orthonormal only to ~1e-6)."""
+    """The rotation nearest to R (the 7-digit printed KITTI rotations are orthonormal only to
+    ~1e-6)."""
     u, _, vt = np.linalg.svd(R)
     return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
 
@@ -108,8 +112,9 @@ def rig_transform(
 ) -> np.ndarray:
     """`T_cam2_imu`: IMU coordinates to rectified camera 2 coordinates.
 
-    `T_cam2_imu = T2 @ R_rect_00 @ T_cam0_velo @ T_velo_imu`, where T2 is the translation of camera 2 from
-    the rectified camera 0, `P_rect_02[0, 3] / P_rect_02[0, 0]` along x (the convention of pykitti).
+    `T_cam2_imu = T2 @ R_rect_00 @ T_cam0_velo @ T_velo_imu`, where T2 is the translation of camera
+    2 from the rectified camera 0, `P_rect_02[0, 3] / P_rect_02[0, 0]` along x (the convention of
+    pykitti).
 
     Args:
       T_velo_imu, T_cam0_velo: [4, 4] rig transforms from the two calibration files.
@@ -122,7 +127,8 @@ def rig_transform(
 
 
 def kitti_rig_transform(P_rect_02: np.ndarray) -> np.ndarray:
-    """`T_cam2_imu` of the rig `calib_texts` writes, with camera 2's projection `P_rect_02` (R_rect_00 = I)."""
+    """`T_cam2_imu` of the rig `calib_texts` writes, with camera 2's projection `P_rect_02`
+    (R_rect_00 = I)."""
     return rig_transform(
         _transform(KITTI_R_VELO_IMU, KITTI_T_VELO_IMU),
         _transform(KITTI_R_CAM0_VELO, KITTI_T_CAM0_VELO),
@@ -252,19 +258,21 @@ def packets_from_camera_poses(
     Args:
       poses: [N, 4, 4] camera-2-to-world poses relative to the first camera (`poses.txt`).
       T_cam2_imu: [4, 4] the rig transform the packets are written for.
-      frame_rate: frames per second (the velocities, accelerations and rates are finite differences).
+      frame_rate: frames per second (the velocities, accelerations and rates are finite
+        differences).
       origin: (latitude, longitude, altitude) of the first packet (default: a street in Karlsruhe).
-      heading: direction of the first camera's optical axis, radians counter-clockwise from east. The
-        first camera is taken as level (its y axis pointing down), so the IMU's roll and pitch are the
-        rig's mounting angles, and a flat street stays at one altitude.
+      heading: direction of the first camera's optical axis, radians counter-clockwise from east.
+        The first camera is taken as level (its y axis pointing down), so the IMU's roll and pitch
+        are the rig's mounting angles, and a flat street stays at one altitude.
 
     Returns:
       the packets: position and attitude exact to float64; velocities, accelerations (including the
-      reaction to gravity, as an accelerometer reads it) and angular rates from finite differences of
-      the trajectory; accuracies and status fields of a good RTK fix.
+      reaction to gravity, as an accelerometer reads it) and angular rates from finite differences
+      of the trajectory; accuracies and status fields of a good RTK fix.
     """
     poses = np.asarray(poses, np.float64)
-    # world <- cam_0: camera z (forward) to the heading, camera x (right) to its right, camera y (down) down.
+    # world <- cam_0: camera z (forward) to the heading, camera x (right) to its right, camera y
+    # (down) down.
     level = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     world_cam0 = _transform(_rotation_from_euler(0.0, 0.0, heading) @ level, np.zeros(3))
     # world <- imu_i  =  (world <- cam_0) (cam_0 <- cam_i) (cam_i <- imu_i)
@@ -302,7 +310,8 @@ def packets_from_camera_poses(
 
 
 def packet_text(packet: np.ndarray) -> str:
-    """One packet as KITTI writes it: a line of space-separated numbers, the last five as integers."""
+    """One packet as KITTI writes it: a line of space-separated numbers, the last five as
+    integers."""
     angles = " ".join(f"{v:.12f}" for v in packet[3:6])
     rest = " ".join(f"{v:.9f}" for v in packet[6:25])
     status = " ".join(str(int(round(v))) for v in packet[25:])
@@ -310,7 +319,8 @@ def packet_text(packet: np.ndarray) -> str:
 
 
 def timestamps_text(count: int, frame_rate: float, start: str = "2000-01-01 00:00:00") -> str:
-    """KITTI's timestamps.txt: one `YYYY-MM-DD HH:MM:SS.nnnnnnnnn` line per frame, `1 / frame_rate` apart."""
+    """KITTI's timestamps.txt: one `YYYY-MM-DD HH:MM:SS.nnnnnnnnn` line per frame, `1 / frame_rate`
+    apart."""
     lines = []
     for i in range(count):
         nanoseconds = int(round(i * 1e9 / frame_rate))
@@ -322,7 +332,8 @@ def timestamps_text(count: int, frame_rate: float, start: str = "2000-01-01 00:0
 
 
 def calib_texts() -> Dict[str, str]:
-    """calib_imu_to_velo.txt and calib_velo_to_cam.txt of the KITTI 2011_09_26 rig, in KITTI's key order."""
+    """calib_imu_to_velo.txt and calib_velo_to_cam.txt of the KITTI 2011_09_26 rig, in KITTI's key
+    order."""
 
     def numbers(values):
         return " ".join(f"{v:.12e}" for v in np.ravel(values))

@@ -1,23 +1,27 @@
-"""`build_dataset`: the deterministic, resumable tf.data pipeline over one dataset, a mix, or stages.
+"""`build_dataset`: the deterministic, resumable tf.data pipeline over one dataset, a mix, or
+stages.
 
 Stream of one dataset (a "source"):
   Dataset.counter() (epoch e) -> flat_map: a stateless permutation of the n pairs for (seed, source, e)
   -> map (AUTOTUNE, deterministic): decode PNGs and ground truth, bottom crop, resize with K scaled,
      photometric jitter and flip seeded by (seed, source, e, record index), grayscale.
 A weighted mix interleaves sources with `choose_from_datasets`, the choice of element j drawn by
-`stateless_categorical` of (seed, stage, j). Stages are batched separately and concatenated, each but the
-last cut to `epochs * pairs // batch` batches, so no batch straddles two stages. After `batch()` a
-stateless rotation by 0/90/180/270 degrees is applied to each whole batch, seeded by the batch index.
+`stateless_categorical` of (seed, stage, j). Stages are batched separately and concatenated, each
+but the last cut to `epochs * pairs // batch` batches, so no batch straddles two stages. After
+`batch()` a stateless rotation by 0/90/180/270 degrees is applied to each whole batch, seeded by the
+batch index.
 
-A pair that fails to load (corrupt pixel data behind a sound PNG header, a file changed since the scan) is
-dropped, and its file is named in a warning; too many of them stop the pipeline with an error naming
-examples (`_BadPairs`, `DataConfig.max_bad_fraction`). Before any of that, `plan_stages` decodes a sample of
-each dataset's files, so a dataset whose every PNG is corrupt stops before training starts.
+A pair that fails to load (corrupt pixel data behind a sound PNG header, a file changed since the
+scan) is dropped, and its file is named in a warning; too many of them stop the pipeline with an
+error naming examples (`_BadPairs`, `DataConfig.max_bad_fraction`). Before any of that,
+`plan_stages` decodes a sample of each dataset's files, so a dataset whose every PNG is corrupt
+stops before training starts.
 
-Everything is a function of (seed, epoch, index) and the iterator state, so `tf.train.Checkpoint(iterator=
-iter(ds))` resumes exactly. With `cache=True` the decoded, resized pairs of a source are read once and kept
-(in memory, or in `cache_path`); the epoch's data then travels through the flat_map input, so an iterator
-checkpoint holds a copy of the cached source: use it for datasets that fit in memory.
+Everything is a function of (seed, epoch, index) and the iterator state, so
+`tf.train.Checkpoint(iterator= iter(ds))` resumes exactly. With `cache=True` the decoded, resized
+pairs of a source are read once and kept (in memory, or in `cache_path`); the epoch's data then
+travels through the flat_map input, so an iterator checkpoint holds a copy of the cached source: use
+it for datasets that fit in memory.
 """
 
 import dataclasses
@@ -51,7 +55,8 @@ class StagePlan:
 
 
 def _resolve_dirs(config: DataConfig, names: Sequence[str]) -> Dict[str, str]:
-    """Maps every dataset name to its root directory (data_dirs entries, else data_dir for a single name)."""
+    """Maps every dataset name to its root directory (data_dirs entries, else data_dir for a single
+    name)."""
     dirs = parse_data_dirs(config.data_dirs)
     unique = sorted(set(names))
     resolved = {}
@@ -82,7 +87,8 @@ def plan_stages(config: DataConfig) -> List[StagePlan]:
 
     Raises:
       ValueError: an unknown dataset name (listing the known ones), a dataset without a directory, a
-        dataset with no usable pair, or one with too many files that fail to decode (`_decode_sample`).
+        dataset with no usable pair, or one with too many files that fail to decode
+        (`_decode_sample`).
       FileNotFoundError: from the readers.
     """
     if config.stages:
@@ -98,8 +104,8 @@ def plan_stages(config: DataConfig) -> List[StagePlan]:
         for name, weight in mix:
             if name not in scans:
                 scans[name] = registry.scan_dataset(name, dirs[name], config)
-                # `validate="decode"` has decoded every file already; strict mode stops at the first bad
-                # file wherever it is met, so an endless stream of failures cannot arise there.
+                # `validate="decode"` has decoded every file already; strict mode stops at the first
+                # bad file wherever it is met, so an endless stream of failures cannot arise there.
                 if config.validate == "header" and not config.strict:
                     _decode_sample(scans[name], config.decode_check_files, config.max_bad_fraction)
                 logging.info(
@@ -128,9 +134,10 @@ def _examples(bad: Dict[str, str], count: int = 3) -> str:
 def _decode_sample(scan: records.ScanResult, count: int, max_bad_fraction: float) -> None:
     """Decodes `count` files spread evenly over a scan; drops the pairs that use one that fails.
 
-    The header check of the scan passes a PNG whose pixel data is corrupt, and a dataset made only of such
-    files would otherwise be found only by tf.data, pair after pair, while training. The default 64
-    KITTI-sized files took 3.5 s on the shared 2-core machine at load 7, once per dataset and run.
+    The header check of the scan passes a PNG whose pixel data is corrupt, and a dataset made only
+    of such files would otherwise be found only by tf.data, pair after pair, while training. The
+    default 64 KITTI-sized files took 3.5 s on the shared 2-core machine at load 7, once per dataset
+    and run.
 
     Args:
       scan: the scan to check; its `records` and `skipped` are updated in place.
@@ -172,20 +179,23 @@ def _decode_sample(scan: records.ScanResult, count: int, max_bad_fraction: float
 
 
 class _BadPairs:
-    """The pairs of one source that failed to load while training: names their files, says when to stop.
+    """The pairs of one source that failed to load while training: names their files, says when to
+    stop.
 
-    `report` runs (through `tf.py_function`) only for a pair that failed, so a sound dataset never calls
-    it. Its record of bad files lives in Python and is not part of an iterator checkpoint: after a resume
-    the same files are found, and named, again.
+    `report` runs (through `tf.py_function`) only for a pair that failed, so a sound dataset never
+    calls it. Its record of bad files lives in Python and is not part of an iterator checkpoint:
+    after a resume the same files are found, and named, again.
 
     Once it has decided to stop, the stop message also goes into a lookup table that the graph reads
-    first (`stop_message`), so the pairs tf.data goes on prefetching fail without calling Python again. A
-    py_function still waiting for the GIL when the interpreter shuts down never gets it, and the
-    iterator's destructor then waits for it forever: a script that ended with this error hung at exit.
+    first (`stop_message`), so the pairs tf.data goes on prefetching fail without calling Python
+    again. A py_function still waiting for the GIL when the interpreter shuts down never gets it,
+    and the iterator's destructor then waits for it forever: a script that ended with this error
+    hung at exit.
 
     Args:
       scan: the source's scan.
-      max_bad_fraction: largest fraction of the source's files that may fail before the pipeline stops.
+      max_bad_fraction: largest fraction of the source's files that may fail before the pipeline
+        stops.
       strict: stop at the first pair that fails.
     """
 
@@ -197,18 +207,20 @@ class _BadPairs:
         self._bad: Dict[str, str] = {}
         self._failed: Set[int] = set()
         self._stop = ""
-        # A lookup table, not a tf.Variable: a variable made under a distribution strategy's scope would
-        # be mirrored, a table is one resource on the host, as the input pipeline is.
+        # A lookup table, not a tf.Variable: a variable made under a distribution strategy's scope
+        # would be mirrored, a table is one resource on the host, as the input pipeline is.
         self._stopped = tf.lookup.experimental.MutableHashTable(
             tf.int64, tf.string, default_value=""
         )
 
     def stop_message(self) -> tf.Tensor:
-        """The stop message once `report` has decided to stop, else the empty string (read in the graph)."""
+        """The stop message once `report` has decided to stop, else the empty string (read in the
+        graph)."""
         return self._stopped.lookup(tf.constant(0, tf.int64))
 
     def report(self, index) -> Tuple[bool, str]:
-        """Logs pair `index` the first time it fails; returns (stop, the one-line error when stopping)."""
+        """Logs pair `index` the first time it fails; returns (stop, the one-line error when
+        stopping)."""
         if self._stop:
             # tf.data may still be making the elements it prefetched when the error is raised.
             return True, self._stop
@@ -257,10 +269,11 @@ def _skip_bad_pairs(
 ) -> tf.data.Dataset:
     """`keys.map(make)` that drops each element whose making fails, and reports it to `bad_pairs`.
 
-    tf.data's own `ignore_errors` names neither the file nor the count and, over an endless stream whose
-    every element fails, never returns. Here every element is made inside a one-element dataset of its
-    own: when making it fails, that dataset is empty and a marker takes its place, which carries the
-    record index to `bad_pairs.report`; the report may stop the pipeline with an error.
+    tf.data's own `ignore_errors` names neither the file nor the count and, over an endless stream
+    whose every element fails, never returns. Here every element is made inside a one-element
+    dataset of its own: when making it fails, that dataset is empty and a marker takes its place,
+    which carries the record index to `bad_pairs.report`; the report may stop the pipeline with an
+    error.
 
     Args:
       keys: dataset of tuples, the arguments of `make`.
@@ -304,8 +317,8 @@ def _skip_bad_pairs(
         deterministic=True,
     )
 
-    # Named functions, not two lambdas on one line: AutoGraph finds a lambda's source by its line and
-    # cannot tell two there apart (it warns and runs them unconverted).
+    # Named functions, not two lambdas on one line: AutoGraph finds a lambda's source by its line
+    # and cannot tell two there apart (it warns and runs them unconverted).
     def kept(ok, element):
         del element
         return ok
@@ -342,10 +355,11 @@ def _tables(scan: records.ScanResult) -> Dict[str, tf.Tensor]:
 
 
 def _loader(scan: records.ScanResult, config: DataConfig, gt_keys: Sequence[str]):
-    """Returns `load(index) -> element` decoding, cropping and resizing record `index` (no randomness).
+    """Returns `load(index) -> element` decoding, cropping and resizing record `index`
+    (no randomness).
 
-    The resized frames are rounded to 1/255 steps so that the cached and the streamed pipelines yield
-    identical bits (the cache stores uint8); the images were 8-bit to begin with.
+    The resized frames are rounded to 1/255 steps so that the cached and the streamed pipelines
+    yield identical bits (the cache stores uint8); the images were 8-bit to begin with.
     """
     tables = _tables(scan)
     own = set(_gt_keys(scan))
@@ -376,7 +390,8 @@ def _loader(scan: records.ScanResult, config: DataConfig, gt_keys: Sequence[str]
         element = augment.crop_bottom(element, scan.crop_bottom)
         element = augment.resize(element, config.height, config.width)
         element["rgb"] = tf.round(element["rgb"] * 255.0) / 255.0
-        # Keys another source of the same stream has but this one lacks: zeros mean "no ground truth".
+        # Keys another source of the same stream has but this one lacks: zeros mean "no ground
+        # truth".
         for key in gt_keys:
             if key not in element:
                 channels = 2 if key == "flow_gt" else 1
@@ -408,7 +423,8 @@ def _augmenter(config: DataConfig):
 
 
 def _permutation(n, base_seed, epoch, shuffle):
-    """The order of epoch `epoch`: a stateless permutation of range(n), or range(n) without shuffling."""
+    """The order of epoch `epoch`: a stateless permutation of range(n), or range(n) without
+    shuffling."""
     if not shuffle:
         return tf.range(n)
     seed = tf.random.experimental.stateless_fold_in(base_seed, epoch)
@@ -452,7 +468,8 @@ def _source_stream(scan, config, base_seed, gt_keys) -> tf.data.Dataset:
 
     def epoch_elements(data, epoch):
         indices, elements = data
-        # `indices` is range(n) unless a file failed to decode; permute positions, seed by record index.
+        # `indices` is range(n) unless a file failed to decode; permute positions, seed by record
+        # index.
         positions = _permutation(tf.shape(indices)[0], base_seed, epoch, config.shuffle)
         picked = {key: tf.gather(value, positions) for key, value in elements.items()}
         return tf.data.Dataset.from_tensor_slices(
@@ -473,7 +490,8 @@ def _source_stream(scan, config, base_seed, gt_keys) -> tf.data.Dataset:
 def _stage_stream(
     stage: StagePlan, stage_index: int, config: DataConfig, seed: int, gt_keys
 ) -> tf.data.Dataset:
-    """Unbatched endless stream of a stage: one source, or a stateless weighted choice among several."""
+    """Unbatched endless stream of a stage: one source, or a stateless weighted choice among
+    several."""
     streams = [
         _source_stream(scan, config, [seed, stage_index * 1000 + i], gt_keys)
         for i, (_, _, scan) in enumerate(stage.sources)
@@ -493,8 +511,9 @@ def _stage_stream(
 def pairs_per_epoch_of(plans: Sequence[StagePlan]) -> int:
     """Pairs per epoch reported for a plan.
 
-    One stage: its pairs per epoch. Several: the epoch-weighted mean `sum(e_s n_s) / sum(e_s)` over the
-    finite stages, so that `total_epochs * pairs_per_epoch / batch` steps cover the whole schedule.
+    One stage: its pairs per epoch. Several: the epoch-weighted mean `sum(e_s n_s) / sum(e_s)` over
+    the finite stages, so that `total_epochs * pairs_per_epoch / batch` steps cover the whole
+    schedule.
     """
     finite = [p for p in plans if p.epochs is not None]
     if not finite:
@@ -512,14 +531,15 @@ def build_dataset(
     Args:
       config: DataConfig.
       batch_size: global batch size (`drop_remainder=True`).
-      seed: integer seed; with the epoch and element index it fixes the order and every augmentation.
+      seed: integer seed; with the epoch and element index it fixes the order and every
+        augmentation.
       plans: optional result of `plan_stages(config)`, to avoid scanning twice.
 
     Returns:
-      (dataset, pairs_per_epoch). The dataset is infinite and yields dicts: `image` [B, H, W, 2], `rgb`
-      [B, H, W, 6], `K` [B, 3, 3], plus `depth_gt` [B, H, W, 1], `flow_gt` [B, H, W, 2] and `flow_valid`
-      [B, H, W, 1] when any dataset of the plan has them (zeros = no ground truth). Rotated batches have
-      H and W swapped. `pairs_per_epoch` is defined by `pairs_per_epoch_of`.
+      (dataset, pairs_per_epoch). The dataset is infinite and yields dicts: `image` [B, H, W, 2],
+      `rgb` [B, H, W, 6], `K` [B, 3, 3], plus `depth_gt` [B, H, W, 1], `flow_gt` [B, H, W, 2] and
+      `flow_valid` [B, H, W, 1] when any dataset of the plan has them (zeros = no ground truth).
+      Rotated batches have H and W swapped. `pairs_per_epoch` is defined by `pairs_per_epoch_of`.
 
     Raises:
       ValueError: bad batch size, unknown dataset (listing the known names), a dataset with no pair.
@@ -559,8 +579,9 @@ def build_dataset(
         )
     options = tf.data.Options()
     options.deterministic = True
-    # The bad-pair report (`_BadPairs`) is a py_function, which tf.data counts as state it cannot save; its
-    # state is meant to be rebuilt after a resume, so an iterator checkpoint leaves it out.
+    # The bad-pair report (`_BadPairs`) is a py_function, which tf.data counts as state it cannot
+    # save; its state is meant to be rebuilt after a resume, so an iterator checkpoint leaves it
+    # out.
     options.experimental_external_state_policy = tf.data.experimental.ExternalStatePolicy.IGNORE
     batched = batched.with_options(options).prefetch(tf.data.AUTOTUNE)
     return batched, pairs_per_epoch_of(plans)

@@ -1,22 +1,22 @@
 """What a reader produces (`PairRecord`, `ScanResult`) and the file checks every reader shares.
 
 Readers list pairs in Python (directory scans and small text files only); the images themselves are
-decoded later by tf.data in parallel. During the scan every image is checked cheaply so that a corrupt
-file is found before training rather than halfway through an epoch:
+decoded later by tf.data in parallel. During the scan every image is checked cheaply so that a
+corrupt file is found before training rather than halfway through an epoch:
 
-- `validate="header"` (default): the PNG signature, the IHDR chunk (which also gives the size used to
-  check that both frames of a pair agree) and the trailing IEND chunk, which a truncated download lacks.
-  Two small reads per file, so 100k files scan in seconds.
+- `validate="header"` (default): the PNG signature, the IHDR chunk (which also gives the size used
+  to check that both frames of a pair agree) and the trailing IEND chunk, which a truncated download
+  lacks. Two small reads per file, so 100k files scan in seconds.
 - `validate="decode"`: additionally decodes every image with OpenCV (slow; for a one-off `inspect`).
 
-A bad file is skipped and recorded in `ScanResult.skipped` with its reason, and a warning is logged; with
-`strict=True` it raises `ValueError` instead. Pairs that would use a skipped frame are not formed. A frame
-whose size differs from the other frames of its sequence is such a bad file: its pairs are left out and the
-rest of the sequence is kept.
+A bad file is skipped and recorded in `ScanResult.skipped` with its reason, and a warning is logged;
+with `strict=True` it raises `ValueError` instead. Pairs that would use a skipped frame are not
+formed. A frame whose size differs from the other frames of its sequence is such a bad file: its
+pairs are left out and the rest of the sequence is kept.
 
-The header check cannot see corrupt pixel data behind a sound header; `data_pipeline.pipeline` decodes a
-sample of the files up front and names any file that fails to decode later (docs/DESIGN.md "Errors and
-faults").
+The header check cannot see corrupt pixel data behind a sound header; `data_pipeline.pipeline`
+decodes a sample of the files up front and names any file that fails to decode later (docs/DESIGN.md
+"Errors and faults").
 """
 
 import collections
@@ -73,7 +73,8 @@ class PairRecord:
         return np.asarray(self.K, np.float64).reshape(3, 3)
 
     def files(self) -> List[str]:
-        """Every file the pipeline reads for this pair: both frames, then the ground truth it has."""
+        """Every file the pipeline reads for this pair: both frames, then the ground truth it
+        has."""
         return [
             p
             for p in (self.image_t, self.image_t1, self.depth_gt, self.flow_gt, self.flow_invalid)
@@ -99,7 +100,8 @@ class ScanResult:
       records: the pairs, in sequence order then frame order.
       skipped: files and sequences left out, each with its reason.
       num_sequences: sequences found (including those skipped).
-      depth_format: encoding of `PairRecord.depth_gt` files (`DEPTH_*`), "" when the dataset has none.
+      depth_format: encoding of `PairRecord.depth_gt` files (`DEPTH_*`), "" when the dataset has
+        none.
       flow_format: encoding of `PairRecord.flow_gt` files (`FLOW_*`), "" when the dataset has none.
       crop_bottom: fraction of rows cut off the bottom of every image before resizing.
       excluded: pairs or sequences left out on purpose (not defects), counted by reason, e.g.
@@ -223,9 +225,9 @@ def frame_pairs(
 ) -> List[Tuple[int, int, Tuple[int, int]]]:
     """Forms the pairs (frames[i], frames[j]) whose frame numbers differ by exactly `stride`.
 
-    The frames of a sequence come from one camera, so they share one size: the size most of its sound
-    frames have (the earliest frame's on a tie). A frame of another size is skipped with both sizes in
-    its reason, and its pairs are left out; the other pairs of the sequence are kept.
+    The frames of a sequence come from one camera, so they share one size: the size most of its
+    sound frames have (the earliest frame's on a tie). A frame of another size is skipped with both
+    sizes in its reason, and its pairs are left out; the other pairs of the sequence are kept.
 
     Args:
       frames: (frame number, path) of one sequence, any order.
@@ -275,7 +277,8 @@ def frame_pairs(
 def list_numbered_files(
     directory: str, parse: Callable[[str], Optional[int]]
 ) -> List[Tuple[int, str]]:
-    """Lists `(number, path)` of the files in `directory` whose name `parse` maps to a frame number."""
+    """Lists `(number, path)` of the files in `directory` whose name `parse` maps to a frame
+    number."""
     found = []
     with os.scandir(directory) as entries:
         for entry in entries:
@@ -286,7 +289,8 @@ def list_numbered_files(
 
 
 def require_dir(path: str, layout: str) -> None:
-    """Raises `FileNotFoundError` naming `path` and the layout expected there, if it is not a directory."""
+    """Raises `FileNotFoundError` naming `path` and the layout expected there, if it is not a
+    directory."""
     if not os.path.isdir(path):
         raise FileNotFoundError(f"directory {path} not found; expected {layout}")
 

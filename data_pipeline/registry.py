@@ -1,7 +1,7 @@
 """The registry of named datasets: name -> reader that scans a root directory into a `ScanResult`.
 
-Every name the pipeline accepts is listed here; an unknown name raises `ValueError` listing the known
-ones (never a silent skip, STYLE.md pattern to avoid 4). More datasets can be added with
+Every name the pipeline accepts is listed here; an unknown name raises `ValueError` listing the
+known ones (never a silent skip, STYLE.md pattern to avoid 4). More datasets can be added with
 `register_dataset`.
 """
 

@@ -52,8 +52,8 @@ def scan_sintel(
       name: registry name recorded in the result (default `sintel_<pass>`).
 
     Raises:
-      FileNotFoundError: the pass directory is missing, or camdata_left/ is missing and no nominal focal
-        length is configured.
+      FileNotFoundError: the pass directory is missing, or camdata_left/ is missing and no nominal
+        focal length is configured.
       ValueError: an unknown pass, a bad .cam file, or the frames of a pair differ in size.
     """
     if render_pass not in PASSES:
@@ -116,7 +116,8 @@ def scan_sintel(
 
 
 def _intrinsics(camera_dir, scene, number, hw, config):
-    """K of one frame from its .cam file, or the configured nominal K when camdata_left/ is absent."""
+    """K of one frame from its .cam file, or the configured nominal K when camdata_left/ is
+    absent."""
     if not os.path.isdir(camera_dir):
         f = config.sintel_nominal_focal
         return np.array([[f, 0.0, (hw[1] - 1) / 2.0], [0.0, f, (hw[0] - 1) / 2.0], [0.0, 0.0, 1.0]])

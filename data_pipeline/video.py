@@ -1,43 +1,51 @@
-"""Reader for one's own footage (`dataset=video`): video files and frame folders, decoded once into a cache.
+"""Reader for one's own footage (`dataset=video`): video files and frame folders, decoded once into
+a cache.
 
 `data_dir` is
 - a video file (anything OpenCV's `VideoCapture` opens): one sequence;
-- a folder of frames (png, jpg, bmp, tif, webp, ppm), in file-name order with numbers compared as numbers
-  (`frame_2` before `frame_10`): one sequence;
-- a folder holding several of either (videos recognised by their extension, frame folders as subfolders):
-  one sequence each, in name order. Other files there are counted in `ScanResult.excluded`.
+- a folder of frames (png, jpg, bmp, tif, webp, ppm), in file-name order with numbers compared as
+  numbers (`frame_2` before `frame_10`): one sequence;
+- a folder holding several of either (videos recognised by their extension, frame folders as
+  subfolders): one sequence each, in name order. Other files there are counted in
+  `ScanResult.excluded`.
 
-Frame cache. tf.data decodes PNG files only (`decode.read_rgb`, behind the cheap header checks of `records`),
-so every source is prepared once into an entry under `DataConfig.video_cache_dir`: the used frames of a video
-decoded with OpenCV and written as lossless PNG at the source size, the used frames of a folder that holds
-other formats (jpg, ...) converted the same way (a folder of PNG frames is read in place), and for every
-source the small grey frames of the static-pair test (`thumbs.npz`). Why it is built so:
+Frame cache. tf.data decodes PNG files only (`decode.read_rgb`, behind the cheap header checks of
+`records`), so every source is prepared once into an entry under `DataConfig.video_cache_dir`: the
+used frames of a video decoded with OpenCV and written as lossless PNG at the source size, the used
+frames of a folder that holds other formats (jpg, ...) converted the same way (a folder of PNG
+frames is read in place), and for every source the small grey frames of the static-pair test
+(`thumbs.npz`). Why it is built so:
 - The default location is the user's cache directory (`$XDG_CACHE_HOME/dfpnet-tf/video`, else
-  `~/.cache/dfpnet-tf/video`), never the source's folder, which may be read-only or shared, and which a
-  user does not expect a training run to fill with thousands of files. The scan logs where it writes.
-- An entry, `<source name>-<hash of its absolute path>-step<N>`, holds the frames of one frame step only:
-  a 5-minute 1080p clip at 30 fps has 9000 frames, about 25 GB of PNG, and every third frame is a third.
+  `~/.cache/dfpnet-tf/video`), never the source's folder, which may be read-only or shared, and
+  which a user does not expect a training run to fill with thousands of files. The scan logs where
+  it writes.
+- An entry, `<source name>-<hash of its absolute path>-step<N>`, holds the frames of one frame step
+  only: a 5-minute 1080p clip at 30 fps has 9000 frames, about 25 GB of PNG, and every third frame
+  is a third.
 - An entry is written into a temporary directory and renamed into place once its `manifest.json` is
-  written, so an interrupted decode never leaves an entry that a later scan would take for a complete one.
-  Temporary directories left by processes that no longer run are removed at the next decode.
-- A later scan reuses an entry while the source's size and modification time (for a folder: the names,
-  sizes and modification times of its frames) equal the manifest's, and decodes again otherwise (a clip
-  recorded or copied again under the same name).
+  written, so an interrupted decode never leaves an entry that a later scan would take for a
+  complete one. Temporary directories left by processes that no longer run are removed at the next
+  decode.
+- A later scan reuses an entry while the source's size and modification time (for a folder: the
+  names, sizes and modification times of its frames) equal the manifest's, and decodes again
+  otherwise (a clip recorded or copied again under the same name).
 
-Bad input. A video that OpenCV cannot open, or with fewer than 2 decodable frames, is skipped with its
-reason (`strict` raises), as the other readers treat an unusable sequence. When fewer frames decode than
-the container's CAP_PROP_FRAME_COUNT, both counts go into `ScanResult.warnings` and the decoded frames are
-used. A frame of a folder that OpenCV cannot decode is skipped, and its pairs are left out.
+Bad input. A video that OpenCV cannot open, or with fewer than 2 decodable frames, is skipped with
+its reason (`strict` raises), as the other readers treat an unusable sequence. When fewer frames
+decode than the container's CAP_PROP_FRAME_COUNT, both counts go into `ScanResult.warnings` and the
+decoded frames are used. A frame of a folder that OpenCV cannot decode is skipped, and its pairs are
+left out.
 
 Intrinsics, in this order: `DataConfig.intrinsics`, a file with a 3x3 K or one line `fx fy cx cy`
-(`formats.read_intrinsics`); else `fov_deg`, the horizontal field of view (`formats.intrinsics_from_fov`); else
-`ValueError`. Both are in pixels of the source frames, which is what the cache stores, so a record's K is
-the source K; the pipeline updates it with every crop and resize, as for every dataset.
+(`formats.read_intrinsics`); else `fov_deg`, the horizontal field of view
+(`formats.intrinsics_from_fov`); else `ValueError`. Both are in pixels of the source frames, which
+is what the cache stores, so a record's K is the source K; the pipeline updates it with every crop
+and resize, as for every dataset.
 
-Frame selection: every `frame_stride`-th frame, or a step of round(fps / `target_fps`) from the video's own
-frame rate; a pair is two consecutive used frames. Static pairs: with `skip_static`, a pair whose frames
-differ by less than `static_min_image_diff` (`mean_abs_diff`: grey levels in [0, 1], both frames
-area-resized to 64x36) is left out and counted in `ScanResult.excluded`.
+Frame selection: every `frame_stride`-th frame, or a step of round(fps / `target_fps`) from the
+video's own frame rate; a pair is two consecutive used frames. Static pairs: with `skip_static`, a
+pair whose frames differ by less than `static_min_image_diff` (`mean_abs_diff`: grey levels in
+[0, 1], both frames area-resized to 64x36) is left out and counted in `ScanResult.excluded`.
 """
 
 import dataclasses
@@ -221,7 +229,8 @@ def _find_sources(
 
 
 def _signature(source: _Source) -> Dict[str, object]:
-    """What identifies the source's content for the cache: size and mtime of a video, else of every frame."""
+    """What identifies the source's content for the cache: size and mtime of a video, else of every
+    frame."""
     if source.kind == "video":
         stat = os.stat(source.path)
         return {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
@@ -241,7 +250,8 @@ def default_cache_dir() -> str:
 
 
 def cache_dir(config: DataConfig) -> str:
-    """The absolute cache directory of the config (`video_cache_dir`, else `default_cache_dir()`)."""
+    """The absolute cache directory of the config (`video_cache_dir`, else
+    `default_cache_dir()`)."""
     return os.path.abspath(
         os.path.expanduser(config.video_cache_dir)
         if config.video_cache_dir
@@ -261,7 +271,8 @@ def _frame_step(source: _Source, config: DataConfig, fps: float) -> int:
     """Frame step from `frame_stride`, or from `target_fps` and the video's frame rate.
 
     Raises:
-      ValueError: `target_fps` for a frame folder, or for a video whose container records no frame rate.
+      ValueError: `target_fps` for a frame folder, or for a video whose container records no frame
+        rate.
     """
     if not config.target_fps:
         return config.frame_stride
@@ -325,8 +336,8 @@ def _read_folder(source: _Source, step: int, directory: str, in_place: bool):
     """Reads every `step`-th frame of a folder; converts it to PNG in `directory` unless `in_place`.
 
     Returns:
-      (frames [[number, file name]], thumbnails, unreadable [[path, reason]]). File names are relative to
-      the source folder when `in_place`, else to `directory`.
+      (frames [[number, file name]], thumbnails, unreadable [[path, reason]]). File names are
+      relative to the source folder when `in_place`, else to `directory`.
     """
     frames, thumbs, unreadable = [], [], []
     for index in range(0, len(source.frames), step):
@@ -354,7 +365,8 @@ def _read_manifest(entry: str) -> Optional[dict]:
 
 
 def _remove_stale_temporaries(cache_root: str, entry_name: str) -> None:
-    """Removes temporary directories of `entry_name` whose process no longer runs (interrupted decodes)."""
+    """Removes temporary directories of `entry_name` whose process no longer runs (interrupted
+    decodes)."""
     prefix = f".{entry_name}.tmp-"
     for name in os.listdir(cache_root):
         if not name.startswith(prefix):
@@ -374,7 +386,8 @@ def _remove_stale_temporaries(cache_root: str, entry_name: str) -> None:
 
 
 def _build_entry(entry: str, build: Callable[[str], dict]) -> dict:
-    """Runs `build(temporary_dir) -> manifest`, writes the manifest, and renames the directory to `entry`."""
+    """Runs `build(temporary_dir) -> manifest`, writes the manifest, and renames the directory to
+    `entry`."""
     cache_root, entry_name = os.path.split(entry)
     os.makedirs(cache_root, exist_ok=True)
     _remove_stale_temporaries(cache_root, entry_name)
@@ -388,7 +401,8 @@ def _build_entry(entry: str, build: Callable[[str], dict]) -> dict:
         try:
             os.rename(temporary, entry)
         except OSError:
-            # Another process renamed its own copy into place first: use it if it is of the same source.
+            # Another process renamed its own copy into place first: use it if it is of the same
+            # source.
             if (_read_manifest(entry) or {}).get("signature") != manifest["signature"]:
                 raise
             shutil.rmtree(temporary, ignore_errors=True)
@@ -483,13 +497,14 @@ def scan_video(root: str, config: DataConfig, name: str = "video") -> records.Sc
       name: registry name recorded in the result.
 
     Returns:
-      ScanResult; its PNG frames live in the cache (or in a PNG frame folder itself), its K in pixels of
-      the source frames.
+      ScanResult; its PNG frames live in the cache (or in a PNG frame folder itself), its K in
+      pixels of the source frames.
 
     Raises:
-      ValueError: no intrinsics configured, a bad intrinsics file or one whose principal point lies outside
-        the frames, or `target_fps` where the frame rate is unknown.
-      FileNotFoundError: `root` or the intrinsics file is missing, or `root` holds no video and no frame.
+      ValueError: no intrinsics configured, a bad intrinsics file or one whose principal point lies
+        outside the frames, or `target_fps` where the frame rate is unknown.
+      FileNotFoundError: `root` or the intrinsics file is missing, or `root` holds no video and no
+        frame.
     """
     K_of = _intrinsics_source(config)
     if not os.path.exists(root):

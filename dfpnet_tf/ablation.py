@@ -1,19 +1,20 @@
-"""An ablation study with the project's own tools: every row of a table trained with several seeds and scored
-on held-out synthetic drives.
+"""An ablation study with the project's own tools: every row of a table trained with several seeds
+and scored on held-out synthetic drives.
 
     python -m dfpnet_tf.ablation --rows=experiments/ablation_demo.txt --out=ablation_out \
         --train_dir=demo_out/synth_train --test_dir=held_out --seeds=0,1
 
 A rows file has one row per line, `name | flags`: the flags are added to the base experiment
-(`--base`, default experiments/demo.cfg) for that row, so a row that turns one departure off names only
-that departure's flag. Lines starting with `#` are comments.
+(`--base`, default experiments/demo.cfg) for that row, so a row that turns one departure off names
+only that departure's flag. Lines starting with `#` are comments.
 
 For every row and seed the driver runs `dfpnet-train` (as `python -m dfpnet_tf.training.cli`) into
-`OUT/<row>/seed<k>` with `--train=seed=k`, then `dfpnet-eval` for depth, flow and pose on the first drive of
-`--test_dir`, and the trivial baselines once (a constant depth map, zero flow, zero motion; scored by the same
-command). Every score goes to `OUT/results.jsonl` as it comes, so an interrupted study keeps what it measured
-and a rerun skips the (row, seed) pairs already scored. The table printed at the end (and written to
-`OUT/table.md`) gives each metric and its ratio to the baseline, as the mean over the seeds and per seed.
+`OUT/<row>/seed<k>` with `--train=seed=k`, then `dfpnet-eval` for depth, flow and pose on the first
+drive of `--test_dir`, and the trivial baselines once (a constant depth map, zero flow, zero motion;
+scored by the same command). Every score goes to `OUT/results.jsonl` as it comes, so an interrupted
+study keeps what it measured and a rerun skips the (row, seed) pairs already scored. The table
+printed at the end (and written to `OUT/table.md`) gives each metric and its ratio to the baseline,
+as the mean over the seeds and per seed.
 """
 
 import concurrent.futures
@@ -32,8 +33,9 @@ FLAGS = flags.FLAGS
 
 
 def define_flags():
-    """Registers the driver's flags. Called only when it runs as a script: tests import this module next to
-    other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
+    """Registers the driver's flags. Called only when it runs as a script: tests import this module
+    next to other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are
+    process-global."""
     flags.DEFINE_string(
         "rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row)."
     )
@@ -73,7 +75,8 @@ METRICS = (
 
 
 def read_rows(path):
-    """Parses a rows file into an ordered list of (name, [flags]); raises ValueError naming a bad line."""
+    """Parses a rows file into an ordered list of (name, [flags]); raises ValueError naming a bad
+    line."""
     rows = []
     with open(path, encoding="utf-8") as f:
         for number, line in enumerate(f, 1):
@@ -164,7 +167,8 @@ def train_and_score(name, row_flags, seed, out, log_name="log.txt"):
 
 
 def score_baselines(out):
-    """The trivial baselines on the held-out drive, scored once by dfpnet-eval in prediction-file mode."""
+    """The trivial baselines on the held-out drive, scored once by dfpnet-eval in prediction-file
+    mode."""
     path = os.path.join(out, "baselines.json")
     if os.path.exists(path):
         with open(path, encoding="utf-8") as f:

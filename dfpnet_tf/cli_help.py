@@ -1,15 +1,17 @@
-"""The start of every console script: `--help` prints the tool's own usage text and flags, and exits 0.
+"""The start of every console script: `--help` prints the tool's own usage text and flags, and
+exits 0.
 
-absl's `--help` prints the docstring and the key flags of `__main__`, then exits with status 1. Under a
-console script `__main__` is pip's wrapper, which has neither, so the help said only `USAGE: ... [flags]`.
-`run_tool` lends the tool module's docstring and flags to `__main__`, answers `--help` itself with status 0
-(asking for help is not a failure), and otherwise hands over to `absl.app.run`. Run as `python -m module`,
-the module is `__main__` already and the lending changes nothing.
+absl's `--help` prints the docstring and the key flags of `__main__`, then exits with status 1.
+Under a console script `__main__` is pip's wrapper, which has neither, so the help said only
+`USAGE: ... [flags]`. `run_tool` lends the tool module's docstring and flags to `__main__`, answers
+`--help` itself with status 0 (asking for help is not a failure), and otherwise hands over to
+`absl.app.run`. Run as `python -m module`, the module is `__main__` already and the lending changes
+nothing.
 
-`run_tool` also keeps the project's error convention: a user error (`ValueError` or `OSError`: a bad value,
-bad data, a missing or unreadable file) ends the tool with one line, `TOOL: error: MESSAGE`, on stderr and
-exit status 1, with no traceback unless the environment sets `DFPNET_TRACEBACK=1`. Any other exception is
-a bug and keeps its traceback.
+`run_tool` also keeps the project's error convention: a user error (`ValueError` or `OSError`: a bad
+value, bad data, a missing or unreadable file) ends the tool with one line, `TOOL: error: MESSAGE`,
+on stderr and exit status 1, with no traceback unless the environment sets `DFPNET_TRACEBACK=1`. Any
+other exception is a bug and keeps its traceback.
 """
 
 import os
@@ -32,7 +34,8 @@ TOOLS = {
     "data_pipeline.synth.cli": "dfpnet-synth",
 }
 
-# absl's spellings of the short help (`--help`, its alias `--helpshort`, and `-?`), with one or two dashes.
+# absl's spellings of the short help (`--help`, its alias `--helpshort`, and `-?`), with one or two
+# dashes.
 _HELP_ARGUMENTS = ("--help", "-help", "--helpshort", "-helpshort", "-?")
 
 
@@ -52,7 +55,8 @@ def one_line_errors(main: Callable[[List[str]], None], tool: str) -> Callable[[L
         tool: the name the line starts with.
 
     Returns:
-        the wrapped `main`; with `DFPNET_TRACEBACK=1` in the environment, user errors propagate unchanged.
+        the wrapped `main`; with `DFPNET_TRACEBACK=1` in the environment, user errors propagate
+        unchanged.
     """
 
     def wrapped(argv):
@@ -69,16 +73,17 @@ def one_line_errors(main: Callable[[List[str]], None], tool: str) -> Callable[[L
 
 
 def run_tool(main: Callable[[List[str]], None], module_name: str) -> None:
-    """Runs `main` through `absl.app.run`, with `module_name`'s docstring and flags as the tool's help, and
-    user errors as one line (`one_line_errors`).
+    """Runs `main` through `absl.app.run`, with `module_name`'s docstring and flags as the tool's
+    help, and user errors as one line (`one_line_errors`).
 
     Args:
         main: the tool's `main(argv)`.
-        module_name: `__name__` of the module that defines the tool's flags and whose docstring (first line:
-            what the tool does; then its usage) is the help text.
+        module_name: `__name__` of the module that defines the tool's flags and whose docstring
+            (first line: what the tool does; then its usage) is the help text.
     """
     sys.modules["__main__"].__doc__ = sys.modules[module_name].__doc__
-    # absl's short help lists the key flags of the module named sys.argv[0], the __main__ of the process.
+    # absl's short help lists the key flags of the module named sys.argv[0], the __main__ of the
+    # process.
     for flag in flags.FLAGS.get_key_flags_for_module(module_name):
         flags.FLAGS.register_key_flag_for_module(sys.argv[0], flag)
     if _asks_for_help(sys.argv):

@@ -1,5 +1,5 @@
-"""What the configuration dataclasses (model, training, data) share: reading them back from JSON dicts, and
-refusing non-finite numbers before anything is built."""
+"""What the configuration dataclasses (model, training, data) share: reading them back from JSON
+dicts, and refusing non-finite numbers before anything is built."""
 
 import dataclasses
 import math
@@ -17,11 +17,12 @@ def check_known_keys(cls, values: Mapping[str, Any]) -> None:
 
 
 class JsonConfig:
-    """`to_dict` / `from_dict` of the configuration dataclasses, which the run directory's config.json holds.
+    """`to_dict` / `from_dict` of the configuration dataclasses, which the run directory's
+    config.json holds.
 
-    `to_dict` gives a JSON-ready dict: tuples become lists and nested configs nested dicts. `from_dict`
-    inverts it and refuses unknown keys by name (`check_known_keys`), nested configs included; a subclass
-    names its nested config fields and their classes in `NESTED`.
+    `to_dict` gives a JSON-ready dict: tuples become lists and nested configs nested dicts.
+    `from_dict` inverts it and refuses unknown keys by name (`check_known_keys`), nested configs
+    included; a subclass names its nested config fields and their classes in `NESTED`.
     """
 
     NESTED: ClassVar[Mapping[str, type]] = {}

@@ -4,16 +4,18 @@ It runs the project's own command-line tools, each printed before it runs, so th
 repeated by hand:
 
 1. `dfpnet-synth` renders a training set and a held-out test set (another seed, so other streets);
-2. `dfpnet-train --flagfile=experiments/demo.cfg` trains DFPNet without labels on the training set, within
-   a wall-clock budget (`--train_minutes`);
-3. `dfpnet-eval` scores depth, flow and pose on the test set against its exact ground truth, next to the
-   untrained model (`--untrained`: the same network with its initial weights) and the trivial baselines (a
-   constant depth map, zero flow, zero motion) scored by the same command in prediction-file mode;
+2. `dfpnet-train --flagfile=experiments/demo.cfg` trains DFPNet without labels on the training set,
+   within a wall-clock budget (`--train_minutes`);
+3. `dfpnet-eval` scores depth, flow and pose on the test set against its exact ground truth, next to
+   the untrained model (`--untrained`: the same network with its initial weights) and the trivial
+   baselines (a constant depth map, zero flow, zero motion) scored by the same command in
+   prediction-file mode;
 4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the test frames;
-5. `results.json` collects every score (`abs_rel`, `epe`, `ate_mean` and the rest of each table), and
-   `overview.png` puts a test frame beside its predicted depth, flow and occlusion.
+5. `results.json` collects every score (`abs_rel`, `epe`, `ate_mean` and the rest of each table),
+   and `overview.png` puts a test frame beside its predicted depth, flow and occlusion.
 
-A second `make demo` resumes the run directory (a finished run is not retrained) and repeats the evaluation.
+A second `make demo` resumes the run directory (a finished run is not retrained) and repeats the
+evaluation.
 """
 
 import glob
@@ -33,8 +35,9 @@ FLAGS = flags.FLAGS
 
 
 def define_flags():
-    """Registers the demo's flags. Called only when it runs as a script: tests import this module next to
-    other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are process-global."""
+    """Registers the demo's flags. Called only when it runs as a script: tests import this module
+    next to other absl tools (dfpnet_tf.export.infer also has an `--out`), and absl flags are
+    process-global."""
     flags.DEFINE_string("out", "demo_out", "Directory for everything the demo writes.")
     flags.DEFINE_string(
         "flagfile_path", os.path.join("experiments", "demo.cfg"), "Training experiment of the demo."
@@ -81,7 +84,8 @@ def _tool(module, *args):
 
 
 def _render(out_dir, sequences, frames, seed):
-    """Renders the drives, or reuses the ones a previous demo rendered into `out_dir` with the same arguments."""
+    """Renders the drives, or reuses the ones a previous demo rendered into `out_dir` with the same
+    arguments."""
     args = [
         f"--sequences={sequences}",
         f"--frames={frames}",
@@ -110,13 +114,15 @@ def _render(out_dir, sequences, frames, seed):
         json.dump(args, f)
 
 
-# The headline metric of each task in results.json, and the baseline it has to beat (lower is better).
+# The headline metric of each task in results.json, and the baseline it has to beat (lower is
+# better).
 HEADLINE = {
     "depth": ("abs_rel", "constant_depth"),
     "flow": ("epe", "zero_flow"),
     "pose": ("ate_mean", "zero_motion"),
 }
-# Scores on the cars alone (the drives' object masks), reported with their ratio to the same baseline.
+# Scores on the cars alone (the drives' object masks), reported with their ratio to the same
+# baseline.
 OBJECT_METRICS = {"abs_rel_fg": "constant_depth", "epe_fg": "zero_flow"}
 
 
@@ -126,7 +132,8 @@ def _read_json(path):
 
 
 def _results(eval_dir):
-    """results.json: every table of the trained model, the untrained model and the baselines, and a verdict."""
+    """results.json: every table of the trained model, the untrained model and the baselines, and a
+    verdict."""
     results = {"model": {}, "untrained": {}, "baselines": {}, "ahead": {}, "ratio_to_baseline": {}}
     for task, (metric, baseline) in HEADLINE.items():
         results["model"].update(_read_json(os.path.join(eval_dir, f"{task}.json")))
@@ -144,10 +151,11 @@ def _results(eval_dir):
 
 
 def _training_extent(run_dir):
-    """{"steps": trained, "planned_steps": of the schedule (None when the epoch length came from the data)}.
+    """{"steps": trained, "planned_steps": of the schedule (None when the epoch length came from the
+    data)}.
 
-    Read from the run's files rather than from the trainer's log: the newest checkpoint's number is its step,
-    and config.json holds the schedule.
+    Read from the run's files rather than from the trainer's log: the newest checkpoint's number is
+    its step, and config.json holds the schedule.
     """
     numbers = [
         int(m.group(1))
@@ -205,7 +213,8 @@ def _summary(results):
 
 
 def _overview(drive, inference_dir, path, index=3):
-    """One test frame beside the predicted depth, flow and occlusion of its pair, stacked vertically."""
+    """One test frame beside the predicted depth, flow and occlusion of its pair, stacked
+    vertically."""
     import cv2  # pylint: disable=import-outside-toplevel
 
     frames = sorted(glob.glob(os.path.join(drive, "image_02", "data", "*.png")))
@@ -256,9 +265,10 @@ def _train(run_dir, train_dir):
 
 
 def _evaluate_models(run_dir, test_dir, eval_dir):
-    """Step 3, the models: dfpnet-eval of the trained and the untrained model on the test drive, one JSON per
-    task and model in `eval_dir`."""
-    # One evaluation per model for all three tasks: the model is built and traced once, not once per task.
+    """Step 3, the models: dfpnet-eval of the trained and the untrained model on the test drive, one
+    JSON per task and model in `eval_dir`."""
+    # One evaluation per model for all three tasks: the model is built and traced once, not once per
+    # task.
     for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
         _tool(
             "dfpnet_tf.evaluation.cli",
@@ -273,8 +283,8 @@ def _evaluate_models(run_dir, test_dir, eval_dir):
 
 
 def _evaluate_baselines(test_dir, baseline_dir, eval_dir):
-    """Step 3, the baselines: writes the trivial predictions into `baseline_dir` and scores each with
-    dfpnet-eval in prediction-file mode; returns the test drive's folder."""
+    """Step 3, the baselines: writes the trivial predictions into `baseline_dir` and scores each
+    with dfpnet-eval in prediction-file mode; returns the test drive's folder."""
     drive = write_baselines(test_dir, baseline_dir, FLAGS.height, FLAGS.width)
     for label, task, pred, gt in (
         (
@@ -308,8 +318,8 @@ def _evaluate_baselines(test_dir, baseline_dir, eval_dir):
 
 
 def _export_and_infer(out, run_dir, drive):
-    """Step 4: dfpnet-export of the run into out/savedmodel, and dfpnet-infer of it on the test drive's frames;
-    returns the inference folder."""
+    """Step 4: dfpnet-export of the run into out/savedmodel, and dfpnet-infer of it on the test
+    drive's frames; returns the inference folder."""
     savedmodel = os.path.join(out, "savedmodel")
     inference_dir = os.path.join(out, "inference")
     _tool("dfpnet_tf.export.cli", f"--checkpoint={run_dir}", f"--out={savedmodel}")

@@ -3,21 +3,23 @@
 This module owns the on-disk encodings of ground truth, exactly as the public datasets ship them
 (docs/CONVENTIONS.md, 'Dataset files'):
 
-- Middlebury ``.flo`` optical flow (Sintel): read and written with OpenCV. A pixel with ``|u|`` or ``|v|``
-  above ``UNKNOWN_FLOW_THRESHOLD`` (1e9; the Middlebury tools write 1e10) has unknown flow: it reads as NaN in
-  both channels, and NaN is written as 1e10.
-- KITTI flow 2015 PNG: uint16, 3 channels, ``u = (R - 2^15) / 64``, ``v = (G - 2^15) / 64``, valid = ``B > 0``.
+- Middlebury ``.flo`` optical flow (Sintel): read and written with OpenCV. A pixel with ``|u|`` or
+  ``|v|`` above ``UNKNOWN_FLOW_THRESHOLD`` (1e9; the Middlebury tools write 1e10) has unknown flow:
+  it reads as NaN in both channels, and NaN is written as 1e10.
+- KITTI flow 2015 PNG: uint16, 3 channels, ``u = (R - 2^15) / 64``, ``v = (G - 2^15) / 64``, valid =
+  ``B > 0``.
 - KITTI depth PNG: uint16, ``depth = value / 256`` metres, 0 = invalid.
 - KITTI odometry poses: one line per frame, 12 floats, row-major 3x4 camera-to-world matrix.
-- KITTI calibration text (``calib_cam_to_cam.txt``, odometry ``calib.txt``): ``key: v1 v2 ...`` lines; a
-  camera's intrinsics are the left 3x3 of its 3x4 projection (``P_rect_02`` / ``P2``).
-- Intrinsics file (``read_intrinsics``): a KITTI calibration text as above, or 9 numbers (a row-major 3x3 K) or
-  4 (``fx fy cx cy``), the layout of the video data set's ``intrinsics`` file.
-- KITTI flow 2015 object map (``obj_map/%06d_10.png``; the synthetic drives' ``obj_map/%010d.png``): uint8,
-  one channel, 0 = background, k > 0 = object (car) k.
+- KITTI calibration text (``calib_cam_to_cam.txt``, odometry ``calib.txt``): ``key: v1 v2 ...``
+  lines; a camera's intrinsics are the left 3x3 of its 3x4 projection (``P_rect_02`` / ``P2``).
+- Intrinsics file (``read_intrinsics``): a KITTI calibration text as above, or 9 numbers (a
+  row-major 3x3 K) or 4 (``fx fy cx cy``), the layout of the video data set's ``intrinsics`` file.
+- KITTI flow 2015 object map (``obj_map/%06d_10.png``; the synthetic drives' ``obj_map/%010d.png``):
+  uint8, one channel, 0 = background, k > 0 = object (car) k.
 
-Every reader raises ``FileNotFoundError`` naming the path when the file is missing and ``ValueError`` when
-the file exists but cannot be parsed. Arrays are numpy; nothing here imports TensorFlow.
+Every reader raises ``FileNotFoundError`` naming the path when the file is missing and
+``ValueError`` when the file exists but cannot be parsed. Arrays are numpy; nothing here imports
+TensorFlow.
 """
 
 import os
@@ -45,7 +47,8 @@ def _require_file(path):
 
 
 def _read_png(path, dtype, channels, what):
-    """Decodes the PNG at `path` as stored; raises naming `what` unless it is `channels` x `dtype`."""
+    """Decodes the PNG at `path` as stored; raises naming `what` unless it is `channels` x
+    `dtype`."""
     _require_file(path)
     raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None:
@@ -79,7 +82,8 @@ def _check_write(ok, path):
 
 
 def known_flow_mask(flow):
-    """Pixels whose flow is known: both channels finite and within ``UNKNOWN_FLOW_THRESHOLD`` in magnitude.
+    """Pixels whose flow is known: both channels finite and within ``UNKNOWN_FLOW_THRESHOLD`` in
+    magnitude.
 
     Args:
         flow: [H, W, 2] (u, v).
@@ -99,8 +103,8 @@ def read_flo(path):
         path: file path.
 
     Returns:
-        flow: float32 [H, W, 2], channels (u, v) = (dx, dy) in pixels; NaN in both channels where the file
-        marks the flow unknown (``|u|`` or ``|v|`` > 1e9, the Middlebury convention).
+        flow: float32 [H, W, 2], channels (u, v) = (dx, dy) in pixels; NaN in both channels where
+        the file marks the flow unknown (``|u|`` or ``|v|`` > 1e9, the Middlebury convention).
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -125,8 +129,8 @@ def write_flo(path, flow):
 
     Args:
         path: file path (the directory must exist).
-        flow: [H, W, 2] (u, v) in pixels; converted to float32. A pixel with a non-finite channel is written
-            as unknown (1e10 in both channels), as the Middlebury tools expect.
+        flow: [H, W, 2] (u, v) in pixels; converted to float32. A pixel with a non-finite channel is
+            written as unknown (1e10 in both channels), as the Middlebury tools expect.
 
     Raises:
         ValueError: `flow` is not [H, W, 2].
@@ -164,8 +168,8 @@ def read_kitti_flow_png(path):
 def write_kitti_flow_png(path, flow, valid=None):
     """Writes a KITTI flow 2015 PNG.
 
-    Values are rounded to the nearest 1/64 px and clipped to the encodable range [-512, 512) px; invalid
-    pixels are written as all zeros, as the KITTI devkit does.
+    Values are rounded to the nearest 1/64 px and clipped to the encodable range [-512, 512) px;
+    invalid pixels are written as all zeros, as the KITTI devkit does.
 
     Args:
         path: file path ending in ``.png`` (the directory must exist).
@@ -192,7 +196,8 @@ def write_kitti_flow_png(path, flow, valid=None):
         raise ValueError(
             f"write_kitti_flow_png({path!r}): flow has non-finite values at valid pixels"
         )
-    # float64: in float32, value * 64 + 2^15 keeps only 8 fractional bits and would round a second time.
+    # float64: in float32, value * 64 + 2^15 keeps only 8 fractional bits and would round a second
+    # time.
     scaled = flow.astype(np.float64)
     if not all_valid:
         scaled[~valid] = 0.0  # invalid pixels may hold NaN or anything else
@@ -227,9 +232,9 @@ def read_depth_png(path):
 def write_depth_png(path, depth):
     """Writes a KITTI depth PNG (uint16, depth * 256, 0 = invalid).
 
-    Depths are rounded to the nearest 1/256 m. Pixels that are not finite, not positive, or too far to encode
-    (> 65535 / 256 = 255.996 m) are written as 0 (invalid) rather than clipped, so that a reader never sees a
-    wrong depth.
+    Depths are rounded to the nearest 1/256 m. Pixels that are not finite, not positive, or too far
+    to encode (> 65535 / 256 = 255.996 m) are written as 0 (invalid) rather than clipped, so that a
+    reader never sees a wrong depth.
 
     Args:
         path: file path ending in ``.png`` (the directory must exist).
@@ -292,7 +297,8 @@ def read_poses_file(path):
 def write_poses_file(path, poses):
     """Writes a KITTI odometry poses file.
 
-    Numbers are written with 17 significant digits (``%.17g``) so that float64 poses round-trip exactly.
+    Numbers are written with 17 significant digits (``%.17g``) so that float64 poses round-trip
+    exactly.
 
     Args:
         path: file path (the directory must exist).
@@ -317,14 +323,15 @@ def write_poses_file(path, poses):
 def read_calib_file(path):
     """Reads a KITTI calibration text file (``key: v1 v2 ...`` per line).
 
-    Lines whose values are not all numbers (for example ``calib_time: 09-Jan-2012 13:57:47``) are skipped,
-    because they carry no calibration.
+    Lines whose values are not all numbers (for example ``calib_time: 09-Jan-2012 13:57:47``) are
+    skipped, because they carry no calibration.
 
     Args:
         path: file path.
 
     Returns:
-        dict mapping each key to a float64 1-D array of its values (``P_rect_02`` has 12: reshape to 3x4).
+        dict mapping each key to a float64 1-D array of its values (``P_rect_02`` has 12: reshape to
+        3x4).
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -383,19 +390,20 @@ def read_intrinsics(path, key=None):
     """Reads a camera's 3x3 intrinsics K (pixels) from a file.
 
     Args:
-        path: a KITTI calibration text (``calib_cam_to_cam.txt``: ``P_rect_02``; odometry ``calib.txt``: ``P2``),
-            or a text file of 9 numbers, a row-major 3x3 K, or 4, ``fx fy cx cy`` (separated by spaces or
-            commas, ``#`` starts a comment).
-        key: the projection of a calibration text to use; default the first of ``CAMERA_PROJECTION_KEYS`` present.
+        path: a KITTI calibration text (``calib_cam_to_cam.txt``: ``P_rect_02``; odometry
+            ``calib.txt``: ``P2``), or a text file of 9 numbers, a row-major 3x3 K, or 4, ``fx fy cx
+            cy`` (separated by spaces or commas, ``#`` starts a comment).
+        key: the projection of a calibration text to use; default the first of
+            ``CAMERA_PROJECTION_KEYS`` present.
 
     Returns:
         float64 [3, 3].
 
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: a token that is not a number (with its line), another count of numbers, a 3x3 whose rows
-            are not ``[0, fy, cy]`` and ``[0, 0, 1]``, fx or fy not > 0, or a calibration text without the
-            projection.
+        ValueError: a token that is not a number (with its line), another count of numbers, a 3x3
+            whose rows are not ``[0, fy, cy]`` and ``[0, 0, 1]``, fx or fy not > 0, or a calibration
+            text without the projection.
     """
     _require_file(path)
     with open(path, "r", encoding="utf-8") as f:
@@ -436,10 +444,11 @@ def read_intrinsics(path, key=None):
 
 
 def intrinsics_from_fov(fov_deg, height, width):
-    """A pinhole K with square pixels, the horizontal field of view `fov_deg` and the principal point centred.
+    """A pinhole K with square pixels, the horizontal field of view `fov_deg` and the principal
+    point centred.
 
-    The image spans x in [-0.5, W - 0.5] (pixel centres at integers), so ``fx = fy = (W / 2) / tan(fov / 2)``
-    and ``(cx, cy) = ((W - 1) / 2, (H - 1) / 2)``.
+    The image spans x in [-0.5, W - 0.5] (pixel centres at integers), so ``fx = fy = (W / 2) /
+    tan(fov / 2)`` and ``(cx, cy) = ((W - 1) / 2, (H - 1) / 2)``.
 
     Args:
         fov_deg: horizontal field of view in degrees, in (0, 180).

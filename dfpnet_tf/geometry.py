@@ -1,16 +1,18 @@
-"""Pure TensorFlow geometry shared by the losses, the flow decoder, the data pipeline and the evaluation.
+"""Pure TensorFlow geometry shared by the losses, the flow decoder, the data pipeline and the
+evaluation.
 
-This module owns the project's conventions (docs/CONVENTIONS.md, 'Geometry') and nothing else: pose vectors and
-matrices, back-projection and projection (paper eq. 2), rigid flow, intrinsics under image transforms, the
-cost volume and the Charbonnier penalty (paper eq. 4). Every function is a pure function of tensors: batch-size
-agnostic, safe inside `tf.function`, differentiable where it makes sense. Bilinear sampling lives in
-`dfpnet_tf.sampling`, the one module that imports TensorFlow Addons.
+This module owns the project's conventions (docs/CONVENTIONS.md, 'Geometry') and nothing else: pose
+vectors and matrices, back-projection and projection (paper eq. 2), rigid flow, intrinsics under
+image transforms, the cost volume and the Charbonnier penalty (paper eq. 4). Every function is a
+pure function of tensors: batch-size agnostic, safe inside `tf.function`, differentiable where it
+makes sense. Bilinear sampling lives in `dfpnet_tf.sampling`, the one module that imports TensorFlow
+Addons.
 
 Conventions:
-  * Pixel coordinates are `(x, y)` = (column, row) with pixel centres at integers; `(0, 0)` is the centre
-    of the top-left pixel.
-  * A pose vector is `(tx, ty, tz, rx, ry, rz)`: a translation and an axis-angle (Rodrigues) rotation.
-    `T_{t->s}` maps a point of the target camera to the source camera: `X_s = R X_t + t`.
+  * Pixel coordinates are `(x, y)` = (column, row) with pixel centres at integers; `(0, 0)` is the
+    centre of the top-left pixel.
+  * A pose vector is `(tx, ty, tz, rx, ry, rz)`: a translation and an axis-angle (Rodrigues)
+    rotation. `T_{t->s}` maps a point of the target camera to the source camera: `X_s = R X_t + t`.
   * Intrinsics are 3x3 in pixels of the image they belong to, with zero skew.
 """
 
@@ -81,8 +83,8 @@ def pose_vec_to_mat(pose):
 def mat_to_pose_vec(mat):
     """Converts 4x4 rigid transforms to 6-DoF pose vectors (the inverse of `pose_vec_to_mat`).
 
-    The rotation angle is recovered with atan2, valid for angles in [0, pi); at exactly pi the axis is
-    ambiguous and not recovered. Camera motion between video frames is far from that.
+    The rotation angle is recovered with atan2, valid for angles in [0, pi); at exactly pi the axis
+    is ambiguous and not recovered. Camera motion between video frames is far from that.
 
     Args:
       mat: [B, 4, 4] rigid transforms.
@@ -96,7 +98,8 @@ def mat_to_pose_vec(mat):
     v = tf.stack(
         [r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=-1
     )
-    # The 1e-20 keeps the gradient of the square root finite at the identity; it moves sin by < 1e-10.
+    # The 1e-20 keeps the gradient of the square root finite at the identity; it moves sin by <
+    # 1e-10.
     sin_theta = 0.5 * tf.sqrt(tf.reduce_sum(tf.square(v), axis=-1) + 1e-20)
     cos_theta = 0.5 * (tf.linalg.trace(r) - 1.0)
     theta = tf.atan2(sin_theta, cos_theta)
@@ -207,8 +210,8 @@ def transform_points(points, T):
 def project(points, K):
     """Projects camera-frame points with a pinhole camera.
 
-    Points at or behind the camera (z <= 1e-6) get their z clamped for the division; callers mask them
-    with the returned z.
+    Points at or behind the camera (z <= 1e-6) get their z clamped for the division; callers mask
+    them with the returned z.
 
     Args:
       points: [B, H, W, 3].
@@ -296,7 +299,8 @@ def resize_intrinsics(K, in_hw, out_hw):
 
 
 def crop_intrinsics(K, top, left):
-    """Intrinsics of `image[top:, left:]` (a crop keeps the focal lengths and moves the principal point).
+    """Intrinsics of `image[top:, left:]` (a crop keeps the focal lengths and moves the principal
+    point).
 
     Args:
       K: [..., 3, 3].
@@ -330,8 +334,8 @@ def flip_intrinsics_horizontal(K, width):
 def rotate_intrinsics(K, k, height, width):
     """Intrinsics of `tf.image.rot90(image, k)` (k quarter turns counter-clockwise).
 
-    The rotated image is the view of a camera rolled about its optical axis, so the focal lengths swap for
-    odd k. With W, H the size BEFORE rotation:
+    The rotated image is the view of a camera rolled about its optical axis, so the focal lengths
+    swap for odd k. With W, H the size BEFORE rotation:
       k = 1: x' = y,         y' = W - 1 - x
       k = 2: x' = W - 1 - x, y' = H - 1 - y
       k = 3: x' = H - 1 - y, y' = x
@@ -367,8 +371,8 @@ def _pad_spatial(x, d):
 def _correlate(f1, f2, d):
     """Forward kernel of `cost_volume`: [B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2], plain TF ops.
 
-    Each shifted product waits for the previous cost channel, so one [B, H, W, C] product at a time is
-    alive instead of whatever the executor runs ahead (81 of them at worst).
+    Each shifted product waits for the previous cost channel, so one [B, H, W, C] product at a time
+    is alive instead of whatever the executor runs ahead (81 of them at worst).
     """
     shape = tf.shape(f1)
     h, w = shape[1], shape[2]
@@ -383,7 +387,8 @@ def _correlate(f1, f2, d):
 
 
 def _spread(g, features, d):
-    """`sum_k g[..., k] * shift_k(features)`, the adjoint of correlating with `features` (before the 1/C).
+    """`sum_k g[..., k] * shift_k(features)`, the adjoint of correlating with `features` (before the
+    1/C).
 
     Args:
       g: [B, H, W, (2d + 1)^2], channel k = (dy + d) * (2d + 1) + (dx + d).
@@ -401,8 +406,8 @@ def _spread(g, features, d):
     for dy in range(n):
         for dx in range(n):
             k = dy * n + dx
-            # Each term waits for the running sum: two [B, H, W, C] terms alive at a time, where a sum
-            # that Grappler rewrites into one AddN would hold all (2d + 1)^2 of them.
+            # Each term waits for the running sum: two [B, H, W, C] terms alive at a time, where a
+            # sum that Grappler rewrites into one AddN would hold all (2d + 1)^2 of them.
             with tf.control_dependencies([] if total is None else [total]):
                 term = g[..., k : k + 1] * padded[:, dy : dy + h, dx : dx + w, :]
             total = term if total is None else total + term
@@ -410,8 +415,9 @@ def _spread(g, features, d):
 
 
 def _transpose_displacements(g, d):
-    """`g'[y, x, j] = g[y + jy, x + jx, -j]` (zero where (y + jy, x + jx) is outside): the cost gradient
-    seen from the pixel of f2 that each displacement reads, so that `d f2 = spread(g', f1) / C`.
+    """`g'[y, x, j] = g[y + jy, x + jx, -j]` (zero where (y + jy, x + jx) is outside): the cost
+    gradient seen from the pixel of f2 that each displacement reads, so that
+    `d f2 = spread(g', f1) / C`.
 
     Args:
       g: [B, H, W, (2d + 1)^2].
@@ -435,8 +441,8 @@ def _transpose_displacements(g, d):
 def _cost_volume_gradients(g, f1, f2, d, spread, transpose):
     """Gradients of `cost_volume` for the upstream gradient g [B, H, W, (2d + 1)^2]:
 
-    `d f1 = sum_k g_k shift_k(f2) / C` and `d f2[q] = sum_k g_k[q - k] f1[q - k] / C`, the second written as
-    a spread of the transposed g over f1, so both are the same kernel.
+    `d f1 = sum_k g_k shift_k(f2) / C` and `d f2[q] = sum_k g_k[q - k] f1[q - k] / C`, the second
+    written as a spread of the transposed g over f1, so both are the same kernel.
     """
     g = g / tf.cast(tf.shape(f1)[-1], g.dtype)
     return spread(g, f2, d), spread(transpose(g, d), f1, d)
@@ -452,22 +458,23 @@ _KERNELS = {
 
 
 def cost_volume(f1, f2, max_displacement=4, compiled=False):
-    """Correlation of two feature maps over a square window of displacements (PWC-Net's cost volume).
+    """Correlation of two feature maps over a square window of displacements (PWC-Net's cost
+    volume).
 
-    Written in core TF ops (pad plus shifted products) because `tfa.layers.CorrelationCost` does not load
-    with tensorflow-cpu (docs/CONVENTIONS.md, 'The stack'). The gradient is written by hand (`tf.custom_gradient`):
-    autodiff of the 81 shifted products keeps 81 slices of [B, H, W, C] for the backward pass and turns
-    each into a zero-padded [B, H + 2d, W + 2d, C] gradient before summing them; the hand-written one
-    keeps only f1 and f2 and sums 81 shifted products in place of each (equal to autodiff to float
-    rounding, tests/test_geometry.py).
+    Written in core TF ops (pad plus shifted products) because `tfa.layers.CorrelationCost` does not
+    load with tensorflow-cpu (docs/CONVENTIONS.md, 'The stack'). The gradient is written by hand
+    (`tf.custom_gradient`): autodiff of the 81 shifted products keeps 81 slices of [B, H, W, C] for
+    the backward pass and turns each into a zero-padded [B, H + 2d, W + 2d, C] gradient before
+    summing them; the hand-written one keeps only f1 and f2 and sums 81 shifted products in place of
+    each (equal to autodiff to float rounding, tests/test_geometry.py).
 
     Args:
       f1: [B, H, W, C] features of the first image.
       f2: [B, H, W, C] features of the second (usually warped) image.
       max_displacement: d; displacements run over [-d, d] in x and y.
-      compiled: run the forward and backward kernels as XLA-compiled functions (about 3x faster on CPU;
-        values equal to the plain ops to float rounding, and, like them, independent of how the batch is
-        split: every example is computed by the same per-pixel loops).
+      compiled: run the forward and backward kernels as XLA-compiled functions (about 3x faster on
+        CPU; values equal to the plain ops to float rounding, and, like them, independent of how the
+        batch is split: every example is computed by the same per-pixel loops).
 
     Returns:
       [B, H, W, (2d + 1)^2]; channel `(dy + d) * (2d + 1) + (dx + d)` holds
@@ -485,7 +492,8 @@ def cost_volume(f1, f2, max_displacement=4, compiled=False):
     @tf.custom_gradient
     def volume(a, b):
         def grad(g):
-            # The gradient is traced outside the caller's name scope; this one keeps it findable in profiles.
+            # The gradient is traced outside the caller's name scope; this one keeps it findable in
+            # profiles.
             with tf.name_scope("cost_volume_grad"):
                 return _cost_volume_gradients(g, a, b, d, spread, transpose)
 

@@ -3,24 +3,28 @@
 This module owns every loss term and the way they are assembled from the two passes of the network
 (section 3.3.4: (I_t, I_t+1) and the flipped (I_t+1, I_t)):
 
-- `view_synthesis_loss` (eq. 1, 2, 4): Charbonnier penalty between the target frame and the source frame
-  warped by depth and pose, masked where the projection leaves the source image or falls behind its camera;
-- `flow_reconstruction_loss` (eq. 3, 4): Charbonnier penalty between the target frame and the next frame
-  warped back by the flow, weighted by the (stop-gradient) visibility `1 - occlusion`;
-- `smoothness_loss` (eq. 5): edge-aware second-order smoothness, applied to mean-normalised disparity;
+- `view_synthesis_loss` (eq. 1, 2, 4): Charbonnier penalty between the target frame and the source
+  frame warped by depth and pose, masked where the projection leaves the source image or falls
+  behind its camera;
+- `flow_reconstruction_loss` (eq. 3, 4): Charbonnier penalty between the target frame and the next
+  frame warped back by the flow, weighted by the (stop-gradient) visibility `1 - occlusion`;
+- `smoothness_loss` (eq. 5): edge-aware second-order smoothness, applied to mean-normalised
+  disparity;
 - `pose_consistency_loss` (eq. 6): Charbonnier penalty of `P_{t->t+1} P_{t+1->t} - I_4`;
-- `forward_backward_occlusion` and `occlusion_loss`: the training signal of the occlusion head, which the
-  paper outputs but does not say how to train (forward-backward flow consistency, stop-gradient target);
+- `forward_backward_occlusion` and `occlusion_loss`: the training signal of the occlusion head,
+  which the paper outputs but does not say how to train (forward-backward flow consistency,
+  stop-gradient target);
 - `dfpnet_objective`: eq. 7 over both passes.
 
-Three options of `LossConfig`, all off by default (the paper's objective), are departures that peers use
-against the failure modes of monocular training: `ssim_weight` (a structural term in the photometric error,
-`photometric_error`), `auto_mask` (view synthesis ignores pixels that the unwarped source already explains,
-`auto_mask`), and `normalize_depth` (view synthesis on depth divided by its mean).
+Three options of `LossConfig`, all off by default (the paper's objective), are departures that peers
+use against the failure modes of monocular training: `ssim_weight` (a structural term in the
+photometric error, `photometric_error`), `auto_mask` (view synthesis ignores pixels that the
+unwarped source already explains, `auto_mask`), and `normalize_depth` (view synthesis on depth
+divided by its mean).
 
-Every function returns one value per example (`[B]`), reduced as a mean over the valid pixels of that
-example, so that the training step can scale by the global batch (`tf.nn.compute_average_loss`). No
-weight, range or size is read from anywhere but the arguments.
+Every function returns one value per example (`[B]`), reduced as a mean over the valid pixels of
+that example, so that the training step can scale by the global batch
+(`tf.nn.compute_average_loss`). No weight, range or size is read from anywhere but the arguments.
 
 Charbonnier terms are reported minus their floor `epsilon^alpha` (the value at a zero difference): a
 perfect reconstruction then costs exactly 0, and the gradient is that of eq. 4 unchanged.
@@ -54,33 +58,37 @@ class LossConfig(JsonConfig):
       lambda_vs: weight of view synthesis, eq. 7 (paper: 1).
       lambda_ir: weight of flow image reconstruction (paper: 1).
       lambda_p: weight of forward-backward pose consistency (paper: 1).
-      lambda_sd: weight of smoothness once it is switched on (paper: 0 for the first half of the epochs,
-        then 1); the training schedule switches it on (`training.schedule.step_weights`) and passes the
-        value of each step in `dfpnet_objective`'s `weights`.
-      lambda_occ: weight of the occlusion head's cross-entropy (not in the paper, which leaves the occlusion
-        training open; see docs/DESIGN.md).
+      lambda_sd: weight of smoothness once it is switched on (paper: 0 for the first half of the
+        epochs, then 1); the training schedule switches it on (`training.schedule.step_weights`) and
+        passes the value of each step in `dfpnet_objective`'s `weights`.
+      lambda_occ: weight of the occlusion head's cross-entropy (not in the paper, which leaves the
+        occlusion training open; see docs/DESIGN.md).
       alpha, beta, epsilon: generalised Charbonnier constants, eq. 4 (paper: 0.45, 1, 1e-7).
-      occlusion_alpha1, occlusion_alpha2: forward-backward consistency thresholds of the occlusion target,
-        `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2` (UnFlow's 0.01, 0.5).
-      loss_levels: pyramid levels whose predictions enter the loss; 0 is the full-resolution output, l >= 1
-        the level-l outputs (H / 2^l). The terms are averaged over the levels.
-      loss_resolution: where a level l >= 1 is scored. "level": at its own resolution, against the frames
-        area-downsampled to H / 2^l with the intrinsics rescaled (SfMLearner, GeoNet, UnFlow); one pixel of
-        bilinear reach there is 2^l input pixels, which is what lets the photometric gradient see motions
-        of tens of pixels. "input": its predictions upsampled to the input resolution and scored against
-        the full-resolution frames (monodepth2).
+      occlusion_alpha1, occlusion_alpha2: forward-backward consistency thresholds of the occlusion
+        target, `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2` (UnFlow's
+        0.01, 0.5).
+      loss_levels: pyramid levels whose predictions enter the loss; 0 is the full-resolution output,
+        l >= 1 the level-l outputs (H / 2^l). The terms are averaged over the levels.
+      loss_resolution: where a level l >= 1 is scored. "level": at its own resolution, against the
+        frames area-downsampled to H / 2^l with the intrinsics rescaled (SfMLearner, GeoNet,
+        UnFlow); one pixel of bilinear reach there is 2^l input pixels, which is what lets the
+        photometric gradient see motions of tens of pixels. "input": its predictions upsampled to
+        the input resolution and scored against the full-resolution frames (monodepth2).
       ssim_weight: share w of a structural term in the photometric error of L_vs and L_ir,
-        `(1 - w) Charbonnier + w (1 - SSIM) / 2` per pixel (3x3 SSIM, monodepth2 uses 0.85); 0 is the
-        paper's pure Charbonnier.
-      auto_mask: L_vs ignores the pixels where the unwarped source already matches the target better than
-        the view synthesised with depth and pose (monodepth2's auto-masking): a static camera, or a car
-        moving with the camera, then gives no pull toward infinite depth or zero motion. Not in the paper.
-      normalize_depth: view synthesis uses each example's depth divided by its mean, so the translation
-        is learned in units of the mean depth and the depth's overall scale (unobservable from monocular
-        video) cannot squeeze the near road against the bounded disparity's floor. Not in the paper.
-      ir_penalty: per-pixel error of L_ir. "charbonnier": eq. 4 on the intensity difference (the paper).
-        "census": the census distance of 7x7 windows (`census_error`, UFlow's photometric term), which
-        compares the order of intensities around a pixel instead of the intensities. Not in the paper.
+        `(1 - w) Charbonnier + w (1 - SSIM) / 2` per pixel (3x3 SSIM, monodepth2 uses 0.85); 0 is
+        the paper's pure Charbonnier.
+      auto_mask: L_vs ignores the pixels where the unwarped source already matches the target better
+        than the view synthesised with depth and pose (monodepth2's auto-masking): a static camera,
+        or a car moving with the camera, then gives no pull toward infinite depth or zero motion.
+        Not in the paper.
+      normalize_depth: view synthesis uses each example's depth divided by its mean, so the
+        translation is learned in units of the mean depth and the depth's overall scale
+        (unobservable from monocular video) cannot squeeze the near road against the bounded
+        disparity's floor. Not in the paper.
+      ir_penalty: per-pixel error of L_ir. "charbonnier": eq. 4 on the intensity difference
+        (the paper). "census": the census distance of 7x7 windows (`census_error`, UFlow's
+        photometric term), which compares the order of intensities around a pixel instead of the
+        intensities. Not in the paper.
     """
 
     lambda_vs: float = 1.0
@@ -131,7 +139,8 @@ class LossConfig(JsonConfig):
 
 
 def _as_rank4(tensor, name, last=None):
-    """Converts to float32 and checks for [B, H, W, C] (C == `last` if given), naming what was received."""
+    """Converts to float32 and checks for [B, H, W, C] (C == `last` if given), naming what was
+    received."""
     tensor = tf.convert_to_tensor(tensor, tf.float32)
     shape = tensor.shape
     if shape.rank is not None and (
@@ -153,7 +162,8 @@ def charbonnier_penalty(diff, alpha=0.45, beta=1.0, epsilon=1e-7):
       tensor of `diff`'s shape, >= 0, exactly 0 where `diff == 0`.
     """
     diff = tf.convert_to_tensor(diff, tf.float32)
-    # The floor goes through the same op as the penalty so that a zero difference cancels bit for bit.
+    # The floor goes through the same op as the penalty so that a zero difference cancels bit for
+    # bit.
     floor = geometry.charbonnier(tf.zeros([], tf.float32), alpha, beta, epsilon)
     return geometry.charbonnier(diff, alpha, beta, epsilon) - floor
 
@@ -205,13 +215,15 @@ def dssim(x, y):
 
 
 def photometric_error(target, warped, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
-    """Per-pixel photometric error, mean over channels: Charbonnier (eq. 4), optionally blended with DSSIM.
+    """Per-pixel photometric error, mean over channels: Charbonnier (eq. 4), optionally blended with
+    DSSIM.
 
     Args:
       target: [B, H, W, C] reference frame.
       warped: [B, H, W, C] frame warped into the reference view.
       alpha, beta, epsilon: Charbonnier constants.
-      ssim_weight: w in `(1 - w) Charbonnier + w DSSIM` (Python float; 0 skips the SSIM computation).
+      ssim_weight: w in `(1 - w) Charbonnier + w DSSIM` (Python float; 0 skips the SSIM
+        computation).
 
     Returns:
       [B, H, W, 1], exactly 0 where the two frames agree.
@@ -228,12 +240,13 @@ def photometric_error(target, warped, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_w
 
 
 def census_transform(image, patch_size=7):
-    """Soft census signature of every pixel: its neighbours' differences from it, squashed to (-1, 1).
+    """Soft census signature of every pixel: its neighbours' differences from it, squashed to
+    (-1, 1).
 
     The image is averaged over channels and taken in 0..255 intensity units; for each of the
-    `patch_size`^2 positions of the window around a pixel, `d / sqrt(0.81 + d^2)` with d the neighbour minus
-    the centre (UFlow's soft census). Neighbours outside the image count as 0; `census_error` masks the
-    pixels that reach them.
+    `patch_size`^2 positions of the window around a pixel, `d / sqrt(0.81 + d^2)` with d the
+    neighbour minus the centre (UFlow's soft census). Neighbours outside the image count as 0;
+    `census_error` masks the pixels that reach them.
 
     Args:
       image: [B, H, W, C] in [0, 1].
@@ -247,7 +260,8 @@ def census_transform(image, patch_size=7):
         raise ValueError(f"patch_size must be a positive odd number; received {patch_size}")
     intensity = tf.reduce_mean(image, axis=-1, keepdims=True) * 255.0
     positions = patch_size * patch_size
-    # A one-hot kernel per window position: the convolution copies each neighbour into its own channel.
+    # A one-hot kernel per window position: the convolution copies each neighbour into its own
+    # channel.
     kernel = tf.reshape(tf.eye(positions), [patch_size, patch_size, 1, positions])
     neighbours = tf.nn.conv2d(intensity, kernel, strides=1, padding="SAME")
     difference = neighbours - intensity
@@ -258,12 +272,12 @@ def census_error(target, warped, patch_size=7):
     """Per-pixel census distance of two images, robustly penalised, and the pixels it is defined on.
 
     The soft Hamming distance `h = sum_k s_k^2 / (0.1 + s_k^2)` of the two signatures (s = their
-    difference, k over the window) is penalised as `(h + 0.01)^0.4 - 0.01^0.4` (UFlow), then divided by
-    the penalty of a full mismatch, `(K + 0.01)^0.4` with K = patch_size^2, so that it lies in [0, 1) like
-    the Charbonnier penalty of intensities in [0, 1]. A census signature compares the ordering of
-    intensities, not the intensities, so it is unmoved by a change of brightness and little moved by one of contrast,
-    and its distance grows with every mismatched neighbour rather than with an intensity difference that
-    is small on a low-contrast surface.
+    difference, k over the window) is penalised as `(h + 0.01)^0.4 - 0.01^0.4` (UFlow), then divided
+    by the penalty of a full mismatch, `(K + 0.01)^0.4` with K = patch_size^2, so that it lies in
+    [0, 1) like the Charbonnier penalty of intensities in [0, 1]. A census signature compares the
+    ordering of intensities, not the intensities, so it is unmoved by a change of brightness and
+    little moved by one of contrast, and its distance grows with every mismatched neighbour rather
+    than with an intensity difference that is small on a low-contrast surface.
 
     Args:
       target, warped: [B, H, W, C] images in [0, 1].
@@ -289,12 +303,14 @@ def census_error(target, warped, patch_size=7):
 
 
 def auto_mask(target, source, synthesized, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0):
-    """1 where the synthesised view explains the target better than the unwarped source, without gradient.
+    """1 where the synthesised view explains the target better than the unwarped source, without
+    gradient.
 
-    Pixels where the source frame as it is already matches (a static camera, textureless regions, objects
-    moving with the camera) would otherwise pull the depth toward infinity or the pose toward zero motion
-    (monodepth2's auto-masking). Ties count as unexplained, so a model that predicts no motion at all gets
-    no view-synthesis signal from this mask rather than a spurious one.
+    Pixels where the source frame as it is already matches (a static camera, textureless regions,
+    objects moving with the camera) would otherwise pull the depth toward infinity or the pose
+    toward zero motion (monodepth2's auto-masking). Ties count as unexplained, so a model that
+    predicts no motion at all gets no view-synthesis signal from this mask rather than a spurious
+    one.
 
     Args:
       target: [B, H, W, C] target frame I_t.
@@ -321,7 +337,8 @@ def synthesize_view(source, depth, T, K):
 
     Returns:
       synthesized: [B, H, W, C] `I_s(p_s)`.
-      valid: [B, H, W, 1] float32, 1 where `p_s` lies inside the source image and in front of its camera.
+      valid: [B, H, W, 1] float32, 1 where `p_s` lies inside the source image and in front of its
+        camera.
     """
     source = _as_rank4(source, "source")
     depth = _as_rank4(depth, "depth", 1)
@@ -333,8 +350,9 @@ def synthesize_view(source, depth, T, K):
 def _photometric(
     target, warped, weight, names, alpha, beta, epsilon, ssim_weight=0.0, penalty="charbonnier"
 ):
-    """Eq. 1 and eq. 3 are the same penalty on different warps, weighted mean -> [B]: Charbonnier (eq. 4),
-    optionally blended with DSSIM, or the census distance (`census_error`, whose border gets no weight)."""
+    """Eq. 1 and eq. 3 are the same penalty on different warps, weighted mean -> [B]: Charbonnier
+    (eq. 4), optionally blended with DSSIM, or the census distance (`census_error`, whose border
+    gets no weight)."""
     target = _as_rank4(target, names[0])
     warped = _as_rank4(warped, names[1])
     weight = _as_rank4(weight, names[2], 1)
@@ -353,7 +371,8 @@ def _photometric(
 def view_synthesis_loss(
     target, synthesized, valid, alpha=0.45, beta=1.0, epsilon=1e-7, ssim_weight=0.0
 ):
-    """L_vs, eq. 1 with the Charbonnier penalty of eq. 4, mean over the valid pixels of each example.
+    """L_vs, eq. 1 with the Charbonnier penalty of eq. 4, mean over the valid pixels of each
+    example.
 
     Args:
       target: [B, H, W, C] target frame I_t.
@@ -392,12 +411,13 @@ def flow_reconstruction_loss(
     Args:
       target: [B, H, W, C] frame I_t.
       reconstructed: [B, H, W, C] `I_{t+1}(p + F_{t->t+1}(p))` (`sampling.warp_with_flow`).
-      weight: [B, H, W, 1] visibility, `(1 - occlusion) * inside`; the caller stops its gradient so that
-        occluding everything is no way out of the loss.
+      weight: [B, H, W, 1] visibility, `(1 - occlusion) * inside`; the caller stops its gradient so
+        that occluding everything is no way out of the loss.
       alpha, beta, epsilon: Charbonnier constants.
       ssim_weight: share of DSSIM in the per-pixel error (`photometric_error`; paper: 0).
-      penalty: "charbonnier" (eq. 4, the paper) or "census" (`census_error`; the Charbonnier constants and
-        `ssim_weight` then play no part, and the pixels within 3 of the border get no weight).
+      penalty: "charbonnier" (eq. 4, the paper) or "census" (`census_error`; the Charbonnier
+        constants and `ssim_weight` then play no part, and the pixels within 3 of the border get no
+        weight).
 
     Returns:
       [B] per-example loss.
@@ -419,14 +439,15 @@ def smoothness_loss(disparity, image):
     """L_sd, eq. 5: edge-aware second-order smoothness, mean over pixels.
 
     `(|d2x D| exp(-10 |dx I|) + |d2y D| exp(-10 |dy I|)) / 2` with central second differences
-    `D[x+1] - 2 D[x] + D[x-1]` at interior pixels. The image gradient at a pixel is the larger of its two
-    one-sided differences (mean over channels), because the second difference spans both neighbours and
-    an edge on either side should free it. The map is normalised by its per-example mean, so the term does
-    not shrink by shrinking the map (monodepth2); any map affine in (x, y), such as the disparity of a plane,
-    costs exactly 0.
+    `D[x+1] - 2 D[x] + D[x-1]` at interior pixels. The image gradient at a pixel is the larger of
+    its two one-sided differences (mean over channels), because the second difference spans both
+    neighbours and an edge on either side should free it. The map is normalised by its per-example
+    mean, so the term does not shrink by shrinking the map (monodepth2); any map affine in (x, y),
+    such as the disparity of a plane, costs exactly 0.
 
     Args:
-      disparity: [B, H, W, 1] map to smooth (the training step passes disparity; see the module notes).
+      disparity: [B, H, W, 1] map to smooth (the training step passes disparity; see the module
+        notes).
       image: [B, H, W, C] frame the map belongs to.
 
     Returns:
@@ -478,8 +499,9 @@ def pose_consistency_loss(pose_forward, pose_backward, alpha=0.45, beta=1.0, eps
 def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=0.5):
     """Occlusion target from forward-backward flow consistency (UnFlow), without gradient.
 
-    A pixel p of frame t is occluded when `p + F_f(p)` leaves the image, or when the backward flow found
-    there does not bring it back: `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2`.
+    A pixel p of frame t is occluded when `p + F_f(p)` leaves the image, or when the backward flow
+    found there does not bring it back:
+    `|F_f + F_b(p + F_f)|^2 > alpha1 (|F_f|^2 + |F_b(p + F_f)|^2) + alpha2`.
 
     Args:
       flow_forward: [B, H, W, 2] `F_{t->t+1}`.
@@ -521,7 +543,8 @@ def occlusion_loss(occlusion, target):
 
 
 def _level_output(outputs, name, level, size, upsample):
-    """The output `name` at `level`; with `upsample`, resized to `size` (flow rescaled to those pixels)."""
+    """The output `name` at `level`; with `upsample`, resized to `size` (flow rescaled to those
+    pixels)."""
     if level == 0:
         return outputs[name]
     value = outputs[f"{name}_level{level}"]
@@ -588,12 +611,13 @@ def _split_frames(frames):
 
 
 def _level_terms(level, passes, K, config, occlusion_weight):
-    """The per-pass terms of one loss level, averaged over the two passes, and the first pass's pictures.
+    """The per-pass terms of one loss level, averaged over the two passes, and the first pass's
+    pictures.
 
     Args:
       level: 0 (the full-resolution outputs) or l >= 1 (the `_level{l}` outputs).
-      passes: two (target frame, source frame, its outputs, the other pass's outputs, T_{t->s} [B, 4, 4]),
-        the frames at the input resolution.
+      passes: two (target frame, source frame, its outputs, the other pass's outputs, T_{t->s} [B,
+        4, 4]), the frames at the input resolution.
       K: intrinsics at the input resolution.
       config: `LossConfig`; its `loss_resolution` says where a level l >= 1 is scored.
       occlusion_weight: scalar, how much the predicted occlusion masks L_ir.
@@ -654,22 +678,24 @@ def dfpnet_objective(
 ) -> Tuple[tf.Tensor, Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
     """Eq. 7 over the two passes (I_t, I_t+1) and (I_t+1, I_t).
 
-    The per-pass terms (vs, ir, sd, occ) are averaged over the two passes and over `config.loss_levels`;
-    L_p couples the two passes once. Smoothness acts on the mean-normalised disparity.
+    The per-pass terms (vs, ir, sd, occ) are averaged over the two passes and over
+    `config.loss_levels`; L_p couples the two passes once. Smoothness acts on the mean-normalised
+    disparity.
 
     Args:
-      frames: [B, H, W, C] the pair on the last axis, C = 2c: `frames[..., :c]` is I_t, the rest I_t+1 (the
-        network input, grayscale, c = 1).
+      frames: [B, H, W, C] the pair on the last axis, C = 2c: `frames[..., :c]` is I_t, the rest
+        I_t+1 (the network input, grayscale, c = 1).
       K: [B, 3, 3] or [3, 3] intrinsics.
-      outputs_forward: model outputs on (I_t, I_t+1): `depth`, `disparity`, `flow`, `occlusion` [B, H, W, .]
-        (and their `_level{l}` versions for the levels in `config.loss_levels`), `pose` [B, 6].
+      outputs_forward: model outputs on (I_t, I_t+1): `depth`, `disparity`, `flow`, `occlusion`
+        [B, H, W, .] (and their `_level{l}` versions for the levels in `config.loss_levels`), `pose`
+        [B, 6].
       outputs_backward: model outputs on (I_t+1, I_t), same keys.
       config: weights and constants.
-      weights: the weights the schedule sets per step (`training.schedule.step_weights`), scalars under
-        the keys of `LOSS_WEIGHTS`: `lambda_sd`, the smoothness weight, and `occlusion_weight` in [0, 1],
-        how much the predicted occlusion masks L_ir (0 weights L_ir by `inside` alone; the occlusion
-        head's own term is unaffected). None: `default_weights(config)`, the weights after the schedule's
-        switches.
+      weights: the weights the schedule sets per step (`training.schedule.step_weights`), scalars
+        under the keys of `LOSS_WEIGHTS`: `lambda_sd`, the smoothness weight, and `occlusion_weight`
+        in [0, 1], how much the predicted occlusion masks L_ir (0 weights L_ir by `inside` alone;
+        the occlusion head's own term is unaffected). None: `default_weights(config)`, the weights
+        after the schedule's switches.
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).

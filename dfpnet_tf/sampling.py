@@ -1,9 +1,10 @@
 """Bilinear sampling and flow warping: the project's only import of TensorFlow Addons.
 
-TF Addons is end of life and does not import with TF >= 2.16 (docs/CONVENTIONS.md, 'The stack'), so it is confined to
-this adapter: moving to a newer TensorFlow means rewriting these two functions and nothing else. The
-adapter also owns the conversion between the project's flow convention, `(u, v) = (dx, dy)` added to the
-pixel position, and `tfa.image.dense_image_warp`'s, `(dy, dx)` subtracted from it.
+TF Addons is end of life and does not import with TF >= 2.16 (docs/CONVENTIONS.md, 'The stack'), so
+it is confined to this adapter: moving to a newer TensorFlow means rewriting these two functions and
+nothing else. The adapter also owns the conversion between the project's flow convention,
+`(u, v) = (dx, dy)` added to the pixel position, and `tfa.image.dense_image_warp`'s, `(dy, dx)`
+subtracted from it.
 """
 
 import warnings
@@ -11,7 +12,8 @@ import warnings
 import tensorflow as tf
 
 with warnings.catch_warnings():
-    # TF Addons warns of its end of life on every import; docs/CONVENTIONS.md, 'The stack', says why it stays.
+    # TF Addons warns of its end of life on every import; docs/CONVENTIONS.md, 'The stack', says why
+    # it stays.
     warnings.simplefilter("ignore", UserWarning)
     import tensorflow_addons as tfa
 
@@ -19,7 +21,8 @@ from dfpnet_tf import geometry
 
 
 def _inside(coords, height, width):
-    """[B, h, w, 2] (x, y) -> [B, h, w, 1] float32, 1 where the sample lies within the pixel centres."""
+    """[B, h, w, 2] (x, y) -> [B, h, w, 1] float32, 1 where the sample lies within the pixel
+    centres."""
     x, y = coords[..., 0], coords[..., 1]
     w = tf.cast(width, tf.float32) - 1.0
     h = tf.cast(height, tf.float32) - 1.0
@@ -28,8 +31,8 @@ def _inside(coords, height, width):
 
 
 def _finite_or(tensor, fallback):
-    """Replaces non-finite entries: TF Addons casts coordinates to gather indices, and a NaN becomes an
-    out-of-range index that crashes the op instead of giving a value the caller could mask."""
+    """Replaces non-finite entries: TF Addons casts coordinates to gather indices, and a NaN becomes
+    an out-of-range index that crashes the op instead of giving a value the caller could mask."""
     return tf.where(tf.math.is_finite(tensor), tensor, tf.cast(fallback, tensor.dtype))
 
 
@@ -52,8 +55,8 @@ def bilinear_sample(image, coords):
 
     Returns:
       values: [B, h, w, C] sampled values.
-      valid: [B, h, w, 1] float32, 1 where `0 <= x <= W - 1` and `0 <= y <= H - 1` (0 where a coordinate
-        is not finite).
+      valid: [B, h, w, 1] float32, 1 where `0 <= x <= W - 1` and `0 <= y <= H - 1` (0 where a
+        coordinate is not finite).
     """
     image = tf.convert_to_tensor(image, tf.float32)
     coords = tf.convert_to_tensor(coords, tf.float32)
@@ -79,8 +82,8 @@ def warp_with_flow(image, flow):
 
     Returns:
       warped: [B, H, W, C].
-      valid: [B, H, W, 1] float32, 1 where `p + flow(p)` lies inside the image (0 where the flow is not
-        finite).
+      valid: [B, H, W, 1] float32, 1 where `p + flow(p)` lies inside the image (0 where the flow is
+        not finite).
     """
     image = tf.convert_to_tensor(image, tf.float32)
     flow = tf.convert_to_tensor(flow, tf.float32)
@@ -100,13 +103,15 @@ def _flow_inside(flow, height, width):
 
 
 def flow_inside(flow):
-    """Where a flow lands inside the frame it points into: the border part of `warp_with_flow`'s `valid`.
+    """Where a flow lands inside the frame it points into: the border part of `warp_with_flow`'s
+    `valid`.
 
     Args:
       flow: [B, H, W, 2] `(u, v)` in pixels, into a frame of the same size.
 
     Returns:
-      [B, H, W, 1] float32, 1 where `p + flow(p)` lies within the pixel centres (0 where it is not finite).
+      [B, H, W, 1] float32, 1 where `p + flow(p)` lies within the pixel centres (0 where it is not
+      finite).
     """
     flow = tf.convert_to_tensor(flow, tf.float32)
     _check(flow, "flow", 4, 2, "[B, H, W, 2]")

@@ -1,20 +1,24 @@
-"""Pictures of DFPNet outputs, drawn with OpenCV: depth colour maps, the flow colour wheel, occlusion, trajectory.
+"""Pictures of DFPNet outputs, drawn with OpenCV: depth colour maps, the flow colour wheel,
+occlusion, trajectory.
 
-All functions take numpy arrays and return uint8 BGR (or gray) images ready for `cv2.imwrite`; nothing
-here imports TensorFlow.
+All functions take numpy arrays and return uint8 BGR (or gray) images ready for `cv2.imwrite`;
+nothing here imports TensorFlow.
 
 - Depth is shown as inverse depth (near = bright), normalised per image between its minimum and 95th
   percentile (monodepth2's choice: a few very near pixels do not wash the picture out), through
   `cv2.applyColorMap` with `COLORMAP_MAGMA`.
-- Flow uses the Middlebury colour coding of Baker et al. (ICCV 2007, Scharstein's `colorcode.cpp`), the
-  coding of the KITTI and Sintel tools and most papers: a wheel of 55 hues in six ramps (red-yellow 15,
-  yellow-green 6, green-cyan 4, cyan-blue 11, blue-magenta 13, magenta-red 6), indexed by
-  `atan2(-v, -u)` and interpolated linearly between neighbours, so that with y pointing down flow to the
-  right is red, down is yellow, left is cyan-blue and up is blue-violet. The magnitude, divided by
-  `max_magnitude` (by default the field's largest known magnitude), fades the colour to white at zero;
-  beyond 1 the colour is darkened to 75 %. Unknown flow (NaN, or above 1e9 as Middlebury marks it) is black.
-- Occlusion is the network's soft probability p as gray `round(255 p)` (white = occluded), not a binary mask.
-- The trajectory is the camera centres seen from above: x (right) across, z (forward) up the picture.
+- Flow uses the Middlebury colour coding of Baker et al. (ICCV 2007, Scharstein's `colorcode.cpp`),
+  the coding of the KITTI and Sintel tools and most papers: a wheel of 55 hues in six ramps
+  (red-yellow 15, yellow-green 6, green-cyan 4, cyan-blue 11, blue-magenta 13, magenta-red 6),
+  indexed by `atan2(-v, -u)` and interpolated linearly between neighbours, so that with y pointing
+  down flow to the right is red, down is yellow, left is cyan-blue and up is blue-violet. The
+  magnitude, divided by `max_magnitude` (by default the field's largest known magnitude), fades the
+  colour to white at zero; beyond 1 the colour is darkened to 75 %. Unknown flow (NaN, or above 1e9
+  as Middlebury marks it) is black.
+- Occlusion is the network's soft probability p as gray `round(255 p)` (white = occluded), not a
+  binary mask.
+- The trajectory is the camera centres seen from above: x (right) across, z (forward) up the
+  picture.
 """
 
 import cv2
@@ -24,8 +28,9 @@ from dfpnet_tf import formats
 
 DEPTH_COLORMAP = cv2.COLORMAP_MAGMA
 DEPTH_UPPER_PERCENTILE = 95.0
-# Hues per ramp of the Middlebury wheel, in wheel order; the ramps go red -> yellow -> green -> cyan ->
-# blue -> magenta -> red, each changing one RGB channel (more hues where the eye tells more shades apart).
+# Hues per ramp of the Middlebury wheel, in wheel order; the ramps go red -> yellow -> green -> cyan
+# -> blue -> magenta -> red, each changing one RGB channel (more hues where the eye tells more
+# shades apart).
 FLOW_WHEEL_RAMPS = (15, 6, 4, 11, 13, 6)
 # Outside the magnitude range the Middlebury coding keeps the hue and dims it.
 _OUT_OF_RANGE_DIMMING = 0.75
@@ -71,7 +76,8 @@ def flow_color_wheel():
     Returns:
       uint8 [55, 3] RGB; row 0 is red, and the ramps follow `FLOW_WHEEL_RAMPS`.
     """
-    # (channel that changes, whether it rises from 0 or falls from 255) per ramp; the other channels hold.
+    # (channel that changes, whether it rises from 0 or falls from 255) per ramp; the other channels
+    # hold.
     changes = ((1, True), (0, False), (2, True), (1, False), (0, True), (2, False))
     colour = np.array([255, 0, 0])
     rows = []
@@ -90,8 +96,8 @@ def flow_to_color(flow, max_magnitude=None):
 
     Args:
       flow: [H, W, 2] (u, v) pixels; NaN or |value| > 1e9 marks unknown flow.
-      max_magnitude: magnitude shown at full colour; defaults to the largest magnitude of the known flow
-        (1 for a still field, which is then white).
+      max_magnitude: magnitude shown at full colour; defaults to the largest magnitude of the known
+        flow (1 for a still field, which is then white).
 
     Returns:
       uint8 [H, W, 3] BGR.
@@ -127,7 +133,8 @@ def occlusion_to_image(occlusion):
     """The soft occlusion map as a gray image: `round(255 p)` for the probability p in [0, 1].
 
     The network's occlusion is a probability, not a decision, so the picture is graded: 0 = surely
-    visible in frame t + 1, 255 = surely occluded, 128 = p of 0.5. Values outside [0, 1] are clipped.
+    visible in frame t + 1, 255 = surely occluded, 128 = p of 0.5. Values outside [0, 1] are
+    clipped.
 
     Args:
       occlusion: [H, W] or [H, W, 1] occlusion probability.
@@ -148,8 +155,8 @@ def draw_trajectory(positions, size=512, margin=32):
       margin: border left free around the path.
 
     Returns:
-      uint8 [size, size, 3] BGR: white background, gray axes through the origin, the path in blue, the
-      start as a green dot and the end as a red dot, the extent written in the corner.
+      uint8 [size, size, 3] BGR: white background, gray axes through the origin, the path in blue,
+      the start as a green dot and the end as a red dot, the extent written in the corner.
     """
     positions = np.asarray(positions, np.float64)
     if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] == 0:

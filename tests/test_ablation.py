@@ -1,4 +1,5 @@
-"""The ablation driver (`python -m dfpnet_tf.ablation`): its rows file, its table, and one tiny study end to end."""
+"""The ablation driver (`python -m dfpnet_tf.ablation`): its rows file, its table, and one tiny
+study end to end."""
 
 import json
 import os
@@ -97,8 +98,9 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
             check=True,
             capture_output=True,
         )
-    # One row trained: the table of several rows is test_table_gives_means_and_ratios_to_the_baselines, and each
-    # row costs a training and three evaluation processes.
+    # One row trained: the table of several rows is
+    # test_table_gives_means_and_ratios_to_the_baselines, and each row costs a training and three
+    # evaluation processes.
     rows = _write(tmp_path / "rows.txt", "ssim | --train=loss.ssim_weight=0.85\n")
     command = [
         sys.executable,

@@ -1,4 +1,5 @@
-"""Bad input and faults (issue 16): corrupt images, damaged checkpoints, a full disk, a killed export.
+"""Bad input and faults (issue 16): corrupt images, damaged checkpoints, a full disk, a killed
+export.
 
 Each case asserts the exit code or the exception, the one-line message (what was received, what was
 expected), and that nothing was lost: the pairs that decode still arrive, the previous checkpoint or
@@ -34,7 +35,8 @@ DATE = "2011_09_26"
 
 
 def _drive(tmp_path, frames, corrupt=(), hw=HW):
-    """A KITTI raw drive of `frames` flat frames; the frames numbered in `corrupt` get zeroed pixel data."""
+    """A KITTI raw drive of `frames` flat frames; the frames numbered in `corrupt` get zeroed pixel
+    data."""
     root = str(tmp_path / "kitti")
     drive = fx.make_kitti_raw(root, drives=((DATE, "0001", frames),), hw=hw)[0]
     paths = [os.path.join(drive, "image_02", "data", f"{n:010d}.png") for n in range(frames)]
@@ -259,8 +261,9 @@ def _damage(prefix, how):
     if how == "truncated data":
         fx.truncate(data)
     elif how == "flipped data bytes":
-        # The epoch counter, the first tensor of the shard. (Flipped bytes inside the iterator state, the
-        # next one, can crash TF's RestoreV2 outright: docs/DESIGN.md "Errors and faults".)
+        # The epoch counter, the first tensor of the shard. (Flipped bytes inside the iterator
+        # state, the next one, can crash TF's RestoreV2 outright: docs/DESIGN.md "Errors and
+        # faults".)
         raw = bytearray(open(data, "rb").read())
         raw[0:8] = bytes(b ^ 0xFF for b in raw[0:8])
         open(data, "wb").write(bytes(raw))
@@ -503,7 +506,8 @@ def test_an_invalid_config_json_is_named_in_one_line(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """A run directory of the tiny DFPNet with two checkpoints (7, then 9 of other weights); the weights of 7."""
+    """A run directory of the tiny DFPNet with two checkpoints (7, then 9 of other weights); the
+    weights of 7."""
     run_dir = str(tmp_path_factory.mktemp("tiny_run") / "run")
     config = DFPNetConfig.tiny()
     tf.keras.utils.set_random_seed(11)
@@ -653,8 +657,8 @@ def test_the_staging_directory_of_a_killed_export_is_removed_by_the_next_one(tmp
 
 
 def _kill_mid_export(out):
-    """Starts an export (with TFLite, so it runs for a while after the SavedModel), kills it with SIGKILL once
-    its staging directory holds saved_model.pb."""
+    """Starts an export (with TFLite, so it runs for a while after the SavedModel), kills it with
+    SIGKILL once its staging directory holds saved_model.pb."""
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -702,7 +706,8 @@ def test_kill_9_mid_export_leaves_nothing_or_the_previous_export_intact(tmp_path
 
 
 def _train_command(run_dir, *extra):
-    """dfpnet-train on the smoke experiment's synthetic drives, made long enough to be stopped by hand."""
+    """dfpnet-train on the smoke experiment's synthetic drives, made long enough to be stopped by
+    hand."""
     return [
         sys.executable,
         "-m",
@@ -759,7 +764,8 @@ def test_a_signal_in_training_writes_a_checkpoint_and_the_run_resumes_from_it(
     line = stderr.strip().splitlines()[-1]
     assert line.startswith(f"dfpnet-train: stopped by {signal.Signals(signum).name} at step "), line
     stopped_at = int(line.split(" at step ")[1].split(";")[0])
-    # The checkpoint is the step it stopped at (checkpoint_every=1000 would have written none before 1000).
+    # The checkpoint is the step it stopped at (checkpoint_every=1000 would have written none before
+    # 1000).
     assert checkpoint_lib.latest_checkpoint(run_dir).endswith(f"ckpt-{stopped_at}")
     assert _logged_steps(run_dir)[-1] == stopped_at
     if signum == signal.SIGINT:
@@ -785,7 +791,8 @@ def test_the_first_signal_asks_for_a_stop_and_leaves_the_second_to_the_system():
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.1)  # Python runs the handler between two bytecodes of the main thread
         assert stop.received == "SIGTERM"
-        # A second signal would now end the process at once: both are back to the system's default action.
+        # A second signal would now end the process at once: both are back to the system's default
+        # action.
         assert (
             signal.getsignal(signal.SIGINT) is signal.SIG_DFL
             and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

@@ -1,9 +1,9 @@
 """Tests of `make bench` (benchmarks/run_all.py) and the figures of benchmarks/common.py.
 
 The fast tests run run_all's real process machinery on small fake benchmarks (plain Python, no
-TensorFlow): a benchmark that succeeds, one that fails after writing a figure, one that writes nothing,
-one that outlives the budget. The slow test runs every real benchmark through run_all at the `smoke`
-preset's tiny sizes.
+TensorFlow): a benchmark that succeeds, one that fails after writing a figure, one that writes
+nothing, one that outlives the budget. The slow test runs every real benchmark through run_all at
+the `smoke` preset's tiny sizes.
 """
 
 import importlib
@@ -29,14 +29,14 @@ _REFERENCE = common.reference_from_times([0.5, 0.4, 0.6], "test")  # median 0.5 
 
 @pytest.fixture
 def bench_pythonpath(monkeypatch):
-    """benchmarks/ on the PYTHONPATH of every subprocess the test starts, run_all's stages included: the
-    fake benchmarks import `common` as the real ones do."""
+    """benchmarks/ on the PYTHONPATH of every subprocess the test starts, run_all's stages included:
+    the fake benchmarks import `common` as the real ones do."""
     monkeypatch.setenv("PYTHONPATH", benchmarks.pythonpath())
 
 
 def _fake_benchmark(tmp_path, name, body):
-    """A benchmark script that builds a ResultFile like the real ones, then runs `body` (run it under
-    `bench_pythonpath`)."""
+    """A benchmark script that builds a ResultFile like the real ones, then runs `body` (run it
+    under `bench_pythonpath`)."""
     path = tmp_path / f"{name}.py"
     path.write_text(
         textwrap.dedent(f"""\
@@ -111,7 +111,8 @@ def test_select_stages():
 
 @pytest.mark.parametrize("preset", sorted(run_all.PRESETS))
 def test_preset_flags_exist_in_their_scripts(preset):
-    """Every flag a preset passes is defined by its script (absl would abort the stage otherwise)."""
+    """Every flag a preset passes is defined by its script (absl would abort the stage
+    otherwise)."""
     for stage in run_all.PRESETS[preset]:
         with open(stage.script) as f:
             source = f.read()
@@ -238,7 +239,8 @@ def test_list_prints_the_stages_without_running_them():
 @pytest.mark.long(minutes=14)
 @pytest.mark.slow
 def test_smoke_preset_runs_every_benchmark(tmp_path):
-    """Every real benchmark at tiny sizes through run_all: one JSON, every figure with ratio and settings."""
+    """Every real benchmark at tiny sizes through run_all: one JSON, every figure with ratio and
+    settings."""
     out = tmp_path / "bench.json"
     proc = subprocess.run(
         [
@@ -302,16 +304,17 @@ def test_interrupt_stops_the_stage_and_keeps_its_figures(tmp_path, bench_pythonp
         [sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL
     )
     try:
-        # Only once the stage runs is run_all's SIGINT handler in place: a signal sent earlier (the imports
-        # of a crowded machine can take longer than the 30 s this loop once allowed) hits Python's default
-        # handler and the driver exits 1 with a KeyboardInterrupt.
+        # Only once the stage runs is run_all's SIGINT handler in place: a signal sent earlier (the
+        # imports of a crowded machine can take longer than the 30 s this loop once allowed) hits
+        # Python's default handler and the driver exits 1 with a KeyboardInterrupt.
         deadline = time.monotonic() + 300
         while not started.exists() and time.monotonic() < deadline and driver.poll() is None:
             time.sleep(0.1)
         assert started.exists(), f"the fake stage never started (driver exit code {driver.poll()})"
         driver.send_signal(signal.SIGINT)
-        # The driver may take up to 10 s to stop the stage (SIGTERM, then SIGKILL) and up to 20 s for the two
-        # git calls of the report (10 s timeout each) before it exits; 30 s, the old bound, left no margin.
+        # The driver may take up to 10 s to stop the stage (SIGTERM, then SIGKILL) and up to 20 s
+        # for the two git calls of the report (10 s timeout each) before it exits; 30 s, the old
+        # bound, left no margin.
         assert driver.wait(timeout=120) == 130
     finally:
         if driver.poll() is None:
@@ -339,7 +342,8 @@ def test_result_file_replaces_a_refined_figure(tmp_path):
 def test_profile_self_times_subtract_nested_events_exactly():
     bench_profile = benchmarks.load("bench_profile")
 
-    # A parent [0, 100) holding two children [10, 30) and [40, 90); the second holds [50, 60); then a sibling.
+    # A parent [0, 100) holding two children [10, 30) and [40, 90); the second holds [50, 60); then
+    # a sibling.
     events = [("parent", 0, 100), ("a", 10, 20), ("b", 40, 50), ("c", 50, 10), ("next", 100, 5)]
     assert sorted(bench_profile.self_times(events)) == sorted(
         [("parent", 30), ("a", 20), ("b", 40), ("c", 10), ("next", 5)]
@@ -382,7 +386,8 @@ def test_profile_families_follow_scope_then_type(scope, op_type, family):
 
 
 def test_profile_module_can_be_imported_beside_the_tools():
-    """Its flags are registered only when it runs as a script (`--model` is also dfpnet-infer's flag)."""
+    """Its flags are registered only when it runs as a script (`--model` is also dfpnet-infer's
+    flag)."""
     importlib.import_module("dfpnet_tf.export.infer")  # registers its flags
     bench_profile = benchmarks.load("bench_profile")
 

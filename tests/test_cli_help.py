@@ -1,4 +1,5 @@
-"""`--help` of every console script in setup.py: exit status 0, the tool's description and its own flags."""
+"""`--help` of every console script in setup.py: exit status 0, the tool's description and its own
+flags."""
 
 import ast
 import os
@@ -22,7 +23,8 @@ def _console_scripts():
 
 
 def _defined_flags(module):
-    """Names of the flags a module defines itself (`flags.DEFINE_*("name", ...)`), read from its source."""
+    """Names of the flags a module defines itself (`flags.DEFINE_*("name", ...)`), read from its
+    source."""
     path = os.path.join(ROOT, *module.split(".")) + ".py"
     with open(path, encoding="utf-8") as handle:
         tree = ast.parse(handle.read())

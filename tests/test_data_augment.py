@@ -1,9 +1,10 @@
-"""Augmentation and decoding: K and flow stay right under resize/flip/rotation; photometric sharing; decoders.
+"""Augmentation and decoding: K and flow stay right under resize/flip/rotation; photometric sharing;
+decoders.
 
 The geometry oracle: a known 3D point X is drawn as a Gaussian blob at its projection K X. After any
-transform, the blob's intensity centroid must sit at K' X', where K' is the K the pipeline reports and X'
-the point in the transformed camera (mirror: (-X, Y, Z); quarter turn k counter-clockwise: the camera
-rolls, X' = (Y, -X, Z) per turn), derived here independently of the code under test.
+transform, the blob's intensity centroid must sit at K' X', where K' is the K the pipeline reports
+and X' the point in the transformed camera (mirror: (-X, Y, Z); quarter turn k counter-clockwise:
+the camera rolls, X' = (Y, -X, Z) per turn), derived here independently of the code under test.
 """
 
 import os
@@ -46,7 +47,8 @@ def _transform_point(X, flip, k):
 
 
 def _element(hw=(96, 160), flow=(3.0, -2.0)):
-    """A pair whose frame t has the blob at K X and frame t+1 has it moved by `flow`, with that flow as GT."""
+    """A pair whose frame t has the blob at K X and frame t+1 has it moved by `flow`, with that flow
+    as GT."""
     c = _project(_K, _POINT)
     rgb_t = np.repeat(_blob(hw, c)[..., None], 3, -1)
     rgb_t1 = np.repeat(_blob(hw, c + np.array(flow))[..., None], 3, -1)
@@ -134,7 +136,8 @@ def test_random_rotation_draws_every_quarter_turn_uniformly():
 
 @pytest.mark.slow
 def test_pipeline_K_matches_blob_for_every_augmented_element(tmp_path):
-    """End to end: whatever flip and rotation each batch got, the K it carries projects X onto the blob."""
+    """End to end: whatever flip and rotation each batch got, the K it carries projects X onto the
+    blob."""
     hw = (96, 160)
     drive = fx.make_kitti_raw(str(tmp_path), drives=(("2011_09_26", "0001", 2),), hw=hw)[0]
     image = (np.repeat(_blob(hw, _project(_K, _POINT))[..., None], 3, -1) * 200 + 20).astype(

@@ -1,4 +1,5 @@
-"""The dataset writers of tests/support/fixtures.py write files the readers of dfpnet_tf.formats read back."""
+"""The dataset writers of tests/support/fixtures.py write files the readers of dfpnet_tf.formats
+read back."""
 
 import os
 

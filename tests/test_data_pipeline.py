@@ -1,4 +1,5 @@
-"""build_dataset: pair order, determinism and exact resume, mixes, stages, cache, bad files, the CLI."""
+"""build_dataset: pair order, determinism and exact resume, mixes, stages, cache, bad files, the
+CLI."""
 
 import json
 import os

@@ -1,4 +1,5 @@
-"""Readers on tiny fixtures in the real layouts: pair order, intrinsics, options and every bad input."""
+"""Readers on tiny fixtures in the real layouts: pair order, intrinsics, options and every bad
+input."""
 
 import dataclasses
 import os
@@ -242,7 +243,8 @@ def test_short_sequence_is_skipped_and_counted(tmp_path):
 
 
 def test_pair_with_frames_of_different_sizes_raises_in_strict_mode(tmp_path):
-    # By default the odd frame's pairs are skipped with both sizes (tests/test_bad_input.py); strict stops.
+    # By default the odd frame's pairs are skipped with both sizes (tests/test_bad_input.py); strict
+    # stops.
     drive = fx.make_kitti_raw(str(tmp_path))[0]
     fx.write_png(
         os.path.join(drive, "image_02", "data", "0000000001.png"), fx.flat_frame(1, (64, 90))
@@ -289,7 +291,8 @@ def test_config_refuses_bad_camera_and_stride_fields(field, value, message):
 
 
 def test_data_config_is_frozen_and_replaced_whole():
-    # A config shared by the scan, the pipeline and the run's config.json cannot change under one of them.
+    # A config shared by the scan, the pipeline and the run's config.json cannot change under one of
+    # them.
     config = DataConfig(height=64, width=96)
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.height = 128

@@ -1,7 +1,8 @@
-"""The `video` dataset: videos and frame folders, the frame cache, intrinsics, frame selection, static pairs.
+"""The `video` dataset: videos and frame folders, the frame cache, intrinsics, frame selection,
+static pairs.
 
-Fixtures are written here: 64x128 clips of a sliding random texture (MJPG in .avi, whose duplicated frames
-decode to identical pixels), frame folders, truncated files.
+Fixtures are written here: 64x128 clips of a sliding random texture (MJPG in .avi, whose duplicated
+frames decode to identical pixels), frame folders, truncated files.
 """
 
 import json
@@ -28,7 +29,8 @@ def _texture(seed=0, width=200):
 
 
 def _frames(shifts, seed=0):
-    """BGR frames of one texture seen at horizontal offsets `shifts` (equal shifts give equal frames)."""
+    """BGR frames of one texture seen at horizontal offsets `shifts` (equal shifts give equal
+    frames)."""
     texture = _texture(seed)
     return [np.ascontiguousarray(texture[:, s : s + HW[1]]) for s in shifts]
 
@@ -433,7 +435,8 @@ def test_pipeline_resizes_the_frames_and_scales_K(tmp_path):
     )
     import tensorflow as tf
 
-    # The first frame OpenCV decodes from the clip, resized as augment.resize does: the cache changed no pixel.
+    # The first frame OpenCV decodes from the clip, resized as augment.resize does: the cache
+    # changed no pixel.
     source = tf.image.convert_image_dtype(_decode_all(clip)[0][..., ::-1], tf.float32)
     expected = tf.round(
         tf.clip_by_value(tf.image.resize(source, (32, 64), antialias=True), 0.0, 1.0) * 255.0

@@ -1,5 +1,6 @@
-"""The demo's verdict (results.json) from the evaluation tables, without training: which scores are ahead
-of every rival, and each score's ratio to its trivial baseline, the cars included when the drive has them."""
+"""The demo's verdict (results.json) from the evaluation tables, without training: which scores are
+ahead of every rival, and each score's ratio to its trivial baseline, the cars included when the
+drive has them."""
 
 import json
 
@@ -66,7 +67,8 @@ def test_a_run_cut_by_the_time_budget_is_named_in_the_summary(tmp_path):
     )
     assert results["training"] == {"steps": 600, "planned_steps": 600}
     assert "Training stopped" not in demo._summary(results)  # pylint: disable=protected-access
-    # max_steps bounds the schedule when set; an epoch length left to the data gives no planned total.
+    # max_steps bounds the schedule when set; an epoch length left to the data gives no planned
+    # total.
     capped = demo._training_extent(  # pylint: disable=protected-access
         _run_dir(tmp_path / "capped", [10], dict(schedule, max_steps=40))
     )

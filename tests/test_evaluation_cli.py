@@ -1,4 +1,5 @@
-"""`dfpnet-eval` in prediction-file mode, run as a subprocess on files the tests write (issue 7, point 4)."""
+"""`dfpnet-eval` in prediction-file mode, run as a subprocess on files the tests write (issue 7,
+point 4)."""
 
 import json
 import os
@@ -261,7 +262,8 @@ def test_depth_files_cityscapes_table(tmp_path):
 
 
 def test_flow_files_middlebury_unknown_ground_truth_is_left_out(tmp_path):
-    # A Sintel-style .flo whose unknown pixels hold 1e10; scored as flow they would give an EPE of ~1e10.
+    # A Sintel-style .flo whose unknown pixels hold 1e10; scored as flow they would give an EPE of
+    # ~1e10.
     gt_dir, pred_dir = tmp_path / "gt", tmp_path / "pred"
     gt_dir.mkdir()
     pred_dir.mkdir()
@@ -277,7 +279,8 @@ def test_flow_files_middlebury_unknown_ground_truth_is_left_out(tmp_path):
 
 
 def _kitti_2015_fixture(root, count=2):
-    """training/flow_occ, flow_noc and obj_map as KITTI flow 2015 ships them, and .flo predictions."""
+    """training/flow_occ, flow_noc and obj_map as KITTI flow 2015 ships them, and .flo
+    predictions."""
     rng = np.random.default_rng(5)
     training = root / "training"
     for name in ("flow_occ", "flow_noc", "obj_map"):
@@ -347,7 +350,8 @@ def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
 
 
 def _synthetic_drive(root, frames=4, with_objects=True):
-    """A drive in the dfpnet-synth layout (depth, flow_occ, obj_map per frame; no images needed in file mode)."""
+    """A drive in the dfpnet-synth layout (depth, flow_occ, obj_map per frame; no images needed in
+    file mode)."""
     rng = np.random.default_rng(6)
     drive = root / "2000_01_01" / "2000_01_01_drive_0000_sync"
     depth_dir = drive / "proj_depth" / "groundtruth" / "image_02"
@@ -415,7 +419,8 @@ def test_depth_and_flow_files_on_synthetic_car_pixels(tmp_path):
 
 
 def _infer_output(out, drive, truth):
-    """The files dfpnet-infer writes for a frame folder of len(truth) frames (no model: known predictions)."""
+    """The files dfpnet-infer writes for a frame folder of len(truth) frames (no model: known
+    predictions)."""
     rng = np.random.default_rng(8)
     for name in ("depth", "flow", "occlusion"):
         (out / name).mkdir(parents=True)
@@ -492,7 +497,8 @@ def test_infer_output_folders_pair_with_the_ground_truth_by_frame_name(tmp_path)
 
 def test_depth_velodyne_split_by_name_and_unknown_split(tmp_path):
     np.save(str(tmp_path / "preds.npy"), np.ones((697, 4, 4), np.float32))
-    # The shipped Eigen split resolves by name: its first frame's drive is then looked for under --gt.
+    # The shipped Eigen split resolves by name: its first frame's drive is then looked for under
+    # --gt.
     result = eval_cli(
         "--task=depth",
         f"--pred={tmp_path / 'preds.npy'}",

@@ -1,4 +1,5 @@
-"""Model-mode test sets of dfpnet_tf.evaluation.datasets on tiny fixtures in each dataset's real layout."""
+"""Model-mode test sets of dfpnet_tf.evaluation.datasets on tiny fixtures in each dataset's real
+layout."""
 
 import json
 import os

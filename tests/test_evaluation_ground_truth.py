@@ -1,8 +1,9 @@
-"""Ground-truth readers of dfpnet_tf.evaluation, on fixtures written by the tests in the datasets' layouts.
+"""Ground-truth readers of dfpnet_tf.evaluation, on fixtures written by the tests in the datasets'
+layouts.
 
-The shared readers (`dfpnet_tf.formats`) are checked here too, against files written by OpenCV directly
-(issue 7, point 5): `.flo` against `cv2.readOpticalFlow`, KITTI flow and depth PNGs against uint16 arrays
-the test encodes by hand.
+The shared readers (`dfpnet_tf.formats`) are checked here too, against files written by OpenCV
+directly (issue 7, point 5): `.flo` against `cv2.readOpticalFlow`, KITTI flow and depth PNGs against
+uint16 arrays the test encodes by hand.
 """
 
 import json

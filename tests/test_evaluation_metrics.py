@@ -1,4 +1,5 @@
-"""Metrics of dfpnet_tf.evaluation against hand-computed answers on tiny inputs (issue 7, point 5)."""
+"""Metrics of dfpnet_tf.evaluation against hand-computed answers on tiny inputs (issue 7, point
+5)."""
 
 import math
 
@@ -32,7 +33,8 @@ def test_delta_is_symmetric_in_over_and_under_estimation():
 
 def test_garg_crop_bounds():
     mask = depth.crop_mask(10, 100, "garg")
-    # int(0.40810811 * 10) = 4, int(0.99189189 * 10) = 9, int(0.03594771 * 100) = 3, int(0.96405229 * 100) = 96.
+    # int(0.40810811 * 10) = 4, int(0.99189189 * 10) = 9, int(0.03594771 * 100) = 3,
+    # int(0.96405229 * 100) = 96.
     expected = np.zeros((10, 100), bool)
     for row in range(4, 9):
         for col in range(3, 96):
@@ -44,7 +46,8 @@ def test_garg_crop_bounds():
 
 
 def test_median_scaling_uses_valid_pixels_only():
-    # The last two gt values are invalid (0 and above 80 m); their predictions must not move the median.
+    # The last two gt values are invalid (0 and above 80 m); their predictions must not move the
+    # median.
     gt = np.array([[1.0, 2.0, 3.0, 0.0, 90.0]])
     pred = np.array([[10.0, 20.0, 30.0, 1000.0, 1000.0]])
     metrics, ratio = depth.evaluate_depth_image(pred, gt, crop="none")
@@ -111,7 +114,8 @@ def test_depth_abs_rel_on_object_pixels_uses_the_image_median_ratio():
     pred = np.array([[1.0, 1.0, 1.0, 1.0, 1.0]])
     objects = np.array([[0, 0, 1, 1, 1]], np.uint8)  # the last object pixel has no ground truth
     metrics, ratio = depth.evaluate_depth_image(pred, gt, crop="none", objects=objects)
-    # Median ratio over all valid pixels: median(10, 10, 20, 40) = 15, so every prediction becomes 15 m.
+    # Median ratio over all valid pixels: median(10, 10, 20, 40) = 15, so every prediction becomes
+    # 15 m.
     assert ratio == pytest.approx(15.0)
     assert metrics["abs_rel_fg"] == pytest.approx((5 / 20 + 25 / 40) / 2)
     assert metrics["abs_rel"] == pytest.approx((0.5 + 0.5 + 5 / 20 + 25 / 40) / 4)
@@ -225,7 +229,8 @@ def test_flow_background_and_object_metrics_hand_computed():
     }
     with pytest.raises(ValueError, match=r"object map has shape \(1, 4\); expected \(1, 5\)"):
         flow.flow_metrics(pred, gt, valid, objects[:, :4])
-    # Object metrics average over the images that have object pixels only; without maps they are absent.
+    # Object metrics average over the images that have object pixels only; without maps they are
+    # absent.
     summary = flow.evaluate_flow(
         [pred, pred], [gt, gt], [valid, valid], objects=[objects, np.zeros((1, 5), np.uint8)]
     )
@@ -305,7 +310,8 @@ def test_pose_bad_input():
 
 
 def test_chain_relative_poses_forward_motion():
-    # Camera moving 1 m forward per frame: a world point's camera z drops by 1, so T_{t->t+1} = translate(0,0,-1).
+    # Camera moving 1 m forward per frame: a world point's camera z drops by 1, so T_{t->t+1} =
+    # translate(0,0,-1).
     step = _translations([[0, 0, -1.0]])[0]
     trajectory = pose.chain_relative_poses(np.stack([step] * 3))
     np.testing.assert_allclose(trajectory[:, :3, 3], [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 0, 3]])

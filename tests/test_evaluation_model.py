@@ -1,8 +1,9 @@
-"""`dfpnet-eval` model mode: model detection, the SavedModel and Keras adapters, and the synthetic test sets.
+"""`dfpnet-eval` model mode: model detection, the SavedModel and Keras adapters, and the synthetic
+test sets.
 
 The SavedModel is a stand-in written by the test with exactly the signatures of docs/INTERFACES.md
-(`depth`, `flow`, `pose`; inputs `image_t`, `image_t1` uint8 RGB), whose outputs are known functions of the
-input, so the evaluation's answers are known too.
+(`depth`, `flow`, `pose`; inputs `image_t`, `image_t1` uint8 RGB), whose outputs are known functions
+of the input, so the evaluation's answers are known too.
 """
 
 import json
@@ -31,7 +32,8 @@ def _gt_depth(rgb):
 
 
 def _write_synthetic(root):
-    """The synthetic layout of docs/INTERFACES.md: camera moving 1 m forward per frame, flow constant."""
+    """The synthetic layout of docs/INTERFACES.md: camera moving 1 m forward per frame, flow
+    constant."""
     drive = os.path.join(root, _DRIVE)
     for sub in ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc"):
         os.makedirs(os.path.join(drive, sub))
@@ -189,7 +191,8 @@ def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
         task: json.loads((tmp_path / f"{task}.json").read_text())
         for task in ("depth", "flow", "pose")
     }
-    # Depth: the stand-in is half the ground truth before PNG quantisation; median scaling removes the half.
+    # Depth: the stand-in is half the ground truth before PNG quantisation; median scaling removes
+    # the half.
     drive = os.path.join(synthetic, _DRIVE)
     preds, gts = [], []
     for i in range(_FRAMES):
@@ -219,7 +222,8 @@ def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
 
     config = DFPNetConfig.tiny()
     model = build_dfpnet(config)
-    # A run directory as dfpnet-train writes it (docs/INTERFACES.md): config.json and a checkpoint with model=.
+    # A run directory as dfpnet-train writes it (docs/INTERFACES.md): config.json and a checkpoint
+    # with model=.
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(
@@ -260,7 +264,8 @@ def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
     config = DFPNetConfig.tiny()
     run = tmp_path / "run"
     run.mkdir()
-    # config.json only, as a run directory is before its first checkpoint; seed 3 as TrainConfig.seed.
+    # config.json only, as a run directory is before its first checkpoint; seed 3 as
+    # TrainConfig.seed.
     (run / "config.json").write_text(
         json.dumps(
             {"model": config.to_dict(), "train": {"seed": 3}, "data": {"height": 32, "width": 64}}

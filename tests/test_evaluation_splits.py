@@ -1,4 +1,5 @@
-"""The split files shipped in data_pipeline/splits/: their standard sizes, and both readers taking a name."""
+"""The split files shipped in data_pipeline/splits/: their standard sizes, and both readers taking a
+name."""
 
 import os
 
@@ -8,8 +9,9 @@ from support import fixtures as fx
 from data_pipeline import DataConfig, kitti, scan_dataset, splits
 from dfpnet_tf.evaluation import ground_truth
 
-# The published sizes: Eigen et al.'s 697 test frames, the 652 of them with KITTI's improved ground truth,
-# and monodepth2's counts of the Zhou et al. split (39,810 training and 4,424 validation frames).
+# The published sizes: Eigen et al.'s 697 test frames, the 652 of them with KITTI's improved ground
+# truth, and monodepth2's counts of the Zhou et al. split (39,810 training and 4,424 validation
+# frames).
 STANDARD_SIZES = {
     "eigen": 697,
     "eigen_benchmark": 652,

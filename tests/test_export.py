@@ -1,4 +1,5 @@
-"""Tests of dfpnet_tf.export.savedmodel: the serving graph, the per-task signatures and the SavedModel."""
+"""Tests of dfpnet_tf.export.savedmodel: the serving graph, the per-task signatures and the
+SavedModel."""
 
 import json
 import os
@@ -49,7 +50,8 @@ def test_preprocess_gray_matches_opencv_and_resizes():
     pair, input_size, net_size = savedmodel.preprocess(image_t, image_t1)
     assert input_size == net_size == (64, 96)
     assert pair.shape == (2, 64, 96, 2) and pair.dtype == tf.float32
-    # OpenCV's RGB2GRAY uses the same ITU-R 601 weights; it rounds to uint8, hence the 1/255 tolerance.
+    # OpenCV's RGB2GRAY uses the same ITU-R 601 weights; it rounds to uint8, hence the 1/255
+    # tolerance.
     for b in range(2):
         for c, image in enumerate((image_t, image_t1)):
             expected = cv2.cvtColor(image[b], cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
@@ -193,7 +195,8 @@ def test_saved_model_loads_and_agrees_in_a_fresh_process(serving, tmp_path):
     np.savez(tmp_path / "frames.npz", image_t=image_t, image_t1=image_t1)
     script = tmp_path / "fresh.py"
     script.write_text(FRESH_PROCESS)
-    # cwd outside the repository, so the project cannot be imported by accident from the working dir.
+    # cwd outside the repository, so the project cannot be imported by accident from the working
+    # dir.
     done = subprocess.run(
         [
             sys.executable,

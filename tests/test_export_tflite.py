@@ -1,4 +1,5 @@
-"""Tests of dfpnet_tf.export.tflite: conversion per signature, quantisation, agreement with the SavedModel."""
+"""Tests of dfpnet_tf.export.tflite: conversion per signature, quantisation, agreement with the
+SavedModel."""
 
 import os
 
@@ -68,7 +69,8 @@ def pose_float32(exported):
 @pytest.mark.slow
 def test_float32_tflite_matches_the_saved_model(exported):
     serving, loaded = exported
-    # serving_default holds every op kind of the three task signatures (the flow warp's gathers included).
+    # serving_default holds every op kind of the three task signatures (the flow warp's gathers
+    # included).
     flatbuffer = tflite.convert(serving, "serving_default", HEIGHT, WIDTH)
     runner = tflite.load_tflite(flatbuffer)
     details = runner.get_input_details()
@@ -120,8 +122,9 @@ def test_quantized_pose_tflite_is_smaller_and_within_its_sanity_bounds(
 
 
 def _guarded_function(height, width):
-    """A small serving-like function whose int8 model has the `x - x` of `tf.math.is_finite` (the flow
-    warp's non-finite guard): uint8 inputs to a field spanning about 8 units, guarded, plus the second frame."""
+    """A small serving-like function whose int8 model has the `x - x` of `tf.math.is_finite` (the
+    flow warp's non-finite guard): uint8 inputs to a field spanning about 8 units, guarded, plus the
+    second frame."""
 
     specs = [tf.TensorSpec([1, height, width, 3], tf.uint8, name=n) for n in savedmodel.INPUT_NAMES]
 
@@ -160,9 +163,9 @@ def test_the_is_finite_subtraction_aborts_int8_tflite_and_the_repair_is_exact():
     outputs = tflite.run_in_subprocess(repaired, pairs[:2])
     for (image_t, image_t1), output in zip(pairs[:2], outputs):
         expected = function(tf.constant(image_t), tf.constant(image_t1))["flow"].numpy()
-        # Only int8 rounding separates the two: the output spans about 9 units over 255 levels (0.035 a
-        # step) and the largest gap measured on these pairs is 0.050; a guard that zeroed x would be off by
-        # up to 4.
+        # Only int8 rounding separates the two: the output spans about 9 units over 255 levels
+        # (0.035 a step) and the largest gap measured on these pairs is 0.050; a guard that zeroed x
+        # would be off by up to 4.
         np.testing.assert_allclose(output["flow"], expected, atol=0.1)
 
 
@@ -193,7 +196,8 @@ def test_int8_serving_default_runs_in_a_subprocess_and_agrees_with_the_serving_g
     tf.keras.utils.set_random_seed(0)
     serving = savedmodel.DFPNetServing(build_dfpnet(config))
     flatbuffer = tflite.convert(serving, "serving_default", HEIGHT, WIDTH, "int8")
-    # The guards of the four feature warps (levels 4..1); unrepaired, their multipliers were 3.5-7.9 here.
+    # The guards of the four feature warps (levels 4..1); unrepaired, their multipliers were 3.5-7.9
+    # here.
     assert tflite.repair_self_differences(flatbuffer)[1] == 4
     reference = serving.function(
         "serving_default", (1, HEIGHT, WIDTH, 3)

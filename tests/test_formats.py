@@ -1,4 +1,5 @@
-"""Tests for dfpnet_tf.formats: round trips, and byte-level checks against files written directly with cv2."""
+"""Tests for dfpnet_tf.formats: round trips, and byte-level checks against files written directly
+with cv2."""
 
 import struct
 
@@ -33,7 +34,8 @@ def test_flo_layout_is_middlebury(tmp_path):
 
 
 def test_flo_unknown_flow_is_nan_on_read_and_1e10_on_write(tmp_path):
-    # Middlebury marks unknown flow with 1e10 (anything above 1e9 in magnitude); the file is written byte by byte.
+    # Middlebury marks unknown flow with 1e10 (anything above 1e9 in magnitude); the file is written
+    # byte by byte.
     values = np.array([[[1.5, -2.0], [1e10, 1e10]], [[-1e10, 0.0], [3.0, 1e9]]], np.float32)
     path = tmp_path / "unknown.flo"
     path.write_bytes(struct.pack("<fii", 202021.25, 2, 2) + values.astype("<f4").tobytes())

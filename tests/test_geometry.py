@@ -1,4 +1,5 @@
-"""Exact-answer tests of dfpnet_tf.geometry and dfpnet_tf.sampling, with OpenCV and numpy as oracles."""
+"""Exact-answer tests of dfpnet_tf.geometry and dfpnet_tf.sampling, with OpenCV and numpy as
+oracles."""
 
 import cv2
 import numpy as np
@@ -43,8 +44,8 @@ def test_inverse_and_compose(rng):
 
 def test_bilinear_sample_matches_cv2_remap(rng):
     image = rng.uniform(size=(1, 24, 32, 3)).astype(np.float32)
-    # cv2.remap quantises sample positions to 1/32 pixel (INTER_TAB_SIZE), so the oracle is exact only on
-    # that lattice; coordinates are drawn on it to compare the interpolation itself.
+    # cv2.remap quantises sample positions to 1/32 pixel (INTER_TAB_SIZE), so the oracle is exact
+    # only on that lattice; coordinates are drawn on it to compare the interpolation itself.
     coords = np.round(rng.uniform(0, [31, 23], size=(1, 20, 30, 2)) * 32) / 32
     coords = coords.astype(np.float32)
     values, valid = sampling.bilinear_sample(image, coords)
@@ -155,8 +156,8 @@ def test_cost_volume_matches_numpy_loop(compiled, rng):
 
 
 def _autodiff_cost_volume(f1, f2, d):
-    """The cost volume as plain shifted products, differentiated by TF's autodiff (the implementation the
-    hand-written gradient replaced)."""
+    """The cost volume as plain shifted products, differentiated by TF's autodiff (the
+    implementation the hand-written gradient replaced)."""
     h, w = f1.shape[1], f1.shape[2]
     padded = tf.pad(f2, [[0, 0], [d, d], [d, d], [0, 0]])
     costs = [
@@ -176,8 +177,8 @@ def _value_and_gradients(fn, f1, f2, upstream):
     return [volume.numpy()] + [g.numpy() for g in tape.gradient(loss, [f1, f2])]
 
 
-# Sizes smaller than the window (5 x 3 with d = 4) put every pixel near a border, where shifted reads fall
-# outside the image; d = 0 is the plain channel mean.
+# Sizes smaller than the window (5 x 3 with d = 4) put every pixel near a border, where shifted
+# reads fall outside the image; d = 0 is the plain channel mean.
 @pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize(
     "shape, d", [((2, 7, 9, 5), 4), ((2, 5, 3, 4), 4), ((3, 6, 8, 3), 2), ((1, 4, 5, 2), 0)]
@@ -201,7 +202,8 @@ def test_cost_volume_value_and_gradient_match_autodiff(shape, d, compiled):
 def test_cost_volume_gradient_matches_finite_differences(compiled):
     rng = np.random.default_rng(8)
     f1, f2 = (tf.constant(rng.normal(size=(1, 4, 5, 2))) for _ in range(2))  # float64
-    # One graph call per probe: eagerly, each of the hundreds of probes ran the 25 shifted products op by op.
+    # One graph call per probe: eagerly, each of the hundreds of probes ran the 25 shifted products
+    # op by op.
     volume = tf.function(lambda a, b: geometry.cost_volume(a, b, 2, compiled=compiled))
     theoretical, numerical = tf.test.compute_gradient(volume, [f1, f2])
     for t, n in zip(theoretical, numerical):
@@ -211,8 +213,9 @@ def test_cost_volume_gradient_matches_finite_differences(compiled):
 
 @pytest.mark.parametrize("compiled", [False, True])
 def test_cost_volume_of_a_batch_is_the_batch_of_cost_volumes_bitwise(compiled):
-    # The premise of splitting a batch over replicas or micro-batches (tests/test_training_distributed.py):
-    # no value or gradient may depend on which other examples share the call. Traced as in a train step.
+    # The premise of splitting a batch over replicas or micro-batches
+    # (tests/test_training_distributed.py): no value or gradient may depend on which other examples
+    # share the call. Traced as in a train step.
     rng = np.random.default_rng(9)
     shape, d = (4, 12, 38, 32), 4
     f1, f2 = (rng.normal(size=shape).astype(np.float32) for _ in range(2))
@@ -364,8 +367,9 @@ def test_crop_intrinsics_follows_crop():
 
 def test_resize_intrinsics_follows_tf_image_resize():
     h, w, oh, ow = 48, 64, 32, 96
-    # A ramp image whose value is the source x (or y) coordinate: after resizing, the value at a pixel tells
-    # which source coordinate it came from, so the projected pixel must carry the original projection.
+    # A ramp image whose value is the source x (or y) coordinate: after resizing, the value at a
+    # pixel tells which source coordinate it came from, so the projected pixel must carry the
+    # original projection.
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     ramp = np.stack([xs, ys], -1)[None]
     resized = tf.image.resize(ramp, [oh, ow], method="bilinear").numpy()[0]

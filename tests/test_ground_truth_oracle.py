@@ -1,10 +1,10 @@
 """The conventions agree end to end: ground truth minimises the losses, through the real pipeline.
 
-The synthetic drive is written to disk by `dfpnet-synth`'s generator, read back by the training pipeline
-(KITTI raw reader, resize with K updated, grayscale), and its exact depth, pose and flow are fed to the
-loss functions in place of network outputs. If any link disagreed on a convention (pose direction, flow
-channel order, K under resize, pixel centres, pair order), the ground truth would not beat the trivial
-predictions by a wide margin.
+The synthetic drive is written to disk by `dfpnet-synth`'s generator, read back by the training
+pipeline (KITTI raw reader, resize with K updated, grayscale), and its exact depth, pose and flow
+are fed to the loss functions in place of network outputs. If any link disagreed on a convention
+(pose direction, flow channel order, K under resize, pixel centres, pair order), the ground truth
+would not beat the trivial predictions by a wide margin.
 """
 
 import os
@@ -49,8 +49,8 @@ def test_ground_truth_beats_trivial_predictions_in_every_loss(synthetic_root, he
     frames, K = batch["image"], batch["K"]
     target, source = frames[..., :1], frames[..., 1:]
     T_gt = tf.constant(_gt_poses(synthetic_root))
-    # The far background has no depth ground truth (0, like KITTI's sky): it is 400 m away, so a large
-    # depth is exact enough for warping.
+    # The far background has no depth ground truth (0, like KITTI's sky): it is 400 m away, so a
+    # large depth is exact enough for warping.
     depth = tf.where(batch["depth_gt"] > 0, batch["depth_gt"], 1000.0)
 
     def l_vs(depth_map, T):
@@ -72,7 +72,8 @@ def test_ground_truth_beats_trivial_predictions_in_every_loss(synthetic_root, he
     assert l_ir(flow_gt) < 0.35 * l_ir(tf.zeros_like(flow_gt))
     assert l_ir(flow_gt) < 0.35 * l_ir(flow_gt[..., ::-1])  # (v, u) instead of (u, v)
 
-    # Rigid flow from the pipeline's K (after resizing) and the true depth and pose is the true flow.
+    # Rigid flow from the pipeline's K (after resizing) and the true depth and pose is the true
+    # flow.
     rigid = geometry.rigid_flow(depth, T_gt, K)
     valid = (batch["flow_valid"] > 0) & (batch["depth_gt"] > 0)
     error = tf.norm(rigid - flow_gt, axis=-1, keepdims=True)

@@ -92,15 +92,17 @@ def test_flow_colour_wheel_has_the_middlebury_hues():
         wheel[starts],
         [[255, 0, 0], [255, 255, 0], [0, 255, 0], [0, 255, 255], [0, 0, 255], [255, 0, 255]],
     )
-    # Inside a ramp one channel moves by floor(255 i / n): RY row 13 = floor(255 * 13 / 15) = 221 green.
+    # Inside a ramp one channel moves by floor(255 i / n): RY row 13 = floor(255 * 13 / 15) = 221
+    # green.
     np.testing.assert_array_equal(
         wheel[[13, 27, 40, 54]], [[255, 221, 0], [0, 209, 255], [78, 0, 255], [255, 0, 43]]
     )
 
 
 def test_flow_colours_follow_the_middlebury_coding():
-    # Hand-derived from the coding (hue index = (atan2(-v, -u) / pi + 1) / 2 * 54, linear between the two
-    # neighbouring hues, then faded to white by 1 - r (1 - colour), floor(255 x)); image y points down.
+    # Hand-derived from the coding (hue index = (atan2(-v, -u) / pi + 1) / 2 * 54, linear between
+    # the two neighbouring hues, then faded to white by 1 - r (1 - colour), floor(255 x)); image y
+    # points down.
     expected_rgb = {
         (1.0, 0.0): (255, 0, 0),  # right: index 0, red
         (0.0, 1.0): (
@@ -123,7 +125,8 @@ def test_flow_colours_follow_the_middlebury_coding():
     flow = np.array([list(expected_rgb)], np.float32)
     bgr = visualize.flow_to_color(flow, max_magnitude=1.0).astype(int)
     np.testing.assert_array_equal(bgr[0, :, ::-1], np.array(list(expected_rgb.values())))
-    # Default normalisation: the largest known magnitude (4 px here; the unknown 1e10 does not count).
+    # Default normalisation: the largest known magnitude (4 px here; the unknown 1e10 does not
+    # count).
     field = np.array([[[4.0, 0.0], [2.0, 0.0], [0.0, 4.0], [1e10, 1e10]]], np.float32)
     np.testing.assert_array_equal(
         visualize.flow_to_color(field)[0, :, ::-1],
@@ -365,7 +368,8 @@ def test_infer_bad_input_fails_with_a_clear_message(model_dir, tmp_path):
 
 @pytest.mark.slow
 def test_eval_scores_infer_output_as_it_is_on_a_synthetic_drive(model_dir, tmp_path):
-    """dfpnet-synth -> dfpnet-infer -> dfpnet-eval --pred=OUT: the tools chain without any file moved."""
+    """dfpnet-synth -> dfpnet-infer -> dfpnet-eval --pred=OUT: the tools chain without any file
+    moved."""
     import json  # pylint: disable=import-outside-toplevel
 
     from dfpnet_tf.evaluation import depth, flow, pose  # pylint: disable=import-outside-toplevel

@@ -30,7 +30,8 @@ def _weights(lambda_sd, occlusion_weight=1.0):
 
 
 def _terms(frames, out, config, lambda_sd=0.0):
-    """The unweighted terms of `losses.dfpnet_objective` with `out` as the outputs of both passes."""
+    """The unweighted terms of `losses.dfpnet_objective` with `out` as the outputs of both
+    passes."""
     return losses.dfpnet_objective(frames, _intrinsics(), out, out, config, _weights(lambda_sd))[1]
 
 
@@ -71,8 +72,9 @@ def test_view_synthesis_zero_for_identical_frames_identity_pose():
 
 
 def test_view_synthesis_fronto_parallel_plane_under_translation():
-    # A plane at depth Z moved by tx: every pixel moves by fx * tx / Z = 2 px; the source is the target
-    # shifted by 2 columns, so the warp is exact on the valid part and the 2 rightmost columns are masked.
+    # A plane at depth Z moved by tx: every pixel moves by fx * tx / Z = 2 px; the source is the
+    # target shifted by 2 columns, so the warp is exact on the valid part and the 2 rightmost
+    # columns are masked.
     target = _texture(batch=1)
     source = np.zeros_like(target)
     source[:, :, 2:] = target[:, :, :-2]
@@ -85,7 +87,8 @@ def test_view_synthesis_fronto_parallel_plane_under_translation():
     np.testing.assert_allclose(
         losses.view_synthesis_loss(target, synthesized, valid).numpy(), 0.0, atol=1e-4
     )
-    # With the wrong pose the same pixels disagree, and the loss equals the numpy mean over the mask.
+    # With the wrong pose the same pixels disagree, and the loss equals the numpy mean over the
+    # mask.
     wrong, wrong_valid = losses.synthesize_view(
         source, depth, geometry.pose_vec_to_mat(tf.zeros([1, 6])), _intrinsics()
     )
@@ -128,7 +131,8 @@ def test_smoothness_zero_on_planar_ramps():
     ramp = (2.0 + 0.3 * x - 0.2 * y)[None, ..., None]
     image = _texture()
     np.testing.assert_allclose(losses.smoothness_loss(ramp, image).numpy(), 0.0, atol=1e-6)
-    # The disparity of a tilted plane (the road) is affine in the pixel coordinates: also exactly smooth.
+    # The disparity of a tilted plane (the road) is affine in the pixel coordinates: also exactly
+    # smooth.
     n = np.array([0.0, 1.0, 0.5])  # n . X = d: a plane below (y down) and ahead of the camera
     d = 1.5
     rays = np.stack([(x - (W - 1) / 2) / 20.0, (y - (H - 1) / 2) / 20.0, np.ones_like(x)], axis=-1)
@@ -240,8 +244,8 @@ def _fake_outputs(depth, flow, pose, occlusion=0.0):
 
 
 def test_objective_of_a_perfect_prediction_is_zero_except_occluded_borders():
-    # Static camera, identical frames, zero flow: every photometric term, smoothness and pose are 0; the
-    # occlusion head predicting 0 against a target of 0 costs only the clip floor.
+    # Static camera, identical frames, zero flow: every photometric term, smoothness and pose are 0;
+    # the occlusion head predicting 0 against a target of 0 costs only the clip floor.
     frame = _texture(batch=2)
     frames = np.concatenate([frame, frame], axis=-1)
     depth = np.full((2, H, W, 1), 4.0, np.float32)
@@ -259,8 +263,8 @@ def test_objective_of_a_perfect_prediction_is_zero_except_occluded_borders():
 
 
 def _shifted_pair_outputs(flow_x_level1):
-    """Frames I_t+1 = I_t shifted 2 px right (exact, one 2x2 block) and outputs whose level-1 flow is
-    `flow_x_level1` level-1 pixels; the full-resolution outputs are exact."""
+    """Frames I_t+1 = I_t shifted 2 px right (exact, one 2x2 block) and outputs whose level-1 flow
+    is `flow_x_level1` level-1 pixels; the full-resolution outputs are exact."""
     rng = np.random.default_rng(11)
     wide = rng.uniform(0.0, 1.0, (1, H, W + 2, 1)).astype(np.float32)
     frame_t, frame_t1 = wide[:, :, 2:], wide[:, :, :-2]  # content moves 2 px to the right: u = +2
@@ -282,8 +286,9 @@ def _shifted_pair_outputs(flow_x_level1):
 
 @pytest.mark.parametrize("resolution", ["level", "input"])
 def test_multiscale_flow_is_in_level_pixels_in_both_resolutions(resolution):
-    # A 2-pixel shift is 1 pixel at level 1. Scored at level 1's own resolution (frames area-downsampled)
-    # or upsampled to the input (flow x 2), the exact level-1 flow reconstructs I_t; twice it does not.
+    # A 2-pixel shift is 1 pixel at level 1. Scored at level 1's own resolution (frames
+    # area-downsampled) or upsampled to the input (flow x 2), the exact level-1 flow reconstructs
+    # I_t; twice it does not.
     config = losses.LossConfig(loss_levels=(1,), loss_resolution=resolution)
     frames, forward, backward = _shifted_pair_outputs(1.0)
     _, exact, _ = losses.dfpnet_objective(
@@ -320,8 +325,8 @@ def test_level_resolution_scores_the_level_on_downsampled_frames():
 
 
 def test_occlusion_mask_weight_switches_the_mask_of_l_ir():
-    # Predicted occlusion 0.9 on the left half: with the mask on, L_ir is (almost) the right half's error;
-    # with it off, the mean over both halves. The occlusion head's own term does not change.
+    # Predicted occlusion 0.9 on the left half: with the mask on, L_ir is (almost) the right half's
+    # error; with it off, the mean over both halves. The occlusion head's own term does not change.
     frame_t, frame_t1 = _texture(seed=8), _texture(seed=9)
     frames = np.concatenate([frame_t, frame_t1], axis=-1)
     occlusion = np.zeros((1, H, W, 1), np.float32)
@@ -379,7 +384,8 @@ def test_objective_weights_and_schedule():
     expected0 = 2 * terms["vs"] + 3 * terms["ir"] + 5 * terms["p"] + 0.5 * terms["occ"]
     np.testing.assert_allclose(total0.numpy(), expected0.numpy(), rtol=1e-6)
     np.testing.assert_allclose((total1 - total0).numpy(), 7.0 * terms["sd"].numpy(), rtol=1e-5)
-    # The two passes enter symmetrically: swapping frames and outputs leaves every pass-averaged term unchanged.
+    # The two passes enter symmetrically: swapping frames and outputs leaves every pass-averaged
+    # term unchanged.
     swapped = np.concatenate([frame_t1, frame_t], axis=-1)
     _, terms_swapped, _ = losses.dfpnet_objective(swapped, K, out_b, out_f, config, _weights(0.0))
     for key in ("vs", "ir", "sd", "occ"):
@@ -405,8 +411,8 @@ def test_objective_gradient_does_not_reach_occlusion_through_the_mask():
 
 
 def test_non_finite_predictions_give_a_non_finite_loss_not_a_crash():
-    # TF Addons would turn NaN coordinates into an out-of-range gather; the losses must instead return
-    # NaN so that the training step's guard can skip the update.
+    # TF Addons would turn NaN coordinates into an out-of-range gather; the losses must instead
+    # return NaN so that the training step's guard can skip the update.
     frame = _texture(batch=1)
     frames = np.concatenate([frame, frame], axis=-1)
     depth = np.full((1, H, W, 1), 4.0, np.float32)
@@ -425,8 +431,9 @@ def test_non_finite_predictions_give_a_non_finite_loss_not_a_crash():
 def test_dssim_is_zero_on_equal_images_and_exact_on_constants():
     image = _texture(batch=2, channels=3, seed=4)
     np.testing.assert_allclose(losses.dssim(image, image).numpy(), 0.0, atol=1e-6)
-    # Two constant images a, b: the variances vanish, SSIM = (2ab + c1) / (a^2 + b^2 + c1). In float32 the
-    # variances come out as E[x^2] - E[x]^2 ~ 1e-8 instead of 0, against c2 = 9e-4: hence rtol 5e-4.
+    # Two constant images a, b: the variances vanish, SSIM = (2ab + c1) / (a^2 + b^2 + c1). In
+    # float32 the variances come out as E[x^2] - E[x]^2 ~ 1e-8 instead of 0, against c2 = 9e-4:
+    # hence rtol 5e-4.
     a, b, c1 = 0.2, 0.7, 0.01**2
     got = losses.dssim(
         np.full((1, 4, 5, 1), a, np.float32), np.full((1, 4, 5, 1), b, np.float32)
@@ -450,7 +457,8 @@ def test_photometric_error_blends_charbonnier_and_dssim():
 
 def test_auto_mask_keeps_only_pixels_that_the_warp_explains():
     frame = _texture(seed=3)
-    # A static pair: staying still explains everything, so nothing is kept (ties count as unexplained).
+    # A static pair: staying still explains everything, so nothing is kept (ties count as
+    # unexplained).
     np.testing.assert_array_equal(losses.auto_mask(frame, frame, frame).numpy(), 0.0)
     # A perfect synthesis of a changed frame: kept wherever the source differs from the target.
     source = _texture(seed=8)
@@ -459,7 +467,8 @@ def test_auto_mask_keeps_only_pixels_that_the_warp_explains():
 
 
 def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
-    # A static camera with a wrong pose: the paper's L_vs pulls toward zero motion; masked, it is silent.
+    # A static camera with a wrong pose: the paper's L_vs pulls toward zero motion; masked, it is
+    # silent.
     frame = _texture(batch=1)
     frames = np.concatenate([frame, frame], axis=-1)
     pose = np.array([[0.3, 0.0, 0.5, 0.0, 0.05, 0.0]], np.float32)
@@ -473,7 +482,8 @@ def test_auto_mask_gives_a_static_pair_no_view_synthesis_loss():
 
 
 def test_normalized_depth_makes_view_synthesis_blind_to_the_depth_scale():
-    # A source that is a ramp across x, so that where a pixel lands (which the depth scale changes) shows.
+    # A source that is a ramp across x, so that where a pixel lands (which the depth scale changes)
+    # shows.
     frame_t = np.full((1, H, W, 1), 0.5, np.float32)
     frame_t1 = np.tile(
         np.linspace(0.0, 1.0, W, dtype=np.float32)[None, None, :, None], (1, H, 1, 1)
@@ -496,7 +506,8 @@ def test_normalized_depth_makes_view_synthesis_blind_to_the_depth_scale():
 
 
 def _np_census_error(x, y, patch=7):
-    """numpy oracle of `losses.census_error` for one-channel [1, H, W, 1] images, loop over the window."""
+    """numpy oracle of `losses.census_error` for one-channel [1, H, W, 1] images, loop over the
+    window."""
     radius = patch // 2
 
     def signature(image):
@@ -532,7 +543,8 @@ def test_census_error_is_blind_to_brightness_and_zero_on_equal_images():
     np.testing.assert_array_equal(losses.census_error(image, image)[0].numpy(), 0.0)
     # An offset leaves every neighbour-minus-centre difference as it was (up to float32 rounding);
     # the Charbonnier penalty of the same pair is the penalty of 0.2 everywhere.
-    # On the interior: at the border the zero padding counts as a neighbour, which the offset does move.
+    # On the interior: at the border the zero padding counts as a neighbour, which the offset does
+    # move.
     brighter = image + 0.2
     error, interior = losses.census_error(image, brighter)
     assert float(tf.reduce_max(error * interior)) < 1e-6
@@ -542,8 +554,8 @@ def test_census_error_is_blind_to_brightness_and_zero_on_equal_images():
 def test_census_flow_reconstruction_prefers_the_true_warp():
     # I_t+1 is I_t shifted 2 px right, so the true flow is +2 in x; on random texture any other flow
     # mismatches most of the window.
-    # Scored left of column W - 8: the census window of a pixel there stays clear of the wrapped columns
-    # and of the reconstruction's empty last two columns.
+    # Scored left of column W - 8: the census window of a pixel there stays clear of the wrapped
+    # columns and of the reconstruction's empty last two columns.
     frame_t = _texture(seed=9)
     frame_t1 = np.roll(frame_t, 2, axis=2)
     weight = np.zeros((1, H, W, 1), np.float32)

@@ -1,7 +1,8 @@
-"""Metric scale from the camera height (dfpnet_tf.evaluation.metric_scale) and its use by dfpnet-eval and dfpnet-infer.
+"""Metric scale from the camera height (dfpnet_tf.evaluation.metric_scale) and its use by
+dfpnet-eval and dfpnet-infer.
 
-Depth maps are rendered analytically from a ground plane at a known height under a known K, so every fit has
-an exact answer: the factor the map was multiplied by.
+Depth maps are rendered analytically from a ground plane at a known height under a known K, so every
+fit has an exact answer: the factor the map was multiplied by.
 """
 
 import json
@@ -22,7 +23,8 @@ ENV = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
 HEIGHT, WIDTH = 96, 128
 K = np.array([[110.0, 0.0, 63.5], [0.0, 105.0, 40.0], [0.0, 0.0, 1.0]])
 CAMERA_HEIGHT = 1.65
-FAR = 30.0  # a wall this far ahead closes the view above the road (and gives the ground truth a valid top)
+# a wall this far ahead closes the view above the road (and gives the ground truth a valid top)
+FAR = 30.0
 
 
 def _rotation(pitch_deg=0.0, roll_deg=0.0):
@@ -41,7 +43,8 @@ def _rays(intrinsics=K, height=HEIGHT, width=WIDTH):
 
 
 def _road_depth(pitch_deg=0.0, roll_deg=0.0, intrinsics=K, height=HEIGHT, width=WIDTH):
-    """z-depth of the road `n . X = CAMERA_HEIGHT` (n = the road's down axis in the camera), closed by a wall at FAR."""
+    """z-depth of the road `n . X = CAMERA_HEIGHT` (n = the road's down axis in the camera), closed
+    by a wall at FAR."""
     normal = _rotation(pitch_deg, roll_deg).T @ np.array([0.0, 1.0, 0.0])
     along = _rays(intrinsics, height, width) @ normal
     with np.errstate(divide="ignore"):
@@ -209,9 +212,11 @@ def test_read_intrinsics_from_nine_numbers_and_kitti_calibration(tmp_path):
 
 
 def _kitti_layout(tmp_path, count=3):
-    """A KITTI raw day with one drive: calib_cam_to_cam.txt (P_rect_02 = K) and road-and-wall depth PNGs.
+    """A KITTI raw day with one drive: calib_cam_to_cam.txt (P_rect_02 = K) and road-and-wall depth
+    PNGs.
 
-    Returns the ground-truth folder, the depths as read back from the PNGs and the exact depths they round.
+    Returns the ground-truth folder, the depths as read back from the PNGs and the exact depths they
+    round.
     """
     date = tmp_path / "2000_01_01"
     gt_dir = date / "2000_01_01_drive_0000_sync" / "proj_depth" / "groundtruth" / "image_02"
@@ -272,7 +277,8 @@ def test_eval_camera_height_scaling_in_file_mode(tmp_path):
         and "| image | scale | inlier share | tilt (deg) |" in result.stdout
     )
 
-    # The same K from a file of 9 numbers, and a prediction at half the size: K follows the prediction.
+    # The same K from a file of 9 numbers, and a prediction at half the size: K follows the
+    # prediction.
     (tmp_path / "K.txt").write_text(" ".join(f"{v:.17g}" for v in K.ravel()))
     half = np.stack(
         [cv2.resize(p, (WIDTH // 2, HEIGHT // 2), interpolation=cv2.INTER_NEAREST) for p in preds]
@@ -288,7 +294,8 @@ def test_eval_camera_height_scaling_in_file_mode(tmp_path):
         f"--intrinsics={tmp_path / 'K.txt'}",
         f"--json_out={out_half}",
     )
-    # Nearest-neighbour subsampling keeps pixels (2i, 2j) only: not at the half-pixel centres, so ~1 % off.
+    # Nearest-neighbour subsampling keeps pixels (2i, 2j) only: not at the half-pixel centres, so ~1
+    # % off.
     np.testing.assert_allclose(
         [e["scale"] for e in json.loads(out_half.read_text())["scale_per_image"]],
         1.0 / factors,
@@ -365,7 +372,8 @@ def test_eval_scaling_flags(tmp_path):
 
 
 def _infer_folder(tmp_path, factors, with_poses=True):
-    """A dfpnet-infer output folder written by hand: road depth times factors[k], and known pose vectors."""
+    """A dfpnet-infer output folder written by hand: road depth times factors[k], and known pose
+    vectors."""
     out = tmp_path / "infer"
     (out / "depth").mkdir(parents=True)
     for k, factor in enumerate(factors):
@@ -416,7 +424,8 @@ def test_infer_metric_fallback_and_errors(tmp_path):
     scales = infer.write_metric_outputs(
         str(out), CAMERA_HEIGHT, fov_deg=2 * np.degrees(np.arctan(64 / 110.0))
     )
-    # --fov_deg's K (fx = fy = 110, centred) is not K: close, not exact; the wall takes the median of the others.
+    # --fov_deg's K (fx = fy = 110, centred) is not K: close, not exact; the wall takes the median
+    # of the others.
     assert scales[1] == np.median(scales[[0, 2]])
     assert (out / "metric_scale.txt").read_text().split("\n")[1].split()[2:] == ["median", "nan"]
     assert not (out / "trajectory_metric.txt").exists()

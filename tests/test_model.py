@@ -90,7 +90,8 @@ def test_output_ranges(tiny_model):
 
 
 def test_initial_depth_sets_every_disparity_bias():
-    """initial_depth: each logit bias maps to exactly that depth; an untrained net predicts about it."""
+    """initial_depth: each logit bias maps to exactly that depth; an untrained net predicts about
+    it."""
     from dfpnet_tf.model import depth_head
 
     config = dataclasses.replace(DFPNetConfig.tiny(), min_depth=0.01, initial_depth=0.2)
@@ -108,14 +109,15 @@ def test_initial_depth_sets_every_disparity_bias():
     for name, bias in biases.items():
         np.testing.assert_allclose(bias, depth_head.initial_logit(config), rtol=1e-6, err_msg=name)
     median = np.median(model(_pair(1, 64, 96), training=False)["depth"].numpy())
-    # The default midpoint would give 2 * min_depth = 0.02; the random kernels spread the logits about the bias.
+    # The default midpoint would give 2 * min_depth = 0.02; the random kernels spread the logits
+    # about the bias.
     assert 0.1 < median < 0.4, median
     assert depth_head.initial_logit(DFPNetConfig.tiny()) == 0.0
 
 
 def test_flow_init_scale_sets_the_untrained_flow():
-    """The residual kernels' variance is scale x Glorot's, so their spread goes with sqrt(scale); the
-    untrained flow, a sum of those residuals, shrinks with it."""
+    """The residual kernels' variance is scale x Glorot's, so their spread goes with sqrt(scale);
+    the untrained flow, a sum of those residuals, shrinks with it."""
     rms = {}
     for scale in (1e-2, 1e-4):
         config = dataclasses.replace(DFPNetConfig.tiny(), flow_init_scale=scale)
@@ -166,7 +168,8 @@ def test_antisymmetric_pose_head_negates_the_flipped_pair_at_every_level(tiny_mo
     for key in ["pose"] + [f"pose_level{level}" for level in range(1, NUM_LEVELS + 1)]:
         assert np.abs(ahead[key].numpy()).max() > 1e-4  # not trivially zero
         np.testing.assert_allclose(ahead[key].numpy(), -behind[key].numpy(), atol=1e-7)
-    # The default head has no such constraint: an untrained one gives nearly the same vector both ways.
+    # The default head has no such constraint: an untrained one gives nearly the same vector both
+    # ways.
     plain_ahead, plain_behind = (
         tiny_model(pair, training=False),
         tiny_model(pair[..., ::-1], training=False),
@@ -274,8 +277,9 @@ def test_joint_encoding_equals_separate_encoding():
 
 
 def test_dropout_shares_one_mask_per_pair():
-    # The same frame twice, in training mode: the two pyramids must be identical at every level, or the
-    # flow and pose heads would read dropout noise as motion. Different pairs still get different masks.
+    # The same frame twice, in training mode: the two pyramids must be identical at every level, or
+    # the flow and pose heads would read dropout noise as motion. Different pairs still get
+    # different masks.
     config = DFPNetConfig(**{**DFPNetConfig.tiny().to_dict(), "dropout_rate": 0.5})
     encoder = build_encoder(config)
     image_pair = tf.keras.Input(shape=(None, None, 2))
@@ -288,15 +292,17 @@ def test_dropout_shares_one_mask_per_pair():
     plain = joint(x, training=False)
     for level in range(1, NUM_LEVELS + 1):
         key = f"level{level}"
-        # The same channels dropped in both frames, exactly; the kept values agree to float rounding. The
-        # two frames sit in different batch slots of one convolution call, which oneDNN may round
-        # differently: up to 1.3e-6 at levels 3-5 without any dropout on a CPU without AVX-512 (measured),
-        # while a mask of its own per frame changes them by about 0.7 relative.
+        # The same channels dropped in both frames, exactly; the kept values agree to float
+        # rounding. The two frames sit in different batch slots of one convolution call, which
+        # oneDNN may round
+        # differently: up to 1.3e-6 at levels 3-5 without any dropout on a CPU without AVX-512
+        # (measured), while a mask of its own per frame changes them by about 0.7 relative.
         dropped_t1 = np.all(out["t1"][key].numpy() == 0.0, axis=(1, 2))
         np.testing.assert_allclose(out["t"][key].numpy(), out["t1"][key].numpy(), rtol=0, atol=1e-5)
         dropped = np.all(out["t"][key].numpy() == 0.0, axis=(1, 2))  # [pairs, C]
         np.testing.assert_array_equal(dropped, dropped_t1)
-        # Rate 0.5 on >= 8 channels: some channels dropped, and the four pairs do not all share one mask.
+        # Rate 0.5 on >= 8 channels: some channels dropped, and the four pairs do not all share one
+        # mask.
         assert dropped.any(), key
         assert not all(np.array_equal(dropped[0], dropped[i]) for i in range(1, 4)), key
         assert not np.allclose(out["t"][key].numpy(), plain["t"][key].numpy()), key
@@ -355,7 +361,8 @@ def test_cost_volume_and_warp_layers_call_the_geometry_core():
     np.testing.assert_allclose(
         layers.CostVolume(2, use_xla=True)([f1, f2]).numpy(), cost.numpy(), rtol=1e-5
     )
-    # Zero displacement channel, (dy + d) * (2d + 1) + (dx + d) = 12, is the channel mean of f1 * f2.
+    # Zero displacement channel, (dy + d) * (2d + 1) + (dx + d) = 12, is the channel mean of f1 *
+    # f2.
     np.testing.assert_allclose(
         cost.numpy()[..., 12], np.mean(f1.numpy() * f2.numpy(), axis=-1), rtol=1e-6
     )
@@ -462,7 +469,8 @@ def test_same_weights_run_at_192x608_and_608x192(tiny_model):
 
 
 def test_encoder_parameters_match_the_analytic_count():
-    # Per level: 3 bias-free 3x3 convolutions, each followed by GroupNorm (gamma and beta per channel).
+    # Per level: 3 bias-free 3x3 convolutions, each followed by GroupNorm (gamma and beta per
+    # channel).
     for config in (DFPNetConfig.tiny(), DFPNetConfig()):
         expected, channels_in = 0, 1
         for width in config.encoder_widths:
@@ -501,14 +509,16 @@ def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
         return sum("cost_volume" in op.get_attr("f").name for op in calls)
 
     assert compiled_cost_volumes(False) == NUM_LEVELS
-    # Training runs plain ops, whose rounding does not depend on how the batch is split over replicas.
+    # Training runs plain ops, whose rounding does not depend on how the batch is split over
+    # replicas.
     assert compiled_cost_volumes(True) == 0
 
 
 def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
-    """`build_dfpnet(precision="mixed_bfloat16")`: the convolutions compute in bfloat16, the variables and
-    every output are float32 (layers.FLOAT32 on the prediction paths), the global policy is restored, and
-    with the same weights the predictions stay within bfloat16 rounding of the float32 model's."""
+    """`build_dfpnet(precision="mixed_bfloat16")`: the convolutions compute in bfloat16, the
+    variables and every output are float32 (layers.FLOAT32 on the prediction paths), the global
+    policy is restored, and with the same weights the predictions stay within bfloat16 rounding of
+    the float32 model's."""
     config = DFPNetConfig.tiny()
     exact_model = build_dfpnet(config)
     mixed_model = build_dfpnet(config, precision="mixed_bfloat16")
@@ -532,8 +542,9 @@ def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
     exact, mixed = exact_model(frames, training=False), mixed_model(frames, training=False)
     assert {value.dtype.name for value in mixed.values()} == {"float32"}
     # The mean difference relative to the mean magnitude: measured at random initialisation (four
-    # initialisations) 0.1-0.3 % for depth, 0.3-0.7 % for occlusion, 1.6-2.5 % for pose and 1.9-4.7 % for the
-    # flow, whose untrained values are small and carry the rounding of every residual update.
+    # initialisations) 0.1-0.3 % for depth, 0.3-0.7 % for occlusion, 1.6-2.5 % for pose and 1.9-4.7
+    # % for the flow, whose untrained values are small and carry the rounding of every residual
+    # update.
     for key in ("depth", "flow", "pose", "occlusion"):
         a, b = exact[key].numpy(), mixed[key].numpy()
         relative = float(np.abs(a - b).mean() / np.abs(a).mean())

@@ -1,9 +1,11 @@
-"""The README's "Your own video" commands end to end, on a clip this test writes with OpenCV's VideoWriter.
+"""The README's "Your own video" commands end to end, on a clip this test writes with OpenCV's
+VideoWriter.
 
-clip -> dfpnet-data inspect -> dfpnet-train from scratch -> dfpnet-train --flagfile=experiments/own_video.cfg
-(fine-tune, init_from the first run) -> dfpnet-export -> dfpnet-infer (depth video, trajectory). The metric
-outputs of dfpnet-infer need a network that has learned the road (the ground-plane fit refuses a depth map
-without one), so tests/test_metric_scale.py covers them on depth maps with a known road instead.
+clip -> dfpnet-data inspect -> dfpnet-train from scratch -> dfpnet-train
+--flagfile=experiments/own_video.cfg (fine-tune, init_from the first run) -> dfpnet-export ->
+dfpnet-infer (depth video, trajectory). The metric outputs of dfpnet-infer need a network that has
+learned the road (the ground-plane fit refuses a depth map without one), so
+tests/test_metric_scale.py covers them on depth maps with a known road instead.
 """
 
 import glob
@@ -53,7 +55,8 @@ def _tool(module, *args, timeout=900):
 
 
 def _write_clip(tmp_path):
-    """A 30 fps MJPG clip of a rendered synthetic drive (frames 0-8), as a dashcam would record it."""
+    """A 30 fps MJPG clip of a rendered synthetic drive (frames 0-8), as a dashcam would record
+    it."""
     synth = tmp_path / "synth"
     _tool(
         "data_pipeline.synth.cli",

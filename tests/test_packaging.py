@@ -1,4 +1,5 @@
-"""setup.py: exactly one TensorFlow build is required, chosen by DFPNET_TF_BUILD (the Makefile's TF_BUILD)."""
+"""setup.py: exactly one TensorFlow build is required, chosen by DFPNET_TF_BUILD (the Makefile's
+TF_BUILD)."""
 
 import os
 import subprocess
@@ -10,7 +11,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _egg_info(tmp_path, build):
-    """Runs `setup.py egg_info` into tmp_path; returns (exit code, requires.txt lines or the error text)."""
+    """Runs `setup.py egg_info` into tmp_path; returns (exit code, requires.txt lines or the error
+    text)."""
     env = dict(os.environ)
     env.pop("DFPNET_TF_BUILD", None)
     if build is not None:

@@ -1,7 +1,7 @@
 """Checks of the source tree that need no model: pyflakes (names used but never defined or imported,
 imports never used, variables assigned but never read), and the collection of the whole suite in one
-process (absl flags registered twice). Each would otherwise surface only when its line runs, which for a
-fixture of a slow test can be an hour into `make test`."""
+process (absl flags registered twice). Each would otherwise surface only when its line runs, which
+for a fixture of a slow test can be an hour into `make test`."""
 
 import os
 import subprocess
@@ -50,9 +50,10 @@ def test_the_check_can_fail(tmp_path):
 
 
 def test_every_test_module_collects_in_one_process():
-    """absl flags are process-global, and pytest imports every test module, and so the tools they import,
-    into one process: two tools that define the same flag at import cannot both be imported there. The
-    tools that tests import register their flags in `define_flags()`, when run as scripts."""
+    """absl flags are process-global, and pytest imports every test module, and so the tools they
+    import, into one process: two tools that define the same flag at import cannot both be imported
+    there. The tools that tests import register their flags in `define_flags()`, when run as
+    scripts."""
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
     done = subprocess.run(
         [

@@ -1,8 +1,9 @@
 """Tests for the synthetic street-scene generator (data_pipeline.synth, `dfpnet-synth`).
 
-Oracles: a brute-force ray caster (every box against every ray, float64, no culling), `cv2.remap` warping,
-`dfpnet_tf.geometry.rigid_flow`, the file formats' readers, exact cases (a pure rotation occludes nothing),
-and for the classic style the digest of its output recorded before the kitti style existed.
+Oracles: a brute-force ray caster (every box against every ray, float64, no culling), `cv2.remap`
+warping, `dfpnet_tf.geometry.rigid_flow`, the file formats' readers, exact cases (a pure rotation
+occludes nothing), and for the classic style the digest of its output recorded before the kitti
+style existed.
 """
 
 import dataclasses
@@ -38,7 +39,8 @@ def static_sequence(request):
 
 
 def _brute_force_depth(scene, frame, K, pose, points):
-    """Nearest hit depth of each ray, testing every box against every ray in its frame, float64 (no culling)."""
+    """Nearest hit depth of each ray, testing every box against every ray in its frame, float64
+    (no culling)."""
     origin = pose[:3, 3]
     cam = np.stack(
         [
@@ -198,7 +200,8 @@ def test_occlusion_is_exact_for_pure_rotation(static_sequence):
 
 
 def test_occlusion_marks_points_hidden_behind_a_near_box():
-    # One box 5 m ahead, camera sliding 0.5 m to the right: background just left of the box gets hidden.
+    # One box 5 m ahead, camera sliding 0.5 m to the right: background just left of the box gets
+    # hidden.
     seq = SyntheticSequence(0, 2, H, W, seed=0, style="classic")
     box = np.array([[-1.0, -1.0, 5.0], [0.0, 1.65, 6.0]])
     scene = dataclasses.replace(
@@ -215,8 +218,8 @@ def test_occlusion_marks_points_hidden_behind_a_near_box():
     pose1[0, 3] = 0.5
     out = render.render_frame(scene, 0, pose0, seq._grid)
     _, occluded, in_view = render.flow_and_occlusion(scene, 0, pose0, pose1, out, seq._grid)
-    # Oracle: a pixel is hidden iff the open segment from camera 1 to its point passes through the box's
-    # interior (a segment-box slab test in world space, float64: no image, no ray casting).
+    # Oracle: a pixel is hidden iff the open segment from camera 1 to its point passes through the
+    # box's interior (a segment-box slab test in world space, float64: no image, no ray casting).
     points = out["offset"].astype(np.float64)  # camera 0 is at the origin
     delta = points - pose1[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -224,7 +227,8 @@ def test_occlusion_marks_points_hidden_behind_a_near_box():
         t1 = (box[1] - pose1[:3, 3]) / delta
     enter = np.nanmax(np.minimum(t0, t1), axis=1)
     leave = np.nanmin(np.maximum(t0, t1), axis=1)
-    # Entered before reaching the point (1e-3 of the way short of it, far above float32 noise) and inside.
+    # Entered before reaching the point (1e-3 of the way short of it, far above float32 noise) and
+    # inside.
     crosses = ((enter < leave - 1e-9) & (enter < 1.0 - 1e-3) & (leave > 0.0)).reshape(H, W)
     assert crosses[in_view].sum() > 20
     np.testing.assert_array_equal(occluded[in_view], crosses[in_view])
@@ -433,12 +437,12 @@ def _digest(sequence):
     ],
 )
 def test_classic_style_reproduces_its_recorded_output(kwargs, digests):
-    # Digests recorded with the renderer as it was before the kitti style existed: the classic scenes, and the
-    # demo's learning test measured on them, stay valid bit for bit. The second scene has two: the first
-    # digest was recorded on the machines the suite ran on before, the second on an AMD EPYC without
-    # AVX-512, with the same code and packages. numpy dispatches its float64 transcendental functions by
-    # CPU feature (SVML with AVX-512, the C library without), and those differ in the last bits. Any change
-    # to the renderer changes both.
+    # Digests recorded with the renderer as it was before the kitti style existed: the classic
+    # scenes, and the demo's learning test measured on them, stay valid bit for bit. The second
+    # scene has two: the first digest was recorded on the machines the suite ran on before, the
+    # second on an AMD EPYC without AVX-512, with the same code and packages. numpy dispatches its
+    # float64 transcendental functions by CPU feature (SVML with AVX-512, the C library without),
+    # and those differ in the last bits. Any change to the renderer changes both.
     assert _digest(SyntheticSequence(moving_cars=True, style="classic", **kwargs)) in digests
 
 
@@ -484,7 +488,8 @@ def test_obj_map_wraps_after_255_cars():
 
 
 def _road_local_contrast(rgb, prim):
-    """Std of a 9x9 high-pass of the grayscale image over ground pixels at least 4 pixels inside the ground."""
+    """Std of a 9x9 high-pass of the grayscale image over ground pixels at least 4 pixels inside the
+    ground."""
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
     high_pass = gray - cv2.blur(gray, (9, 9))
     ground = cv2.erode(
@@ -609,10 +614,10 @@ def test_unknown_style_is_rejected(make):
 
 @pytest.mark.slow
 def test_informative_probe_recovers_a_known_shift():
-    """benchmarks/bench_informative.py's optimisation finds a uniform shift of a kitti frame; its scores are exact
-    on their own ground truth."""
-    # In a subprocess: the benchmark defines absl flags that other tools imported by the tests define too.
-    # benchmarks/ is on its PYTHONPATH.
+    """benchmarks/bench_informative.py's optimisation finds a uniform shift of a kitti frame; its
+    scores are exact on their own ground truth."""
+    # In a subprocess: the benchmark defines absl flags that other tools imported by the tests
+    # define too. benchmarks/ is on its PYTHONPATH.
     code = """if True:
         import json
         import cv2, numpy as np
@@ -643,8 +648,9 @@ def test_informative_probe_recovers_a_known_shift():
 
 
 def _kitti_devkit_camera_poses(drive_dir, date_dir):
-    """Camera-2 poses from OXTS packets and the three calibration files, derived the way pykitti and the KITTI
-    devkit do it, written here from their description and independently of data_pipeline.oxts."""
+    """Camera-2 poses from OXTS packets and the three calibration files, derived the way pykitti and
+    the KITTI devkit do it, written here from their description and independently of
+    data_pipeline.oxts."""
 
     def calib(name):
         values = {}
@@ -721,7 +727,8 @@ def test_oxts_packets_give_back_the_drive_poses_by_the_kitti_derivation(
     poses = formats.read_poses_file(os.path.join(drive, "poses.txt"))
     derived, packets = _kitti_devkit_camera_poses(drive, date_dir)
     assert len(packets) == 12 and all(len(p) == 30 for p in packets)
-    # Positions to 1 micrometre (the packets print latitude and longitude to 1e-12 degrees), rotations to 1e-9.
+    # Positions to 1 micrometre (the packets print latitude and longitude to 1e-12 degrees),
+    # rotations to 1e-9.
     np.testing.assert_allclose(derived[:, :3, 3], poses[:, :3, 3], atol=1e-6)
     np.testing.assert_allclose(derived[:, :3, :3], poses[:, :3, :3], atol=1e-9)
     # The project's own reader agrees with the independent derivation.
@@ -729,7 +736,8 @@ def test_oxts_packets_give_back_the_drive_poses_by_the_kitti_derivation(
     np.testing.assert_allclose(
         ours, derived, atol=1e-7
     )  # Mercator coordinates of ~5e6 m: float64 round-off
-    # The forward speed of each packet is the distance to the next frame's IMU position times the frame rate.
+    # The forward speed of each packet is the distance to the next frame's IMU position times the
+    # frame rate.
     distance = np.linalg.norm(
         np.diff([oxts.imu_poses(np.array(packets))[i, :3, 3] for i in range(12)], axis=0), axis=1
     )

@@ -1,4 +1,5 @@
-"""Training package: configs and overrides, schedules, reporting, checkpoint guards, the loop and the CLI.
+"""Training package: configs and overrides, schedules, reporting, checkpoint guards, the loop and
+the CLI.
 
 The multi-replica, multi-worker and kill -9 tests live in test_training_distributed.py and
 test_training_resume.py (subprocesses).
@@ -117,8 +118,8 @@ def test_learning_rate_warmup_ramps_linearly_then_follows_the_decay():
     np.testing.assert_allclose(
         got, [5e-4, 1e-3, 1.5e-3, 2e-3, 2e-3, 1.8e-3, 2e-3 * 0.9**2], rtol=1e-5
     )
-    # Adam's first two updates move a weight by about the rate whatever the gradient (m / sqrt(v) = 1 for
-    # a constant gradient): by the warmed-up 5e-4 and 1e-3, not by 2e-3.
+    # Adam's first two updates move a weight by about the rate whatever the gradient (m / sqrt(v) =
+    # 1 for a constant gradient): by the warmed-up 5e-4 and 1e-3, not by 2e-3.
     optimizer = tf.keras.optimizers.Adam(schedule)
     variable = tf.Variable(1.0)
     optimizer.apply_gradients([(tf.constant(3.0), variable)])
@@ -201,7 +202,8 @@ def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path):
 
 
 def test_checkpoints_of_a_relative_run_directory_are_found(tmp_path, monkeypatch):
-    """`make demo` trains into the relative demo_out/run: the prefixes must name files that exist."""
+    """`make demo` trains into the relative demo_out/run: the prefixes must name files that
+    exist."""
     monkeypatch.chdir(tmp_path)
     model, optimizer = training.small_dense_model()
     step, epoch = tf.Variable(7, dtype=tf.int64), tf.Variable(0, dtype=tf.int64)
@@ -281,9 +283,9 @@ def test_short_run_learns(tmp_path, smooth_pairs):
 
 @pytest.mark.slow
 def test_mixed_bfloat16_run_learns_and_its_checkpoint_loads_in_float32(tmp_path, smooth_pairs):
-    """TrainConfig.precision: the run trains with bfloat16 convolutions, its checkpoint holds float32
-    variables, and the model the evaluation tools load from it (float32 throughout) predicts what the
-    training model predicts, up to bfloat16 rounding."""
+    """TrainConfig.precision: the run trains with bfloat16 convolutions, its checkpoint holds
+    float32 variables, and the model the evaluation tools load from it (float32 throughout) predicts
+    what the training model predicts, up to bfloat16 rounding."""
     images = smooth_pairs
     train_config = config_lib.TrainConfig(
         epochs=1,

@@ -1,7 +1,7 @@
 """Distributed training: 2 logical-CPU replicas vs 1, and MultiWorkerMirroredStrategy on loopback.
 
-Each case runs in fresh subprocesses (`python -m support.training`, tests/support/training.py): logical
-devices and collectives can only be configured before TensorFlow initialises.
+Each case runs in fresh subprocesses (`python -m support.training`, tests/support/training.py):
+logical devices and collectives can only be configured before TensorFlow initialises.
 """
 
 import json
@@ -42,7 +42,8 @@ def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
     result = json.loads(out.read_text())
     assert result["replicas"] == [2, 1]
     assert result["num_weights"] > 10
-    # The first step: the same weights and batch, so the same loss up to the order of the cross-replica sum.
+    # The first step: the same weights and batch, so the same loss up to the order of the
+    # cross-replica sum.
     np.testing.assert_allclose(result["loss"][0][0], result["loss"][1][0], rtol=1e-5)
     # The second: the two replicas' loss against the single replica's at the very same weights.
     np.testing.assert_allclose(result["loss"][0][1], result["one_at_two_weights"], rtol=1e-5)
@@ -50,17 +51,18 @@ def test_two_replicas_and_micro_batches_make_the_same_update_as_one(tmp_path):
         min(result["max_update"]) > 1e-3
     ), "the steps must move the weights for the comparison to mean anything"
     # The update of one step from the same weights: equal up to the order in which the examples'
-    # gradients are summed. Bounded relative to the largest update, because how far two summation orders
-    # drift apart depends on the CPU's kernels: 1.7e-5 on updates of 4.1e-2 (4e-4) on an AMD EPYC
-    # without AVX-512, with the loss equal to the last digit and the very same 1.7e-5 for two
-    # micro-batches on one replica, which has no cross-replica sum; under 1e-5 on updates of 6e-2 on the
-    # machines before. A slicing, scaling or all-reduce error moves the update by a sizeable fraction.
+    # gradients are summed. Bounded relative to the largest update, because how far two summation
+    # orders drift apart depends on the CPU's kernels: 1.7e-5 on updates of 4.1e-2 (4e-4) on an AMD
+    # EPYC without AVX-512, with the loss equal to the last digit and the very same 1.7e-5 for two
+    # micro-batches on one replica, which has no cross-replica sum; under 1e-5 on updates of 6e-2 on
+    # the machines before. A slicing, scaling or all-reduce error moves the update by a sizeable
+    # fraction.
     largest = max(result["max_update"])
     assert result["max_update_diff"][0] <= 2e-3 * largest, result
-    # After two steps: the second starts from weights that differ by that much, and the objective's hard
-    # masks (inside the image, forward-backward occlusion threshold) make its gradient discontinuous, so
-    # only a loose bound holds: measured 3.6e-3 on updates of 4.2e-2 (0.085) on that AMD CPU, 5e-5 on
-    # updates of 6e-2 before.
+    # After two steps: the second starts from weights that differ by that much, and the objective's
+    # hard masks (inside the image, forward-backward occlusion threshold) make its gradient
+    # discontinuous, so only a loose bound holds: measured 3.6e-3 on updates of 4.2e-2 (0.085) on
+    # that AMD CPU, 5e-5 on updates of 6e-2 before.
     assert result["max_update_diff"][1] <= 0.25 * largest, result
     # Gradient accumulation over 2 micro-batches: the same first update.
     np.testing.assert_allclose(result["micro_loss"][0], result["loss"][1][0], rtol=1e-5)

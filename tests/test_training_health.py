@@ -1,5 +1,6 @@
-"""Training health: the four measures with exact answers, the pose-collapse detector, the held-out learning
-curves (eval_curve.jsonl, learning_curves.png), their configuration, and a short run that reports them all.
+"""Training health: the four measures with exact answers, the pose-collapse detector, the held-out
+learning curves (eval_curve.jsonl, learning_curves.png), their configuration, and a short run that
+reports them all.
 """
 
 import io
@@ -118,8 +119,9 @@ def _passes(pose, depth=10.0, disparity=None):
 
 
 def test_health_terms_of_an_exact_rigid_motion():
-    # A plane at depth 10 moved by tx = 1 shifts every pixel by fx tx / Z = 2 px (tests/test_losses.py):
-    # the source is the target shifted by 2 columns, so the depth + pose warp is exact.
+    # A plane at depth 10 moved by tx = 1 shifts every pixel by fx tx / Z = 2 px
+    # (tests/test_losses.py): the source is the target shifted by 2 columns, so the depth + pose
+    # warp is exact.
     target = _texture()
     source = np.zeros_like(target)
     source[:, :, 2:] = target[:, :, :-2]
@@ -137,8 +139,8 @@ def test_health_terms_of_an_exact_rigid_motion():
     )  # a constant 0.1 map, up to round-off
     assert values["static_share"][0] == 0.0
     assert values["flow_inside"][0] == 1.0  # a zero flow stays in the frame
-    # A static scene (the source is the target) with the same predicted motion: staying still wins at
-    # every valid pixel.
+    # A static scene (the source is the target) with the same predicted motion: staying still wins
+    # at every valid pixel.
     static = np.concatenate([target, target], axis=-1)
     share = health.health_terms(static, _intrinsics(), forward, backward)["static_share"].numpy()
     assert share[0] == 1.0
@@ -184,7 +186,8 @@ def _feed(detector, history):
 def test_collapse_warning_fires_once_per_episode_of_zero_motion():
     zero_motion = [(step, 2e-4, 0.97) for step in range(50, 401, 50)]
     warnings = _feed(_detector(), zero_motion)
-    # Readings at or before the warm-up (50, 100) do not count; 150, 200, 250 make the first episode.
+    # Readings at or before the warm-up (50, 100) do not count; 150, 200, 250 make the first
+    # episode.
     assert list(warnings) == [250]
     message = warnings[250]
     assert (
@@ -214,7 +217,8 @@ def test_collapse_warning_names_an_order_blind_pose():
 def test_flow_warning_fires_once_per_episode_of_a_flow_outside_the_frame():
     detector = _detector()
     warnings = {}
-    # A healthy pose throughout; the flow leaves the frame from step 150 on, comes back at 350, leaves at 400.
+    # A healthy pose throughout; the flow leaves the frame from step 150 on, comes back at 350,
+    # leaves at 400.
     inside = {150: 0.1, 200: 0.0, 250: 0.0, 300: 0.0, 350: 0.9, 400: 0.2, 450: 0.2, 500: 0.2}
     for step in range(50, 501, 50):
         message = detector.update(
@@ -381,7 +385,8 @@ def test_learning_curves_png_has_one_panel_per_metric(tmp_path):
 
 
 def _failing_third_call(score):
-    """`HeldOutSet.score` whose third call (baselines, step 0, then the evaluation of step 3) fails."""
+    """`HeldOutSet.score` whose third call (baselines, step 0, then the evaluation of step 3)
+    fails."""
     calls = []
 
     def wrapper(held_out, *args):
@@ -395,8 +400,8 @@ def _failing_third_call(score):
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory, held_out_dir):
-    """Six steps of the tiny model with logs every 2 steps, held-out evaluations every 3 and a collapse
-    threshold every pose falls below, so that the warning must fire (once)."""
+    """Six steps of the tiny model with logs every 2 steps, held-out evaluations every 3 and a
+    collapse threshold every pose falls below, so that the warning must fire (once)."""
     run_dir = str(tmp_path_factory.mktemp("run"))
     train_config = config_lib.TrainConfig(
         epochs=1,

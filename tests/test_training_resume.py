@@ -1,4 +1,5 @@
-"""kill -9 in the middle of a run, then resume: no step lost beyond the last checkpoint, bitwise-equal weights.
+"""kill -9 in the middle of a run, then resume: no step lost beyond the last checkpoint,
+bitwise-equal weights.
 
 Three subprocesses of tests/support/training.py `run` (determinism on, seeds fixed, dropout off,
 16 steps, a checkpoint every 4): one uninterrupted; one killed with SIGKILL as soon as its first

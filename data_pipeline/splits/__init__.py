@@ -1,8 +1,9 @@
-"""The standard KITTI raw split files, shipped as data (see README.md in this folder), and their names.
+"""The standard KITTI raw split files, shipped as data (see README.md in this folder), and their
+names.
 
-Owns the mapping from a split's name to its file, so that `dfpnet-eval --split=eigen` and the KITTI raw
-reader's `DataConfig.test_split_file="eigen"` take a name where they take a path. Nothing here imports
-TensorFlow.
+Owns the mapping from a split's name to its file, so that `dfpnet-eval --split=eigen` and the KITTI
+raw reader's `DataConfig.test_split_file="eigen"` take a name where they take a path. Nothing here
+imports TensorFlow.
 """
 
 import os
@@ -19,9 +20,11 @@ SPLITS = {
 
 
 def split_path(name_or_path: str) -> str:
-    """The file of a shipped split given its name, or `name_or_path` itself when that is an existing file.
+    """The file of a shipped split given its name, or `name_or_path` itself when that is an existing
+    file.
 
-    A name wins over a file of the same name in the working directory (write `./eigen` for that file).
+    A name wins over a file of the same name in the working directory (write `./eigen` for that
+    file).
 
     Args:
         name_or_path: a key of `SPLITS`, or the path of a split file.

@@ -1,4 +1,5 @@
-"""`dfpnet-synth`: writes procedural street sequences with exact ground truth in the KITTI raw layout.
+"""`dfpnet-synth`: writes procedural street sequences with exact ground truth in the KITTI raw
+layout.
 
 Example:
     dfpnet-synth --out=/tmp/synth --sequences=2 --frames=50 --height=192 --width=608 --seed=0 --moving_cars

@@ -1,8 +1,9 @@
-"""Synthetic sequences in memory (`SyntheticSequence`) and on disk in the KITTI raw layout (`generate`).
+"""Synthetic sequences in memory (`SyntheticSequence`) and on disk in the KITTI raw layout
+(`generate`).
 
-This module owns the argument checks, the seeding (sequence k of seed S uses `numpy.random.default_rng([S, k])`,
-so sequences are independent of how many others are generated) and the layout of docs/INTERFACES.md
-"Synthetic dataset on disk":
+This module owns the argument checks, the seeding (sequence k of seed S uses
+`numpy.random.default_rng([S, k])`, so sequences are independent of how many others are generated)
+and the layout of docs/INTERFACES.md "Synthetic dataset on disk":
 
     OUT/2000_01_01/calib_cam_to_cam.txt, calib_imu_to_velo.txt, calib_velo_to_cam.txt
     OUT/2000_01_01/2000_01_01_drive_%04d_sync/image_02/data/%010d.png               uint8 RGB
@@ -56,7 +57,8 @@ def check_arguments(
     frame_rate=scene_lib.KITTI_FRAME_RATE,
     style=scene_lib.STYLES[0],
 ):
-    """Validates the generator's arguments; raises ValueError naming the bad one and what is expected."""
+    """Validates the generator's arguments; raises ValueError naming the bad one and what is
+    expected."""
     if style not in scene_lib.STYLES:
         raise ValueError(f"style must be one of {', '.join(scene_lib.STYLES)}, got {style!r}")
     if (
@@ -81,8 +83,8 @@ class SyntheticSequence:
     Attributes:
         K: float64 [3, 3] intrinsics of the images (left 3x3 of `P_rect_02`).
         P_rect_02: float64 [3, 4] KITTI projection matrix scaled to the image size.
-        poses: float64 [M, 4, 4] camera-to-world poses relative to the first camera (pose 0 = identity), as
-            written to poses.txt; `T_{i->i+1} = inv(poses[i+1]) @ poses[i]`.
+        poses: float64 [M, 4, 4] camera-to-world poses relative to the first camera (pose 0 =
+            identity), as written to poses.txt; `T_{i->i+1} = inv(poses[i+1]) @ poses[i]`.
         scene: the scene.Scene (in the street frame).
         street_poses: float64 [M, 4, 4] camera-to-world poses in the street frame.
     """
@@ -107,8 +109,8 @@ class SyntheticSequence:
             width: image width (pixels).
             seed: non-negative integer.
             moving_cars: add independently moving cars.
-            frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame
-                ("classic"), or up to 15 / frame_rate m ("kitti").
+            frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per
+                frame ("classic"), or up to 15 / frame_rate m ("kitti").
             style: scene style, one of `scene.STYLES` (see the scene module).
 
         Raises:
@@ -140,10 +142,10 @@ class SyntheticSequence:
             i: frame index in [0, M).
 
         Returns:
-            dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (metres, camera z), `prim` int32 [H, W]
-            (which surface each pixel sees), `obj_map` uint8 [H, W] (car instances, `render.object_map`), and
-            for i < M - 1: `flow` float32 [H, W, 2], `occluded` bool [H, W] (hidden in frame i + 1), `in_view`
-            bool [H, W] (lands inside frame i + 1).
+            dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (metres, camera z), `prim` int32
+            [H, W] (which surface each pixel sees), `obj_map` uint8 [H, W] (car instances,
+            `render.object_map`), and for i < M - 1: `flow` float32 [H, W, 2], `occluded` bool
+            [H, W] (hidden in frame i + 1), `in_view` bool [H, W] (lands inside frame i + 1).
         """
         if not 0 <= i < self.frames:
             raise ValueError(f"frame index must be in [0, {self.frames}), got {i}")
@@ -158,10 +160,12 @@ class SyntheticSequence:
 
 
 def _calib_text(P_rect_02, height, width):
-    """calib_cam_to_cam.txt in KITTI's key order, for a camera rig whose camera 2 is the rendered one.
+    """calib_cam_to_cam.txt in KITTI's key order, for a camera rig whose camera 2 is the rendered
+    one.
 
-    The synthetic images are rectified and undistorted, so K_xx equals the rectified intrinsics, D_xx is zero
-    and R_rect_xx is the identity. Cameras 0, 1 and 3 use KITTI's 2011_09_26 offsets relative to camera 0.
+    The synthetic images are rectified and undistorted, so K_xx equals the rectified intrinsics,
+    D_xx is zero and R_rect_xx is the identity. Cameras 0, 1 and 3 use KITTI's 2011_09_26 offsets
+    relative to camera 0.
     """
     fx = scene_lib.KITTI_P_RECT_02[0, 0]
     # Rectified baselines of KITTI's cameras 0..3 (P_rect_0k[0, 3] / fx), metres.
@@ -218,8 +222,8 @@ def _write_frame(dirs, i, out):
 
 
 def _write_oxts(drive_dir, sequence):
-    """oxts/data/%010d.txt packets whose standard KITTI derivation gives back `sequence.poses`, and the
-    timestamps of the packets and of the images (`data_pipeline.oxts`)."""
+    """oxts/data/%010d.txt packets whose standard KITTI derivation gives back `sequence.poses`, and
+    the timestamps of the packets and of the images (`data_pipeline.oxts`)."""
     os.makedirs(os.path.join(drive_dir, "oxts", "data"), exist_ok=True)
     packets = oxts.packets_from_camera_poses(
         sequence.poses, oxts.kitti_rig_transform(sequence.P_rect_02), sequence.frame_rate
@@ -238,8 +242,9 @@ def _write_oxts(drive_dir, sequence):
 def write_sequence(sequence, date_dir):
     """Writes one `SyntheticSequence` into `date_dir/<drive>/` (layout in the module docstring).
 
-    PNG encoding (OpenCV, which releases the GIL) runs on a writer thread while the next frame renders: on two
-    cores this nearly hides it. Every file is written by exactly one call, so the bytes do not depend on timing.
+    PNG encoding (OpenCV, which releases the GIL) runs on a writer thread while the next frame
+    renders: on two cores this nearly hides it. Every file is written by exactly one call, so the
+    bytes do not depend on timing.
 
     Returns:
         the drive directory.
@@ -311,10 +316,10 @@ def generate(
         moving_cars: add independently moving cars.
         workers: processes rendering drives in parallel (drives are independent, so the bytes do not
             depend on it); 1 renders in this process.
-        frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per frame
-            ("classic"), or up to 15 / frame_rate m ("kitti").
-        style: scene style, one of `scene.STYLES`: "kitti" (curving streets, varied speeds, strong textures)
-            or "classic" (a straight street at a steady speed, weak textures).
+        frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per
+            frame ("classic"), or up to 15 / frame_rate m ("kitti").
+        style: scene style, one of `scene.STYLES`: "kitti" (curving streets, varied speeds, strong
+            textures) or "classic" (a straight street at a steady speed, weak textures).
 
     Returns:
         list of the N drive directories.

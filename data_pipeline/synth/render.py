@@ -1,23 +1,25 @@
-"""Vectorised numpy ray casting of a `scene.Scene`, and exact ground truth between consecutive frames.
+"""Vectorised numpy ray casting of a `scene.Scene`, and exact ground truth between consecutive
+frames.
 
 This module owns HOW a synthetic frame is drawn and how its ground truth follows from the geometry:
 
-* `cast_rays`: for a batch of pixel rays, the nearest hit among the far background plane, the ground plane
-  and the boxes (slab test in each box's own frame; a box may be turned about the vertical axis). Boxes are
-  culled per ray by projecting their corners into the camera and keeping only the rays in the screen tiles of
-  that bounding rectangle, so the cost grows with the image area the boxes cover, not with the number of
-  boxes times pixels.
-* `shade`: colour from textures in each surface's own coordinates (a box's frame, the street's arclength and
-  lateral offset; mip-mapped, trilinear, so far surfaces do not alias), a fixed sun and static ground
-  shadows, so a surface point keeps its colour from frame to frame (brightness constancy holds exactly up
-  to texture filtering).
+* `cast_rays`: for a batch of pixel rays, the nearest hit among the far background plane, the ground
+  plane and the boxes (slab test in each box's own frame; a box may be turned about the vertical
+  axis). Boxes are culled per ray by projecting their corners into the camera and keeping only the
+  rays in the screen tiles of that bounding rectangle, so the cost grows with the image area the
+  boxes cover, not with the number of boxes times pixels.
+* `shade`: colour from textures in each surface's own coordinates (a box's frame, the street's
+  arclength and lateral offset; mip-mapped, trilinear, so far surfaces do not alias), a fixed sun
+  and static ground shadows, so a surface point keeps its colour from frame to frame (brightness
+  constancy holds exactly up to texture filtering).
 * `render_frame`: image, depth and world hit points of one frame; `object_map`: its car instances.
-* `flow_and_occlusion`: forward flow frame i -> i+1 from the exact hit points, the poses and the boxes'
-  rigid motion; occlusion by z-buffer consistency, exact: each point of frame i is moved to frame i+1 and a
-  ray is cast through its projection there; it is occluded when that ray hits something nearer than the point.
+* `flow_and_occlusion`: forward flow frame i -> i+1 from the exact hit points, the poses and the
+  boxes' rigid motion; occlusion by z-buffer consistency, exact: each point of frame i is moved to
+  frame i+1 and a ray is cast through its projection there; it is occluded when that ray hits
+  something nearer than the point.
 
-Ray parameterisation: the ray of pixel (x, y) is `o + s * R K^-1 (x, y, 1)`, so `s` is the depth (camera z)
-of the hit. Pixel centres are at integer coordinates, (0, 0) the top-left one.
+Ray parameterisation: the ray of pixel (x, y) is `o + s * R K^-1 (x, y, 1)`, so `s` is the depth
+(camera z) of the hit. Pixel centres are at integer coordinates, (0, 0) the top-left one.
 """
 
 import dataclasses
@@ -32,10 +34,11 @@ PRIM_GROUND = 1
 PRIM_FIRST_BOX = 2  # box b has primitive id PRIM_FIRST_BOX + b
 _TILE = 16  # screen tile side (pixels) for culling boxes
 _NEAR = 0.05  # metres: box corners nearer than this make the box's screen rectangle unbounded
-# A ray through the projection of a frame-i point is blocked when it hits something nearer by more than this
-# relative margin (float32 ray casting is exact to ~1e-6 relative; 1e-4 is 5 mm at 50 m).
+# A ray through the projection of a frame-i point is blocked when it hits something nearer by more
+# than this relative margin (float32 ray casting is exact to ~1e-6 relative; 1e-4 is 5 mm at 50 m).
 _OCCLUSION_RTOL = 1e-4
-_REMAP_COLS = 1024  # cv2.remap wants maps below 32767 on each side: lookups are laid out in rows of this width
+# cv2.remap wants maps below 32767 on each side: lookups are laid out in rows of this width
+_REMAP_COLS = 1024
 
 _GROUND_TINT = {"road": np.array([0.95, 0.95, 1.0]), "sidewalk": np.array([1.0, 0.92, 0.82])}
 _SUN32 = scene_lib.SUN.astype(np.float32)
@@ -53,8 +56,8 @@ class _Look:
         window: light factor of car windows.
         tyre: light factor of the wheels on cars' sides (None: no wheels).
         sill: light factor of the lowest `_SILL_M` of cars' sides and ends (None: not darkened).
-        taps: texture samples along a footprint's major axis where it is over `_ANISOTROPY` times its minor
-            axis (1: one isotropic sample, blurred to the major axis).
+        taps: texture samples along a footprint's major axis where it is over `_ANISOTROPY` times
+            its minor axis (1: one isotropic sample, blurred to the major axis).
         pillars: car windows are panes between pillars (False: a band all round).
     """
 
@@ -67,9 +70,9 @@ class _Look:
     pillars: bool = False
 
 
-# With kitti textures in (0.12, 0.9) and tints of at least 0.4, the kitti look keeps every pixel off 0 and 1:
-# the darkest product (a tyre's lowest part on a dark car, facing away from the sun) is about 0.01, the
-# brightest 0.9.
+# With kitti textures in (0.12, 0.9) and tints of at least 0.4, the kitti look keeps every pixel off
+# 0 and 1: the darkest product (a tyre's lowest part on a dark car, facing away from the sun) is
+# about 0.01, the brightest 0.9.
 _LOOKS = {
     "classic": _Look(ambient=0.5, diffuse=0.5, window=0.25),
     "kitti": _Look(ambient=0.6, diffuse=0.4, window=0.5, tyre=0.45, sill=0.7, taps=3, pillars=True),
@@ -79,8 +82,8 @@ _ANISOTROPY = 1.5
 # Wheels of a car centred on its frame's origin: centres this far ahead and behind, radius (metres).
 _WHEEL_Z, _WHEEL_RADIUS = 1.35, 0.33
 _SILL_M = 0.25
-# Car glass (kitti look): panes along the sides between |z| of these (metres, a B pillar in the middle) and
-# a windscreen and rear window narrower than the car by a pillar on each side.
+# Car glass (kitti look): panes along the sides between |z| of these (metres, a B pillar in the
+# middle) and a windscreen and rear window narrower than the car by a pillar on each side.
 _SIDE_GLASS_Z = (0.07, 1.55)
 _END_GLASS_X = 0.75
 
@@ -98,16 +101,17 @@ _BOX_EDGES = np.array([(i, i | bit) for i in range(8) for bit in (1, 2, 4) if no
 class RayBundle:
     """Pixel rays of one camera, sorted into screen tiles: built once, cast in any pose and frame.
 
-    Tiles make box culling cheap: a box is tested only on the points of the tiles that overlap its screen
-    rectangle and whose farthest hit so far is farther than the box's nearest point (a coarse z-buffer); with
-    boxes drawn front to back, most hidden boxes cost nothing.
+    Tiles make box culling cheap: a box is tested only on the points of the tiles that overlap its
+    screen rectangle and whose farthest hit so far is farther than the box's nearest point (a coarse
+    z-buffer); with boxes drawn front to back, most hidden boxes cost nothing.
 
     Attributes:
-        K: [3, 3] intrinsics; height, width: image size (the tiles cover it; points outside it are binned into
-            the border tiles, which only loosens culling).
+        K: [3, 3] intrinsics; height, width: image size (the tiles cover it; points outside it are
+            binned into the border tiles, which only loosens culling).
         points: [N, 2] the pixel coordinates (x, y), in the caller's order.
         count: number of rays N.
-        order: [N] the points' indices in tile order; inverse: [N] the tile-order position of each point.
+        order: [N] the points' indices in tile order; inverse: [N] the tile-order position of each
+            point.
         starts: [T + 1] first tile-order index of each tile.
         cam_dirs: float32 [N, 3] camera-frame ray directions `K^-1 (x, y, 1)` in tile order.
     """
@@ -119,7 +123,8 @@ class RayBundle:
         self.rows = -(-height // _TILE)
         tx = np.clip(np.floor((points[:, 0] + 0.5) / _TILE), 0, self.cols - 1)
         ty = np.clip(np.floor((points[:, 1] + 0.5) / _TILE), 0, self.rows - 1)
-        # int32 keys: numpy's stable sort is a radix sort for small integer types, far faster than a merge sort.
+        # int32 keys: numpy's stable sort is a radix sort for small integer types, far faster than a
+        # merge sort.
         key = (ty * self.cols + tx).astype(np.int32 if self.rows * self.cols >= 2**15 else np.int16)
         self.points = points
         self.count = len(points)
@@ -153,7 +158,8 @@ class RayBundle:
             far: [T] farthest current hit per tile.
 
         Returns:
-            (indices [n] grouped by tile, tile ids [k], offsets [k] of each tile's first index in `indices`).
+            (indices [n] grouped by tile, tile ids [k], offsets [k] of each tile's first index in
+            `indices`).
         """
         x0, x1, y0, y1 = rect
         tx0, tx1 = (min(max(int(np.floor((v + 0.5) / _TILE)), 0), self.cols - 1) for v in (x0, x1))
@@ -169,12 +175,14 @@ class RayBundle:
 
 
 def _screen_rects(corners, K, pose, height, width):
-    """Where each box can appear: pixel rectangles, nearest camera depths and whether it can be seen at all.
+    """Where each box can appear: pixel rectangles, nearest camera depths and whether it can be seen
+    at all.
 
-    Each box is clipped to the half-space z >= _NEAR in front of the camera (its corners there and the points
-    where its edges cross z = _NEAR), and the clipped part is projected. A box that straddles the camera plane
-    (a building beside the camera) thus covers only the part of the image it can reach. Hits nearer than
-    _NEAR are not searched for: inside the field of view they would need a box within 5 cm of the camera.
+    Each box is clipped to the half-space z >= _NEAR in front of the camera (its corners there and
+    the points where its edges cross z = _NEAR), and the clipped part is projected. A box that
+    straddles the camera plane (a building beside the camera) thus covers only the part of the image
+    it can reach. Hits nearer than _NEAR are not searched for: inside the field of view they would
+    need a box within 5 cm of the camera.
 
     Args:
         corners: [B, 8, 3] world corners (`scene.box_corners`).
@@ -206,13 +214,16 @@ def _screen_rects(corners, K, pose, height, width):
 
 
 def _safe_inverse(values):
-    """1 / values, with |values| < 1e-12 replaced by 1e-12 (a ray parallel to a slab never enters it)."""
+    """1 / values, with |values| < 1e-12 replaced by 1e-12 (a ray parallel to a slab never enters
+    it)."""
     return np.float32(1.0) / np.where(np.abs(values) < 1e-12, np.float32(1e-12), values)
 
 
 def _cast_ground_and_background(scene, origin, dirs):
-    """Nearest hit of each ray on the background or ground plane: depth, prim and axis, as `cast_rays`."""
-    # Background plane z = background_z: every ray inside a KITTI-like field of view points forwards.
+    """Nearest hit of each ray on the background or ground plane: depth, prim and axis, as
+    `cast_rays`."""
+    # Background plane z = background_z: every ray inside a KITTI-like field of view points
+    # forwards.
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(
             dirs[:, 2] > 1e-9,
@@ -233,14 +244,17 @@ def _cast_ground_and_background(scene, origin, dirs):
 
 
 def _box_slabs(box_min, box_max, box_origin, turn, origin, axes, inv, idx):
-    """One box's slabs relative to the camera, in the box's frame, and the inverse ray directions there.
+    """One box's slabs relative to the camera, in the box's frame, and the inverse ray directions
+    there.
 
-    Corners relative to the camera are taken in float64 first, so that float32 only ever holds small numbers.
+    Corners relative to the camera are taken in float64 first, so that float32 only ever holds small
+    numbers.
 
     Args:
         box_min, box_max: [3] the box's corners in its frame; box_origin: [3] its frame's origin.
         turn: (cos, sin) of the box's yaw, or None for a box with yaw 0.
-        origin: [3] camera centre; axes, inv: per axis, [N] ray directions and their inverses (tile order).
+        origin: [3] camera centre; axes, inv: per axis, [N] ray directions and their inverses
+            (tile order).
         idx: [n] tile-order indices of the rays to test.
 
     Returns:
@@ -263,7 +277,8 @@ def _box_slabs(box_min, box_max, box_origin, turn, origin, axes, inv, idx):
 
 
 def _slab_test(lo, hi, inv_b):
-    """Slab test of one box: the rays' entry parameters per axis, and where they enter and leave the box."""
+    """Slab test of one box: the rays' entry parameters per axis, and where they enter and leave the
+    box."""
     entries, t_far = [], None
     for k in range(3):
         inv_k = inv_b[k]
@@ -276,7 +291,8 @@ def _slab_test(lo, hi, inv_b):
 
 
 def _cast_boxes(scene, frame, pose, bundle, dirs, depth, prim, axis):
-    """Replaces the hits in `depth`, `prim`, `axis` (tile order, in place) by nearer hits on the boxes.
+    """Replaces the hits in `depth`, `prim`, `axis` (tile order, in place) by nearer hits on the
+    boxes.
 
     Boxes are tested front to back, each on the rays of its unoccluded screen tiles only.
     """
@@ -322,8 +338,8 @@ def cast_rays(scene, frame, pose, bundle):
     Returns:
         depth: float32 [N] camera z of the hit (the ray parameter).
         prim: intp [N] primitive id (PRIM_BACKGROUND, PRIM_GROUND, PRIM_FIRST_BOX + box index).
-        axis: intp [N] axis (0, 1, 2) of the hit surface's normal in its box's frame; 1 for the ground, 2 for
-            the background.
+        axis: intp [N] axis (0, 1, 2) of the hit surface's normal in its box's frame; 1 for the
+            ground, 2 for the background.
         dirs: float32 [N, 3] world ray directions (camera z = 1).
     """
     dirs = bundle.cam_dirs @ pose[:3, :3].T.astype(np.float32)  # tile order until the end
@@ -340,14 +356,16 @@ def _wrap(values, period):
 
 
 def _remap_layout(values, rows):
-    """[n] -> float32 [rows, _REMAP_COLS], zero padded (cv2.remap wants maps below 32767 per side)."""
+    """[n] -> float32 [rows, _REMAP_COLS], zero padded (cv2.remap wants maps below 32767 per
+    side)."""
     padded = np.zeros(rows * _REMAP_COLS, np.float32)
     padded[: len(values)] = values
     return padded.reshape(rows, _REMAP_COLS)
 
 
 def _sample_mipmapped(texture, u_m, v_m, footprint_m, texel_m):
-    """Trilinear lookup of a MipTexture at metres (u, v), blurred to the pixel's footprint (no aliasing).
+    """Trilinear lookup of a MipTexture at metres (u, v), blurred to the pixel's footprint
+    (no aliasing).
 
     Args:
         texture: scene.MipTexture whose level 0 has `texel_m` metres per texel.
@@ -365,7 +383,8 @@ def _sample_mipmapped(texture, u_m, v_m, footprint_m, texel_m):
 
 
 def _mip_levels(texture, footprint_m, texel_m):
-    """The two mip levels to blend for a footprint, and the weight of the coarser: (int32 [n], float32 [n])."""
+    """The two mip levels to blend for a footprint, and the weight of the coarser: (int32 [n],
+    float32 [n])."""
     lod = np.clip(
         np.log2(np.maximum(footprint_m, np.float32(1e-9)) / np.float32(texel_m)),
         np.float32(0.0),
@@ -376,7 +395,8 @@ def _mip_levels(texture, footprint_m, texel_m):
 
 
 def _sample_levels(texture, u_m, v_m, base, frac, texel_m):
-    """Blend of bilinear lookups at levels `base` and `base + 1` with weights 1 - frac and frac. float32 [n]."""
+    """Blend of bilinear lookups at levels `base` and `base + 1` with weights 1 - frac and frac.
+    float32 [n]."""
     n = len(u_m)
     rows = -(-n // _REMAP_COLS)
     out = np.zeros(n, np.float32)
@@ -386,7 +406,8 @@ def _sample_levels(texture, u_m, v_m, base, frac, texel_m):
     left = texture.left.astype(np.float32)
     for level, weight in ((base, 1.0 - frac), (base + 1, frac)):
         level_size, scale = size[level], inv_scale[level]
-        # Texel centres are at k + 0.5; wrapping first keeps coordinates small (cv2.remap is fixed point).
+        # Texel centres are at k + 0.5; wrapping first keeps coordinates small (cv2.remap is fixed
+        # point).
         col = _wrap(u_m * scale - np.float32(0.5), level_size) + left[level]
         row = _wrap(v_m * scale - np.float32(0.5), level_size) + np.float32(1.0)
         values = cv2.remap(
@@ -397,10 +418,12 @@ def _sample_levels(texture, u_m, v_m, base, frac, texel_m):
 
 
 def _sample_anisotropic(texture, u_m, v_m, minor_m, major_m, du, dv, texel_m, taps):
-    """Anisotropic lookup: `taps` trilinear samples spread along the footprint's major axis, averaged.
+    """Anisotropic lookup: `taps` trilinear samples spread along the footprint's major axis,
+    averaged.
 
-    A pixel seen at a grazing angle covers an ellipse `major_m` long (along the ray's projection on the
-    surface) and `minor_m` wide; one isotropic sample blurred to `major_m` would also blur across it.
+    A pixel seen at a grazing angle covers an ellipse `major_m` long (along the ray's projection on
+    the surface) and `minor_m` wide; one isotropic sample blurred to `major_m` would also blur
+    across it.
 
     Args:
         texture: scene.MipTexture; u_m, v_m: [n] metres (as `_sample_mipmapped`).
@@ -438,7 +461,8 @@ _TEXEL_M = {name: scene_lib.TEXEL_M * (64 if name == "background" else 1) for na
 
 
 def _sample_shadow(shadow, d, s):
-    """Bilinear lookup of a scene.ShadowMap at street coordinates (d, s) [n]: sunlit fraction, float32 [n]."""
+    """Bilinear lookup of a scene.ShadowMap at street coordinates (d, s) [n]: sunlit fraction,
+    float32 [n]."""
     rows, cols = shadow.coverage.shape
     col = (d - np.float32(shadow.d0)) / np.float32(shadow.texel)
     row = (s - np.float32(shadow.s0)) / np.float32(shadow.texel)
@@ -466,9 +490,10 @@ def _primitive_tables(scene, box_origin):
         scene: scene.Scene; box_origin: [B, 3] the boxes' origins at the frame.
 
     Returns:
-        centre float32 [P, 3] origin of each primitive's frame, tex_offset float32 [P, 2] metres added to its
-        texture coordinates, material_of int8 [P] its material, roof_y float32 [P] its top (boxes), and
-        tint float32 [P + 1, 3] with one extra row for the sidewalk (a ground pixel outside the curbs).
+        centre float32 [P, 3] origin of each primitive's frame, tex_offset float32 [P, 2] metres
+        added to its texture coordinates, material_of int8 [P] its material, roof_y float32 [P] its
+        top (boxes), and tint float32 [P + 1, 3] with one extra row for the sidewalk (a ground pixel
+        outside the curbs).
     """
     boxes = len(scene.box_kind)
     centre = np.zeros((boxes + PRIM_FIRST_BOX, 3), np.float32)
@@ -490,7 +515,8 @@ def _primitive_tables(scene, box_origin):
 
 
 def _into_box_frames(yaw, prim, local, d):
-    """Hit points and ray directions turned into their box's frame, and the sun in every primitive's frame.
+    """Hit points and ray directions turned into their box's frame, and the sun in every primitive's
+    frame.
 
     Args:
         yaw: [B] the boxes' yaw; prim: [N] primitive ids.
@@ -498,9 +524,9 @@ def _into_box_frames(yaw, prim, local, d):
         d: per axis, [N] world ray directions.
 
     Returns:
-        (local, d, sun): `local` and `d` as given and sun None when no box is turned (the world sun holds
-        for every primitive); else turned by -yaw, and sun float32 [P * 3], each primitive's sun flattened
-        for one gather per pixel with (prim, axis).
+        (local, d, sun): `local` and `d` as given and sun None when no box is turned (the world sun
+        holds for every primitive); else turned by -yaw, and sun float32 [P * 3], each primitive's
+        sun flattened for one gather per pixel with (prim, axis).
     """
     if not np.any(yaw != 0.0):
         return local, d, None
@@ -522,8 +548,10 @@ def _into_box_frames(yaw, prim, local, d):
 
 
 def _texture_coordinates(prim, local, is_x, is_y, tex_offset, material_of):
-    """Texture coordinates (u, v) in metres, material index int8 and sidewalk mask of each hit. [N] each."""
-    # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and roofs.
+    """Texture coordinates (u, v) in metres, material index int8 and sidewalk mask of each hit. [N]
+    each."""
+    # Along-face coordinates: z on x-facing walls, x elsewhere; y on walls, z on the ground and
+    # roofs.
     u = np.where(is_x, local[2], local[0]) + np.take(tex_offset[:, 0], prim)
     v = np.where(is_y, local[2], local[1]) + np.take(tex_offset[:, 1], prim)
     sidewalk = (prim == PRIM_GROUND) & (
@@ -548,14 +576,16 @@ def _major_axis(d, is_x, is_y, ground, heading):
 
 
 def _sample_materials(textures, taps, material, u, v, footprint, anisotropy):
-    """Texture intensity of each hit, float32 [N], each material's texture sampled on its own contiguous run.
+    """Texture intensity of each hit, float32 [N], each material's texture sampled on its own
+    contiguous run.
 
     Args:
-        textures: dict material name -> MipTexture; taps: samples per oblique footprint (`_Look.taps`).
+        textures: dict material name -> MipTexture; taps: samples per oblique footprint
+            (`_Look.taps`).
         material: int8 [N]; u, v: [N] texture coordinates (metres); footprint: [N] metres per pixel.
-        anisotropy: None to sample every pixel once; else (minor [N], du [N], dv [N]): each footprint's minor
-            axis and the unit direction of its major axis, and footprints over `_ANISOTROPY` times longer
-            than wide take `taps` samples along it.
+        anisotropy: None to sample every pixel once; else (minor [N], du [N], dv [N]): each
+            footprint's minor axis and the unit direction of its major axis, and footprints over
+            `_ANISOTROPY` times longer than wide take `taps` samples along it.
     """
     order = np.argsort(material, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(material, minlength=len(_MATERIALS)))])
@@ -590,7 +620,8 @@ def _sample_materials(textures, taps, material, u, v, footprint, anisotropy):
 
 
 def _sunlight(scene, look, prim, axis, along_normal, sun, ground, local):
-    """Light factor of each hit before the cars' details: Lambert with a fixed sun, ground shadows. [N]."""
+    """Light factor of each hit before the cars' details: Lambert with a fixed sun, ground shadows.
+    [N]."""
     # The outward normal is -sign(d_n) along `axis`. The sky is not lit.
     facing = np.take(_SUN32, axis) if sun is None else np.take(sun, prim * 3 + axis)
     sunlit = np.maximum(-np.sign(along_normal) * facing, 0.0)
@@ -601,7 +632,8 @@ def _sunlight(scene, look, prim, axis, along_normal, sun, ground, local):
 
 
 def _car_glass(look, material, is_x, is_y, local, below_roof):
-    """Where hits are on car windows: a band below the roof on the sides and ends, between pillars if any."""
+    """Where hits are on car windows: a band below the roof on the sides and ends, between pillars
+    if any."""
     window = (
         (material == _CAR)
         & ~is_y
@@ -640,10 +672,12 @@ def _car_details(look, light, material, is_x, is_y, local, below_roof):
 
 
 def shade(scene, frame, K, origin, depth, prim, axis, dirs):
-    """Colours of ray hits: texture in each surface's own coordinates, per-object tint and a fixed sun.
+    """Colours of ray hits: texture in each surface's own coordinates, per-object tint and a fixed
+    sun.
 
-    Works on one contiguous array per coordinate and sorts pixels by material once, so each texture is
-    sampled on a contiguous run (fancy indexing of [N, 3] arrays is what makes numpy shading slow).
+    Works on one contiguous array per coordinate and sorts pixels by material once, so each texture
+    is sampled on a contiguous run (fancy indexing of [N, 3] arrays is what makes numpy shading
+    slow).
 
     Args:
         scene: scene.Scene.
@@ -675,7 +709,8 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
         prim, local, is_x, is_y, tex_offset, material_of
     )
     # Footprint of one pixel on the surface: the ray's spread over the cosine to the surface normal,
-    # (depth |d| / f) / (|d_n| / |d|) with d the ray direction and d_n its component along the normal.
+    # (depth |d| / f) / (|d_n| / |d|) with d the ray direction and d_n its component along the
+    # normal.
     norm2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     focal = np.float32(np.sqrt(K[0, 0] * K[1, 1]))
     footprint = (
@@ -697,7 +732,8 @@ def shade(scene, frame, K, origin, depth, prim, axis, dirs):
 
 
 def object_map(scene, prim):
-    """Car instances as KITTI flow 2015's obj_map: 0 off cars, k = (index among the cars % 255) + 1 on them.
+    """Car instances as KITTI flow 2015's obj_map: 0 off cars, k = (index among the cars % 255) + 1
+    on them.
 
     Args:
         scene: scene.Scene.
@@ -722,8 +758,8 @@ def render_frame(scene, frame, pose, grid):
         grid: RayBundle of `pixel_grid(height, width)` (reused across frames).
 
     Returns:
-        dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (camera z, metres), `prim` intp [H, W],
-        `offset` float32 [H * W, 3] hit points relative to the camera centre, in world axes.
+        dict with `rgb` uint8 [H, W, 3], `depth` float32 [H, W] (camera z, metres), `prim` intp
+        [H, W], `offset` float32 [H * W, 3] hit points relative to the camera centre, in world axes.
     """
     height, width = grid.height, grid.width
     if grid.count != height * width:
@@ -741,17 +777,20 @@ def render_frame(scene, frame, pose, grid):
 
 
 def _move_tracked(scene, frame, camera, camera_next, prim, offset, moved):
-    """Points on boxes that drive along the street, relative to the next camera: their boxes turn and move.
+    """Points on boxes that drive along the street, relative to the next camera: their boxes turn
+    and move.
 
-    A point p of tracked box b goes to `R(yaw') R(yaw)^T (p - o) + o'` (pose (yaw, o) at `frame`, (yaw', o') at
-    `frame + 1`); relative to the cameras, `offset' = A offset + (A (camera - o) + o' - camera')`, the bracket
-    in float64.
+    A point p of tracked box b goes to `R(yaw') R(yaw)^T (p - o) + o'` (pose (yaw, o) at `frame`,
+    (yaw', o') at `frame + 1`); relative to the cameras,
+    `offset' = A offset + (A (camera - o) + o' - camera')`, the bracket in float64.
 
     Args:
         scene: scene.Scene with `tracks`.
         frame: frame index i; camera, camera_next: [3] camera centres at i and i + 1.
-        prim: [N] primitive ids; offset: float32 [N, 3] hit points relative to camera i (world axes).
-        moved: float32 [N, 3] the points relative to camera i + 1 for static geometry (updated in place).
+        prim: [N] primitive ids; offset: float32 [N, 3] hit points relative to camera i
+            (world axes).
+        moved: float32 [N, 3] the points relative to camera i + 1 for static geometry (updated in
+            place).
 
     Returns:
         `moved`, with the tracked boxes' points replaced.
@@ -790,8 +829,9 @@ def flow_and_occlusion(scene, frame, pose, pose_next, rendered, grid):
     """
     K, height, width = grid.K, grid.height, grid.width
     prim = rendered["prim"].ravel()
-    # Each point relative to camera i + 1, in world axes: its offset from camera i, plus its box's motion,
-    # minus the camera's displacement (differences of large coordinates are taken in float64).
+    # Each point relative to camera i + 1, in world axes: its offset from camera i, plus its box's
+    # motion, minus the camera's displacement (differences of large coordinates are taken in
+    # float64).
     shift = np.zeros((len(scene.box_velocity) + PRIM_FIRST_BOX, 3))
     shift[PRIM_FIRST_BOX:] = scene.box_velocity
     shift -= pose_next[:3, 3] - pose[:3, 3]

@@ -1,22 +1,24 @@
-"""Procedural street scenes: camera intrinsics and trajectory, box geometry, and world-space textures.
+"""Procedural street scenes: camera intrinsics and trajectory, box geometry, and world-space
+textures.
 
-This module owns WHAT is in a synthetic sequence (no rendering): a KITTI-like camera, a trajectory, a street
-made of a ground plane, building boxes at varying lateral distances with gaps between them, car boxes
-(parked, and optionally moving along the lanes), a far background plane, and periodic texture maps that the
-renderer samples at world coordinates, so that texture moves rigidly with the geometry. Two styles
-(`STYLES`), built by `make_drive`:
+This module owns WHAT is in a synthetic sequence (no rendering): a KITTI-like camera, a trajectory,
+a street made of a ground plane, building boxes at varying lateral distances with gaps between them,
+car boxes (parked, and optionally moving along the lanes), a far background plane, and periodic
+texture maps that the renderer samples at world coordinates, so that texture moves rigidly with the
+geometry. Two styles (`STYLES`), built by `make_drive`:
 
-* "classic": a straight street along z, axis-aligned boxes, a drive at about 1 m per frame at KITTI's 10 fps
-  with small yaw and pitch oscillations, weak textures (`camera_trajectory`, `make_scene`, `make_textures`).
-* "kitti": a street that follows a curving centreline (`StreetPath`: straights and circular arcs), boxes
-  placed and turned along it, a drive whose speed wanders between near-stops and about 15 m/s with turns
-  of tens of degrees (`kitti_trajectory`), moving cars that follow the lanes, textures with contrast at
-  every scale from centimetres to metres (`make_kitti_textures`) and ground shadows of the static boxes
-  (`ShadowMap`).
+* "classic": a straight street along z, axis-aligned boxes, a drive at about 1 m per frame at
+  KITTI's 10 fps with small yaw and pitch oscillations, weak textures (`camera_trajectory`,
+  `make_scene`, `make_textures`).
+* "kitti": a street that follows a curving centreline (`StreetPath`: straights and circular arcs),
+  boxes placed and turned along it, a drive whose speed wanders between near-stops and about 15 m/s
+  with turns of tens of degrees (`kitti_trajectory`), moving cars that follow the lanes, textures
+  with contrast at every scale from centimetres to metres (`make_kitti_textures`) and ground shadows
+  of the static boxes (`ShadowMap`).
 
-A higher `frame_rate` samples the same kind of drive more densely. Street frame: KITTI camera axes (x right,
-y down, z forward), metres, with the ground the plane y = `CAMERA_HEIGHT`; the written poses are
-re-expressed relative to the first camera, as KITTI's. Every random choice comes from one
+A higher `frame_rate` samples the same kind of drive more densely. Street frame: KITTI camera axes
+(x right, y down, z forward), metres, with the ground the plane y = `CAMERA_HEIGHT`; the written
+poses are re-expressed relative to the first camera, as KITTI's. Every random choice comes from one
 `numpy.random.Generator`, so a scene is a pure function of its seed.
 """
 
@@ -25,7 +27,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-# KITTI raw 2011_09_26 calib_cam_to_cam.txt, rectified camera 2 (left colour) at its native 1242x375.
+# KITTI raw 2011_09_26 calib_cam_to_cam.txt, rectified camera 2 (left colour) at its native
+# 1242x375.
 KITTI_P_RECT_02 = np.array(
     [
         [7.215377e02, 0.0, 6.095593e02, 4.485728e01],
@@ -39,8 +42,8 @@ KITTI_FRAME_RATE = 10.0
 # The KITTI camera is mounted 1.65 m above the road.
 CAMERA_HEIGHT = 1.65
 
-# Street layout across x (metres): own lane centred on the camera's path, an oncoming lane on its left,
-# parking strips along both curbs, sidewalks up to the building fronts.
+# Street layout across x (metres): own lane centred on the camera's path, an oncoming lane on its
+# left, parking strips along both curbs, sidewalks up to the building fronts.
 CURB_LEFT, CURB_RIGHT = -9.0, 4.5
 LANE_DIVIDER_X = -1.75
 PARKED_RIGHT_X = (2.6, 4.4)
@@ -53,15 +56,17 @@ KIND_BUILDING, KIND_CAR = 0, 1
 
 # Scene styles of `make_drive`; the first is dfpnet-synth's default.
 STYLES = ("kitti", "classic")
-# Direction towards the sun (y is down, so -y is up): light from above, a little from the right and behind.
+# Direction towards the sun (y is down, so -y is up): light from above, a little from the right and
+# behind.
 SUN = np.array([0.35, -1.0, -0.25]) / np.linalg.norm([0.35, -1.0, -0.25])
 
 # Texture maps are periodic squares of TEXTURE_SIZE texels; with TEXEL_M metres per texel one period
 # covers 20.48 m, and road markings are laid out on that period (dash period 5.12 m divides it).
 TEXTURE_SIZE = 512
 TEXEL_M = 0.04
-# The far background is this many metres beyond the last camera position: always farther than the 256 m that
-# a KITTI depth PNG can encode, so it carries no depth ground truth, like the sky in KITTI.
+# The far background is this many metres beyond the last camera position: always farther than the
+# 256 m that a KITTI depth PNG can encode, so it carries no depth ground truth, like the sky in
+# KITTI.
 BACKGROUND_MARGIN_M = 400.0
 # Buildings and parked cars continue this far past the last camera position (the visible range).
 STREET_AHEAD_M = 180.0
@@ -70,8 +75,8 @@ STREET_AHEAD_M = 180.0
 def scale_projection(P, height, width):
     """A KITTI (1242x375) projection matrix rescaled to an image of `height` x `width`.
 
-    Uses the half-pixel-centre mapping `x' = (x + 0.5) * s - 0.5` (as `geometry.resize_intrinsics`), applied
-    to the whole 3x4 matrix so that its translation column stays consistent.
+    Uses the half-pixel-centre mapping `x' = (x + 0.5) * s - 0.5` (as `geometry.resize_intrinsics`),
+    applied to the whole 3x4 matrix so that its translation column stays consistent.
 
     Args:
         P: [3, 4] projection matrix for KITTI's native size.
@@ -88,7 +93,8 @@ def scale_projection(P, height, width):
 
 
 def kitti_intrinsics(height, width):
-    """KITTI's rectified camera-2 projection matrix `P_rect_02` scaled to `height` x `width`. float64 [3, 4].
+    """KITTI's rectified camera-2 projection matrix `P_rect_02` scaled to `height` x `width`.
+    float64 [3, 4].
 
     Its left 3x3 is the intrinsics K of the rendered images.
     """
@@ -96,7 +102,8 @@ def kitti_intrinsics(height, width):
 
 
 def _rotation_yaw_pitch_roll(yaw, pitch, roll):
-    """Camera-to-world rotation: yaw about -y (up), then pitch about x, then roll about z. [3, 3]."""
+    """Camera-to-world rotation: yaw about -y (up), then pitch about x, then roll about z.
+    [3, 3]."""
     cp, sp = np.cos(pitch), np.sin(pitch)
     cr, sr = np.cos(roll), np.sin(roll)
     r_pitch = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
@@ -105,12 +112,15 @@ def _rotation_yaw_pitch_roll(yaw, pitch, roll):
 
 
 def camera_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
-    """A KITTI-like drive: about 10 m/s forward, yaw within a few degrees, pitch and roll under 1 degree.
+    """A KITTI-like drive: about 10 m/s forward, yaw within a few degrees, pitch and roll under 1
+    degree.
 
-    Speed, yaw, pitch, roll and camera bounce are sums of slow sinusoids with random phases, so the motion
-    is smooth like a car's. The position integrates the heading, so the camera drives where it looks.
-    At KITTI's 10 Hz a frame moves about 1 m; at `frame_rate` Hz it moves `10 / frame_rate` as far, and the
-    oscillations take `frame_rate / 10` times as many frames (the same random draws, so 10 Hz is unchanged).
+    Speed, yaw, pitch, roll and camera bounce are sums of slow sinusoids with random phases, so the
+    motion is smooth like a car's. The position integrates the heading, so the camera drives where
+    it looks.
+    At KITTI's 10 Hz a frame moves about 1 m; at `frame_rate` Hz it moves `10 / frame_rate` as far,
+    and the oscillations take `frame_rate / 10` times as many frames (the same random draws, so 10
+    Hz is unchanged).
 
     Args:
         rng: numpy Generator.
@@ -118,9 +128,11 @@ def camera_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
         frame_rate: frames per second (> 0).
 
     Returns:
-        poses: float64 [M, 4, 4] camera-to-world matrices in the street frame (x across, z along the street).
+        poses: float64 [M, 4, 4] camera-to-world matrices in the street frame (x across, z along the
+            street).
     """
-    # Periods below are in KITTI frames (0.1 s) and speeds in metres per KITTI frame; `t` counts KITTI frames.
+    # Periods below are in KITTI frames (0.1 s) and speeds in metres per KITTI frame; `t` counts
+    # KITTI frames.
     t = np.arange(frames, dtype=np.float64) * (KITTI_FRAME_RATE / frame_rate)
 
     def wave(amplitude, period_lo, period_hi):
@@ -145,7 +157,8 @@ def camera_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
             position = position + speed[k - 1] * np.array([np.sin(heading), 0.0, np.cos(heading)])
         poses[k, :3, :3] = _rotation_yaw_pitch_roll(yaw[k], pitch[k], roll[k])
         poses[k, :3, 3] = position + np.array([0.0, bounce[k], 0.0])
-    # Centre the path on the lane: the oscillating heading moves the camera sideways by up to a metre.
+    # Centre the path on the lane: the oscillating heading moves the camera sideways by up to a
+    # metre.
     poses[:, 0, 3] -= 0.5 * (poses[:, 0, 3].max() + poses[:, 0, 3].min())
     return poses
 
@@ -154,25 +167,29 @@ def camera_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
 class Scene:
     """Everything the renderer needs for one sequence.
 
-    Box b at frame f is the set `R(yaw_b(f)) q + origin_b(f)` of local points q in [box_min_b, box_max_b],
-    with R the yaw rotation of `rotation_yaw` (about the vertical axis); `box_poses` gives yaw and origin.
+    Box b at frame f is the set `R(yaw_b(f)) q + origin_b(f)` of local points q in [box_min_b,
+    box_max_b], with R the yaw rotation of `rotation_yaw` (about the vertical axis); `box_poses`
+    gives yaw and origin.
 
     Attributes:
-        box_min: float64 [B, 3] lower corners of the boxes in their own frames (world metres when yaw is 0).
+        box_min: float64 [B, 3] lower corners of the boxes in their own frames (world metres when
+            yaw is 0).
         box_max: float64 [B, 3] upper corners.
         box_velocity: float64 [B, 3] metres per frame, added to the origin (0 for static boxes).
         box_kind: int32 [B], KIND_BUILDING or KIND_CAR.
         box_tint: float64 [B, 3] RGB albedo multiplier in [0, 1].
-        box_tex_offset: float64 [B, 2] metres added to texture coordinates, so boxes do not look alike.
+        box_tex_offset: float64 [B, 2] metres added to texture coordinates, so boxes do not look
+            alike.
         ground_y: the ground plane is y = ground_y.
         background_z: the background is the plane z = background_z.
         textures: dict material name -> MipTexture, level 0 at TEXEL_M m per texel.
         style: the scene style (`STYLES`), which also selects the renderer's shading constants.
         box_yaw: float64 [B] yaw of each box's frame, or None for all 0 (axis-aligned boxes).
         box_origin: float64 [B, 3] origin of each box's frame at frame 0, or None for all 0.
-        path: the StreetPath whose arclength and lateral offset are the street coordinates, or None for a
-            straight street along z (street coordinates (x, z)).
-        tracks: Tracks of the boxes that drive along `path` (their yaw and origin follow it), or None.
+        path: the StreetPath whose arclength and lateral offset are the street coordinates, or None
+            for a straight street along z (street coordinates (x, z)).
+        tracks: Tracks of the boxes that drive along `path` (their yaw and origin follow it), or
+            None.
         shadow: ShadowMap of the ground, or None for no shadows.
     """
 
@@ -193,7 +210,8 @@ class Scene:
     shadow: "ShadowMap" = None
 
     def box_poses(self, frame):
-        """Yaw float64 [B] and origin float64 [B, 3] of every box at integer or fractional `frame`."""
+        """Yaw float64 [B] and origin float64 [B, 3] of every box at integer or fractional
+        `frame`."""
         if self.box_yaw is None:
             return np.zeros(len(self.box_kind)), frame * self.box_velocity
         yaw = self.box_yaw.copy()
@@ -203,18 +221,20 @@ class Scene:
         return yaw, origin
 
     def street_coordinates(self, x, z):
-        """Lateral offset d, arclength s and street heading (rad) at world points (x, z) on the ground. [n] each."""
+        """Lateral offset d, arclength s and street heading (rad) at world points (x, z) on the
+        ground. [n] each."""
         if self.path is None:
             return x, z, np.zeros_like(x)
         return self.path.project(x, z)
 
 
 def box_corners(box_min, box_max, yaw, origin):
-    """World corners of boxes. float64 [B, 8, 3]; corner i has bit 0, 1, 2 = max along the box's x, y, z.
+    """World corners of boxes. float64 [B, 8, 3]; corner i has bit 0, 1, 2 = max along the box's x,
+    y, z.
 
     Args:
-        box_min, box_max: [B, 3] corners in the boxes' frames; yaw [B]; origin [B, 3]: the boxes' poses
-            (`Scene.box_poses`).
+        box_min, box_max: [B, 3] corners in the boxes' frames; yaw [B]; origin [B, 3]: the boxes'
+            poses (`Scene.box_poses`).
     """
     corners = np.stack(
         [
@@ -236,7 +256,8 @@ def box_corners(box_min, box_max, yaw, origin):
 
 
 def rotation_yaw(yaw):
-    """[..., 3, 3] rotation about the vertical axis that turns +z towards +x by `yaw` (rad), as a camera yaw."""
+    """[..., 3, 3] rotation about the vertical axis that turns +z towards +x by `yaw` (rad), as a
+    camera yaw."""
     c, s = np.cos(yaw), np.sin(yaw)
     zero, one = np.zeros_like(c), np.ones_like(c)
     return np.stack(
@@ -248,7 +269,8 @@ def rotation_yaw(yaw):
 def _periodic_noise(rng, size, octaves):
     """Multi-scale value noise on a periodic [size, size] grid, zero mean, unit standard deviation.
 
-    Each octave is a random lattice upsampled with wrap-around padding, so the result tiles seamlessly.
+    Each octave is a random lattice upsampled with wrap-around padding, so the result tiles
+    seamlessly.
 
     Args:
         rng: numpy Generator.
@@ -273,9 +295,9 @@ def _periodic_noise(rng, size, octaves):
 class MipTexture:
     """A periodic texture and its box-filtered mip levels, packed side by side in one atlas.
 
-    Level l (2^l x 2^l texels of level 0 averaged, side S / 2^l) sits at columns `left[l]` .. and rows 1 ..,
-    framed by a one-texel wrap-around border, so that one bilinear `cv2.remap` over the atlas samples any
-    level at any wrapped coordinate.
+    Level l (2^l x 2^l texels of level 0 averaged, side S / 2^l) sits at columns `left[l]` .. and
+    rows 1 .., framed by a one-texel wrap-around border, so that one bilinear `cv2.remap` over the
+    atlas samples any level at any wrapped coordinate.
 
     Attributes:
         atlas: float32 [S + 2, sum_l (S / 2^l + 2)].
@@ -293,7 +315,8 @@ class MipTexture:
 
 
 def _mip_texture(texture, levels):
-    """Builds a MipTexture with `levels` levels from a periodic float [S, S] texture (S divisible by 2^L)."""
+    """Builds a MipTexture with `levels` levels from a periodic float [S, S] texture (S divisible by
+    2^L)."""
     pyramid = [texture.astype(np.float32)]
     for _ in range(levels - 1):
         t = pyramid[-1]
@@ -317,8 +340,8 @@ def make_textures(rng, levels=5):
     """Intensity textures for each material, periodic, as mip pyramids.
 
     Coordinates: texel (col, row) = (u, v) / TEXEL_M for material coordinates (u, v) in metres.
-      * "road": u = x - CURB_LEFT + 1 (so the street fits one period), v = z. Asphalt noise, a dashed centre
-        line, solid edge lines.
+      * "road": u = x - CURB_LEFT + 1 (so the street fits one period), v = z. Asphalt noise, a
+        dashed centre line, solid edge lines.
       * "sidewalk": u = x, v = z. Paving slabs of 0.64 m with joints and noise.
       * "facade": u = horizontal coordinate along the wall, v = y. Bricks and a grid of windows.
       * "car": u = horizontal along the face, v = y. Fine noise (paint, dirt).
@@ -376,7 +399,8 @@ def make_textures(rng, levels=5):
 
 
 def _buildings_along(rng, z_from, z_to, side):
-    """Building boxes along one side of the street. side = +1 (right) or -1 (left). [n, 2, 3] (min, max)."""
+    """Building boxes along one side of the street. side = +1 (right) or -1 (left). [n, 2, 3]
+    (min, max)."""
     boxes = []
     z = z_from - rng.uniform(0.0, 20.0)
     while z < z_to:
@@ -417,8 +441,8 @@ def make_scene(rng, poses, moving_cars, frame_rate=KITTI_FRAME_RATE):
     Args:
         rng: numpy Generator.
         poses: float64 [M, 4, 4] camera-to-world poses from `camera_trajectory`.
-        moving_cars: if True, add cars that move independently: one ahead in the camera's lane, slightly
-            faster than the camera, and oncoming cars in the other lane.
+        moving_cars: if True, add cars that move independently: one ahead in the camera's lane,
+            slightly faster than the camera, and oncoming cars in the other lane.
         frame_rate: frames per second of `poses` (> 0); the moving cars' speeds per frame scale with
             `10 / frame_rate`, as the camera's do.
 
@@ -443,7 +467,8 @@ def make_scene(rng, poses, moving_cars, frame_rate=KITTI_FRAME_RATE):
         speeds = (
             np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) if frames > 1 else np.ones(1)
         )
-        # The car ahead is always faster than the camera, so it never comes closer than its start distance.
+        # The car ahead is always faster than the camera, so it never comes closer than its start
+        # distance.
         per_frame = KITTI_FRAME_RATE / frame_rate
         lead_speed = float(speeds.max()) + rng.uniform(0.1, 0.4) * per_frame
         z0 = rng.uniform(12.0, 30.0)
@@ -483,23 +508,25 @@ def make_scene(rng, poses, moving_cars, frame_rate=KITTI_FRAME_RATE):
 
 # --- The "kitti" style: a curving street, a drive of varying speed, textures with contrast at every scale. ---
 
-# Street heading stays within this of the world z axis, so that every ray of a KITTI-like field of view
-# (half-angle 41 degrees) still points towards the background plane.
+# Street heading stays within this of the world z axis, so that every ray of a KITTI-like field of
+# view (half-angle 41 degrees) still points towards the background plane.
 MAX_HEADING = np.deg2rad(40.0)
 # The street starts this far behind the first camera (the classic street starts 20-30 m behind it).
 STREET_BEHIND_M = 40.0
-# A straight building beside a curve comes nearer to the street at its ends by length^2 / (8 radius); lengths
-# are capped so that this stays below 0.8 m, less than the narrowest sidewalk (2.5 m).
+# A straight building beside a curve comes nearer to the street at its ends by length^2 /
+# (8 radius); lengths are capped so that this stays below 0.8 m, less than the narrowest sidewalk
+# (2.5 m).
 MAX_BUILDING_SAGITTA_M = 0.8
 # Fastest camera speed of the kitti style, m/s (KITTI's city and residential drives reach about 15).
 MAX_SPEED_MPS = 15.0
 SHADOW_TEXEL_M = 0.2
-# Gaps between cars (metres): parked ones close up as in the classic style; oncoming traffic is a car every
-# 40 m or so, as on KITTI's city streets, not a queue.
+# Gaps between cars (metres): parked ones close up as in the classic style; oncoming traffic is a
+# car every 40 m or so, as on KITTI's city streets, not a queue.
 PARKED_GAP_M = (1.0, 12.0)
 ONCOMING_GAP_M = (8.0, 60.0)
-# `StreetPath.project` keeps its answer exact up to this lateral distance from the street (beyond the widest
-# street, its buildings and their shadows); farther points get coordinates of a nearby piece.
+# `StreetPath.project` keeps its answer exact up to this lateral distance from the street (beyond
+# the widest street, its buildings and their shadows); farther points get coordinates of a nearby
+# piece.
 _PROJECT_REACH_M = 80.0
 
 
@@ -507,12 +534,14 @@ _PROJECT_REACH_M = 80.0
 class StreetPath:
     """A street centreline of straight and circular pieces joined with a continuous heading.
 
-    Street coordinates: arclength s (metres) and lateral offset d (metres, positive to the right, the camera's
-    x). Heading psi is a yaw as `rotation_yaw`'s: the street runs along (sin psi, cos psi) in world (x, z) and
-    its right is (cos psi, -sin psi). Beyond its ends the first and last pieces continue.
+    Street coordinates: arclength s (metres) and lateral offset d (metres, positive to the right,
+    the camera's x). Heading psi is a yaw as `rotation_yaw`'s: the street runs along (sin psi, cos
+    psi) in world (x, z) and its right is (cos psi, -sin psi). Beyond its ends the first and last
+    pieces continue.
 
     Attributes:
-        start: float64 [K] arclength at which each piece starts (increasing; piece k ends where k + 1 starts).
+        start: float64 [K] arclength at which each piece starts (increasing; piece k ends where k +
+            1 starts).
         x0, z0, heading0: float64 [K] position and heading at the start of each piece.
         curvature: float64 [K] 1 / radius, positive turning right, 0 for a straight.
     """
@@ -527,12 +556,14 @@ class StreetPath:
         return np.clip(np.searchsorted(self.start, s, side="right") - 1, 0, len(self.start) - 1)
 
     def point(self, s, d=0.0):
-        """World (x, z) and heading of the street point at arclength s and lateral offset d. float64 [n] each."""
+        """World (x, z) and heading of the street point at arclength s and lateral offset d. float64
+        [n] each."""
         s = np.asarray(s, np.float64)
         k = self._piece(s)
         ds = s - self.start[k]
         turn = self.curvature[k] * ds
-        # Chord of the arc: length ds * sinc(turn / 2) along the mean heading (exact for straights too).
+        # Chord of the arc: length ds * sinc(turn / 2) along the mean heading (exact for straights
+        # too).
         chord = ds * np.sinc(turn / (2.0 * np.pi))
         middle = self.heading0[k] + 0.5 * turn
         heading = self.heading0[k] + turn
@@ -541,14 +572,16 @@ class StreetPath:
         return x, z, heading
 
     def project(self, x, z):
-        """Street coordinates (d, s) of world points (x, z): the nearest piece point (its normal through them).
+        """Street coordinates (d, s) of world points (x, z): the nearest piece point (its normal
+        through them).
 
-        Each point is projected onto the pieces that can hold it: a point d metres beside the street lies
-        within |d| sin(MAX_HEADING) of its piece's span along world z (the street runs forwards), so pieces
-        whose span is farther than that for |d| <= `_PROJECT_REACH_M` are skipped. It belongs to the piece
-        whose arclength range holds its projection (the pieces' end normals coincide, so exactly one does
-        within a radius of the centreline), else to the nearest range. Which pieces are tried depends on the
-        point alone, so a surface point gets the same coordinates from every camera.
+        Each point is projected onto the pieces that can hold it: a point d metres beside the street
+        lies within |d| sin(MAX_HEADING) of its piece's span along world z (the street runs
+        forwards), so pieces whose span is farther than that for |d| <= `_PROJECT_REACH_M` are
+        skipped. It belongs to the piece whose arclength range holds its projection (the pieces' end
+        normals coincide, so exactly one does within a radius of the centreline), else to the
+        nearest range. Which pieces are tried depends on the point alone, so a surface point gets
+        the same coordinates from every camera.
 
         Args:
             x, z: [n] world coordinates.
@@ -556,7 +589,8 @@ class StreetPath:
         Returns:
             d, s, and the street's heading there: float32 [n] each.
         """
-        # float32 throughout: millimetres at a few kilometres, twice as fast as float64 per ground pixel.
+        # float32 throughout: millimetres at a few kilometres, twice as fast as float64 per ground
+        # pixel.
         f32 = np.float32
         x = np.asarray(x, f32)
         z = np.asarray(z, f32)
@@ -577,7 +611,8 @@ class StreetPath:
                 d = dx * f32(np.cos(psi0)) - dz * f32(np.sin(psi0))
                 heading = f32(psi0)
             else:
-                # Centre of the circle: the start point plus the radius along the normal towards the turn.
+                # Centre of the circle: the start point plus the radius along the normal towards the
+                # turn.
                 sign = np.sign(kappa)
                 wx, wz = dx - f32(np.cos(psi0) / kappa), dz + f32(np.sin(psi0) / kappa)
                 d = f32(1.0 / kappa) - f32(sign) * np.hypot(wx, wz)
@@ -604,10 +639,12 @@ class StreetPath:
 
 
 def street_path(rng, s_from, s_to):
-    """Alternating straights (10-70 m) and arcs (radius 50-250 m, turning 10-35 degrees), heading within
-    +-MAX_HEADING, covering arclengths [s_from, s_to]; it starts at the world origin along +z. StreetPath.
+    """Alternating straights (10-70 m) and arcs (radius 50-250 m, turning 10-35 degrees), heading
+    within +-MAX_HEADING, covering arclengths [s_from, s_to]; it starts at the world origin along
+    +z. StreetPath.
 
-    Boxes along a straight of heading exactly 0 are axis-aligned, which the renderer tests for fastest."""
+    Boxes along a straight of heading exactly 0 are axis-aligned, which the renderer tests for
+    fastest."""
     starts, xs, zs, headings, curvatures = [], [], [], [], []
     s, x, z, psi = s_from, 0.0, 0.0, 0.0
     straight = rng.random() < 0.5
@@ -633,8 +670,9 @@ def street_path(rng, s_from, s_to):
 
 
 def _speed_profile(rng, t):
-    """Camera speed in metres per KITTI frame at KITTI-frame times `t` [M]: it eases between targets 3-7 s apart,
-    drawn as a near-stop (15 %), slow traffic (25 %) or a cruise of 5-15 m/s, at most 8 m/s from the last."""
+    """Camera speed in metres per KITTI frame at KITTI-frame times `t` [M]: it eases between targets
+    3-7 s apart, drawn as a near-stop (15 %), slow traffic (25 %) or a cruise of 5-15 m/s, at most 8
+    m/s from the last."""
     knots_t = [-rng.uniform(0.0, 50.0)]
     knots_v = []
     while True:
@@ -676,10 +714,10 @@ class KittiDrive:
 def kitti_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
     """A drive along a curving street, at speeds between near-stops and 15 m/s (`_speed_profile`).
 
-    The camera keeps to its lane (centred on the path, wandering by up to 0.3 m) and looks along it, so its
-    yaw turns with the street (tens of degrees on an arc); pitch, roll and bounce oscillate as in
-    `camera_trajectory`, weaker when slow. Everything is a function of time in KITTI frames, so a higher
-    `frame_rate` samples the same drive more densely.
+    The camera keeps to its lane (centred on the path, wandering by up to 0.3 m) and looks along it,
+    so its yaw turns with the street (tens of degrees on an arc); pitch, roll and bounce oscillate
+    as in `camera_trajectory`, weaker when slow. Everything is a function of time in KITTI frames,
+    so a higher `frame_rate` samples the same drive more densely.
 
     Args:
         rng: numpy Generator.
@@ -724,8 +762,8 @@ def kitti_trajectory(rng, frames, frame_rate=KITTI_FRAME_RATE):
 
 @dataclasses.dataclass(frozen=True)
 class Tracks:
-    """Boxes that drive along the street: box `box[i]` is at arclength `s0[i] + frame * speed[i]`, lateral
-    offset `d[i]`, turned with the street.
+    """Boxes that drive along the street: box `box[i]` is at arclength `s0[i] + frame * speed[i]`,
+    lateral offset `d[i]`, turned with the street.
 
     Attributes:
         box: int64 [T] box indices; s0, speed (metres per frame), d: float64 [T].
@@ -746,12 +784,13 @@ class Tracks:
 class ShadowMap:
     """How much of the sun the ground misses, on a raster in street coordinates.
 
-    Street coordinates keep the raster small along any street (a world-aligned one would grow with the area
-    a curving street sweeps), and the renderer computes them for every ground pixel anyway.
+    Street coordinates keep the raster small along any street (a world-aligned one would grow with
+    the area a curving street sweeps), and the renderer computes them for every ground pixel anyway.
 
     Attributes:
-        coverage: uint8 [rows, cols], 255 where a box hides the sun; row r, column c is the ground point at
-            arclength s0 + r * texel and lateral offset d0 + c * texel. Outside the raster the ground is lit.
+        coverage: uint8 [rows, cols], 255 where a box hides the sun; row r, column c is the ground
+            point at arclength s0 + r * texel and lateral offset d0 + c * texel. Outside the raster
+            the ground is lit.
         s0, d0: street coordinates of texel (0, 0); texel: metres per texel.
     """
 
@@ -764,10 +803,11 @@ class ShadowMap:
 def make_shadow_map(path, box_min, box_max, yaw, origin, ground_y, texel=SHADOW_TEXEL_M):
     """Rasterises the ground shadows of static boxes under the fixed `SUN`.
 
-    A ground point is in a box's shadow when the segment from it towards the sun, up to the box's top, passes
-    through the box: the convex hull of the footprint and the footprint shifted away from the sun by the
-    box's height times the sun's horizontal slope. Its corners are mapped to street coordinates (where the
-    street curves, the hull's edges bend a little with it). Edges are softened by one texel (a penumbra).
+    A ground point is in a box's shadow when the segment from it towards the sun, up to the box's
+    top, passes through the box: the convex hull of the footprint and the footprint shifted away
+    from the sun by the box's height times the sun's horizontal slope. Its corners are mapped to
+    street coordinates (where the street curves, the hull's edges bend a little with it). Edges are
+    softened by one texel (a penumbra).
 
     Args:
         path: StreetPath of the street coordinates.
@@ -804,7 +844,8 @@ def _smoothstep(lo, hi, x):
 
 
 def _wrapped_offset(values, centre, period):
-    """Signed distance from `centre` to `values` on a circle of circumference `period`, in [-period/2, period/2)."""
+    """Signed distance from `centre` to `values` on a circle of circumference `period`, in
+    [-period/2, period/2)."""
     return np.mod(values - centre + 0.5 * period, period) - 0.5 * period
 
 
@@ -821,8 +862,9 @@ def _cell_tones(rng, u, v, cell_u, cell_v, shift_u=None):
 
 
 def _random_rectangles(rng, coords, count, half_u, half_v, tone):
-    """A sum of `count` periodic rectangles of random centre, half sizes in `half_u`, `half_v` (ranges, metres)
-    and tone +-`tone` (range): patches, repairs, decals. [S, S] over texel centres `coords` [S] (metres)."""
+    """A sum of `count` periodic rectangles of random centre, half sizes in `half_u`, `half_v`
+    (ranges, metres) and tone +-`tone` (range): patches, repairs, decals. [S, S] over texel centres
+    `coords` [S] (metres)."""
     period = TEXTURE_SIZE * TEXEL_M
     total = np.zeros((len(coords), len(coords)), np.float32)
     for _ in range(count):
@@ -835,7 +877,8 @@ def _random_rectangles(rng, coords, count, half_u, half_v, tone):
 
 
 def _window_columns(rng, u, width, gap):
-    """Irregular window columns along a period: (inside a window [S, S] bool, column number [S, S] int)."""
+    """Irregular window columns along a period: (inside a window [S, S] bool, column number [S, S]
+    int)."""
     period = TEXTURE_SIZE * TEXEL_M
     edges, x = [], rng.uniform(0.0, gap[1])
     while True:
@@ -882,7 +925,8 @@ def _kitti_sidewalk_texture(rng, u, v, coarse, medium, fine):
 
 
 def _kitti_brick_wall(rng, u, v, coarse, fine):
-    """The kitti facade's wall [S, S]: bricks of varied tone in light mortar, weathered and rain-streaked."""
+    """The kitti facade's wall [S, S]: bricks of varied tone in light mortar, weathered and
+    rain-streaked."""
     brick_w, brick_h = 0.32, 0.08
     course = np.floor(v / brick_h)
     shift = 0.5 * brick_w * np.mod(course, 2)
@@ -901,7 +945,8 @@ def _kitti_brick_wall(rng, u, v, coarse, fine):
 
 
 def _kitti_facade_texture(rng, u, v, coarse, medium, fine):
-    """The kitti facade texture [S, S]: brick wall, floor cornices, framed windows with glass and blinds."""
+    """The kitti facade texture [S, S]: brick wall, floor cornices, framed windows with glass and
+    blinds."""
     facade = _kitti_brick_wall(rng, u, v, coarse, fine)
     floor_h = TEXTURE_SIZE * TEXEL_M / 6.0
     floor = np.floor(v / floor_h).astype(np.int64)
@@ -913,7 +958,8 @@ def _kitti_facade_texture(rng, u, v, coarse, medium, fine):
     # Frames 8 cm wide: the column shrunk by a frame on both sides is the pane.
     pane &= np.roll(window, 2, axis=1) & np.roll(window, -2, axis=1)
     facade = np.where(framed, 0.78 + 0.03 * fine, facade)
-    # Glass: dark, with reflections that vary from window to window and across each pane; some blinds down.
+    # Glass: dark, with reflections that vary from window to window and across each pane; some
+    # blinds down.
     per_window = rng.standard_normal((6, 64)).astype(np.float32)
     blind = np.clip(rng.uniform(-1.2, 0.6, (6, 64)), 0.0, None).astype(np.float32)
     key = (floor % 6, column % 64)
@@ -923,7 +969,8 @@ def _kitti_facade_texture(rng, u, v, coarse, medium, fine):
 
 
 def _kitti_car_texture(rng, coords, u, v, medium, fine):
-    """The kitti car paint texture [S, S]: dirt over 0.3-2.5 m, panels and decals, seams, fine noise."""
+    """The kitti car paint texture [S, S]: dirt over 0.3-2.5 m, panels and decals, seams, fine
+    noise."""
     dirt = _periodic_noise(rng, TEXTURE_SIZE, [(8, 1.0), (16, 0.8), (32, 0.6)])
     car = 0.6 + 0.1 * dirt + 0.04 * medium + 0.02 * fine
     # Panels and decals.
@@ -933,18 +980,19 @@ def _kitti_car_texture(rng, coords, u, v, medium, fine):
 
 
 def make_kitti_textures(rng, levels=5):
-    """The kitti style's intensity textures: contrast at every scale, from 8 cm grain to 5 m blotches.
+    """The kitti style's intensity textures: contrast at every scale, from 8 cm grain to 5 m
+    blotches.
 
-    Material coordinates as `make_textures` (road u = street lateral offset - CURB_LEFT + 1, v = arclength).
-    Nothing repeats within a period but bricks and slabs, whose tones vary, so that a photometric match has
-    one answer.
-      * "road": asphalt whose tone wanders over metres, dark stains, repaired patches with sharp edges,
-        cracks, grain, worn lane markings.
+    Material coordinates as `make_textures` (road u = street lateral offset - CURB_LEFT + 1, v =
+    arclength). Nothing repeats within a period but bricks and slabs, whose tones vary, so that a
+    photometric match has one answer.
+      * "road": asphalt whose tone wanders over metres, dark stains, repaired patches with sharp
+        edges, cracks, grain, worn lane markings.
       * "sidewalk": 0.64 m slabs of varied tone, dark joints, dirt.
-      * "facade": bricks of varied tone, weathering and rain streaks over metres, irregular window columns
-        with light frames, each window's glass and blind its own, floor cornices.
-      * "car": paint with dirt at 0.3-2.5 m, panels and decals, seams, fine noise (windows, wheels and the
-        sill are shaded).
+      * "facade": bricks of varied tone, weathering and rain streaks over metres, irregular window
+        columns with light frames, each window's glass and blind its own, floor cornices.
+      * "car": paint with dirt at 0.3-2.5 m, panels and decals, seams, fine noise (windows, wheels
+        and the sill are shaded).
       * "background": large blotches, as classic.
     Every texture stays within (0.12, 0.9), so tint and shading cannot clip it.
 
@@ -961,7 +1009,8 @@ def make_kitti_textures(rng, levels=5):
     coarse = _periodic_noise(rng, s, [(4, 1.0), (8, 0.8), (16, 0.6)])  # 5.1, 2.6 and 1.3 m
     medium = _periodic_noise(rng, s, [(32, 1.0), (64, 0.7)])  # 0.64 and 0.32 m
     fine = _periodic_noise(rng, s, [(128, 1.0), (256, 0.6)])  # grain of 16 and 8 cm
-    # One statement per texture, in this order: each draws from `rng`, so the order fixes the textures.
+    # One statement per texture, in this order: each draws from `rng`, so the order fixes the
+    # textures.
     road = _kitti_road_texture(rng, coords, u, v, coarse, medium, fine)
     sidewalk = _kitti_sidewalk_texture(rng, u, v, coarse, medium, fine)
     facade = _kitti_facade_texture(rng, u, v, coarse, medium, fine)
@@ -990,7 +1039,8 @@ def _placed_box(path, s_mid, d, extent_min, extent_max):
 
 
 def _kitti_buildings(rng, path, s_from, s_to, side):
-    """Buildings along one side of a curving street, as `_buildings_along`. List of `_placed_box` tuples."""
+    """Buildings along one side of a curving street, as `_buildings_along`. List of `_placed_box`
+    tuples."""
     boxes = []
     s = s_from - rng.uniform(0.0, 20.0)
     while s < s_to:
@@ -1017,8 +1067,9 @@ def _kitti_buildings(rng, path, s_from, s_to, side):
 
 
 def _kitti_cars(rng, s_from, s_to, lane, gap):
-    """Cars along a lane (d_lo, d_hi): each slot of a car and a gap drawn from `gap` (metres) holds one with
-    probability 0.6. Returns (arclengths of their centres, the lane's centre d, its half width)."""
+    """Cars along a lane (d_lo, d_hi): each slot of a car and a gap drawn from `gap` (metres) holds
+    one with probability 0.6. Returns (arclengths of their centres, the lane's centre d, its half
+    width)."""
     _, length = CAR_SIZE_HL
     centres = []
     s = s_from + rng.uniform(0.0, 10.0)
@@ -1053,12 +1104,14 @@ def _kitti_static_boxes(rng, path, s_end):
 
 
 def _kitti_traffic(rng, drive, frame_rate):
-    """The moving cars: a lead car in the camera's lane and oncoming cars. Lists (s0, speed, d) per car."""
+    """The moving cars: a lead car in the camera's lane and oncoming cars. Lists (s0, speed, d) per
+    car."""
     frames = len(drive.arclength)
     s_end = float(drive.arclength[-1])
     per_frame = KITTI_FRAME_RATE / frame_rate
     steps = np.diff(drive.arclength) if frames > 1 else np.zeros(1)
-    # The car ahead is always faster than the camera, so it never comes closer than its start distance.
+    # The car ahead is always faster than the camera, so it never comes closer than its start
+    # distance.
     lead_speed = float(steps.max()) + rng.uniform(0.1, 0.4) * per_frame
     track_s0 = [rng.uniform(12.0, 30.0) + 0.5 * CAR_SIZE_HL[1]]
     track_speed = [lead_speed]
@@ -1073,7 +1126,8 @@ def _kitti_traffic(rng, drive, frame_rate):
 
 
 def _stack_boxes(placed):
-    """`_placed_box` tuples as arrays: box_min [B, 3], box_max [B, 3], yaw [B], origin [B, 3], float64."""
+    """`_placed_box` tuples as arrays: box_min [B, 3], box_max [B, 3], yaw [B], origin [B, 3],
+    float64."""
     count = len(placed)
     box_min = np.array([p[0] for p in placed], np.float64).reshape(count, 3)
     box_max = np.array([p[1] for p in placed], np.float64).reshape(count, 3)
@@ -1085,14 +1139,17 @@ def _stack_boxes(placed):
 def make_kitti_scene(rng, drive, moving_cars, frame_rate=KITTI_FRAME_RATE):
     """Builds the kitti-style street along `drive.path`, as `make_scene` builds the classic one.
 
-    Buildings and parked cars are static boxes turned with the street; the lead car and the oncoming cars
-    are `Tracks` that follow their lanes. Static boxes cast shadows on the ground (`make_shadow_map`).
+    Buildings and parked cars are static boxes turned with the street; the lead car and the oncoming
+    cars are `Tracks` that follow their lanes. Static boxes cast shadows on the ground
+    (`make_shadow_map`).
 
     Args:
         rng: numpy Generator.
         drive: KittiDrive from `kitti_trajectory`.
-        moving_cars: add a lead car in the camera's lane, always faster than the camera, and oncoming cars.
-        frame_rate: frames per second of the drive (> 0); the cars' speeds per frame scale with 10 / frame_rate.
+        moving_cars: add a lead car in the camera's lane, always faster than the camera, and
+            oncoming cars.
+        frame_rate: frames per second of the drive (> 0); the cars' speeds per frame scale with 10 /
+            frame_rate.
 
     Returns:
         Scene.

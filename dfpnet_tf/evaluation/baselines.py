@@ -1,8 +1,8 @@
 """Trivial predictions for a synthetic drive, the yardsticks of every learning figure.
 
-A constant depth map (median scaling makes it the drive's median depth), zero flow and zero motion, written
-in the files `dfpnet-eval` reads in prediction-file mode, so that the baselines are scored by exactly the
-command that scores the model.
+A constant depth map (median scaling makes it the drive's median depth), zero flow and zero motion,
+written in the files `dfpnet-eval` reads in prediction-file mode, so that the baselines are scored
+by exactly the command that scores the model.
 """
 
 import glob
@@ -19,8 +19,8 @@ DRIVE_GLOB = os.path.join("2000_01_01", "2000_01_01_drive_*_sync")
 def write_baselines(test_dir, baseline_dir, height, width):
     """Writes the baselines of the first drive of `test_dir` into `baseline_dir`.
 
-    Files: `constant_depth.npy` [N, height, width] of ones, `zero_flow/<frame>.flo` for every flow ground
-    truth, and `zero_motion.txt`, a KITTI poses file of identities.
+    Files: `constant_depth.npy` [N, height, width] of ones, `zero_flow/<frame>.flo` for every flow
+    ground truth, and `zero_motion.txt`, a KITTI poses file of identities.
 
     Args:
       test_dir: synthetic dataset root.

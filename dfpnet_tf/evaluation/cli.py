@@ -9,29 +9,32 @@ Two modes, one per source of predictions:
 
 - prediction files: `--task=depth --pred=preds.npy --gt=DIR_OF_UINT16_PNGS [--pred_is_disparity]`,
   `--task=flow --pred=DIR_OF_FLO_OR_KITTI_PNG --gt=DIR_OF_KITTI_FLOW_PNG_OR_FLO`,
-  `--task=pose --pred=poses.txt --gt=poses.txt`; `--pred` may also be a `dfpnet-infer --out` folder (or its
-  `depth/`, `flow/`, `trajectory.txt`) as it is (`prediction_files.py`);
-- a model: `--model=RUN_DIR_OR_SAVEDMODEL --dataset=NAME --data_dir=DIR` (see `datasets.py` for the sets).
-  Several tasks may be given at once (`--task=depth,flow,pose`, on a dataset that has all three ground
-  truths): the model is loaded and traced once for all of them, and `--json_out` names one file per task
-  through `{task}`.
+  `--task=pose --pred=poses.txt --gt=poses.txt`; `--pred` may also be a `dfpnet-infer --out` folder
+  (or its `depth/`, `flow/`, `trajectory.txt`) as it is (`prediction_files.py`);
+- a model: `--model=RUN_DIR_OR_SAVEDMODEL --dataset=NAME --data_dir=DIR` (see `datasets.py` for the
+  sets). Several tasks may be given at once (`--task=depth,flow,pose`, on a dataset that has all
+  three ground truths): the model is loaded and traced once for all of them, and `--json_out` names
+  one file per task through `{task}`.
 
 Both print a Markdown table shaped like the paper's (`tables.py`) and, with `--json_out`, write the
-metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `epe_noc, fl_noc` where
-noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose). Where object maps exist (KITTI
-flow 2015 `obj_map/`, the synthetic drives' cars) also `fl_bg, fl_fg, epe_fg` (and their `_noc`) with
-KITTI 2015's Fl-bg / Fl-fg / Fl-all table, and `abs_rel_fg` (depth); without object maps these keys are
-absent. Eigen-split frames come by name (`--split=eigen`, from `data_pipeline/splits/`) or from a file.
+metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `epe_noc, fl_noc`
+where noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose). Where object maps
+exist (KITTI flow 2015 `obj_map/`, the synthetic drives' cars) also `fl_bg, fl_fg, epe_fg` (and
+their `_noc`) with KITTI 2015's Fl-bg / Fl-fg / Fl-all table, and `abs_rel_fg` (depth); without
+object maps these keys are absent. Eigen-split frames come by name (`--split=eigen`, from
+`data_pipeline/splits/`) or from a file.
 
-Depth scaling (`--scaling`): `median` (the protocol's per-image ratio to the ground truth, the default), `none`
-(the prediction as it is; `--median_scaling=false` still means this), or `camera_height` with
-`--camera_height_m=H`: each prediction is brought to metres by the ground plane fitted to its own lower rows
-(`metric_scale.py`), never by the ground truth. That fit needs the intrinsics of the prediction's pixels: they
-are the camera's K (`--intrinsics=FILE`, in pixels of the ground truth / input frames; by default the dataset's
-own calibration: KITTI raw's or a synthetic drive's `calib_cam_to_cam.txt` `P_rect_02` (`P_rect_03` for
-image_03 / right-side frames), Cityscapes' camera JSON) resized to the prediction's size. An image whose fit
-fails is left out of the means and named; the JSON then also holds `camera_height_m`, `scale_fit_failures`,
-`scale_median`, `scale_p90_over_p10`, `scale_std_over_mean`, `scale_per_image` and `scale_fit_failed`.
+Depth scaling (`--scaling`): `median` (the protocol's per-image ratio to the ground truth, the
+default), `none` (the prediction as it is; `--median_scaling=false` still means this), or
+`camera_height` with `--camera_height_m=H`: each prediction is brought to metres by the ground plane
+fitted to its own lower rows (`metric_scale.py`), never by the ground truth. That fit needs the
+intrinsics of the prediction's pixels: they are the camera's K (`--intrinsics=FILE`, in pixels of
+the ground truth / input frames; by default the dataset's own calibration: KITTI raw's or a
+synthetic drive's `calib_cam_to_cam.txt` `P_rect_02` (`P_rect_03` for image_03 / right-side frames),
+Cityscapes' camera JSON) resized to the prediction's size. An image whose fit fails is left out of
+the means and named; the JSON then also holds `camera_height_m`, `scale_fit_failures`,
+`scale_median`, `scale_p90_over_p10`, `scale_std_over_mean`, `scale_per_image` and
+`scale_fit_failed`.
 """
 
 import dataclasses
@@ -241,10 +244,12 @@ def _keep_top(array: np.ndarray, fraction: Optional[float]) -> np.ndarray:
 
 
 def depth_scaling() -> str:
-    """The depth scaling the flags ask for: `--scaling`, or `none` for an old `--median_scaling=false` alone.
+    """The depth scaling the flags ask for: `--scaling`, or `none` for an old
+    `--median_scaling=false` alone.
 
     Raises:
-        app.UsageError: `--scaling` and `--median_scaling` disagree, or `--camera_height_m` is missing or unused.
+        app.UsageError: `--scaling` and `--median_scaling` disagree, or `--camera_height_m` is
+            missing or unused.
     """
     scaling = FLAGS.scaling
     if FLAGS["median_scaling"].present:
@@ -316,7 +321,8 @@ def _prediction_intrinsics(
 
 @dataclasses.dataclass
 class _DepthGroundTruth:
-    """One ground-truth image of depth file mode: its name, how to load it, and its object map if any."""
+    """One ground-truth image of depth file mode: its name, how to load it, and its object map if
+    any."""
 
     name: str
     load: Callable[[], np.ndarray]
@@ -325,7 +331,8 @@ class _DepthGroundTruth:
 
 
 def _depth_gt_from_files() -> List[_DepthGroundTruth]:
-    """The ground-truth images of file mode, in the order the predictions of an array must follow."""
+    """The ground-truth images of file mode, in the order the predictions of an array must
+    follow."""
     if FLAGS.gt_type == "depth_png":
         files = ground_truth.depth_png_files(FLAGS.gt)
         objects = _object_maps(FLAGS.gt, files)
@@ -373,7 +380,8 @@ def _depth_gt_from_files() -> List[_DepthGroundTruth]:
 
 
 def _object_maps(gt_directory: str, gt_files: List[str]) -> List[Optional[str]]:
-    """The object map of each ground-truth file (`--obj_map`, or the obj_map/ beside `gt_directory`), or Nones."""
+    """The object map of each ground-truth file (`--obj_map`, or the obj_map/ beside
+    `gt_directory`), or Nones."""
     directory = FLAGS.obj_map or ground_truth.object_map_directory(gt_directory)
     if not directory:
         return [None] * len(gt_files)
@@ -385,7 +393,8 @@ def _read_objects(path: Optional[str]) -> Optional[np.ndarray]:
 
 
 def depth_from_files() -> Tuple[depth.DepthEvaluator, prediction_files.Pairing]:
-    """The depth evaluation of `--pred` against `--gt`, and how the predictions were paired with the ground truth."""
+    """The depth evaluation of `--pred` against `--gt`, and how the predictions were paired with the
+    ground truth."""
     predictions = prediction_files.depth_predictions(prediction_files.resolve(FLAGS.pred, "depth"))
     gts = _depth_gt_from_files()
     if predictions.frames is not None and FLAGS.gt_type != "depth_png":
@@ -422,7 +431,8 @@ def depth_from_model(predictor) -> depth.DepthEvaluator:
         cityscapes_keep_rows=FLAGS.cityscapes_keep_rows,
         matlab_offset=FLAGS.matlab_offset,
     )
-    # The model's `depth` output is resized (docs/CONVENTIONS.md, 'Evaluation protocols'), never its disparity.
+    # The model's `depth` output is resized (docs/CONVENTIONS.md, 'Evaluation protocols'), never its
+    # disparity.
     evaluator = _depth_evaluator(is_disparity=False)
     for item in items[: FLAGS.max_items]:
         image_t = _keep_top(datasets.read_rgb(item.image_t), item.keep_rows)
@@ -445,7 +455,8 @@ def depth_from_model(predictor) -> depth.DepthEvaluator:
 def _flow_report(
     occ: flow.FlowEvaluator, noc: Optional[flow.FlowEvaluator]
 ) -> Tuple[Dict[str, float], List[common.Summary]]:
-    """JSON metrics (`epe, fl`, plus `epe_noc, fl_noc` with noc ground truth) and the summaries behind them."""
+    """JSON metrics (`epe, fl`, plus `epe_noc, fl_noc` with noc ground truth) and the summaries
+    behind them."""
     summaries = [occ.summary()]
     metrics = dict(summaries[0].metrics)
     if noc is not None:
@@ -457,8 +468,8 @@ def _flow_report(
 def flow_from_files() -> (
     Tuple[Dict[str, float], bool, List[common.Summary], prediction_files.Pairing]
 ):
-    """Flow metrics of `--pred` against `--gt` (and its noc variant); also whether the gt is Sintel `.flo`, and
-    how the predictions were paired with the ground truth."""
+    """Flow metrics of `--pred` against `--gt` (and its noc variant); also whether the gt is Sintel
+    `.flo`, and how the predictions were paired with the ground truth."""
     gt_files = ground_truth.flow_files(FLAGS.gt)
     predictions = prediction_files.flow_predictions(prediction_files.resolve(FLAGS.pred, "flow"))
     pairing = prediction_files.pair(predictions, gt_files, FLAGS.pred, FLAGS.gt)
@@ -548,7 +559,8 @@ def _report(
     unit: str = "image(s)",
     pairing: Optional[prediction_files.Pairing] = None,
 ) -> str:
-    """How many items the means are over, which were left out (and why), and the object-pixel counts."""
+    """How many items the means are over, which were left out (and why), and the object-pixel
+    counts."""
     lines = []
     for summary in summaries:
         line = f"evaluated {summary.num_images} {unit}"
@@ -569,10 +581,10 @@ def _report(
 
 
 def requested_tasks() -> List[str]:
-    """The tasks of `--task`, with every flag they depend on checked before anything is loaded: each task one
-    of TASKS and none twice; prediction files (`--pred`, `--gt`, one task) or a model (`--model`,
-    `--dataset` with the tasks' ground truth, `--data_dir`), not both; a `--json_out` with `{task}` when
-    there are several tasks.
+    """The tasks of `--task`, with every flag they depend on checked before anything is loaded: each
+    task one of TASKS and none twice; prediction files (`--pred`, `--gt`, one task) or a model
+    (`--model`, `--dataset` with the tasks' ground truth, `--data_dir`), not both; a `--json_out`
+    with `{task}` when there are several tasks.
 
     Raises:
         app.UsageError: naming the value received and what is expected.
@@ -628,9 +640,10 @@ def evaluate(task: Optional[str] = None, predictor=None) -> Tuple[Dict[str, floa
     """Runs the evaluation the flags ask for; returns (JSON metrics, printed Markdown).
 
     Args:
-        task: one of `requested_tasks()`; default: the only one of `--task` (its flags checked here).
-        predictor: model mode: the predictor of `--model` (`load_model_predictor`), shared by the tasks of
-            one call; default: loaded here.
+        task: one of `requested_tasks()`; default: the only one of `--task` (its flags checked
+            here).
+        predictor: model mode: the predictor of `--model` (`load_model_predictor`), shared by the
+            tasks of one call; default: loaded here.
     """
     if task is None:
         task = requested_tasks()[0]

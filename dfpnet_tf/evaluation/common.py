@@ -1,9 +1,11 @@
-"""Shared pieces of the evaluation metrics: input checks, the empty-mask policy and the per-image mean.
+"""Shared pieces of the evaluation metrics: input checks, the empty-mask policy and the per-image
+mean.
 
-Every metric in this package is computed per image (or per pose window) and then averaged over images,
-never pooled over pixels (docs/CONVENTIONS.md, 'Evaluation protocols'). An image whose valid-pixel mask
-is empty cannot take part in that mean; the policy is explicit (`NoValidPixelsError` by default, or
-skip-and-report) so that no number is ever averaged over zero pixels in silence.
+Every metric in this package is computed per image (or per pose window) and then averaged over
+images, never pooled over pixels (docs/CONVENTIONS.md, 'Evaluation protocols'). An image whose
+valid-pixel mask is empty cannot take part in that mean; the policy is explicit
+(`NoValidPixelsError` by default, or skip-and-report) so that no number is ever averaged over zero
+pixels in silence.
 """
 
 import dataclasses
@@ -26,9 +28,9 @@ class Summary:
         num_images: how many images (or pose windows) the means are taken over.
         skipped: names of images left out because they had no valid ground-truth pixel.
         per_image: one metric dict per evaluated image, in input order.
-        optional_counts: for each optional metric (one that only some images can have, such as AbsRel on
-            car pixels), how many images its mean in `metrics` is over; a metric no image had is absent
-            from `metrics` and counted 0 here.
+        optional_counts: for each optional metric (one that only some images can have, such as
+            AbsRel on car pixels), how many images its mean in `metrics` is over; a metric no image
+            had is absent from `metrics` and counted 0 here.
     """
 
     metrics: Dict[str, float]
@@ -39,7 +41,8 @@ class Summary:
 
 
 def check_finite(name: str, array: np.ndarray) -> None:
-    """Raises `ValueError` if `array` holds a NaN or an infinity, saying how many and where the first is."""
+    """Raises `ValueError` if `array` holds a NaN or an infinity, saying how many and where the
+    first is."""
     finite = np.isfinite(array)
     if not finite.all():
         bad = np.argwhere(~finite)
@@ -52,10 +55,11 @@ def check_finite(name: str, array: np.ndarray) -> None:
 def object_mask(
     objects: np.ndarray, shape: Tuple[int, int], name: str = "object map"
 ) -> np.ndarray:
-    """Object pixels (`objects > 0`) of an object map as bool [H, W]; `ValueError` unless its shape is `shape`.
+    """Object pixels (`objects > 0`) of an object map as bool [H, W]; `ValueError` unless its shape
+    is `shape`.
 
-    Object maps are KITTI flow 2015's `obj_map/` and the synthetic drives' car instances: 0 = background,
-    k > 0 = object k.
+    Object maps are KITTI flow 2015's `obj_map/` and the synthetic drives' car instances: 0 =
+    background, k > 0 = object k.
     """
     objects = np.asarray(objects)
     if objects.shape != tuple(shape):
@@ -65,16 +69,18 @@ def object_mask(
     return objects > 0
 
 
-# How far (as a factor) the aspect ratio of a prediction file may differ from its ground truth's and still be
-# resized to it: KITTI's 1216x352 benchmark crops against 1242x375 frames differ by 4 %, a model's 320x96
-# output by 0.6 %; H and W swapped, or a crop of another shape, differ by far more and are refused.
+# How far (as a factor) the aspect ratio of a prediction file may differ from its ground truth's and
+# still be resized to it: KITTI's 1216x352 benchmark crops against 1242x375 frames differ by 4 %, a
+# model's 320x96 output by 0.6 %; H and W swapped, or a crop of another shape, differ by far more
+# and are refused.
 ASPECT_TOLERANCE = 1.1
 
 
 def check_same_aspect(
     name: str, pred_hw: Tuple[int, int], gt_hw: Tuple[int, int], tolerance: float = ASPECT_TOLERANCE
 ) -> None:
-    """Raises ValueError when a prediction's aspect ratio is not the ground truth's (within `tolerance`).
+    """Raises ValueError when a prediction's aspect ratio is not the ground truth's (within
+    `tolerance`).
 
     Resizing a prediction of another shape would stretch it silently and score the stretched map.
     """
@@ -102,10 +108,11 @@ class MeanOverImages:
 
     Args:
         keys: the metric names every per-image dict must carry, in report order.
-        skip_empty: if False (the default) an image without valid pixels raises `NoValidPixelsError`;
-            if True it is left out, logged as a warning and listed in `Summary.skipped`.
-        optional_keys: metric names a per-image dict may carry or not; each is averaged over the images
-            that carry it, after `keys`, and left out of the summary when none does.
+        skip_empty: if False (the default) an image without valid pixels raises
+            `NoValidPixelsError`; if True it is left out, logged as a warning and listed in
+            `Summary.skipped`.
+        optional_keys: metric names a per-image dict may carry or not; each is averaged over the
+            images that carry it, after `keys`, and left out of the summary when none does.
     """
 
     def __init__(

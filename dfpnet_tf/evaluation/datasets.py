@@ -1,13 +1,13 @@
 """The evaluation sets of model mode, enumerated from the datasets' own on-disk layouts.
 
-Owns which frames pair with which ground truth for each table: the Eigen split of KITTI raw (velodyne
-ground truth), the KITTI raw layout with `proj_depth/groundtruth` (KITTI depth and the synthetic set),
-Cityscapes (disparity), KITTI flow 2015 (`flow_occ` / `flow_noc`), Sintel (`.flo`), the synthetic flow,
-KITTI odometry and the synthetic trajectories, with the object maps (`obj_map/`) of KITTI flow 2015 and the
-synthetic drives where they exist. The training pipeline (`data_pipeline.build_dataset`) is not
-used here on purpose: it is infinite, batched and resized, while the protocols need one finite pass over
-full-resolution ground truth. Items are listed eagerly (so an empty set fails at once with
-`FileNotFoundError`) and loaded lazily.
+Owns which frames pair with which ground truth for each table: the Eigen split of KITTI raw
+(velodyne ground truth), the KITTI raw layout with `proj_depth/groundtruth` (KITTI depth and the
+synthetic set), Cityscapes (disparity), KITTI flow 2015 (`flow_occ` / `flow_noc`), Sintel (`.flo`),
+the synthetic flow, KITTI odometry and the synthetic trajectories, with the object maps (`obj_map/`)
+of KITTI flow 2015 and the synthetic drives where they exist. The training pipeline
+(`data_pipeline.build_dataset`) is not used here on purpose: it is infinite, batched and resized,
+while the protocols need one finite pass over full-resolution ground truth. Items are listed eagerly
+(so an empty set fails at once with `FileNotFoundError`) and loaded lazily.
 """
 
 import dataclasses
@@ -40,17 +40,21 @@ def read_rgb(path: str) -> np.ndarray:
 
 @dataclasses.dataclass
 class DepthItem:
-    """One depth test image: the pair fed to the network (depth is that of `image_t`) and its ground truth.
+    """One depth test image: the pair fed to the network (depth is that of `image_t`) and its ground
+    truth.
 
     Attributes:
         name: for messages.
         image_t: path of the frame whose depth is evaluated.
-        image_t1: path of its partner frame (the next one, or the previous one at the end of a drive).
+        image_t1: path of its partner frame (the next one, or the previous one at the end of a
+            drive).
         load_gt: returns the [H, W] ground-truth depth in metres, 0 = invalid.
-        keep_rows: if set, only the top `keep_rows` rows of the image and ground truth are used (Cityscapes
-            drops the ego car at the bottom).
-        objects: path of the ground truth's object map (`obj_map/`, 0 = background), where the drive has one.
-        load_intrinsics: returns the [3, 3] K of `image_t`'s pixels (keeping the top rows leaves it unchanged).
+        keep_rows: if set, only the top `keep_rows` rows of the image and ground truth are used
+            (Cityscapes drops the ego car at the bottom).
+        objects: path of the ground truth's object map (`obj_map/`, 0 = background), where the drive
+            has one.
+        load_intrinsics: returns the [3, 3] K of `image_t`'s pixels (keeping the top rows leaves it
+            unchanged).
     """
 
     name: str
@@ -64,7 +68,8 @@ class DepthItem:
 
 @dataclasses.dataclass
 class FlowItem:
-    """One flow test pair and its ground-truth files (`gt_noc` and the object map where the dataset has them)."""
+    """One flow test pair and its ground-truth files (`gt_noc` and the object map where the dataset
+    has them)."""
 
     name: str
     image_t: str
@@ -111,8 +116,9 @@ def _drive_dirs(data_dir: str) -> List[str]:
 
 
 def _object_map(owner: str, gt_path: str) -> Optional[str]:
-    """`owner/obj_map/<name of gt_path>` when `owner` has an obj_map/ folder (KITTI flow 2015 `training/`, a
-    synthetic drive), else None; `FileNotFoundError` when the folder lacks that file."""
+    """`owner/obj_map/<name of gt_path>` when `owner` has an obj_map/ folder (KITTI flow 2015
+    `training/`, a synthetic drive), else None; `FileNotFoundError` when the folder lacks that
+    file."""
     directory = os.path.join(owner, ground_truth.OBJECT_MAP_DIRECTORY)
     if not os.path.isdir(directory):
         return None
@@ -128,8 +134,8 @@ def _nonempty(items: list, what: str, where: str) -> list:
 def _eigen_depth_items(data_dir: str, split_file: str, matlab_offset: bool) -> List[DepthItem]:
     """The frames of the Eigen split `split_file` in KITTI raw, with velodyne ground truth.
 
-    Not checked for emptiness here: `read_eigen_split` refuses a split without frames, and a listed frame
-    without its image raises.
+    Not checked for emptiness here: `read_eigen_split` refuses a split without frames, and a listed
+    frame without its image raises.
     """
     items = []
     for folder, frame, side in ground_truth.read_eigen_split(split_file):
@@ -159,8 +165,8 @@ def _eigen_depth_items(data_dir: str, split_file: str, matlab_offset: bool) -> L
 
 
 def _projected_depth_items(data_dir: str) -> List[DepthItem]:
-    """Every frame with `proj_depth/groundtruth/image_02/<frame>.png` in a KITTI raw layout drive folder
-    (KITTI depth, the synthetic set), with the drive's object map where it has one."""
+    """Every frame with `proj_depth/groundtruth/image_02/<frame>.png` in a KITTI raw layout drive
+    folder (KITTI depth, the synthetic set), with the drive's object map where it has one."""
     items = []
     for drive in _drive_dirs(data_dir):
         gt_dir = os.path.join(drive, "proj_depth", "groundtruth", "image_02")
@@ -194,7 +200,8 @@ def _cityscapes_depth_item(
     data_dir: str, split: str, keep_rows: float, disparity: str, camera: str
 ) -> DepthItem:
     """The Cityscapes test item of one disparity file and its camera file: the sequence frame the
-    disparity belongs to, paired with the frame two ahead (or two behind where that one is missing)."""
+    disparity belongs to, paired with the frame two ahead (or two behind where that one is
+    missing)."""
     city = os.path.basename(os.path.dirname(disparity))
     stem = os.path.basename(disparity)[: -len("_disparity.png")]
     match = re.fullmatch(r"(.+)_(\d+)", stem)
@@ -205,7 +212,8 @@ def _cityscapes_depth_item(
     prefix, frame = match.group(1), int(match.group(2))
     image_dir = os.path.join(data_dir, "leftImg8bit_sequence", split, city)
     image = os.path.join(image_dir, f"{prefix}_{frame:06d}_leftImg8bit.png")
-    # Every second frame: Cityscapes runs at 17 fps, KITTI at 10 (docs/CONVENTIONS.md, 'Dataset files').
+    # Every second frame: Cityscapes runs at 17 fps, KITTI at 10 (docs/CONVENTIONS.md, 'Dataset
+    # files').
     partner = os.path.join(image_dir, f"{prefix}_{frame + 2:06d}_leftImg8bit.png")
     if not os.path.isfile(partner):
         partner = os.path.join(image_dir, f"{prefix}_{frame - 2:06d}_leftImg8bit.png")
@@ -247,12 +255,13 @@ def depth_items(
     """The depth test set of `dataset`.
 
     Args:
-        dataset: "kitti_eigen" (KITTI raw + `split_file`, velodyne ground truth), "kitti_raw" / "synthetic"
-            (every frame with `proj_depth/groundtruth/image_02/<frame>.png` in its drive folder, and its
-            `obj_map/<frame>.png` where the drive has that folder), or "cityscapes" (`leftImg8bit_sequence`,
-            `disparity`, `camera` under `data_dir`).
+        dataset: "kitti_eigen" (KITTI raw + `split_file`, velodyne ground truth), "kitti_raw" /
+            "synthetic" (every frame with `proj_depth/groundtruth/image_02/<frame>.png` in its drive
+            folder, and its `obj_map/<frame>.png` where the drive has that folder), or "cityscapes"
+            (`leftImg8bit_sequence`, `disparity`, `camera` under `data_dir`).
         data_dir: dataset root.
-        split_file: Eigen split file, or the name of a shipped split such as "eigen" (kitti_eigen only).
+        split_file: Eigen split file, or the name of a shipped split such as "eigen" (kitti_eigen
+            only).
         cityscapes_split: Cityscapes split folder.
         cityscapes_keep_rows: fraction of rows kept from the top on Cityscapes.
         matlab_offset: velodyne projection offset (see `ground_truth.velodyne_depth_map`).
@@ -272,10 +281,11 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
     """The flow test set of `dataset`.
 
     Args:
-        dataset: "kitti_flow" (`training/image_2/%06d_10.png`, `_11.png`, `training/flow_occ`, `flow_noc`,
-            `obj_map` where present), "sintel" (`training/<pass>/<scene>/frame_%04d.png`,
-            `training/flow/<scene>/frame_%04d.flo`) or "synthetic" (drive folders with `flow_occ/`, `flow_noc/`,
-            `obj_map/` where present, frame i -> i + 1).
+        dataset: "kitti_flow" (`training/image_2/%06d_10.png`, `_11.png`, `training/flow_occ`,
+            `flow_noc`, `obj_map` where present), "sintel"
+            (`training/<pass>/<scene>/frame_%04d.png`, `training/flow/<scene>/frame_%04d.flo`) or
+            "synthetic" (drive folders with `flow_occ/`, `flow_noc/`, `obj_map/` where present,
+            frame i -> i + 1).
         data_dir: dataset root.
         sintel_pass: "clean" or "final".
     """
@@ -343,11 +353,11 @@ def pose_sequence(dataset: str, data_dir: str, sequence: Optional[str] = None) -
     """One pose test sequence of `dataset` (the JSON reports one sequence: run once per sequence).
 
     Args:
-        dataset: "kitti_odometry" (`sequences/NN/image_2/%06d.png`, `poses/NN.txt`) or "synthetic" (a drive
-            folder's `image_02/data/` and `poses.txt`).
+        dataset: "kitti_odometry" (`sequences/NN/image_2/%06d.png`, `poses/NN.txt`) or "synthetic"
+            (a drive folder's `image_02/data/` and `poses.txt`).
         data_dir: dataset root.
-        sequence: odometry sequence "NN" (default "09"), or the synthetic drive id such as "0000" (default:
-            the only drive; an error if there are several).
+        sequence: odometry sequence "NN" (default "09"), or the synthetic drive id such as "0000"
+            (default: the only drive; an error if there are several).
     """
     if dataset == "kitti_odometry":
         sequence = sequence or "09"

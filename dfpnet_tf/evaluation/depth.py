@@ -1,15 +1,19 @@
-"""Monocular depth metrics by the Godard et al. (monodepth2) protocol, paper section 5.1, Tables 1 and 2.
+"""Monocular depth metrics by the Godard et al. (monodepth2) protocol, paper section 5.1, Tables 1
+and 2.
 
-Owns the protocol of docs/CONVENTIONS.md, 'Evaluation protocols': validity `min_depth < gt < max_depth`,
-the Garg crop on the ground-truth size, bilinear resize of the prediction to the ground-truth size, per-image median scaling, the
-clamp to `[min_depth, max_depth]`, the seven metrics per image and their mean over images. Where an object
-map exists (the synthetic drives' cars), also the AbsRel on object pixels (`abs_rel_fg`), averaged over the
-images that have such pixels. Pure numpy (cv2 for the resize); ground-truth readers live in `ground_truth.py`.
+Owns the protocol of docs/CONVENTIONS.md, 'Evaluation protocols': validity
+`min_depth < gt < max_depth`, the Garg crop on the ground-truth size, bilinear resize of the
+prediction to the ground-truth size, per-image median scaling, the clamp to
+`[min_depth, max_depth]`, the seven metrics per image and their mean over images. Where an object
+map exists (the synthetic drives' cars), also the AbsRel on object pixels (`abs_rel_fg`), averaged
+over the images that have such pixels. Pure numpy (cv2 for the resize); ground-truth readers live in
+`ground_truth.py`.
 
-Instead of the median ratio, which reads the ground truth, the prediction may be scaled to metres by the
-camera's known height above the ground (`DepthEvaluator(camera_height_m=...)`, `metric_scale.py`): the factor
-comes from the prediction and its intrinsics alone. An image whose ground-plane fit fails is left out of the
-means and listed with its error (`DepthEvaluator.fit_failures`), never scaled by its ground truth instead.
+Instead of the median ratio, which reads the ground truth, the prediction may be scaled to metres by
+the camera's known height above the ground (`DepthEvaluator(camera_height_m=...)`,
+`metric_scale.py`): the factor comes from the prediction and its intrinsics alone. An image whose
+ground-plane fit fails is left out of the means and listed with its error
+(`DepthEvaluator.fit_failures`), never scaled by its ground truth instead.
 """
 
 import logging
@@ -32,7 +36,8 @@ def crop_mask(height: int, width: int, crop: str = "garg") -> np.ndarray:
     """The evaluation crop as a boolean mask of the ground-truth size.
 
     The Garg crop keeps rows `int(0.40810811 H) .. int(0.99189189 H)` and columns
-    `int(0.03594771 W) .. int(0.96405229 W)` (end exclusive, truncated as monodepth2's `astype(np.int32)`).
+    `int(0.03594771 W) .. int(0.96405229 W)` (end exclusive, truncated as monodepth2's
+    `astype(np.int32)`).
 
     Args:
         height: ground-truth height H.
@@ -56,7 +61,8 @@ def crop_mask(height: int, width: int, crop: str = "garg") -> np.ndarray:
 
 
 def resize_to(array: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Bilinear resize of a [h, w] map to [height, width] (cv2, half-pixel centres); no-op at equal size."""
+    """Bilinear resize of a [h, w] map to [height, width] (cv2, half-pixel centres); no-op at equal
+    size."""
     if array.shape == (height, width):
         return array.astype(np.float32, copy=False)
     return cv2.resize(array.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
@@ -96,8 +102,8 @@ def prediction_to_depth(
 ) -> np.ndarray:
     """Brings one prediction to a depth map of the ground-truth size.
 
-    A disparity is resized first and inverted afterwards, as monodepth2 does (`1 / resize(disp)`), so that
-    disparity files give the numbers the published protocol gives.
+    A disparity is resized first and inverted afterwards, as monodepth2 does (`1 / resize(disp)`),
+    so that disparity files give the numbers the published protocol gives.
 
     Args:
         pred: [h, w] (or [h, w, 1]) depth, or disparity if `is_disparity`; finite and positive.
@@ -139,12 +145,13 @@ def evaluate_depth_image(
 ) -> Tuple[Optional[Dict[str, float]], float]:
     """The protocol for one image.
 
-    With an object map, `abs_rel_fg` is the AbsRel over the evaluated pixels (valid and inside the crop)
-    that lie on an object, with the prediction scaled by the image's own median ratio, so that it measures
-    the objects' depth as the whole-image protocol sees it.
+    With an object map, `abs_rel_fg` is the AbsRel over the evaluated pixels (valid and inside the
+    crop) that lie on an object, with the prediction scaled by the image's own median ratio, so that
+    it measures the objects' depth as the whole-image protocol sees it.
 
     Args:
-        pred: [h, w] predicted depth (or disparity with `is_disparity`), any size: resized to the gt size.
+        pred: [h, w] predicted depth (or disparity with `is_disparity`), any size: resized to the gt
+            size.
         gt: [H, W] ground-truth depth in metres, 0 (or anything outside the range) = invalid.
         crop: "garg" (KITTI Eigen protocol) or "none".
         min_depth: validity and clamp lower bound (exclusive for gt).
@@ -152,13 +159,15 @@ def evaluate_depth_image(
         median_scaling: multiply the prediction by `median(gt) / median(pred)` over valid pixels.
         is_disparity: whether `pred` is a disparity.
         name: how errors refer to this image.
-        objects: [H, W] object map of the ground truth's size (0 = background, > 0 = object), or None.
-        scale: a factor fixed without the ground truth (the camera-height fit), applied instead of the
-            median ratio; needs `median_scaling=False`.
+        objects: [H, W] object map of the ground truth's size (0 = background, > 0 = object), or
+            None.
+        scale: a factor fixed without the ground truth (the camera-height fit), applied instead of
+            the median ratio; needs `median_scaling=False`.
 
     Returns:
-        (metrics dict, or None when no pixel is valid; the factor applied: the median ratio, `scale`, or 1.0). The
-        dict has `abs_rel_fg` only when `objects` is given and covers at least one evaluated pixel.
+        (metrics dict, or None when no pixel is valid; the factor applied: the median ratio,
+        `scale`, or 1.0). The dict has `abs_rel_fg` only when `objects` is given and covers at least
+        one evaluated pixel.
     """
     if scale is not None and (median_scaling or not (np.isfinite(scale) and scale > 0)):
         raise ValueError(
@@ -201,14 +210,17 @@ class DepthEvaluator:
         crop, min_depth, max_depth, median_scaling, is_disparity: as in `evaluate_depth_image`.
         skip_empty: leave out (and report) images with no valid pixel instead of raising.
         camera_height_m: scale each prediction to metres by this camera height above the ground
-            (`metric_scale.camera_height_scale` on the prediction at its own resolution) instead of by the
-            ground truth; needs `median_scaling=False` and the intrinsics of every image in `add`.
+            (`metric_scale.camera_height_scale` on the prediction at its own resolution) instead of
+            by the ground truth; needs `median_scaling=False` and the intrinsics of every image in
+            `add`.
         ground_plane: the ground-plane fit's settings, with `camera_height_m`.
 
     Attributes:
         ratios: the factor applied to each evaluated image (median ratio, fitted scale or 1.0).
-        fits: with `camera_height_m`, (image name, `GroundPlaneFit`) of each image whose fit succeeded.
-        fit_failures: with `camera_height_m`, (image name, error message) of each image left out for it.
+        fits: with `camera_height_m`, (image name, `GroundPlaneFit`) of each image whose fit
+            succeeded.
+        fit_failures: with `camera_height_m`, (image name, error message) of each image left out for
+            it.
     """
 
     def __init__(
@@ -266,7 +278,8 @@ class DepthEvaluator:
 
         Args:
             pred, gt, name, objects: as in `evaluate_depth_image`.
-            intrinsics: [3, 3] K in pixels of `pred` (its own resolution); needed with `camera_height_m`.
+            intrinsics: [3, 3] K in pixels of `pred` (its own resolution); needed with
+                `camera_height_m`.
         """
         scale = None
         if self._camera_height_m is not None:
@@ -314,7 +327,8 @@ class DepthEvaluator:
         return self._mean.summary()
 
     def scale_report(self) -> Dict[str, object]:
-        """With `camera_height_m`: the per-image factors, their spread and the failed fits, for the JSON."""
+        """With `camera_height_m`: the per-image factors, their spread and the failed fits, for the
+        JSON."""
         report: Dict[str, object] = {
             "camera_height_m": self._camera_height_m,
             "scale_fit_failures": len(self.fit_failures),
@@ -353,7 +367,8 @@ def evaluate_depth(
         **kwargs: `DepthEvaluator` arguments.
 
     Returns:
-        `Summary` with the means of `DEPTH_KEYS` (and `abs_rel_fg` over the images with object pixels).
+        `Summary` with the means of `DEPTH_KEYS` (and `abs_rel_fg` over the images with object
+        pixels).
     """
     common.check_same_count("predictions", len(preds), "ground truth", len(gts))
     names = list(names) if names is not None else [f"image {i}" for i in range(len(gts))]

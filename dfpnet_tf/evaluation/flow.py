@@ -1,14 +1,17 @@
-"""Optical-flow metrics: end-point error and the KITTI outlier rate, paper section 5.2, Tables 3 and 4.
+"""Optical-flow metrics: end-point error and the KITTI outlier rate, paper section 5.2, Tables 3
+and 4.
 
 Owns docs/CONVENTIONS.md, 'Evaluation protocols', for flow: EPE is the mean over valid pixels of
-`||f - f_gt||_2`; a pixel is a KITTI outlier (Fl, the paper's "ER") when its EPE is above 3 px AND above 5% of `|f_gt|`. Both are computed
-per image and then averaged over images. Fl is reported in percent, the unit of the paper's Table 3.
+`||f - f_gt||_2`; a pixel is a KITTI outlier (Fl, the paper's "ER") when its EPE is above 3 px AND
+above 5% of `|f_gt|`. Both are computed per image and then averaged over images. Fl is reported in
+percent, the unit of the paper's Table 3.
 Ground truth that Middlebury marks unknown (NaN, or `|value| > 1e9`) is not a valid pixel.
 
-With an object map (KITTI flow 2015 `obj_map/`, the synthetic drives' car instances) the KITTI 2015 table's
-split is added: Fl-bg over the background (map 0), Fl-fg over the objects (map > 0), and the EPE on object
-pixels; Fl-all is `fl`. Each is per image over that image's valid pixels of the region, averaged over the
-images that have such pixels. Pure numpy; the file readers are `dfpnet_tf.formats`.
+With an object map (KITTI flow 2015 `obj_map/`, the synthetic drives' car instances) the KITTI 2015
+table's split is added: Fl-bg over the background (map 0), Fl-fg over the objects (map > 0), and the
+EPE on object pixels; Fl-all is `fl`. Each is per image over that image's valid pixels of the
+region, averaged over the images that have such pixels. Pure numpy; the file readers are
+`dfpnet_tf.formats`.
 """
 
 from typing import Dict, Iterable, Optional, Sequence
@@ -37,13 +40,14 @@ def flow_metrics(
     Args:
         pred: [H, W, 2] predicted flow (u, v) in pixels, finite.
         gt: [H, W, 2] ground-truth flow (u, v); NaN or `|value| > 1e9` = unknown (Middlebury).
-        valid: [H, W] bool (or 0/1) mask of pixels with ground truth; None = every known pixel (Sintel `.flo`).
+        valid: [H, W] bool (or 0/1) mask of pixels with ground truth; None = every known pixel
+            (Sintel `.flo`).
         objects: [H, W] object map (0 = background, > 0 = object), or None.
 
     Returns:
-        `{"epe": pixels, "fl": percent of valid pixels that are outliers}`, plus with `objects` `fl_bg` where
-        the image has valid background pixels and `fl_fg`, `epe_fg` where it has valid object pixels; None if
-        no pixel is valid.
+        `{"epe": pixels, "fl": percent of valid pixels that are outliers}`, plus with `objects`
+        `fl_bg` where the image has valid background pixels and `fl_fg`, `epe_fg` where it has valid
+        object pixels; None if no pixel is valid.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
@@ -78,7 +82,8 @@ def flow_metrics(
 
 
 def resize_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Bilinear resize of a flow field to [height, width], with u scaled by the width ratio, v by the height's.
+    """Bilinear resize of a flow field to [height, width], with u scaled by the width ratio, v by
+    the height's.
 
     Args:
         flow: [h, w, 2] flow in pixels of the h x w image.
@@ -149,7 +154,8 @@ def evaluate_flow(
         objects: optional N object maps [H, W] (0 = background), for `FLOW_OBJECT_KEYS`.
 
     Returns:
-        `Summary` with the means of `epe` and `fl` (percent), and of `FLOW_OBJECT_KEYS` with `objects`.
+        `Summary` with the means of `epe` and `fl` (percent), and of `FLOW_OBJECT_KEYS` with
+        `objects`.
     """
     common.check_same_count("predictions", len(preds), "ground truth", len(gts))
     valids = list(valids) if valids is not None else [None] * len(gts)

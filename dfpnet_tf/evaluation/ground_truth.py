@@ -1,13 +1,14 @@
 """Ground truth for the evaluation, from the files the datasets ship.
 
-Owns: KITTI raw velodyne scans projected into camera 2 (the Eigen split ground truth, as monodepth2's
-`export_gt_depth.py` builds it), the Eigen split file (a path, or the name of a split shipped in
-`data_pipeline/splits/`), KITTI-depth / synthetic uint16 depth PNG folders, Cityscapes disparity turned into
-metres, folders of flow ground truth (KITTI flow PNG or Sintel `.flo`) and the object maps beside them (KITTI
-flow 2015 `obj_map/`, the synthetic drives' `obj_map/`), and the intrinsics of the camera each ground truth
-belongs to (KITTI raw's `calib_cam_to_cam.txt`, Cityscapes' camera JSON), for metric scaling by the camera height.
-File formats the project shares (PNG depth, flow PNG, `.flo`, calib text) are read by `dfpnet_tf.formats`;
-only the formats no other part reads (velodyne `.bin`, Cityscapes disparity and camera JSON) are read here.
+Owns: KITTI raw velodyne scans projected into camera 2 (the Eigen split ground truth, as
+monodepth2's `export_gt_depth.py` builds it), the Eigen split file (a path, or the name of a split
+shipped in `data_pipeline/splits/`), KITTI-depth / synthetic uint16 depth PNG folders, Cityscapes
+disparity turned into metres, folders of flow ground truth (KITTI flow PNG or Sintel `.flo`) and the
+object maps beside them (KITTI flow 2015 `obj_map/`, the synthetic drives' `obj_map/`), and the
+intrinsics of the camera each ground truth belongs to (KITTI raw's `calib_cam_to_cam.txt`,
+Cityscapes' camera JSON), for metric scaling by the camera height. File formats the project shares
+(PNG depth, flow PNG, `.flo`, calib text) are read by `dfpnet_tf.formats`; only the formats no other
+part reads (velodyne `.bin`, Cityscapes disparity and camera JSON) are read here.
 """
 
 import json
@@ -85,12 +86,14 @@ def velodyne_projection(
 
     Args:
         velo_to_cam: entries of `calib_velo_to_cam.txt` (`R` 9 values, `T` 3 values).
-        cam_to_cam: entries of `calib_cam_to_cam.txt` (`R_rect_00`, `P_rect_0<cam>`, `S_rect_0<cam>`).
+        cam_to_cam: entries of `calib_cam_to_cam.txt` (`R_rect_00`, `P_rect_0<cam>`,
+            `S_rect_0<cam>`).
         cam: camera index (2 = left colour).
         source: how errors refer to the calibration.
 
     Returns:
-        ([3, 4] float64 projection, (height, width) of the rectified image from `S_rect_0<cam>` = (W, H)).
+        ([3, 4] float64 projection, (height, width) of the rectified image from `S_rect_0<cam>` =
+        (W, H)).
     """
     velo = np.eye(4)
     velo[:3, :3] = _calib_matrix(velo_to_cam, "R", 9, source).reshape(3, 3)
@@ -114,8 +117,9 @@ def velodyne_depth_map(
         points: [N, 4] or [N, 3] velodyne points (x forward, y left, z up), metres.
         projection: [3, 4] velodyne -> pixel matrix (`velodyne_projection`).
         image_hw: (H, W) of the camera image.
-        matlab_offset: subtract 1 from the rounded pixel coordinates, as the KITTI devkit's 1-based code and
-            monodepth2's Eigen ground truth (`round(x) - 1`) do; the published Table 1 numbers use it.
+        matlab_offset: subtract 1 from the rounded pixel coordinates, as the KITTI devkit's 1-based
+            code and monodepth2's Eigen ground truth (`round(x) - 1`) do; the published Table 1
+            numbers use it.
             False puts a point at `round(x)`, the project's 0-based pixel-centre convention.
 
     Returns:
@@ -178,7 +182,8 @@ def read_eigen_split(path: str) -> List[Tuple[str, int, str]]:
     `2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000069.png ...` (first path used).
 
     Args:
-        path: a split file, or the name of a shipped split (`data_pipeline.splits.SPLITS`, e.g. "eigen").
+        path: a split file, or the name of a shipped split (`data_pipeline.splits.SPLITS`, e.g.
+            "eigen").
 
     Returns:
         list of (drive folder, frame index, side "l" or "r").
@@ -212,7 +217,8 @@ def read_eigen_split(path: str) -> List[Tuple[str, int, str]]:
 
 
 def depth_png_files(directory: str) -> List[str]:
-    """Sorted uint16 depth PNGs (KITTI depth `proj_depth/groundtruth/image_02`, or the synthetic set)."""
+    """Sorted uint16 depth PNGs (KITTI depth `proj_depth/groundtruth/image_02`, or the synthetic
+    set)."""
     return list_files(directory, (".png",), "depth ground-truth")
 
 
@@ -224,12 +230,13 @@ def read_depth_png(path: str) -> np.ndarray:
 def cityscapes_depth(disparity_path: str, camera_path: str) -> np.ndarray:
     """Cityscapes depth from its disparity PNG and camera JSON.
 
-    `d = (p - 1) / 256` for `p > 0`, depth = `baseline * fx / d`; `p = 0` (no measurement) and `p = 1`
-    (zero disparity, depth at infinity) are invalid.
+    `d = (p - 1) / 256` for `p > 0`, depth = `baseline * fx / d`; `p = 0` (no measurement) and
+    `p = 1` (zero disparity, depth at infinity) are invalid.
 
     Args:
         disparity_path: `disparity/<split>/<city>/<name>_disparity.png`, uint16.
-        camera_path: `camera/<split>/<city>/<name>_camera.json` with `extrinsic.baseline`, `intrinsic.fx`.
+        camera_path: `camera/<split>/<city>/<name>_camera.json` with `extrinsic.baseline`,
+            `intrinsic.fx`.
 
     Returns:
         [H, W] float32 depth in metres, 0 = invalid.
@@ -259,7 +266,8 @@ def cityscapes_depth(disparity_path: str, camera_path: str) -> np.ndarray:
 
 
 def cityscapes_pairs(disparity_dir: str, camera_dir: str) -> List[Tuple[str, str]]:
-    """(disparity PNG, camera JSON) pairs found recursively, matched by the `<city>_<seq>_<frame>` prefix.
+    """(disparity PNG, camera JSON) pairs found recursively, matched by the `<city>_<seq>_<frame>`
+    prefix.
 
     Raises:
         FileNotFoundError: for an empty disparity tree or a disparity without its camera file.
@@ -304,10 +312,11 @@ def kitti_raw_intrinsics(date_dir: str, cam: int = 2) -> np.ndarray:
 
 
 def depth_png_camera(gt_directory: str) -> Optional[Tuple[str, int]]:
-    """(day folder, camera) of a KITTI-depth / synthetic ground-truth folder laid out as KITTI raw, else None.
+    """(day folder, camera) of a KITTI-depth / synthetic ground-truth folder laid out as KITTI raw,
+    else None.
 
-    `<root>/<date>/<drive>_sync/proj_depth/groundtruth/image_0<cam>` -> (`<root>/<date>`, cam), when that day
-    folder holds `calib_cam_to_cam.txt`.
+    `<root>/<date>/<drive>_sync/proj_depth/groundtruth/image_0<cam>` -> (`<root>/<date>`, cam), when
+    that day folder holds `calib_cam_to_cam.txt`.
     """
     parts = os.path.normpath(os.path.abspath(gt_directory)).split(os.sep)
     if parts[-3:-1] != ["proj_depth", "groundtruth"] or parts[-1] not in ("image_02", "image_03"):
@@ -319,7 +328,8 @@ def depth_png_camera(gt_directory: str) -> Optional[Tuple[str, int]]:
 
 
 def cityscapes_intrinsics(camera_path: str) -> np.ndarray:
-    """K of a Cityscapes frame from its camera JSON (`intrinsic: {fx, fy, u0, v0}`), in pixels of the frame."""
+    """K of a Cityscapes frame from its camera JSON (`intrinsic: {fx, fy, u0, v0}`), in pixels of
+    the frame."""
     with open(camera_path, encoding="utf-8") as handle:
         camera = json.load(handle)
     try:
@@ -336,8 +346,8 @@ def cityscapes_intrinsics(camera_path: str) -> np.ndarray:
 def flow_files(directory: str, what: str = "flow ground-truth") -> List[str]:
     """Sorted KITTI flow PNGs or `.flo` files of a directory (one kind only).
 
-    A `.png` beside a `.flo` of the same name is that flow's picture (dfpnet-infer writes both), not a
-    KITTI flow PNG, and is left out.
+    A `.png` beside a `.flo` of the same name is that flow's picture (dfpnet-infer writes both), not
+    a KITTI flow PNG, and is left out.
 
     Raises:
         FileNotFoundError: the directory is missing or holds neither kind.
@@ -362,9 +372,9 @@ def read_flow(path: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """A flow field and its valid mask from a KITTI flow PNG or a `.flo`.
 
     Returns:
-        ([H, W, 2] float32 (u, v) pixels, [H, W] bool valid or None). A `.flo` has no mask of its own: the
-        valid pixels are those of known flow (Middlebury: not above 1e9 in magnitude; they read as NaN),
-        and the mask is None when every pixel is known.
+        ([H, W, 2] float32 (u, v) pixels, [H, W] bool valid or None). A `.flo` has no mask of its
+        own: the valid pixels are those of known flow (Middlebury: not above 1e9 in magnitude; they
+        read as NaN), and the mask is None when every pixel is known.
     """
     if path.lower().endswith(".flo"):
         flow = formats.read_flo(path)
@@ -377,7 +387,8 @@ def read_flow(path: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
 
 
 def noc_directory(occ_directory: str) -> Optional[str]:
-    """The `flow_noc` sibling of a `flow_occ` directory (KITTI 2015 and the synthetic set), if it exists."""
+    """The `flow_noc` sibling of a `flow_occ` directory (KITTI 2015 and the synthetic set), if it
+    exists."""
     occ_directory = os.path.normpath(occ_directory)
     if os.path.basename(occ_directory) != "flow_occ":
         return None
@@ -392,8 +403,8 @@ def object_map_directory(gt_directory: str) -> Optional[str]:
     """The `obj_map/` that belongs to a ground-truth directory, if it exists.
 
     KITTI flow 2015: `training/flow_occ` (or `flow_noc`) -> `training/obj_map`. Synthetic drives:
-    `<drive>/flow_occ` -> `<drive>/obj_map`, and `<drive>/proj_depth/groundtruth/image_02` -> `<drive>/obj_map`.
-    In both, an object map has the file name of the ground truth it belongs to.
+    `<drive>/flow_occ` -> `<drive>/obj_map`, and `<drive>/proj_depth/groundtruth/image_02` ->
+    `<drive>/obj_map`. In both, an object map has the file name of the ground truth it belongs to.
     """
     gt_directory = os.path.normpath(gt_directory)
     parts = gt_directory.split(os.sep)

@@ -1,32 +1,33 @@
 """Metric scale of a monocular depth map from the known height of its camera above a flat ground.
 
-A depth map learned from video is known up to one factor. If the camera sits `H_m` metres above a flat
-road, that factor follows from the prediction alone: back-project the lower part of the image (where the
-road is), fit the ground plane robustly, and measure the distance `d` from the camera centre to it in the
-prediction's units; `s = H_m / d` brings the depth (and the translation of the pose that shares its scale
-through view synthesis) to metres. No ground truth is used.
+A depth map learned from video is known up to one factor. If the camera sits `H_m` metres above a
+flat road, that factor follows from the prediction alone: back-project the lower part of the image
+(where the road is), fit the ground plane robustly, and measure the distance `d` from the camera
+centre to it in the prediction's units; `s = H_m / d` brings the depth (and the translation of the
+pose that shares its scale through view synthesis) to metres. No ground truth is used.
 
-Camera frame of docs/CONVENTIONS.md, 'Conventions': x right, y down, z forward, so the ground lies below
-the camera, on the side of positive y. Pure numpy: the fit runs on one [H, W] map and its 3x3 K.
+Camera frame of docs/CONVENTIONS.md, 'Conventions': x right, y down, z forward, so the ground lies
+below the camera, on the side of positive y. Pure numpy: the fit runs on one [H, W] map and its 3x3
+K.
 
 The fit (`GroundPlaneConfig` holds every number):
 
-- points: the bottom `rows` of the image (default 40 %), within a central band of `columns` of its width
-  (default the whole width), with a finite positive depth; at most `max_points` of them, drawn with the
-  fixed `seed`;
-- RANSAC over `iterations` planes through 3 points, counted on at most `score_points` of them, with only
-  ground-like planes as hypotheses: the normal within
-  `max_tilt_deg` of the camera's down axis, and the plane below the camera (so a building face or a car side,
-  however large, is never the winner); a point is an inlier when its distance to the plane is below
-  `threshold` times the plane's distance to the camera. For a point on the ground that is a bound on its
-  relative depth error (a depth error `e * Z` along a ray that meets the plane moves the point off it by
-  `e * H`, at every distance), so one threshold serves every scale and every range;
-- a total-least-squares refit on the inliers of the best hypothesis, repeated `refits` times with the
-  inliers of the refitted plane.
+- points: the bottom `rows` of the image (default 40 %), within a central band of `columns` of its
+  width (default the whole width), with a finite positive depth; at most `max_points` of them, drawn
+  with the fixed `seed`;
+- RANSAC over `iterations` planes through 3 points, counted on at most `score_points` of them, with
+  only ground-like planes as hypotheses: the normal within `max_tilt_deg` of the camera's down axis,
+  and the plane below the camera (so a building face or a car side, however large, is never the
+  winner); a point is an inlier when its distance to the plane is below `threshold` times the
+  plane's distance to the camera. For a point on the ground that is a bound on its relative depth
+  error (a depth error `e * Z` along a ray that meets the plane moves the point off it by `e * H`,
+  at every distance), so one threshold serves every scale and every range;
+- a total-least-squares refit on the inliers of the best hypothesis, repeated `refits` times with
+  the inliers of the refitted plane.
 
-A fit that cannot find the ground raises `GroundPlaneError` (a `ValueError`) saying what it found: too
-few valid points, no ground-like plane among the hypotheses, too small an inlier share, a plane through the
-camera, or a refit that leaves the ground-like range.
+A fit that cannot find the ground raises `GroundPlaneError` (a `ValueError`) saying what it found:
+too few valid points, no ground-like plane among the hypotheses, too small an inlier share, a plane
+through the camera, or a refit that leaves the ground-like range.
 """
 
 import dataclasses
@@ -45,16 +46,19 @@ class GroundPlaneConfig:
 
     Attributes:
         rows: fraction of the image height, from the bottom, whose pixels may be ground.
-        columns: fraction of the image width, centred, whose pixels may be ground (1.0 = every column).
+        columns: fraction of the image width, centred, whose pixels may be ground (1.0 = every
+            column).
         iterations: RANSAC hypotheses (planes through 3 sampled points).
-        threshold: inlier distance to the plane, as a fraction of the plane's distance to the camera.
+        threshold: inlier distance to the plane, as a fraction of the plane's distance to the
+            camera.
         min_points: fewest valid points to attempt a fit.
         min_inlier_share: fewest inliers of the final plane, as a share of the valid points.
         max_tilt_deg: largest angle between the plane's normal and the camera's down axis (+y).
         refits: least-squares refits on the inliers after RANSAC.
         max_points: the most points used (a random subset with `seed` beyond it), bounding the cost.
-        score_points: the most points the hypotheses are counted on (a random subset of those used; the refits
-            use them all): counting every hypothesis on every point is most of the cost of a fit.
+        score_points: the most points the hypotheses are counted on (a random subset of those used;
+            the refits use them all): counting every hypothesis on every point is most of the cost
+            of a fit.
         seed: the random generator's seed: one depth map always gives the same fit.
     """
 
@@ -100,10 +104,12 @@ class GroundPlaneFit:
     """A fitted ground plane `normal . X = distance` and the metric scale it gives.
 
     Attributes:
-        scale: `camera_height_m / distance`: multiply the depth (and the pose translations) by it for metres.
+        scale: `camera_height_m / distance`: multiply the depth (and the pose translations) by it
+            for metres.
         distance: the camera centre's distance to the plane, in the depth map's units.
         normal: [3] unit normal, pointing from the camera towards the ground (positive y component).
-        tilt_deg: angle between `normal` and the camera's down axis (+y): the camera's pitch and roll to the road.
+        tilt_deg: angle between `normal` and the camera's down axis (+y): the camera's pitch and
+            roll to the road.
         inlier_share: inliers of the final plane over the valid points.
         num_points: valid points the fit used.
     """
@@ -119,9 +125,11 @@ class GroundPlaneFit:
 def intrinsics_for_size(
     K: np.ndarray, from_hw: Tuple[int, int], to_hw: Tuple[int, int]
 ) -> np.ndarray:
-    """K of an image resized from `from_hw` to `to_hw` (half-pixel centres, as `cv2.resize` and `tf.image.resize`).
+    """K of an image resized from `from_hw` to `to_hw` (half-pixel centres, as `cv2.resize` and
+    `tf.image.resize`).
 
-    The numpy counterpart of `dfpnet_tf.geometry.resize_intrinsics`, for callers that do not load TensorFlow:
+    The numpy counterpart of `dfpnet_tf.geometry.resize_intrinsics`, for callers that do not
+    load TensorFlow:
     `x' = (x + 0.5) * s - 0.5` per axis.
 
     Args:
@@ -158,7 +166,8 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
 def ground_points(
     depth: np.ndarray, K: np.ndarray, rows: float = 0.4, columns: float = 1.0
 ) -> np.ndarray:
-    """Back-projects the lower band of a depth map to 3-D camera points (x right, y down, z forward).
+    """Back-projects the lower band of a depth map to 3-D camera points (x right, y down, z
+    forward).
 
     Args:
         depth: [H, W] depth (any scale); non-finite or non-positive pixels are left out.
@@ -187,7 +196,8 @@ def ground_points(
 
 
 def _oriented(normal: np.ndarray, offset: float) -> Tuple[np.ndarray, float]:
-    """The plane `normal . X = offset` with the normal pointing to positive y (towards the ground)."""
+    """The plane `normal . X = offset` with the normal pointing to positive y (towards the
+    ground)."""
     return (-normal, -offset) if normal[1] < 0 else (normal, offset)
 
 
@@ -200,8 +210,8 @@ def _planes_through(
         a, b, c: [N, 3] the triples' points.
 
     Returns:
-        normals [N, 3] (unit), offsets [N] (`normal . X = offset`), and [N] bool: False where a triple is
-        (nearly) collinear or repeats a point, so that it spans no plane.
+        normals [N, 3] (unit), offsets [N] (`normal . X = offset`), and [N] bool: False where a
+        triple is (nearly) collinear or repeats a point, so that it spans no plane.
     """
     normals = np.cross(b - a, c - a)
     norms = np.linalg.norm(normals, axis=1)
@@ -221,8 +231,10 @@ def _least_squares_plane(points: np.ndarray) -> Tuple[np.ndarray, float]:
 
 
 def _is_ground_like(normals: np.ndarray, offsets, min_cos_tilt: float):
-    """Whether planes ([..., 3] normals towards +y, [...] offsets) are ground below the camera; [...] bool."""
-    # offset > 0: the camera centre (the origin) lies on the side the normal points away from, i.e. above.
+    """Whether planes ([..., 3] normals towards +y, [...] offsets) are ground below the camera;
+    [...] bool."""
+    # offset > 0: the camera centre (the origin) lies on the side the normal points away from, i.e.
+    # above.
     return np.logical_and(normals[..., 1] >= min_cos_tilt, np.asarray(offsets) > 0)
 
 
@@ -232,7 +244,8 @@ def fit_ground_plane(
     config: GroundPlaneConfig = GroundPlaneConfig(),
     name: str = "depth map",
 ) -> GroundPlaneFit:
-    """Fits the ground plane to camera points and returns the scale that puts the camera at `camera_height_m`.
+    """Fits the ground plane to camera points and returns the scale that puts the camera at
+    `camera_height_m`.
 
     Args:
         points: [P, 3] camera points (x right, y down, z forward), e.g. from `ground_points`.
@@ -244,7 +257,8 @@ def fit_ground_plane(
         `GroundPlaneFit`.
 
     Raises:
-        GroundPlaneError: too few points, or no ground-like plane (module docstring), named in the message.
+        GroundPlaneError: too few points, or no ground-like plane (module docstring), named in the
+            message.
     """
     points = _checked_points(points, camera_height_m, config, name)
     # One generator, drawn from in a fixed order (subset, triples, scored subset): one map, one fit.
@@ -270,8 +284,8 @@ def fit_ground_plane(
 def _checked_points(
     points: np.ndarray, camera_height_m: float, config: GroundPlaneConfig, name: str
 ) -> np.ndarray:
-    """`points` as float64 [P, 3] after checking the height (ValueError), the shape (ValueError) and that
-    there are at least `config.min_points` of them (GroundPlaneError)."""
+    """`points` as float64 [P, 3] after checking the height (ValueError), the shape (ValueError) and
+    that there are at least `config.min_points` of them (GroundPlaneError)."""
     if not (np.isfinite(camera_height_m) and camera_height_m > 0):
         raise ValueError(f"camera height {camera_height_m} m is not a positive number of metres")
     points = np.asarray(points, dtype=np.float64)
@@ -294,8 +308,8 @@ def _best_hypothesis(
 ) -> Tuple[np.ndarray, float, int]:
     """RANSAC: the ground-like plane through 3 points with the most inliers among the scored points.
 
-    Returns its normal and offset and the number of ground-like hypotheses; GroundPlaneError when there is
-    none.
+    Returns its normal and offset and the number of ground-like hypotheses; GroundPlaneError when
+    there is none.
     """
     # All hypotheses at once: one [P, N] residual product instead of N passes over the points.
     triples = points[rng.integers(0, points.shape[0], size=(config.iterations, 3))]
@@ -325,8 +339,9 @@ def _best_hypothesis(
 def _refit(
     points: np.ndarray, normal: np.ndarray, offset: float, config: GroundPlaneConfig
 ) -> Tuple[np.ndarray, float]:
-    """Total-least-squares refits of the plane on its inliers among all the points, `config.refits + 1`
-    times; stops early, keeping the last plane, when fewer than 3 inliers are left to fit."""
+    """Total-least-squares refits of the plane on its inliers among all the points,
+    `config.refits + 1` times; stops early, keeping the last plane, when fewer than 3 inliers are
+    left to fit."""
     for _ in range(config.refits + 1):
         inliers = np.abs(points @ normal - offset) < config.threshold * offset
         if np.count_nonzero(inliers) < 3:
@@ -346,8 +361,9 @@ def _check_ground(
     config: GroundPlaneConfig,
     name: str,
 ) -> None:
-    """Raises GroundPlaneError unless the refitted plane is ground: clear of the camera centre, ground-like
-    (below the camera, normal within the tilt bound) and holding at least `min_inlier_share` of the points."""
+    """Raises GroundPlaneError unless the refitted plane is ground: clear of the camera centre,
+    ground-like (below the camera, normal within the tilt bound) and holding at least
+    `min_inlier_share` of the points."""
     spread = float(np.median(np.linalg.norm(points, axis=1)))
     if offset <= 1e-3 * spread:
         raise GroundPlaneError(
@@ -374,11 +390,13 @@ def camera_height_scale(
     config: GroundPlaneConfig = GroundPlaneConfig(),
     name: str = "depth map",
 ) -> GroundPlaneFit:
-    """The factor that brings `depth` to metres, from the camera's height above the ground (module docstring).
+    """The factor that brings `depth` to metres, from the camera's height above the ground (module
+    docstring).
 
     Args:
         depth: [H, W] (or [H, W, 1]) predicted depth, any scale.
-        K: [3, 3] intrinsics in pixels of `depth` (see `intrinsics_for_size` for another resolution).
+        K: [3, 3] intrinsics in pixels of `depth` (see `intrinsics_for_size` for another
+            resolution).
         camera_height_m: the camera's height above the ground in metres.
         config: the fit's numbers.
         name: how errors refer to this depth map.
@@ -395,7 +413,8 @@ def camera_height_scale(
 
 
 def scale_spread(scales: Sequence[float]) -> dict:
-    """How much the per-image scale factors vary: `scale_median`, `scale_p90_over_p10`, `scale_std_over_mean`.
+    """How much the per-image scale factors vary: `scale_median`, `scale_p90_over_p10`,
+    `scale_std_over_mean`.
 
     Args:
         scales: one fitted factor per image (at least one).

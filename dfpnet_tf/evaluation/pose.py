@@ -1,9 +1,11 @@
-"""Camera-pose metric: absolute trajectory error over 5-frame snippets, paper section 5.3 (pose table).
+"""Camera-pose metric: absolute trajectory error over 5-frame snippets, paper section 5.3
+(pose table).
 
-Owns the Zhou et al. (SfMLearner) protocol of docs/CONVENTIONS.md, 'Evaluation protocols': for every window of `snippet`
-consecutive frames, both trajectories are expressed relative to the window's first frame, their first
-positions aligned, the prediction scaled by `s = sum(gt . pred) / sum(pred . pred)`, and
-`ATE = sqrt(sum ||s pred - gt||^2) / snippet`; the report is the mean and (population) std over windows.
+Owns the Zhou et al. (SfMLearner) protocol of docs/CONVENTIONS.md, 'Evaluation protocols': for every
+window of `snippet` consecutive frames, both trajectories are expressed relative to the window's
+first frame, their first positions aligned, the prediction scaled by
+`s = sum(gt . pred) / sum(pred . pred)`, and `ATE = sqrt(sum ||s pred - gt||^2) / snippet`; the
+report is the mean and (population) std over windows.
 Also turns the network's relative poses `T_{t->t+1}` into a camera-to-world trajectory. Pure numpy.
 """
 
@@ -38,9 +40,9 @@ def snippet_ate(gt_poses: np.ndarray, pred_poses: np.ndarray) -> float:
         pred_poses: [n, 4, 4] predicted camera-to-world matrices of the same frames.
 
     Returns:
-        `sqrt(sum_j ||s p_j - g_j||^2) / n` with positions relative to the first frame and the least-squares
-        scale `s`. A prediction without any motion has no defined scale; `s = 0` then, which gives the same
-        error every scale would.
+        `sqrt(sum_j ||s p_j - g_j||^2) / n` with positions relative to the first frame and the
+        least-squares scale `s`. A prediction without any motion has no defined scale; `s = 0` then,
+        which gives the same error every scale would.
     """
     gt_rel = np.linalg.inv(gt_poses[0]) @ gt_poses
     pred_rel = np.linalg.inv(pred_poses[0]) @ pred_poses
@@ -61,7 +63,8 @@ def ate_per_snippet(
     """ATE of every window of `snippet` consecutive frames (stride 1).
 
     Args:
-        gt_poses: [N, 4, 4] (or [N, 3, 4]) ground-truth camera-to-world poses, KITTI odometry convention.
+        gt_poses: [N, 4, 4] (or [N, 3, 4]) ground-truth camera-to-world poses, KITTI odometry
+            convention.
         pred_poses: [N, 4, 4] (or [N, 3, 4]) predicted camera-to-world poses of the same frames.
         snippet: window length (5 in the protocol).
 
@@ -98,8 +101,8 @@ def evaluate_pose(
         snippet: window length.
 
     Returns:
-        `Summary` with `ate_mean` and `ate_std` (np.std, ddof=0, as SfMLearner reports it); `per_image`
-        holds one `{"ate": ...}` per window.
+        `Summary` with `ate_mean` and `ate_std` (np.std, ddof=0, as SfMLearner reports it);
+        `per_image` holds one `{"ate": ...}` per window.
     """
     errors = ate_per_snippet(gt_poses, pred_poses, snippet)
     metrics: Dict[str, float] = {
@@ -114,8 +117,8 @@ def evaluate_pose(
 def chain_relative_poses(relative: np.ndarray) -> np.ndarray:
     """Camera-to-world trajectory from the network's consecutive relative poses.
 
-    `T_{t->t+1}` maps camera-t points into camera t+1 (`X_{t+1} = T X_t`), so with camera-to-world `C_t`
-    (`X_w = C_t X_t`) the next pose is `C_{t+1} = C_t T_{t->t+1}^-1`, starting from `C_0 = I`.
+    `T_{t->t+1}` maps camera-t points into camera t+1 (`X_{t+1} = T X_t`), so with camera-to-world
+    `C_t` (`X_w = C_t X_t`) the next pose is `C_{t+1} = C_t T_{t->t+1}^-1`, starting from `C_0 = I`.
 
     Args:
         relative: [N - 1, 4, 4] matrices `T_{t->t+1}` for t = 0 .. N-2.

@@ -1,10 +1,12 @@
-"""Predictions from a model for evaluation: a Keras DFPNet (training run directory) or an exported SavedModel.
+"""Predictions from a model for evaluation: a Keras DFPNet (training run directory) or an exported
+SavedModel.
 
-Owns the detection of what a model path is and the adaptation of both kinds to one interface: RGB uint8
-frames of any size in, depth / flow / pose out. A run directory (`config.json`, `checkpoints/`) is restored
-by `dfpnet_tf.training.checkpoint.load_model_from_run`; its frames are resized to the run's training size
-(a multiple of 32) and turned into the stacked grayscale input of docs/INTERFACES.md. A SavedModel
-(`saved_model.pb`) is called through its `depth`, `flow` and `pose` signatures, which resize internally.
+Owns the detection of what a model path is and the adaptation of both kinds to one interface: RGB
+uint8 frames of any size in, depth / flow / pose out. A run directory (`config.json`,
+`checkpoints/`) is restored by `dfpnet_tf.training.checkpoint.load_model_from_run`; its frames are
+resized to the run's training size (a multiple of 32) and turned into the stacked grayscale input of
+docs/INTERFACES.md. A SavedModel (`saved_model.pb`) is called through its `depth`, `flow` and `pose`
+signatures, which resize internally.
 """
 
 import abc
@@ -32,7 +34,8 @@ class Predictor(abc.ABC):
 
     @abc.abstractmethod
     def depth(self, image_t: np.ndarray, image_t1: np.ndarray) -> np.ndarray:
-        """Depth of `image_t` ([H, W, 3] uint8 RGB) from the pair; [h, w] float32 at any resolution."""
+        """Depth of `image_t` ([H, W, 3] uint8 RGB) from the pair; [h, w] float32 at any
+        resolution."""
 
     @abc.abstractmethod
     def flow(self, image_t: np.ndarray, image_t1: np.ndarray) -> np.ndarray:
@@ -100,7 +103,8 @@ class KerasPredictor(Predictor):
 
 
 class SavedModelPredictor(Predictor):
-    """An exported DFPNet SavedModel with the `depth`, `flow`, `pose` signatures of docs/INTERFACES.md.
+    """An exported DFPNet SavedModel with the `depth`, `flow`, `pose` signatures of
+    docs/INTERFACES.md.
 
     Args:
         path: the SavedModel directory.
@@ -109,7 +113,8 @@ class SavedModelPredictor(Predictor):
     def __init__(self, path: str):
         self._loaded = tf.saved_model.load(path)
         self._path = path
-        # A restored object is not a tf.Module; the signatures' captured variables are what the model uses.
+        # A restored object is not a tf.Module; the signatures' captured variables are what the
+        # model uses.
         variables = {
             id(v): v
             for signature in self._loaded.signatures.values()
@@ -142,8 +147,8 @@ class SavedModelPredictor(Predictor):
 def model_kind(path: str, need_checkpoint: bool = True) -> str:
     """`"saved_model"` or `"run"` for a model path; `FileNotFoundError` if it is neither.
 
-    A run directory is `config.json` plus `checkpoints/`; with `need_checkpoint=False` (the untrained
-    baseline) the config alone is enough.
+    A run directory is `config.json` plus `checkpoints/`; with `need_checkpoint=False` (the
+    untrained baseline) the config alone is enough.
     """
     if os.path.isfile(os.path.join(path, "saved_model.pb")):
         return "saved_model"
@@ -157,7 +162,8 @@ def model_kind(path: str, need_checkpoint: bool = True) -> str:
 
 
 def run_input_size(run_dir: str) -> Tuple[int, int]:
-    """(height, width) the run was trained at, from `config.json`'s `data` section; 192 x 608 if absent."""
+    """(height, width) the run was trained at, from `config.json`'s `data` section; 192 x 608 if
+    absent."""
     with open(os.path.join(run_dir, "config.json"), encoding="utf-8") as handle:
         config = json.load(handle)
     data = config.get("data") or {}
@@ -171,8 +177,10 @@ def load_predictor(
 
     Args:
         path: SavedModel directory or run directory.
-        input_hw: network input size for a run (default: the run's training size); unused for a SavedModel.
-        untrained: run directory only: the run's model with its initial weights (a baseline), no checkpoint.
+        input_hw: network input size for a run (default: the run's training size); unused for a
+            SavedModel.
+        untrained: run directory only: the run's model with its initial weights (a baseline), no
+            checkpoint.
     """
     if model_kind(path, need_checkpoint=not untrained) == "saved_model":
         if untrained:
@@ -180,7 +188,8 @@ def load_predictor(
                 f"untrained=True needs a training run directory; {path!r} is a SavedModel"
             )
         return SavedModelPredictor(path)
-    # Imported here: the training package is only needed (and only has to exist) for run directories.
+    # Imported here: the training package is only needed (and only has to exist) for run
+    # directories.
     from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
 
     model = checkpoint.load_model_from_run(path, untrained=untrained)

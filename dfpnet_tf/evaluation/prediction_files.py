@@ -1,21 +1,24 @@
-"""The prediction files of `dfpnet-eval`'s file mode, `dfpnet-infer --out` folders included as they are.
+"""The prediction files of `dfpnet-eval`'s file mode, `dfpnet-infer --out` folders included as they
+are.
 
 Owns what `--pred` may name and how its predictions pair with the ground truth:
 
 - depth: one `.npy` `[N, H, W]` (or `[N, H, W, 1]`), or a folder of per-frame `.npy` (`[H, W]` or
   `[H, W, 1]`; dfpnet-infer's `depth/`, whose colour PNGs are left alone);
-- flow: a folder of `.flo` or KITTI flow PNGs (dfpnet-infer's `flow/`: the PNG beside each `.flo` is its
-  picture and is left out, see `ground_truth.flow_files`);
+- flow: a folder of `.flo` or KITTI flow PNGs (dfpnet-infer's `flow/`: the PNG beside each `.flo` is
+  its picture and is left out, see `ground_truth.flow_files`);
 - pose: a KITTI odometry poses file (dfpnet-infer's `trajectory.txt`);
 - dfpnet-infer's output folder itself (it holds `pairs.txt`), standing for its `depth/`, `flow/` or
   `trajectory.txt`.
 
-Pairing. dfpnet-infer names its files by pair index; its `pairs.txt` says which frame t each index is.
-Where that file lies beside a prediction folder, prediction `NNNNNN` pairs with the ground-truth file named
-after frame t (the synthetic drives, KITTI flow 2015 and KITTI depth all name ground truth after the frame):
-ground truth without a prediction (the last frame of a drive ends no pair) and predictions without ground
-truth (KITTI flow's `_11` frames) are left out, and reported. Everywhere else the i-th prediction in sorted
-order pairs with the i-th ground-truth item and the counts must agree.
+Pairing. dfpnet-infer names its files by pair index; its `pairs.txt` says which frame t each index
+is.
+Where that file lies beside a prediction folder, prediction `NNNNNN` pairs with the ground-truth
+file named after frame t (the synthetic drives, KITTI flow 2015 and KITTI depth all name ground
+truth after the frame): ground truth without a prediction (the last frame of a drive ends no pair)
+and predictions without ground truth (KITTI flow's `_11` frames) are left out, and reported.
+Everywhere else the i-th prediction in sorted order pairs with the i-th ground-truth item and the
+counts must agree.
 """
 
 import dataclasses
@@ -36,10 +39,11 @@ class Predictions:
     """What `--pred` holds for one task.
 
     Attributes:
-        names: one per prediction, for messages (file paths, or `file[i]` for the rows of one array).
+        names: one per prediction, for messages (file paths, or `file[i]` for the rows of one
+            array).
         load: returns prediction i.
-        frames: for dfpnet-infer's folders, the name (without extension) of frame t of each prediction;
-            None where predictions pair with the ground truth by order.
+        frames: for dfpnet-infer's folders, the name (without extension) of frame t of each
+            prediction; None where predictions pair with the ground truth by order.
     """
 
     names: List[str]
@@ -90,7 +94,8 @@ def resolve(path: str, task: str) -> str:
     """`path`, or the task's predictions inside it when `path` is a dfpnet-infer output folder.
 
     Raises:
-        FileNotFoundError: `path` does not exist, or is a dfpnet-infer folder without this task's output.
+        FileNotFoundError: `path` does not exist, or is a dfpnet-infer folder without this task's
+            output.
     """
     if not os.path.exists(path):
         raise FileNotFoundError(
@@ -109,7 +114,8 @@ def resolve(path: str, task: str) -> str:
 
 
 def read_infer_pairs(path: str) -> Dict[str, str]:
-    """dfpnet-infer's `pairs.txt`: pair index (`NNNNNN`) -> name of its frame t without the extension.
+    """dfpnet-infer's `pairs.txt`: pair index (`NNNNNN`) -> name of its frame t without the
+    extension.
 
     Raises:
         ValueError: a line is not `index name_t name_t1`.
@@ -130,7 +136,8 @@ def read_infer_pairs(path: str) -> Dict[str, str]:
 
 
 def _frames_of(folder: str, files: Sequence[str]) -> Optional[List[str]]:
-    """Frame t of each dfpnet-infer file in `folder`, from the `pairs.txt` one level up; None without it."""
+    """Frame t of each dfpnet-infer file in `folder`, from the `pairs.txt` one level up; None
+    without it."""
     pairs_path = os.path.join(os.path.dirname(os.path.normpath(folder)), INFER_PAIRS)
     if not os.path.isfile(pairs_path):
         return None
@@ -145,7 +152,8 @@ def _frames_of(folder: str, files: Sequence[str]) -> Optional[List[str]]:
 
 
 def depth_predictions(path: str) -> Predictions:
-    """Depth predictions of `--pred`: one `.npy` array of N maps, or a folder of one `.npy` per frame.
+    """Depth predictions of `--pred`: one `.npy` array of N maps, or a folder of one `.npy` per
+    frame.
 
     Raises:
         FileNotFoundError: a folder without `.npy` files.
@@ -168,7 +176,8 @@ def depth_predictions(path: str) -> Predictions:
 
 
 def flow_predictions(path: str) -> Predictions:
-    """Flow predictions of `--pred`: a folder of `.flo` or KITTI flow PNGs (pictures beside `.flo` left out)."""
+    """Flow predictions of `--pred`: a folder of `.flo` or KITTI flow PNGs (pictures beside `.flo`
+    left out)."""
     files = ground_truth.flow_files(path, "flow prediction")
 
     def load(index: int) -> np.ndarray:

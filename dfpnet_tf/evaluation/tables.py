@@ -1,11 +1,11 @@
 """Markdown rows shaped like the paper's result tables (section 5).
 
 Owns the column layout of each table, so that a printed row can be pasted under the paper's:
-Table 1 (KITTI Eigen depth: Dataset, Model Size, five metrics), Table 2 (Cityscapes depth: Dataset, five
-metrics), Table 3 (KITTI flow: Size, EPE, ER %), the Sintel table (EPE) and the pose table (ATE per
-sequence). The paper prints delta < 1.25 only; the other two deltas are in the JSON. Where object maps
-exist, the KITTI flow 2015 benchmark's own layout is printed too: Fl-bg, Fl-fg, Fl-all (and EPE) over all
-and over non-occluded pixels.
+Table 1 (KITTI Eigen depth: Dataset, Model Size, five metrics), Table 2 (Cityscapes depth: Dataset,
+five metrics), Table 3 (KITTI flow: Size, EPE, ER %), the Sintel table (EPE) and the pose table (ATE
+per sequence). The paper prints delta < 1.25 only; the other two deltas are in the JSON. Where
+object maps exist, the KITTI flow 2015 benchmark's own layout is printed too: Fl-bg, Fl-fg, Fl-all
+(and EPE) over all and over non-occluded pixels.
 With depth scaled by the camera height, the fitted factors: their spread and one row per image.
 """
 
@@ -23,7 +23,8 @@ _DEPTH_COLUMNS = (
 
 
 def format_model_size(num_parameters: Optional[int]) -> str:
-    """`8.4M` for 8_400_000 trainable parameters, `-` when unknown (as the paper's Table 1 writes it)."""
+    """`8.4M` for 8_400_000 trainable parameters, `-` when unknown (as the paper's Table 1 writes
+    it)."""
     return "-" if num_parameters is None else f"{num_parameters / 1e6:.1f}M"
 
 
@@ -42,7 +43,8 @@ def depth_table(
     num_parameters: Optional[int] = None,
     cityscapes: bool = False,
 ) -> str:
-    """Header and one row of Table 1 (KITTI) or, with `cityscapes`, Table 2 (no model-size column)."""
+    """Header and one row of Table 1 (KITTI) or, with `cityscapes`, Table 2 (no model-size
+    column)."""
     names = (
         ["", "Dataset"]
         + ([] if cityscapes else ["Model Size"])
@@ -56,7 +58,8 @@ def depth_table(
 def kitti_flow_table(
     metrics: Dict[str, float], name: str, num_parameters: Optional[int] = None
 ) -> str:
-    """Header and row(s) of Table 3; a second row `<name> (noc)` when the `_noc` metrics are present."""
+    """Header and row(s) of Table 3; a second row `<name> (noc)` when the `_noc` metrics are
+    present."""
     lines = _header(["", "Size", "EPE ↓", "ER (%) ↓"])
     lines.append(
         _row(
@@ -83,10 +86,11 @@ def kitti_flow_table(
 
 
 def kitti_2015_flow_table(metrics: Dict[str, float], name: str) -> str:
-    """Header and rows in the KITTI flow 2015 benchmark's layout: Fl-bg, Fl-fg, Fl-all (%), EPE, EPE on objects.
+    """Header and rows in the KITTI flow 2015 benchmark's layout: Fl-bg, Fl-fg, Fl-all (%), EPE, EPE
+    on objects.
 
-    One row over all pixels (`flow_occ`) and, when the `_noc` metrics are present, one over non-occluded
-    pixels (`flow_noc`); a region no image had pixels of prints `-`.
+    One row over all pixels (`flow_occ`) and, when the `_noc` metrics are present, one over
+    non-occluded pixels (`flow_noc`); a region no image had pixels of prints `-`.
     """
     columns = ("fl_bg", "fl_fg", "fl", "epe", "epe_fg")
     lines = _header([name, "Fl-bg (%) ↓", "Fl-fg (%) ↓", "Fl-all (%) ↓", "EPE ↓", "EPE fg ↓"])
@@ -104,7 +108,8 @@ def sintel_flow_table(metrics: Dict[str, float], name: str) -> str:
 
 
 def pose_table(per_sequence: Dict[str, Dict[str, float]], name: str) -> str:
-    """Header and one row of the pose table: one `mean ± std` ATE column per sequence (e.g. `Seq 09`)."""
+    """Header and one row of the pose table: one `mean ± std` ATE column per sequence (e.g.
+    `Seq 09`)."""
     columns = list(per_sequence)
     cells = [name] + [
         f"{per_sequence[c]['ate_mean']:.3f} ± {per_sequence[c]['ate_std']:.3f}" for c in columns
@@ -113,11 +118,13 @@ def pose_table(per_sequence: Dict[str, Dict[str, float]], name: str) -> str:
 
 
 def scale_table(report: Dict[str, object]) -> str:
-    """The camera-height scaling of a depth evaluation (`DepthEvaluator.scale_report`): spread, then one row per image.
+    """The camera-height scaling of a depth evaluation (`DepthEvaluator.scale_report`): spread, then
+    one row per image.
 
-    A line with the camera height, the median factor and its spread (90th over 10th percentile, std over mean)
-    and the failed fits (named, with their errors: they are left out of the means), then the per-image table:
-    image, factor, inlier share of the ground plane, its tilt from the camera's down axis.
+    A line with the camera height, the median factor and its spread (90th over 10th percentile, std
+    over mean) and the failed fits (named, with their errors: they are left out of the means), then
+    the per-image table: image, factor, inlier share of the ground plane, its tilt from the camera's
+    down axis.
     """
     fits, failed = report["scale_per_image"], report["scale_fit_failed"]
     lines = [

@@ -1,17 +1,18 @@
-"""`dfpnet-export`: a trained run directory to a SavedModel with per-task signatures, and optionally TFLite.
+"""`dfpnet-export`: a trained run directory to a SavedModel with per-task signatures, and optionally
+TFLite.
 
     dfpnet-export --checkpoint=RUN_DIR --out=DIR [--tflite] [--quantize=none|dynamic|int8]
 
-Writes `DIR/saved_model.pb`, `DIR/variables/` and `DIR/dfpnet_export.json` (signatures, model config);
-with `--tflite`, `DIR/tflite/<signature>.tflite` (float32, 192x608, batch 1) for every signature and,
-with `--quantize`, also `DIR/tflite/<signature>.<quantize>.tflite`. Each TFLite model is then run
-beside the reloaded SavedModel on synthetic frames and must agree within `tflite.TOLERANCES`;
-otherwise the command fails naming the signature and output.
+Writes `DIR/saved_model.pb`, `DIR/variables/` and `DIR/dfpnet_export.json` (signatures, model
+config); with `--tflite`, `DIR/tflite/<signature>.tflite` (float32, 192x608, batch 1) for every
+signature and, with `--quantize`, also `DIR/tflite/<signature>.<quantize>.tflite`. Each TFLite model
+is then run beside the reloaded SavedModel on synthetic frames and must agree within
+`tflite.TOLERANCES`; otherwise the command fails naming the signature and output.
 
 Everything is written into a hidden sibling of DIR first, which then replaces DIR in one rename
-(`savedmodel.atomic_directory`): an export that fails or is killed leaves the previous DIR as it was, or
-no DIR. The run's newest checkpoint that can be read is exported; damaged newer ones are skipped with a
-warning naming each.
+(`savedmodel.atomic_directory`): an export that fails or is killed leaves the previous DIR as it
+was, or no DIR. The run's newest checkpoint that can be read is exported; damaged newer ones are
+skipped with a warning naming each.
 
 `--untrained_config=tiny|default` exports a freshly initialised model instead of a checkpoint: for
 latency and size measurements and for tests, never for predictions.
@@ -69,7 +70,8 @@ def load_run(run_dir):
 
     Raises:
       FileNotFoundError: no such directory, no config.json in it, or no checkpoint.
-      ValueError: config.json is not valid or does not fit the checkpoints, or no checkpoint can be read.
+      ValueError: config.json is not valid or does not fit the checkpoints, or no checkpoint can be
+        read.
     """
     # Imported here: the training package is only needed for --checkpoint.
     from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
@@ -103,12 +105,12 @@ def export(
 ):
     """SavedModel, then optionally TFLite models and their check against the reloaded SavedModel.
 
-    Everything goes to a staging directory beside `out_dir`, which replaces `out_dir` only once it is
-    complete (`savedmodel.atomic_directory`).
+    Everything goes to a staging directory beside `out_dir`, which replaces `out_dir` only once it
+    is complete (`savedmodel.atomic_directory`).
 
     Returns:
-      `(ok, report)`: `report` maps a TFLite file name to `{output: statistics}`; `ok` is False when a
-      checked model is out of tolerance.
+      `(ok, report)`: `report` maps a TFLite file name to `{output: statistics}`; `ok` is False when
+      a checked model is out of tolerance.
     """
     from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
 
@@ -122,7 +124,8 @@ def export(
 
 
 def _export_tflite(serving, export_dir, quantize, tflite_size, check, report):
-    """Writes the TFLite models under `export_dir/tflite/`, checks them, fills `report`; returns whether all agree."""
+    """Writes the TFLite models under `export_dir/tflite/`, checks them, fills `report`; returns
+    whether all agree."""
     from dfpnet_tf.export import savedmodel  # pylint: disable=import-outside-toplevel
     from dfpnet_tf.export import tflite as tflite_lib  # pylint: disable=import-outside-toplevel
 

@@ -1,4 +1,5 @@
-"""`dfpnet-infer`: runs an exported DFPNet SavedModel over a video or a folder of frames and writes pictures.
+"""`dfpnet-infer`: runs an exported DFPNet SavedModel over a video or a folder of frames and writes
+pictures.
 
     dfpnet-infer --model=EXPORT_DIR --input=VIDEO_OR_FRAME_DIR --out=OUT [--tasks=depth,flow,pose]
         [--camera_height_m=H (--intrinsics=FILE | --fov_deg=N)]
@@ -28,20 +29,21 @@ With `--camera_height_m=H` (the camera's height above a flat ground, in metres),
     trajectory_metric.png    its top-down plot, the extent in metres
 
 The scale of frame t comes from its predicted depth alone: the ground plane fitted to its lower rows
-(`dfpnet_tf.evaluation.metric_scale`) puts the camera at height H. A frame whose fit fails (no ground in
-view) takes the median of the fitted scales (`median` in metric_scale.txt, inlier share nan, and a warning);
-when no frame fits, the run fails after writing the other files. The fit needs the camera's K in pixels of
-the input frames (the SavedModel carries none, and its depth is at the input resolution): `--intrinsics` (a
-KITTI calibration text, `P_rect_02` / `P2`; 9 numbers, a row-major 3x3; or 4, `fx fy cx cy`) or `--fov_deg`
-(horizontal field of view, square pixels, centred principal point). `write_metric_outputs` does the same on
-an existing OUT.
+(`dfpnet_tf.evaluation.metric_scale`) puts the camera at height H. A frame whose fit fails (no
+ground in view) takes the median of the fitted scales (`median` in metric_scale.txt, inlier share
+nan, and a warning); when no frame fits, the run fails after writing the other files. The fit needs
+the camera's K in pixels of the input frames (the SavedModel carries none, and its depth is at the
+input resolution): `--intrinsics` (a KITTI calibration text, `P_rect_02` / `P2`; 9 numbers, a
+row-major 3x3; or 4, `fx fy cx cy`) or `--fov_deg` (horizontal field of view, square pixels, centred
+principal point). `write_metric_outputs` does the same on an existing OUT.
 
-`dfpnet-eval --pred` takes these as they are: OUT (or OUT/depth, OUT/flow, OUT/trajectory.txt) against a
-ground-truth folder, pairing each file with the ground truth of frame t's name through pairs.txt.
+`dfpnet-eval --pred` takes these as they are: OUT (or OUT/depth, OUT/flow, OUT/trajectory.txt)
+against a ground-truth folder, pairing each file with the ground truth of frame t's name through
+pairs.txt.
 
 Which signature runs: a single task runs its own signature (`depth`, `flow`, `pose`), which computes
-nothing else; two or three tasks run `serving_default` once per pair, which shares the encoder between
-the heads instead of encoding the frames once per task.
+nothing else; two or three tasks run `serving_default` once per pair, which shares the encoder
+between the heads instead of encoding the frames once per task.
 
 The SavedModel is loaded with plain `tf.saved_model.load`; any SavedModel with the INTERFACES.md
 signatures works, whatever produced it.
@@ -135,7 +137,8 @@ def _frame_files(folder):
 
 
 def inspect_input(input_path):
-    """Checks that the input can be read and returns its number of frames (None when a video does not say).
+    """Checks that the input can be read and returns its number of frames (None when a video does
+    not say).
 
     Run before the model is loaded, so that a bad `--input` is reported at once.
 
@@ -170,7 +173,8 @@ def iter_frames(input_path):
 
     Raises:
       FileNotFoundError: `input_path` does not exist.
-      ValueError: an empty folder, an unreadable image (named), or a video OpenCV cannot decode (named).
+      ValueError: an empty folder, an unreadable image (named), or a video OpenCV cannot decode
+        (named).
     """
     inspect_input(input_path)
     if os.path.isdir(input_path):
@@ -197,7 +201,8 @@ def iter_frames(input_path):
                 f"cannot read any frame from video {input_path!r} (corrupt or not a video)"
             )
         if 0 < index < expected:
-            # A file cut short (an interrupted copy or recording) still decodes up to the cut; say so.
+            # A file cut short (an interrupted copy or recording) still decodes up to the cut; say
+            # so.
             logging.warning(
                 "video %s ends after %d of the %d frames its header announces (truncated or damaged?); "
                 "the %d frames read are used",
@@ -214,7 +219,8 @@ def iter_pairs(frames):
     """Consecutive pairs `(index, name_t, rgb_t, name_t1, rgb_t1)` of a frame iterator.
 
     Raises:
-      ValueError: fewer than two frames, or two frames of one pair with different sizes (both named).
+      ValueError: fewer than two frames, or two frames of one pair with different sizes
+        (both named).
     """
     previous = None
     index = 0
@@ -237,7 +243,8 @@ def iter_pairs(frames):
 
 
 def pose_vector_to_matrix(pose):
-    """`(tx, ty, tz, rx, ry, rz)` (axis-angle, `X_s = R X_t + t`) to a 4x4 float64 matrix via cv2.Rodrigues."""
+    """`(tx, ty, tz, rx, ry, rz)` (axis-angle, `X_s = R X_t + t`) to a 4x4 float64 matrix via
+    cv2.Rodrigues."""
     pose = np.asarray(pose, np.float64).reshape(6)
     rotation, _ = cv2.Rodrigues(pose[3:].reshape(3, 1))
     matrix = np.eye(4)
@@ -271,7 +278,8 @@ def accumulate_poses(pose_vectors):
 
 
 def check_metric_options(camera_height_m, intrinsics=None, fov_deg=None):
-    """Raises ValueError unless the metric options are complete: a positive height and exactly one source of K."""
+    """Raises ValueError unless the metric options are complete: a positive height and exactly one
+    source of K."""
     if camera_height_m is None:
         if intrinsics is not None or fov_deg is not None:
             raise ValueError(
@@ -290,13 +298,16 @@ def check_metric_options(camera_height_m, intrinsics=None, fov_deg=None):
 def write_metric_outputs(
     out_dir, camera_height_m, intrinsics=None, fov_deg=None, config=metric_scale.GroundPlaneConfig()
 ):
-    """Writes the metric files of the module docstring from an output folder's depth/ and pose_vectors.txt.
+    """Writes the metric files of the module docstring from an output folder's depth/ and
+    pose_vectors.txt.
 
     Args:
-      out_dir: a dfpnet-infer output folder (pairs.txt, depth/NNNNNN.npy, and pose_vectors.txt if pose ran).
+      out_dir: a dfpnet-infer output folder (pairs.txt, depth/NNNNNN.npy, and pose_vectors.txt if
+        pose ran).
       camera_height_m: the camera's height above the ground in metres.
       intrinsics: [3, 3] K in pixels of the depth maps (the input frames), or None with `fov_deg`.
-      fov_deg: horizontal field of view in degrees, K made for each depth map's size; or None with `intrinsics`.
+      fov_deg: horizontal field of view in degrees, K made for each depth map's size; or None with
+        `intrinsics`.
       config: the ground-plane fit's settings.
 
     Returns:
@@ -304,8 +315,8 @@ def write_metric_outputs(
 
     Raises:
       FileNotFoundError: out_dir has no depth/ maps for its pairs.
-      ValueError: incomplete options, a pairs.txt without pairs, or the fit failed on every frame (the
-        first error is named).
+      ValueError: incomplete options, a pairs.txt without pairs, or the fit failed on every frame
+        (the first error is named).
     """
     check_metric_options(camera_height_m, intrinsics, fov_deg)
     stems, paths = _depth_map_paths(out_dir)
@@ -320,8 +331,8 @@ def write_metric_outputs(
 
 
 def _depth_map_paths(out_dir):
-    """The stems of pairs.txt and the paths of their depth/NNNNNN.npy maps; ValueError if it lists none,
-    FileNotFoundError if a map is missing."""
+    """The stems of pairs.txt and the paths of their depth/NNNNNN.npy maps; ValueError if it lists
+    none, FileNotFoundError if a map is missing."""
     with open(os.path.join(out_dir, "pairs.txt"), encoding="utf-8") as f:
         stems = [line.split()[0] for line in f if line.strip()]
     if not stems:
@@ -340,10 +351,11 @@ def _depth_map_paths(out_dir):
 
 
 def _fit_scales(stems, paths, camera_height_m, intrinsics, fov_deg, config):
-    """Fits the ground-plane scale of every depth map: [N] scales and [N] inlier shares, nan where the fit failed.
+    """Fits the ground-plane scale of every depth map: [N] scales and [N] inlier shares, nan where
+    the fit failed.
 
-    The failures are logged as warnings (their frames take the median scale); ValueError, naming the first
-    failure, when no frame fits.
+    The failures are logged as warnings (their frames take the median scale); ValueError, naming the
+    first failure, when no frame fits.
     """
     scales, shares, failures = [], [], []
     for stem, path in zip(stems, paths):
@@ -395,7 +407,8 @@ def _write_metric_depth(out_dir, stems, paths, scales, shares, fitted):
 
 
 def _write_metric_trajectory(out_dir, vectors_path, scales):
-    """Writes trajectory_metric.txt and .png: the poses of `vectors_path`, each translation times its pair's scale."""
+    """Writes trajectory_metric.txt and .png: the poses of `vectors_path`, each translation times
+    its pair's scale."""
     vectors = np.loadtxt(vectors_path, ndmin=2)
     if vectors.shape[0] != len(scales):
         raise ValueError(
@@ -412,10 +425,12 @@ def _write_metric_trajectory(out_dir, vectors_path, scales):
 
 
 def write_depth_video(out_dir, fps=10.0):
-    """Joins `out_dir/depth/*.png` (in pairs.txt order) into `out_dir/depth.mp4`; returns the frames written.
+    """Joins `out_dir/depth/*.png` (in pairs.txt order) into `out_dir/depth.mp4`; returns the frames
+    written.
 
-    MPEG-4 part 2 (`mp4v`) is the codec OpenCV's own FFmpeg build writes everywhere, without a system codec.
-    The video is written under a temporary name and renamed, so a crash leaves no truncated depth.mp4.
+    MPEG-4 part 2 (`mp4v`) is the codec OpenCV's own FFmpeg build writes everywhere, without a
+    system codec. The video is written under a temporary name and renamed, so a crash leaves no
+    truncated depth.mp4.
 
     Raises:
       FileNotFoundError: a depth picture of pairs.txt is missing.
@@ -457,7 +472,8 @@ class ProgressBar:
     """A one-line text progress bar on a stream: `[#####-----] 12/40 pairs  3.1 pairs/s`.
 
     Args:
-      total: expected number of steps, or None when unknown (then only the count and rate are shown).
+      total: expected number of steps, or None when unknown (then only the count and rate are
+        shown).
       stream: where to draw (stderr by default, so that stdout stays clean).
       width: characters of the bar.
       enabled: False draws nothing.
@@ -530,7 +546,8 @@ def run_inference(
     fov_deg=None,
     depth_video_fps=None,
 ):
-    """Runs the exported model over every consecutive frame pair of `input_path` and writes the outputs.
+    """Runs the exported model over every consecutive frame pair of `input_path` and writes the
+    outputs.
 
     Args:
       model_dir: SavedModel directory.
@@ -539,22 +556,24 @@ def run_inference(
       tasks: subset of `TASKS`.
       batch_size: pairs per call.
       progress: draw a progress bar on stderr.
-      camera_height_m: if set, also write the metric outputs (`write_metric_outputs`); needs the depth task.
+      camera_height_m: if set, also write the metric outputs (`write_metric_outputs`); needs the
+        depth task.
       intrinsics: with `camera_height_m`: [3, 3] K in pixels of the input frames; or
       fov_deg: with `camera_height_m`: the horizontal field of view in degrees.
-      depth_video_fps: with the depth task, also write depth.mp4 at this frame rate (None: no video).
+      depth_video_fps: with the depth task, also write depth.mp4 at this frame rate (None: no
+        video).
 
     Returns:
-      Dict: `pairs` (number processed), `signature`, `trajectory` ([N + 1, 4, 4]) when pose was asked, and
-      `metric_scales` ([N]) with `camera_height_m`.
+      Dict: `pairs` (number processed), `signature`, `trajectory` ([N + 1, 4, 4]) when pose was
+      asked, and `metric_scales` ([N]) with `camera_height_m`.
 
     Raises:
       FileNotFoundError / ValueError: bad model directory or input, as the module docstring says.
     """
     tasks, signature = _check_run_options(tasks, batch_size, camera_height_m, intrinsics, fov_deg)
     total = inspect_input(input_path)
-    # TensorFlow is imported only now (savedmodel imports it): the frame and pose helpers above need none
-    # of it, and a bad --input is reported before TF spends seconds initialising.
+    # TensorFlow is imported only now (savedmodel imports it): the frame and pose helpers above need
+    # none of it, and a bad --input is reported before TF spends seconds initialising.
     from dfpnet_tf.export.savedmodel import (
         load_serving_model,  # pylint: disable=import-outside-toplevel
     )
@@ -587,7 +606,8 @@ def run_inference(
 
 
 def _check_run_options(tasks, batch_size, camera_height_m, intrinsics, fov_deg):
-    """Checks `run_inference`'s options before any file is read: returns the canonical tasks and signature."""
+    """Checks `run_inference`'s options before any file is read: returns the canonical tasks and
+    signature."""
     tasks = check_tasks(tasks)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1; received {batch_size}")
@@ -602,7 +622,8 @@ def _check_run_options(tasks, batch_size, camera_height_m, intrinsics, fov_deg):
 
 
 def _make_output_dirs(out_dir, tasks):
-    """Creates out_dir and the folders of the tasks' per-pair files (pose writes only files at the top)."""
+    """Creates out_dir and the folders of the tasks' per-pair files (pose writes only files at the
+    top)."""
     for task in tasks:
         if task != "pose":
             os.makedirs(os.path.join(out_dir, task), exist_ok=True)
@@ -612,9 +633,10 @@ def _make_output_dirs(out_dir, tasks):
 
 
 def _predict_batch(function, batch):
-    """Runs the signature `function` on a batch of `iter_pairs` tuples (frames of one size); returns one dict
-    of numpy outputs per pair, batch axis removed."""
-    # Not at the top of the module, for the reason run_inference gives: TF loads after the input is checked.
+    """Runs the signature `function` on a batch of `iter_pairs` tuples (frames of one size); returns
+    one dict of numpy outputs per pair, batch axis removed."""
+    # Not at the top of the module, for the reason run_inference gives: TF loads after the input is
+    # checked.
     import tensorflow as tf  # pylint: disable=import-outside-toplevel
 
     image_t = tf.constant(np.stack([item[2] for item in batch]))
@@ -624,10 +646,12 @@ def _predict_batch(function, batch):
 
 
 def _run_pairs(function, frames, out_dir, tasks, batch_size, bar):
-    """Runs `function` over the frame pairs of `frames`, writing each pair's files as its batch returns.
+    """Runs `function` over the frame pairs of `frames`, writing each pair's files as its batch
+    returns.
 
-    A batch is cut early where the frame size changes, since one call takes frames of one size. Returns the
-    pose vectors (when pose is a task) and the lines of pairs.txt, in pair order; closes `bar`.
+    A batch is cut early where the frame size changes, since one call takes frames of one size.
+    Returns the pose vectors (when pose is a task) and the lines of pairs.txt, in pair order; closes
+    `bar`.
     """
     pose_vectors, pair_lines, batch = [], [], []
 
@@ -655,7 +679,8 @@ def _run_pairs(function, frames, out_dir, tasks, batch_size, bar):
 
 
 def _write_pose_outputs(out_dir, pose_vectors):
-    """Writes pose_vectors.txt, trajectory.txt and trajectory.png; returns the [N + 1, 4, 4] trajectory."""
+    """Writes pose_vectors.txt, trajectory.txt and trajectory.png; returns the [N + 1, 4, 4]
+    trajectory."""
     vectors = np.stack(pose_vectors)
     np.savetxt(os.path.join(out_dir, "pose_vectors.txt"), vectors, fmt="%.9g")
     trajectory = accumulate_poses(vectors)

@@ -1,25 +1,27 @@
-"""The serving graph of DFPNet and its SavedModel: one signature per task, uint8 RGB frames of any size.
+"""The serving graph of DFPNet and its SavedModel: one signature per task, uint8 RGB frames of any
+size.
 
-Signatures (docs/INTERFACES.md "SavedModel"): `serving_default` (every head of the model), `depth`, `flow`
-and `pose`. Each takes `image_t`, `image_t1`: uint8 `[B, H, W, 3]` RGB with dynamic B, H, W, and returns
-only its task's outputs at the input resolution: `depth` `[B, H, W, 1]`, `flow` `[B, H, W, 2]` in pixels of
-the input, `occlusion` `[B, H, W, 1]`, `pose` `[B, 6]` (`T_{t->t+1}`).
+Signatures (docs/INTERFACES.md "SavedModel"): `serving_default` (every head of the model), `depth`,
+`flow` and `pose`. Each takes `image_t`, `image_t1`: uint8 `[B, H, W, 3]` RGB with dynamic B, H, W,
+and returns only its task's outputs at the input resolution: `depth` `[B, H, W, 1]`, `flow`
+`[B, H, W, 2]` in pixels of the input, `occlusion` `[B, H, W, 1]`, `pose` `[B, 6]` (`T_{t->t+1}`).
 
-Inside the graph: uint8 -> float32 in [0, 1] -> `tf.image.rgb_to_grayscale` -> bilinear resize of the
-stacked pair to the NEAREST multiple of 32 (`network_size`) -> the task's sub-model
-(`dfpnet_tf.model.select_heads`, which shares the weights and contains no layer of the other heads) ->
-bilinear resize of the dense outputs back to H x W, flow rescaled per axis by W / W_net and H / H_net.
-Resize rather than pad: the network is trained on whole frames resized to 192x608, so zero borders
-would be an input it never saw (and would corrupt the cost volume and the pose's global pooling near
-them); with the nearest multiple of 32 the scale changes by at most 16 px per axis, so no antialiasing
-is needed and the flow rescaling is exact per axis.
+Inside the graph: uint8 -> float32 in [0, 1] -> `tf.image.rgb_to_grayscale` -> bilinear resize of
+the stacked pair to the NEAREST multiple of 32 (`network_size`) -> the task's sub-model
+(`dfpnet_tf.model.select_heads`, which shares the weights and contains no layer of the other heads)
+-> bilinear resize of the dense outputs back to H x W, flow rescaled per axis by W / W_net and H /
+H_net. Resize rather than pad: the network is trained on whole frames resized to 192x608, so zero
+borders would be an input it never saw (and would corrupt the cost volume and the pose's global
+pooling near them); with the nearest multiple of 32 the scale changes by at most 16 px per axis, so
+no antialiasing is needed and the flow rescaling is exact per axis.
 
-The SavedModel holds the model's variables and the four signature functions only (no Keras metadata), so it
-loads with plain `tf.saved_model.load` in a process that never imports this project.
+The SavedModel holds the model's variables and the four signature functions only (no Keras
+metadata), so it loads with plain `tf.saved_model.load` in a process that never imports this
+project.
 
-An export is written into a hidden staging sibling of its directory and moved into place by one rename
-(`atomic_directory`), so a reader never sees a half-written export and a failed or killed one leaves the
-previous export whole.
+An export is written into a hidden staging sibling of its directory and moved into place by one
+rename (`atomic_directory`), so a reader never sees a half-written export and a failed or killed one
+leaves the previous export whole.
 """
 
 import contextlib
@@ -39,7 +41,8 @@ HEAD_OUTPUTS = {"depth": ("depth",), "flow": ("flow", "occlusion"), "pose": ("po
 DEFAULT_SIGNATURE = "serving_default"
 SIGNATURES = (DEFAULT_SIGNATURE,) + HEADS
 INPUT_NAMES = ("image_t", "image_t1")
-# Written beside saved_model.pb: what produced the SavedModel (for people and for dfpnet-infer's logs).
+# Written beside saved_model.pb: what produced the SavedModel (for people and for dfpnet-infer's
+# logs).
 METADATA_FILE = "dfpnet_export.json"
 
 
@@ -68,7 +71,8 @@ def signature_heads(signature, available=HEADS):
 
 
 def network_size(height, width, multiple=SIZE_MULTIPLE):
-    """The size the network runs at: each side rounded to the nearest multiple of `multiple` (>= one).
+    """The size the network runs at: each side rounded to the nearest multiple of `multiple`
+    (>= one).
 
     Works on Python ints and on int32 tensors alike (round half up, integer arithmetic only).
 
@@ -90,7 +94,8 @@ def network_size(height, width, multiple=SIZE_MULTIPLE):
 
 
 def _check_frames(image_t, image_t1):
-    """Static checks (what is known at trace time) and a run-time check that the two shapes agree."""
+    """Static checks (what is known at trace time) and a run-time check that the two shapes
+    agree."""
     for name, image in zip(INPUT_NAMES, (image_t, image_t1)):
         if image.dtype != tf.uint8:
             raise ValueError(
@@ -127,7 +132,8 @@ def _size_of(image):
 
 
 def _same_size(a, b):
-    """True only when both sizes are Python ints and equal (then a resize is skipped at trace time)."""
+    """True only when both sizes are Python ints and equal (then a resize is skipped at trace
+    time)."""
     return all(isinstance(v, int) for v in a + b) and tuple(a) == tuple(b)
 
 
@@ -239,7 +245,8 @@ class DFPNetServing:
 
         Args:
           signature: one of `self.signatures`.
-          input_shape: shape of each uint8 input; dynamic by default (the SavedModel), fixed for TFLite.
+          input_shape: shape of each uint8 input; dynamic by default (the SavedModel), fixed for
+            TFLite.
 
         Returns:
           `tf.function` taking `image_t`, `image_t1` and returning the output dict.
@@ -255,10 +262,10 @@ class DFPNetServing:
     def module(self):
         """A `tf.Module` holding only the variables: the object the SavedModel's signatures hang on.
 
-        Only the variables are tracked (not the Keras objects), so the SavedModel needs no Keras metadata
-        and no project code to load. The signature functions are not attributes: `tf.saved_model.save`
-        would then serialise each twice (as a restored function and as a signature), doubling the
-        file and the save time for no use.
+        Only the variables are tracked (not the Keras objects), so the SavedModel needs no Keras
+        metadata and no project code to load. The signature functions are not attributes:
+        `tf.saved_model.save` would then serialise each twice (as a restored function and as a
+        signature), doubling the file and the save time for no use.
         """
         module = tf.Module(name="dfpnet_serving")
         module.dfpnet_variables = list(self.model.variables)
@@ -284,7 +291,8 @@ def _sibling(out_dir, kind, pid=None):
 
 
 def _remove_abandoned_siblings(out_dir):
-    """Deletes the staging and replaced siblings of `out_dir` left by exports whose process is gone (kill -9)."""
+    """Deletes the staging and replaced siblings of `out_dir` left by exports whose process is gone
+    (kill -9)."""
     parent, name = os.path.split(out_dir)
     for entry in os.listdir(parent):
         for kind in (_STAGING, _REPLACED):
@@ -308,7 +316,8 @@ def _process_alive(pid):
 
 
 def _exchange(a, b):
-    """Swaps two directories in one step (Linux renameat2 RENAME_EXCHANGE); False where that is unavailable."""
+    """Swaps two directories in one step (Linux renameat2 RENAME_EXCHANGE); False where that is
+    unavailable."""
     try:
         renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
     except (AttributeError, OSError, TypeError):
@@ -325,15 +334,16 @@ def _exchange(a, b):
 
 
 def _install(staging, out_dir):
-    """Puts the complete `staging` directory at `out_dir`, replacing what was there, and removes the old one."""
+    """Puts the complete `staging` directory at `out_dir`, replacing what was there, and removes the
+    old one."""
     if not os.path.lexists(out_dir):
         os.rename(staging, out_dir)
         return
     if _exchange(staging, out_dir):
         shutil.rmtree(staging)  # now the previous export
         return
-    # Without an atomic swap, `out_dir` is absent between the two renames; the previous export is then
-    # whole under the `replaced` name, which the next export removes.
+    # Without an atomic swap, `out_dir` is absent between the two renames; the previous export is
+    # then whole under the `replaced` name, which the next export removes.
     replaced = _sibling(out_dir, _REPLACED)
     os.rename(out_dir, replaced)
     os.rename(staging, out_dir)
@@ -342,11 +352,12 @@ def _install(staging, out_dir):
 
 @contextlib.contextmanager
 def atomic_directory(out_dir):
-    """Yields an empty staging directory beside `out_dir`, which replaces `out_dir` when the block succeeds.
+    """Yields an empty staging directory beside `out_dir`, which replaces `out_dir` when the block
+    succeeds.
 
-    The staging directory is on the same file system (a sibling), so the final move is a rename. On an
-    exception it is deleted and `out_dir` is left as it was; after a kill -9 it stays behind under a
-    hidden name, and the next export to `out_dir` deletes it.
+    The staging directory is on the same file system (a sibling), so the final move is a rename. On
+    an exception it is deleted and `out_dir` is left as it was; after a kill -9 it stays behind
+    under a hidden name, and the next export to `out_dir` deletes it.
 
     Args:
       out_dir: the directory to create or replace.
@@ -382,9 +393,9 @@ def export_saved_model(model, config, out_dir, multiple=SIZE_MULTIPLE, atomic=Tr
       config: the model's `DFPNetConfig` (recorded in `METADATA_FILE`), or None.
       out_dir: directory to write.
       multiple: the network's size multiple.
-      atomic: write through `atomic_directory`, so that `out_dir` (created, or replaced when it exists)
-        holds either the previous export or the new one; False writes straight into `out_dir` (a caller's
-        own staging directory).
+      atomic: write through `atomic_directory`, so that `out_dir` (created, or replaced when it
+        exists) holds either the previous export or the new one; False writes straight into
+        `out_dir` (a caller's own staging directory).
 
     Returns:
       The `DFPNetServing` that was exported (reusable for TFLite conversion).

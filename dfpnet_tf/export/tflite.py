@@ -1,31 +1,36 @@
-"""TFLite models of the DFPNet signatures: conversion at a fixed size, quantisation, and the agreement check.
+"""TFLite models of the DFPNet signatures: conversion at a fixed size, quantisation, and the
+agreement check.
 
 One `.tflite` per signature, converted from the same serving graph as the SavedModel
-(`savedmodel.DFPNetServing`) but traced at a fixed `[1, 192, 608, 3]` uint8 input (docs/CONVENTIONS.md,
-'Sizes': TFLite wants fixed shapes; 192x608 is a multiple of 32, so the traced graph has no resize).
-Inputs stay uint8 RGB and the grayscale conversion is inside the model, so a TFLite caller feeds camera
-frames as they come.
+(`savedmodel.DFPNetServing`) but traced at a fixed `[1, 192, 608, 3]` uint8 input
+(docs/CONVENTIONS.md, 'Sizes': TFLite wants fixed shapes; 192x608 is a multiple of 32, so the traced
+graph has no resize).
+Inputs stay uint8 RGB and the grayscale conversion is inside the model, so a TFLite caller feeds
+camera frames as they come.
 
 Every op of the graph, including the TF Addons bilinear sampling of the flow head's feature warp (a
-`tf.gather` based interpolation), converts to TFLite builtin ops: `SELECT_TF_OPS` (the Flex delegate) is
-not needed, so the float32, dynamic-range and int8 models all run on the plain TFLite runtime.
+`tf.gather` based interpolation), converts to TFLite builtin ops: `SELECT_TF_OPS` (the Flex
+delegate) is not needed, so the float32, dynamic-range and int8 models all run on the plain TFLite
+runtime.
 
 Quantisation (`quantize`):
 - `none`: float32.
 - `dynamic`: dynamic-range, weights int8, activations float32 (no calibration data needed).
-- `int8`: weights and activations int8 (`TFLITE_BUILTINS_INT8`), calibrated on a representative set of
-  synthetic textured frame pairs (`synthetic_frame_pairs`); the uint8 input and float32 outputs of the
-  signature are kept, so callers do not change. The converter keeps the ops that have no int8 kernel in
-  float32 between DEQUANTIZE / QUANTIZE pairs: GroupNormalization's DIV and SQUARE and the bilinear
-  sampling's FLOOR and CASTs; every convolution, dense layer, cost-volume product and gather is int8.
+- `int8`: weights and activations int8 (`TFLITE_BUILTINS_INT8`), calibrated on a representative set
+  of synthetic textured frame pairs (`synthetic_frame_pairs`); the uint8 input and float32 outputs
+  of the signature are kept, so callers do not change. The converter keeps the ops that have no int8
+  kernel in float32 between DEQUANTIZE / QUANTIZE pairs: GroupNormalization's DIV and SQUARE and the
+  bilinear sampling's FLOOR and CASTs; every convolution, dense layer, cost-volume product and
+  gather is int8.
 
-The int8 abort (issue 8) and its repair (`repair_self_differences`): `sampling.warp_with_flow` replaces
-non-finite flow values (`tf.math.is_finite`), and the converter lowers `IsFinite(x)` to `Equal(Sub(x, x), 0)`.
-Calibration sees `x - x` in [0, 0] and gives it a scale of about 7.8e-9; TFLite's int8 SUB kernel needs
-`2 * max(s_x, s_x) / (2^20 * s_out) < 1` (`QuantizeMultiplierSmallerThanOneExp` in `sub::Prepare`, a
-`TFLITE_CHECK` that aborts the process without a message), so every model whose calibrated flow spans
-more than about 1 px (s_x > 4.1e-3) died in the interpreter's first allocate/invoke. Giving `x - x` the
-scale and zero point of `x` changes no value (0 is exact at any scale) and makes that multiplier 2^-19.
+The int8 abort (issue 8) and its repair (`repair_self_differences`): `sampling.warp_with_flow`
+replaces non-finite flow values (`tf.math.is_finite`), and the converter lowers `IsFinite(x)` to
+`Equal(Sub(x, x), 0)`. Calibration sees `x - x` in [0, 0] and gives it a scale of about 7.8e-9;
+TFLite's int8 SUB kernel needs `2 * max(s_x, s_x) / (2^20 * s_out) < 1`
+(`QuantizeMultiplierSmallerThanOneExp` in `sub::Prepare`, a `TFLITE_CHECK` that aborts the process
+without a message), so every model whose calibrated flow spans more than about 1 px (s_x > 4.1e-3)
+died in the interpreter's first allocate/invoke. Giving `x - x` the scale and zero point of `x`
+changes no value (0 is exact at any scale) and makes that multiplier 2^-19.
 """
 
 import os
@@ -47,20 +52,22 @@ TFLITE_WIDTH = 608
 REPRESENTATIVE_PAIRS = 16
 
 # Agreement of a TFLite model with the SavedModel on the same frames, per quantisation and output:
-# (statistic, bound). "max_abs" / "mean_abs" are over all elements; "max_rel" / "mean_rel" divide by the
-# SavedModel output's mean absolute value (outputs of very different scales share one bound then).
+# (statistic, bound). "max_abs" / "mean_abs" are over all elements; "max_rel" / "mean_rel" divide by
+# the SavedModel output's mean absolute value (outputs of very different scales share one bound
+# then).
 # float32: the two runtimes use different convolution kernels and summation orders, nothing else.
 # Quantised bounds are sanity checks that catch a broken conversion, not precision claims.
-# int8, measured with benchmarks/bench_quantization.py (its "check" column: mean_rel depth / flow / pose and
-# mean_abs occlusion, worst pair; docs/RESULTS.md "Quantisation error"):
+# int8, measured with benchmarks/bench_quantization.py (its "check" column: mean_rel depth / flow /
+# pose and mean_abs occlusion, worst pair; docs/RESULTS.md "Quantisation error"):
 #   untrained tiny, 64x128, the 2 synthetic pairs of tests/test_export_tflite.py: 0.063 / 0.55 / 0.25, 0.046;
 #   untrained default, same (`--models=tiny,default --frames=synthetic`):       0.044 / 0.25 / 0.069, 0.035;
 #   untrained default, 96x320, 11 synthetic-drive test pairs (`--models=default`): 0.046 / 0.27 / 0.097, 0.035;
 #   trained tiny (demo_out/run), same pairs (`--models=trained`):                0.048 / 0.34 / 0.55, 0.0042.
-# (Untrained: the flow head's initialisation of commit c861218.) The bounds are 4x (depth), 1.4x (flow),
-# 1.4x (pose) and 4x (occlusion) the worst of these. Flow is loose because five levels of residuals each
-# add their own rounding; pose because the trained pose is near zero (|t| ~ 1e-3), which makes its
-# relative error large: a model predicting still smaller motions could fail the pose bound.
+# (Untrained: the flow head's initialisation of commit c861218.) The bounds are 4x (depth), 1.4x
+# (flow), 1.4x (pose) and 4x (occlusion) the worst of these. Flow is loose because five levels of
+# residuals each add their own rounding; pose because the trained pose is near zero (|t| ~ 1e-3),
+# which makes its relative error large: a model predicting still smaller motions could fail the pose
+# bound.
 TOLERANCES = {
     "none": {
         "depth": ("max_rel", 1e-3),
@@ -91,9 +98,9 @@ def _check_quantize(quantize):
 def synthetic_frame_pairs(count, height=TFLITE_HEIGHT, width=TFLITE_WIDTH, seed=0):
     """Random textured frame pairs with a plausible small motion, for calibration and checks.
 
-    Each first frame is multi-octave smooth colour noise (coarse layouts plus fine texture, the spectrum
-    of natural images rather than white noise); the second frame is the first under a random small
-    zoom and translation (`cv2.warpAffine`), as a forward-moving camera would see it.
+    Each first frame is multi-octave smooth colour noise (coarse layouts plus fine texture, the
+    spectrum of natural images rather than white noise); the second frame is the first under a
+    random small zoom and translation (`cv2.warpAffine`), as a forward-moving camera would see it.
 
     Args:
       count: number of pairs.
@@ -179,12 +186,12 @@ def convert(
     return flatbuffer
 
 
-# TFLite's general 8-bit SUB kernel (tensorflow/lite/kernels/sub.cc, PrepareGeneralSubOp) shifts its inputs
-# left by 20 bits and needs the output multiplier 2 * max(s1, s2) / (2^20 * s_out) in (0, 1); outside it,
-# QuantizeMultiplierSmallerThanOneExp aborts the process. ADD has the same formula but, measured on TF 2.15
-# (an ADD output scale shrunk to 1e-9 by hand), its kernel runs; SUB aborts (gdb backtrace:
-# sub::Prepare -> PrepareGeneralSubOp -> QuantizeMultiplierSmallerThanOneExp -> abort). TF issue #60815
-# reports the ADD case on TF 2.12; PR #61698 names SUB as affected too.
+# TFLite's general 8-bit SUB kernel (tensorflow/lite/kernels/sub.cc, PrepareGeneralSubOp) shifts its
+# inputs left by 20 bits and needs the output multiplier 2 * max(s1, s2) / (2^20 * s_out) in (0, 1);
+# outside it, QuantizeMultiplierSmallerThanOneExp aborts the process. ADD has the same formula but,
+# measured on TF 2.15 (an ADD output scale shrunk to 1e-9 by hand), its kernel runs; SUB aborts (gdb
+# backtrace: sub::Prepare -> PrepareGeneralSubOp -> QuantizeMultiplierSmallerThanOneExp -> abort).
+# TF issue #60815 reports the ADD case on TF 2.12; PR #61698 names SUB as affected too.
 _SUB_LEFT_SHIFT = 20
 _EIGHT_BIT = (
     flatbuffer_utils.schema_fb.TensorType.INT8,
@@ -208,17 +215,18 @@ def _scale(tensor):
 
 
 def repair_self_differences(flatbuffer):
-    """Gives every 8-bit `x - x` of a quantised model the scale and zero point of `x` (module docstring).
+    """Gives every 8-bit `x - x` of a quantised model the scale and zero point of `x` (module
+    docstring).
 
-    `x - x` is 0 for every `x`, and 0 is exact under any scale with any zero point in range, so no value
-    changes; only the SUB kernel's output multiplier does, from above 1 (abort) to 2^-19.
+    `x - x` is 0 for every `x`, and 0 is exact under any scale with any zero point in range, so no
+    value changes; only the SUB kernel's output multiplier does, from above 1 (abort) to 2^-19.
 
     Args:
       flatbuffer: `.tflite` model bytes.
 
     Returns:
-      `(flatbuffer, count)`: the repaired model bytes (the input bytes unchanged when `count` is 0) and
-      the number of SUBs repaired.
+      `(flatbuffer, count)`: the repaired model bytes (the input bytes unchanged when `count` is 0)
+      and the number of SUBs repaired.
     """
     model = flatbuffer_utils.convert_bytearray_to_object(bytearray(flatbuffer))
     count = 0
@@ -240,7 +248,8 @@ def repair_self_differences(flatbuffer):
 
 
 def check_int8_sub_kernels(flatbuffer):
-    """Raises, at conversion time, for an 8-bit SUB whose quantisation would abort the TFLite interpreter.
+    """Raises, at conversion time, for an 8-bit SUB whose quantisation would abort the TFLite
+    interpreter.
 
     Args:
       flatbuffer: `.tflite` model bytes.
@@ -315,7 +324,8 @@ def export_tflite(
 
 
 def load_tflite(path_or_bytes, num_threads=None):
-    """A signature runner of a `.tflite` model: `runner(image_t=..., image_t1=...) -> {name: array}`.
+    """A signature runner of a `.tflite` model:
+    `runner(image_t=..., image_t1=...) -> {name: array}`.
 
     Args:
       path_or_bytes: file path or flatbuffer bytes.
@@ -369,15 +379,17 @@ def agreement(reference, candidate):
 
 
 def check_outputs(references, candidates, quantize="none"):
-    """Checks candidate outputs against reference outputs, pair by pair, with `TOLERANCES[quantize]`.
+    """Checks candidate outputs against reference outputs, pair by pair, with
+    `TOLERANCES[quantize]`.
 
     Args:
-      references, candidates: lists (one entry per frame pair) of `{name: array}` with the same keys.
+      references, candidates: lists (one entry per frame pair) of `{name: array}` with the same
+        keys.
       quantize: how the candidate was quantised (selects the tolerances).
 
     Returns:
-      `(ok, report)`: `ok` is True when every output is within tolerance; `report` maps output name to
-      its statistics plus `"statistic"`, `"bound"`, `"value"`, the worst over the pairs.
+      `(ok, report)`: `ok` is True when every output is within tolerance; `report` maps output name
+      to its statistics plus `"statistic"`, `"bound"`, `"value"`, the worst over the pairs.
     """
     _check_quantize(quantize)
     if len(references) != len(candidates) or not references:
@@ -402,7 +414,8 @@ def check_outputs(references, candidates, quantize="none"):
 
 
 def _input_size(tflite_model):
-    """(H, W) of a `.tflite`'s `image_t` input (the signature runner allocates nothing before a call)."""
+    """(H, W) of a `.tflite`'s `image_t` input (the signature runner allocates nothing before a
+    call)."""
     shape = load_tflite(tflite_model).get_input_details()[INPUT_NAMES[0]]["shape"]
     return int(shape[1]), int(shape[2])
 
@@ -413,15 +426,17 @@ def check_against_saved_model(
     """Runs a TFLite model and the SavedModel signature on the same frames and checks `TOLERANCES`.
 
     Args:
-      saved_model: object from `tf.saved_model.load` (or `savedmodel.load_serving_model`); or any callable
-        `f(image_t=..., image_t1=...) -> {name: tensor}` in its place (`saved_model.signatures[signature]`
-        is used when it has `signatures`), for example `DFPNetServing.function(signature, shape)`.
+      saved_model: object from `tf.saved_model.load` (or `savedmodel.load_serving_model`); or any
+        callable `f(image_t=..., image_t1=...) -> {name: tensor}` in its place
+        (`saved_model.signatures[signature]` is used when it has `signatures`), for example
+        `DFPNetServing.function(signature, shape)`.
       tflite_model: path or bytes of the signature's `.tflite`.
       signature: the SavedModel signature it was converted from.
       quantize: how it was quantised (selects the tolerances).
-      pairs: `(image_t, image_t1)` uint8 `[1, H, W, 3]` at the TFLite size; defaults to 2 synthetic pairs.
-      isolated: run the TFLite model in a child process (`run_in_subprocess`), so that a kernel abort
-        raises `RuntimeError` here instead of killing this process.
+      pairs: `(image_t, image_t1)` uint8 `[1, H, W, 3]` at the TFLite size; defaults to 2 synthetic
+        pairs.
+      isolated: run the TFLite model in a child process (`run_in_subprocess`), so that a kernel
+        abort raises `RuntimeError` here instead of killing this process.
 
     Returns:
       `(ok, report)` of `check_outputs`.
@@ -478,10 +493,12 @@ def _describe_exit(returncode):
 
 
 def run_in_subprocess(tflite_model, pairs, num_threads=None, timeout=1200):
-    """Runs a TFLite model on frame pairs in a child Python process, so a kernel abort cannot kill the caller.
+    """Runs a TFLite model on frame pairs in a child Python process, so a kernel abort cannot kill
+    the caller.
 
-    A TFLite kernel that fails a `TFLITE_CHECK` aborts the whole process (no Python exception); run in a
-    child, the abort becomes a `RuntimeError` here that names the signal and the child's last stderr lines.
+    A TFLite kernel that fails a `TFLITE_CHECK` aborts the whole process (no Python exception); run
+    in a child, the abort becomes a `RuntimeError` here that names the signal and the child's last
+    stderr lines.
 
     Args:
       tflite_model: path or bytes of a `.tflite` with inputs `image_t`, `image_t1`.

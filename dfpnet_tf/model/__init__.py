@@ -1,4 +1,5 @@
-"""DFPNet model (paper section 3.1): config, pyramid encoder, depth / flow / pose heads, assembly."""
+"""DFPNet model (paper section 3.1): config, pyramid encoder, depth / flow / pose heads,
+assembly."""
 
 from dfpnet_tf.model.config import NUM_LEVELS, SIZE_MULTIPLE, DFPNetConfig
 from dfpnet_tf.model.dfpnet import HEADS, PART_NAMES, build_dfpnet, model_heads, select_heads

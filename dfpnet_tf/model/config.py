@@ -1,13 +1,13 @@
 """`DFPNetConfig`: the architecture of DFPNet as data (paper section 3.1 and 4.3).
 
-Every width of every level of the encoder and of the three decoder heads lives here, together with the
-regularisation (GroupNorm groups, SpatialDropout2D rate), the LeakyReLU slope and the depth range of the
-bounded-disparity output. The builders in this package read nothing else. The defaults give 8,405,859
-trainable parameters (the paper reports ~8.4 M): encoder 1.63 M, depth 1.64 M, flow 3.79 M, pose 1.36 M.
-`DFPNetConfig.tiny()` gives 112,835 parameters, for fast tests.
+Every width of every level of the encoder and of the three decoder heads lives here, together with
+the regularisation (GroupNorm groups, SpatialDropout2D rate), the LeakyReLU slope and the depth
+range of the bounded-disparity output. The builders in this package read nothing else. The defaults
+give 8,405,859 trainable parameters (the paper reports ~8.4 M): encoder 1.63 M, depth 1.64 M, flow
+3.79 M, pose 1.36 M. `DFPNetConfig.tiny()` gives 112,835 parameters, for fast tests.
 
-Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`, whose resolution is
-`H / 2^(i + 1)`; level 5 is the coarsest.
+Widths are tuples indexed by pyramid level: element `i` belongs to level `i + 1`, whose resolution
+is `H / 2^(i + 1)`; level 5 is the coarsest.
 """
 
 import dataclasses
@@ -24,34 +24,38 @@ class DFPNetConfig(JsonConfig):
     """Widths and hyper-parameters of the DFPNet encoder and heads.
 
     Attributes:
-      encoder_widths: channels of the encoder at levels 1..5 (each level: 3 convolutions, the first of
-        stride 2).
+      encoder_widths: channels of the encoder at levels 1..5 (each level: 3 convolutions, the first
+        of stride 2).
       depth_widths: channels of the depth decoder at levels 1..5 (2 convolutions per level).
       depth_full_res_width: channels of the depth decoder's last refinement at the input resolution.
-      flow_widths: channels of the flow estimator at levels 1..5 (`flow_convs_per_level` convolutions).
+      flow_widths: channels of the flow estimator at levels 1..5 (`flow_convs_per_level`
+        convolutions).
       flow_convs_per_level: convolutions of the flow estimator at every level.
-      pose_widths: channels of the pose decoder at levels 1..5 (`pose_convs_per_level` convolutions, the
-        first of stride 2 at levels 1..4 to keep the fine levels cheap).
+      pose_widths: channels of the pose decoder at levels 1..5 (`pose_convs_per_level` convolutions,
+        the first of stride 2 at levels 1..4 to keep the fine levels cheap).
       pose_convs_per_level: convolutions of the pose decoder at every level.
       groups: GroupNormalization groups; every width above must be divisible by it.
       dropout_rate: SpatialDropout2D rate at the end of every level block (0 disables it).
       leaky_relu_slope: negative slope of every LeakyReLU.
       min_depth: smallest depth the bounded disparity can express (model units, metres on KITTI).
       max_depth: largest depth the bounded disparity can express.
-      initial_depth: depth an untrained depth head predicts, set through the bias of every disparity logit
-        (0: bias 0, the sigmoid's midpoint, which is a depth of about 2 * min_depth). Monocular training
-        keeps roughly the scale it starts at, so at the midpoint everything nearer than half the initial
-        depth presses against min_depth (docs/DESIGN.md, "The depth floor").
+      initial_depth: depth an untrained depth head predicts, set through the bias of every disparity
+        logit (0: bias 0, the sigmoid's midpoint, which is a depth of about 2 * min_depth).
+        Monocular training keeps roughly the scale it starts at, so at the midpoint everything
+        nearer than half the initial depth presses against min_depth (docs/DESIGN.md, "The depth
+        floor").
       max_displacement: search radius d of the flow cost volume, (2d + 1)^2 channels.
-      pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts near-identity
-        motion (SfMLearner / monodepth2 use 0.01).
-      flow_init_scale: variance scale of the flow head's residual convolutions (Glorot uniform times this
-        factor; flow_head.py): how much random flow an untrained network predicts.
-      pose_antisymmetric: the pose head outputs `0.5 (g(I_t, I_t+1) - g(I_t+1, I_t))` with one decoder g
-        (pose_head.py), so it cannot give the same motion for a pair and its flip (docs/DESIGN.md).
-      xla_cost_volume: in inference calls, compute the cost volumes as XLA-compiled functions (same values
-        up to rounding, about 5x faster on CPU); training calls always use plain TF ops. False gives a
-        graph of plain TF ops everywhere (for example for a converter that rejects compiled functions).
+      pose_scale: factor on the pose decoder's raw outputs, so an untrained net predicts
+        near-identity motion (SfMLearner / monodepth2 use 0.01).
+      flow_init_scale: variance scale of the flow head's residual convolutions (Glorot uniform times
+        this factor; flow_head.py): how much random flow an untrained network predicts.
+      pose_antisymmetric: the pose head outputs `0.5 (g(I_t, I_t+1) - g(I_t+1, I_t))` with one
+        decoder g (pose_head.py), so it cannot give the same motion for a pair and its flip
+        (docs/DESIGN.md).
+      xla_cost_volume: in inference calls, compute the cost volumes as XLA-compiled functions (same
+        values up to rounding, about 5x faster on CPU); training calls always use plain TF ops.
+        False gives a graph of plain TF ops everywhere (for example for a converter that rejects
+        compiled functions).
     """
 
     encoder_widths: Tuple[int, ...] = (32, 64, 96, 128, 192)
@@ -75,7 +79,8 @@ class DFPNetConfig(JsonConfig):
 
     def __post_init__(self):
         check_finite_numbers(self)
-        # Tuples, so that a config built from JSON lists is hashable and compares equal to the original.
+        # Tuples, so that a config built from JSON lists is hashable and compares equal to the
+        # original.
         for name in ("encoder_widths", "depth_widths", "flow_widths", "pose_widths"):
             widths = tuple(int(w) for w in getattr(self, name))
             object.__setattr__(self, name, widths)
@@ -118,7 +123,8 @@ class DFPNetConfig(JsonConfig):
 
     @classmethod
     def tiny(cls) -> "DFPNetConfig":
-        """A configuration of widths 8-16 (112,835 parameters) for fast tests of the training code."""
+        """A configuration of widths 8-16 (112,835 parameters) for fast tests of the training
+        code."""
         return cls(
             encoder_widths=(8, 8, 16, 16, 16),
             depth_widths=(8, 8, 16, 16, 16),

@@ -1,14 +1,15 @@
-"""The depth decoder DD of DFPNet (paper section 3.1): U-Net-like, coarse to fine, on the pyramid of I_t.
+"""The depth decoder DD of DFPNet (paper section 3.1): U-Net-like, coarse to fine, on the pyramid of
+I_t.
 
 Level 5 (H/32) predicts a disparity from the encoder features alone. Every finer level l = 4..1
 upsamples the decoder features and the disparity of level l + 1, concatenates them with the encoder
-features of level l ("first concatenated with the corresponding features from the pyramid") and predicts
-the disparity of level l. A last refinement at the input resolution concatenates the upsampled level-1
-features and disparity with the grayscale I_t itself (the pyramid's base) and predicts the full-resolution
-disparity.
+features of level l ("first concatenated with the corresponding features from the pyramid") and
+predicts the disparity of level l. A last refinement at the input resolution concatenates the
+upsampled level-1 features and disparity with the grayscale I_t itself (the pyramid's base) and
+predicts the full-resolution disparity.
 
-Parameterisation: disparity = 1/max_depth + (1/min_depth - 1/max_depth) * sigmoid(logits), depth =
-1 / disparity, so depth is positive and bounded in [min_depth, max_depth] (`layers.BoundedDisparity`).
+Parameterisation: disparity = 1/max_depth + (1/min_depth - 1/max_depth) * sigmoid(logits), depth = 1
+/ disparity, so depth is positive and bounded in [min_depth, max_depth] (`layers.BoundedDisparity`).
 With `initial_depth`, every logit convolution's bias starts at the logit of that depth's disparity.
 """
 
@@ -24,7 +25,8 @@ CONVS_PER_LEVEL = 2
 
 
 def initial_logit(config):
-    """The logit whose bounded disparity is `1 / config.initial_depth` (0 when initial_depth is 0)."""
+    """The logit whose bounded disparity is `1 / config.initial_depth` (0 when initial_depth is
+    0)."""
     if not config.initial_depth:
         return 0.0
     min_disp, max_disp = 1.0 / config.max_depth, 1.0 / config.min_depth
@@ -80,8 +82,8 @@ def build_depth_head(config, name="depth_head"):
                 ]
             )
         if level == 0:
-            # One convolution at the input resolution: it only sharpens edges against I_t, and a full
-            # level block at H x W would cost more FLOPs than all coarser levels together.
+            # One convolution at the input resolution: it only sharpens edges against I_t, and a
+            # full level block at H x W would cost more FLOPs than all coarser levels together.
             x = layers.conv_gn_act(x, config.depth_full_res_width, config, "l0_0")
             disparity = _predict_disparity(x, config, "l0")
             outputs["disparity"] = disparity

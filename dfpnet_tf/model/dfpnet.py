@@ -1,12 +1,14 @@
-"""`build_dfpnet`: assembles the encoder and the three heads into one functional DFPNet (paper section 3.1).
+"""`build_dfpnet`: assembles the encoder and the three heads into one functional DFPNet (paper
+section 3.1).
 
-The model is built on `tf.keras.Input(shape=(None, None, 2))`, so the same weights run on 192x608 and on
-its 90-degree rotation 608x192. It is made of four nested part models, named `encoder`, `depth_head`,
-`flow_head` and `pose_head` (the summary counts parameters per part by these names).
+The model is built on `tf.keras.Input(shape=(None, None, 2))`, so the same weights run on 192x608
+and on its 90-degree rotation 608x192. It is made of four nested part models, named `encoder`,
+`depth_head`, `flow_head` and `pose_head` (the summary counts parameters per part by these names).
 
-Each head can be run alone (paper section 1: tasks chosen "even at runtime"): `build_dfpnet(config,
-heads=("depth",))` builds only what depth needs, and `select_heads(model, heads)` builds a sub-model that
-reuses the SAME part models (and so the same weights) as a built model while computing no unused head.
+Each head can be run alone (paper section 1: tasks chosen "even at runtime"):
+`build_dfpnet(config, heads=("depth",))` builds only what depth needs, and
+`select_heads(model, heads)` builds a sub-model that reuses the SAME part models (and so the same
+weights) as a built model while computing no unused head.
 A depth-only model encodes I_t alone; flow and pose encode both frames in one batched pass.
 """
 
@@ -59,7 +61,8 @@ def _assemble(parts, heads, name):
 
 @contextlib.contextmanager
 def _keras_policy(precision):
-    """Layers created inside compute in `precision` (a Keras policy name); the global policy is restored."""
+    """Layers created inside compute in `precision` (a Keras policy name); the global policy is
+    restored."""
     previous = tf.keras.mixed_precision.global_policy()
     tf.keras.mixed_precision.set_global_policy(precision)
     try:
@@ -80,10 +83,10 @@ def build_dfpnet(config, heads=HEADS, name="dfpnet", precision="float32"):
         (`layers.FLOAT32` keeps the predictions, warps and cost volumes in float32).
 
     Returns:
-      `tf.keras.Model` from `[B, H, W, 2]` (gray I_t, gray I_t+1; H, W multiples of 32) to a dict with
-      the keys of the requested heads (INTERFACES.md): `depth`, `disparity` `[B, H, W, 1]` and their
-      `*_level{l}`; `flow` `[B, H, W, 2]`, `occlusion` `[B, H, W, 1]` and their `*_level{l}`; `pose` `[B, 6]`
-      and `pose_level{l}`.
+      `tf.keras.Model` from `[B, H, W, 2]` (gray I_t, gray I_t+1; H, W multiples of 32) to a dict
+      with the keys of the requested heads (INTERFACES.md): `depth`, `disparity` `[B, H, W, 1]` and
+      their `*_level{l}`; `flow` `[B, H, W, 2]`, `occlusion` `[B, H, W, 1]` and their `*_level{l}`;
+      `pose` `[B, 6]` and `pose_level{l}`.
 
     Raises:
       ValueError: for unknown heads; when called, for an input whose H or W is not a multiple of 32.
@@ -106,8 +109,8 @@ def select_heads(model, heads, name=None):
       name: model name; defaults to `dfpnet_<heads joined by _>`.
 
     Returns:
-      `tf.keras.Model` on `[B, H, W, 2]` whose outputs are those of `heads` only. It contains no layer of
-      the other heads, so it computes none of them.
+      `tf.keras.Model` on `[B, H, W, 2]` whose outputs are those of `heads` only. It contains no
+      layer of the other heads, so it computes none of them.
     """
     heads = _check_heads(heads)
     available = {layer.name: layer for layer in model.layers}

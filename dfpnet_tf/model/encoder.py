@@ -1,14 +1,14 @@
 """The pyramid encoder of DFPNet (paper section 3.1, "pyramidal feature extractor", and 4.3).
 
-`build_encoder` returns a Keras model over single grayscale frames, `[N, H, W, 1]` to a dict keyed by
-pyramid level, `"level1"` (H/2) .. `"level5"` (H/32). Each level is three 3x3 convolutions (the first of
-stride 2), each followed by GroupNormalization and LeakyReLU, then SpatialDropout2D with one channel mask
-per frame pair (`layers.PairedSpatialDropout`).
+`build_encoder` returns a Keras model over single grayscale frames, `[N, H, W, 1]` to a dict keyed
+by pyramid level, `"level1"` (H/2) .. `"level5"` (H/32). Each level is three 3x3 convolutions (the
+first of stride 2), each followed by GroupNormalization and LeakyReLU, then SpatialDropout2D with
+one channel mask per frame pair (`layers.PairedSpatialDropout`).
 
-`encode_frame_pair` runs that one model on both frames of a `[B, H, W, 2]` input in a single pass: the
-frames are stacked on the batch axis, encoded with shared weights, and separated again level by level
-(paper: "The feature pyramid for both the images is extracted jointly ... Later, the two pyramids are
-separated").
+`encode_frame_pair` runs that one model on both frames of a `[B, H, W, 2]` input in a single pass:
+the frames are stacked on the batch axis, encoded with shared weights, and separated again level by
+level (paper: "The feature pyramid for both the images is extracted jointly ... Later, the two
+pyramids are separated").
 """
 
 import tensorflow as tf
@@ -32,8 +32,8 @@ def build_encoder(config, name="encoder"):
       name: model name (the summary counts parameters per part by it).
 
     Returns:
-      `tf.keras.Model` from `[N, H, W, 1]` to `{"level{l}": [N, H / 2^l, W / 2^l, encoder_widths[l-1]]}`
-      for l = 1..5.
+      `tf.keras.Model` from `[N, H, W, 1]` to
+      `{"level{l}": [N, H / 2^l, W / 2^l, encoder_widths[l-1]]}` for l = 1..5.
     """
     image = tf.keras.Input(shape=(None, None, 1), name="frame")
     x = image
@@ -42,8 +42,9 @@ def build_encoder(config, name="encoder"):
         width = config.encoder_widths[level - 1]
         for i in range(CONVS_PER_LEVEL):
             x = layers.conv_gn_act(x, width, config, f"l{level}_{i}", strides=2 if i == 0 else 1)
-        # The encoder always runs on a `FramesToBatch` stack when it trains (`encode_frame_pair`); one mask
-        # per pair keeps dropout out of the frame-to-frame difference that the flow and pose heads read.
+        # The encoder always runs on a `FramesToBatch` stack when it trains (`encode_frame_pair`);
+        # one mask per pair keeps dropout out of the frame-to-frame difference that the flow and
+        # pose heads read.
         x = layers.spatial_dropout(x, config, f"l{level}_dropout", paired=True)
         pyramid[level_key(level)] = x
     return tf.keras.Model(image, pyramid, name=name)

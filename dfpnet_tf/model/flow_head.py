@@ -1,29 +1,31 @@
 """The optical-flow decoder FD of DFPNet (paper section 3.1), after PWC-Net (Sun et al. 2018).
 
-Level 5 (H/32) correlates the two frames' features directly (the coarser flow is zero). At every finer
-level l = 4..1 the flow of level l + 1 is upsampled 2x (its pixel values doubled), the I_t+1 features are
-backward-warped onto the grid of I_t with it, the cost volume of the I_t features against the warped
-I_t+1 features is built, and an estimator of `flow_convs_per_level` convolutions sees the cost volume,
-both feature sets, the upsampled flow and the upsampled estimator features of level l + 1. It predicts a
-residual that is added to the upsampled flow ("incrementally updated"), and, through a sigmoid, the
-occlusion mask of that level. The level-1 (H/2) flow and mask are upsampled 2x to the input resolution.
+Level 5 (H/32) correlates the two frames' features directly (the coarser flow is zero). At every
+finer level l = 4..1 the flow of level l + 1 is upsampled 2x (its pixel values doubled), the I_t+1
+features are backward-warped onto the grid of I_t with it, the cost volume of the I_t features
+against the warped I_t+1 features is built, and an estimator of `flow_convs_per_level` convolutions
+sees the cost volume, both feature sets, the upsampled flow and the upsampled estimator features of
+level l + 1. It predicts a residual that is added to the upsampled flow ("incrementally updated"),
+and, through a sigmoid, the occlusion mask of that level. The level-1 (H/2) flow and mask are
+upsampled 2x to the input resolution.
 
 Initialisation: the residual convolutions start 10x smaller than Glorot's (variance scale 1e-2,
-`DFPNetConfig.flow_init_scale`). With the
-default initialiser each level adds about one level pixel of random flow, which the upsampling doubles five
-times: an untrained network then predicts about 23 input pixels of random flow (RMS, measured on the tiny
-preset), every warp of the estimator samples garbage, and training first spends its steps undoing that
-instead of matching. Scaled down, the untrained flow is about 2-3 pixels RMS (1.8 and 2.9 for two seeds on
-random frames at 96x320) and warps start near identity
-(PWC-Net and UFlow start their residual flows near zero too, by scaling the targets). Scale 1e-2 against
-1e-4 and 1 (Glorot), one run each: supervised on random global shifts of up to 6 px (tiny preset, 400 Adam steps at 5e-4),
-the end-point error was 3.0, 3.8 and 4.7 px (zero flow: 4.8); a smaller start makes Adam spend its first
-hundreds of steps growing the weights.
+`DFPNetConfig.flow_init_scale`). With the default initialiser each level adds about one level pixel
+of random flow, which the upsampling doubles five times: an untrained network then predicts about 23
+input pixels of random flow (RMS, measured on the tiny preset), every warp of the estimator samples
+garbage, and training first spends its steps undoing that instead of matching. Scaled down, the
+untrained flow is about 2-3 pixels RMS (1.8 and 2.9 for two seeds on random frames at 96x320) and
+warps start near identity (PWC-Net and UFlow start their residual flows near zero too, by scaling
+the targets). Scale 1e-2 against 1e-4 and 1 (Glorot), one run each: supervised on random global
+shifts of up to 6 px (tiny preset, 400 Adam steps at 5e-4), the end-point error was 3.0, 3.8 and 4.7
+px (zero flow: 4.8); a smaller start makes Adam spend its first hundreds of steps growing the
+weights.
 
-Which frame is warped: the paper writes that "a warp is applied to the feature set of I_t". The flow is
-`F_{t->t+1}` on the grid of I_t (INTERFACES.md), and backward warping can only resample an image onto the
-grid the flow is defined on, so, as in PWC-Net, the I_t+1 features are sampled at `p + F(p)` and compared
-with the I_t features at p. This is the only coherent reading with backward warping.
+Which frame is warped: the paper writes that "a warp is applied to the feature set of I_t". The flow
+is `F_{t->t+1}` on the grid of I_t (INTERFACES.md), and backward warping can only resample an image
+onto the grid the flow is defined on, so, as in PWC-Net, the I_t+1 features are sampled at
+`p + F(p)` and compared with the I_t features at p. This is the only coherent reading with backward
+warping.
 """
 
 import tensorflow as tf
@@ -34,15 +36,17 @@ from dfpnet_tf.model.encoder import level_key
 
 
 def _residual_init(scale):
-    """Glorot uniform with `scale` of its variance (`DFPNetConfig.flow_init_scale`, module docstring). A new
-    instance per layer: Keras gives an unseeded initialiser instance the same values on every call."""
+    """Glorot uniform with `scale` of its variance (`DFPNetConfig.flow_init_scale`, module
+    docstring). A new instance per layer: Keras gives an unseeded initialiser instance the same
+    values on every call."""
     return tf.keras.initializers.VarianceScaling(
         scale=scale, mode="fan_avg", distribution="uniform"
     )
 
 
 def pair_inputs(config):
-    """Keras inputs for a head that reads both pyramids: `{"t_level{l}", "t1_level{l}"}`, l = 1..5."""
+    """Keras inputs for a head that reads both pyramids: `{"t_level{l}", "t1_level{l}"}`, l =
+    1..5."""
     inputs = {}
     for frame in ("t", "t1"):
         for level in range(1, NUM_LEVELS + 1):
@@ -69,9 +73,10 @@ def build_flow_head(config, name="flow_head"):
       name: model name.
 
     Returns:
-      `tf.keras.Model` with inputs `{"t_level{l}", "t1_level{l}": [B, H/2^l, W/2^l, encoder_widths[l-1]]}`
-      and outputs `{"flow": [B, H, W, 2] (pixels of the input), "occlusion": [B, H, W, 1] in [0, 1],
-      "flow_level{l}": [B, H/2^l, W/2^l, 2] (pixels of level l), "occlusion_level{l}": [B, H/2^l, W/2^l, 1]}`.
+      `tf.keras.Model` with inputs
+      `{"t_level{l}", "t1_level{l}": [B, H/2^l, W/2^l, encoder_widths[l-1]]}` and outputs `{"flow":
+      [B, H, W, 2] (pixels of the input), "occlusion": [B, H, W, 1] in [0, 1], "flow_level{l}": [B,
+      H/2^l, W/2^l, 2] (pixels of level l), "occlusion_level{l}": [B, H/2^l, W/2^l, 1]}`.
     """
     inputs = pair_inputs(config)
     outputs = {}

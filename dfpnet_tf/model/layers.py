@@ -1,8 +1,8 @@
 """Small Keras layers and the convolution block that the DFPNet builders share.
 
-Every layer here is serialisable (`get_config`) and uses dynamic shapes (`tf.shape`), so one functional
-model serves any input size that is a multiple of 32 (192x608 and its 90-degree rotation 608x192 alike).
-The geometry itself (cost volume, warping) is not written here: the layers call
+Every layer here is serialisable (`get_config`) and uses dynamic shapes (`tf.shape`), so one
+functional model serves any input size that is a multiple of 32 (192x608 and its 90-degree rotation
+608x192 alike). The geometry itself (cost volume, warping) is not written here: the layers call
 `dfpnet_tf.geometry.cost_volume` and `dfpnet_tf.sampling.warp_with_flow`.
 """
 
@@ -14,12 +14,13 @@ from dfpnet_tf import geometry, sampling
 
 _PACKAGE = "dfpnet_tf"
 
-# Layer arguments that keep a layer in float32 whatever the global Keras policy: under a mixed policy
-# (TrainConfig.precision) the convolutions compute in bfloat16, while everything that carries a value the
-# losses or the geometry read exactly (flow in pixels, disparity, pose, the warps, the cost volume, the
-# normalisation's moments) stays in float32. bfloat16 keeps 8 bits of mantissa: a flow of 100 px would be
-# off by up to 0.25 px, and a sample coordinate near x = 300 by 1 px. Keras casts a layer's floating
-# inputs to its own compute dtype, so the boundaries need no explicit casts.
+# Layer arguments that keep a layer in float32 whatever the global Keras policy: under a mixed
+# policy (TrainConfig.precision) the convolutions compute in bfloat16, while everything that carries
+# a value the losses or the geometry read exactly (flow in pixels, disparity, pose, the warps, the
+# cost volume, the normalisation's moments) stays in float32. bfloat16 keeps 8 bits of mantissa: a
+# flow of 100 px would be off by up to 0.25 px, and a sample coordinate near x = 300 by 1 px. Keras
+# casts a layer's floating inputs to its own compute dtype, so the boundaries need no explicit
+# casts.
 FLOAT32 = {"dtype": "float32"}
 
 
@@ -49,11 +50,12 @@ def conv_gn_act(x, filters, config, name, strides=1):
 class GroupNorm(tf.keras.layers.GroupNormalization):
     """Keras' GroupNormalization (same weights, same values to float rounding) in fewer ops.
 
-    Keras' layer supports a mask: without one it builds a tensor of ones of the input's size and takes
-    frequency-weighted moments over it, three extra full-size products per layer. The network never masks,
-    so this one takes plain moments per group and applies gamma and beta folded into one scale and one
-    offset per (sample, channel). The graph of a training step has fewer nodes (less trace and Grappler time
-    at every start of a tool) and the forward pass fewer full-size passes over its activations.
+    Keras' layer supports a mask: without one it builds a tensor of ones of the input's size and
+    takes frequency-weighted moments over it, three extra full-size products per layer. The network
+    never masks, so this one takes plain moments per group and applies gamma and beta folded into
+    one scale and one offset per (sample, channel). The graph of a training step has fewer nodes
+    (less trace and Grappler time at every start of a tool) and the forward pass fewer full-size
+    passes over its activations.
     """
 
     def __init__(self, **kwargs):
@@ -83,8 +85,8 @@ def spatial_dropout(x, config, name, paired=False):
       x: [N, H, W, C] Keras tensor.
       config: `DFPNetConfig` (dropout_rate).
       name: layer name.
-      paired: the batch is `FramesToBatch`'s stack (the I_t of B pairs, then their I_t+1): one channel mask
-        per pair, shared by its two frames (`PairedSpatialDropout`).
+      paired: the batch is `FramesToBatch`'s stack (the I_t of B pairs, then their I_t+1): one
+        channel mask per pair, shared by its two frames (`PairedSpatialDropout`).
 
     Returns:
       Keras tensor of `x`'s shape.
@@ -98,12 +100,14 @@ def spatial_dropout(x, config, name, paired=False):
 
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
 class PairedSpatialDropout(tf.keras.layers.Layer):
-    """SpatialDropout2D with one channel mask per frame PAIR of a `FramesToBatch` stack `[2B, H, W, C]`.
+    """SpatialDropout2D with one channel mask per frame PAIR of a `FramesToBatch` stack
+    `[2B, H, W, C]`.
 
-    Sample i (I_t of pair i) and sample B + i (its I_t+1) drop the same channels. With one mask per sample,
-    as `SpatialDropout2D` draws, the two frames of a pair would differ in about `2 rate` of their channels
-    even for identical frames, and the cost volume, the flow estimator and the pose head, which compare the
-    two pyramids, would mostly see dropout noise instead of the motion between the frames.
+    Sample i (I_t of pair i) and sample B + i (its I_t+1) drop the same channels. With one mask per
+    sample, as `SpatialDropout2D` draws, the two frames of a pair would differ in about `2 rate` of
+    their channels even for identical frames, and the cost volume, the flow estimator and the pose
+    head, which compare the two pyramids, would mostly see dropout noise instead of the motion
+    between the frames.
     """
 
     def __init__(self, rate, **kwargs):
@@ -139,8 +143,8 @@ class PairedSpatialDropout(tf.keras.layers.Layer):
 
 
 def upsample2x(x, name, **kwargs):
-    """Bilinear 2x upsampling with half-pixel centres: coarse pixel i covers fine pixels 2i and 2i + 1.
-    `kwargs` go to the layer (`**FLOAT32` for a prediction)."""
+    """Bilinear 2x upsampling with half-pixel centres: coarse pixel i covers fine pixels 2i and
+    2i + 1. `kwargs` go to the layer (`**FLOAT32` for a prediction)."""
     return tf.keras.layers.UpSampling2D(size=2, interpolation="bilinear", name=name, **kwargs)(x)
 
 
@@ -160,11 +164,12 @@ def upsample_flow2x(flow, name):
 
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
 class CheckInputSize(tf.keras.layers.Layer):
-    """Passes `[B, H, W, C]` through unchanged after checking C and that H, W are multiples of `multiple`.
+    """Passes `[B, H, W, C]` through unchanged after checking C and that H, W are multiples of
+    `multiple`.
 
-    A size known in Python (eager calls, fixed-shape tracing) raises `ValueError`; a size only known at
-    run time (a `tf.function` traced with `None` dims) raises `tf.errors.InvalidArgumentError` with the
-    same message.
+    A size known in Python (eager calls, fixed-shape tracing) raises `ValueError`; a size only known
+    at run time (a `tf.function` traced with `None` dims) raises `tf.errors.InvalidArgumentError`
+    with the same message.
     """
 
     def __init__(self, multiple, channels, **kwargs):
@@ -209,8 +214,8 @@ class FramesToBatch(tf.keras.layers.Layer):
     """`[B, H, W, 2]` (I_t, I_t+1 on channels) to `[2B, H, W, 1]` (I_t images first, then I_t+1).
 
     This is how the two pyramids are "extracted jointly" (paper section 3.1): one encoder pass with
-    shared weights over a doubled batch. GroupNormalization normalises each sample on its own, so the
-    two frames do not mix.
+    shared weights over a doubled batch. GroupNormalization normalises each sample on its own, so
+    the two frames do not mix.
     """
 
     def call(self, inputs):
@@ -251,9 +256,9 @@ class BatchHalf(tf.keras.layers.Layer):
         return {**super().get_config(), "index": self.index}
 
 
-# XLA fuses the cost volume's 81 slice / multiply / channel-mean triples into one kernel: 5x faster on
-# CPU at level 1 (1 x 96 x 304 x 32: 23 ms against 110 ms; docs/DESIGN.md, "The cost volume"). It compiles
-# once per input shape.
+# XLA fuses the cost volume's 81 slice / multiply / channel-mean triples into one kernel: 5x faster
+# on CPU at level 1 (1 x 96 x 304 x 32: 23 ms against 110 ms; docs/DESIGN.md, "The cost volume"). It
+# compiles once per input shape.
 _cost_volume_xla = tf.function(geometry.cost_volume, jit_compile=True)
 
 
@@ -265,12 +270,12 @@ class CostVolume(tf.keras.layers.Layer):
       max_displacement: search radius d.
       use_xla: in inference calls (`training` false), run `geometry.cost_volume` as an XLA-compiled
         function: the same values up to float rounding, about 5x faster.
-      xla_in_training: with `use_xla`, training calls run the compiled forward and backward kernels of
-        `geometry.cost_volume` (`compiled=True`, about 3x faster than the plain kernels for forward plus
-        backward). Off by default: training calls run the plain TF kernels. (An earlier XLA training path,
-        autodiff through one compiled forward, made a 2-replica update differ from the 1-replica update
-        by ~5e-5; the compiled hand-written kernels give bitwise the same values however the batch is
-        split, tests/test_geometry.py.)
+      xla_in_training: with `use_xla`, training calls run the compiled forward and backward kernels
+        of `geometry.cost_volume` (`compiled=True`, about 3x faster than the plain kernels for
+        forward plus backward). Off by default: training calls run the plain TF kernels. (An earlier
+        XLA training path, autodiff through one compiled forward, made a 2-replica update differ
+        from the 1-replica update by ~5e-5; the compiled hand-written kernels give bitwise the same
+        values however the batch is split, tests/test_geometry.py.)
     """
 
     def __init__(self, max_displacement, use_xla=False, xla_in_training=False, **kwargs):
@@ -281,7 +286,8 @@ class CostVolume(tf.keras.layers.Layer):
 
     def call(self, inputs, training=None):
         features_t, features_t1 = inputs
-        # `training` is a Python bool (or None) in Keras 2 functional calls; a tensor falls back to plain ops.
+        # `training` is a Python bool (or None) in Keras 2 functional calls; a tensor falls back to
+        # plain ops.
         inference = training is None or (isinstance(training, bool) and not training)
         if self.use_xla and inference:
             return _cost_volume_xla(features_t, features_t1, self.max_displacement)
@@ -305,8 +311,8 @@ class CostVolume(tf.keras.layers.Layer):
 def plain_cost_volumes(model):
     """Within the context, every `CostVolume` of `model` (nested models included) runs plain TF ops.
 
-    For graph analysis (FLOP counting) at a fixed size: traced inside, the cost volume's ops appear in
-    the graph with static shapes instead of as one compiled function call.
+    For graph analysis (FLOP counting) at a fixed size: traced inside, the cost volume's ops appear
+    in the graph with static shapes instead of as one compiled function call.
     """
     found = [layer for layer in model.submodules if isinstance(layer, CostVolume)]
     saved = [layer.use_xla for layer in found]
@@ -339,8 +345,8 @@ class WarpByFlow(tf.keras.layers.Layer):
 class BoundedDisparity(tf.keras.layers.Layer):
     """Logits to disparity in `[1 / max_depth, 1 / min_depth]` through a sigmoid.
 
-    Bounding the disparity away from 0 and infinity keeps the depth finite and positive, the usual guard
-    against the collapse of self-supervised depth (monodepth2's `disp_to_depth`).
+    Bounding the disparity away from 0 and infinity keeps the depth finite and positive, the usual
+    guard against the collapse of self-supervised depth (monodepth2's `disp_to_depth`).
     """
 
     def __init__(self, min_depth, max_depth, **kwargs):

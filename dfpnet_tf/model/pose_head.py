@@ -1,24 +1,26 @@
-"""The pose decoder PD of DFPNet (paper section 3.1): convolutions and global average pooling per level.
+"""The pose decoder PD of DFPNet (paper section 3.1): convolutions and global average pooling per
+level.
 
 At every level l, from the coarsest (5) to the finest (1), the features of I_t and I_t+1 are
-concatenated (relative motion needs both frames) and pass through `pose_convs_per_level` convolutions.
-At levels 1..4 the first of them has stride 2, which keeps the fine levels cheap (the decoder of level l
-works at H / 2^(l+1)); level 5 is already small and keeps H/32. Below level 5 the decoder features of level
-l + 1, resized to that size, join after the first convolution, which is the U-Net-like path the paper
-describes. Global average pooling and a dense
-layer give a 6-vector; times `pose_scale` it is a residual that updates the pose of level l + 1:
+concatenated (relative motion needs both frames) and pass through `pose_convs_per_level`
+convolutions.
+At levels 1..4 the first of them has stride 2, which keeps the fine levels cheap (the decoder of
+level l works at H / 2^(l+1)); level 5 is already small and keeps H/32. Below level 5 the decoder
+features of level l + 1, resized to that size, join after the first convolution, which is the
+U-Net-like path the paper describes. Global average pooling and a dense layer give a 6-vector; times
+`pose_scale` it is a residual that updates the pose of level l + 1:
 
     pose_5 = pose_scale * d_5,    pose_l = pose_{l+1} + pose_scale * d_l,    output pose = pose_1.
 
-The update is additive in the `(t, axis-angle)` vector rather than an SE(3) composition: for the small
-motion between consecutive frames the two differ at second order in the rotation, and the additive form
-keeps the graph free of matrix-to-axis-angle conversions and their singularities. The output is
-`T_{t->t+1}` (INTERFACES.md).
+The update is additive in the `(t, axis-angle)` vector rather than an SE(3) composition: for the
+small motion between consecutive frames the two differ at second order in the rotation, and the
+additive form keeps the graph free of matrix-to-axis-angle conversions and their singularities. The
+output is `T_{t->t+1}` (INTERFACES.md).
 
-With `DFPNetConfig.pose_antisymmetric`, the head runs that decoder g on both orders of the pyramids and
-outputs `0.5 (g(t, t1) - g(t1, t))` at every level (same weights, twice the pose decoder's FLOPs): the
-flipped pair then gets exactly the negated vector, the first-order inverse of the motion, from the first
-step on (docs/DESIGN.md, "What makes the demo learn").
+With `DFPNetConfig.pose_antisymmetric`, the head runs that decoder g on both orders of the pyramids
+and outputs `0.5 (g(t, t1) - g(t1, t))` at every level (same weights, twice the pose decoder's
+FLOPs): the flipped pair then gets exactly the negated vector, the first-order inverse of the
+motion, from the first step on (docs/DESIGN.md, "What makes the demo learn").
 """
 
 import tensorflow as tf
@@ -30,7 +32,8 @@ from dfpnet_tf.model.flow_head import pair_inputs
 
 
 def _pose_decoder(config, name):
-    """The decoder of the module docstring: `{"t_level{l}", "t1_level{l}"}` -> `{"pose", "pose_level{l}"}`."""
+    """The decoder of the module docstring: `{"t_level{l}", "t1_level{l}"}` ->
+    `{"pose", "pose_level{l}"}`."""
     inputs = pair_inputs(config)
     outputs = {}
     x = pose = None
@@ -64,7 +67,8 @@ def _pose_decoder(config, name):
 
 
 def _antisymmetric(config, name):
-    """`0.5 (g(t, t1) - g(t1, t))` with one decoder g, level by level (`DFPNetConfig.pose_antisymmetric`)."""
+    """`0.5 (g(t, t1) - g(t1, t))` with one decoder g, level by level
+    (`DFPNetConfig.pose_antisymmetric`)."""
     inputs = pair_inputs(config)
     decoder = _pose_decoder(config, name="decoder")
     swapped = {}
@@ -90,8 +94,9 @@ def build_pose_head(config, name="pose_head"):
       name: model name.
 
     Returns:
-      `tf.keras.Model` with inputs `{"t_level{l}", "t1_level{l}": [B, H/2^l, W/2^l, encoder_widths[l-1]]}`
-      and outputs `{"pose": [B, 6], "pose_level{l}": [B, 6]}` for l = 1..5, `(tx, ty, tz, rx, ry, rz)`.
+      `tf.keras.Model` with inputs
+      `{"t_level{l}", "t1_level{l}": [B, H/2^l, W/2^l, encoder_widths[l-1]]}` and outputs
+      `{"pose": [B, 6], "pose_level{l}": [B, 6]}` for l = 1..5, `(tx, ty, tz, rx, ry, rz)`.
     """
     if config.pose_antisymmetric:
         return _antisymmetric(config, name)

@@ -1,7 +1,8 @@
-"""Trainable parameters per part and FLOPs of one forward pass of DFPNet (what `dfpnet-summary` prints).
+"""Trainable parameters per part and FLOPs of one forward pass of DFPNet (what `dfpnet-summary`
+prints).
 
-FLOPs are counted analytically from the TensorFlow graph of one inference pass traced at a fixed input
-size, op by op (the same rules as TF's profiler, without `tf.compat.v1`):
+FLOPs are counted analytically from the TensorFlow graph of one inference pass traced at a fixed
+input size, op by op (the same rules as TF's profiler, without `tf.compat.v1`):
 
 - `Conv2D`: 2 * (output elements) * kh * kw * C_in (a multiply and an add per weight tap);
 - `MatMul` / `BatchMatMulV2`: 2 * M * K * N;
@@ -9,13 +10,13 @@ size, op by op (the same rules as TF's profiler, without `tf.compat.v1`):
   1 per output element;
 - reductions (`Mean`, `Sum`, `Max`, ...): 1 per input element;
 - `ResizeBilinear`: 7 per output element (4 multiplies and 3 adds);
-- TF Addons' `dense_image_warp` (a function call, its inner shapes not static): 9 per output value (three
-  lerps) + 30 per pixel (sampling coordinates).
+- TF Addons' `dense_image_warp` (a function call, its inner shapes not static): 9 per output value
+  (three lerps) + 30 per pixel (sampling coordinates).
 
-The cost volumes are counted in their plain-TF form (the XLA form computes the same values). So the cost
-volumes (81 shifted products and channel means per level), the warps, GroupNormalization's moments and
-the activations are all included; data movement (`Pad`, `StridedSlice`, `ConcatV2`, `GatherV2`, ...)
-counts 0. `summarize` reports the split by op kind.
+The cost volumes are counted in their plain-TF form (the XLA form computes the same values). So the
+cost volumes (81 shifted products and channel means per level), the warps, GroupNormalization's
+moments and the activations are all included; data movement (`Pad`, `StridedSlice`, `ConcatV2`,
+`GatherV2`, ...) counts 0. `summarize` reports the split by op kind.
 """
 
 import collections
@@ -89,11 +90,13 @@ def _op_flops(op):
 
 
 def _call_flops(op):
-    """(kind, FLOPs) of a function-call op, from the shapes at the call (the called graph's are not static).
+    """(kind, FLOPs) of a function-call op, from the shapes at the call (the called graph's are not
+    static).
 
     Only TF Addons' `dense_image_warp` (a `tf.function`) is expected: per output value three lerps
-    (3 subtractions, 3 multiplies, 3 additions), plus `_WARP_FLOPS_PER_PIXEL` for the sampling coordinates
-    (offsets, floors, clamps, the four linear indices). Any other call raises, so nothing goes uncounted.
+    (3 subtractions, 3 multiplies, 3 additions), plus `_WARP_FLOPS_PER_PIXEL` for the sampling
+    coordinates (offsets, floors, clamps, the four linear indices). Any other call raises, so
+    nothing goes uncounted.
     """
     function_name = op.get_attr("f").name
     if "dense_image_warp" not in function_name:
@@ -121,8 +124,9 @@ def count_flops(model, height, width, batch=1):
       batch: batch size.
 
     Returns:
-      dict with `total` (int), `by_part` ({part: int}, the parts present plus `other` for ops outside
-      them, such as the input check) and `by_kind` ({conv, matmul, elementwise, reduction, resize,
+      dict with `total` (int), `by_part` ({part: int}, the parts present plus `other` for ops
+      outside them, such as the input check) and `by_kind` ({conv, matmul, elementwise, reduction,
+      resize,
       warp: int}, the kinds present).
     """
 
@@ -130,8 +134,8 @@ def count_flops(model, height, width, batch=1):
     def forward(x):
         return model(x, training=False)
 
-    # The XLA-compiled cost volume is a function call whose graph was traced with unknown sizes when the
-    # model was built; the plain ops compute the same values and show their shapes.
+    # The XLA-compiled cost volume is a function call whose graph was traced with unknown sizes when
+    # the model was built; the plain ops compute the same values and show their shapes.
     with layers.plain_cost_volumes(model):
         graph = forward.get_concrete_function(
             tf.TensorSpec([batch, height, width, 2], tf.float32)
@@ -154,7 +158,8 @@ def summarize(config, height, width, batch=1):
     """Parameter and FLOP summary of a full DFPNet built from `config`.
 
     Returns:
-      dict with `total_params`, `params_by_part`, `flops`, `flops_by_part`, `flops_by_kind`, `input_shape`.
+      dict with `total_params`, `params_by_part`, `flops`, `flops_by_part`, `flops_by_kind`,
+      `input_shape`.
     """
     model = build_dfpnet(config)
     total, by_part = count_params(model)

@@ -1,4 +1,5 @@
-"""`dfpnet-summary`: prints DFPNet's trainable parameters per part and in total, and its forward FLOPs.
+"""`dfpnet-summary`: prints DFPNet's trainable parameters per part and in total, and its forward
+FLOPs.
 
 How the FLOPs are counted (graph-based, cost volumes and warps included) is described in
 `dfpnet_tf.model.stats`.

@@ -1,20 +1,22 @@
-"""Checkpoints of a run: `tf.train.CheckpointManager` over model, optimizer, step, epoch and data iterator.
+"""Checkpoints of a run: `tf.train.CheckpointManager` over model, optimizer, step, epoch and data
+iterator.
 
-- Writing: `tf.train.Checkpoint.write` puts the shards under temporary names and renames them, and the
-  manager rewrites the `checkpoint` index file atomically after the shards are complete, so a `kill -9`
-  during a save leaves the previous checkpoint as the latest. Weights are checked first: a checkpoint
-  with a non-finite model or optimizer variable is never written. A save that fails (a full disk)
-  removes what it wrote, `ckpt-N_temp/` included, and raises `OSError`: the previous checkpoints and the
-  index stay as they were.
-- Resuming: `restore_latest` restores the newest checkpoint that can be read, newest first, logging each
-  one it skips and why (any exception while reading it: a truncated shard, a checksum error, a missing
-  file); a run directory that has one therefore resumes by itself. `restore_model_weights` falls back
-  the same way. A checkpoint whose variables have other shapes than the model is no reason to fall
-  back (every checkpoint of the run has those shapes): it raises `CheckpointMismatchError`.
-- Non-chief workers of a MultiWorkerMirroredStrategy must take part in saving; they write to a scratch
-  directory that is removed at the end.
-- `load_model_from_run(run_dir)` rebuilds the model from `RUN/config.json` and restores its weights only,
-  for evaluation and export.
+- Writing: `tf.train.Checkpoint.write` puts the shards under temporary names and renames them, and
+  the manager rewrites the `checkpoint` index file atomically after the shards are complete, so a
+  `kill -9` during a save leaves the previous checkpoint as the latest. Weights are checked first: a
+  checkpoint with a non-finite model or optimizer variable is never written. A save that fails
+  (a full disk) removes what it wrote, `ckpt-N_temp/` included, and raises `OSError`: the previous
+  checkpoints and the index stay as they were.
+- Resuming: `restore_latest` restores the newest checkpoint that can be read, newest first, logging
+  each one it skips and why (any exception while reading it: a truncated shard, a checksum error, a
+  missing file); a run directory that has one therefore resumes by itself. `restore_model_weights`
+  falls back the same way. A checkpoint whose variables have other shapes than the model is no
+  reason to fall back (every checkpoint of the run has those shapes): it raises
+  `CheckpointMismatchError`.
+- Non-chief workers of a MultiWorkerMirroredStrategy must take part in saving; they write to a
+  scratch directory that is removed at the end.
+- `load_model_from_run(run_dir)` rebuilds the model from `RUN/config.json` and restores its weights
+  only, for evaluation and export.
 """
 
 import collections
@@ -37,14 +39,16 @@ _PREFIX_RE = re.compile(r"^ckpt-(\d+)\.index$")
 
 
 class CheckpointMismatchError(ValueError):
-    """The variables of a checkpoint have other shapes than those of the model it is restored into."""
+    """The variables of a checkpoint have other shapes than those of the model it is restored
+    into."""
 
 
 def _shape_mismatch(model: tf.keras.Model, prefix: str) -> str:
     """ "" when the checkpoint's model variables have the shapes of `model`'s, else what differs.
 
-    Compared as multisets of shapes, read from the `.index` file alone: enough to tell an edited width or
-    depth from a damaged file, which is all the caller needs to decide between falling back and stopping.
+    Compared as multisets of shapes, read from the `.index` file alone: enough to tell an edited
+    width or depth from a damaged file, which is all the caller needs to decide between falling back
+    and stopping.
     """
     try:
         stored = tf.train.list_variables(prefix)
@@ -68,15 +72,16 @@ def _shape_mismatch(model: tf.keras.Model, prefix: str) -> str:
 
 
 def checkpoint_prefixes(directory: str) -> List[str]:
-    """The checkpoints of a directory, newest first: those of its index, else the `ckpt-N` files on disk.
+    """The checkpoints of a directory, newest first: those of its index, else the `ckpt-N` files on
+    disk.
 
-    A missing or unreadable index (which TF reports as no checkpoint at all) does not hide checkpoint
-    files that are still there.
+    A missing or unreadable index (which TF reports as no checkpoint at all) does not hide
+    checkpoint files that are still there.
     """
     state = tf.train.get_checkpoint_state(directory)
     if state is not None and state.all_model_checkpoint_paths:
-        # TF has already joined relative entries to `directory`: joining again would double a relative
-        # run directory (`make demo`'s demo_out/run/checkpoints).
+        # TF has already joined relative entries to `directory`: joining again would double a
+        # relative run directory (`make demo`'s demo_out/run/checkpoints).
         return list(reversed(state.all_model_checkpoint_paths))
     numbers = []
     for path in glob.glob(os.path.join(directory, "ckpt-*.index")):
@@ -103,8 +108,8 @@ def _restore_newest(
     """
     failures = []
     for prefix in prefixes:
-        # Checked before restoring: a restore that fails half-way leaves TF warnings about unrestored
-        # values, printed when Python exits, after the error message.
+        # Checked before restoring: a restore that fails half-way leaves TF warnings about
+        # unrestored values, printed when Python exits, after the error message.
         mismatch = _shape_mismatch(model, prefix)
         if mismatch:
             raise CheckpointMismatchError(f"checkpoint {prefix} does not fit the model: {mismatch}")
@@ -160,7 +165,8 @@ class RunCheckpoints:
         self.checkpoint = tf.train.Checkpoint(
             model=model, optimizer=optimizer, step=step, epoch=epoch, iterator=iterator
         )
-        # Every task resumes from the chief's checkpoints (a shared file system is assumed across workers).
+        # Every task resumes from the chief's checkpoints (a shared file system is assumed across
+        # workers).
         self._resume_directory = os.path.join(run_dir, CHECKPOINT_DIR)
         self.directory = (
             self._resume_directory
@@ -192,7 +198,8 @@ class RunCheckpoints:
         return path
 
     def save(self) -> Optional[str]:
-        """Writes a checkpoint at the current step unless a weight is non-finite; returns its path or None."""
+        """Writes a checkpoint at the current step unless a weight is non-finite; returns its path
+        or None."""
         bad = _all_finite(self._model.variables) or _all_finite(self._optimizer.variables)
         if bad is not None:
             logging.error(
@@ -213,10 +220,11 @@ class RunCheckpoints:
         return path
 
     def _undo_failed_save(self, step: int, before, error: Exception) -> str:
-        """Cleans up after `manager.save` raised; returns the prefix if the index records it after all.
+        """Cleans up after `manager.save` raised; returns the prefix if the index records it after
+        all.
 
-        The manager updates its in-memory list before it writes the index, so it is rebuilt from the index
-        on disk, which is what a resume will read.
+        The manager updates its in-memory list before it writes the index, so it is rebuilt from the
+        index on disk, which is what a resume will read.
 
         Raises:
           OSError: the checkpoint was not written (always, unless the index lists it).
@@ -263,8 +271,8 @@ def restore_model_weights(model: tf.keras.Model, path: str) -> str:
 
     Args:
       model: a model built with the same `DFPNetConfig` as the run.
-      path: a checkpoint prefix, or a run directory: its newest checkpoint that can be read, falling back
-        over damaged ones as `RunCheckpoints.restore_latest` does.
+      path: a checkpoint prefix, or a run directory: its newest checkpoint that can be read, falling
+        back over damaged ones as `RunCheckpoints.restore_latest` does.
 
     Returns:
       the checkpoint prefix that was read.
@@ -316,7 +324,8 @@ def run_model_config(run_dir: str) -> DFPNetConfig:
 
     Raises:
       FileNotFoundError: no config.json.
-      ValueError: config.json is not JSON, or its "model" section is not a valid `DFPNetConfig` (named).
+      ValueError: config.json is not JSON, or its "model" section is not a valid `DFPNetConfig`
+        (named).
     """
     return _model_config(read_run_config(run_dir), run_dir)
 
@@ -337,16 +346,16 @@ def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf
     Args:
       run_dir: a dfpnet-train run directory.
       heads: optional subset of heads for `build_dfpnet`; None builds all of them.
-      untrained: skip the restore and keep the initial weights that the run's seed gives (the "untrained
-        model" baseline of an evaluation); the run still needs its config.json.
+      untrained: skip the restore and keep the initial weights that the run's seed gives (the
+        "untrained model" baseline of an evaluation); the run still needs its config.json.
 
     Returns:
       the Keras model with trained (or, with `untrained`, initial) weights.
 
     Raises:
       FileNotFoundError: no config.json, or no checkpoint in `run_dir` (unless `untrained`).
-      ValueError: config.json is not valid, describes a model that does not fit the checkpoints (naming
-        config.json and the shapes), or no checkpoint can be read.
+      ValueError: config.json is not valid, describes a model that does not fit the checkpoints
+        (naming config.json and the shapes), or no checkpoint can be read.
     """
     values = read_run_config(run_dir)
     model_config = _model_config(values, run_dir)

@@ -4,10 +4,11 @@ Examples:
     dfpnet-train --flagfile=experiments/paper_cityscapes.cfg --run_dir=runs/cityscapes
     dfpnet-train --flagfile=experiments/smoke.cfg --run_dir=/tmp/smoke
 
-Configuration fields are set with `--model=field=value`, `--train=field=value` (nested: `loss.lambda_occ=0.2`)
-and `--data=field=value`, each repeatable, on top of `--model_preset`. The resolved configuration goes to
-RUN/config.json. A run directory that already holds checkpoints resumes from the latest one. Under a
-multi-task `TF_CONFIG` every worker runs this same command (MultiWorkerMirroredStrategy).
+Configuration fields are set with `--model=field=value`, `--train=field=value` (nested:
+`loss.lambda_occ=0.2`) and `--data=field=value`, each repeatable, on top of `--model_preset`. The
+resolved configuration goes to RUN/config.json. A run directory that already holds checkpoints
+resumes from the latest one. Under a multi-task `TF_CONFIG` every worker runs this same command
+(MultiWorkerMirroredStrategy).
 """
 
 import dataclasses
@@ -72,7 +73,8 @@ def resolve_configs(
 
 
 def _ensure_synthetic_data(data_config, run_dir, sequences, frames, seed):
-    """Renders the synthetic dataset when asked to and it is missing; returns the (updated) DataConfig."""
+    """Renders the synthetic dataset when asked to and it is missing; returns the (updated)
+    DataConfig."""
     data_dir = data_config.data_dir or os.path.join(run_dir, "synthetic_data")
     if not os.path.isdir(os.path.join(data_dir, synth.DATE)):
         logging.info(

@@ -1,11 +1,12 @@
 """`TrainConfig`, the run configuration written to `RUN/config.json`, and `field=value` overrides.
 
-`TrainConfig` holds the schedule of paper section 4.1 (Adam 5e-4, beta 0.9 / 0.999, decay 0.9 per epoch,
-global batch 16, 50 epochs, lambda_sd switched on at half the epochs), the loss constants (a nested
-`dfpnet_tf.losses.LossConfig`), and everything a long run needs (checkpoint cadence, non-finite guard,
-logging cadence, determinism, the pose-collapse warning, the held-out evaluation). Experiments set fields through `apply_overrides`, which the CLI feeds
-from absl multi-string flags (`--train=epochs=50 --train=loss.lambda_occ=0.2`), so there is one
-configuration system and no hand-copied flag per field.
+`TrainConfig` holds the schedule of paper section 4.1 (Adam 5e-4, beta 0.9 / 0.999, decay 0.9 per
+epoch, global batch 16, 50 epochs, lambda_sd switched on at half the epochs), the loss constants (a
+nested `dfpnet_tf.losses.LossConfig`), and everything a long run needs (checkpoint cadence,
+non-finite guard, logging cadence, determinism, the pose-collapse warning, the held-out evaluation).
+Experiments set fields through `apply_overrides`, which the CLI feeds from absl multi-string flags
+(`--train=epochs=50 --train=loss.lambda_occ=0.2`), so there is one configuration system and no
+hand-copied flag per field.
 """
 
 import copy
@@ -19,7 +20,8 @@ from dfpnet_tf import losses
 from dfpnet_tf.configs import JsonConfig, check_finite_numbers
 
 CONFIG_FILE = "config.json"
-# TrainConfig.precision: the Keras mixed-precision policies a training run may build its model under.
+# TrainConfig.precision: the Keras mixed-precision policies a training run may build its model
+# under.
 PRECISIONS = ("float32", "mixed_bfloat16")
 
 
@@ -30,56 +32,67 @@ class TrainConfig(JsonConfig):
     Attributes:
       epochs: number of epochs (paper: about 50).
       batch_size: GLOBAL batch, split evenly across replicas (paper: 16).
-      micro_batches: gradient-accumulation slices of each replica's share, run one after the other (same
-        update, about 1/micro_batches of the activation memory); must divide batch_size / replicas.
-      steps_per_epoch: steps of one epoch; 0 derives it from the dataset (`pairs_per_epoch // batch_size`).
+      micro_batches: gradient-accumulation slices of each replica's share, run one after the other
+        (same update, about 1/micro_batches of the activation memory); must divide batch_size /
+        replicas.
+      steps_per_epoch: steps of one epoch; 0 derives it from the dataset
+        (`pairs_per_epoch // batch_size`).
       max_steps: stop after this many steps in total; 0 runs `epochs * steps_per_epoch`.
-      max_minutes: wall-clock budget of this process's training (a checkpoint is written when it runs out;
-        the schedule keeps its planned epochs, so a run cut short never reaches its later epochs); 0 = none.
-        Single-worker only: workers that stopped at different steps would hang each other's all-reduce.
+      max_minutes: wall-clock budget of this process's training (a checkpoint is written when it
+        runs out; the schedule keeps its planned epochs, so a run cut short never reaches its later
+        epochs); 0 = none. Single-worker only: workers that stopped at different steps would hang
+        each other's all-reduce.
       learning_rate: Adam's initial learning rate (paper: 5e-4).
       lr_decay_rate: learning rate factor per epoch (paper: 0.9), applied at epoch boundaries.
-      lr_warmup_steps: steps over which the learning rate ramps linearly up to its schedule (paper: none,
-        0). Adam's first updates are about the learning rate in every weight whatever the gradient; at
-        2e-3 they can throw the flow out of the frame for good (docs/DESIGN.md, "Training health").
+      lr_warmup_steps: steps over which the learning rate ramps linearly up to its schedule (paper:
+        none, 0). Adam's first updates are about the learning rate in every weight whatever the
+        gradient; at 2e-3 they can throw the flow out of the frame for good (docs/DESIGN.md,
+        "Training health").
       beta1, beta2: Adam moments (paper: 0.9, 0.999).
       adam_epsilon: Adam's epsilon (Keras default; the paper does not give one).
       smoothness_start_fraction: fraction of the epochs with lambda_sd = 0 (paper: 0.5).
-      occlusion_start_fraction: fraction of the epochs before the predicted occlusion masks L_ir (the
-        paper leaves it open; `schedule.occlusion_weight` says why it is not 0).
+      occlusion_start_fraction: fraction of the epochs before the predicted occlusion masks L_ir
+        (the paper leaves it open; `schedule.occlusion_weight` says why it is not 0).
       loss: weights and constants of the objective.
       seed: seed of the model initialisation and of the data order.
-      deterministic: enable `tf.config.experimental.enable_op_determinism` (bitwise reproducible runs).
+      deterministic: enable `tf.config.experimental.enable_op_determinism` (bitwise reproducible
+        runs).
       precision: Keras policy of the model during training (PRECISIONS). "float32" (the paper's), or
-        "mixed_bfloat16": convolutions compute in bfloat16, variables and every prediction, warp, cost volume,
-        normalisation and loss stay in float32 (`model.layers.FLOAT32`). bfloat16 has float32's exponent range,
-        so no loss scaling is needed; checkpoints are the same float32 variables either way, so evaluation and
-        export (which build the model in float32) read them unchanged. Mixed float16 would need dynamic loss
-        scaling in the train step and is not offered.
+        "mixed_bfloat16": convolutions compute in bfloat16, variables and every prediction, warp,
+        cost volume, normalisation and loss stay in float32 (`model.layers.FLOAT32`). bfloat16 has
+        float32's exponent range, so no loss scaling is needed; checkpoints are the same float32
+        variables either way, so evaluation and export (which build the model in float32) read them
+        unchanged. Mixed float16 would need dynamic loss scaling in the train step and is not
+        offered.
       run_eagerly: run the train step eagerly (debugging) instead of as a `tf.function`.
       devices: devices of the MirroredStrategy; empty = every visible GPU, else the CPU.
       checkpoint_every: steps between checkpoints (also written at every epoch end and at the end).
       keep_checkpoints: checkpoints kept by the CheckpointManager.
-      init_from: a run directory or checkpoint prefix whose MODEL weights start a new run (fine-tuning);
-        ignored when the run directory has a checkpoint of its own.
+      init_from: a run directory or checkpoint prefix whose MODEL weights start a new run
+        (fine-tuning); ignored when the run directory has a checkpoint of its own.
       max_nonfinite_steps: consecutive non-finite steps (loss or gradient) that stop the run.
       log_every: steps between metrics.jsonl records and TensorBoard scalars.
       image_every: steps between TensorBoard image summaries; 0 disables them.
       progress: draw the console progress bar.
-      collapse_warmup_steps: steps before the pose-collapse warning looks at the logged health measures (an
-        untrained free pose head is order-blind; docs/DESIGN.md "Training health").
-      collapse_translation: mean |t| per frame (model units) below which the pose counts as collapsing to
-        zero motion. An untrained net gives 1e-3 to 6e-3 (antisymmetric head) or 1e-2 to 4e-2 (free head; the
-        pose head scales by 0.01), the demo learns about 2.5e-3; the default is a fifth of that.
-      collapse_asymmetry: order asymmetry `|pose(a,b) + pose(b,a)| / |pose(a,b) - pose(b,a)|` above which the
-        pose counts as order-blind (0 = a flip negates the pose, about 1 = unrelated poses).
-      collapse_patience: consecutive logged steps that must agree before the warning (once per episode).
-      collapse_flow_inside: share of pixels whose flow lands in the next frame (`flow_inside`) below which
-        the flow counts as having left the frame.
+      collapse_warmup_steps: steps before the pose-collapse warning looks at the logged health
+        measures (an untrained free pose head is order-blind; docs/DESIGN.md "Training health").
+      collapse_translation: mean |t| per frame (model units) below which the pose counts as
+        collapsing to zero motion. An untrained net gives 1e-3 to 6e-3 (antisymmetric head) or 1e-2
+        to 4e-2 (free head; the pose head scales by 0.01), the demo learns about 2.5e-3; the default
+        is a fifth of that.
+      collapse_asymmetry: order asymmetry `|pose(a,b) + pose(b,a)| / |pose(a,b) - pose(b,a)|` above
+        which the pose counts as order-blind (0 = a flip negates the pose, about 1 = unrelated
+        poses).
+      collapse_patience: consecutive logged steps that must agree before the warning (once per
+        episode).
+      collapse_flow_inside: share of pixels whose flow lands in the next frame (`flow_inside`) below
+        which the flow counts as having left the frame.
       eval_every: steps between held-out evaluations (depth AbsRel, flow EPE, pose ATE) written to
         `RUN/eval_curve.jsonl` and drawn into `RUN/learning_curves.png`; 0 = none.
-      eval_data_dir: the held-out set of `eval_every`, in the synthetic layout (`dfpnet-synth --seed=1`).
-      eval_max_pairs: frame pairs scored per task and evaluation (pose: at least one 5-frame snippet).
+      eval_data_dir: the held-out set of `eval_every`, in the synthetic layout
+        (`dfpnet-synth --seed=1`).
+      eval_max_pairs: frame pairs scored per task and evaluation (pose: at least one 5-frame
+        snippet).
     """
 
     # `from_dict` builds the nested loss config from its dict (`JsonConfig`).
@@ -211,9 +224,10 @@ def _parse_value(text: str, current: Any, field_type: Any, where: str) -> Any:
 def apply_overrides(config, overrides: Iterable[str], section: str = "config"):
     """Returns a copy of a (frozen or not) dataclass with `field=value` overrides applied.
 
-    Nested dataclass fields are addressed with dots (`loss.lambda_sd=0.5`). Values are parsed into the
-    type of the field's current value. The checks of each dataclass (`__post_init__`) run once, after the
-    last override, so that fields checked together (`eval_every` needs `eval_data_dir`) can come in any order.
+    Nested dataclass fields are addressed with dots (`loss.lambda_sd=0.5`). Values are parsed into
+    the type of the field's current value. The checks of each dataclass (`__post_init__`) run once,
+    after the last override, so that fields checked together (`eval_every` needs `eval_data_dir`)
+    can come in any order.
 
     Args:
       config: a dataclass instance (TrainConfig, DFPNetConfig, DataConfig, ...).
@@ -224,7 +238,8 @@ def apply_overrides(config, overrides: Iterable[str], section: str = "config"):
       a new instance of `type(config)`.
 
     Raises:
-      ValueError: an override without `=`, or naming a field that does not exist, or a value of the wrong type.
+      ValueError: an override without `=`, or naming a field that does not exist, or a value of the
+        wrong type.
     """
     for item in overrides:
         if "=" not in item:
@@ -249,14 +264,16 @@ def _override(config, path, text, where):
     else:
         hints = typing.get_type_hints(type(config))
         value = _parse_value(text, current, hints.get(name), where)
-    # No `dataclasses.replace` here: it would check each intermediate config; `_checked` checks the last.
+    # No `dataclasses.replace` here: it would check each intermediate config; `_checked` checks the
+    # last.
     replaced = copy.copy(config)
     object.__setattr__(replaced, name, value)
     return replaced
 
 
 def _checked(config):
-    """Rebuilds a dataclass through its constructor, nested ones first, so that every `__post_init__` runs."""
+    """Rebuilds a dataclass through its constructor, nested ones first, so that every
+    `__post_init__` runs."""
     nested = {
         f.name: _checked(getattr(config, f.name))
         for f in dataclasses.fields(config)

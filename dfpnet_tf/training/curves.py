@@ -1,17 +1,20 @@
-"""Learning curves: the held-out evaluation during training, `RUN/eval_curve.jsonl` and `RUN/learning_curves.png`.
+"""Learning curves: the held-out evaluation during training, `RUN/eval_curve.jsonl` and
+`RUN/learning_curves.png`.
 
-Every `TrainConfig.eval_every` steps the training model is scored in-process on a held-out set in the
-synthetic layout (`dfpnet-synth`) with the project's own evaluation: `evaluation.predict.KerasPredictor`
-for the predictions, `evaluation.depth.DepthEvaluator` (AbsRel by the protocol of `dfpnet-eval`),
-`evaluation.flow.FlowEvaluator` (EPE) and `evaluation.pose` (ATE of the chained poses over 5-frame
-snippets). The cost is bounded: `HeldOutSet` keeps the first `max_pairs` pairs of the set and reads their
-frames and ground truth once. The trivial baselines (a constant depth map, zero flow, zero motion) are
-scored once, by the same evaluators on the same pairs.
+Every `TrainConfig.eval_every` steps the training model is scored in-process on a held-out set in
+the synthetic layout (`dfpnet-synth`) with the project's own evaluation:
+`evaluation.predict.KerasPredictor` for the predictions, `evaluation.depth.DepthEvaluator` (AbsRel
+by the protocol of `dfpnet-eval`), `evaluation.flow.FlowEvaluator` (EPE) and `evaluation.pose` (ATE
+of the chained poses over 5-frame snippets). The cost is bounded: `HeldOutSet` keeps the first
+`max_pairs` pairs of the set and reads their frames and ground truth once. The trivial baselines (a
+constant depth map, zero flow, zero motion) are scored once, by the same evaluators on the same
+pairs.
 
-`eval_curve.jsonl` starts with a header record `{"baselines": {...}, "eval_data_dir": ..., "pairs": {...}}`,
-then holds one record per evaluation `{"step", "abs_rel", "epe", "ate_mean", "seconds"}`. After every
-evaluation `learning_curves.png` is redrawn with OpenCV: one panel per metric against the step, with the
-baseline as a dashed horizontal line.
+`eval_curve.jsonl` starts with a header record
+`{"baselines": {...}, "eval_data_dir": ..., "pairs": {...}}`, then holds one record per evaluation
+`{"step", "abs_rel", "epe", "ate_mean", "seconds"}`. After every evaluation `learning_curves.png` is
+redrawn with OpenCV: one panel per metric against the step, with the baseline as a dashed horizontal
+line.
 """
 
 import json
@@ -38,7 +41,8 @@ METRICS = ("abs_rel", "epe", "ate_mean")
 TITLES = {"abs_rel": "depth AbsRel", "epe": "flow EPE (px)", "ate_mean": "pose ATE"}
 BASELINE_NAMES = {"abs_rel": "constant depth", "epe": "zero flow", "ate_mean": "zero motion"}
 PANEL_HEIGHT, PANEL_WIDTH = 300, 400
-# The plot area inside a panel leaves room for the y labels (left), the title (top) and the x labels (bottom).
+# The plot area inside a panel leaves room for the y labels (left), the title (top) and the x labels
+# (bottom).
 _LEFT, _RIGHT, _TOP, _BOTTOM = 66, 14, 30, 42
 _FONT, _FONT_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.4
 _BLACK, _GRID, _CURVE, _BASELINE = (0, 0, 0), (225, 225, 225), (190, 90, 0), (40, 40, 210)
@@ -47,11 +51,12 @@ _BLACK, _GRID, _CURVE, _BASELINE = (0, 0, 0), (225, 225, 225), (190, 90, 0), (40
 class HeldOutSet:
     """The first `max_pairs` pairs of a synthetic-layout set with their ground truth, read once.
 
-    Depth and flow take the first `max_pairs` items that `evaluation.datasets` lists; pose takes the first
-    `max(max_pairs + 1, 5)` frames of the first drive (at least one 5-frame snippet).
+    Depth and flow take the first `max_pairs` items that `evaluation.datasets` lists; pose takes the
+    first `max(max_pairs + 1, 5)` frames of the first drive (at least one 5-frame snippet).
 
     Args:
-      data_dir: root of the set (`<date>/<date>_drive_<id>_sync/` with depth PNGs, flow_occ/ and poses.txt).
+      data_dir: root of the set (`<date>/<date>_drive_<id>_sync/` with depth PNGs, flow_occ/ and
+        poses.txt).
       max_pairs: pairs per task.
 
     Raises:
@@ -83,7 +88,8 @@ class HeldOutSet:
             )
             for item in datasets.flow_items("synthetic", data_dir)[:max_pairs]
         ]
-        # The first depth item is <drive>/image_02/data/<frame>.png; the drive id is the name's last field.
+        # The first depth item is <drive>/image_02/data/<frame>.png; the drive id is the name's last
+        # field.
         drive = os.path.basename(
             os.path.dirname(os.path.dirname(os.path.dirname(depth_items[0].image_t)))
         )
@@ -108,7 +114,8 @@ class HeldOutSet:
     def predictions(
         self, predictor: predict.Predictor
     ) -> Tuple[List[np.ndarray], List[np.ndarray], np.ndarray]:
-        """A model's predictions on the set: (depths, flows, [pose_frames - 1, 4, 4] relative poses)."""
+        """A model's predictions on the set: (depths, flows, [pose_frames - 1, 4, 4] relative
+        poses)."""
         depths = [predictor.depth(image_t, image_t1) for image_t, image_t1, _, _ in self.depth]
         flows = [predictor.flow(image_t, image_t1) for image_t, image_t1, _, _, _ in self.flow]
         poses = [predictor.pose(a, b) for a, b in zip(self.pose_frames[:-1], self.pose_frames[1:])]
@@ -141,7 +148,8 @@ class HeldOutSet:
         }
 
     def baselines(self) -> Dict[str, float]:
-        """The trivial predictions scored like a model: constant depth, zero flow, zero motion (`METRICS` keys)."""
+        """The trivial predictions scored like a model: constant depth, zero flow, zero motion
+        (`METRICS` keys)."""
         return self.score(
             [np.ones_like(gt) for _, _, gt, _ in self.depth],
             [np.zeros_like(gt) for _, _, gt, _, _ in self.flow],
@@ -150,7 +158,8 @@ class HeldOutSet:
 
 
 class LearningCurves:
-    """Scores a training model on a `HeldOutSet`, appends to `RUN/eval_curve.jsonl`, redraws the PNG.
+    """Scores a training model on a `HeldOutSet`, appends to `RUN/eval_curve.jsonl`, redraws the
+    PNG.
 
     Args:
       run_dir: the run directory.
@@ -199,7 +208,8 @@ class LearningCurves:
 
 
 def axis_ticks(low: float, high: float, integer: bool = False, count: int = 5) -> List[float]:
-    """Round tick values (1, 2 or 5 times a power of ten apart) from at or below `low` to at or above `high`.
+    """Round tick values (1, 2 or 5 times a power of ten apart) from at or below `low` to at or
+    above `high`.
 
     Args:
       low, high: the data range (equal values get a range around them).

@@ -1,23 +1,24 @@
 """Training health: four cheap measures of what the unsupervised objective is converging to, and the
 detector that turns a collapsing pose into one warning.
 
-The photometric loss alone does not say whether the network has found the geometry: a pose that shrinks to
-zero motion, or that ignores the order of its two frames, still lowers L_vs while depth loses its parallax
-(docs/DESIGN.md, "Training health"). The measures, each a pure function returning one value per example:
+The photometric loss alone does not say whether the network has found the geometry: a pose that
+shrinks to zero motion, or that ignores the order of its two frames, still lowers L_vs while depth
+loses its parallax (docs/DESIGN.md, "Training health"). The measures, each a pure function returning
+one value per example:
 
 - `translation_magnitude`: |t| of the forward pose;
-- `order_asymmetry`: |pose(a, b) + pose(b, a)| / |pose(a, b) - pose(b, a)|, 0 when a flipped pair gets the
-  negated pose, large when it gets the same pose (order-blind);
-- `static_share`: the share of valid pixels where the unwarped source frame is closer to the target than
-  the source warped by depth and pose;
+- `order_asymmetry`: |pose(a, b) + pose(b, a)| / |pose(a, b) - pose(b, a)|, 0 when a flipped pair
+  gets the negated pose, large when it gets the same pose (order-blind);
+- `static_share`: the share of valid pixels where the unwarped source frame is closer to the target
+  than the source warped by depth and pose;
 - `disparity_spread`: std / mean of the disparity map (0 = flat);
-- `flow_inside_share`: the share of pixels whose forward flow lands inside the next frame. L_ir is a mean
-  over those pixels only, so a flow that leaves the frame everywhere makes L_ir exactly 0, with no gradient
-  to bring it back (docs/DESIGN.md, "Training health").
+- `flow_inside_share`: the share of pixels whose forward flow lands inside the next frame. L_ir is a
+  mean over those pixels only, so a flow that leaves the frame everywhere makes L_ir exactly 0, with
+  no gradient to bring it back (docs/DESIGN.md, "Training health").
 
-`health_terms` evaluates all five on the outputs of the two passes; `CollapseDetector` reads the logged
-values and says, once per episode, when the pose collapses toward zero motion or is order-blind, and when
-the flow has left the frame.
+`health_terms` evaluates all five on the outputs of the two passes; `CollapseDetector` reads the
+logged values and says, once per episode, when the pose collapses toward zero motion or is
+order-blind, and when the flow has left the frame.
 """
 
 import collections
@@ -72,9 +73,9 @@ def translation_magnitude(pose):
 def order_asymmetry(pose_forward, pose_backward, epsilon=ASYMMETRY_EPSILON):
     """How much a pair's pose ignores the order of its frames: `|a + b| / (|a - b| + epsilon)`.
 
-    A network aware of the order gives the flipped pair the inverse motion, to first order the negated
-    vector (`b = -a`: 0). Independent poses give about 1; the same pose for both orders gives
-    `2 |a| / epsilon`, which is large.
+    A network aware of the order gives the flipped pair the inverse motion, to first order the
+    negated vector (`b = -a`: 0). Independent poses give about 1; the same pose for both orders
+    gives `2 |a| / epsilon`, which is large.
 
     Args:
       pose_forward: [B, 6] pose of (I_t, I_t+1).
@@ -92,11 +93,13 @@ def order_asymmetry(pose_forward, pose_backward, epsilon=ASYMMETRY_EPSILON):
 
 
 def static_share(target, source, warped, valid):
-    """Share of the valid pixels where staying still explains the target better than the predicted motion.
+    """Share of the valid pixels where staying still explains the target better than the predicted
+    motion.
 
-    A pixel counts when `|I_t - I_s| < |I_t - I_s_warped|` on the channel mean (the grayscale difference for
-    the network's one-channel frames). A perfect warp counts nowhere; an exactly zero motion, whose warp is
-    the unwarped source, counts nowhere either, so read it beside `translation_magnitude`.
+    A pixel counts when `|I_t - I_s| < |I_t - I_s_warped|` on the channel mean (the grayscale
+    difference for the network's one-channel frames). A perfect warp counts nowhere; an exactly zero
+    motion, whose warp is the unwarped source, counts nowhere either, so read it beside
+    `translation_magnitude`.
 
     Args:
       target: [B, H, W, C] target frame I_t.
@@ -134,7 +137,8 @@ def disparity_spread(disparity):
 
 
 def flow_inside_share(flow):
-    """Share of the pixels whose flow lands inside the frame it points into (`sampling.flow_inside`).
+    """Share of the pixels whose flow lands inside the frame it points into
+    (`sampling.flow_inside`).
 
     Args:
       flow: [B, H, W, 2] forward flow `(u, v)` in pixels.
@@ -149,14 +153,14 @@ def health_terms(frames, K, forward, backward) -> Dict[str, tf.Tensor]:
     """The five measures of one batch, from the outputs of the two passes (no model call).
 
     `static_share` warps I_t+1 into I_t with the full-resolution depth and the forward pose through
-    `losses.synthesize_view`, the warp of L_vs, because it needs that warp's validity mask, which the
-    objective does not return; it costs one one-channel bilinear sample.
+    `losses.synthesize_view`, the warp of L_vs, because it needs that warp's validity mask, which
+    the objective does not return; it costs one one-channel bilinear sample.
 
     Args:
       frames: [B, H, W, 2c] (I_t, I_t+1) stacked on the last axis, the network input.
       K: [B, 3, 3] intrinsics.
-      forward: model outputs on (I_t, I_t+1): `pose` [B, 6], `depth` and `disparity` [B, H, W, 1], `flow`
-        [B, H, W, 2].
+      forward: model outputs on (I_t, I_t+1): `pose` [B, 6], `depth` and `disparity` [B, H, W, 1],
+        `flow` [B, H, W, 2].
       backward: model outputs on (I_t+1, I_t): `pose` [B, 6].
 
     Returns:
@@ -187,13 +191,15 @@ class _Reading:
 
 
 class CollapseDetector:
-    """Watches the logged `trans_mag`, `pose_asym` and `flow_inside`, and warns once per episode of collapse.
+    """Watches the logged `trans_mag`, `pose_asym` and `flow_inside`, and warns once per episode of
+    collapse.
 
-    After `warmup_steps`, an episode starts when `patience` consecutive readings all have a translation
-    below `min_translation`, or all have an order asymmetry above `max_asymmetry`. `update` then returns one
-    message; it returns None for the rest of the episode, which ends at the first healthy reading. The flow
-    has episodes of its own: `patience` consecutive readings with `flow_inside` below `min_flow_inside`
-    (a reading without `flow_inside` counts as a flow inside the frame).
+    After `warmup_steps`, an episode starts when `patience` consecutive readings all have a
+    translation below `min_translation`, or all have an order asymmetry above `max_asymmetry`.
+    `update` then returns one message; it returns None for the rest of the episode, which ends at
+    the first healthy reading. The flow has episodes of its own: `patience` consecutive readings
+    with `flow_inside` below `min_flow_inside` (a reading without `flow_inside` counts as a flow
+    inside the frame).
 
     Args:
       warmup_steps: readings at or before this step are ignored (an untrained free pose head is
@@ -201,7 +207,8 @@ class CollapseDetector:
       min_translation: mean |t| per frame below which the pose counts as collapsing to zero motion.
       max_asymmetry: order asymmetry above which the pose counts as order-blind.
       patience: consecutive readings that must agree before warning.
-      min_flow_inside: share of pixels whose flow stays in the frame below which the flow counts as gone.
+      min_flow_inside: share of pixels whose flow stays in the frame below which the flow counts as
+        gone.
     """
 
     def __init__(

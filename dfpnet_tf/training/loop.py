@@ -1,19 +1,22 @@
-"""`train()`: the custom training loop of DFPNet under a `tf.distribute` strategy (paper section 4.1).
+"""`train()`: the custom training loop of DFPNet under a `tf.distribute` strategy (paper section
+4.1).
 
-`_build_run` makes everything before the first step: the strategy checks, the seeding, the dataset, the
-model and Adam, the checkpoints with automatic resume, the step function and the reporters. Each step then
-takes its weights from `schedule.step_weights` (the epoch counter `step // steps_per_epoch`, the smoothness
-switch with lambda_sd = 0 for the first half of the epochs, Adam's learning rate decayed by 0.9 at every
-epoch boundary after an optional warm-up), passes the non-finite guard (`_NonFiniteGuard`: a skipped update is logged;
-`max_nonfinite_steps` in a row stop the run with `NonFiniteLossError`), is reported (`_Reporter`:
-metrics.jsonl, TensorBoard, progress bar, the health measures of `health` and their collapse warnings,
-and the optional held-out evaluation of `curves` every `eval_every` steps, a failed evaluation being a
-warning, never the end of the run), and is checkpointed every `checkpoint_every` steps and at every epoch
-end (and when the time budget runs out or a signal stops the run).
+`_build_run` makes everything before the first step: the strategy checks, the seeding, the dataset,
+the model and Adam, the checkpoints with automatic resume, the step function and the reporters. Each
+step then takes its weights from `schedule.step_weights` (the epoch counter
+`step // steps_per_epoch`, the smoothness switch with lambda_sd = 0 for the first half of the
+epochs, Adam's learning rate decayed by 0.9 at every epoch boundary after an optional warm-up),
+passes the non-finite guard (`_NonFiniteGuard`: a skipped update is logged; `max_nonfinite_steps` in
+a row stop the run with `NonFiniteLossError`), is reported (`_Reporter`: metrics.jsonl, TensorBoard,
+progress bar, the health measures of `health` and their collapse warnings, and the optional held-out
+evaluation of `curves` every `eval_every` steps, a failed evaluation being a warning, never the end
+of the run), and is checkpointed every `checkpoint_every` steps and at every epoch end (and when the
+time budget runs out or a signal stops the run).
 
 The data arrive as GLOBAL batches from a local `tf.data` iterator (checkpointed with the rest); the
-train step gives each replica its slice. Every worker of a multi-worker run reads the same global batch,
-which keeps a multi-worker run numerically the same as a single-machine run of the same global batch.
+train step gives each replica its slice. Every worker of a multi-worker run reads the same global
+batch, which keeps a multi-worker run numerically the same as a single-machine run of the same
+global batch.
 """
 
 import dataclasses
@@ -48,8 +51,8 @@ class TrainResult:
       nonfinite_skipped: updates skipped by this process because of a non-finite loss or gradient.
       model: the trained Keras model.
       out_of_time: True when `TrainConfig.max_minutes` ran out before the planned total.
-      interrupted_by: "SIGINT" or "SIGTERM" when a signal stopped the run before the planned total (after a
-        checkpoint at the step it stopped at), else None.
+      interrupted_by: "SIGINT" or "SIGTERM" when a signal stopped the run before the planned total
+        (after a checkpoint at the step it stopped at), else None.
     """
 
     step: int
@@ -90,8 +93,9 @@ def _check_existing_config(run_dir, model_config):
 def _check_weights_finite(model: tf.keras.Model, step: int) -> None:
     """Raises NonFiniteLossError instead of checkpointing weights that hold inf or nan.
 
-    The train step applies only finite gradients, but a finite gradient can still overflow a weight; a
-    checkpoint of such weights would poison every resume, so the run stops with the previous one kept.
+    The train step applies only finite gradients, but a finite gradient can still overflow a weight;
+    a checkpoint of such weights would poison every resume, so the run stops with the previous one
+    kept.
     """
     bad = [v.name for v in model.weights if not bool(tf.reduce_all(tf.math.is_finite(v)))]
     if bad:
@@ -109,7 +113,8 @@ def _warn(progress: Optional[reporting.ProgressBar], text: str):
 
 
 def _input_size(dataset: tf.data.Dataset, data_config) -> Tuple[int, int]:
-    """(height, width) of the training frames: from the batches' shape, else from the data config."""
+    """(height, width) of the training frames: from the batches' shape, else from the data
+    config."""
     height, width = dataset.element_spec["image"].shape[1:3]
     if height is None or width is None:
         if data_config is None:
@@ -124,7 +129,8 @@ def _input_size(dataset: tf.data.Dataset, data_config) -> Tuple[int, int]:
 def _held_out_evaluation(
     learning_curves: curves.LearningCurves, step: int, progress: Optional[reporting.ProgressBar]
 ) -> float:
-    """Evaluates on the held-out set; reports the result or the failure. Returns the seconds it took."""
+    """Evaluates on the held-out set; reports the result or the failure. Returns the seconds it
+    took."""
     start = time.monotonic()
     try:
         record = learning_curves.evaluate(step)
@@ -168,7 +174,8 @@ class _NonFiniteGuard:
         self.skipped = 0
 
     def update(self, current: int, logs: Dict[str, float]) -> None:
-        """Counts step `current`; raises NonFiniteLossError on the `limit`-th non-finite step in a row."""
+        """Counts step `current`; raises NonFiniteLossError on the `limit`-th non-finite step in a
+        row."""
         if logs["finite"] < 0.5:
             self._consecutive += 1
             self.skipped += 1
@@ -195,7 +202,8 @@ class _NonFiniteGuard:
             self._consecutive = 0
 
     def check_run(self, start_step: int, current: int, logs: Dict[str, float]) -> None:
-        """Raises NonFiniteLossError when every step of this run (steps start_step+1..current) was skipped."""
+        """Raises NonFiniteLossError when every step of this run (steps start_step+1..current) was
+        skipped."""
         if current > start_step and self.skipped == current - start_step:
             raise NonFiniteLossError(
                 f"every one of the {self.skipped} steps of this run (steps {start_step + 1}-{current}) had a "
@@ -205,13 +213,14 @@ class _NonFiniteGuard:
 
 
 class _Reporter:
-    """The per-step reports: metrics.jsonl, TensorBoard, log or progress bar, collapse warning, pictures.
+    """The per-step reports: metrics.jsonl, TensorBoard, log or progress bar, collapse warning,
+    pictures.
 
-    It also runs the held-out evaluation every `eval_every` steps. Only the chief writes (the others hold
-    None).
+    It also runs the held-out evaluation every `eval_every` steps. Only the chief writes (the others
+    hold None).
 
-    Building it opens the logs, takes the picture sample, and evaluates the untrained model on the held-out
-    set when a fresh run has one (the start of the learning curves).
+    Building it opens the logs, takes the picture sample, and evaluates the untrained model on the
+    held-out set when a fresh run has one (the start of the learning curves).
 
     Args:
       run_dir: the run directory.
@@ -221,7 +230,8 @@ class _Reporter:
       dataset: the training dataset (its first batch gives the picture sample).
       held_out: `curves.HeldOutSet`, or None without held-out evaluation.
       input_hw: (height, width) of the training frames, for the held-out evaluation.
-      start_step, total_steps, steps_per_epoch: the run's first step, planned total and epoch length.
+      start_step, total_steps, steps_per_epoch: the run's first step, planned total and epoch
+        length.
     """
 
     def __init__(
@@ -273,7 +283,8 @@ class _Reporter:
         self._interval_start, self._interval_steps = time.monotonic(), 0
 
     def report(self, current: int, logs: Dict[str, float], skipped: int) -> None:
-        """Reports step `current` (its logs, and the updates skipped so far) where its intervals say."""
+        """Reports step `current` (its logs, and the updates skipped so far) where its intervals
+        say."""
         config, last = self._config, current == self._total_steps
         self._interval_steps += 1
         if self._metrics is not None and (current % config.log_every == 0 or last):
@@ -287,7 +298,8 @@ class _Reporter:
             self.progress.update(current, _progress_values(logs))
 
     def _log(self, current: int, logs: Dict[str, float], skipped: int) -> None:
-        """One line of metrics.jsonl and TensorBoard scalars, the log line, and the pose-collapse check."""
+        """One line of metrics.jsonl and TensorBoard scalars, the log line, and the pose-collapse
+        check."""
         now = time.monotonic()
         record = {
             key: logs[key]
@@ -355,7 +367,8 @@ def _check_strategy(strategy: tf.distribute.Strategy, train_config: config_lib.T
 def _training_data(
     train_config, data_config, dataset, pairs_per_epoch
 ) -> Tuple[tf.data.Dataset, int]:
-    """(dataset of GLOBAL batches, steps per epoch): the given dataset, else one built from `data_config`."""
+    """(dataset of GLOBAL batches, steps per epoch): the given dataset, else one built from
+    `data_config`."""
     batch_size = train_config.batch_size
     if dataset is None:
         from data_pipeline import (
@@ -389,8 +402,8 @@ def _build_model(model_config, train_config, strategy, learning_rate) -> Tuple[t
 
 
 def _start(strategy, train_config) -> tf.distribute.Strategy:
-    """The run's strategy, checked against the config, with determinism and seeds set before anything is
-    built."""
+    """The run's strategy, checked against the config, with determinism and seeds set before
+    anything is built."""
     strategy = strategy or strategy_lib.make_strategy(train_config.devices)
     _check_strategy(strategy, train_config)
     if train_config.deterministic:
@@ -404,8 +417,9 @@ def _start(strategy, train_config) -> tf.distribute.Strategy:
 
 
 def _restored_checkpoints(run_dir, train_config, strategy, state) -> checkpoint_lib.RunCheckpoints:
-    """The run's checkpoints, with the latest one restored into `state` (model, optimizer, step, epoch,
-    iterator); a run with none starts from `init_from`'s weights when it names a checkpoint."""
+    """The run's checkpoints, with the latest one restored into `state` (model, optimizer, step,
+    epoch, iterator); a run with none starts from `init_from`'s weights when it names a
+    checkpoint."""
     model, optimizer, step, epoch, iterator = state
     checkpoints = checkpoint_lib.RunCheckpoints(
         run_dir,
@@ -441,7 +455,8 @@ def _build_run(
     _check_existing_config(run_dir, model_config)
     held_out = input_hw = None
     if chief and train_config.eval_every:
-        # Read before anything is written: a missing or malformed held-out set fails the run at once.
+        # Read before anything is written: a missing or malformed held-out set fails the run at
+        # once.
         held_out = curves.HeldOutSet(train_config.eval_data_dir, train_config.eval_max_pairs)
         input_hw = _input_size(dataset, data_config)
     if chief:
@@ -520,14 +535,15 @@ def _checkpoint_if_due(
 ) -> Tuple[bool, bool]:
     """Checkpoints after step `current` when one is due, and says whether the run stops there.
 
-    A checkpoint is due every `checkpoint_every` steps, at every epoch end, at the last step, and before
-    stopping early.
+    A checkpoint is due every `checkpoint_every` steps, at every epoch end, at the last step, and
+    before stopping early.
 
     Args:
       signal: the name of the signal received so far, or None.
 
     Returns:
-      (out_of_time, interrupted): whether the run stops here because `max_minutes` ran out or on `signal`.
+      (out_of_time, interrupted): whether the run stops here because `max_minutes` ran out or on
+        `signal`.
     """
     out_of_time = (
         run.deadline is not None and current < run.total_steps and time.monotonic() >= run.deadline
@@ -574,13 +590,15 @@ def train(
     """Trains (or resumes training of) DFPNet in `run_dir`.
 
     Args:
-      run_dir: run directory (INTERFACES.md): config.json, checkpoints/, metrics.jsonl, tensorboard/.
+      run_dir: run directory (INTERFACES.md): config.json, checkpoints/, metrics.jsonl,
+        tensorboard/.
       model_config: `DFPNetConfig`.
       train_config: `TrainConfig`.
       data_config: `data_pipeline.DataConfig`; used to build the dataset when `dataset` is None.
       dataset: optional infinite dataset of GLOBAL batches (dicts with `image` [N, H, W, 2] and `K`
         [N, 3, 3], N = `train_config.batch_size`), e.g. in-memory pairs in tests.
-      pairs_per_epoch: pairs per epoch of `dataset` (needed with `dataset` unless `steps_per_epoch` is set).
+      pairs_per_epoch: pairs per epoch of `dataset` (needed with `dataset` unless `steps_per_epoch`
+        is set).
       strategy: a strategy to use; None builds one with `strategy.make_strategy`.
 
     Returns:
@@ -588,14 +606,15 @@ def train(
 
     Raises:
       NonFiniteLossError: `max_nonfinite_steps` consecutive non-finite steps.
-      ValueError: inconsistent configuration (batch not divisible by replicas, unknown epoch length, a run
-        directory that holds a different model).
+      ValueError: inconsistent configuration (batch not divisible by replicas, unknown epoch length,
+        a run directory that holds a different model).
     """
     run = _build_run(
         run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy
     )
     current, logs, out_of_time = run.start_step, {}, False
-    # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others (interrupt.py).
+    # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others
+    # (interrupt.py).
     multi_worker = isinstance(run.strategy, tf.distribute.MultiWorkerMirroredStrategy)
     with interrupt.StopRequest(enabled=not multi_worker) as stop_request:
         while current < run.total_steps:

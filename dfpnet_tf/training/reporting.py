@@ -1,11 +1,12 @@
 """What a run reports: RUN/metrics.jsonl, TensorBoard scalars and images, the console progress bar.
 
 - `MetricsLog` appends one JSON object per logged step; on resume it drops the records beyond the
-  restored step, so that a `kill -9` and resume leave each step logged once (the held-out evaluation's
-  `eval_curve.jsonl` goes through it too).
-- `TensorBoardLog` writes scalars (each loss term, the health measures, learning rate, lambda_sd, gradient
-  norm, steps/s) and images (input, depth, flow colour, occlusion, synthesised views).
-- `ProgressBar` draws `step/total [=====>    ] ETA` on one console line, and prints warnings above it.
+  restored step, so that a `kill -9` and resume leave each step logged once (the held-out
+  evaluation's `eval_curve.jsonl` goes through it too).
+- `TensorBoardLog` writes scalars (each loss term, the health measures, learning rate, lambda_sd,
+  gradient norm, steps/s) and images (input, depth, flow colour, occlusion, synthesised views).
+- `ProgressBar` draws `step/total [=====>    ] ETA` on one console line, and prints warnings
+  above it.
 Flow pictures use `dfpnet_tf.visualize.flow_to_color`, the colour wheel of dfpnet-infer's PNGs.
 """
 
@@ -30,8 +31,8 @@ class MetricsLog:
 
     Args:
       run_dir: the run directory.
-      resume_step: the step the run resumes from; records with a larger `step` (written after the last
-        checkpoint by a process that was killed) are dropped, records without a `step` kept.
+      resume_step: the step the run resumes from; records with a larger `step` (written after the
+        last checkpoint by a process that was killed) are dropped, records without a `step` kept.
       filename: the file in `run_dir`.
     """
 
@@ -57,15 +58,17 @@ class MetricsLog:
     def write(self, record: Mapping[str, object]):
         """Appends one record (flushed, so that a killed run keeps what it logged).
 
-        The file is strict JSON (`strict_json_record`): a non-finite value is written as null and named
-        under `"nonfinite"`, since Python's `NaN` and `Infinity` are rejected by most other parsers.
+        The file is strict JSON (`strict_json_record`): a non-finite value is written as null and
+        named under `"nonfinite"`, since Python's `NaN` and `Infinity` are rejected by most other
+        parsers.
         """
         with open(self.path, "a", encoding="utf-8") as f:
             f.write(json.dumps(strict_json_record(record), sort_keys=True, allow_nan=False) + "\n")
 
 
 def strict_json_record(record: Mapping[str, object]) -> Dict[str, object]:
-    """`record` with each non-finite float value replaced by None, their keys listed under `"nonfinite"`.
+    """`record` with each non-finite float value replaced by None, their keys listed under
+    `"nonfinite"`.
 
     Args:
       record: a flat dict of JSON-ready values.
@@ -86,7 +89,8 @@ def strict_json_record(record: Mapping[str, object]) -> Dict[str, object]:
 
 
 def read_metrics(run_dir: str, filename: str = METRICS_FILE):
-    """The records of `RUN/metrics.jsonl` (or of `filename` in the run directory) as a list of dicts."""
+    """The records of `RUN/metrics.jsonl` (or of `filename` in the run directory) as a list of
+    dicts."""
     with open(os.path.join(run_dir, filename), encoding="utf-8") as f:
         return [json.loads(line) for line in f if line.strip()]
 
@@ -109,7 +113,8 @@ class TensorBoardLog:
                 tf.summary.scalar(key, value)
 
     def images(self, step: int, pictures: Mapping[str, tf.Tensor]):
-        """Writes the pictures of `step.make_picture_fn` (flow colour-coded, the rest as they are)."""
+        """Writes the pictures of `step.make_picture_fn` (flow colour-coded, the rest as they
+        are)."""
         with self._writer.as_default(step=step):
             for key, value in pictures.items():
                 if key == "flow":
@@ -176,8 +181,10 @@ class ProgressBar:
         self._stream.flush()
 
     def message(self, text: str):
-        """Prints `text` on a line of its own over the bar; the next `update` draws the bar below it."""
-        # Padded to the bar's length, which a plain carriage return would leave showing behind a short text.
+        """Prints `text` on a line of its own over the bar; the next `update` draws the bar below
+        it."""
+        # Padded to the bar's length, which a plain carriage return would leave showing behind a
+        # short text.
         self._stream.write("\r" + text.ljust(self._drawn) + "\n")
         self._stream.flush()
 

@@ -1,9 +1,11 @@
-"""The per-step schedules of training (paper section 4.1): learning rate, smoothness and occlusion mask.
+"""The per-step schedules of training (paper section 4.1): learning rate, smoothness and occlusion
+mask.
 
-This module owns what changes with the step count: Adam's learning rate, decayed by `lr_decay_rate` at
-every epoch boundary, after an optional linear warm-up (`learning_rate_schedule`); lambda_sd, 0 for the first half of the epochs
-(`smoothness_weight`); and the weight of the occlusion mask in L_ir, off for the first epochs
-(`occlusion_weight`). `step_weights` gives all three for one step, as the loop uses them.
+This module owns what changes with the step count: Adam's learning rate, decayed by `lr_decay_rate`
+at every epoch boundary, after an optional linear warm-up (`learning_rate_schedule`); lambda_sd, 0
+for the first half of the epochs (`smoothness_weight`); and the weight of the occlusion mask in
+L_ir, off for the first epochs (`occlusion_weight`). `step_weights` gives all three for one step, as
+the loop uses them.
 """
 
 from typing import Dict
@@ -26,8 +28,8 @@ def learning_rate_schedule(config: config_lib.TrainConfig, steps_per_epoch: int)
 
 
 class LinearWarmup(tf.keras.optimizers.schedules.LearningRateSchedule):
-    """`schedule(step)` scaled by `min(1, (step + 1) / steps)`: the first update already moves (step 0 is
-    the first step), and from step `steps - 1` on the schedule is unchanged."""
+    """`schedule(step)` scaled by `min(1, (step + 1) / steps)`: the first update already moves (step
+    0 is the first step), and from step `steps - 1` on the schedule is unchanged."""
 
     def __init__(self, schedule: tf.keras.optimizers.schedules.LearningRateSchedule, steps: int):
         if steps < 1:
@@ -68,13 +70,14 @@ def smoothness_weight(epoch, num_epochs, lambda_sd=1.0, start_fraction=0.5):
 
 
 def occlusion_weight(epoch, num_epochs, start_fraction=0.5):
-    """How much the predicted occlusion masks L_ir: 0 for the first `start_fraction` of the epochs, then 1.
+    """How much the predicted occlusion masks L_ir: 0 for the first `start_fraction` of the epochs,
+    then 1.
 
-    An untrained flow is forward-backward inconsistent almost everywhere, so the occlusion target, and the
-    head that learns it, first call nearly every pixel occluded; masking L_ir with that mask from the start
-    leaves a few arbitrary pixels to drive the flow, which then drifts until its warps leave the image
-    (measured: docs/DESIGN.md). The head trains from the first step; the mask applies once the flow is
-    meaningful (UFlow delays its occlusion masking the same way).
+    An untrained flow is forward-backward inconsistent almost everywhere, so the occlusion target,
+    and the head that learns it, first call nearly every pixel occluded; masking L_ir with that mask
+    from the start leaves a few arbitrary pixels to drive the flow, which then drifts until its
+    warps leave the image (measured: docs/DESIGN.md). The head trains from the first step; the mask
+    applies once the flow is meaningful (UFlow delays its occlusion masking the same way).
 
     Returns:
       scalar float32 tensor, 0 or 1 (`occlusion_weight` of `losses.dfpnet_objective`'s weights).
@@ -89,13 +92,15 @@ def step_weights(
 
     Args:
       step: 0-based index of the step about to run (its epoch is `step // steps_per_epoch`).
-      train_config: `TrainConfig`; its epochs, `loss.lambda_sd` and start fractions set the switches.
+      train_config: `TrainConfig`; its epochs, `loss.lambda_sd` and start fractions set the
+        switches.
       steps_per_epoch: steps per epoch.
       learning_rate: the run's `learning_rate_schedule`, the one its optimizer follows.
 
     Returns:
-      dict of scalar float32 tensors: the loss weights `lambda_sd` and `occlusion_weight` (the keys of
-      `losses.LOSS_WEIGHTS`, which the train step takes) and `lr`, the learning rate of this step.
+      dict of scalar float32 tensors: the loss weights `lambda_sd` and `occlusion_weight` (the keys
+      of `losses.LOSS_WEIGHTS`, which the train step takes) and `lr`, the learning rate of this
+      step.
     """
     epoch = step // steps_per_epoch
     return {

@@ -1,21 +1,23 @@
-"""The train step: two passes, eq. 7, gradients all-reduced across replicas, non-finite updates skipped.
+"""The train step: two passes, eq. 7, gradients all-reduced across replicas, non-finite updates
+skipped.
 
 `train_step(batch, model, optimizer, loss_config, weights, global_batch_size)` is the per-replica
-function (STYLE.md example 6): one model call on the batch of 2B made of the pairs (I_t, I_t+1) and the
-flipped pairs (I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL batch
-(`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce. The health
-measures of `health.health_terms` come from the same two passes and are reduced like the loss terms. Because
-every replica then holds the same gradients, they all agree on whether the update is finite; the update
-is applied, or skipped, in one cross-replica `tf.cond` (the pattern of Keras' LossScaleOptimizer, since a
-conditional `merge_call` is not allowed inside a replica). A skipped update still advances
-`optimizer.iterations`, so the learning-rate clock stays equal to the step count.
+function (STYLE.md example 6): one model call on the batch of 2B made of the pairs (I_t, I_t+1) and
+the flipped pairs (I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL
+batch (`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce.
+The health measures of `health.health_terms` come from the same two passes and are reduced like the
+loss terms. Because every replica then holds the same gradients, they all agree on whether the
+update is finite; the update is applied, or skipped, in one cross-replica `tf.cond` (the pattern of
+Keras' LossScaleOptimizer, since a conditional `merge_call` is not allowed inside a replica). A
+skipped update still advances `optimizer.iterations`, so the learning-rate clock stays equal to the
+step count.
 
-`flip_pairs` builds the input of the second pass and `split_passes` cuts the model's outputs back into the
-two passes; `forward_two_passes` does both around one model call.
+`flip_pairs` builds the input of the second pass and `split_passes` cuts the model's outputs back
+into the two passes; `forward_two_passes` does both around one model call.
 
-`make_distributed_step` wraps `train_step` for a strategy: each call pulls one GLOBAL batch from a local,
-checkpointable `tf.data` iterator and hands replica r its slice r; it is a `tf.function` unless
-`run_eagerly`.
+`make_distributed_step` wraps `train_step` for a strategy: each call pulls one GLOBAL batch from a
+local, checkpointable `tf.data` iterator and hands replica r its slice r; it is a `tf.function`
+unless `run_eagerly`.
 """
 
 from typing import Callable, Dict, Mapping, Tuple
@@ -28,7 +30,8 @@ from dfpnet_tf.training import health
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
 BATCH_KEYS = ("image", "K")
 TERMS = ("vs", "ir", "sd", "p", "occ")
-# Per-example values summed over the batch and reported as global means: the loss terms and health measures.
+# Per-example values summed over the batch and reported as global means: the loss terms and health
+# measures.
 SUMMED = TERMS + health.KEYS
 
 
@@ -76,8 +79,8 @@ def forward_two_passes(
 def _local_gradients(frames, K, model, loss_config, weights, global_batch_size):
     """Loss, per-term sums, gradients and a non-finite flag of one (micro-)batch on this replica.
 
-    The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up; so are
-    the sums of the loss terms and of the health measures (`SUMMED`).
+    The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up;
+    so are the sums of the loss terms and of the health measures (`SUMMED`).
     """
     variables = model.trainable_variables
     with tf.GradientTape() as tape:
@@ -88,7 +91,8 @@ def _local_gradients(frames, K, model, loss_config, weights, global_batch_size):
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
     grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
-    # Outside the tape: the health measures reuse the passes' outputs and add nothing to the gradient.
+    # Outside the tape: the health measures reuse the passes' outputs and add nothing to the
+    # gradient.
     values = dict(terms, **health.health_terms(frames, K, forward, backward))
     sums = {
         key: tf.reduce_sum(values[key]) / tf.cast(global_batch_size, tf.float32) for key in SUMMED
@@ -106,8 +110,8 @@ def _accumulated_gradients(
     """`_local_gradients` summed over `micro_batches` equal slices, one after the other.
 
     A `tf.while_loop` with `parallel_iterations=1` runs the slices sequentially, so only one slice's
-    activations are alive at a time: the memory of a step divides by about `micro_batches` for the same
-    update (the loss is a sum over examples; only the float summation order changes).
+    activations are alive at a time: the memory of a step divides by about `micro_batches` for the
+    same update (the loss is a sum over examples; only the float summation order changes).
     """
     if micro_batches == 1:
         return _local_gradients(frames, K, model, loss_config, weights, global_batch_size)
@@ -164,21 +168,21 @@ def train_step(
       weights: the step's scheduled loss weights, scalars under the keys of `losses.LOSS_WEIGHTS`
         (`schedule.step_weights`).
       global_batch_size: examples per step summed over all replicas.
-      micro_batches: slices of the replica's share whose gradients are accumulated one after the other
-        (memory / micro_batches, same update); must divide b.
+      micro_batches: slices of the replica's share whose gradients are accumulated one after the
+        other (memory / micro_batches, same update); must divide b.
 
     Returns:
-      dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`, `p`,
-      `occ` and the health measures `trans_mag`, `pose_asym`, `static_share`, `disp_spread`,
-      `flow_inside`
-      (`health.health_terms`; global means over examples), `grad_norm` (of the summed gradient), `finite`
-      (1.0 if the update was applied; 0.0 when an input, a prediction, the loss or the gradient of any
-      replica was not finite).
+      dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`,
+      `p`, `occ` and the health measures `trans_mag`, `pose_asym`, `static_share`, `disp_spread`,
+      `flow_inside` (`health.health_terms`; global means over examples), `grad_norm` (of the summed
+      gradient), `finite` (1.0 if the update was applied; 0.0 when an input, a prediction, the loss
+      or the gradient of any replica was not finite).
     """
     ctx = tf.distribute.get_replica_context()
     variables = model.trainable_variables
-    # A corrupt input (NaN/Inf pixel or intrinsics) skips the step. It is zeroed before the model sees it,
-    # because the flow head's TF Addons warp turns a NaN coordinate into an out-of-range gather error.
+    # A corrupt input (NaN/Inf pixel or intrinsics) skips the step. It is zeroed before the model
+    # sees it, because the flow head's TF Addons warp turns a NaN coordinate into an out-of-range
+    # gather error.
     inputs_finite = tf.reduce_all(tf.math.is_finite(batch["image"])) & tf.reduce_all(
         tf.math.is_finite(batch["K"])
     )
@@ -231,7 +235,8 @@ def _replica_slice(batch: Mapping[str, tf.Tensor], global_batch_size: int) -> Di
 
 
 def check_batch_split(global_batch_size: int, replicas: int, micro_batches: int) -> None:
-    """Raises ValueError unless the global batch splits evenly into `replicas` x `micro_batches` slices."""
+    """Raises ValueError unless the global batch splits evenly into `replicas` x `micro_batches`
+    slices."""
     if micro_batches < 1 or global_batch_size % (replicas * micro_batches):
         raise ValueError(
             f"batch_size={global_batch_size} does not split evenly across {replicas} replicas x micro_batches="
@@ -258,9 +263,9 @@ def make_distributed_step(
       micro_batches: gradient-accumulation slices per replica (see `train_step`).
 
     Returns:
-      a function of a local `tf.data` iterator over GLOBAL batches and the step's loss weights (a mapping
-      with the keys of `losses.LOSS_WEIGHTS`, numbers or scalar tensors; other keys are ignored),
-      returning the dict of `train_step` (host tensors).
+      a function of a local `tf.data` iterator over GLOBAL batches and the step's loss weights (a
+      mapping with the keys of `losses.LOSS_WEIGHTS`, numbers or scalar tensors; other keys are
+      ignored), returning the dict of `train_step` (host tensors).
 
     Raises:
       ValueError: when the global batch does not split evenly across the replicas and micro-batches.
@@ -284,8 +289,9 @@ def make_distributed_step(
         logs = strategy.run(replica_fn, args=(batch, weights))
         return {key: strategy.experimental_local_results(value)[0] for key, value in logs.items()}
 
-    # The step has no Python control flow on tensors (its conditionals are tf.cond and tf.while_loop), so
-    # AutoGraph would only re-parse every function it calls (about 10 % of the tiny model's trace time).
+    # The step has no Python control flow on tensors (its conditionals are tf.cond and
+    # tf.while_loop), so AutoGraph would only re-parse every function it calls (about 10 % of the
+    # tiny model's trace time).
     compiled = step if run_eagerly else tf.function(step, autograph=False)
 
     def scheduled_step(iterator, weights):

@@ -1,10 +1,10 @@
 """Selection of the `tf.distribute` strategy, and who in a cluster writes the run directory.
 
-Paper section 4.1 trains with `MirroredStrategy` over several GPUs of one machine; that is the default
-here, over the given devices or every visible GPU (the CPU when there is none). When `TF_CONFIG` names a
-cluster, training grows past one machine with `MultiWorkerMirroredStrategy`: every worker runs the same
-program, the chief writes the run directory, the others write their (required) checkpoint copies to a
-scratch directory.
+Paper section 4.1 trains with `MirroredStrategy` over several GPUs of one machine; that is the
+default here, over the given devices or every visible GPU (the CPU when there is none). When
+`TF_CONFIG` names a cluster, training grows past one machine with `MultiWorkerMirroredStrategy`:
+every worker runs the same program, the chief writes the run directory, the others write their
+(required) checkpoint copies to a scratch directory.
 """
 
 import json
@@ -36,8 +36,8 @@ def make_strategy(devices: Sequence[str] = ()) -> tf.distribute.Strategy:
     configured at start-up).
 
     Args:
-      devices: devices for MirroredStrategy (e.g. `("/cpu:0", "/cpu:1")` for logical CPU devices); empty =
-        TensorFlow's default (all visible GPUs, or the CPU).
+      devices: devices for MirroredStrategy (e.g. `("/cpu:0", "/cpu:1")` for logical CPU devices);
+        empty = TensorFlow's default (all visible GPUs, or the CPU).
 
     Returns:
       the strategy.

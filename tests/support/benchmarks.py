@@ -1,10 +1,10 @@
-"""The scripts of `benchmarks/`, loaded by path: `benchmarks/` is not a package, and its scripts import
-each other as siblings (`import common`), as they do when run as scripts.
+"""The scripts of `benchmarks/`, loaded by path: `benchmarks/` is not a package, and its scripts
+import each other as siblings (`import common`), as they do when run as scripts.
 
 `load("run_all")` executes benchmarks/run_all.py once, as the module `run_all` in sys.modules (after
-benchmarks/common.py as `common`, which every script imports), so that the sibling imports inside the
-scripts find them without `benchmarks/` on sys.path. A subprocess that imports them gets `benchmarks/`
-on its PYTHONPATH instead (`pythonpath()`).
+benchmarks/common.py as `common`, which every script imports), so that the sibling imports inside
+the scripts find them without `benchmarks/` on sys.path. A subprocess that imports them gets
+`benchmarks/` on its PYTHONPATH instead (`pythonpath()`).
 """
 
 import importlib.util
@@ -17,7 +17,8 @@ BENCH_DIR = os.path.join(
 
 
 def load(name):
-    """The module of benchmarks/<name>.py, executed on the first call and the same module afterwards."""
+    """The module of benchmarks/<name>.py, executed on the first call and the same module
+    afterwards."""
     path = os.path.join(BENCH_DIR, f"{name}.py")
     loaded = sys.modules.get(name)
     if loaded is not None:
@@ -43,5 +44,6 @@ def load(name):
 
 
 def pythonpath():
-    """PYTHONPATH for a subprocess that imports the benchmark scripts: benchmarks/, then the caller's."""
+    """PYTHONPATH for a subprocess that imports the benchmark scripts: benchmarks/, then the
+    caller's."""
     return os.pathsep.join([BENCH_DIR] + [p for p in [os.environ.get("PYTHONPATH")] if p])

@@ -1,11 +1,12 @@
-"""Writers of tiny datasets in the real on-disk layouts (docs/CONVENTIONS.md, 'Dataset files'), for the data
-and evaluation tests (files on disk; the pytest fixtures are in tests/conftest.py).
+"""Writers of tiny datasets in the real on-disk layouts (docs/CONVENTIONS.md, 'Dataset files'), for
+the data and evaluation tests (files on disk; the pytest fixtures are in tests/conftest.py).
 
 Every frame is a flat colour whose grey level encodes its frame number (`frame_level`), so tests can
-read back which frame landed where (`frame_levels`). Calibration files use the real line formats (KITTI
-raw calib_cam_to_cam.txt with its calib_time line, odometry calib.txt, Cityscapes camera json, Sintel
-.cam), with values scaled to the fixture size. The velodyne drive of the Eigen split has a toy
-calibration of its own instead (`write_velodyne_drive`). tests/test_data_fixtures.py checks the writers.
+read back which frame landed where (`frame_levels`). Calibration files use the real line formats
+(KITTI raw calib_cam_to_cam.txt with its calib_time line, odometry calib.txt, Cityscapes camera
+json, Sintel .cam), with values scaled to the fixture size. The velodyne drive of the Eigen split
+has a toy calibration of its own instead (`write_velodyne_drive`). tests/test_data_fixtures.py
+checks the writers.
 """
 
 import json
@@ -28,8 +29,8 @@ def frame_level(number):
 
 
 def frame_levels(batch):
-    """Frame levels (0-255) of (I_t, I_t+1) of each element of a pipeline batch, read from the flat grey
-    images."""
+    """Frame levels (0-255) of (I_t, I_t+1) of each element of a pipeline batch, read from the flat
+    grey images."""
     return [
         tuple(int(round(v)) for v in row) for row in (batch["image"][:, 0, 0, :].numpy() * 255.0)
     ]
@@ -54,7 +55,8 @@ def _kitti_line(key, values):
 
 
 def write_kitti_raw_calib(path, K=KITTI_K, baseline_px=-18.7):
-    """Writes a calib_cam_to_cam.txt in the KITTI raw format (all cameras, P_rect_02 and P_rect_03)."""
+    """Writes a calib_cam_to_cam.txt in the KITTI raw format (all cameras, P_rect_02 and
+    P_rect_03)."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as f:
         f.write("calib_time: 09-Jan-2012 13:57:47\n")
@@ -82,7 +84,8 @@ def make_kitti_raw(
     with_gt=False,
     motion="poses",
 ):
-    """Writes KITTI raw drives: frames, calibration, camera motion (poses.txt or oxts) and optional GT.
+    """Writes KITTI raw drives: frames, calibration, camera motion (poses.txt or oxts) and optional
+    GT.
 
     Args:
       root: output root.
@@ -90,7 +93,8 @@ def make_kitti_raw(
       hw: image size.
       cameras: "02" and/or "03".
       speed: metres per frame along z (0 makes every pair static).
-      with_gt: write proj_depth/groundtruth/image_02 depth and flow_occ flow PNGs as the synthetic set does.
+      with_gt: write proj_depth/groundtruth/image_02 depth and flow_occ flow PNGs as the synthetic
+        set does.
       motion: "poses" (poses.txt), "oxts" (oxts/data) or "none".
 
     Returns:
@@ -184,7 +188,8 @@ def make_cityscapes(
     camera_frame=19,
     disparity=None,
 ):
-    """Writes Cityscapes sequence snippets with one camera json per snippet (for frame `camera_frame`).
+    """Writes Cityscapes sequence snippets with one camera json per snippet (for frame
+    `camera_frame`).
 
     Args:
       disparity: optional uint16 value p written as the disparity PNG of every frame.
@@ -209,7 +214,8 @@ def make_cityscapes(
 
 
 def write_sintel_cam(path, K):
-    """Writes a Sintel .cam file: float32 tag 202021.25, 3x3 intrinsics, 3x4 extrinsics (float64)."""
+    """Writes a Sintel .cam file: float32 tag 202021.25, 3x3 intrinsics, 3x4 extrinsics
+    (float64)."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "wb") as f:
         f.write(struct.pack("<f", 202021.25))
@@ -220,7 +226,8 @@ def write_sintel_cam(path, K):
 def make_sintel(
     root, scenes=(("alley_1", 3),), hw=(64, 96), passes=("clean", "final"), with_cam=True
 ):
-    """Writes Sintel training scenes: both passes, .flo flow, invalid masks and camdata_left .cam files."""
+    """Writes Sintel training scenes: both passes, .flo flow, invalid masks and camdata_left .cam
+    files."""
     for scene, frames in scenes:
         for render_pass in passes:
             for n in range(1, frames + 1):
@@ -258,7 +265,8 @@ def truncate(path, keep_fraction=0.5):
 
 
 def corrupt_body(path):
-    """Zeroes a PNG's pixel data: header and IEND intact, so it passes the fast scan and fails to decode."""
+    """Zeroes a PNG's pixel data: header and IEND intact, so it passes the fast scan and fails to
+    decode."""
     data = bytearray(open(path, "rb").read())
     data[40:-20] = bytes(len(data) - 60)
     open(path, "wb").write(bytes(data))
@@ -271,8 +279,8 @@ VELODYNE_DRIVE = f"{VELODYNE_DATE}/{VELODYNE_DATE}_drive_0002_sync"
 
 
 def write_velodyne_drive(root, points):
-    """KITTI raw layout with a toy calibration: camera looks along velodyne x, f = 100, c = (20, 10); the
-    scan `points` ([N, 4] x, y, z, reflectance) is frame 0 of VELODYNE_DRIVE."""
+    """KITTI raw layout with a toy calibration: camera looks along velodyne x, f = 100, c =
+    (20, 10); the scan `points` ([N, 4] x, y, z, reflectance) is frame 0 of VELODYNE_DRIVE."""
     date_dir = os.path.join(root, VELODYNE_DATE)
     os.makedirs(os.path.join(root, VELODYNE_DRIVE, "velodyne_points", "data"))
     with open(os.path.join(date_dir, "calib_velo_to_cam.txt"), "w") as f:

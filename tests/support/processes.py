@@ -14,7 +14,8 @@ ROOT = os.path.dirname(TESTS)
 
 
 def env(**extra):
-    """os.environ with TensorFlow's C++ logging quiet, PYTHONPATH the checkout, no TF_CONFIG; then `extra`."""
+    """os.environ with TensorFlow's C++ logging quiet, PYTHONPATH the checkout, no TF_CONFIG; then
+    `extra`."""
     environment = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2", PYTHONPATH=ROOT)
     environment.pop("TF_CONFIG", None)
     environment.update(extra)
@@ -22,7 +23,8 @@ def env(**extra):
 
 
 def support_env(**extra):
-    """`env(**extra)` with `tests/` on PYTHONPATH too, so that `python -m support.training` imports."""
+    """`env(**extra)` with `tests/` on PYTHONPATH too, so that `python -m support.training`
+    imports."""
     return env(PYTHONPATH=os.pathsep.join([TESTS, ROOT]), **extra)
 
 
@@ -50,7 +52,8 @@ def _quiet_env():
 
 
 def export_cli(*args):
-    """`dfpnet-export ARGS` (python -m dfpnet_tf.export.cli); the CompletedProcess, whatever its exit code."""
+    """`dfpnet-export ARGS` (python -m dfpnet_tf.export.cli); the CompletedProcess, whatever its
+    exit code."""
     return subprocess.run(
         [sys.executable, "-m", "dfpnet_tf.export.cli", *args],
         capture_output=True,
@@ -62,8 +65,8 @@ def export_cli(*args):
 
 
 def eval_cli(*args, expect_ok=True, timeout=120):
-    """`dfpnet-eval ARGS` (python -m dfpnet_tf.evaluation.cli), asserting it succeeds (or fails, with
-    expect_ok=False); the CompletedProcess."""
+    """`dfpnet-eval ARGS` (python -m dfpnet_tf.evaluation.cli), asserting it succeeds (or fails,
+    with expect_ok=False); the CompletedProcess."""
     result = subprocess.run(
         [sys.executable, "-m", "dfpnet_tf.evaluation.cli", *args],
         capture_output=True,

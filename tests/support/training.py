@@ -1,15 +1,17 @@
 """Shared pieces of the training tests: in-memory pairs, small models, a fake run directory, and the
 entry point of the subprocess tests.
 
-Multi-replica, multi-worker and kill -9 tests need a fresh TensorFlow per process (logical devices and
-collectives are configured before TensorFlow initialises), so they run this module in a subprocess, with
-`tests/` on its PYTHONPATH (`processes.support_env()`, `processes.training_command(...)`):
+Multi-replica, multi-worker and kill -9 tests need a fresh TensorFlow per process (logical devices
+and collectives are configured before TensorFlow initialises), so they run this module in a
+subprocess, with `tests/` on its PYTHONPATH (`processes.support_env()`,
+`processes.training_command(...)`):
 
     python -m support.training replicas OUT.json
     python -m support.training run RUN_DIR            (deterministic run; RUN_DIR/final_weights.npz)
     python -m support.training worker RUN_DIR OUT.npz  (under TF_CONFIG)
 
-By hand, from the repository root: `PYTHONPATH=tests:. python -m support.training replicas OUT.json`.
+By hand, from the repository root:
+`PYTHONPATH=tests:. python -m support.training replicas OUT.json`.
 """
 
 import dataclasses
@@ -27,7 +29,8 @@ FOCAL = 50.0
 
 
 def smooth_pairs(count, height=SIZE, width=SIZE, shift=2, seed=0):
-    """[count, H, W, 2] float32 pairs: a blurred-noise frame and the same frame moved `shift` px right."""
+    """[count, H, W, 2] float32 pairs: a blurred-noise frame and the same frame moved `shift` px
+    right."""
     rng = np.random.default_rng(seed)
     pairs = []
     for _ in range(count):
@@ -47,7 +50,8 @@ def intrinsics(count, height=SIZE, width=SIZE):
 
 
 def pair_dataset(images, batch_size):
-    """Infinite dataset of GLOBAL batches over `images`, in order (deterministic, checkpointable)."""
+    """Infinite dataset of GLOBAL batches over `images`, in order (deterministic,
+    checkpointable)."""
     import tensorflow as tf
 
     elements = {"image": images, "K": intrinsics(len(images), images.shape[1], images.shape[2])}
@@ -59,12 +63,14 @@ def pair_dataset(images, batch_size):
 def tiny_model_config():
     from dfpnet_tf.model import DFPNetConfig
 
-    # Dropout off: it draws stateful random numbers, which no checkpoint or replica split reproduces.
+    # Dropout off: it draws stateful random numbers, which no checkpoint or replica split
+    # reproduces.
     return dataclasses.replace(DFPNetConfig.tiny(), dropout_rate=0.0)
 
 
 def small_dense_model():
-    """A Dense(2) model on 3 inputs and its built Adam optimizer: the cheapest thing to checkpoint."""
+    """A Dense(2) model on 3 inputs and its built Adam optimizer: the cheapest thing to
+    checkpoint."""
     import tensorflow as tf
 
     inputs = tf.keras.Input((3,))
@@ -75,7 +81,8 @@ def small_dense_model():
 
 
 def fake_run_directory(run_dir, model, config):
-    """A run directory as dfpnet-train lays it out (INTERFACES.md): config.json and a checkpoint of `model=`."""
+    """A run directory as dfpnet-train lays it out (INTERFACES.md): config.json and a checkpoint of
+    `model=`."""
     import tensorflow as tf
 
     os.makedirs(run_dir)
@@ -92,12 +99,13 @@ def weights_of(model):
 
 
 def _replicas(out_path):
-    """Two steps on 2 logical CPU replicas, on 1 replica, and on 1 replica in 2 micro-batches, from the same
-    weights and global batches.
+    """Two steps on 2 logical CPU replicas, on 1 replica, and on 1 replica in 2 micro-batches, from
+    the same weights and global batches.
 
-    Plain SGD: the test is about the distribution (slicing, loss scaled by the global batch, all-reduce);
-    Adam's normalised first steps would amplify the float summation-order differences of near-zero
-    gradients into differences of the order of the learning rate that say nothing about it.
+    Plain SGD: the test is about the distribution (slicing, loss scaled by the global batch,
+    all-reduce); Adam's normalised first steps would amplify the float summation-order differences
+    of near-zero gradients into differences of the order of the learning rate that say nothing about
+    it.
     """
     import tensorflow as tf
 
@@ -141,10 +149,10 @@ def _replicas(out_path):
             updates.append([w - w0 for w, w0 in zip(model.get_weights(), initial)])
         results[name] = (strategy.num_replicas_in_sync, step_losses, updates)
         if name == "one":
-            # The single-replica loss of the second batch at the weights the two replicas reached after
-            # their first step. The second steps of "two" and "one" start up to 4e-7 apart (the summation
-            # order), which moves this loss by about 1e-5 (3e-5 relative, measured), more than the bound;
-            # at the same weights the two agree to the last bit.
+            # The single-replica loss of the second batch at the weights the two replicas reached
+            # after their first step. The second steps of "two" and "one" start up to 4e-7 apart
+            # (the summation order), which moves this loss by about 1e-5 (3e-5 relative, measured),
+            # more than the bound; at the same weights the two agree to the last bit.
             model.set_weights([w0 + u for w0, u in zip(initial, results["two"][2][0])])
             second = iter(pair_dataset(images, 4).skip(1))
             results["one_at_two_weights"] = float(
