@@ -668,6 +668,18 @@ def default_weights(config: LossConfig) -> Dict[str, float]:
     return {"lambda_sd": config.lambda_sd, "occlusion_weight": 1.0}
 
 
+def _checked_weights(weights, config):
+    """`weights`, or the schedule's final weights when None; raises ValueError naming a missing
+    key."""
+    weights = default_weights(config) if weights is None else weights
+    missing = set(LOSS_WEIGHTS) - set(weights)
+    if missing:
+        raise ValueError(
+            f"weights must hold {LOSS_WEIGHTS}; received {sorted(weights)}, missing {sorted(missing)}"
+        )
+    return weights
+
+
 def dfpnet_objective(
     frames: tf.Tensor,
     K: tf.Tensor,
@@ -703,12 +715,7 @@ def dfpnet_objective(
       pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
         `synthesized`, `reconstructed`, `occlusion_target`.
     """
-    weights = default_weights(config) if weights is None else weights
-    missing = set(LOSS_WEIGHTS) - set(weights)
-    if missing:
-        raise ValueError(
-            f"weights must hold {LOSS_WEIGHTS}; received {sorted(weights)}, missing {sorted(missing)}"
-        )
+    weights = _checked_weights(weights, config)
     frame_t, frame_t1 = _split_frames(frames)
     pose_forward = outputs_forward["pose"]
     pose_backward = outputs_backward["pose"]

@@ -578,6 +578,31 @@ def _checkpoint_if_due(
     return out_of_time, interrupted
 
 
+def _step_until_done(run, train_config):
+    """Steps `run` to its planned total, or until the time budget runs out or a stop signal comes.
+
+    Returns:
+      (step reached, last step's logs, whether the time budget ran out, the stop signal received
+      or None).
+    """
+    current, logs, out_of_time = run.start_step, {}, False
+    # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others
+    # (interrupt.py).
+    multi_worker = isinstance(run.strategy, tf.distribute.MultiWorkerMirroredStrategy)
+    with interrupt.StopRequest(enabled=not multi_worker) as stop_request:
+        while current < run.total_steps:
+            logs = _run_step(run, train_config, current)
+            current += 1
+            run.guard.update(current, logs)
+            run.reporter.report(current, logs, run.guard.skipped)
+            out_of_time, interrupted = _checkpoint_if_due(
+                run, train_config, current, stop_request.received
+            )
+            if out_of_time or interrupted:
+                break
+    return current, logs, out_of_time, stop_request.received
+
+
 def train(
     run_dir: str,
     model_config,
@@ -612,22 +637,7 @@ def train(
     run = _build_run(
         run_dir, model_config, train_config, data_config, dataset, pairs_per_epoch, strategy
     )
-    current, logs, out_of_time = run.start_step, {}, False
-    # Not under MultiWorkerMirroredStrategy: a worker that stopped alone would hang the others
-    # (interrupt.py).
-    multi_worker = isinstance(run.strategy, tf.distribute.MultiWorkerMirroredStrategy)
-    with interrupt.StopRequest(enabled=not multi_worker) as stop_request:
-        while current < run.total_steps:
-            logs = _run_step(run, train_config, current)
-            current += 1
-            run.guard.update(current, logs)
-            run.reporter.report(current, logs, run.guard.skipped)
-            out_of_time, interrupted = _checkpoint_if_due(
-                run, train_config, current, stop_request.received
-            )
-            if out_of_time or interrupted:
-                break
-
+    current, logs, out_of_time, received = _step_until_done(run, train_config)
     run.reporter.close()
     run.checkpoints.cleanup()
     run.guard.check_run(run.start_step, current, logs)
@@ -638,5 +648,5 @@ def train(
         nonfinite_skipped=run.guard.skipped,
         model=run.model,
         out_of_time=out_of_time,
-        interrupted_by=stop_request.received if current < run.total_steps else None,
+        interrupted_by=received if current < run.total_steps else None,
     )
