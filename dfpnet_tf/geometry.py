@@ -16,6 +16,9 @@ Conventions:
   * Intrinsics are 3x3 in pixels of the image they belong to, with zero skew.
 """
 
+import atexit
+import gc
+
 import tensorflow as tf
 
 # Below this angle (radians) the Rodrigues coefficients are replaced by their Taylor series, whose
@@ -457,6 +460,21 @@ _KERNELS = {
 }
 
 
+def _release_compiled_kernels():
+    """Frees the compiled kernels' traces at exit, while TensorFlow's modules are still whole.
+
+    A module-level tf.function otherwise lives until the interpreter clears the modules, and when
+    TensorFlow's are cleared first, each of its traces fails in `AtomicFunction.__del__`, printing
+    "TypeError: 'NoneType' object is not subscriptable". A tf.function sits in reference cycles,
+    hence the collection.
+    """
+    _KERNELS.pop(True, None)
+    gc.collect()
+
+
+atexit.register(_release_compiled_kernels)
+
+
 def cost_volume(f1, f2, max_displacement=4, compiled=False):
     """Correlation of two feature maps over a square window of displacements (PWC-Net's cost
     volume).
@@ -487,17 +505,21 @@ def cost_volume(f1, f2, max_displacement=4, compiled=False):
     d = int(max_displacement)
     if d < 0:
         raise ValueError(f"max_displacement must be >= 0; received {max_displacement}")
-    correlate, spread, transpose = _KERNELS[bool(compiled)]
+    compiled = bool(compiled)
 
     @tf.custom_gradient
     def volume(a, b):
         def grad(g):
+            # The kernels are looked up here, not captured: in a graph, TensorFlow keeps `grad` in its
+            # gradient registry until its own modules are cleared at exit, and a captured kernel
+            # would live as long (`_release_compiled_kernels`).
+            _, spread, transpose = _KERNELS[compiled]
             # The gradient is traced outside the caller's name scope; this one keeps it findable in
             # profiles.
             with tf.name_scope("cost_volume_grad"):
                 return _cost_volume_gradients(g, a, b, d, spread, transpose)
 
-        return correlate(a, b, d), grad
+        return _KERNELS[compiled][0](a, b, d), grad
 
     return volume(f1, f2)
 
