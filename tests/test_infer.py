@@ -237,6 +237,59 @@ def test_frame_folder_video_and_their_errors(tmp_path):
         list(infer.iter_pairs(iter([("only", _textured(0))])))
 
 
+def test_frame_stride_keeps_every_nth_frame_of_a_video_and_a_folder(tmp_path):
+    video = tmp_path / "clip.avi"
+    sources = [_textured(k) for k in range(7)]
+    _write_video(video, sources, fps=30.0)
+    kept = list(infer.iter_frames(str(video), frame_stride=3))
+    assert [name for name, _ in kept] == ["frame000000", "frame000003", "frame000006"]
+    for (_, rgb), k in zip(kept, (0, 3, 6)):
+        # The pixels are those of the named frame, not of a neighbour (MJPG is lossy).
+        errors = [np.abs(rgb.astype(int) - s[..., ::-1]).mean() for s in sources]
+        assert int(np.argmin(errors)) == k
+    pairs = [(p[1], p[3]) for p in infer.iter_pairs(iter(kept))]
+    assert pairs == [("frame000000", "frame000003"), ("frame000003", "frame000006")]
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(7):
+        cv2.imwrite(str(frames / f"{k:04d}.png"), sources[k])
+    assert [name for name, _ in infer.iter_frames(str(frames), frame_stride=3)] == [
+        "0000.png",
+        "0003.png",
+        "0006.png",
+    ]
+    assert len(list(infer.iter_frames(str(frames)))) == 7
+
+
+@pytest.mark.parametrize("stride", [0, -3, 1.5, True, "3"])
+def test_a_frame_stride_that_is_not_an_integer_of_at_least_one_is_refused(tmp_path, stride):
+    video = tmp_path / "clip.avi"
+    _write_video(video, [_textured(k) for k in range(3)])
+    message = rf"frame_stride must be an integer >= 1 .*; received {stride!r}"
+    with pytest.raises(ValueError, match=message):
+        list(infer.iter_frames(str(video), frame_stride=stride))
+    # Refused before the model is looked at or the output folder is made.
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match=message):
+        infer.run_inference(str(tmp_path / "no_model"), str(video), str(out), frame_stride=stride)
+    assert not out.exists()
+
+
+def test_depth_video_fps_defaults_to_the_source_rate_over_the_stride(tmp_path):
+    video = tmp_path / "clip.avi"
+    _write_video(video, [_textured(k) for k in range(3)], fps=30.0)
+    assert infer.default_depth_video_fps(str(video), 3) == pytest.approx(10.0)
+    assert infer.default_depth_video_fps(str(video)) == pytest.approx(30.0)
+    other = tmp_path / "clip24.avi"
+    _write_video(other, [_textured(k) for k in range(3)], fps=24.0)
+    assert infer.default_depth_video_fps(str(other), 2) == pytest.approx(12.0)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0000.png"), _textured(0))
+    # A folder records no frame rate: KITTI's 10 Hz, whatever the stride.
+    assert infer.default_depth_video_fps(str(frames), 3) == infer.DEFAULT_DEPTH_VIDEO_FPS == 10.0
+
+
 def test_tasks_signatures_and_progress_bar():
     assert infer.signature_for(["pose"]) == "pose"
     assert infer.signature_for(["pose", "depth"]) == "serving_default"
@@ -337,6 +390,51 @@ def test_infer_on_a_folder_with_one_task_writes_only_that_task(model_dir, tmp_pa
         "000001.npy",
         "000001.png",
     ]
+
+
+@pytest.mark.slow
+def test_infer_frame_stride_pairs_every_nth_frame_and_paces_the_depth_video(model_dir, tmp_path):
+    video = tmp_path / "clip30.avi"
+    _write_video(video, [_textured(k) for k in range(7)], fps=30.0)
+    out = tmp_path / "out"
+    done = _infer(
+        f"--model={model_dir}",
+        f"--input={video}",
+        f"--out={out}",
+        "--tasks=depth,pose",
+        "--frame_stride=3",
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "2/2 pairs" in done.stderr
+    assert (out / "pairs.txt").read_text().splitlines() == [
+        "000000 frame000000 frame000003",
+        "000001 frame000003 frame000006",
+    ]
+    assert formats.read_poses_file(str(out / "trajectory.txt")).shape == (3, 4, 4)
+    depth_video = cv2.VideoCapture(str(out / "depth.mp4"))
+    assert depth_video.get(cv2.CAP_PROP_FPS) == pytest.approx(10.0)  # 30 fps over the stride 3
+    assert int(depth_video.get(cv2.CAP_PROP_FRAME_COUNT)) == 2
+    depth_video.release()
+    # An explicit rate wins over the default.
+    out = tmp_path / "out_fps"
+    done = _infer(
+        f"--model={model_dir}",
+        f"--input={video}",
+        f"--out={out}",
+        "--tasks=depth",
+        "--frame_stride=3",
+        "--depth_video_fps=4",
+        "--noprogress",
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    depth_video = cv2.VideoCapture(str(out / "depth.mp4"))
+    assert depth_video.get(cv2.CAP_PROP_FPS) == pytest.approx(4.0)
+    depth_video.release()
+    done = _infer(
+        f"--model={model_dir}", f"--input={video}", f"--out={tmp_path / 'o'}", "--frame_stride=0"
+    )
+    assert done.returncode != 0 and "frame_stride must be an integer >= 1" in done.stderr
+    assert "received 0" in done.stderr and "Traceback" not in done.stderr
 
 
 @pytest.mark.slow

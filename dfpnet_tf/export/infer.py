@@ -2,9 +2,12 @@
 pictures.
 
     dfpnet-infer --model=EXPORT_DIR --input=VIDEO_OR_FRAME_DIR --out=OUT [--tasks=depth,flow,pose]
-        [--camera_height_m=H (--intrinsics=FILE | --fov_deg=N)]
+        [--frame_stride=N] [--camera_height_m=H (--intrinsics=FILE | --fov_deg=N)]
 
-Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNNNNN` = index t:
+Every consecutive frame pair (t, t+1) is one network call. With `--frame_stride=N` only every N-th
+frame (0, N, 2N, ...) is kept and consecutive kept frames are paired, as training's
+`--data=frame_stride=N` does, so that a pair holds the motion per pair the model learned; t then
+counts kept frames, and pairs.txt names the original frames. Files under OUT, `NNNNNN` = index t:
 
     depth/NNNNNN.npy       float32 [H, W] depth of frame t (model units)
     depth/NNNNNN.png       colour-mapped inverse depth (cv2.applyColorMap)
@@ -16,8 +19,9 @@ Every consecutive frame pair (t, t+1) is one network call. Files under OUT, `NNN
     pose_vectors.txt       one line per pair: tx ty tz rx ry rz of T_{t->t+1}
     trajectory.txt         KITTI odometry format: camera-to-world 3x4 per FRAME (frame 0 = identity)
     trajectory.png         top-down plot of the camera centres
-    depth.mp4              the depth pictures as a video (MPEG-4 part 2, `--depth_video_fps`), unless
-                           `--nodepth_video`
+    depth.mp4              the depth pictures as a video (MPEG-4 part 2), unless `--nodepth_video`, at
+                           `--depth_video_fps`, by default the source video's frame rate divided by
+                           the stride (10, KITTI's rate, for a frame folder or an unknown rate)
     pairs.txt              index, then the names of frames t and t+1
 
 With `--camera_height_m=H` (the camera's height above a flat ground, in metres), also in metres:
@@ -62,6 +66,7 @@ from dfpnet_tf.evaluation import metric_scale
 
 TASKS = ("depth", "flow", "pose")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
+DEFAULT_DEPTH_VIDEO_FPS = 10.0
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("model", None, "SavedModel directory written by dfpnet-export.")
@@ -85,8 +90,18 @@ flags.DEFINE_boolean("progress", True, "Show a progress bar on stderr.")
 flags.DEFINE_boolean(
     "depth_video", True, "With the depth task, also write the depth pictures as OUT/depth.mp4."
 )
+flags.DEFINE_integer(
+    "frame_stride",
+    1,
+    "Keep every N-th frame of the input (0, N, 2N, ...) and pair consecutive kept frames: the "
+    "--data=frame_stride=N the model was trained with (experiments/own_video.cfg: 3).",
+)
 flags.DEFINE_float(
-    "depth_video_fps", 10.0, "Frame rate of depth.mp4 (KITTI's 10 Hz).", lower_bound=0.1
+    "depth_video_fps",
+    None,
+    "Frame rate of depth.mp4; default: the input video's frame rate divided by --frame_stride, or "
+    f"{DEFAULT_DEPTH_VIDEO_FPS:g} (KITTI's rate) for a frame folder or a video that reports none.",
+    lower_bound=0.1,
 )
 flags.DEFINE_float(
     "camera_height_m",
@@ -116,6 +131,18 @@ def check_tasks(tasks):
     if not tasks or unknown:
         raise ValueError(f"tasks must be a non-empty subset of {TASKS}; received {tasks}")
     return tuple(t for t in TASKS if t in tasks)
+
+
+def check_frame_stride(frame_stride):
+    """Raises ValueError naming `frame_stride` unless it is an integer >= 1."""
+    if (
+        isinstance(frame_stride, bool)
+        or not isinstance(frame_stride, (int, np.integer))
+        or frame_stride < 1
+    ):
+        raise ValueError(
+            f"frame_stride must be an integer >= 1 (keep every N-th frame); received {frame_stride!r}"
+        )
 
 
 def signature_for(tasks):
@@ -162,11 +189,37 @@ def inspect_input(input_path):
     return count if count > 0 else None
 
 
-def iter_frames(input_path):
-    """Yields `(name, rgb)` for every frame of a video or a folder of images, in order.
+def default_depth_video_fps(input_path, frame_stride=1):
+    """The frame rate depth.mp4 plays at by default: one picture per kept frame at the source's pace.
+
+    Args:
+      input_path: a video file or a folder of frames.
+      frame_stride: every how many source frames one is kept.
+
+    Returns:
+      The video's frame rate (OpenCV's CAP_PROP_FPS) over `frame_stride`; `DEFAULT_DEPTH_VIDEO_FPS`
+      for a folder, which records no rate, or a video that reports none.
+    """
+    check_frame_stride(frame_stride)
+    if os.path.isdir(input_path):
+        return DEFAULT_DEPTH_VIDEO_FPS
+    capture = cv2.VideoCapture(input_path)
+    try:
+        fps = capture.get(cv2.CAP_PROP_FPS) if capture.isOpened() else 0.0
+    finally:
+        capture.release()
+    if not (np.isfinite(fps) and fps > 0):
+        return DEFAULT_DEPTH_VIDEO_FPS
+    return fps / frame_stride
+
+
+def iter_frames(input_path, frame_stride=1):
+    """Yields `(name, rgb)` for every `frame_stride`-th frame of a video or a folder of images, in
+    order, from the first.
 
     Args:
       input_path: a video file or a folder of image files.
+      frame_stride: keep frames 0, N, 2N, ... (the names stay those of the source frames).
 
     Yields:
       name: file name (folder) or `frame%06d` (video); rgb: uint8 [H, W, 3].
@@ -176,9 +229,10 @@ def iter_frames(input_path):
       ValueError: an empty folder, an unreadable image (named), or a video OpenCV cannot decode
         (named).
     """
+    check_frame_stride(frame_stride)
     inspect_input(input_path)
     if os.path.isdir(input_path):
-        for path in _frame_files(input_path):
+        for path in _frame_files(input_path)[::frame_stride]:
             bgr = cv2.imread(path, cv2.IMREAD_COLOR)
             if bgr is None:
                 raise ValueError(f"cannot read image {path!r} (not an image OpenCV can decode)")
@@ -194,7 +248,8 @@ def iter_frames(input_path):
             ok, bgr = capture.read()
             if not ok:
                 break
-            yield f"frame{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            if index % frame_stride == 0:
+                yield f"frame{index:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
         if index == 0:
             raise ValueError(
@@ -544,10 +599,12 @@ def run_inference(
     camera_height_m=None,
     intrinsics=None,
     fov_deg=None,
+    depth_video=False,
     depth_video_fps=None,
+    frame_stride=1,
 ):
-    """Runs the exported model over every consecutive frame pair of `input_path` and writes the
-    outputs.
+    """Runs the exported model over every consecutive pair of kept frames of `input_path` and
+    writes the outputs.
 
     Args:
       model_dir: SavedModel directory.
@@ -560,8 +617,9 @@ def run_inference(
         depth task.
       intrinsics: with `camera_height_m`: [3, 3] K in pixels of the input frames; or
       fov_deg: with `camera_height_m`: the horizontal field of view in degrees.
-      depth_video_fps: with the depth task, also write depth.mp4 at this frame rate (None: no
-        video).
+      depth_video: with the depth task, also write depth.mp4.
+      depth_video_fps: its frame rate; None: `default_depth_video_fps(input_path, frame_stride)`.
+      frame_stride: keep every N-th frame and pair consecutive kept frames (module docstring).
 
     Returns:
       Dict: `pairs` (number processed), `signature`, `trajectory` ([N + 1, 4, 4]) when pose was
@@ -571,14 +629,17 @@ def run_inference(
       FileNotFoundError / ValueError: bad model directory or input, as the module docstring says.
     """
     tasks, signature = _check_run_options(tasks, batch_size, camera_height_m, intrinsics, fov_deg)
+    check_frame_stride(frame_stride)
     total = inspect_input(input_path)
+    if total:
+        total = (total - 1) // frame_stride + 1
     # TensorFlow is imported only now (savedmodel imports it): the frame and pose helpers above need
     # none of it, and a bad --input is reported before TF spends seconds initialising.
     from dfpnet_tf.export.savedmodel import (
         load_serving_model,  # pylint: disable=import-outside-toplevel
     )
 
-    frames = iter_frames(input_path)
+    frames = iter_frames(input_path, frame_stride)
     loaded = load_serving_model(model_dir, required=(signature,))
     function = loaded.signatures[signature]
     _make_output_dirs(out_dir, tasks)
@@ -600,7 +661,9 @@ def run_inference(
         summary["metric_scales"] = write_metric_outputs(
             out_dir, camera_height_m, intrinsics, fov_deg
         )
-    if depth_video_fps and "depth" in tasks and pair_lines:
+    if depth_video and "depth" in tasks and pair_lines:
+        if depth_video_fps is None:
+            depth_video_fps = default_depth_video_fps(input_path, frame_stride)
         summary["depth_video_frames"] = write_depth_video(out_dir, depth_video_fps)
     return summary
 
@@ -709,7 +772,9 @@ def main(argv):
             FLAGS.camera_height_m,
             intrinsics,
             FLAGS.fov_deg,
-            FLAGS.depth_video_fps if FLAGS.depth_video else None,
+            FLAGS.depth_video,
+            FLAGS.depth_video_fps,
+            FLAGS.frame_stride,
         )
     except (FileNotFoundError, ValueError, OSError) as error:
         # A clear one-line error for bad input, not a traceback.
