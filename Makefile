@@ -4,7 +4,9 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 # TF_BUILD=gpu installs the CUDA build of the same TensorFlow release instead of tensorflow-cpu (setup.py).
-TF_BUILD ?= cpu
+# The choice sticks: once .venv holds the gpu build, a plain `make test` keeps it rather than rebuilding
+# the cpu stamp; `make TF_BUILD=cpu ...` switches back.
+TF_BUILD ?= $(if $(wildcard $(VENV)/.installed-gpu),gpu,cpu)
 OTHER_TF := $(if $(filter gpu,$(TF_BUILD)),tensorflow-cpu,tensorflow)
 STAMP := $(VENV)/.installed-$(TF_BUILD)
 DEMO_DIR ?= demo_out

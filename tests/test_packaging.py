@@ -1,7 +1,8 @@
 """setup.py: exactly one TensorFlow build is required, chosen by DFPNET_TF_BUILD (the Makefile's
-TF_BUILD)."""
+TF_BUILD); the Makefile keeps the build .venv holds unless TF_BUILD is given."""
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -54,3 +55,37 @@ def test_an_unknown_build_is_refused_naming_the_choices(tmp_path):
     code, message = _egg_info(tmp_path, "tpu")
     assert code != 0
     assert "DFPNET_TF_BUILD='tpu'" in message and "cpu, gpu" in message
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
+@pytest.mark.parametrize(
+    "gpu_stamp,args,build",
+    [
+        (False, [], "cpu"),
+        (True, [], "gpu"),  # a plain `make` after `make TF_BUILD=gpu` keeps the CUDA build
+        (True, ["TF_BUILD=cpu"], "cpu"),  # switching back is explicit
+        (False, ["TF_BUILD=gpu"], "gpu"),
+    ],
+)
+def test_the_makefile_keeps_the_installed_tensorflow_build(tmp_path, gpu_stamp, args, build):
+    # A copy of the Makefile in an empty folder, with the stamp file alone standing for the venv;
+    # `make -pn` prints the variables without running a recipe.
+    shutil.copy(os.path.join(ROOT, "Makefile"), tmp_path / "Makefile")
+    if gpu_stamp:
+        (tmp_path / ".venv").mkdir()
+        (tmp_path / ".venv" / ".installed-gpu").touch()
+    env = dict(os.environ)
+    env.pop("TF_BUILD", None)
+    proc = subprocess.run(
+        ["make", "-pn", *args, "clean"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    variables = dict(line.split(" := ", 1) for line in proc.stdout.splitlines() if " := " in line)
+    other = "tensorflow-cpu" if build == "gpu" else "tensorflow"
+    assert (variables["STAMP"], variables["OTHER_TF"]) == (f".venv/.installed-{build}", other)
+    assert not (tmp_path / ".venv" / ".installed-cpu").exists()
