@@ -2,9 +2,10 @@
 the trivial baselines on depth, flow and pose, scored against the drives' exact ground truth.
 
 It runs the demo driver (render, train, evaluate, export, infer) on `experiments/learning_test.cfg`:
-the demo's experiment shortened to 400 steps, with op determinism and no wall-clock cap (a fixed
-number of steps whatever the machine's load). The thresholds come from measured runs of that command
-(MEASURED_FRACTION) and keep half of each measured improvement as the required margin.
+the demo's whole experiment (600 steps), with op determinism and no wall-clock cap (a fixed number
+of steps whatever the machine's load). The thresholds come from measured runs of the demo's
+experiment at 600 steps (MEASURED_FRACTION) and keep half of each measured improvement as the
+required margin.
 """
 
 import json
@@ -16,28 +17,31 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# Measured by this test's command, `python -m dfpnet_tf.demo --out=OUT
-# --flagfile_path=experiments/learning_test.cfg --train_minutes=0`, twice on the same code, on the
-# demo's kitti-style 10 Hz drives (docs/RESULTS.md, "Learning test"). Scores (run 1, run 2): AbsRel
-# 0.1460, 0.1298 (constant depth 0.3910, untrained 0.4292); EPE 0.8510, 0.9743 (zero flow 1.3999,
-# untrained 6.3135); ATE 0.01479, 0.01331 (zero motion 0.1854, untrained 0.1902). The untrained
-# scores and the data agree bit for bit; the trained ones do not, despite op determinism
-# (docs/RESULTS.md), so the thresholds are set from the worse run of each metric: its trained score
-# as a fraction of the better of the untrained model and the trivial baseline.
+# Measured at 600 steps on the demo's kitti-style 10 Hz drives (docs/RESULTS.md, "Learning test"):
+# twice with this test's command, `python -m dfpnet_tf.demo --out=OUT
+# --flagfile_path=experiments/learning_test.cfg --train_minutes=0`, and twice as the ablation's
+# `demo_recipe` row (the same experiment on the same drives, training seeds 0 and 1). Held-out scores
+# (test command run 1, run 2; ablation seed 0, seed 1): AbsRel 0.1118, 0.1241; 0.1225, 0.1120
+# (constant depth 0.3910, untrained 0.4292); EPE 0.7302, 0.7704; 0.749, 0.870 (zero flow 1.3999,
+# untrained 6.3135); ATE 0.01093, 0.01799; 0.0157, 0.0168 (zero motion 0.1854, untrained 0.1902). The
+# untrained scores and the data agree bit for bit between runs; the trained ones do not, despite op
+# determinism (docs/RESULTS.md), so the thresholds are set from the worst of the four runs of each
+# metric: its trained score as a fraction of the better of the untrained model and the trivial
+# baseline.
 MEASURED_FRACTION = {
-    "abs_rel": 0.1460 / 0.3910,
-    "epe": 0.9743 / 1.3999,
-    "ate_mean": 0.01479 / 0.1854,
+    "abs_rel": 0.1241 / 0.3910,
+    "epe": 0.870 / 1.3999,
+    "ate_mean": 0.01799 / 0.1854,
 }
 # The margin: at least half of each measured improvement must remain (a fraction halfway between the
-# measured one and 1, the score of no learning): AbsRel <= 0.687, EPE <= 0.848, ATE <= 0.540 of the
+# measured one and 1, the score of no learning): AbsRel <= 0.659, EPE <= 0.811, ATE <= 0.549 of the
 # better of the two.
 REQUIRED_FRACTION = {
     metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()
 }
 
 
-@pytest.mark.long(minutes=43)
+@pytest.mark.long(minutes=30)
 @pytest.mark.slow
 def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
     out = tmp_path / "learn"
@@ -50,11 +54,11 @@ def test_trained_model_beats_untrained_and_trivial_baselines(tmp_path):
         "--train_minutes=0",
     ]
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    # A guard against a hang, not a speed requirement: the run is a fixed 400 steps. They took about
-    # 10 minutes on an idle machine, 25 to 30 when the same machine's reference convolution ran 4x
-    # slower, and about 50 with another run beside them.
+    # A guard against a hang, not a speed requirement: the run is a fixed 600 steps. Two runs side by
+    # side on the two cores took 29-30 minutes each; at the slowest this machine kind has been
+    # measured (400 steps in 48.5 minutes beside another run), 600 steps would take about 73.
     result = subprocess.run(
-        command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600
+        command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=4800
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     with open(out / "results.json", encoding="utf-8") as f:
