@@ -10,6 +10,10 @@ wins): convolutions (forward and both gradients), GroupNorm (every op under a `*
 activations, warps (the bilinear gathers of `sampling.py`), cost volumes, resizes and pooling,
 concatenations and slices, the losses, the optimizer, and the rest.
 
+Two runtime events are kernel work without an op name, and get rows of their own
+(`RUNTIME_WORK`): the XLA-compiled cost volumes, which run as asynchronous kernels, and the shards
+of kernels split over the intra-op pool. What is left is the executor's scheduling.
+
 The op times of the intra-op threads run in parallel, so their sum exceeds the wall time; the table
 gives each family's share of the summed op time, and the wall time per call beside it.
 
@@ -101,6 +105,28 @@ _COMPILED = [(family, re.compile(op), re.compile(scope)) for family, op, scope i
 _OVERHEAD = re.compile(
     r"^(ExecutorState|EagerExecute|EagerLocalExecute|TFE_|.*PartitionedCall$|.*While$|.*If$)"
 )
+# Two runtime events whose self time is kernel work, not scheduling. An asynchronous kernel records
+# no op event of its own: its work shows as the self time of the executor's
+# `ExecutorState::ProcessAsync::Start`. In these graphs the only asynchronous kernels are the
+# XLA-compiled cost volumes (`DFPNetConfig.xla_cost_volume`): with them off, that self time is gone
+# and the plain-TF cost volume's ops appear instead. And a kernel that splits its work over the
+# intra-op pool records its op event on the thread that launched it; the shards run on the other
+# threads as `ParallelFor` events with no op name.
+RUNTIME_WORK = {
+    "ExecutorState::ProcessAsync::Start": "cost volume (XLA-compiled, async kernel)",
+    "ParallelFor": "intra-op shards (op not named)",
+}
+
+
+def classify(name):
+    """(family, op type) of one trace event by its name, or None for scheduling overhead."""
+    if name in RUNTIME_WORK:
+        return RUNTIME_WORK[name], name
+    scope, _, op_type = name.rpartition(":")
+    # Runtime events are C++ methods (`KernelAndDeviceFunc::Run`); ops are `scope/name:Type`.
+    if not scope or "::" in name or _OVERHEAD.match(op_type) or _OVERHEAD.match(name):
+        return None
+    return family_of(scope, op_type), op_type
 
 
 def family_of(scope, op_type):
@@ -160,13 +186,11 @@ def read_trace(log_dir):
         ]
         for name, seconds in self_times(events):
             seconds /= 1e12
-            scope, _, op_type = name.rpartition(":")
-            # Runtime events are C++ methods (`KernelAndDeviceFunc::Run`); ops are
-            # `scope/name:Type`.
-            if not scope or "::" in name or _OVERHEAD.match(op_type) or _OVERHEAD.match(name):
+            key = classify(name)
+            if key is None:
                 overhead += seconds
-                continue
-            per_op[family_of(scope, op_type), op_type] += seconds
+            else:
+                per_op[key] += seconds
     return per_op, overhead
 
 

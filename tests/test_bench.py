@@ -385,6 +385,26 @@ def test_profile_families_follow_scope_then_type(scope, op_type, family):
     assert bench_profile.family_of(scope, op_type) == family
 
 
+@pytest.mark.parametrize(
+    "name,expected",
+    [
+        ("dfpnet/encoder/l1_0_conv/Conv2D:Conv2D", ("convolution", "Conv2D")),
+        (
+            "ExecutorState::ProcessAsync::Start",
+            ("cost volume (XLA-compiled, async kernel)", "ExecutorState::ProcessAsync::Start"),
+        ),
+        ("ParallelFor", ("intra-op shards (op not named)", "ParallelFor")),
+        ("ExecutorState::Process", None),
+        ("KernelAndDeviceFunc::Run", None),
+        ("dfpnet/StatefulPartitionedCall:StatefulPartitionedCall", None),
+    ],
+)
+def test_profile_counts_async_kernels_and_shards_as_work_not_overhead(name, expected):
+    bench_profile = benchmarks.load("bench_profile")
+
+    assert bench_profile.classify(name) == expected
+
+
 def test_profile_module_can_be_imported_beside_the_tools():
     """Its flags are registered only when it runs as a script (`--model` is also dfpnet-infer's
     flag)."""
