@@ -554,6 +554,28 @@ def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
         )  # > 0: the convolutions really ran in bfloat16
 
 
+def test_group_norm_stays_accurate_on_a_full_resolution_map_off_zero():
+    """The depth head's full-resolution block normalises 16 channels of 192x608: 233,472 values per
+    group. Per-channel moments over H and W, combined per group, stay within 3e-5 of float64 there
+    (grouped moments over the axes 1, 2 and 4 were 1.7e-4 off on this map)."""
+    from dfpnet_tf.model.layers import GroupNorm  # pylint: disable=import-outside-toplevel
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(3.0, 1.0, size=(1, 192, 608, 16)).astype(np.float32)
+    layer = GroupNorm(groups=8)
+    layer.build(x.shape)
+    gamma = rng.uniform(0.5, 2.0, 16).astype(np.float32)
+    beta = rng.normal(size=16).astype(np.float32)
+    layer.set_weights([gamma, beta])
+    grouped = x.astype(np.float64).reshape(1, 192, 608, 8, 2)
+    mean = grouped.mean(axis=(1, 2, 4), keepdims=True)
+    variance = grouped.var(axis=(1, 2, 4), keepdims=True)
+    expected = ((grouped - mean) / np.sqrt(variance + layer.epsilon)).reshape(
+        x.shape
+    ) * gamma + beta
+    np.testing.assert_allclose(layer(tf.constant(x)).numpy(), expected, rtol=0, atol=3e-5)
+
+
 @pytest.mark.parametrize(
     "shape,groups", [((3, 8, 12, 32), 8), ((2, 5, 7, 16), 4), ((1, 4, 4, 8), 8)]
 )
@@ -571,6 +593,14 @@ def test_group_norm_equals_keras_group_normalization(shape, groups):
         layer.build(x.shape)
         layer.set_weights(weights)
     np.testing.assert_allclose(ours(x).numpy(), keras(x).numpy(), rtol=0, atol=1e-5)
+    with tf.GradientTape(persistent=True) as tape:
+        tape.watch(x)
+        losses = [tf.reduce_sum(tf.square(layer(x)) * x) for layer in (ours, keras)]
+    for a, b in zip(
+        tape.gradient(losses[0], [x, *ours.trainable_weights]),
+        tape.gradient(losses[1], [x, *keras.trainable_weights]),
+    ):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-3)
     # Same variables under the same names, so checkpoints of either layer restore into the other.
     assert [v.name for v in ours.weights] == [
         v.name.replace("group_normalization", "group_norm") for v in keras.weights

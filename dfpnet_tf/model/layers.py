@@ -52,10 +52,17 @@ class GroupNorm(tf.keras.layers.GroupNormalization):
 
     Keras' layer supports a mask: without one it builds a tensor of ones of the input's size and
     takes frequency-weighted moments over it, three extra full-size products per layer. The network
-    never masks, so this one takes plain moments per group and applies gamma and beta folded into
-    one scale and one offset per (sample, channel). The graph of a training step has fewer nodes
-    (less trace and Grappler time at every start of a tool) and the forward pass fewer full-size
-    passes over its activations.
+    never masks, so this one takes plain moments and applies gamma and beta folded into one scale
+    and one offset per (sample, channel). The graph of a training step has fewer nodes (less trace
+    and Grappler time at every start of a tool) and the forward pass fewer full-size passes over its
+    activations.
+
+    The moments are taken per channel over H and W, then combined per group by the law of total
+    variance (the group's variance is the mean of its channels' variances plus the variance of
+    their means). A reduction over the two outer axes of `[N, H, W, C]` runs 1.3-2.4x faster on the
+    CPU than one over the axes 1, 2 and 4 of the grouped `[N, H, W, G, C/G]`, and its gradient
+    1.5-1.8x, and it sums fewer values into each float32 accumulator (docs/RESULTS.md, "Where the
+    forward pass goes").
     """
 
     def __init__(self, **kwargs):
@@ -68,14 +75,18 @@ class GroupNorm(tf.keras.layers.GroupNormalization):
             or self.axis not in (-1, inputs.shape.rank - 1)
         ):
             return super().call(inputs, mask=mask)
-        shape = tf.shape(inputs)
         channels = inputs.shape[-1]
-        grouped_shape = [self.groups, channels // self.groups]
-        grouped = tf.reshape(inputs, tf.concat([shape[:-1], grouped_shape], axis=0))
-        mean, variance = tf.nn.moments(grouped, axes=[1, 2, 4], keepdims=True)
-        scale = tf.math.rsqrt(variance + self.epsilon) * tf.reshape(self.gamma, grouped_shape)
-        offset = tf.reshape(self.beta, grouped_shape) - mean * scale
-        return tf.reshape(grouped * scale + offset, shape)
+        grouped_shape = [-1, self.groups, channels // self.groups]
+        channel_mean, channel_variance = tf.nn.moments(inputs, axes=[1, 2], keepdims=True)
+        channel_mean = tf.reshape(channel_mean, grouped_shape)
+        mean = tf.reduce_mean(channel_mean, axis=-1, keepdims=True)
+        variance = tf.reduce_mean(
+            tf.reshape(channel_variance, grouped_shape), axis=-1, keepdims=True
+        ) + tf.reduce_mean(tf.math.squared_difference(channel_mean, mean), axis=-1, keepdims=True)
+        scale = tf.math.rsqrt(variance + self.epsilon) * tf.reshape(self.gamma, grouped_shape[1:])
+        offset = tf.reshape(self.beta, grouped_shape[1:]) - mean * scale
+        per_channel = [-1, 1, 1, channels]
+        return inputs * tf.reshape(scale, per_channel) + tf.reshape(offset, per_channel)
 
 
 def spatial_dropout(x, config, name, paired=False):
