@@ -16,6 +16,7 @@ import sys
 import textwrap
 import time
 
+import numpy as np
 import pytest
 from support import benchmarks
 
@@ -412,3 +413,17 @@ def test_profile_module_can_be_imported_beside_the_tools():
     bench_profile = benchmarks.load("bench_profile")
 
     assert callable(bench_profile.define_flags)
+
+
+def test_groupnorm_benchmark_times_three_equal_computations():
+    """The textbook grouped moments, Keras' layer and the project's layer that the benchmark times
+    give the same map, so its ratios compare implementations, not different functions."""
+    bench_groupnorm = benchmarks.load("bench_groupnorm")
+
+    functions = bench_groupnorm.timed_functions((2, 8, 12, 16))
+    forward = {name: fns[0]().numpy() for name, fns in functions.items()}
+    gradients = {name: [g.numpy() for g in fns[1]()] for name, fns in functions.items()}
+    for name in ("keras", "project"):
+        np.testing.assert_allclose(forward[name], forward["grouped"], rtol=0, atol=1e-5)
+        for a, b in zip(gradients[name], gradients["grouped"]):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)

@@ -59,10 +59,10 @@ class GroupNorm(tf.keras.layers.GroupNormalization):
 
     The moments are taken per channel over H and W, then combined per group by the law of total
     variance (the group's variance is the mean of its channels' variances plus the variance of
-    their means). A reduction over the two outer axes of `[N, H, W, C]` runs 1.3-2.4x faster on the
-    CPU than one over the axes 1, 2 and 4 of the grouped `[N, H, W, G, C/G]`, and its gradient
-    1.5-1.8x, and it sums fewer values into each float32 accumulator (docs/RESULTS.md, "Where the
-    forward pass goes").
+    their means). On the CPU a reduction over the two outer axes of `[N, H, W, C]` is faster than
+    one over the axes 1, 2 and 4 of the grouped `[N, H, W, G, C/G]`: 0.26-0.82x the time forward and
+    0.26-0.65x with the gradient on the maps of the paper model and the demo's training step
+    (`benchmarks/bench_groupnorm.py`), and it sums fewer values into each float32 accumulator.
     """
 
     def __init__(self, **kwargs):
