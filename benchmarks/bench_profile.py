@@ -118,6 +118,10 @@ RUNTIME_WORK = {
 }
 
 
+# TensorFlow's own threads (the op and intra-op pools, `tf_Compute/...`) carry the op events.
+TF_THREAD_PREFIX = "tf_"
+
+
 def classify(name):
     """(family, op type) of one trace event by its name, or None for scheduling overhead."""
     if name in RUNTIME_WORK:
@@ -178,8 +182,10 @@ def read_trace(log_dir):
     per_op = collections.Counter()
     overhead = 0.0
     for line in plane.lines:
-        if line.name == "python":
-            continue  # the Python thread's events wrap whole calls
+        if not line.name.startswith(TF_THREAD_PREFIX):
+            # The calling thread, named after the process ("python", or the script's name): its
+            # events wrap whole calls, so their self time is the wait for the call, not work.
+            continue
         events = [
             (plane.event_metadata[e.metadata_id].name, e.offset_ps, e.duration_ps)
             for e in line.events

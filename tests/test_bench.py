@@ -427,3 +427,42 @@ def test_groupnorm_benchmark_times_three_equal_computations():
         np.testing.assert_allclose(forward[name], forward["grouped"], rtol=0, atol=1e-5)
         for a, b in zip(gradients[name], gradients["grouped"]):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_profile_reads_only_tensorflow_threads_of_the_trace(tmp_path):
+    """The calling thread is named after the process (`bench_profile.p` when run as a script,
+    `python` otherwise); its `KernelAndDeviceFunc::Run` spans whole calls and must not count as
+    executor overhead."""
+    from tensorflow.tsl.profiler.protobuf import (  # pylint: disable=import-outside-toplevel
+        xplane_pb2,
+    )
+
+    bench_profile = benchmarks.load("bench_profile")
+    space = xplane_pb2.XSpace()
+    plane = space.planes.add(name="/host:CPU")
+    names = {
+        1: "KernelAndDeviceFunc::Run",
+        2: "ExecutorState::Process",
+        3: "dfpnet/encoder/l1_0_conv/Conv2D:Conv2D",
+        4: "ParallelFor",
+    }
+    for metadata_id, name in names.items():
+        plane.event_metadata[metadata_id].id = metadata_id
+        plane.event_metadata[metadata_id].name = name
+    caller = plane.lines.add(name="bench_profile.p")
+    caller.events.add(metadata_id=1, offset_ps=0, duration_ps=10**12)
+    worker = plane.lines.add(name="tf_Compute/123")
+    worker.events.add(metadata_id=2, offset_ps=0, duration_ps=9 * 10**11)
+    worker.events.add(metadata_id=3, offset_ps=10**11, duration_ps=6 * 10**11)
+    other = plane.lines.add(name="tf_Compute/456")
+    other.events.add(metadata_id=4, offset_ps=2 * 10**11, duration_ps=3 * 10**11)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "host.xplane.pb").write_bytes(space.SerializeToString())
+
+    per_op, overhead = bench_profile.read_trace(str(tmp_path))
+
+    assert overhead == pytest.approx(0.3)  # the executor's own 0.9 s minus its 0.6 s convolution
+    assert per_op == {
+        ("convolution", "Conv2D"): pytest.approx(0.6),
+        ("intra-op shards (op not named)", "ParallelFor"): pytest.approx(0.3),
+    }
