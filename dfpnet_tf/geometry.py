@@ -3,7 +3,7 @@ evaluation.
 
 This module owns the project's conventions (docs/CONVENTIONS.md, 'Geometry') and nothing else: pose
 vectors and matrices, back-projection and projection (paper eq. 2), rigid flow, intrinsics under
-image transforms, the cost volume and the Charbonnier penalty (paper eq. 4). Every function is a
+image transforms. Every function is a
 pure function of tensors: batch-size agnostic, safe inside `tf.function`, differentiable where it
 makes sense. Bilinear sampling lives in `dfpnet_tf.sampling`, the one module that imports TensorFlow
 Addons.
@@ -16,9 +16,6 @@ Conventions:
   * Intrinsics are 3x3 in pixels of the image they belong to, with zero skew.
 """
 
-import atexit
-import gc
-
 import tensorflow as tf
 
 # Below this angle (radians) the Rodrigues coefficients are replaced by their Taylor series, whose
@@ -26,7 +23,7 @@ import tensorflow as tf
 _SMALL_ANGLE = 1e-4
 
 
-def _check_last_dims(tensor, name, rank, last_dims, layout):
+def check_last_dims(tensor, name, rank, last_dims, layout):
     """Raises ValueError unless `tensor` has the given static rank and trailing dimensions."""
     shape = tensor.shape
     if shape.rank is not None and shape.rank != rank:
@@ -66,7 +63,7 @@ def pose_vec_to_mat(pose):
       [B, 4, 4] matrices `[[R, t], [0, 1]]`.
     """
     pose = tf.convert_to_tensor(pose, tf.float32)
-    _check_last_dims(pose, "pose", 2, [6], "[B, 6]")
+    check_last_dims(pose, "pose", 2, [6], "[B, 6]")
     translation, rotvec = pose[:, :3], pose[:, 3:]
     theta_sq = tf.reduce_sum(tf.square(rotvec), axis=-1)
     small = theta_sq < _SMALL_ANGLE**2
@@ -96,7 +93,7 @@ def mat_to_pose_vec(mat):
       [B, 6] pose vectors `(tx, ty, tz, rx, ry, rz)`.
     """
     mat = tf.convert_to_tensor(mat, tf.float32)
-    _check_last_dims(mat, "pose matrix", 3, [4, 4], "[B, 4, 4]")
+    check_last_dims(mat, "pose matrix", 3, [4, 4], "[B, 4, 4]")
     r = mat[:, :3, :3]
     v = tf.stack(
         [r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=-1
@@ -122,7 +119,7 @@ def invert_pose_mat(mat):
       [B, 4, 4] inverses.
     """
     mat = tf.convert_to_tensor(mat, tf.float32)
-    _check_last_dims(mat, "pose matrix", 3, [4, 4], "[B, 4, 4]")
+    check_last_dims(mat, "pose matrix", 3, [4, 4], "[B, 4, 4]")
     r_t = tf.linalg.matrix_transpose(mat[:, :3, :3])
     t = -tf.matmul(r_t, mat[:, :3, 3:])
     top = tf.concat([r_t, t], axis=-1)
@@ -141,8 +138,8 @@ def compose_pose_mats(a, b):
     """
     a = tf.convert_to_tensor(a, tf.float32)
     b = tf.convert_to_tensor(b, tf.float32)
-    _check_last_dims(a, "pose matrix a", 3, [4, 4], "[B, 4, 4]")
-    _check_last_dims(b, "pose matrix b", 3, [4, 4], "[B, 4, 4]")
+    check_last_dims(a, "pose matrix a", 3, [4, 4], "[B, 4, 4]")
+    check_last_dims(b, "pose matrix b", 3, [4, 4], "[B, 4, 4]")
     return tf.matmul(a, b)
 
 
@@ -183,7 +180,7 @@ def backproject(depth, K):
       [B, H, W, 3] camera-frame points.
     """
     depth = tf.convert_to_tensor(depth, tf.float32)
-    _check_last_dims(depth, "depth", 4, [1], "[B, H, W, 1]")
+    check_last_dims(depth, "depth", 4, [1], "[B, H, W, 1]")
     shape = tf.shape(depth)
     K = _as_batched_intrinsics(K, shape[0])
     grid = pixel_grid(shape[0], shape[1], shape[2])
@@ -204,8 +201,8 @@ def transform_points(points, T):
     """
     points = tf.convert_to_tensor(points, tf.float32)
     T = tf.convert_to_tensor(T, tf.float32)
-    _check_last_dims(points, "points", 4, [3], "[B, H, W, 3]")
-    _check_last_dims(T, "pose matrix", 3, [4, 4], "[B, 4, 4]")
+    check_last_dims(points, "points", 4, [3], "[B, H, W, 3]")
+    check_last_dims(T, "pose matrix", 3, [4, 4], "[B, 4, 4]")
     rotated = tf.einsum("bij,bhwj->bhwi", T[:, :3, :3], points)
     return rotated + T[:, None, None, :3, 3]
 
@@ -225,7 +222,7 @@ def project(points, K):
       z: [B, H, W, 1] depth of each point in this camera.
     """
     points = tf.convert_to_tensor(points, tf.float32)
-    _check_last_dims(points, "points", 4, [3], "[B, H, W, 3]")
+    check_last_dims(points, "points", 4, [3], "[B, H, W, 3]")
     K = _as_batched_intrinsics(K, tf.shape(points)[0])
     image_plane = tf.einsum("bij,bhwj->bhwi", K, points)
     z = image_plane[..., 2:]
@@ -365,176 +362,3 @@ def rotate_intrinsics(K, k, height, width):
         axis=0,
     )
     return tf.gather(candidates, tf.math.floormod(tf.cast(k, tf.int32), 4), axis=0)
-
-
-def _pad_spatial(x, d):
-    return tf.pad(x, [[0, 0], [d, d], [d, d], [0, 0]])
-
-
-def _correlate(f1, f2, d):
-    """Forward kernel of `cost_volume`: [B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2], plain TF ops.
-
-    Each shifted product waits for the previous cost channel, so one [B, H, W, C] product at a time
-    is alive instead of whatever the executor runs ahead (81 of them at worst).
-    """
-    shape = tf.shape(f1)
-    h, w = shape[1], shape[2]
-    padded = _pad_spatial(f2, d)
-    costs = []
-    for dy in range(2 * d + 1):
-        for dx in range(2 * d + 1):
-            with tf.control_dependencies(costs[-1:]):
-                shifted = padded[:, dy : dy + h, dx : dx + w, :]
-            costs.append(tf.reduce_mean(f1 * shifted, axis=-1))
-    return tf.stack(costs, axis=-1)
-
-
-def _spread(g, features, d):
-    """`sum_k g[..., k] * shift_k(features)`, the adjoint of correlating with `features` (before the
-    1/C).
-
-    Args:
-      g: [B, H, W, (2d + 1)^2], channel k = (dy + d) * (2d + 1) + (dx + d).
-      features: [B, H, W, C]; `shift_k(features)[y, x] = features[y + dy, x + dx]`, zero outside.
-      d: search radius.
-
-    Returns:
-      [B, H, W, C].
-    """
-    shape = tf.shape(features)
-    h, w = shape[1], shape[2]
-    n = 2 * d + 1
-    padded = _pad_spatial(features, d)
-    total = None
-    for dy in range(n):
-        for dx in range(n):
-            k = dy * n + dx
-            # Each term waits for the running sum: two [B, H, W, C] terms alive at a time, where a
-            # sum that Grappler rewrites into one AddN would hold all (2d + 1)^2 of them.
-            with tf.control_dependencies([] if total is None else [total]):
-                term = g[..., k : k + 1] * padded[:, dy : dy + h, dx : dx + w, :]
-            total = term if total is None else total + term
-    return total
-
-
-def _transpose_displacements(g, d):
-    """`g'[y, x, j] = g[y + jy, x + jx, -j]` (zero where (y + jy, x + jx) is outside): the cost
-    gradient seen from the pixel of f2 that each displacement reads, so that
-    `d f2 = spread(g', f1) / C`.
-
-    Args:
-      g: [B, H, W, (2d + 1)^2].
-      d: search radius.
-
-    Returns:
-      [B, H, W, (2d + 1)^2].
-    """
-    shape = tf.shape(g)
-    h, w = shape[1], shape[2]
-    n = 2 * d + 1
-    # Channel n^2 - 1 - k is displacement -k.
-    padded = _pad_spatial(g[..., ::-1], d)
-    channels = []
-    for dy in range(n):
-        for dx in range(n):
-            channels.append(padded[:, dy : dy + h, dx : dx + w, dy * n + dx])
-    return tf.stack(channels, axis=-1)
-
-
-def _cost_volume_gradients(g, f1, f2, d, spread, transpose):
-    """Gradients of `cost_volume` for the upstream gradient g [B, H, W, (2d + 1)^2]:
-
-    `d f1 = sum_k g_k shift_k(f2) / C` and `d f2[q] = sum_k g_k[q - k] f1[q - k] / C`, the second
-    written as a spread of the transposed g over f1, so both are the same kernel.
-    """
-    g = g / tf.cast(tf.shape(f1)[-1], g.dtype)
-    return spread(g, f2, d), spread(transpose(g, d), f1, d)
-
-
-_KERNELS = {
-    False: (_correlate, _spread, _transpose_displacements),
-    True: tuple(
-        tf.function(kernel, jit_compile=True, reduce_retracing=True)
-        for kernel in (_correlate, _spread, _transpose_displacements)
-    ),
-}
-
-
-def _release_compiled_kernels():
-    """Frees the compiled kernels' traces at exit, while TensorFlow's modules are still whole.
-
-    A module-level tf.function otherwise lives until the interpreter clears the modules, and when
-    TensorFlow's are cleared first, each of its traces fails in `AtomicFunction.__del__`, printing
-    "TypeError: 'NoneType' object is not subscriptable". A tf.function sits in reference cycles,
-    hence the collection.
-    """
-    _KERNELS.pop(True, None)
-    gc.collect()
-
-
-atexit.register(_release_compiled_kernels)
-
-
-def cost_volume(f1, f2, max_displacement=4, compiled=False):
-    """Correlation of two feature maps over a square window of displacements (PWC-Net's cost
-    volume).
-
-    Written in core TF ops (pad plus shifted products) because `tfa.layers.CorrelationCost` does not
-    load with tensorflow-cpu (docs/CONVENTIONS.md, 'The stack'). The gradient is written by hand
-    (`tf.custom_gradient`): autodiff of the 81 shifted products keeps 81 slices of [B, H, W, C] for
-    the backward pass and turns each into a zero-padded [B, H + 2d, W + 2d, C] gradient before
-    summing them; the hand-written one keeps only f1 and f2 and sums 81 shifted products in place of
-    each (equal to autodiff to float rounding, tests/test_geometry.py).
-
-    Args:
-      f1: [B, H, W, C] features of the first image.
-      f2: [B, H, W, C] features of the second (usually warped) image.
-      max_displacement: d; displacements run over [-d, d] in x and y.
-      compiled: run the forward and backward kernels as XLA-compiled functions (about 3x faster on
-        CPU; values equal to the plain ops to float rounding, and, like them, independent of how the
-        batch is split: every example is computed by the same per-pixel loops).
-
-    Returns:
-      [B, H, W, (2d + 1)^2]; channel `(dy + d) * (2d + 1) + (dx + d)` holds
-      `mean_c f1[y, x, c] * f2[y + dy, x + dx, c]`, with f2 zero outside the image.
-    """
-    f1 = tf.convert_to_tensor(f1)
-    f2 = tf.convert_to_tensor(f2)
-    _check_last_dims(f1, "f1", 4, [None], "[B, H, W, C]")
-    _check_last_dims(f2, "f2", 4, [f1.shape[-1]], f"[B, H, W, {f1.shape[-1]}] (as f1)")
-    d = int(max_displacement)
-    if d < 0:
-        raise ValueError(f"max_displacement must be >= 0; received {max_displacement}")
-    compiled = bool(compiled)
-
-    @tf.custom_gradient
-    def volume(a, b):
-        def grad(g):
-            # The kernels are looked up here, not captured: in a graph, TensorFlow keeps `grad` in its
-            # gradient registry until its own modules are cleared at exit, and a captured kernel
-            # would live as long (`_release_compiled_kernels`).
-            _, spread, transpose = _KERNELS[compiled]
-            # The gradient is traced outside the caller's name scope; this one keeps it findable in
-            # profiles.
-            with tf.name_scope("cost_volume_grad"):
-                return _cost_volume_gradients(g, a, b, d, spread, transpose)
-
-        return _KERNELS[compiled][0](a, b, d), grad
-
-    return volume(f1, f2)
-
-
-def charbonnier(x, alpha=0.45, beta=1.0, epsilon=1e-7):
-    """Generalised Charbonnier penalty of paper eq. 4, elementwise: `(beta * x^2 + epsilon)^alpha`.
-
-    Args:
-      x: tensor of any shape (a difference of images, say).
-      alpha: exponent (paper: 0.45).
-      beta: scale of the squared difference (paper: 1).
-      epsilon: fuzz factor that keeps the penalty and its gradient finite at 0 (paper: 1e-7).
-
-    Returns:
-      tensor of x's shape.
-    """
-    x = tf.convert_to_tensor(x, tf.float32)
-    return tf.pow(beta * tf.square(x) + epsilon, alpha)

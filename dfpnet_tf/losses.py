@@ -151,6 +151,22 @@ def _as_rank4(tensor, name, last=None):
     return tensor
 
 
+def charbonnier(x, alpha=0.45, beta=1.0, epsilon=1e-7):
+    """Generalised Charbonnier penalty of paper eq. 4, elementwise: `(beta * x^2 + epsilon)^alpha`.
+
+    Args:
+      x: tensor of any shape (a difference of images, say).
+      alpha: exponent (paper: 0.45).
+      beta: scale of the squared difference (paper: 1).
+      epsilon: fuzz factor that keeps the penalty and its gradient finite at 0 (paper: 1e-7).
+
+    Returns:
+      tensor of x's shape.
+    """
+    x = tf.convert_to_tensor(x, tf.float32)
+    return tf.pow(beta * tf.square(x) + epsilon, alpha)
+
+
 def charbonnier_penalty(diff, alpha=0.45, beta=1.0, epsilon=1e-7):
     """Eq. 4 minus its value at zero, elementwise: `(beta d^2 + eps)^alpha - eps^alpha`.
 
@@ -164,8 +180,8 @@ def charbonnier_penalty(diff, alpha=0.45, beta=1.0, epsilon=1e-7):
     diff = tf.convert_to_tensor(diff, tf.float32)
     # The floor goes through the same op as the penalty so that a zero difference cancels bit for
     # bit.
-    floor = geometry.charbonnier(tf.zeros([], tf.float32), alpha, beta, epsilon)
-    return geometry.charbonnier(diff, alpha, beta, epsilon) - floor
+    floor = charbonnier(tf.zeros([], tf.float32), alpha, beta, epsilon)
+    return charbonnier(diff, alpha, beta, epsilon) - floor
 
 
 def masked_mean(values, weights):

@@ -606,3 +606,12 @@ def test_objective_weights_default_to_the_switched_on_schedule_and_must_be_compl
     np.testing.assert_array_equal(implicit.numpy(), explicit.numpy())
     with pytest.raises(ValueError, match=r"missing \['occlusion_weight'\]"):
         losses.dfpnet_objective(frames, _intrinsics(), out, out, config, {"lambda_sd": 0.3})
+
+
+def test_charbonnier_value():
+    x = np.array([0.0, 0.5, -2.0], np.float32)
+    expected = (x.astype(np.float64) ** 2 + 1e-7) ** 0.45
+    np.testing.assert_allclose(losses.charbonnier(x).numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose(
+        losses.charbonnier(x, alpha=0.5, beta=4.0, epsilon=0.0).numpy(), [0, 1, 4], rtol=1e-6
+    )

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from dfpnet_tf import geometry
+from dfpnet_tf import correlation
 from dfpnet_tf.model import (
     NUM_LEVELS,
     DFPNetConfig,
@@ -352,11 +352,11 @@ def test_flow_upsampling_doubles_constant_flow():
     )
 
 
-def test_cost_volume_and_warp_layers_call_the_geometry_core():
+def test_cost_volume_and_warp_layers_call_the_core_functions():
     f1 = tf.random.stateless_uniform([1, 8, 8, 4], seed=[1, 2])
     f2 = tf.random.stateless_uniform([1, 8, 8, 4], seed=[3, 4])
     cost = layers.CostVolume(2)([f1, f2])
-    np.testing.assert_allclose(cost.numpy(), geometry.cost_volume(f1, f2, 2).numpy())
+    np.testing.assert_allclose(cost.numpy(), correlation.cost_volume(f1, f2, 2).numpy())
     # The XLA-compiled form computes the same values (up to float summation order).
     np.testing.assert_allclose(
         layers.CostVolume(2, use_xla=True)([f1, f2]).numpy(), cost.numpy(), rtol=1e-5

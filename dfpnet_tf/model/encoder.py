@@ -24,6 +24,19 @@ def level_key(level):
     return f"level{level}"
 
 
+def pair_inputs(config):
+    """Keras inputs for a head that reads both pyramids: `{"t_level{l}", "t1_level{l}"}`, l =
+    1..5."""
+    inputs = {}
+    for frame in ("t", "t1"):
+        for level in range(1, NUM_LEVELS + 1):
+            key = f"{frame}_{level_key(level)}"
+            inputs[key] = tf.keras.Input(
+                shape=(None, None, config.encoder_widths[level - 1]), name=key
+            )
+    return inputs
+
+
 def build_encoder(config, name="encoder"):
     """Builds the shared pyramid encoder.
 

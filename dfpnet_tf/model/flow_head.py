@@ -32,7 +32,7 @@ import tensorflow as tf
 
 from dfpnet_tf.model import layers
 from dfpnet_tf.model.config import NUM_LEVELS
-from dfpnet_tf.model.encoder import level_key
+from dfpnet_tf.model.encoder import level_key, pair_inputs
 
 
 def _residual_init(scale):
@@ -42,19 +42,6 @@ def _residual_init(scale):
     return tf.keras.initializers.VarianceScaling(
         scale=scale, mode="fan_avg", distribution="uniform"
     )
-
-
-def pair_inputs(config):
-    """Keras inputs for a head that reads both pyramids: `{"t_level{l}", "t1_level{l}"}`, l =
-    1..5."""
-    inputs = {}
-    for frame in ("t", "t1"):
-        for level in range(1, NUM_LEVELS + 1):
-            key = f"{frame}_{level_key(level)}"
-            inputs[key] = tf.keras.Input(
-                shape=(None, None, config.encoder_widths[level - 1]), name=key
-            )
-    return inputs
 
 
 def _cost_volume(config, level):

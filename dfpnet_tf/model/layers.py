@@ -3,14 +3,14 @@
 Every layer here is serialisable (`get_config`) and uses dynamic shapes (`tf.shape`), so one
 functional model serves any input size that is a multiple of 32 (192x608 and its 90-degree rotation
 608x192 alike). The geometry itself (cost volume, warping) is not written here: the layers call
-`dfpnet_tf.geometry.cost_volume` and `dfpnet_tf.sampling.warp_with_flow`.
+`dfpnet_tf.correlation.cost_volume` and `dfpnet_tf.sampling.warp_with_flow`.
 """
 
 import contextlib
 
 import tensorflow as tf
 
-from dfpnet_tf import geometry, sampling
+from dfpnet_tf import correlation, sampling
 
 _PACKAGE = "dfpnet_tf"
 
@@ -270,23 +270,23 @@ class BatchHalf(tf.keras.layers.Layer):
 # XLA fuses the cost volume's 81 slice / multiply / channel-mean triples into one kernel: 5x faster
 # on CPU at level 1 (1 x 96 x 304 x 32: 23 ms against 110 ms; docs/DESIGN.md, "The cost volume"). It
 # compiles once per input shape.
-_cost_volume_xla = tf.function(geometry.cost_volume, jit_compile=True)
+_cost_volume_xla = tf.function(correlation.cost_volume, jit_compile=True)
 
 
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
 class CostVolume(tf.keras.layers.Layer):
-    """PWC-Net cost volume `[B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2]` (`geometry.cost_volume`).
+    """PWC-Net cost volume `[B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2]` (`correlation.cost_volume`).
 
     Args:
       max_displacement: search radius d.
-      use_xla: in inference calls (`training` false), run `geometry.cost_volume` as an XLA-compiled
+      use_xla: in inference calls (`training` false), run `correlation.cost_volume` as an XLA-compiled
         function: the same values up to float rounding, about 5x faster.
       xla_in_training: with `use_xla`, training calls run the compiled forward and backward kernels
-        of `geometry.cost_volume` (`compiled=True`, about 3x faster than the plain kernels for
+        of `correlation.cost_volume` (`compiled=True`, about 3x faster than the plain kernels for
         forward plus backward). Off by default: training calls run the plain TF kernels. (An earlier
         XLA training path, autodiff through one compiled forward, made a 2-replica update differ
         from the 1-replica update by ~5e-5; the compiled hand-written kernels give bitwise the same
-        values however the batch is split, tests/test_geometry.py.)
+        values however the batch is split, tests/test_correlation.py.)
     """
 
     def __init__(self, max_displacement, use_xla=False, xla_in_training=False, **kwargs):
@@ -302,7 +302,7 @@ class CostVolume(tf.keras.layers.Layer):
         inference = training is None or (isinstance(training, bool) and not training)
         if self.use_xla and inference:
             return _cost_volume_xla(features_t, features_t1, self.max_displacement)
-        return geometry.cost_volume(
+        return correlation.cost_volume(
             features_t,
             features_t1,
             self.max_displacement,

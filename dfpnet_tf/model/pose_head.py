@@ -27,8 +27,7 @@ import tensorflow as tf
 
 from dfpnet_tf.model import layers
 from dfpnet_tf.model.config import NUM_LEVELS
-from dfpnet_tf.model.encoder import level_key
-from dfpnet_tf.model.flow_head import pair_inputs
+from dfpnet_tf.model.encoder import level_key, pair_inputs
 
 
 def _pose_decoder(config, name):
