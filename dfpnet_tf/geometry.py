@@ -3,10 +3,10 @@ evaluation.
 
 This module owns the project's conventions (docs/CONVENTIONS.md, 'Geometry') and nothing else: pose
 vectors and matrices, back-projection and projection (paper eq. 2), rigid flow, intrinsics under
-image transforms. Every function is a
-pure function of tensors: batch-size agnostic, safe inside `tf.function`, differentiable where it
-makes sense. Bilinear sampling lives in `dfpnet_tf.sampling`, the one module that imports TensorFlow
-Addons.
+image transforms. Every function is a pure function of tensors: batch-size agnostic, safe inside
+`tf.function`, differentiable where it makes sense. Bilinear sampling lives in `dfpnet_tf.sampling`,
+the one module that imports TensorFlow Addons; the cost volume in `dfpnet_tf.correlation`; the
+Charbonnier penalty (paper eq. 4) in `dfpnet_tf.losses`.
 
 Conventions:
   * Pixel coordinates are `(x, y)` = (column, row) with pixel centres at integers; `(0, 0)` is the
