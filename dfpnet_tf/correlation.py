@@ -101,7 +101,7 @@ def _cost_volume_gradients(g, f1, f2, d, spread, transpose):
 _KERNELS = {
     False: (_correlate, _spread, _transpose_displacements),
     True: tuple(
-        tf.function(kernel, jit_compile=True, reduce_retracing=True)
+        tf.function(kernel, jit_compile=True, reduce_retracing=True, autograph=False)
         for kernel in (_correlate, _spread, _transpose_displacements)
     ),
 }

@@ -79,7 +79,7 @@ class KerasPredictor(Predictor):
         self._input_hw = tuple(int(v) for v in input_hw)
         self.num_parameters = int(sum(np.prod(v.shape) for v in model.trainable_variables))
         # One trace for the fixed input size; eager Keras calls cost ~50x more per image.
-        self._forward = tf.function(lambda stacked: model(stacked, training=False))
+        self._forward = tf.function(lambda stacked: model(stacked, training=False), autograph=False)
 
     def _run(self, image_t: np.ndarray, image_t1: np.ndarray) -> dict:
         _check_frames(image_t, image_t1)

@@ -257,7 +257,8 @@ class DFPNetServing:
             return self.serve(signature, image_t, image_t1)
 
         serve.__name__ = signature
-        return tf.function(serve, input_signature=specs)
+        # No AutoGraph: the only branches are on static shapes, taken at trace time.
+        return tf.function(serve, input_signature=specs, autograph=False)
 
     def module(self):
         """A `tf.Module` holding only the variables: the object the SavedModel's signatures hang on.

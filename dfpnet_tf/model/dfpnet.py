@@ -71,6 +71,11 @@ def _keras_policy(precision):
         tf.keras.mixed_precision.set_global_policy(previous)
 
 
+# Built with AutoGraph off: no layer's `call` has control flow on tensors (the train step, traced with
+# autograph=False, calls them unconverted too), and converting each subclassed layer's `call` for the
+# functional construction costs about 0.8 s of CPU at every start of a tool, about a tenth of building
+# and tracing the model.
+@tf.autograph.experimental.do_not_convert
 def build_dfpnet(config, heads=HEADS, name="dfpnet", precision="float32"):
     """Builds DFPNet with fresh weights.
 
@@ -100,6 +105,7 @@ def build_dfpnet(config, heads=HEADS, name="dfpnet", precision="float32"):
         return _assemble(parts, heads, name)
 
 
+@tf.autograph.experimental.do_not_convert
 def select_heads(model, heads, name=None):
     """A sub-model of a built DFPNet with only `heads`, sharing its part models (and weights).
 
