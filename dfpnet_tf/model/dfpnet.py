@@ -73,8 +73,7 @@ def _keras_policy(precision):
 
 # Built with AutoGraph off: no layer's `call` has control flow on tensors (the train step, traced with
 # autograph=False, calls them unconverted too), and converting each subclassed layer's `call` for the
-# functional construction costs about 0.8 s of CPU at every start of a tool, about a tenth of building
-# and tracing the model.
+# functional construction parses and rewrites its source at every start of a tool.
 @tf.autograph.experimental.do_not_convert
 def build_dfpnet(config, heads=HEADS, name="dfpnet", precision="float32"):
     """Builds DFPNet with fresh weights.
