@@ -9,12 +9,22 @@ A rows file has one row per line, `name | flags`: the flags are added to the bas
 only that departure's flag. Lines starting with `#` are comments.
 
 For every row and seed the driver runs `dfpnet-train` (as `python -m dfpnet_tf.training.cli`) into
-`OUT/<row>/seed<k>` with `--train=seed=k`, then `dfpnet-eval` for depth, flow and pose on the first
-drive of `--test_dir`, and the trivial baselines once (a constant depth map, zero flow, zero motion;
+`OUT/<row>/seed<k>` with `--train=seed=k`, then `dfpnet-eval` for depth, flow and pose on the drive
+of `--test_dir`, and the trivial baselines once (a constant depth map, zero flow, zero motion;
 scored by the same command). Every score goes to `OUT/results.jsonl` as it comes, so an interrupted
 study keeps what it measured and a rerun skips the (row, seed) pairs already scored. The table
 printed at the end (and written to `OUT/table.md`) gives each metric and its ratio to the baseline,
 as the mean over the seeds and per seed.
+
+A held-out root holds one drive, so that the model and the baselines are scored on the same frames.
+To score the same trained runs on another held-out drive, train nothing and point a new study at
+the old one:
+
+    python -m dfpnet_tf.ablation --rows=experiments/ablation_demo.txt --out=ablation_drive2 \
+        --runs_from=ablation_out --test_dir=held_out_2 --seeds=0,1
+
+The evaluation files then go to `ablation_drive2/<row>/seed<k>`; the runs under `ablation_out` are
+only read.
 """
 
 import concurrent.futures
@@ -47,7 +57,15 @@ def define_flags():
         "train_dir", None, "Training data: a synthetic dataset root (dfpnet-synth --out)."
     )
     flags.DEFINE_string(
-        "test_dir", None, "Held-out synthetic dataset root; its first drive is scored."
+        "test_dir",
+        None,
+        "Held-out synthetic dataset root holding one drive (dfpnet-synth --sequences=1).",
+    )
+    flags.DEFINE_string(
+        "runs_from",
+        None,
+        "Train nothing: score the runs of this earlier study (its <row>/seed<k> run directories) on "
+        "--test_dir, with the evaluation files under --out.",
     )
     flags.DEFINE_list(
         "seeds", ["0", "1"], "Training seeds (TrainConfig.seed: initialisation and data order)."
@@ -98,6 +116,21 @@ def read_rows(path):
     return rows
 
 
+def drive_count(root, name, one=False):
+    """The number of synthetic drives under `root`; raises app.UsageError when there is none, or,
+    with `one`, more than one (the baselines and the pose protocol score a single drive)."""
+    drives = sorted(glob.glob(os.path.join(root, DRIVE_GLOB)))
+    if not drives:
+        raise app.UsageError(f"--{name}={root} holds no synthetic drive ({DRIVE_GLOB})")
+    if one and len(drives) > 1:
+        raise app.UsageError(
+            f"--{name}={root} holds {len(drives)} drives ({', '.join(map(os.path.basename, drives))}); "
+            "a held-out root must hold one: render each held-out drive into a root of its own "
+            "(dfpnet-synth --sequences=1) and score each with --runs_from"
+        )
+    return len(drives)
+
+
 def _run(command, log_path):
     """Runs a command with its output in `log_path`; returns the exit code."""
     with open(log_path, "a", encoding="utf-8") as log:
@@ -109,11 +142,12 @@ def _run(command, log_path):
         ).returncode
 
 
-def _evaluate_run(run_dir, test_dir, log_path):
-    """dfpnet-eval of depth, flow and pose; returns the merged metrics, or None if a step failed."""
+def _evaluate_run(run_dir, test_dir, log_path, json_dir=None):
+    """dfpnet-eval of depth, flow and pose, each written to `json_dir/eval_<task>.json` (default: the
+    run directory); returns the merged metrics, or None if a step failed."""
     metrics = {}
     for task in ("depth", "flow", "pose"):
-        json_out = os.path.join(run_dir, f"eval_{task}.json")
+        json_out = os.path.join(json_dir or run_dir, f"eval_{task}.json")
         code = _run(
             [
                 sys.executable,
@@ -161,6 +195,22 @@ def train_and_score(name, row_flags, seed, out, log_name="log.txt"):
     if _run(command, log_path):
         return dict(record, error=f"training failed; see {log_path}")
     metrics = _evaluate_run(run_dir, FLAGS.test_dir, log_path)
+    if metrics is None:
+        return dict(record, error=f"evaluation failed; see {log_path}")
+    return dict(record, metrics=metrics)
+
+
+def score_trained(name, row_flags, seed, out):
+    """Scores the run `--runs_from/<name>/seed<k>` on `--test_dir` without training it; returns the
+    results.jsonl record. Its evaluation files and log go to `out/<name>/seed<k>`."""
+    run_dir = os.path.join(FLAGS.runs_from, name, f"seed{seed}")
+    score_dir = os.path.join(out, name, f"seed{seed}")
+    record = {"row": name, "seed": int(seed), "flags": row_flags, "run_dir": run_dir}
+    if not os.path.exists(os.path.join(run_dir, "checkpoints", "checkpoint")):
+        return dict(record, error=f"no trained run (checkpoints/checkpoint) in {run_dir}")
+    os.makedirs(score_dir, exist_ok=True)
+    log_path = os.path.join(score_dir, "log.txt")
+    metrics = _evaluate_run(run_dir, FLAGS.test_dir, log_path, json_dir=score_dir)
     if metrics is None:
         return dict(record, error=f"evaluation failed; see {log_path}")
     return dict(record, metrics=metrics)
@@ -250,14 +300,17 @@ def table(rows, records, baselines):
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    for name in ("rows", "out", "train_dir", "test_dir"):
+    needed = ("rows", "out", "test_dir") + (() if FLAGS.runs_from else ("train_dir",))
+    for name in needed:
         if not getattr(FLAGS, name):
             raise app.UsageError(f"--{name} is required")
+    if FLAGS.runs_from and os.path.abspath(FLAGS.runs_from) == os.path.abspath(FLAGS.out):
+        raise app.UsageError(
+            f"--runs_from and --out are both {FLAGS.out}: a rescoring needs its own --out"
+        )
     for name in ("train_dir", "test_dir"):
-        if not glob.glob(os.path.join(getattr(FLAGS, name), DRIVE_GLOB)):
-            raise app.UsageError(
-                f"--{name}={getattr(FLAGS, name)} holds no synthetic drive ({DRIVE_GLOB})"
-            )
+        if getattr(FLAGS, name):
+            drive_count(getattr(FLAGS, name), name, one=name == "test_dir")
     rows = read_rows(FLAGS.rows)
     unknown = sorted(set(FLAGS.only) - {name for name, _ in rows})
     if unknown:
@@ -278,12 +331,19 @@ def main(argv):
         "metrics" in done.get((name, int(seed)), {}) for name, _ in rows for seed in FLAGS.seeds
     )
     print(
-        f"{len(todo)} runs to train ({len(rows)} rows x {len(FLAGS.seeds)} seeds, {scored} already scored)",
+        f"{len(todo)} runs to {'score' if FLAGS.runs_from else 'train'} ({len(rows)} rows x "
+        f"{len(FLAGS.seeds)} seeds, {scored} already scored)",
         flush=True,
     )
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, FLAGS.jobs)) as pool:
         futures = [
-            pool.submit(train_and_score, name, row_flags, seed, FLAGS.out)
+            pool.submit(
+                score_trained if FLAGS.runs_from else train_and_score,
+                name,
+                row_flags,
+                seed,
+                FLAGS.out,
+            )
             for name, row_flags, seed in todo
         ]
         for future in concurrent.futures.as_completed(futures):

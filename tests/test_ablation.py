@@ -80,7 +80,8 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     data = tmp_path / "data"
     held_out = tmp_path / "held_out"
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    for out, seed, sequences in ((data, 0, 1), (held_out, 1, 1)):
+    other_drive = tmp_path / "held_out_2"
+    for out, seed, sequences in ((data, 0, 1), (held_out, 1, 1), (other_drive, 2, 1)):
         subprocess.run(
             [
                 sys.executable,
@@ -138,6 +139,49 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
     )
     assert third.returncode == 0 and "0 runs to train" in third.stdout, third.stdout[-2000:]
     assert "| ssim | 0 |" in third.stdout and "| more |" not in third.stdout
+    # --runs_from scores the trained run on another drive without training or touching it.
+    run_dir = records[0]["run_dir"]
+    before = {
+        name: os.path.getmtime(os.path.join(run_dir, name))
+        for name in os.listdir(run_dir)
+        if name.startswith("eval_")
+    }
+    checkpoints = sorted(os.listdir(os.path.join(run_dir, "checkpoints")))
+    rescore = [
+        f"--out={tmp_path / 'rescored'}" if c.startswith("--out=") else c
+        for c in command
+        if not c.startswith(("--train_dir=", "--test_dir="))
+    ] + [f"--runs_from={tmp_path / 'study'}", f"--test_dir={other_drive}"]
+    fourth = subprocess.run(rescore, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    # Both rows of the rows file are asked for; the one never trained gets an error record.
+    assert fourth.returncode == 0 and "2 runs to score" in fourth.stdout, fourth.stdout[-2000:]
+    with open(tmp_path / "rescored" / "results.jsonl", encoding="utf-8") as f:
+        rescored = sorted((json.loads(line) for line in f), key=lambda r: r["row"])
+    assert "no trained run" in rescored[0]["error"] and rescored[0]["row"] == "more"
+    rescored = rescored[1:]
+    assert [r["run_dir"] for r in rescored] == [run_dir]
+    assert rescored[0]["metrics"]["abs_rel"] != records[0]["metrics"]["abs_rel"]
+    assert os.path.exists(tmp_path / "rescored" / "ssim" / "seed0" / "eval_depth.json")
+    assert not os.path.exists(tmp_path / "rescored" / "ssim" / "seed0" / "checkpoints")
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == checkpoints
+    assert before == {name: os.path.getmtime(os.path.join(run_dir, name)) for name in before}
+
+
+def _drives(root, count):
+    for k in range(count):
+        os.makedirs(os.path.join(root, "2000_01_01", f"2000_01_01_drive_{k:04d}_sync"))
+    return str(root)
+
+
+def test_a_held_out_root_must_hold_exactly_one_drive(tmp_path):
+    from absl import app  # pylint: disable=import-outside-toplevel
+
+    assert ablation.drive_count(_drives(tmp_path / "one", 1), "test_dir", one=True) == 1
+    assert ablation.drive_count(_drives(tmp_path / "three", 3), "train_dir") == 3
+    with pytest.raises(app.UsageError, match="holds 3 drives .*drive_0000_sync.*must hold one"):
+        ablation.drive_count(str(tmp_path / "three"), "test_dir", one=True)
+    with pytest.raises(app.UsageError, match="holds no synthetic drive"):
+        ablation.drive_count(str(tmp_path / "none"), "test_dir", one=True)
 
 
 def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
