@@ -4,9 +4,11 @@ and scored on held-out synthetic drives.
     python -m dfpnet_tf.ablation --rows=experiments/ablation_demo.txt --out=ablation_out \
         --train_dir=demo_out/synth_train --test_dir=held_out --seeds=0,1
 
-A rows file has one row per line, `name | flags`: the flags are added to the base experiment
-(`--base`, default experiments/demo.cfg) for that row, so a row that turns one departure off names
-only that departure's flag. Lines starting with `#` are comments.
+A rows file has one row per line, `name | flags`: the flags are added to the base experiment for that
+row, so a row that turns one departure off names only that departure's flag. Lines starting with `#`
+are comments. The base is `--base` when given, else the experiment a line `@base PATH` of the rows
+file names (so that a study keeps the base it was measured with when the demo's experiment moves on),
+else experiments/demo.cfg.
 
 For every row and seed the driver runs `dfpnet-train` (as `python -m dfpnet_tf.training.cli`) into
 `OUT/<row>/seed<k>` with `--train=seed=k`, then `dfpnet-eval` for depth, flow and pose on the drive
@@ -50,7 +52,10 @@ def define_flags():
         "rows", None, "Rows file: one `name | flags` per line (flags added to --base for that row)."
     )
     flags.DEFINE_string(
-        "base", os.path.join("experiments", "demo.cfg"), "Base training experiment of every row."
+        "base",
+        None,
+        "Base training experiment of every row (default: the rows file's `@base`, else "
+        f"{DEFAULT_BASE}).",
     )
     flags.DEFINE_string("out", None, "Directory for the runs, results.jsonl and table.md.")
     flags.DEFINE_string(
@@ -92,6 +97,28 @@ METRICS = (
 )
 
 
+DEFAULT_BASE = os.path.join("experiments", "demo.cfg")
+
+
+def rows_base(path):
+    """The experiment a rows file's `@base PATH` line names, or None; raises ValueError for a second
+    `@base` line or one without a path."""
+    base = None
+    with open(path, encoding="utf-8") as f:
+        for number, line in enumerate(f, 1):
+            line = line.strip()
+            if not line.startswith("@base"):
+                continue
+            value = line[len("@base") :].strip()
+            if not value or base is not None:
+                raise ValueError(
+                    f"{path}:{number}: expected one `@base PATH` line; received {line!r}"
+                    + (f" after `@base {base}`" if base else "")
+                )
+            base = value
+    return base
+
+
 def read_rows(path):
     """Parses a rows file into an ordered list of (name, [flags]); raises ValueError naming a bad
     line."""
@@ -99,7 +126,7 @@ def read_rows(path):
     with open(path, encoding="utf-8") as f:
         for number, line in enumerate(f, 1):
             line = line.strip()
-            if not line or line.startswith("#"):
+            if not line or line.startswith(("#", "@base")):
                 continue
             if "|" not in line:
                 raise ValueError(f"{path}:{number}: expected `name | flags`; received {line!r}")
@@ -312,6 +339,11 @@ def main(argv):
         if getattr(FLAGS, name):
             drive_count(getattr(FLAGS, name), name, one=name == "test_dir")
     rows = read_rows(FLAGS.rows)
+    if not FLAGS.base:
+        FLAGS.base = rows_base(FLAGS.rows) or DEFAULT_BASE
+    if not os.path.exists(FLAGS.base):
+        raise app.UsageError(f"base experiment {FLAGS.base} does not exist")
+    print(f"base experiment: {FLAGS.base}", flush=True)
     unknown = sorted(set(FLAGS.only) - {name for name, _ in rows})
     if unknown:
         raise app.UsageError(f"--only names rows that {FLAGS.rows} does not have: {unknown}")

@@ -30,6 +30,17 @@ def test_rows_file_parses_names_and_flags(tmp_path):
     ]
 
 
+def test_a_rows_file_may_name_its_base_experiment(tmp_path):
+    path = _write(tmp_path / "rows.txt", "# rows\n@base experiments/x.cfg\nrecipe |\n")
+    assert ablation.rows_base(path) == "experiments/x.cfg"
+    assert ablation.read_rows(path) == [("recipe", [])]
+    assert ablation.rows_base(_write(tmp_path / "plain.txt", "recipe |\n")) is None
+    with pytest.raises(ValueError, match="expected one `@base PATH` line"):
+        ablation.rows_base(_write(tmp_path / "two.txt", "@base a.cfg\n@base b.cfg\nrecipe |\n"))
+    with pytest.raises(ValueError, match="expected one `@base PATH` line"):
+        ablation.rows_base(_write(tmp_path / "empty.txt", "@base\nrecipe |\n"))
+
+
 @pytest.mark.parametrize(
     "text,message",
     [
@@ -189,7 +200,9 @@ def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
     from dfpnet_tf.model import DFPNetConfig  # pylint: disable=import-outside-toplevel
     from dfpnet_tf.training import config as train_config  # pylint: disable=import-outside-toplevel
 
-    rows = ablation.read_rows(os.path.join(ROOT, "experiments", "ablation_10hz.txt"))
+    path = os.path.join(ROOT, "experiments", "ablation_10hz.txt")
+    rows = ablation.read_rows(path)
+    assert os.path.exists(os.path.join(ROOT, ablation.rows_base(path)))
     assert {"demo_recipe", "paper", "pose_scale_10x", "floor_free"} <= {name for name, _ in rows}
     for name, flags in rows:
         model = [f[len("--model=") :] for f in flags if f.startswith("--model=")]
