@@ -324,9 +324,9 @@ def table(rows, records, baselines):
     return "\n".join(lines)
 
 
-def main(argv):
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+def _checked_rows():
+    """Checks the flags (raising app.UsageError naming the bad one), settles `--base`, and returns
+    the rows of `--rows`."""
     needed = ("rows", "out", "test_dir") + (() if FLAGS.runs_from else ("train_dir",))
     for name in needed:
         if not getattr(FLAGS, name):
@@ -343,10 +343,17 @@ def main(argv):
         FLAGS.base = rows_base(FLAGS.rows) or DEFAULT_BASE
     if not os.path.exists(FLAGS.base):
         raise app.UsageError(f"base experiment {FLAGS.base} does not exist")
-    print(f"base experiment: {FLAGS.base}", flush=True)
     unknown = sorted(set(FLAGS.only) - {name for name, _ in rows})
     if unknown:
         raise app.UsageError(f"--only names rows that {FLAGS.rows} does not have: {unknown}")
+    return rows
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    rows = _checked_rows()
+    print(f"base experiment: {FLAGS.base}", flush=True)
     os.makedirs(FLAGS.out, exist_ok=True)
     results_path = os.path.join(FLAGS.out, "results.jsonl")
     baselines = score_baselines(FLAGS.out)

@@ -158,12 +158,18 @@ def test_a_tiny_study_trains_scores_and_resumes(tmp_path):
         if name.startswith("eval_")
     }
     checkpoints = sorted(os.listdir(os.path.join(run_dir, "checkpoints")))
+    # This time the base comes from the rows file's `@base` line instead of --base.
+    rows.write_text(
+        "@base experiments/smoke.cfg\nssim | --train=loss.ssim_weight=0.85\n"
+        "more | --train=loss.auto_mask=true\n"
+    )
     rescore = [
         f"--out={tmp_path / 'rescored'}" if c.startswith("--out=") else c
         for c in command
-        if not c.startswith(("--train_dir=", "--test_dir="))
+        if not c.startswith(("--train_dir=", "--test_dir=", "--base="))
     ] + [f"--runs_from={tmp_path / 'study'}", f"--test_dir={other_drive}"]
     fourth = subprocess.run(rescore, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert "base experiment: experiments/smoke.cfg" in fourth.stdout, fourth.stdout[-2000:]
     # Both rows of the rows file are asked for; the one never trained gets an error record.
     assert fourth.returncode == 0 and "2 runs to score" in fourth.stdout, fourth.stdout[-2000:]
     with open(tmp_path / "rescored" / "results.jsonl", encoding="utf-8") as f:
