@@ -514,6 +514,19 @@ def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
     assert compiled_cost_volumes(True) == 0
 
 
+def test_xla_cost_volume_training_compiles_the_training_kernels_of_every_level():
+    config = dataclasses.replace(DFPNetConfig.tiny(), xla_cost_volume_training=True)
+    flow_only = select_heads(build_dfpnet(config), ("flow",))
+    x = _pair(1, 64, 64, seed=13)
+    graph = tf.function(lambda: flow_only(x, training=True)["flow"]).get_concrete_function().graph
+    names = [
+        op.get_attr("f").name
+        for op in graph.get_operations()
+        if op.type in ("PartitionedCall", "StatefulPartitionedCall")
+    ]
+    assert sum("_correlate" in name for name in names) == NUM_LEVELS, names
+
+
 def test_mixed_bfloat16_model_computes_in_bfloat16_and_predicts_in_float32():
     """`build_dfpnet(precision="mixed_bfloat16")`: the convolutions compute in bfloat16, the
     variables and every output are float32 (layers.FLOAT32 on the prediction paths), the global

@@ -53,9 +53,13 @@ class DFPNetConfig(JsonConfig):
         decoder g (pose_head.py), so it cannot give the same motion for a pair and its flip
         (docs/DESIGN.md).
       xla_cost_volume: in inference calls, compute the cost volumes as XLA-compiled functions (same
-        values up to rounding, about 5x faster on CPU); training calls always use plain TF ops.
-        False gives a graph of plain TF ops everywhere (for example for a converter that rejects
-        compiled functions).
+        values up to rounding, about 5x faster on CPU); training calls use plain TF ops unless
+        `xla_cost_volume_training`. False gives a graph of plain TF ops everywhere (for example for
+        a converter that rejects compiled functions).
+      xla_cost_volume_training: with `xla_cost_volume`, training calls too run the cost volume's
+        forward and hand-written backward kernels XLA-compiled (`correlation.cost_volume(compiled=
+        True)`; values equal to the plain kernels to float rounding, and the same however the batch
+        is split over replicas). Off by default (docs/DESIGN.md, Geometry).
     """
 
     encoder_widths: Tuple[int, ...] = (32, 64, 96, 128, 192)
@@ -76,6 +80,7 @@ class DFPNetConfig(JsonConfig):
     pose_antisymmetric: bool = False
     flow_init_scale: float = 1e-2
     xla_cost_volume: bool = True
+    xla_cost_volume_training: bool = False
 
     def __post_init__(self):
         check_finite_numbers(self)

@@ -47,7 +47,10 @@ def _residual_init(scale):
 def _cost_volume(config, level):
     """The cost-volume layer of `level`."""
     return layers.CostVolume(
-        config.max_displacement, config.xla_cost_volume, name=f"l{level}_cost_volume"
+        config.max_displacement,
+        config.xla_cost_volume,
+        config.xla_cost_volume_training,
+        name=f"l{level}_cost_volume",
     )
 
 
