@@ -169,12 +169,14 @@ def _run(command, log_path):
         ).returncode
 
 
-def _evaluate_run(run_dir, test_dir, log_path, json_dir=None):
-    """dfpnet-eval of depth, flow and pose, each written to `json_dir/eval_<task>.json` (default: the
-    run directory); returns the merged metrics, or None if a step failed."""
+def _scored(record, log_path, json_dir):
+    """`record` with the `metrics` of dfpnet-eval's depth, flow and pose on `--test_dir` for the run
+    `record["run_dir"]`, each table written to `json_dir/eval_<task>.json`; or with an `error` if a
+    step failed."""
+    run_dir = record["run_dir"]
     metrics = {}
     for task in ("depth", "flow", "pose"):
-        json_out = os.path.join(json_dir or run_dir, f"eval_{task}.json")
+        json_out = os.path.join(json_dir, f"eval_{task}.json")
         code = _run(
             [
                 sys.executable,
@@ -183,16 +185,16 @@ def _evaluate_run(run_dir, test_dir, log_path, json_dir=None):
                 f"--task={task}",
                 f"--model={run_dir}",
                 "--dataset=synthetic",
-                f"--data_dir={test_dir}",
+                f"--data_dir={FLAGS.test_dir}",
                 f"--json_out={json_out}",
             ],
             log_path,
         )
         if code:
-            return None
+            return dict(record, error=f"evaluation failed; see {log_path}")
         with open(json_out, encoding="utf-8") as f:
             metrics.update(json.load(f))
-    return metrics
+    return dict(record, metrics=metrics)
 
 
 def train_and_score(name, row_flags, seed, out, log_name="log.txt"):
@@ -221,10 +223,7 @@ def train_and_score(name, row_flags, seed, out, log_name="log.txt"):
     }
     if _run(command, log_path):
         return dict(record, error=f"training failed; see {log_path}")
-    metrics = _evaluate_run(run_dir, FLAGS.test_dir, log_path)
-    if metrics is None:
-        return dict(record, error=f"evaluation failed; see {log_path}")
-    return dict(record, metrics=metrics)
+    return _scored(record, log_path, run_dir)
 
 
 def score_trained(name, row_flags, seed, out):
@@ -236,11 +235,7 @@ def score_trained(name, row_flags, seed, out):
     if not os.path.exists(os.path.join(run_dir, "checkpoints", "checkpoint")):
         return dict(record, error=f"no trained run (checkpoints/checkpoint) in {run_dir}")
     os.makedirs(score_dir, exist_ok=True)
-    log_path = os.path.join(score_dir, "log.txt")
-    metrics = _evaluate_run(run_dir, FLAGS.test_dir, log_path, json_dir=score_dir)
-    if metrics is None:
-        return dict(record, error=f"evaluation failed; see {log_path}")
-    return dict(record, metrics=metrics)
+    return _scored(record, os.path.join(score_dir, "log.txt"), score_dir)
 
 
 def score_baselines(out):
