@@ -89,6 +89,11 @@ class LossConfig(JsonConfig):
         (the paper). "census": the census distance of 7x7 windows (`census_error`, UFlow's
         photometric term), which compares the order of intensities around a pixel instead of the
         intensities. Not in the paper.
+      lambda_rc: weight of the rigid consistency term (`rigid_consistency_loss`): at the pixels
+        that the predicted depth and pose carry out of the source frame, where L_ir has nothing to
+        compare, the flow is pulled toward their rigid flow (gradient stopped, so the flow does
+        not move depth or pose). 0 is the paper's objective. Not in the paper; DF-Net and GeoNet
+        tie flow to depth and pose in the same spirit.
     """
 
     lambda_vs: float = 1.0
@@ -107,6 +112,7 @@ class LossConfig(JsonConfig):
     auto_mask: bool = False
     normalize_depth: bool = False
     ir_penalty: str = "charbonnier"
+    lambda_rc: float = 0.0
 
     def __post_init__(self):
         check_finite_numbers(self)
@@ -128,7 +134,7 @@ class LossConfig(JsonConfig):
             )
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ValueError(f"ssim_weight must be in [0, 1]; received {self.ssim_weight}")
-        for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ"):
+        for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ", "lambda_rc"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0; received {getattr(self, name)}")
         if not (self.alpha > 0 and self.beta > 0 and self.epsilon > 0):
@@ -451,6 +457,32 @@ def flow_reconstruction_loss(
     )
 
 
+def rigid_consistency_loss(flow, rigid, outside, alpha=0.45, beta=1.0, epsilon=1e-7):
+    """L_rc: Charbonnier distance (eq. 4, in pixels) of the flow to the rigid flow, mean over the
+    pixels `outside`.
+
+    A pixel that leaves the frame between I_t and I_t+1 has nothing to be compared with in L_ir, so
+    the photometric objective leaves its flow free; when driving forward that is the whole border of
+    the image, where the motion is largest. The rigid flow of the predicted depth and pose is
+    defined there, and its gradient is stopped here so that the flow learns from geometry and not
+    the other way round.
+
+    Args:
+      flow: [B, H, W, 2] predicted flow F_{t->t+1} in pixels.
+      rigid: [B, H, W, 2] rigid flow of the same pixels (`geometry.rigid_flow`).
+      outside: [B, H, W, 1] weight, 1 where the rigid flow leaves the source image.
+      alpha, beta, epsilon: Charbonnier constants.
+
+    Returns:
+      [B] per-example loss (0 for an example with no such pixel).
+    """
+    flow = _as_rank4(flow, "flow", 2)
+    rigid = _as_rank4(rigid, "rigid", 2)
+    outside = _as_rank4(outside, "outside", 1)
+    diff = flow - tf.stop_gradient(rigid)
+    return masked_mean(charbonnier_penalty(diff, alpha, beta, epsilon), tf.stop_gradient(outside))
+
+
 def smoothness_loss(disparity, image):
     """L_sd, eq. 5: edge-aware second-order smoothness, mean over pixels.
 
@@ -590,6 +622,7 @@ def _pass_terms(
     if config.normalize_depth:
         depth = depth / tf.maximum(tf.reduce_mean(depth, axis=[1, 2, 3], keepdims=True), 1e-7)
     synthesized, vs_valid = synthesize_view(source, depth, pose_mat, K)
+    vs_valid_geometric = vs_valid
     constants = (config.alpha, config.beta, config.epsilon, config.ssim_weight)
     if config.auto_mask:
         vs_valid = vs_valid * auto_mask(target, source, synthesized, *constants)
@@ -605,7 +638,13 @@ def _pass_terms(
         ),
         "sd": smoothness_loss(disparity, smooth_image),
         "occ": occlusion_loss(occlusion, occlusion_target),
+        "rc": tf.zeros_like(target[:, 0, 0, 0]),
     }
+    if config.lambda_rc > 0.0:
+        rigid = geometry.rigid_flow(depth, pose_mat, K)
+        terms["rc"] = rigid_consistency_loss(
+            flow, rigid, 1.0 - vs_valid_geometric, config.alpha, config.beta, config.epsilon
+        )
     pictures = {
         "synthesized": synthesized,
         "reconstructed": reconstructed,
@@ -727,7 +766,7 @@ def dfpnet_objective(
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
-      terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, unweighted.
+      terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, `rc` (0 when `lambda_rc` is 0), unweighted.
       pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
         `synthesized`, `reconstructed`, `occlusion_target`.
     """
@@ -752,7 +791,7 @@ def dfpnet_objective(
         ),
     )
     occlusion_weight = tf.cast(weights["occlusion_weight"], tf.float32)
-    sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0}
+    sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0, "rc": 0.0}
     pictures = None
     for level in config.loss_levels:
         level_terms, level_pictures = _level_terms(level, passes, K, config, occlusion_weight)
@@ -771,6 +810,7 @@ def dfpnet_objective(
         + lambda_sd * terms["sd"]
         + config.lambda_p * terms["p"]
         + config.lambda_occ * terms["occ"]
+        + config.lambda_rc * terms["rc"]
     )
     return total, terms, pictures
 
@@ -787,6 +827,7 @@ __all__ = (
     "synthesize_view",
     "view_synthesis_loss",
     "flow_reconstruction_loss",
+    "rigid_consistency_loss",
     "smoothness_loss",
     "pose_consistency_loss",
     "forward_backward_occlusion",

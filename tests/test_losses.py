@@ -615,3 +615,63 @@ def test_charbonnier_value():
     np.testing.assert_allclose(
         losses.charbonnier(x, alpha=0.5, beta=4.0, epsilon=0.0).numpy(), [0, 1, 4], rtol=1e-6
     )
+
+
+def test_rigid_consistency_pulls_the_flow_only_where_the_rigid_flow_leaves_the_frame():
+    # A fronto-parallel plane at depth 4 (f = 20) and a sideways translation of 0.5: the rigid flow is
+    # +2.5 px in x everywhere, so the rightmost columns (x > W - 1 - 2.5) leave the source frame.
+    frame = _texture(batch=1)
+    frames = np.concatenate([frame, frame], axis=-1)
+    depth = np.full((1, H, W, 1), 4.0, np.float32)
+    pose = np.array([[0.5, 0, 0, 0, 0, 0]], np.float32)
+    rigid = geometry.rigid_flow(depth, geometry.pose_vec_to_mat(pose), _intrinsics()).numpy()
+    np.testing.assert_allclose(rigid[..., 0], 2.5, atol=1e-4)
+    np.testing.assert_allclose(rigid[..., 1], 0.0, atol=1e-4)
+    outside = (np.arange(W) + 2.5 > W - 1).astype(np.float32)
+    assert outside.sum() == 3  # columns W - 3 to W - 1
+    config = losses.LossConfig(lambda_rc=0.5, occlusion_alpha2=1e3)
+    # Zero flow misses the rigid flow by (2.5, 0) px at the three outside columns; what it does inside
+    # the frame is L_ir's business, not this term's.
+    flow = np.zeros((1, H, W, 2), np.float32)
+    flow[:, :, : W - 3] = 7.0
+    out = _fake_outputs(depth, flow, pose)
+    total, terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, config, _weights(0.0)
+    )
+    expected = 0.5 * (_np_charbonnier(2.5) + _np_charbonnier(0.0))
+    np.testing.assert_allclose(terms["rc"].numpy(), [expected], rtol=1e-5)
+    others = sum(
+        config_weight * terms[key]
+        for key, config_weight in (("vs", 1.0), ("ir", 1.0), ("p", 1.0), ("occ", config.lambda_occ))
+    )
+    np.testing.assert_allclose(total.numpy(), (others + 0.5 * terms["rc"]).numpy(), rtol=1e-6)
+    # The flow equal to the rigid flow there costs nothing, and with lambda_rc 0 the term is not
+    # computed at all.
+    flow[:, :, W - 3 :] = rigid[:, :, W - 3 :]
+    out = _fake_outputs(depth, flow, pose)
+    _, terms, _ = losses.dfpnet_objective(frames, _intrinsics(), out, out, config, _weights(0.0))
+    np.testing.assert_allclose(terms["rc"].numpy(), [0.0], atol=1e-6)
+    _, terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0)
+    )
+    assert terms["rc"].numpy().tolist() == [0.0]
+
+
+def test_rigid_consistency_moves_the_flow_and_not_the_geometry():
+    depth = tf.Variable(np.full((1, H, W, 1), 4.0, np.float32))
+    flow = tf.Variable(np.zeros((1, H, W, 2), np.float32))
+    pose = np.array([[0.5, 0, 0, 0, 0, 0]], np.float32)
+    with tf.GradientTape() as tape:
+        rigid = geometry.rigid_flow(depth, geometry.pose_vec_to_mat(pose), _intrinsics())
+        outside = tf.cast(rigid[..., :1] + np.arange(W)[None, None, :, None] > W - 1, tf.float32)
+        loss = losses.rigid_consistency_loss(flow, rigid, outside)
+    grad_flow, grad_depth = tape.gradient(loss, [flow, depth])
+    assert grad_depth is None
+    grad_u = grad_flow.numpy()[0, :, :, 0]
+    assert np.all(grad_u[:, W - 3 :] < 0)  # pushed toward +2.5 px
+    assert np.all(grad_u[:, : W - 3] == 0)
+
+
+def test_rigid_consistency_weight_is_checked():
+    with pytest.raises(ValueError, match="lambda_rc must be >= 0; received -1"):
+        losses.LossConfig(lambda_rc=-1.0)
