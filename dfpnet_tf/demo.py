@@ -3,14 +3,16 @@
 It runs the project's own command-line tools, each printed before it runs, so that every step can be
 repeated by hand:
 
-1. `dfpnet-synth` renders a training set and a held-out test set (another seed, so other streets);
+1. `dfpnet-synth` renders a training set and a held-out test set of several drives (another seed,
+   so other streets, slow and fast ones);
 2. `dfpnet-train --flagfile=experiments/demo.cfg` trains DFPNet without labels on the training set,
    within a wall-clock budget (`--train_minutes`);
 3. `dfpnet-eval` scores depth, flow and pose on the test set against its exact ground truth, next to
    the untrained model (`--untrained`: the same network with its initial weights) and the trivial
-   baselines (a constant depth map, zero flow, zero motion) scored by the same command in
-   prediction-file mode;
-4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the test frames;
+   baselines (`--trivial`: a constant depth map, zero flow, zero motion), all three pooled the same
+   way over the test drives (every image and flow pair; the pose windows of every drive,
+   `--sequence=all`);
+4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the first test drive's frames;
 5. `results.json` collects every score (`abs_rel`, `epe`, `ate_mean` and the rest of each table),
    and `overview.png` puts a test frame beside its predicted depth, flow and occlusion.
 
@@ -29,7 +31,7 @@ import sys
 import numpy as np
 from absl import app, flags
 
-from dfpnet_tf.evaluation.baselines import DRIVE_GLOB, write_baselines
+from dfpnet_tf.evaluation.baselines import DRIVE_GLOB
 
 FLAGS = flags.FLAGS
 
@@ -46,12 +48,19 @@ def define_flags():
     flags.DEFINE_integer("width", 320, "Width of the rendered frames (a multiple of 32).")
     flags.DEFINE_integer("train_sequences", 4, "Drives rendered for training.")
     flags.DEFINE_integer("train_frames", 26, "Frames per training drive.")
-    flags.DEFINE_integer("test_frames", 20, "Frames of the held-out test drive.")
+    flags.DEFINE_integer(
+        "test_sequences",
+        4,
+        "Drives of the held-out test set. The first is the drive of --test_sequences=1, bit for bit; "
+        "with the default seed two of the four are slow (zero flow about 1.4 and 2.4 px) and two fast "
+        "(about 9 and 11 px).",
+    )
+    flags.DEFINE_integer("test_frames", 20, "Frames per held-out test drive.")
     flags.DEFINE_integer(
         "test_seed",
         5,
-        "Seed of the held-out test drive (the training drives use seed 0). Seed 5 was "
-        "only ever scored, never tuned on (docs/RESULTS.md).",
+        "Seed of the held-out test drives (the training drives use seed 0; docs/RESULTS.md says "
+        "which drives each choice of the demo's experiment was judged on).",
     )
     flags.DEFINE_enum(
         "style",
@@ -242,10 +251,10 @@ def main(argv):
     os.makedirs(eval_dir, exist_ok=True)
 
     _render(train_dir, FLAGS.train_sequences, FLAGS.train_frames, seed=0)
-    _render(test_dir, 1, FLAGS.test_frames, seed=FLAGS.test_seed)
+    _render(test_dir, FLAGS.test_sequences, FLAGS.test_frames, seed=FLAGS.test_seed)
     _train(run_dir, train_dir)
-    _evaluate_models(run_dir, test_dir, eval_dir)
-    drive = _evaluate_baselines(test_dir, os.path.join(out, "baselines"), eval_dir)
+    _evaluate(run_dir, test_dir, eval_dir)
+    drive = sorted(glob.glob(os.path.join(test_dir, DRIVE_GLOB)))[0]
     inference_dir = _export_and_infer(out, run_dir, drive)
     _overview(drive, inference_dir, os.path.join(out, "overview.png"))
     _report(out, eval_dir, run_dir)
@@ -264,57 +273,26 @@ def _train(run_dir, train_dir):
     )
 
 
-def _evaluate_models(run_dir, test_dir, eval_dir):
-    """Step 3, the models: dfpnet-eval of the trained and the untrained model on the test drive, one
-    JSON per task and model in `eval_dir`."""
-    # One evaluation per model for all three tasks: the model is built and traced once, not once per
+def _evaluate(run_dir, test_dir, eval_dir):
+    """Step 3: dfpnet-eval of the trained model, the untrained model and the trivial predictions on
+    the test drives, one JSON per task and source in `eval_dir`."""
+    # One evaluation per source for all three tasks: a model is built and traced once, not once per
     # task.
-    for prefix, extra in (("", []), ("untrained_", ["--untrained", "--name=untrained"])):
-        _tool(
-            "dfpnet_tf.evaluation.cli",
-            f"--task={','.join(HEADLINE)}",
-            f"--model={run_dir}",
-            "--dataset=synthetic",
-            f"--data_dir={test_dir}",
-            f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
-            "--train_data=synthetic",
-            *extra,
-        )
-
-
-def _evaluate_baselines(test_dir, baseline_dir, eval_dir):
-    """Step 3, the baselines: writes the trivial predictions into `baseline_dir` and scores each
-    with dfpnet-eval in prediction-file mode; returns the test drive's folder."""
-    drive = write_baselines(test_dir, baseline_dir, FLAGS.height, FLAGS.width)
-    for label, task, pred, gt in (
-        (
-            "constant depth",
-            "depth",
-            os.path.join(baseline_dir, "constant_depth.npy"),
-            os.path.join(drive, "proj_depth", "groundtruth", "image_02"),
-        ),
-        (
-            "zero flow",
-            "flow",
-            os.path.join(baseline_dir, "zero_flow"),
-            os.path.join(drive, "flow_occ"),
-        ),
-        (
-            "zero motion",
-            "pose",
-            os.path.join(baseline_dir, "zero_motion.txt"),
-            os.path.join(drive, "poses.txt"),
-        ),
+    for prefix, source in (
+        ("", [f"--model={run_dir}"]),
+        ("untrained_", [f"--model={run_dir}", "--untrained", "--name=untrained"]),
+        ("baseline_", ["--trivial", "--name=trivial baselines"]),
     ):
         _tool(
             "dfpnet_tf.evaluation.cli",
-            f"--task={task}",
-            f"--pred={pred}",
-            f"--gt={gt}",
-            f"--json_out={os.path.join(eval_dir, f'baseline_{task}.json')}",
-            f"--name={label}",
+            f"--task={','.join(HEADLINE)}",
+            *source,
+            "--dataset=synthetic",
+            f"--data_dir={test_dir}",
+            "--sequence=all",
+            f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
+            "--train_data=synthetic",
         )
-    return drive
 
 
 def _export_and_infer(out, run_dir, drive):
@@ -338,7 +316,9 @@ def _report(out, eval_dir, run_dir):
     results["training"] = _training_extent(run_dir)
     with open(os.path.join(out, "results.json"), "w", encoding="utf-8") as f:
         json.dump(results, f, indent=2, sort_keys=True)
-    print("\nDemo results on the held-out synthetic drive (exact ground truth):")
+    print(
+        f"\nDemo results on the {FLAGS.test_sequences} held-out synthetic drive(s) (exact ground truth):"
+    )
     print(_summary(results))
     print(
         f"\nEverything is under {out}/: results.json, overview.png, run/ (checkpoints, metrics.jsonl, "

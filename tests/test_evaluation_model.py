@@ -31,13 +31,13 @@ def _gt_depth(rgb):
     return 2.0 + rgb[..., 0].astype(np.float64) / 255.0 * 40.0
 
 
-def _write_synthetic(root):
-    """The synthetic layout of docs/INTERFACES.md: camera moving 1 m forward per frame, flow
-    constant."""
-    drive = os.path.join(root, _DRIVE)
+def _write_synthetic(root, drive_name=_DRIVE, axis=2, seed=3):
+    """The synthetic layout of docs/INTERFACES.md: camera moving 1 m per frame along `axis` (2:
+    forward), flow constant."""
+    drive = os.path.join(root, drive_name)
     for sub in ("image_02/data", "proj_depth/groundtruth/image_02", "flow_occ", "flow_noc"):
         os.makedirs(os.path.join(drive, sub))
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     poses = np.tile(np.eye(4), (_FRAMES, 1, 1))
     for i in range(_FRAMES):
         rgb = rng.integers(0, 256, size=(_H, _W, 3), dtype=np.uint8)
@@ -48,7 +48,7 @@ def _write_synthetic(root):
         formats.write_depth_png(
             os.path.join(drive, "proj_depth/groundtruth/image_02", f"{i:010d}.png"), _gt_depth(rgb)
         )
-        poses[i, 2, 3] = float(i)
+        poses[i, axis, 3] = float(i)
         if i < _FRAMES - 1:
             flow = np.broadcast_to(np.array(_FLOW), (_H, _W, 2))
             noc = np.ones((_H, _W), bool)
@@ -292,6 +292,114 @@ def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
         timeout=300,
     )
     assert set(json.loads(out.read_text())) == {"ate_mean", "ate_std"}
+
+
+def test_trivial_predictions_score_as_the_baseline_files_do(tmp_path, synthetic):
+    # --trivial in model mode against write_baselines' files in prediction-file mode, on one drive:
+    # the same numbers, so that the demo's pooled baselines mean what the per-drive ones meant.
+    from dfpnet_tf.evaluation.baselines import (  # pylint: disable=import-outside-toplevel
+        write_baselines,
+    )
+
+    eval_cli(
+        "--task=depth,flow,pose",
+        "--trivial",
+        "--dataset=synthetic",
+        f"--data_dir={synthetic}",
+        f"--json_out={tmp_path / 'trivial_{task}.json'}",
+        timeout=300,
+    )
+    drive = write_baselines(synthetic, str(tmp_path / "files"), _H, _W)
+    for task, pred, gt in (
+        ("depth", "constant_depth.npy", "proj_depth/groundtruth/image_02"),
+        ("flow", "zero_flow", "flow_occ"),
+        ("pose", "zero_motion.txt", "poses.txt"),
+    ):
+        eval_cli(
+            f"--task={task}",
+            f"--pred={tmp_path / 'files' / pred}",
+            f"--gt={os.path.join(drive, gt)}",
+            f"--json_out={tmp_path / f'files_{task}.json'}",
+        )
+        trivial = json.loads((tmp_path / f"trivial_{task}.json").read_text())
+        files = json.loads((tmp_path / f"files_{task}.json").read_text())
+        assert trivial == pytest.approx(files, rel=1e-12, abs=1e-12), task
+    # The fixture's camera moves 1 m per frame: zero motion is off by a known, non-zero ATE.
+    assert json.loads((tmp_path / "trivial_pose.json").read_text())["ate_mean"] > 0.1
+
+
+def test_sequence_all_pools_the_pose_windows_of_every_drive(tmp_path, saved_model):
+    # Two drives, the camera moving forward and sideways; the stand-in predicts 1 m forward per frame,
+    # so the first drive scores 0 and the second does not (no scale aligns a wrong direction): the
+    # pooled ATE is the mean over the windows of both.
+    root = tmp_path / "two"
+    _write_synthetic(str(root))
+    _write_synthetic(str(root), "2000_01_01/2000_01_01_drive_0001_sync", axis=0, seed=4)
+    scores = {}
+    for sequence in ("0000", "0001", "all"):
+        out = tmp_path / f"pose_{sequence}.json"
+        result = eval_cli(
+            "--task=pose",
+            f"--model={saved_model}",
+            "--dataset=synthetic",
+            f"--data_dir={root}",
+            f"--sequence={sequence}",
+            f"--json_out={out}",
+            timeout=300,
+        )
+        scores[sequence] = json.loads(out.read_text())
+    assert scores["0000"]["ate_mean"] == pytest.approx(0.0, abs=1e-6)
+    assert scores["0001"]["ate_mean"] > 0.1
+    # Equal drives, equal window counts: the pooled mean is the mean of the two.
+    assert scores["all"]["ate_mean"] == pytest.approx(
+        0.5 * (scores["0000"]["ate_mean"] + scores["0001"]["ate_mean"]), rel=1e-9
+    )
+    assert scores["all"]["ate_std"] > scores["0001"]["ate_std"]
+    # One column per drive and one for all of them, over both drives' windows.
+    assert "| 2000_01_01_drive_0001_sync | all |" in result.stdout
+    windows = 2 * (_FRAMES - 4)
+    assert f"evaluated {windows} 5-frame window(s)" in result.stdout
+    # Without --sequence a root of several drives is refused, naming them.
+    result = eval_cli(
+        "--task=pose",
+        f"--model={saved_model}",
+        "--dataset=synthetic",
+        f"--data_dir={root}",
+        expect_ok=False,
+    )
+    assert "holds 2 drives ['0000', '0001']; choose one with --sequence" in result.stderr
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (
+            ["--task=pose", "--trivial", "--model=m", "--dataset=synthetic", "--data_dir=d"],
+            "--trivial scores the trivial predictions instead of a model; received --model=m",
+        ),
+        (
+            ["--task=pose", "--trivial", "--pred=p.txt", "--gt=g.txt"],
+            "give either --pred with --gt (prediction files) or --model (or --trivial)",
+        ),
+    ],
+)
+def test_trivial_flag_conflicts_are_named(args, message):
+    result = eval_cli(*args, expect_ok=False)
+    assert message in result.stderr, result.stderr
+
+
+def test_sequence_all_is_for_synthetic_roots(tmp_path):
+    result = eval_cli(
+        "--task=pose",
+        "--trivial",
+        "--dataset=kitti_odometry",
+        f"--data_dir={tmp_path}",
+        "--sequence=all",
+        expect_ok=False,
+    )
+    assert "--sequence=all is for --dataset=synthetic; received --dataset=kitti_odometry" in (
+        result.stderr
+    )
 
 
 _COUNT_LOADS = """

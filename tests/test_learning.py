@@ -17,24 +17,25 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# Measured at 600 steps on the demo's kitti-style 10 Hz drives (docs/RESULTS.md, "Learning test"): four
-# times as the ablation's row `no_smoothness`, which is the demo's experiment on the same drives
-# (training seeds 0-3), and twice with this test's command, `python -m dfpnet_tf.demo --out=OUT
+# Measured at 600 steps, scored on the demo's four held-out test drives pooled (docs/RESULTS.md,
+# "Learning test"): four times as the ablation's row `rigid_consistency_hundredth`, which is the demo's
+# experiment on the same training drives (training seeds 0-3, scored by `dfpnet-eval --sequence=all` on
+# the demo's test set), and twice with this test's command, `python -m dfpnet_tf.demo --out=OUT
 # --flagfile_path=experiments/learning_test.cfg --train_minutes=0`. Held-out scores (ablation seeds
 # 0-3; test command runs 1, 2):
-# - AbsRel 0.1126, 0.1452, 0.1128, 0.1351; 0.1112, 0.1013 (constant depth 0.3910, untrained 0.4292);
-# - EPE 0.8017, 0.7116, 0.7744, 0.8234; 0.7518, 0.8638 (zero flow 1.3999, untrained 6.3135);
-# - ATE 0.01202, 0.01287, 0.01231, 0.01558; 0.02165, 0.01783 (zero motion 0.1854, untrained 0.1902).
+# - AbsRel 0.1871, 0.2235, 0.2094, 0.2153; 0.2069, 0.2226 (constant depth 0.4554, untrained 0.4837);
+# - EPE 3.3376, 3.2466, 3.5536, 3.5850; 3.2813, 3.6369 (zero flow 5.9070, untrained 9.8233);
+# - ATE 0.0357, 0.0405, 0.0323, 0.0429; 0.0308, 0.0381 (zero motion 0.5280, untrained 0.5162).
 # The untrained scores and the data agree bit for bit between runs; the trained ones do not, despite op
 # determinism (docs/RESULTS.md), so the thresholds are set from the worst of the runs of each metric:
 # its trained score as a fraction of the better of the untrained model and the trivial baseline.
 MEASURED_FRACTION = {
-    "abs_rel": 0.1452 / 0.3910,
-    "epe": 0.8638 / 1.3999,
-    "ate_mean": 0.02165 / 0.1854,
+    "abs_rel": 0.2235 / 0.4554,
+    "epe": 3.6369 / 5.9070,
+    "ate_mean": 0.0429 / 0.5162,
 }
 # The margin: at least half of each measured improvement must remain (a fraction halfway between the
-# measured one and 1, the score of no learning): AbsRel <= 0.686, EPE <= 0.809, ATE <= 0.558 of the
+# measured one and 1, the score of no learning): AbsRel <= 0.745, EPE <= 0.808, ATE <= 0.542 of the
 # better of the two.
 REQUIRED_FRACTION = {
     metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()

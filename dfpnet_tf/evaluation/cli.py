@@ -14,7 +14,12 @@ Two modes, one per source of predictions:
 - a model: `--model=RUN_DIR_OR_SAVEDMODEL --dataset=NAME --data_dir=DIR` (see `datasets.py` for the
   sets). Several tasks may be given at once (`--task=depth,flow,pose`, on a dataset that has all
   three ground truths): the model is loaded and traced once for all of them, and `--json_out` names
-  one file per task through `{task}`.
+  one file per task through `{task}`. `--untrained` scores a run's initial weights, and `--trivial`
+  (instead of `--model`) the trivial predictions: a constant depth map, zero flow, zero motion.
+
+On a synthetic root of several drives, depth is pooled over every image and flow over every pair of
+all the drives; the pose takes one drive (`--sequence=0001`) or all of them (`--sequence=all`: the
+ATE over the five-frame windows of every drive, with one table column per drive).
 
 Both print a Markdown table shaped like the paper's (`tables.py`) and, with `--json_out`, write the
 metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `epe_noc, fl_noc`
@@ -61,6 +66,8 @@ from dfpnet_tf.evaluation import (
 FLAGS = flags.FLAGS
 
 TASKS = ("depth", "flow", "pose")
+# `--sequence` value for every drive of a synthetic root.
+ALL_SEQUENCES = "all"
 flags.DEFINE_list(
     "task",
     None,
@@ -144,6 +151,12 @@ flags.DEFINE_bool(
     "Model mode, run directory: score the run's model with its initial weights "
     "(from the run's seed) instead of its checkpoint: the untrained-model baseline.",
 )
+flags.DEFINE_bool(
+    "trivial",
+    False,
+    "Model mode without --model: score the trivial predictions (constant depth, zero flow, zero "
+    "motion) on --dataset/--data_dir, pooled exactly as a model's scores are.",
+)
 flags.DEFINE_integer(
     "input_height", None, "Model mode, run directory: network input height (default: the run's)."
 )
@@ -154,7 +167,8 @@ flags.DEFINE_string(
     "sequence",
     None,
     "Model mode, pose: the sequence to evaluate; kitti_odometry: NN (default 09; the "
-    "paper reports 09 and 10, one run each); synthetic: the drive id, e.g. 0000 (default: the only drive).",
+    "paper reports 09 and 10, one run each); synthetic: the drive id, e.g. 0000 (default: the only drive), "
+    "or all: every drive of --data_dir, the ATE over the windows of all of them.",
 )
 flags.DEFINE_enum(
     "sintel_pass", "clean", ["clean", "final"], "Model mode, sintel: which rendering pass."
@@ -536,9 +550,23 @@ def _sequence_column(path: str) -> str:
     return f"Seq {stem}" if stem.isdigit() else stem
 
 
-def pose_from_model(predictor) -> Tuple[common.Summary, str]:
-    """ATE of a model's chained relative poses on one sequence of `--dataset`."""
-    sequence = datasets.pose_sequence(FLAGS.dataset, FLAGS.data_dir, FLAGS.sequence)
+def pose_from_model(predictor) -> Tuple[List[common.Summary], List[str]]:
+    """ATE of a model's chained relative poses on one sequence of `--dataset`, or on each drive of a
+    synthetic root with `--sequence=all`: (one summary per sequence, their names)."""
+    if FLAGS.sequence == ALL_SEQUENCES:
+        if FLAGS.dataset != "synthetic":
+            raise app.UsageError(
+                f"--sequence={ALL_SEQUENCES} is for --dataset=synthetic; received "
+                f"--dataset={FLAGS.dataset} (name one sequence)"
+            )
+        sequences = datasets.pose_sequences(FLAGS.data_dir)
+    else:
+        sequences = [datasets.pose_sequence(FLAGS.dataset, FLAGS.data_dir, FLAGS.sequence)]
+    summaries = [_sequence_pose(predictor, sequence) for sequence in sequences]
+    return summaries, [sequence.name for sequence in sequences]
+
+
+def _sequence_pose(predictor, sequence: datasets.PoseSequence) -> common.Summary:
     gt_poses = formats.read_poses_file(sequence.poses)
     common.check_same_count(
         f"{sequence.name} images", len(sequence.images), sequence.poses, gt_poses.shape[0]
@@ -551,7 +579,7 @@ def pose_from_model(predictor) -> Tuple[common.Summary, str]:
         relative.append(predictor.pose(current, following))
         current = following
     trajectory = pose.chain_relative_poses(np.stack(relative))
-    return pose.evaluate_pose(gt_poses[: len(images)], trajectory), sequence.name
+    return pose.evaluate_pose(gt_poses[: len(images)], trajectory)
 
 
 def _report(
@@ -607,10 +635,15 @@ def requested_tasks() -> List[str]:
                 f"--json_out={FLAGS.json_out} with {len(tasks)} tasks: expected a path with "
                 "{task} in it, e.g. eval/{task}.json"
             )
-    if bool(FLAGS.pred) == bool(FLAGS.model):
+    if FLAGS.trivial and (FLAGS.model or FLAGS.untrained):
         raise app.UsageError(
-            "give either --pred with --gt (prediction files) or --model with --dataset and "
-            "--data_dir (model mode), not both nor neither"
+            f"--trivial scores the trivial predictions instead of a model; received --model="
+            f"{FLAGS.model} --untrained={FLAGS.untrained} as well"
+        )
+    if bool(FLAGS.pred) == bool(FLAGS.model or FLAGS.trivial):
+        raise app.UsageError(
+            "give either --pred with --gt (prediction files) or --model (or --trivial) with "
+            "--dataset and --data_dir (model mode), not both nor neither"
         )
     if FLAGS.pred:
         if not FLAGS.gt:
@@ -648,7 +681,7 @@ def evaluate(task: Optional[str] = None, predictor=None) -> Tuple[Dict[str, floa
     if task is None:
         task = requested_tasks()[0]
     num_parameters = None
-    if FLAGS.model:
+    if FLAGS.model or FLAGS.trivial:
         predictor = predictor or load_model_predictor()
         num_parameters = predictor.num_parameters
 
@@ -688,10 +721,14 @@ def evaluate(task: Optional[str] = None, predictor=None) -> Tuple[Dict[str, floa
             formats.read_poses_file(FLAGS.gt),
             formats.read_poses_file(prediction_files.resolve(FLAGS.pred, "pose")),
         )
-        column = _sequence_column(FLAGS.gt)
+        per_sequence = {_sequence_column(FLAGS.gt): summary.metrics}
     else:
-        summary, column = pose_from_model(predictor)
-    table = tables.pose_table({column: summary.metrics}, FLAGS.name)
+        summaries, names = pose_from_model(predictor)
+        per_sequence = {name: s.metrics for name, s in zip(names, summaries)}
+        summary = pose.pooled_summary(summaries)
+        if len(summaries) > 1:
+            per_sequence["all"] = summary.metrics
+    table = tables.pose_table(per_sequence, FLAGS.name)
     return summary.metrics, table + "\n\n" + _report([summary], f"{pose.SNIPPET}-frame window(s)")
 
 
@@ -704,6 +741,8 @@ def load_model_predictor():
     # Imported here so that file mode never loads TensorFlow.
     from dfpnet_tf.evaluation import predict  # pylint: disable=import-outside-toplevel
 
+    if FLAGS.trivial:
+        return predict.TrivialPredictor()
     input_hw = None
     if FLAGS.input_height or FLAGS.input_width:
         if not (FLAGS.input_height and FLAGS.input_width):
@@ -732,7 +771,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     tasks = requested_tasks()
     # The tasks share one model: it is built, restored and traced once.
-    predictor = load_model_predictor() if FLAGS.model else None
+    predictor = load_model_predictor() if FLAGS.model or FLAGS.trivial else None
     for task in tasks:
         metrics, markdown = evaluate(task, predictor)
         print(markdown)

@@ -349,6 +349,18 @@ def flow_items(dataset: str, data_dir: str, sintel_pass: str = "clean") -> List[
     raise ValueError(f"unknown flow dataset {dataset!r}; expected one of {FLOW_DATASETS}")
 
 
+def pose_sequences(data_dir: str) -> List[PoseSequence]:
+    """Every drive of a synthetic root as a pose test sequence, in drive order."""
+    return [_synthetic_pose_sequence(drive) for drive in _drive_dirs(data_dir)]
+
+
+def _synthetic_pose_sequence(drive: str) -> PoseSequence:
+    images = ground_truth.list_files(
+        os.path.join(drive, "image_02", "data"), IMAGE_EXTENSIONS, "synthetic image_02"
+    )
+    return PoseSequence(os.path.basename(drive), images, os.path.join(drive, "poses.txt"))
+
+
 def pose_sequence(dataset: str, data_dir: str, sequence: Optional[str] = None) -> PoseSequence:
     """One pose test sequence of `dataset` (the JSON reports one sequence: run once per sequence).
 
@@ -384,8 +396,5 @@ def pose_sequence(dataset: str, data_dir: str, sequence: Optional[str] = None) -
             raise FileNotFoundError(
                 f"no drive {sequence!r} under {data_dir!r}; drives present: {ids}"
             )
-        images = ground_truth.list_files(
-            os.path.join(drive, "image_02", "data"), IMAGE_EXTENSIONS, "synthetic image_02"
-        )
-        return PoseSequence(os.path.basename(drive), images, os.path.join(drive, "poses.txt"))
+        return _synthetic_pose_sequence(drive)
     raise ValueError(f"unknown pose dataset {dataset!r}; expected one of {POSE_DATASETS}")

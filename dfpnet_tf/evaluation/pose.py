@@ -9,7 +9,7 @@ report is the mean and (population) std over windows.
 Also turns the network's relative poses `T_{t->t+1}` into a camera-to-world trajectory. Pure numpy.
 """
 
-from typing import Dict
+from typing import Dict, List
 
 import numpy as np
 
@@ -111,6 +111,22 @@ def evaluate_pose(
     }
     return common.Summary(
         metrics=metrics, num_images=int(errors.size), per_image=[{"ate": float(e)} for e in errors]
+    )
+
+
+def pooled_summary(summaries: List[common.Summary]) -> common.Summary:
+    """One summary over the windows of several sequences: the mean and std of all their snippet
+    ATEs, so that every window weighs the same (drives of equal length weigh the same)."""
+    if not summaries:
+        raise ValueError("pooled_summary needs at least one sequence's summary; received none")
+    if len(summaries) == 1:
+        return summaries[0]
+    per_image = [item for summary in summaries for item in summary.per_image]
+    errors = np.array([item["ate"] for item in per_image])
+    return common.Summary(
+        metrics={"ate_mean": float(np.mean(errors)), "ate_std": float(np.std(errors))},
+        num_images=int(errors.size),
+        per_image=per_image,
     )
 
 

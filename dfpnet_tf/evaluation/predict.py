@@ -64,6 +64,27 @@ def _pose_matrix(pose_vector) -> np.ndarray:
     )
 
 
+class TrivialPredictor(Predictor):
+    """The yardsticks of every learning figure as a predictor: a constant depth map (median scaling
+    makes it each image's ground-truth median), zero flow and zero motion. Scored in model mode, it
+    goes through exactly the pooling over images, drives and pose windows that a model's scores go
+    through."""
+
+    num_parameters = 0
+
+    def depth(self, image_t, image_t1):
+        _check_frames(image_t, image_t1)
+        return np.ones(image_t.shape[:2], np.float32)
+
+    def flow(self, image_t, image_t1):
+        _check_frames(image_t, image_t1)
+        return np.zeros(image_t.shape[:2] + (2,), np.float32)
+
+    def pose(self, image_t, image_t1):
+        _check_frames(image_t, image_t1)
+        return np.eye(4)
+
+
 class KerasPredictor(Predictor):
     """A DFPNet `tf.keras.Model` (docs/INTERFACES.md outputs) run at a fixed input size.
 
