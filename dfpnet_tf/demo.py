@@ -52,8 +52,8 @@ def define_flags():
         "test_sequences",
         4,
         "Drives of the held-out test set. The first is the drive of --test_sequences=1, bit for bit; "
-        "with the default seed two of the four are slow (zero flow about 1.4 and 2.4 px) and two fast "
-        "(about 9 and 11 px).",
+        "with the default seed two of the four are slow and two fast (docs/RESULTS.md, 'The flow "
+        "that leaves the frame').",
     )
     flags.DEFINE_integer("test_frames", 20, "Frames per held-out test drive.")
     flags.DEFINE_integer(
