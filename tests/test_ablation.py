@@ -1,6 +1,7 @@
 """The ablation driver (`python -m dfpnet_tf.ablation`): its rows file, its table, and one tiny
 study end to end."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -216,3 +217,36 @@ def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
         assert len(model) + len(train) == len(flags), (name, flags)
         train_config.apply_overrides(DFPNetConfig.tiny(), model, "model")
         train_config.apply_overrides(train_config.TrainConfig(), train, "train")
+
+
+def _train_overrides(cfg):
+    """The `--train=` values of an experiment file in the order absl applies them, its nested
+    `--flagfile=` lines expanded in place (paths relative to the checkout)."""
+    overrides = []
+    with open(os.path.join(ROOT, cfg), encoding="utf-8") as f:
+        for line in (line.strip() for line in f):
+            if line.startswith("--flagfile="):
+                overrides += _train_overrides(line[len("--flagfile=") :])
+            elif line.startswith("--train="):
+                overrides.append(line[len("--train=") :])
+    return overrides
+
+
+@pytest.mark.slow  # imports TensorFlow (through the training config)
+def test_the_study_base_keeps_the_objective_its_rows_were_measured_with():
+    # The 10 Hz study's base reads the demo's experiment and undoes what the demo changed since the
+    # study's rows were measured; a new departure in demo.cfg must be undone here too, or every row
+    # of the study silently changes meaning.
+    from dfpnet_tf.training import config as train_config  # pylint: disable=import-outside-toplevel
+
+    def loss(cfg):
+        overrides = _train_overrides(cfg)
+        return train_config.apply_overrides(train_config.TrainConfig(), overrides, "train").loss
+
+    base = ablation.rows_base(os.path.join(ROOT, "experiments", "ablation_10hz.txt"))
+    assert base == "experiments/ablation_10hz.cfg"
+    study, demo = loss(base), loss("experiments/demo.cfg")
+    assert (study.lambda_sd, study.lambda_rc) == (1.0, 0.0)
+    assert (demo.lambda_sd, demo.lambda_rc) == (0.0, 0.01)
+    # Apart from those two, the study's objective is the demo's.
+    assert dataclasses.replace(study, lambda_sd=0.0, lambda_rc=0.01) == demo
