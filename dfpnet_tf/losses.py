@@ -362,11 +362,18 @@ def synthesize_view(source, depth, T, K):
       valid: [B, H, W, 1] float32, 1 where `p_s` lies inside the source image and in front of its
         camera.
     """
+    synthesized, valid, _ = _synthesize_view_and_coords(source, depth, T, K)
+    return synthesized, valid
+
+
+def _synthesize_view_and_coords(source, depth, T, K):
+    """`synthesize_view`, and the source pixel `p_s` of every target pixel, [B, H, W, 2], from the
+    same projection (the rigid flow is `p_s - p_t`)."""
     source = _as_rank4(source, "source")
     depth = _as_rank4(depth, "depth", 1)
     coords, z = geometry.source_coords(depth, T, K)
     synthesized, inside = sampling.bilinear_sample(source, coords)
-    return synthesized, inside * tf.cast(z > 0.0, tf.float32)
+    return synthesized, inside * tf.cast(z > 0.0, tf.float32), coords
 
 
 def _photometric(
@@ -621,7 +628,7 @@ def _pass_terms(
     """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
     if config.normalize_depth:
         depth = depth / tf.maximum(tf.reduce_mean(depth, axis=[1, 2, 3], keepdims=True), 1e-7)
-    synthesized, vs_valid = synthesize_view(source, depth, pose_mat, K)
+    synthesized, vs_valid, source_pixels = _synthesize_view_and_coords(source, depth, pose_mat, K)
     vs_valid_geometric = vs_valid
     constants = (config.alpha, config.beta, config.epsilon, config.ssim_weight)
     if config.auto_mask:
@@ -641,7 +648,8 @@ def _pass_terms(
         "rc": tf.zeros_like(target[:, 0, 0, 0]),
     }
     if config.lambda_rc > 0.0:
-        rigid = geometry.rigid_flow(depth, pose_mat, K)
+        shape = tf.shape(depth)
+        rigid = source_pixels - geometry.pixel_grid(shape[0], shape[1], shape[2])
         terms["rc"] = rigid_consistency_loss(
             flow, rigid, 1.0 - vs_valid_geometric, config.alpha, config.beta, config.epsilon
         )
