@@ -213,8 +213,10 @@ def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
     assert outputs["pose"]["ate_mean"] == pytest.approx(0.0, abs=1e-6)
 
 
-@pytest.mark.slow
-def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
+def _tiny_run(tmp_path, keep=1):
+    """A run directory as dfpnet-train writes it (docs/INTERFACES.md), config.json of the tiny
+    preset at 32 x 64, and its model; returns (run, model, manager), the manager saving model= to
+    run/checkpoints."""
     from dfpnet_tf.model import (  # pylint: disable=import-outside-toplevel
         DFPNetConfig,
         build_dfpnet,
@@ -222,14 +224,21 @@ def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
 
     config = DFPNetConfig.tiny()
     model = build_dfpnet(config)
-    # A run directory as dfpnet-train writes it (docs/INTERFACES.md): config.json and a checkpoint
-    # with model=.
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(
         json.dumps({"model": config.to_dict(), "data": {"height": 32, "width": 64}})
     )
-    tf.train.CheckpointManager(tf.train.Checkpoint(model=model), str(run / "checkpoints"), 1).save()
+    manager = tf.train.CheckpointManager(
+        tf.train.Checkpoint(model=model), str(run / "checkpoints"), keep
+    )
+    return run, model, manager
+
+
+@pytest.mark.slow
+def test_run_directory_predictor_on_tiny_dfpnet(tmp_path, synthetic):
+    run, model, manager = _tiny_run(tmp_path)
+    manager.save()
     predictor = predict.load_predictor(str(run))
     assert isinstance(predictor, predict.KerasPredictor)
     assert predictor.num_parameters == sum(int(np.prod(v.shape)) for v in model.trainable_variables)
@@ -292,6 +301,44 @@ def test_untrained_baseline_is_the_runs_initial_model(tmp_path, synthetic):
         timeout=300,
     )
     assert set(json.loads(out.read_text())) == {"ate_mean", "ate_std"}
+
+
+def test_step_picks_that_checkpoint_of_the_run(tmp_path, synthetic):
+    run, model, manager = _tiny_run(tmp_path, keep=5)
+    item = datasets.depth_items("synthetic", synthetic)[0]
+    image_t, image_t1 = datasets.read_rgb(item.image_t), datasets.read_rgb(item.image_t1)
+    reference = predict.KerasPredictor(model, (32, 64))
+    depths = {}
+    for step in (150, 300):
+        # Other weights at each step, so that restoring the wrong checkpoint shows.
+        for variable in model.trainable_variables:
+            variable.assign(variable * 0.9 + 0.01)
+        manager.save(checkpoint_number=step)
+        depths[step] = reference.depth(image_t, image_t1)
+    assert not np.allclose(depths[150], depths[300])
+    for step in (150, 300):
+        chosen = predict.load_predictor(str(run), step=step)
+        np.testing.assert_allclose(chosen.depth(image_t, image_t1), depths[step], rtol=1e-5)
+    np.testing.assert_allclose(
+        predict.load_predictor(str(run)).depth(image_t, image_t1), depths[300], rtol=1e-5
+    )
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint of step 200.*\[150, 300\]"):
+        predict.load_predictor(str(run), step=200)
+    with pytest.raises(ValueError, match="untrained=True keeps the initial weights"):
+        predict.load_predictor(str(run), untrained=True, step=150)
+    result = eval_cli(
+        "--task=depth",
+        f"--model={run}",
+        "--step=200",
+        "--dataset=synthetic",
+        f"--data_dir={synthetic}",
+        expect_ok=False,
+    )
+    assert (
+        result.stderr.strip()
+        .splitlines()[-1]
+        .startswith(f"dfpnet-eval: error: {run} has no checkpoint of step 200")
+    )
 
 
 def test_trivial_predictions_score_as_the_baseline_files_do(tmp_path, synthetic):

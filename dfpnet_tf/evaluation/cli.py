@@ -151,6 +151,13 @@ flags.DEFINE_bool(
     "Model mode, run directory: score the run's model with its initial weights "
     "(from the run's seed) instead of its checkpoint: the untrained-model baseline.",
 )
+flags.DEFINE_integer(
+    "step",
+    None,
+    "Model mode, run directory: score the checkpoint written at this training step "
+    "(RUN/checkpoints/ckpt-STEP) instead of the newest; a run keeps the last "
+    "TrainConfig.keep_checkpoints of them.",
+)
 flags.DEFINE_bool(
     "trivial",
     False,
@@ -635,10 +642,10 @@ def requested_tasks() -> List[str]:
                 f"--json_out={FLAGS.json_out} with {len(tasks)} tasks: expected a path with "
                 "{task} in it, e.g. eval/{task}.json"
             )
-    if FLAGS.trivial and (FLAGS.model or FLAGS.untrained):
+    if FLAGS.trivial and (FLAGS.model or FLAGS.untrained or FLAGS.step is not None):
         raise app.UsageError(
             f"--trivial scores the trivial predictions instead of a model; received --model="
-            f"{FLAGS.model} --untrained={FLAGS.untrained} as well"
+            f"{FLAGS.model} --untrained={FLAGS.untrained} --step={FLAGS.step} as well"
         )
     if bool(FLAGS.pred) == bool(FLAGS.model or FLAGS.trivial):
         raise app.UsageError(
@@ -748,12 +755,19 @@ def load_model_predictor():
         if not (FLAGS.input_height and FLAGS.input_width):
             raise app.UsageError("give both --input_height and --input_width, or neither")
         input_hw = (FLAGS.input_height, FLAGS.input_width)
-    if FLAGS.untrained and predict.model_kind(FLAGS.model, need_checkpoint=False) != "run":
+    if FLAGS.untrained and FLAGS.step is not None:
         raise app.UsageError(
-            f"--untrained needs a training run directory as --model; {FLAGS.model} is a "
-            "SavedModel"
+            f"--untrained scores the initial weights; --step={FLAGS.step} names a checkpoint: "
+            "give one of them"
         )
-    return predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained)
+    if (FLAGS.untrained or FLAGS.step is not None) and predict.model_kind(
+        FLAGS.model, need_checkpoint=False
+    ) != "run":
+        raise app.UsageError(
+            f"--untrained and --step need a training run directory as --model; {FLAGS.model} is "
+            "a SavedModel"
+        )
+    return predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained, step=FLAGS.step)
 
 
 def _write_json(path: str, metrics: Dict[str, float]) -> None:

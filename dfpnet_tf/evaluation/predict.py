@@ -192,7 +192,10 @@ def run_input_size(run_dir: str) -> Tuple[int, int]:
 
 
 def load_predictor(
-    path: str, input_hw: Optional[Tuple[int, int]] = None, untrained: bool = False
+    path: str,
+    input_hw: Optional[Tuple[int, int]] = None,
+    untrained: bool = False,
+    step: Optional[int] = None,
 ) -> Predictor:
     """Loads a SavedModel or the latest checkpoint of a training run, whichever `path` is.
 
@@ -202,16 +205,18 @@ def load_predictor(
             SavedModel.
         untrained: run directory only: the run's model with its initial weights (a baseline), no
             checkpoint.
+        step: run directory only: the checkpoint of this training step instead of the newest.
     """
     if model_kind(path, need_checkpoint=not untrained) == "saved_model":
-        if untrained:
+        if untrained or step is not None:
             raise ValueError(
-                f"untrained=True needs a training run directory; {path!r} is a SavedModel"
+                f"untrained=True and step={step} need a training run directory; {path!r} is a "
+                "SavedModel"
             )
         return SavedModelPredictor(path)
     # Imported here: the training package is only needed (and only has to exist) for run
     # directories.
     from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
 
-    model = checkpoint.load_model_from_run(path, untrained=untrained)
+    model = checkpoint.load_model_from_run(path, untrained=untrained, step=step)
     return KerasPredictor(model, input_hw or run_input_size(path))

@@ -340,7 +340,34 @@ def _model_config(values: Dict[str, Any], run_dir: str) -> DFPNetConfig:
         ) from error
 
 
-def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf.keras.Model:
+def checkpoint_at_step(run_dir: str, step: int) -> str:
+    """Prefix of the checkpoint a run wrote at training step `step` (`RUN/checkpoints/ckpt-STEP`).
+
+    Raises:
+      FileNotFoundError: the run kept no checkpoint of that step (the steps it kept are named;
+        `TrainConfig.keep_checkpoints` sets how many it keeps).
+    """
+    directory = os.path.join(run_dir, CHECKPOINT_DIR)
+    prefix = os.path.join(directory, f"ckpt-{step}")
+    if tf.io.gfile.exists(prefix + ".index"):
+        return prefix
+    kept = sorted(
+        int(match.group(1))
+        for match in (
+            _PREFIX_RE.match(os.path.basename(path))
+            for path in glob.glob(os.path.join(directory, "ckpt-*.index"))
+        )
+        if match
+    )
+    raise FileNotFoundError(
+        f"{run_dir} has no checkpoint of step {step}: expected {prefix}.index; the run kept the "
+        f"steps {kept or 'none'}"
+    )
+
+
+def load_model_from_run(
+    run_dir: str, heads=None, untrained: bool = False, step: Optional[int] = None
+) -> tf.keras.Model:
     """Rebuilds the model of a run from `RUN/config.json` and restores its latest weights.
 
     Args:
@@ -348,24 +375,32 @@ def load_model_from_run(run_dir: str, heads=None, untrained: bool = False) -> tf
       heads: optional subset of heads for `build_dfpnet`; None builds all of them.
       untrained: skip the restore and keep the initial weights that the run's seed gives (the
         "untrained model" baseline of an evaluation); the run still needs its config.json.
+      step: restore the checkpoint written at this training step instead of the newest one.
 
     Returns:
       the Keras model with trained (or, with `untrained`, initial) weights.
 
     Raises:
-      FileNotFoundError: no config.json, or no checkpoint in `run_dir` (unless `untrained`).
+      FileNotFoundError: no config.json, or no checkpoint in `run_dir` (unless `untrained`), or
+        none of `step`.
       ValueError: config.json is not valid, describes a model that does not fit the checkpoints
         (naming config.json and the shapes), or no checkpoint can be read.
     """
+    if untrained and step is not None:
+        raise ValueError(
+            f"untrained=True keeps the initial weights; step={step} names a checkpoint to restore"
+        )
     values = read_run_config(run_dir)
     model_config = _model_config(values, run_dir)
+    # Looked up before the model is built, so that a missing step fails at once.
+    source = run_dir if step is None else checkpoint_at_step(run_dir, step)
     if untrained:
         # The seed the training loop sets before it builds the model.
         tf.keras.utils.set_random_seed(int((values.get("train") or {}).get("seed", 0)))
     model = build_dfpnet(model_config)
     if not untrained:
         try:
-            restore_model_weights(model, run_dir)
+            restore_model_weights(model, source)
         except CheckpointMismatchError as error:
             path = os.path.join(run_dir, config_lib.CONFIG_FILE)
             raise CheckpointMismatchError(
