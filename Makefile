@@ -25,9 +25,10 @@ $(STAMP): setup.py
 	touch $(STAMP)
 
 # The whole suite, slow tests included, two workers (the machine has two cores). With worksteal, a worker
-# that runs out of tests takes queued ones from the other instead of idling behind a long test.
+# that runs out of tests takes queued ones from the other instead of idling behind a long test. The
+# twenty slowest tests are listed at the end, so that a test that grew slow shows in every run.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist worksteal tests
+	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=20 tests
 
 # The formatter's check and the linter (ruff.toml); `make format` rewrites the tree the way lint wants it.
 lint: $(STAMP)

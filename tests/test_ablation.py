@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from support.training import experiment_train_config
 
 from dfpnet_tf import ablation
 
@@ -219,34 +220,22 @@ def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
         train_config.apply_overrides(train_config.TrainConfig(), train, "train")
 
 
-def _train_overrides(cfg):
-    """The `--train=` values of an experiment file in the order absl applies them, its nested
-    `--flagfile=` lines expanded in place (paths relative to the checkout)."""
-    overrides = []
-    with open(os.path.join(ROOT, cfg), encoding="utf-8") as f:
-        for line in (line.strip() for line in f):
-            if line.startswith("--flagfile="):
-                overrides += _train_overrides(line[len("--flagfile=") :])
-            elif line.startswith("--train="):
-                overrides.append(line[len("--train=") :])
-    return overrides
-
-
 @pytest.mark.slow  # imports TensorFlow (through the training config)
 def test_the_study_base_keeps_the_objective_its_rows_were_measured_with():
     # The 10 Hz study's base reads the demo's experiment and undoes what the demo changed since the
     # study's rows were measured; a new departure in demo.cfg must be undone here too, or every row
     # of the study silently changes meaning.
-    from dfpnet_tf.training import config as train_config  # pylint: disable=import-outside-toplevel
-
-    def loss(cfg):
-        overrides = _train_overrides(cfg)
-        return train_config.apply_overrides(train_config.TrainConfig(), overrides, "train").loss
-
     base = ablation.rows_base(os.path.join(ROOT, "experiments", "ablation_10hz.txt"))
     assert base == "experiments/ablation_10hz.cfg"
-    study, demo = loss(base), loss("experiments/demo.cfg")
-    assert (study.lambda_sd, study.lambda_rc) == (1.0, 0.0)
-    assert (demo.lambda_sd, demo.lambda_rc) == (0.0, 0.01)
-    # Apart from those two, the study's objective is the demo's.
-    assert dataclasses.replace(study, lambda_sd=0.0, lambda_rc=0.01) == demo
+    study = experiment_train_config(base)
+    demo = experiment_train_config("experiments/demo.cfg")
+    assert (study.loss.lambda_sd, study.loss.lambda_rc) == (1.0, 0.0)
+    assert (demo.loss.lambda_sd, demo.loss.lambda_rc) == (0.0, 0.01)
+    # The rows were trained for 600 steps, 4 epochs of 150; the demo now trains 8.
+    assert (study.epochs, study.steps_per_epoch) == (4, 150)
+    assert (demo.epochs, demo.steps_per_epoch) == (8, 150)
+    # Apart from those, the study's training is the demo's.
+    as_demo = dataclasses.replace(
+        study, loss=dataclasses.replace(study.loss, lambda_sd=0.0, lambda_rc=0.01), epochs=8
+    )
+    assert as_demo == demo

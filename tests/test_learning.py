@@ -2,18 +2,20 @@
 the trivial baselines on depth, flow and pose, scored against the drives' exact ground truth.
 
 It runs the demo driver (render, train, evaluate, export, infer) on `experiments/learning_test.cfg`:
-the demo's whole experiment (600 steps), with op determinism and no wall-clock cap (a fixed number
-of steps whatever the machine's load). The thresholds come from measured runs of the demo's
-experiment at 600 steps (MEASURED_FRACTION) and keep half of each measured improvement as the
+the demo's experiment with 4 of its 8 epochs (600 steps), with op determinism and no wall-clock cap
+(a fixed number of steps whatever the machine's load). The thresholds come from measured runs of the
+demo's experiment at 600 steps (MEASURED_FRACTION) and keep half of each measured improvement as the
 required margin.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 
 import pytest
+from support.training import experiment_train_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -40,6 +42,21 @@ MEASURED_FRACTION = {
 REQUIRED_FRACTION = {
     metric: 0.5 * (1.0 + fraction) for metric, fraction in MEASURED_FRACTION.items()
 }
+
+
+@pytest.mark.slow  # imports TensorFlow (through the training config)
+def test_the_learning_test_trains_the_demos_experiment_for_600_steps():
+    # The thresholds below were measured with the demo's experiment at 600 steps: the test's file may
+    # only shorten the demo's schedule to that, fix op determinism and drop the TensorBoard images.
+    test = experiment_train_config("experiments/learning_test.cfg")
+    demo = experiment_train_config("experiments/demo.cfg")
+    assert test.epochs * test.steps_per_epoch == 600 and test.max_steps == 0
+    assert (
+        dataclasses.replace(
+            test, epochs=demo.epochs, deterministic=demo.deterministic, image_every=demo.image_every
+        )
+        == demo
+    )
 
 
 @pytest.mark.long(minutes=30)

@@ -24,6 +24,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import cv2
 import numpy as np
 
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SIZE = 64
 FOCAL = 50.0
 
@@ -92,6 +93,27 @@ def fake_run_directory(run_dir, model, config):
         tf.train.Checkpoint(model=model), os.path.join(run_dir, "checkpoints"), 1
     )
     manager.save(checkpoint_number=7)
+
+
+def _train_overrides(path):
+    overrides = []
+    with open(path, encoding="utf-8") as f:
+        for line in (line.strip() for line in f):
+            if line.startswith("--flagfile="):
+                overrides += _train_overrides(os.path.join(_ROOT, line[len("--flagfile=") :]))
+            elif line.startswith("--train="):
+                overrides.append(line[len("--train=") :])
+    return overrides
+
+
+def experiment_train_config(cfg):
+    """The `TrainConfig` of an experiment file (`cfg` relative to the checkout): its `--train=`
+    values in the order absl applies them, nested `--flagfile=` lines expanded in place. The project
+    reads experiment files only through absl's flag parsing; this is the few lines a test needs."""
+    from dfpnet_tf.training import config as train_config
+
+    overrides = _train_overrides(os.path.join(_ROOT, cfg))
+    return train_config.apply_overrides(train_config.TrainConfig(), overrides, "train")
 
 
 def weights_of(model):
