@@ -351,14 +351,8 @@ def checkpoint_at_step(run_dir: str, step: int) -> str:
     prefix = os.path.join(directory, f"ckpt-{step}")
     if tf.io.gfile.exists(prefix + ".index"):
         return prefix
-    kept = sorted(
-        int(match.group(1))
-        for match in (
-            _PREFIX_RE.match(os.path.basename(path))
-            for path in glob.glob(os.path.join(directory, "ckpt-*.index"))
-        )
-        if match
-    )
+    # The checkpoint manager numbers each checkpoint by its step (`RunCheckpoints.save`).
+    kept = sorted(int(prefix.rsplit("-", 1)[1]) for prefix in checkpoint_prefixes(directory))
     raise FileNotFoundError(
         f"{run_dir} has no checkpoint of step {step}: expected {prefix}.index; the run kept the "
         f"steps {kept or 'none'}"
