@@ -15,7 +15,10 @@ Two runtime events are kernel work without an op name, and get rows of their own
 of kernels split over the intra-op pool. What is left is the executor's scheduling.
 
 The op times of the intra-op threads run in parallel, so their sum exceeds the wall time; the table
-gives each family's share of the summed op time, and the wall time per call beside it.
+gives each family's share of the summed op time, and the wall time per call beside it. A second
+table sums the same self times per part of the network (encoder, depth, flow and pose heads) and per
+block of it (`block_of`: a block's convolution, GroupNorm and activation together), heaviest first,
+to say which layers a family's time sits in.
 
     python benchmarks/bench_profile.py --mode=forward --model_preset=paper --height=192 --width=608
     python benchmarks/bench_profile.py --mode=train --model_preset=tiny --batch=4 --height=96 --width=320 \
@@ -68,6 +71,9 @@ def define_flags():
     flags.DEFINE_integer("height", 192, "Image height (multiple of 32).")
     flags.DEFINE_integer("width", 608, "Image width (multiple of 32).")
     flags.DEFINE_integer("calls", 3, "Profiled calls (after 2 warm-up calls).")
+    flags.DEFINE_integer(
+        "blocks", 20, "Rows of the second table: the heaviest blocks of the network (0: none)."
+    )
     flags.DEFINE_string(
         "json_out", None, "Also write the results as JSON to this path (see benchmarks/common.py)."
     )
@@ -121,6 +127,14 @@ RUNTIME_WORK = {
 # TensorFlow's own threads (the op and intra-op pools, `tf_Compute/...`) carry the op events.
 TF_THREAD_PREFIX = "tf_"
 
+# The part models of `build_dfpnet` (`dfpnet.PART_NAMES`), whose names open the scope of every op of
+# the network; a gradient's scope holds its forward op's scope further in.
+PARTS = ("encoder", "depth_head", "flow_head", "pose_head")
+# The suffixes of the layers that make one block (`layers.conv_gn_act` names them `{block}_conv`,
+# `{block}_gn`, `{block}_act`), so that a block's convolution, normalisation and activation add up.
+_BLOCK_SUFFIX = re.compile(r"_(conv|gn|act)$")
+UNATTRIBUTED = "(no layer: async kernels, shards, steps outside the network)"
+
 
 def classify(name):
     """(family, op type) of one trace event by its name, or None for scheduling overhead."""
@@ -131,6 +145,18 @@ def classify(name):
     if not scope or "::" in name or _OVERHEAD.match(op_type) or _OVERHEAD.match(name):
         return None
     return family_of(scope, op_type), op_type
+
+
+def block_of(name):
+    """`part/block` of the network that a trace event's op belongs to (for example
+    `depth_head/l0_0`, the convolution, GroupNorm and activation of the depth head's full-resolution
+    block together), or `UNATTRIBUTED`."""
+    scope = name.rpartition(":")[0]
+    parts = scope.split("/")
+    for i, part in enumerate(parts[:-1]):
+        if part in PARTS:
+            return f"{part}/{_BLOCK_SUFFIX.sub('', parts[i + 1])}"
+    return UNATTRIBUTED
 
 
 def family_of(scope, op_type):
@@ -161,8 +187,8 @@ def self_times(events):
 
 
 def read_trace(log_dir):
-    """Summed self time in seconds per (family, op type) from the profiler's host plane, and the
-    overhead."""
+    """Summed self time in seconds per (family, op type) and per block (`block_of`) from the
+    profiler's host plane, and the overhead."""
     from tensorflow.tsl.profiler.protobuf import (
         xplane_pb2,  # pylint: disable=import-outside-toplevel
     )
@@ -180,6 +206,7 @@ def read_trace(log_dir):
         )
     plane = host[0]
     per_op = collections.Counter()
+    per_block = collections.Counter()
     overhead = 0.0
     for line in plane.lines:
         if not line.name.startswith(TF_THREAD_PREFIX):
@@ -197,7 +224,8 @@ def read_trace(log_dir):
                 overhead += seconds
             else:
                 per_op[key] += seconds
-    return per_op, overhead
+                per_block[block_of(name)] += seconds
+    return per_op, per_block, overhead
 
 
 def _model_config():
@@ -253,8 +281,8 @@ def profile(call, calls):
                 times.append(time.perf_counter() - t0)
         finally:
             tf.profiler.experimental.stop()
-        per_op, overhead = read_trace(log_dir)
-    return times, per_op, overhead
+        per_op, per_block, overhead = read_trace(log_dir)
+    return times, per_op, per_block, overhead
 
 
 def table(per_op, overhead, calls):
@@ -291,6 +319,23 @@ def table(per_op, overhead, calls):
     return "\n".join(lines), rows, total
 
 
+def block_table(per_block, total, calls, count):
+    """Markdown rows of the `count` heaviest blocks, and every part's sum, with their shares of the
+    summed op time."""
+    parts = collections.Counter()
+    for block, seconds in per_block.items():
+        parts[block.partition("/")[0] if block != UNATTRIBUTED else UNATTRIBUTED] += seconds
+    lines = ["| part or block | op time per call (ms) | share |", "| --- | --- | --- |"]
+    rows = {}
+    for name, seconds in parts.most_common() + per_block.most_common(count):
+        lines.append(f"| {name} | {1e3 * seconds / calls:.1f} | {seconds / total:.3f} |")
+        rows[name] = {
+            "ms_per_call": round(1e3 * seconds / calls, 2),
+            "share": round(seconds / total, 4),
+        }
+    return "\n".join(lines), rows
+
+
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
@@ -310,8 +355,9 @@ def main(argv):
     conv = common.ReferenceConv()
     reference = result.add_reference(conv.measure(3, label="before the profile"))
     call = _train_call(model_config) if FLAGS.mode == "train" else _forward_call(model_config)
-    times, per_op, overhead = profile(call, FLAGS.calls)
+    times, per_op, per_block, overhead = profile(call, FLAGS.calls)
     text, rows, total = table(per_op, overhead, FLAGS.calls)
+    blocks_text, block_rows = block_table(per_block, total, FLAGS.calls, FLAGS.blocks)
     wall = statistics.median(times)
     result.add(
         common.figure(
@@ -325,14 +371,22 @@ def main(argv):
         )
     )
     result.detail("families", rows)
+    result.detail("blocks", block_rows)
     result.finish()
     print(text)
+    if FLAGS.blocks:
+        print()
+        print(blocks_text)
     print(
         f"\nwall time per call {1e3 * wall:.0f} ms (median of {len(times)}); summed op time per call "
         f"{1e3 * total / FLAGS.calls:.0f} ms over the intra-op threads; reference convolution "
         f"{reference['gflop_per_s']:.1f} GFLOP/s"
     )
-    print(json.dumps({"settings": settings, "wall_s": round(wall, 4), "families": rows}))
+    print(
+        json.dumps(
+            {"settings": settings, "wall_s": round(wall, 4), "families": rows, "blocks": block_rows}
+        )
+    )
 
 
 if __name__ == "__main__":

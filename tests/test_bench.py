@@ -6,6 +6,7 @@ nothing, one that outlives the budget. The slow test runs every real benchmark t
 the `smoke` preset's tiny sizes.
 """
 
+import collections
 import importlib
 import json
 import os
@@ -469,10 +470,49 @@ def test_profile_reads_only_tensorflow_threads_of_the_trace(tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "host.xplane.pb").write_bytes(space.SerializeToString())
 
-    per_op, overhead = bench_profile.read_trace(str(tmp_path))
+    per_op, per_block, overhead = bench_profile.read_trace(str(tmp_path))
 
     assert overhead == pytest.approx(0.3)  # the executor's own 0.9 s minus its 0.6 s convolution
     assert per_op == {
         ("convolution", "Conv2D"): pytest.approx(0.6),
         ("intra-op shards (op not named)", "ParallelFor"): pytest.approx(0.3),
     }
+    assert per_block == {
+        "encoder/l1_0": pytest.approx(0.6),
+        bench_profile.UNATTRIBUTED: pytest.approx(0.3),
+    }
+
+
+@pytest.mark.parametrize(
+    "name,block",
+    [
+        ("dfpnet/encoder/l1_0_conv/Conv2D:Conv2D", "encoder/l1_0"),
+        ("dfpnet/depth_head/l0_0_gn/moments/mean:Mean", "depth_head/l0_0"),
+        ("dfpnet/flow_head/l3_cost_volume/strided_slice:StridedSlice", "flow_head/l3_cost_volume"),
+        (
+            "gradients/dfpnet/pose_head/l2_1_conv/Conv2D_grad/Conv2DBackpropInput:Conv2DBackpropInput",
+            "pose_head/l2_1",
+        ),
+        ("ParallelFor", None),
+        ("truediv_3:RealDiv", None),
+        ("dfpnet/encoder:Identity", None),
+    ],
+)
+def test_profile_blocks_join_a_blocks_convolution_normalisation_and_activation(name, block):
+    bench_profile = benchmarks.load("bench_profile")
+
+    assert bench_profile.block_of(name) == (block or bench_profile.UNATTRIBUTED)
+
+
+def test_profile_block_table_sums_each_part_and_ranks_the_blocks():
+    bench_profile = benchmarks.load("bench_profile")
+    per_block = collections.Counter(
+        {"encoder/l1_0": 0.3, "encoder/l2_0": 0.1, "depth_head/l0_0": 0.4, "flow_head/l1_0": 0.2}
+    )
+
+    text, rows = bench_profile.block_table(per_block, total=1.0, calls=2, count=2)
+
+    assert rows["encoder"] == {"ms_per_call": 200.0, "share": 0.4}
+    assert rows["depth_head/l0_0"] == {"ms_per_call": 200.0, "share": 0.4}
+    assert "encoder/l2_0" not in rows  # only the 2 heaviest blocks
+    assert text.splitlines()[2] == "| encoder | 200.0 | 0.400 |"
