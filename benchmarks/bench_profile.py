@@ -327,7 +327,8 @@ def block_table(per_block, total, calls, count):
         parts[block.partition("/")[0] if block != UNATTRIBUTED else UNATTRIBUTED] += seconds
     lines = ["| part or block | op time per call (ms) | share |", "| --- | --- | --- |"]
     rows = {}
-    for name, seconds in parts.most_common() + per_block.most_common(count):
+    blocks = collections.Counter({k: v for k, v in per_block.items() if k != UNATTRIBUTED})
+    for name, seconds in parts.most_common() + blocks.most_common(count):
         lines.append(f"| {name} | {1e3 * seconds / calls:.1f} | {seconds / total:.3f} |")
         rows[name] = {
             "ms_per_call": round(1e3 * seconds / calls, 2),

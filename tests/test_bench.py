@@ -507,12 +507,27 @@ def test_profile_blocks_join_a_blocks_convolution_normalisation_and_activation(n
 def test_profile_block_table_sums_each_part_and_ranks_the_blocks():
     bench_profile = benchmarks.load("bench_profile")
     per_block = collections.Counter(
-        {"encoder/l1_0": 0.3, "encoder/l2_0": 0.1, "depth_head/l0_0": 0.4, "flow_head/l1_0": 0.2}
+        {
+            "encoder/l1_0": 0.3,
+            "encoder/l2_0": 0.15,
+            "depth_head/l0_0": 0.4,
+            "flow_head/l1_0": 0.2,
+            bench_profile.UNATTRIBUTED: 0.5,
+        }
     )
 
-    text, rows = bench_profile.block_table(per_block, total=1.0, calls=2, count=2)
+    text, rows = bench_profile.block_table(per_block, total=1.5, calls=2, count=2)
 
-    assert rows["encoder"] == {"ms_per_call": 200.0, "share": 0.4}
-    assert rows["depth_head/l0_0"] == {"ms_per_call": 200.0, "share": 0.4}
+    assert rows["encoder"] == {"ms_per_call": 225.0, "share": 0.3}
+    assert rows["depth_head/l0_0"] == {"ms_per_call": 200.0, "share": 0.2667}
     assert "encoder/l2_0" not in rows  # only the 2 heaviest blocks
-    assert text.splitlines()[2] == "| encoder | 200.0 | 0.400 |"
+    names = [line.split(" | ")[0].strip("| ") for line in text.splitlines()[2:]]
+    # Each part once, then the blocks; the unattributed time is a part of its own, not a block.
+    assert names == [
+        bench_profile.UNATTRIBUTED,
+        "encoder",
+        "depth_head",
+        "flow_head",
+        "depth_head/l0_0",
+        "encoder/l1_0",
+    ]
