@@ -491,8 +491,9 @@ def test_every_weight_gets_a_gradient(tiny_model):
     assert all(np.isfinite(g.numpy()).all() for g in grads)
 
 
-def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
-    flow_only = select_heads(tiny_model, ("flow",))
+def test_xla_cost_volume_training_off_compiles_the_cost_volume_only_in_inference_graphs():
+    config = dataclasses.replace(DFPNetConfig.tiny(), xla_cost_volume_training=False)
+    flow_only = select_heads(build_dfpnet(config), ("flow",))
     x = _pair(1, 64, 64, seed=13)
 
     def compiled_cost_volumes(training):
@@ -509,14 +510,11 @@ def test_xla_cost_volume_only_in_inference_graphs(tiny_model):
         return sum("cost_volume" in op.get_attr("f").name for op in calls)
 
     assert compiled_cost_volumes(False) == NUM_LEVELS
-    # Training runs plain ops, whose rounding does not depend on how the batch is split over
-    # replicas.
     assert compiled_cost_volumes(True) == 0
 
 
-def test_xla_cost_volume_training_compiles_the_training_kernels_of_every_level():
-    config = dataclasses.replace(DFPNetConfig.tiny(), xla_cost_volume_training=True)
-    flow_only = select_heads(build_dfpnet(config), ("flow",))
+def test_training_compiles_the_cost_volume_kernels_of_every_level_by_default():
+    flow_only = select_heads(build_dfpnet(DFPNetConfig.tiny()), ("flow",))
     x = _pair(1, 64, 64, seed=13)
     graph = tf.function(lambda: flow_only(x, training=True)["flow"]).get_concrete_function().graph
     names = [

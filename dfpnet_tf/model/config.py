@@ -59,7 +59,8 @@ class DFPNetConfig(JsonConfig):
       xla_cost_volume_training: with `xla_cost_volume`, training calls too run the cost volume's
         forward and hand-written backward kernels XLA-compiled (`correlation.cost_volume(compiled=
         True)`; values equal to the plain kernels to float rounding, and the same however the batch
-        is split over replicas). Off by default (docs/DESIGN.md, Geometry).
+        is split over replicas). False runs training on the plain TF kernels (docs/DESIGN.md, "The
+        cost volume").
     """
 
     encoder_widths: Tuple[int, ...] = (32, 64, 96, 128, 192)
@@ -80,7 +81,7 @@ class DFPNetConfig(JsonConfig):
     pose_antisymmetric: bool = False
     flow_init_scale: float = 1e-2
     xla_cost_volume: bool = True
-    xla_cost_volume_training: bool = False
+    xla_cost_volume_training: bool = True
 
     def __post_init__(self):
         check_finite_numbers(self)

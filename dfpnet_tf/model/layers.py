@@ -283,7 +283,8 @@ class CostVolume(tf.keras.layers.Layer):
         function: the same values up to float rounding, about 5x faster.
       xla_in_training: with `use_xla`, training calls run the compiled forward and backward kernels
         of `correlation.cost_volume` (`compiled=True`, about 3x faster than the plain kernels for
-        forward plus backward). Off by default: training calls run the plain TF kernels. (An earlier
+        forward plus backward). Off, training calls run the plain TF kernels; the model builders
+        turn it on through `DFPNetConfig.xla_cost_volume_training`, true by default. (An earlier
         XLA training path, autodiff through one compiled forward, made a 2-replica update differ
         from the 1-replica update by ~5e-5; the compiled hand-written kernels give bitwise the same
         values however the batch is split, tests/test_correlation.py.)
