@@ -45,6 +45,7 @@ from absl import app, flags
 
 from dfpnet_tf import losses
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet
+from dfpnet_tf.model.dfpnet import PART_NAMES
 from dfpnet_tf.training import config as config_lib
 from dfpnet_tf.training import step as step_lib
 
@@ -127,9 +128,9 @@ RUNTIME_WORK = {
 # TensorFlow's own threads (the op and intra-op pools, `tf_Compute/...`) carry the op events.
 TF_THREAD_PREFIX = "tf_"
 
-# The part models of `build_dfpnet` (`dfpnet.PART_NAMES`), whose names open the scope of every op of
-# the network; a gradient's scope holds its forward op's scope further in.
-PARTS = ("encoder", "depth_head", "flow_head", "pose_head")
+# The part models of `build_dfpnet`, whose names open the scope of every op of the network; a
+# gradient's scope holds its forward op's scope further in.
+PARTS = tuple(PART_NAMES.values())
 # The suffixes of the layers that make one block (`layers.conv_gn_act` names them `{block}_conv`,
 # `{block}_gn`, `{block}_act`), so that a block's convolution, normalisation and activation add up.
 _BLOCK_SUFFIX = re.compile(r"_(conv|gn|act)$")
@@ -324,7 +325,7 @@ def block_table(per_block, total, calls, count):
     summed op time."""
     parts = collections.Counter()
     for block, seconds in per_block.items():
-        parts[block.partition("/")[0] if block != UNATTRIBUTED else UNATTRIBUTED] += seconds
+        parts[block.partition("/")[0]] += seconds  # UNATTRIBUTED has no "/": a part of its own
     lines = ["| part or block | op time per call (ms) | share |", "| --- | --- | --- |"]
     rows = {}
     blocks = collections.Counter({k: v for k, v in per_block.items() if k != UNATTRIBUTED})
