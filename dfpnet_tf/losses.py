@@ -48,6 +48,8 @@ LOSS_RESOLUTIONS = ("level", "input")
 LOSS_WEIGHTS = ("lambda_sd", "occlusion_weight")
 # Per-pixel errors of L_ir (see `LossConfig.ir_penalty`).
 IR_PENALTIES = ("charbonnier", "census")
+# What the rigid consistency term is a mean over (see `LossConfig.rc_mean_over`).
+RC_MEANS = ("outside", "image")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +96,11 @@ class LossConfig(JsonConfig):
         compare, the flow is pulled toward their rigid flow (gradient stopped, so the flow does
         not move depth or pose). 0 is the paper's objective. Not in the paper; DF-Net and GeoNet
         tie flow to depth and pose in the same spirit.
+      rc_mean_over: what the rigid consistency term is averaged over. "outside": the pixels it
+        acts on, so each of them weighs more the fewer they are (a slow frame's few border pixels
+        weigh as much together as a fast frame's wide border). "image": every pixel of the image,
+        so each outside pixel weighs `lambda_rc / (H W)`, as much as any other, and the term
+        grows with the share of the frame that leaves the view.
     """
 
     lambda_vs: float = 1.0
@@ -113,6 +120,7 @@ class LossConfig(JsonConfig):
     normalize_depth: bool = False
     ir_penalty: str = "charbonnier"
     lambda_rc: float = 0.0
+    rc_mean_over: str = "outside"
 
     def __post_init__(self):
         check_finite_numbers(self)
@@ -134,6 +142,10 @@ class LossConfig(JsonConfig):
             )
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ValueError(f"ssim_weight must be in [0, 1]; received {self.ssim_weight}")
+        if self.rc_mean_over not in RC_MEANS:
+            raise ValueError(
+                f"rc_mean_over must be one of {RC_MEANS}; received {self.rc_mean_over!r}"
+            )
         for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ", "lambda_rc"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0; received {getattr(self, name)}")
@@ -464,9 +476,11 @@ def flow_reconstruction_loss(
     )
 
 
-def rigid_consistency_loss(flow, rigid, outside, alpha=0.45, beta=1.0, epsilon=1e-7):
-    """L_rc: Charbonnier distance (eq. 4, in pixels) of the flow to the rigid flow, mean over the
-    pixels `outside`.
+def rigid_consistency_loss(
+    flow, rigid, outside, alpha=0.45, beta=1.0, epsilon=1e-7, mean_over="outside"
+):
+    """L_rc: Charbonnier distance (eq. 4, in pixels) of the flow to the rigid flow at the pixels
+    `outside`, averaged over them or over the whole image (`mean_over`).
 
     A pixel that leaves the frame between I_t and I_t+1 has nothing to be compared with in L_ir, so
     the photometric objective leaves its flow free; when driving forward that is the whole border of
@@ -479,15 +493,21 @@ def rigid_consistency_loss(flow, rigid, outside, alpha=0.45, beta=1.0, epsilon=1
       rigid: [B, H, W, 2] rigid flow of the same pixels (`geometry.rigid_flow`).
       outside: [B, H, W, 1] weight, 1 where the rigid flow leaves the source image.
       alpha, beta, epsilon: Charbonnier constants.
+      mean_over: "outside" (the mean over the `outside` pixels) or "image" (their sum divided by
+        the image's pixel count); `LossConfig.rc_mean_over`.
 
     Returns:
       [B] per-example loss (0 for an example with no such pixel).
     """
+    if mean_over not in RC_MEANS:
+        raise ValueError(f"mean_over must be one of {RC_MEANS}; received {mean_over!r}")
     flow = _as_rank4(flow, "flow", 2)
     rigid = _as_rank4(rigid, "rigid", 2)
-    outside = _as_rank4(outside, "outside", 1)
-    diff = flow - tf.stop_gradient(rigid)
-    return masked_mean(charbonnier_penalty(diff, alpha, beta, epsilon), tf.stop_gradient(outside))
+    outside = tf.stop_gradient(_as_rank4(outside, "outside", 1))
+    penalty = charbonnier_penalty(flow - tf.stop_gradient(rigid), alpha, beta, epsilon)
+    if mean_over == "image":
+        return tf.reduce_mean(penalty * outside, axis=[1, 2, 3])
+    return masked_mean(penalty, outside)
 
 
 def smoothness_loss(disparity, image):
@@ -651,7 +671,13 @@ def _pass_terms(
         shape = tf.shape(depth)
         rigid = source_pixels - geometry.pixel_grid(shape[0], shape[1], shape[2])
         terms["rc"] = rigid_consistency_loss(
-            flow, rigid, 1.0 - vs_valid_geometric, config.alpha, config.beta, config.epsilon
+            flow,
+            rigid,
+            1.0 - vs_valid_geometric,
+            config.alpha,
+            config.beta,
+            config.epsilon,
+            config.rc_mean_over,
         )
     pictures = {
         "synthesized": synthesized,

@@ -155,8 +155,10 @@ def test_flow_files_occ_and_noc(tmp_path):
     out = tmp_path / "flow.json"
     result = eval_cli("--task=flow", f"--pred={pred_dir}", f"--gt={occ_dir}", f"--json_out={out}")
     metrics = json.loads(out.read_text())
-    assert list(metrics) == ["epe", "fl", "epe_noc", "fl_noc"]
+    # Flows of up to 20 px on a 16x24 image carry many pixels out of it.
+    assert list(metrics) == ["epe", "fl", "epe_out", "out_pct", "epe_noc", "fl_noc"]
     occ = flow.evaluate_flow(preds, gts, occ_valid).metrics
+    assert metrics["epe_out"] == pytest.approx(occ["epe_out"])
     noc = flow.evaluate_flow(preds, gts, noc_valid).metrics
     assert metrics["epe"] == pytest.approx(occ["epe"]) and metrics["fl"] == pytest.approx(occ["fl"])
     assert metrics["epe_noc"] == pytest.approx(noc["epe"]) and metrics["fl_noc"] == pytest.approx(
@@ -322,11 +324,16 @@ def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
         ).metrics
         for key in ("epe", "fl", "fl_bg", "fl_fg", "epe_fg"):
             assert metrics[key + suffix] == pytest.approx(library[key], rel=1e-6), key + suffix
+        if not suffix:
+            for key in flow.FLOW_OUT_KEYS:
+                assert metrics[key] == pytest.approx(library[key], rel=1e-6), key
+    assert not any(key + "_noc" in metrics for key in flow.FLOW_OUT_KEYS)
     assert metrics["fl_fg"] > metrics["fl_bg"]
     assert "| All pixels |" in result.stdout and "| Non-occluded pixels |" in result.stdout
     assert (
         "Fl-bg (%)" in result.stdout
         and "fl_fg over the 2 of 2 image(s) with object pixels" in result.stdout
+        and "epe_out over the 2 of 2 image(s) with pixels that leave the image" in result.stdout
     )
     # Without obj_map/ the object columns are absent, not zero.
     os.rename(training / "obj_map", tmp_path / "elsewhere")
@@ -336,7 +343,15 @@ def test_flow_files_kitti_2015_background_and_foreground_columns(tmp_path):
         f"--gt={training / 'flow_occ'}",
         f"--json_out={out}",
     )
-    assert list(json.loads(out.read_text())) == ["epe", "fl", "epe_noc", "fl_noc"]
+    # Without obj_map/ the object columns are absent, and epe_fg_out with them.
+    assert list(json.loads(out.read_text())) == [
+        "epe",
+        "fl",
+        "epe_out",
+        "out_pct",
+        "epe_noc",
+        "fl_noc",
+    ]
     # An explicit --obj_map that lacks a file names it.
     os.remove(tmp_path / "elsewhere" / "000001_10.png")
     result = eval_cli(

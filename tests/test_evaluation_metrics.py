@@ -158,12 +158,46 @@ def test_flow_metrics_hand_computed():
     assert m["epe"] == pytest.approx(9.5 / 3)
     assert m["fl"] == pytest.approx(100.0 / 3)
     m = flow.flow_metrics(pred, gt, valid=np.array([[False, True, True]]))
-    assert m == {"epe": pytest.approx(3.0), "fl": 0.0}
+    # Both valid pixels' ground truth (+10 and +100 px on a 3-pixel row) leaves the image.
+    assert m == {
+        "epe": pytest.approx(3.0),
+        "fl": 0.0,
+        "epe_out": pytest.approx(3.0),
+        "out_pct": 100.0,
+    }
     # EPE of exactly 3 px is not an outlier (strict inequality).
     assert flow.flow_metrics(np.array([[[3.0, 0.0]]]), np.zeros((1, 1, 2)))["fl"] == 0.0
     assert flow.flow_metrics(np.array([[[3.0, 4.0]]]), np.zeros((1, 1, 2)))["epe"] == pytest.approx(
         5.0
     )
+
+
+def test_flow_on_the_pixels_that_leave_the_image_hand_computed():
+    # A 2x3 image and its ground truth (u, v): the first row's first pixel leaves on the left, the
+    # second row's second at the bottom and its third on the right.
+    gt = np.array(
+        [
+            [[-0.5, 0.0], [0.0, 0.0], [0.0, 0.0]],
+            [[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]],
+        ]
+    )
+    pred = gt.copy()
+    pred[..., 0] += [[2.0, 1.0, 1.0], [1.0, 4.0, 6.0]]
+    np.testing.assert_array_equal(
+        flow.leaves_image(gt), [[True, False, False], [False, True, True]]
+    )
+    objects = np.array([[0, 0, 0], [0, 0, 3]], np.uint8)
+    m = flow.flow_metrics(pred, gt, objects=objects)
+    assert m["epe_out"] == pytest.approx(4.0) and m["epe_fg_out"] == pytest.approx(6.0)
+    assert m["out_pct"] == pytest.approx(50.0) and m["fg_out_pct"] == pytest.approx(100.0 / 6)
+    assert m["epe"] == pytest.approx(15.0 / 6)
+    # Only the pixels that are valid count; no valid pixel leaving, no key.
+    m = flow.flow_metrics(pred, gt, valid=np.array([[False, True, True], [True, True, False]]))
+    assert m["epe_out"] == pytest.approx(4.0) and m["out_pct"] == pytest.approx(25.0)
+    m = flow.flow_metrics(pred, gt, valid=np.array([[False, True, True], [True, False, False]]))
+    assert "epe_out" not in m and "epe_fg_out" not in m
+    # A pixel landing exactly on the last column stays in the image.
+    assert not flow.leaves_image(np.array([[[2.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])).any()
 
 
 def test_flow_per_image_mean_and_empty():
@@ -237,7 +271,16 @@ def test_flow_background_and_object_metrics_hand_computed():
     assert summary.metrics["fl_bg"] == pytest.approx(50.0) and summary.metrics[
         "epe_fg"
     ] == pytest.approx(3.0)
-    assert summary.optional_counts == {"fl_bg": 2, "fl_fg": 1, "epe_fg": 1}
+    # Zero flow leaves no pixel out of the image, so the `_out` means are over no image.
+    assert summary.optional_counts == {
+        "fl_bg": 2,
+        "fl_fg": 1,
+        "epe_fg": 1,
+        "epe_out": 0,
+        "out_pct": 0,
+        "epe_fg_out": 0,
+        "fg_out_pct": 0,
+    }
     assert set(flow.evaluate_flow([pred], [gt], [valid]).metrics) == {"epe", "fl"}
 
 

@@ -675,3 +675,28 @@ def test_rigid_consistency_moves_the_flow_and_not_the_geometry():
 def test_rigid_consistency_weight_is_checked():
     with pytest.raises(ValueError, match="lambda_rc must be >= 0; received -1"):
         losses.LossConfig(lambda_rc=-1.0)
+
+
+def test_rigid_consistency_over_the_image_weighs_each_outside_pixel_as_any_other():
+    flow = np.zeros((2, H, W, 2), np.float32)
+    rigid = np.full((2, H, W, 2), 2.5, np.float32)
+    outside = np.zeros((2, H, W, 1), np.float32)
+    outside[0, :, W - 3 :] = 1.0  # three columns leave the frame in the first example
+    outside[1, :, W - 1 :] = 1.0  # one column in the second
+    over_outside = losses.rigid_consistency_loss(flow, rigid, outside).numpy()
+    over_image = losses.rigid_consistency_loss(flow, rigid, outside, mean_over="image").numpy()
+    # Over the outside pixels both examples cost the same; over the image, in proportion to their
+    # share of it.
+    np.testing.assert_allclose(over_outside, [_np_charbonnier(2.5)] * 2, rtol=1e-5)
+    np.testing.assert_allclose(over_image, over_outside * np.array([3, 1]) / W, rtol=1e-5)
+    config = losses.LossConfig(lambda_rc=0.5, rc_mean_over="image")
+    assert config.rc_mean_over == "image"
+
+
+def test_rigid_consistency_mean_is_checked():
+    with pytest.raises(ValueError, match=r"rc_mean_over must be one of .*received 'pixels'"):
+        losses.LossConfig(rc_mean_over="pixels")
+    with pytest.raises(ValueError, match=r"mean_over must be one of .*received 'all'"):
+        losses.rigid_consistency_loss(
+            np.zeros((1, H, W, 2)), np.zeros((1, H, W, 2)), np.ones((1, H, W, 1)), mean_over="all"
+        )

@@ -21,6 +21,7 @@ from dfpnet_tf.evaluation.depth import (
 from dfpnet_tf.evaluation.flow import (
     FLOW_KEYS,
     FLOW_OBJECT_KEYS,
+    FLOW_OUT_KEYS,
     FlowEvaluator,
     evaluate_flow,
     flow_metrics,
@@ -37,6 +38,7 @@ __all__ = [
     "DEPTH_OBJECT_KEYS",
     "FLOW_KEYS",
     "FLOW_OBJECT_KEYS",
+    "FLOW_OUT_KEYS",
     "POSE_KEYS",
     "DepthEvaluator",
     "FlowEvaluator",

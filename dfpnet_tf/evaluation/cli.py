@@ -26,7 +26,9 @@ metrics: `abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3` (depth), `epe, fl` and `e
 where noc ground truth exists (flow, fl in percent), `ate_mean, ate_std` (pose). Where object maps
 exist (KITTI flow 2015 `obj_map/`, the synthetic drives' cars) also `fl_bg, fl_fg, epe_fg` (and
 their `_noc`) with KITTI 2015's Fl-bg / Fl-fg / Fl-all table, and `abs_rel_fg` (depth); without
-object maps these keys are absent. Eigen-split frames come by name (`--split=eigen`, from
+object maps these keys are absent. `epe_out` (and `epe_fg_out` on objects) is the flow's EPE over the
+pixels whose ground truth leaves the image, which no photometric loss can see, and `out_pct`
+(`fg_out_pct`) their percentage of the valid pixels. Eigen-split frames come by name (`--split=eigen`, from
 `data_pipeline/splits/`) or from a file.
 
 Depth scaling (`--scaling`): `median` (the protocol's per-image ratio to the ground truth, the
@@ -482,7 +484,15 @@ def _flow_report(
     metrics = dict(summaries[0].metrics)
     if noc is not None:
         summaries.append(noc.summary())
-        metrics.update({f"{key}_noc": value for key, value in summaries[1].metrics.items()})
+        # The noc region excludes the pixels that leave the image by definition (KITTI's flow_noc
+        # and the synthetic drives'), so `epe_out` has no noc variant.
+        metrics.update(
+            {
+                f"{key}_noc": value
+                for key, value in summaries[1].metrics.items()
+                if key not in flow.FLOW_OUT_KEYS
+            }
+        )
     return metrics, summaries
 
 
@@ -589,6 +599,15 @@ def _sequence_pose(predictor, sequence: datasets.PoseSequence) -> common.Summary
     return pose.evaluate_pose(gt_poses[: len(images)], trajectory)
 
 
+# What an image needs to have a metric of `Summary.optional_counts` (default: object pixels).
+_OPTIONAL_REGIONS = {
+    "epe_out": "pixels that leave the image",
+    "out_pct": "pixels that leave the image",
+    "epe_fg_out": "object pixels that leave the image",
+    "fg_out_pct": "object pixels that leave the image",
+}
+
+
 def _report(
     summaries: List[common.Summary],
     unit: str = "image(s)",
@@ -606,8 +625,9 @@ def _report(
             )
         lines.append(line)
         for key, count in summary.optional_counts.items():
+            region = _OPTIONAL_REGIONS.get(key, "object pixels")
             lines.append(
-                f"{key} over the {count} of {summary.num_images} {unit} with object pixels"
+                f"{key} over the {count} of {summary.num_images} {unit} with {region}"
                 + ("" if count else ": none, so it is not reported")
             )
     if pairing is not None:

@@ -10,8 +10,10 @@ Ground truth that Middlebury marks unknown (NaN, or `|value| > 1e9`) is not a va
 With an object map (KITTI flow 2015 `obj_map/`, the synthetic drives' car instances) the KITTI 2015
 table's split is added: Fl-bg over the background (map 0), Fl-fg over the objects (map > 0), and the
 EPE on object pixels; Fl-all is `fl`. Each is per image over that image's valid pixels of the
-region, averaged over the images that have such pixels. Pure numpy; the file readers are
-`dfpnet_tf.formats`.
+region, averaged over the images that have such pixels. `epe_out` (and `epe_fg_out` on objects) is
+the EPE over the valid pixels whose ground-truth flow leaves the image: no photometric loss sees
+them, so an unsupervised model can only guess their motion, and they show how much of `epe` that
+guess is. Pure numpy; the file readers are `dfpnet_tf.formats`.
 """
 
 from typing import Dict, Iterable, Optional, Sequence
@@ -25,6 +27,10 @@ from dfpnet_tf.evaluation import common
 FLOW_KEYS = ("epe", "fl")
 # Only where an object map exists; absent (never 0) without one.
 FLOW_OBJECT_KEYS = ("fl_bg", "fl_fg", "epe_fg")
+# Only where some valid pixel's ground truth leaves the image (`epe_fg_out`: and an object map).
+# `out_pct` and `fg_out_pct` are those pixels' percentage of the image's valid pixels, so that
+# `out_pct / 100 * epe_out` is roughly their part of `epe`.
+FLOW_OUT_KEYS = ("epe_out", "out_pct", "epe_fg_out", "fg_out_pct")
 OUTLIER_PIXELS = 3.0
 OUTLIER_RELATIVE = 0.05
 
@@ -47,7 +53,9 @@ def flow_metrics(
     Returns:
         `{"epe": pixels, "fl": percent of valid pixels that are outliers}`, plus with `objects`
         `fl_bg` where the image has valid background pixels and `fl_fg`, `epe_fg` where it has valid
-        object pixels; None if no pixel is valid.
+        object pixels; `epe_out` (`epe_fg_out`) and their percentage of the valid pixels `out_pct`
+        (`fg_out_pct`) where valid (object) pixels' ground truth lands outside the image; None if
+        no pixel is valid.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
@@ -71,14 +79,32 @@ def flow_metrics(
     magnitude = np.linalg.norm(gt[mask], axis=-1)
     outliers = (epe > OUTLIER_PIXELS) & (epe > OUTLIER_RELATIVE * magnitude)
     metrics = {"epe": float(np.mean(epe)), "fl": float(100.0 * np.mean(outliers))}
+    leaves = leaves_image(gt)[mask]
+    if leaves.any():
+        metrics["epe_out"] = float(np.mean(epe[leaves]))
+        metrics["out_pct"] = float(100.0 * np.mean(leaves))
     if objects is not None:
         foreground = common.object_mask(objects, gt.shape[:2])[mask]
+        if (foreground & leaves).any():
+            metrics["epe_fg_out"] = float(np.mean(epe[foreground & leaves]))
+            metrics["fg_out_pct"] = float(100.0 * np.mean(foreground & leaves))
         if (~foreground).any():
             metrics["fl_bg"] = float(100.0 * np.mean(outliers[~foreground]))
         if foreground.any():
             metrics["fl_fg"] = float(100.0 * np.mean(outliers[foreground]))
             metrics["epe_fg"] = float(np.mean(epe[foreground]))
     return metrics
+
+
+def leaves_image(gt: np.ndarray) -> np.ndarray:
+    """[H, W] bool: the pixels that `gt` ([H, W, 2] flow in pixels) carries outside the image,
+    `x + u` outside [0, W - 1] or `y + v` outside [0, H - 1] (unknown values count as staying)."""
+    gt = np.asarray(gt, dtype=np.float64)
+    height, width = gt.shape[:2]
+    rows, cols = np.mgrid[0:height, 0:width]
+    with np.errstate(invalid="ignore"):
+        x, y = cols + gt[..., 0], rows + gt[..., 1]
+        return (x < 0) | (x > width - 1) | (y < 0) | (y > height - 1)
 
 
 def resize_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -112,7 +138,7 @@ class FlowEvaluator:
 
     def __init__(self, skip_empty: bool = False):
         self._mean = common.MeanOverImages(
-            FLOW_KEYS, skip_empty=skip_empty, optional_keys=FLOW_OBJECT_KEYS
+            FLOW_KEYS, skip_empty=skip_empty, optional_keys=FLOW_OBJECT_KEYS + FLOW_OUT_KEYS
         )
 
     def add(
@@ -154,8 +180,8 @@ def evaluate_flow(
         objects: optional N object maps [H, W] (0 = background), for `FLOW_OBJECT_KEYS`.
 
     Returns:
-        `Summary` with the means of `epe` and `fl` (percent), and of `FLOW_OBJECT_KEYS` with
-        `objects`.
+        `Summary` with the means of `epe` and `fl` (percent), of `FLOW_OBJECT_KEYS` with
+        `objects`, and of `FLOW_OUT_KEYS` where pixels leave the image.
     """
     common.check_same_count("predictions", len(preds), "ground truth", len(gts))
     valids = list(valids) if valids is not None else [None] * len(gts)
