@@ -229,13 +229,23 @@ def test_the_study_base_keeps_the_objective_its_rows_were_measured_with():
     assert base == "experiments/ablation_10hz.cfg"
     study = experiment_train_config(base)
     demo = experiment_train_config("experiments/demo.cfg")
-    assert (study.loss.lambda_sd, study.loss.lambda_rc) == (1.0, 0.0)
-    assert (demo.loss.lambda_sd, demo.loss.lambda_rc) == (0.0, 0.01)
+    assert (study.loss.lambda_sd, study.loss.lambda_rc, study.loss.rc_mean_over) == (
+        1.0,
+        0.0,
+        "outside",
+    )
+    assert (demo.loss.lambda_sd, demo.loss.lambda_rc, demo.loss.rc_mean_over) == (
+        0.0,
+        0.05,
+        "image",
+    )
     # The rows were trained for 600 steps, 4 epochs of 150; the demo now trains 8.
     assert (study.epochs, study.steps_per_epoch) == (4, 150)
     assert (demo.epochs, demo.steps_per_epoch) == (8, 150)
     # Apart from those, the study's training is the demo's.
     as_demo = dataclasses.replace(
-        study, loss=dataclasses.replace(study.loss, lambda_sd=0.0, lambda_rc=0.01), epochs=8
+        study,
+        loss=dataclasses.replace(study.loss, lambda_sd=0.0, lambda_rc=0.05, rc_mean_over="image"),
+        epochs=8,
     )
     assert as_demo == demo

@@ -28,8 +28,8 @@ FLOW_KEYS = ("epe", "fl")
 # Only where an object map exists; absent (never 0) without one.
 FLOW_OBJECT_KEYS = ("fl_bg", "fl_fg", "epe_fg")
 # Only where some valid pixel's ground truth leaves the image (`epe_fg_out`: and an object map).
-# `out_pct` and `fg_out_pct` are those pixels' percentage of the image's valid pixels, so that
-# `out_pct / 100 * epe_out` is roughly their part of `epe`.
+# `out_pct` and `fg_out_pct` are those pixels' percentage of the image's valid pixels, so that in one
+# image `out_pct / 100 * epe_out` is their part of its `epe` (the means over images are not products).
 FLOW_OUT_KEYS = ("epe_out", "out_pct", "epe_fg_out", "fg_out_pct")
 OUTLIER_PIXELS = 3.0
 OUTLIER_RELATIVE = 0.05
