@@ -31,6 +31,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The untrained scores and the data agree bit for bit between runs; the trained ones do not, despite op
 # determinism (docs/RESULTS.md), so the thresholds are set from the worst of the runs of each metric:
 # its trained score as a fraction of the better of the untrained model and the trivial baseline.
+# Since the demo averages the rigid consistency term over the image, four runs of this test's command
+# scored AbsRel 0.2337, 0.2214, 0.1969, 0.2084, EPE 3.0919, 3.5975, 3.1467, 3.4286 and ATE 0.0410,
+# 0.0373, 0.0326, 0.0337 (fractions at worst 0.513, 0.609, 0.079): inside the thresholds below, which
+# stay, since the rule on those four runs alone would loosen AbsRel's (0.757) and move the others by
+# less than 0.003.
 MEASURED_FRACTION = {
     "abs_rel": 0.2235 / 0.4554,
     "epe": 3.6369 / 5.9070,
