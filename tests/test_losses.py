@@ -1,5 +1,6 @@
 """Exact cases for the loss terms of dfpnet_tf.losses (paper eq. 1-7), with numpy oracles."""
 
+import dataclasses
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -645,6 +646,12 @@ def test_rigid_consistency_pulls_the_flow_only_where_the_rigid_flow_leaves_the_f
         for key, config_weight in (("vs", 1.0), ("ir", 1.0), ("p", 1.0), ("occ", config.lambda_occ))
     )
     np.testing.assert_allclose(total.numpy(), (others + 0.5 * terms["rc"]).numpy(), rtol=1e-6)
+    # Averaged over the image instead, the same three columns weigh 3 / W of it.
+    over_image = dataclasses.replace(config, rc_mean_over="image")
+    _, image_terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, over_image, _weights(0.0)
+    )
+    np.testing.assert_allclose(image_terms["rc"].numpy(), [expected * 3 / W], rtol=1e-5)
     # The flow equal to the rigid flow there costs nothing, and with lambda_rc 0 the term is not
     # computed at all.
     flow[:, :, W - 3 :] = rigid[:, :, W - 3 :]
