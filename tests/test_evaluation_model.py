@@ -18,7 +18,7 @@ import tensorflow as tf
 from support.processes import eval_cli
 
 from dfpnet_tf import formats
-from dfpnet_tf.evaluation import datasets, depth, predict
+from dfpnet_tf.evaluation import datasets, depth, flow, ground_truth, predict
 
 _ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
 _H, _W, _FRAMES = 32, 64, 6
@@ -206,8 +206,25 @@ def test_cli_model_mode_with_saved_model(tmp_path, saved_model, synthetic):
     expected = depth.evaluate_depth(preds, gts).metrics
     assert outputs["depth"] == pytest.approx(expected, rel=1e-3, abs=1e-7)  # float32 model outputs
     assert outputs["depth"]["abs_rel"] < 1e-3 and outputs["depth"]["a1"] == 1.0
+    # The stand-in's flow is the ground truth, so it is exact on the pixels that leave the image too;
+    # their share is the ground truth's.
+    shares = []
+    for name in sorted(os.listdir(os.path.join(drive, "flow_occ"))):
+        gt, valid = ground_truth.read_flow(os.path.join(drive, "flow_occ", name))
+        leaves = flow.leaves_image(gt)[valid.astype(bool)]
+        if leaves.any():
+            shares.append(100.0 * leaves.mean())
+    assert shares, "the fixture's flow should carry some pixels out of the image"
     assert outputs["flow"] == pytest.approx(
-        {"epe": 0.0, "fl": 0.0, "epe_noc": 0.0, "fl_noc": 0.0}, abs=1e-6
+        {
+            "epe": 0.0,
+            "fl": 0.0,
+            "epe_out": 0.0,
+            "out_pct": float(np.mean(shares)),
+            "epe_noc": 0.0,
+            "fl_noc": 0.0,
+        },
+        abs=1e-6,
     )
     assert list(outputs["pose"]) == ["ate_mean", "ate_std"]
     assert outputs["pose"]["ate_mean"] == pytest.approx(0.0, abs=1e-6)
