@@ -599,13 +599,11 @@ def _sequence_pose(predictor, sequence: datasets.PoseSequence) -> common.Summary
     return pose.evaluate_pose(gt_poses[: len(images)], trajectory)
 
 
-# What an image needs to have a metric of `Summary.optional_counts` (default: object pixels).
-_OPTIONAL_REGIONS = {
-    "epe_out": "pixels that leave the image",
-    "out_pct": "pixels that leave the image",
-    "epe_fg_out": "object pixels that leave the image",
-    "fg_out_pct": "object pixels that leave the image",
-}
+def _optional_region(key: str) -> str:
+    """What an image needs to have the metric `key` of `Summary.optional_counts`."""
+    if key in flow.FLOW_OUT_KEYS:
+        return ("object pixels" if "fg" in key else "pixels") + " that leave the image"
+    return "object pixels"
 
 
 def _report(
@@ -625,7 +623,7 @@ def _report(
             )
         lines.append(line)
         for key, count in summary.optional_counts.items():
-            region = _OPTIONAL_REGIONS.get(key, "object pixels")
+            region = _optional_region(key)
             lines.append(
                 f"{key} over the {count} of {summary.num_images} {unit} with {region}"
                 + ("" if count else ": none, so it is not reported")
