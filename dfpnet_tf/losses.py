@@ -48,6 +48,16 @@ LOSS_RESOLUTIONS = ("level", "input")
 LOSS_WEIGHTS = ("lambda_sd", "occlusion_weight")
 # Per-pixel errors of L_ir (see `LossConfig.ir_penalty`).
 IR_PENALTIES = ("charbonnier", "census")
+# The term weights of `LossConfig`, each >= 0.
+LAMBDAS = (
+    "lambda_vs",
+    "lambda_ir",
+    "lambda_p",
+    "lambda_sd",
+    "lambda_occ",
+    "lambda_rc",
+    "lambda_fs",
+)
 # What the rigid consistency term is a mean over (see `LossConfig.rc_mean_over`).
 RC_MEANS = ("outside", "image")
 
@@ -101,6 +111,10 @@ class LossConfig(JsonConfig):
         weigh as much together as a fast frame's wide border). "image": every pixel of the image,
         so each outside pixel weighs `lambda_rc / (H W)`, as much as any other, and the term
         grows with the share of the frame that leaves the view.
+      lambda_fs: weight of the flow's edge-aware second-order smoothness (`flow_smoothness_loss`),
+        on the flow of both passes at every loss level. 0 is the paper's objective, which smooths
+        the disparity only. Not in the paper; UFlow smooths its flow so.
+      fs_edge_constant: c of that term's edge weights `exp(-c |dI|)`.
     """
 
     lambda_vs: float = 1.0
@@ -121,6 +135,8 @@ class LossConfig(JsonConfig):
     ir_penalty: str = "charbonnier"
     lambda_rc: float = 0.0
     rc_mean_over: str = "outside"
+    lambda_fs: float = 0.0
+    fs_edge_constant: float = 10.0
 
     def __post_init__(self):
         check_finite_numbers(self)
@@ -146,7 +162,7 @@ class LossConfig(JsonConfig):
             raise ValueError(
                 f"rc_mean_over must be one of {RC_MEANS}; received {self.rc_mean_over!r}"
             )
-        for name in ("lambda_vs", "lambda_ir", "lambda_p", "lambda_sd", "lambda_occ", "lambda_rc"):
+        for name in LAMBDAS + ("fs_edge_constant",):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0; received {getattr(self, name)}")
         if not (self.alpha > 0 and self.beta > 0 and self.epsilon > 0):
@@ -510,15 +526,32 @@ def rigid_consistency_loss(
     return masked_mean(penalty, outside)
 
 
+def _edge_aware_second_order(values, image, edge_constant):
+    """Mean over interior pixels and channels of `(|d2x V| exp(-c |dx I|) + |d2y V| exp(-c |dy I|))
+    / 2`, with central second differences `V[x+1] - 2 V[x] + V[x-1]`; [B].
+
+    The image gradient at a pixel is the larger of its two one-sided differences (mean over
+    channels), because the second difference spans both neighbours and an edge on either side
+    should free it. Any map affine in (x, y) costs exactly 0.
+    """
+    d2x = tf.abs(values[:, :, 2:] - 2.0 * values[:, :, 1:-1] + values[:, :, :-2])
+    d2y = tf.abs(values[:, 2:] - 2.0 * values[:, 1:-1] + values[:, :-2])
+    gx = tf.reduce_mean(tf.abs(image[:, :, 1:] - image[:, :, :-1]), axis=-1, keepdims=True)
+    gy = tf.reduce_mean(tf.abs(image[:, 1:] - image[:, :-1]), axis=-1, keepdims=True)
+    wx = tf.exp(-edge_constant * tf.maximum(gx[:, :, 1:], gx[:, :, :-1]))
+    wy = tf.exp(-edge_constant * tf.maximum(gy[:, 1:], gy[:, :-1]))
+    return 0.5 * (
+        tf.reduce_mean(d2x * wx, axis=[1, 2, 3]) + tf.reduce_mean(d2y * wy, axis=[1, 2, 3])
+    )
+
+
 def smoothness_loss(disparity, image):
     """L_sd, eq. 5: edge-aware second-order smoothness, mean over pixels.
 
-    `(|d2x D| exp(-10 |dx I|) + |d2y D| exp(-10 |dy I|)) / 2` with central second differences
-    `D[x+1] - 2 D[x] + D[x-1]` at interior pixels. The image gradient at a pixel is the larger of
-    its two one-sided differences (mean over channels), because the second difference spans both
-    neighbours and an edge on either side should free it. The map is normalised by its per-example
-    mean, so the term does not shrink by shrinking the map (monodepth2); any map affine in (x, y),
-    such as the disparity of a plane, costs exactly 0.
+    `(|d2x D| exp(-10 |dx I|) + |d2y D| exp(-10 |dy I|)) / 2` with central second differences at
+    interior pixels (`_edge_aware_second_order`). The map is normalised by its per-example mean, so
+    the term does not shrink by shrinking the map (monodepth2); any map affine in (x, y), such as
+    the disparity of a plane, costs exactly 0.
 
     Args:
       disparity: [B, H, W, 1] map to smooth (the training step passes disparity; see the module
@@ -531,17 +564,29 @@ def smoothness_loss(disparity, image):
     disparity = _as_rank4(disparity, "disparity", 1)
     image = _as_rank4(image, "image")
     mean = tf.reduce_mean(disparity, axis=[1, 2, 3], keepdims=True)
-    d = disparity / tf.maximum(mean, 1e-7)
+    return _edge_aware_second_order(disparity / tf.maximum(mean, 1e-7), image, 10.0)
 
-    d2x = tf.abs(d[:, :, 2:] - 2.0 * d[:, :, 1:-1] + d[:, :, :-2])
-    d2y = tf.abs(d[:, 2:] - 2.0 * d[:, 1:-1] + d[:, :-2])
-    gx = tf.reduce_mean(tf.abs(image[:, :, 1:] - image[:, :, :-1]), axis=-1, keepdims=True)
-    gy = tf.reduce_mean(tf.abs(image[:, 1:] - image[:, :-1]), axis=-1, keepdims=True)
-    wx = tf.exp(-10.0 * tf.maximum(gx[:, :, 1:], gx[:, :, :-1]))
-    wy = tf.exp(-10.0 * tf.maximum(gy[:, 1:], gy[:, :-1]))
-    return 0.5 * (
-        tf.reduce_mean(d2x * wx, axis=[1, 2, 3]) + tf.reduce_mean(d2y * wy, axis=[1, 2, 3])
-    )
+
+def flow_smoothness_loss(flow, image, edge_constant=10.0):
+    """L_fs: edge-aware second-order smoothness of the flow, in pixels, mean over pixels and the
+    two components (not in the paper; UFlow's smoothness term).
+
+    The photometric term constrains only the pixels that stay in view; at the pixels that leave the
+    frame, which the objective otherwise leaves to the rigid consistency term (wrong for a moving
+    car), a second-order penalty continues the flow of their visible neighbours linearly, as an
+    approaching surface's flow grows. The flow is not normalised: its mean can be 0.
+
+    Args:
+      flow: [B, H, W, 2] flow in pixels of its own resolution.
+      image: [B, H, W, C] frame the flow starts from.
+      edge_constant: c of the edge weights `exp(-c |dI|)` (eq. 5's 10 by default).
+
+    Returns:
+      [B] per-example loss.
+    """
+    flow = _as_rank4(flow, "flow", 2)
+    image = _as_rank4(image, "image")
+    return _edge_aware_second_order(flow, image, edge_constant)
 
 
 def pose_consistency_loss(pose_forward, pose_backward, alpha=0.45, beta=1.0, epsilon=1e-7):
@@ -666,7 +711,10 @@ def _pass_terms(
         "sd": smoothness_loss(disparity, smooth_image),
         "occ": occlusion_loss(occlusion, occlusion_target),
         "rc": tf.zeros_like(target[:, 0, 0, 0]),
+        "fs": tf.zeros_like(target[:, 0, 0, 0]),
     }
+    if config.lambda_fs > 0.0:
+        terms["fs"] = flow_smoothness_loss(flow, target, config.fs_edge_constant)
     if config.lambda_rc > 0.0:
         shape = tf.shape(depth)
         rigid = source_pixels - geometry.pixel_grid(shape[0], shape[1], shape[2])
@@ -800,7 +848,8 @@ def dfpnet_objective(
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
-      terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, `rc` (0 when `lambda_rc` is 0), unweighted.
+      terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, `rc` (0 when `lambda_rc` is 0), `fs` (0
+        when `lambda_fs` is 0), unweighted.
       pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
         `synthesized`, `reconstructed`, `occlusion_target`.
     """
@@ -825,7 +874,7 @@ def dfpnet_objective(
         ),
     )
     occlusion_weight = tf.cast(weights["occlusion_weight"], tf.float32)
-    sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0, "rc": 0.0}
+    sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0, "rc": 0.0, "fs": 0.0}
     pictures = None
     for level in config.loss_levels:
         level_terms, level_pictures = _level_terms(level, passes, K, config, occlusion_weight)
@@ -845,6 +894,7 @@ def dfpnet_objective(
         + config.lambda_p * terms["p"]
         + config.lambda_occ * terms["occ"]
         + config.lambda_rc * terms["rc"]
+        + config.lambda_fs * terms["fs"]
     )
     return total, terms, pictures
 
@@ -863,6 +913,7 @@ __all__ = (
     "flow_reconstruction_loss",
     "rigid_consistency_loss",
     "smoothness_loss",
+    "flow_smoothness_loss",
     "pose_consistency_loss",
     "forward_backward_occlusion",
     "occlusion_loss",

@@ -707,3 +707,62 @@ def test_rigid_consistency_mean_is_checked():
         losses.rigid_consistency_loss(
             np.zeros((1, H, W, 2)), np.zeros((1, H, W, 2)), np.ones((1, H, W, 1)), mean_over="all"
         )
+
+
+def test_flow_smoothness_is_zero_for_affine_flow_and_matches_numpy_loop():
+    y, x = np.mgrid[0:H, 0:W].astype(np.float32)
+    image = _texture()
+    # An affine flow (the expansion of an approaching plane, a translation) costs exactly 0.
+    affine = np.stack([0.2 * x - 3.0, 0.1 * y + 0.05 * x], axis=-1)[None]
+    np.testing.assert_allclose(losses.flow_smoothness_loss(affine, image).numpy(), [0.0], atol=1e-6)
+    rng = np.random.default_rng(5)
+    flow = rng.normal(0, 2, (1, 6, 7, 2)).astype(np.float32)
+    image = rng.uniform(0, 1, (1, 6, 7, 1)).astype(np.float32)
+    g = image[0, ..., 0]
+    for c in (10.0, 150.0):
+        sx, sy = [], []
+        for k in range(2):
+            f = flow[0, ..., k]
+            for r in range(6):
+                for q in range(1, 6):
+                    grad = max(abs(g[r, q + 1] - g[r, q]), abs(g[r, q] - g[r, q - 1]))
+                    sx.append(abs(f[r, q + 1] - 2 * f[r, q] + f[r, q - 1]) * np.exp(-c * grad))
+            for r in range(1, 5):
+                for q in range(7):
+                    grad = max(abs(g[r + 1, q] - g[r, q]), abs(g[r, q] - g[r - 1, q]))
+                    sy.append(abs(f[r + 1, q] - 2 * f[r, q] + f[r - 1, q]) * np.exp(-c * grad))
+        expected = 0.5 * (np.mean(sx) + np.mean(sy))
+        got = losses.flow_smoothness_loss(flow, image, edge_constant=c).numpy()
+        np.testing.assert_allclose(got, [expected], rtol=1e-5)
+    # Not normalised: the penalty is in pixels, twice the flow costs twice as much.
+    np.testing.assert_allclose(
+        losses.flow_smoothness_loss(2 * flow, image).numpy(),
+        2 * losses.flow_smoothness_loss(flow, image).numpy(),
+        rtol=1e-5,
+    )
+
+
+def test_objective_adds_the_flow_smoothness_with_its_weight():
+    frame = _texture(batch=1)
+    frames = np.concatenate([frame, frame], axis=-1)
+    depth = np.full((1, H, W, 1), 4.0, np.float32)
+    flow = np.zeros((1, H, W, 2), np.float32)
+    flow[:, :, W // 2 :, 0] = 1.5  # a step: second differences of 1.5 px on both sides of it
+    pose = np.zeros((1, 6), np.float32)
+    out = _fake_outputs(depth, flow, pose)
+    off, off_terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, losses.LossConfig(), _weights(0.0)
+    )
+    assert off_terms["fs"].numpy().tolist() == [0.0]
+    config = losses.LossConfig(lambda_fs=0.25, fs_edge_constant=0.0)
+    total, terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, config, _weights(0.0)
+    )
+    # Without edge weights: two columns of |d2x| = 1.5 among the W - 2 interior ones, on one of the
+    # two components; no vertical change.
+    expected = 0.5 * (2 * 1.5 / (W - 2) / 2)
+    np.testing.assert_allclose(terms["fs"].numpy(), [expected], rtol=1e-5)
+    np.testing.assert_allclose(total.numpy(), (off + 0.25 * terms["fs"]).numpy(), rtol=1e-6)
+    for field in ("lambda_fs", "fs_edge_constant"):
+        with pytest.raises(ValueError, match=f"{field} must be >= 0; received -1"):
+            losses.LossConfig(**{field: -1.0})

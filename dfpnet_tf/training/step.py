@@ -29,7 +29,7 @@ from dfpnet_tf.training import health
 
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
 BATCH_KEYS = ("image", "K")
-TERMS = ("vs", "ir", "sd", "p", "occ", "rc")
+TERMS = ("vs", "ir", "sd", "p", "occ", "rc", "fs")
 # Per-example values summed over the batch and reported as global means: the loss terms and health
 # measures.
 SUMMED = TERMS + health.KEYS
