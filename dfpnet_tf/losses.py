@@ -115,6 +115,13 @@ class LossConfig(JsonConfig):
         on the flow of both passes at every loss level. 0 is the paper's objective, which smooths
         the disparity only. Not in the paper; UFlow smooths its flow so.
       fs_edge_constant: c of that term's edge weights `exp(-c |dI|)`.
+      crop_width: 0 (the paper), or the width in pixels (a multiple of 32) of a window of each
+        training pair that the network sees, drawn at random per step, while the warps of L_vs and
+        L_ir sample the whole frames (SMURF's full-image warping). A pixel of the window whose
+        flow or rigid projection leaves the window but not the frame is then compared with
+        something instead of being masked, so the flow of the image border, where a forward
+        drive's fastest motion leaves the view, is learned from the photometric error. The
+        training step applies it (`training.step`); evaluation and export see whole frames.
     """
 
     lambda_vs: float = 1.0
@@ -137,6 +144,7 @@ class LossConfig(JsonConfig):
     rc_mean_over: str = "outside"
     lambda_fs: float = 0.0
     fs_edge_constant: float = 10.0
+    crop_width: int = 0
 
     def __post_init__(self):
         check_finite_numbers(self)
@@ -161,6 +169,11 @@ class LossConfig(JsonConfig):
         if self.rc_mean_over not in RC_MEANS:
             raise ValueError(
                 f"rc_mean_over must be one of {RC_MEANS}; received {self.rc_mean_over!r}"
+            )
+        if self.crop_width < 0 or self.crop_width % 32:
+            raise ValueError(
+                f"crop_width must be 0 (no window) or a positive multiple of 32 (the network's input "
+                f"size); received {self.crop_width}"
             )
         for name in LAMBDAS + ("fs_edge_constant",):
             if getattr(self, name) < 0:
@@ -394,13 +407,18 @@ def synthesize_view(source, depth, T, K):
     return synthesized, valid
 
 
-def _synthesize_view_and_coords(source, depth, T, K):
+def _synthesize_view_and_coords(source, depth, T, K, left=None):
     """`synthesize_view`, and the source pixel `p_s` of every target pixel, [B, H, W, 2], from the
-    same projection (the rigid flow is `p_s - p_t`)."""
+    same projection (the rigid flow is `p_s - p_t`).
+
+    With `left` (`sampling.warp_with_flow`), the depth and K are those of the window of the frames
+    that begins at column `left`, and the whole `source` frame is sampled; `p_s` stays in the
+    window's pixels."""
     source = _as_rank4(source, "source")
     depth = _as_rank4(depth, "depth", 1)
     coords, z = geometry.source_coords(depth, T, K)
-    synthesized, inside = sampling.bilinear_sample(source, coords)
+    at = coords if left is None else coords + tf.stack([tf.cast(left, tf.float32), 0.0])
+    synthesized, inside = sampling.bilinear_sample(source, at)
     return synthesized, inside * tf.cast(z > 0.0, tf.float32), coords
 
 
@@ -616,7 +634,9 @@ def pose_consistency_loss(pose_forward, pose_backward, alpha=0.45, beta=1.0, eps
     return tf.reduce_mean(charbonnier_penalty(residual, alpha, beta, epsilon), axis=[1, 2])
 
 
-def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=0.5):
+def forward_backward_occlusion(
+    flow_forward, flow_backward, alpha1=0.01, alpha2=0.5, frame_inside=None
+):
     """Occlusion target from forward-backward flow consistency (UnFlow), without gradient.
 
     A pixel p of frame t is occluded when `p + F_f(p)` leaves the image, or when the backward flow
@@ -627,6 +647,11 @@ def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=
       flow_forward: [B, H, W, 2] `F_{t->t+1}`.
       flow_backward: [B, H, W, 2] `F_{t+1->t}`.
       alpha1, alpha2: relative and absolute thresholds (squared pixels).
+      frame_inside: None when the flows cover whole frames. Otherwise the flows are those of a
+        window of wider frames (`LossConfig.crop_width`) and this [B, H, W, 1] mask says where
+        `p + F_f(p)` lands inside the wider frame: a pixel that lands there but outside the window
+        has no backward flow to be checked against and counts as visible; only leaving the frame
+        occludes it.
 
     Returns:
       [B, H, W, 1] float32, 1 = occluded in frame t.
@@ -641,7 +666,10 @@ def forward_backward_occlusion(flow_forward, flow_backward, alpha1=0.01, alpha2=
         tf.square(flow_forward) + tf.square(backward_at_target), axis=-1, keepdims=True
     )
     inconsistent = tf.cast(mismatch > alpha1 * magnitude + alpha2, tf.float32)
-    return tf.maximum(inconsistent, 1.0 - inside)
+    if frame_inside is None:
+        return tf.maximum(inconsistent, 1.0 - inside)
+    frame_inside = tf.stop_gradient(_as_rank4(frame_inside, "frame_inside", 1))
+    return tf.maximum(inconsistent * inside, 1.0 - frame_inside)
 
 
 def occlusion_loss(occlusion, target):
@@ -689,18 +717,29 @@ def _pass_terms(
     smooth_image,
     config,
     occlusion_weight,
+    left=None,
 ):
-    """All per-pass terms for one target/source assignment; returns (terms of [B], pictures)."""
+    """All per-pass terms for one target/source assignment; returns (terms of [B], pictures).
+
+    With `left`, `target`, K and the outputs are those of the window of the frames that begins at
+    column `left`, and `source` is the whole frame that the warps sample."""
     if config.normalize_depth:
         depth = depth / tf.maximum(tf.reduce_mean(depth, axis=[1, 2, 3], keepdims=True), 1e-7)
-    synthesized, vs_valid, source_pixels = _synthesize_view_and_coords(source, depth, pose_mat, K)
+    synthesized, vs_valid, source_pixels = _synthesize_view_and_coords(
+        source, depth, pose_mat, K, left
+    )
     vs_valid_geometric = vs_valid
     constants = (config.alpha, config.beta, config.epsilon, config.ssim_weight)
     if config.auto_mask:
-        vs_valid = vs_valid * auto_mask(target, source, synthesized, *constants)
-    reconstructed, ir_inside = sampling.warp_with_flow(source, flow)
+        unwarped = source if left is None else sampling.warp_with_flow(source, 0.0 * flow, left)[0]
+        vs_valid = vs_valid * auto_mask(target, unwarped, synthesized, *constants)
+    reconstructed, ir_inside = sampling.warp_with_flow(source, flow, left)
     occlusion_target = forward_backward_occlusion(
-        flow, flow_other, config.occlusion_alpha1, config.occlusion_alpha2
+        flow,
+        flow_other,
+        config.occlusion_alpha1,
+        config.occlusion_alpha2,
+        None if left is None else ir_inside,
     )
     visibility = tf.stop_gradient((1.0 - occlusion_weight * occlusion) * ir_inside)
     terms = {
@@ -747,7 +786,7 @@ def _split_frames(frames):
     return frames[..., :c], frames[..., c:]
 
 
-def _level_terms(level, passes, K, config, occlusion_weight):
+def _level_terms(level, passes, K, config, occlusion_weight, left=None):
     """The per-pass terms of one loss level, averaged over the two passes, and the first pass's
     pictures.
 
@@ -755,17 +794,28 @@ def _level_terms(level, passes, K, config, occlusion_weight):
       level: 0 (the full-resolution outputs) or l >= 1 (the `_level{l}` outputs).
       passes: two (target frame, source frame, its outputs, the other pass's outputs, T_{t->s} [B,
         4, 4]), the frames at the input resolution.
-      K: intrinsics at the input resolution.
+      K: intrinsics of the frames at the input resolution.
       config: `LossConfig`; its `loss_resolution` says where a level l >= 1 is scored.
       occlusion_weight: scalar, how much the predicted occlusion masks L_ir.
+      left: None, or the first column of the window of the frames that the outputs cover
+        (`dfpnet_objective`).
 
     Returns:
       (dict of [B]: vs, ir, sd, occ; the pictures of `_pass_terms` for the first pass).
     """
     at_input = config.loss_resolution == "input"
-    size = tf.shape(passes[0][0])[1:3]
+    frame_size = tf.shape(passes[0][0])[1:3]
+    size = frame_size
+    if left is not None:
+        # The targets, their K and every output are the window's; the sources stay whole.
+        window = tf.shape(passes[0][2]["disparity"])[2]
+        size = tf.stack([frame_size[0], window])
+        K = geometry.crop_intrinsics(K, 0, left)
     per_pass, pictures = [], None
     for target, source, out, other, pose_mat in passes:
+        level_left = left
+        if left is not None:
+            target = target[:, :, left : left + window]
         # Smoothness acts at the level's own resolution in both modes, on the image resized to it.
         disparity = out["disparity"] if level == 0 else out[f"disparity_level{level}"]
         level_size = tf.shape(disparity)[1:3]
@@ -775,8 +825,10 @@ def _level_terms(level, passes, K, config, occlusion_weight):
                 image = tf.image.resize(target, level_size, method="area")
             else:
                 target = tf.image.resize(target, level_size, method="area")
-                source = tf.image.resize(source, level_size, method="area")
+                source = tf.image.resize(source, frame_size // 2**level, method="area")
                 level_K = geometry.resize_intrinsics(K, size, level_size)
+                if left is not None:
+                    level_left = tf.cast(left, tf.float32) / float(2**level)
                 image = target
         else:
             image = target
@@ -793,6 +845,7 @@ def _level_terms(level, passes, K, config, occlusion_weight):
             image,
             config,
             occlusion_weight,
+            level_left,
         )
         per_pass.append(terms)
         pictures = pass_pictures if pictures is None else pictures
@@ -824,6 +877,7 @@ def dfpnet_objective(
     outputs_backward: Mapping[str, tf.Tensor],
     config: LossConfig,
     weights: Optional[Mapping[str, tf.Tensor]] = None,
+    left: Optional[tf.Tensor] = None,
 ) -> Tuple[tf.Tensor, Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
     """Eq. 7 over the two passes (I_t, I_t+1) and (I_t+1, I_t).
 
@@ -845,6 +899,11 @@ def dfpnet_objective(
         in [0, 1], how much the predicted occlusion masks L_ir (0 weights L_ir by `inside` alone;
         the occlusion head's own term is unaffected). None: `default_weights(config)`, the weights
         after the schedule's switches.
+      left: None when the model saw the whole `frames`. Otherwise the model saw the window
+        `frames[:, :, left:left + w]` (`LossConfig.crop_width`; an int32 scalar), its outputs are
+        the window's, and the warps sample the whole frames; K stays that of `frames`. The
+        training step draws `left` as a multiple of 2^l for the loss levels l, so that each
+        level's window falls on whole pixels of the downsampled frames.
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
@@ -857,27 +916,16 @@ def dfpnet_objective(
     frame_t, frame_t1 = _split_frames(frames)
     pose_forward = outputs_forward["pose"]
     pose_backward = outputs_backward["pose"]
+    mat_forward, mat_backward = (geometry.pose_vec_to_mat(p) for p in (pose_forward, pose_backward))
     passes = (
-        (
-            frame_t,
-            frame_t1,
-            outputs_forward,
-            outputs_backward,
-            geometry.pose_vec_to_mat(pose_forward),
-        ),
-        (
-            frame_t1,
-            frame_t,
-            outputs_backward,
-            outputs_forward,
-            geometry.pose_vec_to_mat(pose_backward),
-        ),
+        (frame_t, frame_t1, outputs_forward, outputs_backward, mat_forward),
+        (frame_t1, frame_t, outputs_backward, outputs_forward, mat_backward),
     )
     occlusion_weight = tf.cast(weights["occlusion_weight"], tf.float32)
     sums = {"vs": 0.0, "ir": 0.0, "sd": 0.0, "occ": 0.0, "rc": 0.0, "fs": 0.0}
     pictures = None
     for level in config.loss_levels:
-        level_terms, level_pictures = _level_terms(level, passes, K, config, occlusion_weight)
+        level_terms, level_pictures = _level_terms(level, passes, K, config, occlusion_weight, left)
         sums = {key: sums[key] + level_terms[key] for key in sums}
         pictures = level_pictures if pictures is None else pictures
 

@@ -71,7 +71,7 @@ def bilinear_sample(image, coords):
     return values, _inside(coords, image_shape[1], image_shape[2])
 
 
-def warp_with_flow(image, flow):
+def warp_with_flow(image, flow, left=None):
     """Backward warping by a flow field: `out(p) = image(p + flow(p))`.
 
     With the forward flow F_{t->t+1}, `warp_with_flow(I_{t+1}, F)` reconstructs I_t.
@@ -79,10 +79,14 @@ def warp_with_flow(image, flow):
     Args:
       image: [B, H, W, C] float.
       flow: [B, H, W, 2] `(u, v)` in pixels.
+      left: None, or the column of `image` where the flow's pixel grid begins (a scalar, may be
+        fractional): the flow is then that of a window `image[:, :, left:left + w]` of a wider
+        frame, `out(p) = image(p + (left, 0) + flow(p))`, and a pixel whose flow leaves the window
+        but not the frame is still sampled and valid.
 
     Returns:
-      warped: [B, H, W, C].
-      valid: [B, H, W, 1] float32, 1 where `p + flow(p)` lies inside the image (0 where the flow is
+      warped: [B, H, w, C].
+      valid: [B, H, w, 1] float32, 1 where the sample lies inside `image` (0 where the flow is
         not finite).
     """
     image = tf.convert_to_tensor(image, tf.float32)
@@ -91,6 +95,12 @@ def warp_with_flow(image, flow):
     _check(flow, "flow", 4, 2, "[B, H, W, 2]")
     finite = tf.cast(tf.reduce_all(tf.math.is_finite(flow), axis=-1, keepdims=True), tf.float32)
     flow = _finite_or(flow, 0.0)
+    if left is not None:
+        shape = tf.shape(flow)
+        shift = tf.stack([tf.cast(left, tf.float32), 0.0])
+        coords = geometry.pixel_grid(shape[0], shape[1], shape[2]) + shift + flow
+        warped, valid = bilinear_sample(image, coords)
+        return warped, valid * finite
     # dense_image_warp computes image(p - f) with f = (dy, dx).
     warped = tfa.image.dense_image_warp(image, -flow[..., ::-1])
     image_shape = tf.shape(image)

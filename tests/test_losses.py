@@ -766,3 +766,112 @@ def test_objective_adds_the_flow_smoothness_with_its_weight():
     for field in ("lambda_fs", "fs_edge_constant"):
         with pytest.raises(ValueError, match=f"{field} must be >= 0; received -1"):
             losses.LossConfig(**{field: -1.0})
+
+
+def _window_of(outputs, left, width):
+    """The outputs of the columns `left..left + width` of full-frame `outputs` (level l: `left /
+    2^l`), as the model gives them on that window."""
+    window = {"pose": outputs["pose"]}
+    for key, value in outputs.items():
+        if key == "pose":
+            continue
+        scale = 2 ** int(key.split("_level")[1]) if "_level" in key else 1
+        window[key] = value[:, :, left // scale : (left + width) // scale]
+    return window
+
+
+def _translating_pair_outputs():
+    """`_shifted_pair_outputs`' exact 2-px shift, with depth 4 and a translation that carries every
+    pixel 2 px right (fx 20: 20 * 0.4 / 4), so that the depth and pose explain it exactly too."""
+    frames, forward, backward = _shifted_pair_outputs(1.0)
+    forward["pose"] = tf.constant([[0.4, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    backward["pose"] = -forward["pose"]
+    return frames, forward, backward
+
+
+@pytest.mark.parametrize("resolution", ["level", "input"])
+def test_a_window_of_the_whole_frame_is_the_plain_objective(resolution):
+    # left 0 with the outputs of the whole frame is the same objective, term by term, at both
+    # loss levels, with every option that reads the frames (rigid consistency, auto-masking).
+    frames, forward, backward = _translating_pair_outputs()
+    config = losses.LossConfig(
+        loss_levels=(0, 1), loss_resolution=resolution, lambda_rc=0.1, auto_mask=True
+    )
+    plain = losses.dfpnet_objective(frames, _intrinsics(), forward, backward, config, _weights(1.0))
+    window = losses.dfpnet_objective(
+        frames, _intrinsics(), forward, backward, config, _weights(1.0), left=tf.constant(0)
+    )
+    for key in plain[1]:
+        np.testing.assert_allclose(window[1][key], plain[1][key], atol=1e-6, err_msg=key)
+    np.testing.assert_allclose(window[0], plain[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("resolution", ["level", "input"])
+def test_a_window_warps_into_the_whole_frames(resolution):
+    # The content moves 2 px right. A window of columns 8..15 sees it leave at its right border,
+    # but those pixels land at columns 16..17 of the whole frame: with the window's outputs and
+    # left=8, L_vs and L_ir compare them (0 for the exact flow, depth and pose), the occlusion
+    # target marks nothing, and the rigid flow leaves nothing for the rigid consistency term (0
+    # even for a wrong flow). The same window scored on its own frames occludes its last 2 columns
+    # and pulls a wrong flow toward the rigid flow there.
+    frames, forward, backward = _translating_pair_outputs()
+    left, width = 8, 8
+    forward_w, backward_w = _window_of(forward, left, width), _window_of(backward, left, width)
+    config = losses.LossConfig(loss_levels=(0, 1), loss_resolution=resolution, lambda_rc=0.1)
+    _, terms, pictures = losses.dfpnet_objective(
+        frames, _intrinsics(), forward_w, backward_w, config, _weights(0.0), left=tf.constant(left)
+    )
+    for key in ("vs", "ir", "rc"):
+        assert float(terms[key][0]) < 1e-4, (key, terms[key])
+    assert pictures["occlusion_target"].shape == (1, H, width, 1)
+    assert float(tf.reduce_max(pictures["occlusion_target"])) == 0.0
+
+    alone = frames[:, :, left : left + width]
+    K_alone = geometry.crop_intrinsics(_intrinsics(), 0, left)
+    _, alone_terms, alone_pictures = losses.dfpnet_objective(
+        alone, K_alone, forward_w, backward_w, config, _weights(0.0)
+    )
+    occluded = alone_pictures["occlusion_target"].numpy()[0, :, :, 0]
+    np.testing.assert_array_equal(occluded[:, -2:], 1.0)
+    np.testing.assert_array_equal(occluded[:, :-2], 0.0)
+
+    still = {key: 0.0 * value if "flow" in key else value for key, value in forward_w.items()}
+    still_back = dict(still, pose=backward_w["pose"])
+    rc = {}
+    for name, pair, K, at in (
+        ("window", frames, _intrinsics(), tf.constant(left)),
+        ("alone", alone, K_alone, None),
+    ):
+        rc[name] = float(
+            losses.dfpnet_objective(pair, K, still, still_back, config, _weights(0.0), left=at)[1][
+                "rc"
+            ][0]
+        )
+    assert rc["window"] < 1e-6 and rc["alone"] > 0.01, rc
+
+
+def test_crop_width_is_checked():
+    for bad in (-32, 48):
+        with pytest.raises(ValueError, match=rf"crop_width must be 0 .*multiple of 32.*{bad}"):
+            losses.LossConfig(crop_width=bad)
+
+
+def test_a_window_s_landings_beyond_it_are_visible_unless_they_leave_the_frame():
+    # Flow +2 px on a window 8 wide; the backward flow is -2 except in the window's last column,
+    # which is wrong (+5). Column 5 lands on that column and is inconsistent; columns 6 and 7 land
+    # beyond the window, where the backward flow is unknown (a sampler clamps it to that wrong last
+    # column): inside the frame they are visible, and leaving the frame occludes them. Without
+    # `frame_inside` the window is the frame and its border occludes them.
+    flow = np.tile(np.array([2.0, 0.0], np.float32), (1, 3, 8, 1))
+    backward = -flow.copy()
+    backward[:, :, -1, 0] = 5.0
+    plain = losses.forward_backward_occlusion(flow, backward).numpy()[0, :, :, 0]
+    inside = np.ones((1, 3, 8, 1), np.float32)
+    windowed = losses.forward_backward_occlusion(flow, backward, frame_inside=inside)
+    windowed = windowed.numpy()[0, :, :, 0]
+    inside[:, :, -1] = 0.0
+    leaving = losses.forward_backward_occlusion(flow, backward, frame_inside=inside)
+    leaving = leaving.numpy()[0, :, :, 0]
+    np.testing.assert_array_equal(plain[0], [0, 0, 0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(windowed[0], [0, 0, 0, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(leaving[0], [0, 0, 0, 0, 0, 1, 0, 1])

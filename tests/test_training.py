@@ -249,6 +249,65 @@ def test_load_model_from_run_without_checkpoint_fails_clearly(tmp_path):
         checkpoint_lib.load_model_from_run(str(tmp_path))
 
 
+# ------------------------------------------------------------------------------------------- the window
+
+
+def test_window_left_draws_aligned_windows_inside_the_frame():
+    from dfpnet_tf import losses
+    from dfpnet_tf.training import step as step_lib
+
+    config = losses.LossConfig(crop_width=256, loss_levels=(0, 1, 2, 3))
+
+    def lefts(seed, replica=0):
+        return [int(step_lib.window_left(320, config, i, seed, replica)) for i in range(120)]
+
+    # Multiples of 2^3 (the coarsest level) from 0 to 320 - 256, all of them drawn; the same for
+    # the same step and seed, other windows for another seed or replica.
+    assert set(lefts(0)) == set(range(0, 65, 8))
+    assert lefts(0) == lefts(0)
+    assert lefts(0) != lefts(1) and lefts(0) != lefts(0, replica=1)
+    assert step_lib.window_left(320, losses.LossConfig(), 0, 0) is None
+    with pytest.raises(ValueError, match="crop_width=352 does not fit in frames 320 pixels wide"):
+        step_lib.window_left(320, losses.LossConfig(crop_width=352), 0, 0)
+
+
+@pytest.mark.slow
+def test_a_step_with_a_window_feeds_it_to_the_model_and_warps_into_the_whole_frames():
+    from dfpnet_tf import losses
+    from dfpnet_tf.training import step as step_lib
+
+    images = training.smooth_pairs(2, height=32, width=96, seed=4)
+    K = training.intrinsics(2, 32, 96)
+    config = losses.LossConfig(crop_width=64, loss_levels=(0, 1))
+    weights = losses.default_weights(config)
+    strategy = tf.distribute.MirroredStrategy(["/cpu:0"])
+    with strategy.scope():
+        model = build_dfpnet(training.tiny_model_config())
+        optimizer = tf.keras.optimizers.SGD(learning_rate=0.0)
+        optimizer.build(model.trainable_variables)
+    step_fn = step_lib.make_distributed_step(
+        strategy, model, optimizer, config, global_batch_size=2, seed=3
+    )
+    logs = step_fn(iter(training.pair_dataset(images, 2)), weights)
+
+    left = step_lib.window_left(96, config, 0, seed=3)
+    assert int(left) > 0
+    frames = tf.constant(images)
+
+    def loss(inputs, at):
+        forward, backward = step_lib.forward_two_passes(model, inputs, training=True)
+        return float(
+            tf.reduce_mean(
+                losses.dfpnet_objective(frames, K, forward, backward, config, weights, at)[0]
+            )
+        )
+
+    expected = loss(frames[:, :, left : left + 64], left)
+    np.testing.assert_allclose(float(logs["loss"]), expected, rtol=1e-5)
+    # The window at column 0 is another loss: the step used the drawn window.
+    assert abs(loss(frames[:, :, :64], tf.constant(0)) - expected) > 1e-4
+
+
 # ------------------------------------------------------------------------------------------------ loop
 
 

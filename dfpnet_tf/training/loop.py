@@ -480,6 +480,7 @@ def _build_run(
         train_config.batch_size,
         run_eagerly=train_config.run_eagerly,
         micro_batches=train_config.micro_batches,
+        seed=train_config.seed,
     )
     reporter = _Reporter(
         run_dir,

@@ -24,7 +24,7 @@ from typing import Callable, Dict, Mapping, Tuple
 
 import tensorflow as tf
 
-from dfpnet_tf import losses
+from dfpnet_tf import geometry, losses
 from dfpnet_tf.training import health
 
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
@@ -76,24 +76,77 @@ def forward_two_passes(
     return split_passes(outputs, batch)
 
 
-def _local_gradients(frames, K, model, loss_config, weights, global_batch_size):
+def window_left(width, loss_config, step, seed, replica=0):
+    """The first column of the window the network sees this step (`LossConfig.crop_width`), or None
+    without a window.
+
+    Drawn uniformly among the multiples of 2^l (l the coarsest loss level) that keep the window in
+    the frame, from the step and the seed alone (stateless), so that a resumed run sees the same
+    windows and the replicas see different ones.
+
+    Args:
+      width: the frames' width (a Python int or a scalar tensor).
+      loss_config: `losses.LossConfig`.
+      step: the optimizer's step counter.
+      seed: the run's seed.
+      replica: this replica's index.
+
+    Returns:
+      int32 scalar tensor, or None when `crop_width` is 0.
+
+    Raises:
+      ValueError: when the frames' (static) width is below `crop_width`.
+    """
+    crop = loss_config.crop_width
+    if not crop:
+        return None
+    if isinstance(width, int) and width < crop:
+        raise ValueError(
+            f"loss.crop_width={crop} does not fit in frames {width} pixels wide; expected a window no "
+            f"wider than the frames (the data config's width)"
+        )
+    stride = 2 ** max(loss_config.loss_levels)
+    positions = (tf.cast(width, tf.int32) - crop) // stride + 1
+    tf.debugging.assert_positive(
+        positions, message=f"loss.crop_width={crop} is wider than the frames"
+    )
+    key = tf.random.experimental.stateless_fold_in(
+        tf.stack([tf.constant(seed, tf.int64), tf.cast(step, tf.int64)]), replica
+    )
+    index = tf.random.stateless_uniform([], seed=key, maxval=positions, dtype=tf.int32)
+    return index * stride
+
+
+def _window(frames, K, left, loss_config):
+    """The network's input and its K: the window of `left` (`window_left`) or the whole frames."""
+    if left is None:
+        return frames, K
+    return (
+        frames[:, :, left : left + loss_config.crop_width],
+        geometry.crop_intrinsics(K, 0, left),
+    )
+
+
+def _local_gradients(frames, K, model, loss_config, weights, global_batch_size, left=None):
     """Loss, per-term sums, gradients and a non-finite flag of one (micro-)batch on this replica.
 
     The loss is this batch's share of the global mean (`sum / global_batch_size`), so shares add up;
-    so are the sums of the loss terms and of the health measures (`SUMMED`).
+    so are the sums of the loss terms and of the health measures (`SUMMED`). With `left`, the model
+    sees the window of `window_left` and the objective warps into the whole frames.
     """
     variables = model.trainable_variables
+    inputs, inputs_K = _window(frames, K, left, loss_config)
     with tf.GradientTape() as tape:
-        forward, backward = forward_two_passes(model, frames, training=True)
+        forward, backward = forward_two_passes(model, inputs, training=True)
         per_example, terms, _ = losses.dfpnet_objective(
-            frames, K, forward, backward, loss_config, weights
+            frames, K, forward, backward, loss_config, weights, left
         )
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
     grads = [tf.zeros_like(v) if g is None else g for g, v in zip(grads, variables)]
     # Outside the tape: the health measures reuse the passes' outputs and add nothing to the
     # gradient.
-    values = dict(terms, **health.health_terms(frames, K, forward, backward))
+    values = dict(terms, **health.health_terms(inputs, inputs_K, forward, backward))
     sums = {
         key: tf.reduce_sum(values[key]) / tf.cast(global_batch_size, tf.float32) for key in SUMMED
     }
@@ -105,7 +158,7 @@ def _local_gradients(frames, K, model, loss_config, weights, global_batch_size):
 
 
 def _accumulated_gradients(
-    frames, K, model, loss_config, weights, global_batch_size, micro_batches
+    frames, K, model, loss_config, weights, global_batch_size, micro_batches, left=None
 ):
     """`_local_gradients` summed over `micro_batches` equal slices, one after the other.
 
@@ -114,7 +167,7 @@ def _accumulated_gradients(
     same update (the loss is a sum over examples; only the float summation order changes).
     """
     if micro_batches == 1:
-        return _local_gradients(frames, K, model, loss_config, weights, global_batch_size)
+        return _local_gradients(frames, K, model, loss_config, weights, global_batch_size, left)
     share = tf.shape(frames)[0] // micro_batches
     variables = model.trainable_variables
     initial = (
@@ -134,6 +187,7 @@ def _accumulated_gradients(
             loss_config,
             weights,
             global_batch_size,
+            left,
         )
         return (
             i + 1,
@@ -149,6 +203,20 @@ def _accumulated_gradients(
     return loss, sums, grads, nonfinite
 
 
+def _finite_inputs(batch):
+    """The batch's frames and K with their non-finite entries replaced, and whether there were none.
+
+    A corrupt input (NaN/Inf pixel or intrinsics) skips the step. It is zeroed before the model sees
+    it, because the flow head's TF Addons warp turns a NaN coordinate into an out-of-range gather
+    error.
+    """
+    image, K = batch["image"], batch["K"]
+    inputs_finite = tf.reduce_all(tf.math.is_finite(image)) & tf.reduce_all(tf.math.is_finite(K))
+    frames = tf.where(tf.math.is_finite(image), image, 0.0)
+    K = tf.where(tf.math.is_finite(K), K, tf.eye(3, batch_shape=tf.shape(K)[:1]))
+    return frames, K, inputs_finite
+
+
 def train_step(
     batch: Mapping[str, tf.Tensor],
     model: tf.keras.Model,
@@ -157,6 +225,7 @@ def train_step(
     weights: Mapping[str, tf.Tensor],
     global_batch_size: int,
     micro_batches: int = 1,
+    seed: int = 0,
 ) -> Dict[str, tf.Tensor]:
     """One update in replica context.
 
@@ -170,6 +239,8 @@ def train_step(
       global_batch_size: examples per step summed over all replicas.
       micro_batches: slices of the replica's share whose gradients are accumulated one after the
         other (memory / micro_batches, same update); must divide b.
+      seed: the run's seed, from which `window_left` draws the step's window (with
+        `loss_config.crop_width`).
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`,
@@ -180,18 +251,11 @@ def train_step(
     """
     ctx = tf.distribute.get_replica_context()
     variables = model.trainable_variables
-    # A corrupt input (NaN/Inf pixel or intrinsics) skips the step. It is zeroed before the model
-    # sees it, because the flow head's TF Addons warp turns a NaN coordinate into an out-of-range
-    # gather error.
-    inputs_finite = tf.reduce_all(tf.math.is_finite(batch["image"])) & tf.reduce_all(
-        tf.math.is_finite(batch["K"])
-    )
-    frames = tf.where(tf.math.is_finite(batch["image"]), batch["image"], 0.0)
-    K = tf.where(
-        tf.math.is_finite(batch["K"]), batch["K"], tf.eye(3, batch_shape=tf.shape(batch["K"])[:1])
-    )
+    frames, K, inputs_finite = _finite_inputs(batch)
+    width = frames.shape[2] if frames.shape[2] is not None else tf.shape(frames)[2]
+    left = window_left(width, loss_config, optimizer.iterations, seed, ctx.replica_id_in_sync_group)
     loss, sums, grads, nonfinite = _accumulated_gradients(
-        frames, K, model, loss_config, weights, global_batch_size, micro_batches
+        frames, K, model, loss_config, weights, global_batch_size, micro_batches, left
     )
     grads = ctx.all_reduce(tf.distribute.ReduceOp.SUM, grads)
 
@@ -252,6 +316,7 @@ def make_distributed_step(
     global_batch_size: int,
     run_eagerly: bool = False,
     micro_batches: int = 1,
+    seed: int = 0,
 ) -> Callable[..., Dict[str, tf.Tensor]]:
     """Builds `step(iterator, weights) -> logs` for the strategy.
 
@@ -261,6 +326,7 @@ def make_distributed_step(
       global_batch_size: examples per step, a multiple of `strategy.num_replicas_in_sync`.
       run_eagerly: skip `tf.function` (slow; for debugging).
       micro_batches: gradient-accumulation slices per replica (see `train_step`).
+      seed: the run's seed (see `train_step`).
 
     Returns:
       a function of a local `tf.data` iterator over GLOBAL batches and the step's loss weights (a
@@ -281,6 +347,7 @@ def make_distributed_step(
             weights,
             global_batch_size,
             micro_batches,
+            seed,
         )
 
     def step(iterator, weights):
