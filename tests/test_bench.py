@@ -531,3 +531,51 @@ def test_profile_block_table_sums_each_part_and_ranks_the_blocks():
         "depth_head/l0_0",
         "encoder/l1_0",
     ]
+
+
+_FAKE_RAFT_CHILD = """
+import json, sys
+settings = json.loads(sys.argv[1])
+print(json.dumps({"ready": True, "torch": "fake", "params": {"small": 1}}), flush=True)
+for line in sys.stdin:
+    if line.split()[1] != "small":
+        sys.exit(3)
+    print(json.dumps({"seconds": [0.1 * (k + 1) for k in range(settings[4])]}), flush=True)
+"""
+
+
+def test_raft_child_answers_each_request_with_its_calls_seconds():
+    """The line protocol with the child that holds the RAFT models: one JSON line when it is ready,
+    then one per `time NAME` request, with `calls` times."""
+    bench_raft = benchmarks.load("bench_raft")
+
+    child = bench_raft.RaftChild(sys.executable, [8, 8, 1, 1, 3, 0, ["small"]], _FAKE_RAFT_CHILD)
+    try:
+        assert child.info == {"ready": True, "torch": "fake", "params": {"small": 1}}
+        assert child.time("small") == pytest.approx([0.1, 0.2, 0.3])
+        assert child.time("small") == pytest.approx([0.1, 0.2, 0.3])
+    finally:
+        child.close()
+
+
+def test_raft_child_that_dies_is_an_error_naming_what_it_was_doing():
+    bench_raft = benchmarks.load("bench_raft")
+
+    child = bench_raft.RaftChild(sys.executable, [8, 8, 1, 1, 2, 0, ["small"]], _FAKE_RAFT_CHILD)
+    try:
+        with pytest.raises(RuntimeError, match=r"ended while timing raft_large \(exit status 3"):
+            child.time("large")
+    finally:
+        child.close()
+    # This project's Python has no torch (nor RAFT at 8x8 pixels, if it had): the real child ends
+    # while it builds the models.
+    with pytest.raises(RuntimeError, match="ended while building the RAFT models"):
+        bench_raft.RaftChild(sys.executable, [8, 8, 1, 1, 2, 0, ["small"]])
+
+
+def test_raft_child_with_a_missing_python_names_it_and_the_install_command(tmp_path):
+    bench_raft = benchmarks.load("bench_raft")
+    missing = str(tmp_path / "no_venv" / "bin" / "python")
+
+    with pytest.raises(FileNotFoundError, match=r"--raft_python=.*no_venv.* --install"):
+        bench_raft.RaftChild(missing, [8, 8, 1, 1, 2, 0, ["small"]])
