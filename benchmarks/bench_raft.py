@@ -143,12 +143,18 @@ class RaftChild:
         return json.loads(line)
 
     def time(self, name):
-        self._process.stdin.write(f"time {name}\n")
-        self._process.stdin.flush()
+        try:
+            self._process.stdin.write(f"time {name}\n")
+            self._process.stdin.flush()
+        except BrokenPipeError:
+            pass  # the child has ended: _answer reads its end of output and says so
         return self._answer(f"timing raft_{name}")["seconds"]
 
     def close(self):
-        self._process.stdin.close()
+        try:
+            self._process.stdin.close()
+        except BrokenPipeError:
+            pass  # a request the ended child never read is still in the pipe's buffer
         self._process.wait()
 
 

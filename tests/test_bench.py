@@ -565,6 +565,9 @@ def test_raft_child_that_dies_is_an_error_naming_what_it_was_doing():
     try:
         with pytest.raises(RuntimeError, match=r"ended while timing raft_large \(exit status 3"):
             child.time("large")
+        # Asked again once it has ended, it says the same, not a broken pipe.
+        with pytest.raises(RuntimeError, match=r"ended while timing raft_small \(exit status 3"):
+            child.time("small")
     finally:
         child.close()
     # This project's Python has no torch (nor RAFT at 8x8 pixels, if it had): the real child ends
