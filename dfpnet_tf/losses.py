@@ -731,7 +731,11 @@ def _pass_terms(
     vs_valid_geometric = vs_valid
     constants = (config.alpha, config.beta, config.epsilon, config.ssim_weight)
     if config.auto_mask:
-        unwarped = source if left is None else sampling.warp_with_flow(source, 0.0 * flow, left)[0]
+        unwarped = source
+        if left is not None:
+            # The source's own window: `left` falls on a whole pixel of every loss level.
+            column = tf.cast(left, tf.int32)
+            unwarped = source[:, :, column : column + tf.shape(target)[2]]
         vs_valid = vs_valid * auto_mask(target, unwarped, synthesized, *constants)
     reconstructed, ir_inside = sampling.warp_with_flow(source, flow, left)
     occlusion_target = forward_backward_occlusion(
