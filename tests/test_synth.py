@@ -353,6 +353,7 @@ def test_worker_processes_write_the_same_bytes(tmp_path):
         ),
         (dict(frame_rate=float("nan")), "frame_rate must be .* got nan"),
         (dict(style="Kitti"), "style must be one of kitti, classic, got 'Kitti'"),
+        (dict(margin=-8), r"margin \(columns added at each side\) must be an integer >= 0, got -8"),
     ],
 )
 def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
@@ -361,6 +362,41 @@ def test_bad_arguments_raise_clear_errors(tmp_path, kwargs, message):
     with pytest.raises(ValueError, match=message):
         generate(str(tmp_path), **args)
     assert not os.listdir(tmp_path)  # nothing written before the check
+
+
+def test_margin_widens_the_view_at_the_same_focal_length(tmp_path):
+    """The central columns of a render with a margin are the render without it: the same pixels,
+    depth and cars, and the same flow wherever the narrower frame's flow stays in its view. The
+    calibration file describes the wider images."""
+    narrow = SyntheticSequence(0, 3, 32, 96, seed=3, moving_cars=True)
+    wide = SyntheticSequence(0, 3, 32, 96, seed=3, moving_cars=True, margin=16)
+    assert wide.width == 128
+    np.testing.assert_allclose(wide.K[:, :2], narrow.K[:, :2])
+    np.testing.assert_allclose(wide.K[:, 2], narrow.K[:, 2] + [16, 0, 0])
+    for i in range(2):
+        a, b = narrow.frame(i), wide.frame(i)
+        for key in ("rgb", "depth", "obj_map", "occluded"):
+            np.testing.assert_array_equal(b[key][:, 16:112], a[key], err_msg=key)
+        np.testing.assert_allclose(b["flow"][:, 16:112], a["flow"], atol=1e-4)
+        # The wider frame keeps in view every pixel the narrower one keeps, and more of them.
+        assert np.all(b["in_view"][:, 16:112] >= a["in_view"])
+        assert b["in_view"][:, 16:112].sum() > a["in_view"].sum()
+    calibs = {}
+    for name, margin in (("narrow", 0), ("wide", 16)):
+        generate(str(tmp_path / name), 1, 2, 32, 96, seed=3, margin=margin)
+        calibs[name] = formats.read_calib_file(
+            str(tmp_path / name / "2000_01_01" / "calib_cam_to_cam.txt")
+        )
+    np.testing.assert_array_equal(calibs["wide"]["S_rect_02"], [128, 32])
+    np.testing.assert_allclose(calibs["wide"]["P_rect_02"].reshape(3, 4)[:, :3], wide.K, rtol=1e-11)
+    # Every camera of the rig moves its principal point by the margin, and only that.
+    for cam in range(4):
+        native = calibs["narrow"][f"P_rect_0{cam}"].reshape(3, 4)
+        shifted = native.copy()
+        shifted[0] += 16 * native[2]
+        np.testing.assert_allclose(
+            calibs["wide"][f"P_rect_0{cam}"].reshape(3, 4), shifted, rtol=1e-11
+        )
 
 
 @pytest.mark.slow

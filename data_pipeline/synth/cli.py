@@ -46,6 +46,14 @@ flags.DEFINE_string(
     "textures with contrast at every scale, ground shadows) or 'classic' (a straight street at "
     "about 10 m/s with weak textures, the scenes of earlier versions, byte for byte).",
 )
+flags.DEFINE_integer(
+    "margin",
+    0,
+    "Columns (>= 0) added at each side at the focal length of --width: the images are "
+    "width + 2 margin wide, and their central --width columns show what a render without the "
+    "margin shows. For training windows of --width columns (loss.crop_width) whose warps "
+    "can follow the motion out of the window.",
+)
 flags.mark_flag_as_required("out")
 
 
@@ -61,6 +69,7 @@ def main(argv):
             FLAGS.seed,
             FLAGS.frame_rate,
             FLAGS.style,
+            FLAGS.margin,
         )
     except ValueError as e:
         raise app.UsageError(str(e)) from None
@@ -76,6 +85,7 @@ def main(argv):
         workers=FLAGS.workers,
         frame_rate=FLAGS.frame_rate,
         style=FLAGS.style,
+        margin=FLAGS.margin,
     )
     seconds = time.perf_counter() - start
     frames = FLAGS.sequences * FLAGS.frames
@@ -84,7 +94,7 @@ def main(argv):
         len(drives),
         frames,
         FLAGS.height,
-        FLAGS.width,
+        FLAGS.width + 2 * FLAGS.margin,
         seconds,
         frames / seconds,
         FLAGS.out,

@@ -56,6 +56,7 @@ def check_arguments(
     seed,
     frame_rate=scene_lib.KITTI_FRAME_RATE,
     style=scene_lib.STYLES[0],
+    margin=0,
 ):
     """Validates the generator's arguments; raises ValueError naming the bad one and what is
     expected."""
@@ -75,6 +76,7 @@ def check_arguments(
     _check_positive_int(height, "height")
     _check_positive_int(width, "width")
     _check_positive_int(seed, "seed", 0)
+    _check_positive_int(margin, "margin (columns added at each side)", 0)
 
 
 class SyntheticSequence:
@@ -99,6 +101,7 @@ class SyntheticSequence:
         moving_cars=False,
         frame_rate=scene_lib.KITTI_FRAME_RATE,
         style=scene_lib.STYLES[0],
+        margin=0,
     ):
         """Builds the trajectory and the scene of sequence `index` of `seed`.
 
@@ -106,34 +109,39 @@ class SyntheticSequence:
             index: sequence index (>= 0).
             frames: number of frames M >= 2.
             height: image height (pixels).
-            width: image width (pixels).
+            width: the width (pixels) whose field of view sets the focal length.
             seed: non-negative integer.
             moving_cars: add independently moving cars.
             frame_rate: frames per second (KITTI: 10); the camera moves about 10 / frame_rate m per
                 frame ("classic"), or up to 15 / frame_rate m ("kitti").
             style: scene style, one of `scene.STYLES` (see the scene module).
+            margin: columns (>= 0) added at each side of the image at the same focal length: the
+                images are `width + 2 margin` wide, and their central `width` columns show what a
+                render without the margin shows. The scene does not depend on it.
 
         Raises:
             ValueError: an argument is out of range.
         """
-        check_arguments(1, frames, height, width, seed, frame_rate, style)
+        check_arguments(1, frames, height, width, seed, frame_rate, style, margin)
         _check_positive_int(index, "index", 0)
         self.index, self.frames, self.height, self.width, self.style = (
             index,
             frames,
             height,
-            width,
+            width + 2 * margin,
             style,
         )
         self.frame_rate = float(frame_rate)
         rng = np.random.default_rng([seed, index])
-        self.P_rect_02 = scene_lib.kitti_intrinsics(height, width)
+        self.P_rect_02 = scene_lib.kitti_intrinsics(height, width, margin)
         self.K = self.P_rect_02[:, :3].copy()
         self.street_poses, self.scene = scene_lib.make_drive(
             rng, frames, moving_cars, frame_rate, style
         )
         self.poses = np.linalg.inv(self.street_poses[0]) @ self.street_poses
-        self._grid = render.RayBundle(render.pixel_grid(height, width), self.K, height, width)
+        self._grid = render.RayBundle(
+            render.pixel_grid(height, self.width), self.K, height, self.width
+        )
 
     def frame(self, i):
         """Renders frame i and, unless it is the last frame, its ground truth towards frame i + 1.
@@ -159,9 +167,9 @@ class SyntheticSequence:
         return out
 
 
-def _calib_text(P_rect_02, height, width):
+def _calib_text(P_rect_02, height, width, margin=0):
     """calib_cam_to_cam.txt in KITTI's key order, for a camera rig whose camera 2 is the rendered
-    one.
+    one, with images `width + 2 margin` wide (`SyntheticSequence`).
 
     The synthetic images are rectified and undistorted, so K_xx equals the rectified intrinsics,
     D_xx is zero and R_rect_xx is the identity. Cameras 0, 1 and 3 use KITTI's 2011_09_26 offsets
@@ -182,14 +190,16 @@ def _calib_text(P_rect_02, height, width):
         else:
             native = scene_lib.KITTI_P_RECT_02.copy()
             native[:, 3] = [fx * tx[cam], 0.0, 0.0]
-            P = scene_lib.scale_projection(native, height, width)
+            P = scene_lib.widen_projection(
+                scene_lib.scale_projection(native, height, width), margin
+            )
         lines += [
-            f"S_{cam:02d}: {numbers([width, height])}",
+            f"S_{cam:02d}: {numbers([width + 2 * margin, height])}",
             f"K_{cam:02d}: {numbers(P[:, :3])}",
             f"D_{cam:02d}: {numbers(np.zeros(5))}",
             f"R_{cam:02d}: {numbers(np.eye(3))}",
             f"T_{cam:02d}: {numbers([tx[cam], 0.0, 0.0])}",
-            f"S_rect_{cam:02d}: {numbers([width, height])}",
+            f"S_rect_{cam:02d}: {numbers([width + 2 * margin, height])}",
             f"R_rect_{cam:02d}: {numbers(np.eye(3))}",
             f"P_rect_{cam:02d}: {numbers(P)}",
         ]
@@ -278,13 +288,17 @@ def write_sequence(sequence, date_dir):
     return drive_dir
 
 
-def _render_drive(index, frames, height, width, seed, moving_cars, frame_rate, style, date_dir):
+def _render_drive(
+    index, frames, height, width, seed, moving_cars, frame_rate, style, margin, date_dir
+):
     """Renders and writes drive `index` (a top-level function, so worker processes can run it)."""
-    sequence = SyntheticSequence(index, frames, height, width, seed, moving_cars, frame_rate, style)
+    sequence = SyntheticSequence(
+        index, frames, height, width, seed, moving_cars, frame_rate, style, margin
+    )
     if index == 0:
         texts = dict(
             oxts.calib_texts(),
-            **{"calib_cam_to_cam.txt": _calib_text(sequence.P_rect_02, height, width)},
+            **{"calib_cam_to_cam.txt": _calib_text(sequence.P_rect_02, height, width, margin)},
         )
         for name, text in texts.items():
             with open(os.path.join(date_dir, name), "w", encoding="utf-8") as f:
@@ -303,6 +317,7 @@ def generate(
     workers=1,
     frame_rate=scene_lib.KITTI_FRAME_RATE,
     style=scene_lib.STYLES[0],
+    margin=0,
 ):
     """Renders `sequences` drives of `frames` frames into `out_dir` in the KITTI raw layout.
 
@@ -311,7 +326,7 @@ def generate(
         sequences: number of drives N >= 1.
         frames: frames per drive M >= 2.
         height: image height H >= 1.
-        width: image width W >= 1.
+        width: W >= 1, the image width whose field of view sets the focal length.
         seed: non-negative integer; the same arguments give the same bytes.
         moving_cars: add independently moving cars.
         workers: processes rendering drives in parallel (drives are independent, so the bytes do not
@@ -320,6 +335,8 @@ def generate(
             frame ("classic"), or up to 15 / frame_rate m ("kitti").
         style: scene style, one of `scene.STYLES`: "kitti" (curving streets, varied speeds, strong
             textures) or "classic" (a straight street at a steady speed, weak textures).
+        margin: columns (>= 0) added at each side at the same focal length (`SyntheticSequence`):
+            the images are W + 2 margin wide.
 
     Returns:
         list of the N drive directories.
@@ -327,12 +344,12 @@ def generate(
     Raises:
         ValueError: an argument is out of range.
     """
-    check_arguments(sequences, frames, height, width, seed, frame_rate, style)
+    check_arguments(sequences, frames, height, width, seed, frame_rate, style, margin)
     _check_positive_int(workers, "workers")
     date_dir = os.path.join(out_dir, DATE)
     os.makedirs(date_dir, exist_ok=True)
     jobs = [
-        (index, frames, height, width, seed, moving_cars, frame_rate, style, date_dir)
+        (index, frames, height, width, seed, moving_cars, frame_rate, style, margin, date_dir)
         for index in range(sequences)
     ]
     workers = min(workers, sequences)

@@ -92,13 +92,23 @@ def scale_projection(P, height, width):
     return to_size @ np.asarray(P, np.float64)
 
 
-def kitti_intrinsics(height, width):
-    """KITTI's rectified camera-2 projection matrix `P_rect_02` scaled to `height` x `width`.
-    float64 [3, 4].
+def widen_projection(P, margin):
+    """A projection matrix `P` for an image with `margin` more columns at each side.
+
+    The focal length stays; the principal point moves right by `margin`, so column `margin + x`
+    of the wider image sees what column x of the narrower one sees. float64 [3, 4].
+    """
+    shift = np.array([[1.0, 0.0, float(margin)], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return shift @ np.asarray(P, np.float64)
+
+
+def kitti_intrinsics(height, width, margin=0):
+    """KITTI's rectified camera-2 projection matrix `P_rect_02` scaled to `height` x `width`, for
+    an image of `width + 2 margin` columns (`widen_projection`). float64 [3, 4].
 
     Its left 3x3 is the intrinsics K of the rendered images.
     """
-    return scale_projection(KITTI_P_RECT_02, height, width)
+    return widen_projection(scale_projection(KITTI_P_RECT_02, height, width), margin)
 
 
 def _rotation_yaw_pitch_roll(yaw, pitch, roll):
