@@ -57,6 +57,7 @@ LAMBDAS = (
     "lambda_occ",
     "lambda_rc",
     "lambda_fs",
+    "lambda_ss",
 )
 # What the rigid consistency term is a mean over (see `LossConfig.rc_mean_over`).
 RC_MEANS = ("outside", "image")
@@ -122,6 +123,12 @@ class LossConfig(JsonConfig):
         something instead of being masked, so the flow of the image border, where a forward
         drive's fastest motion leaves the view, is learned from the photometric error. The
         training step applies it (`training.step`); evaluation and export see whole frames.
+      lambda_ss: weight of the self-supervision term (`self_supervision_loss`, SMURF's): with a
+        window (`crop_width`), the model's own flow on the whole frames, gradient stopped, is the
+        target of the window's flow at the pixels whose target leaves the window but not the
+        frame. Those pixels' destination is outside what the network sees, so a photometric error
+        cannot lead their flow there by gradient descent from far off; a distance to a flow
+        computed with the destination in view can. 0 (the paper) adds no model call.
     """
 
     lambda_vs: float = 1.0
@@ -145,6 +152,7 @@ class LossConfig(JsonConfig):
     lambda_fs: float = 0.0
     fs_edge_constant: float = 10.0
     crop_width: int = 0
+    lambda_ss: float = 0.0
 
     def __post_init__(self):
         check_finite_numbers(self)
@@ -174,6 +182,11 @@ class LossConfig(JsonConfig):
             raise ValueError(
                 f"crop_width must be 0 (no window) or a positive multiple of 32 (the network's input "
                 f"size); received {self.crop_width}"
+            )
+        if self.lambda_ss > 0 and not self.crop_width:
+            raise ValueError(
+                f"lambda_ss={self.lambda_ss} needs a window (crop_width > 0): its target is the flow "
+                f"of the whole frames at the pixels that leave the window; received crop_width=0"
             )
         for name in LAMBDAS + ("fs_edge_constant",):
             if getattr(self, name) < 0:
@@ -544,6 +557,42 @@ def rigid_consistency_loss(
     return masked_mean(penalty, outside)
 
 
+def self_supervision_loss(
+    flow, teacher_flow, left, frame_width, alpha=0.45, beta=1.0, epsilon=1e-7
+):
+    """L_ss: Charbonnier distance (eq. 4, in pixels) of a window's flow to the whole frames' flow
+    at the pixels whose target leaves the window but stays in the frame, summed over them and
+    divided by the window's pixel count (SMURF's self-supervision, `LossConfig.lambda_ss`).
+
+    Args:
+      flow: [B, H, w, 2] flow predicted on the window `frames[:, :, left:left + w]`.
+      teacher_flow: [B, H, w, 2] flow predicted on the whole frames, cut to the same columns; its
+        gradient is stopped here.
+      left: the window's first column (an int32 scalar).
+      frame_width: W, the whole frames' width.
+      alpha, beta, epsilon: Charbonnier constants.
+
+    Returns:
+      [B] per-example loss (0 for an example with no such pixel).
+    """
+    flow = _as_rank4(flow, "flow", 2)
+    teacher_flow = tf.stop_gradient(_as_rank4(teacher_flow, "teacher_flow", 2))
+    height, width = tf.shape(flow)[1], tf.shape(flow)[2]
+    x = tf.cast(tf.range(width), tf.float32)[None, None, :] + teacher_flow[..., 0]
+    y = tf.cast(tf.range(height), tf.float32)[None, :, None] + teacher_flow[..., 1]
+    left = tf.cast(left, tf.float32)
+    in_frame = (
+        (x + left >= 0.0)
+        & (x + left <= tf.cast(frame_width, tf.float32) - 1.0)
+        & (y >= 0.0)
+        & (y <= tf.cast(height, tf.float32) - 1.0)
+    )
+    off_window = (x < 0.0) | (x > tf.cast(width, tf.float32) - 1.0)
+    weight = tf.cast(in_frame & off_window, tf.float32)[..., None]
+    penalty = charbonnier_penalty(flow - teacher_flow, alpha, beta, epsilon)
+    return tf.reduce_mean(penalty * weight, axis=[1, 2, 3])
+
+
 def _edge_aware_second_order(values, image, edge_constant):
     """Mean over interior pixels and channels of `(|d2x V| exp(-c |dx I|) + |d2y V| exp(-c |dy I|))
     / 2`, with central second differences `V[x+1] - 2 V[x] + V[x-1]`; [B].
@@ -882,6 +931,7 @@ def dfpnet_objective(
     config: LossConfig,
     weights: Optional[Mapping[str, tf.Tensor]] = None,
     left: Optional[tf.Tensor] = None,
+    teacher_flows: Optional[Tuple[tf.Tensor, tf.Tensor]] = None,
 ) -> Tuple[tf.Tensor, Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
     """Eq. 7 over the two passes (I_t, I_t+1) and (I_t+1, I_t).
 
@@ -908,11 +958,14 @@ def dfpnet_objective(
         the window's, and the warps sample the whole frames; K stays that of `frames`. The
         training step draws `left` as a multiple of 2^l for the loss levels l, so that each
         level's window falls on whole pixels of the downsampled frames.
+      teacher_flows: with `left` and `lambda_ss > 0`, the model's full-resolution `flow` of the two
+        passes on the whole `frames` ([B, H, W, 2] each, forward pass first), the targets of
+        `self_supervision_loss`; None otherwise.
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
       terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, `rc` (0 when `lambda_rc` is 0), `fs` (0
-        when `lambda_fs` is 0), unweighted.
+        when `lambda_fs` is 0), `ss` (0 when `lambda_ss` is 0), unweighted.
       pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
         `synthesized`, `reconstructed`, `occlusion_target`.
     """
@@ -938,17 +991,41 @@ def dfpnet_objective(
     terms["p"] = pose_consistency_loss(
         pose_forward, pose_backward, config.alpha, config.beta, config.epsilon
     )
-    lambda_sd = tf.cast(weights["lambda_sd"], tf.float32)
-    total = (
-        config.lambda_vs * terms["vs"]
-        + config.lambda_ir * terms["ir"]
-        + lambda_sd * terms["sd"]
-        + config.lambda_p * terms["p"]
-        + config.lambda_occ * terms["occ"]
-        + config.lambda_rc * terms["rc"]
-        + config.lambda_fs * terms["fs"]
+    terms["ss"] = _self_supervision(
+        frames, outputs_forward, outputs_backward, config, left, teacher_flows
     )
+    # Eq. 7's weights, the smoothness weight as the schedule sets it; summed in this order.
+    lambdas = {key: getattr(config, f"lambda_{key}") for key in ("vs", "ir", "sd", "p", "occ")}
+    lambdas.update(sd=tf.cast(weights["lambda_sd"], tf.float32), rc=config.lambda_rc)
+    lambdas.update(fs=config.lambda_fs, ss=config.lambda_ss)
+    total = sum(weight * terms[key] for key, weight in lambdas.items())
     return total, terms, pictures
+
+
+def _self_supervision(frames, outputs_forward, outputs_backward, config, left, teacher_flows):
+    """`self_supervision_loss` averaged over the two passes; [B]. Zeros without the term, and
+    without a window (the model saw the whole frames, so no pixel leaves what it saw)."""
+    if config.lambda_ss <= 0.0 or left is None:
+        return tf.zeros_like(frames[:, 0, 0, 0])
+    if teacher_flows is None:
+        raise ValueError(
+            f"lambda_ss={config.lambda_ss} with a window needs the whole frames' flows "
+            f"(`teacher_flows`, forward pass first); received None"
+        )
+    frame_width = tf.shape(frames)[2]
+    terms = [
+        self_supervision_loss(
+            outputs["flow"],
+            teacher[:, :, left : left + tf.shape(outputs["flow"])[2]],
+            left,
+            frame_width,
+            config.alpha,
+            config.beta,
+            config.epsilon,
+        )
+        for outputs, teacher in zip((outputs_forward, outputs_backward), teacher_flows)
+    ]
+    return 0.5 * (terms[0] + terms[1])
 
 
 __all__ = (
@@ -964,6 +1041,7 @@ __all__ = (
     "view_synthesis_loss",
     "flow_reconstruction_loss",
     "rigid_consistency_loss",
+    "self_supervision_loss",
     "smoothness_loss",
     "flow_smoothness_loss",
     "pose_consistency_loss",

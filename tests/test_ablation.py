@@ -205,6 +205,7 @@ def test_a_held_out_root_must_hold_exactly_one_drive(tmp_path):
 
 def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
     """A typo in a row would only show after an hour of training the rows before it."""
+    from data_pipeline import DataConfig  # pylint: disable=import-outside-toplevel
     from dfpnet_tf.model import DFPNetConfig  # pylint: disable=import-outside-toplevel
     from dfpnet_tf.training import config as train_config  # pylint: disable=import-outside-toplevel
 
@@ -215,9 +216,11 @@ def test_every_row_of_the_shipped_10hz_study_names_real_config_fields():
     for name, flags in rows:
         model = [f[len("--model=") :] for f in flags if f.startswith("--model=")]
         train = [f[len("--train=") :] for f in flags if f.startswith("--train=")]
-        assert len(model) + len(train) == len(flags), (name, flags)
+        data = [f[len("--data=") :] for f in flags if f.startswith("--data=")]
+        assert len(model) + len(train) + len(data) == len(flags), (name, flags)
         train_config.apply_overrides(DFPNetConfig.tiny(), model, "model")
         train_config.apply_overrides(train_config.TrainConfig(), train, "train")
+        train_config.apply_overrides(DataConfig(), data, "data")
 
 
 @pytest.mark.slow  # imports TensorFlow (through the training config)

@@ -875,3 +875,67 @@ def test_a_window_s_landings_beyond_it_are_visible_unless_they_leave_the_frame()
     np.testing.assert_array_equal(plain[0], [0, 0, 0, 0, 0, 1, 1, 1])
     np.testing.assert_array_equal(windowed[0], [0, 0, 0, 0, 0, 1, 0, 0])
     np.testing.assert_array_equal(leaving[0], [0, 0, 0, 0, 0, 1, 0, 1])
+
+
+def test_self_supervision_acts_where_the_target_leaves_the_window_but_not_the_frame():
+    # A window of columns 4..11 of a frame 16 wide. The teacher's flow is -6 px in row 0 (window
+    # columns 0..1 land at frame columns -2..-1, beyond the frame; 2..5 at 0..3, beyond the window
+    # and inside the frame; 6..7 inside the window), +9 px in row 1 (columns 0..2 land at frame
+    # columns 13..15, beyond the window and inside the frame; 3..7 beyond the frame), and 0 in row 2.
+    # The student predicts zero flow, so each counted pixel costs the Charbonnier penalty of its
+    # teacher's flow, and the sum is divided by the window's 24 pixels.
+    teacher = np.zeros((1, 3, 8, 2), np.float32)
+    teacher[0, 0, :, 0] = -6.0
+    teacher[0, 1, :, 0] = 9.0
+    student = tf.zeros_like(teacher)
+    loss = losses.self_supervision_loss(student, teacher, tf.constant(4), 16)
+    penalty = losses.charbonnier_penalty(tf.constant([[6.0, 0.0], [9.0, 0.0]]))
+    penalty = tf.reduce_mean(penalty, axis=-1).numpy()
+    expected = (4 * penalty[0] + 3 * penalty[1]) / 24
+    np.testing.assert_allclose(loss.numpy(), [expected], rtol=1e-5)
+    # The student at the teacher's flow costs nothing, and the teacher gets no gradient.
+    np.testing.assert_allclose(
+        losses.self_supervision_loss(teacher, teacher, 4, 16), [0.0], atol=1e-3
+    )
+    teacher_t = tf.constant(teacher)
+    with tf.GradientTape() as tape:
+        tape.watch(teacher_t)
+        value = losses.self_supervision_loss(student, teacher_t, 4, 16)
+    assert tape.gradient(value, teacher_t) is None
+
+
+def test_self_supervision_needs_a_window_and_the_teacher_s_flows():
+    with pytest.raises(ValueError, match=r"lambda_ss=0.1 needs a window \(crop_width > 0\)"):
+        losses.LossConfig(lambda_ss=0.1)
+    frames, forward, backward = _translating_pair_outputs()
+    config = losses.LossConfig(lambda_ss=0.1, crop_width=32)
+    # Without a window nothing leaves what the model saw: the term is 0.
+    _, terms, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), forward, backward, config, _weights(0.0)
+    )
+    assert terms["ss"].numpy().tolist() == [0.0]
+    with pytest.raises(ValueError, match="needs the whole frames' flows"):
+        losses.dfpnet_objective(
+            frames, _intrinsics(), forward, backward, config, _weights(0.0), left=tf.constant(0)
+        )
+    # With the teacher's flows the term joins the total with its weight.
+    # A window of columns 8..15 whose teacher moves everything 3 px left: the window's first 3
+    # columns land beyond it and inside the frame.
+    left, width = 8, 8
+    forward_w, backward_w = _window_of(forward, left, width), _window_of(backward, left, width)
+    plain = losses.dfpnet_objective(
+        frames, _intrinsics(), forward_w, backward_w, losses.LossConfig(), _weights(0.0), left=left
+    )[0]
+    wrong = tf.ones_like(forward["flow"]) * tf.constant([-3.0, 0.0])
+    total, terms, _ = losses.dfpnet_objective(
+        frames,
+        _intrinsics(),
+        forward_w,
+        backward_w,
+        config,
+        _weights(0.0),
+        left=tf.constant(left),
+        teacher_flows=(wrong, wrong),
+    )
+    assert float(terms["ss"][0]) > 0.0
+    np.testing.assert_allclose(total, plain + 0.1 * terms["ss"], rtol=1e-5)

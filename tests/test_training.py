@@ -271,14 +271,14 @@ def test_window_left_draws_aligned_windows_inside_the_frame():
         step_lib.window_left(320, losses.LossConfig(crop_width=352), 0, 0)
 
 
-@pytest.mark.slow
-def test_a_step_with_a_window_feeds_it_to_the_model_and_warps_into_the_whole_frames():
+def _one_step_with_a_window(config):
+    """One distributed step (learning rate 0) of a tiny model on two 32x96 pairs, seed 3: the model,
+    the step's logs, the frames, K, the weights and the step's window column."""
     from dfpnet_tf import losses
     from dfpnet_tf.training import step as step_lib
 
     images = training.smooth_pairs(2, height=32, width=96, seed=4)
     K = training.intrinsics(2, 32, 96)
-    config = losses.LossConfig(crop_width=64, loss_levels=(0, 1))
     weights = losses.default_weights(config)
     strategy = tf.distribute.MirroredStrategy(["/cpu:0"])
     with strategy.scope():
@@ -289,10 +289,18 @@ def test_a_step_with_a_window_feeds_it_to_the_model_and_warps_into_the_whole_fra
         strategy, model, optimizer, config, global_batch_size=2, seed=3
     )
     logs = step_fn(iter(training.pair_dataset(images, 2)), weights)
-
     left = step_lib.window_left(96, config, 0, seed=3)
+    return model, logs, tf.constant(images), K, weights, left
+
+
+@pytest.mark.slow
+def test_a_step_with_a_window_feeds_it_to_the_model_and_warps_into_the_whole_frames():
+    from dfpnet_tf import losses
+    from dfpnet_tf.training import step as step_lib
+
+    config = losses.LossConfig(crop_width=64, loss_levels=(0, 1))
+    model, logs, frames, K, weights, left = _one_step_with_a_window(config)
     assert int(left) > 0
-    frames = tf.constant(images)
 
     def loss(inputs, at):
         forward, backward = step_lib.forward_two_passes(model, inputs, training=True)
@@ -306,6 +314,24 @@ def test_a_step_with_a_window_feeds_it_to_the_model_and_warps_into_the_whole_fra
     np.testing.assert_allclose(float(logs["loss"]), expected, rtol=1e-5)
     # The window at column 0 is another loss: the step used the drawn window.
     assert abs(loss(frames[:, :, :64], tf.constant(0)) - expected) > 1e-4
+
+
+@pytest.mark.slow
+def test_a_step_with_self_supervision_takes_its_targets_from_the_whole_frames():
+    from dfpnet_tf import losses
+    from dfpnet_tf.training import step as step_lib
+
+    config = losses.LossConfig(crop_width=64, loss_levels=(0,), lambda_ss=0.5)
+    model, logs, frames, K, weights, left = _one_step_with_a_window(config)
+    forward, backward = step_lib.forward_two_passes(
+        model, frames[:, :, left : left + 64], training=True
+    )
+    teacher = step_lib.forward_two_passes(model, frames, training=False)
+    _, terms, _ = losses.dfpnet_objective(
+        frames, K, forward, backward, config, weights, left, tuple(t["flow"] for t in teacher)
+    )
+    assert float(logs["ss"]) > 0.0
+    np.testing.assert_allclose(float(logs["ss"]), float(tf.reduce_mean(terms["ss"])), rtol=1e-4)
 
 
 # ------------------------------------------------------------------------------------------------ loop

@@ -29,7 +29,7 @@ from dfpnet_tf.training import health
 
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
 BATCH_KEYS = ("image", "K")
-TERMS = ("vs", "ir", "sd", "p", "occ", "rc", "fs")
+TERMS = ("vs", "ir", "sd", "p", "occ", "rc", "fs", "ss")
 # Per-example values summed over the batch and reported as global means: the loss terms and health
 # measures.
 SUMMED = TERMS + health.KEYS
@@ -136,10 +136,16 @@ def _local_gradients(frames, K, model, loss_config, weights, global_batch_size, 
     """
     variables = model.trainable_variables
     inputs, inputs_K = _window(frames, K, left, loss_config)
+    teacher_flows = None
+    if left is not None and loss_config.lambda_ss > 0:
+        # The self-supervision targets: the model's flow with the whole frames in view, outside
+        # the tape (no gradient through the teacher).
+        teacher = forward_two_passes(model, frames, training=False)
+        teacher_flows = tuple(tf.stop_gradient(out["flow"]) for out in teacher)
     with tf.GradientTape() as tape:
         forward, backward = forward_two_passes(model, inputs, training=True)
         per_example, terms, _ = losses.dfpnet_objective(
-            frames, K, forward, backward, loss_config, weights, left
+            frames, K, forward, backward, loss_config, weights, left, teacher_flows
         )
         loss = tf.nn.compute_average_loss(per_example, global_batch_size=global_batch_size)
     grads = tape.gradient(loss, variables)
