@@ -577,18 +577,8 @@ def self_supervision_loss(
     """
     flow = _as_rank4(flow, "flow", 2)
     teacher_flow = tf.stop_gradient(_as_rank4(teacher_flow, "teacher_flow", 2))
-    height, width = tf.shape(flow)[1], tf.shape(flow)[2]
-    x = tf.cast(tf.range(width), tf.float32)[None, None, :] + teacher_flow[..., 0]
-    y = tf.cast(tf.range(height), tf.float32)[None, :, None] + teacher_flow[..., 1]
-    left = tf.cast(left, tf.float32)
-    in_frame = (
-        (x + left >= 0.0)
-        & (x + left <= tf.cast(frame_width, tf.float32) - 1.0)
-        & (y >= 0.0)
-        & (y <= tf.cast(height, tf.float32) - 1.0)
-    )
-    off_window = (x < 0.0) | (x > tf.cast(width, tf.float32) - 1.0)
-    weight = tf.cast(in_frame & off_window, tf.float32)[..., None]
+    in_frame = sampling.flow_inside(teacher_flow, left, frame_width)
+    weight = in_frame * (1.0 - sampling.flow_inside(teacher_flow))
     penalty = charbonnier_penalty(flow - teacher_flow, alpha, beta, epsilon)
     return tf.reduce_mean(penalty * weight, axis=[1, 2, 3])
 
@@ -994,10 +984,10 @@ def dfpnet_objective(
     terms["ss"] = _self_supervision(
         frames, outputs_forward, outputs_backward, config, left, teacher_flows
     )
-    # Eq. 7's weights, the smoothness weight as the schedule sets it; summed in this order.
-    lambdas = {key: getattr(config, f"lambda_{key}") for key in ("vs", "ir", "sd", "p", "occ")}
-    lambdas.update(sd=tf.cast(weights["lambda_sd"], tf.float32), rc=config.lambda_rc)
-    lambdas.update(fs=config.lambda_fs, ss=config.lambda_ss)
+    # Eq. 7's weights in the order the terms are summed, the smoothness weight as the schedule sets it.
+    order = ("vs", "ir", "sd", "p", "occ", "rc", "fs", "ss")
+    lambdas = {key: getattr(config, f"lambda_{key}") for key in order}
+    lambdas["sd"] = tf.cast(weights["lambda_sd"], tf.float32)
     total = sum(weight * terms[key] for key, weight in lambdas.items())
     return total, terms, pictures
 

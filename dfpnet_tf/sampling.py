@@ -112,19 +112,25 @@ def _flow_inside(flow, height, width):
     return _inside(geometry.pixel_grid(shape[0], shape[1], shape[2]) + flow, height, width)
 
 
-def flow_inside(flow):
+def flow_inside(flow, left=None, frame_width=None):
     """Where a flow lands inside the frame it points into: the border part of `warp_with_flow`'s
     `valid`.
 
     Args:
       flow: [B, H, W, 2] `(u, v)` in pixels, into a frame of the same size.
+      left, frame_width: None, or (as `warp_with_flow`'s `left`) the flow is that of a window
+        starting at column `left` of a frame `frame_width` columns wide, into which it points.
 
     Returns:
-      [B, H, W, 1] float32, 1 where `p + flow(p)` lies within the pixel centres (0 where it is not
-      finite).
+      [B, H, W, 1] float32, 1 where `p + flow(p)` (`p + (left, 0) + flow(p)`) lies within the
+      frame's pixel centres (0 where it is not finite).
     """
     flow = tf.convert_to_tensor(flow, tf.float32)
     _check(flow, "flow", 4, 2, "[B, H, W, 2]")
     finite = tf.cast(tf.reduce_all(tf.math.is_finite(flow), axis=-1, keepdims=True), tf.float32)
+    flow = _finite_or(flow, 0.0)
     shape = tf.shape(flow)
-    return _flow_inside(_finite_or(flow, 0.0), shape[1], shape[2]) * finite
+    if left is None:
+        return _flow_inside(flow, shape[1], shape[2]) * finite
+    shift = tf.stack([tf.cast(left, tf.float32), 0.0])
+    return _flow_inside(flow + shift, shape[1], frame_width) * finite
