@@ -73,7 +73,8 @@ class LossConfig(JsonConfig):
       lambda_p: weight of forward-backward pose consistency (paper: 1).
       lambda_sd: weight of smoothness once it is switched on (paper: 0 for the first half of the
         epochs, then 1); the training schedule switches it on (`training.schedule.step_weights`) and
-        passes the value of each step in `dfpnet_objective`'s `weights`.
+        passes the value of each step in `dfpnet_objective`'s `weights`. At 0 the term is not
+        computed (its weight is 0 at every step) and is reported as 0.
       lambda_occ: weight of the occlusion head's cross-entropy (not in the paper, which leaves the
         occlusion training open; see docs/DESIGN.md).
       alpha, beta, epsilon: generalised Charbonnier constants, eq. 4 (paper: 0.45, 1, 1e-7).
@@ -790,11 +791,15 @@ def _pass_terms(
         "ir": flow_reconstruction_loss(
             target, reconstructed, visibility, *constants, penalty=config.ir_penalty
         ),
-        "sd": smoothness_loss(disparity, smooth_image),
+        "sd": tf.zeros_like(target[:, 0, 0, 0]),
         "occ": occlusion_loss(occlusion, occlusion_target),
         "rc": tf.zeros_like(target[:, 0, 0, 0]),
         "fs": tf.zeros_like(target[:, 0, 0, 0]),
     }
+    # The schedule's smoothness weight is lambda_sd or 0, so without lambda_sd the term and its
+    # gradient (zero) need not be computed.
+    if config.lambda_sd > 0.0:
+        terms["sd"] = smoothness_loss(disparity, smooth_image)
     if config.lambda_fs > 0.0:
         terms["fs"] = flow_smoothness_loss(flow, target, config.fs_edge_constant)
     if config.lambda_rc > 0.0:
@@ -954,8 +959,9 @@ def dfpnet_objective(
 
     Returns:
       total: [B] per-example loss of eq. 7 (plus the occlusion term).
-      terms: dict of [B]: `vs`, `ir`, `sd`, `p`, `occ`, `rc` (0 when `lambda_rc` is 0), `fs` (0
-        when `lambda_fs` is 0), `ss` (0 when `lambda_ss` is 0), unweighted.
+      terms: dict of [B]: `vs`, `ir`, `sd` (0 when `lambda_sd` is 0), `p`, `occ`, `rc` (0 when
+        `lambda_rc` is 0), `fs` (0 when `lambda_fs` is 0), `ss` (0 when `lambda_ss` is 0),
+        unweighted.
       pictures: dict of [B, H, W, .] tensors of the forward pass at full resolution for summaries:
         `synthesized`, `reconstructed`, `occlusion_target`.
     """

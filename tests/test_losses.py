@@ -939,3 +939,29 @@ def test_self_supervision_needs_a_window_and_the_teacher_s_flows():
     )
     assert float(terms["ss"][0]) > 0.0
     np.testing.assert_allclose(total, plain + 0.1 * terms["ss"], rtol=1e-5)
+
+
+def test_without_lambda_sd_the_smoothness_is_not_computed_and_the_objective_is_unchanged():
+    # The schedule's smoothness weight is lambda_sd or 0: with lambda_sd 0 the term is skipped, and
+    # reported as 0 like the other switched-off terms, while the total is that of a config whose
+    # smoothness is computed and weighted 0.
+    frame_t = _texture(seed=12)
+    frames = np.concatenate([frame_t, np.roll(frame_t, 1, axis=2)], axis=-1)
+    rows = np.linspace(2.0, 8.0, H, dtype=np.float32)[None, :, None, None]
+    depth = np.broadcast_to(rows * (1.0 + 0.5 * _texture(seed=13)), (1, H, W, 1))
+    out = _fake_outputs(
+        np.ascontiguousarray(depth, np.float32),
+        np.zeros((1, H, W, 2), np.float32),
+        np.array([[0.1, 0.0, 0.2, 0.0, 0.01, 0.0]], np.float32),
+    )
+    computed = losses.LossConfig(lambda_sd=1.0)
+    skipped = losses.LossConfig(lambda_sd=0.0)
+    total_computed, terms_computed, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, computed, _weights(0.0)
+    )
+    total_skipped, terms_skipped, _ = losses.dfpnet_objective(
+        frames, _intrinsics(), out, out, skipped, _weights(0.0)
+    )
+    assert terms_computed["sd"].numpy()[0] > 1e-3
+    assert terms_skipped["sd"].numpy()[0] == 0.0
+    np.testing.assert_allclose(total_skipped.numpy(), total_computed.numpy(), rtol=1e-6)

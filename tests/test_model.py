@@ -16,6 +16,7 @@ from dfpnet_tf.model import (
     NUM_LEVELS,
     DFPNetConfig,
     build_dfpnet,
+    call_both_orders,
     layers,
     model_heads,
     select_heads,
@@ -248,6 +249,78 @@ def test_build_with_heads_subset_has_only_those_parts():
     assert "depth_head" not in {layer.name for layer in model.layers}
     with pytest.raises(ValueError, match="heads must be a non-empty subset"):
         build_dfpnet(DFPNetConfig.tiny(), heads=("segmentation",))
+
+
+def _one_call_both_orders(model, pair, training):
+    """The two orders from one model call on [pairs; flipped pairs], each frame encoded twice."""
+    outputs = model(tf.concat([pair, pair[..., ::-1]], axis=0), training=training)
+    batch = pair.shape[0]
+    return (
+        {key: value[:batch] for key, value in outputs.items()},
+        {key: value[batch:] for key, value in outputs.items()},
+    )
+
+
+@pytest.mark.parametrize(
+    "antisymmetric,heads",
+    [
+        (False, ("depth", "flow", "pose")),
+        (True, ("depth", "flow", "pose")),
+        (True, ("pose",)),
+        (False, ("depth",)),
+    ],
+)
+def test_both_orders_equal_one_call_on_the_pairs_and_the_flipped_pairs(antisymmetric, heads):
+    tf.keras.utils.set_random_seed(4)
+    # Without dropout, training mode is deterministic, and the two forms must agree there too.
+    config = dataclasses.replace(
+        DFPNetConfig.tiny(), pose_antisymmetric=antisymmetric, dropout_rate=0.0
+    )
+    model = select_heads(build_dfpnet(config), heads)
+    pair = _pair(3, 64, 96, seed=6)
+    expected = _one_call_both_orders(model, pair, training=True)
+    got = call_both_orders(model, pair, training=True)
+    for want, have in zip(expected, got):
+        assert sorted(have) == sorted(want)
+        for key in want:
+            assert np.abs(want[key].numpy()).max() > 0, key
+            np.testing.assert_allclose(
+                have[key].numpy(), want[key].numpy(), rtol=1e-5, atol=1e-6, err_msg=key
+            )
+
+
+def _convolution_batches(function, pair, scope):
+    """The batch sizes the Conv2D ops under the name scope `scope` run on, in the graph of
+    `function(pair)`."""
+    graph = (
+        tf.function(function, autograph=False)
+        .get_concrete_function(tf.TensorSpec(pair.shape, tf.float32))
+        .graph
+    )
+    return {
+        op.inputs[0].shape[0]
+        for op in graph.get_operations()
+        if op.type == "Conv2D" and f"/{scope}/" in f"/{op.name}"
+    }
+
+
+def test_both_orders_encode_each_frame_once_and_the_antisymmetric_pose_once_per_order():
+    config = dataclasses.replace(DFPNetConfig.tiny(), pose_antisymmetric=True)
+    model = build_dfpnet(config)
+    pair = _pair(3, 64, 64)
+
+    def both(x):
+        return call_both_orders(model, x)
+
+    def one_call(x):
+        return _one_call_both_orders(model, x, training=False)
+
+    # Six frames (three pairs) against twelve in the one call: every frame once, not once per order.
+    assert _convolution_batches(both, pair, "encoder") == {6}
+    assert _convolution_batches(one_call, pair, "encoder") == {12}
+    # The decoder g runs on (I_t, I_t+1) and on (I_t+1, I_t), three pairs each, not six.
+    assert _convolution_batches(both, pair, "decoder") == {3}
+    assert _convolution_batches(one_call, pair, "decoder") == {6}
 
 
 def test_joint_encoding_equals_separate_encoding():

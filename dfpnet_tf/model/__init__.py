@@ -2,7 +2,14 @@
 assembly."""
 
 from dfpnet_tf.model.config import NUM_LEVELS, SIZE_MULTIPLE, DFPNetConfig
-from dfpnet_tf.model.dfpnet import HEADS, PART_NAMES, build_dfpnet, model_heads, select_heads
+from dfpnet_tf.model.dfpnet import (
+    HEADS,
+    PART_NAMES,
+    build_dfpnet,
+    call_both_orders,
+    model_heads,
+    select_heads,
+)
 
 __all__ = [
     "DFPNetConfig",
@@ -11,6 +18,7 @@ __all__ = [
     "PART_NAMES",
     "SIZE_MULTIPLE",
     "build_dfpnet",
+    "call_both_orders",
     "model_heads",
     "select_heads",
 ]

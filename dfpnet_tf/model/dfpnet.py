@@ -10,6 +10,9 @@ Each head can be run alone (paper section 1: tasks chosen "even at runtime"):
 `select_heads(model, heads)` builds a sub-model that reuses the SAME part models (and so the same
 weights) as a built model while computing no unused head.
 A depth-only model encodes I_t alone; flow and pose encode both frames in one batched pass.
+
+`call_both_orders(model, image_pair)` runs a built model on the pairs and on the same pairs flipped
+(the training step's two passes, paper section 3.3.4) with each frame encoded once.
 """
 
 import contextlib
@@ -21,7 +24,7 @@ from dfpnet_tf.model.config import SIZE_MULTIPLE
 from dfpnet_tf.model.depth_head import build_depth_head
 from dfpnet_tf.model.encoder import build_encoder, encode_frame, encode_frame_pair
 from dfpnet_tf.model.flow_head import build_flow_head
-from dfpnet_tf.model.pose_head import build_pose_head
+from dfpnet_tf.model.pose_head import build_pose_head, is_antisymmetric
 
 HEADS = ("depth", "flow", "pose")
 PART_NAMES = {"encoder": "encoder", "depth": "depth_head", "flow": "flow_head", "pose": "pose_head"}
@@ -133,3 +136,52 @@ def model_heads(model):
     """The heads present in a built DFPNet, in canonical order."""
     names = {layer.name for layer in model.layers}
     return tuple(h for h in HEADS if PART_NAMES[h] in names)
+
+
+def call_both_orders(model, image_pair, training=False):
+    """The outputs of a built DFPNet on the pairs (I_t, I_t+1) and on the flipped pairs (I_t+1, I_t).
+
+    The same values as `model(concat([image_pair, flipped pairs]))` cut into its two halves, for
+    less work. That call encodes every frame twice, once as the first frame of a pair and once as
+    the second; here the encoder runs once over the 2B frames, and each order reads the pyramids in
+    its own order. With the antisymmetric pose head (`pose_head.is_antisymmetric`) the flipped
+    pairs' pose at every level is the negated pose of the pairs, as that head computes it, so its
+    decoder runs once per order of the frames instead of twice. The depth and flow heads see the
+    same inputs as in the one call. In training mode the encoder's dropout draws one mask per pair,
+    which both orders share (the one call draws one per pair and order).
+
+    Args:
+      model: a model from `build_dfpnet` or `select_heads`.
+      image_pair: `[B, H, W, 2]` (gray I_t, gray I_t+1); H and W multiples of 32.
+      training: Keras training flag (dropout).
+
+    Returns:
+      (outputs on the pairs, outputs on the flipped pairs): two dicts with the model's output keys
+      and leading axis B.
+    """
+    parts = {layer.name: layer for layer in model.layers}
+    heads = model_heads(model)
+    checked = parts["check_input_size"](image_pair)
+    batch = tf.shape(checked)[0]
+    # [I_t of the B pairs; their I_t+1]: the first frames of the pairs, then of the flipped pairs.
+    frames = tf.concat([checked[..., 0:1], checked[..., 1:2]], axis=0)
+    pyramid = parts[PART_NAMES["encoder"]](frames, training=training)
+    # The second frames of the two orders: the same pyramids with their halves swapped.
+    swapped = {key: tf.concat([v[batch:], v[:batch]], axis=0) for key, v in pyramid.items()}
+    both = {}
+    if "depth" in heads:
+        both.update(parts[PART_NAMES["depth"]]({"image": frames, **pyramid}, training=training))
+    pair = {f"t_{key}": v for key, v in pyramid.items()}
+    pair.update({f"t1_{key}": v for key, v in swapped.items()})
+    pose_head = parts.get(PART_NAMES["pose"])
+    if "flow" in heads:
+        both.update(parts[PART_NAMES["flow"]](pair, training=training))
+    if pose_head is not None and not is_antisymmetric(pose_head):
+        both.update(pose_head(pair, training=training))
+    forward = {key: value[:batch] for key, value in both.items()}
+    backward = {key: value[batch:] for key, value in both.items()}
+    if pose_head is not None and is_antisymmetric(pose_head):
+        pose = pose_head({key: value[:batch] for key, value in pair.items()}, training=training)
+        forward.update(pose)
+        backward.update({key: -value for key, value in pose.items()})
+    return forward, backward

@@ -65,11 +65,15 @@ def _pose_decoder(config, name):
     return tf.keras.Model(inputs, outputs, name=name)
 
 
+# The name of the antisymmetric head's inner decoder, by which `is_antisymmetric` recognises the head.
+_DECODER = "decoder"
+
+
 def _antisymmetric(config, name):
     """`0.5 (g(t, t1) - g(t1, t))` with one decoder g, level by level
     (`DFPNetConfig.pose_antisymmetric`)."""
     inputs = pair_inputs(config)
-    decoder = _pose_decoder(config, name="decoder")
+    decoder = _pose_decoder(config, name=_DECODER)
     swapped = {}
     for level in range(1, NUM_LEVELS + 1):
         key = level_key(level)
@@ -100,3 +104,10 @@ def build_pose_head(config, name="pose_head"):
     if config.pose_antisymmetric:
         return _antisymmetric(config, name)
     return _pose_decoder(config, name)
+
+
+def is_antisymmetric(pose_head):
+    """Whether a built pose head is the antisymmetric one (`DFPNetConfig.pose_antisymmetric`), whose
+    output for a flipped pair is exactly the negated output for the pair: `0.5 (g(b, a) - g(a, b))`
+    is `-0.5 (g(a, b) - g(b, a))` in floating point too, since `x - y` and `y - x` round alike."""
+    return any(layer.name == _DECODER for layer in pose_head.layers)

@@ -2,8 +2,8 @@
 skipped.
 
 `train_step(batch, model, optimizer, loss_config, weights, global_batch_size)` is the per-replica
-function (STYLE.md example 6): one model call on the batch of 2B made of the pairs (I_t, I_t+1) and
-the flipped pairs (I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL
+function (STYLE.md example 6): the model on the pairs (I_t, I_t+1) and on the flipped pairs
+(I_t+1, I_t) (paper section 3.3.4), the per-example objective scaled by the GLOBAL
 batch (`tf.nn.compute_average_loss`), and gradients summed over replicas by an explicit all-reduce.
 The health measures of `health.health_terms` come from the same two passes and are reduced like the
 loss terms. Because every replica then holds the same gradients, they all agree on whether the
@@ -12,8 +12,7 @@ Keras' LossScaleOptimizer, since a conditional `merge_call` is not allowed insid
 skipped update still advances `optimizer.iterations`, so the learning-rate clock stays equal to the
 step count.
 
-`flip_pairs` builds the input of the second pass and `split_passes` cuts the model's outputs back
-into the two passes; `forward_two_passes` does both around one model call.
+`forward_two_passes` runs the two passes with each frame encoded once (`model.call_both_orders`).
 
 `make_distributed_step` wraps `train_step` for a strategy: each call pulls one GLOBAL batch from a
 local, checkpointable `tf.data` iterator and hands replica r its slice r; it is a `tf.function`
@@ -25,6 +24,7 @@ from typing import Callable, Dict, Mapping, Tuple
 import tensorflow as tf
 
 from dfpnet_tf import geometry, losses
+from dfpnet_tf.model import call_both_orders
 from dfpnet_tf.training import health
 
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
@@ -35,33 +35,11 @@ TERMS = ("vs", "ir", "sd", "p", "occ", "rc", "fs", "ss")
 SUMMED = TERMS + health.KEYS
 
 
-def flip_pairs(frames: tf.Tensor) -> tf.Tensor:
-    """[B, H, W, 2c] (I_t, I_t+1) -> (I_t+1, I_t), the input of the second pass (section 3.3.4)."""
-    c = frames.shape[-1] // 2
-    return tf.concat([frames[..., c:], frames[..., :c]], axis=-1)
-
-
-def split_passes(
-    outputs: Mapping[str, tf.Tensor], batch: int
-) -> Tuple[Dict[str, tf.Tensor], Dict[str, tf.Tensor]]:
-    """Splits the outputs of one model call on `concat([pairs, flipped pairs])` into the two passes.
-
-    Args:
-      outputs: dict of tensors with a leading axis of 2B.
-      batch: B (Python int or scalar tensor).
-
-    Returns:
-      (forward outputs, backward outputs), each a dict of tensors with leading axis B.
-    """
-    forward = {key: value[:batch] for key, value in outputs.items()}
-    backward = {key: value[batch:] for key, value in outputs.items()}
-    return forward, backward
-
-
 def forward_two_passes(
     model: tf.keras.Model, frames: tf.Tensor, training: bool
 ) -> Tuple[Dict, Dict]:
-    """One model call on [pairs; flipped pairs].
+    """The two passes: the model on the pairs (I_t, I_t+1) and on the flipped pairs (I_t+1, I_t),
+    each frame encoded once (`model.call_both_orders`).
 
     Args:
       model: the DFPNet Keras model.
@@ -71,9 +49,7 @@ def forward_two_passes(
     Returns:
       (outputs on (I_t, I_t+1), outputs on (I_t+1, I_t)), dicts of tensors with leading axis B.
     """
-    batch = tf.shape(frames)[0]
-    outputs = model(tf.concat([frames, flip_pairs(frames)], axis=0), training=training)
-    return split_passes(outputs, batch)
+    return call_both_orders(model, frames, training=training)
 
 
 def window_left(width, loss_config, step, seed, replica=0):
