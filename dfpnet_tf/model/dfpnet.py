@@ -173,14 +173,15 @@ def call_both_orders(model, image_pair, training=False):
         both.update(parts[PART_NAMES["depth"]]({"image": frames, **pyramid}, training=training))
     pair = {f"t_{key}": v for key, v in pyramid.items()}
     pair.update({f"t1_{key}": v for key, v in swapped.items()})
-    pose_head = parts.get(PART_NAMES["pose"])
     if "flow" in heads:
         both.update(parts[PART_NAMES["flow"]](pair, training=training))
-    if pose_head is not None and not is_antisymmetric(pose_head):
+    pose_head = parts[PART_NAMES["pose"]] if "pose" in heads else None
+    antisymmetric = pose_head is not None and is_antisymmetric(pose_head)
+    if pose_head is not None and not antisymmetric:
         both.update(pose_head(pair, training=training))
     forward = {key: value[:batch] for key, value in both.items()}
     backward = {key: value[batch:] for key, value in both.items()}
-    if pose_head is not None and is_antisymmetric(pose_head):
+    if antisymmetric:
         pose = pose_head({key: value[:batch] for key, value in pair.items()}, training=training)
         forward.update(pose)
         backward.update({key: -value for key, value in pose.items()})
