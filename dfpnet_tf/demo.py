@@ -1,7 +1,7 @@
 """`make demo`: the main job end to end on the embedded default, the synthetic street scenes.
 
-It runs the project's own command-line tools, each printed before it runs, so that every step can be
-repeated by hand:
+It runs the project's own command-line tools, each printed with its command line, so that every step
+can be repeated by hand:
 
 1. `dfpnet-synth` renders a training set and a held-out test set of several drives (another seed,
    so other streets, slow and fast ones);
@@ -12,7 +12,9 @@ repeated by hand:
    baselines (`--trivial`: a constant depth map, zero flow, zero motion), all three pooled the same
    way over the test drives (every image and flow pair; the pose windows of every drive,
    `--sequence=all`);
-4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the first test drive's frames;
+4. `dfpnet-export` writes the SavedModel, and `dfpnet-infer` runs it on the first test drive's frames
+   (the three evaluations and the export run two at a time, each printed with its output when it
+   ends);
 5. `results.json` collects every score (`abs_rel`, `epe`, `ate_mean` and the rest of each table),
    and `overview.png` puts a test frame beside its predicted depth, flow and occlusion.
 
@@ -27,6 +29,7 @@ import re
 import shlex
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 from absl import app, flags
@@ -82,14 +85,56 @@ def define_flags():
     )
 
 
+def _command(module, args):
+    return [sys.executable, "-m", module, *args]
+
+
+def _printable(command):
+    return f"\n$ {' '.join(shlex.quote(c) for c in command)}"
+
+
+def _env():
+    return dict(os.environ, TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"))
+
+
 def _tool(module, *args):
     """Runs `python -m module args` and fails the demo with its exit code if it fails."""
-    command = [sys.executable, "-m", module, *args]
-    print(f"\n$ {' '.join(shlex.quote(c) for c in command)}", flush=True)
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"))
-    result = subprocess.run(command, env=env, check=False)
+    command = _command(module, args)
+    print(_printable(command), flush=True)
+    result = subprocess.run(command, env=_env(), check=False)
     if result.returncode:
         raise SystemExit(f"demo step failed with exit code {result.returncode}: {module}")
+
+
+def _tools_side_by_side(steps, width=2):
+    """Runs the `(module, args)` steps `width` at a time, each printed with its whole output when it
+    ends, in the order given; fails the demo after all have ended if any failed.
+
+    The evaluations and the export after the training are independent, and each spends much of its
+    time on one core (importing TensorFlow, building and tracing the model), so two at a time take
+    about the time of one on two cores.
+    """
+    pending, running, failed = list(steps), [], []
+    while pending or running:
+        while pending and len(running) < width:
+            module, args = pending.pop(0)
+            command = _command(module, args)
+            output = tempfile.TemporaryFile(mode="w+")
+            process = subprocess.Popen(
+                command, env=_env(), stdout=output, stderr=subprocess.STDOUT, text=True
+            )
+            running.append((module, command, output, process))
+        module, command, output, process = running.pop(0)
+        code = process.wait()
+        output.seek(0)
+        print(_printable(command), flush=True)
+        sys.stdout.write(output.read())
+        sys.stdout.flush()
+        output.close()
+        if code:
+            failed.append(f"{module} (exit code {code})")
+    if failed:
+        raise SystemExit(f"demo step failed: {', '.join(failed)}")
 
 
 def _render(out_dir, sequences, frames, seed):
@@ -253,9 +298,13 @@ def main(argv):
     _render(train_dir, FLAGS.train_sequences, FLAGS.train_frames, seed=0)
     _render(test_dir, FLAGS.test_sequences, FLAGS.test_frames, seed=FLAGS.test_seed)
     _train(run_dir, train_dir)
-    _evaluate(run_dir, test_dir, eval_dir)
+    savedmodel = os.path.join(out, "savedmodel")
+    _tools_side_by_side(
+        _evaluations(run_dir, test_dir, eval_dir)
+        + [("dfpnet_tf.export.cli", [f"--checkpoint={run_dir}", f"--out={savedmodel}"])]
+    )
     drive = sorted(glob.glob(os.path.join(test_dir, DRIVE_GLOB)))[0]
-    inference_dir = _export_and_infer(out, run_dir, drive)
+    inference_dir = _infer(out, savedmodel, drive)
     _overview(drive, inference_dir, os.path.join(out, "overview.png"))
     _report(out, eval_dir, run_dir)
 
@@ -273,34 +322,36 @@ def _train(run_dir, train_dir):
     )
 
 
-def _evaluate(run_dir, test_dir, eval_dir):
-    """Step 3: dfpnet-eval of the trained model, the untrained model and the trivial predictions on
-    the test drives, one JSON per task and source in `eval_dir`."""
+def _evaluations(run_dir, test_dir, eval_dir):
+    """Step 3: the dfpnet-eval steps of the trained model, the untrained model and the trivial
+    predictions on the test drives, one JSON per task and source in `eval_dir`."""
     # One evaluation per source for all three tasks: a model is built and traced once, not once per
     # task.
-    for prefix, source in (
-        ("", [f"--model={run_dir}"]),
-        ("untrained_", [f"--model={run_dir}", "--untrained", "--name=untrained"]),
-        ("baseline_", ["--trivial", "--name=trivial baselines"]),
-    ):
-        _tool(
+    return [
+        (
             "dfpnet_tf.evaluation.cli",
-            f"--task={','.join(HEADLINE)}",
-            *source,
-            "--dataset=synthetic",
-            f"--data_dir={test_dir}",
-            "--sequence=all",
-            f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
-            "--train_data=synthetic",
+            [
+                f"--task={','.join(HEADLINE)}",
+                *source,
+                "--dataset=synthetic",
+                f"--data_dir={test_dir}",
+                "--sequence=all",
+                f"--json_out={os.path.join(eval_dir, prefix + '{task}.json')}",
+                "--train_data=synthetic",
+            ],
         )
+        for prefix, source in (
+            ("", [f"--model={run_dir}"]),
+            ("untrained_", [f"--model={run_dir}", "--untrained", "--name=untrained"]),
+            ("baseline_", ["--trivial", "--name=trivial baselines"]),
+        )
+    ]
 
 
-def _export_and_infer(out, run_dir, drive):
-    """Step 4: dfpnet-export of the run into out/savedmodel, and dfpnet-infer of it on the test
-    drive's frames; returns the inference folder."""
-    savedmodel = os.path.join(out, "savedmodel")
+def _infer(out, savedmodel, drive):
+    """Step 4, after dfpnet-export (run beside the evaluations): dfpnet-infer of the SavedModel on
+    the test drive's frames; returns the inference folder."""
     inference_dir = os.path.join(out, "inference")
-    _tool("dfpnet_tf.export.cli", f"--checkpoint={run_dir}", f"--out={savedmodel}")
     _tool(
         "dfpnet_tf.export.infer",
         f"--model={savedmodel}",

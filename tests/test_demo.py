@@ -4,6 +4,8 @@ drive has them."""
 
 import json
 
+import pytest
+
 from dfpnet_tf import demo
 
 
@@ -77,3 +79,22 @@ def test_a_run_cut_by_the_time_budget_is_named_in_the_summary(tmp_path):
         _run_dir(tmp_path / "unknown", [10], dict(schedule, steps_per_epoch=0))
     )
     assert unknown == {"steps": 10, "planned_steps": None}
+
+
+def test_steps_side_by_side_print_in_order_and_a_failure_stops_the_demo_after_all_ended(
+    tmp_path, capsys
+):
+    first, last = tmp_path / "first.json", tmp_path / "last.json"
+    first.write_text('{"first": 1}')
+    last.write_text('{"last": 2}')
+    steps = [
+        ("json.tool", [str(first)]),
+        ("json.tool", [str(tmp_path / "missing.json")]),
+        ("json.tool", [str(last)]),
+    ]
+    with pytest.raises(SystemExit, match=r"demo step failed: json\.tool \(exit code 2\)"):
+        demo._tools_side_by_side(steps)  # pylint: disable=protected-access
+    printed = capsys.readouterr().out
+    order = [printed.index(text) for text in ('"first": 1', "missing.json", '"last": 2')]
+    assert order == sorted(order), printed
+    assert printed.count("\n$ ") == 3

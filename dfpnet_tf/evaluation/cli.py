@@ -70,6 +70,8 @@ FLAGS = flags.FLAGS
 TASKS = ("depth", "flow", "pose")
 # `--sequence` value for every drive of a synthetic root.
 ALL_SEQUENCES = "all"
+# `--weights`: the `averaged` argument of `checkpoint.restore_model_weights`.
+WEIGHTS = {"auto": None, "last": False, "averaged": True}
 flags.DEFINE_list(
     "task",
     None,
@@ -159,6 +161,14 @@ flags.DEFINE_integer(
     "Model mode, run directory: score the checkpoint written at this training step "
     "(RUN/checkpoints/ckpt-STEP) instead of the newest; a run keeps the last "
     "TrainConfig.keep_checkpoints of them.",
+)
+flags.DEFINE_enum(
+    "weights",
+    "auto",
+    list(WEIGHTS),
+    "Model mode, run directory: which weights of the checkpoint to score: the run's moving average "
+    "(TrainConfig.weight_average) when it kept one, else the last step's (auto); the last step's "
+    "(last); or the average, an error for a run that kept none (averaged).",
 )
 flags.DEFINE_bool(
     "trivial",
@@ -778,14 +788,24 @@ def load_model_predictor():
             f"--untrained scores the initial weights; --step={FLAGS.step} names a checkpoint: "
             "give one of them"
         )
-    if (FLAGS.untrained or FLAGS.step is not None) and predict.model_kind(
-        FLAGS.model, need_checkpoint=False
-    ) != "run":
+    from_run = FLAGS.untrained or FLAGS.step is not None or FLAGS.weights != "auto"
+    if from_run and predict.model_kind(FLAGS.model, need_checkpoint=False) != "run":
         raise app.UsageError(
-            f"--untrained and --step need a training run directory as --model; {FLAGS.model} is "
-            "a SavedModel"
+            f"--untrained, --step and --weights need a training run directory as --model; "
+            f"{FLAGS.model} is a SavedModel"
         )
-    return predict.load_predictor(FLAGS.model, input_hw, untrained=FLAGS.untrained, step=FLAGS.step)
+    if FLAGS.untrained and FLAGS.weights != "auto":
+        raise app.UsageError(
+            f"--untrained scores the initial weights; --weights={FLAGS.weights} names weights of a "
+            "checkpoint: give one of them"
+        )
+    return predict.load_predictor(
+        FLAGS.model,
+        input_hw,
+        untrained=FLAGS.untrained,
+        step=FLAGS.step,
+        averaged=WEIGHTS[FLAGS.weights],
+    )
 
 
 def _write_json(path: str, metrics: Dict[str, float]) -> None:

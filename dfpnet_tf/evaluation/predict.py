@@ -196,6 +196,7 @@ def load_predictor(
     input_hw: Optional[Tuple[int, int]] = None,
     untrained: bool = False,
     step: Optional[int] = None,
+    averaged: Optional[bool] = None,
 ) -> Predictor:
     """Loads a SavedModel or the latest checkpoint of a training run, whichever `path` is.
 
@@ -206,17 +207,19 @@ def load_predictor(
         untrained: run directory only: the run's model with its initial weights (a baseline), no
             checkpoint.
         step: run directory only: the checkpoint of this training step instead of the newest.
+        averaged: run directory only: which of the checkpoint's weights, as in
+            `checkpoint.restore_model_weights` (None: the moving average when the run kept one).
     """
     if model_kind(path, need_checkpoint=not untrained) == "saved_model":
-        if untrained or step is not None:
+        if untrained or step is not None or averaged is not None:
             raise ValueError(
-                f"untrained=True and step={step} need a training run directory; {path!r} is a "
-                "SavedModel"
+                f"untrained={untrained}, step={step} and averaged={averaged} need a training run "
+                f"directory; {path!r} is a SavedModel"
             )
         return SavedModelPredictor(path)
     # Imported here: the training package is only needed (and only has to exist) for run
     # directories.
     from dfpnet_tf.training import checkpoint  # pylint: disable=import-outside-toplevel
 
-    model = checkpoint.load_model_from_run(path, untrained=untrained, step=step)
+    model = checkpoint.load_model_from_run(path, untrained=untrained, step=step, averaged=averaged)
     return KerasPredictor(model, input_hw or run_input_size(path))

@@ -32,6 +32,7 @@ from absl import logging
 
 from data_pipeline.decode import error_text
 from dfpnet_tf.model import DFPNetConfig, build_dfpnet, select_heads
+from dfpnet_tf.training import averaging
 from dfpnet_tf.training import config as config_lib
 
 CHECKPOINT_DIR = "checkpoints"
@@ -151,20 +152,35 @@ class RunCheckpoints:
       keep: checkpoints to keep.
       chief: whether this task writes the real run directory.
       task: name of this task (scratch directory suffix for non-chief workers).
+      averaged: the model of averaged weights (`averaging`), saved beside the model; None without.
     """
 
     def __init__(
-        self, run_dir, model, optimizer, step, epoch, iterator, keep=3, chief=True, task="local"
+        self,
+        run_dir,
+        model,
+        optimizer,
+        step,
+        epoch,
+        iterator,
+        keep=3,
+        chief=True,
+        task="local",
+        averaged=None,
     ):
         self._model = model
+        self._averaged = averaged
         self._optimizer = optimizer
         self._step = step
         self._chief = chief
         self._keep = keep
         self._last_saved_step = None
-        self.checkpoint = tf.train.Checkpoint(
-            model=model, optimizer=optimizer, step=step, epoch=epoch, iterator=iterator
-        )
+        tracked = dict(model=model, optimizer=optimizer, step=step, epoch=epoch, iterator=iterator)
+        # Without the average, for a checkpoint written before the run kept one.
+        self._without_average = tf.train.Checkpoint(**tracked)
+        if averaged is not None:
+            tracked[averaging.CHECKPOINT_KEY] = averaged
+        self.checkpoint = tf.train.Checkpoint(**tracked)
         # Every task resumes from the chief's checkpoints (a shared file system is assumed across
         # workers).
         self._resume_directory = os.path.join(run_dir, CHECKPOINT_DIR)
@@ -188,19 +204,29 @@ class RunCheckpoints:
         prefixes = checkpoint_prefixes(self._resume_directory)
         if not prefixes:
             return None
-        path = _restore_newest(
-            prefixes,
-            lambda p: self.checkpoint.restore(p).assert_existing_objects_matched(),
-            self._model,
-            self._resume_directory,
-        )
+        path = _restore_newest(prefixes, self._restore, self._model, self._resume_directory)
         logging.info("resumed from %s at step %d", path, int(self._step.numpy()))
         return path
+
+    def _restore(self, prefix):
+        if self._averaged is None or averaging.has_average(prefix):
+            self.checkpoint.restore(prefix).assert_existing_objects_matched()
+            return
+        # A run that kept no average until now (weight_average was 0 when the checkpoint was
+        # written): the average starts from the restored weights.
+        self._without_average.restore(prefix).assert_existing_objects_matched()
+        averaging.copy_weights(self._model, self._averaged)
+        logging.info("%s holds no averaged weights: the average starts from its weights", prefix)
 
     def save(self) -> Optional[str]:
         """Writes a checkpoint at the current step unless a weight is non-finite; returns its path
         or None."""
-        bad = _all_finite(self._model.variables) or _all_finite(self._optimizer.variables)
+        watched = [self._model, self._optimizer]
+        if self._averaged is not None:
+            watched.append(self._averaged)
+        bad = None
+        for tracked in watched:
+            bad = bad or _all_finite(tracked.variables)
         if bad is not None:
             logging.error(
                 "not writing a checkpoint at step %d: variable %s is not finite",
@@ -266,13 +292,16 @@ def latest_checkpoint(run_dir: str) -> Optional[str]:
     return tf.train.latest_checkpoint(os.path.join(run_dir, CHECKPOINT_DIR))
 
 
-def restore_model_weights(model: tf.keras.Model, path: str) -> str:
+def restore_model_weights(model: tf.keras.Model, path: str, averaged: Optional[bool] = None) -> str:
     """Restores only the model of a training checkpoint (no optimizer, step or iterator).
 
     Args:
       model: a model built with the same `DFPNetConfig` as the run.
       path: a checkpoint prefix, or a run directory: its newest checkpoint that can be read, falling
         back over damaged ones as `RunCheckpoints.restore_latest` does.
+      averaged: None reads the averaged weights (`TrainConfig.weight_average`) when the checkpoint
+        holds them, else the last step's; True requires the averaged ones (ValueError without them);
+        False reads the last step's.
 
     Returns:
       the checkpoint prefix that was read.
@@ -293,12 +322,9 @@ def restore_model_weights(model: tf.keras.Model, path: str) -> str:
             f"no checkpoint at {path}: expected a run directory with {CHECKPOINT_DIR}/ or a checkpoint prefix"
         )
 
-    def restore(prefix):
-        tf.train.Checkpoint(model=model).restore(
-            prefix
-        ).expect_partial().assert_existing_objects_matched()
-
-    return _restore_newest(prefixes, restore, model, directory)
+    return _restore_newest(
+        prefixes, lambda prefix: averaging.restore_into(model, prefix, averaged), model, directory
+    )
 
 
 def read_run_config(run_dir: str) -> Dict[str, Any]:
@@ -360,7 +386,11 @@ def checkpoint_at_step(run_dir: str, step: int) -> str:
 
 
 def load_model_from_run(
-    run_dir: str, heads=None, untrained: bool = False, step: Optional[int] = None
+    run_dir: str,
+    heads=None,
+    untrained: bool = False,
+    step: Optional[int] = None,
+    averaged: Optional[bool] = None,
 ) -> tf.keras.Model:
     """Rebuilds the model of a run from `RUN/config.json` and restores its latest weights.
 
@@ -370,6 +400,8 @@ def load_model_from_run(
       untrained: skip the restore and keep the initial weights that the run's seed gives (the
         "untrained model" baseline of an evaluation); the run still needs its config.json.
       step: restore the checkpoint written at this training step instead of the newest one.
+      averaged: which weights of the checkpoint, as in `restore_model_weights` (None: the averaged
+        ones when the run kept them).
 
     Returns:
       the Keras model with trained (or, with `untrained`, initial) weights.
@@ -394,7 +426,7 @@ def load_model_from_run(
     model = build_dfpnet(model_config)
     if not untrained:
         try:
-            restore_model_weights(model, source)
+            restore_model_weights(model, source, averaged)
         except CheckpointMismatchError as error:
             path = os.path.join(run_dir, config_lib.CONFIG_FILE)
             raise CheckpointMismatchError(

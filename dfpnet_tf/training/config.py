@@ -50,6 +50,9 @@ class TrainConfig(JsonConfig):
         "Training health").
       beta1, beta2: Adam moments (paper: 0.9, 0.999).
       adam_epsilon: Adam's epsilon (Keras default; the paper does not give one).
+      weight_average: decay of an exponential moving average of the weights, kept in the checkpoints
+        and read by evaluation and export in place of the last step's weights (`averaging`); 0 keeps
+        none (the paper).
       smoothness_start_fraction: fraction of the epochs with lambda_sd = 0 (paper: 0.5).
       occlusion_start_fraction: fraction of the epochs before the predicted occlusion masks L_ir
         (the paper leaves it open; `schedule.occlusion_weight` says why it is not 0).
@@ -110,6 +113,7 @@ class TrainConfig(JsonConfig):
     beta1: float = 0.9
     beta2: float = 0.999
     adam_epsilon: float = 1e-7
+    weight_average: float = 0.0
     smoothness_start_fraction: float = 0.5
     occlusion_start_fraction: float = 0.5
     loss: losses.LossConfig = dataclasses.field(default_factory=losses.LossConfig)
@@ -168,6 +172,10 @@ class TrainConfig(JsonConfig):
             raise ValueError(
                 f"need learning_rate > 0 and 0 < lr_decay_rate <= 1; received {self.learning_rate}, "
                 f"{self.lr_decay_rate}"
+            )
+        if not 0.0 <= self.weight_average < 1.0:
+            raise ValueError(
+                f"TrainConfig.weight_average must be in [0, 1) (0: no average); received {self.weight_average}"
             )
         for name in (
             "smoothness_start_fraction",

@@ -29,9 +29,9 @@ import tensorflow as tf
 from absl import logging
 
 from dfpnet_tf.model import build_dfpnet
+from dfpnet_tf.training import averaging, curves, health, interrupt, reporting, schedule
 from dfpnet_tf.training import checkpoint as checkpoint_lib
 from dfpnet_tf.training import config as config_lib
-from dfpnet_tf.training import curves, health, interrupt, reporting, schedule
 from dfpnet_tf.training import step as step_lib
 from dfpnet_tf.training import strategy as strategy_lib
 
@@ -387,8 +387,9 @@ def _training_data(
     return dataset, steps_per_epoch
 
 
-def _build_model(model_config, train_config, strategy, learning_rate) -> Tuple[tf.keras.Model, Any]:
-    """The model and its built Adam optimizer, under the strategy's scope."""
+def _build_model(model_config, train_config, strategy, learning_rate):
+    """The model, its built Adam optimizer and the model of averaged weights (None without
+    `weight_average`), under the strategy's scope."""
     with strategy.scope():
         model = build_dfpnet(model_config, precision=train_config.precision)
         optimizer = tf.keras.optimizers.Adam(
@@ -398,7 +399,10 @@ def _build_model(model_config, train_config, strategy, learning_rate) -> Tuple[t
             epsilon=train_config.adam_epsilon,
         )
         optimizer.build(model.trainable_variables)
-    return model, optimizer
+        averaged = None
+        if train_config.weight_average:
+            averaged = averaging.build_averaged_model(model, model_config, train_config.precision)
+    return model, optimizer, averaged
 
 
 def _start(strategy, train_config) -> tf.distribute.Strategy:
@@ -420,7 +424,7 @@ def _restored_checkpoints(run_dir, train_config, strategy, state) -> checkpoint_
     """The run's checkpoints, with the latest one restored into `state` (model, optimizer, step,
     epoch, iterator); a run with none starts from `init_from`'s weights when it names a
     checkpoint."""
-    model, optimizer, step, epoch, iterator = state
+    model, optimizer, step, epoch, iterator, averaged = state
     checkpoints = checkpoint_lib.RunCheckpoints(
         run_dir,
         model,
@@ -431,11 +435,14 @@ def _restored_checkpoints(run_dir, train_config, strategy, state) -> checkpoint_
         keep=train_config.keep_checkpoints,
         chief=strategy_lib.is_chief(strategy),
         task=strategy_lib.task_label(strategy),
+        averaged=averaged,
     )
     restored = checkpoints.restore_latest()
     if restored is None and train_config.init_from:
         prefix = checkpoint_lib.restore_model_weights(model, train_config.init_from)
         logging.info("initialised the model from %s", prefix)
+        if averaged is not None:
+            averaging.copy_weights(model, averaged)
     return checkpoints
 
 
@@ -463,12 +470,12 @@ def _build_run(
         config_lib.write_run_config(run_dir, model_config, train_config, data_config)
 
     learning_rate = schedule.learning_rate_schedule(train_config, steps_per_epoch)
-    model, optimizer = _build_model(model_config, train_config, strategy, learning_rate)
+    model, optimizer, averaged = _build_model(model_config, train_config, strategy, learning_rate)
     step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
     epoch = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
     iterator = iter(dataset)
     checkpoints = _restored_checkpoints(
-        run_dir, train_config, strategy, (model, optimizer, step, epoch, iterator)
+        run_dir, train_config, strategy, (model, optimizer, step, epoch, iterator, averaged)
     )
     start_step = int(step.numpy())
 
@@ -481,6 +488,8 @@ def _build_run(
         run_eagerly=train_config.run_eagerly,
         micro_batches=train_config.micro_batches,
         seed=train_config.seed,
+        averaged=averaged,
+        average_decay=train_config.weight_average,
     )
     reporter = _Reporter(
         run_dir,

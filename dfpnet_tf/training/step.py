@@ -19,13 +19,13 @@ local, checkpointable `tf.data` iterator and hands replica r its slice r; it is 
 unless `run_eagerly`.
 """
 
-from typing import Callable, Dict, Mapping, Tuple
+from typing import Callable, Dict, Mapping, Optional, Tuple
 
 import tensorflow as tf
 
 from dfpnet_tf import geometry, losses
 from dfpnet_tf.model import call_both_orders
-from dfpnet_tf.training import health
+from dfpnet_tf.training import averaging, health
 
 # The keys of a batch that the objective reads; the others (rgb, ground truth) stay on the host.
 BATCH_KEYS = ("image", "K")
@@ -208,6 +208,8 @@ def train_step(
     global_batch_size: int,
     micro_batches: int = 1,
     seed: int = 0,
+    averaged: Optional[tf.keras.Model] = None,
+    average_decay: float = 0.0,
 ) -> Dict[str, tf.Tensor]:
     """One update in replica context.
 
@@ -223,6 +225,8 @@ def train_step(
         other (memory / micro_batches, same update); must divide b.
       seed: the run's seed, from which `window_left` draws the step's window (with
         `loss_config.crop_width`).
+      averaged: the model of averaged weights (`averaging`), updated after each applied update with
+        `average_decay`; None keeps no average.
 
     Returns:
       dict of scalars, identical on every replica: `loss`, the unweighted terms `vs`, `ir`, `sd`,
@@ -263,6 +267,10 @@ def train_step(
                 ),
                 args=(grads,),
             )
+            if averaged is not None:
+                averaging.update_average(
+                    distribution, averaged, model, average_decay, optimizer.iterations
+                )
 
         def skip():
             optimizer.iterations.assign_add(1, read_value=False)
@@ -299,6 +307,8 @@ def make_distributed_step(
     run_eagerly: bool = False,
     micro_batches: int = 1,
     seed: int = 0,
+    averaged: Optional[tf.keras.Model] = None,
+    average_decay: float = 0.0,
 ) -> Callable[..., Dict[str, tf.Tensor]]:
     """Builds `step(iterator, weights) -> logs` for the strategy.
 
@@ -309,6 +319,7 @@ def make_distributed_step(
       run_eagerly: skip `tf.function` (slow; for debugging).
       micro_batches: gradient-accumulation slices per replica (see `train_step`).
       seed: the run's seed (see `train_step`).
+      averaged, average_decay: the model of averaged weights and its decay (see `train_step`).
 
     Returns:
       a function of a local `tf.data` iterator over GLOBAL batches and the step's loss weights (a
@@ -330,6 +341,8 @@ def make_distributed_step(
             global_batch_size,
             micro_batches,
             seed,
+            averaged,
+            average_decay,
         )
 
     def step(iterator, weights):
