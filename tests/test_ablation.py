@@ -245,10 +245,13 @@ def test_the_study_base_keeps_the_objective_its_rows_were_measured_with():
     # The rows were trained for 600 steps, 4 epochs of 150; the demo now trains 8.
     assert (study.epochs, study.steps_per_epoch) == (4, 150)
     assert (demo.epochs, demo.steps_per_epoch) == (8, 150)
+    # The rows keep no moving average of the weights; the demo reads one.
+    assert (study.weight_average, demo.weight_average) == (0.0, 0.99)
     # Apart from those, the study's training is the demo's.
     as_demo = dataclasses.replace(
         study,
         loss=dataclasses.replace(study.loss, lambda_sd=0.0, lambda_rc=0.05, rc_mean_over="image"),
         epochs=8,
+        weight_average=0.99,
     )
     assert as_demo == demo
