@@ -79,7 +79,7 @@ def define_flags():
     )
     flags.DEFINE_float(
         "train_minutes",
-        13.0,
+        12.0,
         "Wall-clock budget of the training step (TrainConfig.max_minutes); the "
         "run stops with a checkpoint when it runs out. 0 = no budget.",
     )
