@@ -35,7 +35,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # scored AbsRel 0.2337, 0.2214, 0.1969, 0.2084, EPE 3.0919, 3.5975, 3.1467, 3.4286 and ATE 0.0410,
 # 0.0373, 0.0326, 0.0337 (fractions at worst 0.513, 0.609, 0.079): inside the thresholds below, which
 # stay, since the rule on those four runs alone would loosen AbsRel's (0.757) and move the others by
-# less than 0.003.
+# less than 0.003. With the moving average of the weights (`weight_average=0.99`), one run of `make test`
+# scored AbsRel 0.2254, EPE 2.9911, ATE 0.0350, inside them too.
 MEASURED_FRACTION = {
     "abs_rel": 0.2235 / 0.4554,
     "epe": 3.6369 / 5.9070,
