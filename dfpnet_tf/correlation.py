@@ -18,11 +18,23 @@ def _pad_spatial(x, d):
     return tf.pad(x, [[0, 0], [d, d], [d, d], [0, 0]])
 
 
-def _correlate(f1, f2, d):
+def _channel_mean(x, chunk):
+    """Mean over the last axis of x [B, H, W, C]; with `chunk` dividing C (and below it), first over
+    chunks of `chunk` channels, then over the chunks (the same mean to float rounding)."""
+    channels = x.shape[-1]
+    if not chunk or channels is None or channels <= chunk or channels % chunk:
+        return tf.reduce_mean(x, axis=-1)
+    shape = tf.shape(x)
+    chunks = tf.reshape(x, tf.concat([shape[:-1], [channels // chunk, chunk]], axis=0))
+    return tf.reduce_mean(tf.reduce_mean(chunks, axis=-1), axis=-1)
+
+
+def _correlate(f1, f2, d, channel_chunk=None):
     """Forward kernel of `cost_volume`: [B, H, W, C] x 2 -> [B, H, W, (2d + 1)^2], plain TF ops.
 
     Each shifted product waits for the previous cost channel, so one [B, H, W, C] product at a time
-    is alive instead of whatever the executor runs ahead (81 of them at worst).
+    is alive instead of whatever the executor runs ahead (81 of them at worst). `channel_chunk`:
+    see `_channel_mean`.
     """
     shape = tf.shape(f1)
     h, w = shape[1], shape[2]
@@ -32,8 +44,21 @@ def _correlate(f1, f2, d):
         for dx in range(2 * d + 1):
             with tf.control_dependencies(costs[-1:]):
                 shifted = padded[:, dy : dy + h, dx : dx + w, :]
-            costs.append(tf.reduce_mean(f1 * shifted, axis=-1))
+            costs.append(_channel_mean(f1 * shifted, channel_chunk))
     return tf.stack(costs, axis=-1)
+
+
+# XLA's CPU code for a mean over a last axis of 64 to 192 channels runs 2-3x slower per value than
+# over 32 (at the flow head's levels 2-5, 192x608 input); a mean over chunks of 32, then over the
+# chunks, runs at the 32-channel speed. Without XLA the chunks are slower: the plain kernel keeps one
+# mean (benchmarks/bench_correlation.py).
+COMPILED_CHANNEL_CHUNK = 32
+
+
+def _correlate_in_chunks(f1, f2, d):
+    """`_correlate` with its channel means over chunks of `COMPILED_CHANNEL_CHUNK`: the compiled
+    forward kernel."""
+    return _correlate(f1, f2, d, channel_chunk=COMPILED_CHANNEL_CHUNK)
 
 
 def _spread(g, features, d):
@@ -98,12 +123,27 @@ def _cost_volume_gradients(g, f1, f2, d, spread, transpose):
     return spread(g, f2, d), spread(transpose(g, d), f1, d)
 
 
+def _compile(kernel):
+    return tf.function(kernel, jit_compile=True, reduce_retracing=True, autograph=False)
+
+
+# channels -> the compiled forward kernel for feature maps of that many channels.
+_COMPILED_FORWARD = {}
+
+
+def _compiled_correlate(f1, f2, d):
+    """The compiled forward kernel, one tf.function per channel count. With `reduce_retracing` a
+    tf.function relaxes every dimension that differs between its calls, and the five levels differ
+    in C, which `_channel_mean` needs statically to take its chunks."""
+    channels = f1.shape[-1]
+    if channels not in _COMPILED_FORWARD:
+        _COMPILED_FORWARD[channels] = _compile(_correlate_in_chunks)
+    return _COMPILED_FORWARD[channels](f1, f2, d)
+
+
 _KERNELS = {
     False: (_correlate, _spread, _transpose_displacements),
-    True: tuple(
-        tf.function(kernel, jit_compile=True, reduce_retracing=True, autograph=False)
-        for kernel in (_correlate, _spread, _transpose_displacements)
-    ),
+    True: (_compiled_correlate, _compile(_spread), _compile(_transpose_displacements)),
 }
 
 
@@ -116,6 +156,7 @@ def _release_compiled_kernels():
     hence the collection.
     """
     _KERNELS.pop(True, None)
+    _COMPILED_FORWARD.clear()
     gc.collect()
 
 

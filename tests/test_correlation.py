@@ -85,13 +85,14 @@ def test_cost_volume_gradient_matches_finite_differences(compiled):
         np.testing.assert_allclose(t, n, atol=1e-8)
 
 
+@pytest.mark.parametrize("channels", [32, 64])
 @pytest.mark.parametrize("compiled", [False, True])
-def test_cost_volume_of_a_batch_is_the_batch_of_cost_volumes_bitwise(compiled):
+def test_cost_volume_of_a_batch_is_the_batch_of_cost_volumes_bitwise(compiled, channels):
     # The premise of splitting a batch over replicas or micro-batches
     # (tests/test_training_distributed.py): no value or gradient may depend on which other examples
-    # share the call. Traced as in a train step.
+    # share the call. Traced as in a train step; 64 channels take the compiled kernel's chunked means.
     rng = np.random.default_rng(9)
-    shape, d = (4, 12, 38, 32), 4
+    shape, d = (4, 12, 38, channels), 4
     f1, f2 = (rng.normal(size=shape).astype(np.float32) for _ in range(2))
     upstream = rng.normal(size=shape[:3] + (81,)).astype(np.float32)
 
@@ -111,6 +112,25 @@ def test_cost_volume_of_a_batch_is_the_batch_of_cost_volumes_bitwise(compiled):
         np.testing.assert_array_equal(
             w.numpy(), np.concatenate([a.numpy(), b.numpy()]), err_msg=name
         )
+
+
+@pytest.mark.parametrize("channels, chunked", [(32, False), (40, False), (64, True), (96, True)])
+def test_compiled_kernel_takes_its_channel_means_in_chunks_where_they_divide(channels, chunked):
+    rng = np.random.default_rng(channels)
+    f1, f2 = (rng.normal(1.0, 1.0, (2, 6, 10, channels)).astype(np.float32) for _ in range(2))
+    graph = (
+        tf.function(lambda a, b: correlation._correlate_in_chunks(a, b, 2))
+        .get_concrete_function(tf.TensorSpec([None, None, None, channels]), tf.TensorSpec(f2.shape))
+        .graph
+    )
+    reshapes = sum(op.type == "Reshape" for op in graph.get_operations())
+    assert reshapes == (25 if chunked else 0)
+    np.testing.assert_allclose(
+        correlation.cost_volume(f1, f2, 2, compiled=True).numpy(),
+        correlation.cost_volume(f1, f2, 2, compiled=False).numpy(),
+        rtol=1e-5,
+        atol=1e-6,
+    )
 
 
 def test_cost_volume_gradient_is_hand_written():
