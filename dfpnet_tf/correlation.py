@@ -163,6 +163,26 @@ def _release_compiled_kernels():
 atexit.register(_release_compiled_kernels)
 
 
+def _checked(f1, f2, max_displacement):
+    """(f1, f2, d) of `cost_volume`'s arguments, or the error that names what was received."""
+    f1 = tf.convert_to_tensor(f1)
+    f2 = tf.convert_to_tensor(f2)
+    check_last_dims(f1, "f1", 4, [None], "[B, H, W, C]")
+    check_last_dims(f2, "f2", 4, [f1.shape[-1]], f"[B, H, W, {f1.shape[-1]}] (as f1)")
+    d = int(max_displacement)
+    if d < 0:
+        raise ValueError(f"max_displacement must be >= 0; received {max_displacement}")
+    return f1, f2, d
+
+
+def cost_volume_to_compile(f1, f2, max_displacement=4):
+    """`cost_volume`'s values by the compiled forward kernel's ops, for a caller that compiles the
+    function it is traced in and takes no gradient of it (`layers.CostVolume`'s inference calls: the
+    whole cost volume in one XLA cluster, shapes static)."""
+    f1, f2, d = _checked(f1, f2, max_displacement)
+    return _correlate_in_chunks(f1, f2, d)
+
+
 def cost_volume(f1, f2, max_displacement=4, compiled=False):
     """Correlation of two feature maps over a square window of displacements (PWC-Net's cost
     volume).
@@ -186,13 +206,7 @@ def cost_volume(f1, f2, max_displacement=4, compiled=False):
       [B, H, W, (2d + 1)^2]; channel `(dy + d) * (2d + 1) + (dx + d)` holds
       `mean_c f1[y, x, c] * f2[y + dy, x + dx, c]`, with f2 zero outside the image.
     """
-    f1 = tf.convert_to_tensor(f1)
-    f2 = tf.convert_to_tensor(f2)
-    check_last_dims(f1, "f1", 4, [None], "[B, H, W, C]")
-    check_last_dims(f2, "f2", 4, [f1.shape[-1]], f"[B, H, W, {f1.shape[-1]}] (as f1)")
-    d = int(max_displacement)
-    if d < 0:
-        raise ValueError(f"max_displacement must be >= 0; received {max_displacement}")
+    f1, f2, d = _checked(f1, f2, max_displacement)
     compiled = bool(compiled)
 
     @tf.custom_gradient

@@ -6,6 +6,7 @@ import pytest
 import tensorflow as tf
 
 from dfpnet_tf import correlation
+from dfpnet_tf.model import layers
 
 
 @pytest.mark.parametrize("compiled", [False, True])
@@ -125,12 +126,19 @@ def test_compiled_kernel_takes_its_channel_means_in_chunks_where_they_divide(cha
     )
     reshapes = sum(op.type == "Reshape" for op in graph.get_operations())
     assert reshapes == (25 if chunked else 0)
-    np.testing.assert_allclose(
-        correlation.cost_volume(f1, f2, 2, compiled=True).numpy(),
-        correlation.cost_volume(f1, f2, 2, compiled=False).numpy(),
-        rtol=1e-5,
-        atol=1e-6,
+    # The inference path of the layer traces the same ops inside its own compiled function.
+    inference_graph = (
+        tf.function(lambda a, b: correlation.cost_volume_to_compile(a, b, 2))
+        .get_concrete_function(tf.TensorSpec(f1.shape), tf.TensorSpec(f2.shape))
+        .graph
     )
+    assert sum(op.type == "Reshape" for op in inference_graph.get_operations()) == reshapes
+    plain = correlation.cost_volume(f1, f2, 2, compiled=False).numpy()
+    for compiled in (
+        correlation.cost_volume(f1, f2, 2, compiled=True),
+        layers.CostVolume(2, use_xla=True)([f1, f2], training=False),
+    ):
+        np.testing.assert_allclose(compiled.numpy(), plain, rtol=1e-5, atol=1e-6)
 
 
 def test_cost_volume_gradient_is_hand_written():
@@ -151,8 +159,6 @@ def test_cost_volume_gradient_is_hand_written():
 
 
 def test_cost_volume_layer_compiles_training_kernels_only_when_asked():
-    from dfpnet_tf.model import layers
-
     f1 = tf.random.stateless_normal([2, 8, 8, 4], seed=[1, 2])
     f2 = tf.random.stateless_normal([2, 8, 8, 4], seed=[3, 4])
 

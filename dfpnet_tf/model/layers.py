@@ -270,7 +270,9 @@ class BatchHalf(tf.keras.layers.Layer):
 # XLA fuses the cost volume's 81 slice / multiply / channel-mean triples into one kernel: 5x faster
 # on CPU at level 1 (1 x 96 x 304 x 32: 23 ms against 110 ms; docs/DESIGN.md, "The cost volume"). It
 # compiles once per input shape.
-_cost_volume_xla = tf.function(correlation.cost_volume, jit_compile=True, autograph=False)
+_cost_volume_xla = tf.function(
+    correlation.cost_volume_to_compile, jit_compile=True, autograph=False
+)
 
 
 @tf.keras.utils.register_keras_serializable(package=_PACKAGE)
