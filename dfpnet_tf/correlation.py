@@ -48,10 +48,10 @@ def _correlate(f1, f2, d, channel_chunk=None):
     return tf.stack(costs, axis=-1)
 
 
-# XLA's CPU code for a mean over a last axis of 64 to 192 channels runs 2-3x slower per value than
-# over 32 (at the flow head's levels 2-5, 192x608 input); a mean over chunks of 32, then over the
-# chunks, runs at the 32-channel speed. Without XLA the chunks are slower: the plain kernel keeps one
-# mean (benchmarks/bench_correlation.py).
+# XLA's CPU code for a mean over a last axis of 64 or 96 channels is slow: at the flow head's levels 2
+# and 3 (192x608 input), a mean over chunks of 32, then over the chunks, takes 0.3-0.4x the time, and
+# at levels 4 and 5 (128, 192 channels) 0.7-0.9x. Without XLA the chunks are slower, so the plain
+# kernel keeps one mean (benchmarks/bench_correlation.py).
 COMPILED_CHANNEL_CHUNK = 32
 
 
