@@ -4,10 +4,11 @@
 - `compiled, one mean`: the same ops XLA-compiled, each cost channel one mean over all C channels,
   one tf.function for all five levels (its traces relax C, which differs between them);
 - `compiled, one mean, one kernel per C`: the same with one tf.function per channel count;
-- `compiled, chunks`: the compiled kernel the package runs (`correlation._compiled_correlate`), the
-  mean taken over chunks of `COMPILED_CHANNEL_CHUNK` channels, then over the chunks.
+- `compiled, chunks`: the compiled kernel the package runs (`correlation._correlate_in_chunks`, one
+  tf.function per channel count), the mean taken over chunks of `COMPILED_CHANNEL_CHUNK` channels,
+  then over the chunks.
 
-The three agree to float rounding (checked here before timing, and in tests/test_correlation.py).
+The four agree to float rounding (checked here before timing, and in tests/test_correlation.py).
 Each round times every kernel once per level, in the same process; the ratios are the medians of
 the per-round ratios to `compiled, one mean`, so a load that slows a whole round cancels.
 
@@ -48,19 +49,13 @@ def kernels():
     compile_ = functools.partial(
         tf.function, jit_compile=True, reduce_retracing=True, autograph=False
     )
-    one_mean = compile_(lambda a, b: correlation._correlate(a, b, d))
-    per_channels = {}
-
-    def one_mean_per_channels(a, b):
-        if a.shape[-1] not in per_channels:
-            per_channels[a.shape[-1]] = compile_(lambda a, b: correlation._correlate(a, b, d))
-        return per_channels[a.shape[-1]](a, b)
-
+    one_mean_per_channels = correlation.compile_per_channel_count(correlation._correlate)
+    chunks = correlation._KERNELS[True][0]
     return {
         "plain": tf.function(lambda a, b: correlation._correlate(a, b, d), autograph=False),
-        BASELINE: one_mean,
-        "compiled, one mean, one kernel per C": one_mean_per_channels,
-        "compiled, chunks": lambda a, b: correlation._compiled_correlate(a, b, d),
+        BASELINE: compile_(lambda a, b: correlation._correlate(a, b, d)),
+        "compiled, one mean, one kernel per C": lambda a, b: one_mean_per_channels(a, b, d),
+        "compiled, chunks": lambda a, b: chunks(a, b, d),
     }
 
 

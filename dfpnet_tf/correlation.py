@@ -127,23 +127,28 @@ def _compile(kernel):
     return tf.function(kernel, jit_compile=True, reduce_retracing=True, autograph=False)
 
 
-# channels -> the compiled forward kernel for feature maps of that many channels.
-_COMPILED_FORWARD = {}
+def compile_per_channel_count(kernel):
+    """`kernel(f1, f2, d)` compiled as one tf.function per channel count of f1. With
+    `reduce_retracing` a single tf.function relaxes every dimension that differs between its calls,
+    and the five levels differ in C, which `_channel_mean` needs statically to take its chunks."""
+    compiled = {}
 
+    def call(f1, f2, d):
+        channels = f1.shape[-1]
+        if channels not in compiled:
+            compiled[channels] = _compile(kernel)
+        return compiled[channels](f1, f2, d)
 
-def _compiled_correlate(f1, f2, d):
-    """The compiled forward kernel, one tf.function per channel count. With `reduce_retracing` a
-    tf.function relaxes every dimension that differs between its calls, and the five levels differ
-    in C, which `_channel_mean` needs statically to take its chunks."""
-    channels = f1.shape[-1]
-    if channels not in _COMPILED_FORWARD:
-        _COMPILED_FORWARD[channels] = _compile(_correlate_in_chunks)
-    return _COMPILED_FORWARD[channels](f1, f2, d)
+    return call
 
 
 _KERNELS = {
     False: (_correlate, _spread, _transpose_displacements),
-    True: (_compiled_correlate, _compile(_spread), _compile(_transpose_displacements)),
+    True: (
+        compile_per_channel_count(_correlate_in_chunks),
+        _compile(_spread),
+        _compile(_transpose_displacements),
+    ),
 }
 
 
@@ -156,7 +161,6 @@ def _release_compiled_kernels():
     hence the collection.
     """
     _KERNELS.pop(True, None)
-    _COMPILED_FORWARD.clear()
     gc.collect()
 
 
